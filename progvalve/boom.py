@@ -1,0 +1,223 @@
+"""The reference boom: single-rod cylinder, boom kinematics and chamber pressures.
+
+SPEC §2 gives the machine (the Purdue three-DOF arm, boom joint only) and the dynamics of the
+paper, eq. (1)-(3):
+
+    (J_c + m_L l_e²) q̈ = ∂x/∂q · P_L − G_c(q) − m_L g l_g(q) − D_f q̇ + T(t),  P_L = P1 A1 − P2 A2
+    V1/β_e · Ṗ1 = −A1 ∂x/∂q q̇ + Q1,    Q1 = Qv2 − Qv1 − Qv3
+    V2/β_e · Ṗ2 =  A2 ∂x/∂q q̇ − Q2,    Q2 = −Qv3 − Qv4 + Qv5
+
+State vector ``(q_rad, qdot_rad_s, p1_pa, p2_pa)``. All functions are pure and scalar (they run
+in the inner loop of the reference simulation); a batched or compiled kernel can reuse the same
+formulas.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from progvalve.errors import ConfigError
+
+G_M_S2 = 9.81
+"""Standard gravity used throughout (m/s²)."""
+
+
+@dataclass(frozen=True)
+class BoomParams:
+    """Reference machine of SPEC §2 (SI units; *est.* values are consistent estimates)."""
+
+    a1_m2: float = 2.0268e-3
+    """Head-side piston area A1 (2 in bore)."""
+    a2_m2: float = 1.0688e-3
+    """Rod-side annulus area A2 (1-3/8 in rod)."""
+    stroke_m: float = 0.254
+    """Stroke L_s (10 in)."""
+    vh1_m3: float = 4.0e-4
+    """Head-side dead volume Vh1 (hoses, manifold; est.)."""
+    vh2_m3: float = 4.0e-4
+    """Rod-side dead volume Vh2 (est.)."""
+    beta_e_pa: float = 7.0e8
+    """Effective bulk modulus β_e (est.)."""
+    p_supply_pa: float = 6.895e6
+    """Constant supply pressure P_s (1000 psi)."""
+    p_tank_pa: float = 0.0
+    """Tank pressure P_r (gauge)."""
+    j_c_kg_m2: float = 45.0
+    """Boom + stick inertia about the boom pivot, no payload (est.)."""
+    l_e_m: float = 1.6
+    """Pivot-to-payload distance l_e (est.)."""
+    l_g_phase_rad: float = 0.5
+    """Payload gravity arm l_g(q) = l_e cos(q − l_g_phase)."""
+    g_c_mass_kg: float = 60.0
+    """Arm gravity G_c(q) = m·g·r·cos(q − phase) (est.)."""
+    g_c_arm_m: float = 0.80
+    g_c_phase_rad: float = 0.2
+    d_f_nms_rad: float = 100.0
+    """Viscous friction D_f (est.)."""
+    a_m: float = 0.52
+    """Pivot to cylinder base."""
+    b_m: float = 0.26
+    """Pivot to rod pin."""
+    alpha0_rad: float = 1.5359
+    """Angle offset: θ = q + α0."""
+    x_min_m: float = 0.460
+    """Cylinder pin-to-pin length fully retracted."""
+    p0_pa: float = 1.0e6
+    """Off-side pressure set-point P0 (est.)."""
+    payload_max_kg: float = 45.0
+    """Largest payload the machine is rated for (the adaptation bound θ1min comes from it)."""
+
+    def __post_init__(self) -> None:
+        for name, value in self.__dict__.items():
+            if not math.isfinite(value):
+                raise ConfigError(f"boom.{name}", f"must be finite, got {value!r}")
+        for name in (
+            "a1_m2",
+            "a2_m2",
+            "stroke_m",
+            "vh1_m3",
+            "vh2_m3",
+            "beta_e_pa",
+            "p_supply_pa",
+            "j_c_kg_m2",
+            "l_e_m",
+            "a_m",
+            "b_m",
+            "x_min_m",
+        ):
+            if getattr(self, name) <= 0.0:
+                raise ConfigError(f"boom.{name}", f"must be > 0, got {getattr(self, name)!r}")
+
+    # -- kinematics (SPEC §2) --------------------------------------------------------------
+
+    def pin_length_m(self, q_rad: float) -> float:
+        """Cylinder pin-to-pin length x(q) = √(a² + b² − 2ab cos θ), θ = q + α0."""
+        th = q_rad + self.alpha0_rad
+        return math.sqrt(self.a_m**2 + self.b_m**2 - 2.0 * self.a_m * self.b_m * math.cos(th))
+
+    def q_from_piston_m(self, s_m: float) -> float:
+        """Joint angle at piston position s (inverse kinematics, θ in (0, π))."""
+        x = self.x_min_m + s_m
+        c = (self.a_m**2 + self.b_m**2 - x * x) / (2.0 * self.a_m * self.b_m)
+        return math.acos(max(-1.0, min(1.0, c))) - self.alpha0_rad
+
+    @property
+    def q_min_rad(self) -> float:
+        """Joint angle at s = 0 (fully retracted end stop)."""
+        return self.q_from_piston_m(0.0)
+
+    @property
+    def q_max_rad(self) -> float:
+        """Joint angle at s = L_s (fully extended end stop)."""
+        return self.q_from_piston_m(self.stroke_m)
+
+
+@dataclass(frozen=True)
+class Kinematics:
+    """Quantities of one joint angle that the plant and the controller both need."""
+
+    x_m: float
+    """Pin-to-pin length x(q)."""
+    dxdq_m: float
+    """∂x/∂q = ab sin θ / x (moment arm, m/rad)."""
+    d2xdq2_m: float
+    """∂²x/∂q² = ab cos θ / x − (∂x/∂q)² / x."""
+    v1_m3: float
+    """Head-chamber volume V1 = Vh1 + A1 s."""
+    v2_m3: float
+    """Rod-chamber volume V2 = Vh2 + A2 (L_s − s)."""
+
+
+def kinematics(p: BoomParams, q_rad: float) -> Kinematics:
+    """Kinematics of SPEC §2 at ``q_rad``; the piston position is clipped to the stroke."""
+    th = q_rad + p.alpha0_rad
+    ab = p.a_m * p.b_m
+    x = math.sqrt(p.a_m**2 + p.b_m**2 - 2.0 * ab * math.cos(th))
+    dxdq = ab * math.sin(th) / x
+    d2xdq2 = ab * math.cos(th) / x - dxdq * dxdq / x
+    s = min(max(x - p.x_min_m, 0.0), p.stroke_m)
+    return Kinematics(
+        x_m=x,
+        dxdq_m=dxdq,
+        d2xdq2_m=d2xdq2,
+        v1_m3=p.vh1_m3 + p.a1_m2 * s,
+        v2_m3=p.vh2_m3 + p.a2_m2 * (p.stroke_m - s),
+    )
+
+
+def arm_gravity_nm(p: BoomParams, q_rad: float) -> float:
+    """G_c(q) = m g r cos(q − phase): gravity torque of the arm without payload (SPEC §2)."""
+    return p.g_c_mass_kg * G_M_S2 * p.g_c_arm_m * math.cos(q_rad - p.g_c_phase_rad)
+
+
+def arm_gravity_dq(p: BoomParams, q_rad: float) -> float:
+    """∂G_c/∂q."""
+    return -p.g_c_mass_kg * G_M_S2 * p.g_c_arm_m * math.sin(q_rad - p.g_c_phase_rad)
+
+
+def payload_arm_m(p: BoomParams, q_rad: float) -> float:
+    """Payload gravity arm l_g(q) = l_e cos(q − 0.5) (SPEC §2)."""
+    return p.l_e_m * math.cos(q_rad - p.l_g_phase_rad)
+
+
+def payload_arm_dq(p: BoomParams, q_rad: float) -> float:
+    """∂l_g/∂q."""
+    return -p.l_e_m * math.sin(q_rad - p.l_g_phase_rad)
+
+
+def valve_pressure_drops(
+    p: BoomParams, p1_pa: float, p2_pa: float
+) -> tuple[float, float, float, float, float]:
+    """Signed pressure drops across valves 1..5 in their nominal flow direction (SPEC §2).
+
+    1 head→tank (P1 − P_r), 2 supply→head (P_s − P1), 3 head→rod (P1 − P2),
+    4 supply→rod (P_s − P2), 5 rod→tank (P2 − P_r).
+    """
+    return (
+        p1_pa - p.p_tank_pa,
+        p.p_supply_pa - p1_pa,
+        p1_pa - p2_pa,
+        p.p_supply_pa - p2_pa,
+        p2_pa - p.p_tank_pa,
+    )
+
+
+def chamber_flows(
+    qv: tuple[float, float, float, float, float] | list[float],
+) -> tuple[float, float]:
+    """Q1 = Qv2 − Qv1 − Qv3 (into the head) and Q2 = −Qv3 − Qv4 + Qv5 (out of the rod), eq. (3)."""
+    return qv[1] - qv[0] - qv[2], -qv[2] - qv[3] + qv[4]
+
+
+def boom_derivative(
+    p: BoomParams,
+    payload_kg: float,
+    q_rad: float,
+    qdot_rad_s: float,
+    p1_pa: float,
+    p2_pa: float,
+    q1_m3_s: float,
+    q2_m3_s: float,
+    torque_nm: float,
+) -> tuple[float, float, float, float]:
+    """Time derivative of ``(q, q̇, P1, P2)`` for given chamber flows, paper eq. (1)-(2).
+
+    The end stops and the cavitation clamp act as constraints: at a stop the motion into the
+    stop is held at zero, and a pressure at 0 Pa cannot fall further (SPEC §2).
+    """
+    k = kinematics(p, q_rad)
+    p_l = p1_pa * p.a1_m2 - p2_pa * p.a2_m2
+    inertia = p.j_c_kg_m2 + payload_kg * p.l_e_m**2
+    torque = (
+        k.dxdq_m * p_l
+        - arm_gravity_nm(p, q_rad)
+        - payload_kg * G_M_S2 * payload_arm_m(p, q_rad)
+        - p.d_f_nms_rad * qdot_rad_s
+        + torque_nm
+    )
+    qddot = torque / inertia
+    xdot = k.dxdq_m * qdot_rad_s
+    dp1 = p.beta_e_pa / k.v1_m3 * (-p.a1_m2 * xdot + q1_m3_s)
+    dp2 = p.beta_e_pa / k.v2_m3 * (p.a2_m2 * xdot - q2_m3_s)
+    return qdot_rad_s, qddot, dp1, dp2

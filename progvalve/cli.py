@@ -1,0 +1,138 @@
+"""Command line: ``progvalve run``, ``progvalve experiment fig3`` and ``progvalve serve``.
+
+``run`` prints the metrics of one simulation as one JSON object on stdout and a short human
+summary on stderr (SPEC §7).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from progvalve.errors import ProgvalveError
+
+
+def _write_series_csv(series: dict[str, Any], path: Path) -> None:
+    names = list(series)
+    with path.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(names)
+        n = len(series[names[0]]) if names else 0
+        for i in range(n):
+            w.writerow([f"{float(series[k][i]):.9g}" for k in names])
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from progvalve.flowmap import parse_flowmap_csv
+    from progvalve.sim import simulate
+
+    try:
+        config = (
+            json.loads(Path(args.config).read_text())
+            if args.config != "-"
+            else json.load(sys.stdin)
+        )
+    except (OSError, json.JSONDecodeError) as exc:
+        print(f"error: cannot read config {args.config}: {exc}", file=sys.stderr)
+        return 2
+    try:
+        fm = None
+        if args.flowmap:
+            p = Path(args.flowmap)
+            fm = parse_flowmap_csv(p.read_bytes(), name=p.stem, max_current_ma=args.max_current_ma)
+        res = simulate(config, flowmap=fm)
+    except ProgvalveError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if args.series:
+        _write_series_csv(res.series, Path(args.series))
+    out = {"status": res.status, "error": res.error, **res.metrics}
+    print(json.dumps(out))
+    m = res.metrics
+    print(
+        f"{res.config.controller.upper()} {res.config.payload_kg:g} kg: {res.status}; "
+        f"e_max {1e3 * m['e_max_rad']:.2f} mrad, e_final {1e3 * m['e_final_rad']:.3f} mrad, "
+        f"e_rms {1e3 * m['e_rms_rad']:.3f} mrad, supply energy {m['energy_j'] / 1e3:.2f} kJ "
+        f"({res.wall_s:.1f} s wall)",
+        file=sys.stderr,
+    )
+    return 0 if res.status == "done" else 1
+
+
+def _cmd_fig3(args: argparse.Namespace) -> int:
+    from progvalve.experiments import fig3_metrics_table, run_fig3
+    from progvalve.plots import plot_estimates, plot_fig3
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = run_fig3(
+        on_run=lambda label: print(f"queued {label}", file=sys.stderr), workers=args.workers
+    )
+    rows = fig3_metrics_table(runs)
+    (out / "metrics.json").write_text(json.dumps(rows, indent=2))
+    plot_fig3(runs, out / "fig3.png")
+    plot_estimates(runs, out / "estimates.png")
+    print(
+        f"{'run':32s} {'e_max':>9s} {'e_final':>9s} {'e_rms':>9s} {'energy':>8s}", file=sys.stderr
+    )
+    for r in runs:
+        m = r.result.metrics
+        print(
+            f"{r.label:32s} {1e3 * m['e_max_rad']:7.2f}mr {1e3 * m['e_final_rad']:7.3f}mr "
+            f"{1e3 * m['e_rms_rad']:7.3f}mr {m['energy_j'] / 1e3:6.2f}kJ",
+            file=sys.stderr,
+        )
+    by = {(r.controller, r.payload_kg, r.modes): r.result.metrics for r in runs}
+    for mass in sorted({r.payload_kg for r in runs}):
+        auto, std = by.get(("arc", mass, "auto")), by.get(("arc", mass, "standard"))
+        if auto and std:
+            print(
+                f"energy auto/standard at {mass:g} kg: {auto['energy_j'] / std['energy_j']:.3f}",
+                file=sys.stderr,
+            )
+    print(
+        f"wrote {out / 'metrics.json'}, {out / 'fig3.png'}, {out / 'estimates.png'}",
+        file=sys.stderr,
+    )
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="progvalve", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+    r = sub.add_parser("run", help="run one simulation from a JSON run config")
+    r.add_argument("config", help="run config JSON file (or - for stdin)")
+    r.add_argument("--series", help="write the logged series to this CSV file")
+    r.add_argument("--flowmap", help="catalogue flow-map CSV (default: the shipped synthetic map)")
+    r.add_argument(
+        "--max-current-ma",
+        type=float,
+        default=None,
+        help="max coil current of a current_ma flow map",
+    )
+    r.set_defaults(func=_cmd_run)
+    e = sub.add_parser("experiment", help="reproduce the paper's experiment")
+    e.add_argument("name", choices=["fig3"])
+    e.add_argument("--out", default="out/fig3", help="output directory")
+    e.add_argument(
+        "--workers",
+        type=int,
+        default=min(4, os.cpu_count() or 1),
+        help="processes to run the cases in",
+    )
+    e.set_defaults(func=_cmd_fig3)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,299 @@
+"""Run configuration: the typed form of the run config of SPEC §7.
+
+Every field is optional; the defaults are the reference machine of SPEC §2, the trajectory of
+SPEC §4 and the controller of SPEC §5. :func:`RunConfig.from_dict` converts a JSON-like dict
+(as the CLI and the service receive it) and raises :class:`~progvalve.errors.ConfigError`
+naming the offending field, e.g. ``valves[2].gain_error``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any, Literal, get_args, get_origin, get_type_hints
+
+from progvalve.errors import ConfigError
+from progvalve.modes import ModeParams
+from progvalve.trajectory import TrajectoryParams
+from progvalve.valves import N_VALVES, ValveError
+
+ControllerKind = Literal["arc", "drc", "pid"]
+ModesSetting = Literal["auto", "standard"]
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Feedback gains of the ARC/DRC valve-level controller (SPEC §5.3-5.4).
+
+    ``k1`` (1/s), ``k2`` (1/s) and ``k3`` (1/s) are the backstepping gains of eq. (16), (18) and
+    (27); ``kp`` (1/s) the off-side pressure-loop gain of eq. (11). ``eps2``, ``eps3`` and
+    ``eps_p`` (Pa²/s) set the robust terms k2s, k3s, kps of eq. (21), (30), (13): a smaller ε
+    is a tighter prescribed accuracy and a larger robust gain. ``z3_scale_n`` is the force unit
+    in which z3 = P_L − P_Ld enters V3 (:mod:`progvalve.arc`); ``eps3`` is in those units.
+    """
+
+    k1: float = 10.0
+    k2: float = 10.0
+    k3: float = 100.0
+    kp: float = 50.0
+    eps2: float = 200.0
+    eps3: float = 200.0
+    eps_p: float = 2.0e15
+    z3_scale_n: float = 1.0e4
+
+    def validate(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not v > 0.0:
+                raise ConfigError(f"gains.{f.name}", f"must be > 0, got {v!r}")
+
+
+@dataclass(frozen=True)
+class Adaptation:
+    """Adaptation of eq. (7)-(9): rates Γ = diag(gamma) and the initial estimates θ̂(0).
+
+    θ = [θ1, θ2, θ3, θ4] (SPEC §5.2): θ1 = J_c/(J_c + m_L l_e²) (1), θ2 = T_n/(J_c + m_L l_e²)
+    (rad/s²), θ3 = Q̃1n and θ4 = Q̃2n (m³/s). ``gamma_q`` is the rate of the off-side
+    regulator's own estimate θ̂_Q of Q̃2n (eq. 14). ``theta0`` defaults to the nominal
+    [1, 0, 0, 0]; the regulator starts at θ̂_Q = theta0[3].
+    """
+
+    gamma: tuple[float, float, float, float] = (1.0, 1.0, 1.0e-7, 1.0e-7)
+    gamma_q: float = 1.0e-20
+    theta0: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+
+    def validate(self) -> None:
+        for i, g in enumerate(self.gamma):
+            if not g >= 0.0:
+                raise ConfigError(f"adaptation.gamma[{i}]", f"must be >= 0, got {g!r}")
+        if not self.gamma_q >= 0.0:
+            raise ConfigError("adaptation.gamma_q", f"must be >= 0, got {self.gamma_q!r}")
+
+
+@dataclass(frozen=True)
+class PIDGains:
+    """Gains of the PID baseline (:mod:`progvalve.pid`), on the error e = q_d − q (rad)."""
+
+    kp_1_s: float = 32.0
+    """Proportional gain (rad/s per rad)."""
+    ki_1_s2: float = 720.0
+    """Integral gain (rad/s per rad·s)."""
+    kd: float = 0.1
+    """Derivative gain (rad/s per rad/s)."""
+    kff: float = 1.0
+    """Velocity feed-forward gain (1 = nominal)."""
+
+    def validate(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not v >= 0.0:
+                raise ConfigError(f"pid.{f.name}", f"must be >= 0, got {v!r}")
+
+
+@dataclass(frozen=True)
+class Uncertainty:
+    """Known bounds of the uncertainties (paper Assumptions 1-3), which set θ_min, θ_max."""
+
+    disturbance_bound_nm: float = 100.0
+    """Bound of the slow disturbance torque |T_n|, sets θ2's bounds."""
+    flow_error_bound_lpm: float = 8.0
+    """Bound of the lumped slow flow-map error of each chamber |Q̃in| (L/min at the edge only)."""
+    fast_accel_bound_rad_s2: float = 1.0
+    """δ: bound of the fast part of the disturbance, as an acceleration (eq. 21)."""
+    fast_flow_bound_lpm: float = 2.0
+    """δ_Q: bound of the fast flow error of a chamber (eq. 13), L/min."""
+
+    def validate(self) -> None:
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not v >= 0.0:
+                raise ConfigError(f"uncertainty.{f.name}", f"must be >= 0, got {v!r}")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Everything one simulation run needs, defaults = the reference case (SPEC §7)."""
+
+    controller: ControllerKind = "arc"
+    payload_kg: float = 0.0
+    duration_s: float = 12.0
+    flowmap_id: str | None = None
+    """Identifier of the catalogue map in a store; the library itself receives the map object."""
+    valves: tuple[ValveError, ...] = field(default_factory=lambda: (ValveError(),) * N_VALVES)
+    gains: Gains = field(default_factory=Gains)
+    adaptation: Adaptation = field(default_factory=Adaptation)
+    uncertainty: Uncertainty = field(default_factory=Uncertainty)
+    pid: PIDGains = field(default_factory=PIDGains)
+    """Gains of the PID baseline (used when ``controller`` is ``pid``)."""
+    trajectory: TrajectoryParams = field(default_factory=TrajectoryParams)
+    task: ModeParams = field(default_factory=ModeParams)
+    """Task-level (working-mode) settings: hysteresis, minimum dwell, hold tolerance."""
+    disturbance_nm: float = 0.0
+    """Constant (slow) disturbance torque T_n."""
+    flow_offset_lpm: tuple[float, float] = (0.0, 0.0)
+    """Constant flow errors added to Q1 (into the head) and Q2 (out of the rod), L/min:
+    parametric flow uncertainty only, as in Theorem 2B."""
+    q0_offset_rad: float = 0.0
+    """Start this far from q_d(0) (at rest, pressures balancing gravity)."""
+    disturbance_amp_nm: float = 0.0
+    """Amplitude of a sinusoidal (fast) disturbance torque."""
+    disturbance_freq_hz: float = 2.0
+    modes: ModesSetting = "auto"
+    seed: int = 0
+    """Seeds the sensor noise; runs with the same config are identical."""
+    sensor_noise_q_rad: float = 0.0
+    """Standard deviation of the angle measurement noise."""
+    sensor_noise_p_pa: float = 0.0
+    """Standard deviation of the pressure measurement noise."""
+    dt_control_s: float = 1.0e-3
+    """Controller sample time (1 kHz, zero-order hold; SPEC §6)."""
+    plant_substeps: int = 4
+    """Fixed RK4 steps of the plant per controller sample."""
+    log_every: int = 1
+    """Log every n-th controller sample."""
+
+    def __post_init__(self) -> None:
+        self.validate()
+
+    def validate(self, payload_max_kg: float = 45.0) -> None:
+        """Check ranges; raise :class:`ConfigError` naming the field."""
+        if self.controller not in get_args(ControllerKind):
+            raise ConfigError(
+                "controller", f"must be one of arc, drc, pid; got {self.controller!r}"
+            )
+        if self.modes not in get_args(ModesSetting):
+            raise ConfigError("modes", f"must be 'auto' or 'standard', got {self.modes!r}")
+        if not 0.0 <= self.payload_kg <= payload_max_kg:
+            raise ConfigError(
+                "payload_kg", f"must be within 0 … {payload_max_kg:g} kg, got {self.payload_kg!r}"
+            )
+        if not 0.0 < self.duration_s <= 3600.0:
+            raise ConfigError("duration_s", f"must be in (0, 3600] s, got {self.duration_s!r}")
+        if len(self.valves) != N_VALVES:
+            raise ConfigError("valves", f"must list {N_VALVES} valves, got {len(self.valves)}")
+        for i, v in enumerate(self.valves):
+            v.validate(f"valves[{i}]")
+        self.gains.validate()
+        self.adaptation.validate()
+        self.uncertainty.validate()
+        self.pid.validate()
+        for name in ("disturbance_nm", "disturbance_amp_nm", "disturbance_freq_hz"):
+            v = getattr(self, name)
+            if not math.isfinite(v) or abs(v) > 1.0e4:
+                raise ConfigError(name, f"must be finite with |value| <= 1e4, got {v!r}")
+        self.task.validate()
+        for i, off in enumerate(self.flow_offset_lpm):
+            if not math.isfinite(off) or abs(off) > 100.0:
+                raise ConfigError(f"flow_offset_lpm[{i}]", f"must be within ±100 L/min, got {off!r}")
+        if not math.isfinite(self.q0_offset_rad) or abs(self.q0_offset_rad) > 0.5:
+            raise ConfigError(
+                "q0_offset_rad", f"must be within ±0.5 rad, got {self.q0_offset_rad!r}"
+            )
+        for name in ("sensor_noise_q_rad", "sensor_noise_p_pa"):
+            if not getattr(self, name) >= 0.0:
+                raise ConfigError(name, f"must be >= 0, got {getattr(self, name)!r}")
+        if not 1.0e-4 <= self.dt_control_s <= 1.0e-2:
+            raise ConfigError(
+                "dt_control_s", f"must be in [1e-4, 1e-2] s, got {self.dt_control_s!r}"
+            )
+        if not 1 <= self.plant_substeps <= 1000:
+            raise ConfigError("plant_substeps", f"must be in 1 … 1000, got {self.plant_substeps!r}")
+        if not 1 <= self.log_every <= 10_000:
+            raise ConfigError("log_every", f"must be in 1 … 10000, got {self.log_every!r}")
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> RunConfig:
+        """Build a config from a JSON-like mapping, naming the field of any bad value."""
+        cfg: RunConfig = _build(cls, data, "")
+        return cfg
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict that :meth:`from_dict` turns back into an equal config."""
+        return _to_jsonable(self)  # type: ignore[no-any-return]
+
+    def replace(self, **changes: Any) -> RunConfig:
+        """A copy with some fields changed (validated)."""
+        return dataclasses.replace(self, **changes)
+
+
+# -- dict <-> dataclass -----------------------------------------------------------------------
+
+
+def _to_jsonable(obj: Any) -> Any:
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return {f.name: _to_jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, tuple | list):
+        return [_to_jsonable(v) for v in obj]
+    return obj
+
+
+def _number(value: Any, path: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ConfigError(path, f"must be a number, got {value!r}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise ConfigError(path, f"must be finite, got {value!r}")
+    return v
+
+
+def _convert(tp: Any, value: Any, path: str) -> Any:
+    origin = get_origin(tp)
+    if origin is Literal:
+        if value not in get_args(tp):
+            allowed = ", ".join(repr(a) for a in get_args(tp))
+            raise ConfigError(path, f"must be one of {allowed}; got {value!r}")
+        return value
+    if origin in (types.UnionType, typing.Union):
+        args = get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        inner = [a for a in args if a is not type(None)]
+        return _convert(inner[0], value, path)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, Mapping):
+            raise ConfigError(path, f"must be an object, got {value!r}")
+        return _build(tp, value, path + ".")
+    if origin is tuple:
+        args = get_args(tp)
+        if not isinstance(value, list | tuple):
+            raise ConfigError(path, f"must be a list, got {value!r}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v, f"{path}[{i}]") for i, v in enumerate(value))
+        if len(value) != len(args):
+            raise ConfigError(path, f"must have {len(args)} entries, got {len(value)}")
+        return tuple(_convert(a, v, f"{path}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if tp is float:
+        return _number(value, path)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            if isinstance(value, float) and value.is_integer():
+                return int(value)
+            raise ConfigError(path, f"must be an integer, got {value!r}")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(path, f"must be a string, got {value!r}")
+        return value
+    raise ConfigError(path, f"unsupported field type {tp!r}")  # pragma: no cover
+
+
+def _build(cls: Any, data: Mapping[str, Any], prefix: str) -> Any:
+    if not isinstance(data, Mapping):
+        raise ConfigError(prefix.rstrip(".") or "config", f"must be an object, got {data!r}")
+    hints = get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    for key in data:
+        if key not in names:
+            raise ConfigError(f"{prefix}{key}", f"unknown field; known: {', '.join(sorted(names))}")
+    kwargs = {k: _convert(hints[k], v, f"{prefix}{k}") for k, v in data.items()}
+    try:
+        return cls(**kwargs)
+    except ConfigError as exc:
+        # nested dataclasses validate with their own prefix; make it absolute
+        if prefix and not exc.field.startswith(prefix) and "." not in exc.field:
+            raise ConfigError(prefix + exc.field, exc.message) from None
+        raise

@@ -1,0 +1,58 @@
+"""Error hierarchy of the domain library.
+
+Every error raised for bad input names what was wrong: the field of a run config, or the line
+and column of a flow-map CSV. The service maps these to 4xx responses in one place.
+"""
+
+from __future__ import annotations
+
+
+class ProgvalveError(ValueError):
+    """Base class of all input errors raised by progvalve."""
+
+
+class ConfigError(ProgvalveError):
+    """A run-config field is missing, of the wrong type or out of range.
+
+    Parameters
+    ----------
+    field:
+        Dotted path of the offending field, e.g. ``"valves[2].gain_error"``.
+    message:
+        What is wrong with it, including the value received.
+    """
+
+    def __init__(self, field: str, message: str) -> None:
+        self.field = field
+        self.message = message
+        super().__init__(f"{field}: {message}")
+
+
+class FlowMapError(ProgvalveError):
+    """A flow-map CSV is malformed or physically inconsistent.
+
+    Parameters
+    ----------
+    message:
+        What is wrong.
+    line:
+        1-based line number in the uploaded file, when the problem has one.
+    column:
+        Column name as written in the header, when the problem has one.
+    """
+
+    def __init__(self, message: str, *, line: int | None = None, column: str | None = None) -> None:
+        self.line = line
+        self.column = column
+        self.message = message
+        where = []
+        if line is not None:
+            where.append(f"line {line}")
+        if column is not None:
+            where.append(f"column '{column}'")
+        prefix = ", ".join(where)
+        super().__init__(f"{prefix}: {message}" if prefix else message)
+
+
+class SimulationError(RuntimeError):
+    """A simulation diverged or hit an internal invariant (not an input error)."""

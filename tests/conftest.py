@@ -1,0 +1,46 @@
+"""Shared fixtures: the fig3 experiment is run once per session through the real CLI."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="session")
+def fig3_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Output directory of one ``progvalve experiment fig3`` run (the real CLI)."""
+    out = tmp_path_factory.mktemp("fig3")
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "progvalve.cli",
+            "experiment",
+            "fig3",
+            "--out",
+            str(out),
+            "--workers",
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=REPO,
+        timeout=900,
+    )
+    assert proc.returncode == 0, proc.stderr
+    (out / "stderr.txt").write_text(proc.stderr)
+    return out
+
+
+@pytest.fixture(scope="session")
+def fig3_metrics(fig3_dir: Path) -> dict[tuple[str, float, str], dict[str, Any]]:
+    """metrics.json of the fig3 run, keyed by (controller, payload_kg, modes)."""
+    rows = json.loads((fig3_dir / "metrics.json").read_text())
+    return {(r["controller"], r["payload_kg"], r["modes"]): r for r in rows}

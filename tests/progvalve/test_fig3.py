@@ -1,0 +1,55 @@
+"""The paper's experiment (SPEC §8) through the real CLI: floors of issue "core"."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+Key = tuple[str, float, str]
+
+
+def test_outputs_written(fig3_dir: Path) -> None:
+    for name in ("metrics.json", "fig3.png", "estimates.png"):
+        p = fig3_dir / name
+        assert p.exists() and p.stat().st_size > 1000, name
+    assert (fig3_dir / "fig3.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_all_runs_done(fig3_metrics: dict[Key, dict[str, Any]]) -> None:
+    assert len(fig3_metrics) == 8
+    assert all(r["status"] == "done" for r in fig3_metrics.values())
+
+
+def test_arc_final_error_within_tolerance(fig3_metrics: dict[Key, dict[str, Any]]) -> None:
+    for m in (0.0, 25.0):
+        arc = fig3_metrics[("arc", m, "auto")]
+        assert arc["e_final_rad"] <= 0.003, (m, arc["e_final_rad"])
+        assert arc["e_max_rad"] <= 0.03, (m, arc["e_max_rad"])
+
+
+def test_drc_keeps_steady_error_with_payload(fig3_metrics: dict[Key, dict[str, Any]]) -> None:
+    arc = fig3_metrics[("arc", 25.0, "auto")]
+    drc = fig3_metrics[("drc", 25.0, "auto")]
+    assert drc["e_final_rad"] >= 3.0 * arc["e_final_rad"]
+
+
+def test_arc_tracks_better_than_tuned_pid(fig3_metrics: dict[Key, dict[str, Any]]) -> None:
+    # The baseline's gains come from a grid search for the lowest e_rms on the no-payload case
+    # (progvalve.experiments.tune_pid). In this noise-free simulation the tuned PID gets within
+    # a small factor of ARC; the paper's order of magnitude is not reproduced (README).
+    for m in (0.0, 25.0):
+        arc = fig3_metrics[("arc", m, "auto")]
+        pid = fig3_metrics[("pid", m, "standard")]
+        assert arc["e_rms_rad"] < pid["e_rms_rad"], m
+
+
+def test_regeneration_saves_energy(fig3_metrics: dict[Key, dict[str, Any]]) -> None:
+    auto = fig3_metrics[("arc", 0.0, "auto")]
+    std = fig3_metrics[("arc", 0.0, "standard")]
+    assert auto["energy_j"] <= 0.60 * std["energy_j"]
+    assert std["e_final_rad"] <= 0.003 and auto["e_final_rad"] <= 0.003
+
+
+def test_payload_estimate_converges(fig3_metrics: dict[Key, dict[str, Any]]) -> None:
+    arc = fig3_metrics[("arc", 25.0, "auto")]
+    assert arc["theta_true"]["theta1"] < 0.5  # 25 kg is a large inertia change
