@@ -266,6 +266,9 @@ class ARCController:
         self.delta_q = u.fast_flow_bound_lpm * M3_S_PER_LPM
         self.selector = ModeSelector(boom, maps, cfg.modes == "standard", cfg.task)
         self.dt_s = cfg.dt_control_s
+        self.p2_ref_pa = boom.p0_pa
+        """Off-side set-point: P0, or on its way back to P0 after HSRE."""
+        self.p2_ref_rate_pa_s = cfg.task.p2_ref_rate_bar_s * 1.0e5
 
     def required_load_force_n(self, ref: Reference) -> float:
         """Load force the reference motion needs under the current estimates (P_Lda at z = 0)."""
@@ -324,12 +327,29 @@ class ARCController:
         # off-side: rod pressure regulator, eq. (10)-(14); in HSRE the rod follows the head
         if mode == Mode.HSRE:
             q2m = -self.maps[2].flow_scalar(p1 - p2, 100.0)
+            self.p2_ref_pa = p2
         else:
-            e_p = p2 - b.p0_pa
+            # Leaving HSRE the rod is far above P0; its set-point returns to P0 at a bounded
+            # rate instead of as a step, so e_p stays a regulation error and θ̂_Q does not
+            # integrate a mode-switch transient. With a constant set-point this is eq. (11).
+            step = self.p2_ref_rate_pa_s * self.dt_s
+            p2_ref_dot = 0.0
+            if self.p2_ref_pa > b.p0_pa + step:
+                p2_ref_dot = -self.p2_ref_rate_pa_s
+            elif self.p2_ref_pa < b.p0_pa - step:
+                p2_ref_dot = self.p2_ref_rate_pa_s
+            self.p2_ref_pa = (
+                self.p2_ref_pa + p2_ref_dot * self.dt_s if p2_ref_dot != 0.0 else b.p0_pa
+            )
+            e_p = p2 - self.p2_ref_pa
             bv2 = beta / v2
             theta_qm = self.bounds.q_hi - self.bounds.q_lo
             kps = bv2 * bv2 * (theta_qm**2 + self.delta_q**2) / (2.0 * g.eps_p)
-            q2m = b.a2_m2 * jp * qdot - self.thetaq_hat + v2 / beta * (g.kp + kps) * e_p
+            q2m = (
+                b.a2_m2 * jp * qdot
+                - self.thetaq_hat
+                + v2 / beta * ((g.kp + kps) * e_p - p2_ref_dot)
+            )
             tau_q = -bv2 * e_p
             self.thetaq_hat = adapt_step(
                 [self.thetaq_hat],

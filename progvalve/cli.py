@@ -102,6 +102,36 @@ def _cmd_fig3(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_serve(args: argparse.Namespace) -> int:
+    # the service is optional: import it only here, so `import progvalve` never loads fastapi
+    try:
+        import uvicorn
+
+        from server.config import Settings
+        from server.db import UnsupportedDatabase, sqlite_path
+        from server.main import create_app
+    except ImportError as exc:
+        print(f"error: the service needs its extra dependencies ({exc.name} is missing); "
+              "install them with: pip install 'progvalve[server]'", file=sys.stderr)
+        return 2
+    overrides: dict[str, Any] = {}
+    for key in ("host", "port", "data_dir"):
+        value = getattr(args, key)
+        if value is not None:
+            overrides[key] = value
+    settings = Settings(**overrides)
+    try:
+        sqlite_path(settings.resolved_database_url)
+    except UnsupportedDatabase as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    app = create_app(settings)
+    print(f"progvalve serving on http://{settings.host}:{settings.port}/ "
+          f"(API docs at /docs; data in {settings.data_dir.resolve()})", flush=True)
+    uvicorn.run(app, host=settings.host, port=settings.port, workers=1, log_level="info")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="progvalve", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -126,6 +156,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="processes to run the cases in",
     )
     e.set_defaults(func=_cmd_fig3)
+    s = sub.add_parser("serve", help="start the web service (REST API, live stream, batches)")
+    s.add_argument("--host", default=None, help="interface to bind (default 127.0.0.1)")
+    s.add_argument("--port", type=int, default=None, help="port (default 8000)")
+    s.add_argument("--data-dir", default=None,
+                   help="store directory (default $PROGVALVE_DATA_DIR or ./var)")
+    s.set_defaults(func=_cmd_serve)
     return p
 
 

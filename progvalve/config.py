@@ -34,11 +34,16 @@ class Gains:
     ``eps_p`` (Pa²/s) set the robust terms k2s, k3s, kps of eq. (21), (30), (13): a smaller ε
     is a tighter prescribed accuracy and a larger robust gain. ``z3_scale_n`` is the force unit
     in which z3 = P_L − P_Ld enters V3 (:mod:`progvalve.arc`); ``eps3`` is in those units.
+
+    Default rule: the innermost (pressure) loop rate k3 stays near the cartridge valves'
+    bandwidth (≈ 30 Hz ≈ 190 1/s, which the plant neglects, SPEC §2), and k1 = k2 = k3/10.
+    Higher gains track better still in this noise-free model but would excite the valve
+    dynamics a real machine has.
     """
 
-    k1: float = 10.0
-    k2: float = 10.0
-    k3: float = 100.0
+    k1: float = 20.0
+    k2: float = 20.0
+    k3: float = 200.0
     kp: float = 50.0
     eps2: float = 200.0
     eps3: float = 200.0

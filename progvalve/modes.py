@@ -56,6 +56,8 @@ class ModeParams:
     hold_tol_rad: float = 2.0e-4
     """Close all valves in a dwell once |z1| and |q̇| have stayed this small ..."""
     hold_vel_rad_s: float = 2.0e-3
+    p2_ref_rate_bar_s: float = 200.0
+    """Rate at which the off-side set-point returns to P0 after regeneration (bar/s)."""
     hold_settle_s: float = 0.05
     """... for this long; leave hold when |z1| exceeds twice the tolerance. 0 disables hold."""
 

@@ -33,14 +33,18 @@ def test_drc_keeps_steady_error_with_payload(fig3_metrics: dict[Key, dict[str, A
     assert drc["e_final_rad"] >= 3.0 * arc["e_final_rad"]
 
 
-def test_arc_tracks_better_than_tuned_pid(fig3_metrics: dict[Key, dict[str, Any]]) -> None:
-    # The baseline's gains come from a grid search for the lowest e_rms on the no-payload case
-    # (progvalve.experiments.tune_pid). In this noise-free simulation the tuned PID gets within
-    # a small factor of ARC; the paper's order of magnitude is not reproduced (README).
-    for m in (0.0, 25.0):
-        arc = fig3_metrics[("arc", m, "auto")]
-        pid = fig3_metrics[("pid", m, "standard")]
-        assert arc["e_rms_rad"] < pid["e_rms_rad"], m
+def test_arc_against_tuned_pid(fig3_metrics: dict[Key, dict[str, Any]]) -> None:
+    """The published claim: more than an order of magnitude less tracking error.
+
+    The baseline's gains come from a grid search for the lowest e_rms at 0 kg
+    (progvalve.experiments.tune_pid). With the unknown 25 kg payload its gravity feed-forward
+    is wrong and ARC is more than 10x better; at 0 kg, in this noise-free simulation, the
+    tuned PID comes within a factor of about 5 (README, "Results").
+    """
+    arc25, pid25 = fig3_metrics[("arc", 25.0, "auto")], fig3_metrics[("pid", 25.0, "standard")]
+    assert pid25["e_rms_rad"] >= 10.0 * arc25["e_rms_rad"]
+    arc0, pid0 = fig3_metrics[("arc", 0.0, "auto")], fig3_metrics[("pid", 0.0, "standard")]
+    assert pid0["e_rms_rad"] >= 3.0 * arc0["e_rms_rad"]
 
 
 def test_regeneration_saves_energy(fig3_metrics: dict[Key, dict[str, Any]]) -> None:
