@@ -111,8 +111,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         from server.db import UnsupportedDatabase, sqlite_path
         from server.main import create_app
     except ImportError as exc:
-        print(f"error: the service needs its extra dependencies ({exc.name} is missing); "
-              "install them with: pip install 'progvalve[server]'", file=sys.stderr)
+        print(
+            f"error: the service needs its extra dependencies ({exc.name} is missing); "
+            "install them with: pip install 'progvalve[server]'",
+            file=sys.stderr,
+        )
         return 2
     overrides: dict[str, Any] = {}
     for key in ("host", "port", "data_dir"):
@@ -126,8 +129,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     app = create_app(settings)
-    print(f"progvalve serving on http://{settings.host}:{settings.port}/ "
-          f"(API docs at /docs; data in {settings.data_dir.resolve()})", flush=True)
+    print(
+        f"progvalve serving on http://{settings.host}:{settings.port}/ "
+        f"(API docs at /docs; data in {settings.data_dir.resolve()})",
+        flush=True,
+    )
     uvicorn.run(app, host=settings.host, port=settings.port, workers=1, log_level="info")
     return 0
 
@@ -159,8 +165,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("serve", help="start the web service (REST API, live stream, batches)")
     s.add_argument("--host", default=None, help="interface to bind (default 127.0.0.1)")
     s.add_argument("--port", type=int, default=None, help="port (default 8000)")
-    s.add_argument("--data-dir", default=None,
-                   help="store directory (default $PROGVALVE_DATA_DIR or ./var)")
+    s.add_argument(
+        "--data-dir", default=None, help="store directory (default $PROGVALVE_DATA_DIR or ./var)"
+    )
     s.set_defaults(func=_cmd_serve)
     return p
 

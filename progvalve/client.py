@@ -55,13 +55,17 @@ class Client:
     """
 
     def __init__(
-        self, base_url: str = "http://127.0.0.1:8000", *, timeout_s: float = 30.0,
+        self,
+        base_url: str = "http://127.0.0.1:8000",
+        *,
+        timeout_s: float = 30.0,
         transport: httpx.BaseTransport | None = None,
     ) -> None:
         import httpx
 
-        self._http = httpx.Client(base_url=base_url.rstrip("/"), timeout=timeout_s,
-                                  transport=transport)
+        self._http = httpx.Client(
+            base_url=base_url.rstrip("/"), timeout=timeout_s, transport=transport
+        )
 
     def close(self) -> None:
         self._http.close()
@@ -94,7 +98,10 @@ class Client:
         return out
 
     def upload_flowmap(
-        self, source: str | os.PathLike[str] | bytes, *, name: str | None = None,
+        self,
+        source: str | os.PathLike[str] | bytes,
+        *,
+        name: str | None = None,
         max_current_ma: float | None = None,
     ) -> dict[str, Any]:
         """Upload a flow-map CSV (a path or the bytes); returns the stored map."""
@@ -181,6 +188,7 @@ class Client:
             if batch["status"] == "done":
                 return batch
             if time.monotonic() > deadline:
-                raise TimeoutError(f"batch {batch_id} not finished after {timeout_s} s: "
-                                   f"{batch['counts']}")
+                raise TimeoutError(
+                    f"batch {batch_id} not finished after {timeout_s} s: {batch['counts']}"
+                )
             time.sleep(poll_s)

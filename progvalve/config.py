@@ -193,7 +193,9 @@ class RunConfig:
         self.task.validate()
         for i, off in enumerate(self.flow_offset_lpm):
             if not math.isfinite(off) or abs(off) > 100.0:
-                raise ConfigError(f"flow_offset_lpm[{i}]", f"must be within ±100 L/min, got {off!r}")
+                raise ConfigError(
+                    f"flow_offset_lpm[{i}]", f"must be within ±100 L/min, got {off!r}"
+                )
         if not math.isfinite(self.q0_offset_rad) or abs(self.q0_offset_rad) > 0.5:
             raise ConfigError(
                 "q0_offset_rad", f"must be within ±0.5 rad, got {self.q0_offset_rad!r}"
