@@ -138,6 +138,35 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_flowmap(args: argparse.Namespace) -> int:
+    from progvalve.flowmap import parse_flowmap_csv
+    from progvalve.plots import plot_flowmap
+    from progvalve.units import PA_PER_BAR, m3_s_to_lpm
+
+    p = Path(args.csv)
+    try:
+        fm = parse_flowmap_csv(p.read_bytes(), name=p.stem, max_current_ma=args.max_current_ma)
+    except OSError as exc:
+        print(f"error: cannot read {p}: {exc}", file=sys.stderr)
+        return 2
+    except ProgvalveError as exc:
+        print(f"error: {p}: {exc}", file=sys.stderr)
+        return 2
+    summary = {
+        "name": fm.name,
+        "dp_bar": [float(v) for v in fm.dp_pa / PA_PER_BAR],
+        "command_pct": [float(v) for v in fm.command_pct],
+        "cracking_pct": [float(v) for v in fm.cracking_pct],
+        "q_max_lpm": [float(v) for v in m3_s_to_lpm(fm.q_m3_s[:, -1])],
+        "warnings": list(fm.warnings),
+    }
+    print(json.dumps(summary))
+    if args.plot:
+        plot_flowmap(fm, args.plot)
+        print(f"wrote {args.plot}", file=sys.stderr)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="progvalve", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -162,6 +191,16 @@ def build_parser() -> argparse.ArgumentParser:
         help="processes to run the cases in",
     )
     e.set_defaults(func=_cmd_fig3)
+    f = sub.add_parser("flowmap", help="check a catalogue flow-map CSV and plot its curves")
+    f.add_argument("csv", help="flow-map CSV file")
+    f.add_argument("--plot", help="write the family of curves to this PNG")
+    f.add_argument(
+        "--max-current-ma",
+        type=float,
+        default=None,
+        help="max coil current of a current_ma flow map",
+    )
+    f.set_defaults(func=_cmd_flowmap)
     s = sub.add_parser("serve", help="start the web service (REST API, live stream, batches)")
     s.add_argument("--host", default=None, help="interface to bind (default 127.0.0.1)")
     s.add_argument("--port", type=int, default=None, help="port (default 8000)")
