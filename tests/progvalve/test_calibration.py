@@ -1,0 +1,63 @@
+"""Valve calibration from run data (per-valve gain error and deadband shift)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from progvalve import TrajectoryParams, simulate
+from progvalve.calibration import calibrate, calibrated_map
+from progvalve.experiments import FIG3_GAIN_ERRORS, FIG3_SHIFTS_PCT, fig3_config
+from progvalve.flowmap import load_default_flowmap
+
+
+@pytest.fixture(scope="module")
+def calibration_runs() -> list[dict[str, np.ndarray]]:
+    """DRC runs over most of the stroke at two speeds, with and without regeneration."""
+    runs = []
+    for modes in ("auto", "standard"):
+        for v in (0.4, 1.0):
+            traj = TrajectoryParams(v_max_rad_s=v, q_start_rad=-0.4, q_end_rad=0.65)
+            runs.append(simulate(fig3_config("drc", 25.0, modes=modes, trajectory=traj)).series)
+    return runs
+
+
+def test_estimates_match_true_valves(calibration_runs: list[dict[str, np.ndarray]]) -> None:
+    res = calibrate(calibration_runs, load_default_flowmap())
+    assert res.n_samples > 10_000
+    for est, g, s in zip(res.valves, FIG3_GAIN_ERRORS, FIG3_SHIFTS_PCT):
+        assert est.identified, est
+        assert abs(est.gain_error - g) <= 0.03, est
+        assert abs(est.deadband_shift_pct - s) <= 1.0, est
+        assert est.gain_error_std < 0.01 and est.deadband_shift_std_pct < 0.5
+        assert est.dp_range_bar[1] > est.dp_range_bar[0]
+
+
+def test_unused_valve_is_not_identified(calibration_runs: list[dict[str, np.ndarray]]) -> None:
+    series = {k: v.copy() for k, v in calibration_runs[0].items()}
+    series["u4_pct"][:] = 0.0  # as if valve 4 had never been commanded
+    series["u1_pct"][series["u1_pct"] > 0] = 40.0  # valve 1 only ever at one command
+    res = calibrate([series], load_default_flowmap())
+    v1, v4 = res.valves[0], res.valves[3]
+    assert not v4.identified and v4.n_open_samples == 0 and "valve 4" in (v4.reason or "")
+    assert not v1.identified and "cannot be told apart" in (v1.reason or "")
+
+
+def test_calibrated_map_reproduces_true_valve() -> None:
+    from progvalve.calibration import ValveEstimate
+
+    cat = load_default_flowmap()
+    est = ValveEstimate(2, True, -0.15, 4.0, 0.0, 0.0, 1000, (1.0, 60.0), (30.0, 90.0))
+    cal = calibrated_map(cat, est)
+    rng = np.random.default_rng(0)
+    dp = rng.uniform(2e5, 6e6, 200)
+    u = rng.uniform(0.0, 100.0, 200)
+    expected = 0.85 * cat.flow(dp, np.clip(u - 4.0, 0.0, 100.0))
+    np.testing.assert_allclose(cal.flow(dp, u), expected, rtol=1e-9, atol=1e-12)
+    assert cal.cracking_pct[0] == pytest.approx(34.0)
+    assert "calibrated" in cal.comments[0].lower()
+    # the CSV round-trips through the parser
+    from progvalve import parse_flowmap_csv
+
+    again = parse_flowmap_csv(cal.to_csv(), name="x")
+    np.testing.assert_allclose(again.q_m3_s, cal.q_m3_s, rtol=1e-6, atol=1e-9)
