@@ -1,0 +1,45 @@
+"""Auto-tuning of the ARC gains: lower cost on its scenario, and on one it never saw."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from progvalve.config import RunConfig
+from progvalve.experiments import fig3_config
+from progvalve.tuning import CostWeights, chatter_pct_s, evaluate, tune
+from progvalve.valves import ValveError
+
+
+def test_chatter_is_total_variation_per_second() -> None:
+    t = np.linspace(0.0, 2.0, 5)
+    series = {"t_s": t, **{f"u{i}_pct": np.zeros(5) for i in range(1, 6)}}
+    series["u2_pct"] = np.array([0.0, 40.0, 0.0, 40.0, 40.0])
+    assert chatter_pct_s(series) == 120.0 / 2.0
+
+
+def test_tuning_improves_and_generalises() -> None:
+    tuned_on = fig3_config("arc", 25.0, duration_s=4.0)
+    seen: list[tuple[int, float]] = []
+    res = tune(tuned_on, max_evals=14, progress=lambda i, n, c, best: seen.append((i, best)))
+    assert len(res.history) == len(seen) <= 14
+    assert res.cost < res.default_cost
+    assert all(b2 <= b1 for (_, b1), (_, b2) in itertools.pairwise(seen))  # best only improves
+    assert isinstance(res.gains.k1, float)
+    other = RunConfig(
+        payload_kg=10.0,
+        duration_s=4.0,
+        valves=tuple(
+            ValveError(g, s) for g, s in zip((-0.1, 0.1, -0.05, 0.12, -0.12), (-2, 3, 2, -3, 4))
+        ),
+    )
+    cost_tuned, cost_default = evaluate(other, res.gains, res.adaptation)
+    assert cost_tuned < cost_default
+
+
+def test_tracking_only_weights_change_the_cost() -> None:
+    scen = fig3_config("arc", 0.0, duration_s=2.0)
+    w = CostWeights(tracking=1.0, energy=0.0, chatter=0.0)
+    cost, default = evaluate(scen, scen.gains, scen.adaptation, weights=w)
+    assert cost == default == 1.0
