@@ -105,11 +105,9 @@ def _cmd_fig3(args: argparse.Namespace) -> int:
 def _cmd_serve(args: argparse.Namespace) -> int:
     # the service is optional: import it only here, so `import progvalve` never loads fastapi
     try:
-        import uvicorn
-
         from server.config import Settings
-        from server.db import UnsupportedDatabase, sqlite_path
-        from server.main import create_app
+        from server.db import UnsupportedDatabaseError, sqlite_path
+        from server.main import serve
     except ImportError as exc:
         print(
             f"error: the service needs its extra dependencies ({exc.name} is missing); "
@@ -125,16 +123,10 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     settings = Settings(**overrides)
     try:
         sqlite_path(settings.resolved_database_url)
-    except UnsupportedDatabase as exc:
+    except UnsupportedDatabaseError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    app = create_app(settings)
-    print(
-        f"progvalve serving on http://{settings.host}:{settings.port}/ "
-        f"(API docs at /docs; data in {settings.data_dir.resolve()})",
-        flush=True,
-    )
-    uvicorn.run(app, host=settings.host, port=settings.port, workers=1, log_level="info")
+    serve(settings)  # uvicorn with one worker; prints the URL first
     return 0
 
 

@@ -1,0 +1,6 @@
+"""progvalve service: the FastAPI backend of SPEC §7.
+
+Stores flow maps and run results in an embedded SQLite file, runs simulations in a process
+pool, streams live estimates over SSE and sweeps run-config fields as batches. Build the app
+with :func:`server.main.create_app`; ``progvalve serve`` runs it under uvicorn.
+"""

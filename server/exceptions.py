@@ -1,0 +1,59 @@
+"""Errors of the service layer, free of web-framework imports.
+
+:mod:`server.errors` maps them (and the domain errors of :mod:`progvalve.errors`) to HTTP
+responses in one place.
+"""
+
+from __future__ import annotations
+
+
+class ServiceError(Exception):
+    """Base class of the errors the service reports to a client."""
+
+
+class NotFoundError(ServiceError):
+    """An unknown id (→ 404)."""
+
+    def __init__(self, kind: str, ident: str) -> None:
+        self.kind = kind
+        self.ident = ident
+        super().__init__(f"{kind} {ident!r} not found")
+
+
+class ConflictError(ServiceError):
+    """The request clashes with the current state, e.g. deleting a map in use (→ 409)."""
+
+
+class PayloadTooLargeError(ServiceError):
+    """An upload over the size limit (→ 413)."""
+
+
+class InvalidInputError(ServiceError):
+    """A request value that is well-formed JSON but unusable (→ 422).
+
+    Parameters
+    ----------
+    loc:
+        Location in the request as FastAPI reports it, e.g. ``("body", "flowmap_id")`` or
+        ``("query", "fields")``.
+    message:
+        What is wrong, including the value received.
+    field:
+        Dotted path of the offending run-config field, when there is one.
+    kind:
+        Error type reported to the client (``config_error`` for run-config values).
+    """
+
+    def __init__(
+        self,
+        loc: tuple[str | int, ...],
+        message: str,
+        *,
+        field: str | None = None,
+        kind: str = "value_error",
+    ) -> None:
+        self.loc = loc
+        self.message = message
+        self.field = field
+        self.kind = kind
+        super().__init__(f"{field or '.'.join(map(str, loc))}: {message}")

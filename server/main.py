@@ -1,0 +1,122 @@
+"""The FastAPI application: ``create_app(settings)``."""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from types import FrameType
+from typing import Any
+
+from fastapi import FastAPI
+
+import progvalve
+from server import services
+from server.config import Settings
+from server.deps import AppState
+from server.errors import install_error_handlers
+from server.jobs import EventHub, JobRunner, JobTarget
+from server.limits import BodySizeLimit
+from server.routers import batches, flowmaps, health, runs
+from server.schemas import run_config_defs
+from server.storage import open_repository
+from server.worker import run_job
+
+DESCRIPTION = """\
+Simulate an electro-hydraulic boom on five programmable poppet valves under adaptive robust
+control (ARC), using only the manufacturer's flow map. Upload flow maps, start runs, follow
+their adaptive estimates live (`GET /api/runs/{id}/events`, Server-Sent Events) and sweep
+run-config fields as batches.
+"""
+
+MULTIPART_OVERHEAD_BYTES = 64 * 1024
+
+
+def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_job) -> FastAPI:
+    """Build the app; the store opens and the workers start in its lifespan."""
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        repo = open_repository(settings.resolved_database_url)
+        if settings.load_default_flowmaps:
+            services.load_default_flowmaps(repo)
+        hub = EventHub()
+        runner = JobRunner(
+            repo,
+            hub,
+            workers=settings.workers,
+            progress_interval_s=settings.progress_interval_s,
+            flowmap_source=lambda fm_id: services.flowmap_source(repo, fm_id),
+            target=job_target,
+            prestart=settings.prestart_workers,
+        )
+        runner.start()
+        app.state.progvalve = AppState(settings=settings, repo=repo, runner=runner, hub=hub)
+        try:
+            yield
+        finally:
+            hub.close()
+            await asyncio.to_thread(runner.stop)
+            repo.close()
+
+    app = FastAPI(
+        title="progvalve",
+        version=progvalve.__version__,
+        description=DESCRIPTION,
+        lifespan=lifespan,
+    )
+    app.add_middleware(
+        BodySizeLimit, max_body_bytes=settings.max_upload_bytes + MULTIPART_OVERHEAD_BYTES
+    )
+    install_error_handlers(app)
+    for module in (health, flowmaps, runs, batches):
+        app.include_router(module.router, prefix="/api")
+    _with_run_config_schemas(app)
+    return app
+
+
+def _with_run_config_schemas(app: FastAPI) -> None:
+    """Add the run config's nested schemas (Gains, ValveError, ...) to the OpenAPI document."""
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            schema = build()
+            components = schema.setdefault("components", {}).setdefault("schemas", {})
+            for name, sub in run_config_defs().items():
+                components.setdefault(name, sub)
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
+def serve(settings: Settings) -> None:
+    """Run the app under uvicorn with one worker (the process owns the job runner)."""
+    import uvicorn
+
+    app = create_app(settings)
+
+    class Server(uvicorn.Server):
+        def handle_exit(self, sig: int, frame: FrameType | None) -> None:
+            # uvicorn waits for open responses before the lifespan ends: close live streams
+            state = getattr(app.state, "progvalve", None)
+            if state is not None:
+                state.hub.close()
+            super().handle_exit(sig, frame)
+
+    config = uvicorn.Config(
+        app,
+        host=settings.host,
+        port=settings.port,
+        workers=1,
+        log_level="info",
+        timeout_graceful_shutdown=5,
+    )
+    print(
+        f"progvalve serving on http://{settings.host}:{settings.port}/ "
+        f"(API docs at /docs; data in {settings.data_dir.resolve()})",
+        flush=True,
+    )
+    Server(config).run()

@@ -1,0 +1,105 @@
+"""Flow maps: ``/api/flowmaps`` (list, upload) and ``/api/flowmaps/{id}`` (get, delete, csv)."""
+
+from __future__ import annotations
+
+from pathlib import PurePath
+from typing import Annotated
+
+from fastapi import APIRouter, File, Form, Response, UploadFile
+
+from server import services
+from server.deps import RepoDep, SettingsDep
+from server.errors import responses
+from server.schemas import FlowMapDetail, FlowMapSummary, flowmap_detail, flowmap_summary
+
+router = APIRouter(prefix="/flowmaps", tags=["flowmaps"])
+
+# Small reads are ``async def`` and run on the event loop (a WAL read never waits for a
+# writer); uploads, deletes and anything large are ``def`` and run in the thread pool.
+
+
+@router.get("", response_model=list[FlowMapSummary], summary="List the stored flow maps")
+async def list_flowmaps(repo: RepoDep) -> list[FlowMapSummary]:
+    return [flowmap_summary(r) for r in repo.list_flowmaps()]
+
+
+@router.post(
+    "",
+    status_code=201,
+    response_model=FlowMapDetail,
+    responses=responses(413, 422),
+    summary="Upload a manufacturer flow-map CSV",
+    description=(
+        "Multipart upload. Long-format CSV, one point per row, header `command_pct` (or "
+        "`current_ma` with `max_current_ma`), `dp_bar`/`dp_psi`/`dp_mpa`, `q_lpm`/`q_gpm`; "
+        "`#` lines are comments. A rejected file gets 422 naming the line and column, and "
+        "nothing is stored."
+    ),
+)
+def upload_flowmap(
+    repo: RepoDep,
+    settings: SettingsDep,
+    file: Annotated[UploadFile, File(description="The flow-map CSV (UTF-8).")],
+    name: Annotated[
+        str | None, Form(max_length=200, description="Label; default: the file name.")
+    ] = None,
+    max_current_ma: Annotated[
+        float | None,
+        Form(
+            gt=0.0, allow_inf_nan=False, description="Full-scale coil current of a current_ma map."
+        ),
+    ] = None,
+) -> FlowMapDetail:
+    data = file.file.read(settings.max_upload_bytes + 1)
+    label = (
+        (name or "").strip() or (PurePath(file.filename).stem if file.filename else "") or "flowmap"
+    )
+    rec = services.store_flowmap(
+        repo,
+        data,
+        name=label,
+        max_current_ma=max_current_ma,
+        max_bytes=settings.max_upload_bytes,
+    )
+    return flowmap_detail(rec)
+
+
+@router.get(
+    "/{flowmap_id}",
+    response_model=FlowMapDetail,
+    responses=responses(404),
+    summary="A flow map with its grid (SI and engineering units)",
+)
+async def get_flowmap(flowmap_id: str, repo: RepoDep) -> FlowMapDetail:
+    return flowmap_detail(repo.get_flowmap(flowmap_id))
+
+
+@router.delete(
+    "/{flowmap_id}",
+    status_code=204,
+    responses=responses(404, 409),
+    summary="Delete a flow map (409 while a queued or running run uses it)",
+)
+def delete_flowmap(flowmap_id: str, repo: RepoDep) -> Response:
+    repo.delete_flowmap(flowmap_id)
+    return Response(status_code=204)
+
+
+@router.get(
+    "/{flowmap_id}/csv",
+    response_class=Response,
+    responses={
+        200: {"content": {"text/csv": {}}, "description": "The CSV as uploaded"},
+        **responses(404),
+    },
+    summary="The stored CSV, byte for byte",
+)
+def get_flowmap_csv(flowmap_id: str, repo: RepoDep) -> Response:
+    rec = repo.get_flowmap(flowmap_id)
+    data = repo.get_flowmap_csv(flowmap_id)
+    filename = "".join(c if c.isalnum() or c in "-_." else "_" for c in rec.name) or "flowmap"
+    return Response(
+        content=data,
+        media_type="text/csv",
+        headers={"Content-Disposition": f'attachment; filename="{filename}.csv"'},
+    )

@@ -1,0 +1,289 @@
+"""Runs: create, list, inspect, cancel, delete, series (JSON and CSV) and the live stream.
+
+Live stream: ``GET /api/runs/{id}/events`` is a Server-Sent Events stream.
+
+* ``event: status`` first, with ``{id, status, progress}``, and again when the run starts;
+* ``event: progress`` while it runs, about every 20 ms of wall time:
+  ``{id, progress, t_s, theta_hat: [θ̂1..θ̂4], thetaq_hat, z1, e_rad, q_rad, qd_rad, mode,
+  mode_name}``;
+* ``event: end`` once, with ``{id, status, progress, error, metrics}``; then the stream closes.
+
+A client that connects to a finished run gets ``status`` and ``end`` at once. When the
+server stops, open streams close without ``end`` (an ``EventSource`` reconnects by itself).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+from collections.abc import AsyncIterable
+from typing import Annotated, Any
+
+import numpy as np
+from fastapi import APIRouter, Body, Depends, Query, Response
+from fastapi.concurrency import run_in_threadpool
+from fastapi.sse import EventSourceResponse, ServerSentEvent
+
+from server import services
+from server.deps import HubDep, RepoDep, RunnerDep
+from server.errors import responses
+from server.exceptions import ConflictError, InvalidInputError, NotFoundError
+from server.jobs import end_event
+from server.schemas import (
+    RUN_EXAMPLES,
+    RunCreated,
+    RunOut,
+    RunSummary,
+    SeriesOut,
+    run_config_schema,
+    run_out,
+    run_summary,
+)
+from server.storage import Repository, RunRecord, RunStatus
+from server.worker import load_series, series_names
+
+router = APIRouter(prefix="/runs", tags=["runs"])
+
+STREAM_RECHECK_S = 1.0
+"""Without events for this long, the stream looks at the stored status again."""
+
+
+async def existing_run(run_id: str, repo: RepoDep) -> RunRecord:
+    """The run of the path, or 404 (a one-row read: done on the event loop)."""
+    return repo.get_run(run_id)
+
+
+RunDep = Annotated[RunRecord, Depends(existing_run)]
+
+
+@router.get("", response_model=list[RunSummary], summary="List runs, newest first")
+def list_runs(
+    repo: RepoDep,
+    runner: RunnerDep,
+    status: RunStatus | None = None,
+    batch_id: str | None = None,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> list[RunSummary]:
+    runs = repo.list_runs(status=status, batch_id=batch_id, limit=limit, offset=offset)
+    return [run_summary(r, runner.live(r.id)) for r in runs]
+
+
+@router.post(
+    "",
+    status_code=202,
+    response_model=RunCreated,
+    responses=responses(422),
+    summary="Start a run from a run config",
+    description=(
+        "The body is a run config; every field is optional and defaults to the reference "
+        "case (the reference boom, trajectory and ARC controller). The run is queued and "
+        "executes in the background; poll `GET /api/runs/{id}` or follow "
+        "`GET /api/runs/{id}/events`. Invalid values get 422 with `detail[0].field` naming "
+        "the field, e.g. `valves[2].gain_error`."
+    ),
+    openapi_extra={
+        "requestBody": {"content": {"application/json": {"schema": run_config_schema()}}}
+    },
+)
+def create_run(
+    repo: RepoDep,
+    runner: RunnerDep,
+    config: Annotated[dict[str, Any], Body(openapi_examples=RUN_EXAMPLES)],
+) -> RunCreated:
+    rec = services.create_run(repo, runner, config)
+    return RunCreated(id=rec.id, status=rec.status)
+
+
+@router.get(
+    "/{run_id}",
+    response_model=RunOut,
+    responses=responses(404),
+    summary="A run: status, progress, config, metrics, error, provenance",
+)
+async def get_run(run: RunDep, runner: RunnerDep) -> RunOut:
+    return run_out(run, runner.live(run.id))
+
+
+@router.delete(
+    "/{run_id}",
+    status_code=204,
+    responses=responses(404),
+    summary="Delete a run and its series (a running run is cancelled first)",
+)
+def delete_run(run: RunDep, repo: RepoDep, runner: RunnerDep) -> Response:
+    if not run.finished:
+        runner.cancel(run.id)
+    repo.delete_run(run.id)
+    return Response(status_code=204)
+
+
+@router.post(
+    "/{run_id}/cancel",
+    status_code=202,
+    response_model=RunOut,
+    responses=responses(404, 409),
+    summary="Stop a queued or running run",
+)
+def cancel_run(run: RunDep, repo: RepoDep, runner: RunnerDep) -> RunOut:
+    if run.finished:
+        raise ConflictError(f"run {run.id!r} has already finished ({run.status})")
+    runner.cancel(run.id)
+    current = repo.get_run(run.id)
+    return run_out(current, runner.live(run.id))
+
+
+MAX_SERIES_VALUES = 5_000_000
+"""Largest series response (values); longer runs need ``every`` or ``fields``."""
+
+
+def _series(run: RunRecord, repo: RepoDep, fields: str | None, every: int) -> dict[str, np.ndarray]:
+    if not run.finished:
+        raise ConflictError(f"run {run.id!r} is {run.status}; its series are stored when it ends")
+    blob = repo.get_series(run.id)
+    if blob is None:
+        raise NotFoundError("series of run", run.id)
+    stored = series_names(blob.data)
+    if fields is None or not fields.strip():
+        names = stored
+    else:
+        names = [f.strip() for f in fields.split(",") if f.strip()]
+        for name in names:
+            if name not in stored:
+                raise InvalidInputError(
+                    ("query", "fields"), f"unknown series {name!r}; known: {', '.join(stored)}"
+                )
+    n_values = len(names) * -(-blob.n_rows // every)
+    if n_values > MAX_SERIES_VALUES:
+        need = -(-blob.n_rows * len(names) // MAX_SERIES_VALUES)
+        raise InvalidInputError(
+            ("query", "every"),
+            f"{n_values} values requested, more than {MAX_SERIES_VALUES}; "
+            f"use every >= {need} or fewer fields",
+        )
+    return {name: values[::every] for name, values in load_series(blob.data, names).items()}
+
+
+def _column(values: np.ndarray) -> list[float | None]:
+    if bool(np.isfinite(values).all()):
+        out: list[float | None] = values.tolist()
+        return out
+    return [float(v) if np.isfinite(v) else None for v in values]
+
+
+FieldsQuery = Annotated[
+    str | None,
+    Query(
+        description="Comma-separated series names (default: all), e.g. `t_s,e_rad,theta1_hat`.",
+    ),
+]
+EveryQuery = Annotated[int, Query(ge=1, le=1_000_000, description="Keep every n-th sample.")]
+
+
+@router.get(
+    "/{run_id}/series",
+    response_model=SeriesOut,
+    responses=responses(404, 409, 422),
+    summary="Logged series as JSON columns",
+)
+def get_series(
+    run: RunDep, repo: RepoDep, fields: FieldsQuery = None, every: EveryQuery = 1
+) -> SeriesOut:
+    cols = _series(run, repo, fields, every)
+    length = len(next(iter(cols.values()))) if cols else 0
+    return SeriesOut(
+        id=run.id,
+        every=every,
+        length=length,
+        fields=list(cols),
+        columns={k: _column(v) for k, v in cols.items()},
+    )
+
+
+@router.get(
+    "/{run_id}/series.csv",
+    response_class=Response,
+    responses={
+        200: {
+            "content": {"text/csv": {}},
+            "description": "One column per series, SI units in the column names",
+        },
+        **responses(404, 409, 422),
+    },
+    summary="Logged series as CSV",
+)
+def get_series_csv(
+    run: RunDep, repo: RepoDep, fields: FieldsQuery = None, every: EveryQuery = 1
+) -> Response:
+    cols = _series(run, repo, fields, every)
+    buf = io.StringIO()
+    if cols:
+        np.savetxt(
+            buf,
+            np.column_stack(list(cols.values())),
+            delimiter=",",
+            fmt="%.9g",
+            header=",".join(cols),
+            comments="",
+        )
+    return Response(
+        content=buf.getvalue(),
+        media_type="text/csv",
+        headers={"Content-Disposition": f'attachment; filename="{run.id}-series.csv"'},
+    )
+
+
+def _status_event(run: RunRecord) -> ServerSentEvent:
+    return ServerSentEvent(
+        event="status", data={"id": run.id, "status": run.status, "progress": run.progress}
+    )
+
+
+@router.get(
+    "/{run_id}/events",
+    response_class=EventSourceResponse,
+    responses=responses(404),
+    summary="Live stream of a run (Server-Sent Events)",
+    description=(
+        "`event: status` ({id, status, progress}) first and when the run starts; "
+        "`event: progress` ({id, progress, t_s, theta_hat[4], thetaq_hat, z1, e_rad, q_rad, "
+        "qd_rad, mode, mode_name}) at about 50 Hz while it runs; one `event: end` ({id, "
+        "status, progress, error, metrics}) when it finishes, then the stream closes."
+    ),
+)
+async def run_events(run: RunDep, repo: RepoDep, hub: HubDep) -> AsyncIterable[ServerSentEvent]:
+    sub = hub.subscribe(run.id, asyncio.get_running_loop())
+    try:
+        # subscribed first, then read: an end published in between is queued, not lost
+        current = await run_in_threadpool(_fresh, repo, run.id)
+        if current is None:
+            return
+        yield _status_event(current)
+        if current.finished:
+            yield ServerSentEvent(event="end", data=end_event(current))
+            return
+        while True:
+            try:
+                ev = await asyncio.wait_for(sub.queue.get(), timeout=STREAM_RECHECK_S)
+            except TimeoutError:
+                current = await run_in_threadpool(_fresh, repo, run.id)
+                if current is None:
+                    return
+                if current.finished:
+                    yield ServerSentEvent(event="end", data=end_event(current))
+                    return
+                continue
+            if ev.kind == "shutdown":
+                return
+            yield ServerSentEvent(event=ev.kind, data=ev.data)
+            if ev.kind == "end":
+                return
+    finally:
+        hub.unsubscribe(sub)
+
+
+def _fresh(repo: Repository, run_id: str) -> RunRecord | None:
+    try:
+        return repo.get_run(run_id)
+    except NotFoundError:
+        return None

@@ -1,0 +1,346 @@
+"""Wire schemas of the HTTP API (pydantic), and the one place that converts to them.
+
+The run config itself is not redeclared here: its schema is generated from the domain's
+:class:`progvalve.RunConfig` dataclass (so the defaults shown in the OpenAPI document are the
+library's), and :meth:`RunConfig.from_dict` validates it, naming the offending field.
+"""
+
+from __future__ import annotations
+
+import logging
+from datetime import datetime
+from typing import Any, Literal
+
+import pydantic
+from pydantic import BaseModel, ConfigDict, Field
+
+from progvalve import RunConfig
+from progvalve.units import M3_S_PER_LPM, PA_PER_BAR
+from server.jobs import LiveProgress, progress_event
+from server.jsonsafe import finite
+from server.storage import RUN_STATUSES, BatchRecord, FlowMapRecord, RunRecord, RunStatus
+
+log = logging.getLogger("progvalve.server")
+
+BatchState = Literal["queued", "running", "done"]
+SCALAR_METRICS = (
+    "e_max_rad",
+    "e_final_rad",
+    "e_rms_rad",
+    "energy_j",
+    "pump_volume_m3",
+    "duration_s",
+)
+"""Metrics listed as columns of a batch table (the nested θ entries are left out)."""
+
+
+def run_config_schema() -> dict[str, Any]:
+    """JSON schema of the run config, generated from the domain dataclass."""
+    try:
+        schema = pydantic.TypeAdapter(RunConfig).json_schema(
+            ref_template="#/components/schemas/{model}"
+        )
+    except Exception:  # a field type pydantic cannot describe: document a plain object
+        log.warning("could not generate the run-config schema", exc_info=True)
+        return {"type": "object", "title": "RunConfig"}
+    schema.pop("$defs", None)
+    schema["additionalProperties"] = False  # from_dict refuses unknown fields
+    return schema
+
+
+def run_config_defs() -> dict[str, Any]:
+    """The component schemas the run-config schema refers to."""
+    try:
+        schema = pydantic.TypeAdapter(RunConfig).json_schema(
+            ref_template="#/components/schemas/{model}"
+        )
+    except Exception:
+        return {}
+    defs: dict[str, Any] = schema.get("$defs", {})
+    return defs
+
+
+RUN_EXAMPLES: dict[str, dict[str, Any]] = {
+    "arc_payload": {
+        "summary": "ARC with a 25 kg payload, 4 s",
+        "value": {"controller": "arc", "payload_kg": 25, "duration_s": 4},
+    },
+    "drc_valve_errors": {
+        "summary": "DRC with a wrong gain on valve 3",
+        "value": {
+            "controller": "drc",
+            "duration_s": 4,
+            "valves": [
+                {"gain_error": 0.12, "deadband_shift_pct": 3},
+                {"gain_error": -0.15, "deadband_shift_pct": 4},
+                {"gain_error": 0.10, "deadband_shift_pct": -2},
+                {"gain_error": -0.10, "deadband_shift_pct": 3},
+                {"gain_error": 0.15, "deadband_shift_pct": -3},
+            ],
+        },
+    },
+    "defaults": {"summary": "The reference run (12 s, all defaults)", "value": {}},
+}
+
+BATCH_EXAMPLES: dict[str, dict[str, Any]] = {
+    "payload_controller_gain": {
+        "summary": "payload × controller × valve-3 gain error (8 runs of 4 s)",
+        "value": {
+            "base": {"duration_s": 4},
+            "sweep": {
+                "payload_kg": [0, 25],
+                "controller": ["arc", "drc"],
+                "valves[2].gain_error": [0.0, 0.1],
+            },
+        },
+    },
+}
+
+
+class Health(BaseModel):
+    status: Literal["ok"] = "ok"
+    version: str
+
+
+class FlowMapSummary(BaseModel):
+    """A stored flow map without its grid."""
+
+    id: str
+    name: str
+    sha256: str = Field(description="SHA-256 of the original CSV bytes.")
+    source: Literal["upload", "default"]
+    created_at: datetime
+    size_bytes: int
+    n_dp: int = Field(description="Number of pressure-drop curves.")
+    n_u: int = Field(description="Number of commands per curve.")
+    max_current_ma: float | None = None
+    warnings: list[str]
+
+
+class FlowMapGrid(BaseModel):
+    """The parsed grid: ``q[i][j]`` is the flow at ``dp[i]`` and ``command_pct[j]``."""
+
+    command_pct: list[float]
+    dp_pa: list[float]
+    dp_bar: list[float]
+    q_m3_s: list[list[float]]
+    q_lpm: list[list[float]]
+    cracking_pct: list[float] = Field(description="Per curve: last command with zero flow.")
+
+
+class FlowMapDetail(FlowMapSummary):
+    comments: list[str]
+    grid: FlowMapGrid
+
+
+class Provenance(BaseModel):
+    """What is needed to re-run exactly: the map's bytes, the library version, the seed."""
+
+    flowmap_id: str | None
+    flowmap_sha256: str
+    progvalve_version: str
+    seed: int
+
+
+class RunCreated(BaseModel):
+    id: str
+    status: RunStatus
+
+
+class RunSummary(BaseModel):
+    id: str
+    status: RunStatus
+    progress: float = Field(ge=0.0, le=1.0)
+    controller: str
+    payload_kg: float
+    flowmap_id: str | None
+    batch_id: str | None
+    created_at: datetime
+    started_at: datetime | None
+    finished_at: datetime | None
+    error: str | None
+    metrics: dict[str, Any] | None
+
+
+class RunOut(RunSummary):
+    """A run: status, progress, the full config, metrics and provenance."""
+
+    config: dict[str, Any]
+    wall_s: float | None
+    provenance: Provenance
+    live: dict[str, Any] | None = Field(
+        None, description="Latest live values (t_s, θ̂, z1, mode) while running."
+    )
+
+
+class SeriesOut(BaseModel):
+    """Logged series as columns; names carry their SI unit (SPEC §6)."""
+
+    id: str
+    every: int
+    length: int
+    fields: list[str]
+    columns: dict[str, list[float | None]]
+
+
+class BatchCreate(BaseModel):
+    """A sweep: every combination of the listed values applied to ``base``."""
+
+    model_config = ConfigDict(
+        json_schema_extra={"examples": [BATCH_EXAMPLES["payload_controller_gain"]["value"]]}
+    )
+
+    base: dict[str, Any] = Field(default_factory=dict, description="Run config shared by all runs.")
+    sweep: dict[str, list[Any]] = Field(
+        default_factory=dict,
+        description="Config path → values, e.g. payload_kg, gains.k1, valves[2].gain_error.",
+    )
+
+
+class BatchSummary(BaseModel):
+    id: str
+    created_at: datetime
+    n_runs: int
+    status: BatchState = Field(description="done once no run is queued or running.")
+    counts: dict[str, int] = Field(description="Runs per state.")
+
+
+class BatchOut(BatchSummary):
+    base: dict[str, Any]
+    sweep: dict[str, list[Any]]
+    run_ids: list[str]
+    table: list[dict[str, Any]] = Field(
+        description="One row per run: run_id, status, the swept values, metrics and error."
+    )
+
+
+# -------------------------------------------------------------------------- conversions
+
+
+def flowmap_summary(rec: FlowMapRecord) -> FlowMapSummary:
+    grid = rec.grid
+    return FlowMapSummary(
+        id=rec.id,
+        name=rec.name,
+        sha256=rec.sha256,
+        source=rec.source,
+        created_at=datetime.fromisoformat(rec.created_at),
+        size_bytes=rec.size_bytes,
+        n_dp=len(grid["dp_pa"]),
+        n_u=len(grid["command_pct"]),
+        max_current_ma=rec.max_current_ma,
+        warnings=list(rec.warnings),
+    )
+
+
+def flowmap_detail(rec: FlowMapRecord) -> FlowMapDetail:
+    g = rec.grid
+    grid = FlowMapGrid(
+        command_pct=g["command_pct"],
+        dp_pa=g["dp_pa"],
+        dp_bar=[p / PA_PER_BAR for p in g["dp_pa"]],
+        q_m3_s=g["q_m3_s"],
+        q_lpm=[[q / M3_S_PER_LPM for q in row] for row in g["q_m3_s"]],
+        cracking_pct=g["cracking_pct"],
+    )
+    return FlowMapDetail(
+        **flowmap_summary(rec).model_dump(), comments=list(rec.comments), grid=grid
+    )
+
+
+def _ts(value: str | None) -> datetime | None:
+    return None if value is None else datetime.fromisoformat(value)
+
+
+def run_summary(rec: RunRecord, live: LiveProgress | None = None) -> RunSummary:
+    return RunSummary(**_summary_fields(rec, live))
+
+
+def _summary_fields(rec: RunRecord, live: LiveProgress | None) -> dict[str, Any]:
+    progress = rec.progress
+    if live is not None and rec.status == "running":
+        progress = live.fraction
+    return {
+        "id": rec.id,
+        "status": rec.status,
+        "progress": min(max(progress, 0.0), 1.0),
+        "controller": str(rec.config.get("controller", "")),
+        "payload_kg": float(rec.config.get("payload_kg", 0.0)),
+        "flowmap_id": rec.flowmap_id,
+        "batch_id": rec.batch_id,
+        "created_at": _ts(rec.created_at),
+        "started_at": _ts(rec.started_at),
+        "finished_at": _ts(rec.finished_at),
+        "error": rec.error,
+        "metrics": finite(rec.metrics),
+    }
+
+
+def run_out(rec: RunRecord, live: LiveProgress | None = None) -> RunOut:
+    live_values = None
+    if live is not None and rec.status == "running":
+        live_values = progress_event(rec.id, live.fraction, live.row)
+    return RunOut(
+        **_summary_fields(rec, live),
+        config=rec.config,
+        wall_s=rec.wall_s,
+        live=live_values,
+        provenance=Provenance(
+            flowmap_id=rec.flowmap_id,
+            flowmap_sha256=rec.flowmap_sha256,
+            progvalve_version=rec.progvalve_version,
+            seed=rec.seed,
+        ),
+    )
+
+
+def batch_state(counts: dict[str, int]) -> BatchState:
+    active = counts.get("queued", 0) + counts.get("running", 0)
+    if active == 0:
+        return "done"
+    if counts.get("queued", 0) == sum(counts.values()):
+        return "queued"
+    return "running"
+
+
+def batch_summary(rec: BatchRecord, counts: dict[str, int]) -> BatchSummary:
+    return BatchSummary(
+        id=rec.id,
+        created_at=datetime.fromisoformat(rec.created_at),
+        n_runs=rec.n_runs,
+        status=batch_state(counts),
+        counts=counts,
+    )
+
+
+def batch_table(rec: BatchRecord, runs: list[RunRecord]) -> list[dict[str, Any]]:
+    """Rows of the metrics table: run_id, status, swept values, scalar metrics, error."""
+    rows = []
+    for run in runs:
+        row: dict[str, Any] = {"run_id": run.id, "status": run.status}
+        swept = run.swept or {}
+        for path, _ in rec.sweep:
+            row[path] = swept.get(path)
+        metrics = run.metrics or {}
+        for name in SCALAR_METRICS:
+            row[name] = finite(metrics.get(name))
+        row["error"] = run.error
+        rows.append(row)
+    return rows
+
+
+def table_columns(rec: BatchRecord) -> list[str]:
+    return ["run_id", "status", *(p for p, _ in rec.sweep), *SCALAR_METRICS, "error"]
+
+
+def batch_out(rec: BatchRecord, runs: list[RunRecord]) -> BatchOut:
+    counts: dict[str, int] = dict.fromkeys(RUN_STATUSES, 0)
+    for run in runs:
+        counts[run.status] += 1
+    return BatchOut(
+        **batch_summary(rec, counts).model_dump(),
+        base=rec.base,
+        sweep={p: list(v) for p, v in rec.sweep},
+        run_ids=[r.id for r in runs],
+        table=batch_table(rec, runs),
+    )

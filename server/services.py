@@ -1,0 +1,208 @@
+"""Operations behind the routers: storing flow maps, creating runs and batches.
+
+Each function validates everything first and then stores in one repository call, so a
+refused request changes nothing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import uuid
+from collections.abc import Mapping, Sequence
+from functools import cache
+from typing import Any
+
+import progvalve
+from progvalve import ConfigError, RunConfig, parse_flowmap_csv
+from progvalve.flowmap import DEFAULT_FLOWMAP_NAME, default_flowmap_paths
+from server.exceptions import InvalidInputError, NotFoundError, PayloadTooLargeError
+from server.jobs import JobRunner
+from server.storage import BatchRecord, FlowMapRecord, Repository, RunRecord, utc_now
+from server.sweeps import expand, field_loc
+
+log = logging.getLogger("progvalve.server")
+
+DEFAULTS_META_KEY = "default_flowmaps_sha256"
+"""Meta entry listing the shipped maps already loaded once (so a deleted one stays deleted)."""
+
+
+def new_id(prefix: str) -> str:
+    """A short random id such as ``run-3f2a9c0d1e4b``."""
+    return f"{prefix}-{uuid.uuid4().hex[:12]}"
+
+
+# ----------------------------------------------------------------------------- flow maps
+
+
+def store_flowmap(
+    repo: Repository,
+    data: bytes,
+    *,
+    name: str,
+    max_current_ma: float | None,
+    max_bytes: int,
+    source: str = "upload",
+) -> FlowMapRecord:
+    """Parse, validate and store a flow-map CSV; raises FlowMapError or PayloadTooLargeError."""
+    if len(data) > max_bytes:
+        raise PayloadTooLargeError(
+            f"the file is {len(data)} bytes, more than the limit of {max_bytes} bytes"
+        )
+    fm = parse_flowmap_csv(data, name=name, max_current_ma=max_current_ma, max_bytes=max_bytes)
+    rec = FlowMapRecord(
+        id=new_id("fm"),
+        name=name,
+        sha256=hashlib.sha256(data).hexdigest(),
+        source="default" if source == "default" else "upload",
+        created_at=utc_now(),
+        size_bytes=len(data),
+        warnings=tuple(fm.warnings),
+        comments=tuple(fm.comments),
+        max_current_ma=max_current_ma,
+        grid={
+            "command_pct": fm.command_pct.tolist(),
+            "dp_pa": fm.dp_pa.tolist(),
+            "q_m3_s": fm.q_m3_s.tolist(),
+            "cracking_pct": fm.cracking_pct.tolist(),
+        },
+    )
+    repo.add_flowmap(rec, data)
+    return rec
+
+
+def load_default_flowmaps(repo: Repository) -> list[FlowMapRecord]:
+    """Store the shipped maps not loaded before (by sha256); returns the new records."""
+    seen = set(json.loads(repo.get_meta(DEFAULTS_META_KEY) or "[]"))
+    stored = {fm.sha256 for fm in repo.list_flowmaps()}
+    added = []
+    for path in default_flowmap_paths():
+        data = path.read_bytes()
+        sha = hashlib.sha256(data).hexdigest()
+        if sha in seen:
+            continue
+        seen.add(sha)
+        if sha in stored:
+            continue
+        name = path.name.rsplit(".", 1)[0]
+        added.append(
+            store_flowmap(
+                repo,
+                data,
+                name=name,
+                max_current_ma=None,
+                max_bytes=max(len(data), 1),
+                source="default",
+            )
+        )
+    repo.set_meta(DEFAULTS_META_KEY, json.dumps(sorted(seen)))
+    return added
+
+
+@cache
+def library_default_sha256() -> str:
+    """SHA-256 of the CSV of the library's default map (used when a run names no map)."""
+    for path in default_flowmap_paths():
+        if path.name == f"{DEFAULT_FLOWMAP_NAME}.csv":
+            return hashlib.sha256(path.read_bytes()).hexdigest()
+    return hashlib.sha256(progvalve.load_default_flowmap().to_csv().encode()).hexdigest()
+
+
+def flowmap_source(repo: Repository, flowmap_id: str) -> tuple[bytes, str, float | None]:
+    """CSV bytes, name and max current of a stored map, for a worker."""
+    rec = repo.get_flowmap(flowmap_id)
+    return repo.get_flowmap_csv(flowmap_id), rec.name, rec.max_current_ma
+
+
+# ---------------------------------------------------------------------------------- runs
+
+
+def _run_record(
+    repo: Repository,
+    cfg: RunConfig,
+    *,
+    flowmap_loc: tuple[str | int, ...],
+    batch_id: str | None = None,
+    batch_index: int | None = None,
+    swept: dict[str, Any] | None = None,
+) -> RunRecord:
+    if cfg.flowmap_id is not None:
+        try:
+            sha = repo.get_flowmap(cfg.flowmap_id).sha256
+        except NotFoundError:
+            raise InvalidInputError(
+                flowmap_loc, f"unknown flow map {cfg.flowmap_id!r}", field="flowmap_id"
+            ) from None
+    else:
+        sha = library_default_sha256()
+    return RunRecord(
+        id=new_id("run"),
+        status="queued",
+        progress=0.0,
+        config=cfg.to_dict(),
+        created_at=utc_now(),
+        flowmap_id=cfg.flowmap_id,
+        flowmap_sha256=sha,
+        progvalve_version=progvalve.__version__,
+        seed=cfg.seed,
+        batch_id=batch_id,
+        batch_index=batch_index,
+        swept=swept,
+    )
+
+
+def parse_config(config: Mapping[str, Any]) -> RunConfig:
+    """Validate a run config; ConfigError becomes InvalidInputError located in the body."""
+    try:
+        return RunConfig.from_dict(config)
+    except ConfigError as exc:
+        raise InvalidInputError(
+            ("body", *field_loc(exc.field)), exc.message, field=exc.field, kind="config_error"
+        ) from None
+
+
+def create_run(repo: Repository, runner: JobRunner, config: Mapping[str, Any]) -> RunRecord:
+    """Validate, store and queue one run."""
+    cfg = parse_config(config)
+    rec = _run_record(repo, cfg, flowmap_loc=("body", "flowmap_id"))
+    try:
+        repo.add_runs([rec])
+    except NotFoundError as exc:  # the map was deleted in between
+        raise InvalidInputError(("body", "flowmap_id"), str(exc), field="flowmap_id") from None
+    runner.enqueue([rec])
+    return rec
+
+
+def create_batch(
+    repo: Repository,
+    runner: JobRunner,
+    base: dict[str, Any],
+    sweep: Sequence[tuple[str, Sequence[Any]]],
+    *,
+    max_runs: int,
+) -> tuple[BatchRecord, list[RunRecord]]:
+    """Expand, validate, store and queue a batch (all or nothing)."""
+    combos = expand(base, sweep, max_runs=max_runs)
+    batch = BatchRecord(
+        id=new_id("batch"),
+        base=dict(base),
+        sweep=tuple((p, tuple(v)) for p, v in sweep),
+        n_runs=len(combos),
+        created_at=utc_now(),
+    )
+    runs = []
+    swept_flowmap = any(p == "flowmap_id" for p, _ in sweep)
+    loc: tuple[str | int, ...] = (
+        ("body", "sweep", "flowmap_id") if swept_flowmap else ("body", "base", "flowmap_id")
+    )
+    for i, (swept, cfg) in enumerate(combos):
+        runs.append(
+            _run_record(repo, cfg, flowmap_loc=loc, batch_id=batch.id, batch_index=i, swept=swept)
+        )
+    try:
+        repo.add_runs(runs, batch)
+    except NotFoundError as exc:
+        raise InvalidInputError(loc, str(exc), field="flowmap_id") from None
+    runner.enqueue(runs)
+    return batch, runs

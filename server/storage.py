@@ -1,0 +1,541 @@
+"""Persistent store of flow maps, runs, their series and batches.
+
+:class:`Repository` is the interface the routers and the job runner use; it speaks in the
+record dataclasses below and never in SQL. :class:`SqliteRepository` implements it on a
+WAL-mode SQLite file with one connection per thread. A PostgreSQL implementation would
+provide the same methods.
+
+Each method that changes state runs in one transaction, so a refused request changes nothing.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Any, Literal, Protocol
+
+from server import db
+from server.exceptions import ConflictError, NotFoundError
+
+RunStatus = Literal["queued", "running", "done", "failed", "cancelled"]
+RUN_STATUSES: tuple[RunStatus, ...] = ("queued", "running", "done", "failed", "cancelled")
+ACTIVE_STATUSES: tuple[RunStatus, ...] = ("queued", "running")
+INTERRUPTED = "interrupted"
+"""Error of a run that was running when the service stopped."""
+
+
+def utc_now() -> str:
+    """Current time as an ISO 8601 UTC timestamp with milliseconds."""
+    return datetime.now(UTC).isoformat(timespec="milliseconds")
+
+
+@dataclass(frozen=True)
+class FlowMapRecord:
+    """A stored flow map; ``grid`` holds the parsed arrays in SI units (see ``FlowMap``)."""
+
+    id: str
+    name: str
+    sha256: str
+    source: Literal["upload", "default"]
+    created_at: str
+    size_bytes: int
+    warnings: tuple[str, ...]
+    comments: tuple[str, ...]
+    max_current_ma: float | None
+    grid: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """A stored run. ``config`` is the full normalised run config (``RunConfig.to_dict``)."""
+
+    id: str
+    status: RunStatus
+    progress: float
+    config: dict[str, Any]
+    created_at: str
+    flowmap_id: str | None
+    flowmap_sha256: str
+    progvalve_version: str
+    seed: int
+    metrics: dict[str, Any] | None = None
+    error: str | None = None
+    started_at: str | None = None
+    finished_at: str | None = None
+    wall_s: float | None = None
+    batch_id: str | None = None
+    batch_index: int | None = None
+    swept: dict[str, Any] | None = None
+
+    @property
+    def finished(self) -> bool:
+        """True once the run has reached done, failed or cancelled."""
+        return self.status not in ACTIVE_STATUSES
+
+
+@dataclass(frozen=True)
+class BatchRecord:
+    """A stored batch: the base config and the sweep as ordered (path, values) pairs."""
+
+    id: str
+    base: dict[str, Any]
+    sweep: tuple[tuple[str, tuple[Any, ...]], ...]
+    n_runs: int
+    created_at: str
+
+
+@dataclass(frozen=True)
+class SeriesBlob:
+    """A run's logged series as stored: ``format`` 'npz' (numpy savez_compressed)."""
+
+    format: str
+    n_rows: int
+    data: bytes
+
+
+@dataclass(frozen=True)
+class RunOutcome:
+    """What a finished job reports back, to be stored with its run."""
+
+    status: RunStatus
+    metrics: dict[str, Any] | None
+    error: str | None
+    wall_s: float | None
+    series: SeriesBlob | None = None
+    finished_at: str = field(default_factory=utc_now)
+
+
+class Repository(Protocol):
+    """Storage interface of the service (one implementation per database backend)."""
+
+    def close(self) -> None: ...
+
+    # meta
+    def get_meta(self, key: str) -> str | None: ...
+    def set_meta(self, key: str, value: str) -> None: ...
+
+    # flow maps
+    def add_flowmap(self, rec: FlowMapRecord, csv: bytes) -> None: ...
+    def get_flowmap(self, flowmap_id: str) -> FlowMapRecord: ...
+    def get_flowmap_csv(self, flowmap_id: str) -> bytes: ...
+    def list_flowmaps(self) -> list[FlowMapRecord]: ...
+    def flowmap_exists(self, flowmap_id: str) -> bool: ...
+    def delete_flowmap(self, flowmap_id: str) -> None: ...
+
+    # runs
+    def add_runs(self, runs: Sequence[RunRecord], batch: BatchRecord | None = None) -> None: ...
+    def get_run(self, run_id: str) -> RunRecord: ...
+    def list_runs(
+        self,
+        *,
+        status: RunStatus | None = None,
+        batch_id: str | None = None,
+        limit: int = 100,
+        offset: int = 0,
+    ) -> list[RunRecord]: ...
+    def count_runs(self) -> int: ...
+    def delete_run(self, run_id: str) -> RunRecord: ...
+    def mark_running(self, run_id: str) -> bool: ...
+    def set_progress(self, run_id: str, progress: float) -> None: ...
+    def finish_run(self, run_id: str, outcome: RunOutcome, *, only_if: RunStatus) -> bool: ...
+    def fail_running(self, error: str, run_ids: Sequence[str] | None = None) -> list[str]: ...
+    def queued_runs(self) -> list[RunRecord]: ...
+    def get_series(self, run_id: str) -> SeriesBlob | None: ...
+
+    # batches
+    def get_batch(self, batch_id: str) -> BatchRecord: ...
+    def list_batches(self) -> list[BatchRecord]: ...
+    def batch_runs(self, batch_id: str) -> list[RunRecord]: ...
+    def batch_counts(self, batch_ids: Sequence[str]) -> dict[str, dict[str, int]]: ...
+
+
+def open_repository(url: str) -> Repository:
+    """The repository of a database URL (only ``sqlite:///`` is implemented)."""
+    return SqliteRepository(url)
+
+
+_RUN_COLUMNS = (
+    "id, status, progress, config_json, metrics_json, error, created_at, started_at, "
+    "finished_at, wall_s, flowmap_id, flowmap_sha256, progvalve_version, seed, batch_id, "
+    "batch_index, swept_json"
+)
+_FLOWMAP_COLUMNS = (
+    "id, name, sha256, source, length(csv) AS size_bytes, grid_json, warnings_json, "
+    "comments_json, max_current_ma, created_at"
+)
+
+
+class SqliteRepository:
+    """:class:`Repository` on a SQLite file, one connection per thread.
+
+    In WAL mode readers never wait for the writer, so the event loop can read while a worker
+    thread stores a series; writers take SQLite's write lock with ``BEGIN IMMEDIATE``.
+    """
+
+    def __init__(self, url: str) -> None:
+        self._url = url
+        self._local = threading.local()
+        self._lock = threading.Lock()
+        self._connections: list[sqlite3.Connection] = []
+        self._closed = False
+        conn = db.connect(url)  # creates and migrates the store
+        self._adopt(conn)
+
+    def _adopt(self, conn: sqlite3.Connection) -> None:
+        with self._lock:
+            if self._closed:
+                conn.close()
+                raise RuntimeError("the repository is closed")
+            self._connections.append(conn)
+        self._local.conn = conn
+
+    @property
+    def _conn(self) -> sqlite3.Connection:
+        conn: sqlite3.Connection | None = getattr(self._local, "conn", None)
+        if conn is None:
+            conn = db.open_connection(self._url)
+            self._adopt(conn)
+        return conn
+
+    def close(self) -> None:
+        with self._lock:
+            self._closed = True
+            connections, self._connections = self._connections, []
+        for conn in connections:
+            conn.close()
+
+    @contextmanager
+    def _tx(self) -> Iterator[sqlite3.Connection]:
+        conn = self._conn
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            yield conn
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+        conn.execute("COMMIT")
+
+    def _query(self, sql: str, params: Sequence[Any] = ()) -> list[sqlite3.Row]:
+        return self._conn.execute(sql, params).fetchall()
+
+    # ------------------------------------------------------------------------------ meta
+
+    def get_meta(self, key: str) -> str | None:
+        rows = self._query("SELECT value FROM meta WHERE key = ?", (key,))
+        return str(rows[0]["value"]) if rows else None
+
+    def set_meta(self, key: str, value: str) -> None:
+        with self._tx() as c:
+            c.execute(
+                "INSERT INTO meta (key, value) VALUES (?, ?) "
+                "ON CONFLICT(key) DO UPDATE SET value = excluded.value",
+                (key, value),
+            )
+
+    # ------------------------------------------------------------------------- flow maps
+
+    def add_flowmap(self, rec: FlowMapRecord, csv: bytes) -> None:
+        with self._tx() as c:
+            c.execute(
+                "INSERT INTO flowmaps (id, name, sha256, source, csv, grid_json, warnings_json, "
+                "comments_json, max_current_ma, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (
+                    rec.id,
+                    rec.name,
+                    rec.sha256,
+                    rec.source,
+                    csv,
+                    json.dumps(rec.grid),
+                    json.dumps(list(rec.warnings)),
+                    json.dumps(list(rec.comments)),
+                    rec.max_current_ma,
+                    rec.created_at,
+                ),
+            )
+
+    def get_flowmap(self, flowmap_id: str) -> FlowMapRecord:
+        rows = self._query(f"SELECT {_FLOWMAP_COLUMNS} FROM flowmaps WHERE id = ?", (flowmap_id,))
+        if not rows:
+            raise NotFoundError("flow map", flowmap_id)
+        return _flowmap(rows[0])
+
+    def get_flowmap_csv(self, flowmap_id: str) -> bytes:
+        rows = self._query("SELECT csv FROM flowmaps WHERE id = ?", (flowmap_id,))
+        if not rows:
+            raise NotFoundError("flow map", flowmap_id)
+        return bytes(rows[0]["csv"])
+
+    def list_flowmaps(self) -> list[FlowMapRecord]:
+        rows = self._query(f"SELECT {_FLOWMAP_COLUMNS} FROM flowmaps ORDER BY rowid")
+        return [_flowmap(r) for r in rows]
+
+    def flowmap_exists(self, flowmap_id: str) -> bool:
+        return bool(self._query("SELECT 1 FROM flowmaps WHERE id = ?", (flowmap_id,)))
+
+    def delete_flowmap(self, flowmap_id: str) -> None:
+        with self._tx() as c:
+            if c.execute("SELECT 1 FROM flowmaps WHERE id = ?", (flowmap_id,)).fetchone() is None:
+                raise NotFoundError("flow map", flowmap_id)
+            users = c.execute(
+                "SELECT id FROM runs WHERE flowmap_id = ? AND status IN ('queued', 'running') "
+                "ORDER BY rowid LIMIT 5",
+                (flowmap_id,),
+            ).fetchall()
+            if users:
+                ids = ", ".join(r["id"] for r in users)
+                raise ConflictError(
+                    f"flow map {flowmap_id!r} is used by queued or running runs ({ids}); "
+                    "cancel them or wait until they finish"
+                )
+            c.execute("DELETE FROM flowmaps WHERE id = ?", (flowmap_id,))
+
+    # ------------------------------------------------------------------------------ runs
+
+    def add_runs(self, runs: Sequence[RunRecord], batch: BatchRecord | None = None) -> None:
+        """Insert runs (and their batch) atomically; every referenced map must exist.
+
+        Raises :class:`NotFoundError` naming the first missing map, with nothing stored.
+        """
+        with self._tx() as c:
+            for fm in sorted({r.flowmap_id for r in runs if r.flowmap_id is not None}):
+                if c.execute("SELECT 1 FROM flowmaps WHERE id = ?", (fm,)).fetchone() is None:
+                    raise NotFoundError("flow map", fm)
+            if batch is not None:
+                c.execute(
+                    "INSERT INTO batches (id, base_json, sweep_json, n_runs, created_at) "
+                    "VALUES (?, ?, ?, ?, ?)",
+                    (
+                        batch.id,
+                        json.dumps(batch.base),
+                        json.dumps([[p, list(v)] for p, v in batch.sweep]),
+                        batch.n_runs,
+                        batch.created_at,
+                    ),
+                )
+            c.executemany(
+                f"INSERT INTO runs ({_RUN_COLUMNS}) VALUES ({', '.join('?' * 17)})",
+                [
+                    (
+                        r.id,
+                        r.status,
+                        r.progress,
+                        json.dumps(r.config),
+                        None if r.metrics is None else json.dumps(r.metrics),
+                        r.error,
+                        r.created_at,
+                        r.started_at,
+                        r.finished_at,
+                        r.wall_s,
+                        r.flowmap_id,
+                        r.flowmap_sha256,
+                        r.progvalve_version,
+                        r.seed,
+                        r.batch_id,
+                        r.batch_index,
+                        None if r.swept is None else json.dumps(r.swept),
+                    )
+                    for r in runs
+                ],
+            )
+
+    def get_run(self, run_id: str) -> RunRecord:
+        rows = self._query(f"SELECT {_RUN_COLUMNS} FROM runs WHERE id = ?", (run_id,))
+        if not rows:
+            raise NotFoundError("run", run_id)
+        return _run(rows[0])
+
+    def list_runs(
+        self,
+        *,
+        status: RunStatus | None = None,
+        batch_id: str | None = None,
+        limit: int = 100,
+        offset: int = 0,
+    ) -> list[RunRecord]:
+        where: list[str] = []
+        params: list[Any] = []
+        if status is not None:
+            where.append("status = ?")
+            params.append(status)
+        if batch_id is not None:
+            where.append("batch_id = ?")
+            params.append(batch_id)
+        clause = f"WHERE {' AND '.join(where)}" if where else ""
+        rows = self._query(
+            f"SELECT {_RUN_COLUMNS} FROM runs {clause} ORDER BY rowid DESC LIMIT ? OFFSET ?",
+            (*params, limit, offset),
+        )
+        return [_run(r) for r in rows]
+
+    def count_runs(self) -> int:
+        return int(self._query("SELECT count(*) FROM runs")[0][0])
+
+    def delete_run(self, run_id: str) -> RunRecord:
+        with self._tx() as c:
+            row = c.execute(f"SELECT {_RUN_COLUMNS} FROM runs WHERE id = ?", (run_id,)).fetchone()
+            if row is None:
+                raise NotFoundError("run", run_id)
+            c.execute("DELETE FROM runs WHERE id = ?", (run_id,))
+        return _run(row)
+
+    def mark_running(self, run_id: str) -> bool:
+        with self._tx() as c:
+            cur = c.execute(
+                "UPDATE runs SET status = 'running', started_at = ?, progress = 0 "
+                "WHERE id = ? AND status = 'queued'",
+                (utc_now(), run_id),
+            )
+            return cur.rowcount == 1
+
+    def set_progress(self, run_id: str, progress: float) -> None:
+        with self._tx() as c:
+            c.execute(
+                "UPDATE runs SET progress = ? WHERE id = ? AND status = 'running'",
+                (progress, run_id),
+            )
+
+    def finish_run(self, run_id: str, outcome: RunOutcome, *, only_if: RunStatus) -> bool:
+        """Store a run's outcome if it is still in status ``only_if``; False otherwise."""
+        with self._tx() as c:
+            cur = c.execute(
+                "UPDATE runs SET status = ?, metrics_json = ?, error = ?, wall_s = ?, "
+                "finished_at = ?, progress = CASE WHEN ? = 'done' THEN 1.0 ELSE progress END "
+                "WHERE id = ? AND status = ?",
+                (
+                    outcome.status,
+                    None if outcome.metrics is None else json.dumps(outcome.metrics),
+                    outcome.error,
+                    outcome.wall_s,
+                    outcome.finished_at,
+                    outcome.status,
+                    run_id,
+                    only_if,
+                ),
+            )
+            if cur.rowcount != 1:
+                return False
+            if outcome.series is not None:
+                s = outcome.series
+                c.execute(
+                    "INSERT OR REPLACE INTO series (run_id, format, n_rows, data) "
+                    "VALUES (?, ?, ?, ?)",
+                    (run_id, s.format, s.n_rows, s.data),
+                )
+            return True
+
+    def fail_running(self, error: str, run_ids: Sequence[str] | None = None) -> list[str]:
+        """Mark running runs (all, or those of ``run_ids``) failed with ``error``."""
+        with self._tx() as c:
+            if run_ids is None:
+                rows = c.execute("SELECT id FROM runs WHERE status = 'running'").fetchall()
+                ids = [str(r["id"]) for r in rows]
+            else:
+                ids = list(run_ids)
+            now = utc_now()
+            done = []
+            for rid in ids:
+                cur = c.execute(
+                    "UPDATE runs SET status = 'failed', error = ?, finished_at = ? "
+                    "WHERE id = ? AND status = 'running'",
+                    (error, now, rid),
+                )
+                if cur.rowcount:
+                    done.append(rid)
+            return done
+
+    def queued_runs(self) -> list[RunRecord]:
+        rows = self._query(
+            f"SELECT {_RUN_COLUMNS} FROM runs WHERE status = 'queued' ORDER BY rowid"
+        )
+        return [_run(r) for r in rows]
+
+    def get_series(self, run_id: str) -> SeriesBlob | None:
+        rows = self._query("SELECT format, n_rows, data FROM series WHERE run_id = ?", (run_id,))
+        if not rows:
+            return None
+        r = rows[0]
+        return SeriesBlob(str(r["format"]), int(r["n_rows"]), bytes(r["data"]))
+
+    # --------------------------------------------------------------------------- batches
+
+    def get_batch(self, batch_id: str) -> BatchRecord:
+        rows = self._query("SELECT * FROM batches WHERE id = ?", (batch_id,))
+        if not rows:
+            raise NotFoundError("batch", batch_id)
+        return _batch(rows[0])
+
+    def list_batches(self) -> list[BatchRecord]:
+        return [_batch(r) for r in self._query("SELECT * FROM batches ORDER BY rowid DESC")]
+
+    def batch_runs(self, batch_id: str) -> list[RunRecord]:
+        rows = self._query(
+            f"SELECT {_RUN_COLUMNS} FROM runs WHERE batch_id = ? ORDER BY batch_index", (batch_id,)
+        )
+        return [_run(r) for r in rows]
+
+    def batch_counts(self, batch_ids: Sequence[str]) -> dict[str, dict[str, int]]:
+        out: dict[str, dict[str, int]] = {b: dict.fromkeys(RUN_STATUSES, 0) for b in batch_ids}
+        if not batch_ids:
+            return out
+        marks = ", ".join("?" * len(batch_ids))
+        rows = self._query(
+            f"SELECT batch_id, status, count(*) AS n FROM runs WHERE batch_id IN ({marks}) "
+            "GROUP BY batch_id, status",
+            tuple(batch_ids),
+        )
+        for r in rows:
+            out[str(r["batch_id"])][str(r["status"])] = int(r["n"])
+        return out
+
+
+def _flowmap(r: sqlite3.Row) -> FlowMapRecord:
+    return FlowMapRecord(
+        id=r["id"],
+        name=r["name"],
+        sha256=r["sha256"],
+        source=r["source"],
+        created_at=r["created_at"],
+        size_bytes=int(r["size_bytes"]),
+        warnings=tuple(json.loads(r["warnings_json"])),
+        comments=tuple(json.loads(r["comments_json"])),
+        max_current_ma=r["max_current_ma"],
+        grid=json.loads(r["grid_json"]),
+    )
+
+
+def _run(r: sqlite3.Row) -> RunRecord:
+    return RunRecord(
+        id=r["id"],
+        status=r["status"],
+        progress=float(r["progress"]),
+        config=json.loads(r["config_json"]),
+        metrics=None if r["metrics_json"] is None else json.loads(r["metrics_json"]),
+        error=r["error"],
+        created_at=r["created_at"],
+        started_at=r["started_at"],
+        finished_at=r["finished_at"],
+        wall_s=r["wall_s"],
+        flowmap_id=r["flowmap_id"],
+        flowmap_sha256=r["flowmap_sha256"],
+        progvalve_version=r["progvalve_version"],
+        seed=int(r["seed"]),
+        batch_id=r["batch_id"],
+        batch_index=r["batch_index"],
+        swept=None if r["swept_json"] is None else json.loads(r["swept_json"]),
+    )
+
+
+def _batch(r: sqlite3.Row) -> BatchRecord:
+    sweep = tuple((str(p), tuple(v)) for p, v in json.loads(r["sweep_json"]))
+    return BatchRecord(
+        id=r["id"],
+        base=json.loads(r["base_json"]),
+        sweep=sweep,
+        n_runs=int(r["n_runs"]),
+        created_at=r["created_at"],
+    )

@@ -1,0 +1,87 @@
+"""Fixtures of the service tests: apps on temporary data dirs, helpers to wait for runs."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+from progvalve.flowmap import load_default_flowmap
+from progvalve.units import M3_S_PER_GPM, PA_PER_PSI
+from server.config import Settings
+from server.main import create_app
+
+REPO = Path(__file__).resolve().parents[2]
+DEFAULT_CSV = (REPO / "data" / "flowmaps" / "generic-poppet-30lpm.csv").read_bytes()
+FINISHED = ("done", "failed", "cancelled")
+SHORT = {"duration_s": 1.0}
+"""A run that takes about 0.2 s of wall time."""
+
+
+def make_settings(data_dir: Path, **overrides: Any) -> Settings:
+    values: dict[str, Any] = {"data_dir": data_dir, "workers": 1, "prestart_workers": False}
+    values.update(overrides)
+    return Settings(**values)
+
+
+@pytest.fixture
+def settings(tmp_path: Path) -> Settings:
+    return make_settings(tmp_path)
+
+
+@pytest.fixture
+def client(settings: Settings) -> Iterator[TestClient]:
+    """A fresh app per test (no simulations expected: the pool starts only if needed)."""
+    with TestClient(create_app(settings)) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def run_client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
+    """One app per module for tests that run simulations (the worker starts once)."""
+    data_dir = tmp_path_factory.mktemp("store")
+    with TestClient(create_app(make_settings(data_dir, prestart_workers=True))) as c:
+        yield c
+
+
+def wait_run(client: TestClient, run_id: str, timeout_s: float = 60.0) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        run: dict[str, Any] = client.get(f"/api/runs/{run_id}").json()
+        if run["status"] in FINISHED:
+            return run
+        assert time.monotonic() < deadline, f"run {run_id} stuck in {run['status']}"
+        time.sleep(0.05)
+
+
+def wait_batch(client: TestClient, batch_id: str, timeout_s: float = 60.0) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        batch: dict[str, Any] = client.get(f"/api/batches/{batch_id}").json()
+        if batch["status"] == "done":
+            return batch
+        assert time.monotonic() < deadline, f"batch {batch_id} stuck: {batch['counts']}"
+        time.sleep(0.05)
+
+
+def psi_gpm_csv() -> bytes:
+    """The default catalogue map re-expressed in psi and US gal/min."""
+    fm = load_default_flowmap()
+    lines = ["# default map converted to psi / gpm", "command_pct,dp_psi,q_gpm"]
+    for dp, row in zip(fm.dp_pa.tolist(), fm.q_m3_s.tolist(), strict=True):
+        for u, q in zip(fm.command_pct.tolist(), row, strict=True):
+            lines.append(f"{u:.15g},{dp / PA_PER_PSI:.15g},{q / M3_S_PER_GPM:.15g}")
+    return ("\n".join(lines) + "\n").encode()
+
+
+def snapshot(client: TestClient) -> dict[str, Any]:
+    """Everything listable, to check that a refused request stored nothing."""
+    return {
+        "flowmaps": client.get("/api/flowmaps").json(),
+        "runs": client.get("/api/runs", params={"limit": 1000}).json(),
+        "batches": client.get("/api/batches").json(),
+    }

@@ -1,0 +1,245 @@
+"""Bad input: 422 naming the field or the CSV line and column, 413, 404, 409, never 500,
+and nothing stored after a refused request."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+from server.config import Settings
+from tests.server.conftest import DEFAULT_CSV, snapshot, wait_run
+
+HEADER_LINE = 5  # four comment lines, then the header
+
+
+def only_error(r: Any, status: int = 422) -> dict[str, Any]:
+    assert r.status_code == status, r.text
+    detail = r.json()["detail"]
+    assert isinstance(detail, list) and len(detail) == 1, detail
+    item: dict[str, Any] = detail[0]
+    assert item["msg"]
+    return item
+
+
+@pytest.mark.parametrize(
+    ("config", "field"),
+    [
+        ({"payload_kg": -1}, "payload_kg"),
+        ({"payload_kg": 100}, "payload_kg"),
+        ({"duration_s": 0}, "duration_s"),
+        ({"controller": "lqr"}, "controller"),
+        ({"gains": {"k1": 0}}, "gains.k1"),
+        ({"gains": {"k2": -5}}, "gains.k2"),
+        ({"valves": [{}, {}, {"gain_error": 5}, {}, {}]}, "valves[2].gain_error"),
+        ({"valves": [{}, {}, {"gain_error": "x"}, {}, {}]}, "valves[2].gain_error"),
+        ({"trajectory": {"v_max_rad_s": 0}}, "trajectory.v_max_rad_s"),
+        ({"modes": "eco"}, "modes"),
+        ({"no_such_field": 1}, "no_such_field"),
+        ({"seed": 1.5}, "seed"),
+    ],
+)
+def test_run_config_422_names_the_field(
+    client: TestClient, config: dict[str, Any], field: str
+) -> None:
+    before = snapshot(client)
+    item = only_error(client.post("/api/runs", json=config))
+    assert item["field"] == field
+    assert item["type"] == "config_error"
+    assert snapshot(client) == before
+
+
+def test_nan_is_refused_not_500(client: TestClient) -> None:
+    body = b'{"payload_kg": NaN}'
+    item = only_error(
+        client.post("/api/runs", content=body, headers={"content-type": "application/json"})
+    )
+    assert item["field"] == "payload_kg"
+    item = only_error(
+        client.post(
+            "/api/runs",
+            content=b'{"duration_s": Infinity}',
+            headers={"content-type": "application/json"},
+        )
+    )
+    assert item["field"] == "duration_s"
+
+
+def test_malformed_bodies(client: TestClient) -> None:
+    for body in (b"[1, 2]", b"{not json", b'"x"'):
+        r = client.post("/api/runs", content=body, headers={"content-type": "application/json"})
+        assert r.status_code == 422, body
+        assert isinstance(r.json()["detail"], list)
+    assert client.post("/api/runs").status_code == 422
+
+
+def test_unknown_flowmap_in_run(client: TestClient) -> None:
+    before = snapshot(client)
+    item = only_error(client.post("/api/runs", json={"flowmap_id": "fm-nope"}))
+    assert item["field"] == "flowmap_id"
+    assert snapshot(client) == before
+
+
+def _bad_csv(line_no: int, new_line: str) -> bytes:
+    lines = DEFAULT_CSV.decode().split("\n")
+    lines[line_no - 1] = new_line
+    return "\n".join(lines).encode()
+
+
+@pytest.mark.parametrize(
+    ("data", "line", "column"),
+    [
+        (_bad_csv(HEADER_LINE + 3, "10,3.5,abc"), HEADER_LINE + 3, "q_lpm"),
+        (_bad_csv(HEADER_LINE + 3, "10,-3.5,0"), HEADER_LINE + 3, "dp_bar"),
+        (_bad_csv(HEADER_LINE + 3, "150,3.5,0"), HEADER_LINE + 3, "command_pct"),
+        (_bad_csv(HEADER_LINE + 3, "10,3.5,-1"), HEADER_LINE + 3, "q_lpm"),
+        (_bad_csv(HEADER_LINE + 12, "55,3.5,0.1"), HEADER_LINE + 12, "q_lpm"),
+        (_bad_csv(HEADER_LINE, "command_pct,dp_bar,flow"), HEADER_LINE, None),
+    ],
+    ids=[
+        "not-a-number",
+        "negative-dp",
+        "command-over-100",
+        "negative-flow",
+        "flow-decreasing-in-command",
+        "missing-column",
+    ],
+)
+def test_csv_422_names_line_and_column(
+    client: TestClient, data: bytes, line: int, column: str | None
+) -> None:
+    before = snapshot(client)
+    r = client.post("/api/flowmaps", files={"file": ("bad.csv", data, "text/csv")})
+    item = only_error(r)
+    assert item["type"] == "flowmap_error"
+    assert item["line"] == line
+    assert item["column"] == column
+    assert f"line {line}" in item["msg"]
+    assert snapshot(client) == before
+
+
+def test_csv_not_utf8_and_empty(client: TestClient) -> None:
+    item = only_error(client.post("/api/flowmaps", files={"file": ("x.csv", b"\xff\xfe\x00")}))
+    assert item["line"] == 1
+    item = only_error(client.post("/api/flowmaps", files={"file": ("x.csv", b"")}))
+    assert item["type"] == "flowmap_error"
+
+
+def test_upload_form_errors(client: TestClient) -> None:
+    assert client.post("/api/flowmaps").status_code == 422
+    r = client.post(
+        "/api/flowmaps", files={"file": ("x.csv", DEFAULT_CSV)}, data={"max_current_ma": "nan"}
+    )
+    assert r.status_code == 422
+    assert r.json()["detail"][0]["loc"] == ["body", "max_current_ma"]
+    r = client.post(
+        "/api/flowmaps", files={"file": ("x.csv", DEFAULT_CSV)}, data={"max_current_ma": "-3"}
+    )
+    assert r.status_code == 422
+
+
+def test_upload_over_limit_413(client: TestClient, settings: Settings) -> None:
+    before = snapshot(client)
+    limit = settings.max_upload_bytes
+    just_over = DEFAULT_CSV + b"#" * (limit - len(DEFAULT_CSV) + 1)
+    r = client.post("/api/flowmaps", files={"file": ("big.csv", just_over)})
+    assert r.status_code == 413, r.text
+    assert str(limit) in r.json()["detail"]
+    huge = b"#" * (3 * limit)
+    r = client.post("/api/flowmaps", files={"file": ("huge.csv", huge)})
+    assert r.status_code == 413
+    assert "detail" in r.json()
+    assert snapshot(client) == before
+    exactly = DEFAULT_CSV + b"#" * (limit - len(DEFAULT_CSV))
+    assert client.post("/api/flowmaps", files={"file": ("ok.csv", exactly)}).status_code == 201
+
+
+@pytest.mark.parametrize(
+    ("method", "path"),
+    [
+        ("GET", "/api/flowmaps/fm-nope"),
+        ("DELETE", "/api/flowmaps/fm-nope"),
+        ("GET", "/api/flowmaps/fm-nope/csv"),
+        ("GET", "/api/runs/run-nope"),
+        ("DELETE", "/api/runs/run-nope"),
+        ("POST", "/api/runs/run-nope/cancel"),
+        ("GET", "/api/runs/run-nope/series"),
+        ("GET", "/api/runs/run-nope/series.csv"),
+        ("GET", "/api/runs/run-nope/events"),
+        ("GET", "/api/batches/batch-nope"),
+        ("POST", "/api/batches/batch-nope/cancel"),
+        ("GET", "/api/batches/batch-nope/table.csv"),
+    ],
+)
+def test_unknown_ids_404(client: TestClient, method: str, path: str) -> None:
+    r = client.request(method, path)
+    assert r.status_code == 404
+    assert "not found" in r.json()["detail"]
+
+
+def test_query_validation(client: TestClient) -> None:
+    assert client.get("/api/runs", params={"limit": 0}).status_code == 422
+    assert client.get("/api/runs", params={"status": "sleeping"}).status_code == 422
+
+
+def test_delete_flowmap_in_use_409(client: TestClient) -> None:
+    fm = client.post("/api/flowmaps", files={"file": ("m.csv", DEFAULT_CSV)}).json()
+    # the app of this fixture starts no workers until a run is dispatched; a long run keeps
+    # the map in use while we try to delete it
+    run = client.post("/api/runs", json={"flowmap_id": fm["id"], "duration_s": 60}).json()
+    before = snapshot(client)
+    r = client.delete(f"/api/flowmaps/{fm['id']}")
+    assert r.status_code == 409
+    assert run["id"] in r.json()["detail"]
+    assert client.get(f"/api/flowmaps/{fm['id']}").status_code == 200
+    assert snapshot(client)["flowmaps"] == before["flowmaps"]
+    assert client.post(f"/api/runs/{run['id']}/cancel").status_code == 202
+    assert wait_run(client, run["id"])["status"] == "cancelled"
+    assert client.delete(f"/api/flowmaps/{fm['id']}").status_code == 204
+
+
+@pytest.mark.parametrize(
+    ("body", "loc", "field"),
+    [
+        ({"sweep": {"payload_kg": [0, 99]}}, ["body", "sweep", "payload_kg"], "payload_kg"),
+        (
+            {"sweep": {"valves[7].gain_error": [0.1]}},
+            ["body", "sweep", "valves[7].gain_error"],
+            "valves[7].gain_error",
+        ),
+        (
+            {"sweep": {"valves[2].gain_error": [0.0, 9.0]}},
+            ["body", "sweep", "valves[2].gain_error"],
+            "valves[2].gain_error",
+        ),
+        ({"sweep": {"gains.k9": [1]}}, ["body", "sweep", "gains.k9"], "gains.k9"),
+        ({"sweep": {"gains..k1": [1]}}, ["body", "sweep", "gains..k1"], "gains..k1"),
+        ({"sweep": {"controller": []}}, ["body", "sweep", "controller"], "controller"),
+        (
+            {"base": {"gains": {"k3": 0}}, "sweep": {"payload_kg": [0]}},
+            ["body", "base", "gains", "k3"],
+            "gains.k3",
+        ),
+        ({"sweep": {"flowmap_id": ["fm-nope"]}}, ["body", "sweep", "flowmap_id"], "flowmap_id"),
+    ],
+)
+def test_batch_422_names_the_path(
+    client: TestClient, body: dict[str, Any], loc: list[Any], field: str
+) -> None:
+    before = snapshot(client)
+    item = only_error(client.post("/api/batches", json=body))
+    assert item["loc"] == loc
+    assert item["field"] == field
+    assert snapshot(client) == before
+
+
+def test_batch_too_large(client: TestClient) -> None:
+    before = snapshot(client)
+    body = {"sweep": {"payload_kg": list(range(40)), "seed": list(range(40))}}
+    item = only_error(client.post("/api/batches", json=body))
+    assert item["loc"] == ["body", "sweep"]
+    assert "1600" in item["msg"]
+    assert snapshot(client) == before
+    r = client.post("/api/batches", json={"sweep": {"payload_kg": "abc"}})
+    assert r.status_code == 422
