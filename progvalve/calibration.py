@@ -262,3 +262,91 @@ def calibrated_map(catalogue: FlowMap, est: ValveEstimate, name: str | None = No
     return FlowMap(
         name=label, command_pct=cmds, dp_pa=catalogue.dp_pa.copy(), q_m3_s=q, comments=comments
     )
+
+
+@dataclass(frozen=True)
+class AmplifierSettings:
+    """What an engineer types into a valve amplifier, derived from a (calibrated) map.
+
+    ``threshold_pct`` is the command where the valve starts to pass flow (I_min), ``max_pct``
+    the command of full opening (I_max), ``rated_command_pct`` the command that passes the
+    rated flow at the rated pressure drop (100 % if the valve cannot reach it). With a coil's
+    max current the same settings are given in mA.
+    """
+
+    valve: int
+    threshold_pct: float
+    max_pct: float
+    rated_flow_lpm: float
+    rated_dp_bar: float
+    rated_command_pct: float
+    threshold_ma: float | None = None
+    max_ma: float | None = None
+    rated_command_ma: float | None = None
+
+
+def amplifier_settings(
+    fm: FlowMap,
+    valve: int,
+    *,
+    rated_dp_bar: float = 14.0,
+    rated_flow_lpm: float | None = None,
+    max_current_ma: float | None = None,
+) -> AmplifierSettings:
+    """Amplifier settings of one valve from its map (SPEC §3 conventions).
+
+    ``rated_flow_lpm`` defaults to the map's flow at 100 % and ``rated_dp_bar``; a calibrated
+    valve weaker than its catalogue is then given the catalogue's rated flow to aim for.
+    """
+    dp = rated_dp_bar * PA_PER_BAR
+    q_rated = (
+        rated_flow_lpm
+        if rated_flow_lpm is not None
+        else float(fm.max_flow_scalar(dp)) / M3_S_PER_LPM
+    )
+    u_rated = fm.command_for_flow_scalar(q_rated * M3_S_PER_LPM, dp)
+    threshold = float(np.interp(dp, fm.dp_pa, fm.cracking_pct))
+    open_cmds = fm.command_pct[fm.q_m3_s.max(axis=0) > 0.0]
+    u_max = float(fm.command_pct[-1])
+    if open_cmds.size:
+        # full opening: the first command at which every curve has reached its top flow
+        top = np.all(fm.q_m3_s >= fm.q_m3_s[:, -1:] * (1.0 - 1e-9), axis=0)
+        u_max = float(fm.command_pct[int(np.argmax(top))])
+    if max_current_ma is None:
+        return AmplifierSettings(valve, threshold, u_max, q_rated, rated_dp_bar, u_rated)
+    k = max_current_ma / 100.0
+    return AmplifierSettings(
+        valve,
+        threshold,
+        u_max,
+        q_rated,
+        rated_dp_bar,
+        u_rated,
+        threshold * k,
+        u_max * k,
+        u_rated * k,
+    )
+
+
+def amplifier_settings_csv(settings: Sequence[AmplifierSettings]) -> str:
+    """The settings of several valves as a CSV parameter set (one row per valve)."""
+    cols = [
+        "valve",
+        "threshold_pct",
+        "max_pct",
+        "rated_flow_lpm",
+        "rated_dp_bar",
+        "rated_command_pct",
+        "threshold_ma",
+        "max_ma",
+        "rated_command_ma",
+    ]
+    lines = [",".join(cols)]
+    for s in settings:
+        vals = [getattr(s, c) for c in cols]
+        lines.append(
+            ",".join(
+                "" if v is None else (str(v) if isinstance(v, int) else f"{v:.4f}") for v in vals
+            )
+        )
+    return "\n".join(lines) + "\n"

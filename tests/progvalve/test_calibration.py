@@ -61,3 +61,27 @@ def test_calibrated_map_reproduces_true_valve() -> None:
 
     again = parse_flowmap_csv(cal.to_csv(), name="x")
     np.testing.assert_allclose(again.q_m3_s, cal.q_m3_s, rtol=1e-6, atol=1e-9)
+
+
+def test_amplifier_settings_from_catalogue_and_calibrated_maps() -> None:
+    from progvalve.calibration import (
+        ValveEstimate,
+        amplifier_settings,
+        amplifier_settings_csv,
+    )
+
+    cat = load_default_flowmap()
+    s = amplifier_settings(cat, 2, max_current_ma=800.0)
+    assert s.threshold_pct == 30.0 and s.max_pct == 100.0
+    assert s.rated_flow_lpm == pytest.approx(30.0) and s.rated_command_pct == pytest.approx(100.0)
+    assert s.threshold_ma == pytest.approx(240.0) and s.max_ma == pytest.approx(800.0)
+    # a valve 15 % stronger than the catalogue reaches the catalogue's rated flow earlier
+    strong = calibrated_map(cat, ValveEstimate(1, True, 0.15, 3.0, 0, 0, 1000, (1, 60), (30, 90)))
+    s1 = amplifier_settings(strong, 1, rated_flow_lpm=30.0)
+    assert s1.threshold_pct == pytest.approx(33.0)
+    assert 80.0 < s1.rated_command_pct < 100.0
+    assert strong.flow_scalar(14e5, s1.rated_command_pct) == pytest.approx(30.0 / 60000.0)
+    text = amplifier_settings_csv([s, s1])
+    lines = text.strip().splitlines()
+    assert lines[0].startswith("valve,threshold_pct") and len(lines) == 3
+    assert lines[2].split(",")[0] == "1" and lines[2].endswith(",,,")
