@@ -38,6 +38,7 @@ from progvalve.boom import (
     kinematics,
     payload_arm_dq,
     payload_arm_m,
+    valve_pressure_drops,
 )
 from progvalve.config import RunConfig
 from progvalve.flowmap import FlowMap
@@ -45,6 +46,10 @@ from progvalve.modes import Mode, ModeSelector, allocate
 from progvalve.units import M3_S_PER_LPM
 
 N_THETA = 4
+S1 = (-1.0, 1.0, -1.0, 0.0, 0.0)
+"""Sign of each valve flow in Q1 = Qv2 − Qv1 − Qv3 (eq. 3)."""
+S2 = (0.0, 0.0, -1.0, -1.0, 1.0)
+"""Sign of each valve flow in Q2 = −Qv3 − Qv4 + Qv5 (eq. 3)."""
 
 
 @dataclass(frozen=True)
@@ -269,6 +274,17 @@ class ARCController:
         self.p2_ref_pa = boom.p0_pa
         """Off-side set-point: P0, or on its way back to P0 after HSRE."""
         self.p2_ref_rate_pa_s = cfg.task.p2_ref_rate_bar_s * 1.0e5
+        # per-valve gain corrections (replace the lumped θ3, θ4, θ_Q when enabled)
+        a = cfg.adaptation
+        self.per_valve = a.flow_errors == "per_valve"
+        self.c_hat = [0.0] * 5
+        self.u_prev = [0.0] * 5
+        self.c_bound = cfg.uncertainty.valve_gain_error_bound
+        self.gamma_c = a.gamma_valve if adaptive else 0.0
+        self.kappa = a.gamma_q / a.gamma[3] if a.gamma[3] > 0.0 else 0.0
+        if self.per_valve:
+            self.gamma = (self.gamma[0], self.gamma[1], 0.0, 0.0)
+            self.gamma_q = 0.0
 
     def required_load_force_n(self, ref: Reference) -> float:
         """Load force the reference motion needs under the current estimates (P_Lda at z = 0)."""
@@ -325,8 +341,11 @@ class ARCController:
             )
 
         # off-side: rod pressure regulator, eq. (10)-(14); in HSRE the rod follows the head
+        e_p = 0.0
         if mode == Mode.HSRE:
             q2m = -self.maps[2].flow_scalar(p1 - p2, 100.0)
+            if self.per_valve:
+                q2m *= 1.0 + self.c_hat[2]
             self.p2_ref_pa = p2
         else:
             # Leaving HSRE the rod is far above P0; its set-point returns to P0 at a bounded
@@ -396,8 +415,23 @@ class ARCController:
             phi3[3] * z3w,
         ]
         self.theta_hat = adapt_step(th, self.gamma, tau, self.bounds.lo, self.bounds.hi, self.dt_s)
-
-        u = allocate(mode, q1m, q2m, p1, p2, b, self.maps)
+        if not self.per_valve:
+            u = allocate(mode, q1m, q2m, p1, p2, b, self.maps)
+            return ControlOutput(
+                u,
+                int(mode),
+                q1m,
+                q2m,
+                law.z1,
+                law.z2,
+                z3,
+                law.p_ld_n,
+                (th[0], th[1], th[2], th[3]),
+                self.thetaq_hat,
+            )
+        eq3, eq4 = self._adapt_valve_gains(p1, p2, v1, v2, z3w, e_p, mode)
+        u = allocate(mode, q1m, q2m, p1, p2, b, self.maps, tuple(1.0 + c for c in self.c_hat))
+        self.u_prev = u
         return ControlOutput(
             u,
             int(mode),
@@ -407,6 +441,35 @@ class ARCController:
             law.z2,
             z3,
             law.p_ld_n,
-            (th[0], th[1], th[2], th[3]),
+            (th[0], th[1], eq3, eq4),
             self.thetaq_hat,
         )
+
+    def _adapt_valve_gains(
+        self, p1: float, p2: float, v1: float, v2: float, z3w: float, e_p: float, mode: Mode
+    ) -> tuple[float, float]:
+        """Per-valve gain corrections ĉ_i in place of the lumped θ3, θ4 (and θ_Q).
+
+        The controller's valve model is (1 + ĉ_i) f_m(ΔP_i, u_i). Its error enters the chamber
+        flows of eq. (5) as Q̃1 = Σ s1_i c̃_i f_m,i and Q̃2 = Σ s2_i c̃_i f_m,i, with the signs
+        s1, s2 of eq. (3), so the regressor of ĉ_i in ż3 (eq. 23) is
+        φ_ci = β (A1/V1 s1_i + A2/V2 s2_i) f_m,i, and in ė_p (eq. 10) −β/V2 s2_i f_m,i. Its
+        adaptation function adds both, the regulator's part weighted by γ_Q/γ4 as in the lumped
+        design: τ_ci = φ_ci z3/s_F² − κ β/V2 e_p s2_i f_m,i, with projection onto ±bound.
+        Returns the equivalent lumped errors Σ s1_i ĉ_i f_m,i and Σ s2_i ĉ_i f_m,i (m³/s).
+        """
+        b = self.boom
+        beta = b.beta_e_pa
+        dps = valve_pressure_drops(b, p1, p2)
+        fm = [
+            self.maps[i].flow_scalar(dps[i], self.u_prev[i]) if self.u_prev[i] > 0.0 else 0.0
+            for i in range(5)
+        ]
+        k1, k2 = beta * b.a1_m2 / v1, beta * b.a2_m2 / v2
+        reg = 0.0 if mode == Mode.HSRE else -self.kappa * beta / v2 * e_p
+        tau = [(k1 * S1[i] + k2 * S2[i]) * fm[i] * z3w + reg * S2[i] * fm[i] for i in range(5)]
+        lo, hi = (-self.c_bound,) * 5, (self.c_bound,) * 5
+        self.c_hat = adapt_step(self.c_hat, (self.gamma_c,) * 5, tau, lo, hi, self.dt_s)
+        eq3 = sum(S1[i] * self.c_hat[i] * fm[i] for i in range(5))
+        eq4 = sum(S2[i] * self.c_hat[i] * fm[i] for i in range(5))
+        return eq3, eq4

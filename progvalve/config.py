@@ -70,6 +70,11 @@ class Adaptation:
     gamma: tuple[float, float, float, float] = (1.0, 1.0, 1.0e-7, 1.0e-7)
     gamma_q: float = 1.0e-20
     theta0: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
+    flow_errors: Literal["lumped", "per_valve"] = "lumped"
+    """``lumped``: θ3, θ4 and θ_Q as in the paper; ``per_valve``: one gain correction per
+    valve in their place (:meth:`progvalve.arc.ARCController._adapt_valve_gains`)."""
+    gamma_valve: float = 2.0
+    """Adaptation rate of the per-valve gain corrections."""
 
     def validate(self) -> None:
         for i, g in enumerate(self.gamma):
@@ -77,6 +82,8 @@ class Adaptation:
                 raise ConfigError(f"adaptation.gamma[{i}]", f"must be >= 0, got {g!r}")
         if not self.gamma_q >= 0.0:
             raise ConfigError("adaptation.gamma_q", f"must be >= 0, got {self.gamma_q!r}")
+        if not self.gamma_valve >= 0.0:
+            raise ConfigError("adaptation.gamma_valve", f"must be >= 0, got {self.gamma_valve!r}")
 
 
 @dataclass(frozen=True)
@@ -111,6 +118,8 @@ class Uncertainty:
     """δ: bound of the fast part of the disturbance, as an acceleration (eq. 21)."""
     fast_flow_bound_lpm: float = 2.0
     """δ_Q: bound of the fast flow error of a chamber (eq. 13), L/min."""
+    valve_gain_error_bound: float = 0.3
+    """Bound of each valve's gain error |g_i| (per-valve adaptation)."""
 
     def validate(self) -> None:
         for f in dataclasses.fields(self):

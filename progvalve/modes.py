@@ -221,6 +221,7 @@ def allocate(
     p2_pa: float,
     boom: BoomParams,
     maps: tuple[FlowMap, ...],
+    gain: tuple[float, ...] | None = None,
 ) -> list[float]:
     """Five valve commands (%) that deliver the desired chamber flows under ``mode``.
 
@@ -228,8 +229,11 @@ def allocate(
     (the signs of eq. 3). Each valve flow is turned into a command by the inverse catalogue map
     at the measured pressure drop; within a mode a chamber flow of the opposite sign uses that
     chamber's other valve (SPEC §5.1). In HSRE valve 3 is fully open and ``q2m_m3_s`` is ignored
-    (the rod follows the head).
+    (the rod follows the head). ``gain`` (1 + ĉ_i per valve) scales the catalogue maps when
+    the controller estimates each valve's gain error.
     """
+    if gain is not None:
+        return _allocate_scaled(mode, q1m_m3_s, q2m_m3_s, p1_pa, p2_pa, boom, maps, gain)
     u = [0.0, 0.0, 0.0, 0.0, 0.0]
     if mode == Mode.HOLD:
         return u
@@ -256,3 +260,30 @@ def allocate(
     else:
         u[0] = maps[0].command_for_flow_scalar(-r, p1_pa - pr)
     return u
+
+
+class _ScaledMap:
+    """A catalogue map scaled by an estimated gain: Q = k · f_m(ΔP, u)."""
+
+    def __init__(self, fm: FlowMap, k: float) -> None:
+        self.fm, self.k = fm, k
+
+    def flow_scalar(self, dp_pa: float, u_pct: float) -> float:
+        return self.k * self.fm.flow_scalar(dp_pa, u_pct)
+
+    def command_for_flow_scalar(self, q_m3_s: float, dp_pa: float) -> float:
+        return self.fm.command_for_flow_scalar(q_m3_s / self.k, dp_pa)
+
+
+def _allocate_scaled(
+    mode: Mode,
+    q1m: float,
+    q2m: float,
+    p1: float,
+    p2: float,
+    boom: BoomParams,
+    maps: tuple[FlowMap, ...],
+    gain: tuple[float, ...],
+) -> list[float]:
+    scaled = tuple(_ScaledMap(fm, k) for fm, k in zip(maps, gain))
+    return allocate(mode, q1m, q2m, p1, p2, boom, scaled)  # type: ignore[arg-type]

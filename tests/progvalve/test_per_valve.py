@@ -1,0 +1,54 @@
+"""Per-valve gain-correction adaptation in place of the lumped θ3, θ4 (online calibration)."""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from progvalve import simulate
+from progvalve.boom import BoomParams
+from progvalve.config import Adaptation
+from progvalve.experiments import fig3_config
+from progvalve.flowmap import load_default_flowmap
+from progvalve.modes import Mode, allocate
+
+FM = (load_default_flowmap(),) * 5
+
+
+@settings(max_examples=100, deadline=None)
+@given(
+    mode=st.sampled_from(list(Mode)),
+    q1=st.floats(-6e-4, 6e-4),
+    q2=st.floats(-4e-4, 4e-4),
+    p1=st.floats(1e5, 6.5e6),
+    p2=st.floats(1e5, 6.5e6),
+)
+def test_unit_gains_allocate_exactly_like_the_catalogue(mode, q1, q2, p1, p2) -> None:
+    b = BoomParams()
+    assert allocate(mode, q1, q2, p1, p2, b, FM, (1.0,) * 5) == allocate(
+        mode, q1, q2, p1, p2, b, FM
+    )
+
+
+def test_scaled_gain_opens_a_weaker_valve_further() -> None:
+    b = BoomParams()
+    u_nom = allocate(Mode.SE, 3e-4, 1e-4, 3e6, 1e6, b, FM)
+    u_weak = allocate(Mode.SE, 3e-4, 1e-4, 3e6, 1e6, b, FM, (1.0, 0.8, 1.0, 1.0, 1.0))
+    assert u_weak[1] > u_nom[1] and u_weak[4] == u_nom[4]
+    # the weaker valve, opened further, passes the flow the nominal one passed
+    assert np.isclose(
+        0.8 * FM[1].flow_scalar(b.p_supply_pa - 3e6, u_weak[1]),
+        FM[1].flow_scalar(b.p_supply_pa - 3e6, u_nom[1]),
+    )
+
+
+def test_per_valve_adaptation_in_fig3() -> None:
+    for m in (0.0, 25.0):
+        cfg = fig3_config("arc", m)
+        per = simulate(cfg.replace(adaptation=Adaptation(flow_errors="per_valve")))
+        assert per.status == "done"
+        # the lumped estimates are replaced: θ̂3, θ̂4 now log the per-valve equivalents
+        assert np.any(per.series["theta3_hat"] != 0.0)
+        assert np.all(per.series["thetaq_hat"] == 0.0)
+        assert per.metrics["e_final_rad"] <= 0.003 and per.metrics["e_max_rad"] <= 0.03
