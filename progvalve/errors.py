@@ -56,3 +56,7 @@ class FlowMapError(ProgvalveError):
 
 class SimulationError(RuntimeError):
     """A simulation diverged or hit an internal invariant (not an input error)."""
+
+
+class EngineUnavailableError(ImportError):
+    """A simulation engine was requested whose optional dependency is not installed."""

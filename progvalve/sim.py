@@ -26,6 +26,7 @@ from progvalve.boom import (
     valve_pressure_drops,
 )
 from progvalve.config import RunConfig
+from progvalve.errors import ConfigError
 from progvalve.flowmap import FlowMap, load_default_flowmap
 from progvalve.metrics import compute_metrics
 from progvalve.pid import PIDController
@@ -63,6 +64,12 @@ SERIES_NAMES = (
 """Logged series (SPEC §6 names, plus the backstepping errors z1, z2, z3)."""
 
 Status = Literal["done", "failed", "cancelled"]
+Engine = Literal["auto", "reference", "fast"]
+ENGINES: tuple[Engine, ...] = ("auto", "reference", "fast")
+"""``reference``: the readable loop below. ``fast``: the compiled core of
+:mod:`progvalve.fast` (numba, optional): the same numbers, two orders of magnitude
+quicker (``benchmarks/RESULTS.md``). ``auto``: fast when numba is installed and the run uses
+only what the compiled core implements, else reference."""
 ProgressFn = Callable[[float, Mapping[str, float]], None]
 """Called with (fraction done, latest logged values) about every ``progress_every_s``."""
 CancelFn = Callable[[], bool]
@@ -113,6 +120,8 @@ def simulate(
     progress: ProgressFn | None = None,
     cancel: CancelFn | None = None,
     progress_every_s: float = 0.5,
+    engine: Engine = "auto",
+    controller_maps: tuple[FlowMap, ...] | None = None,
 ) -> SimResult:
     """Run one simulation of the boom under ARC, DRC or PID (SPEC §6-7).
 
@@ -129,28 +138,75 @@ def simulate(
     progress, cancel:
         Hooks for a service: ``progress`` gets (fraction, latest values) every
         ``progress_every_s`` of simulated time; ``cancel()`` returning True stops the run.
+    engine:
+        ``"reference"`` (this module's loop) or ``"fast"`` (the compiled core of
+        :mod:`progvalve.fast`; needs numba, raises
+        :class:`~progvalve.errors.EngineUnavailableError` without it). Both give the same
+        result; the fast engine calls the hooks at the same samples. ``"auto"`` (default)
+        picks fast where it can.
+    controller_maps:
+        The maps the controller believes, one per valve (e.g. calibrated maps), when they
+        differ from the catalogue maps the true valves are built on (default: the same).
     """
+    if engine not in ENGINES:
+        raise ConfigError("engine", f"must be one of {', '.join(ENGINES)}; got {engine!r}")
     cfg = config if isinstance(config, RunConfig) else RunConfig.from_dict(config or {})
     b = boom or BoomParams()
     cfg.validate(b.payload_max_kg)
     if valve_maps is None:
         fm = flowmap or load_default_flowmap()
         valve_maps = (fm,) * N_VALVES
-    return _Run(cfg, b, valve_maps).run(progress, cancel, progress_every_s)
+    if controller_maps is not None and len(controller_maps) != N_VALVES:
+        raise ConfigError("controller_maps", f"need {N_VALVES} maps, got {len(controller_maps)}")
+    unsupported = _fast_unsupported(cfg, valve_maps, controller_maps)
+    if engine == "auto":
+        engine = "fast" if unsupported is None and _numba_available() else "reference"
+    if engine == "fast":
+        if unsupported is not None:
+            raise ConfigError(unsupported[0], unsupported[1])
+        from progvalve.fast.engine import simulate_fast
+
+        return simulate_fast(cfg, b, valve_maps, progress, cancel, progress_every_s)
+    run = _Run(cfg, b, valve_maps, controller_maps)
+    return run.run(progress, cancel, progress_every_s)
+
+
+def _fast_unsupported(
+    cfg: RunConfig, maps: tuple[FlowMap, ...], controller_maps: tuple[FlowMap, ...] | None
+) -> tuple[str, str] | None:
+    """(field, reason) when the compiled core cannot run this config, else None."""
+    if cfg.adaptation.flow_errors != "lumped":
+        return ("adaptation.flow_errors", "per_valve adaptation runs on the reference engine only")
+    if controller_maps is not None and any(c is not m for c, m in zip(controller_maps, maps)):
+        return ("controller_maps", "separate controller maps run on the reference engine only")
+    return None
+
+
+def _numba_available() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("numba") is not None
 
 
 class _Run:
-    def __init__(self, cfg: RunConfig, boom: BoomParams, maps: tuple[FlowMap, ...]) -> None:
+    def __init__(
+        self,
+        cfg: RunConfig,
+        boom: BoomParams,
+        maps: tuple[FlowMap, ...],
+        controller_maps: tuple[FlowMap, ...] | None = None,
+    ) -> None:
         self.cfg = cfg
         self.b = boom
         self.maps = maps
         self.traj = Trajectory(cfg.trajectory)
         self.valves = TrueValveBank(maps, cfg.valves)
         self.ctrl: ARCController | PIDController
+        believed = controller_maps or maps
         if cfg.controller == "pid":
-            self.ctrl = PIDController(boom, maps, cfg)
+            self.ctrl = PIDController(boom, believed, cfg)
         else:
-            self.ctrl = ARCController(boom, maps, cfg, adaptive=cfg.controller == "arc")
+            self.ctrl = ARCController(boom, believed, cfg, adaptive=cfg.controller == "arc")
         self.rng = np.random.default_rng(cfg.seed)
         self.offset1 = cfg.flow_offset_lpm[0] * M3_S_PER_LPM
         self.offset2 = cfg.flow_offset_lpm[1] * M3_S_PER_LPM
@@ -287,6 +343,8 @@ class _Run:
         metrics = compute_metrics(series, energy_j=energy, pump_volume_m3=pump_volume)
         metrics["theta_true"] = true_theta(b, cfg)
         metrics["theta_bounds"] = _bounds_dict(ThetaBounds.from_config(b, cfg))
+        if isinstance(self.ctrl, ARCController) and self.ctrl.per_valve:
+            metrics["valve_gain_hat"] = list(self.ctrl.c_hat)
         return SimResult(
             config=cfg,
             status=status,

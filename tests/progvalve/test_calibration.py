@@ -85,3 +85,23 @@ def test_amplifier_settings_from_catalogue_and_calibrated_maps() -> None:
     lines = text.strip().splitlines()
     assert lines[0].startswith("valve,threshold_pct") and len(lines) == 3
     assert lines[2].split(",")[0] == "1" and lines[2].endswith(",,,")
+
+
+def test_calibrated_maps_remove_drc_steady_error(
+    calibration_runs: list[dict[str, np.ndarray]],
+) -> None:
+    """With the calibrated maps the controller's flow model is right.
+
+    At 0 kg DRC's steady error is caused by the flow-map errors and falls far below half.
+    At 25 kg it is caused mostly by the payload DRC does not know (θ̂1 stays 1), which no valve
+    calibration can remove: the error still falls, but not to half (README, "Calibration").
+    """
+    cat = load_default_flowmap()
+    res = calibrate(calibration_runs, cat)
+    cal = tuple(calibrated_map(cat, est) for est in res.valves)
+    for m, factor in ((0.0, 0.5), (25.0, 1.0)):
+        cfg = fig3_config("drc", m)
+        base = simulate(cfg)
+        tuned = simulate(cfg, controller_maps=cal)
+        assert tuned.status == base.status == "done"
+        assert tuned.metrics["e_final_rad"] < factor * base.metrics["e_final_rad"], m

@@ -52,3 +52,26 @@ def test_per_valve_adaptation_in_fig3() -> None:
         assert np.any(per.series["theta3_hat"] != 0.0)
         assert np.all(per.series["thetaq_hat"] == 0.0)
         assert per.metrics["e_final_rad"] <= 0.003 and per.metrics["e_max_rad"] <= 0.03
+
+
+def test_per_valve_estimates_reported_and_bounded() -> None:
+    res = simulate(
+        fig3_config("arc", 0.0, duration_s=4.0).replace(
+            adaptation=Adaptation(flow_errors="per_valve")
+        )
+    )
+    c = res.metrics["valve_gain_hat"]
+    assert len(c) == 5 and all(abs(v) <= 0.3 for v in c) and any(v != 0.0 for v in c)
+
+
+def test_fast_engine_refuses_per_valve_and_auto_falls_back() -> None:
+    import pytest
+
+    from progvalve import ConfigError
+
+    cfg = fig3_config("arc", 0.0, duration_s=1.0).replace(
+        adaptation=Adaptation(flow_errors="per_valve")
+    )
+    with pytest.raises(ConfigError, match=r"^adaptation\.flow_errors: "):
+        simulate(cfg, engine="fast")
+    assert "valve_gain_hat" in simulate(cfg, engine="auto").metrics

@@ -1,0 +1,121 @@
+"""Batches: the Monte Carlo helper, the local pool and a Dask cluster give the same results."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import pytest
+
+from progvalve import RunConfig, ValveError, simulate
+from progvalve.batch import (
+    SCHEDULER_ENV,
+    DaskExecutor,
+    LocalExecutor,
+    make_executor,
+    monte_carlo_configs,
+    run_batch,
+)
+from progvalve.errors import ConfigError
+from progvalve.sim import SERIES_NAMES
+
+SHORT = RunConfig(duration_s=2.0)
+KEYS = ("e_max_rad", "e_final_rad", "e_rms_rad", "energy_j", "pump_volume_m3")
+
+
+def test_monte_carlo_configs_ranges_and_determinism() -> None:
+    base = RunConfig(duration_s=2.0, valves=(ValveError(hysteresis_pct=1.0, lag_s=0.01),) * 5)
+    a = monte_carlo_configs(200, seed=5, base=base)
+    assert a == monte_carlo_configs(200, seed=5, base=base)
+    assert a != monte_carlo_configs(200, seed=6, base=base)
+    payload = np.array([c.payload_kg for c in a])
+    gains = np.array([[v.gain_error for v in c.valves] for c in a])
+    shifts = np.array([[v.deadband_shift_pct for v in c.valves] for c in a])
+    assert payload.min() >= 0.0 and payload.max() <= 45.0 and payload.std() > 10.0
+    assert np.abs(gains).max() <= 0.15 and np.abs(shifts).max() <= 5.0
+    assert gains.std() > 0.05 and shifts.std() > 2.0
+    assert all(v.hysteresis_pct == 1.0 and v.lag_s == 0.01 for c in a for v in c.valves)
+    assert all(c.duration_s == 2.0 for c in a)
+    with pytest.raises(ConfigError, match="payload_range_kg"):
+        monte_carlo_configs(3, payload_range_kg=(10.0, 5.0))
+
+
+class _InProcess:
+    """A trivial executor: the protocol needs nothing more than map and close."""
+
+    def map(self, fn: Any, items: Any) -> Iterator[Any]:
+        return (fn(item) for item in items)
+
+    def close(self) -> None:
+        pass
+
+
+def test_results_in_order_with_metrics_and_optional_series() -> None:
+    cfgs = monte_carlo_configs(5, seed=2, base=SHORT)
+    res = run_batch(cfgs, executor=_InProcess(), chunk_size=2)
+    assert [r.index for r in res] == list(range(5))
+    assert all(r.status == "done" and r.series is None for r in res)
+    direct = simulate(cfgs[3], engine="fast")
+    assert res[3].metrics == direct.metrics and res[3].config == cfgs[3]
+    kept = run_batch(cfgs[:2], executor=_InProcess(), keep_series=True, series_every=10)
+    assert kept[1].series is not None and set(kept[1].series) == set(SERIES_NAMES)
+    np.testing.assert_array_equal(
+        kept[1].series["e_rad"], simulate(cfgs[1], engine="fast").series["e_rad"][::10]
+    )
+
+
+def test_hooks_and_bad_input() -> None:
+    cfgs = monte_carlo_configs(6, seed=3, base=SHORT)
+    seen: list[int] = []
+    res = run_batch(
+        cfgs,
+        executor=_InProcess(),
+        chunk_size=2,
+        on_result=lambda r: seen.append(r.index),
+        cancel=lambda: len(seen) >= 2,
+    )
+    assert seen == [0, 1]
+    assert [r.status for r in res] == ["done"] * 2 + ["cancelled"] * 4
+    with pytest.raises(ConfigError, match=r"configs\[1\]\.payload_kg"):
+        run_batch([{}, {"payload_kg": 99.0}], executor=_InProcess())
+    with pytest.raises(ConfigError, match="workers"):
+        LocalExecutor(0)
+
+
+def test_scheduler_setting_picks_the_backend(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv(SCHEDULER_ENV, raising=False)
+    ex = make_executor(workers=3)
+    assert isinstance(ex, LocalExecutor) and ex.workers == 3
+    ex.close()
+
+
+@pytest.fixture(scope="module")
+def dask_cluster() -> Iterator[Any]:
+    distributed = pytest.importorskip("dask.distributed")
+    cluster = distributed.LocalCluster(
+        n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None
+    )
+    try:
+        yield cluster
+    finally:
+        cluster.close()
+
+
+def test_dask_equals_local_pool(dask_cluster: Any, monkeypatch: pytest.MonkeyPatch) -> None:
+    cfgs = monte_carlo_configs(6, seed=4, base=SHORT)
+    local = run_batch(cfgs, workers=2, chunk_size=2)
+    monkeypatch.setenv(SCHEDULER_ENV, dask_cluster.scheduler_address)
+    ex = make_executor()
+    assert isinstance(ex, DaskExecutor)
+    try:
+        remote = run_batch(cfgs, executor=ex, chunk_size=2, keep_series=True, series_every=50)
+    finally:
+        ex.close()
+    assert [r.index for r in remote] == list(range(6))
+    for a, b in zip(local, remote):
+        assert a.status == b.status == "done"
+        assert a.config == b.config
+        assert a.metrics == b.metrics
+        assert {k: b.metrics[k] for k in KEYS} == {k: a.metrics[k] for k in KEYS}
+    assert remote[0].series is not None and remote[0].series["t_s"].size == 41
