@@ -120,7 +120,7 @@ def simulate(
     progress: ProgressFn | None = None,
     cancel: CancelFn | None = None,
     progress_every_s: float = 0.5,
-    engine: Engine = "auto",
+    engine: Engine = "reference",
     controller_maps: tuple[FlowMap, ...] | None = None,
 ) -> SimResult:
     """Run one simulation of the boom under ARC, DRC or PID (SPEC §6-7).
@@ -142,8 +142,8 @@ def simulate(
         ``"reference"`` (this module's loop) or ``"fast"`` (the compiled core of
         :mod:`progvalve.fast`; needs numba, raises
         :class:`~progvalve.errors.EngineUnavailableError` without it). Both give the same
-        result; the fast engine calls the hooks at the same samples. ``"auto"`` (default)
-        picks fast where it can.
+        result; the fast engine calls the hooks at the same samples. ``"auto"`` picks fast
+        where it can.
     controller_maps:
         The maps the controller believes, one per valve (e.g. calibrated maps), when they
         differ from the catalogue maps the true valves are built on (default: the same).

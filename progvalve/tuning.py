@@ -11,7 +11,8 @@ points wears them and is heard.
 
 The search runs over log-scaled k1, k2, k3, kp, the robust-term ε (ε2 and ε3 together) and one
 factor on all adaptation rates, each within a bounded factor of its default, with Powell's
-method (derivative-free, bounded). A failed run costs ``FAILED_COST``.
+method (derivative-free, bounded). A failed run costs ``FAILED_COST``. Runs use the compiled
+core when it is installed (``engine="auto"``): a tuning is hundreds of runs.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import numpy as np
 
 from progvalve.config import Adaptation, Gains, RunConfig
 from progvalve.flowmap import FlowMap
-from progvalve.sim import SimResult, simulate
+from progvalve.sim import Engine, SimResult, simulate
 
 FAILED_COST = 1.0e3
 PARAMS = ("k1", "k2", "k3", "kp", "eps", "gamma")
@@ -120,6 +121,7 @@ def tune(
     flowmap: FlowMap | None = None,
     progress: Callable[[int, int, float, float], None] | None = None,
     cancel: Callable[[], bool] | None = None,
+    engine: Engine = "auto",
 ) -> TuningResult:
     """Tune the ARC gains of ``scenario`` (its own gains are the starting point and the reference).
 
@@ -129,7 +131,7 @@ def tune(
     from scipy.optimize import minimize
 
     w = weights or CostWeights()
-    base = simulate(scenario, flowmap=flowmap)
+    base = simulate(scenario, flowmap=flowmap, engine=engine)
     if base.status != "done":
         raise ValueError(f"the scenario's default run did not finish: {base.error}")
     ref = reference_values(base)
@@ -147,7 +149,7 @@ def tune(
     def f(x: np.ndarray) -> float:
         if len(history) >= max_evals or (cancel is not None and cancel()):
             raise _StopError
-        res = simulate(apply_params(scenario, x), flowmap=flowmap)
+        res = simulate(apply_params(scenario, x), flowmap=flowmap, engine=engine)
         c = run_cost(res, ref, w)
         row = {p: float(math.exp(v)) for p, v in zip(PARAMS, x)}
         row.update(
@@ -189,10 +191,13 @@ def evaluate(
     adaptation: Adaptation,
     weights: CostWeights | None = None,
     flowmap: FlowMap | None = None,
+    engine: Engine = "auto",
 ) -> tuple[float, float]:
     """(cost with ``gains``, cost with the scenario's own gains) on another scenario."""
     w = weights or CostWeights()
-    base = simulate(scenario, flowmap=flowmap)
+    base = simulate(scenario, flowmap=flowmap, engine=engine)
     ref = reference_values(base)
-    other = simulate(scenario.replace(gains=gains, adaptation=adaptation), flowmap=flowmap)
+    other = simulate(
+        scenario.replace(gains=gains, adaptation=adaptation), flowmap=flowmap, engine=engine
+    )
     return run_cost(other, ref, w), run_cost(base, ref, w)
