@@ -3,6 +3,8 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/bootstrap.sh server,dev
+# the dashboard tests drive Debian's chromium (playwright cannot download a browser here)
+command -v chromium >/dev/null || (apt-get update -qq && apt-get install -y -qq chromium)
 .venv/bin/ruff check .
 .venv/bin/mypy
 .venv/bin/python -m pytest "$@"

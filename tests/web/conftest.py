@@ -1,0 +1,207 @@
+"""Fixtures of the dashboard tests: a real ``progvalve serve`` and Debian's Chromium.
+
+The browser is driven with the ``playwright`` package against the system Chromium
+(``executable_path``; ``playwright install`` cannot download here). ``scripts/test.sh``
+installs Chromium when it is missing. Every page keeps a log of the URLs it requested
+(documents, scripts, fetches, event streams and websockets, in every frame); a test fails
+if any of them left this machine. Each test leaves a screenshot in ``tests/web/artifacts/``.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.parse
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
+CHROMIUM = os.environ.get("PROGVALVE_CHROMIUM", "/usr/bin/chromium")
+CHROMIUM_ARGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--no-first-run",
+    "--disable-quic",
+]
+LOCAL_HOSTS = frozenset({"127.0.0.1", "localhost"})
+LOCAL_SCHEMES = frozenset({"data", "blob", "about"})
+FINISHED = ("done", "failed", "cancelled")
+VIEWPORT = {"width": 1600, "height": 1000}
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+@dataclass
+class Server:
+    """A running ``progvalve serve`` and an HTTP client for setting up test data."""
+
+    url: str
+    api: httpx.Client
+    log_path: Path
+
+    def run(self, config: dict[str, Any], timeout_s: float = 60.0) -> dict[str, Any]:
+        """Start a run through the API and wait until it has finished."""
+        rid = self.api.post("/api/runs", json=config).raise_for_status().json()["id"]
+        return self.wait(rid, timeout_s)
+
+    def wait(self, run_id: str, timeout_s: float = 60.0) -> dict[str, Any]:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            run: dict[str, Any] = self.api.get(f"/api/runs/{run_id}").json()
+            if run["status"] in FINISHED:
+                return run
+            assert time.monotonic() < deadline, f"run {run_id} stuck in {run['status']}"
+            time.sleep(0.1)
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    """``python -m progvalve.cli serve`` on a free port and a fresh data dir."""
+    data_dir = tmp_path_factory.mktemp("web-store")
+    port = free_port()
+    env = {**os.environ, "PROGVALVE_WORKERS": "2", "PYTHONPATH": str(REPO)}
+    log_path = data_dir / "server.log"
+    with log_path.open("w") as log:
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "progvalve.cli",
+                "serve",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(port),
+                "--data-dir",
+                str(data_dir),
+            ],
+            cwd=REPO,
+            env=env,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
+    url = f"http://127.0.0.1:{port}"
+    api = httpx.Client(base_url=url, timeout=10.0)
+    try:
+        deadline = time.monotonic() + 60.0
+        while True:
+            if proc.poll() is not None:
+                pytest.fail(f"progvalve serve exited ({proc.returncode}):\n{log_path.read_text()}")
+            try:
+                if api.get("/api/health").status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if time.monotonic() > deadline:
+                pytest.fail(f"progvalve serve did not start:\n{log_path.read_text()}")
+            time.sleep(0.1)
+        yield Server(url, api, log_path)
+    finally:
+        api.close()
+        proc.terminate()
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout=10)
+
+
+@pytest.fixture(scope="session")
+def browser() -> Iterator[Any]:
+    """Debian's Chromium, headless, with no background traffic."""
+    if not Path(CHROMIUM).exists():
+        pytest.fail(
+            f"{CHROMIUM} is missing: run scripts/test.sh (it installs Debian's chromium) "
+            "or apt-get install -y chromium"
+        )
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS, headless=True)
+        try:
+            yield b
+        finally:
+            b.close()
+
+
+@dataclass
+class RequestLog:
+    """Every URL a page asked for, in any frame, and the errors the page raised."""
+
+    urls: list[str] = field(default_factory=list)
+    page_errors: list[str] = field(default_factory=list)
+
+    def external(self) -> list[str]:
+        out = []
+        for url in self.urls:
+            parts = urllib.parse.urlsplit(url)
+            if parts.scheme in LOCAL_SCHEMES:
+                continue
+            if parts.hostname not in LOCAL_HOSTS:
+                out.append(url)
+        return out
+
+
+SCENE_STUB = (
+    "<!doctype html><html><body style='font:14px sans-serif;color:#888;padding:2em'>"
+    "3D scene not loaded in this test</body></html>"
+)
+
+
+def _open_dashboard(
+    browser: Any, server: Server, request: pytest.FixtureRequest, *, real_scene: bool
+) -> Iterator[Any]:
+    context = browser.new_context(viewport=VIEWPORT, base_url=server.url)
+    if not real_scene:
+        # viser's client takes ~10 s of CPU to start under software WebGL, and a same-origin
+        # iframe shares the page's main thread: tests that do not look at the scene get a stub
+        context.route(
+            "**/viser/", lambda route: route.fulfill(body=SCENE_STUB, content_type="text/html")
+        )
+    pg = context.new_page()
+    log = RequestLog()
+    pg.on("request", lambda r: log.urls.append(r.url))
+    pg.on("websocket", lambda ws: log.urls.append(ws.url))
+    pg.on("pageerror", lambda e: log.page_errors.append(str(e)))
+    pg.request_log = log
+    pg.goto("/")
+    pg.wait_for_function("window.pv && window.pv.ready === true", timeout=30_000)
+    try:
+        yield pg
+    finally:
+        ARTIFACTS.mkdir(exist_ok=True)
+        pg.screenshot(path=str(ARTIFACTS / f"{request.node.name}.png"), full_page=True)
+        context.close()
+    assert log.urls, "the request log is empty"
+    assert log.external() == [], f"requests left 127.0.0.1: {log.external()}"
+    assert log.page_errors == [], f"errors in the page: {log.page_errors}"
+
+
+@pytest.fixture
+def page(browser: Any, server: Server, request: pytest.FixtureRequest) -> Iterator[Any]:
+    """A fresh tab on the dashboard (3D iframe stubbed); screenshot and request check after."""
+    yield from _open_dashboard(browser, server, request, real_scene=False)
+
+
+@pytest.fixture
+def scene_page(browser: Any, server: Server, request: pytest.FixtureRequest) -> Iterator[Any]:
+    """Like ``page``, with the real viser client in the dashboard's 3D iframe."""
+    yield from _open_dashboard(browser, server, request, real_scene=True)

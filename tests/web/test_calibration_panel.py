@@ -1,0 +1,48 @@
+"""The Calibration and Tuning panels in a real browser (fixtures in conftest.py)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from playwright.sync_api import expect
+
+from tests.web.conftest import ARTIFACTS
+from tests.web.test_dashboard import open_tab, plot_data
+
+
+def test_calibration_preset_estimates_and_curves(page: Any) -> None:
+    page.select_option("#rf-preset", "fig3_25")
+    open_tab(page, "calibration")
+    page.click("#cal-preset")
+    rows = page.locator("#cal-estimates tbody tr")
+    expect(rows).to_have_count(5, timeout=90_000)
+    expect(page.locator("#cal-amp tbody tr")).to_have_count(5)
+    cal = page.evaluate("window.pv.calibration")
+    assert cal["status"] == "done" and all(cal["flowmap_ids"])
+    expect(page.locator("#cal-plot canvas")).to_have_count(1)
+    data = plot_data(page, "cal-curves")
+    assert len(data) == 3 and len(data[0]) > 5
+    href = page.get_attribute("#cal-amp-csv", "href")
+    assert href and href.endswith("/amplifier.csv")
+    ARTIFACTS.mkdir(exist_ok=True)
+    page.screenshot(path=str(ARTIFACTS / "calibration-panel.png"), full_page=True)
+    page.click("#cal-use")
+    expect(page.locator("#cal-status")).to_contain_text("calibrated maps", timeout=15_000)
+
+
+def test_tuning_panel_plots_history_and_applies_gains(page: Any) -> None:
+    page.fill('[data-field="duration_s"]', "3")
+    open_tab(page, "tuning")
+    page.fill("#tn-max-evals", "6")
+    page.fill("#tn-validate-payload", "0")
+    page.click("#tn-start")
+    expect(page.locator("#tn-title")).to_contain_text("done", timeout=90_000)
+    tuning = page.evaluate("window.pv.tuning")
+    assert tuning["cost"] <= tuning["default_cost"]
+    data = plot_data(page, "tune-history")
+    assert len(data[0]) == len(tuning["history"]) >= 1
+    expect(page.locator("#tn-gains tbody tr")).not_to_have_count(0)
+    page.click("#tn-apply")
+    expect(page.locator("#tn-status")).to_contain_text("applied")
+    k1 = page.input_value('[data-field="gains.k1"]')
+    assert abs(float(k1) - tuning["gains"]["k1"]) <= 1e-3 * abs(tuning["gains"]["k1"]) + 1e-9

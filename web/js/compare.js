@@ -1,0 +1,132 @@
+// Compare: overlay several finished runs on shared time axes with one synchronised cursor
+// (uPlot cursor sync), and reproduce the paper's Fig. 3 (ARC vs DRC at 0 and 25 kg) in one click.
+import { api, everyFor } from "./api.js";
+import { FIG3_VALVES } from "./runform.js";
+import { alignXY, makePlot, PALETTE } from "./plots.js";
+import { angle, escapeHtml, fmt, lpm, METRICS, mrad, runLabel } from "./units.js";
+
+const $ = (sel, root = document) => root.querySelector(sel);
+const FIELDS = ["t_s", "e_rad", "q_rad", "qd_rad", "theta1_hat", "theta3_hat", "theta4_hat", "pump_flow_m3_s"];
+const FINISHED = new Set(["done", "failed", "cancelled"]);
+
+let root;
+const plots = {};
+let shown = []; // [{run, cols, label}]
+const labels = new Map(); // run id → label given here (Fig. 3 cases)
+
+export function initCompare(el) {
+  root = el;
+  $("#cmp-overlay", root).addEventListener("click", () => overlay(selectedIds()));
+  $("#cmp-refresh", root).addEventListener("click", () => refreshList());
+  $("#cmp-fig3", root).addEventListener("click", () => reproduceFig3());
+  document.addEventListener("pv:run-finished", () => refreshList());
+  document.addEventListener("pv:angle-unit", () => draw());
+}
+
+export async function refreshList() {
+  const runs = (await api.runs({ limit: 100 })).filter((r) => r.status === "done");
+  const keep = new Set(selectedIds());
+  const tbody = $("#cmp-list tbody", root);
+  tbody.replaceChildren();
+  for (const r of runs) {
+    const tr = document.createElement("tr");
+    tr.innerHTML = `
+      <td><input type="checkbox" value="${r.id}" ${keep.has(r.id) ? "checked" : ""} aria-label="select ${r.id}"></td>
+      <td>${escapeHtml(labels.get(r.id) || runLabel(r))}<div class="muted small">${r.id}</div></td>
+      <td class="num">${fmt(mrad(r.metrics?.e_final_rad), 3)}</td>
+      <td class="num">${fmt(r.metrics?.energy_j == null ? null : r.metrics.energy_j / 1e3, 3)}</td>`;
+    tbody.append(tr);
+  }
+  return runs;
+}
+
+function selectedIds() {
+  return [...root.querySelectorAll('#cmp-list input[type="checkbox"]:checked')].map((c) => c.value);
+}
+
+export async function overlay(ids) {
+  const note = $("#cmp-note", root);
+  if (ids.length === 0) {
+    note.textContent = "Tick one or more finished runs first.";
+    return;
+  }
+  note.textContent = `loading ${ids.length} run(s) …`;
+  shown = await Promise.all(
+    ids.map(async (id) => {
+      const run = await api.run(id);
+      const s = await api.series(id, { fields: FIELDS, every: everyFor(run.config?.duration_s ?? 12, 2500) });
+      return { run, cols: s.columns, label: labels.get(id) || runLabel(run) };
+    }),
+  );
+  note.textContent = `${shown.length} run(s) overlaid; move the cursor over any plot to read all of them at that time`;
+  draw();
+  table();
+}
+
+const roundT = (t) => Math.round(t * 1e6) / 1e6;
+
+function aligned(fn) {
+  return alignXY(shown.map(({ cols }) => ({ x: cols.t_s.map(roundT), y: fn(cols) })));
+}
+
+function draw() {
+  if (!shown.length) return;
+  const series = (unit) => shown.map((s, i) => ({ label: `${s.label}${unit}`, stroke: PALETTE[i % PALETTE.length], width: 1.6 }));
+  const defs = [
+    ["e", "tracking error e", "e (mrad)", (c) => c.e_rad.map(mrad), " (mrad)"],
+    ["q", "joint angle q", `q (${angle.label()})`, (c) => c.q_rad.map((v) => angle.show(v)), ""],
+    ["th1", "θ̂1 (payload estimate)", "θ̂1 (–)", (c) => c.theta1_hat, ""],
+    ["th3", "θ̂3, head-side flow-map error", "θ̂3 (L/min)", (c) => c.theta3_hat.map(lpm), " (L/min)"],
+    ["pump", "pump flow Q_s", "Q_s (L/min)", (c) => c.pump_flow_m3_s.map(lpm), " (L/min)"],
+  ];
+  for (const [key, title, yLabel, fn, unit] of defs) {
+    plots[key]?.destroy();
+    plots[key] = makePlot($(`#cmp-${key}`, root), {
+      key: `compare.${key}`, title, yLabel, sync: "compare", series: series(unit), data: aligned(fn), height: key === "e" ? 280 : 200,
+    });
+  }
+}
+
+function table() {
+  const head = `<tr><th>run</th>${METRICS.map((m) => `<th>${m.label} (${m.unit})</th>`).join("")}</tr>`;
+  const rows = shown
+    .map(({ run, label }, i) => `<tr><td><span class="swatch" style="background:${PALETTE[i % PALETTE.length]}"></span>${escapeHtml(label)}</td>${METRICS.map((m) => `<td class="num">${fmt(m.conv(run.metrics?.[m.key]), 4)}</td>`).join("")}</tr>`)
+    .join("");
+  $("#cmp-table", root).innerHTML = `<thead>${head}</thead><tbody>${rows}</tbody>`;
+}
+
+/** ARC and DRC at 0 and 25 kg with the valve errors of SPEC §8; overlays e(t) when done. */
+export async function reproduceFig3() {
+  const btn = $("#cmp-fig3", root);
+  const note = $("#cmp-note", root);
+  const duration = Number($("#cmp-fig3-duration", root).value) || 12;
+  btn.disabled = true;
+  try {
+    const cases = [["arc", 0], ["drc", 0], ["arc", 25], ["drc", 25]];
+    const ids = [];
+    for (const [controller, payload_kg] of cases) {
+      const r = await api.createRun({ controller, payload_kg, duration_s: duration, valves: FIG3_VALVES });
+      labels.set(r.id, `${controller.toUpperCase()} ${payload_kg} kg`);
+      ids.push(r.id);
+    }
+    document.dispatchEvent(new CustomEvent("pv:run-started"));
+    for (;;) {
+      const runs = await Promise.all(ids.map((id) => api.run(id)));
+      const done = runs.filter((r) => FINISHED.has(r.status)).length;
+      const pct = Math.round((100 * runs.reduce((a, r) => a + (r.progress || 0), 0)) / runs.length);
+      note.textContent = `paper Fig. 3: ${done}/4 runs finished (${pct} %) …`;
+      if (done === 4) break;
+      await new Promise((res) => setTimeout(res, 700));
+    }
+    await refreshList();
+    root.querySelectorAll('#cmp-list input[type="checkbox"]').forEach((c) => {
+      c.checked = ids.includes(c.value);
+    });
+    await overlay(ids);
+    note.textContent = "paper Fig. 3 reproduced: without adaptation (DRC) the flow-map error leaves a steady tracking error; ARC removes it";
+  } catch (err) {
+    note.textContent = `Fig. 3 failed: ${err.message}`;
+  } finally {
+    btn.disabled = false;
+  }
+}
