@@ -1,0 +1,80 @@
+"""Tunings: ``/api/tunings`` (start, list), ``/{id}`` and ``/{id}/cancel``.
+
+A tuning searches the ARC gains of a scenario (bounded Powell on log-gains) against a cost of
+tracking error, supply energy and command chattering, in a background thread of the service
+(see :mod:`server.analysis`); ``GET /api/tunings/{id}`` shows its progress while it runs.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, Query
+from pydantic import BaseModel, Field
+
+from server import analysis
+from server.deps import RepoDep, SettingsDep
+from server.errors import responses
+from server.routers.calibrations import JobCreated
+
+router = APIRouter(prefix="/tunings", tags=["tunings"])
+StoreDep = Annotated[analysis.AnalysisStore, Depends(analysis.get_store)]
+
+
+class TuningIn(BaseModel):
+    scenario: dict[str, Any] = Field(default_factory=dict, description="A run config.")
+    weights: dict[str, float] | None = Field(
+        None, description="Cost weights: tracking, energy, chatter (defaults 1, 0.2, 0.2)."
+    )
+    max_evals: int = Field(40, ge=1, le=200, description="Most simulations of the search.")
+    max_factor: float = Field(
+        4.0, gt=1.0, le=100.0, allow_inf_nan=False, description="Gain bounds: default ×/÷ this."
+    )
+    validate_on: dict[str, Any] | None = Field(
+        None, description="A second run config on which the tuned gains are checked."
+    )
+
+
+@router.post(
+    "",
+    status_code=202,
+    response_model=JobCreated,
+    responses=responses(422, 429),
+    summary="Tune the ARC gains of a scenario",
+)
+def create_tuning(
+    body: TuningIn, repo: RepoDep, store: StoreDep, settings: SettingsDep
+) -> JobCreated:
+    out = analysis.create_tuning(
+        store,
+        repo,
+        body.scenario,
+        body.weights,
+        body.max_evals,
+        body.max_factor,
+        body.validate_on,
+        max_duration_s=settings.max_duration_s,
+    )
+    return JobCreated(**out)
+
+
+@router.get("", summary="List tunings, newest first")
+def list_tunings(
+    store: StoreDep, limit: Annotated[int, Query(ge=1, le=1000)] = 100
+) -> list[dict[str, Any]]:
+    return [analysis.tuning_out(r) for r in store.list("tunings", limit)]
+
+
+@router.get("/{tuning_id}", responses=responses(404), summary="A tuning: progress and result")
+def get_tuning(tuning_id: str, store: StoreDep) -> dict[str, Any]:
+    return analysis.tuning_out(store.get("tunings", tuning_id, "tuning"))
+
+
+@router.post(
+    "/{tuning_id}/cancel",
+    status_code=202,
+    responses=responses(404, 409),
+    summary="Stop a tuning (its best gains so far are kept)",
+)
+def cancel_tuning(tuning_id: str, store: StoreDep) -> dict[str, Any]:
+    return analysis.cancel_tuning(store, tuning_id)
