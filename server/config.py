@@ -8,6 +8,13 @@ variable                       meaning
 ``PROGVALVE_WORKERS``          size of the simulation process pool (default 2)
 ``PROGVALVE_MAX_UPLOAD_BYTES`` largest accepted flow-map CSV (default 2 MiB)
 ``PROGVALVE_HOST``/``_PORT``   where ``progvalve serve`` listens (127.0.0.1:8000)
+``PROGVALVE_API_TOKEN``        bearer token required by mutating ``/api`` requests (unset: none)
+``PROGVALVE_CORS_ORIGINS``     comma-separated origins allowed by CORS (unset: CORS closed)
+``PROGVALVE_MAX_QUEUED``       most queued runs; more gets 429 (default 10000)
+``PROGVALVE_MAX_DURATION_S``   longest ``duration_s`` of a run at the API (default 600 s)
+``PROGVALVE_MAX_BATCH_RUNS``   largest batch (default 1000, at most 10000)
+``PROGVALVE_SCENE``            start the viser 3D scene, served at ``/viser/`` (default true)
+``PROGVALVE_SCENE_PORT``       local port of the viser server on 127.0.0.1 (default 0: free)
 =============================  ===============================================================
 """
 
@@ -15,10 +22,12 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 DATABASE_FILE = "progvalve.sqlite3"
+MAX_BATCH_RUNS = 10_000
+"""Hard ceiling of the ``max_batch_runs`` setting."""
 
 
 class Settings(BaseSettings):
@@ -51,8 +60,54 @@ class Settings(BaseSettings):
         default=0.02, gt=0.0, le=5.0, description="Wall-clock interval of live progress events (s)."
     )
     max_batch_runs: int = Field(
-        default=1000, ge=1, description="Largest sweep a batch may expand to."
+        default=1000,
+        ge=1,
+        le=MAX_BATCH_RUNS,
+        description=f"Largest sweep a batch may expand to (at most {MAX_BATCH_RUNS}).",
     )
+    max_queued: int = Field(
+        default=10_000,
+        ge=1,
+        description="Most runs waiting in the queue; a request that would exceed it gets 429.",
+    )
+    max_duration_s: float = Field(
+        default=600.0,
+        gt=0.0,
+        le=3600.0,
+        description="Longest simulated duration_s a run may ask for through the API (s).",
+    )
+    api_token: SecretStr | None = Field(
+        default=None,
+        description="When set, POST/PUT/PATCH/DELETE under /api need "
+        "`Authorization: Bearer <token>`; GETs stay open.",
+    )
+    cors_origins: str = Field(
+        default="",
+        description="Comma-separated origins allowed by CORS (e.g. http://localhost:5173); "
+        "empty = no CORS headers at all.",
+    )
+    scene: bool = Field(
+        default=True,
+        description="Start the viser 3D scene in the lifespan (reached through /viser/).",
+    )
+    scene_port: int = Field(
+        default=0,
+        ge=0,
+        le=65535,
+        description="Port of the viser server, bound to 127.0.0.1 only (0 = a free port).",
+    )
+
+    @property
+    def cors_origin_list(self) -> list[str]:
+        """The CORS origins as a list (empty: CORS closed)."""
+        return [o.strip() for o in self.cors_origins.split(",") if o.strip()]
+
+    @property
+    def token(self) -> str | None:
+        """The API token, or None when mutating requests need none."""
+        if self.api_token is None or not self.api_token.get_secret_value():
+            return None
+        return self.api_token.get_secret_value()
 
     @property
     def resolved_database_url(self) -> str:

@@ -9,10 +9,17 @@ other ``ProgvalveError``        422     ``[{loc, msg, type: "value_error"}]``
 ``InvalidInputError``           422     ``[{loc, msg, type, field}]`` (type config_error for
                                         a run-config value, else value_error)
 ``RequestValidationError``      422     FastAPI's list of ``{loc, msg, type, input, ...}``
+unparsable body (FastAPI 400)   422     ``[{loc: ["body"], msg, type: "body_parse_error"}]``
 ``NotFoundError``               404     ``"run 'run-…' not found"``
 ``ConflictError``               409     a sentence saying what clashes
 ``PayloadTooLargeError``        413     the size and the limit
+``QueueFullError``              429     how many runs wait and the limit (``Retry-After``)
+``StorageError``                503     the store cannot be written or read (read-only data
+                                        dir, I/O error, locked); 507 when the disk is full
+405 (a method a path lacks)     405     ``Allow`` lists every method of the path
 ==============================  ======  ======================================================
+
+A missing or wrong API token gets 401 before any handler runs (:mod:`server.security`).
 
 422 details are always a list of objects with ``loc`` and ``msg`` (FastAPI's shape), extended
 with ``field`` (the run-config path such as ``valves[2].gain_error``) or ``line`` and
@@ -21,15 +28,26 @@ with ``field`` (the run-config path such as ``valves[2].gain_error``) or ``line`
 
 from __future__ import annotations
 
+import logging
+import re
 from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.encoders import jsonable_encoder
+from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from progvalve.errors import ConfigError, FlowMapError, ProgvalveError
-from server.exceptions import ConflictError, InvalidInputError, NotFoundError, PayloadTooLargeError
+from server.exceptions import (
+    ConflictError,
+    InvalidInputError,
+    NotFoundError,
+    PayloadTooLargeError,
+    QueueFullError,
+    StorageError,
+)
 from server.jsonsafe import finite
 from server.sweeps import field_loc
 
@@ -102,6 +120,67 @@ def _status(code: int) -> Any:
     return handler
 
 
+log = logging.getLogger("progvalve.server")
+
+QUEUE_RETRY_AFTER_S = 10
+"""``Retry-After`` of a 429: a few runs finish in that time."""
+
+
+async def _queue_full(request: Request, exc: Exception) -> JSONResponse:
+    return JSONResponse(
+        status_code=429,
+        content={"detail": str(exc)},
+        headers={"Retry-After": str(QUEUE_RETRY_AFTER_S)},
+    )
+
+
+async def _storage(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, StorageError)
+    log.error("storage error on %s %s: %s", request.method, request.url.path, exc)
+    headers = {} if exc.full else {"Retry-After": "5"}
+    return JSONResponse(status_code=exc.status_code, content={"detail": str(exc)}, headers=headers)
+
+
+async def _http_exception(request: Request, exc: Exception) -> Response:
+    """Starlette's HTTP errors as ``{"detail"}``; a 405 lists every method of the path.
+
+    FastAPI makes one route per method, and Starlette's 405 names only the first route's.
+    """
+    assert isinstance(exc, StarletteHTTPException)
+    if exc.status_code == 400:  # FastAPI could not parse the body (not UTF-8, bad multipart)
+        cause = exc.__cause__
+        why = f" ({type(cause).__name__}: {cause})" if cause is not None else ""
+        return _unprocessable(
+            [
+                {
+                    "loc": ["body"],
+                    "msg": f"the request body could not be parsed{why}",
+                    "type": "body_parse_error",
+                }
+            ]
+        )
+    if exc.status_code == 405:
+        methods = _documented_methods(request.app, request.url.path)
+        if methods:
+            exc.headers = {**(exc.headers or {}), "Allow": ", ".join(sorted(methods))}
+    return await http_exception_handler(request, exc)
+
+
+def _documented_methods(app: FastAPI, path: str) -> set[str]:
+    """Methods the OpenAPI document lists for the path template that ``path`` matches."""
+    methods: set[str] = set()
+    for template, item in app.openapi().get("paths", {}).items():
+        pattern = re.sub(r"\\\{[^}]+\\\}", "[^/]+", re.escape(template))
+        if re.fullmatch(pattern, path):
+            methods |= {m.upper() for m in item if m.upper() in _HTTP_METHODS}
+    if "GET" in methods:
+        methods.add("HEAD")
+    return methods
+
+
+_HTTP_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
+
+
 def install_error_handlers(app: FastAPI) -> None:
     """Register every mapping of the table above on ``app``."""
     app.add_exception_handler(ConfigError, _config_error)
@@ -112,6 +191,9 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(NotFoundError, _status(404))
     app.add_exception_handler(ConflictError, _status(409))
     app.add_exception_handler(PayloadTooLargeError, _status(413))
+    app.add_exception_handler(QueueFullError, _queue_full)
+    app.add_exception_handler(StorageError, _storage)
+    app.add_exception_handler(StarletteHTTPException, _http_exception)
 
 
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
@@ -119,6 +201,9 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     409: {"description": "Conflicts with the current state"},
     413: {"description": "Upload over the size limit"},
     422: {"description": "Invalid input; detail names the field, or the CSV line and column"},
+    429: {"description": "Too many runs queued; retry later (Retry-After)"},
+    503: {"description": "The store is unavailable (read-only, I/O error or locked)"},
+    507: {"description": "The disk of the store is full; nothing was stored"},
 }
 
 

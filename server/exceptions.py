@@ -57,3 +57,28 @@ class InvalidInputError(ServiceError):
         self.field = field
         self.kind = kind
         super().__init__(f"{field or '.'.join(map(str, loc))}: {message}")
+
+
+class QueueFullError(ServiceError):
+    """Accepting the request would queue more runs than the limit allows (→ 429)."""
+
+
+class StorageError(ServiceError):
+    """The store cannot be read or written: disk full (→ 507), or read-only, failing or
+    locked (→ 503). The transaction it interrupted was rolled back; nothing was half-written.
+
+    Parameters
+    ----------
+    message:
+        What failed, for the client and the log.
+    full:
+        True when the disk (or the database's size limit) is full.
+    """
+
+    def __init__(self, message: str, *, full: bool = False) -> None:
+        self.full = full
+        super().__init__(message)
+
+    @property
+    def status_code(self) -> int:
+        return 507 if self.full else 503

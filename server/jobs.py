@@ -9,7 +9,9 @@ Progress and cancellation cross the process boundary through a ``multiprocessing
 workers put ``(run_id, fraction, row)`` on a queue that a listener thread drains into the live
 state and the :class:`EventHub`; :meth:`JobRunner.cancel` sets a flag in a managed dict that
 the worker polls. A worker that dies (``BrokenProcessPool``) fails the runs it had and the pool
-is recreated for the next run.
+is recreated for the next run. A result that cannot be stored (full disk, unserialisable
+metrics) fails its run with the reason instead of leaving it ``running``. Workers and the
+manager exit by themselves when the service process dies (:mod:`server.orphans`).
 
 At start the runner re-queues the store's queued runs and marks runs left ``running`` by a
 previous process failed with the error ``"interrupted"``; at stop it does the same to its own
@@ -31,10 +33,11 @@ from collections.abc import Callable, Mapping
 from concurrent.futures import CancelledError, Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
+from multiprocessing.managers import SyncManager
 from typing import Any
 
 import progvalve
-from server import worker
+from server import orphans, worker
 from server.exceptions import NotFoundError
 from server.jsonsafe import finite
 from server.storage import (
@@ -330,7 +333,9 @@ class JobRunner:
             if self._stopping:
                 raise RuntimeError("the job runner is stopping")
             if self._manager is None:
-                self._manager = self._ctx.Manager()
+                manager = SyncManager(ctx=self._ctx)
+                manager.start(initializer=orphans.watch_parent)  # ends if this process dies
+                self._manager = manager
                 self._progress_q = self._manager.Queue()
                 self._cancel_flags = self._manager.dict()
                 self._listener = threading.Thread(
@@ -388,6 +393,18 @@ class JobRunner:
             flags[run_id] = True
         return inflight
 
+    def queued_count(self) -> int:
+        """Runs waiting in the queue (not yet dispatched to a worker)."""
+        with self._cond:
+            return len(self._queue)
+
+    def worker_pids(self) -> list[int]:
+        """Process ids of the live pool's workers (empty before the pool starts)."""
+        with self._pool_lock:
+            pool = self._pool
+        processes = getattr(pool, "_processes", None) or {}
+        return sorted(int(pid) for pid in processes)
+
     def live(self, run_id: str) -> LiveProgress | None:
         """Latest progress of a running run, or None."""
         with self._cond:
@@ -431,6 +448,10 @@ class JobRunner:
             csv, name, max_ma = self._flowmap_source(run.flowmap_id)
         else:
             csv, name, max_ma = None, "default", None
+        valve_maps = tuple(
+            None if fm_id is None else self._flowmap_source(fm_id)
+            for fm_id in run.config.get("valve_flowmap_ids") or ()
+        )
         pool = self._ensure_pool()
         with self._cond:
             cancel_now = run_id in self._cancel_requested
@@ -445,6 +466,7 @@ class JobRunner:
             progress_interval_s=self._interval,
             progress_queue=self._progress_q,
             cancel_flags=self._cancel_flags,
+            valve_flowmaps=valve_maps or None,
         )
         try:
             future = pool.submit(self._target, spec)
@@ -485,10 +507,22 @@ class JobRunner:
                 elif result.status == "cancelled":
                     status = "cancelled"
                 outcome = RunOutcome(status, result.metrics, result.error, result.wall_s, series)
-                if self._repo.finish_run(run_id, outcome, only_if="running"):
+                try:
+                    stored = self._repo.finish_run(run_id, outcome, only_if="running")
+                except Exception as exc:
+                    # e.g. a full disk, or metrics that do not serialise: record the failure
+                    # without the series, so the run does not stay "running"
+                    log.exception("could not store the result of run %s", run_id)
+                    reason = f"could not store the result: {exc}"
+                    stored = self._repo.finish_run(
+                        run_id,
+                        RunOutcome("failed", None, reason, result.wall_s),
+                        only_if="running",
+                    )
+                if stored:
                     self._publish_end(run_id)
         except Exception:
-            log.exception("could not store the result of run %s", run_id)
+            log.exception("could not store the failure of run %s", run_id)
         finally:
             self._release(run_id)
 

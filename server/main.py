@@ -15,11 +15,15 @@ from server import services
 from server.config import Settings
 from server.deps import AppState
 from server.errors import install_error_handlers
+from server.exceptions import StorageError
 from server.jobs import EventHub, JobRunner, JobTarget
 from server.limits import BodySizeLimit
-from server.routers import batches, flowmaps, health, runs
+from server.routers import batches, flowmaps, health, runs, ui, viser_proxy
+from server.routers import calibrations as calibrations_router
+from server.routers import tunings as tunings_router
 from server.schemas import run_config_defs
-from server.storage import open_repository
+from server.security import install_security
+from server.storage import check_store, open_repository
 from server.worker import run_job
 
 DESCRIPTION = """\
@@ -53,9 +57,22 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
         )
         runner.start()
         app.state.progvalve = AppState(settings=settings, repo=repo, runner=runner, hub=hub)
+        app.state.scene = None
+        if settings.scene:  # viser is imported only when the 3D scene is on
+            from server.viser_scene import SceneController
+
+            app.state.scene = await asyncio.to_thread(
+                SceneController.start,
+                repo,
+                runner,
+                port=settings.scene_port,
+                allow_runs=settings.token is None,  # the viser socket carries no API token
+            )
         try:
             yield
         finally:
+            if app.state.scene is not None:
+                await asyncio.to_thread(app.state.scene.stop)
             hub.close()
             await asyncio.to_thread(runner.stop)
             repo.close()
@@ -69,9 +86,15 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
     app.add_middleware(
         BodySizeLimit, max_body_bytes=settings.max_upload_bytes + MULTIPART_OVERHEAD_BYTES
     )
+    install_security(app, settings)  # token on mutating /api requests; CORS only if set
     install_error_handlers(app)
     for module in (health, flowmaps, runs, batches):
         app.include_router(module.router, prefix="/api")
+    app.include_router(calibrations_router.router, prefix="/api")
+    app.include_router(tunings_router.router, prefix="/api")
+    app.include_router(viser_proxy.api_router, prefix="/api")
+    app.include_router(viser_proxy.router)
+    ui.install(app)  # the dashboard at / and /ui/, after the API
     _with_run_config_schemas(app)
     return app
 
@@ -93,9 +116,17 @@ def _with_run_config_schemas(app: FastAPI) -> None:
 
 
 def serve(settings: Settings) -> None:
-    """Run the app under uvicorn with one worker (the process owns the job runner)."""
+    """Run the app under uvicorn with one worker (the process owns the job runner).
+
+    Exits with a message (status 1) when the store cannot be opened and written, e.g. a
+    read-only or full data directory.
+    """
     import uvicorn
 
+    try:
+        check_store(settings.resolved_database_url)
+    except StorageError as exc:
+        raise SystemExit(f"progvalve: cannot start: {exc}") from None
     app = create_app(settings)
 
     class Server(uvicorn.Server):

@@ -97,9 +97,24 @@ BATCH_EXAMPLES: dict[str, dict[str, Any]] = {
 }
 
 
+class Limits(BaseModel):
+    """The server's resource limits (its settings), for clients that check before sending."""
+
+    max_upload_bytes: int = Field(description="Largest flow-map CSV (bytes); larger → 413.")
+    max_duration_s: float = Field(description="Longest `duration_s` of a run (s); more → 422.")
+    max_batch_runs: int = Field(description="Most runs in one batch; more → 422.")
+    max_queued: int = Field(description="Most queued runs; a request beyond it → 429.")
+
+
 class Health(BaseModel):
     status: Literal["ok"] = "ok"
     version: str
+    auth: bool = Field(
+        False,
+        description="True when mutating requests (POST, PUT, PATCH, DELETE under /api) need "
+        "`Authorization: Bearer <token>`; ask the user for the token once and send it.",
+    )
+    limits: Limits | None = None
 
 
 class FlowMapSummary(BaseModel):

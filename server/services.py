@@ -6,18 +6,27 @@ refused request changes nothing.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
+import threading
 import uuid
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from functools import cache
 from typing import Any
 
 import progvalve
 from progvalve import ConfigError, RunConfig, parse_flowmap_csv
 from progvalve.flowmap import DEFAULT_FLOWMAP_NAME, default_flowmap_paths
-from server.exceptions import InvalidInputError, NotFoundError, PayloadTooLargeError
+from server.config import Settings
+from server.exceptions import (
+    InvalidInputError,
+    NotFoundError,
+    PayloadTooLargeError,
+    QueueFullError,
+)
 from server.jobs import JobRunner
 from server.storage import BatchRecord, FlowMapRecord, Repository, RunRecord, utc_now
 from server.sweeps import expand, field_loc
@@ -118,6 +127,54 @@ def flowmap_source(repo: Repository, flowmap_id: str) -> tuple[bytes, str, float
 # ---------------------------------------------------------------------------------- runs
 
 
+@dataclass(frozen=True)
+class RunLimits:
+    """Resource limits of runs created through the API (the service's settings).
+
+    Parameters
+    ----------
+    max_duration_s:
+        Longest simulated ``duration_s`` of one run, s.
+    max_queued:
+        Most runs waiting in the queue; a request that would exceed it is refused (429).
+    """
+
+    max_duration_s: float | None = None
+    max_queued: int | None = None
+
+
+def run_limits(settings: Settings) -> RunLimits:
+    """The limits of runs created through the API, from the service settings."""
+    return RunLimits(max_duration_s=settings.max_duration_s, max_queued=settings.max_queued)
+
+
+_admission = threading.Lock()
+"""Serialises the queue-length check with the store and enqueue of new runs."""
+
+
+def _check_duration(cfg: RunConfig, limits: RunLimits | None, loc: tuple[str | int, ...]) -> None:
+    if limits is None or limits.max_duration_s is None:
+        return
+    if cfg.duration_s > limits.max_duration_s:
+        raise InvalidInputError(
+            loc,
+            f"must be at most {limits.max_duration_s:g} s on this server, got {cfg.duration_s!r}",
+            field="duration_s",
+            kind="config_error",
+        )
+
+
+def _check_queue(runner: JobRunner, n_new: int, limits: RunLimits | None) -> None:
+    if limits is None or limits.max_queued is None:
+        return
+    queued = runner.queued_count()
+    if queued + n_new > limits.max_queued:
+        raise QueueFullError(
+            f"{queued} runs are queued and this request adds {n_new}, more than the limit of "
+            f"{limits.max_queued} queued runs; retry when some have finished"
+        )
+
+
 def _run_record(
     repo: Repository,
     cfg: RunConfig,
@@ -162,15 +219,32 @@ def parse_config(config: Mapping[str, Any]) -> RunConfig:
         ) from None
 
 
-def create_run(repo: Repository, runner: JobRunner, config: Mapping[str, Any]) -> RunRecord:
-    """Validate, store and queue one run."""
+def create_run(
+    repo: Repository,
+    runner: JobRunner,
+    config: Mapping[str, Any],
+    *,
+    limits: RunLimits | None = None,
+) -> RunRecord:
+    """Validate, store and queue one run (422 beyond ``limits.max_duration_s``, 429 when the
+    queue is full)."""
+    config = dict(config)
+    valve_ids = config.pop("valve_flowmap_ids", None)  # per-valve maps the controller uses
     cfg = parse_config(config)
+    _check_duration(cfg, limits, ("body", "duration_s"))
     rec = _run_record(repo, cfg, flowmap_loc=("body", "flowmap_id"))
-    try:
-        repo.add_runs([rec])
-    except NotFoundError as exc:  # the map was deleted in between
-        raise InvalidInputError(("body", "flowmap_id"), str(exc), field="flowmap_id") from None
-    runner.enqueue([rec])
+    if valve_ids is not None:
+        from server.analysis import check_valve_flowmap_ids
+
+        ids = check_valve_flowmap_ids(repo, valve_ids)
+        rec = dataclasses.replace(rec, config={**rec.config, "valve_flowmap_ids": ids})
+    with _admission:
+        _check_queue(runner, 1, limits)
+        try:
+            repo.add_runs([rec])
+        except NotFoundError as exc:  # the map was deleted in between
+            raise InvalidInputError(("body", "flowmap_id"), str(exc), field="flowmap_id") from None
+        runner.enqueue([rec])
     return rec
 
 
@@ -181,9 +255,16 @@ def create_batch(
     sweep: Sequence[tuple[str, Sequence[Any]]],
     *,
     max_runs: int,
+    limits: RunLimits | None = None,
 ) -> tuple[BatchRecord, list[RunRecord]]:
     """Expand, validate, store and queue a batch (all or nothing)."""
     combos = expand(base, sweep, max_runs=max_runs)
+    swept_duration = any(p == "duration_s" for p, _ in sweep)
+    duration_loc: tuple[str | int, ...] = (
+        ("body", "sweep", "duration_s") if swept_duration else ("body", "base", "duration_s")
+    )
+    for _, cfg in combos:
+        _check_duration(cfg, limits, duration_loc)
     batch = BatchRecord(
         id=new_id("batch"),
         base=dict(base),
@@ -200,9 +281,11 @@ def create_batch(
         runs.append(
             _run_record(repo, cfg, flowmap_loc=loc, batch_id=batch.id, batch_index=i, swept=swept)
         )
-    try:
-        repo.add_runs(runs, batch)
-    except NotFoundError as exc:
-        raise InvalidInputError(loc, str(exc), field="flowmap_id") from None
-    runner.enqueue(runs)
+    with _admission:
+        _check_queue(runner, len(runs), limits)
+        try:
+            repo.add_runs(runs, batch)
+        except NotFoundError as exc:
+            raise InvalidInputError(loc, str(exc), field="flowmap_id") from None
+        runner.enqueue(runs)
     return batch, runs

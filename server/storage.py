@@ -6,11 +6,17 @@ WAL-mode SQLite file with one connection per thread. A PostgreSQL implementation
 provide the same methods.
 
 Each method that changes state runs in one transaction, so a refused request changes nothing.
+A failing store (disk full, read-only data directory, I/O error, lock timeout) raises
+:class:`~server.exceptions.StorageError` after the transaction was rolled back, so a record is
+written whole or not at all.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
+import shutil
 import sqlite3
 import threading
 from collections.abc import Iterator, Sequence
@@ -20,7 +26,7 @@ from datetime import UTC, datetime
 from typing import Any, Literal, Protocol
 
 from server import db
-from server.exceptions import ConflictError, NotFoundError
+from server.exceptions import ConflictError, NotFoundError, StorageError
 
 RunStatus = Literal["queued", "running", "done", "failed", "cancelled"]
 RUN_STATUSES: tuple[RunStatus, ...] = ("queued", "running", "done", "failed", "cancelled")
@@ -155,8 +161,69 @@ class Repository(Protocol):
 
 
 def open_repository(url: str) -> Repository:
-    """The repository of a database URL (only ``sqlite:///`` is implemented)."""
+    """The repository of a database URL (only ``sqlite:///`` is implemented).
+
+    Raises :class:`StorageError` naming the file when the store cannot be created, opened,
+    migrated or written (e.g. a read-only or full data directory).
+    """
     return SqliteRepository(url)
+
+
+def check_store(url: str) -> None:
+    """Open the store of ``url``, migrate it and write to it once, then close it.
+
+    Run before the service starts listening, so a read-only, full or unreachable data
+    directory is a clear error at start rather than at the first write. Raises
+    :class:`StorageError`.
+    """
+    repo = SqliteRepository(url)
+    try:
+        repo.set_meta("last_start_at", utc_now())
+    finally:
+        repo.close()
+
+
+SQLITE_FULL = 13
+"""SQLite's result code of a full disk (``database or disk is full``)."""
+
+
+def storage_error(exc: BaseException, doing: str) -> StorageError:
+    """A :class:`StorageError` for a failed SQLite or file-system operation."""
+    code = getattr(exc, "sqlite_errorcode", None)
+    text = str(exc) or type(exc).__name__
+    full = (code is not None and code & 0xFF == SQLITE_FULL) or "disk is full" in text
+    if full or "No space left" in text:
+        return StorageError(f"{doing}: the disk is full ({text}); nothing was stored", full=True)
+    if "readonly" in text or "read-only" in text.lower():
+        return StorageError(f"{doing}: the store is read-only ({text})")
+    return StorageError(f"{doing}: {text}")
+
+
+MIN_FREE_BYTES = 1024 * 1024
+"""Less free space than this on the store's disk is reported as a full disk."""
+
+
+def _hint(path: str) -> str:
+    """Why a store file may not open: its directory is read-only, or its disk is full."""
+    directory = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(directory):
+        return ""
+    if not os.access(directory, os.W_OK):
+        return (
+            f" (the directory {directory} is not writable: a read-only file system or "
+            "no permission)"
+        )
+    with contextlib.suppress(OSError):
+        if shutil.disk_usage(directory).free < MIN_FREE_BYTES:
+            return f" (the disk holding {directory} is full)"
+    return ""
+
+
+def _is_storage_failure(exc: BaseException) -> bool:
+    """An error of the store itself (I/O, full, read-only, locked, corrupt), not of the SQL."""
+    if isinstance(exc, sqlite3.IntegrityError | sqlite3.ProgrammingError | sqlite3.InterfaceError):
+        return False
+    return isinstance(exc, sqlite3.OperationalError | sqlite3.DatabaseError | OSError)
 
 
 _RUN_COLUMNS = (
@@ -183,7 +250,13 @@ class SqliteRepository:
         self._lock = threading.Lock()
         self._connections: list[sqlite3.Connection] = []
         self._closed = False
-        conn = db.connect(url)  # creates and migrates the store
+        where = url[len(db.SQLITE_PREFIX) :] if url.startswith(db.SQLITE_PREFIX) else url
+        try:
+            conn = db.connect(url)  # creates and migrates the store
+        except (sqlite3.Error, OSError) as exc:
+            if not _is_storage_failure(exc):
+                raise
+            raise storage_error(exc, f"cannot open the store {where}{_hint(where)}") from exc
         self._adopt(conn)
 
     def _adopt(self, conn: sqlite3.Connection) -> None:
@@ -198,7 +271,12 @@ class SqliteRepository:
     def _conn(self) -> sqlite3.Connection:
         conn: sqlite3.Connection | None = getattr(self._local, "conn", None)
         if conn is None:
-            conn = db.open_connection(self._url)
+            try:
+                conn = db.open_connection(self._url)
+            except (sqlite3.Error, OSError) as exc:
+                if not _is_storage_failure(exc):
+                    raise
+                raise storage_error(exc, "cannot open the store") from exc
             self._adopt(conn)
         return conn
 
@@ -211,17 +289,33 @@ class SqliteRepository:
 
     @contextmanager
     def _tx(self) -> Iterator[sqlite3.Connection]:
+        """One write transaction: all of it is committed, or none of it (rolled back)."""
         conn = self._conn
-        conn.execute("BEGIN IMMEDIATE")
+        try:
+            conn.execute("BEGIN IMMEDIATE")
+        except sqlite3.Error as exc:
+            if not _is_storage_failure(exc):
+                raise
+            raise storage_error(exc, "cannot write to the store") from exc
         try:
             yield conn
-        except BaseException:
-            conn.execute("ROLLBACK")
+            conn.execute("COMMIT")
+        except BaseException as exc:
+            # after a failed COMMIT (disk full, I/O error) SQLite may already have rolled back
+            if conn.in_transaction:
+                with contextlib.suppress(sqlite3.Error):
+                    conn.execute("ROLLBACK")
+            if isinstance(exc, sqlite3.Error) and _is_storage_failure(exc):
+                raise storage_error(exc, "cannot write to the store") from exc
             raise
-        conn.execute("COMMIT")
 
     def _query(self, sql: str, params: Sequence[Any] = ()) -> list[sqlite3.Row]:
-        return self._conn.execute(sql, params).fetchall()
+        try:
+            return self._conn.execute(sql, params).fetchall()
+        except sqlite3.Error as exc:
+            if not _is_storage_failure(exc):
+                raise
+            raise storage_error(exc, "cannot read the store") from exc
 
     # ------------------------------------------------------------------------------ meta
 

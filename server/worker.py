@@ -22,6 +22,7 @@ import numpy as np
 
 import progvalve
 from progvalve.flowmap import FlowMap, parse_flowmap_csv
+from server import orphans
 
 PROGRESS_EVERY_SIM_S = 0.01
 """Simulated-time interval of the progress hook; the wall-clock throttle sits on top."""
@@ -44,6 +45,9 @@ class JobSpec:
     """Manager queue proxy receiving ``(run_id, fraction, row)``; None = no progress."""
     cancel_flags: Any = None
     """Manager dict proxy; ``cancel_flags.get(run_id)`` true = stop."""
+    valve_flowmaps: tuple[tuple[bytes, str, float | None] | None, ...] | None = None
+    """(CSV, name, max current) of the map the controller uses for each valve (None = the
+    catalogue map), from the run's ``valve_flowmap_ids``; the true valves keep the catalogue."""
 
 
 @dataclass(frozen=True)
@@ -58,15 +62,16 @@ class JobResult:
     n_rows: int = 0
 
 
-WORKER_NICENESS = 5
+WORKER_NICENESS = 10
 """Workers run at a lower CPU priority than the API process, which stays responsive."""
 
 
 def init_worker() -> None:
-    """Initializer of a pool process: lower its scheduling priority (POSIX only)."""
+    """Initializer of a pool process: lower its priority, exit when the service dies."""
     if hasattr(os, "nice"):
         with contextlib.suppress(OSError):
             os.nice(WORKER_NICENESS)
+    orphans.watch_parent()
 
 
 def ping() -> int:
@@ -105,6 +110,19 @@ def _flowmap(spec: JobSpec) -> FlowMap | None:
     )
 
 
+def _controller_maps(spec: JobSpec, catalogue: FlowMap | None) -> tuple[FlowMap, ...] | None:
+    """The per-valve maps the controller believes, or None (it uses the catalogue map)."""
+    if not spec.valve_flowmaps:
+        return None
+    base = catalogue if catalogue is not None else progvalve.load_default_flowmap()
+    return tuple(
+        base
+        if src is None
+        else parse_flowmap_csv(src[0], name=src[1], max_current_ma=src[2], max_bytes=len(src[0]))
+        for src in spec.valve_flowmaps
+    )
+
+
 def run_job(spec: JobSpec) -> JobResult:
     """Run one simulation; any error ends as a failed result, never as an exception."""
     wall0 = time.perf_counter()
@@ -139,9 +157,13 @@ def run_job(spec: JobSpec) -> JobResult:
             return JobResult(
                 "cancelled", None, "cancelled before start", time.perf_counter() - wall0
             )
+        config = dict(spec.config)
+        config.pop("valve_flowmap_ids", None)
+        catalogue = _flowmap(spec)
         result = progvalve.simulate(
-            spec.config,
-            flowmap=_flowmap(spec),
+            config,
+            flowmap=catalogue,
+            controller_maps=_controller_maps(spec, catalogue),
             progress=progress,
             cancel=cancel,
             progress_every_s=PROGRESS_EVERY_SIM_S,

@@ -21,6 +21,7 @@ from server.schemas import (
     batch_table,
     table_columns,
 )
+from server.security import content_disposition
 
 router = APIRouter(prefix="/batches", tags=["batches"])
 
@@ -29,13 +30,15 @@ router = APIRouter(prefix="/batches", tags=["batches"])
     "",
     status_code=202,
     response_model=BatchOut,
-    responses=responses(422),
+    responses=responses(422, 429),
     summary="Start a sweep",
     description=(
         "`base` is a run config shared by all runs; `sweep` maps config paths (`payload_kg`, "
         "`gains.k1`, `valves[2].gain_error`, ...) to lists of values. Every combination is "
         "validated before anything is stored (422 naming the path). The runs share the run "
-        "queue; batches and single runs are served round robin."
+        "queue; batches and single runs are served round robin. A batch may hold at most "
+        "`PROGVALVE_MAX_BATCH_RUNS` runs (422), and 429 answers a batch that would overfill "
+        "the queue."
     ),
 )
 def create_batch(
@@ -45,7 +48,12 @@ def create_batch(
     settings: SettingsDep,
 ) -> BatchOut:
     batch, runs = services.create_batch(
-        repo, runner, body.base, list(body.sweep.items()), max_runs=settings.max_batch_runs
+        repo,
+        runner,
+        body.base,
+        list(body.sweep.items()),
+        max_runs=settings.max_batch_runs,
+        limits=services.run_limits(settings),
     )
     return batch_out(batch, runs)
 
@@ -103,5 +111,5 @@ def get_batch_table_csv(batch_id: str, repo: RepoDep) -> Response:
     return Response(
         content=buf.getvalue(),
         media_type="text/csv",
-        headers={"Content-Disposition": f'attachment; filename="{batch_id}-table.csv"'},
+        headers={"Content-Disposition": content_disposition(f"{batch.id}-table.csv")},
     )

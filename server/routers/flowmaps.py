@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import PurePath
 from typing import Annotated
 
 from fastapi import APIRouter, File, Form, Response, UploadFile
@@ -11,6 +10,7 @@ from server import services
 from server.deps import RepoDep, SettingsDep
 from server.errors import responses
 from server.schemas import FlowMapDetail, FlowMapSummary, flowmap_detail, flowmap_summary
+from server.security import content_disposition, label_from_upload
 
 router = APIRouter(prefix="/flowmaps", tags=["flowmaps"])
 
@@ -41,7 +41,12 @@ def upload_flowmap(
     settings: SettingsDep,
     file: Annotated[UploadFile, File(description="The flow-map CSV (UTF-8).")],
     name: Annotated[
-        str | None, Form(max_length=200, description="Label; default: the file name.")
+        str | None,
+        Form(
+            max_length=1000,
+            description="Label; default: the file name. Control characters and path "
+            "components are removed and it is cut to 200 characters.",
+        ),
     ] = None,
     max_current_ma: Annotated[
         float | None,
@@ -51,9 +56,7 @@ def upload_flowmap(
     ] = None,
 ) -> FlowMapDetail:
     data = file.file.read(settings.max_upload_bytes + 1)
-    label = (
-        (name or "").strip() or (PurePath(file.filename).stem if file.filename else "") or "flowmap"
-    )
+    label = label_from_upload(name, file.filename)  # no paths, no control characters
     rec = services.store_flowmap(
         repo,
         data,
@@ -97,9 +100,8 @@ def delete_flowmap(flowmap_id: str, repo: RepoDep) -> Response:
 def get_flowmap_csv(flowmap_id: str, repo: RepoDep) -> Response:
     rec = repo.get_flowmap(flowmap_id)
     data = repo.get_flowmap_csv(flowmap_id)
-    filename = "".join(c if c.isalnum() or c in "-_." else "_" for c in rec.name) or "flowmap"
     return Response(
         content=data,
         media_type="text/csv",
-        headers={"Content-Disposition": f'attachment; filename="{filename}.csv"'},
+        headers={"Content-Disposition": content_disposition(f"{rec.name}.csv")},
     )

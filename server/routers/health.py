@@ -5,11 +5,26 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 import progvalve
-from server.schemas import Health
+from server.deps import SettingsDep
+from server.schemas import Health, Limits
 
 router = APIRouter(tags=["health"])
 
 
-@router.get("/health", response_model=Health, summary="Liveness and version")
-async def health() -> Health:
-    return Health(status="ok", version=progvalve.__version__)
+@router.get(
+    "/health",
+    response_model=Health,
+    summary="Liveness, version, whether writes need a token, and the limits",
+)
+async def health(settings: SettingsDep) -> Health:
+    return Health(
+        status="ok",
+        version=progvalve.__version__,
+        auth=settings.token is not None,
+        limits=Limits(
+            max_upload_bytes=settings.max_upload_bytes,
+            max_duration_s=settings.max_duration_s,
+            max_batch_runs=settings.max_batch_runs,
+            max_queued=settings.max_queued,
+        ),
+    )

@@ -25,7 +25,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
 from server import services
-from server.deps import HubDep, RepoDep, RunnerDep
+from server.deps import HubDep, RepoDep, RunnerDep, SettingsDep
 from server.errors import responses
 from server.exceptions import ConflictError, InvalidInputError, NotFoundError
 from server.jobs import end_event
@@ -39,6 +39,7 @@ from server.schemas import (
     run_out,
     run_summary,
 )
+from server.security import content_disposition
 from server.storage import Repository, RunRecord, RunStatus
 from server.worker import load_series, series_names
 
@@ -54,6 +55,8 @@ async def existing_run(run_id: str, repo: RepoDep) -> RunRecord:
 
 
 RunDep = Annotated[RunRecord, Depends(existing_run)]
+MAX_OFFSET = 1_000_000_000
+"""Largest ``offset`` of the run list (SQLite integers are 64-bit)."""
 
 
 @router.get("", response_model=list[RunSummary], summary="List runs, newest first")
@@ -63,7 +66,7 @@ def list_runs(
     status: RunStatus | None = None,
     batch_id: str | None = None,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0,
 ) -> list[RunSummary]:
     runs = repo.list_runs(status=status, batch_id=batch_id, limit=limit, offset=offset)
     return [run_summary(r, runner.live(r.id)) for r in runs]
@@ -73,14 +76,15 @@ def list_runs(
     "",
     status_code=202,
     response_model=RunCreated,
-    responses=responses(422),
+    responses=responses(422, 429),
     summary="Start a run from a run config",
     description=(
         "The body is a run config; every field is optional and defaults to the reference "
         "case (the reference boom, trajectory and ARC controller). The run is queued and "
         "executes in the background; poll `GET /api/runs/{id}` or follow "
         "`GET /api/runs/{id}/events`. Invalid values get 422 with `detail[0].field` naming "
-        "the field, e.g. `valves[2].gain_error`."
+        "the field, e.g. `valves[2].gain_error`; `duration_s` is limited by the server "
+        "(`PROGVALVE_MAX_DURATION_S`, 600 s by default). A full queue gets 429."
     ),
     openapi_extra={
         "requestBody": {"content": {"application/json": {"schema": run_config_schema()}}}
@@ -89,9 +93,10 @@ def list_runs(
 def create_run(
     repo: RepoDep,
     runner: RunnerDep,
+    settings: SettingsDep,
     config: Annotated[dict[str, Any], Body(openapi_examples=RUN_EXAMPLES)],
 ) -> RunCreated:
-    rec = services.create_run(repo, runner, config)
+    rec = services.create_run(repo, runner, config, limits=services.run_limits(settings))
     return RunCreated(id=rec.id, status=rec.status)
 
 
@@ -229,7 +234,7 @@ def get_series_csv(
     return Response(
         content=buf.getvalue(),
         media_type="text/csv",
-        headers={"Content-Disposition": f'attachment; filename="{run.id}-series.csv"'},
+        headers={"Content-Disposition": content_disposition(f"{run.id}-series.csv")},
     )
 
 

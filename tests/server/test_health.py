@@ -17,7 +17,9 @@ from tests.server.conftest import REPO
 def test_health(client: TestClient) -> None:
     r = client.get("/api/health")
     assert r.status_code == 200
-    assert r.json() == {"status": "ok", "version": progvalve.__version__}
+    body = r.json()
+    assert (body["status"], body["version"], body["auth"]) == ("ok", progvalve.__version__, False)
+    assert body["limits"]["max_duration_s"] == 600.0
 
 
 def test_openapi_lists_the_contract(client: TestClient) -> None:

@@ -152,7 +152,7 @@ def test_cancel_running_and_queued(run_client: TestClient) -> None:
     long = run_client.post("/api/runs", json={"duration_s": 120}).json()["id"]
     queued = run_client.post("/api/runs", json={"duration_s": 120}).json()["id"]
     deadline = time.monotonic() + 30
-    while run_client.get(f"/api/runs/{long}").json()["status"] != "running":
+    while run_client.get(f"/api/runs/{long}").json()["live"] is None:  # simulating
         assert time.monotonic() < deadline
         time.sleep(0.02)
     live = run_client.get(f"/api/runs/{long}").json()

@@ -1,0 +1,237 @@
+"""Access control and untrusted names: the optional API token, and safe labels and file names.
+
+* :class:`ApiTokenAuth` — when ``PROGVALVE_API_TOKEN`` is set, every mutating request under
+  ``/api`` (POST, PUT, PATCH, DELETE) must carry ``Authorization: Bearer <token>``; the token is
+  compared in constant time (:func:`hmac.compare_digest`). Anything else gets 401 with
+  ``WWW-Authenticate: Bearer`` and the API's JSON error shape. Reads (GET, HEAD) and CORS
+  preflights (OPTIONS) stay open, so the dashboard can show data before it asks for the token;
+  ``GET /api/health`` says whether one is required (``"auth": true``).
+* :func:`clean_label` — a display name from a client (an upload's form field or file name):
+  path components dropped, control and format characters removed, whitespace collapsed,
+  length capped.
+* :func:`safe_filename` — an ASCII file name for ``Content-Disposition`` or for a file on
+  disk: letters, digits, ``-``, ``_`` and ``.`` only, no leading dot, length capped.
+"""
+
+from __future__ import annotations
+
+import hmac
+import re
+import unicodedata
+from typing import TYPE_CHECKING, Any
+from urllib.parse import quote
+
+from fastapi.middleware.cors import CORSMiddleware
+from starlette.datastructures import Headers
+from starlette.responses import JSONResponse
+from starlette.types import ASGIApp, Receive, Scope, Send
+
+if TYPE_CHECKING:
+    from fastapi import FastAPI
+
+    from server.config import Settings
+
+MUTATING_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+"""Methods that need the token when one is set."""
+API_PREFIX = "/api"
+MAX_LABEL_CHARS = 200
+MAX_FILENAME_CHARS = 100
+
+
+class ApiTokenAuth:
+    """ASGI middleware requiring ``Authorization: Bearer <token>`` on mutating API requests.
+
+    Parameters
+    ----------
+    app:
+        The wrapped application.
+    token:
+        The expected token; None or empty lets every request through.
+    """
+
+    def __init__(self, app: ASGIApp, token: str | None) -> None:
+        self.app = app
+        self._token = token.encode() if token else None
+
+    def _authorized(self, scope: Scope) -> bool:
+        assert self._token is not None
+        header = Headers(scope=scope).get("authorization", "")
+        scheme, _, credentials = header.partition(" ")
+        given = credentials.strip().encode("utf-8", errors="replace")
+        # compare_digest even for a wrong scheme, so the timing does not tell which was wrong
+        match = hmac.compare_digest(given, self._token)
+        return match and scheme.lower() == "bearer"
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if (
+            self._token is not None
+            and scope["type"] == "http"
+            and scope["method"] in MUTATING_METHODS
+            and _under_api(scope["path"])
+            and not self._authorized(scope)
+        ):
+            has_header = "authorization" in Headers(scope=scope)
+            detail = (
+                "invalid API token" if has_header else "this server requires an API token"
+            ) + "; send it as 'Authorization: Bearer <token>'"
+            response = JSONResponse(
+                {"detail": detail},
+                status_code=401,
+                headers={"WWW-Authenticate": 'Bearer realm="progvalve"'},
+            )
+            await response(scope, receive, send)
+            return
+        await self.app(scope, receive, send)
+
+
+def _under_api(path: str) -> bool:
+    return path == API_PREFIX or path.startswith(API_PREFIX + "/")
+
+
+_PATH_SEPARATORS = re.compile(r"[/\\]")
+_SPACES = re.compile(r"\s+")
+
+
+def clean_label(text: str | None, *, max_chars: int = MAX_LABEL_CHARS) -> str:
+    """A display label from untrusted text; '' when nothing printable is left.
+
+    Removes control and format characters (``\\x00``, ``\\n``, bidi overrides, zero-width
+    spaces), collapses whitespace and caps the length at ``max_chars`` characters. A label is
+    text (``30 L/min`` keeps its slash); it becomes a file name only through
+    :func:`safe_filename`.
+    """
+    if not text:
+        return ""
+    name = "".join(
+        " " if ch in "\t\r\n" else ch
+        for ch in text
+        if ch in "\t\r\n" or unicodedata.category(ch) not in ("Cc", "Cf", "Cs", "Co", "Cn")
+    )
+    name = _SPACES.sub(" ", name).strip()
+    if name in (".", ".."):
+        return ""
+    return name[:max_chars].rstrip()
+
+
+def label_from_upload(name: str | None, filename: str | None) -> str:
+    """The label of an uploaded map: the form's ``name``, else the file name's stem.
+
+    Of a file name only the last path component counts (``../../x.csv``, ``C:\\maps\\x.csv``
+    → ``x``).
+    """
+    label = clean_label(name)
+    if label:
+        return label
+    base = clean_label(_PATH_SEPARATORS.split(filename or "")[-1])
+    stem = base.rsplit(".", 1)[0] if "." in base.lstrip(".") else base
+    return stem.strip() or "flowmap"
+
+
+_UNSAFE_FILENAME = re.compile(r"[^A-Za-z0-9._-]+")
+
+
+def safe_filename(
+    text: str, *, default: str = "download", max_chars: int = MAX_FILENAME_CHARS
+) -> str:
+    """An ASCII file name from any text: safe in a header and as one path component.
+
+    Accents are folded (``Ölventil`` → ``Olventil``); every run of other characters outside
+    ``[A-Za-z0-9._-]``, path separators included, becomes one ``_``; leading and trailing dots
+    and underscores go (no hidden files, no ``..``).
+    """
+    folded = unicodedata.normalize("NFKD", clean_label(text)).encode("ascii", "ignore").decode()
+    name = _UNSAFE_FILENAME.sub("_", folded).strip("._")
+    return name[:max_chars].rstrip("._") or default
+
+
+def content_disposition(filename: str) -> str:
+    """A ``Content-Disposition: attachment`` value with an ASCII-safe file name."""
+    stem, dot, ext = filename.rpartition(".")
+    if not dot:
+        stem, ext = filename, ""
+    safe = safe_filename(stem, default="download") + (f".{safe_filename(ext)}" if ext else "")
+    label = clean_label(filename)
+    value = f'attachment; filename="{safe}"'
+    if label and label != safe:  # RFC 6266/5987: the original name for clients that read it
+        value += f"; filename*=UTF-8''{quote(label, safe='')}"
+    return value
+
+
+# ----------------------------------------------------------------------------- wiring
+
+
+def install_security(app: FastAPI, settings: Settings) -> None:
+    """Add the token check and (only if origins are configured) CORS to ``app``.
+
+    Call it after the other middleware: the last added runs first, so CORS answers
+    preflights and decorates even 401 responses, and the token is checked before a body is
+    read. The OpenAPI document gains the bearer scheme on mutating operations when a token
+    is set, and the store's 503/507 answers on every API operation.
+    """
+    token = settings.token
+    app.add_middleware(ApiTokenAuth, token=token)
+    origins = settings.cors_origin_list
+    if origins:
+        app.add_middleware(
+            CORSMiddleware,
+            allow_origins=origins,
+            allow_methods=["GET", "POST", "PUT", "PATCH", "DELETE"],
+            allow_headers=["Authorization", "Content-Type"],
+            max_age=600,
+        )
+    build = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        fresh = app.openapi_schema is None
+        schema = build()
+        if fresh:
+            _document(schema, token_required=token is not None)
+        return schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
+
+
+def _document(schema: dict[str, Any], *, token_required: bool) -> None:
+    if token_required:
+        schemes = schema.setdefault("components", {}).setdefault("securitySchemes", {})
+        schemes["bearer"] = {
+            "type": "http",
+            "scheme": "bearer",
+            "description": "The server's PROGVALVE_API_TOKEN; needed by POST, PUT, PATCH and "
+            "DELETE under /api (GET /api/health tells whether it is set).",
+        }
+    error = {"$ref": "#/components/schemas/ErrorDetail"}
+    schema.setdefault("components", {}).setdefault("schemas", {}).setdefault(
+        "ErrorDetail",
+        {
+            "title": "ErrorDetail",
+            "type": "object",
+            "properties": {"detail": {"title": "Detail", "type": "string"}},
+            "required": ["detail"],
+        },
+    )
+    for path, item in schema.get("paths", {}).items():
+        if not _under_api(path):
+            continue
+        for method, op in item.items():
+            if not isinstance(op, dict) or "responses" not in op:
+                continue
+            responses = op["responses"]
+            json_error = {"content": {"application/json": {"schema": error}}}
+            responses.setdefault(
+                "503",
+                {
+                    "description": "The store is unavailable (read-only, failing or locked)",
+                    **json_error,
+                },
+            )
+            if method.upper() in MUTATING_METHODS:
+                responses.setdefault(
+                    "507",
+                    {"description": "The store's disk is full; nothing was stored", **json_error},
+                )
+                if token_required:
+                    op["security"] = [{"bearer": []}]
+                    responses.setdefault(
+                        "401", {"description": "Missing or wrong API token", **json_error}
+                    )

@@ -1,0 +1,137 @@
+"""A real ``progvalve serve`` in a subprocess, for the crash, start-up, security and load tests.
+
+The server runs in its own session (process group), so a test can ``kill -9`` the server
+process alone, as a crash would, and afterwards clean up whatever the group still holds.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+
+import httpx
+
+from tests.server.conftest import REPO
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port: int = s.getsockname()[1]
+        return port
+
+
+def server_env(**overrides: str) -> dict[str, str]:
+    """The test process's environment, with the repository importable and no stray settings."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("PROGVALVE_")}
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])
+    env["PROGVALVE_SCENE"] = "false"  # the 3D scene is not under test here
+    env.update(overrides)
+    return env
+
+
+def serve_command(port: int, data_dir: Path, *extra: str) -> list[str]:
+    return [
+        sys.executable,
+        "-m",
+        "progvalve.cli",
+        "serve",
+        "--port",
+        str(port),
+        "--data-dir",
+        str(data_dir),
+        *extra,
+    ]
+
+
+class ServerProcess:
+    """A started ``progvalve serve``; ``url`` once healthy."""
+
+    def __init__(
+        self,
+        data_dir: Path,
+        log: Path,
+        *,
+        env: dict[str, str] | None = None,
+        prefix: Sequence[str] = (),
+        extra: Sequence[str] = (),
+    ) -> None:
+        self.port = free_port()
+        self.log = log
+        with log.open("ab") as out:
+            self.proc = subprocess.Popen(
+                [*prefix, *serve_command(self.port, data_dir, *extra)],
+                cwd=REPO,
+                env=env or server_env(),
+                stdout=out,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
+        self.pgid = self.proc.pid
+        self.url = f"http://127.0.0.1:{self.port}"
+
+    def wait_healthy(self, timeout_s: float = 60.0) -> None:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            assert self.proc.poll() is None, self.log.read_text()
+            try:
+                if httpx.get(f"{self.url}/api/health", timeout=1.0).status_code == 200:
+                    return
+            except httpx.TransportError:
+                pass
+            assert time.monotonic() < deadline, self.log.read_text()
+            time.sleep(0.1)
+
+    def kill9(self) -> None:
+        """SIGKILL the server process only (its workers are left to notice by themselves)."""
+        os.kill(self.proc.pid, signal.SIGKILL)
+        self.proc.wait(timeout=10)
+
+    def group_alive(self) -> bool:
+        """True while any process of the server's process group is alive."""
+        try:
+            os.killpg(self.pgid, 0)
+        except ProcessLookupError:
+            return False
+        except PermissionError:  # pragma: no cover - a zombie or a foreign group
+            return True
+        return True
+
+    def stop(self) -> int:
+        """SIGTERM and wait; then make sure nothing of the group is left. Returns the code."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self.cleanup()
+        return self.proc.returncode
+
+    def cleanup(self) -> None:
+        """Kill whatever is left in the server's process group."""
+        deadline = time.monotonic() + 5.0
+        while self.group_alive() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(self.pgid, signal.SIGKILL)
+
+
+@contextlib.contextmanager
+def running_server(
+    data_dir: Path, log: Path, *, env: dict[str, str] | None = None
+) -> Iterator[ServerProcess]:
+    server = ServerProcess(data_dir, log, env=env)
+    try:
+        server.wait_healthy()
+        yield server
+    finally:
+        server.stop()

@@ -1,0 +1,247 @@
+"""The real server as a subprocess: ``kill -9`` during a batch and restart, start-up on a
+read-only or unusable data directory, a disk that fills up, and the default bind address.
+
+After a crash the restarted service marks the runs that were running ``failed`` with the
+error ``"interrupted"``, queues the queued ones again (they then run to ``done``), and keeps
+every finished result byte for byte; the SQLite file passes ``PRAGMA integrity_check``.
+"""
+
+from __future__ import annotations
+
+import shlex
+import shutil
+import sqlite3
+import subprocess
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+from server.config import DATABASE_FILE
+from tests.server.conftest import DEFAULT_CSV, REPO
+from tests.server.serverproc import (
+    ServerProcess,
+    free_port,
+    running_server,
+    serve_command,
+    server_env,
+)
+
+BATCH = {"base": {"duration_s": 4.0}, "sweep": {"payload_kg": [0, 5, 10, 15, 20, 25, 30, 35]}}
+"""8 runs of about 1 s of wall time each, two at a time."""
+
+
+def integrity(data_dir: Path) -> str:
+    conn = sqlite3.connect(data_dir / DATABASE_FILE)
+    try:
+        return str(conn.execute("PRAGMA integrity_check").fetchone()[0])
+    finally:
+        conn.close()
+
+
+def _runs(http: httpx.Client, batch_id: str) -> dict[str, dict[str, Any]]:
+    rows = http.get("/api/runs", params={"batch_id": batch_id, "limit": 1000}).json()
+    return {r["id"]: r for r in rows}
+
+
+def _series(http: httpx.Client, run_id: str) -> dict[str, Any]:
+    r = http.get(f"/api/runs/{run_id}/series", params={"fields": "t_s,e_rad,p1_pa", "every": 7})
+    assert r.status_code == 200, r.text
+    data: dict[str, Any] = r.json()
+    return data
+
+
+def test_kill9_during_a_batch_then_restart(tmp_path: Path) -> None:
+    data_dir, log = tmp_path / "store", tmp_path / "server.log"
+    env = server_env(PROGVALVE_WORKERS="2")
+    server = ServerProcess(data_dir, log, env=env)
+    try:
+        server.wait_healthy()
+        with httpx.Client(base_url=server.url, timeout=30.0) as http:
+            batch_id = http.post("/api/batches", json=BATCH).json()["id"]
+            deadline = time.monotonic() + 120
+            while True:  # some runs done, one early in its run: kill now
+                runs = _runs(http, batch_id)
+                done = [r for r in runs.values() if r["status"] == "done"]
+                young = [
+                    r for r in runs.values() if r["status"] == "running" and r["progress"] < 0.5
+                ]
+                if len(done) >= 2 and young:
+                    break
+                assert time.monotonic() < deadline, runs
+                time.sleep(0.02)
+            kept = {
+                r["id"]: (http.get(f"/api/runs/{r['id']}").json(), _series(http, r["id"]))
+                for r in done
+            }
+        server.kill9()
+        assert server.proc.returncode == -9
+        # the pool's workers and the manager notice and exit by themselves
+        deadline = time.monotonic() + 15
+        while server.group_alive():
+            assert time.monotonic() < deadline, "orphaned worker processes"
+            time.sleep(0.1)
+    finally:
+        server.cleanup()
+    assert integrity(data_dir) == "ok"
+
+    with (
+        running_server(data_dir, log, env=env) as again,
+        httpx.Client(base_url=again.url, timeout=30.0) as http,
+    ):
+        after = _runs(http, batch_id)
+        assert set(after) == set(runs)
+        interrupted = [r for r in after.values() if r["error"] == "interrupted"]
+        assert young[0]["id"] in {r["id"] for r in interrupted}
+        for r in interrupted:
+            assert r["status"] == "failed" and r["finished_at"] is not None
+        for rid, (run, series) in kept.items():
+            now = http.get(f"/api/runs/{rid}").json()
+            assert now["status"] == "done"
+            assert now["metrics"] == run["metrics"] and now["config"] == run["config"]
+            assert _series(http, rid) == series
+        # the re-queued runs run to the end; nothing stays running
+        deadline = time.monotonic() + 120
+        while http.get(f"/api/batches/{batch_id}").json()["status"] != "done":
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+        final = _runs(http, batch_id)
+        assert {r["status"] for r in final.values()} <= {"done", "failed"}
+        assert all(r["status"] == "done" for r in final.values() if r["error"] != "interrupted")
+        assert len([r for r in final.values() if r["status"] == "done"]) == 8 - len(interrupted)
+    assert integrity(data_dir) == "ok"
+    assert "marked" in log.read_text() and "interrupted" in log.read_text()
+
+
+# ---------------------------------------------------------------------------- start-up
+
+
+def _start_and_fail(
+    data_dir: Path, *, prefix: list[str] | None = None
+) -> subprocess.CompletedProcess[str]:
+    cmd = [*(prefix or []), *serve_command(free_port(), data_dir)]
+    return subprocess.run(
+        cmd, cwd=REPO, env=server_env(), capture_output=True, text=True, timeout=60
+    )
+
+
+def _in_mount_namespace(setup: str) -> list[str]:
+    """A command prefix: run ``setup`` (mounts) in a private mount namespace, then the command."""
+    return ["unshare", "-m", "sh", "-c", f'{setup} && exec "$0" "$@"']
+
+
+def _read_only(d: Path) -> list[str]:
+    q = shlex.quote(str(d))
+    return _in_mount_namespace(f"mount --bind {q} {q} && mount -o remount,ro,bind {q} {q}")
+
+
+def _can_mount(tmp_path: Path) -> bool:
+    if shutil.which("unshare") is None or shutil.which("mount") is None:
+        return False
+    d = tmp_path / "probe"
+    d.mkdir()
+    probe = subprocess.run(
+        [*_read_only(d), "sh", "-c", f"! touch {shlex.quote(str(d))}/x"], capture_output=True
+    )
+    return probe.returncode == 0
+
+
+@pytest.mark.parametrize("existing", [False, True], ids=["empty-dir", "existing-store"])
+def test_read_only_data_dir_is_a_clear_error_at_start(tmp_path: Path, existing: bool) -> None:
+    if not _can_mount(tmp_path):
+        pytest.skip("needs unshare and mount (root) for a read-only bind mount")
+    data_dir = tmp_path / "store"
+    data_dir.mkdir()
+    if existing:
+        from server.storage import open_repository
+
+        repo = open_repository(f"sqlite:///{data_dir / DATABASE_FILE}")
+        repo.close()
+        before = (data_dir / DATABASE_FILE).read_bytes()
+    proc = _start_and_fail(data_dir, prefix=_read_only(data_dir))
+    assert proc.returncode == 1, proc.stderr
+    assert "progvalve: cannot start:" in proc.stderr
+    assert str(data_dir) in proc.stderr
+    assert "is not writable: a read-only file system" in proc.stderr
+    assert "Traceback" not in proc.stderr
+    if existing:
+        assert (data_dir / DATABASE_FILE).read_bytes() == before
+
+
+def test_data_dir_that_cannot_be_created_is_a_clear_error_at_start(tmp_path: Path) -> None:
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a directory")
+    proc = _start_and_fail(blocker / "store")
+    assert proc.returncode == 1, proc.stderr
+    assert "progvalve: cannot start: cannot open the store" in proc.stderr
+    assert "Not a directory" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_disk_filling_up_under_the_real_server(tmp_path: Path) -> None:
+    """A 1 MiB tmpfs as the data dir: uploads succeed until the disk is full, then 507 JSON;
+    the server stays up, the store stays consistent, and nothing is half-stored."""
+    if not _can_mount(tmp_path):
+        pytest.skip("needs unshare and mount (root) for a small tmpfs")
+    data_dir = tmp_path / "small"
+    data_dir.mkdir()
+    log = tmp_path / "server.log"
+    prefix = _in_mount_namespace(f"mount -t tmpfs -o size=1m tmpfs {shlex.quote(str(data_dir))}")
+    env = server_env(PROGVALVE_LOAD_DEFAULT_FLOWMAPS="false")
+    server = ServerProcess(data_dir, log, env=env, prefix=prefix)
+    try:
+        server.wait_healthy()
+        with httpx.Client(base_url=server.url, timeout=30.0) as http:
+            stored = []
+            for i in range(200):
+                r = http.post("/api/flowmaps", files={"file": (f"m{i}.csv", DEFAULT_CSV)})
+                if r.status_code != 201:
+                    break
+                stored.append(r.json()["id"])
+            assert r.status_code == 507, r.text
+            assert "the disk is full" in r.json()["detail"]
+            assert stored, "the first upload should fit"
+            assert http.get("/api/health").json()["status"] == "ok"
+            listed = [m["id"] for m in http.get("/api/flowmaps").json()]
+            assert listed == stored  # the refused upload left nothing
+            for fm_id in stored[-3:]:
+                assert http.get(f"/api/flowmaps/{fm_id}/csv").content == DEFAULT_CSV
+            assert http.post("/api/runs", json={"duration_s": 1}).status_code in (202, 507)
+            # even a delete needs room (WAL): refused whole, the map stays
+            r = http.delete(f"/api/flowmaps/{stored[0]}")
+            assert r.status_code in (204, 507), r.text
+            if r.status_code == 507:
+                assert http.get(f"/api/flowmaps/{stored[0]}").status_code == 200
+            # the disk grows: the store takes writes again
+            if shutil.which("nsenter") is not None:
+                grow = ["nsenter", "-t", str(server.proc.pid), "-m", "mount", "-o"]
+                grow += ["remount,size=8m", str(data_dir)]
+                subprocess.run(grow, check=True)
+                r = http.post("/api/flowmaps", files={"file": ("again.csv", DEFAULT_CSV)})
+                assert r.status_code == 201, r.text
+    finally:
+        server.stop()
+
+
+# ------------------------------------------------------------------------ bind address
+
+
+def test_serve_binds_loopback_by_default(tmp_path: Path) -> None:
+    if not Path("/proc/net/tcp").exists():
+        pytest.skip("reads the listening sockets from /proc/net/tcp (Linux)")
+    with running_server(tmp_path / "store", tmp_path / "server.log") as server:
+        assert f"serving on http://127.0.0.1:{server.port}/" in server.log.read_text()
+        listening = []
+        for line in Path("/proc/net/tcp").read_text().splitlines()[1:]:
+            local, state = line.split()[1], line.split()[3]
+            addr, port = local.split(":")
+            if state == "0A" and int(port, 16) == server.port:
+                listening.append(addr)
+        assert listening == ["0100007F"]  # 127.0.0.1, little-endian hex
+        tcp6 = Path("/proc/net/tcp6")
+        if tcp6.exists():
+            for line in tcp6.read_text().splitlines()[1:]:
+                local, state = line.split()[1], line.split()[3]
+                assert not (state == "0A" and local.endswith(f":{server.port:04X}")), line
