@@ -67,6 +67,7 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
                 runner,
                 port=settings.scene_port,
                 allow_runs=settings.token is None,  # the viser socket carries no API token
+                limits=services.run_limits(settings),
             )
         try:
             yield

@@ -61,9 +61,12 @@ class SceneController:
         params: BoomParams | None = None,
         *,
         allow_runs: bool = True,
+        limits: services.RunLimits | None = None,
     ) -> None:
         self._server = server
         self._allow_runs = allow_runs
+        self._limits = limits
+        """The API's run limits (duration, queue length), applied to runs the GUI starts."""
         self._repo = repo
         self._runner = runner
         self._lock = threading.RLock()
@@ -87,7 +90,13 @@ class SceneController:
 
     @classmethod
     def start(
-        cls, repo: Repository, runner: JobRunner, *, port: int = 0, allow_runs: bool = True
+        cls,
+        repo: Repository,
+        runner: JobRunner,
+        *,
+        port: int = 0,
+        allow_runs: bool = True,
+        limits: services.RunLimits | None = None,
     ) -> SceneController:
         """Start a viser server on 127.0.0.1 (``port`` 0 = a free port) and build the scene.
 
@@ -96,7 +105,7 @@ class SceneController:
         """
         server = viser.ViserServer(host="127.0.0.1", port=port, label="progvalve", verbose=False)
         try:
-            scene = cls(server, repo, runner, allow_runs=allow_runs)
+            scene = cls(server, repo, runner, allow_runs=allow_runs, limits=limits)
             scene._panel.set_run_options(scene.recent_runs())
         except BaseException:
             server.stop()
@@ -186,7 +195,7 @@ class SceneController:
             raise PermissionError(
                 "this server requires an API token: start runs from the dashboard"
             )
-        rec = services.create_run(self._repo, self._runner, config)
+        rec = services.create_run(self._repo, self._runner, config, limits=self._limits)
         self.load_run(rec.id)
         self._panel.set_run_options(self.recent_runs())
         return rec.id
