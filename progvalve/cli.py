@@ -1,4 +1,7 @@
-"""Command line: ``progvalve run``, ``progvalve experiment fig3`` and ``progvalve serve``.
+"""Command line: ``progvalve run``, ``progvalve experiment fig3``, ``progvalve flowmap``.
+
+``progvalve serve`` comes from the service package through the ``progvalve.cli``
+entry-point group (see :data:`PLUGIN_GROUP`).
 
 ``run`` prints the metrics of one simulation as one JSON object on stdout and a short human
 summary on stderr (SPEC §7).
@@ -102,34 +105,6 @@ def _cmd_fig3(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_serve(args: argparse.Namespace) -> int:
-    # the service is optional: import it only here, so `import progvalve` never loads fastapi
-    try:
-        from server.config import Settings
-        from server.db import UnsupportedDatabaseError, sqlite_path
-        from server.main import serve
-    except ImportError as exc:
-        print(
-            f"error: the service needs its extra dependencies ({exc.name} is missing); "
-            "install them with: pip install 'progvalve[server]'",
-            file=sys.stderr,
-        )
-        return 2
-    overrides: dict[str, Any] = {}
-    for key in ("host", "port", "data_dir"):
-        value = getattr(args, key)
-        if value is not None:
-            overrides[key] = value
-    settings = Settings(**overrides)
-    try:
-        sqlite_path(settings.resolved_database_url)
-    except UnsupportedDatabaseError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
-    serve(settings)  # uvicorn with one worker; prints the URL first
-    return 0
-
-
 def _cmd_flowmap(args: argparse.Namespace) -> int:
     from progvalve.flowmap import parse_flowmap_csv
     from progvalve.plots import plot_flowmap
@@ -193,14 +168,25 @@ def build_parser() -> argparse.ArgumentParser:
         help="max coil current of a current_ma flow map",
     )
     f.set_defaults(func=_cmd_flowmap)
-    s = sub.add_parser("serve", help="start the web service (REST API, live stream, batches)")
-    s.add_argument("--host", default=None, help="interface to bind (default 127.0.0.1)")
-    s.add_argument("--port", type=int, default=None, help="port (default 8000)")
-    s.add_argument(
-        "--data-dir", default=None, help="store directory (default $PROGVALVE_DATA_DIR or ./var)"
-    )
-    s.set_defaults(func=_cmd_serve)
+    _add_plugin_commands(sub)
     return p
+
+
+PLUGIN_GROUP = "progvalve.cli"
+"""Entry-point group of further subcommands: each entry is called with the subparsers.
+The service registers ``serve`` there, so this library never imports it."""
+
+
+def _add_plugin_commands(sub: Any) -> None:
+    from importlib.metadata import entry_points
+
+    for ep in sorted(entry_points(group=PLUGIN_GROUP), key=lambda e: e.name):
+        try:
+            add = ep.load()
+        except ImportError as exc:  # a plugin whose own package is missing
+            print(f"warning: command '{ep.name}' unavailable: {exc}", file=sys.stderr)
+            continue
+        add(sub)
 
 
 def main(argv: list[str] | None = None) -> int:

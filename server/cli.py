@@ -1,0 +1,51 @@
+"""``progvalve serve``: the service's subcommand of the ``progvalve`` command line.
+
+The domain library's CLI (:mod:`progvalve.cli`) knows nothing of the service: it loads the
+subcommands registered under the ``progvalve.cli`` entry-point group, and this module is
+registered there (``pyproject.toml``). The web dependencies are imported only when the
+command runs, so ``progvalve run`` works without them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+
+def add_serve_command(sub: Any) -> None:
+    """Add ``serve [--host] [--port] [--data-dir]`` to the ``progvalve`` subparsers."""
+    s = sub.add_parser("serve", help="start the web service (REST API, live stream, batches)")
+    s.add_argument("--host", default=None, help="interface to bind (default 127.0.0.1)")
+    s.add_argument("--port", type=int, default=None, help="port (default 8000)")
+    s.add_argument(
+        "--data-dir", default=None, help="store directory (default $PROGVALVE_DATA_DIR or ./var)"
+    )
+    s.set_defaults(func=_cmd_serve)
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    try:
+        from server.config import Settings
+        from server.db import UnsupportedDatabaseError, sqlite_path
+        from server.main import serve
+    except ImportError as exc:
+        print(
+            f"error: the service needs its extra dependencies ({exc.name} is missing); "
+            "install them with: pip install 'progvalve[server]'",
+            file=sys.stderr,
+        )
+        return 2
+    overrides: dict[str, Any] = {}
+    for key in ("host", "port", "data_dir"):
+        value = getattr(args, key)
+        if value is not None:
+            overrides[key] = value
+    settings = Settings(**overrides)
+    try:
+        sqlite_path(settings.resolved_database_url)
+    except UnsupportedDatabaseError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    serve(settings)  # uvicorn with one worker; prints the URL first
+    return 0
