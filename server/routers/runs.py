@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import io
-from collections.abc import AsyncIterable
+from collections.abc import AsyncIterable, AsyncIterator, Callable
 from typing import Annotated, Any
 
 import numpy as np
@@ -28,7 +28,7 @@ from server import services
 from server.deps import HubDep, RepoDep, RunnerDep, SettingsDep
 from server.errors import responses
 from server.exceptions import ConflictError, InvalidInputError, NotFoundError
-from server.jobs import end_event
+from server.jobs import EventHub, end_event
 from server.schemas import (
     RUN_EXAMPLES,
     RunCreated,
@@ -257,10 +257,22 @@ def _status_event(run: RunRecord) -> ServerSentEvent:
     ),
 )
 async def run_events(run: RunDep, repo: RepoDep, hub: HubDep) -> AsyncIterable[ServerSentEvent]:
-    sub = hub.subscribe(run.id, asyncio.get_running_loop())
+    async for ev in stream_run_events(run.id, repo, hub):
+        yield ev
+
+
+ProgressEnricher = Callable[[dict[str, Any]], dict[str, Any]]
+"""Adds fields to each ``progress`` event's data (the dashboard's stream adds a row)."""
+
+
+async def stream_run_events(
+    run_id: str, repo: Repository, hub: EventHub, enrich: ProgressEnricher | None = None
+) -> AsyncIterator[ServerSentEvent]:
+    """``status``, then ``progress`` events, then one ``end`` of a run, as published."""
+    sub = hub.subscribe(run_id, asyncio.get_running_loop())
     try:
         # subscribed first, then read: an end published in between is queued, not lost
-        current = await run_in_threadpool(_fresh, repo, run.id)
+        current = await run_in_threadpool(_fresh, repo, run_id)
         if current is None:
             return
         yield _status_event(current)
@@ -271,7 +283,7 @@ async def run_events(run: RunDep, repo: RepoDep, hub: HubDep) -> AsyncIterable[S
             try:
                 ev = await asyncio.wait_for(sub.queue.get(), timeout=STREAM_RECHECK_S)
             except TimeoutError:
-                current = await run_in_threadpool(_fresh, repo, run.id)
+                current = await run_in_threadpool(_fresh, repo, run_id)
                 if current is None:
                     return
                 if current.finished:
@@ -280,7 +292,8 @@ async def run_events(run: RunDep, repo: RepoDep, hub: HubDep) -> AsyncIterable[S
                 continue
             if ev.kind == "shutdown":
                 return
-            yield ServerSentEvent(event=ev.kind, data=ev.data)
+            data = enrich(ev.data) if enrich is not None and ev.kind == "progress" else ev.data
+            yield ServerSentEvent(event=ev.kind, data=data)
             if ev.kind == "end":
                 return
     finally:

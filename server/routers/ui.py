@@ -13,13 +13,11 @@
 
 from __future__ import annotations
 
-import asyncio
 from collections.abc import AsyncIterable
 from pathlib import Path
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, FastAPI
-from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 from starlette.responses import Response
@@ -28,16 +26,13 @@ from starlette.types import Scope
 
 from server.deps import HubDep, RepoDep, RunnerDep
 from server.errors import responses
-from server.exceptions import NotFoundError
-from server.jobs import end_event
 from server.jsonsafe import finite
-from server.storage import Repository, RunRecord
+from server.routers.runs import stream_run_events
+from server.storage import RunRecord
 
 WEB_DIR = Path(__file__).resolve().parents[2] / "web"
 """The dashboard's files (``web/`` next to ``server/``)."""
 NO_CACHE = {"Cache-Control": "no-cache"}
-STREAM_RECHECK_S = 1.0
-"""Without events for this long, the stream looks at the stored status again."""
 
 router = APIRouter(include_in_schema=False)
 api_router = APIRouter(prefix="/runs", tags=["runs"])
@@ -72,19 +67,6 @@ async def existing_run(run_id: str, repo: RepoDep) -> RunRecord:
     return repo.get_run(run_id)
 
 
-def _fresh(repo: Repository, run_id: str) -> RunRecord | None:
-    try:
-        return repo.get_run(run_id)
-    except NotFoundError:
-        return None
-
-
-def _status(run: RunRecord) -> ServerSentEvent:
-    return ServerSentEvent(
-        event="status", data={"id": run.id, "status": run.status, "progress": run.progress}
-    )
-
-
 @api_router.get(
     "/{run_id}/live",
     response_class=EventSourceResponse,
@@ -104,34 +86,10 @@ async def run_live(
     runner: RunnerDep,
 ) -> AsyncIterable[ServerSentEvent]:
     run_id = run.id
-    sub = hub.subscribe(run_id, asyncio.get_running_loop())
-    try:
-        current = await run_in_threadpool(_fresh, repo, run_id)
-        if current is None:
-            return
-        yield _status(current)
-        if current.finished:
-            yield ServerSentEvent(event="end", data=end_event(current))
-            return
-        while True:
-            try:
-                ev = await asyncio.wait_for(sub.queue.get(), timeout=STREAM_RECHECK_S)
-            except TimeoutError:
-                current = await run_in_threadpool(_fresh, repo, run_id)
-                if current is None:
-                    return
-                if current.finished:
-                    yield ServerSentEvent(event="end", data=end_event(current))
-                    return
-                continue
-            if ev.kind == "shutdown":
-                return
-            data = ev.data
-            if ev.kind == "progress":
-                live = runner.live(run_id)
-                data = {**data, "row": finite(dict(live.row)) if live is not None else None}
-            yield ServerSentEvent(event=ev.kind, data=data)
-            if ev.kind == "end":
-                return
-    finally:
-        hub.unsubscribe(sub)
+
+    def add_row(data: dict[str, Any]) -> dict[str, Any]:
+        live = runner.live(run_id)
+        return {**data, "row": finite(dict(live.row)) if live is not None else None}
+
+    async for ev in stream_run_events(run_id, repo, hub, enrich=add_row):
+        yield ev
