@@ -7,4 +7,6 @@ bash scripts/bootstrap.sh server,dev
 command -v chromium >/dev/null || (apt-get update -qq && apt-get install -y -qq chromium)
 .venv/bin/ruff check .
 .venv/bin/mypy
+# the documentation site (mkdocs.yml), warnings as errors, into build/docs
+NO_MKDOCS_2_WARNING=1 .venv/bin/mkdocs build --strict --quiet
 .venv/bin/python -m pytest "$@"
