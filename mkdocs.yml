@@ -6,6 +6,13 @@ site_dir: build/docs
 strict: true
 repo_name: progvalve
 docs_dir: docs
+exclude_docs: |
+  griffe_prose.py
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
 
 theme:
   name: material
