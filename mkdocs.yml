@@ -83,6 +83,7 @@ nav:
   - Calibration: calibration.md
   - Tuning: tuning.md
   - Performance: performance.md
+  - Examples: examples.md
   - API reference:
       - progvalve: reference/progvalve.md
       - Batches: reference/batch.md
