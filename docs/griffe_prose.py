@@ -1,9 +1,13 @@
-"""A griffe extension for the API reference: prose after a numpy item list goes to Notes.
+"""A griffe extension for the API reference: docstrings read as the numpy style means them.
 
-Some docstrings close a ``Parameters`` or ``Attributes`` list with a plain paragraph. The
-numpy parser reads each unindented line of it as one more item (a sentence for a name, an
-empty description), which renders badly or not at all. This extension puts such a paragraph
-under a ``Notes`` heading before the docstring is parsed. Docstrings are not changed on disk.
+* Some docstrings close a ``Parameters`` or ``Attributes`` list with a plain paragraph. The
+  numpy parser reads each unindented line of it as one more item (a sentence for a name, an
+  empty description), which renders badly or not at all. Such a paragraph goes under a
+  ``Notes`` heading.
+* Sphinx roles (``:class:`FlowMap```, ``:func:`~progvalve.batch.run_batch```) become inline
+  code, as Markdown has no roles.
+
+Docstrings are changed only in what the site renders, not on disk.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from typing import Any
 import griffe
 
 _ITEM_SECTIONS = {"parameters", "attributes", "other parameters", "raises", "warns"}
+_ROLE = re.compile(r":(?:py:)?(?:class|meth|func|mod|attr|data|exc|obj|const):`(~?)([^`]+)`")
 _ITEM = re.compile(r"^\*{0,2}[A-Za-z_][\w.]*(\s*,\s*\*{0,2}[A-Za-z_][\w.]*)*\s*(:.*)?$")
 
 
@@ -47,9 +52,16 @@ def move_prose_to_notes(text: str) -> str:
     return "\n".join(out)
 
 
+def roles_to_code(text: str) -> str:
+    """``:class:`~a.b.C``` → ```C```, ``:func:`a.f``` → ```a.f```."""
+    return _ROLE.sub(
+        lambda m: f"`{m.group(2).rsplit('.', 1)[-1] if m.group(1) else m.group(2)}`", text
+    )
+
+
 class ProseToNotes(griffe.Extension):
-    """Apply :func:`move_prose_to_notes` to every docstring griffe loads."""
+    """Apply :func:`move_prose_to_notes` and :func:`roles_to_code` to every docstring."""
 
     def on_instance(self, *, obj: griffe.Object, **kwargs: Any) -> None:
         if obj.docstring is not None:
-            obj.docstring.value = move_prose_to_notes(obj.docstring.value)
+            obj.docstring.value = roles_to_code(move_prose_to_notes(obj.docstring.value))
