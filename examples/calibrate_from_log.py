@@ -39,11 +39,9 @@ from progvalve.calibration import (
     calibrate,
     calibrated_map,
 )
-from progvalve.experiments import fig3_config
+from progvalve.experiments import FIG3_GAIN_ERRORS, FIG3_SHIFTS_PCT, fig3_config
 
 QUICK = os.environ.get("PROGVALVE_EXAMPLE_QUICK") == "1"  # shorter runs for the test suite
-FIG3_GAINS = (0.12, -0.15, 0.10, -0.10, 0.15)  # the simulated valves' truth
-FIG3_SHIFTS_PCT = (3.0, 4.0, -2.0, 3.0, -3.0)
 
 
 def read_log(path: Path) -> dict[str, np.ndarray]:
@@ -87,10 +85,9 @@ def main() -> None:
             f"valve {est.valve}: gain_error {est.gain_error:+.4f} ± {est.gain_error_std:.4f}, "
             f"deadband_shift_pct {est.deadband_shift_pct:+.3f} ± {est.deadband_shift_std_pct:.3f}"
         )
-        if not args.log:
-            line += (
-                f"  (true {FIG3_GAINS[est.valve - 1]:+.2f}, {FIG3_SHIFTS_PCT[est.valve - 1]:+.1f})"
-            )
+        if not args.log:  # the simulated valves' truth
+            i = est.valve - 1
+            line += f"  (true {FIG3_GAIN_ERRORS[i]:+.2f}, {FIG3_SHIFTS_PCT[i]:+.1f})"
         print(line)
         (args.out / f"valve{est.valve}_calibrated.csv").write_text(fm.to_csv())
 

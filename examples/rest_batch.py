@@ -21,14 +21,13 @@ import os
 from typing import Any
 
 from progvalve.client import Client
+from progvalve.experiments import FIG3_GAIN_ERRORS, FIG3_SHIFTS_PCT
 
 QUICK = os.environ.get("PROGVALVE_EXAMPLE_QUICK") == "1"  # short runs for the test suite
-FIG3_VALVES = [  # gain error (fraction) and deadband shift (%) of valves 1 … 5
-    {"gain_error": 0.12, "deadband_shift_pct": 3},
-    {"gain_error": -0.15, "deadband_shift_pct": 4},
-    {"gain_error": 0.10, "deadband_shift_pct": -2},
-    {"gain_error": -0.10, "deadband_shift_pct": 3},
-    {"gain_error": 0.15, "deadband_shift_pct": -3},
+# the valve errors of the paper's experiment: gain error (fraction), deadband shift (%)
+FIG3_VALVES = [
+    {"gain_error": g, "deadband_shift_pct": s}
+    for g, s in zip(FIG3_GAIN_ERRORS, FIG3_SHIFTS_PCT, strict=True)
 ]
 
 

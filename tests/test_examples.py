@@ -9,6 +9,7 @@ directory. The REST example talks to a real ``progvalve serve`` started with
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import subprocess
@@ -18,6 +19,7 @@ from pathlib import Path
 
 import pytest
 
+from progvalve.experiments import FIG3_GAIN_ERRORS, FIG3_SHIFTS_PCT
 from tests.conftest import REPO
 from tests.server.serverproc import ServerProcess, running_server, server_env
 
@@ -92,8 +94,8 @@ def check_monte_carlo_valves(tmp_path: Path) -> None:
 
 def check_calibrate_from_log(tmp_path: Path) -> None:
     out = run_example("calibrate_from_log.py", "--out", str(tmp_path))
-    truth = {1: (0.12, 3.0), 2: (-0.15, 4.0), 3: (0.10, -2.0), 4: (-0.10, 3.0), 5: (0.15, -3.0)}
-    for valve, (gain, shift) in truth.items():
+    truth = zip(FIG3_GAIN_ERRORS, FIG3_SHIFTS_PCT, strict=True)
+    for valve, (gain, shift) in enumerate(truth, start=1):
         g, d = valve_estimate(out, valve)
         assert abs(g - gain) < 0.03 and abs(d - shift) < 1.0
         calibrated = (tmp_path / f"valve{valve}_calibrated.csv").read_text()
@@ -147,15 +149,13 @@ def test_rest_example_against_a_real_server(tmp_path: Path, server: ServerProces
 def test_calibration_example_reads_a_logged_run(tmp_path: Path) -> None:
     """``--log``: a run's series written by ``progvalve run --series`` calibrates valve 3."""
     config = tmp_path / "run.json"
-    valves = ", ".join(
-        f'{{"gain_error": {g}, "deadband_shift_pct": {s}}}'
-        for g, s in [(0.12, 3), (-0.15, 4), (0.1, -2), (-0.1, 3), (0.15, -3)]
-    )
-    config.write_text(
-        '{"controller": "drc", "payload_kg": 25, "duration_s": 7, "trajectory": '
-        '{"q_start_rad": -0.4, "q_end_rad": 0.65, "v_max_rad_s": 0.4}, '
-        f'"valves": [{valves}]}}'
-    )
+    valves = [
+        {"gain_error": g, "deadband_shift_pct": d}
+        for g, d in zip(FIG3_GAIN_ERRORS, FIG3_SHIFTS_PCT, strict=True)
+    ]
+    trajectory = {"q_start_rad": -0.4, "q_end_rad": 0.65, "v_max_rad_s": 0.4}
+    run = {"controller": "drc", "payload_kg": 25, "duration_s": 7, "trajectory": trajectory}
+    config.write_text(json.dumps({**run, "valves": valves}))
     log = tmp_path / "log.csv"
     proc = subprocess.run(
         [sys.executable, "-m", "progvalve.cli", "run", str(config), "--series", str(log)],
@@ -168,6 +168,6 @@ def test_calibration_example_reads_a_logged_run(tmp_path: Path) -> None:
     out = run_example("calibrate_from_log.py", "--log", str(log), "--out", str(tmp_path))
     assert "(true" not in out  # a log carries no truth to compare with
     g, d = valve_estimate(out, 3)
-    assert abs(g - 0.10) < 0.03 and abs(d + 2.0) < 1.0
+    assert abs(g - FIG3_GAIN_ERRORS[2]) < 0.03 and abs(d - FIG3_SHIFTS_PCT[2]) < 1.0
     assert (tmp_path / "valve3_calibrated.csv").is_file()
     assert "DRC 0 kg" not in out  # the simulated comparison needs the simulated truth
