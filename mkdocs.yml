@@ -34,6 +34,9 @@ markdown_extensions:
   - pymdownx.details
   - pymdownx.highlight
   - pymdownx.superfences
+  - pymdownx.snippets:
+      base_path: ["."]
+      check_paths: true
 
 extra_javascript:
   - js/mathjax-config.js
@@ -82,7 +85,9 @@ nav:
       - Dashboard: service/dashboard.md
   - Calibration: calibration.md
   - Tuning: tuning.md
-  - Performance: performance.md
+  - Performance:
+      - Performance: performance.md
+      - Benchmark results: benchmarks.md
   - Examples: examples.md
   - API reference:
       - progvalve: reference/progvalve.md
