@@ -1,8 +1,9 @@
 """Monte Carlo over valve errors: how ARC copes with a whole batch of real valves.
 
 Every cartridge valve that leaves the factory differs from the catalogue curves. Model each
-true valve as Q = (1 + g) · f_m(ΔP, u − s) (docs/model/valves.md, §Gain error and deadband
-shift) and draw, for each run, every valve's gain error g uniformly in ±15 % and its deadband
+true valve as Q = (1 + g) · f_m(ΔP, u − s)
+(docs/model/valves.md, §Gain error and deadband shift)
+and draw, for each run, every valve's gain error g uniformly in ±15 % and its deadband
 shift s uniformly in ±5 %, and the payload uniformly in 0 … 45 kg
 (``progvalve.batch.monte_carlo_configs``). The controller sees none of this: it has the
 catalogue map only, and adapts the lumped chamber flow errors θ3, θ4 and the payload θ1.

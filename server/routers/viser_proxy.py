@@ -14,7 +14,7 @@
   the main scene handles, which tests read.
 
 viser runs its own thread and event loop and is not an ASGI app, hence the relay (see
-``docs/dashboard.md``). The scene is off when ``PROGVALVE_SCENE=false``: the page and the
+``docs/service/dashboard.md``). The scene is off when ``PROGVALVE_SCENE=false``: the page and the
 POST routes then answer 404 (there is no scene to reach), the socket is closed with 1008, and
 ``GET /api/scene`` reports ``{"enabled": false}``.
 """
