@@ -1,6 +1,6 @@
 """Errors of the service layer, free of web-framework imports.
 
-:mod:`server.errors` maps them (and the domain errors of :mod:`progvalve.errors`) to HTTP
+:mod:`server.error_responses` maps them (and the domain errors of :mod:`progvalve.errors`) to HTTP
 responses in one place.
 """
 

@@ -14,7 +14,7 @@ import progvalve
 from server import services
 from server.config import Settings
 from server.deps import AppState
-from server.errors import install_error_handlers
+from server.error_responses import install_error_handlers
 from server.exceptions import StorageError
 from server.jobs import EventHub, JobRunner, JobTarget
 from server.limits import BodySizeLimit

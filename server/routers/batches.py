@@ -10,7 +10,7 @@ from fastapi import APIRouter, Body, Response
 
 from server import services
 from server.deps import RepoDep, RunnerDep, SettingsDep
-from server.errors import responses
+from server.error_responses import responses
 from server.schemas import (
     BATCH_EXAMPLES,
     BatchCreate,

@@ -14,7 +14,7 @@ from pydantic import BaseModel, Field
 
 from server import analysis
 from server.deps import RepoDep, SettingsDep
-from server.errors import responses
+from server.error_responses import responses
 from server.exceptions import ConflictError
 from server.security import content_disposition
 

@@ -8,7 +8,7 @@ from fastapi import APIRouter, File, Form, Response, UploadFile
 
 from server import services
 from server.deps import RepoDep, SettingsDep
-from server.errors import responses
+from server.error_responses import responses
 from server.schemas import FlowMapDetail, FlowMapSummary, flowmap_detail, flowmap_summary
 from server.security import content_disposition, label_from_upload
 

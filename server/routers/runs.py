@@ -26,7 +26,7 @@ from fastapi.sse import EventSourceResponse, ServerSentEvent
 
 from server import services
 from server.deps import HubDep, RepoDep, RunnerDep, SettingsDep
-from server.errors import responses
+from server.error_responses import responses
 from server.exceptions import ConflictError, InvalidInputError, NotFoundError
 from server.jobs import EventHub, end_event
 from server.schemas import (

@@ -25,7 +25,7 @@ from starlette.staticfiles import StaticFiles
 from starlette.types import Scope
 
 from server.deps import HubDep, RepoDep, RunnerDep
-from server.errors import responses
+from server.error_responses import responses
 from server.jsonsafe import finite
 from server.routers.runs import stream_run_events
 from server.storage import RunRecord

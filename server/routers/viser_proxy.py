@@ -39,7 +39,7 @@ from starlette.websockets import WebSocketDisconnect, WebSocketState
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.typing import Subprotocol
 
-from server.errors import responses
+from server.error_responses import responses
 
 router = APIRouter(include_in_schema=False)
 api_router = APIRouter(prefix="/scene", tags=["scene"])
