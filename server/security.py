@@ -6,6 +6,14 @@
   ``WWW-Authenticate: Bearer`` and the API's JSON error shape. Reads (GET, HEAD) and CORS
   preflights (OPTIONS) stay open, so the dashboard can show data before it asks for the token;
   ``GET /api/health`` says whether one is required (``"auth": true``).
+* :class:`CrossSiteGuard` — a mutating request under ``/api`` that a browser sends for another
+  site is refused with 403, whether or not a token is set. A browser marks every request with
+  ``Sec-Fetch-Site`` (only ``same-origin`` and ``none``, a typed URL, pass) and a cross-origin
+  POST with ``Origin`` (it must be the server's own ``scheme://host[:port]`` or one of the CORS
+  origins). Clients that are not browsers (curl, httpx, :mod:`progvalve.client`) send neither
+  header and pass; so does the dashboard, which is served from the same origin. A form, a
+  multipart upload or a ``text/plain`` body posted from a foreign page is refused before its
+  body is read.
 * :func:`clean_label` — a display name from a client (an upload's form field or file name):
   path components dropped, control and format characters removed, whitespace collapsed,
   length capped.
@@ -18,6 +26,7 @@ from __future__ import annotations
 import hmac
 import re
 import unicodedata
+from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 from urllib.parse import quote
 
@@ -82,6 +91,71 @@ class ApiTokenAuth:
             await response(scope, receive, send)
             return
         await self.app(scope, receive, send)
+
+
+SAFE_FETCH_SITES = frozenset({"same-origin", "none"})
+"""``Sec-Fetch-Site`` values of requests the server's own pages (or the user) made."""
+
+
+class CrossSiteGuard:
+    """ASGI middleware refusing mutating ``/api`` requests sent by a browser for another site.
+
+    Parameters
+    ----------
+    app:
+        The wrapped application.
+    allowed_origins:
+        Origins besides the server's own whose pages may write (the CORS origins).
+    """
+
+    def __init__(self, app: ASGIApp, allowed_origins: Sequence[str] = ()) -> None:
+        self.app = app
+        self._allowed = frozenset(_normalised_origin(o) for o in allowed_origins)
+
+    def refusal(self, scope: Scope) -> str | None:
+        """Why the request is cross-site, or None when it may go on."""
+        headers = Headers(scope=scope)
+        origin = headers.get("origin")
+        site = headers.get("sec-fetch-site")
+        if origin is not None:
+            normalised = _normalised_origin(origin)
+            if normalised in self._allowed:
+                return None
+            own = _normalised_origin(f"{scope.get('scheme', 'http')}://{headers.get('host', '')}")
+            if normalised != own:
+                return f"the request comes from another origin ({origin[:100]!r})"
+        if site is not None and site.strip().lower() not in SAFE_FETCH_SITES:
+            return f"the browser marks the request as {site[:40]!r} (Sec-Fetch-Site)"
+        return None
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if (
+            scope["type"] == "http"
+            and scope["method"] in MUTATING_METHODS
+            and _under_api(scope["path"])
+        ):
+            why = self.refusal(scope)
+            if why is not None:
+                response = JSONResponse(
+                    {
+                        "detail": f"cross-site request refused: {why}; write requests are "
+                        "accepted from this server's own pages, from the configured CORS "
+                        "origins and from clients that are not browsers"
+                    },
+                    status_code=403,
+                )
+                await response(scope, receive, send)
+                return
+        await self.app(scope, receive, send)
+
+
+def _normalised_origin(origin: str) -> str:
+    """``scheme://host[:port]`` in lower case, without a trailing slash or a default port."""
+    text = origin.strip().rstrip("/").lower()
+    for scheme, port in (("http://", ":80"), ("https://", ":443")):
+        if text.startswith(scheme) and text.endswith(port):
+            return text[: -len(port)]
+    return text
 
 
 def _under_api(path: str) -> bool:
@@ -161,16 +235,17 @@ def content_disposition(filename: str) -> str:
 
 
 def install_security(app: FastAPI, settings: Settings) -> None:
-    """Add the token check and (only if origins are configured) CORS to ``app``.
+    """Add the cross-site guard, the token check and (only if origins are configured) CORS.
 
     Call it after the other middleware: the last added runs first, so CORS answers
-    preflights and decorates even 401 responses, and the token is checked before a body is
-    read. The OpenAPI document gains the bearer scheme on mutating operations when a token
+    preflights and decorates even 401 and 403 responses, and both checks happen before a
+    body is read. The OpenAPI document gains the bearer scheme on mutating operations when a token
     is set, and the store's 503/507 answers on every API operation.
     """
     token = settings.token
     app.add_middleware(ApiTokenAuth, token=token)
     origins = settings.cors_origin_list
+    app.add_middleware(CrossSiteGuard, allowed_origins=origins)
     if origins:
         app.add_middleware(
             CORSMiddleware,
@@ -226,6 +301,10 @@ def _document(schema: dict[str, Any], *, token_required: bool) -> None:
                 },
             )
             if method.upper() in MUTATING_METHODS:
+                responses.setdefault(
+                    "403",
+                    {"description": "Sent by a browser page of another site", **json_error},
+                )
                 responses.setdefault(
                     "507",
                     {"description": "The store's disk is full; nothing was stored", **json_error},

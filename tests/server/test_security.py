@@ -119,6 +119,116 @@ def test_empty_token_setting_means_no_token(tmp_path: Path) -> None:
         assert c.get("/api/health").json()["auth"] is False
 
 
+# ---------------------------------------------------------------------- cross-site writes
+
+EVIL = "https://evil.example"
+BROWSER_CROSS_SITE = {"Origin": EVIL, "Sec-Fetch-Site": "cross-site", "Sec-Fetch-Mode": "no-cors"}
+"""What a browser adds to a form or ``fetch(..., {mode: "no-cors"})`` posted by a foreign page."""
+
+
+def _cross_site_requests(c: TestClient, headers: dict[str, str]) -> list[Any]:
+    """The simple (preflight-free) requests a foreign page can make a browser send."""
+    rid = c.post("/api/runs", json={"duration_s": 60}).json()["id"]
+    bid = c.post("/api/batches", json={"base": {"duration_s": 60}, "sweep": {"seed": [1]}})
+    bid = bid.json()["id"]
+    fm = c.get("/api/flowmaps").json()[0]["id"]
+    before = snapshot(c)
+    answers = [
+        c.post(
+            "/api/flowmaps",
+            files={"file": ("x.csv", DEFAULT_CSV)},
+            data={"name": "planted"},
+            headers=headers,
+        ),
+        c.post(
+            f"/api/runs/{rid}/cancel",
+            content=b"a=1",
+            headers={**headers, "Content-Type": "application/x-www-form-urlencoded"},
+        ),
+        c.post(
+            f"/api/batches/{bid}/cancel",
+            content=b"x",
+            headers={**headers, "Content-Type": "text/plain"},
+        ),
+        c.post(
+            "/api/runs",
+            content=b'{"duration_s": 1}',
+            headers={**headers, "Content-Type": "text/plain"},
+        ),
+        c.delete(f"/api/flowmaps/{fm}", headers=headers),
+        c.delete(f"/api/runs/{rid}", headers=headers),
+    ]
+    assert snapshot(c) == before  # nothing stored, nothing cancelled, nothing deleted
+    for rec in before["runs"]:
+        assert rec["status"] in ("queued", "running")
+    for r in (c.post(f"/api/runs/{rid}/cancel"), c.post(f"/api/batches/{bid}/cancel")):
+        assert r.status_code in (202, 409)
+    return answers
+
+
+@pytest.mark.parametrize("token", [None, TOKEN], ids=["no-token", "token"])
+@pytest.mark.parametrize(
+    "headers",
+    [
+        BROWSER_CROSS_SITE,
+        {"Origin": EVIL},  # an older browser: Origin only
+        {"Sec-Fetch-Site": "cross-site"},  # a browser that hides the Origin
+        {"Sec-Fetch-Site": "same-site", "Origin": "http://localhost:9999"},  # another port
+        {"Origin": "null", "Sec-Fetch-Site": "cross-site"},  # a sandboxed frame or file://
+    ],
+    ids=["fetch-metadata", "origin", "sec-fetch-only", "same-site", "null-origin"],
+)
+def test_cross_site_writes_are_refused(
+    tmp_path: Path, token: str | None, headers: dict[str, str]
+) -> None:
+    with app_client(tmp_path, api_token=token, workers=1) as c:
+        owner = {"Authorization": f"Bearer {TOKEN}"} if token else {}
+        c.headers.update(owner)  # the owner's own client (not a browser) may write
+        answers = _cross_site_requests(c, headers)
+        for r in answers:
+            assert r.status_code == 403, (r.request.method, r.request.url, r.text)
+            assert "cross-site request refused" in r.json()["detail"]
+
+
+def test_cross_site_refusal_comes_before_the_token_and_the_body(guarded: TestClient) -> None:
+    huge = b"#" * (3 * 1024 * 1024)
+    r = guarded.post(
+        "/api/flowmaps", files={"file": ("huge.csv", huge)}, headers=BROWSER_CROSS_SITE
+    )
+    assert r.status_code == 403
+
+
+def test_same_origin_pages_and_plain_clients_write(tmp_path: Path) -> None:
+    with app_client(tmp_path) as c:
+        own = {"Origin": "http://testserver", "Sec-Fetch-Site": "same-origin"}
+        assert (
+            c.post("/api/flowmaps", files={"file": ("a.csv", DEFAULT_CSV)}, headers=own).status_code
+            == 201
+        )
+        explicit_port = {"Origin": "http://testserver:80"}
+        assert c.post("/api/runs", json={"duration_s": 0.5}, headers=explicit_port).status_code in (
+            202,
+        )
+        typed = {"Sec-Fetch-Site": "none"}  # the user typed or bookmarked the URL
+        assert c.post("/api/runs", json={"duration_s": 0.5}, headers=typed).status_code == 202
+        assert c.post("/api/runs", json={"duration_s": 0.5}).status_code == 202  # curl, httpx
+        # reads stay open to every origin (CORS decides what a foreign page may see)
+        assert c.get("/api/runs", headers=BROWSER_CROSS_SITE).status_code == 200
+
+
+def test_configured_cors_origins_may_write(tmp_path: Path) -> None:
+    with app_client(tmp_path, cors_origins="https://lab.example") as c:
+        lab = {"Origin": "https://lab.example", "Sec-Fetch-Site": "cross-site"}
+        assert c.post("/api/runs", json={"duration_s": 0.5}, headers=lab).status_code == 202
+        assert c.post("/api/runs", json=SHORT, headers=BROWSER_CROSS_SITE).status_code == 403
+
+
+def test_openapi_documents_the_403(client: TestClient) -> None:
+    doc = client.get("/openapi.json").json()
+    assert "403" in doc["paths"]["/api/runs"]["post"]["responses"]
+    assert "403" not in doc["paths"]["/api/runs"]["get"]["responses"]
+
+
 # -------------------------------------------------------------------------------- CORS
 
 
