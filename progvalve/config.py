@@ -22,6 +22,24 @@ from progvalve.trajectory import TrajectoryParams
 from progvalve.valves import N_VALVES, ValveError
 
 ControllerKind = Literal["arc", "drc", "pid"]
+SEED_MAX = 2**63 - 1
+"""Largest seed: numpy's generators take any integer >= 0, a 64-bit signed store holds this."""
+INT_FIELD_MAX = 2**63 - 1
+"""No integer of a config may exceed what a 64-bit signed integer (SQLite, numpy) holds."""
+SENSOR_NOISE_MAX = {"sensor_noise_q_rad": 1.0, "sensor_noise_p_pa": 1.0e8}
+"""Largest measurement-noise standard deviations: 1 rad is beyond the joint's whole range and
+1e8 Pa (1000 bar) beyond any chamber pressure, so larger values describe no sensor."""
+TRAJECTORY_RANGES: dict[str, tuple[float, float]] = {
+    "q_start_rad": (-math.pi, math.pi),
+    "q_end_rad": (-math.pi, math.pi),
+    "v_max_rad_s": (1.0e-3, 100.0),
+    "a_max_rad_s2": (1.0e-3, 1.0e4),
+    "jerk_max_rad_s3": (1.0e-3, 1.0e6),
+    "dwell_s": (0.0, 3600.0),
+    "hold_s": (0.0, 3600.0),
+}
+"""Ranges of the reference trajectory's parameters (docs/model/trajectory.md): beyond them the
+jerk-limited move's timing overflows or a move outlasts any run."""
 ModesSetting = Literal["auto", "standard"]
 
 
@@ -209,13 +227,25 @@ class RunConfig:
             raise ConfigError(
                 "q0_offset_rad", f"must be within ±0.5 rad, got {self.q0_offset_rad!r}"
             )
-        for name in ("sensor_noise_q_rad", "sensor_noise_p_pa"):
-            if not getattr(self, name) >= 0.0:
-                raise ConfigError(name, f"must be >= 0, got {getattr(self, name)!r}")
+        for name, most in SENSOR_NOISE_MAX.items():
+            if not 0.0 <= getattr(self, name) <= most:
+                raise ConfigError(name, f"must be in [0, {most:g}], got {getattr(self, name)!r}")
         if not 1.0e-4 <= self.dt_control_s <= 1.0e-2:
             raise ConfigError(
                 "dt_control_s", f"must be in [1e-4, 1e-2] s, got {self.dt_control_s!r}"
             )
+        if self.duration_s < self.dt_control_s:
+            raise ConfigError(
+                "duration_s",
+                f"must last at least one control sample (dt_control_s = {self.dt_control_s:g} s), "
+                f"got {self.duration_s!r}",
+            )
+        if not isinstance(self.seed, int) or not 0 <= self.seed <= SEED_MAX:
+            raise ConfigError("seed", f"must be an integer in 0 … 2**63 - 1, got {self.seed!r}")
+        for name, (lo, hi) in TRAJECTORY_RANGES.items():
+            v = getattr(self.trajectory, name)
+            if not lo <= v <= hi:
+                raise ConfigError(f"trajectory.{name}", f"must be in [{lo:g}, {hi:g}], got {v!r}")
         if not 1 <= self.plant_substeps <= 1000:
             raise ConfigError("plant_substeps", f"must be in 1 … 1000, got {self.plant_substeps!r}")
         if not 1 <= self.log_every <= 10_000:
@@ -287,8 +317,11 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
             if isinstance(value, float) and value.is_integer():
-                return int(value)
-            raise ConfigError(path, f"must be an integer, got {value!r}")
+                value = int(value)
+            else:
+                raise ConfigError(path, f"must be an integer, got {value!r}")
+        if not -INT_FIELD_MAX - 1 <= value <= INT_FIELD_MAX:
+            raise ConfigError(path, f"must fit in a 64-bit signed integer, got {value!r}")
         return value
     if tp is str:
         if not isinstance(value, str):

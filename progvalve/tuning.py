@@ -26,11 +26,18 @@ from typing import Any
 import numpy as np
 
 from progvalve.config import Adaptation, Gains, RunConfig
+from progvalve.errors import ConfigError
 from progvalve.flowmap import FlowMap
 from progvalve.sim import Engine, SimResult, simulate
 
 FAILED_COST = 1.0e3
 PARAMS = ("k1", "k2", "k3", "kp", "eps", "gamma")
+MIN_MAX_FACTOR = 1.01
+"""Narrowest search: each parameter within ×/÷ this of its default (a narrower box is no search)."""
+MAX_MAX_FACTOR = 100.0
+MIN_MOTION_S = 0.5
+"""A scenario must run this long past its initial hold: a cost of a boom at rest is 0 at any
+gains, so there is nothing to compare or tune."""
 
 
 @dataclass(frozen=True)
@@ -56,8 +63,49 @@ class TuningResult:
 
     @property
     def improvement(self) -> float:
-        """Relative cost reduction against the default gains (0.25 = 25 % lower)."""
+        """Relative cost reduction against the default gains (0.25 = 25 % lower; 0 when the
+        default cost is already 0)."""
+        if self.default_cost == 0.0:
+            return 0.0
         return 1.0 - self.cost / self.default_cost
+
+
+def check_tuning(
+    scenario: RunConfig | None, weights: CostWeights | None, max_factor: float
+) -> None:
+    """Refuse a tuning request that :func:`tune` could not carry out meaningfully.
+
+    Raises :class:`ConfigError` naming ``max_factor``, ``weights`` or ``scenario.<field>``:
+    the gain box narrower than :data:`MIN_MAX_FACTOR` or wider than :data:`MAX_MAX_FACTOR`,
+    all weights 0 (every gain costs the same), or a scenario whose reference does not move
+    for :data:`MIN_MOTION_S` after its hold (its cost is 0 at any gains). ``None`` skips the
+    check of that part.
+    """
+    if not (math.isfinite(max_factor) and MIN_MAX_FACTOR <= max_factor <= MAX_MAX_FACTOR):
+        raise ConfigError(
+            "max_factor",
+            f"must be in [{MIN_MAX_FACTOR:g}, {MAX_MAX_FACTOR:g}], got {max_factor!r}",
+        )
+    if weights is not None:
+        values = (weights.tracking, weights.energy, weights.chatter)
+        if not all(math.isfinite(v) and v >= 0.0 for v in values):
+            raise ConfigError("weights", f"must be finite and >= 0, got {values!r}")
+        if not any(v > 0.0 for v in values):
+            raise ConfigError("weights", "at least one weight must be > 0; all are 0")
+    if scenario is not None:
+        traj = scenario.trajectory
+        if traj.q_end_rad == traj.q_start_rad:
+            raise ConfigError(
+                "scenario.trajectory.q_end_rad",
+                "must differ from q_start_rad: a boom at rest costs the same at any gains",
+            )
+        shortest = traj.hold_s + MIN_MOTION_S
+        if scenario.duration_s < shortest:
+            raise ConfigError(
+                "scenario.duration_s",
+                f"must be at least {shortest:g} s (the {traj.hold_s:g} s hold and "
+                f"{MIN_MOTION_S:g} s of motion), got {scenario.duration_s!r}",
+            )
 
 
 def chatter_pct_s(series: dict[str, np.ndarray]) -> float:

@@ -17,6 +17,8 @@ unparsable body (FastAPI 400)   422     ``[{loc: ["body"], msg, type: "body_pars
 ``StorageError``                503     the store cannot be written or read (read-only data
                                         dir, I/O error, locked); 507 when the disk is full
 405 (a method a path lacks)     405     ``Allow`` lists every method of the path
+any other exception             500     ``"internal error (ValueError) on POST /api/...; it
+                                        was logged"``: JSON, and the connection stays open
 ==============================  ======  ======================================================
 
 A missing or wrong API token gets 401 before any handler runs (:mod:`server.security`).
@@ -38,6 +40,7 @@ from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from progvalve.errors import ConfigError, FlowMapError, ProgvalveError
 from server.exceptions import (
@@ -181,8 +184,53 @@ def _documented_methods(app: FastAPI, path: str) -> set[str]:
 _HTTP_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
 
 
+class InternalErrorGuard:
+    """ASGI middleware answering an exception that no handler took with a JSON 500.
+
+    Starlette's own last-resort handler re-raises after answering, and the server then closes
+    the kept-alive connection; here the exception is logged and ends with the response, so
+    the client's next request on the same connection is served. An exception after the
+    response has started (a stream) cannot be answered any more and goes on to the server.
+    """
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        started = False
+
+        async def watched(message: Message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, receive, watched)
+        except Exception as exc:
+            if started:
+                raise
+            method, path = scope.get("method", "?"), scope.get("path", "?")
+            log.exception("internal error on %s %s", method, path)
+            response = JSONResponse(
+                status_code=500,
+                content={
+                    "detail": f"internal error ({type(exc).__name__}) on {method} {path}; "
+                    "it was logged"
+                },
+            )
+            await response(scope, receive, send)
+
+
 def install_error_handlers(app: FastAPI) -> None:
-    """Register every mapping of the table above on ``app``."""
+    """Register every mapping of the table above on ``app``.
+
+    Call it after the other middleware: the JSON 500 then covers them too.
+    """
+    app.add_middleware(InternalErrorGuard)
     app.add_exception_handler(ConfigError, _config_error)
     app.add_exception_handler(FlowMapError, _flowmap_error)
     app.add_exception_handler(ProgvalveError, _progvalve_error)
@@ -202,6 +250,7 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     413: {"description": "Upload over the size limit"},
     422: {"description": "Invalid input; detail names the field, or the CSV line and column"},
     429: {"description": "Too many runs queued; retry later (Retry-After)"},
+    500: {"description": "An internal error (logged); the request changed nothing"},
     503: {"description": "The store is unavailable (read-only, I/O error or locked)"},
     507: {"description": "The disk of the store is full; nothing was stored"},
 }

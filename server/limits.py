@@ -11,9 +11,11 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 class BodySizeLimit:
     """Refuse request bodies over ``max_body_bytes`` with 413.
 
-    A declared ``Content-Length`` over the limit is refused before the body is read; a body
-    that streams past the limit raises an ``HTTPException(413)`` from ``receive``, which the
-    app's exception handling turns into the same JSON response.
+    A declared ``Content-Length`` over the limit is refused before the body is read. A body
+    without one (``Transfer-Encoding: chunked``) is counted as it arrives: past the limit,
+    ``receive`` raises ``HTTPException(413)``, and whatever the app answers then (the form
+    parser turns the error into a 400) is replaced by the 413, so the client learns that the
+    size was the problem.
     """
 
     def __init__(self, app: ASGIApp, max_body_bytes: int) -> None:
@@ -33,14 +35,29 @@ class BodySizeLimit:
             await response(scope, receive, send)
             return
         total = 0
+        too_large: str | None = None
+        replaced = False
 
         async def limited() -> Message:
-            nonlocal total
+            nonlocal total, too_large
             message = await receive()
             if message["type"] == "http.request":
                 total += len(message.get("body", b""))
                 if total > self.max_body_bytes:
-                    raise HTTPException(413, self._detail(f"more than {total}"))
+                    too_large = self._detail(f"more than {total}")
+                    raise HTTPException(413, too_large)
             return message
 
-        await self.app(scope, limited, send)
+        async def answer(message: Message) -> None:
+            nonlocal replaced
+            if too_large is None:
+                await send(message)
+                return
+            if message["type"] == "http.response.start":
+                replaced = True
+                response = JSONResponse({"detail": too_large}, status_code=413)
+                await response(scope, receive, send)
+            elif not replaced:  # pragma: no cover - the response began before the overflow
+                await send(message)
+
+        await self.app(scope, limited, answer)

@@ -7,15 +7,21 @@ tracking error, supply energy and command chattering, in a background thread of 
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Query
 from pydantic import BaseModel, Field
 
+from progvalve import RunConfig
+from progvalve.errors import ConfigError
+from progvalve.tuning import MAX_MAX_FACTOR, MIN_MAX_FACTOR, CostWeights, check_tuning
 from server import analysis
 from server.deps import RepoDep, SettingsDep
 from server.error_responses import responses
+from server.exceptions import InvalidInputError
 from server.routers.calibrations import JobCreated
+from server.sweeps import field_loc
 
 router = APIRouter(prefix="/tunings", tags=["tunings"])
 StoreDep = Annotated[analysis.AnalysisStore, Depends(analysis.get_store)]
@@ -28,7 +34,11 @@ class TuningIn(BaseModel):
     )
     max_evals: int = Field(40, ge=1, le=200, description="Most simulations of the search.")
     max_factor: float = Field(
-        4.0, gt=1.0, le=100.0, allow_inf_nan=False, description="Gain bounds: default ×/÷ this."
+        4.0,
+        ge=MIN_MAX_FACTOR,
+        le=MAX_MAX_FACTOR,
+        allow_inf_nan=False,
+        description="Gain bounds: default ×/÷ this.",
     )
     validate_on: dict[str, Any] | None = Field(
         None, description="A second run config on which the tuned gains are checked."
@@ -45,6 +55,7 @@ class TuningIn(BaseModel):
 def create_tuning(
     body: TuningIn, repo: RepoDep, store: StoreDep, settings: SettingsDep
 ) -> JobCreated:
+    _check_request(body)
     out = analysis.create_tuning(
         store,
         repo,
@@ -56,6 +67,27 @@ def create_tuning(
         max_duration_s=settings.max_duration_s,
     )
     return JobCreated(**out)
+
+
+def _check_request(body: TuningIn) -> None:
+    """422 for a request the search could not carry out (see :func:`check_tuning`).
+
+    A scenario or weights that do not parse are left to :func:`analysis.create_tuning`,
+    which names their field.
+    """
+    try:
+        scenario: RunConfig | None = RunConfig.from_dict(body.scenario)
+    except ConfigError:
+        scenario = None
+    known = {f.name for f in dataclasses.fields(CostWeights)}
+    raw = body.weights or {}
+    weights = CostWeights(**raw) if set(raw) <= known else None
+    try:
+        check_tuning(scenario, weights, body.max_factor)
+    except ConfigError as exc:
+        raise InvalidInputError(
+            ("body", *field_loc(exc.field)), exc.message, field=exc.field
+        ) from None
 
 
 @router.get("", summary="List tunings, newest first")

@@ -243,3 +243,109 @@ def test_batch_too_large(client: TestClient) -> None:
     assert snapshot(client) == before
     r = client.post("/api/batches", json={"sweep": {"payload_kg": "abc"}})
     assert r.status_code == 422
+
+
+# ------------------------------------------- values the engine or the store would refuse
+
+BIG = 2**63
+ENGINE_REFUSED: list[tuple[dict[str, Any], str]] = [
+    ({"seed": -1}, "seed"),
+    ({"seed": BIG}, "seed"),
+    ({"seed": -BIG - 1}, "seed"),
+    ({"seed": 10**30}, "seed"),
+    ({"seed": 1e308}, "seed"),
+    ({"plant_substeps": 1e308}, "plant_substeps"),
+    ({"log_every": -BIG - 1}, "log_every"),
+    ({"sensor_noise_q_rad": 1e308}, "sensor_noise_q_rad"),
+    ({"sensor_noise_p_pa": 1e308}, "sensor_noise_p_pa"),
+    ({"duration_s": 0.0005}, "duration_s"),
+    ({"duration_s": 0.004, "dt_control_s": 0.005}, "duration_s"),
+    ({"trajectory": {"a_max_rad_s2": 5e-324}}, "trajectory.a_max_rad_s2"),
+    ({"trajectory": {"jerk_max_rad_s3": 1e308}}, "trajectory.jerk_max_rad_s3"),
+    ({"trajectory": {"q_end_rad": 1e308}}, "trajectory.q_end_rad"),
+]
+
+
+@pytest.mark.parametrize(("config", "field"), ENGINE_REFUSED)
+def test_values_the_engine_or_store_would_refuse_get_422(
+    client: TestClient, config: dict[str, Any], field: str
+) -> None:
+    before = snapshot(client)
+    item = only_error(client.post("/api/runs", json=config))
+    assert item["field"] == field and item["type"] == "config_error", item
+    r = client.post("/api/batches", json={"base": config, "sweep": {"payload_kg": [0]}})
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"][0]["field"] == field
+    if "." not in field:  # the same value as one of a sweep's values
+        base = {k: v for k, v in config.items() if k != field}
+        r = client.post("/api/batches", json={"base": base, "sweep": {field: [config[field]]}})
+        assert r.status_code == 422, r.text
+        assert r.json()["detail"][0]["loc"] == ["body", "sweep", field]
+    assert snapshot(client) == before
+
+
+def test_largest_seed_is_accepted(client: TestClient) -> None:
+    r = client.post("/api/runs", json={"duration_s": 0.01, "seed": BIG - 1})
+    assert r.status_code == 202, r.text
+    assert client.get(f"/api/runs/{r.json()['id']}").json()["provenance"]["seed"] == BIG - 1
+    assert client.post(f"/api/runs/{r.json()['id']}/cancel").status_code in (202, 409)
+
+
+@pytest.mark.parametrize(
+    ("body", "loc"),
+    [
+        ({"scenario": {"duration_s": 0.2}}, ["body", "scenario", "duration_s"]),
+        (
+            {"scenario": {"duration_s": 2, "trajectory": {"hold_s": 1.8}}},
+            ["body", "scenario", "duration_s"],
+        ),
+        (
+            {"scenario": {"duration_s": 2, "trajectory": {"q_end_rad": -0.3}}},
+            ["body", "scenario", "trajectory", "q_end_rad"],
+        ),
+        ({"weights": {"tracking": 0, "energy": 0, "chatter": 0}}, ["body", "weights"]),
+        ({"max_factor": 1.0000000000000002}, ["body", "max_factor"]),
+        ({"max_factor": 1e308}, ["body", "max_factor"]),
+        ({"max_evals": 2**63}, ["body", "max_evals"]),
+    ],
+)
+def test_tunings_the_search_could_not_carry_out_get_422(
+    client: TestClient, body: dict[str, Any], loc: list[Any] | None
+) -> None:
+    before = client.get("/api/tunings").json()
+    r = client.post("/api/tunings", json={"scenario": {"duration_s": 2}, **body})
+    assert r.status_code == 422, r.text
+    if loc is not None:
+        assert r.json()["detail"][0]["loc"] == loc
+    assert client.get("/api/tunings").json() == before
+
+
+def test_tuning_with_an_infinite_weight_gets_422(client: TestClient) -> None:
+    body = b'{"scenario": {"duration_s": 2}, "weights": {"tracking": 1e999}}'
+    r = client.post("/api/tunings", content=body, headers={"Content-Type": "application/json"})
+    assert r.status_code == 422, r.text
+    assert r.json()["detail"][0]["loc"][:2] == ["body", "weights"]
+
+
+def test_chunked_upload_over_the_limit_gets_413(client: TestClient) -> None:
+    before = snapshot(client)
+    boundary = "b0undary"
+    head = (
+        f'--{boundary}\r\nContent-Disposition: form-data; name="file"; filename="big.csv"\r\n'
+        "Content-Type: text/csv\r\n\r\n"
+    ).encode()
+
+    def chunks() -> Any:  # a generator body: sent chunked, with no Content-Length
+        yield head
+        for _ in range(10):  # 10 MB
+            yield b"#" * (1024 * 1024)
+        yield f"\r\n--{boundary}--\r\n".encode()
+
+    r = client.post(
+        "/api/flowmaps",
+        content=chunks(),
+        headers={"Content-Type": f"multipart/form-data; boundary={boundary}"},
+    )
+    assert r.status_code == 413, r.text
+    assert "over the limit" in r.json()["detail"]
+    assert snapshot(client) == before
