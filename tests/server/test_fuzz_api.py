@@ -8,6 +8,9 @@ are random strings, and for half of the requests the id of a stored map, run or 
 operations also run on real records. Runs are real simulations cut to 0.05 s
 (:func:`tests.server.jobtargets.quick_job`).
 
+Integers the document leaves unbounded (the run config's ``seed``, ``log_every``, ...) are
+generated within ±2**80, beyond what 64 bits hold, negative ones included.
+
 Checks that compare the run config's value ranges with the schema (``positive_data_acceptance``,
 ``negative_data_rejection``) are left out: the schema gives types and defaults, and
 ``RunConfig.from_dict`` owns the ranges (its 422 names the field).
@@ -15,7 +18,10 @@ Checks that compare the run config's value ranges with the schema (``positive_da
 
 from __future__ import annotations
 
+import copy
 import itertools
+import json
+import math
 import os
 import re
 import time
@@ -30,8 +36,16 @@ from hypothesis import strategies as st
 from schemathesis import GenerationMode, checks
 from schemathesis.python import asgi as schemathesis_asgi
 
+import progvalve
+from progvalve import RunConfig
+from progvalve.errors import ConfigError
+from progvalve.tuning import CostWeights, check_tuning, tune
+from server import services
 from server.config import Settings
+from server.exceptions import InvalidInputError
+from server.jsonsafe import finite
 from server.main import create_app
+from server.worker import JobSpec, run_job
 from tests.server.conftest import DEFAULT_CSV, make_settings
 from tests.server.jobtargets import quick_job
 
@@ -87,11 +101,32 @@ def api_schema(tmp_path_factory: pytest.TempPathFactory) -> Iterator[schemathesi
     # schemathesis starts (and at the end stops) the app's lifespan itself; the 3D scene is
     # on, so its endpoints answer rather than 503
     app = create_app(make_settings(data_dir), job_target=quick_job)
-    loaded = schemathesis.openapi.from_asgi("/openapi.json", app)
+    loaded = schemathesis.openapi.from_dict(with_wide_integers(copy.deepcopy(app.openapi())))
+    loaded.app = app
+    loaded.location = "/openapi.json"
     try:
         yield loaded
     finally:
         schemathesis_asgi.shutdown_lifespans()
+
+
+WIDE_INTEGER = 2**80
+"""Bounds given to integers the document leaves unbounded (seed, log_every, ...), so that the
+generated requests include integers beyond 64 bits, negative ones and the 2**63 edges."""
+
+
+def with_wide_integers(node: Any) -> Any:
+    """The OpenAPI document with ±2**80 bounds on every unbounded integer schema."""
+    if isinstance(node, dict):
+        bounded = {"minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum"} & node.keys()
+        if node.get("type") == "integer" and not bounded:
+            node["minimum"], node["maximum"] = -WIDE_INTEGER, WIDE_INTEGER
+        for value in node.values():
+            with_wide_integers(value)
+    elif isinstance(node, list):
+        for value in node:
+            with_wide_integers(value)
+    return node
 
 
 def _with_real_ids(case: schemathesis.Case[Any]) -> None:
@@ -152,3 +187,121 @@ def test_methods_a_path_lacks_get_405_with_the_right_allow(
                 allowed = {m.strip() for m in r.headers["allow"].split(",")}
                 assert documented <= allowed <= documented | {"HEAD"}, (method, path, allowed)
                 assert r.json() == {"detail": "Method Not Allowed"}
+
+
+# ------------------------------------------- accepted configs run, or fail for a physical reason
+
+_DEFAULT_CONFIG = RunConfig().to_dict()
+
+
+def _leaf_paths(value: Any, prefix: str = "") -> list[str]:
+    if isinstance(value, dict):
+        return [p for k, v in value.items() for p in _leaf_paths(v, f"{prefix}{k}.")]
+    if isinstance(value, list):
+        return [p for i, v in enumerate(value) for p in _leaf_paths(v, f"{prefix[:-1]}[{i}].")]
+    return [prefix[:-1]] if isinstance(value, int | float) and not isinstance(value, bool) else []
+
+
+NUMERIC_PATHS = [p for p in _leaf_paths(_DEFAULT_CONFIG) if p != "duration_s"]
+EXTREME_NUMBERS = st.one_of(
+    st.integers(min_value=-(2**70), max_value=2**70),
+    st.floats(allow_nan=False, allow_infinity=False),
+    st.sampled_from([0, -1, 1, 2**63 - 1, 2**63, -(2**63), 1e-300, 5e-324, 1e308, -1e308]),
+    st.floats(min_value=-2.0, max_value=2.0),
+)
+"""Numbers a client may send: huge and negative integers, any finite float, small values."""
+
+
+@st.composite
+def short_configs(draw: st.DrawFn, max_fields: int = 4) -> dict[str, Any]:
+    """A run config of at most 0.03 s with up to ``max_fields`` numeric fields set to
+    arbitrary numbers."""
+    config: dict[str, Any] = {
+        "duration_s": draw(st.floats(min_value=0.0, max_value=0.03)),
+        "controller": draw(st.sampled_from(["arc", "drc", "pid"])),
+        "modes": draw(st.sampled_from(["auto", "standard"])),
+        "adaptation": {"flow_errors": draw(st.sampled_from(["lumped", "per_valve"]))},
+    }
+    for path in draw(st.lists(st.sampled_from(NUMERIC_PATHS), max_size=max_fields, unique=True)):
+        set_path(config, path, draw(EXTREME_NUMBERS))
+    return config
+
+
+def set_path(config: dict[str, Any], path: str, value: Any) -> None:
+    """Set ``a.b[2].c`` in a partial config, filling lists from the defaults."""
+    node: Any = config
+    default: Any = _DEFAULT_CONFIG
+    parts = re.findall(r"[^.\[\]]+|\[\d+\]", path)
+    for part, nxt in zip(parts, [*parts[1:], None], strict=True):
+        key: Any = int(part[1:-1]) if part.startswith("[") else part
+        default = default[key]
+        if nxt is None:
+            node[key] = value
+        else:
+            if isinstance(node, dict) and key not in node:
+                node[key] = copy.deepcopy(default) if isinstance(default, list) else {}
+            node = node[key]
+
+
+def _accepted(config: dict[str, Any]) -> RunConfig | None:
+    """The config if the API's validation accepts it (what ``POST /api/runs`` checks)."""
+    try:
+        cfg = services.parse_config(config)
+    except InvalidInputError:
+        return None
+    return cfg if cfg.duration_s <= Settings().max_duration_s else None
+
+
+@settings(max_examples=EXAMPLES * 8, deadline=None, database=None)
+@given(config=short_configs())
+def test_every_accepted_run_config_runs_or_fails_for_a_physical_reason(
+    config: dict[str, Any],
+) -> None:
+    cfg = _accepted(config)
+    if cfg is None:
+        return
+    spec = JobSpec(
+        run_id="run-prop",
+        config=cfg.to_dict(),
+        flowmap_csv=None,
+        flowmap_name="",
+        max_current_ma=None,
+        progress_interval_s=1.0,
+    )
+    result = run_job(spec)  # the worker's own code path
+    assert result.status in ("done", "failed"), result
+    assert not (result.error or "").startswith("simulation error"), (config, result.error)
+    json.dumps(finite(result.metrics), allow_nan=False)  # storable as it is reported
+
+
+@st.composite
+def tuning_requests(draw: st.DrawFn) -> dict[str, Any]:
+    scenario = draw(short_configs(max_fields=1))
+    scenario["duration_s"] = draw(st.floats(min_value=0.01, max_value=1.2))
+    scenario.setdefault("trajectory", {})["hold_s"] = draw(st.floats(0.0, 0.6))
+    weights = {
+        k: draw(st.one_of(st.just(0.0), st.floats(0.0, 1e6)))
+        for k in draw(st.lists(st.sampled_from(["tracking", "energy", "chatter"]), unique=True))
+    }
+    max_factor = draw(
+        st.one_of(*[st.floats(1.01, 8.0)] * 4, st.floats(0.5, 200.0), st.just(1.0000000000000002))
+    )
+    return {"scenario": scenario, "weights": weights, "max_factor": max_factor}
+
+
+@settings(max_examples=EXAMPLES, deadline=None, database=None)
+@given(request=tuning_requests())
+def test_every_accepted_tuning_runs_without_an_exception(request: dict[str, Any]) -> None:
+    cfg = _accepted(request["scenario"])
+    if cfg is None:
+        return
+    weights = CostWeights(**request["weights"])
+    try:
+        check_tuning(cfg, weights, request["max_factor"])
+    except ConfigError:
+        return
+    base = progvalve.simulate(cfg)
+    if base.status != "done":  # refused when it starts, with the reason: not a code error
+        return
+    res = tune(cfg, weights=weights, max_factor=request["max_factor"], max_evals=2)
+    assert math.isfinite(res.cost) and math.isfinite(res.improvement)
