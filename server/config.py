@@ -13,6 +13,7 @@ variable                       meaning
 ``PROGVALVE_MAX_QUEUED``       most queued runs; more gets 429 (default 10000)
 ``PROGVALVE_MAX_DURATION_S``   longest ``duration_s`` of a run at the API (default 600 s)
 ``PROGVALVE_MAX_BATCH_RUNS``   largest batch (default 1000, at most 10000)
+``PROGVALVE_MAX_LARGE_SERIES`` large series responses sent at once; more get 503 (default 2)
 ``PROGVALVE_SCENE``            start the viser 3D scene, served at ``/viser/`` (default true)
 ``PROGVALVE_SCENE_PORT``       local port of the viser server on 127.0.0.1 (default 0: free)
 =============================  ===============================================================
@@ -75,6 +76,13 @@ class Settings(BaseSettings):
         gt=0.0,
         le=3600.0,
         description="Longest simulated duration_s a run may ask for through the API (s).",
+    )
+    max_large_series: int = Field(
+        default=2,
+        ge=1,
+        le=64,
+        description="Large series responses (over 250,000 values) sent at once; one more "
+        "gets 503 with Retry-After.",
     )
     api_token: SecretStr | None = Field(
         default=None,

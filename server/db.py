@@ -76,6 +76,11 @@ MIGRATIONS: tuple[str, ...] = (
     CREATE INDEX runs_flowmap ON runs(flowmap_id, status);
     CREATE INDEX flowmaps_sha256 ON flowmaps(sha256);
     """,
+    # 3: the series' field names, written with the data, so that the size of a series
+    # response is known (fields x n_rows) before any data is read or decompressed
+    """
+    ALTER TABLE series ADD COLUMN fields_json TEXT  -- ["t_s", ...], or NULL: read the data
+    """,
 )
 """Migration ``i`` (0-based) brings the schema from version ``i`` to ``i + 1``."""
 

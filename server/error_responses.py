@@ -14,6 +14,7 @@ unparsable body (FastAPI 400)   422     ``[{loc: ["body"], msg, type: "body_pars
 ``ConflictError``               409     a sentence saying what clashes
 ``PayloadTooLargeError``        413     the size and the limit
 ``QueueFullError``              429     how many runs wait and the limit (``Retry-After``)
+``ServiceBusyError``            503     too many large responses at once (``Retry-After``)
 ``StorageError``                503     the store cannot be written or read (read-only data
                                         dir, I/O error, locked); 507 when the disk is full
 405 (a method a path lacks)     405     ``Allow`` lists every method of the path
@@ -49,6 +50,7 @@ from server.exceptions import (
     NotFoundError,
     PayloadTooLargeError,
     QueueFullError,
+    ServiceBusyError,
     StorageError,
 )
 from server.jsonsafe import finite
@@ -134,6 +136,15 @@ async def _queue_full(request: Request, exc: Exception) -> JSONResponse:
         status_code=429,
         content={"detail": str(exc)},
         headers={"Retry-After": str(QUEUE_RETRY_AFTER_S)},
+    )
+
+
+async def _busy(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, ServiceBusyError)
+    return JSONResponse(
+        status_code=503,
+        content={"detail": str(exc)},
+        headers={"Retry-After": str(exc.retry_after_s)},
     )
 
 
@@ -240,6 +251,7 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(ConflictError, _status(409))
     app.add_exception_handler(PayloadTooLargeError, _status(413))
     app.add_exception_handler(QueueFullError, _queue_full)
+    app.add_exception_handler(ServiceBusyError, _busy)
     app.add_exception_handler(StorageError, _storage)
     app.add_exception_handler(StarletteHTTPException, _http_exception)
 
@@ -251,7 +263,10 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
     422: {"description": "Invalid input; detail names the field, or the CSV line and column"},
     429: {"description": "Too many runs queued; retry later (Retry-After)"},
     500: {"description": "An internal error (logged); the request changed nothing"},
-    503: {"description": "The store is unavailable (read-only, I/O error or locked)"},
+    503: {
+        "description": "The store is unavailable (read-only, I/O error or locked), or the "
+        "server is busy sending large responses (Retry-After)"
+    },
     507: {"description": "The disk of the store is full; nothing was stored"},
 }
 

@@ -63,6 +63,15 @@ class QueueFullError(ServiceError):
     """Accepting the request would queue more runs than the limit allows (→ 429)."""
 
 
+class ServiceBusyError(ServiceError):
+    """The server is sending as many large responses as it allows at once (→ 503 with
+    ``Retry-After``)."""
+
+    def __init__(self, message: str, *, retry_after_s: int) -> None:
+        self.retry_after_s = retry_after_s
+        super().__init__(message)
+
+
 class StorageError(ServiceError):
     """The store cannot be read or written: disk full (→ 507), or read-only, failing or
     locked (→ 503). The transaction it interrupted was rolled back; nothing was half-written.

@@ -14,16 +14,18 @@ written whole or not at all.
 from __future__ import annotations
 
 import contextlib
+import io
 import json
 import os
 import shutil
 import sqlite3
 import threading
+import zipfile
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
-from typing import Any, Literal, Protocol
+from typing import Any, BinaryIO, Literal, Protocol
 
 from server import db
 from server.exceptions import ConflictError, NotFoundError, StorageError
@@ -105,6 +107,23 @@ class SeriesBlob:
 
 
 @dataclass(frozen=True)
+class SeriesInfo:
+    """What a stored series holds, known without reading its data: its fields in stored
+    order and its number of samples (each field is ``n_rows`` float64 values)."""
+
+    format: str
+    n_rows: int
+    fields: tuple[str, ...]
+
+
+def npz_fields(data: bytes | BinaryIO) -> tuple[str, ...]:
+    """Field names of an ``npz`` blob, from the archive's directory (nothing decompressed)."""
+    source = io.BytesIO(data) if isinstance(data, bytes) else data
+    with zipfile.ZipFile(source) as z:
+        return tuple(n.removesuffix(".npy") for n in z.namelist())
+
+
+@dataclass(frozen=True)
 class RunOutcome:
     """What a finished job reports back, to be stored with its run."""
 
@@ -152,6 +171,8 @@ class Repository(Protocol):
     def fail_running(self, error: str, run_ids: Sequence[str] | None = None) -> list[str]: ...
     def queued_runs(self) -> list[RunRecord]: ...
     def get_series(self, run_id: str) -> SeriesBlob | None: ...
+    def series_info(self, run_id: str) -> SeriesInfo | None: ...
+    def open_series(self, run_id: str) -> contextlib.AbstractContextManager[BinaryIO | None]: ...
 
     # batches
     def get_batch(self, batch_id: str) -> BatchRecord: ...
@@ -515,10 +536,11 @@ class SqliteRepository:
                 return False
             if outcome.series is not None:
                 s = outcome.series
+                fields = json.dumps(list(npz_fields(s.data))) if s.format == "npz" else None
                 c.execute(
-                    "INSERT OR REPLACE INTO series (run_id, format, n_rows, data) "
-                    "VALUES (?, ?, ?, ?)",
-                    (run_id, s.format, s.n_rows, s.data),
+                    "INSERT OR REPLACE INTO series (run_id, format, n_rows, data, fields_json) "
+                    "VALUES (?, ?, ?, ?, ?)",
+                    (run_id, s.format, s.n_rows, s.data, fields),
                 )
             return True
 
@@ -555,6 +577,50 @@ class SqliteRepository:
         r = rows[0]
         return SeriesBlob(str(r["format"]), int(r["n_rows"]), bytes(r["data"]))
 
+    def series_info(self, run_id: str) -> SeriesInfo | None:
+        """The series' fields and length from their metadata (the data is read only for a
+        series stored before the metadata existed, and then only its directory)."""
+        rows = self._query(
+            "SELECT format, n_rows, fields_json FROM series WHERE run_id = ?", (run_id,)
+        )
+        if not rows:
+            return None
+        r = rows[0]
+        if r["fields_json"] is not None:
+            fields = tuple(str(f) for f in json.loads(r["fields_json"]))
+        else:
+            with self.open_series(run_id) as blob:
+                fields = () if blob is None else npz_fields(blob)
+        return SeriesInfo(str(r["format"]), int(r["n_rows"]), fields)
+
+    @contextmanager
+    def open_series(self, run_id: str) -> Iterator[BinaryIO | None]:
+        """The stored series data as a read-only file (None without a series), read in place.
+
+        A connection of its own holds one read snapshot for as long as the file is open, so
+        a long response neither loads the whole blob into memory nor sees it change.
+        """
+        try:
+            conn = db.open_connection(self._url)
+        except (sqlite3.Error, OSError) as exc:
+            if not _is_storage_failure(exc):
+                raise
+            raise storage_error(exc, "cannot open the store") from exc
+        try:
+            conn.execute("BEGIN")
+            row = conn.execute("SELECT rowid FROM series WHERE run_id = ?", (run_id,)).fetchone()
+            if row is None:
+                yield None
+                return
+            with conn.blobopen("series", "data", int(row[0]), readonly=True) as blob:
+                yield io.BufferedReader(_BlobFile(blob), buffer_size=256 * 1024)
+        except sqlite3.Error as exc:
+            if not _is_storage_failure(exc):
+                raise
+            raise storage_error(exc, "cannot read the store") from exc
+        finally:
+            conn.close()
+
     # --------------------------------------------------------------------------- batches
 
     def get_batch(self, batch_id: str) -> BatchRecord:
@@ -585,6 +651,31 @@ class SqliteRepository:
         for r in rows:
             out[str(r["batch_id"])][str(r["status"])] = int(r["n"])
         return out
+
+
+class _BlobFile(io.RawIOBase):
+    """A read-only, seekable file over an open SQLite blob (what ``zipfile`` needs)."""
+
+    def __init__(self, blob: sqlite3.Blob) -> None:
+        self._blob = blob
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def readinto(self, buffer: Any) -> int:
+        data = self._blob.read(len(buffer))
+        buffer[: len(data)] = data
+        return len(data)
+
+    def seek(self, offset: int, whence: int = os.SEEK_SET) -> int:
+        self._blob.seek(offset, whence)
+        return self._blob.tell()
+
+    def tell(self) -> int:
+        return self._blob.tell()
 
 
 def _flowmap(r: sqlite3.Row) -> FlowMapRecord:

@@ -15,19 +15,19 @@ server stops, open streams close without ``end`` (an ``EventSource`` reconnects 
 from __future__ import annotations
 
 import asyncio
-import io
-from collections.abc import AsyncIterable, AsyncIterator, Callable
+from collections.abc import AsyncIterable, AsyncIterator, Callable, Generator
 from typing import Annotated, Any
 
-import numpy as np
-from fastapi import APIRouter, Body, Depends, Query, Response
+from fastapi import APIRouter, Body, Depends, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import StreamingResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
-from server import services
+from server import series_stream, services
+from server.config import Settings
 from server.deps import HubDep, RepoDep, RunnerDep, SettingsDep
 from server.error_responses import responses
-from server.exceptions import ConflictError, InvalidInputError, NotFoundError
+from server.exceptions import ConflictError, NotFoundError
 from server.jobs import EventHub, end_event
 from server.schemas import (
     RUN_EXAMPLES,
@@ -41,7 +41,6 @@ from server.schemas import (
 )
 from server.security import content_disposition
 from server.storage import Repository, RunRecord, RunStatus
-from server.worker import load_series, series_names
 
 router = APIRouter(prefix="/runs", tags=["runs"])
 
@@ -138,44 +137,6 @@ def cancel_run(run: RunDep, repo: RepoDep, runner: RunnerDep) -> RunOut:
     return run_out(current, runner.live(run.id))
 
 
-MAX_SERIES_VALUES = 5_000_000
-"""Largest series response (values); longer runs need ``every`` or ``fields``."""
-
-
-def _series(run: RunRecord, repo: RepoDep, fields: str | None, every: int) -> dict[str, np.ndarray]:
-    if not run.finished:
-        raise ConflictError(f"run {run.id!r} is {run.status}; its series are stored when it ends")
-    blob = repo.get_series(run.id)
-    if blob is None:
-        raise NotFoundError("series of run", run.id)
-    stored = series_names(blob.data)
-    if fields is None or not fields.strip():
-        names = stored
-    else:
-        names = [f.strip() for f in fields.split(",") if f.strip()]
-        for name in names:
-            if name not in stored:
-                raise InvalidInputError(
-                    ("query", "fields"), f"unknown series {name!r}; known: {', '.join(stored)}"
-                )
-    n_values = len(names) * -(-blob.n_rows // every)
-    if n_values > MAX_SERIES_VALUES:
-        need = -(-blob.n_rows * len(names) // MAX_SERIES_VALUES)
-        raise InvalidInputError(
-            ("query", "every"),
-            f"{n_values} values requested, more than {MAX_SERIES_VALUES}; "
-            f"use every >= {need} or fewer fields",
-        )
-    return {name: values[::every] for name, values in load_series(blob.data, names).items()}
-
-
-def _column(values: np.ndarray) -> list[float | None]:
-    if bool(np.isfinite(values).all()):
-        out: list[float | None] = values.tolist()
-        return out
-    return [float(v) if np.isfinite(v) else None for v in values]
-
-
 FieldsQuery = Annotated[
     str | None,
     Query(
@@ -183,25 +144,54 @@ FieldsQuery = Annotated[
     ),
 ]
 EveryQuery = Annotated[int, Query(ge=1, le=1_000_000, description="Keep every n-th sample.")]
+SERIES_NOTE = (
+    " Sized from the stored metadata first: more than 5,000,000 values get 422 before any "
+    "data is read. The response is streamed one series at a time; a large one (over "
+    "250,000 values) gets 503 with `Retry-After` while the server already sends as many as "
+    "`PROGVALVE_MAX_LARGE_SERIES` allows."
+)
+
+
+async def _series_response(
+    request: Request,
+    run: RunRecord,
+    repo: Repository,
+    settings: Settings,
+    fields: str | None,
+    every: int,
+    produce: Callable[[Repository, series_stream.SeriesRequest], Generator[bytes, None, None]],
+    media_type: str,
+    headers: dict[str, str] | None = None,
+) -> StreamingResponse:
+    req = await run_in_threadpool(series_stream.check_request, run, repo, fields, every)
+    on_end: list[Callable[[], None]] = []
+    if req.n_values > series_stream.LARGE_SERIES_VALUES:
+        state = request.app.state
+        if getattr(state, "series_slots", None) is None:
+            state.series_slots = series_stream.ResponseSlots(settings.max_large_series)
+        on_end += [state.series_slots.take(), series_stream.release_memory]
+    return StreamingResponse(
+        series_stream.stream(produce(repo, req), on_end), media_type=media_type, headers=headers
+    )
 
 
 @router.get(
     "/{run_id}/series",
     response_model=SeriesOut,
-    responses=responses(404, 409, 422),
+    responses=responses(404, 409, 422, 503),
     summary="Logged series as JSON columns",
+    description="Columns of the logged series (SI units in the names)." + SERIES_NOTE,
 )
-def get_series(
-    run: RunDep, repo: RepoDep, fields: FieldsQuery = None, every: EveryQuery = 1
-) -> SeriesOut:
-    cols = _series(run, repo, fields, every)
-    length = len(next(iter(cols.values()))) if cols else 0
-    return SeriesOut(
-        id=run.id,
-        every=every,
-        length=length,
-        fields=list(cols),
-        columns={k: _column(v) for k, v in cols.items()},
+async def get_series(
+    request: Request,
+    run: RunDep,
+    repo: RepoDep,
+    settings: SettingsDep,
+    fields: FieldsQuery = None,
+    every: EveryQuery = 1,
+) -> StreamingResponse:
+    return await _series_response(
+        request, run, repo, settings, fields, every, series_stream.json_chunks, "application/json"
     )
 
 
@@ -213,28 +203,29 @@ def get_series(
             "content": {"text/csv": {}},
             "description": "One column per series, SI units in the column names",
         },
-        **responses(404, 409, 422),
+        **responses(404, 409, 422, 503),
     },
     summary="Logged series as CSV",
+    description="One row per kept sample, one column per series." + SERIES_NOTE,
 )
-def get_series_csv(
-    run: RunDep, repo: RepoDep, fields: FieldsQuery = None, every: EveryQuery = 1
-) -> Response:
-    cols = _series(run, repo, fields, every)
-    buf = io.StringIO()
-    if cols:
-        np.savetxt(
-            buf,
-            np.column_stack(list(cols.values())),
-            delimiter=",",
-            fmt="%.9g",
-            header=",".join(cols),
-            comments="",
-        )
-    return Response(
-        content=buf.getvalue(),
-        media_type="text/csv",
-        headers={"Content-Disposition": content_disposition(f"{run.id}-series.csv")},
+async def get_series_csv(
+    request: Request,
+    run: RunDep,
+    repo: RepoDep,
+    settings: SettingsDep,
+    fields: FieldsQuery = None,
+    every: EveryQuery = 1,
+) -> StreamingResponse:
+    return await _series_response(
+        request,
+        run,
+        repo,
+        settings,
+        fields,
+        every,
+        series_stream.csv_chunks,
+        "text/csv",
+        {"Content-Disposition": content_disposition(f"{run.id}-series.csv")},
     )
 
 

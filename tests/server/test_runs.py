@@ -207,9 +207,9 @@ def test_run_with_uploaded_flowmap(run_client: TestClient) -> None:
 def test_series_size_cap(
     run_client: TestClient, done_run: dict[str, Any], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from server.routers import runs as runs_router
+    from server import series_stream
 
-    monkeypatch.setattr(runs_router, "MAX_SERIES_VALUES", 1000)
+    monkeypatch.setattr(series_stream, "MAX_SERIES_VALUES", 1000)
     rid = done_run["id"]
     r = run_client.get(f"/api/runs/{rid}/series", params={"fields": "t_s"})
     assert r.status_code == 422

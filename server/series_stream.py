@@ -1,0 +1,213 @@
+"""Series responses streamed one column at a time, with a bound on how many run at once.
+
+A 600 s run logs 600,001 samples of 25 series: 120 MB of float64, tens of MB compressed, and
+several times that as JSON text. A response therefore
+
+* is sized from the stored metadata (fields × samples, :meth:`Repository.series_info`) and
+  refused before any data is read when it is over :data:`MAX_SERIES_VALUES`;
+* reads the stored archive in place (:meth:`Repository.open_series`) and decompresses one
+  series at a time, sending it in chunks of :data:`CHUNK_VALUES` values (JSON) or
+  :data:`CHUNK_ROWS` rows (CSV), so the process holds one series and one chunk of text
+  rather than the whole response;
+* counts, when it is large (over :data:`LARGE_SERIES_VALUES` values), against the slots of
+  :class:`ResponseSlots`; with every slot taken the client gets 503 with ``Retry-After``.
+
+After a large response the freed memory is handed back to the operating system
+(``malloc_trim``), so the process's resident size returns close to where it was.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import ctypes.util
+import io
+import json
+import logging
+import threading
+from collections.abc import AsyncIterator, Callable, Generator, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from fastapi.concurrency import run_in_threadpool
+
+from server.exceptions import ConflictError, InvalidInputError, NotFoundError, ServiceBusyError
+from server.storage import Repository, RunRecord
+
+log = logging.getLogger("progvalve.server")
+
+MAX_SERIES_VALUES = 5_000_000
+"""Largest series response (values); longer runs need ``every`` or ``fields``."""
+LARGE_SERIES_VALUES = 250_000
+"""A response with more values than this is large and takes one of the slots."""
+CHUNK_VALUES = 16_384
+"""Values per chunk of a JSON column."""
+CHUNK_ROWS = 8_192
+"""Rows per chunk of a CSV response."""
+BUSY_RETRY_AFTER_S = 2
+"""``Retry-After`` of a refused large response: about the time one takes to send."""
+
+
+@dataclass(frozen=True)
+class SeriesRequest:
+    """A checked series request: which run, which series, every how many samples."""
+
+    run_id: str
+    names: tuple[str, ...]
+    every: int
+    n_rows: int
+
+    @property
+    def length(self) -> int:
+        """Samples per series in the response."""
+        return -(-self.n_rows // self.every)
+
+    @property
+    def n_values(self) -> int:
+        return len(self.names) * self.length
+
+
+def check_request(
+    run: RunRecord, repo: Repository, fields: str | None, every: int
+) -> SeriesRequest:
+    """The request, checked against the stored metadata only: 409 while the run is active,
+    404 without a series, 422 for an unknown field or a response over the size limit."""
+    if not run.finished:
+        raise ConflictError(f"run {run.id!r} is {run.status}; its series are stored when it ends")
+    info = repo.series_info(run.id)
+    if info is None:
+        raise NotFoundError("series of run", run.id)
+    stored = list(info.fields)
+    if fields is None or not fields.strip():
+        names = stored
+    else:
+        names = [f.strip() for f in fields.split(",") if f.strip()]
+        for name in names:
+            if name not in stored:
+                raise InvalidInputError(
+                    ("query", "fields"), f"unknown series {name!r}; known: {', '.join(stored)}"
+                )
+    req = SeriesRequest(run.id, tuple(names), every, info.n_rows)
+    if req.n_values > MAX_SERIES_VALUES:
+        need = -(-info.n_rows * len(names) // MAX_SERIES_VALUES)
+        raise InvalidInputError(
+            ("query", "every"),
+            f"{req.n_values} values requested, more than {MAX_SERIES_VALUES}; "
+            f"use every >= {need} or fewer fields",
+        )
+    return req
+
+
+class ResponseSlots:
+    """At most ``size`` large responses at once; :meth:`take` refuses the next with 503."""
+
+    def __init__(self, size: int) -> None:
+        self.size = size
+        self._used = 0
+        self._lock = threading.Lock()
+
+    @property
+    def in_use(self) -> int:
+        return self._used
+
+    def take(self) -> Callable[[], None]:
+        """One slot, or :class:`ServiceBusyError`; returns the function that frees it."""
+        with self._lock:
+            if self._used >= self.size:
+                raise ServiceBusyError(
+                    f"{self._used} large series responses are being sent, the most this "
+                    f"server sends at once; retry in {BUSY_RETRY_AFTER_S} s, or ask for fewer "
+                    "values (every, fields)",
+                    retry_after_s=BUSY_RETRY_AFTER_S,
+                )
+            self._used += 1
+        freed = False
+
+        def free() -> None:
+            nonlocal freed
+            with self._lock:
+                if not freed:
+                    freed = True
+                    self._used -= 1
+
+        return free
+
+
+def _numbers(values: np.ndarray) -> str:
+    """Comma-separated JSON numbers; NaN and infinities as ``null``."""
+    if bool(np.isfinite(values).all()):
+        items: list[float | None] = values.tolist()
+    else:
+        items = [float(v) if np.isfinite(v) else None for v in values]
+    return json.dumps(items, separators=(",", ":"))[1:-1]
+
+
+def json_chunks(repo: Repository, req: SeriesRequest) -> Generator[bytes, None, None]:
+    """The response ``{id, every, length, fields, columns: {name: [...]}}``, piece by piece."""
+    head = {"id": req.run_id, "every": req.every, "length": req.length, "fields": req.names}
+    yield (json.dumps(head)[:-1] + ', "columns": {').encode()
+    with repo.open_series(req.run_id) as blob:
+        if blob is None:  # deleted in between: the columns end empty
+            yield b"}}"
+            return
+        with np.load(blob, allow_pickle=False) as archive:
+            for i, name in enumerate(req.names):
+                values = archive[name][:: req.every]  # one series decompressed at a time
+                yield f"{',' if i else ''}{json.dumps(name)}:[".encode()
+                for start in range(0, len(values), CHUNK_VALUES):
+                    part = _numbers(values[start : start + CHUNK_VALUES])
+                    yield (("," if start else "") + part).encode()
+                yield b"]"
+                del values
+    yield b"}}"
+
+
+def csv_chunks(repo: Repository, req: SeriesRequest) -> Generator[bytes, None, None]:
+    """A header of the series names, then ``CHUNK_ROWS`` rows at a time (``%.9g``)."""
+    yield (",".join(req.names) + "\n").encode()
+    with repo.open_series(req.run_id) as blob:
+        if blob is None:
+            return
+        with np.load(blob, allow_pickle=False) as archive:
+            # only the kept samples of each series stay in memory (≤ MAX_SERIES_VALUES)
+            columns = [np.ascontiguousarray(archive[name][:: req.every]) for name in req.names]
+        for start in range(0, req.length, CHUNK_ROWS):
+            buf = io.StringIO()
+            block = np.column_stack([c[start : start + CHUNK_ROWS] for c in columns])
+            np.savetxt(buf, block, delimiter=",", fmt="%.9g")
+            yield buf.getvalue().encode()
+
+
+async def stream(
+    chunks: Generator[bytes, None, None], on_end: Sequence[Callable[[], None]]
+) -> AsyncIterator[bytes]:
+    """The chunks of a producer run in the thread pool; ``on_end`` runs however it ends
+    (finished, failed, or the client went away)."""
+    try:
+        while True:
+            chunk = await run_in_threadpool(next, chunks, None)
+            if chunk is None:
+                return
+            yield chunk
+    finally:
+        with contextlib.suppress(Exception):
+            chunks.close()  # closes the store file
+        for callback in on_end:
+            callback()
+
+
+_libc: ctypes.CDLL | None = None
+
+
+def release_memory() -> None:
+    """Return freed heap memory to the operating system (glibc's ``malloc_trim``)."""
+    global _libc
+    try:
+        if _libc is None:
+            name = ctypes.util.find_library("c")
+            if name is None:
+                return
+            _libc = ctypes.CDLL(name)
+        _libc.malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc: the allocator keeps its own policy
+        log.debug("malloc_trim is not available", exc_info=True)
