@@ -40,6 +40,29 @@ TRAJECTORY_RANGES: dict[str, tuple[float, float]] = {
 }
 """Ranges of the reference trajectory's parameters (docs/model/trajectory.md): beyond them the
 jerk-limited move's timing overflows or a move outlasts any run."""
+GAIN_MAX = {
+    "k1": 1.0e9,
+    "k2": 1.0e9,
+    "k3": 1.0e9,
+    "kp": 1.0e9,
+    "eps2": 1.0e40,
+    "eps3": 1.0e40,
+    "eps_p": 1.0e40,
+    "z3_scale_n": 1.0e12,
+}
+"""Largest gains (docs/model/controller.md): far beyond any stable tuning, and small enough that
+the squares of eq. (13), (21) and (30) stay finite."""
+Z3_SCALE_MIN_N = 1.0e-6
+"""Smallest force unit of z3: its square divides k3s (eq. 30) and must not underflow to 0."""
+UNCERTAINTY_MAX = {
+    "disturbance_bound_nm": 1.0e7,
+    "flow_error_bound_lpm": 1.0e4,
+    "fast_accel_bound_rad_s2": 1.0e6,
+    "fast_flow_bound_lpm": 1.0e4,
+    "valve_gain_error_bound": 10.0,
+}
+"""Largest uncertainty bounds (paper Assumptions 1-3): orders of magnitude beyond the machine,
+and small enough that the squared bounds of eq. (13) stay finite."""
 ModesSetting = Literal["auto", "standard"]
 
 
@@ -242,6 +265,19 @@ class RunConfig:
             )
         if not isinstance(self.seed, int) or not 0 <= self.seed <= SEED_MAX:
             raise ConfigError("seed", f"must be an integer in 0 … 2**63 - 1, got {self.seed!r}")
+        for name, most in GAIN_MAX.items():
+            v = getattr(self.gains, name)
+            if not v <= most:
+                raise ConfigError(f"gains.{name}", f"must be at most {most:g}, got {v!r}")
+        if not self.gains.z3_scale_n >= Z3_SCALE_MIN_N:
+            raise ConfigError(
+                "gains.z3_scale_n",
+                f"must be at least {Z3_SCALE_MIN_N:g} N, got {self.gains.z3_scale_n!r}",
+            )
+        for name, most in UNCERTAINTY_MAX.items():
+            v = getattr(self.uncertainty, name)
+            if not v <= most:
+                raise ConfigError(f"uncertainty.{name}", f"must be at most {most:g}, got {v!r}")
         for name, (lo, hi) in TRAJECTORY_RANGES.items():
             v = getattr(self.trajectory, name)
             if not lo <= v <= hi:

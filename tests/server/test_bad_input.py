@@ -263,6 +263,15 @@ ENGINE_REFUSED: list[tuple[dict[str, Any], str]] = [
     ({"trajectory": {"a_max_rad_s2": 5e-324}}, "trajectory.a_max_rad_s2"),
     ({"trajectory": {"jerk_max_rad_s3": 1e308}}, "trajectory.jerk_max_rad_s3"),
     ({"trajectory": {"q_end_rad": 1e308}}, "trajectory.q_end_rad"),
+    # they used to overflow or divide by zero inside the model (squares of eq. 13 and 30)
+    ({"gains": {"z3_scale_n": 1e-300}}, "gains.z3_scale_n"),
+    ({"gains": {"eps_p": 1e300}}, "gains.eps_p"),
+    (
+        {"trajectory": {"v_max_rad_s": 1e300, "a_max_rad_s2": 1e300, "jerk_max_rad_s3": 1e300}},
+        "trajectory.v_max_rad_s",
+    ),
+    ({"uncertainty": {"flow_error_bound_lpm": 1e300}}, "uncertainty.flow_error_bound_lpm"),
+    ({"uncertainty": {"fast_flow_bound_lpm": 1e300}}, "uncertainty.fast_flow_bound_lpm"),
 ]
 
 

@@ -40,18 +40,8 @@ def _healthy(client: TestClient) -> None:
             {"flow_offset_lpm": [100, -100], "dt_control_s": 0.01, "plant_substeps": 1},
             r"chamber pressure diverged",
         ),
-        # values that pass validation but overflow or divide by zero inside the model
-        ({"gains": {"z3_scale_n": 1e-300}}, r"simulation error: ZeroDivisionError"),
-        (
-            {"trajectory": {"v_max_rad_s": 1e300, "a_max_rad_s2": 1e300, "jerk_max_rad_s3": 1e300}},
-            r"simulation error: OverflowError",
-        ),
-        (
-            {"uncertainty": {"disturbance_bound_nm": 1e300, "flow_error_bound_lpm": 1e300}},
-            r"simulation error: OverflowError",
-        ),
     ],
-    ids=["flow-offset", "flow-offset-coarse-steps", "z3-scale", "trajectory", "bounds"],
+    ids=["flow-offset", "flow-offset-coarse-steps"],
 )
 def test_diverging_configs_end_failed_with_a_reason(
     run_client: TestClient, config: dict[str, Any], reason: str

@@ -221,6 +221,8 @@ def short_configs(draw: st.DrawFn, max_fields: int = 4) -> dict[str, Any]:
         "controller": draw(st.sampled_from(["arc", "drc", "pid"])),
         "modes": draw(st.sampled_from(["auto", "standard"])),
         "adaptation": {"flow_errors": draw(st.sampled_from(["lumped", "per_valve"]))},
+        # the boom moves from the start: errors that only motion reaches are reached
+        "trajectory": {"hold_s": draw(st.floats(min_value=0.0, max_value=0.01))},
     }
     for path in draw(st.lists(st.sampled_from(NUMERIC_PATHS), max_size=max_fields, unique=True)):
         set_path(config, path, draw(EXTREME_NUMBERS))
