@@ -4,6 +4,7 @@ run with its reason; the service stays healthy and stores no half-written record
 
 from __future__ import annotations
 
+import asyncio
 import os
 import re
 import signal
@@ -16,9 +17,10 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
-from server import db
+from server import db, series_stream
 from server.main import create_app
 from server.storage import SqliteRepository
+from server.worker import load_series
 from tests.server.conftest import DEFAULT_CSV, SHORT, make_settings, snapshot, wait_run
 from tests.server.jobtargets import non_finite_metrics, raise_error, unstorable_metrics
 
@@ -245,3 +247,84 @@ def test_full_disk_while_a_run_finishes_fails_the_run_with_the_reason(
     fail("PRAGMA max_page_count = 1073741823")
     assert client.get(f"/api/runs/{rid}/series").status_code == 404  # no half series
     _healthy(client)
+
+
+# ------------------------------------------------------------------------- series memory
+
+
+@pytest.fixture(scope="module")
+def finished_run(run_client: TestClient) -> str:
+    rid: str = run_client.post("/api/runs", json=SHORT).json()["id"]
+    assert wait_run(run_client, rid)["status"] == "done"
+    return rid
+
+
+def test_an_oversized_series_request_is_refused_before_any_data_is_read(
+    run_client: TestClient, finished_run: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def untouchable(self: SqliteRepository, run_id: str) -> Any:
+        raise AssertionError("the series data was read")
+
+    monkeypatch.setattr(series_stream, "MAX_SERIES_VALUES", 1000)
+    monkeypatch.setattr(SqliteRepository, "open_series", untouchable)
+    monkeypatch.setattr(SqliteRepository, "get_series", untouchable)
+    for path in ("series", "series.csv"):
+        r = run_client.get(f"/api/runs/{finished_run}/{path}")
+        assert r.status_code == 422, r.text
+        assert "values requested, more than 1000" in r.json()["detail"][0]["msg"]
+
+
+def test_streamed_series_equal_the_stored_arrays(run_client: TestClient, finished_run: str) -> None:
+    app = run_client.app
+    repo = app.state.progvalve.repo  # type: ignore[attr-defined]
+    blob = repo.get_series(finished_run)
+    stored = load_series(blob.data)
+    js = run_client.get(f"/api/runs/{finished_run}/series", params={"every": 3}).json()
+    assert js["fields"] == list(stored) and js["length"] == len(stored["t_s"][::3])
+    for name, values in stored.items():
+        assert js["columns"][name] == values[::3].tolist(), name
+    csv = run_client.get(f"/api/runs/{finished_run}/series.csv", params={"fields": "t_s,e_rad"})
+    lines = csv.text.splitlines()
+    assert lines[0] == "t_s,e_rad" and len(lines) == 1 + len(stored["t_s"])
+    t, e = (float(v) for v in lines[-1].split(","))
+    assert t == pytest.approx(stored["t_s"][-1], rel=1e-8)
+    assert e == pytest.approx(stored["e_rad"][-1], rel=1e-8, abs=1e-15)
+
+
+def test_large_series_responses_beyond_the_slots_get_503(
+    run_client: TestClient, finished_run: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(series_stream, "LARGE_SERIES_VALUES", 10)  # every response is large
+    app = run_client.app
+    slots = series_stream.ResponseSlots(1)
+    monkeypatch.setattr(app.state, "series_slots", slots, raising=False)  # type: ignore[attr-defined]
+    free = slots.take()  # another large response is being sent
+    r = run_client.get(f"/api/runs/{finished_run}/series")
+    assert r.status_code == 503, r.text
+    assert int(r.headers["retry-after"]) > 0 and "large series responses" in r.json()["detail"]
+    small = run_client.get(
+        f"/api/runs/{finished_run}/series", params={"fields": "t_s", "every": 1000}
+    )
+    assert small.status_code == 200  # a small response needs no slot
+    free()
+    assert run_client.get(f"/api/runs/{finished_run}/series.csv").status_code == 200
+    assert slots.in_use == 0  # freed when the response ended
+
+
+def test_a_stream_frees_its_slot_when_the_client_goes_away() -> None:
+    freed: list[str] = []
+
+    def chunks() -> Iterator[bytes]:
+        try:
+            yield b"a"
+            yield b"b"
+        finally:
+            freed.append("producer closed")
+
+    async def partly_read() -> None:
+        agen = series_stream.stream(chunks(), [lambda: freed.append("slot freed")])  # type: ignore[arg-type]
+        assert await agen.__anext__() == b"a"
+        await agen.aclose()  # what the server does when the client disconnects
+
+    asyncio.run(partly_read())
+    assert freed == ["producer closed", "slot freed"]
