@@ -40,6 +40,7 @@ from progvalve.tuning import CostWeights, evaluate, tune
 from progvalve.valves import N_VALVES
 from server import db, services
 from server.exceptions import ConflictError, InvalidInputError, NotFoundError, QueueFullError
+from server.security import neutralise_csv
 from server.storage import Repository, RunRecord, utc_now
 from server.worker import load_series
 
@@ -345,7 +346,7 @@ def _calibrate(store: AnalysisStore, repo: Repository, cal_id: str, max_upload_b
         if est.identified:
             cal = calibrated_map(catalogue, est, name=f"{catalogue.name} cal {est.valve}")
             cal = dataclasses.replace(cal, comments=(provenance, *cal.comments))
-            data = cal.to_csv().encode()
+            data = neutralise_csv(cal.to_csv()).encode()
             stored = services.store_flowmap(
                 repo,
                 data,
@@ -364,7 +365,7 @@ def _calibrate(store: AnalysisStore, repo: Repository, cal_id: str, max_upload_b
         "rms_residual_lpm": result.rms_residual_lpm,
         "flowmap_ids": flowmap_ids,
         "amplifier_settings": [dataclasses.asdict(a) for a in amps],
-        "amplifier_csv": amplifier_settings_csv(amps),
+        "amplifier_csv": neutralise_csv(amplifier_settings_csv(amps)),
         "catalogue_flowmap_id": cat_id,
         "catalogue_sha256": hashlib.sha256(catalogue.to_csv().encode()).hexdigest()
         if cat_id is None

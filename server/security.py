@@ -17,13 +17,19 @@
 * :func:`clean_label` — a display name from a client (an upload's form field or file name):
   path components dropped, control and format characters removed, whitespace collapsed,
   length capped.
+* :func:`safe_cell` and :func:`neutralise_csv` — CSV that the service generates (calibrated
+  maps, amplifier settings, series, batch tables) never holds a text cell that a spreadsheet
+  would run as a formula: a text cell starting with ``=``, ``+``, ``-``, ``@``, a tab or a
+  carriage return gets a leading ``'``. Numbers (``-0.5``, ``+1e3``) stay numbers.
 * :func:`safe_filename` — an ASCII file name for ``Content-Disposition`` or for a file on
   disk: letters, digits, ``-``, ``_`` and ``.`` only, no leading dot, length capped.
 """
 
 from __future__ import annotations
 
+import csv
 import hmac
+import io
 import re
 import unicodedata
 from collections.abc import Sequence
@@ -199,6 +205,54 @@ def label_from_upload(name: str | None, filename: str | None) -> str:
     base = clean_label(_PATH_SEPARATORS.split(filename or "")[-1])
     stem = base.rsplit(".", 1)[0] if "." in base.lstrip(".") else base
     return stem.strip() or "flowmap"
+
+
+FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
+"""First characters that make a spreadsheet read a cell as a formula (OWASP, CSV injection)."""
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def safe_cell(value: Any) -> Any:
+    """A CSV cell value that no spreadsheet runs: text that starts like a formula gets a
+    leading ``'``; numbers and other text are returned unchanged."""
+    if not isinstance(value, str):
+        return value
+    if value.lstrip(" ").startswith(FORMULA_STARTS) and not _is_number(value):
+        return "'" + value
+    return value
+
+
+def neutralise_csv(text: str) -> str:
+    """CSV text with every formula-like text cell neutralised by :func:`safe_cell`.
+
+    Lines without such a cell are kept byte for byte (the numbers of a flow map are not
+    rewritten); a line with one is written again with the csv module's quoting. The pieces of a
+    ``#`` comment line between commas count as cells too (a spreadsheet splits it there as
+    well); they are neutralised in place, so the line stays a comment.
+    """
+    out = []
+    for line in text.splitlines(keepends=True):
+        body = line.rstrip("\r\n")
+        if body.startswith("#"):  # a comment stays a comment: no quoting, "#" first
+            pieces = body.split(",")
+            out.append(",".join(safe_cell(p) for p in pieces) + line[len(body) :])
+            continue
+        cells = next(csv.reader([body]), [])
+        safe = [safe_cell(c) for c in cells]
+        if safe == cells:
+            out.append(line)
+            continue
+        buf = io.StringIO()
+        csv.writer(buf, lineterminator="").writerow(safe)
+        out.append(buf.getvalue() + line[len(body) :])
+    return "".join(out)
 
 
 _UNSAFE_FILENAME = re.compile(r"[^A-Za-z0-9._-]+")

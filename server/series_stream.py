@@ -32,6 +32,7 @@ import numpy as np
 from fastapi.concurrency import run_in_threadpool
 
 from server.exceptions import ConflictError, InvalidInputError, NotFoundError, ServiceBusyError
+from server.security import safe_cell
 from server.storage import Repository, RunRecord
 
 log = logging.getLogger("progvalve.server")
@@ -164,7 +165,7 @@ def json_chunks(repo: Repository, req: SeriesRequest) -> Generator[bytes, None, 
 
 def csv_chunks(repo: Repository, req: SeriesRequest) -> Generator[bytes, None, None]:
     """A header of the series names, then ``CHUNK_ROWS`` rows at a time (``%.9g``)."""
-    yield (",".join(req.names) + "\n").encode()
+    yield (",".join(safe_cell(n) for n in req.names) + "\n").encode()
     with repo.open_series(req.run_id) as blob:
         if blob is None:
             return

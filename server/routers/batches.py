@@ -21,7 +21,7 @@ from server.schemas import (
     batch_table,
     table_columns,
 )
-from server.security import content_disposition
+from server.security import content_disposition, safe_cell
 
 router = APIRouter(prefix="/batches", tags=["batches"])
 
@@ -107,7 +107,7 @@ def get_batch_table_csv(batch_id: str, repo: RepoDep) -> Response:
     writer = csv.DictWriter(buf, fieldnames=table_columns(batch), lineterminator="\n")
     writer.writeheader()
     for row in rows:
-        writer.writerow({k: "" if v is None else v for k, v in row.items()})
+        writer.writerow({k: "" if v is None else safe_cell(v) for k, v in row.items()})
     return Response(
         content=buf.getvalue(),
         media_type="text/csv",

@@ -3,7 +3,9 @@
 
 from __future__ import annotations
 
+import csv
 import hmac
+import io
 import re
 import time
 from collections.abc import Iterator
@@ -16,7 +18,13 @@ from fastapi.testclient import TestClient
 
 from server.config import Settings
 from server.main import create_app
-from server.security import clean_label, content_disposition, safe_filename
+from server.security import (
+    clean_label,
+    content_disposition,
+    neutralise_csv,
+    safe_cell,
+    safe_filename,
+)
 from tests.server.conftest import DEFAULT_CSV, SHORT, make_settings, snapshot, wait_run
 
 TOKEN = "s3cret-Token_42"
@@ -368,3 +376,89 @@ def test_queue_limit_gives_429_and_stores_nothing(tmp_path: Path) -> None:
         for rid in (first, *queued[1:], ok.json()["id"]):
             c.post(f"/api/runs/{rid}/cancel")
         assert wait_run(c, first)["status"] == "cancelled"
+
+
+# ------------------------------------------------------------------------ CSV injection
+
+
+@pytest.mark.parametrize(
+    ("value", "safe"),
+    [
+        ("=1+2", "'=1+2"),
+        ("+cmd", "'+cmd"),
+        ("-2+3", "'-2+3"),
+        ("@SUM(A1)", "'@SUM(A1)"),
+        ("\t=x", "'\t=x"),
+        ("  =x", "'  =x"),
+        ("-0.5", "-0.5"),
+        ("+1e3", "+1e3"),
+        ("-inf", "-inf"),
+        ("arc", "arc"),
+        (-1.5, -1.5),
+        (None, None),
+    ],
+)
+def test_safe_cell(value: Any, safe: Any) -> None:
+    assert safe_cell(value) == safe
+
+
+def test_neutralise_csv_keeps_numbers_and_neutralises_text() -> None:
+    text = '# from a,=1+2,b\ncommand_pct,dp_bar,q_lpm\n-0.5,+10,-3e-4\n"x,y",@here\n'
+    assert neutralise_csv(text) == (
+        "# from a,'=1+2,b\ncommand_pct,dp_bar,q_lpm\n-0.5,+10,-3e-4\n\"x,y\",'@here\n"
+    )
+    assert neutralise_csv(DEFAULT_CSV.decode()) == DEFAULT_CSV.decode()  # a map is unchanged
+
+
+def _formula_cells(text: str) -> list[str]:
+    cells = [c for row in csv.reader(io.StringIO(text)) for c in row]
+    return [c for c in cells if safe_cell(c) != c]
+
+
+def test_generated_csvs_hold_no_formula(run_client: TestClient) -> None:
+    planted = b'# =HYPERLINK("http://evil.example"),+1+1,-1+1,@SUM(1)\n' + DEFAULT_CSV
+    fm = run_client.post(
+        "/api/flowmaps", files={"file": ("m.csv", planted)}, data={"name": "a,=1+2,b"}
+    ).json()
+    base = {
+        "controller": "drc",
+        "payload_kg": 25.0,
+        "flowmap_id": fm["id"],
+        "valves": [{"gain_error": 0.1, "deadband_shift_pct": 2}] * 5,
+    }
+    ids = [
+        run_client.post(
+            "/api/runs",
+            json={**base, "modes": m, "trajectory": {"v_max_rad_s": v, "q_end_rad": 0.65}},
+        ).json()["id"]
+        for m in ("auto", "standard")
+        for v in (0.4, 1.0)
+    ]
+    for rid in ids:
+        assert wait_run(run_client, rid)["status"] == "done"
+    r = run_client.post("/api/calibrations", json={"run_ids": ids})
+    assert r.status_code == 202, r.text
+    url = f"/api/calibrations/{r.json()['id']}"
+    deadline = time.monotonic() + 120
+    while (cal := run_client.get(url).json())["status"] not in ("done", "failed"):
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+    assert cal["status"] == "done", cal
+    maps = [i for i in cal["flowmap_ids"] if i is not None]
+    assert maps
+    for fm_id in maps:
+        text = run_client.get(f"/api/flowmaps/{fm_id}/csv").text
+        assert "=1+2" in text and not _formula_cells(text), text[:400]
+    amp = run_client.get(f"{url}/amplifier.csv").text
+    assert not _formula_cells(amp)
+    batch = run_client.post(
+        "/api/batches", json={"base": {"duration_s": 0.05}, "sweep": {"flowmap_id": [fm["id"]]}}
+    ).json()
+    deadline = time.monotonic() + 60
+    while run_client.get(f"/api/batches/{batch['id']}").json()["status"] != "done":
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    assert not _formula_cells(run_client.get(f"/api/batches/{batch['id']}/table.csv").text)
+    series = run_client.get(f"/api/runs/{ids[0]}/series.csv", params={"every": 50}).text
+    assert not _formula_cells(series)
+    assert any(c.startswith("-") for c in series.splitlines()[-1].split(","))  # numbers stay
