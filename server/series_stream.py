@@ -25,7 +25,7 @@ import io
 import json
 import logging
 import threading
-from collections.abc import AsyncIterator, Callable, Generator, Sequence
+from collections.abc import AsyncGenerator, Callable, Generator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -181,7 +181,7 @@ def csv_chunks(repo: Repository, req: SeriesRequest) -> Generator[bytes, None, N
 
 async def stream(
     chunks: Generator[bytes, None, None], on_end: Sequence[Callable[[], None]]
-) -> AsyncIterator[bytes]:
+) -> AsyncGenerator[bytes, None]:
     """The chunks of a producer run in the thread pool; ``on_end`` runs however it ends
     (finished, failed, or the client went away)."""
     try:
