@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 DATABASE_FILE = "progvalve.sqlite3"
@@ -104,6 +104,21 @@ class Settings(BaseSettings):
         le=65535,
         description="Port of the viser server, bound to 127.0.0.1 only (0 = a free port).",
     )
+
+    @field_validator("api_token", mode="after")
+    @classmethod
+    def _clean_token(cls, value: SecretStr | None) -> SecretStr | None:
+        """Surrounding whitespace (a pasted newline) is dropped; a token that a client could
+        not send in an ``Authorization`` header (spaces, control or non-ASCII characters
+        inside) is refused at start."""
+        if value is None:
+            return None
+        token = value.get_secret_value().strip()
+        if any(not 0x21 <= ord(ch) <= 0x7E for ch in token):
+            raise ValueError(
+                "PROGVALVE_API_TOKEN may hold only visible ASCII characters (no spaces inside)"
+            )
+        return SecretStr(token)
 
     @property
     def cors_origin_list(self) -> list[str]:

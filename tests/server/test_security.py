@@ -462,3 +462,30 @@ def test_generated_csvs_hold_no_formula(run_client: TestClient) -> None:
     series = run_client.get(f"/api/runs/{ids[0]}/series.csv", params={"every": 50}).text
     assert not _formula_cells(series)
     assert any(c.startswith("-") for c in series.splitlines()[-1].split(","))  # numbers stay
+
+
+# ------------------------------------------------------------------------- token setting
+
+
+@pytest.mark.parametrize("setting", [f"  {TOKEN}\n", f"\t{TOKEN} ", TOKEN])
+def test_token_setting_is_stripped(tmp_path: Path, setting: str) -> None:
+    assert Settings(api_token=setting).token == TOKEN
+    with app_client(tmp_path, api_token=setting) as c:
+        auth = {"Authorization": f"Bearer {TOKEN}"}
+        assert c.post("/api/runs", json={"duration_s": 0.01}, headers=auth).status_code == 202
+        assert c.post("/api/runs", json={"duration_s": 0.01}).status_code == 401
+
+
+@pytest.mark.parametrize("setting", ["two words", "tab\tinside", "ünïcode", "bell\x07"])
+def test_unsendable_token_setting_is_refused_at_start(
+    setting: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    with pytest.raises(pydantic.ValidationError, match="visible ASCII"):
+        Settings(api_token=setting)
+    monkeypatch.setenv("PROGVALVE_API_TOKEN", setting)
+    with pytest.raises(pydantic.ValidationError, match="api_token"):
+        Settings()
+
+
+def test_blank_token_setting_means_no_token() -> None:
+    assert Settings(api_token="   ").token is None
