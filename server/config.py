@@ -14,6 +14,9 @@ variable                       meaning
 ``PROGVALVE_MAX_DURATION_S``   longest ``duration_s`` of a run at the API (default 600 s)
 ``PROGVALVE_MAX_BATCH_RUNS``   largest batch (default 1000, at most 10000)
 ``PROGVALVE_MAX_LARGE_SERIES`` large series responses sent at once; more get 503 (default 2)
+``PROGVALVE_REQUEST_HEAD_TIMEOUT_S`` longest time for a request's head to arrive (10 s)
+``PROGVALVE_REQUEST_BODY_TIMEOUT_S`` longest time for a request's body to arrive (60 s)
+``PROGVALVE_KEEP_ALIVE_S``     idle time after which a kept-alive connection closes (5 s)
 ``PROGVALVE_SCENE``            start the viser 3D scene, served at ``/viser/`` (default true)
 ``PROGVALVE_SCENE_PORT``       local port of the viser server on 127.0.0.1 (default 0: free)
 =============================  ===============================================================
@@ -83,6 +86,21 @@ class Settings(BaseSettings):
         le=64,
         description="Large series responses (over 250,000 values) sent at once; one more "
         "gets 503 with Retry-After.",
+    )
+    request_head_timeout_s: float = Field(
+        default=10.0,
+        gt=0.0,
+        le=600.0,
+        description="A connection whose request line and headers take longer is closed (s).",
+    )
+    request_body_timeout_s: float = Field(
+        default=60.0,
+        gt=0.0,
+        le=3600.0,
+        description="A connection whose request body takes longer after its head is closed (s).",
+    )
+    keep_alive_s: int = Field(
+        default=5, ge=1, le=600, description="Idle kept-alive connections close after (s)."
     )
     api_token: SecretStr | None = Field(
         default=None,

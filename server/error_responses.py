@@ -41,6 +41,7 @@ from fastapi.exception_handlers import http_exception_handler
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from progvalve.errors import ConfigError, FlowMapError, ProgvalveError
@@ -221,6 +222,8 @@ class InternalErrorGuard:
 
         try:
             await self.app(scope, receive, watched)
+        except ClientDisconnect:
+            return  # nobody is left to answer (e.g. a body that took too long)
         except Exception as exc:
             if started:
                 raise

@@ -1,11 +1,18 @@
-"""Request body size limit answering with the API's JSON error shape (413, ``{"detail"}``)."""
+"""Limits on what a client may send: the body size (413 in the API's JSON error shape), and
+how long the head and the body of a request may take to arrive."""
 
 from __future__ import annotations
+
+import asyncio
+import logging
+from typing import Any
 
 from starlette.datastructures import Headers
 from starlette.exceptions import HTTPException
 from starlette.responses import JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+log = logging.getLogger("progvalve.server")
 
 
 class BodySizeLimit:
@@ -61,3 +68,86 @@ class BodySizeLimit:
                 await send(message)
 
         await self.app(scope, limited, answer)
+
+
+def with_deadlines(base: type[Any], head_timeout_s: float, body_timeout_s: float) -> type[Any]:
+    """A subclass of one of uvicorn's HTTP protocols that bounds how long a client may take.
+
+    * the head of a request (request line and headers) must be complete within
+      ``head_timeout_s`` of the connection opening or of the previous response ending;
+    * its body, within ``body_timeout_s`` of the head.
+
+    Otherwise the connection is closed (a client that trickles bytes cannot hold it open; an
+    app waiting for a body then sees the client gone). uvicorn's own ``timeout_keep_alive``
+    still closes a connection that sends nothing after a response.
+    """
+
+    class DeadlineProtocol(base):  # type: ignore[misc]
+        _head_timer: asyncio.TimerHandle | None = None
+        _body_timer: asyncio.TimerHandle | None = None
+        _seen_cycle: Any = None
+
+        def connection_made(self, transport: asyncio.Transport) -> None:
+            super().connection_made(transport)
+            self._arm_head()
+
+        def data_received(self, data: bytes) -> None:
+            super().data_received(data)
+            cycle = self.cycle
+            if cycle is None or cycle is self._seen_cycle or cycle.response_complete:
+                return
+            self._seen_cycle = cycle  # a new request's head is complete
+            self._cancel("_head_timer")
+            if cycle.more_body:
+                self._body_timer = self.loop.call_later(body_timeout_s, self._body_expired)
+
+        def on_response_complete(self) -> None:
+            super().on_response_complete()
+            self._cancel("_body_timer")
+            if not self.transport.is_closing():
+                self._arm_head()
+
+        def connection_lost(self, exc: Exception | None) -> None:
+            self._cancel("_head_timer")
+            self._cancel("_body_timer")
+            super().connection_lost(exc)
+
+        def _cancel(self, name: str) -> None:
+            timer = getattr(self, name)
+            if timer is not None:
+                timer.cancel()
+                setattr(self, name, None)
+
+        def _arm_head(self) -> None:
+            self._cancel("_head_timer")
+            self._head_timer = self.loop.call_later(head_timeout_s, self._head_expired)
+
+        def _head_expired(self) -> None:
+            self._head_timer = None
+            cycle = self.cycle
+            if cycle is None or (cycle is self._seen_cycle and cycle.response_complete):
+                log.info("closing a connection whose request head took over %g s", head_timeout_s)
+                self.transport.close()
+
+        def _body_expired(self) -> None:
+            self._body_timer = None
+            cycle = self._seen_cycle
+            if cycle is not None and cycle.more_body and not cycle.response_complete:
+                log.info("closing a connection whose request body took over %g s", body_timeout_s)
+                self.transport.close()
+
+    DeadlineProtocol.__name__ = f"Deadline{base.__name__}"
+    return DeadlineProtocol
+
+
+def http_protocol(head_timeout_s: float, body_timeout_s: float) -> type[Any]:
+    """uvicorn's fastest installed HTTP protocol (httptools, else h11) with the deadlines."""
+    try:
+        from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
+        base: type[Any] = HttpToolsProtocol
+    except ImportError:
+        from uvicorn.protocols.http.h11_impl import H11Protocol
+
+        base = H11Protocol
+    return with_deadlines(base, head_timeout_s, body_timeout_s)

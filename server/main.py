@@ -17,7 +17,7 @@ from server.deps import AppState
 from server.error_responses import install_error_handlers
 from server.exceptions import StorageError
 from server.jobs import EventHub, JobRunner, JobTarget
-from server.limits import BodySizeLimit
+from server.limits import BodySizeLimit, http_protocol
 from server.routers import batches, flowmaps, health, runs, ui, viser_proxy
 from server.routers import calibrations as calibrations_router
 from server.routers import tunings as tunings_router
@@ -145,6 +145,8 @@ def serve(settings: Settings) -> None:
         workers=1,
         log_level="info",
         timeout_graceful_shutdown=5,
+        timeout_keep_alive=settings.keep_alive_s,
+        http=http_protocol(settings.request_head_timeout_s, settings.request_body_timeout_s),
     )
     print(
         f"progvalve serving on http://{settings.host}:{settings.port}/ "

@@ -8,12 +8,14 @@ import asyncio
 import os
 import re
 import signal
+import socket
 import sqlite3
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import httpx
 import pytest
 from fastapi.testclient import TestClient
 
@@ -23,6 +25,7 @@ from server.storage import SqliteRepository
 from server.worker import load_series
 from tests.server.conftest import DEFAULT_CSV, SHORT, make_settings, snapshot, wait_run
 from tests.server.jobtargets import non_finite_metrics, raise_error, unstorable_metrics
+from tests.server.serverproc import ServerProcess, running_server, server_env
 
 
 def _healthy(client: TestClient) -> None:
@@ -328,3 +331,129 @@ def test_a_stream_frees_its_slot_when_the_client_goes_away() -> None:
 
     asyncio.run(partly_read())
     assert freed == ["producer closed", "slot freed"]
+
+
+# --------------------------------------------------------------- slow clients, JSON 500
+
+
+@pytest.fixture(scope="module")
+def impatient_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
+    """A real server that gives a request head 1 s and a body 1 s."""
+    tmp = tmp_path_factory.mktemp("impatient")
+    env = server_env(
+        PROGVALVE_REQUEST_HEAD_TIMEOUT_S="1",
+        PROGVALVE_REQUEST_BODY_TIMEOUT_S="1",
+        PROGVALVE_PRESTART_WORKERS="false",
+        PROGVALVE_LOAD_DEFAULT_FLOWMAPS="false",
+    )
+    with running_server(tmp / "store", tmp / "server.log", env=env) as server:
+        yield server
+
+
+def _closed_by_server(sock: socket.socket, trickle: bytes = b"", every_s: float = 0.2) -> bool:
+    """Send ``trickle`` a byte at a time; True once the server has closed the connection."""
+    sock.settimeout(every_s)
+    deadline = time.monotonic() + 30.0  # far beyond the 1 s limits: only a hang fails
+    pending = list(trickle)
+    while time.monotonic() < deadline:
+        try:
+            if pending:
+                sock.send(bytes([pending.pop(0)]))
+            data = sock.recv(65536)
+        except TimeoutError:
+            continue
+        except (ConnectionResetError, BrokenPipeError):
+            return True
+        if data == b"":
+            return True
+    return False
+
+
+def test_a_slow_request_head_is_cut_off(impatient_server: ServerProcess) -> None:
+    port = impatient_server.port
+    with socket.create_connection(("127.0.0.1", port)) as idle:  # sends nothing at all
+        assert _closed_by_server(idle)
+    with socket.create_connection(("127.0.0.1", port)) as slow:  # a header line, never ended
+        slow.sendall(b"GET /api/health HTTP/1.1\r\nHost: x\r\n")
+        assert _closed_by_server(slow)
+    with socket.create_connection(("127.0.0.1", port)) as trickling:  # a byte every 0.2 s
+        assert _closed_by_server(trickling, b"GET /api/health HTTP/1.1\r\nX-Slow: " + b"a" * 200)
+    assert httpx.get(f"{impatient_server.url}/api/health").status_code == 200
+
+
+def test_a_slow_request_body_is_cut_off(impatient_server: ServerProcess) -> None:
+    with socket.create_connection(("127.0.0.1", impatient_server.port)) as sock:
+        sock.sendall(
+            b"POST /api/runs HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+            b'Content-Length: 1000\r\n\r\n{"duration_s": '
+        )
+        assert _closed_by_server(sock)
+    runs = httpx.get(f"{impatient_server.url}/api/runs").json()
+    assert runs == []  # the cut-off request stored nothing
+
+
+def test_a_prompt_client_on_a_kept_alive_connection_is_served(
+    impatient_server: ServerProcess,
+) -> None:
+    with httpx.Client(base_url=impatient_server.url) as http:
+        for _ in range(3):
+            assert http.get("/api/health").status_code == 200
+            time.sleep(0.5)  # idle between requests, within the keep-alive time
+
+
+@pytest.fixture
+def live_app(tmp_path: Path) -> Iterator[tuple[int, Any]]:
+    """The app under uvicorn in this process (so a test can plant a bug), on a free port."""
+    import threading
+
+    import uvicorn
+
+    from server.limits import http_protocol
+
+    app = create_app(make_settings(tmp_path, scene=False))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    config = uvicorn.Config(
+        app, host="127.0.0.1", port=port, log_level="warning", http=http_protocol(10.0, 60.0)
+    )
+    server = uvicorn.Server(config)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not server.started:
+        assert time.monotonic() < deadline and thread.is_alive()
+        time.sleep(0.05)
+    try:
+        yield port, app
+    finally:
+        server.should_exit = True
+        thread.join(timeout=30)
+
+
+def test_an_escaping_exception_is_a_json_500_and_the_connection_stays_usable(
+    live_app: tuple[int, Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import http.client
+    import json
+
+    from server import services
+
+    def buggy(*args: Any, **kwargs: Any) -> Any:
+        raise RuntimeError("a bug")
+
+    monkeypatch.setattr(services, "create_run", buggy)
+    port, _ = live_app
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+    conn.request("POST", "/api/runs", body=b"{}", headers={"Content-Type": "application/json"})
+    r = conn.getresponse()
+    body = r.read()
+    assert r.status == 500 and r.getheader("content-type") == "application/json"
+    assert "internal error (RuntimeError) on POST /api/runs" in json.loads(body)["detail"]
+    sock = conn.sock
+    assert sock is not None
+    conn.request("GET", "/api/health")  # the same kept-alive connection
+    r = conn.getresponse()
+    assert r.status == 200 and json.loads(r.read())["status"] == "ok"
+    assert conn.sock is sock
+    conn.close()
