@@ -15,6 +15,7 @@ from typing import Any
 import pydantic
 import pytest
 from fastapi.testclient import TestClient
+from pydantic import SecretStr
 
 from server.config import Settings
 from server.main import create_app
@@ -469,7 +470,7 @@ def test_generated_csvs_hold_no_formula(run_client: TestClient) -> None:
 
 @pytest.mark.parametrize("setting", [f"  {TOKEN}\n", f"\t{TOKEN} ", TOKEN])
 def test_token_setting_is_stripped(tmp_path: Path, setting: str) -> None:
-    assert Settings(api_token=setting).token == TOKEN
+    assert Settings(api_token=SecretStr(setting)).token == TOKEN
     with app_client(tmp_path, api_token=setting) as c:
         auth = {"Authorization": f"Bearer {TOKEN}"}
         assert c.post("/api/runs", json={"duration_s": 0.01}, headers=auth).status_code == 202
@@ -481,11 +482,11 @@ def test_unsendable_token_setting_is_refused_at_start(
     setting: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     with pytest.raises(pydantic.ValidationError, match="visible ASCII"):
-        Settings(api_token=setting)
+        Settings(api_token=SecretStr(setting))
     monkeypatch.setenv("PROGVALVE_API_TOKEN", setting)
     with pytest.raises(pydantic.ValidationError, match="api_token"):
         Settings()
 
 
 def test_blank_token_setting_means_no_token() -> None:
-    assert Settings(api_token="   ").token is None
+    assert Settings(api_token=SecretStr("   ")).token is None
