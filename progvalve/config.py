@@ -316,7 +316,12 @@ def _to_jsonable(obj: Any) -> Any:
 def _number(value: Any, path: str) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ConfigError(path, f"must be a number, got {value!r}")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:  # an integer beyond the largest float
+        raise ConfigError(
+            path, f"must be finite, got an integer of {len(str(value))} digits"
+        ) from None
     if not math.isfinite(v):
         raise ConfigError(path, f"must be finite, got {value!r}")
     return v

@@ -254,6 +254,8 @@ ENGINE_REFUSED: list[tuple[dict[str, Any], str]] = [
     ({"seed": -BIG - 1}, "seed"),
     ({"seed": 10**30}, "seed"),
     ({"seed": 1e308}, "seed"),
+    ({"duration_s": 10**400}, "duration_s"),
+    ({"gains": {"k3": -(10**400)}}, "gains.k3"),
     ({"plant_substeps": 1e308}, "plant_substeps"),
     ({"log_every": -BIG - 1}, "log_every"),
     ({"sensor_noise_q_rad": 1e308}, "sensor_noise_q_rad"),

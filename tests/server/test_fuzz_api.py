@@ -19,13 +19,17 @@ Checks that compare the run config's value ranges with the schema (``positive_da
 from __future__ import annotations
 
 import copy
+import importlib.util
 import itertools
 import json
 import math
 import os
 import re
+import sys
 import time
 from collections.abc import Iterator
+from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import pytest
@@ -46,8 +50,9 @@ from server.exceptions import InvalidInputError
 from server.jsonsafe import finite
 from server.main import create_app
 from server.worker import JobSpec, run_job
-from tests.server.conftest import DEFAULT_CSV, make_settings
+from tests.server.conftest import DEFAULT_CSV, REPO, make_settings
 from tests.server.jobtargets import quick_job
+from tests.server.serverproc import running_server
 
 EXAMPLES = int(os.environ.get("PROGVALVE_FUZZ_EXAMPLES", "25"))
 """Generated requests per operation and mode (valid, invalid); about 30 s in all at 25."""
@@ -206,7 +211,9 @@ NUMERIC_PATHS = [p for p in _leaf_paths(_DEFAULT_CONFIG) if p != "duration_s"]
 EXTREME_NUMBERS = st.one_of(
     st.integers(min_value=-(2**70), max_value=2**70),
     st.floats(allow_nan=False, allow_infinity=False),
-    st.sampled_from([0, -1, 1, 2**63 - 1, 2**63, -(2**63), 1e-300, 5e-324, 1e308, -1e308]),
+    st.sampled_from(
+        [0, -1, 1, 2**63 - 1, 2**63, -(2**63), 10**400, -(10**400), 1e-300, 5e-324, 1e308, -1e308]
+    ),
     st.floats(min_value=-2.0, max_value=2.0),
 )
 """Numbers a client may send: huge and negative integers, any finite float, small values."""
@@ -307,3 +314,27 @@ def test_every_accepted_tuning_runs_without_an_exception(request: dict[str, Any]
         return
     res = tune(cfg, weights=weights, max_factor=request["max_factor"], max_evals=2)
     assert math.isfinite(res.cost) and math.isfinite(res.improvement)
+
+
+# ------------------------------------------------------- random bodies on a real server
+
+
+def _bench_module(name: str) -> ModuleType:
+    spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault(name, module)
+    spec.loader.exec_module(sys.modules[name])
+    return sys.modules[name]
+
+
+def test_random_bodies_on_every_post_route_get_no_5xx_and_keep_the_connection(
+    tmp_path: Path,
+) -> None:
+    bench = _bench_module("bench_fuzz_bodies")
+    with running_server(tmp_path / "store", tmp_path / "server.log") as server:
+        out = bench.measure(server.url, n_bodies=EXAMPLES * 12, seed=7)
+    assert out["responses_5xx"] == 0, out["examples"]
+    assert out["dropped_connections"] == 0, out["examples"]
+    assert sum(out["statuses"].values()) == EXAMPLES * 12
+    assert "/api/flowmaps" in out["routes"] and "/api/tunings" in out["routes"]
