@@ -11,6 +11,9 @@ hard timeout. Prints one JSON object: latency percentiles (ms) overall and per e
 request and error counts, the throughput, and whether both runs were still running.
 
     python benchmarks/bench_load.py [--clients 50] [--seconds 30] [--rate 0] [--scene]
+                                    [--code DIR]
+
+``--code DIR`` serves with another checkout's code (e.g. an older commit), side by side.
 
 An error is any response other than 200 or any transport error (refused, reset, timeout).
 The clients share one Python process with the measurement, so on a small machine their own
@@ -161,12 +164,13 @@ def wait_status(http: httpx.Client, run_id: str, wanted: set[str], timeout_s: fl
 
 
 @contextlib.contextmanager
-def server(data_dir: Path, *, scene: bool, workers: int = 2) -> Iterator[str]:
-    """A ``progvalve serve`` subprocess on a free loopback port; yields its URL."""
+def server(data_dir: Path, *, scene: bool, workers: int = 2, code: Path = REPO) -> Iterator[str]:
+    """A ``progvalve serve`` subprocess (of the checkout ``code``) on a free loopback port;
+    yields its URL."""
     port = free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("PROGVALVE_")}
     env.update(
-        PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
+        PYTHONPATH=os.pathsep.join([str(code), os.environ.get("PYTHONPATH", "")]),
         PROGVALVE_WORKERS=str(workers),
         PROGVALVE_SCENE="true" if scene else "false",
     )
@@ -175,7 +179,7 @@ def server(data_dir: Path, *, scene: bool, workers: int = 2) -> Iterator[str]:
     cmd += ["--data-dir", str(data_dir)]
     with log.open("wb") as out:
         proc = subprocess.Popen(
-            cmd, cwd=REPO, env=env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True
+            cmd, cwd=code, env=env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True
         )
     url = f"http://127.0.0.1:{port}"
     try:
@@ -253,8 +257,14 @@ def main() -> int:
         "--rate", type=float, default=0.0, help="requests/s per client (0: closed loop)"
     )
     ap.add_argument("--scene", action="store_true", help="with the 3D scene on (default off)")
+    ap.add_argument(
+        "--code", type=Path, default=REPO, help="checkout whose code serves (before/after)"
+    )
     args = ap.parse_args()
-    with tempfile.TemporaryDirectory() as tmp, server(Path(tmp) / "store", scene=args.scene) as url:
+    with (
+        tempfile.TemporaryDirectory() as tmp,
+        server(Path(tmp) / "store", scene=args.scene, code=args.code.resolve()) as url,
+    ):
         time.sleep(2.0)  # let the pre-started workers finish importing
         out = measure(
             url,

@@ -17,6 +17,7 @@ variable                       meaning
 ``PROGVALVE_REQUEST_HEAD_TIMEOUT_S`` longest time for a request's head to arrive (10 s)
 ``PROGVALVE_REQUEST_BODY_TIMEOUT_S`` longest time for a request's body to arrive (60 s)
 ``PROGVALVE_KEEP_ALIVE_S``     idle time after which a kept-alive connection closes (5 s)
+``PROGVALVE_LIST_CACHE_S``     how long a rendered list response is served again (0.25 s)
 ``PROGVALVE_SCENE``            start the viser 3D scene, served at ``/viser/`` (default true)
 ``PROGVALVE_SCENE_PORT``       local port of the viser server on 127.0.0.1 (default 0: free)
 =============================  ===============================================================
@@ -101,6 +102,13 @@ class Settings(BaseSettings):
     )
     keep_alive_s: int = Field(
         default=5, ge=1, le=600, description="Idle kept-alive connections close after (s)."
+    )
+    list_cache_s: float = Field(
+        default=0.25,
+        ge=0.0,
+        le=10.0,
+        description="List responses (GET /api/runs, /api/batches, ...) are rendered at most "
+        "once per this time; any write renders them afresh (0 = no cache).",
     )
     api_token: SecretStr | None = Field(
         default=None,

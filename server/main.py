@@ -18,6 +18,7 @@ from server.error_responses import install_error_handlers
 from server.exceptions import StorageError
 from server.jobs import EventHub, JobRunner, JobTarget
 from server.limits import BodySizeLimit, http_protocol
+from server.response_cache import ListCache
 from server.routers import batches, flowmaps, health, runs, ui, viser_proxy
 from server.routers import calibrations as calibrations_router
 from server.routers import tunings as tunings_router
@@ -84,6 +85,7 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
         description=DESCRIPTION,
         lifespan=lifespan,
     )
+    app.add_middleware(ListCache, ttl_s=settings.list_cache_s)  # innermost: sees every write
     app.add_middleware(
         BodySizeLimit, max_body_bytes=settings.max_upload_bytes + MULTIPART_OVERHEAD_BYTES
     )

@@ -10,8 +10,11 @@ from pathlib import Path
 from types import ModuleType
 
 import httpx
+import pytest
+from fastapi.testclient import TestClient
 
-from tests.server.conftest import REPO
+from server.main import create_app
+from tests.server.conftest import DEFAULT_CSV, REPO, make_settings
 from tests.server.serverproc import running_server, server_env
 
 
@@ -37,3 +40,31 @@ def test_fifty_clients_for_ten_seconds_without_an_error(tmp_path: Path) -> None:
     assert out["requests"] > 50
     assert out["runs_running_at_the_end"] == 2  # both workers simulated throughout
     assert set(out["by_endpoint"]) == {"health", "list", "get"}
+
+
+def test_list_cache_serves_a_rendering_again_until_a_write_or_its_age(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    clock = [1000.0]
+    monkeypatch.setattr("server.response_cache.now_s", lambda: clock[0])
+    with TestClient(create_app(make_settings(tmp_path, scene=False, list_cache_s=1.0))) as c:
+        repo = c.app.state.progvalve.repo  # type: ignore[attr-defined]
+        first = c.get("/api/flowmaps").json()
+        fm = first[0]["id"]
+        repo.delete_flowmap(fm)  # a change the HTTP layer does not see (as a worker's)
+        assert c.get("/api/flowmaps").json() == first  # served again
+        assert c.get("/api/flowmaps/" + fm).status_code == 404  # single records are fresh
+        clock[0] += 1.5  # older than the cache time
+        assert [f["id"] for f in c.get("/api/flowmaps").json()] == [f["id"] for f in first[1:]]
+        r = c.post("/api/flowmaps", files={"file": ("a.csv", DEFAULT_CSV)})
+        assert r.status_code == 201
+        assert r.json()["id"] in {f["id"] for f in c.get("/api/flowmaps").json()}  # a write shows
+        assert c.get("/api/flowmaps", params={"x": 1}).status_code == 200  # its own entry
+
+
+def test_list_cache_can_be_turned_off(tmp_path: Path) -> None:
+    with TestClient(create_app(make_settings(tmp_path, scene=False, list_cache_s=0.0))) as c:
+        repo = c.app.state.progvalve.repo  # type: ignore[attr-defined]
+        first = c.get("/api/flowmaps").json()
+        repo.delete_flowmap(first[0]["id"])
+        assert len(c.get("/api/flowmaps").json()) == len(first) - 1
