@@ -29,6 +29,7 @@ from collections.abc import AsyncGenerator, Callable, Generator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import pydantic_core
 from fastapi.concurrency import run_in_threadpool
 
 from server.exceptions import ConflictError, InvalidInputError, NotFoundError, ServiceBusyError
@@ -134,13 +135,10 @@ class ResponseSlots:
         return free
 
 
-def _numbers(values: np.ndarray) -> str:
-    """Comma-separated JSON numbers; NaN and infinities as ``null``."""
-    if bool(np.isfinite(values).all()):
-        items: list[float | None] = values.tolist()
-    else:
-        items = [float(v) if np.isfinite(v) else None for v in values]
-    return json.dumps(items, separators=(",", ":"))[1:-1]
+def _numbers(values: np.ndarray) -> bytes:
+    """Comma-separated JSON numbers (shortest round-trip form); NaN and infinities as
+    ``null``. pydantic-core's encoder writes floats several times faster than :mod:`json`."""
+    return pydantic_core.to_json(values.tolist(), inf_nan_mode="null")[1:-1]
 
 
 def json_chunks(repo: Repository, req: SeriesRequest) -> Generator[bytes, None, None]:
@@ -157,7 +155,7 @@ def json_chunks(repo: Repository, req: SeriesRequest) -> Generator[bytes, None, 
                 yield f"{',' if i else ''}{json.dumps(name)}:[".encode()
                 for start in range(0, len(values), CHUNK_VALUES):
                     part = _numbers(values[start : start + CHUNK_VALUES])
-                    yield (("," if start else "") + part).encode()
+                    yield b"," + part if start else part
                 yield b"]"
                 del values
     yield b"}}"
