@@ -78,7 +78,8 @@ def with_deadlines(base: type[Any], head_timeout_s: float, body_timeout_s: float
     * its body, within ``body_timeout_s`` of the head.
 
     Otherwise the connection is closed (a client that trickles bytes cannot hold it open; an
-    app waiting for a body then sees the client gone). uvicorn's own ``timeout_keep_alive``
+    app waiting for a body then sees the client gone). A connection upgraded to a websocket
+    (the 3D scene's) leaves both deadlines behind. uvicorn's own ``timeout_keep_alive``
     still closes a connection that sends nothing after a response.
     """
 
@@ -93,6 +94,8 @@ def with_deadlines(base: type[Any], head_timeout_s: float, body_timeout_s: float
 
         def data_received(self, data: bytes) -> None:
             super().data_received(data)
+            if self._upgraded():
+                return
             cycle = self.cycle
             if cycle is None or cycle is self._seen_cycle or cycle.response_complete:
                 return
@@ -112,6 +115,14 @@ def with_deadlines(base: type[Any], head_timeout_s: float, body_timeout_s: float
             self._cancel("_body_timer")
             super().connection_lost(exc)
 
+        def _upgraded(self) -> bool:
+            """True once the connection became a websocket: its own protocol runs it now."""
+            if self.transport.get_protocol() is self:
+                return False
+            self._cancel("_head_timer")
+            self._cancel("_body_timer")
+            return True
+
         def _cancel(self, name: str) -> None:
             timer = getattr(self, name)
             if timer is not None:
@@ -124,6 +135,8 @@ def with_deadlines(base: type[Any], head_timeout_s: float, body_timeout_s: float
 
         def _head_expired(self) -> None:
             self._head_timer = None
+            if self._upgraded():
+                return
             cycle = self.cycle
             if cycle is None or (cycle is self._seen_cycle and cycle.response_complete):
                 log.info("closing a connection whose request head took over %g s", head_timeout_s)
@@ -131,6 +144,8 @@ def with_deadlines(base: type[Any], head_timeout_s: float, body_timeout_s: float
 
         def _body_expired(self) -> None:
             self._body_timer = None
+            if self._upgraded():
+                return
             cycle = self._seen_cycle
             if cycle is not None and cycle.more_body and not cycle.response_complete:
                 log.info("closing a connection whose request body took over %g s", body_timeout_s)

@@ -457,3 +457,52 @@ def test_an_escaping_exception_is_a_json_500_and_the_connection_stays_usable(
     assert r.status == 200 and json.loads(r.read())["status"] == "ok"
     assert conn.sock is sock
     conn.close()
+
+
+def test_a_websocket_outlives_the_request_deadlines() -> None:
+    """An upgraded connection (the 3D scene's) is not cut at the head or body deadline."""
+    import threading
+
+    import uvicorn
+    from websockets.sync.client import connect
+
+    from server.limits import http_protocol
+
+    async def echo(scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] == "lifespan":
+            while (await receive())["type"] != "lifespan.shutdown":
+                await send({"type": "lifespan.startup.complete"})
+            await send({"type": "lifespan.shutdown.complete"})
+            return
+        assert scope["type"] == "websocket"
+        while True:
+            message = await receive()
+            if message["type"] == "websocket.connect":
+                await send({"type": "websocket.accept"})
+            elif message["type"] == "websocket.receive":
+                await send({"type": "websocket.send", "text": message.get("text", "")})
+            else:
+                return
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    config = uvicorn.Config(
+        echo, host="127.0.0.1", port=port, log_level="warning", http=http_protocol(0.5, 0.5)
+    )
+    server = uvicorn.Server(config)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not server.started:
+        assert time.monotonic() < deadline and thread.is_alive()
+        time.sleep(0.05)
+    try:
+        with connect(f"ws://127.0.0.1:{port}/", open_timeout=10) as ws:
+            for _ in range(3):
+                time.sleep(0.6)  # past both deadlines
+                ws.send("still here")
+                assert ws.recv(timeout=10) == "still here"
+    finally:
+        server.should_exit = True
+        thread.join(timeout=30)
