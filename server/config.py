@@ -13,6 +13,11 @@ variable                       meaning
 ``PROGVALVE_MAX_QUEUED``       most queued runs; more gets 429 (default 10000)
 ``PROGVALVE_MAX_DURATION_S``   longest ``duration_s`` of a run at the API (default 600 s)
 ``PROGVALVE_MAX_BATCH_RUNS``   largest batch (default 1000, at most 10000)
+``PROGVALVE_MAX_LARGE_SERIES`` large series responses sent at once; more get 503 (default 2)
+``PROGVALVE_REQUEST_HEAD_TIMEOUT_S`` longest time for a request's head to arrive (10 s)
+``PROGVALVE_REQUEST_BODY_TIMEOUT_S`` longest time for a request's body to arrive (60 s)
+``PROGVALVE_KEEP_ALIVE_S``     idle time after which a kept-alive connection closes (5 s)
+``PROGVALVE_LIST_CACHE_S``     how long a rendered list response is served again (0.25 s)
 ``PROGVALVE_SCENE``            start the viser 3D scene, served at ``/viser/`` (default true)
 ``PROGVALVE_SCENE_PORT``       local port of the viser server on 127.0.0.1 (default 0: free)
 =============================  ===============================================================
@@ -22,7 +27,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import Field, SecretStr
+from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 DATABASE_FILE = "progvalve.sqlite3"
@@ -76,6 +81,35 @@ class Settings(BaseSettings):
         le=3600.0,
         description="Longest simulated duration_s a run may ask for through the API (s).",
     )
+    max_large_series: int = Field(
+        default=2,
+        ge=1,
+        le=64,
+        description="Large series responses (over 250,000 values) sent at once; one more "
+        "gets 503 with Retry-After.",
+    )
+    request_head_timeout_s: float = Field(
+        default=10.0,
+        gt=0.0,
+        le=600.0,
+        description="A connection whose request line and headers take longer is closed (s).",
+    )
+    request_body_timeout_s: float = Field(
+        default=60.0,
+        gt=0.0,
+        le=3600.0,
+        description="A connection whose request body takes longer after its head is closed (s).",
+    )
+    keep_alive_s: int = Field(
+        default=5, ge=1, le=600, description="Idle kept-alive connections close after (s)."
+    )
+    list_cache_s: float = Field(
+        default=0.25,
+        ge=0.0,
+        le=10.0,
+        description="List responses (GET /api/runs, /api/batches, ...) are rendered at most "
+        "once per this time; any write renders them afresh (0 = no cache).",
+    )
     api_token: SecretStr | None = Field(
         default=None,
         description="When set, POST/PUT/PATCH/DELETE under /api need "
@@ -96,6 +130,21 @@ class Settings(BaseSettings):
         le=65535,
         description="Port of the viser server, bound to 127.0.0.1 only (0 = a free port).",
     )
+
+    @field_validator("api_token", mode="after")
+    @classmethod
+    def _clean_token(cls, value: SecretStr | None) -> SecretStr | None:
+        """Surrounding whitespace (a pasted newline) is dropped; a token that a client could
+        not send in an ``Authorization`` header (spaces, control or non-ASCII characters
+        inside) is refused at start."""
+        if value is None:
+            return None
+        token = value.get_secret_value().strip()
+        if any(not 0x21 <= ord(ch) <= 0x7E for ch in token):
+            raise ValueError(
+                "PROGVALVE_API_TOKEN may hold only visible ASCII characters (no spaces inside)"
+            )
+        return SecretStr(token)
 
     @property
     def cors_origin_list(self) -> list[str]:

@@ -1,6 +1,6 @@
 """Errors of the service layer, free of web-framework imports.
 
-:mod:`server.errors` maps them (and the domain errors of :mod:`progvalve.errors`) to HTTP
+:mod:`server.error_responses` maps them (and the domain errors of :mod:`progvalve.errors`) to HTTP
 responses in one place.
 """
 
@@ -61,6 +61,15 @@ class InvalidInputError(ServiceError):
 
 class QueueFullError(ServiceError):
     """Accepting the request would queue more runs than the limit allows (→ 429)."""
+
+
+class ServiceBusyError(ServiceError):
+    """The server is sending as many large responses as it allows at once (→ 503 with
+    ``Retry-After``)."""
+
+    def __init__(self, message: str, *, retry_after_s: int) -> None:
+        self.retry_after_s = retry_after_s
+        super().__init__(message)
 
 
 class StorageError(ServiceError):

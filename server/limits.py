@@ -1,19 +1,28 @@
-"""Request body size limit answering with the API's JSON error shape (413, ``{"detail"}``)."""
+"""Limits on what a client may send: the body size (413 in the API's JSON error shape), and
+how long the head and the body of a request may take to arrive."""
 
 from __future__ import annotations
+
+import asyncio
+import logging
+from typing import Any
 
 from starlette.datastructures import Headers
 from starlette.exceptions import HTTPException
 from starlette.responses import JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+log = logging.getLogger("progvalve.server")
+
 
 class BodySizeLimit:
     """Refuse request bodies over ``max_body_bytes`` with 413.
 
-    A declared ``Content-Length`` over the limit is refused before the body is read; a body
-    that streams past the limit raises an ``HTTPException(413)`` from ``receive``, which the
-    app's exception handling turns into the same JSON response.
+    A declared ``Content-Length`` over the limit is refused before the body is read. A body
+    without one (``Transfer-Encoding: chunked``) is counted as it arrives: past the limit,
+    ``receive`` raises ``HTTPException(413)``, and whatever the app answers then (the form
+    parser turns the error into a 400) is replaced by the 413, so the client learns that the
+    size was the problem.
     """
 
     def __init__(self, app: ASGIApp, max_body_bytes: int) -> None:
@@ -33,14 +42,127 @@ class BodySizeLimit:
             await response(scope, receive, send)
             return
         total = 0
+        too_large: str | None = None
+        replaced = False
 
         async def limited() -> Message:
-            nonlocal total
+            nonlocal total, too_large
             message = await receive()
             if message["type"] == "http.request":
                 total += len(message.get("body", b""))
                 if total > self.max_body_bytes:
-                    raise HTTPException(413, self._detail(f"more than {total}"))
+                    too_large = self._detail(f"more than {total}")
+                    raise HTTPException(413, too_large)
             return message
 
-        await self.app(scope, limited, send)
+        async def answer(message: Message) -> None:
+            nonlocal replaced
+            if too_large is None:
+                await send(message)
+                return
+            if message["type"] == "http.response.start":
+                replaced = True
+                response = JSONResponse({"detail": too_large}, status_code=413)
+                await response(scope, receive, send)
+            elif not replaced:  # pragma: no cover - the response began before the overflow
+                await send(message)
+
+        await self.app(scope, limited, answer)
+
+
+def with_deadlines(base: type[Any], head_timeout_s: float, body_timeout_s: float) -> type[Any]:
+    """A subclass of one of uvicorn's HTTP protocols that bounds how long a client may take.
+
+    * the head of a request (request line and headers) must be complete within
+      ``head_timeout_s`` of the connection opening or of the previous response ending;
+    * its body, within ``body_timeout_s`` of the head.
+
+    Otherwise the connection is closed (a client that trickles bytes cannot hold it open; an
+    app waiting for a body then sees the client gone). A connection upgraded to a websocket
+    (the 3D scene's) leaves both deadlines behind. uvicorn's own ``timeout_keep_alive``
+    still closes a connection that sends nothing after a response.
+    """
+
+    class DeadlineProtocol(base):  # type: ignore[misc]
+        _head_timer: asyncio.TimerHandle | None = None
+        _body_timer: asyncio.TimerHandle | None = None
+        _seen_cycle: Any = None
+
+        def connection_made(self, transport: asyncio.Transport) -> None:
+            super().connection_made(transport)
+            self._arm_head()
+
+        def data_received(self, data: bytes) -> None:
+            super().data_received(data)
+            if self._upgraded():
+                return
+            cycle = self.cycle
+            if cycle is None or cycle is self._seen_cycle or cycle.response_complete:
+                return
+            self._seen_cycle = cycle  # a new request's head is complete
+            self._cancel("_head_timer")
+            if cycle.more_body:
+                self._body_timer = self.loop.call_later(body_timeout_s, self._body_expired)
+
+        def on_response_complete(self) -> None:
+            super().on_response_complete()
+            self._cancel("_body_timer")
+            if not self.transport.is_closing():
+                self._arm_head()
+
+        def connection_lost(self, exc: Exception | None) -> None:
+            self._cancel("_head_timer")
+            self._cancel("_body_timer")
+            super().connection_lost(exc)
+
+        def _upgraded(self) -> bool:
+            """True once the connection became a websocket: its own protocol runs it now."""
+            if self.transport.get_protocol() is self:
+                return False
+            self._cancel("_head_timer")
+            self._cancel("_body_timer")
+            return True
+
+        def _cancel(self, name: str) -> None:
+            timer = getattr(self, name)
+            if timer is not None:
+                timer.cancel()
+                setattr(self, name, None)
+
+        def _arm_head(self) -> None:
+            self._cancel("_head_timer")
+            self._head_timer = self.loop.call_later(head_timeout_s, self._head_expired)
+
+        def _head_expired(self) -> None:
+            self._head_timer = None
+            if self._upgraded():
+                return
+            cycle = self.cycle
+            if cycle is None or (cycle is self._seen_cycle and cycle.response_complete):
+                log.info("closing a connection whose request head took over %g s", head_timeout_s)
+                self.transport.close()
+
+        def _body_expired(self) -> None:
+            self._body_timer = None
+            if self._upgraded():
+                return
+            cycle = self._seen_cycle
+            if cycle is not None and cycle.more_body and not cycle.response_complete:
+                log.info("closing a connection whose request body took over %g s", body_timeout_s)
+                self.transport.close()
+
+    DeadlineProtocol.__name__ = f"Deadline{base.__name__}"
+    return DeadlineProtocol
+
+
+def http_protocol(head_timeout_s: float, body_timeout_s: float) -> type[Any]:
+    """uvicorn's fastest installed HTTP protocol (httptools, else h11) with the deadlines."""
+    try:
+        from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
+
+        base: type[Any] = HttpToolsProtocol
+    except ImportError:
+        from uvicorn.protocols.http.h11_impl import H11Protocol
+
+        base = H11Protocol
+    return with_deadlines(base, head_timeout_s, body_timeout_s)

@@ -14,10 +14,11 @@ import progvalve
 from server import services
 from server.config import Settings
 from server.deps import AppState
-from server.errors import install_error_handlers
+from server.error_responses import install_error_handlers
 from server.exceptions import StorageError
 from server.jobs import EventHub, JobRunner, JobTarget
-from server.limits import BodySizeLimit
+from server.limits import BodySizeLimit, http_protocol
+from server.response_cache import ListCache
 from server.routers import batches, flowmaps, health, runs, ui, viser_proxy
 from server.routers import calibrations as calibrations_router
 from server.routers import tunings as tunings_router
@@ -84,6 +85,7 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
         description=DESCRIPTION,
         lifespan=lifespan,
     )
+    app.add_middleware(ListCache, ttl_s=settings.list_cache_s)  # innermost: sees every write
     app.add_middleware(
         BodySizeLimit, max_body_bytes=settings.max_upload_bytes + MULTIPART_OVERHEAD_BYTES
     )
@@ -145,6 +147,8 @@ def serve(settings: Settings) -> None:
         workers=1,
         log_level="info",
         timeout_graceful_shutdown=5,
+        timeout_keep_alive=settings.keep_alive_s,
+        http=http_protocol(settings.request_head_timeout_s, settings.request_body_timeout_s),
     )
     print(
         f"progvalve serving on http://{settings.host}:{settings.port}/ "

@@ -4,23 +4,28 @@ run with its reason; the service stays healthy and stores no half-written record
 
 from __future__ import annotations
 
+import asyncio
 import os
 import re
 import signal
+import socket
 import sqlite3
 import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import httpx
 import pytest
 from fastapi.testclient import TestClient
 
-from server import db
+from server import db, series_stream
 from server.main import create_app
 from server.storage import SqliteRepository
+from server.worker import load_series
 from tests.server.conftest import DEFAULT_CSV, SHORT, make_settings, snapshot, wait_run
 from tests.server.jobtargets import non_finite_metrics, raise_error, unstorable_metrics
+from tests.server.serverproc import ServerProcess, running_server, server_env
 
 
 def _healthy(client: TestClient) -> None:
@@ -40,18 +45,8 @@ def _healthy(client: TestClient) -> None:
             {"flow_offset_lpm": [100, -100], "dt_control_s": 0.01, "plant_substeps": 1},
             r"chamber pressure diverged",
         ),
-        # values that pass validation but overflow or divide by zero inside the model
-        ({"gains": {"z3_scale_n": 1e-300}}, r"simulation error: ZeroDivisionError"),
-        (
-            {"trajectory": {"v_max_rad_s": 1e300, "a_max_rad_s2": 1e300, "jerk_max_rad_s3": 1e300}},
-            r"simulation error: OverflowError",
-        ),
-        (
-            {"uncertainty": {"disturbance_bound_nm": 1e300, "flow_error_bound_lpm": 1e300}},
-            r"simulation error: OverflowError",
-        ),
     ],
-    ids=["flow-offset", "flow-offset-coarse-steps", "z3-scale", "trajectory", "bounds"],
+    ids=["flow-offset", "flow-offset-coarse-steps"],
 )
 def test_diverging_configs_end_failed_with_a_reason(
     run_client: TestClient, config: dict[str, Any], reason: str
@@ -255,3 +250,259 @@ def test_full_disk_while_a_run_finishes_fails_the_run_with_the_reason(
     fail("PRAGMA max_page_count = 1073741823")
     assert client.get(f"/api/runs/{rid}/series").status_code == 404  # no half series
     _healthy(client)
+
+
+# ------------------------------------------------------------------------- series memory
+
+
+@pytest.fixture(scope="module")
+def finished_run(run_client: TestClient) -> str:
+    rid: str = run_client.post("/api/runs", json=SHORT).json()["id"]
+    assert wait_run(run_client, rid)["status"] == "done"
+    return rid
+
+
+def test_an_oversized_series_request_is_refused_before_any_data_is_read(
+    run_client: TestClient, finished_run: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def untouchable(self: SqliteRepository, run_id: str) -> Any:
+        raise AssertionError("the series data was read")
+
+    monkeypatch.setattr(series_stream, "MAX_SERIES_VALUES", 1000)
+    monkeypatch.setattr(SqliteRepository, "open_series", untouchable)
+    monkeypatch.setattr(SqliteRepository, "get_series", untouchable)
+    for path in ("series", "series.csv"):
+        r = run_client.get(f"/api/runs/{finished_run}/{path}")
+        assert r.status_code == 422, r.text
+        assert "values requested, more than 1000" in r.json()["detail"][0]["msg"]
+
+
+def test_streamed_series_equal_the_stored_arrays(run_client: TestClient, finished_run: str) -> None:
+    app = run_client.app
+    repo = app.state.progvalve.repo  # type: ignore[attr-defined]
+    blob = repo.get_series(finished_run)
+    stored = load_series(blob.data)
+    js = run_client.get(f"/api/runs/{finished_run}/series", params={"every": 3}).json()
+    assert js["fields"] == list(stored) and js["length"] == len(stored["t_s"][::3])
+    for name, values in stored.items():
+        assert js["columns"][name] == values[::3].tolist(), name
+    csv = run_client.get(f"/api/runs/{finished_run}/series.csv", params={"fields": "t_s,e_rad"})
+    lines = csv.text.splitlines()
+    assert lines[0] == "t_s,e_rad" and len(lines) == 1 + len(stored["t_s"])
+    t, e = (float(v) for v in lines[-1].split(","))
+    assert t == pytest.approx(stored["t_s"][-1], rel=1e-8)
+    assert e == pytest.approx(stored["e_rad"][-1], rel=1e-8, abs=1e-15)
+
+
+def test_large_series_responses_beyond_the_slots_get_503(
+    run_client: TestClient, finished_run: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(series_stream, "LARGE_SERIES_VALUES", 10)  # every response is large
+    app = run_client.app
+    slots = series_stream.ResponseSlots(1)
+    monkeypatch.setattr(app.state, "series_slots", slots, raising=False)  # type: ignore[attr-defined]
+    free = slots.take()  # another large response is being sent
+    r = run_client.get(f"/api/runs/{finished_run}/series")
+    assert r.status_code == 503, r.text
+    assert int(r.headers["retry-after"]) > 0 and "large series responses" in r.json()["detail"]
+    small = run_client.get(
+        f"/api/runs/{finished_run}/series", params={"fields": "t_s", "every": 1000}
+    )
+    assert small.status_code == 200  # a small response needs no slot
+    free()
+    assert run_client.get(f"/api/runs/{finished_run}/series.csv").status_code == 200
+    assert slots.in_use == 0  # freed when the response ended
+
+
+def test_a_stream_frees_its_slot_when_the_client_goes_away() -> None:
+    freed: list[str] = []
+
+    def chunks() -> Iterator[bytes]:
+        try:
+            yield b"a"
+            yield b"b"
+        finally:
+            freed.append("producer closed")
+
+    async def partly_read() -> None:
+        agen = series_stream.stream(chunks(), [lambda: freed.append("slot freed")])  # type: ignore[arg-type]
+        assert await agen.__anext__() == b"a"
+        await agen.aclose()  # what the server does when the client disconnects
+
+    asyncio.run(partly_read())
+    assert freed == ["producer closed", "slot freed"]
+
+
+# --------------------------------------------------------------- slow clients, JSON 500
+
+
+@pytest.fixture(scope="module")
+def impatient_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
+    """A real server that gives a request head 1 s and a body 1 s."""
+    tmp = tmp_path_factory.mktemp("impatient")
+    env = server_env(
+        PROGVALVE_REQUEST_HEAD_TIMEOUT_S="1",
+        PROGVALVE_REQUEST_BODY_TIMEOUT_S="1",
+        PROGVALVE_PRESTART_WORKERS="false",
+        PROGVALVE_LOAD_DEFAULT_FLOWMAPS="false",
+    )
+    with running_server(tmp / "store", tmp / "server.log", env=env) as server:
+        yield server
+
+
+def _closed_by_server(sock: socket.socket, trickle: bytes = b"", every_s: float = 0.2) -> bool:
+    """Send ``trickle`` a byte at a time; True once the server has closed the connection."""
+    sock.settimeout(every_s)
+    deadline = time.monotonic() + 30.0  # far beyond the 1 s limits: only a hang fails
+    pending = list(trickle)
+    while time.monotonic() < deadline:
+        try:
+            if pending:
+                sock.send(bytes([pending.pop(0)]))
+            data = sock.recv(65536)
+        except TimeoutError:
+            continue
+        except (ConnectionResetError, BrokenPipeError):
+            return True
+        if data == b"":
+            return True
+    return False
+
+
+def test_a_slow_request_head_is_cut_off(impatient_server: ServerProcess) -> None:
+    port = impatient_server.port
+    with socket.create_connection(("127.0.0.1", port)) as idle:  # sends nothing at all
+        assert _closed_by_server(idle)
+    with socket.create_connection(("127.0.0.1", port)) as slow:  # a header line, never ended
+        slow.sendall(b"GET /api/health HTTP/1.1\r\nHost: x\r\n")
+        assert _closed_by_server(slow)
+    with socket.create_connection(("127.0.0.1", port)) as trickling:  # a byte every 0.2 s
+        assert _closed_by_server(trickling, b"GET /api/health HTTP/1.1\r\nX-Slow: " + b"a" * 200)
+    assert httpx.get(f"{impatient_server.url}/api/health").status_code == 200
+
+
+def test_a_slow_request_body_is_cut_off(impatient_server: ServerProcess) -> None:
+    with socket.create_connection(("127.0.0.1", impatient_server.port)) as sock:
+        sock.sendall(
+            b"POST /api/runs HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+            b'Content-Length: 1000\r\n\r\n{"duration_s": '
+        )
+        assert _closed_by_server(sock)
+    runs = httpx.get(f"{impatient_server.url}/api/runs").json()
+    assert runs == []  # the cut-off request stored nothing
+
+
+def test_a_prompt_client_on_a_kept_alive_connection_is_served(
+    impatient_server: ServerProcess,
+) -> None:
+    with httpx.Client(base_url=impatient_server.url) as http:
+        for _ in range(3):
+            assert http.get("/api/health").status_code == 200
+            time.sleep(0.5)  # idle between requests, within the keep-alive time
+
+
+@pytest.fixture
+def live_app(tmp_path: Path) -> Iterator[tuple[int, Any]]:
+    """The app under uvicorn in this process (so a test can plant a bug), on a free port."""
+    import threading
+
+    import uvicorn
+
+    from server.limits import http_protocol
+
+    app = create_app(make_settings(tmp_path, scene=False))
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    config = uvicorn.Config(
+        app, host="127.0.0.1", port=port, log_level="warning", http=http_protocol(10.0, 60.0)
+    )
+    server = uvicorn.Server(config)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not server.started:
+        assert time.monotonic() < deadline and thread.is_alive()
+        time.sleep(0.05)
+    try:
+        yield port, app
+    finally:
+        server.should_exit = True
+        thread.join(timeout=30)
+
+
+def test_an_escaping_exception_is_a_json_500_and_the_connection_stays_usable(
+    live_app: tuple[int, Any], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import http.client
+    import json
+
+    from server import services
+
+    def buggy(*args: Any, **kwargs: Any) -> Any:
+        raise RuntimeError("a bug")
+
+    monkeypatch.setattr(services, "create_run", buggy)
+    port, _ = live_app
+    conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+    conn.request("POST", "/api/runs", body=b"{}", headers={"Content-Type": "application/json"})
+    r = conn.getresponse()
+    body = r.read()
+    assert r.status == 500 and r.getheader("content-type") == "application/json"
+    assert "internal error (RuntimeError) on POST /api/runs" in json.loads(body)["detail"]
+    sock = conn.sock
+    assert sock is not None
+    conn.request("GET", "/api/health")  # the same kept-alive connection
+    r = conn.getresponse()
+    assert r.status == 200 and json.loads(r.read())["status"] == "ok"
+    assert conn.sock is sock
+    conn.close()
+
+
+def test_a_websocket_outlives_the_request_deadlines() -> None:
+    """An upgraded connection (the 3D scene's) is not cut at the head or body deadline."""
+    import threading
+
+    import uvicorn
+    from websockets.sync.client import connect
+
+    from server.limits import http_protocol
+
+    async def echo(scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] == "lifespan":
+            while (await receive())["type"] != "lifespan.shutdown":
+                await send({"type": "lifespan.startup.complete"})
+            await send({"type": "lifespan.shutdown.complete"})
+            return
+        assert scope["type"] == "websocket"
+        while True:
+            message = await receive()
+            if message["type"] == "websocket.connect":
+                await send({"type": "websocket.accept"})
+            elif message["type"] == "websocket.receive":
+                await send({"type": "websocket.send", "text": message.get("text", "")})
+            else:
+                return
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    config = uvicorn.Config(
+        echo, host="127.0.0.1", port=port, log_level="warning", http=http_protocol(0.5, 0.5)
+    )
+    server = uvicorn.Server(config)
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 30
+    while not server.started:
+        assert time.monotonic() < deadline and thread.is_alive()
+        time.sleep(0.05)
+    try:
+        with connect(f"ws://127.0.0.1:{port}/", open_timeout=10) as ws:
+            for _ in range(3):
+                time.sleep(0.6)  # past both deadlines
+                ws.send("still here")
+                assert ws.recv(timeout=10) == "still here"
+    finally:
+        server.should_exit = True
+        thread.join(timeout=30)

@@ -3,7 +3,9 @@
 
 from __future__ import annotations
 
+import csv
 import hmac
+import io
 import re
 import time
 from collections.abc import Iterator
@@ -13,10 +15,17 @@ from typing import Any
 import pydantic
 import pytest
 from fastapi.testclient import TestClient
+from pydantic import SecretStr
 
 from server.config import Settings
 from server.main import create_app
-from server.security import clean_label, content_disposition, safe_filename
+from server.security import (
+    clean_label,
+    content_disposition,
+    neutralise_csv,
+    safe_cell,
+    safe_filename,
+)
 from tests.server.conftest import DEFAULT_CSV, SHORT, make_settings, snapshot, wait_run
 
 TOKEN = "s3cret-Token_42"
@@ -117,6 +126,116 @@ def test_without_a_token_everything_is_open(client: TestClient) -> None:
 def test_empty_token_setting_means_no_token(tmp_path: Path) -> None:
     with app_client(tmp_path, api_token="") as c:
         assert c.get("/api/health").json()["auth"] is False
+
+
+# ---------------------------------------------------------------------- cross-site writes
+
+EVIL = "https://evil.example"
+BROWSER_CROSS_SITE = {"Origin": EVIL, "Sec-Fetch-Site": "cross-site", "Sec-Fetch-Mode": "no-cors"}
+"""What a browser adds to a form or ``fetch(..., {mode: "no-cors"})`` posted by a foreign page."""
+
+
+def _cross_site_requests(c: TestClient, headers: dict[str, str]) -> list[Any]:
+    """The simple (preflight-free) requests a foreign page can make a browser send."""
+    rid = c.post("/api/runs", json={"duration_s": 60}).json()["id"]
+    bid = c.post("/api/batches", json={"base": {"duration_s": 60}, "sweep": {"seed": [1]}})
+    bid = bid.json()["id"]
+    fm = c.get("/api/flowmaps").json()[0]["id"]
+    before = snapshot(c)
+    answers = [
+        c.post(
+            "/api/flowmaps",
+            files={"file": ("x.csv", DEFAULT_CSV)},
+            data={"name": "planted"},
+            headers=headers,
+        ),
+        c.post(
+            f"/api/runs/{rid}/cancel",
+            content=b"a=1",
+            headers={**headers, "Content-Type": "application/x-www-form-urlencoded"},
+        ),
+        c.post(
+            f"/api/batches/{bid}/cancel",
+            content=b"x",
+            headers={**headers, "Content-Type": "text/plain"},
+        ),
+        c.post(
+            "/api/runs",
+            content=b'{"duration_s": 1}',
+            headers={**headers, "Content-Type": "text/plain"},
+        ),
+        c.delete(f"/api/flowmaps/{fm}", headers=headers),
+        c.delete(f"/api/runs/{rid}", headers=headers),
+    ]
+    assert snapshot(c) == before  # nothing stored, nothing cancelled, nothing deleted
+    for rec in before["runs"]:
+        assert rec["status"] in ("queued", "running")
+    for r in (c.post(f"/api/runs/{rid}/cancel"), c.post(f"/api/batches/{bid}/cancel")):
+        assert r.status_code in (202, 409)
+    return answers
+
+
+@pytest.mark.parametrize("token", [None, TOKEN], ids=["no-token", "token"])
+@pytest.mark.parametrize(
+    "headers",
+    [
+        BROWSER_CROSS_SITE,
+        {"Origin": EVIL},  # an older browser: Origin only
+        {"Sec-Fetch-Site": "cross-site"},  # a browser that hides the Origin
+        {"Sec-Fetch-Site": "same-site", "Origin": "http://localhost:9999"},  # another port
+        {"Origin": "null", "Sec-Fetch-Site": "cross-site"},  # a sandboxed frame or file://
+    ],
+    ids=["fetch-metadata", "origin", "sec-fetch-only", "same-site", "null-origin"],
+)
+def test_cross_site_writes_are_refused(
+    tmp_path: Path, token: str | None, headers: dict[str, str]
+) -> None:
+    with app_client(tmp_path, api_token=token, workers=1) as c:
+        owner = {"Authorization": f"Bearer {TOKEN}"} if token else {}
+        c.headers.update(owner)  # the owner's own client (not a browser) may write
+        answers = _cross_site_requests(c, headers)
+        for r in answers:
+            assert r.status_code == 403, (r.request.method, r.request.url, r.text)
+            assert "cross-site request refused" in r.json()["detail"]
+
+
+def test_cross_site_refusal_comes_before_the_token_and_the_body(guarded: TestClient) -> None:
+    huge = b"#" * (3 * 1024 * 1024)
+    r = guarded.post(
+        "/api/flowmaps", files={"file": ("huge.csv", huge)}, headers=BROWSER_CROSS_SITE
+    )
+    assert r.status_code == 403
+
+
+def test_same_origin_pages_and_plain_clients_write(tmp_path: Path) -> None:
+    with app_client(tmp_path) as c:
+        own = {"Origin": "http://testserver", "Sec-Fetch-Site": "same-origin"}
+        assert (
+            c.post("/api/flowmaps", files={"file": ("a.csv", DEFAULT_CSV)}, headers=own).status_code
+            == 201
+        )
+        explicit_port = {"Origin": "http://testserver:80"}
+        assert c.post("/api/runs", json={"duration_s": 0.5}, headers=explicit_port).status_code in (
+            202,
+        )
+        typed = {"Sec-Fetch-Site": "none"}  # the user typed or bookmarked the URL
+        assert c.post("/api/runs", json={"duration_s": 0.5}, headers=typed).status_code == 202
+        assert c.post("/api/runs", json={"duration_s": 0.5}).status_code == 202  # curl, httpx
+        # reads stay open to every origin (CORS decides what a foreign page may see)
+        assert c.get("/api/runs", headers=BROWSER_CROSS_SITE).status_code == 200
+
+
+def test_configured_cors_origins_may_write(tmp_path: Path) -> None:
+    with app_client(tmp_path, cors_origins="https://lab.example") as c:
+        lab = {"Origin": "https://lab.example", "Sec-Fetch-Site": "cross-site"}
+        assert c.post("/api/runs", json={"duration_s": 0.5}, headers=lab).status_code == 202
+        assert c.post("/api/runs", json=SHORT, headers=BROWSER_CROSS_SITE).status_code == 403
+
+
+def test_openapi_documents_the_403(client: TestClient) -> None:
+    doc = client.get("/openapi.json").json()
+    assert "403" in doc["paths"]["/api/runs"]["post"]["responses"]
+    assert "403" not in doc["paths"]["/api/runs"]["get"]["responses"]
 
 
 # -------------------------------------------------------------------------------- CORS
@@ -258,3 +377,116 @@ def test_queue_limit_gives_429_and_stores_nothing(tmp_path: Path) -> None:
         for rid in (first, *queued[1:], ok.json()["id"]):
             c.post(f"/api/runs/{rid}/cancel")
         assert wait_run(c, first)["status"] == "cancelled"
+
+
+# ------------------------------------------------------------------------ CSV injection
+
+
+@pytest.mark.parametrize(
+    ("value", "safe"),
+    [
+        ("=1+2", "'=1+2"),
+        ("+cmd", "'+cmd"),
+        ("-2+3", "'-2+3"),
+        ("@SUM(A1)", "'@SUM(A1)"),
+        ("\t=x", "'\t=x"),
+        ("  =x", "'  =x"),
+        ("-0.5", "-0.5"),
+        ("+1e3", "+1e3"),
+        ("-inf", "-inf"),
+        ("arc", "arc"),
+        (-1.5, -1.5),
+        (None, None),
+    ],
+)
+def test_safe_cell(value: Any, safe: Any) -> None:
+    assert safe_cell(value) == safe
+
+
+def test_neutralise_csv_keeps_numbers_and_neutralises_text() -> None:
+    text = '# from a,=1+2,b\ncommand_pct,dp_bar,q_lpm\n-0.5,+10,-3e-4\n"x,y",@here\n'
+    assert neutralise_csv(text) == (
+        "# from a,'=1+2,b\ncommand_pct,dp_bar,q_lpm\n-0.5,+10,-3e-4\n\"x,y\",'@here\n"
+    )
+    assert neutralise_csv(DEFAULT_CSV.decode()) == DEFAULT_CSV.decode()  # a map is unchanged
+
+
+def _formula_cells(text: str) -> list[str]:
+    cells = [c for row in csv.reader(io.StringIO(text)) for c in row]
+    return [c for c in cells if safe_cell(c) != c]
+
+
+def test_generated_csvs_hold_no_formula(run_client: TestClient) -> None:
+    planted = b'# =HYPERLINK("http://evil.example"),+1+1,-1+1,@SUM(1)\n' + DEFAULT_CSV
+    fm = run_client.post(
+        "/api/flowmaps", files={"file": ("m.csv", planted)}, data={"name": "a,=1+2,b"}
+    ).json()
+    base = {
+        "controller": "drc",
+        "payload_kg": 25.0,
+        "flowmap_id": fm["id"],
+        "valves": [{"gain_error": 0.1, "deadband_shift_pct": 2}] * 5,
+    }
+    ids = [
+        run_client.post(
+            "/api/runs",
+            json={**base, "modes": m, "trajectory": {"v_max_rad_s": v, "q_end_rad": 0.65}},
+        ).json()["id"]
+        for m in ("auto", "standard")
+        for v in (0.4, 1.0)
+    ]
+    for rid in ids:
+        assert wait_run(run_client, rid)["status"] == "done"
+    r = run_client.post("/api/calibrations", json={"run_ids": ids})
+    assert r.status_code == 202, r.text
+    url = f"/api/calibrations/{r.json()['id']}"
+    deadline = time.monotonic() + 120
+    while (cal := run_client.get(url).json())["status"] not in ("done", "failed"):
+        assert time.monotonic() < deadline
+        time.sleep(0.1)
+    assert cal["status"] == "done", cal
+    maps = [i for i in cal["flowmap_ids"] if i is not None]
+    assert maps
+    for fm_id in maps:
+        text = run_client.get(f"/api/flowmaps/{fm_id}/csv").text
+        assert "=1+2" in text and not _formula_cells(text), text[:400]
+    amp = run_client.get(f"{url}/amplifier.csv").text
+    assert not _formula_cells(amp)
+    batch = run_client.post(
+        "/api/batches", json={"base": {"duration_s": 0.05}, "sweep": {"flowmap_id": [fm["id"]]}}
+    ).json()
+    deadline = time.monotonic() + 60
+    while run_client.get(f"/api/batches/{batch['id']}").json()["status"] != "done":
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    assert not _formula_cells(run_client.get(f"/api/batches/{batch['id']}/table.csv").text)
+    series = run_client.get(f"/api/runs/{ids[0]}/series.csv", params={"every": 50}).text
+    assert not _formula_cells(series)
+    assert any(c.startswith("-") for c in series.splitlines()[-1].split(","))  # numbers stay
+
+
+# ------------------------------------------------------------------------- token setting
+
+
+@pytest.mark.parametrize("setting", [f"  {TOKEN}\n", f"\t{TOKEN} ", TOKEN])
+def test_token_setting_is_stripped(tmp_path: Path, setting: str) -> None:
+    assert Settings(api_token=SecretStr(setting)).token == TOKEN
+    with app_client(tmp_path, api_token=setting) as c:
+        auth = {"Authorization": f"Bearer {TOKEN}"}
+        assert c.post("/api/runs", json={"duration_s": 0.01}, headers=auth).status_code == 202
+        assert c.post("/api/runs", json={"duration_s": 0.01}).status_code == 401
+
+
+@pytest.mark.parametrize("setting", ["two words", "tab\tinside", "ünïcode", "bell\x07"])
+def test_unsendable_token_setting_is_refused_at_start(
+    setting: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    with pytest.raises(pydantic.ValidationError, match="visible ASCII"):
+        Settings(api_token=SecretStr(setting))
+    monkeypatch.setenv("PROGVALVE_API_TOKEN", setting)
+    with pytest.raises(pydantic.ValidationError, match="api_token"):
+        Settings()
+
+
+def test_blank_token_setting_means_no_token() -> None:
+    assert Settings(api_token=SecretStr("   ")).token is None
