@@ -66,8 +66,7 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
                 repo,
                 runner,
                 port=settings.scene_port,
-                allow_runs=settings.token is None,  # the viser socket carries no API token
-                limits=services.run_limits(settings),
+                token_required=settings.token is not None,
             )
         try:
             yield

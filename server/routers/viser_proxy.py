@@ -1,21 +1,28 @@
-"""The 3D scene over the service's own origin, and its REST control.
+"""The 3D scene over the service's own origin, one scene per browser tab, and its REST control.
 
-* ``GET /viser/``: viser's prebuilt client page (one self-contained ``index.html`` from the
-  installed viser wheel), sent with ``Cache-Control: no-cache`` so that a viser upgrade is
-  picked up at once. The client derives its websocket URL from the page URL without the
-  trailing slash, i.e. ``/viser``.
-* ``WS /viser``: relayed byte for byte to the viser server on ``127.0.0.1:<scene port>``,
-  passing the client's ``viser-v<version>`` subprotocol through (viser refuses a client of
-  another version with close code 1002, which is passed back). The relay's cleanup is
-  shielded and time-bounded, so that a closing browser or a stopping server never leaves a
-  task or an upstream socket behind.
-* ``GET /api/scene``, ``POST /api/scene/load``, ``POST /api/scene/playback``: which run the
-  scene shows and its replay clock (the dashboard's "3D" buttons use them), plus the state of
-  the main scene handles, which tests read.
+* ``GET /viser/tab/<tab>/``: viser's prebuilt client page (one self-contained ``index.html``
+  from the installed viser wheel), sent with ``Cache-Control: no-cache`` so that a viser
+  upgrade is picked up at once. The dashboard opens it in an iframe under the tab id it got
+  from ``POST /api/scene/tabs``. The client derives its websocket URL from the page URL
+  without the trailing slash, i.e. ``/viser/tab/<tab>``. ``/viser/`` serves the same page
+  for a view of its own (it names no tab).
+* ``WS /viser/tab/<tab>`` (and ``WS /viser``): accepted only from a page of this service's
+  own origin (``Origin`` equal to the request's host; on a loopback server the host must be
+  a loopback name too, which a rebound DNS name is not), then relayed byte for byte to the
+  viser server on ``127.0.0.1:<scene port>`` with the tab id and the process's scene key,
+  without which viser's port closes the connection. The client's ``viser-v<version>``
+  subprotocol is passed through (viser refuses a client of another version with close code
+  1002, which is passed back). The relay's cleanup is shielded and time-bounded, so that a
+  closing browser or a stopping server never leaves a task or an upstream socket behind.
+* ``POST /api/scene/tabs``: a new tab id that may control its scene (it needs the API token
+  when one is set, like every POST; with a token set, a view under any other id is
+  read-only). ``GET /api/scene/tabs/<tab>``, ``POST .../load`` and ``POST .../playback``:
+  which run that tab shows and its replay clock, and the state of its main handles, which
+  tests read. ``GET /api/scene`` says whether the scene is on and how many tabs it serves.
 
 viser runs its own thread and event loop and is not an ASGI app, hence the relay (see
-``docs/dashboard.md``). The scene is off when ``PROGVALVE_SCENE=false``: the page and the
-POST routes then answer 404 (there is no scene to reach), the socket is closed with 1008, and
+``docs/dashboard.md``). The scene is off when ``PROGVALVE_SCENE=false``: the pages and the
+tab routes then answer 404 (there is no scene to reach), the socket is closed with 1008, and
 ``GET /api/scene`` reports ``{"enabled": false}``.
 """
 
@@ -25,16 +32,21 @@ import asyncio
 import contextlib
 import importlib.metadata
 import importlib.util
+import ipaddress
 import math
+import re
 from functools import cache
 from pathlib import Path
 from typing import Annotated, Any, Protocol
+from urllib.parse import urlsplit
 
 import websockets
 from fastapi import APIRouter, Depends, HTTPException, Request, WebSocket
+from fastapi import Path as PathParam
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import RedirectResponse, Response
 from pydantic import BaseModel, Field, field_validator
+from starlette.datastructures import Headers
 from starlette.websockets import WebSocketDisconnect, WebSocketState
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.typing import Subprotocol
@@ -67,11 +79,23 @@ def client_index_html() -> bytes:
     return (Path(spec.origin).parent / "client" / "build" / "index.html").read_bytes()
 
 
-class Scene(Protocol):
-    """What the routes need of :class:`server.viser_scene.SceneController` (no viser import)."""
+TAB_ID_PATTERN = r"^[A-Za-z0-9_-]{8,64}$"
+"""Tab ids as the scene accepts them (see ``server.viser_scene.controller.TAB_ID``)."""
+TAB_HEADER = "x-progvalve-tab"
+KEY_HEADER = "x-progvalve-scene-key"
+"""Headers of the upstream connection (``server.viser_scene.controller``)."""
+FOREIGN_ORIGIN = "the 3D scene accepts connections only from this service's own pages"
+LOOPBACK_NAMES = frozenset({"localhost", "127.0.0.1", "::1"})
+_TAB_ID = re.compile(TAB_ID_PATTERN)
+
+
+class Tab(Protocol):
+    """What the routes need of one tab's scene (:class:`server.viser_scene.session.TabScene`)."""
+
+    tab_id: str
 
     @property
-    def port(self) -> int: ...
+    def control(self) -> bool: ...
     def state(self) -> dict[str, Any]: ...
     def load_run(self, run_id: str, *, play: bool = True) -> dict[str, Any]: ...
     def set_playback(
@@ -82,6 +106,18 @@ class Scene(Protocol):
         t_s: float | None = None,
         loop: bool | None = None,
     ) -> dict[str, Any]: ...
+
+
+class Scene(Protocol):
+    """What the routes need of :class:`server.viser_scene.SceneController` (no viser import)."""
+
+    @property
+    def port(self) -> int: ...
+    @property
+    def proxy_key(self) -> str: ...
+    def state(self) -> dict[str, Any]: ...
+    def register_tab(self) -> Tab: ...
+    def tab(self, tab_id: str) -> Tab: ...
 
 
 def scene_of(app: Any) -> Scene | None:
@@ -103,9 +139,54 @@ async def require_scene(request: Request) -> Scene:
 
 SceneDep = Annotated[Scene, Depends(require_scene)]
 OptionalSceneDep = Annotated[Scene | None, Depends(get_scene)]
+TabId = Annotated[str, PathParam(pattern=TAB_ID_PATTERN, description="The tab's id.")]
+
+
+def _is_loopback(hostname: str) -> bool:
+    if hostname in LOOPBACK_NAMES:
+        return True
+    try:
+        return ipaddress.ip_address(hostname).is_loopback
+    except ValueError:
+        return False
+
+
+def same_origin(headers: Headers, scheme: str, bound_host: str | None) -> bool:
+    """Whether a websocket's ``Origin`` is this service's own origin.
+
+    The origin must be ``http(s)://<Host>`` for the request's own ``Host`` (a page served
+    by this service). When the service listens on a loopback address, the host must also be
+    a loopback name: a foreign site whose DNS name was rebound to 127.0.0.1 would otherwise
+    send a matching pair.
+    """
+    origin, host = headers.get("origin"), headers.get("host")
+    if not origin or not host:
+        return False
+    parts = urlsplit(origin)
+    want = "https" if scheme == "wss" else "http"
+    if parts.scheme != want or parts.netloc.lower() != host.lower() or parts.path:
+        return False
+    hostname = (parts.hostname or "").lower()
+    loopback_only = bound_host is not None and _is_loopback(bound_host)
+    return _is_loopback(hostname) or not loopback_only
+
+
+def _bound_host(app: Any) -> str | None:
+    state = getattr(app.state, "progvalve", None)
+    settings = getattr(state, "settings", None)
+    host = getattr(settings, "host", None)
+    return host if isinstance(host, str) else None
 
 
 # ---------------------------------------------------------------------------- the page
+
+
+def _page() -> Response:
+    return Response(
+        content=client_index_html(),
+        media_type="text/html; charset=utf-8",
+        headers={"Cache-Control": "no-cache"},
+    )
 
 
 @router.get("/viser")
@@ -115,11 +196,17 @@ async def viser_page_redirect() -> RedirectResponse:
 
 @router.get("/viser/")
 async def viser_page(scene: SceneDep) -> Response:
-    return Response(
-        content=client_index_html(),
-        media_type="text/html; charset=utf-8",
-        headers={"Cache-Control": "no-cache"},
-    )
+    return _page()
+
+
+@router.get("/viser/tab/{tab_id}")
+async def viser_tab_page_redirect(tab_id: TabId) -> RedirectResponse:
+    return RedirectResponse(f"/viser/tab/{tab_id}/", status_code=307)
+
+
+@router.get("/viser/tab/{tab_id}/")
+async def viser_tab_page(tab_id: TabId, scene: SceneDep) -> Response:
+    return _page()
 
 
 # ------------------------------------------------------------------------- the relay
@@ -127,17 +214,39 @@ async def viser_page(scene: SceneDep) -> Response:
 
 @router.websocket("/viser")
 async def viser_socket(ws: WebSocket) -> None:
+    await _relay(ws, None)
+
+
+@router.websocket("/viser/tab/{tab_id}")
+async def viser_tab_socket(ws: WebSocket, tab_id: str) -> None:
+    await _relay(ws, tab_id)
+
+
+async def _relay(ws: WebSocket, tab_id: str | None) -> None:
     scene = scene_of(ws.app)
     offered: list[str] = list(ws.scope.get("subprotocols") or [])
     protocol = next((p for p in offered if p.startswith("viser-v")), None)
-    if scene is None or protocol is None:
-        await ws.close(code=1008, reason=SCENE_OFF if scene is None else "no viser subprotocol")
+    if scene is None:
+        await ws.close(code=1008, reason=SCENE_OFF)
         return
+    if not same_origin(ws.headers, ws.scope.get("scheme", "ws"), _bound_host(ws.app)):
+        await ws.close(code=1008, reason=FOREIGN_ORIGIN)
+        return
+    if protocol is None:
+        await ws.close(code=1008, reason="no viser subprotocol")
+        return
+    if tab_id is not None and (len(tab_id) > 64 or not _TAB_ID.fullmatch(tab_id)):
+        await ws.close(code=1008, reason="not a tab id")
+        return
+    headers = {KEY_HEADER: scene.proxy_key}
+    if tab_id is not None:
+        headers[TAB_HEADER] = tab_id
     try:
         upstream = await asyncio.wait_for(
             connect(
                 f"ws://127.0.0.1:{scene.port}",
                 subprotocols=[Subprotocol(protocol)],
+                additional_headers=headers,
                 compression=None,
                 max_size=None,
                 open_timeout=CONNECT_TIMEOUT_S,
@@ -208,7 +317,7 @@ async def _close_relay(
 
 
 class SceneNodes(BaseModel):
-    """State of the main handles as sent to the browsers (world frame, z up, metres)."""
+    """State of the main handles as sent to the tab's browser (world frame, z up, metres)."""
 
     boom_wxyz: list[float] = Field(description="Boom frame orientation (w, x, y, z).")
     rod_position: list[float] = Field(
@@ -224,13 +333,39 @@ class SceneNodes(BaseModel):
     )
 
 
+class SceneCamera(BaseModel):
+    """The camera the tab's client was told to use, for the canvas size it reported."""
+
+    position: list[float]
+    look_at: list[float]
+    fov_rad: float = Field(description="Vertical field of view (rad).")
+    canvas_px: list[int] = Field(description="Width and height of the 3D canvas (px).")
+    panel_minimized: bool = Field(
+        description="The control panel started minimized (a narrow canvas)."
+    )
+
+
 class SceneState(BaseModel):
-    """Which run the 3D scene shows and its replay clock."""
+    """Whether the 3D scene is on, and how many browser tabs it serves."""
 
     enabled: bool
-    port: int | None = Field(
-        default=None, description="Local port of the viser server (127.0.0.1)."
+    clients: int = Field(default=0, description="Browsers connected to the scene.")
+    tabs: int = Field(default=0, description="Tabs known (connected or registered).")
+    connected_tabs: int = 0
+    token_required: bool = Field(
+        default=False, description="Only tabs registered with the API token control a scene."
     )
+    refused_direct: int = Field(
+        default=0, description="Connections to viser's own port closed for lacking the key."
+    )
+
+
+class TabState(BaseModel):
+    """Which run one tab's 3D scene shows and its replay clock."""
+
+    tab_id: str
+    connected: bool = Field(description="The tab's viser client is connected.")
+    control: bool = Field(description="The tab's client may change its scene.")
     run_id: str | None = None
     label: str = ""
     status: str | None = None
@@ -245,13 +380,15 @@ class SceneState(BaseModel):
     duration_s: float = 0.0
     samples: int = 0
     payload_kg: float = 0.0
-    frames: int = Field(default=0, description="Frames drawn since start.")
-    clients: int = Field(default=0, description="Browsers connected to the scene.")
+    frames: int = Field(default=0, description="Frames drawn for this tab since it opened.")
     nodes: SceneNodes | None = None
+    camera: SceneCamera | None = None
 
 
 class SceneLoad(BaseModel):
-    run_id: str = Field(description="A finished run is replayed, a queued or running one followed.")
+    run_id: str = Field(
+        max_length=200, description="A finished run is replayed, a queued or running one followed."
+    )
     play: bool = Field(default=True, description="Start replaying at once.")
 
 
@@ -271,7 +408,7 @@ class ScenePlayback(BaseModel):
         return v
 
 
-@api_router.get("", response_model=SceneState, summary="What the 3D scene shows")
+@api_router.get("", response_model=SceneState, summary="Whether the 3D scene is on")
 async def scene_state(scene: OptionalSceneDep) -> SceneState:
     if scene is None:
         return SceneState(enabled=False)
@@ -279,22 +416,44 @@ async def scene_state(scene: OptionalSceneDep) -> SceneState:
 
 
 @api_router.post(
-    "/load",
-    response_model=SceneState,
+    "/tabs",
+    response_model=TabState,
+    status_code=201,
     responses=responses(404, 409),
-    summary="Show a run in the 3D scene (replay a finished one, follow a running one)",
+    summary="Open a 3D view for this browser tab (its iframe is /viser/tab/{tab_id}/)",
 )
-def scene_load(body: SceneLoad, scene: SceneDep) -> SceneState:
-    return SceneState(**scene.load_run(body.run_id, play=body.play))
+def scene_new_tab(scene: SceneDep) -> TabState:
+    return TabState(**scene.register_tab().state())
+
+
+@api_router.get(
+    "/tabs/{tab_id}",
+    response_model=TabState,
+    responses=responses(404),
+    summary="What one tab's 3D scene shows",
+)
+def scene_tab(tab_id: TabId, scene: SceneDep) -> TabState:
+    return TabState(**scene.tab(tab_id).state())
 
 
 @api_router.post(
-    "/playback",
-    response_model=SceneState,
-    responses=responses(404, 422),
-    summary="Play, pause, seek or change the replay speed",
+    "/tabs/{tab_id}/load",
+    response_model=TabState,
+    responses=responses(404, 409),
+    summary="Show a run in one tab's 3D scene (replay a finished one, follow a running one)",
 )
-def scene_playback(body: ScenePlayback, scene: SceneDep) -> SceneState:
-    return SceneState(
-        **scene.set_playback(playing=body.playing, speed=body.speed, t_s=body.t_s, loop=body.loop)
+def scene_load(tab_id: TabId, body: SceneLoad, scene: SceneDep) -> TabState:
+    return TabState(**scene.tab(tab_id).load_run(body.run_id, play=body.play))
+
+
+@api_router.post(
+    "/tabs/{tab_id}/playback",
+    response_model=TabState,
+    responses=responses(404, 422),
+    summary="Play, pause, seek or change the replay speed of one tab's 3D scene",
+)
+def scene_playback(tab_id: TabId, body: ScenePlayback, scene: SceneDep) -> TabState:
+    tab = scene.tab(tab_id)
+    return TabState(
+        **tab.set_playback(playing=body.playing, speed=body.speed, t_s=body.t_s, loop=body.loop)
     )

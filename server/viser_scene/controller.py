@@ -1,35 +1,42 @@
-"""The scene controller: which run the 3D scene shows, its replay clock and its ticker thread.
+"""The scene controller: one viser server, one :class:`TabScene` per browser tab, one ticker.
 
 One :class:`SceneController` per service process owns a :class:`viser.ViserServer` bound to
-127.0.0.1 (the browser reaches it through the same-origin proxy at ``/viser``), the boom
-nodes and the GUI panel. A daemon ticker thread at :data:`TICK_HZ` is the only writer of the
-scene nodes: it advances the replay clock, or, while a run is running, appends the job
-runner's latest live row and shows it; when that run ends it swaps in the stored series.
+127.0.0.1. Browsers reach it only through the service's same-origin proxy at
+``/viser/tab/<id>``, which checks the page's origin and then connects to viser with two
+headers: the tab id, and a key that only this process knows. A connection to viser's port
+without that key (a page or program that found the port) is closed before viser sends it
+anything.
 
-Everything else (HTTP routes on FastAPI's threads, GUI callbacks on viser's pool) only changes
-state under ``self._lock`` and marks the frame dirty. New runs started from the GUI go through
-:func:`server.services.create_run`, the same service call as ``POST /api/runs``.
+Each connected client is bound to the tab named in its connection: the tab's boom nodes and
+GUI are built on that client's own ``client.scene`` and ``client.gui`` (one tab's Load, Play
+or seek never moves another tab's boom), and dropped when it disconnects. A tab registered
+through :meth:`register_tab` (``POST /api/scene/tabs``, which needs the API token when one is
+set) may control its scene; with a token set, any other tab is a read-only view.
+
+A daemon ticker thread at :data:`TICK_HZ` is the only writer of the scene nodes; HTTP routes
+(FastAPI's threads) and GUI callbacks (viser's pool) only change a tab's state under its lock.
 """
 
 from __future__ import annotations
 
+import hmac
 import logging
-import math
+import re
+import secrets
 import threading
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import viser
 
 from progvalve import BoomParams
-from server import services
 from server.exceptions import ConflictError, NotFoundError
 from server.jobs import JobRunner
-from server.storage import Repository, RunRecord
-from server.viser_scene.nodes import BoomNodes
-from server.viser_scene.panel import PLOT_POINTS, ScenePanel, set_value
-from server.viser_scene.timeline import SCENE_FIELDS, SPEEDS, Playback, Timeline
-from server.worker import load_series, series_names
+from server.storage import Repository
+from server.viser_scene.session import TabScene
+
+if TYPE_CHECKING:
+    from viser.infra import WebsockClientConnection
 
 log = logging.getLogger("progvalve.server.scene")
 
@@ -38,20 +45,25 @@ TICK_HZ = 30.0
 TEXT_HZ = 8.0
 """Rate of the text readouts and labels."""
 PLOT_HZ = 4.0
-"""Rate of the GUI plots while a run is followed live."""
-STATUS_CHECK_S = 0.25
-"""While following, how often the stored status is read when no live row is there."""
-MAX_SPEED = 16.0
-
-
-def _label(run: RunRecord) -> str:
-    controller = str(run.config.get("controller", "?")).upper()
-    payload = float(run.config.get("payload_kg", 0.0))
-    return f"{controller} · {payload:g} kg · {run.status}"
+"""Rate of the GUI plots."""
+HOUSEKEEPING_S = 5.0
+IDLE_TAB_S = 600.0
+"""A registered tab with no client for this long is forgotten."""
+MAX_TABS = 256
+"""Most tabs kept at once (connected or waiting for their client)."""
+TAB_HEADER = "x-progvalve-tab"
+"""Header of the proxy's upstream connection: the tab id from the page's URL."""
+KEY_HEADER = "x-progvalve-scene-key"
+"""Header of the proxy's upstream connection: this process's key."""
+TAB_ID = re.compile(r"[A-Za-z0-9_-]{8,64}")
+"""What a tab id looks like (ids are opaque; registered ones are 128-bit random)."""
+ANONYMOUS = "view-"
+"""Prefix of the id given to a client that named no tab (``/viser/`` opened on its own)."""
+DIRECT_REFUSED = "the 3D scene is reached through the service's /viser proxy"
 
 
 class SceneController:
-    """State and rendering of the shared 3D scene (thread-safe public methods)."""
+    """The per-tab scenes of one service process (thread-safe public methods)."""
 
     def __init__(
         self,
@@ -60,30 +72,23 @@ class SceneController:
         runner: JobRunner,
         params: BoomParams | None = None,
         *,
-        allow_runs: bool = True,
-        limits: services.RunLimits | None = None,
+        token_required: bool = False,
     ) -> None:
         self._server = server
-        self._allow_runs = allow_runs
-        self._limits = limits
-        """The API's run limits (duration, queue length), applied to runs the GUI starts."""
         self._repo = repo
         self._runner = runner
-        self._lock = threading.RLock()
-        self._timeline = Timeline()
-        self._clock = Playback()
-        self._run_id: str | None = None
-        self._label = ""
-        self._status: str | None = None
-        self._payload_kg = 0.0
-        self._following = False
-        self._progress = 0.0
-        self._dirty = True
-        self._plots_dirty = False
-        self._last_status_check = 0.0
-        self._frames = 0
-        self._nodes = BoomNodes(server, params or BoomParams())
-        self._panel = ScenePanel(server, self, allow_runs=allow_runs)
+        self._params = params or BoomParams()
+        self._token_required = token_required
+        self.proxy_key = secrets.token_urlsafe(32)
+        """Sent by the proxy on its upstream connection; nothing outside this process has it."""
+        self._lock = threading.Lock()
+        self._tabs: dict[str, TabScene] = {}
+        self._tab_of_client: dict[int, str] = {}
+        self._pending: dict[int, str | None] = {}
+        """Connections that passed the key check, by client id: the tab they named."""
+        self.refused = 0
+        """Direct connections closed for lacking the key."""
+        self._install_connection_hooks()
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="progvalve-scene", daemon=True)
         self._thread.start()
@@ -95,22 +100,19 @@ class SceneController:
         runner: JobRunner,
         *,
         port: int = 0,
-        allow_runs: bool = True,
-        limits: services.RunLimits | None = None,
+        token_required: bool = False,
     ) -> SceneController:
-        """Start a viser server on 127.0.0.1 (``port`` 0 = a free port) and build the scene.
+        """Start a viser server on 127.0.0.1 (``port`` 0 = a free port).
 
-        ``allow_runs`` False turns off the GUI's "Start run" (for a server with an API token:
-        the scene's websocket carries none).
+        ``token_required`` (the service has an API token): only tabs registered with the
+        token may control their scene.
         """
         server = viser.ViserServer(host="127.0.0.1", port=port, label="progvalve", verbose=False)
         try:
-            scene = cls(server, repo, runner, allow_runs=allow_runs, limits=limits)
-            scene._panel.set_run_options(scene.recent_runs())
+            return cls(server, repo, runner, token_required=token_required)
         except BaseException:
             server.stop()
             raise
-        return scene
 
     @property
     def port(self) -> int:
@@ -123,216 +125,147 @@ class SceneController:
         self._thread.join(timeout=5.0)
         self._server.stop()
 
-    # ---------------------------------------------------------------- public API
+    # ---------------------------------------------------------------- tabs
 
-    def load_run(self, run_id: str, *, play: bool = True) -> dict[str, Any]:
-        """Show a run: replay a finished one (from t = 0), follow a queued or running one.
-
-        Raises NotFoundError for an unknown run and ConflictError for a finished run that
-        stored no series.
-        """
-        run = self._repo.get_run(run_id)
-        timeline = Timeline()
-        if run.finished:
-            timeline = self._stored_timeline(run)
+    def register_tab(self) -> TabScene:
+        """A new tab allowed to control its scene, under a fresh unguessable id."""
         with self._lock:
-            self._run_id = run.id
-            self._label = _label(run)
-            self._status = run.status
-            self._payload_kg = float(run.config.get("payload_kg", 0.0))
-            self._timeline = timeline
-            self._following = not run.finished
-            self._progress = run.progress
-            self._clock = Playback(
-                t_s=0.0,
-                playing=play and run.finished,
-                speed=self._clock.speed,
-                loop=self._clock.loop,
-                duration_s=timeline.duration_s,
-            )
-            self._dirty = True
-            self._plots_dirty = True
-            title = self._title()
-        self._panel.set_title(title)
-        return self.state()
+            self._make_room()
+            tab = self._new_tab(secrets.token_urlsafe(16), control=True)
+        return tab
 
-    def set_playback(
-        self,
-        *,
-        playing: bool | None = None,
-        speed: float | None = None,
-        t_s: float | None = None,
-        loop: bool | None = None,
-    ) -> dict[str, Any]:
-        """Play, pause, seek or change speed (multiples of real time) of the replay."""
-        if speed is not None and not (0.0 < speed <= MAX_SPEED):
-            raise ValueError(f"speed must be in (0, {MAX_SPEED:g}], got {speed!r}")
-        if t_s is not None and not math.isfinite(t_s):
-            raise ValueError(f"t_s must be finite, got {t_s!r}")
+    def tab(self, tab_id: str) -> TabScene:
+        """The tab with this id (registered, or one whose client is connected)."""
         with self._lock:
-            clock = self._clock
-            if speed is not None:
-                clock.speed = speed
-            if loop is not None:
-                clock.loop = loop
-            if t_s is not None:
-                clock.seek(t_s)
-                self._dirty = True
-            if playing is not None and not self._following:
-                if playing and clock.t_s >= clock.duration_s:
-                    clock.t_s = 0.0  # play again from the start
-                clock.playing = playing and clock.duration_s > 0.0
-                self._dirty = True
-        if speed is not None and speed in SPEEDS:
-            set_value(self._panel.speed, f"{speed:g}×")
-        if loop is not None:
-            set_value(self._panel.loop, loop)
-        return self.state()
-
-    def start_run(self, config: dict[str, Any]) -> str:
-        """Validate, store and queue a run (as ``POST /api/runs`` does), then follow it."""
-        if not self._allow_runs:
-            raise PermissionError(
-                "this server requires an API token: start runs from the dashboard"
-            )
-        rec = services.create_run(self._repo, self._runner, config, limits=self._limits)
-        self.load_run(rec.id)
-        self._panel.set_run_options(self.recent_runs())
-        return rec.id
-
-    def recent_runs(self, limit: int = 30) -> list[tuple[str, str]]:
-        """(id, label) of the newest runs, for the run picker."""
-        return [(r.id, _label(r)) for r in self._repo.list_runs(limit=limit)]
+            tab = self._tabs.get(tab_id)
+        if tab is None:
+            raise NotFoundError("3D view (tab)", tab_id)
+        return tab
 
     def state(self) -> dict[str, Any]:
-        """What the scene shows now (run, clock, and the handle state sent to browsers)."""
+        """How many browsers and tabs the scene serves (no tab's id or content)."""
         with self._lock:
-            clock = self._clock
-            out: dict[str, Any] = {
-                "enabled": True,
-                "port": self.port,
-                "run_id": self._run_id,
-                "label": self._label,
-                "status": self._status,
-                "following": self._following,
-                "progress": self._progress,
-                "playing": clock.playing,
-                "speed": clock.speed,
-                "loop": clock.loop,
-                "t_s": clock.t_s,
-                "duration_s": clock.duration_s,
-                "samples": len(self._timeline),
-                "payload_kg": self._payload_kg,
-                "frames": self._frames,
-            }
-        out["clients"] = len(self._server.get_clients())
-        out["nodes"] = self._nodes.state()
-        return out
+            tabs = len(self._tabs)
+            connected = len(self._tab_of_client)
+        return {
+            "enabled": True,
+            "clients": len(self._server.get_clients()),
+            "tabs": tabs,
+            "connected_tabs": connected,
+            "token_required": self._token_required,
+            "refused_direct": self.refused,
+        }
 
-    # ---------------------------------------------------------------- internals
+    def _new_tab(self, tab_id: str, *, control: bool) -> TabScene:
+        tab = TabScene(tab_id, self._repo, self._runner, self._params, control=control)
+        self._tabs[tab_id] = tab
+        return tab
 
-    def _title(self) -> str:
-        if self._run_id is None:
-            return "**(no run loaded)**"
-        live = " — following live" if self._following else ""
-        return f"**{self._run_id}** · {self._label}{live}"
+    def _make_room(self) -> None:
+        """Drop the longest-idle detached tab when full (caller holds the lock)."""
+        if len(self._tabs) < MAX_TABS:
+            return
+        idle = [t for t in self._tabs.values() if t.client_id is None]
+        if not idle:
+            raise ConflictError(f"{MAX_TABS} 3D views are open; close one first")
+        oldest = min(idle, key=lambda t: t.last_seen_s)
+        del self._tabs[oldest.tab_id]
 
-    def _stored_timeline(self, run: RunRecord) -> Timeline:
-        blob = self._repo.get_series(run.id)
-        if blob is None:
-            raise ConflictError(f"run {run.id!r} ({run.status}) stored no series to replay")
-        names = [n for n in SCENE_FIELDS if n in set(series_names(blob.data))]
-        return Timeline.from_series(load_series(blob.data, names))
+    # ---------------------------------------------------------------- viser connections
+
+    def _install_connection_hooks(self) -> None:
+        # viser's public on_client_connect fires after the client's first camera message,
+        # when the shared state has already been sent; the key is checked earlier, on the
+        # websocket layer's own connect hook, before any message leaves. That layer is
+        # private API of the pinned viser version (tests/web/test_scene_security.py).
+        websock = self._server._websock_server
+        live = websock._live_connections
+
+        async def check_key(conn: WebsockClientConnection) -> None:
+            ws = live.get(conn.client_id)
+            request = None if ws is None else ws.request
+            headers = request.headers if request is not None else None
+            given = "" if headers is None else headers.get(KEY_HEADER, "")
+            if ws is None or not hmac.compare_digest(given.encode(), self.proxy_key.encode()):
+                self.refused += 1
+                if ws is not None:
+                    await ws.close(1008, DIRECT_REFUSED)
+                return
+            tab_id = headers.get(TAB_HEADER) if headers is not None else None
+            with self._lock:
+                self._pending[conn.client_id] = (
+                    tab_id if tab_id and TAB_ID.fullmatch(tab_id) else None
+                )
+
+        async def forget(conn: WebsockClientConnection) -> None:
+            with self._lock:
+                self._pending.pop(conn.client_id, None)
+
+        websock.on_client_connect(check_key)
+        websock.on_client_disconnect(forget)
+
+        @self._server.on_client_connect
+        def _(client: viser.ClientHandle) -> None:
+            try:
+                self._attach(client)
+            except Exception:
+                log.exception("could not build the 3D view of client %d", client.client_id)
+
+        @self._server.on_client_disconnect
+        def _(client: viser.ClientHandle) -> None:
+            with self._lock:
+                tab_id = self._tab_of_client.pop(client.client_id, None)
+                tab = None if tab_id is None else self._tabs.get(tab_id)
+                if tab is not None and tab_id is not None and tab_id.startswith(ANONYMOUS):
+                    del self._tabs[tab_id]  # nobody can name it again
+            if tab is not None:
+                tab.detach(client.client_id)
+
+    def _attach(self, client: viser.ClientHandle) -> None:
+        with self._lock:
+            if client.client_id not in self._pending:
+                return  # refused: no key
+            tab_id = self._pending.pop(client.client_id) or ANONYMOUS + secrets.token_urlsafe(12)
+            tab = self._tabs.get(tab_id)
+            if tab is None:  # not registered: it controls its scene only if no token is set
+                self._make_room()
+                tab = self._new_tab(tab_id, control=not self._token_required)
+            previous = tab.client_id
+            if previous is not None:  # the same tab's iframe again (a reload): the new one
+                self._tab_of_client.pop(previous, None)
+            self._tab_of_client[client.client_id] = tab_id
+        tab.attach(client)
+
+    # ---------------------------------------------------------------- ticker
 
     def _loop(self) -> None:
         period = 1.0 / TICK_HZ
-        last_text = last_plot = 0.0
+        last_text = last_plot = last_housekeeping = 0.0
         failures = 0
         while not self._stop.wait(period):
             now = time.monotonic()
-            try:
-                text = now - last_text >= 1.0 / TEXT_HZ
-                plot_due = now - last_plot >= 1.0 / PLOT_HZ
-                if self._tick(now, text=text, plot_due=plot_due):
-                    last_plot = now
-                if text:
-                    last_text = now
-                failures = 0
-            except Exception:  # keep the scene alive; say why, but not 30 times a second
-                failures += 1
-                if failures in (1, 100) or failures % 1000 == 0:
-                    log.exception("scene frame failed (%d in a row)", failures)
-
-    def _tick(self, now: float, *, text: bool, plot_due: bool) -> bool:
-        """One frame; returns True if the plots were pushed."""
-        with self._lock:
-            if self._following:
-                self._follow(now)
-            elif self._clock.tick(now):
-                self._dirty = True
-            pose = self._dirty
-            values: dict[str, float] | None = None
-            if pose or text:
-                values = self._timeline.sample(self._clock.t_s)
-                self._dirty = False
-            plots = None
-            if self._plots_dirty and plot_due:
-                plots = self._timeline.thinned(PLOT_POINTS)
-                self._plots_dirty = False
-            t_s, duration_s, payload_kg = self._clock.t_s, self._clock.duration_s, self._payload_kg
-            title = self._title() if text else None
-            self._frames += pose
-        if values is not None:
-            if pose:
-                if values:
-                    self._nodes.show(values, payload_kg=payload_kg)
-                else:
-                    self._nodes.set_payload(payload_kg)
-                self._panel.set_time(t_s, duration_s)
+            text = now - last_text >= 1.0 / TEXT_HZ
+            plot_due = now - last_plot >= 1.0 / PLOT_HZ
+            with self._lock:
+                tabs = list(self._tabs.values())
+            for tab in tabs:
+                try:
+                    tab.tick(now, text=text, plot_due=plot_due)
+                    failures = 0
+                except Exception:  # keep the scene alive; say why, but not 30 times a second
+                    failures += 1
+                    if failures in (1, 100) or failures % 1000 == 0:
+                        log.exception("scene frame failed (%d in a row)", failures)
             if text:
-                self._nodes.show_labels(values)
-                self._panel.set_readout(values)
-        if title is not None:
-            self._panel.set_title(title)
-        if plots is not None:
-            self._panel.set_plots(plots)
-        return plots is not None
+                last_text = now
+            if plot_due:
+                last_plot = now
+            if now - last_housekeeping >= HOUSEKEEPING_S:
+                last_housekeeping = now
+                self._drop_idle(now)
 
-    def _follow(self, now: float) -> None:
-        """Append the running run's latest row; swap in its stored series once it ends."""
-        assert self._run_id is not None
-        live = self._runner.live(self._run_id)
-        if live is not None:
-            self._progress = live.fraction
-            self._status = "running"
-            if self._timeline.append(live.row):
-                self._clock.duration_s = self._timeline.duration_s
-                self._clock.t_s = self._timeline.duration_s
-                self._dirty = True
-                self._plots_dirty = True
-            return
-        if now - self._last_status_check < STATUS_CHECK_S:
-            return
-        self._last_status_check = now
-        try:
-            run = self._repo.get_run(self._run_id)
-        except NotFoundError:  # deleted while followed
-            self._following = False
-            self._status = "deleted"
-            return
-        self._status = run.status
-        self._label = _label(run)
-        if not run.finished:
-            return
-        self._following = False
-        try:
-            timeline = self._stored_timeline(run)
-        except ConflictError:
-            return  # nothing stored: keep the live rows
-        self._timeline = timeline
-        self._progress = run.progress
-        self._clock.duration_s = timeline.duration_s
-        self._clock.t_s = timeline.duration_s
-        self._clock.playing = False
-        self._dirty = True
-        self._plots_dirty = True
+    def _drop_idle(self, now: float) -> None:
+        with self._lock:
+            for tab_id, tab in list(self._tabs.items()):
+                if tab.client_id is None and now - tab.last_seen_s > IDLE_TAB_S:
+                    del self._tabs[tab_id]

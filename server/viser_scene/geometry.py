@@ -203,3 +203,56 @@ def pressure_rgb(p_pa: float, p_supply_pa: float) -> Rgb:
     if f <= 0.5:
         return _lerp(LOW_P_RGB, MID_P_RGB, f / 0.5)
     return _lerp(MID_P_RGB, HIGH_P_RGB, (f - 0.5) / 0.5)
+
+
+# --------------------------------------------------------------------------- camera
+
+PUMP_CENTRE: Vec3 = (-0.78, 0.0, GROUND_Z_M + 0.1)
+TANK_CENTRE: Vec3 = (-0.78, 0.0, GROUND_Z_M + 0.3)
+MAX_PAYLOAD_RADIUS_M = 0.12
+"""Room left around the tip for the largest payload sphere and its label."""
+FRAME_MARGIN = 1.12
+"""The drawn extent is framed with this much room (12 %) on every side."""
+
+
+@dataclass(frozen=True)
+class Extent:
+    """Axis-aligned box of everything drawn in the x–z plane, over the whole joint range."""
+
+    x_min: float
+    x_max: float
+    z_min: float
+    z_max: float
+
+    @property
+    def centre(self) -> Vec3:
+        return ((self.x_min + self.x_max) / 2.0, 0.0, (self.z_min + self.z_max) / 2.0)
+
+
+def scene_extent(p: BoomParams, samples: int = 33) -> Extent:
+    """The box the boom sweeps between its end stops, with the manifold, pump and tank."""
+    xs = [PUMP_CENTRE[0] - 0.09, MANIFOLD_CENTRE[0] - MANIFOLD_SIZE[0] / 2.0, 0.0]
+    zs = [GROUND_Z_M, 0.0]
+    r = MAX_PAYLOAD_RADIUS_M
+    for i in range(samples):
+        q = p.q_min_rad + (p.q_max_rad - p.q_min_rad) * i / (samples - 1)
+        pose = boom_pose(p, q)
+        elbow = (BOOM_LENGTH_M * math.cos(q), BOOM_LENGTH_M * math.sin(q))
+        xs += [elbow[0], pose.tip[0] - r, pose.tip[0] + r]
+        zs += [elbow[1] + 0.06, pose.tip[2] - r - 0.1, pose.tip[2] + r]
+    return Extent(min(xs), max(xs), min(zs), max(zs))
+
+
+def side_view(extent: Extent, fov_rad: float, aspect: float) -> tuple[Vec3, Vec3]:
+    """Camera position and look-at point of a side view (from −y) that shows all of ``extent``.
+
+    A pinhole camera with vertical field of view ``fov`` and width/height ``aspect`` sees
+    half-heights up to d·tan(fov/2) and half-widths up to d·aspect·tan(fov/2) at distance d;
+    the distance is the smallest that fits both, times :data:`FRAME_MARGIN`.
+    """
+    half_w = (extent.x_max - extent.x_min) / 2.0
+    half_h = (extent.z_max - extent.z_min) / 2.0
+    t = math.tan(fov_rad / 2.0)
+    d = FRAME_MARGIN * max(half_h / t, half_w / (max(aspect, 1e-3) * t))
+    cx, _, cz = extent.centre
+    return (cx, -d, cz), (cx, 0.0, cz)

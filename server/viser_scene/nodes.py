@@ -1,15 +1,16 @@
 """The viser scene nodes of the boom, its cylinder, the valve manifold and the hoses.
 
-Built once per :class:`viser.ViserServer` (``server.scene`` is shared by every browser tab);
-:meth:`BoomNodes.show` moves and recolours them for one sample of a run. Only the scene's
-ticker thread calls :meth:`show`, inside ``server.atomic()`` so that a frame's updates reach
-the browser together.
+Built once per browser tab on that tab's own ``client.scene`` (so that one tab's replay never
+moves another tab's boom); :meth:`BoomNodes.show` moves and recolours them for one sample of
+a run. Only the scene's ticker thread calls :meth:`show`, inside the client's ``atomic()`` so
+that a frame's updates reach the browser together.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from contextlib import AbstractContextManager
 from typing import Any
 
 import numpy as np
@@ -25,14 +26,12 @@ VALVE_NAMES = (
     "4 supply→rod",
     "5 rod→tank",
 )
-"""Valve numbering of SPEC §2."""
+"""Valve numbering of the paper's Fig. 1 (docs/model/valves.md)."""
 
 STEEL_RGB = (150, 156, 166)
 BOOM_RGB = (235, 170, 30)
 ROD_RGB = (215, 220, 228)
 REFERENCE_RGB = (80, 160, 255)
-CAMERA_POSITION = (0.45, -2.8, 0.3)
-CAMERA_LOOK_AT = (0.42, 0.0, -0.22)
 
 
 def _pts(points: list[g.Vec3]) -> np.ndarray:
@@ -42,22 +41,16 @@ def _pts(points: list[g.Vec3]) -> np.ndarray:
 class BoomNodes:
     """Handles of the scene nodes; :meth:`show` applies one sample."""
 
-    def __init__(self, server: viser.ViserServer, params: BoomParams) -> None:
-        self._server = server
+    def __init__(
+        self,
+        scene: viser.SceneApi,
+        atomic: Callable[[], AbstractContextManager[None]],
+        params: BoomParams,
+    ) -> None:
+        self._atomic = atomic
         self._p = params
-        scene = server.scene
         scene.set_up_direction("+z")
         scene.configure_default_lights(cast_shadow=False)  # shadows double the render cost
-        # a side view of the x–z plane the boom moves in;
-        # set per client at connect: the initial-camera broadcast is lost once poses stream
-        server.initial_camera.position = CAMERA_POSITION
-        server.initial_camera.look_at = CAMERA_LOOK_AT
-
-        @server.on_client_connect
-        def _(client: viser.ClientHandle) -> None:
-            client.camera.position = CAMERA_POSITION
-            client.camera.look_at = CAMERA_LOOK_AT
-
         scene.add_grid(
             "/ground",
             width=3.0,
@@ -178,8 +171,8 @@ class BoomNodes:
                 position=(pos[0], pos[1], pos[2] + 0.07),
                 font_screen_scale=0.7,
             )
-        pump = (-0.78, 0.0, g.GROUND_Z_M + 0.1)
-        tank = (-0.78, 0.0, g.GROUND_Z_M + 0.3)
+        pump = g.PUMP_CENTRE
+        tank = g.TANK_CENTRE
         scene.add_box("/pump", dimensions=(0.14, 0.14, 0.2), color=(178, 24, 43), position=pump)
         scene.add_label("/pump_label", text="pump P_s", position=(pump[0], 0.0, pump[2] - 0.16))
         scene.add_box("/tank", dimensions=(0.18, 0.16, 0.16), color=(33, 102, 172), position=tank)
@@ -232,14 +225,14 @@ class BoomNodes:
             self.payload_label.text = f"{payload_kg:g} kg"
 
     def show(self, v: Mapping[str, float], *, payload_kg: float) -> None:
-        """Move and colour everything for one sample ``v`` (SPEC §6 names, SI units)."""
+        """Move and colour everything for one sample ``v`` (series names, SI units)."""
         q = v.get("q_rad", 0.0)
         if not math.isfinite(q):
             return
         pose = g.boom_pose(self._p, q)
         ps = self._p.p_supply_pa
         port_a, port_b = g.manifold_ports()
-        with self._server.atomic():
+        with self._atomic():
             self.set_payload(payload_kg)
             self.boom.wxyz = pose.boom_wxyz
             qd = v.get("qd_rad", q)

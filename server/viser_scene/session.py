@@ -1,0 +1,346 @@
+"""One browser tab's scene: its run, its replay clock, and the viser handles that show them.
+
+A :class:`TabScene` is keyed by the tab id in the dashboard's iframe URL
+(``/viser/tab/<id>/``); the dashboard's REST calls name the same id, so they drive this tab
+and no other. The state (run, timeline, clock) outlives a reconnect of the tab's viser
+client; the handles (:class:`~server.viser_scene.nodes.BoomNodes` on ``client.scene``,
+:class:`~server.viser_scene.panel.ScenePanel` on ``client.gui``) are built when the client
+connects and dropped when it disconnects. The scene's ticker thread calls :meth:`tick`; every
+other caller only changes state under the tab's lock and marks the frame dirty.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import viser
+
+from progvalve import BoomParams
+from server.exceptions import ConflictError, NotFoundError
+from server.jobs import JobRunner
+from server.storage import Repository, RunRecord
+from server.viser_scene import geometry as g
+from server.viser_scene.nodes import BoomNodes
+from server.viser_scene.panel import PLOT_POINTS, ScenePanel
+from server.viser_scene.timeline import SCENE_FIELDS, Playback, Timeline
+from server.worker import load_series, series_names
+
+STATUS_CHECK_S = 0.25
+"""While following, how often the stored status is read when no live row is there."""
+MAX_SPEED = 16.0
+RECENT_RUNS = 30
+"""Runs offered in the panel's run picker."""
+
+
+def run_label(run: RunRecord) -> str:
+    """What a run is called in the scene: its name if it has one, controller, payload, status.
+
+    Shown only through :func:`server.viser_scene.text.plain` or as a dropdown option.
+    """
+    name = getattr(run, "name", None)
+    controller = str(run.config.get("controller", "?")).upper()
+    payload = float(run.config.get("payload_kg", 0.0))
+    parts = [str(name)] if name else []
+    parts += [controller, f"{payload:g} kg", run.status]
+    return " · ".join(parts)
+
+
+@dataclass
+class _View:
+    """The handles of the tab's connected viser client."""
+
+    client: viser.ClientHandle
+    nodes: BoomNodes
+    panel: ScenePanel
+    canvas_px: tuple[int, int] | None = None
+
+
+class TabScene:
+    """State and rendering of one tab's scene (thread-safe public methods)."""
+
+    def __init__(
+        self,
+        tab_id: str,
+        repo: Repository,
+        runner: JobRunner,
+        params: BoomParams,
+        *,
+        control: bool,
+    ) -> None:
+        self.tab_id = tab_id
+        self._repo = repo
+        self._runner = runner
+        self._params = params
+        self._extent = g.scene_extent(params)
+        self._lock = threading.RLock()
+        self._control = control
+        self._timeline = Timeline()
+        self._clock = Playback()
+        self._run_id: str | None = None
+        self._label = ""
+        self._status: str | None = None
+        self._payload_kg = 0.0
+        self._following = False
+        self._progress = 0.0
+        self._dirty = True
+        self._plots_dirty = False
+        self._last_status_check = 0.0
+        self._frames = 0
+        self._view: _View | None = None
+        self.last_seen_s = time.monotonic()
+        """When a client was last attached or detached (idle tabs are dropped after a while)."""
+
+    # ------------------------------------------------------------------ the viser client
+
+    @property
+    def control(self) -> bool:
+        """Whether this tab's client may change its scene (False: a read-only view)."""
+        return self._control
+
+    @property
+    def client_id(self) -> int | None:
+        view = self._view
+        return None if view is None else view.client.client_id
+
+    def set_control(self, control: bool) -> None:
+        with self._lock:
+            self._control = control
+            view = self._view
+        if view is not None:
+            view.panel.set_control(control)
+
+    def attach(self, client: viser.ClientHandle) -> None:
+        """Build this tab's handles on ``client`` (a new connection of the tab's iframe)."""
+        nodes = BoomNodes(client.scene, client.atomic, self._params)
+        panel = ScenePanel(client.gui, self)
+        panel.set_run_options(self.recent_runs())
+        view = _View(client, nodes, panel)
+
+        @client.camera.on_update
+        def _(camera: viser.CameraHandle) -> None:
+            self._frame_camera(view, camera.image_width, camera.image_height, camera.fov)
+
+        with self._lock:
+            self._view = view
+            self._dirty = True
+            self._plots_dirty = True
+            self.last_seen_s = time.monotonic()
+        camera = client.camera
+        self._frame_camera(view, camera.image_width, camera.image_height, camera.fov)
+
+    def detach(self, client_id: int) -> bool:
+        """Forget the handles of ``client_id`` (it disconnected); False if not this tab's."""
+        with self._lock:
+            if self._view is None or self._view.client.client_id != client_id:
+                return False
+            self._view = None
+            self.last_seen_s = time.monotonic()
+            return True
+
+    def _frame_camera(self, view: _View, width_px: int, height_px: int, fov_rad: float) -> None:
+        """Frame the whole boom in the canvas the client reports (again when it resizes)."""
+        if width_px <= 0 or height_px <= 0 or (width_px, height_px) == view.canvas_px:
+            return
+        view.canvas_px = (width_px, height_px)
+        view.panel.fit_canvas(width_px)
+        position, look_at = g.side_view(self._extent, fov_rad, width_px / height_px)
+        camera = view.client.camera
+        camera.position = position
+        camera.look_at = look_at
+
+    # ------------------------------------------------------------------ the run and clock
+
+    def load_run(self, run_id: str, *, play: bool = True) -> dict[str, Any]:
+        """Show a run: replay a finished one (from t = 0), follow a queued or running one.
+
+        Raises NotFoundError for an unknown run and ConflictError for a finished run that
+        stored no series.
+        """
+        run = self._repo.get_run(run_id)
+        timeline = Timeline()
+        if run.finished:
+            timeline = self._stored_timeline(run)
+        with self._lock:
+            self._run_id = run.id
+            self._label = run_label(run)
+            self._status = run.status
+            self._payload_kg = float(run.config.get("payload_kg", 0.0))
+            self._timeline = timeline
+            self._following = not run.finished
+            self._progress = run.progress
+            self._clock = Playback(
+                t_s=0.0,
+                playing=play and run.finished,
+                speed=self._clock.speed,
+                loop=self._clock.loop,
+                duration_s=timeline.duration_s,
+            )
+            self._dirty = True
+            self._plots_dirty = True
+        return self.state()
+
+    def set_playback(
+        self,
+        *,
+        playing: bool | None = None,
+        speed: float | None = None,
+        t_s: float | None = None,
+        loop: bool | None = None,
+    ) -> dict[str, Any]:
+        """Play, pause, seek or change speed (multiples of real time) of the replay."""
+        if speed is not None and not (0.0 < speed <= MAX_SPEED):
+            raise ValueError(f"speed must be in (0, {MAX_SPEED:g}], got {speed!r}")
+        if t_s is not None and not math.isfinite(t_s):
+            raise ValueError(f"t_s must be finite, got {t_s!r}")
+        with self._lock:
+            clock = self._clock
+            if speed is not None:
+                clock.speed = speed
+            if loop is not None:
+                clock.loop = loop
+            if t_s is not None:
+                clock.seek(t_s)
+                self._dirty = True
+            if playing is not None and not self._following:
+                if playing and clock.t_s >= clock.duration_s:
+                    clock.t_s = 0.0  # play again from the start
+                clock.playing = playing and clock.duration_s > 0.0
+                self._dirty = True
+            view = self._view
+            speed_now, loop_now = clock.speed, clock.loop
+        if view is not None and (speed is not None or loop is not None):
+            view.panel.set_playback_controls(speed=speed_now, loop=loop_now)
+        return self.state()
+
+    def recent_runs(self) -> list[tuple[str, str]]:
+        """(id, label) of the newest runs, for the run picker."""
+        return [(r.id, run_label(r)) for r in self._repo.list_runs(limit=RECENT_RUNS)]
+
+    def state(self) -> dict[str, Any]:
+        """What this tab shows now (run, clock, and the handle state sent to its browser)."""
+        with self._lock:
+            clock = self._clock
+            view = self._view
+            out: dict[str, Any] = {
+                "tab_id": self.tab_id,
+                "connected": view is not None,
+                "control": self._control,
+                "run_id": self._run_id,
+                "label": self._label,
+                "status": self._status,
+                "following": self._following,
+                "progress": self._progress,
+                "playing": clock.playing,
+                "speed": clock.speed,
+                "loop": clock.loop,
+                "t_s": clock.t_s,
+                "duration_s": clock.duration_s,
+                "samples": len(self._timeline),
+                "payload_kg": self._payload_kg,
+                "frames": self._frames,
+            }
+        out["nodes"] = None if view is None else view.nodes.state()
+        out["camera"] = None if view is None else _camera_state(view)
+        return out
+
+    # ------------------------------------------------------------------ internals
+
+    def _stored_timeline(self, run: RunRecord) -> Timeline:
+        blob = self._repo.get_series(run.id)
+        if blob is None:
+            raise ConflictError(f"run {run.id!r} ({run.status}) stored no series to replay")
+        names = [n for n in SCENE_FIELDS if n in set(series_names(blob.data))]
+        return Timeline.from_series(load_series(blob.data, names))
+
+    def tick(self, now: float, *, text: bool, plot_due: bool) -> None:
+        """One frame of the ticker thread."""
+        with self._lock:
+            if self._following:
+                self._follow(now)
+            elif self._clock.tick(now):
+                self._dirty = True
+            view = self._view
+            if view is None:
+                return
+            pose = self._dirty
+            values: dict[str, float] | None = None
+            if pose or text:
+                values = self._timeline.sample(self._clock.t_s)
+                self._dirty = False
+            plots = None
+            if self._plots_dirty and plot_due:
+                plots = self._timeline.thinned(PLOT_POINTS)
+                self._plots_dirty = False
+            t_s, duration_s, payload_kg = self._clock.t_s, self._clock.duration_s, self._payload_kg
+            run_id, label, following = self._run_id, self._label, self._following
+            self._frames += pose
+        if values is not None:
+            if pose:
+                if values:
+                    view.nodes.show(values, payload_kg=payload_kg)
+                else:
+                    view.nodes.set_payload(payload_kg)
+                view.panel.set_time(t_s, duration_s)
+            if text:
+                view.nodes.show_labels(values)
+                view.panel.set_readout(values)
+                view.panel.set_title(run_id, label, following=following)
+        if plots is not None:
+            view.panel.set_plots(plots)
+
+    def _follow(self, now: float) -> None:
+        """Append the running run's latest row; swap in its stored series once it ends."""
+        assert self._run_id is not None
+        live = self._runner.live(self._run_id)
+        if live is not None:
+            self._progress = live.fraction
+            self._status = "running"
+            if self._timeline.append(live.row):
+                self._clock.duration_s = self._timeline.duration_s
+                self._clock.t_s = self._timeline.duration_s
+                self._dirty = True
+                self._plots_dirty = True
+            return
+        if now - self._last_status_check < STATUS_CHECK_S:
+            return
+        self._last_status_check = now
+        try:
+            run = self._repo.get_run(self._run_id)
+        except NotFoundError:  # deleted while followed
+            self._following = False
+            self._status = "deleted"
+            return
+        self._status = run.status
+        self._label = run_label(run)
+        if not run.finished:
+            return
+        self._following = False
+        try:
+            timeline = self._stored_timeline(run)
+        except ConflictError:
+            return  # nothing stored: keep the live rows
+        self._timeline = timeline
+        self._progress = run.progress
+        self._clock.duration_s = timeline.duration_s
+        self._clock.t_s = timeline.duration_s
+        self._clock.playing = False
+        self._dirty = True
+        self._plots_dirty = True
+
+
+def _camera_state(view: _View) -> dict[str, Any] | None:
+    """The camera this tab's client was told to use, and the canvas it reported."""
+    if view.canvas_px is None:
+        return None
+    camera = view.client.camera
+    return {
+        "position": [float(c) for c in camera.position],
+        "look_at": [float(c) for c in camera.look_at],
+        "fov_rad": float(camera.fov),
+        "canvas_px": list(view.canvas_px),
+        "panel_minimized": view.panel.minimized,
+    }
