@@ -10,6 +10,7 @@ if any of them left this machine. Each test leaves a screenshot in ``tests/web/a
 from __future__ import annotations
 
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -174,7 +175,8 @@ def _open_dashboard(
         # viser's client takes ~10 s of CPU to start under software WebGL, and a same-origin
         # iframe shares the page's main thread: tests that do not look at the scene get a stub
         context.route(
-            "**/viser/", lambda route: route.fulfill(body=SCENE_STUB, content_type="text/html")
+            re.compile(r"/viser/(tab/[^/]+/)?$"),
+            lambda route: route.fulfill(body=SCENE_STUB, content_type="text/html"),
         )
     pg = context.new_page()
     log = RequestLog()

@@ -1,8 +1,11 @@
-"""The 3D scene without a browser: its geometry, its replay clock, the viser proxy, the scene
-API, the dashboard's live stream and its static files (TestClient, real worker process)."""
+"""The 3D scene without a browser: its geometry and camera framing, its replay clock, the
+viser proxy, one scene per tab, the scene API, the dashboard's live stream and its static
+files (TestClient, real worker process). A websocket client speaks viser's wire format
+(:mod:`tests.web.viser_wire`) where a browser would."""
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import math
@@ -18,20 +21,19 @@ import viser
 import viser.transforms as vtf
 from fastapi.testclient import TestClient
 from numpy.testing import assert_allclose
-from pydantic import SecretStr
 from starlette.websockets import WebSocketDisconnect
 
 from progvalve.boom import BoomParams, kinematics, payload_arm_m
 from server.config import Settings
-from server.exceptions import InvalidInputError
 from server.main import create_app
 from server.viser_scene import geometry as g
 from server.viser_scene.timeline import MAX_REPLAY_HZ, Playback, Timeline
+from tests.web import viser_wire
+from tests.web.viser_wire import ViewClient
 
 REPO = Path(__file__).resolve().parents[2]
 P = BoomParams()
 QS = np.linspace(P.q_min_rad, P.q_max_rad, 25)
-SUBPROTOCOL = f"viser-v{viser.__version__}"
 FINISHED = ("done", "failed", "cancelled")
 
 
@@ -117,7 +119,58 @@ def test_playback_clock() -> None:
     assert loop.t_s == pytest.approx(0.5) and loop.playing
 
 
+# ------------------------------------------------------------------------------ camera
+
+
+@pytest.mark.parametrize("aspect", [0.6, 1.0, 1.4, 2.2, 3.5])
+@pytest.mark.parametrize("fov_deg", [50.0, 75.0])
+def test_the_side_view_frames_everything_the_boom_sweeps(aspect: float, fov_deg: float) -> None:
+    extent = g.scene_extent(P)
+    position, look_at = g.side_view(extent, math.radians(fov_deg), aspect)
+    corners = [
+        (x, 0.0, z) for x in (extent.x_min, extent.x_max) for z in (extent.z_min, extent.z_max)
+    ]
+    ndc = [project(c, position, look_at, math.radians(fov_deg), aspect) for c in corners]
+    assert max(max(abs(u), abs(v)) for u, v in ndc) == pytest.approx(1.0 / g.FRAME_MARGIN)
+    # every pose of the boom between its end stops lies inside that box
+    for q in QS:
+        tip = g.boom_pose(P, q).tip
+        assert extent.x_min <= tip[0] <= extent.x_max and extent.z_min <= tip[2] <= extent.z_max
+
+
+def project(
+    point: tuple[float, float, float],
+    position: Any,
+    look_at: Any,
+    fov_rad: float,
+    aspect: float,
+) -> tuple[float, float]:
+    """Normalised device coordinates (−1…1 across the canvas) of a point seen by a camera
+    at ``position`` looking at ``look_at`` with +z up."""
+    eye = np.asarray(position, dtype=float)
+    forward = np.asarray(look_at, dtype=float) - eye
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    d = np.asarray(point, dtype=float) - eye
+    depth = float(d @ forward)
+    assert depth > 0.0, "behind the camera"
+    t = math.tan(fov_rad / 2.0)
+    return float(d @ right) / (depth * t * aspect), float(d @ up) / (depth * t)
+
+
 # ------------------------------------------------------------------------------ the app
+
+SUBPROTOCOL = f"viser-v{viser.__version__}"
+
+
+def own() -> dict[str, str]:
+    """Headers of a page of the service itself (the test client's websocket sends no origin).
+
+    A fresh dict each time: the test client adds its handshake headers to the one it gets.
+    """
+    return {"origin": "http://127.0.0.1:8000", "host": "127.0.0.1:8000"}
 
 
 @pytest.fixture(scope="module")
@@ -138,6 +191,28 @@ def wait_run(client: TestClient, run_id: str, timeout_s: float = 60.0) -> dict[s
         time.sleep(0.05)
 
 
+def wait_tab(
+    client: TestClient, tab_id: str, predicate: Any, timeout_s: float = 15.0
+) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        state: dict[str, Any] = client.get(f"/api/scene/tabs/{tab_id}").json()
+        if predicate(state):
+            return state
+        assert time.monotonic() < deadline, state
+        time.sleep(0.05)
+
+
+@contextlib.contextmanager
+def view(client: TestClient, tab_id: str | None, **size: int) -> Iterator[tuple[ViewClient, Any]]:
+    """A connected viser client of tab ``tab_id`` (None: ``/viser``), with its panel built."""
+    path = "/viser" if tab_id is None else f"/viser/tab/{tab_id}"
+    with client.websocket_connect(path, subprotocols=[SUBPROTOCOL], headers=own()) as ws:
+        v = ViewClient(ws)
+        elements = v.ready(**size)
+        yield v, elements
+
+
 @pytest.fixture(scope="module")
 def done_run(client: TestClient) -> dict[str, Any]:
     rid = client.post("/api/runs", json={"duration_s": 3, "payload_kg": 25}).json()["id"]
@@ -146,16 +221,36 @@ def done_run(client: TestClient) -> dict[str, Any]:
     return run
 
 
-def test_viser_page_is_served_same_origin_without_caching(client: TestClient) -> None:
-    r = client.get("/viser/")
-    assert r.status_code == 200 and r.headers["cache-control"] == "no-cache"
-    assert r.headers["content-type"].startswith("text/html") and b"<html" in r.content[:500]
+def new_tab(client: TestClient) -> str:
+    r = client.post("/api/scene/tabs")
+    assert r.status_code == 201, r.text
+    tab: dict[str, Any] = r.json()
+    assert (
+        tab["control"] is True
+        and not tab["connected"]
+        and re.fullmatch(r"[\w-]{22}", tab["tab_id"])
+    )
+    return str(tab["tab_id"])
+
+
+def test_viser_pages_are_served_same_origin_without_caching(client: TestClient) -> None:
+    tab = new_tab(client)
+    for path in ("/viser/", f"/viser/tab/{tab}/"):
+        r = client.get(path)
+        assert r.status_code == 200 and r.headers["cache-control"] == "no-cache"
+        assert r.headers["content-type"].startswith("text/html") and b"<html" in r.content[:500]
     r = client.get("/viser", follow_redirects=False)
     assert r.status_code == 307 and r.headers["location"] == "/viser/"
+    r = client.get(f"/viser/tab/{tab}", follow_redirects=False)
+    assert r.status_code == 307 and r.headers["location"] == f"/viser/tab/{tab}/"
+    assert client.get("/viser/tab/x/").status_code == 422  # not a tab id
 
 
 def test_websocket_is_relayed_with_the_viser_subprotocol(client: TestClient) -> None:
-    with client.websocket_connect("/viser", subprotocols=[SUBPROTOCOL]) as ws:
+    tab = new_tab(client)
+    with client.websocket_connect(
+        f"/viser/tab/{tab}", subprotocols=[SUBPROTOCOL], headers=own()
+    ) as ws:
         accepted: object = ws.accepted_subprotocol  # typed None until the handshake
         assert accepted == SUBPROTOCOL
         frame = ws.receive_bytes()
@@ -165,7 +260,7 @@ def test_websocket_is_relayed_with_the_viser_subprotocol(client: TestClient) -> 
 def test_a_client_of_another_viser_version_gets_close_code_1002(client: TestClient) -> None:
     with (
         pytest.raises(WebSocketDisconnect) as exc,
-        client.websocket_connect("/viser", subprotocols=["viser-v0.0.1"]) as ws,
+        client.websocket_connect("/viser", subprotocols=["viser-v0.0.1"], headers=own()) as ws,
     ):
         while True:
             ws.receive_bytes()
@@ -173,47 +268,114 @@ def test_a_client_of_another_viser_version_gets_close_code_1002(client: TestClie
 
 
 def test_a_socket_without_the_subprotocol_is_refused(client: TestClient) -> None:
-    with pytest.raises(WebSocketDisconnect) as exc, client.websocket_connect("/viser"):
+    with (
+        pytest.raises(WebSocketDisconnect) as exc,
+        client.websocket_connect("/viser", headers=own()),
+    ):
         pass
     assert exc.value.code == 1008
 
 
-def test_scene_replays_a_run_and_seeks(client: TestClient, done_run: dict[str, Any]) -> None:
-    assert client.post("/api/scene/load", json={"run_id": "run-nope"}).status_code == 404
-    r = client.post("/api/scene/load", json={"run_id": done_run["id"], "play": False})
-    assert r.status_code == 200
-    state = r.json()
-    assert state["run_id"] == done_run["id"] and not state["following"]
-    assert state["duration_s"] == pytest.approx(3.0) and state["samples"] > 100
-    assert state["payload_kg"] == 25.0
-    positions = []
-    for t in (0.2, 1.2):  # at rest at q_a, then half way up the first move
-        assert client.post("/api/scene/playback", json={"t_s": t}).json()["t_s"] == t
-        time.sleep(0.15)  # the ticker draws the frame
-        positions.append(client.get("/api/scene").json()["nodes"]["rod_position"][2])
-    assert positions[1] > positions[0] + 0.01  # the boom went up: the rod came out
-    state = client.get("/api/scene").json()
-    assert state["nodes"]["payload_visible"] is True
-    played = client.post("/api/scene/playback", json={"playing": True, "speed": 4}).json()
-    assert played["playing"] and played["speed"] == 4
-    for bad in ({"speed": 0}, {"speed": 100}, {"t_s": "x"}):
-        assert client.post("/api/scene/playback", json=bad).status_code == 422, bad
+def test_a_tab_replays_a_run_and_seeks(client: TestClient, done_run: dict[str, Any]) -> None:
+    tab = new_tab(client)
+    assert client.get("/api/scene/tabs/nosuchtab0").status_code == 404
+    with view(client, tab):
+        base = f"/api/scene/tabs/{tab}"
+        assert client.post(f"{base}/load", json={"run_id": "run-nope"}).status_code == 404
+        r = client.post(f"{base}/load", json={"run_id": done_run["id"], "play": False})
+        assert r.status_code == 200
+        state = r.json()
+        assert state["run_id"] == done_run["id"] and not state["following"] and state["connected"]
+        assert state["duration_s"] == pytest.approx(3.0) and state["samples"] > 100
+        assert state["payload_kg"] == 25.0
+        positions = []
+        for t in (0.2, 1.2):  # at rest at q_a, then half way up the first move
+            drawn = client.get(f"/api/scene/tabs/{tab}").json()["frames"]
+            assert client.post(f"{base}/playback", json={"t_s": t}).json()["t_s"] == t
+            state = wait_tab(client, tab, lambda s, f=drawn: s["frames"] > f)
+            positions.append(state["nodes"]["rod_position"][2])
+        assert positions[1] > positions[0] + 0.01  # the boom went up: the rod came out
+        assert state["nodes"]["payload_visible"] is True
+        played = client.post(f"{base}/playback", json={"playing": True, "speed": 4}).json()
+        assert played["playing"] and played["speed"] == 4
+        for bad in ({"speed": 0}, {"speed": 100}, {"t_s": "x"}):
+            assert client.post(f"{base}/playback", json=bad).status_code == 422, bad
 
 
-def test_scene_gui_starts_runs_through_the_service_layer(client: TestClient) -> None:
-    scene = client.app.state.scene  # type: ignore[attr-defined]
-    with pytest.raises(InvalidInputError, match="payload_kg"):
-        scene.start_run({"payload_kg": 99})
-    rid = scene.start_run({"duration_s": 1.0, "payload_kg": 10.0, "controller": "drc"})
-    run = client.get(f"/api/runs/{rid}").json()
-    assert run["controller"] == "drc" and run["payload_kg"] == 10.0
-    wait_run(client, rid)
-    deadline = time.monotonic() + 10.0
-    while (state := client.get("/api/scene").json())["following"]:
-        assert time.monotonic() < deadline, state
+def test_two_tabs_each_keep_their_own_scene(client: TestClient, done_run: dict[str, Any]) -> None:
+    a, b = new_tab(client), new_tab(client)
+    with view(client, a) as (view_a, gui_a), view(client, b) as (view_b, gui_b):
+        assert gui_a["Pause"]["uuid"] != gui_b["Pause"]["uuid"]  # handles of their own
+        for tab, t in ((a, 1.2), (b, 0.2)):
+            client.post(
+                f"/api/scene/tabs/{tab}/load", json={"run_id": done_run["id"], "play": False}
+            )
+            client.post(f"/api/scene/tabs/{tab}/playback", json={"t_s": t})
+        sa = wait_tab(client, a, lambda s: s["t_s"] == 1.2 and s["frames"] > 1)
+        sb = wait_tab(client, b, lambda s: s["t_s"] == 0.2 and s["frames"] > 1)
+        assert sa["nodes"]["rod_position"][2] > sb["nodes"]["rod_position"][2] + 0.01
+        # tab A plays from its own Play button; tab B stays where it was
+        view_a.send(viser_wire.gui_update(gui_a["Play"]["uuid"], value=True))
+        wait_tab(client, a, lambda s: s["t_s"] > 1.3)
+        assert client.get(f"/api/scene/tabs/{b}").json()["t_s"] == 0.2
+        # B's client pressing A's Pause (its uuid is no element of B's) pauses nothing
+        view_b.send(viser_wire.gui_update(gui_a["Pause"]["uuid"], value=True))
+        time.sleep(0.3)
+        assert client.get(f"/api/scene/tabs/{a}").json()["playing"] is True
+        # B's own Pause: only B is affected (it was not playing, and A still is)
+        view_b.send(viser_wire.gui_update(gui_b["Pause"]["uuid"], value=True))
+        time.sleep(0.3)
+        assert client.get(f"/api/scene/tabs/{a}").json()["playing"] is True
+        assert client.get(f"/api/scene/tabs/{b}").json()["t_s"] == 0.2
+        nodes_b = client.get(f"/api/scene/tabs/{b}").json()["nodes"]
+        assert nodes_b == sb["nodes"]  # A's replay never moved B's boom
+    assert client.get(f"/api/scene/tabs/{a}").json()["connected"] is False
+
+
+def test_a_tab_follows_a_running_run_then_shows_its_end(client: TestClient) -> None:
+    tab = new_tab(client)
+    with view(client, tab):
+        rid = client.post("/api/runs", json={"duration_s": 2.0, "controller": "drc"}).json()["id"]
+        state = client.post(f"/api/scene/tabs/{tab}/load", json={"run_id": rid}).json()
+        assert state["run_id"] == rid
+        wait_run(client, rid)
+        state = wait_tab(client, tab, lambda s: not s["following"])
+        assert state["status"] == "done" and state["t_s"] == pytest.approx(2.0)
+
+
+@pytest.mark.parametrize(("width", "height", "minimized"), [(520, 420, True), (1300, 700, False)])
+def test_the_camera_frames_the_boom_in_the_canvas_the_tab_reports(
+    client: TestClient, width: int, height: int, minimized: bool
+) -> None:
+    """A narrow 3D view starts with its panel minimized, and the camera shows the whole
+    sweep of the boom in the canvas that is left."""
+    tab = new_tab(client)
+    with view(client, tab, width_px=width, height_px=height):
+        camera = wait_tab(client, tab, lambda s: s["camera"] is not None)["camera"]
+        assert camera["canvas_px"] == [width, height]
+        assert camera["panel_minimized"] is minimized
+        extent = g.scene_extent(P)
+        for x in (extent.x_min, extent.x_max):
+            for z in (extent.z_min, extent.z_max):
+                u, v = project(
+                    (x, 0.0, z),
+                    camera["position"],
+                    camera["look_at"],
+                    camera["fov_rad"],
+                    width / height,
+                )
+                assert abs(u) < 1.0 and abs(v) < 1.0, (x, z, u, v)
+
+
+def test_a_view_without_a_tab_id_gets_a_scene_of_its_own(client: TestClient) -> None:
+    before = client.get("/api/scene").json()
+    with view(client, None):
+        during = client.get("/api/scene").json()
+        assert during["connected_tabs"] == before["connected_tabs"] + 1
+    deadline = time.monotonic() + 5.0
+    while client.get("/api/scene").json()["tabs"] != before["tabs"]:  # forgotten at disconnect
+        assert time.monotonic() < deadline
         time.sleep(0.05)
-    assert state["run_id"] == rid and state["status"] == "done"
-    assert state["t_s"] == pytest.approx(1.0)  # shows the end of the finished run
 
 
 def _events(client: TestClient, path: str) -> list[tuple[str, dict[str, Any]]]:
@@ -266,31 +428,13 @@ def test_scene_off(tmp_path: Path) -> None:
     with TestClient(create_app(settings)) as c:
         assert c.get("/api/scene").json()["enabled"] is False
         assert c.get("/viser/").status_code == 404
-        r = c.post("/api/scene/load", json={"run_id": "x"})
-        assert r.status_code == 404 and "PROGVALVE_SCENE" in r.json()["detail"]
+        assert c.get("/viser/tab/abcdefgh/").status_code == 404
+        for path in ("/api/scene/tabs", "/api/scene/tabs/abcdefgh/load"):
+            r = c.post(path, json={"run_id": "x"})
+            assert r.status_code == 404 and "PROGVALVE_SCENE" in r.json()["detail"]
         with (
             pytest.raises(WebSocketDisconnect) as exc,
-            c.websocket_connect("/viser", subprotocols=[SUBPROTOCOL]),
+            c.websocket_connect("/viser", subprotocols=[SUBPROTOCOL], headers=own()),
         ):
             pass
         assert exc.value.code == 1008
-
-
-def test_with_an_api_token_the_scene_gui_starts_no_runs(tmp_path: Path) -> None:
-    settings = Settings(
-        data_dir=tmp_path, workers=1, prestart_workers=False, api_token=SecretStr("s3cret")
-    )
-    with TestClient(create_app(settings)) as c:
-        scene = c.app.state.scene  # type: ignore[attr-defined]
-        assert scene._panel.start.disabled is True
-        with pytest.raises(PermissionError, match="API token"):
-            scene.start_run({"duration_s": 1.0})
-        assert c.get("/api/runs").json() == []
-        # the REST control of the scene is a mutating /api request: it needs the token too
-        assert c.post("/api/scene/playback", json={"playing": False}).status_code == 401
-        ok = c.post(
-            "/api/scene/playback",
-            json={"playing": False},
-            headers={"Authorization": "Bearer s3cret"},
-        )
-        assert ok.status_code == 200

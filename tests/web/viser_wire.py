@@ -8,6 +8,9 @@ This uses viser's message classes, so it is tied to the pinned viser version.
 
 from __future__ import annotations
 
+import threading
+import time
+from collections.abc import Callable
 from typing import Any
 
 import msgspec
@@ -61,3 +64,59 @@ def gui_elements(messages: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
         if m["type"].startswith("Gui") and isinstance(props, dict) and "label" in props:
             out[str(props["label"])] = m
     return out
+
+
+class ViewClient:
+    """A browser's side of one viser connection: everything received, kept in order.
+
+    A reader thread collects the server's frames (a test client's receive blocks), until
+    the connection closes.
+    """
+
+    def __init__(self, ws: Any) -> None:
+        self.ws = ws
+        self.messages: list[dict[str, Any]] = []
+        self.closed = threading.Event()
+        self._lock = threading.Lock()
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        try:
+            while True:
+                frame = self.ws.receive_bytes()
+                with self._lock:
+                    self.messages.extend(decode_frame(frame))
+        except Exception:  # closed: that ends the reading
+            self.closed.set()
+
+    def snapshot(self) -> list[dict[str, Any]]:
+        with self._lock:
+            return list(self.messages)
+
+    def wait_for(
+        self, predicate: Callable[[list[dict[str, Any]]], bool], timeout_s: float = 15.0
+    ) -> None:
+        deadline = time.monotonic() + timeout_s
+        while not predicate(self.snapshot()):
+            assert time.monotonic() < deadline, "the scene never sent what was expected"
+            time.sleep(0.02)
+
+    def ready(self, width_px: int = 800, height_px: int = 600) -> dict[str, dict[str, Any]]:
+        """Report a camera, as a browser does, then wait for the tab's panel; its elements."""
+        self.ws.send_bytes(camera(width_px, height_px))
+        self.wait_for(lambda ms: "Load" in gui_elements(ms))
+        return gui_elements(self.snapshot())
+
+    def send(self, data: bytes) -> None:
+        self.ws.send_bytes(data)
+
+    def markdown(self) -> list[str]:
+        """Every markdown text the server sent, created or updated."""
+        out = []
+        for m in self.snapshot():
+            if m["type"] == "GuiMarkdownMessage":
+                out.append(str(m["props"]["_markdown"]))
+            elif m["type"] == "GuiUpdateMessage" and "_markdown" in m["updates"]:
+                out.append(str(m["updates"]["_markdown"]))
+        return out

@@ -1,6 +1,13 @@
-// The viser 3D scene, embedded beside the plots. It is served same-origin at /viser/ (the
-// service relays its websocket); which run it shows is set through POST /api/scene/load.
-import { api } from "./api.js";
+// The viser 3D scene of this browser tab, embedded beside the plots.
+//
+// Every tab has a scene of its own: at start it asks for a tab id (POST /api/scene/tabs) and
+// opens the scene's iframe at /viser/tab/<id>/; the service relays that iframe's websocket to
+// this tab's viser client, and the REST calls below name the same id, so this tab's Load,
+// Play or seek never moves another tab's boom. The 3D time follows the plots: the dashboard
+// dispatches "progvalve:cursor" ({runId, tS}) when the plot cursor moves and "progvalve:run"
+// ({runId}) when the Run view shows a run. With an API token set on the server and none in
+// this browser, the scene is a read-only view (it shows, but nothing here drives it).
+import { api, auth, get, post } from "./api.js";
 
 const $ = (sel, root = document) => root.querySelector(sel);
 
@@ -8,13 +15,39 @@ const POLL_MS = 2000;
 
 let root;
 let enabled = true;
+let tabId = null;
+let control = false;
+let shownRun = null; // the run this tab's scene was last told to show
+let busy = false; // one cursor request at a time; later cursor moves replace the waiting one
+let waiting = null;
+
+const tabPath = () => `/api/scene/tabs/${encodeURIComponent(tabId)}`;
+
+function randomId() {
+  const bytes = crypto.getRandomValues(new Uint8Array(12));
+  return Array.from(bytes, (b) => b.toString(16).padStart(2, "0")).join("");
+}
+
+async function openTab() {
+  const health = await api.health().catch(() => ({}));
+  if (!health.auth || auth.token) {
+    try {
+      const t = await post("/api/scene/tabs");
+      return { id: t.tab_id, control: t.control };
+    } catch {
+      // fall through: a view of its own that cannot be driven from here
+    }
+  }
+  return { id: `ro-${randomId()}`, control: false };
+}
 
 export async function initScene(el) {
   root = el;
-  const state = await api.scene().catch(() => ({ enabled: false }));
+  const state = await get("/api/scene").catch(() => ({ enabled: false }));
   enabled = state.enabled;
+  const frame = $("#scene-frame", root);
   if (!enabled) {
-    $("#scene-frame", root).replaceWith(
+    frame.replaceWith(
       Object.assign(document.createElement("div"), {
         className: "scene-off",
         textContent: "The 3D scene is off on this server (PROGVALVE_SCENE=false).",
@@ -22,35 +55,82 @@ export async function initScene(el) {
     );
     return;
   }
-  showState(state);
+  ({ id: tabId, control } = await openTab());
+  frame.dataset.tab = tabId;
+  frame.src = `/viser/tab/${encodeURIComponent(tabId)}/`;
+  window.pv = window.pv || {};
+  window.pv.scene = { tabId, control };
+  note(control ? "no run loaded; press 3D on a run" : "read-only 3D view: the server needs an API token");
   $("#scene-reload", root).addEventListener("click", () => {
-    $("#scene-frame", root).src = "/viser/";
+    frame.src = `/viser/tab/${encodeURIComponent(tabId)}/`;
+  });
+  window.addEventListener("progvalve:cursor", (e) => follow(e.detail));
+  window.addEventListener("progvalve:run", (e) => {
+    if (e.detail?.runId) follow({ runId: e.detail.runId, tS: null });
   });
   setInterval(() => {
-    if (!document.hidden) api.scene().then(showState).catch(() => {});
+    if (!document.hidden) get(tabPath()).then(showState).catch(() => {});
   }, POLL_MS);
 }
 
+function note(text) {
+  $("#scene-note", root).textContent = text;
+}
+
 function showState(s) {
-  const note = $("#scene-note", root);
   if (!s.run_id) {
-    note.textContent = "no run loaded; press 3D on a run";
+    note(control ? "no run loaded; press 3D on a run" : "read-only 3D view: the server needs an API token");
     return;
   }
   const what = s.following ? "following live" : s.playing ? `replaying at ${s.speed}×` : `t = ${s.t_s.toFixed(2)} s`;
-  note.textContent = `${s.label} · ${s.run_id} · ${what}`;
+  note(`${s.label} · ${s.run_id} · ${what}${control ? "" : " · read-only"}`);
 }
 
-/** Show a run in the 3D scene: a finished one replays, a running one is followed live. */
+/** Show the run and time of the plot cursor (coalesced: only the latest waiting move is sent). */
+function follow(detail) {
+  if (!enabled || !control || !detail?.runId) return;
+  waiting = detail;
+  if (!busy) drain();
+}
+
+async function drain() {
+  busy = true;
+  try {
+    while (waiting) {
+      const { runId, tS } = waiting;
+      waiting = null;
+      try {
+        let s = null;
+        if (runId !== shownRun) {
+          s = await post(`${tabPath()}/load`, { run_id: runId, play: false });
+          shownRun = runId;
+        }
+        if (Number.isFinite(tS)) s = await post(`${tabPath()}/playback`, { t_s: tS, playing: false });
+        if (s) showState(s);
+      } catch (err) {
+        note(`3D: ${err.message}`);
+      }
+    }
+  } finally {
+    busy = false;
+  }
+}
+
+/** Show a run in this tab's 3D scene: a finished one replays, a running one is followed live. */
 export async function loadInScene(runId) {
   if (!enabled) return null;
+  if (!control) {
+    note("read-only 3D view: enter the server's API token and reload to drive it");
+    return null;
+  }
   try {
-    const s = await api.sceneLoad(runId, true);
+    const s = await post(`${tabPath()}/load`, { run_id: runId, play: true });
+    shownRun = runId;
     showState(s);
     $("#scene-frame", root).scrollIntoView({ block: "nearest", behavior: "smooth" });
     return s;
   } catch (err) {
-    $("#scene-note", root).textContent = `3D: ${err.message}`;
+    note(`3D: ${err.message}`);
     return null;
   }
 }
