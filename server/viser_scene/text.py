@@ -16,8 +16,8 @@ import unicodedata
 MAX_TEXT_CHARS = 300
 """Longest piece of outside text shown; the rest is cut and marked with an ellipsis."""
 
-_HTML_ENTITIES = {"&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;"}
-_MARKDOWN_PUNCTUATION = frozenset("\\`*_{}[]()#+-.!|~=:/$^%?@,;")
+_HTML_ENTITIES = {"&": "&amp;", "<": "&lt;", ">": "&gt;"}
+_MARKDOWN_PUNCTUATION = frozenset("\\`*_{}[]()#+-.!|~=:/$^%?@,;\"'")
 _SPACES = re.compile(r"\s+")
 
 

@@ -113,8 +113,12 @@ class ViewClient:
 
     def markdown(self) -> list[str]:
         """Every markdown text the server sent, created or updated."""
+        return self.markdown_of(self.snapshot())
+
+    @staticmethod
+    def markdown_of(messages: list[dict[str, Any]]) -> list[str]:
         out = []
-        for m in self.snapshot():
+        for m in messages:
             if m["type"] == "GuiMarkdownMessage":
                 out.append(str(m["props"]["_markdown"]))
             elif m["type"] == "GuiUpdateMessage" and "_markdown" in m["updates"]:
