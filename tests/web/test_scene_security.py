@@ -25,6 +25,7 @@ from hypothesis import strategies as st
 from pydantic import SecretStr
 from starlette.websockets import WebSocketDisconnect
 from websockets.sync.client import connect as ws_connect
+from websockets.typing import Subprotocol
 
 from server.config import Settings
 from server.main import create_app
@@ -206,7 +207,7 @@ def test_viser_s_own_port_refuses_every_connection_without_the_process_key(
         {"additional_headers": {KEY_HEADER: "guessed"}},
     ]
     for kwargs in cases:
-        ws = ws_connect(url, subprotocols=[SUBPROTOCOL], open_timeout=5, **kwargs)
+        ws = ws_connect(url, subprotocols=[Subprotocol(SUBPROTOCOL)], open_timeout=5, **kwargs)
         try:
             with pytest.raises(websockets.exceptions.ConnectionClosed) as exc:
                 ws.recv(timeout=5)  # nothing at all arrives before the close

@@ -12,6 +12,10 @@ import { api, auth, get, post } from "./api.js";
 const $ = (sel, root = document) => root.querySelector(sel);
 
 const POLL_MS = 2000;
+// Below about 580 px viser lays its panel out for phones, as a sheet over the bottom of the
+// 3D view. A narrower iframe is therefore laid out at this width and scaled down to fit:
+// the panel stays docked at the side (and starts minimized), never over the boom.
+const MIN_FRAME_PX = 640;
 
 let root;
 let enabled = true;
@@ -56,6 +60,8 @@ export async function initScene(el) {
     return;
   }
   ({ id: tabId, control } = await openTab());
+  fitFrame(frame);
+  new ResizeObserver(() => fitFrame(frame)).observe(frame.parentElement);
   frame.dataset.tab = tabId;
   frame.src = `/viser/tab/${encodeURIComponent(tabId)}/`;
   window.pv = window.pv || {};
@@ -71,6 +77,34 @@ export async function initScene(el) {
   setInterval(() => {
     if (!document.hidden) get(tabPath()).then(showState).catch(() => {});
   }, POLL_MS);
+}
+
+let fittedFor = null;
+
+/** Lay the iframe out at least MIN_FRAME_PX wide, scaled to the width it has. */
+function fitFrame(frame) {
+  const pane = frame.parentElement;
+  const style = getComputedStyle(pane);
+  const width = pane.clientWidth - parseFloat(style.paddingLeft) - parseFloat(style.paddingRight);
+  if (!(width > 0) || width === fittedFor) return;
+  fittedFor = width;
+  Object.assign(frame.style, { width: "", height: "", transform: "", marginRight: "", marginBottom: "" });
+  if (width >= MIN_FRAME_PX) {
+    frame.dataset.scale = "1";
+    return;
+  }
+  const scale = width / MIN_FRAME_PX;
+  const height = frame.getBoundingClientRect().height;
+  Object.assign(frame.style, {
+    width: `${MIN_FRAME_PX}px`,
+    height: `${height / scale}px`,
+    transformOrigin: "0 0",
+    transform: `scale(${scale})`,
+    // the layout box keeps the scaled size: nothing overflows the column
+    marginRight: `${width - MIN_FRAME_PX}px`,
+    marginBottom: `${height - height / scale}px`,
+  });
+  frame.dataset.scale = scale.toFixed(4);
 }
 
 function note(text) {
