@@ -8,15 +8,12 @@ client is heavy under software WebGL, so only these tests load it.
 
 from __future__ import annotations
 
-import math
 import re
 import time
-from collections.abc import Iterator
 from typing import Any
 
 import msgspec
 import pytest
-import zstandard
 from playwright.sync_api import expect
 
 from progvalve.boom import BoomParams
@@ -128,3 +125,106 @@ def test_at_1366x768_the_boom_is_framed_clear_of_the_panel(
     ARTIFACTS.mkdir(exist_ok=True)
     page.locator("#scene-pane").screenshot(path=str(ARTIFACTS / "scene-1366x768.png"))
     finish(context, page, log, "scene-1366x768-page")
+
+
+def test_two_pages_each_have_their_own_scene(
+    browser: Any, server: Server, done_run: dict[str, Any]
+) -> None:
+    rid = done_run["id"]
+    pages = [open_page(browser, server, {"width": 1600, "height": 1000}) for _ in range(2)]
+    try:
+        (_, page_a, _), (_, page_b, _) = pages
+        tab_a, tab_b = start(page_a), start(page_b)
+        assert tab_a != tab_b
+        for tab in (tab_a, tab_b):
+            wait_tab(server, tab, lambda s: s["connected"] and s["control"])
+        # each page's plot cursor drives its own scene
+        cursor(page_a, rid, 1.2)
+        cursor(page_b, rid, 0.2)
+        a = wait_tab(server, tab_a, lambda s: s["run_id"] == rid and s["t_s"] == 1.2)
+        b = wait_tab(server, tab_b, lambda s: s["run_id"] == rid and s["t_s"] == 0.2)
+        time.sleep(0.3)  # the ticker draws both
+        a, b = tab_state(server, tab_a), tab_state(server, tab_b)
+        assert a["nodes"]["rod_position"][2] > b["nodes"]["rod_position"][2] + 0.01
+        frame_a, frame_b = (p.frame_locator("#scene-frame") for p in (page_a, page_b))
+        for frame in (frame_a, frame_b):  # the panels start minimized: open them
+            frame.get_by_text("progvalve").first.click()
+        expect(frame_a.locator("body")).to_contain_text("t = 1.20 s", timeout=10_000)
+        expect(frame_b.locator("body")).to_contain_text("t = 0.20 s")
+        # page A replays (its Play button, in its own panel); page B's boom stays put
+        frame_a.get_by_role("button", name="Play").click()
+        wait_tab(server, tab_a, lambda s: s["t_s"] > 1.5)
+        still = tab_state(server, tab_b)
+        assert still["t_s"] == 0.2 and not still["playing"] and still["nodes"] == b["nodes"]
+        # page B's 3D button on its run list replays the run there from 0; A is not reset
+        page_b.click("#run-list .refresh")
+        page_b.locator("#run-list tbody tr", has_text=rid).locator(".rl-3d").click()
+        wait_tab(server, tab_b, lambda s: s["playing"] or s["t_s"] != 0.2)
+        assert tab_state(server, tab_a)["t_s"] > 1.5
+    finally:
+        for i, (context, page, log) in enumerate(pages):
+            finish(context, page, log, f"scene-two-pages-{'ab'[i]}")
+
+
+def test_a_crafted_run_value_never_becomes_markup_in_chromium(
+    browser: Any, server: Server, done_run: dict[str, Any]
+) -> None:
+    """The injection replayed inside the page's own viser connection: when Load is clicked,
+    the run dropdown's value is first set to a crafted ``<iframe srcdoc=...>``."""
+    context, page, log = open_page(browser, server, {"width": 1600, "height": 1000})
+    ids: dict[str, Any] = {"markdown": []}
+    routes: list[Any] = []
+
+    def route(ws: Any) -> None:
+        upstream = ws.connect_to_server()
+        routes.append(ws)
+
+        def from_server(message: str | bytes) -> None:
+            if isinstance(message, bytes):
+                for m in viser_wire.decode_frame(message):
+                    props = m.get("props")
+                    if m["type"] == "GuiMarkdownMessage":
+                        ids["markdown"].append(m["uuid"])
+                    elif isinstance(props, dict) and props.get("label") in ("run", "Load"):
+                        ids[props["label"]] = m["uuid"]
+            ws.send(message)
+
+        def from_page(message: str | bytes) -> None:
+            if isinstance(message, bytes) and "Load" in ids:
+                m = msgspec.msgpack.decode(message)
+                if m.get("type") == "GuiUpdateMessage" and m.get("uuid") == ids["Load"]:
+                    upstream.send(viser_wire.gui_update(ids["run"], value=CRAFTED))
+            upstream.send(message)
+
+        upstream.on_message(from_server)
+        ws.on_message(from_page)
+
+    context.route_web_socket(re.compile(r"/viser/tab/"), route)
+    try:
+        tab = start(page)
+        wait_tab(server, tab, lambda s: s["connected"])
+        frame = page.frame_locator("#scene-frame")
+        frame.get_by_text("Load a run").click()
+        frame.get_by_role("button", name="Load", exact=True).click()
+        expect(frame.locator("body")).to_contain_text(NOT_LISTED.replace("**", ""), timeout=15_000)
+        assert tab_state(server, tab)["run_id"] is None
+        # and text that does reach a markdown element, as the scene escapes it, is shown
+        # as text: next to it, the same element given raw HTML does render it (the check
+        # below would see an injected element)
+        title, *_, message = ids["markdown"]
+        control = '<b id="pv-raw-control">raw</b>'
+        routes[-1].send(
+            viser_wire.encode_frame(
+                [
+                    viser_wire.GuiUpdate(uuid=title, updates={"_markdown": plain(CRAFTED)}),
+                    viser_wire.GuiUpdate(uuid=message, updates={"_markdown": control}),
+                ]
+            )
+        )
+        expect(frame.locator("#pv-raw-control")).to_have_count(1, timeout=10_000)
+        expect(frame.locator("body")).to_contain_text(CRAFTED)
+        assert frame.locator("#pv-injected").count() == 0
+        assert frame.locator("iframe").count() == 0
+        assert page.evaluate("window.pvPwned") is None
+    finally:
+        finish(context, page, log, "scene-injection-refused")

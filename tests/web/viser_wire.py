@@ -18,6 +18,7 @@ import zstandard
 from viser import _messages
 
 DECOMPRESSOR = zstandard.ZstdDecompressor()
+GuiUpdate = _messages.GuiUpdateMessage
 
 
 def decode_frame(frame: bytes) -> list[dict[str, Any]]:
@@ -124,3 +125,16 @@ class ViewClient:
             elif m["type"] == "GuiUpdateMessage" and "_markdown" in m["updates"]:
                 out.append(str(m["updates"]["_markdown"]))
         return out
+
+
+def encode_frame(messages: list[_messages.Message]) -> bytes:
+    """A server-to-client frame carrying ``messages`` (no binary buffers)."""
+    inner = msgspec.msgpack.encode(
+        {
+            "messages": [m.as_serializable_dict() for m in messages],
+            "timestampSec": time.perf_counter(),
+            "binaryBufferLengths": [],
+        }
+    )
+    compressed = zstandard.ZstdCompressor(level=1).compress(inner)
+    return len(inner).to_bytes(8, "little") + len(compressed).to_bytes(8, "little") + compressed
