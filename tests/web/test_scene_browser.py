@@ -8,11 +8,9 @@ client is heavy under software WebGL, so only these tests load it.
 
 from __future__ import annotations
 
-import re
 import time
 from typing import Any
 
-import msgspec
 import pytest
 from playwright.sync_api import expect
 
@@ -23,6 +21,7 @@ from server.viser_scene.text import plain
 from tests.web import viser_wire
 from tests.web.conftest import ARTIFACTS, RequestLog, Server
 from tests.web.test_scene import project
+from tests.web.viser_mitm import ViserMitm
 
 MIN_FRAME_PX = 640
 """The width ``web/js/scene.js`` lays a narrow iframe out at."""
@@ -169,51 +168,38 @@ def test_two_pages_each_have_their_own_scene(
 def test_a_crafted_run_value_never_becomes_markup_in_chromium(
     browser: Any, server: Server, done_run: dict[str, Any]
 ) -> None:
-    """The injection replayed inside the page's own viser connection: when Load is clicked,
-    the run dropdown's value is first set to a crafted ``<iframe srcdoc=...>``."""
+    """The injection replayed on a real page's viser connection: when Load is clicked, the
+    run dropdown's value is first set to a crafted ``<iframe srcdoc=...>`` (by a man in the
+    middle of the page's websocket, as a crafted client would send it)."""
     context, page, log = open_page(browser, server, {"width": 1600, "height": 1000})
-    ids: dict[str, Any] = {"markdown": []}
-    routes: list[Any] = []
+    mitm = ViserMitm(server.url)
 
-    def route(ws: Any) -> None:
-        upstream = ws.connect_to_server()
-        routes.append(ws)
+    def craft(m: dict[str, Any]) -> list[bytes]:
+        if m.get("type") == "GuiUpdateMessage" and m.get("uuid") == mitm.elements.get("Load"):
+            return [viser_wire.gui_update(mitm.elements["run"], value=CRAFTED)]
+        return []
 
-        def from_server(message: str | bytes) -> None:
-            if isinstance(message, bytes):
-                for m in viser_wire.decode_frame(message):
-                    props = m.get("props")
-                    if m["type"] == "GuiMarkdownMessage":
-                        ids["markdown"].append(m["uuid"])
-                    elif isinstance(props, dict) and props.get("label") in ("run", "Load"):
-                        ids[props["label"]] = m["uuid"]
-            ws.send(message)
-
-        def from_page(message: str | bytes) -> None:
-            if isinstance(message, bytes) and "Load" in ids:
-                m = msgspec.msgpack.decode(message)
-                if m.get("type") == "GuiUpdateMessage" and m.get("uuid") == ids["Load"]:
-                    upstream.send(viser_wire.gui_update(ids["run"], value=CRAFTED))
-            upstream.send(message)
-
-        upstream.on_message(from_server)
-        ws.on_message(from_page)
-
-    context.route_web_socket(re.compile(r"/viser/tab/"), route)
+    mitm.on_client = craft
     try:
         tab = start(page)
-        wait_tab(server, tab, lambda s: s["connected"])
+        # the page's scene iframe, through the man in the middle (same tab id)
+        page.evaluate(
+            "(url) => { document.querySelector('#scene-frame').src = url; }",
+            f"http://127.0.0.1:{mitm.port}/viser/tab/{tab}/",
+        )
         frame = page.frame_locator("#scene-frame")
+        expect(frame.locator("body")).to_contain_text("progvalve", timeout=60_000)
+        wait_tab(server, tab, lambda s: s["connected"] and "Load" in mitm.elements)
+        frame.get_by_text("progvalve").first.click()  # open the minimized panel
         frame.get_by_text("Load a run").click()
         frame.get_by_role("button", name="Load", exact=True).click()
         expect(frame.locator("body")).to_contain_text(NOT_LISTED.replace("**", ""), timeout=15_000)
         assert tab_state(server, tab)["run_id"] is None
-        # and text that does reach a markdown element, as the scene escapes it, is shown
-        # as text: next to it, the same element given raw HTML does render it (the check
-        # below would see an injected element)
-        title, *_, message = ids["markdown"]
+        # text that does reach a markdown element, escaped as the scene escapes it, shows as
+        # text; the same element given raw HTML renders it (so the check below can fail)
+        title, *_, message = mitm.markdown
         control = '<b id="pv-raw-control">raw</b>'
-        routes[-1].send(
+        mitm.inject(
             viser_wire.encode_frame(
                 [
                     viser_wire.GuiUpdate(uuid=title, updates={"_markdown": plain(CRAFTED)}),
@@ -226,5 +212,8 @@ def test_a_crafted_run_value_never_becomes_markup_in_chromium(
         assert frame.locator("#pv-injected").count() == 0
         assert frame.locator("iframe").count() == 0
         assert page.evaluate("window.pvPwned") is None
+        ARTIFACTS.mkdir(exist_ok=True)
+        page.locator("#scene-pane").screenshot(path=str(ARTIFACTS / "scene-injection-pane.png"))
     finally:
         finish(context, page, log, "scene-injection-refused")
+        mitm.close()
