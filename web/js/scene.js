@@ -12,7 +12,7 @@ import { api, auth, get, post } from "./api.js";
 const $ = (sel, root = document) => root.querySelector(sel);
 
 const POLL_MS = 2000;
-// Below about 580 px viser lays its panel out for phones, as a sheet over the bottom of the
+// Below about 600 px viser lays its panel out for phones, as a sheet over the bottom of the
 // 3D view. A narrower iframe is therefore laid out at this width and scaled down to fit:
 // the panel stays docked at the side (and starts minimized), never over the boom.
 const MIN_FRAME_PX = 640;
