@@ -21,7 +21,7 @@
   tests read. ``GET /api/scene`` says whether the scene is on and how many tabs it serves.
 
 viser runs its own thread and event loop and is not an ASGI app, hence the relay (see
-``docs/dashboard.md``). The scene is off when ``PROGVALVE_SCENE=false``: the pages and the
+``docs/service/dashboard.md``). The scene is off when ``PROGVALVE_SCENE=false``: the pages and the
 tab routes then answer 404 (there is no scene to reach), the socket is closed with 1008, and
 ``GET /api/scene`` reports ``{"enabled": false}``.
 """
