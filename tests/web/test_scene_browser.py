@@ -9,8 +9,10 @@ client is heavy under software WebGL, so only these tests load it.
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from typing import Any
 
+import httpx
 import pytest
 from playwright.sync_api import expect
 
@@ -18,6 +20,7 @@ from progvalve.boom import BoomParams
 from server.viser_scene import geometry as g
 from server.viser_scene.panel import NOT_LISTED
 from server.viser_scene.text import plain
+from tests.server.serverproc import running_server, server_env
 from tests.web import viser_wire
 from tests.web.conftest import ARTIFACTS, RequestLog, Server
 from tests.web.test_scene import project
@@ -217,3 +220,47 @@ def test_a_crafted_run_value_never_becomes_markup_in_chromium(
     finally:
         finish(context, page, log, "scene-injection-refused")
         mitm.close()
+
+
+def test_with_a_token_a_page_without_it_gets_a_read_only_scene(
+    browser: Any, tmp_path: Path
+) -> None:
+    env = server_env(
+        PROGVALVE_SCENE="true", PROGVALVE_API_TOKEN="s3cret-token", PROGVALVE_WORKERS="1"
+    )
+    with running_server(tmp_path / "data", tmp_path / "server.log", env=env) as proc:
+        api = httpx.Client(base_url=proc.url, timeout=10.0)
+        context = browser.new_context(viewport={"width": 1600, "height": 1000}, base_url=proc.url)
+        page = context.new_page()
+        posts: list[str] = []
+        page.on("request", lambda r: r.method == "POST" and posts.append(r.url))
+        try:
+            page.goto("/")
+            page.wait_for_function("window.pv && window.pv.ready === true", timeout=30_000)
+            tab: str = page.evaluate("window.pv.scene.tabId")
+            assert tab.startswith("ro-") and page.evaluate("window.pv.scene.control") is False
+            assert posts == []  # nothing was tried without the token
+            frame = page.frame_locator("#scene-frame")
+            expect(frame.locator("body")).not_to_contain_text("Connecting", timeout=60_000)
+            deadline = time.monotonic() + 60.0
+            while not (state := api.get(f"/api/scene/tabs/{tab}").json()).get("connected"):
+                assert time.monotonic() < deadline, state
+                time.sleep(0.1)
+            assert state["control"] is False
+            frame.get_by_text("progvalve").first.click()  # open the minimized panel
+            expect(frame.get_by_role("button", name="Play")).to_be_disabled()
+            expect(frame.locator("body")).to_contain_text("does not control it")
+            expect(page.locator("#scene-note")).to_contain_text("read-only")
+            # with the token in this browser, the next page load gets a scene it controls
+            page.evaluate("localStorage.setItem('pv.token', 's3cret-token')")
+            page.reload()
+            page.wait_for_function("window.pv && window.pv.ready === true", timeout=30_000)
+            assert page.evaluate("window.pv.scene.control") is True
+            tab = page.evaluate("window.pv.scene.tabId")
+            assert not tab.startswith("ro-")
+            assert api.get(f"/api/scene/tabs/{tab}").json()["control"] is True
+        finally:
+            ARTIFACTS.mkdir(exist_ok=True)
+            page.screenshot(path=str(ARTIFACTS / "scene-token-read-only.png"))
+            context.close()
+            api.close()

@@ -112,6 +112,7 @@ function note(text) {
 }
 
 function showState(s) {
+  if (!waiting && !busy) shownRun = s.run_id; // the panel's own Load may have changed it
   if (!s.run_id) {
     note(control ? "no run loaded; press 3D on a run" : "read-only 3D view: the server needs an API token");
     return;
