@@ -233,7 +233,12 @@ def test_with_a_token_a_page_without_it_gets_a_read_only_scene(
         context = browser.new_context(viewport={"width": 1600, "height": 1000}, base_url=proc.url)
         page = context.new_page()
         posts: list[str] = []
-        page.on("request", lambda r: r.method == "POST" and posts.append(r.url))
+
+        def note_post(request: Any) -> None:
+            if request.method == "POST":
+                posts.append(request.url)
+
+        page.on("request", note_post)
         try:
             page.goto("/")
             page.wait_for_function("window.pv && window.pv.ready === true", timeout=30_000)
