@@ -29,7 +29,7 @@ from websockets.typing import Subprotocol
 
 from server.config import Settings
 from server.main import create_app
-from server.viser_scene.controller import DIRECT_REFUSED, KEY_HEADER
+from server.viser_scene.controller import DIRECT_REFUSED, KEY_HEADER, MAX_TABS
 from server.viser_scene.panel import NOT_LISTED, READ_ONLY_NOTE
 from server.viser_scene.text import MAX_TEXT_CHARS, plain
 from tests.web import viser_wire
@@ -292,3 +292,27 @@ def test_a_server_on_a_lan_address_accepts_its_own_name(tmp_path: Path) -> None:
         ):
             pass
         assert exc.value.code == 1008
+
+
+@pytest.mark.parametrize("tab", ["short", "a" * 65, "abc%2F..%2Fdef", "has.dots.in"])
+def test_a_socket_with_a_malformed_tab_id_is_refused(client: TestClient, tab: str) -> None:
+    with (
+        pytest.raises(WebSocketDisconnect) as exc,
+        client.websocket_connect(f"/viser/tab/{tab}", subprotocols=[SUBPROTOCOL], headers=own()),
+    ):
+        pass
+    # refused at the handshake: 1008 from the relay, or 1000 where no route matches at all
+    # (an encoded slash is a path separator again)
+    assert exc.value.code == (1000 if "%2F" in tab else 1008)
+    assert client.get(f"/viser/tab/{tab}/").status_code in (404, 422)
+
+
+def test_registering_tabs_without_end_keeps_a_bounded_number(client: TestClient) -> None:
+    scene = client.app.state.scene  # type: ignore[attr-defined]
+    first = client.post("/api/scene/tabs").json()["tab_id"]
+    for _ in range(MAX_TABS):
+        assert client.post("/api/scene/tabs").status_code == 201
+    assert client.get("/api/scene").json()["tabs"] == MAX_TABS
+    # the longest-idle tab made room (it had no client); the newest are all there
+    assert client.get(f"/api/scene/tabs/{first}").status_code == 404
+    assert len(scene._tabs) == MAX_TABS
