@@ -52,6 +52,8 @@ class SceneActions(Protocol):
 
     @property
     def control(self) -> bool: ...
+    @property
+    def client_id(self) -> int | None: ...
     def load_run(self, run_id: str, *, play: bool = True) -> dict[str, Any]: ...
     def set_playback(
         self,
@@ -146,8 +148,9 @@ class ScenePanel:
         a = self._actions
 
         def person(event: viser.GuiEvent[Any]) -> bool:
-            """A person changed it (not the ticker), on a tab allowed to control its scene."""
-            return event.client is not None and a.control
+            """A person changed it (not the ticker), in the tab's current client (not one it
+            replaced), and the tab may control its scene."""
+            return event.client is not None and event.client_id == a.client_id and a.control
 
         @self.time.on_update
         def _(event: viser.GuiEvent[Any]) -> None:
@@ -168,10 +171,8 @@ class ScenePanel:
 
         @self.speed.on_update
         def _(event: viser.GuiEvent[Any]) -> None:
-            if event.client is None:
-                return
             speed = SPEED_OF_LABEL.get(self.speed.value)
-            if speed is None or not a.control:  # not an offered option, or not allowed
+            if speed is None or not person(event):  # not an offered option, or not allowed
                 return
             a.set_playback(speed=speed)
 

@@ -438,3 +438,16 @@ def test_scene_off(tmp_path: Path) -> None:
         ):
             pass
         assert exc.value.code == 1008
+
+
+def test_a_tab_opened_again_is_driven_only_by_its_newest_client(
+    client: TestClient, done_run: dict[str, Any]
+) -> None:
+    tab = new_tab(client)
+    with view(client, tab) as (old, old_gui), view(client, tab) as (new, new_gui):
+        client.post(f"/api/scene/tabs/{tab}/load", json={"run_id": done_run["id"], "play": False})
+        old.send(viser_wire.gui_update(old_gui["Play"]["uuid"], value=True))
+        time.sleep(0.3)
+        assert client.get(f"/api/scene/tabs/{tab}").json()["playing"] is False
+        new.send(viser_wire.gui_update(new_gui["Play"]["uuid"], value=True))
+        wait_tab(client, tab, lambda s: s["playing"])
