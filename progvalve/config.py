@@ -16,12 +16,35 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal, get_args, get_origin, get_type_hints
 
+from progvalve.boom import BoomParams
 from progvalve.errors import ConfigError
 from progvalve.modes import ModeParams
 from progvalve.trajectory import TrajectoryParams
 from progvalve.valves import N_VALVES, ValveError
 
 ControllerKind = Literal["arc", "drc", "pid"]
+MAX_DURATION_S = 3600.0
+"""Longest run the library accepts (a server may set a shorter limit)."""
+
+
+def duration_message(value: object, max_s: float) -> str:
+    """The one wording of the duration limit, for the library's and a server's limit."""
+    return f"must be > 0 s and at most {max_s:g} s, got {value!r}"
+
+
+def check_joint_range(traj: TrajectoryParams, boom: BoomParams) -> None:
+    """Refuse trajectory angles outside the boom's end stops (q at s = 0 and s = L_s)."""
+    lo, hi = boom.q_min_rad, boom.q_max_rad
+    for name in ("q_start_rad", "q_end_rad"):
+        q = getattr(traj, name)
+        if not lo <= q <= hi:
+            raise ConfigError(
+                f"trajectory.{name}",
+                f"must be within the boom's joint range {lo:.4f} … {hi:.4f} rad "
+                f"({math.degrees(lo):.1f}° … {math.degrees(hi):.1f}°), got {q!r}",
+            )
+
+
 ModesSetting = Literal["auto", "standard"]
 
 
@@ -185,8 +208,8 @@ class RunConfig:
             raise ConfigError(
                 "payload_kg", f"must be within 0 … {payload_max_kg:g} kg, got {self.payload_kg!r}"
             )
-        if not 0.0 < self.duration_s <= 3600.0:
-            raise ConfigError("duration_s", f"must be in (0, 3600] s, got {self.duration_s!r}")
+        if not 0.0 < self.duration_s <= MAX_DURATION_S:
+            raise ConfigError("duration_s", duration_message(self.duration_s, MAX_DURATION_S))
         if len(self.valves) != N_VALVES:
             raise ConfigError("valves", f"must list {N_VALVES} valves, got {len(self.valves)}")
         for i, v in enumerate(self.valves):
@@ -200,6 +223,7 @@ class RunConfig:
             if not math.isfinite(v) or abs(v) > 1.0e4:
                 raise ConfigError(name, f"must be finite with |value| <= 1e4, got {v!r}")
         self.task.validate()
+        check_joint_range(self.trajectory, BoomParams())
         for i, off in enumerate(self.flow_offset_lpm):
             if not math.isfinite(off) or abs(off) > 100.0:
                 raise ConfigError(

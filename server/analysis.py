@@ -352,6 +352,7 @@ def _calibrate(store: AnalysisStore, repo: Repository, cal_id: str, max_upload_b
                 name=f"{catalogue.name} calibrated valve {est.valve} ({cal_id})",
                 max_current_ma=None,
                 max_bytes=max(max_upload_bytes, len(data)),
+                kind="calibrated",
             )
             flowmap_ids.append(stored.id)
             fm = cal

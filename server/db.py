@@ -76,6 +76,13 @@ MIGRATIONS: tuple[str, ...] = (
     CREATE INDEX runs_flowmap ON runs(flowmap_id, status);
     CREATE INDEX flowmaps_sha256 ON flowmaps(sha256);
     """,
+    # 3: names of runs and batches; catalogue maps apart from calibrated ones
+    """
+    ALTER TABLE runs ADD COLUMN name TEXT;
+    ALTER TABLE runs ADD COLUMN label TEXT;
+    ALTER TABLE batches ADD COLUMN name TEXT;
+    ALTER TABLE flowmaps ADD COLUMN kind TEXT NOT NULL DEFAULT 'catalogue';
+    """,
 )
 """Migration ``i`` (0-based) brings the schema from version ``i`` to ``i + 1``."""
 

@@ -16,7 +16,7 @@ from server.config import Settings
 from server.deps import AppState
 from server.errors import install_error_handlers
 from server.exceptions import StorageError
-from server.jobs import EventHub, JobRunner, JobTarget
+from server.jobs import JobRunner, JobTarget
 from server.limits import BodySizeLimit
 from server.routers import batches, flowmaps, health, runs, ui, viser_proxy
 from server.routers import calibrations as calibrations_router
@@ -45,7 +45,7 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
         repo = open_repository(settings.resolved_database_url)
         if settings.load_default_flowmaps:
             services.load_default_flowmaps(repo)
-        hub = EventHub()
+        hub = ui.LiveHistoryHub()  # the event hub, keeping live rows for the dashboard
         runner = JobRunner(
             repo,
             hub,
@@ -55,6 +55,7 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
             target=job_target,
             prestart=settings.prestart_workers,
         )
+        hub.attach(runner)
         runner.start()
         app.state.progvalve = AppState(settings=settings, repo=repo, runner=runner, hub=hub)
         app.state.scene = None

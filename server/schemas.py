@@ -16,6 +16,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from progvalve import RunConfig
 from progvalve.units import M3_S_PER_LPM, PA_PER_BAR
+from progvalve.vocabulary import fig3_valve_errors, run_label
 from server.jobs import LiveProgress, progress_event
 from server.jsonsafe import finite
 from server.storage import RUN_STATUSES, BatchRecord, FlowMapRecord, RunRecord, RunStatus
@@ -45,7 +46,17 @@ def run_config_schema() -> dict[str, Any]:
         return {"type": "object", "title": "RunConfig"}
     schema.pop("$defs", None)
     schema["additionalProperties"] = False  # from_dict refuses unknown fields
+    schema.setdefault("properties", {})["name"] = NAME_SCHEMA
     return schema
+
+
+NAME_SCHEMA: dict[str, Any] = {
+    "anyOf": [{"type": "string", "maxLength": 200}, {"type": "null"}],
+    "default": None,
+    "title": "Name",
+    "description": "Optional label of the run (not part of the simulation); at most 200 "
+    "printable characters.",
+}
 
 
 def run_config_defs() -> dict[str, Any]:
@@ -66,17 +77,11 @@ RUN_EXAMPLES: dict[str, dict[str, Any]] = {
         "value": {"controller": "arc", "payload_kg": 25, "duration_s": 4},
     },
     "drc_valve_errors": {
-        "summary": "DRC with a wrong gain on valve 3",
+        "summary": "DRC with the paper's Fig. 3 valve errors",
         "value": {
             "controller": "drc",
             "duration_s": 4,
-            "valves": [
-                {"gain_error": 0.12, "deadband_shift_pct": 3},
-                {"gain_error": -0.15, "deadband_shift_pct": 4},
-                {"gain_error": 0.10, "deadband_shift_pct": -2},
-                {"gain_error": -0.10, "deadband_shift_pct": 3},
-                {"gain_error": 0.15, "deadband_shift_pct": -3},
-            ],
+            "valves": fig3_valve_errors(),
         },
     },
     "defaults": {"summary": "The reference run (12 s, all defaults)", "value": {}},
@@ -124,6 +129,11 @@ class FlowMapSummary(BaseModel):
     name: str
     sha256: str = Field(description="SHA-256 of the original CSV bytes.")
     source: Literal["upload", "default"]
+    kind: Literal["catalogue", "calibrated"] = Field(
+        "catalogue",
+        description="`catalogue`: a manufacturer's map (uploaded or shipped); `calibrated`: "
+        "estimated from logged runs by a calibration.",
+    )
     created_at: datetime
     size_bytes: int
     n_dp: int = Field(description="Number of pressure-drop curves.")
@@ -164,6 +174,11 @@ class RunCreated(BaseModel):
 
 class RunSummary(BaseModel):
     id: str
+    name: str | None = Field(None, description="The name given when the run was created.")
+    label: str = Field(
+        description="Default label: controller, payload, map, valve errors, profile, "
+        "calibrated maps (a client adds the time)."
+    )
     status: RunStatus
     progress: float = Field(ge=0.0, le=1.0)
     controller: str
@@ -205,6 +220,7 @@ class BatchCreate(BaseModel):
         json_schema_extra={"examples": [BATCH_EXAMPLES["payload_controller_gain"]["value"]]}
     )
 
+    name: str | None = Field(None, max_length=200, description="Optional label of the batch.")
     base: dict[str, Any] = Field(default_factory=dict, description="Run config shared by all runs.")
     sweep: dict[str, list[Any]] = Field(
         default_factory=dict,
@@ -214,6 +230,7 @@ class BatchCreate(BaseModel):
 
 class BatchSummary(BaseModel):
     id: str
+    name: str | None = None
     created_at: datetime
     n_runs: int
     status: BatchState = Field(description="done once no run is queued or running.")
@@ -239,6 +256,7 @@ def flowmap_summary(rec: FlowMapRecord) -> FlowMapSummary:
         name=rec.name,
         sha256=rec.sha256,
         source=rec.source,
+        kind=rec.kind,
         created_at=datetime.fromisoformat(rec.created_at),
         size_bytes=rec.size_bytes,
         n_dp=len(grid["dp_pa"]),
@@ -277,6 +295,8 @@ def _summary_fields(rec: RunRecord, live: LiveProgress | None) -> dict[str, Any]
         progress = live.fraction
     return {
         "id": rec.id,
+        "name": rec.name,
+        "label": rec.label or run_label(rec.config),
         "status": rec.status,
         "progress": min(max(progress, 0.0), 1.0),
         "controller": str(rec.config.get("controller", "")),
@@ -321,6 +341,7 @@ def batch_state(counts: dict[str, int]) -> BatchState:
 def batch_summary(rec: BatchRecord, counts: dict[str, int]) -> BatchSummary:
     return BatchSummary(
         id=rec.id,
+        name=rec.name,
         created_at=datetime.fromisoformat(rec.created_at),
         n_runs=rec.n_runs,
         status=batch_state(counts),

@@ -19,7 +19,9 @@ from typing import Any
 
 import progvalve
 from progvalve import ConfigError, RunConfig, parse_flowmap_csv
+from progvalve.config import duration_message
 from progvalve.flowmap import DEFAULT_FLOWMAP_NAME, default_flowmap_paths
+from progvalve.vocabulary import run_label
 from server.config import Settings
 from server.exceptions import (
     InvalidInputError,
@@ -28,7 +30,14 @@ from server.exceptions import (
     QueueFullError,
 )
 from server.jobs import JobRunner
-from server.storage import BatchRecord, FlowMapRecord, Repository, RunRecord, utc_now
+from server.storage import (
+    BatchRecord,
+    FlowMapKind,
+    FlowMapRecord,
+    Repository,
+    RunRecord,
+    utc_now,
+)
 from server.sweeps import expand, field_loc
 
 log = logging.getLogger("progvalve.server")
@@ -53,6 +62,7 @@ def store_flowmap(
     max_current_ma: float | None,
     max_bytes: int,
     source: str = "upload",
+    kind: FlowMapKind = "catalogue",
 ) -> FlowMapRecord:
     """Parse, validate and store a flow-map CSV; raises FlowMapError or PayloadTooLargeError."""
     if len(data) > max_bytes:
@@ -76,9 +86,29 @@ def store_flowmap(
             "q_m3_s": fm.q_m3_s.tolist(),
             "cracking_pct": fm.cracking_pct.tolist(),
         },
+        kind=kind,
     )
     repo.add_flowmap(rec, data)
     return rec
+
+
+def existing_flowmap(
+    repo: Repository, data: bytes, kind: FlowMapKind = "catalogue"
+) -> FlowMapRecord | None:
+    """The uploaded map of ``kind`` whose CSV bytes have the SHA-256 of ``data``, if any.
+
+    The shipped maps are not compared: they are loaded once by SHA-256 themselves, and a user
+    may upload a copy of one under their own name.
+    """
+    sha = hashlib.sha256(data).hexdigest()
+    return next(
+        (
+            fm
+            for fm in repo.list_flowmaps()
+            if fm.sha256 == sha and fm.kind == kind and fm.source == "upload"
+        ),
+        None,
+    )
 
 
 def load_default_flowmaps(repo: Repository) -> list[FlowMapRecord]:
@@ -152,16 +182,42 @@ _admission = threading.Lock()
 """Serialises the queue-length check with the store and enqueue of new runs."""
 
 
-def _check_duration(cfg: RunConfig, limits: RunLimits | None, loc: tuple[str | int, ...]) -> None:
+def _check_duration(value: Any, limits: RunLimits | None, loc: tuple[str | int, ...]) -> None:
+    """Refuse a ``duration_s`` over the server's limit, in the library's wording.
+
+    Called on the raw request values too, so a duration over both the server's and the
+    library's limit is refused naming the server's (the smaller) one.
+    """
     if limits is None or limits.max_duration_s is None:
         return
-    if cfg.duration_s > limits.max_duration_s:
+    number = isinstance(value, int | float) and not isinstance(value, bool)
+    if number and value > limits.max_duration_s:
         raise InvalidInputError(
             loc,
-            f"must be at most {limits.max_duration_s:g} s on this server, got {cfg.duration_s!r}",
+            duration_message(value, limits.max_duration_s),
             field="duration_s",
             kind="config_error",
         )
+
+
+MAX_NAME_CHARS = 200
+"""Longest name of a run or batch."""
+
+
+def check_name(value: Any, loc: tuple[str | int, ...]) -> str | None:
+    """A run's or batch's optional ``name``: a string of at most 200 printable characters."""
+    if value is None:
+        return None
+    if not isinstance(value, str):
+        raise InvalidInputError(loc, f"must be a string, got {value!r}", field="name")
+    name = value.strip()
+    if len(name) > MAX_NAME_CHARS:
+        raise InvalidInputError(
+            loc, f"must be at most {MAX_NAME_CHARS} characters, got {len(name)}", field="name"
+        )
+    if any(not c.isprintable() for c in name):
+        raise InvalidInputError(loc, "must not contain control characters", field="name")
+    return name or None
 
 
 def _check_queue(runner: JobRunner, n_new: int, limits: RunLimits | None) -> None:
@@ -183,21 +239,25 @@ def _run_record(
     batch_id: str | None = None,
     batch_index: int | None = None,
     swept: dict[str, Any] | None = None,
+    name: str | None = None,
 ) -> RunRecord:
     if cfg.flowmap_id is not None:
         try:
-            sha = repo.get_flowmap(cfg.flowmap_id).sha256
+            fm = repo.get_flowmap(cfg.flowmap_id)
         except NotFoundError:
             raise InvalidInputError(
                 flowmap_loc, f"unknown flow map {cfg.flowmap_id!r}", field="flowmap_id"
             ) from None
+        sha, map_name = fm.sha256, fm.name
     else:
-        sha = library_default_sha256()
+        sha, map_name = library_default_sha256(), None
+    config = cfg.to_dict()
     return RunRecord(
         id=new_id("run"),
         status="queued",
         progress=0.0,
-        config=cfg.to_dict(),
+        config=config,
+        label=run_label(config, map_name),
         created_at=utc_now(),
         flowmap_id=cfg.flowmap_id,
         flowmap_sha256=sha,
@@ -206,6 +266,7 @@ def _run_record(
         batch_id=batch_id,
         batch_index=batch_index,
         swept=swept,
+        name=name,
     )
 
 
@@ -230,14 +291,17 @@ def create_run(
     queue is full)."""
     config = dict(config)
     valve_ids = config.pop("valve_flowmap_ids", None)  # per-valve maps the controller uses
+    name = check_name(config.pop("name", None), ("body", "name"))
+    _check_duration(config.get("duration_s"), limits, ("body", "duration_s"))
     cfg = parse_config(config)
-    _check_duration(cfg, limits, ("body", "duration_s"))
-    rec = _run_record(repo, cfg, flowmap_loc=("body", "flowmap_id"))
+    rec = _run_record(repo, cfg, flowmap_loc=("body", "flowmap_id"), name=name)
     if valve_ids is not None:
         from server.analysis import check_valve_flowmap_ids
 
         ids = check_valve_flowmap_ids(repo, valve_ids)
-        rec = dataclasses.replace(rec, config={**rec.config, "valve_flowmap_ids": ids})
+        config = {**rec.config, "valve_flowmap_ids": ids}
+        map_name = None if rec.flowmap_id is None else repo.get_flowmap(rec.flowmap_id).name
+        rec = dataclasses.replace(rec, config=config, label=run_label(config, map_name))
     with _admission:
         _check_queue(runner, 1, limits)
         try:
@@ -256,21 +320,27 @@ def create_batch(
     *,
     max_runs: int,
     limits: RunLimits | None = None,
+    name: str | None = None,
 ) -> tuple[BatchRecord, list[RunRecord]]:
     """Expand, validate, store and queue a batch (all or nothing)."""
-    combos = expand(base, sweep, max_runs=max_runs)
+    name = check_name(name, ("body", "name"))
     swept_duration = any(p == "duration_s" for p, _ in sweep)
     duration_loc: tuple[str | int, ...] = (
         ("body", "sweep", "duration_s") if swept_duration else ("body", "base", "duration_s")
     )
-    for _, cfg in combos:
-        _check_duration(cfg, limits, duration_loc)
+    for p, values in sweep:
+        for v in values if p == "duration_s" else ():
+            _check_duration(v, limits, duration_loc)
+    if not swept_duration:
+        _check_duration(base.get("duration_s"), limits, duration_loc)
+    combos = expand(base, sweep, max_runs=max_runs)
     batch = BatchRecord(
         id=new_id("batch"),
         base=dict(base),
         sweep=tuple((p, tuple(v)) for p, v in sweep),
         n_runs=len(combos),
         created_at=utc_now(),
+        name=name,
     )
     runs = []
     swept_flowmap = any(p == "flowmap_id" for p, _ in sweep)

@@ -28,6 +28,7 @@ from typing import Any, Literal, Protocol
 from server import db
 from server.exceptions import ConflictError, NotFoundError, StorageError
 
+FlowMapKind = Literal["catalogue", "calibrated"]
 RunStatus = Literal["queued", "running", "done", "failed", "cancelled"]
 RUN_STATUSES: tuple[RunStatus, ...] = ("queued", "running", "done", "failed", "cancelled")
 ACTIVE_STATUSES: tuple[RunStatus, ...] = ("queued", "running")
@@ -54,6 +55,9 @@ class FlowMapRecord:
     comments: tuple[str, ...]
     max_current_ma: float | None
     grid: dict[str, Any]
+    kind: FlowMapKind = "catalogue"
+    """``catalogue``: a manufacturer's map (uploaded or shipped); ``calibrated``: estimated
+    from logged runs by a calibration."""
 
 
 @dataclass(frozen=True)
@@ -77,6 +81,10 @@ class RunRecord:
     batch_id: str | None = None
     batch_index: int | None = None
     swept: dict[str, Any] | None = None
+    name: str | None = None
+    """The name given to the run when it was created, if any."""
+    label: str | None = None
+    """Default label composed at creation (controller, payload, map, valves, ...)."""
 
     @property
     def finished(self) -> bool:
@@ -93,6 +101,7 @@ class BatchRecord:
     sweep: tuple[tuple[str, tuple[Any, ...]], ...]
     n_runs: int
     created_at: str
+    name: str | None = None
 
 
 @dataclass(frozen=True)
@@ -229,11 +238,11 @@ def _is_storage_failure(exc: BaseException) -> bool:
 _RUN_COLUMNS = (
     "id, status, progress, config_json, metrics_json, error, created_at, started_at, "
     "finished_at, wall_s, flowmap_id, flowmap_sha256, progvalve_version, seed, batch_id, "
-    "batch_index, swept_json"
+    "batch_index, swept_json, name, label"
 )
 _FLOWMAP_COLUMNS = (
     "id, name, sha256, source, length(csv) AS size_bytes, grid_json, warnings_json, "
-    "comments_json, max_current_ma, created_at"
+    "comments_json, max_current_ma, created_at, kind"
 )
 
 
@@ -337,7 +346,8 @@ class SqliteRepository:
         with self._tx() as c:
             c.execute(
                 "INSERT INTO flowmaps (id, name, sha256, source, csv, grid_json, warnings_json, "
-                "comments_json, max_current_ma, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "comments_json, max_current_ma, created_at, kind) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     rec.id,
                     rec.name,
@@ -349,6 +359,7 @@ class SqliteRepository:
                     json.dumps(list(rec.comments)),
                     rec.max_current_ma,
                     rec.created_at,
+                    rec.kind,
                 ),
             )
 
@@ -401,18 +412,19 @@ class SqliteRepository:
                     raise NotFoundError("flow map", fm)
             if batch is not None:
                 c.execute(
-                    "INSERT INTO batches (id, base_json, sweep_json, n_runs, created_at) "
-                    "VALUES (?, ?, ?, ?, ?)",
+                    "INSERT INTO batches (id, base_json, sweep_json, n_runs, created_at, name) "
+                    "VALUES (?, ?, ?, ?, ?, ?)",
                     (
                         batch.id,
                         json.dumps(batch.base),
                         json.dumps([[p, list(v)] for p, v in batch.sweep]),
                         batch.n_runs,
                         batch.created_at,
+                        batch.name,
                     ),
                 )
             c.executemany(
-                f"INSERT INTO runs ({_RUN_COLUMNS}) VALUES ({', '.join('?' * 17)})",
+                f"INSERT INTO runs ({_RUN_COLUMNS}) VALUES ({', '.join('?' * 19)})",
                 [
                     (
                         r.id,
@@ -432,6 +444,8 @@ class SqliteRepository:
                         r.batch_id,
                         r.batch_index,
                         None if r.swept is None else json.dumps(r.swept),
+                        r.name,
+                        r.label,
                     )
                     for r in runs
                 ],
@@ -599,6 +613,7 @@ def _flowmap(r: sqlite3.Row) -> FlowMapRecord:
         comments=tuple(json.loads(r["comments_json"])),
         max_current_ma=r["max_current_ma"],
         grid=json.loads(r["grid_json"]),
+        kind=r["kind"],
     )
 
 
@@ -621,6 +636,8 @@ def _run(r: sqlite3.Row) -> RunRecord:
         batch_id=r["batch_id"],
         batch_index=r["batch_index"],
         swept=None if r["swept_json"] is None else json.loads(r["swept_json"]),
+        name=r["name"],
+        label=r["label"],
     )
 
 
@@ -632,4 +649,5 @@ def _batch(r: sqlite3.Row) -> BatchRecord:
         sweep=sweep,
         n_runs=int(r["n_runs"]),
         created_at=r["created_at"],
+        name=r["name"],
     )

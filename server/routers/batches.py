@@ -54,6 +54,7 @@ def create_batch(
         list(body.sweep.items()),
         max_runs=settings.max_batch_runs,
         limits=services.run_limits(settings),
+        name=body.name,
     )
     return batch_out(batch, runs)
 

@@ -1,10 +1,17 @@
-"""Flow maps: ``/api/flowmaps`` (list, upload) and ``/api/flowmaps/{id}`` (get, delete, csv)."""
+"""Flow maps: ``/api/flowmaps`` (list, upload) and ``/api/flowmaps/{id}`` (get, delete, csv).
+
+A map is a ``catalogue`` map (a manufacturer's, uploaded or shipped) or a ``calibrated`` one
+(estimated from logged runs by a calibration); the list can be filtered by ``kind``. An upload
+whose bytes have the SHA-256 of a stored catalogue map is not stored again: the answer is 409
+with ``existing``, the stored map, so that a client can offer it instead.
+"""
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, File, Form, Response, UploadFile
+from fastapi.responses import JSONResponse
 
 from server import services
 from server.deps import RepoDep, SettingsDep
@@ -19,21 +26,39 @@ router = APIRouter(prefix="/flowmaps", tags=["flowmaps"])
 
 
 @router.get("", response_model=list[FlowMapSummary], summary="List the stored flow maps")
-async def list_flowmaps(repo: RepoDep) -> list[FlowMapSummary]:
-    return [flowmap_summary(r) for r in repo.list_flowmaps()]
+async def list_flowmaps(
+    repo: RepoDep, kind: Literal["catalogue", "calibrated"] | None = None
+) -> list[FlowMapSummary]:
+    return [flowmap_summary(r) for r in repo.list_flowmaps() if kind is None or r.kind == kind]
+
+
+DUPLICATE_RESPONSE: dict[int | str, dict[str, Any]] = {
+    409: {
+        "description": "The same file (SHA-256) is already stored as a catalogue map: "
+        "`detail` says so and `existing` is that map's summary.",
+        "content": {
+            "application/json": {
+                "example": {
+                    "detail": "this file is already stored as 'vendor X' (fm-0123456789ab)",
+                    "existing": {"id": "fm-0123456789ab", "name": "vendor X"},
+                }
+            }
+        },
+    }
+}
 
 
 @router.post(
     "",
     status_code=201,
     response_model=FlowMapDetail,
-    responses=responses(413, 422),
+    responses={**responses(413, 422), **DUPLICATE_RESPONSE},
     summary="Upload a manufacturer flow-map CSV",
     description=(
         "Multipart upload. Long-format CSV, one point per row, header `command_pct` (or "
         "`current_ma` with `max_current_ma`), `dp_bar`/`dp_psi`/`dp_mpa`, `q_lpm`/`q_gpm`; "
         "`#` lines are comments. A rejected file gets 422 naming the line and column, and "
-        "nothing is stored."
+        "nothing is stored. A file already stored (same SHA-256) gets 409 with `existing`."
     ),
 )
 def upload_flowmap(
@@ -54,9 +79,18 @@ def upload_flowmap(
             gt=0.0, allow_inf_nan=False, description="Full-scale coil current of a current_ma map."
         ),
     ] = None,
-) -> FlowMapDetail:
+) -> FlowMapDetail | JSONResponse:
     data = file.file.read(settings.max_upload_bytes + 1)
     label = label_from_upload(name, file.filename)  # no paths, no control characters
+    same = services.existing_flowmap(repo, data)
+    if same is not None:
+        return JSONResponse(
+            status_code=409,
+            content={
+                "detail": f"this file is already stored as {same.name!r} ({same.id})",
+                "existing": flowmap_summary(same).model_dump(mode="json"),
+            },
+        )
     rec = services.store_flowmap(
         repo,
         data,

@@ -9,14 +9,27 @@
   ``progress`` event also carries ``row``, every logged series of SPEC §6 (plus ``z1``…``z3``)
   at that instant, in SI units. The run view plots these rows while the run runs and swaps in
   the stored series (``GET /api/runs/{id}/series?every=…``) when it ends.
+* ``GET /api/runs/{id}/live/series`` is what a running run's live stream has carried so far
+  (kept by :class:`LiveHistoryHub`), so a page opened or reloaded mid-run draws the whole run
+  before it follows ``/live``.
+* ``GET /api/runs/{id}/reference``: the bounds of θ̂ and the true θ known from the run's config,
+  so the convergence plots show them from the first sample.
+* ``GET /api/runs/{id}/series.mat``: the stored series as a MATLAB file.
+* ``GET /api/vocabulary``: mode names, valve labels, series quantities, units of the gains and
+  rates, presets (:mod:`progvalve.vocabulary`), the one source of the dashboard's labels.
 """
 
 from __future__ import annotations
 
+import io
+import json
+import threading
 from collections.abc import AsyncIterable
 from pathlib import Path
 from typing import Annotated, Any
 
+import numpy as np
+import scipy.io
 from fastapi import APIRouter, Depends, FastAPI
 from fastapi.responses import FileResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
@@ -24,11 +37,17 @@ from starlette.responses import Response
 from starlette.staticfiles import StaticFiles
 from starlette.types import Scope
 
+from progvalve import SERIES_NAMES, RunConfig
+from progvalve.vocabulary import theta_reference, vocabulary
 from server.deps import HubDep, RepoDep, RunnerDep
 from server.errors import responses
+from server.exceptions import ConflictError, NotFoundError
+from server.jobs import EventHub, JobRunner, RunEvent
 from server.jsonsafe import finite
 from server.routers.runs import stream_run_events
+from server.security import content_disposition
 from server.storage import RunRecord
+from server.worker import load_series
 
 WEB_DIR = Path(__file__).resolve().parents[2] / "web"
 """The dashboard's files (``web/`` next to ``server/``)."""
@@ -36,6 +55,49 @@ NO_CACHE = {"Cache-Control": "no-cache"}
 
 router = APIRouter(include_in_schema=False)
 api_router = APIRouter(prefix="/runs", tags=["runs"])
+vocabulary_router = APIRouter(tags=["dashboard"])
+
+MAX_LIVE_ROWS = 20_000
+"""Most live rows kept per running run; beyond it every second row is dropped."""
+
+
+class LiveHistoryHub(EventHub):
+    """The event hub, also keeping the rows each running run's live stream has carried.
+
+    A ``progress`` event's row is the runner's latest logged values (``JobRunner.live``);
+    the rows of a run are dropped at its ``end`` (its stored series replace them). Attach the
+    runner with :meth:`attach` once it exists.
+    """
+
+    def __init__(self) -> None:
+        super().__init__()
+        self._runner: JobRunner | None = None
+        self._rows: dict[str, list[tuple[float, ...]]] = {}
+        self._rows_lock = threading.Lock()
+
+    def attach(self, runner: JobRunner) -> None:
+        self._runner = runner
+
+    def publish(self, run_id: str, event: RunEvent) -> None:
+        if event.kind == "progress" and self._runner is not None:
+            live = self._runner.live(run_id)
+            if live is not None:
+                row = tuple(float(live.row.get(n, np.nan)) for n in SERIES_NAMES)
+                with self._rows_lock:
+                    rows = self._rows.setdefault(run_id, [])
+                    if not rows or row[0] > rows[-1][0]:
+                        rows.append(row)
+                    if len(rows) > MAX_LIVE_ROWS:
+                        del rows[1::2]
+        elif event.kind == "end":
+            with self._rows_lock:
+                self._rows.pop(run_id, None)
+        super().publish(run_id, event)
+
+    def rows(self, run_id: str) -> list[tuple[float, ...]]:
+        """The live rows of a run so far (values in :data:`progvalve.SERIES_NAMES` order)."""
+        with self._rows_lock:
+            return list(self._rows.get(run_id, ()))
 
 
 class _NoCacheStatic(StaticFiles):
@@ -52,6 +114,7 @@ class _NoCacheStatic(StaticFiles):
 def install(app: FastAPI) -> None:
     """Serve the dashboard: ``/`` and ``/ui/...`` (call after the API routers)."""
     app.include_router(api_router, prefix="/api")
+    app.include_router(vocabulary_router, prefix="/api")
     app.include_router(router)
     if WEB_DIR.is_dir():
         app.mount("/ui", _NoCacheStatic(directory=WEB_DIR), name="ui")
@@ -93,3 +156,90 @@ async def run_live(
 
     async for ev in stream_run_events(run_id, repo, hub, enrich=add_row):
         yield ev
+
+
+@vocabulary_router.get(
+    "/vocabulary",
+    summary="Mode names, valve labels, series quantities, units of gains and rates, presets",
+)
+async def get_vocabulary() -> dict[str, Any]:
+    return vocabulary()
+
+
+def _config_of(run: RunRecord) -> RunConfig:
+    config = {k: v for k, v in run.config.items() if k != "valve_flowmap_ids"}
+    return RunConfig.from_dict(config)
+
+
+@api_router.get(
+    "/{run_id}/reference",
+    responses=responses(404),
+    summary="Bounds of θ̂ and the true θ, from the run's config",
+    description=(
+        "`lo`, `hi`: θ_min and θ_max of θ1…θ4 (θ3, θ4 in m³/s); `q_lo`, `q_hi`: bounds of "
+        "θ̂_Q; `true`: θ1 and θ2, and θ3, θ4 when the true valves equal the catalogue map "
+        "(else null). Known before the run starts."
+    ),
+)
+async def get_reference(run: Annotated[RunRecord, Depends(existing_run)]) -> dict[str, Any]:
+    out: dict[str, Any] = finite(theta_reference(_config_of(run)))
+    return out
+
+
+@api_router.get(
+    "/{run_id}/live/series",
+    responses=responses(404, 409),
+    summary="The rows the live stream of a running run has carried so far",
+    description=(
+        "Same shape as `GET /api/runs/{id}/series` (`fields`, `columns`, `length`), every "
+        "logged series at the instants of the live `progress` events so far. 409 once the run "
+        "has finished: its stored series are then complete."
+    ),
+)
+async def get_live_series(
+    run: Annotated[RunRecord, Depends(existing_run)], hub: HubDep
+) -> dict[str, Any]:
+    if run.finished:
+        raise ConflictError(f"run {run.id!r} is {run.status}; read its stored series")
+    rows = hub.rows(run.id) if isinstance(hub, LiveHistoryHub) else []
+    columns = {
+        name: [None if v != v else v for v in col]
+        for name, col in zip(
+            SERIES_NAMES, zip(*rows, strict=True) if rows else [()] * len(SERIES_NAMES), strict=True
+        )
+    }
+    return {"id": run.id, "length": len(rows), "fields": list(SERIES_NAMES), "columns": columns}
+
+
+@api_router.get(
+    "/{run_id}/series.mat",
+    response_class=Response,
+    responses={
+        200: {
+            "content": {"application/x-matlab-data": {}},
+            "description": "MATLAB 5 file: one variable per series (SI units in the names), "
+            "`run_id` and `config_json`",
+        },
+        **responses(404, 409),
+    },
+    summary="Logged series as a MATLAB .mat file",
+)
+def get_series_mat(run: Annotated[RunRecord, Depends(existing_run)], repo: RepoDep) -> Response:
+    if not run.finished:
+        raise ConflictError(f"run {run.id!r} is {run.status}; its series are stored when it ends")
+    blob = repo.get_series(run.id)
+    if blob is None:
+        raise NotFoundError("series of run", run.id)
+    variables: dict[str, Any] = {
+        name: np.asarray(values, dtype=float).reshape(-1, 1)
+        for name, values in load_series(blob.data).items()
+    }
+    variables["run_id"] = run.id
+    variables["config_json"] = json.dumps(run.config)
+    buf = io.BytesIO()
+    scipy.io.savemat(buf, variables, do_compression=True, oned_as="column")
+    return Response(
+        content=buf.getvalue(),
+        media_type="application/x-matlab-data",
+        headers={"Content-Disposition": content_disposition(f"{run.id}-series.mat")},
+    )

@@ -196,7 +196,9 @@ def test_disk_filling_up_under_the_real_server(tmp_path: Path) -> None:
         with httpx.Client(base_url=server.url, timeout=30.0) as http:
             stored = []
             for i in range(200):
-                r = http.post("/api/flowmaps", files={"file": (f"m{i}.csv", DEFAULT_CSV)})
+                # distinct bytes: the same file twice is refused as a duplicate (409)
+                data = DEFAULT_CSV + f"# copy {i}\r\n".encode()
+                r = http.post("/api/flowmaps", files={"file": (f"m{i}.csv", data)})
                 if r.status_code != 201:
                     break
                 stored.append(r.json()["id"])
@@ -206,8 +208,9 @@ def test_disk_filling_up_under_the_real_server(tmp_path: Path) -> None:
             assert http.get("/api/health").json()["status"] == "ok"
             listed = [m["id"] for m in http.get("/api/flowmaps").json()]
             assert listed == stored  # the refused upload left nothing
-            for fm_id in stored[-3:]:
-                assert http.get(f"/api/flowmaps/{fm_id}/csv").content == DEFAULT_CSV
+            for i, fm_id in list(enumerate(stored))[-3:]:
+                content = http.get(f"/api/flowmaps/{fm_id}/csv").content
+                assert content == DEFAULT_CSV + f"# copy {i}\r\n".encode()
             assert http.post("/api/runs", json={"duration_s": 1}).status_code in (202, 507)
             # even a delete needs room (WAL): refused whole, the map stays
             r = http.delete(f"/api/flowmaps/{stored[0]}")
@@ -219,7 +222,8 @@ def test_disk_filling_up_under_the_real_server(tmp_path: Path) -> None:
                 grow = ["nsenter", "-t", str(server.proc.pid), "-m", "mount", "-o"]
                 grow += ["remount,size=8m", str(data_dir)]
                 subprocess.run(grow, check=True)
-                r = http.post("/api/flowmaps", files={"file": ("again.csv", DEFAULT_CSV)})
+                again = DEFAULT_CSV + b"# again\r\n"
+                r = http.post("/api/flowmaps", files={"file": ("again.csv", again)})
                 assert r.status_code == 201, r.text
     finally:
         server.stop()
