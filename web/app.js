@@ -1,13 +1,17 @@
-// progvalve dashboard: tabs and the wiring between the panels (no build step, ES modules).
+// progvalve dashboard: tabs, display units and the wiring between the panels (no build step,
+// ES modules; one module per panel in js/, shared labels in js/labels.js, units in js/units.js).
 import { api, auth } from "./js/api.js";
 import { initBatches } from "./js/batches.js";
-import { initCalibration, initTuning } from "./js/calibration.js";
+import { initCalibration } from "./js/calibration.js";
 import { initCompare, refreshList as refreshCompare } from "./js/compare.js";
 import { initFlowmaps } from "./js/flowmaps.js";
-import { initRunForm } from "./js/runform.js";
+import { loadVocabulary } from "./js/labels.js";
+import { initRunForm, useFlowmap } from "./js/runform.js";
 import { initRunList } from "./js/runs.js";
 import { currentRun, initRunView, showRun } from "./js/runview.js";
 import { initScene, loadInScene } from "./js/scene.js";
+import { initTuning } from "./js/tuning.js";
+import { units } from "./js/units.js";
 
 const $ = (sel) => document.querySelector(sel);
 
@@ -36,6 +40,27 @@ async function sceneRun(id) {
   await Promise.all([loadInScene(id), currentRun()?.id === id ? null : showRun(id)]);
 }
 
+function initUnits() {
+  for (const kind of ["pressure", "flow", "angle"]) {
+    const sel = $(`#unit-${kind}`);
+    sel.value = units.chosen[kind];
+    sel.addEventListener("change", () => units.set(kind, sel.value));
+  }
+}
+
+/** The 3D pane can be folded away; the plots then take the whole width (kept per browser). */
+function initSceneToggle() {
+  const grid = $("#run-view .top-grid");
+  const btn = $("#scene-toggle");
+  const apply = (hidden) => {
+    grid.classList.toggle("scene-hidden", hidden);
+    btn.setAttribute("aria-expanded", String(!hidden));
+    localStorage.setItem("pv.sceneHidden", hidden ? "1" : "0");
+  };
+  apply(localStorage.getItem("pv.sceneHidden") === "1");
+  btn.addEventListener("click", () => apply(!grid.classList.contains("scene-hidden")));
+}
+
 async function main() {
   document.querySelectorAll("nav.tabs button").forEach((b) => b.addEventListener("click", () => showTab(b.dataset.tab)));
   api.health().then((h) => {
@@ -49,6 +74,9 @@ async function main() {
     auth.token = $("#auth-token").value.trim();
     $("#auth-note").textContent = auth.token ? "saved" : "cleared";
   });
+  await loadVocabulary();
+  initUnits();
+  initSceneToggle();
   await initScene($("#scene-pane"));
   initRunView($("#run-view"), { onScene: sceneRun });
   initRunList($("#run-list"), { onView: viewRun, onScene: sceneRun });
@@ -59,9 +87,14 @@ async function main() {
       await showRun(id);
     },
   });
-  initFlowmaps($("#tab-flowmaps"));
+  initFlowmaps($("#tab-flowmaps"), {
+    onUse: async (id) => {
+      await useFlowmap(id);
+      showTab("run");
+    },
+  });
   initCompare($("#tab-compare"));
-  initBatches($("#tab-batches"));
+  initBatches($("#tab-batches"), { onView: viewRun });
   initCalibration($("#tab-calibration"), { onRunStarted: viewRun });
   initTuning($("#tab-tuning"));
   const m = location.hash.match(/^#run=(.+)$/);

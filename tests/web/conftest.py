@@ -9,6 +9,7 @@ if any of them left this machine. Each test leaves a screenshot in ``tests/web/a
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import subprocess
@@ -167,9 +168,20 @@ SCENE_STUB = (
 
 
 def _open_dashboard(
-    browser: Any, server: Server, request: pytest.FixtureRequest, *, real_scene: bool
+    browser: Any,
+    server: Server,
+    request: pytest.FixtureRequest,
+    *,
+    real_scene: bool,
+    viewport: dict[str, int] | None = None,
+    context: Any = None,
+    shot: str | None = None,
 ) -> Iterator[Any]:
-    context = browser.new_context(viewport=VIEWPORT, base_url=server.url)
+    own_context = context is None
+    if context is None:
+        context = browser.new_context(
+            viewport=viewport or VIEWPORT, base_url=server.url, accept_downloads=True
+        )
     if not real_scene:
         # viser's client takes ~10 s of CPU to start under software WebGL, and a same-origin
         # iframe shares the page's main thread: tests that do not look at the scene get a stub
@@ -177,6 +189,8 @@ def _open_dashboard(
             "**/viser/", lambda route: route.fulfill(body=SCENE_STUB, content_type="text/html")
         )
     pg = context.new_page()
+    if not own_context and viewport is not None:
+        pg.set_viewport_size(viewport)
     log = RequestLog()
     pg.on("request", lambda r: log.urls.append(r.url))
     pg.on("websocket", lambda ws: log.urls.append(ws.url))
@@ -188,11 +202,20 @@ def _open_dashboard(
         yield pg
     finally:
         ARTIFACTS.mkdir(exist_ok=True)
-        pg.screenshot(path=str(ARTIFACTS / f"{request.node.name}.png"), full_page=True)
-        context.close()
+        pg.screenshot(path=str(ARTIFACTS / f"{shot or request.node.name}.png"), full_page=True)
+        if own_context:
+            context.close()
+        else:
+            pg.close()
     assert log.urls, "the request log is empty"
     assert log.external() == [], f"requests left 127.0.0.1: {log.external()}"
     assert log.page_errors == [], f"errors in the page: {log.page_errors}"
+
+
+open_dashboard = contextlib.contextmanager(_open_dashboard)
+"""``with open_dashboard(browser, server, request, real_scene=False, viewport=...) as page``:
+a dashboard tab at a given size (or in a given context), checked and screenshotted like
+``page``."""
 
 
 @pytest.fixture

@@ -14,16 +14,11 @@ from typing import Any
 
 from playwright.sync_api import expect
 
+from progvalve.vocabulary import fig3_valve_errors
 from tests.web.conftest import ARTIFACTS, REPO, Server
 
 DEFAULT_CSV = REPO / "data" / "flowmaps" / "generic-poppet-30lpm.csv"
-FIG3_VALVES = [
-    {"gain_error": 0.12, "deadband_shift_pct": 3},
-    {"gain_error": -0.15, "deadband_shift_pct": 4},
-    {"gain_error": 0.10, "deadband_shift_pct": -2},
-    {"gain_error": -0.10, "deadband_shift_pct": 3},
-    {"gain_error": 0.15, "deadband_shift_pct": -3},
-]
+FIG3_VALVES = fig3_valve_errors()
 J_C, L_E = 45.0, 1.6
 """Reference boom (SPEC §2): θ1 = J_c / (J_c + m_L l_e²)."""
 
@@ -46,6 +41,10 @@ def test_upload_csv_draws_the_family_of_curves(page: Any, tmp_path: Path) -> Non
     csv.write_text(text)
     open_tab(page, "flowmaps")
     page.set_input_files("#fm-file", str(csv))
+    expect(page.locator("#fm-file-name")).to_contain_text("press Upload")  # not stored yet
+    expect(page.locator("#fm-list tbody tr", has_text="vendor-x-30lpm")).to_have_count(0)
+    expect(page.locator("#fm-name")).to_have_value("vendor-x-30lpm")
+    page.click("#fm-upload")
     expect(page.locator("#fm-file-name")).to_contain_text("stored", timeout=15_000)
     expect(page.locator("#fm-list tbody tr", has_text="vendor-x-30lpm")).to_have_count(1)
     legend = page.locator("#fm-plot .u-legend")
@@ -72,10 +71,12 @@ def test_invalid_upload_shows_the_line_and_stores_nothing(
     bad.write_text("# a catalogue page\ncommand_pct,dp_bar,q_lpm\n0,3.5,0\n50,3.5,abc\n")
     open_tab(page, "flowmaps")
     page.set_input_files("#fm-file", str(bad))
+    page.click("#fm-upload")
     box = page.locator("#fm-error")
     expect(box).to_be_visible()
     expect(box).to_contain_text("line 4")
     expect(box).to_contain_text("not a number: 'abc'")  # the server's own message
+    assert box.inner_text().count("line 4") == 1  # said once, in the badge
     expect(box.locator(".bad-line")).to_contain_text("50,3.5,abc")
     assert len(server.api.get("/api/flowmaps").json()) == before
 
@@ -164,7 +165,15 @@ def test_batch_sweep_table_sorts_and_plots(page: Any) -> None:
         ".map((tr) => Number(tr.children[i].textContent)); })()"
     )
     assert col == sorted(col)
-    assert page.locator("#bt-csv").get_attribute("href").endswith("/table.csv")
+    with page.expect_download() as dl:
+        page.click("#bt-csv")
+    lines = Path(dl.value.path()).read_text().splitlines()
+    assert len(lines) == 5 and "final |e|" in lines[0]
+    # batch rows link to their runs
+    run_id = page.locator("#bt-table a.bt-run").first.text_content()
+    page.locator("#bt-table a.bt-run").first.click()
+    expect(page.locator("#rv-title")).to_contain_text(run_id or "?", timeout=10_000)
+    open_tab(page, "batches")
     data = plot_data(page, "batch.plot")
     assert data[0] == [0, 25] and len(data) == 3  # one line per controller
 

@@ -43,6 +43,7 @@ async function parse(resp) {
   const body = type.includes("application/json") ? await resp.json() : await resp.text();
   if (!resp.ok) {
     const err = new ApiError(resp.status, body && typeof body === "object" ? body.detail : body);
+    err.body = body;
     if (resp.status === 401) document.dispatchEvent(new CustomEvent("pv:auth-required", { detail: err }));
     throw err;
   }
@@ -75,7 +76,7 @@ export async function upload(path, formData) {
 
 export const api = {
   health: () => get("/api/health"),
-  flowmaps: () => get("/api/flowmaps"),
+  flowmaps: (kind) => get(kind ? `/api/flowmaps?kind=${kind}` : "/api/flowmaps"),
   flowmap: (id) => get(`/api/flowmaps/${encodeURIComponent(id)}`),
   uploadFlowmap: (form) => upload("/api/flowmaps", form),
   deleteFlowmap: (id) => del(`/api/flowmaps/${encodeURIComponent(id)}`),
@@ -91,6 +92,9 @@ export const api = {
     return get(`/api/runs/${encodeURIComponent(id)}/series?${q}`);
   },
   seriesCsvUrl: (id) => `/api/runs/${encodeURIComponent(id)}/series.csv`,
+  seriesMatUrl: (id) => `/api/runs/${encodeURIComponent(id)}/series.mat`,
+  liveSeries: (id) => get(`/api/runs/${encodeURIComponent(id)}/live/series`),
+  reference: (id) => get(`/api/runs/${encodeURIComponent(id)}/reference`),
   liveUrl: (id) => `/api/runs/${encodeURIComponent(id)}/live`,
   batches: () => get("/api/batches"),
   batch: (id) => get(`/api/batches/${encodeURIComponent(id)}`),
@@ -108,20 +112,6 @@ export function everyFor(durationS, points = 3000, dtS = 0.001) {
 
 // ------------------------------------------------------------------ OpenAPI defaults
 
-const FALLBACK = {
-  controller: "arc",
-  payload_kg: 0,
-  duration_s: 12,
-  modes: "auto",
-  gains: { k1: 20, k2: 20, k3: 200, kp: 50, eps2: 200, eps3: 200, eps_p: 2e15 },
-  adaptation: { gamma: [1, 1, 1e-7, 1e-7], gamma_q: 1e-20, theta0: [1, 0, 0, 0] },
-  trajectory: {
-    q_start_rad: -0.3, q_end_rad: 0.5, v_max_rad_s: 1, a_max_rad_s2: 2,
-    jerk_max_rad_s3: 20, dwell_s: 1.5, hold_s: 0.5,
-  },
-  valve: { gain_error: 0, deadband_shift_pct: 0 },
-};
-
 function propsDefaults(schema) {
   const out = {};
   for (const [k, v] of Object.entries(schema?.properties || {})) {
@@ -130,25 +120,23 @@ function propsDefaults(schema) {
   return out;
 }
 
-/** Run-config defaults as documented in /openapi.json (the library's own defaults). */
+function component(doc, ref) {
+  return ref ? doc.components.schemas[ref.split("/").at(-1)] : null;
+}
+
+/**
+ * Run-config defaults as documented in /openapi.json (the library's own defaults, exact):
+ * the top-level defaults, each nested object's defaults, and `valve` (one entry of `valves`).
+ */
 export async function runDefaults() {
-  try {
-    const doc = await get("/openapi.json");
-    const body = doc.paths["/api/runs"].post.requestBody.content["application/json"].schema;
-    const comps = doc.components.schemas;
-    const top = propsDefaults(body);
-    return {
-      controller: top.controller ?? FALLBACK.controller,
-      payload_kg: top.payload_kg ?? FALLBACK.payload_kg,
-      duration_s: top.duration_s ?? FALLBACK.duration_s,
-      modes: top.modes ?? FALLBACK.modes,
-      gains: { ...FALLBACK.gains, ...propsDefaults(comps.Gains) },
-      adaptation: { ...FALLBACK.adaptation, ...propsDefaults(comps.Adaptation) },
-      trajectory: { ...FALLBACK.trajectory, ...propsDefaults(comps.TrajectoryParams) },
-      valve: { ...FALLBACK.valve, ...propsDefaults(comps.ValveError) },
-    };
-  } catch (err) {
-    console.warn("OpenAPI defaults unavailable, using built-in ones", err);
-    return structuredClone(FALLBACK);
+  const doc = await get("/openapi.json");
+  const body = doc.paths["/api/runs"].post.requestBody.content["application/json"].schema;
+  const out = {};
+  for (const [k, v] of Object.entries(body.properties || {})) {
+    if (k === "name") continue; // a label, not a setting
+    if ("default" in v) out[k] = structuredClone(v.default);
+    else if (v.$ref) out[k] = propsDefaults(component(doc, v.$ref));
+    else if (k === "valves" && v.items?.$ref) out.valve = propsDefaults(component(doc, v.items.$ref));
   }
+  return out;
 }

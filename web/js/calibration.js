@@ -1,17 +1,19 @@
-// Calibration and Tuning panels.
-// Calibration: pick stored runs (or create the excitation set), POST /api/calibrations, then
-// show the per-valve estimates against the runs' true settings, estimated vs catalogue curves,
-// the amplifier settings, and start a run whose controller uses the calibrated maps.
-// Tuning: POST /api/tunings from the Run setup form, follow the cost history, apply the gains.
+// Calibration panel: pick stored runs (or create the excitation set), POST /api/calibrations,
+// then show the per-valve estimates against the runs' true settings (gain errors in %),
+// estimated vs catalogue curves and the amplifier settings in the displayed units, and start a
+// run whose controller uses the calibrated maps.
 import { api, get, post } from "./api.js";
-import { alignXY, fmtTick, makePlot, PALETTE, redrawer } from "./plots.js";
-import { collect, fill } from "./runform.js";
+import { runLabel } from "./labels.js";
+import { alignXY, fmtTick, makePlot, PALETTE } from "./plots.js";
+import { collect } from "./runform.js";
+import { units } from "./units.js";
 
 const $ = (sel, root = document) => root.querySelector(sel);
 const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
-const FINISHED = ["done", "failed", "cancelled"];
+export const FINISHED = ["done", "failed", "cancelled"];
+const pct = (v) => (v == null ? null : 100 * v);
 
-function cellRow(values) {
+export function cellRow(values) {
   const tr = document.createElement("tr");
   for (const v of values) {
     const td = document.createElement("td");
@@ -21,12 +23,12 @@ function cellRow(values) {
   return tr;
 }
 
-function showError(box, err) {
+export function showError(box, err) {
   box.hidden = !err;
   box.textContent = err ? err.message || String(err) : "";
 }
 
-async function waitFor(url, onUpdate, everyMs = 300) {
+export async function waitFor(url, onUpdate, everyMs = 300) {
   for (;;) {
     const job = await get(url);
     onUpdate?.(job);
@@ -53,6 +55,7 @@ export function initCalibration(el, opts = {}) {
   $("#cal-dp", el).addEventListener("change", drawCurves);
   $("#cal-use", el).addEventListener("click", useCalibratedMaps);
   document.addEventListener("pv:run-started", () => refreshRunPicker());
+  document.addEventListener("pv:units", () => lastCal && showCalibration(lastCal));
   refreshRunPicker();
   refreshCalList();
 }
@@ -67,7 +70,7 @@ async function refreshRunPicker() {
   const runs = await api.runs({ status: "done", limit: 50 });
   tbody.replaceChildren();
   for (const r of runs) {
-    const tr = cellRow(["", r.id, r.controller, r.payload_kg]);
+    const tr = cellRow(["", runLabel(r), r.id]);
     const box = document.createElement("input");
     box.type = "checkbox";
     box.value = r.id;
@@ -183,11 +186,11 @@ async function showCalibration(cal) {
       cellRow([
         v.valve,
         v.identified ? "yes" : `no: ${v.reason || ""}`,
-        v.identified ? `${fmtTick(v.gain_error)} ± ${fmtTick(v.gain_error_std)}` : null,
-        truth ? truth[i].gain_error : null,
+        v.identified ? `${fmtTick(pct(v.gain_error))} ± ${fmtTick(pct(v.gain_error_std))}` : null,
+        truth ? pct(truth[i].gain_error) : null,
         v.identified ? `${fmtTick(v.deadband_shift_pct)} ± ${fmtTick(v.deadband_shift_std_pct)}` : null,
         truth ? truth[i].deadband_shift_pct : null,
-        `${fmtTick(v.dp_range_bar[0])}–${fmtTick(v.dp_range_bar[1])}`,
+        `${fmtTick(units.p(v.dp_range_bar[0] * 1e5))}–${fmtTick(units.p(v.dp_range_bar[1] * 1e5))}`,
         `${fmtTick(v.command_range_pct[0])}–${fmtTick(v.command_range_pct[1])}`,
         v.n_open_samples,
         cal.flowmap_ids[i] || "catalogue",
@@ -198,8 +201,8 @@ async function showCalibration(cal) {
   amp.replaceChildren();
   for (const a of cal.amplifier_settings) {
     amp.append(
-      cellRow([a.valve, a.threshold_pct, a.max_pct, a.rated_flow_lpm, a.rated_dp_bar, a.rated_command_pct,
-        a.threshold_ma, a.max_ma, a.rated_command_ma]),
+      cellRow([a.valve, a.threshold_pct, a.max_pct, units.q(a.rated_flow_lpm * (1e-3 / 60)), units.p(a.rated_dp_bar * 1e5),
+        a.rated_command_pct, a.threshold_ma, a.max_ma, a.rated_command_ma]),
     );
   }
   $("#cal-amp-csv", calRoot).href = `/api/calibrations/${encodeURIComponent(cal.id)}/amplifier.csv`;
@@ -207,7 +210,10 @@ async function showCalibration(cal) {
   const dpSel = $("#cal-dp", calRoot);
   const keep = dpSel.value;
   dpSel.replaceChildren();
-  (cat?.grid.dp_bar || []).forEach((dp, i) => dpSel.append(new Option(`${fmtTick(dp)} bar`, String(i))));
+  (cat?.grid.dp_pa || []).forEach((dp, i) => dpSel.append(new Option(`${fmtTick(units.p(dp))} ${units.label("pressure")}`, String(i))));
+  calRoot.querySelectorAll("[data-unit-kind]").forEach((s) => {
+    s.textContent = units.label(s.dataset.unitKind);
+  });
   if ([...dpSel.options].some((o) => o.value === keep)) dpSel.value = keep;
   else if (dpSel.options.length) dpSel.value = String(Math.floor(dpSel.options.length / 2));
   await drawCurves();
@@ -223,15 +229,15 @@ async function drawCurves() {
   const calId = cal.flowmap_ids[valve - 1];
   const calMap = calId ? await mapDetail(calId) : cat;
   const curves = [
-    { x: cat.grid.command_pct, y: cat.grid.q_lpm[row] },
-    { x: calMap.grid.command_pct, y: calMap.grid.q_lpm[Math.min(row, calMap.grid.q_lpm.length - 1)] },
+    { x: cat.grid.command_pct, y: cat.grid.q_m3_s[row].map(units.q) },
+    { x: calMap.grid.command_pct, y: calMap.grid.q_m3_s[Math.min(row, calMap.grid.q_m3_s.length - 1)].map(units.q) },
   ];
   curvePlot?.destroy();
   curvePlot = makePlot($("#cal-plot", calRoot), {
     key: "cal-curves",
-    title: `valve ${valve} at ${fmtTick(cat.grid.dp_bar[row])} bar`,
+    title: `valve ${valve} at ${fmtTick(units.p(cat.grid.dp_pa[row]))} ${units.label("pressure")}`,
     xLabel: "command (%)",
-    yLabel: "Q (L/min)",
+    yLabel: `Q (${units.label("flow")})`,
     series: [
       { label: "catalogue", stroke: PALETTE[0], dash: [6, 4], spanGaps: true },
       { label: calId ? "estimated" : "estimated (not identified)", stroke: PALETTE[1], spanGaps: true },
@@ -257,111 +263,4 @@ async function useCalibratedMaps() {
   } catch (err) {
     showError(box, err);
   }
-}
-
-// ------------------------------------------------------------------------------ tuning
-
-let tuneRoot;
-let tunePlot = null;
-let lastTuning = null;
-
-export function initTuning(el) {
-  tuneRoot = el;
-  $("#tn-start", el).addEventListener("click", startTuning);
-  $("#tn-cancel", el).addEventListener("click", async () => {
-    if (lastTuning) await post(`/api/tunings/${encodeURIComponent(lastTuning.id)}/cancel`).catch(() => {});
-  });
-  $("#tn-apply", el).addEventListener("click", applyGains);
-}
-
-function num(sel) {
-  const v = $(sel, tuneRoot).value.trim();
-  return v === "" ? undefined : Number(v);
-}
-
-async function startTuning() {
-  const box = $("#tn-error", tuneRoot);
-  showError(box, null);
-  const scenario = collect();
-  const body = {
-    scenario,
-    weights: { tracking: num("#tn-w-tracking") ?? 1, energy: num("#tn-w-energy") ?? 0.2, chatter: num("#tn-w-chatter") ?? 0.2 },
-    max_evals: num("#tn-max-evals") ?? 40,
-    max_factor: num("#tn-max-factor") ?? 4,
-  };
-  const valPayload = num("#tn-validate-payload");
-  if (valPayload !== undefined) body.validate_on = { ...scenario, payload_kg: valPayload };
-  try {
-    const created = await post("/api/tunings", body);
-    $("#tn-detail", tuneRoot).hidden = false;
-    initPlot();
-    const draw = redrawer(() => drawTuning(lastTuning));
-    const job = await waitFor(`/api/tunings/${created.id}`, (t) => {
-      lastTuning = t;
-      draw();
-    }, 250);
-    lastTuning = job;
-    drawTuning(job);
-  } catch (err) {
-    showError(box, err);
-  }
-}
-
-function initPlot() {
-  tunePlot?.destroy();
-  tunePlot = makePlot($("#tn-plot", tuneRoot), {
-    key: "tune-history",
-    title: "cost per evaluation",
-    xLabel: "evaluation",
-    yLabel: "cost",
-    series: [
-      { label: "cost", stroke: PALETTE[0], points: { show: true, size: 4 } },
-      { label: "best", stroke: PALETTE[1], width: 2 },
-    ],
-    height: 240,
-  });
-}
-
-function drawTuning(t) {
-  if (!t) return;
-  window.pv.tuning = t;
-  const p = t.progress || {};
-  $("#tn-title", tuneRoot).textContent =
-    `${t.id} — ${t.status}, evaluation ${p.evaluation ?? 0} of ${p.n ?? "?"}` +
-    (p.best_cost != null ? `, best cost ${fmtTick(p.best_cost)}` : "") +
-    (t.error ? ` (${t.error})` : "");
-  $("#tn-progress", tuneRoot).value = p.n ? (p.evaluation || 0) / p.n : 0;
-  const hist = t.history || [];
-  const best = [];
-  hist.forEach((c, i) => best.push(i ? Math.min(best[i - 1], c) : c));
-  tunePlot?.u.setData([hist.map((_, i) => i + 1), hist, best]);
-  const summary = $("#tn-summary", tuneRoot);
-  summary.replaceChildren();
-  if (t.cost != null) {
-    summary.append(cellRow(["this scenario", t.default_cost, t.cost, `${fmtTick(100 * t.improvement)} %`]));
-    if (t.validation) {
-      const v = t.validation;
-      summary.append(cellRow(["validation scenario", v.cost_default, v.cost_tuned,
-        v.improvement == null ? null : `${fmtTick(100 * v.improvement)} %`]));
-    }
-  }
-  const gains = $("#tn-gains tbody", tuneRoot);
-  gains.replaceChildren();
-  if (t.gains) {
-    const cfg = collect();
-    for (const [k, v] of Object.entries(t.gains)) gains.append(cellRow([`gains.${k}`, cfg.gains?.[k], v]));
-    const g = t.adaptation?.gamma || [];
-    g.forEach((v, i) => gains.append(cellRow([`adaptation.gamma[${i}]`, cfg.adaptation?.gamma?.[i], v])));
-  }
-  $("#tn-apply", tuneRoot).disabled = !t.gains;
-  $("#tn-cancel", tuneRoot).disabled = FINISHED.includes(t.status);
-}
-
-function applyGains() {
-  if (!lastTuning?.gains) return;
-  const cfg = collect();
-  cfg.gains = { ...(cfg.gains || {}), ...lastTuning.gains };
-  cfg.adaptation = { ...(cfg.adaptation || {}), ...lastTuning.adaptation };
-  fill(cfg);
-  $("#tn-status", tuneRoot).textContent = "gains applied to the Run setup form";
 }

@@ -1,9 +1,11 @@
 // Compare: overlay several finished runs on shared time axes with one synchronised cursor
 // (uPlot cursor sync), and reproduce the paper's Fig. 3 (ARC vs DRC at 0 and 25 kg) in one click.
+// The metrics table downloads as CSV in the displayed units.
 import { api, everyFor } from "./api.js";
-import { FIG3_VALVES } from "./runform.js";
+import { saveCsv } from "./exports.js";
+import { escapeHtml, fmt, runLabel, vocab } from "./labels.js";
 import { alignXY, makePlot, PALETTE } from "./plots.js";
-import { angle, escapeHtml, fmt, lpm, METRICS, mrad, runLabel } from "./units.js";
+import { metricDefs, units } from "./units.js";
 
 const $ = (sel, root = document) => root.querySelector(sel);
 const FIELDS = ["t_s", "e_rad", "q_rad", "qd_rad", "theta1_hat", "theta3_hat", "theta4_hat", "pump_flow_m3_s"];
@@ -12,28 +14,33 @@ const FINISHED = new Set(["done", "failed", "cancelled"]);
 let root;
 const plots = {};
 let shown = []; // [{run, cols, label}]
-const labels = new Map(); // run id → label given here (Fig. 3 cases)
 
 export function initCompare(el) {
   root = el;
   $("#cmp-overlay", root).addEventListener("click", () => overlay(selectedIds()));
   $("#cmp-refresh", root).addEventListener("click", () => refreshList());
   $("#cmp-fig3", root).addEventListener("click", () => reproduceFig3());
+  $("#cmp-csv", root).addEventListener("click", () => saveTable());
   document.addEventListener("pv:run-finished", () => refreshList());
-  document.addEventListener("pv:angle-unit", () => draw());
+  document.addEventListener("pv:units", () => {
+    draw();
+    table();
+    refreshList();
+  });
 }
 
 export async function refreshList() {
   const runs = (await api.runs({ limit: 100 })).filter((r) => r.status === "done");
   const keep = new Set(selectedIds());
+  $("#cmp-unit", root).textContent = units.eLabel();
   const tbody = $("#cmp-list tbody", root);
   tbody.replaceChildren();
   for (const r of runs) {
     const tr = document.createElement("tr");
     tr.innerHTML = `
-      <td><input type="checkbox" value="${r.id}" ${keep.has(r.id) ? "checked" : ""} aria-label="select ${r.id}"></td>
-      <td>${escapeHtml(labels.get(r.id) || runLabel(r))}<div class="muted small">${r.id}</div></td>
-      <td class="num">${fmt(mrad(r.metrics?.e_final_rad), 3)}</td>
+      <td><input type="checkbox" value="${escapeHtml(r.id)}" ${keep.has(r.id) ? "checked" : ""} aria-label="select ${escapeHtml(r.id)}"></td>
+      <td>${escapeHtml(runLabel(r))}<div class="muted small">${escapeHtml(r.id)}</div></td>
+      <td class="num">${fmt(units.e(r.metrics?.e_final_rad), 3)}</td>
       <td class="num">${fmt(r.metrics?.energy_j == null ? null : r.metrics.energy_j / 1e3, 3)}</td>`;
     tbody.append(tr);
   }
@@ -55,7 +62,7 @@ export async function overlay(ids) {
     ids.map(async (id) => {
       const run = await api.run(id);
       const s = await api.series(id, { fields: FIELDS, every: everyFor(run.config?.duration_s ?? 12, 2500) });
-      return { run, cols: s.columns, label: labels.get(id) || runLabel(run) };
+      return { run, cols: s.columns, label: runLabel(run) };
     }),
   );
   note.textContent = `${shown.length} run(s) overlaid; move the cursor over any plot to read all of them at that time`;
@@ -72,12 +79,14 @@ function aligned(fn) {
 function draw() {
   if (!shown.length) return;
   const series = (unit) => shown.map((s, i) => ({ label: `${s.label}${unit}`, stroke: PALETTE[i % PALETTE.length], width: 1.6 }));
+  const Q = units.label("flow");
+  const E = units.eLabel();
   const defs = [
-    ["e", "tracking error e", "e (mrad)", (c) => c.e_rad.map(mrad), " (mrad)"],
-    ["q", "joint angle q", `q (${angle.label()})`, (c) => c.q_rad.map((v) => angle.show(v)), ""],
+    ["e", "tracking error e", `e (${E})`, (c) => c.e_rad.map((v) => units.e(v)), ` (${E})`],
+    ["q", "joint angle q", `q (${units.angleLabel()})`, (c) => c.q_rad.map(units.a), ""],
     ["th1", "θ̂1 (payload estimate)", "θ̂1 (–)", (c) => c.theta1_hat, ""],
-    ["th3", "θ̂3, head-side flow-map error", "θ̂3 (L/min)", (c) => c.theta3_hat.map(lpm), " (L/min)"],
-    ["pump", "pump flow Q_s", "Q_s (L/min)", (c) => c.pump_flow_m3_s.map(lpm), " (L/min)"],
+    ["th3", "θ̂3, head-side flow-map error", `θ̂3 (${Q})`, (c) => c.theta3_hat.map(units.q), ` (${Q})`],
+    ["pump", "pump flow Q_s", `Q_s (${Q})`, (c) => c.pump_flow_m3_s.map(units.q), ` (${Q})`],
   ];
   for (const [key, title, yLabel, fn, unit] of defs) {
     plots[key]?.destroy();
@@ -88,14 +97,24 @@ function draw() {
 }
 
 function table() {
-  const head = `<tr><th>run</th>${METRICS.map((m) => `<th>${m.label} (${m.unit})</th>`).join("")}</tr>`;
+  if (!shown.length) return;
+  const defs = metricDefs();
+  const head = `<tr><th>run</th>${defs.map((m) => `<th>${escapeHtml(m.label)} (${escapeHtml(m.unit)})</th>`).join("")}</tr>`;
   const rows = shown
-    .map(({ run, label }, i) => `<tr><td><span class="swatch" style="background:${PALETTE[i % PALETTE.length]}"></span>${escapeHtml(label)}</td>${METRICS.map((m) => `<td class="num">${fmt(m.conv(run.metrics?.[m.key]), 4)}</td>`).join("")}</tr>`)
+    .map(({ run, label }, i) => `<tr><td><span class="swatch" style="background:${PALETTE[i % PALETTE.length]}"></span>${escapeHtml(label)}</td>${defs.map((m) => `<td class="num">${fmt(m.conv(run.metrics?.[m.key]), 4)}</td>`).join("")}</tr>`)
     .join("");
   $("#cmp-table", root).innerHTML = `<thead>${head}</thead><tbody>${rows}</tbody>`;
+  $("#cmp-csv", root).hidden = false;
 }
 
-/** ARC and DRC at 0 and 25 kg with the valve errors of SPEC §8; overlays e(t) when done. */
+function saveTable() {
+  const defs = metricDefs();
+  const header = ["run", "run_id", ...defs.map((m) => `${m.label} (${m.unit})`)];
+  const rows = shown.map(({ run, label }) => [label, run.id, ...defs.map((m) => m.conv(run.metrics?.[m.key]))]);
+  saveCsv(header, rows, "compare.csv");
+}
+
+/** ARC and DRC at 0 and 25 kg with the paper's Fig. 3 valve errors; overlays e(t) when done. */
 export async function reproduceFig3() {
   const btn = $("#cmp-fig3", root);
   const note = $("#cmp-note", root);
@@ -105,8 +124,8 @@ export async function reproduceFig3() {
     const cases = [["arc", 0], ["drc", 0], ["arc", 25], ["drc", 25]];
     const ids = [];
     for (const [controller, payload_kg] of cases) {
-      const r = await api.createRun({ controller, payload_kg, duration_s: duration, valves: FIG3_VALVES });
-      labels.set(r.id, `${controller.toUpperCase()} ${payload_kg} kg`);
+      const name = `Fig. 3: ${controller.toUpperCase()} ${payload_kg} kg`;
+      const r = await api.createRun({ name, controller, payload_kg, duration_s: duration, valves: vocab.fig3Valves });
       ids.push(r.id);
     }
     document.dispatchEvent(new CustomEvent("pv:run-started"));

@@ -1,18 +1,26 @@
-// Flow maps panel: upload (file picker or drag-and-drop), inline validation errors with the
-// offending line, the family of curves Q(command) per ΔP with cracking points, list/download/delete.
+// Flow maps panel: choose a file (picker or drag-and-drop), name it, then Upload; validation
+// errors with the offending line; a file already stored (same SHA-256) is named and offered.
+// Catalogue maps and calibrated maps are listed apart. The family of curves Q(command) per ΔP
+// with cracking points is drawn in the page's pressure and flow units.
 import { api, ApiError } from "./api.js";
-import { makePlot, alignXY, pointsOnly, PALETTE } from "./plots.js";
-import { escapeHtml, fmt } from "./units.js";
+import { escapeHtml, fmt } from "./labels.js";
+import { alignXY, makePlot, PALETTE, pointsOnly } from "./plots.js";
+import { units } from "./units.js";
 
 const $ = (sel, root = document) => root.querySelector(sel);
 
 let root;
+let hooks;
 let selectedId = null;
+let selected = null;
 let familyPlot = null;
-let lastFileText = "";
+let pendingFile = null;
+let pendingText = "";
+let maxBytes = null;
 
-export function initFlowmaps(el) {
+export function initFlowmaps(el, h = {}) {
   root = el;
+  hooks = h;
   const drop = $("#fm-drop", root);
   const input = $("#fm-file", root);
   input.addEventListener("change", () => {
@@ -38,34 +46,38 @@ export function initFlowmaps(el) {
     if (e.target === drop || e.target.classList.contains("drop-hint")) input.click();
   });
   $("#fm-upload", root).addEventListener("click", () => uploadPending());
+  document.addEventListener("pv:units", () => selected && drawFamily(selected));
+  api.health().then((hl) => {
+    maxBytes = hl.limits?.max_upload_bytes ?? null;
+    if (maxBytes) $("#fm-limit", root).textContent = `at most ${sizeText(maxBytes)}`;
+  }).catch(() => {});
   refreshList();
 }
 
-let pendingFile = null;
+function sizeText(bytes) {
+  return bytes >= 1024 * 1024 ? `${fmt(bytes / 1024 / 1024, 3)} MiB (${bytes} bytes)` : `${fmt(bytes / 1024, 3)} KiB (${bytes} bytes)`;
+}
 
+/** A chosen file waits for Upload (with its name and, for current_ma maps, the max current). */
 async function takeFile(file) {
   pendingFile = file;
   clearError();
-  $("#fm-file-name", root).textContent = `${file.name} (${fmt(file.size / 1024, 3)} KiB)`;
+  $("#fm-file-name", root).textContent = `${file.name} (${sizeText(file.size)}): press Upload to store it`;
   const nameField = $("#fm-name", root);
   if (!nameField.value.trim() || nameField.dataset.auto === "1") {
     nameField.value = file.name.replace(/\.[^.]+$/, "");
     nameField.dataset.auto = "1";
   }
-  lastFileText = await file.text();
-  const header = lastFileText.split(/\r?\n/).find((l) => l.trim() && !l.trim().startsWith("#")) || "";
+  nameField.addEventListener("input", () => {
+    nameField.dataset.auto = "0";
+  }, { once: true });
+  pendingText = await file.text();
+  const header = pendingText.split(/\r?\n/).find((l) => l.trim() && !l.trim().startsWith("#")) || "";
   const needsCurrent = /current_ma/i.test(header);
-  const current = $("#fm-max-current", root);
-  current.closest(".field").classList.toggle("needed", needsCurrent);
-  if (needsCurrent && !current.value.trim()) {
-    showError(
-      "This map gives the command as current_ma: enter the coil's maximum current (mA), then press Upload.",
-      "max_current_ma",
-    );
-    current.focus();
-    return;
+  $("#fm-max-current", root).closest(".field").classList.toggle("needed", needsCurrent);
+  if (needsCurrent && !$("#fm-max-current", root).value.trim()) {
+    showError("This map gives the command as current_ma: enter the coil's maximum current (mA), then press Upload.", "max_current_ma");
   }
-  await uploadPending();
 }
 
 async function uploadPending() {
@@ -74,6 +86,11 @@ async function uploadPending() {
     return;
   }
   clearError();
+  if (maxBytes != null && pendingFile.size > maxBytes) {
+    // the server's wording and number (GET /api/health → limits.max_upload_bytes)
+    showError(`the file is ${pendingFile.size} bytes, more than the limit of ${maxBytes} bytes`);
+    return;
+  }
   const form = new FormData();
   form.append("file", pendingFile, pendingFile.name);
   const name = $("#fm-name", root).value.trim();
@@ -92,10 +109,25 @@ async function uploadPending() {
     await refreshList();
     document.dispatchEvent(new CustomEvent("pv:flowmaps-changed", { detail: fm }));
   } catch (err) {
-    reportUploadError(err);
+    if (err instanceof ApiError && err.status === 409 && err.body?.existing) offerExisting(err);
+    else reportUploadError(err);
   } finally {
     btn.disabled = false;
   }
+}
+
+/** The same file is stored already: say so and offer the stored map. */
+function offerExisting(err) {
+  const fm = err.body.existing;
+  const box = $("#fm-error", root);
+  box.hidden = false;
+  box.classList.add("exists");
+  box.innerHTML = `<div class="error-head">${escapeHtml(err.message)}. Nothing new was stored.</div>
+    <button class="btn small fm-use-existing">Use “${escapeHtml(fm.name)}” in Run setup</button>
+    <button class="btn small fm-show-existing">Show it</button>`;
+  box.querySelector(".fm-use-existing").addEventListener("click", () => hooks.onUse?.(fm.id));
+  box.querySelector(".fm-show-existing").addEventListener("click", () => selectMap(fm.id));
+  selectMap(fm.id);
 }
 
 function reportUploadError(err) {
@@ -110,24 +142,30 @@ function reportUploadError(err) {
     const field = (item.loc || []).at(-1);
     showError(item.msg, field === "max_current_ma" || field === "name" ? field : null);
   } else {
-    showError(`${err.status === 413 ? "File too large: " : ""}${err.message}`);
+    showError(err.message);
   }
 }
 
 function clearError() {
   const box = $("#fm-error", root);
   box.hidden = true;
+  box.classList.remove("exists");
   box.replaceChildren();
   root.querySelectorAll(".field-error").forEach((e) => {
     e.textContent = "";
   });
 }
 
+/** The message without its own "line N, column C: " prefix (the badge says it once). */
+function withoutWhere(msg, line) {
+  return line == null ? msg : msg.replace(/^line \d+(, column '?[^':]*'?)?: /, "");
+}
+
 function showError(msg, field = null, line = null, column = null) {
   if (field) {
     const slot = root.querySelector(`.field-error[data-for="${field}"]`);
     if (slot) {
-      slot.textContent = msg;
+      slot.textContent = withoutWhere(msg, line);
       return;
     }
   }
@@ -137,11 +175,11 @@ function showError(msg, field = null, line = null, column = null) {
   head.className = "error-head";
   head.innerHTML =
     line != null
-      ? `<span class="badge bad">line ${line}${column ? `, column ${escapeHtml(column)}` : ""}</span> ${escapeHtml(msg)}`
+      ? `<span class="badge bad">line ${line}${column ? `, column ${escapeHtml(column)}` : ""}</span> ${escapeHtml(withoutWhere(msg, line))}`
       : escapeHtml(msg);
   box.append(head);
-  if (line != null && lastFileText) {
-    const lines = lastFileText.split(/\r?\n/);
+  if (line != null && pendingText) {
+    const lines = pendingText.split(/\r?\n/);
     const pre = document.createElement("pre");
     pre.className = "csv-excerpt";
     for (let i = Math.max(1, line - 2); i <= Math.min(lines.length, line + 1); i++) {
@@ -154,32 +192,39 @@ function showError(msg, field = null, line = null, column = null) {
   }
 }
 
-export async function refreshList() {
-  const list = await api.flowmaps();
-  const tbody = $("#fm-list tbody", root);
+function listRows(tbody, list, { deletable }) {
   tbody.replaceChildren();
   for (const fm of list) {
     const tr = document.createElement("tr");
     tr.dataset.id = fm.id;
     if (fm.id === selectedId) tr.classList.add("selected");
     tr.innerHTML = `
-      <td><a href="#" class="fm-plot">${escapeHtml(fm.name)}</a><div class="muted small">${fm.id}</div></td>
-      <td>${fm.source}</td>
+      <td><a href="#" class="fm-plot">${escapeHtml(fm.name)}</a><div class="muted small">${escapeHtml(fm.id)}</div></td>
+      <td>${escapeHtml(fm.source)}</td>
       <td>${fm.n_dp} × ${fm.n_u}</td>
       <td>${fm.warnings.length ? `<span class="badge warn" title="${escapeHtml(fm.warnings.join("\n"))}">${fm.warnings.length}</span>` : "–"}</td>
       <td class="actions">
         <a class="btn small" href="${api.flowmapCsvUrl(fm.id)}" download>CSV</a>
-        <button class="btn small danger fm-delete">Delete</button>
+        ${deletable ? '<button class="btn small danger fm-delete">Delete</button>' : ""}
       </td>`;
     tr.querySelector(".fm-plot").addEventListener("click", (e) => {
       e.preventDefault();
       selectMap(fm.id);
     });
-    tr.querySelector(".fm-delete").addEventListener("click", () => deleteMap(fm));
+    tr.querySelector(".fm-delete")?.addEventListener("click", () => deleteMap(fm));
     tbody.append(tr);
   }
-  $("#fm-count", root).textContent = `${list.length} stored`;
-  if (!list.some((f) => f.id === selectedId)) selectedId = list[0]?.id ?? null;
+}
+
+export async function refreshList() {
+  const list = await api.flowmaps();
+  const catalogue = list.filter((f) => f.kind !== "calibrated");
+  const calibrated = list.filter((f) => f.kind === "calibrated");
+  listRows($("#fm-list tbody", root), catalogue, { deletable: true });
+  listRows($("#fm-cal-list tbody", root), calibrated, { deletable: true });
+  $("#fm-count", root).textContent = `${catalogue.length} stored`;
+  $("#fm-cal-count", root).textContent = `${calibrated.length}`;
+  if (!list.some((f) => f.id === selectedId)) selectedId = catalogue[0]?.id ?? null;
   if (selectedId) await selectMap(selectedId);
   else $("#fm-plot", root).replaceChildren();
   return list;
@@ -200,21 +245,24 @@ async function deleteMap(fm) {
 
 async function selectMap(id) {
   selectedId = id;
-  root.querySelectorAll("#fm-list tr").forEach((tr) => tr.classList.toggle("selected", tr.dataset.id === id));
+  root.querySelectorAll("#fm-list tr, #fm-cal-list tr").forEach((tr) => tr.classList.toggle("selected", tr.dataset.id === id));
   const fm = await api.flowmap(id);
+  selected = fm;
   drawFamily(fm);
-  describe(fm);
+  await describe(fm);
 }
 
 function drawFamily(fm) {
   const g = fm.grid;
-  const curves = g.dp_bar.map((dp, i) => ({ x: g.command_pct, y: g.q_lpm[i] }));
+  const P = units.label("pressure");
+  const Q = units.label("flow");
+  const curves = g.dp_pa.map((dp, i) => ({ x: g.command_pct, y: g.q_m3_s[i].map(units.q) }));
   // cracking points: the last zero-flow command of each curve, on the command axis
   const crack = { x: [...new Set(g.cracking_pct)], y: [] };
   crack.y = crack.x.map(() => 0);
   const data = alignXY([...curves, crack]);
-  const series = g.dp_bar.map((dp, i) => ({
-    label: `ΔP ${fmt(dp, 4)} bar`,
+  const series = g.dp_pa.map((dp, i) => ({
+    label: `ΔP ${fmt(units.p(dp), 4)} ${P}`,
     stroke: PALETTE[i % PALETTE.length],
     width: 2,
     spanGaps: true,
@@ -225,25 +273,42 @@ function drawFamily(fm) {
     key: "flowmap.family",
     title: `${fm.name}: flow vs command per pressure drop`,
     xLabel: "command (%)",
-    yLabel: "Q (L/min)",
+    yLabel: `Q (${Q})`,
     series,
     data,
     height: 380,
   });
-  familyPlot.u.axes[0].label = "command (%)";
 }
 
-function describe(fm) {
+/** Units of the file as uploaded, from its header line (e.g. "dp_psi, q_gpm"). */
+async function originalUnits(fm) {
+  try {
+    const resp = await fetch(api.flowmapCsvUrl(fm.id));
+    const text = await resp.text();
+    const header = text.split(/\r?\n/).find((l) => l.trim() && !l.trim().startsWith("#")) || "";
+    return header.split(/[,;\t]/).map((c) => c.trim()).filter(Boolean).join(", ");
+  } catch {
+    return "";
+  }
+}
+
+async function describe(fm) {
   const g = fm.grid;
+  const P = units.label("pressure");
+  const Q = units.label("flow");
   const info = $("#fm-info", root);
-  const rows = g.dp_bar
-    .map((dp, i) => `<tr><td>${fmt(dp, 4)}</td><td>${fmt(g.cracking_pct[i], 3)}</td><td>${fmt(Math.max(...g.q_lpm[i]), 4)}</td></tr>`)
+  const rows = g.dp_pa
+    .map((dp, i) => `<tr><td>${fmt(units.p(dp), 4)}</td><td>${fmt(g.cracking_pct[i], 3)}</td><td>${fmt(units.q(Math.max(...g.q_m3_s[i])), 4)}</td></tr>`)
     .join("");
+  const cols = await originalUnits(fm);
+  if (selected?.id !== fm.id) return;
   info.innerHTML = `
-    <div class="kv"><span>id</span><code>${fm.id}</code></div>
-    <div class="kv"><span>SHA-256</span><code>${fm.sha256.slice(0, 16)}…</code></div>
-    <div class="kv"><span>source</span>${fm.source}${fm.max_current_ma ? ` · ${fmt(fm.max_current_ma)} mA full scale` : ""}</div>
+    <div class="kv"><span>id</span><code>${escapeHtml(fm.id)}</code></div>
+    <div class="kv"><span>kind</span>${escapeHtml(fm.kind)}</div>
+    <div class="kv"><span>SHA-256</span><code>${escapeHtml(fm.sha256.slice(0, 16))}…</code></div>
+    <div class="kv"><span>source</span>${escapeHtml(fm.source)}${fm.max_current_ma ? ` · ${fmt(fm.max_current_ma)} mA full scale` : ""}</div>
+    <div class="kv fm-original"><span>file columns</span>${escapeHtml(cols)}</div>
     ${fm.comments.length ? `<div class="comments">${fm.comments.map((c) => `<div># ${escapeHtml(c)}</div>`).join("")}</div>` : ""}
     ${fm.warnings.map((w) => `<div class="warning">⚠ ${escapeHtml(w)}</div>`).join("")}
-    <table class="compact"><thead><tr><th>ΔP (bar)</th><th>cracking (%)</th><th>Q at 100 % (L/min)</th></tr></thead><tbody>${rows}</tbody></table>`;
+    <div class="table-wrap"><table class="compact"><thead><tr><th>ΔP (${escapeHtml(P)})</th><th>cracking (%)</th><th>Q at 100 % (${escapeHtml(Q)})</th></tr></thead><tbody>${rows}</tbody></table></div>`;
 }

@@ -1,6 +1,7 @@
 // uPlot helpers: responsive plots with a shared look, and a registry the tests can read
 // (window.pv.plots[key].data is what is drawn).
 /* global uPlot */
+import { savePlotPng } from "./exports.js";
 
 export const PALETTE = [
   "#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd",
@@ -12,15 +13,19 @@ window.pv.plots = window.pv.plots || {};
 
 const AXIS = { stroke: "#444", grid: { stroke: "#e6e6e6", width: 1 }, ticks: { stroke: "#ccc" } };
 
+/** Width for the plot in `el`: the container's content box (never the plot's own width). */
 function widthOf(el) {
-  return Math.max(280, Math.floor(el.clientWidth || el.parentElement?.clientWidth || 600));
+  const cs = getComputedStyle(el);
+  const pad = parseFloat(cs.paddingLeft) + parseFloat(cs.paddingRight);
+  return Math.max(200, Math.floor(el.clientWidth - pad));
 }
 
 /**
- * A plot in `el` (emptied first).
+ * A plot in `el` (emptied first), as wide as `el`'s content box and following its size.
  * opts: key, title, xLabel, yLabel, series [{label, stroke, width, dash, points, paths, scale}],
  * height, sync (cursor sync key), yRange [lo, hi] or function, yValues (tick formatter),
- * ySplits (fixed ticks), xRange, xAxis (extra x-axis options), scales (extra), data.
+ * ySplits (fixed ticks), xRange, xAxis (extra x-axis options), scales (extra), data,
+ * onCursor (called with the time under the cursor, or null).
  */
 export function makePlot(el, opts) {
   el.replaceChildren();
@@ -43,11 +48,19 @@ export function makePlot(el, opts) {
   const yAxis = { ...AXIS, label: opts.yLabel, labelSize: 18, size: 62 };
   if (opts.yValues) yAxis.values = opts.yValues;
   if (opts.ySplits) yAxis.splits = opts.ySplits;
+  const hooks = {};
+  if (opts.onCursor) {
+    hooks.setCursor = [(u) => {
+      const i = u.cursor.idx;
+      opts.onCursor(i == null ? null : u.data[0][i]);
+    }];
+  }
   const config = {
     title: opts.title,
     width: widthOf(el),
     height: opts.height || 220,
     series,
+    hooks,
     scales: { x: { time: false, ...(opts.xRange ? { range: opts.xRange } : {}) }, y: yScale, ...(opts.scales || {}) },
     axes: [{ ...AXIS, label: opts.xLabel || "t (s)", labelSize: 18, ...(opts.xAxis || {}) }, yAxis],
     legend: { live: true },
@@ -55,6 +68,12 @@ export function makePlot(el, opts) {
   };
   const empty = [[], ...opts.series.map(() => [])];
   const u = new uPlot(config, opts.data || empty, el);
+  const png = document.createElement("button");
+  png.className = "btn small plot-png";
+  png.textContent = "PNG";
+  png.title = "save this plot as PNG";
+  png.addEventListener("click", () => savePlotPng(u, `${(opts.key || "plot").replace(/[^\w.-]+/g, "_")}.png`));
+  el.append(png);
   const plot = { key: opts.key, u, el, opts };
   if (opts.key) window.pv.plots[opts.key] = u;
   const ro = new ResizeObserver(() => {
@@ -65,6 +84,7 @@ export function makePlot(el, opts) {
   plot.destroy = () => {
     ro.disconnect();
     u.destroy();
+    png.remove();
     if (opts.key && window.pv.plots[opts.key] === u) delete window.pv.plots[opts.key];
   };
   return plot;

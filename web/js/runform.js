@@ -1,35 +1,18 @@
-// Run setup form: every input carries data-field (the run-config path the API names in its
-// 422 errors, e.g. valves[2].gain_error), data-scale (shown = SI × scale) or data-angle (an
-// angle or its 1st/2nd/3rd time derivative, shown in ° or rad). Defaults come from /openapi.json.
+// Run setup form. Every input carries data-field (the run-config path the API names in its 422
+// errors, e.g. valves[2].gain_error), data-scale (shown = SI × scale) or data-angle (an angle or
+// its 1st/2nd/3rd time derivative, shown in the page's angle unit). Defaults come from
+// /openapi.json, presets from /api/vocabulary.
+//
+// Exact configs: each input keeps the exact SI value it shows (data-si) next to the text shown
+// (data-shown); while the text is untouched the exact value is sent, so the untouched form sends
+// the API's defaults to the last digit. The form is kept per tab (sessionStorage) and as the
+// starting point of new tabs (localStorage), so a reload keeps it.
 import { api, ApiError, runDefaults } from "./api.js";
-import { angle, escapeHtml, VALVES } from "./units.js";
+import { escapeHtml, percentMessage, vocab } from "./labels.js";
+import { units } from "./units.js";
 
 const $ = (sel, root = document) => root.querySelector(sel);
-
-export const FIG3_VALVES = [
-  { gain_error: 0.12, deadband_shift_pct: 3 },
-  { gain_error: -0.15, deadband_shift_pct: 4 },
-  { gain_error: 0.1, deadband_shift_pct: -2 },
-  { gain_error: -0.1, deadband_shift_pct: 3 },
-  { gain_error: 0.15, deadband_shift_pct: -3 },
-];
-
-export const PRESETS = {
-  reference: { label: "Reference run (all defaults)", apply: () => ({}) },
-  fig3_25: {
-    label: "Paper Fig. 3 — valve errors of SPEC §8, 25 kg",
-    apply: () => ({ payload_kg: 25, valves: FIG3_VALVES }),
-  },
-  fig3_0: {
-    label: "Paper Fig. 3 — valve errors of SPEC §8, 0 kg",
-    apply: () => ({ payload_kg: 0, valves: FIG3_VALVES }),
-  },
-  quick: { label: "Quick check (3 s, fig. 3 errors, 25 kg)", apply: () => ({ duration_s: 3, payload_kg: 25, valves: FIG3_VALVES }) },
-  standard: {
-    label: "Standard modes only (no regeneration), fig. 3 errors",
-    apply: () => ({ modes: "standard", valves: FIG3_VALVES }),
-  },
-};
+const STORE_KEY = "pv.runSetup";
 
 let root;
 let defaults;
@@ -59,23 +42,9 @@ function setPath(obj, parts, value) {
 
 function fullDefaults() {
   const d = structuredClone(defaults);
-  return {
-    controller: d.controller,
-    payload_kg: d.payload_kg,
-    duration_s: d.duration_s,
-    modes: d.modes,
-    gains: d.gains,
-    adaptation: d.adaptation,
-    trajectory: d.trajectory,
-    valves: Array.from({ length: 5 }, () => ({ ...d.valve })),
-  };
-}
-
-function displayValue(input, si) {
-  if (si == null || si === "") return "";
-  if (input.dataset.angle != null) return roundShow(angle.show(si));
-  const scale = Number(input.dataset.scale || 1);
-  return roundShow(si * scale);
+  const cfg = { ...d, valves: Array.from({ length: vocab.valves.length || 5 }, () => ({ ...d.valve })) };
+  delete cfg.valve;
+  return cfg;
 }
 
 function roundShow(v) {
@@ -84,20 +53,48 @@ function roundShow(v) {
   return String(Number(v.toPrecision(8)));
 }
 
-function siValue(input) {
+/** Factor from SI to the shown value of an input (with the angle unit it was shown in). */
+function scaleOf(input, angleUnit = units.chosen.angle) {
+  if (input.dataset.angle != null) return angleUnit === "deg" ? 180 / Math.PI : 1;
+  return Number(input.dataset.scale || 1);
+}
+
+/** Show the SI value `si` in `input`, remembering it exactly. */
+function setValue(input, si) {
+  if (input.tagName === "SELECT") {
+    input.value = si ?? "";
+    return;
+  }
+  if (si == null || si === "") {
+    input.value = "";
+    input.dataset.si = "";
+    input.dataset.shown = "";
+    return;
+  }
+  input.dataset.si = String(si);
+  input.dataset.angleUnit = units.chosen.angle;
+  input.value = typeof si === "number" ? roundShow(si * scaleOf(input)) : String(si);
+  input.dataset.shown = input.value;
+}
+
+/** The SI value of an input: exact while untouched, else the typed value converted. */
+function readValue(input) {
   const raw = input.value.trim();
   if (input.tagName === "SELECT") return raw || null;
   if (raw === "") return undefined;
+  if (input.value === input.dataset.shown && input.dataset.si !== "") {
+    const exact = Number(input.dataset.si);
+    if (Number.isFinite(exact)) return exact;
+  }
   const v = Number(raw.replace(",", "."));
   if (!Number.isFinite(v)) return raw; // the server names the field and the bad value
-  if (input.dataset.angle != null) return angle.si(v);
-  return v / Number(input.dataset.scale || 1);
+  return v / scaleOf(input, input.dataset.angleUnit || units.chosen.angle);
 }
 
 function buildValves() {
   const tbody = $("#rf-valves tbody", root);
   tbody.replaceChildren();
-  VALVES.forEach((name, i) => {
+  vocab.valves.forEach((name, i) => {
     const tr = document.createElement("tr");
     tr.innerHTML = `
       <td>${escapeHtml(name)}</td>
@@ -109,30 +106,39 @@ function buildValves() {
   });
 }
 
+function showFieldUnits() {
+  root.querySelectorAll("[data-unit-of]").forEach((span) => {
+    const u = vocab.fieldUnits[span.dataset.unitOf];
+    span.textContent = u ? `(${u})` : "";
+  });
+}
+
 export async function initRunForm(el, { onStarted }) {
   root = el;
   buildValves();
+  showFieldUnits();
   defaults = await runDefaults();
   const presetSel = $("#rf-preset", root);
-  for (const [key, p] of Object.entries(PRESETS)) {
-    presetSel.append(new Option(p.label, key));
-  }
-  presetSel.addEventListener("change", () => applyPreset(presetSel.value));
-  applyPreset("reference");
-  root.querySelectorAll("[data-field]").forEach((input) => {
-    input.addEventListener("input", () => clearFieldError(input.dataset.field));
+  for (const p of vocab.presets) presetSel.append(new Option(p.label, p.key));
+  presetSel.addEventListener("change", () => {
+    applyPreset(presetSel.value);
+    save();
   });
-  root.querySelectorAll('input[name="angle-unit"]').forEach((r) => {
-    r.checked = r.value === angle.unit;
-    r.addEventListener("change", () => {
-      const cfg = collect();
-      angle.set(r.value);
-      fill(cfg);
-      updateAngleLabels();
+  await refreshFlowmapOptions();
+  if (!restore()) applyPreset("reference");
+  root.querySelectorAll("[data-field]").forEach((input) => {
+    input.addEventListener("input", () => {
+      clearFieldError(input.dataset.field);
+      save();
     });
+    input.addEventListener("change", () => save());
+  });
+  $("#rf-name", root).addEventListener("input", () => save());
+  document.addEventListener("pv:units", () => {
+    redisplay();
+    save();
   });
   updateAngleLabels();
-  await refreshFlowmapOptions();
   document.addEventListener("pv:flowmaps-changed", () => refreshFlowmapOptions());
   $("#rf-form", root).addEventListener("submit", async (e) => {
     e.preventDefault();
@@ -140,19 +146,29 @@ export async function initRunForm(el, { onStarted }) {
   });
 }
 
+/** Show every number again in the current units (exact values kept). */
+function redisplay() {
+  root.querySelectorAll("input[data-field]").forEach((input) => {
+    const v = readValue(input);
+    if (typeof v === "number") setValue(input, v); // a typed value is kept at full precision
+  });
+  updateAngleLabels();
+}
+
 function updateAngleLabels() {
   root.querySelectorAll("[data-angle-label]").forEach((span) => {
-    span.textContent = angle.label(Number(span.dataset.angleLabel));
+    span.textContent = units.angleLabel(Number(span.dataset.angleLabel));
   });
 }
 
 export function applyPreset(key) {
   const cfg = fullDefaults();
-  const over = PRESETS[key]?.apply() || {};
-  for (const [k, v] of Object.entries(over)) cfg[k] = structuredClone(v);
+  const preset = vocab.presets.find((p) => p.key === key);
+  for (const [k, v] of Object.entries(preset?.config || {})) cfg[k] = structuredClone(v);
   const keepFlowmap = $('[data-field="flowmap_id"]', root)?.value;
   fill(cfg);
   if (keepFlowmap) $('[data-field="flowmap_id"]', root).value = keepFlowmap;
+  $("#rf-preset", root).value = key;
   clearAllErrors();
 }
 
@@ -161,8 +177,7 @@ export function fill(cfg) {
   root.querySelectorAll("[data-field]").forEach((input) => {
     const v = getPath(cfg, pathParts(input.dataset.field));
     if (v === undefined) return;
-    if (input.tagName === "SELECT") input.value = v ?? "";
-    else input.value = displayValue(input, v);
+    setValue(input, v);
   });
 }
 
@@ -170,27 +185,84 @@ export function fill(cfg) {
 export function collect() {
   const cfg = {};
   root.querySelectorAll("[data-field]").forEach((input) => {
-    const v = siValue(input);
+    const v = readValue(input);
     if (v === undefined) return;
     if (input.dataset.field === "flowmap_id" && !v) return;
     setPath(cfg, pathParts(input.dataset.field), v);
   });
   if (cfg.valves) {
-    cfg.valves = Array.from({ length: 5 }, (_, i) => ({ ...defaults.valve, ...(cfg.valves[i] || {}) }));
+    cfg.valves = Array.from({ length: vocab.valves.length }, (_, i) => ({ ...defaults.valve, ...(cfg.valves[i] || {}) }));
   }
   if (cfg.adaptation?.gamma) {
-    cfg.adaptation.gamma = [0, 1, 2, 3].map((i) => cfg.adaptation.gamma[i] ?? defaults.adaptation.gamma[i]);
+    cfg.adaptation.gamma = defaults.adaptation.gamma.map((g, i) => cfg.adaptation.gamma[i] ?? g);
   }
   return cfg;
 }
 
+/** The name typed for the next run ("" = the default label). */
+export function runName() {
+  return $("#rf-name", root).value.trim();
+}
+
+// ------------------------------------------------------------------ kept across reloads
+
+function save() {
+  const fields = {};
+  root.querySelectorAll("[data-field]").forEach((input) => {
+    fields[input.dataset.field] = {
+      value: input.value,
+      si: input.dataset.si ?? null,
+      shown: input.dataset.shown ?? null,
+      unit: input.dataset.angleUnit ?? null,
+    };
+  });
+  const state = JSON.stringify({ fields, name: $("#rf-name", root).value, preset: $("#rf-preset", root).value });
+  sessionStorage.setItem(STORE_KEY, state);
+  localStorage.setItem(STORE_KEY, state);
+}
+
+function restore() {
+  let state;
+  try {
+    state = JSON.parse(sessionStorage.getItem(STORE_KEY) || localStorage.getItem(STORE_KEY) || "null");
+  } catch {
+    state = null;
+  }
+  if (!state?.fields) return false;
+  applyPreset(state.preset || "reference");
+  root.querySelectorAll("[data-field]").forEach((input) => {
+    const f = state.fields[input.dataset.field];
+    if (!f) return;
+    if (input.tagName === "SELECT") {
+      if ([...input.options].some((o) => o.value === f.value)) input.value = f.value;
+      return;
+    }
+    input.value = f.value;
+    input.dataset.si = f.si ?? "";
+    input.dataset.shown = f.shown ?? "";
+    if (f.unit) input.dataset.angleUnit = f.unit;
+  });
+  $("#rf-name", root).value = state.name || "";
+  redisplay();
+  return true;
+}
+
+// ------------------------------------------------------------------ flow maps, errors, submit
+
 async function refreshFlowmapOptions() {
   const sel = $('[data-field="flowmap_id"]', root);
   const keep = sel.value;
-  const maps = await api.flowmaps();
+  const maps = await api.flowmaps("catalogue");
   sel.replaceChildren(new Option("library default (generic-poppet-30lpm)", ""));
   for (const fm of maps) sel.append(new Option(`${fm.name} (${fm.id})`, fm.id));
   if ([...sel.options].some((o) => o.value === keep)) sel.value = keep;
+}
+
+/** Choose a catalogue map in the form (after the Flow maps panel offers it). */
+export async function useFlowmap(id) {
+  await refreshFlowmapOptions();
+  $('[data-field="flowmap_id"]', root).value = id;
+  save();
 }
 
 function clearFieldError(field) {
@@ -209,7 +281,7 @@ function clearAllErrors() {
   box.textContent = "";
 }
 
-/** Show 422 items next to their fields; the rest above the Start button. */
+/** Show 422 items next to their fields (in the field's unit); the rest above the Start button. */
 export function showErrors(err) {
   clearAllErrors();
   const loose = [];
@@ -220,10 +292,10 @@ export function showErrors(err) {
     const slot = field ? root.querySelector(`.field-error[data-for="${CSS.escape(field)}"]`) : null;
     if (input && slot) {
       input.classList.add("invalid");
-      let note = "";
-      if (input.dataset.scale === "100") note = " (the API takes a fraction: 12 % = 0.12)";
-      else if (input.dataset.angle != null && angle.unit === "deg") note = " (the API value is in rad)";
-      slot.textContent = item.msg + note;
+      let msg = item.msg;
+      if (input.dataset.scale === "100") msg = percentMessage(msg);
+      else if (input.dataset.angle != null && units.chosen.angle === "deg" && !msg.includes("°")) msg += " (the API value is in rad)";
+      slot.textContent = msg;
       input.closest("details")?.setAttribute("open", "");
     } else {
       loose.push(field ? `${field}: ${item.msg}` : item.msg);
@@ -241,8 +313,9 @@ async function submit(onStarted) {
   btn.disabled = true;
   clearAllErrors();
   const cfg = collect();
+  const name = runName();
   try {
-    const created = await api.createRun(cfg);
+    const created = await api.createRun(name ? { ...cfg, name } : cfg);
     onStarted?.(created.id, cfg);
   } catch (err) {
     showErrors(err);

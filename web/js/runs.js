@@ -1,20 +1,24 @@
 // Recent runs: status at a glance, and buttons to view a run's plots or load it into the 3D scene.
 import { api } from "./api.js";
-import { escapeHtml, fmt, mrad, runLabel } from "./units.js";
+import { escapeHtml, fmt, runLabel } from "./labels.js";
+import { units } from "./units.js";
 
 const POLL_MS = 2000;
 
+let root;
 let tbody;
 let hooks;
 let timer = null;
 
 export function initRunList(el, h) {
+  root = el;
   tbody = el.querySelector("tbody");
   hooks = h;
   el.querySelector(".refresh").addEventListener("click", () => refresh());
   refresh();
   document.addEventListener("pv:run-started", () => refresh());
   document.addEventListener("pv:run-finished", () => refresh());
+  document.addEventListener("pv:units", () => refresh());
   document.addEventListener("visibilitychange", () => {
     if (!document.hidden) refresh();
   });
@@ -28,16 +32,17 @@ export async function refresh() {
   } catch (err) {
     console.warn(err);
   }
+  root.querySelector(".rl-unit").textContent = units.eLabel();
   tbody.replaceChildren();
   for (const r of runs) {
     const tr = document.createElement("tr");
     tr.dataset.id = r.id;
     const pct = r.status === "running" ? ` ${Math.round(100 * r.progress)}%` : "";
     tr.innerHTML = `
-      <td><div>${escapeHtml(runLabel(r))}${r.batch_id ? ' <span class="muted small">batch</span>' : ""}</div>
-          <div class="muted small">${r.id}</div></td>
+      <td><div class="run-label">${escapeHtml(runLabel(r))}${r.batch_id ? ' <span class="muted small">batch</span>' : ""}</div>
+          <div class="muted small">${escapeHtml(r.id)}</div></td>
       <td><span class="badge st-${r.status}">${r.status}${pct}</span></td>
-      <td class="num">${fmt(mrad(r.metrics?.e_final_rad), 3)}</td>
+      <td class="num">${fmt(units.e(r.metrics?.e_final_rad), 3)}</td>
       <td class="actions"><button class="btn small rl-view">View</button><button class="btn small rl-3d" title="load into the 3D scene">3D</button></td>`;
     tr.querySelector(".rl-view").addEventListener("click", () => hooks.onView(r.id));
     tr.querySelector(".rl-3d").addEventListener("click", () => hooks.onScene(r.id));

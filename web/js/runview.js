@@ -1,12 +1,20 @@
-// Run view: live progress and plots of one run.
-// While the run runs, the page follows GET /api/runs/{id}/live (SSE): the events of
-// /api/runs/{id}/events whose `progress` events also carry `row`, every logged series at that
-// instant. Rows are appended to the plots (redrawn at most every 150 ms). At `end` the stored
-// series replace them (GET /api/runs/{id}/series?every=…, about 3000 samples), together with
-// the metric cards and θ̂'s bounds and true values (metrics.theta_bounds / theta_true).
+// Run view: live progress and plots of one run, in the page's display units.
+//
+// A queued or running run is followed through GET /api/runs/{id}/live (SSE): the events of
+// /events whose `progress` events also carry `row`, every logged series at that instant. The
+// stream is opened first, then the rows it has carried so far are read
+// (GET /api/runs/{id}/live/series) and the buffered events appended after them, so a page opened
+// or reloaded mid-run draws the whole run. At `end` the stored series replace the live rows.
+// Bounds and true values of θ̂ come from GET /api/runs/{id}/reference before the first sample.
+//
+// Events for the 3D scene: `progvalve:run` {runId} when a run is shown, `progvalve:cursor`
+// {runId, tS} when the plot cursor moves.
 import { api, everyFor } from "./api.js";
+import { band, drift, settling } from "./convergence.js";
+import { saveConfigJson, saveSeriesCsv } from "./exports.js";
+import { escapeHtml, fmt, modeName, modeTitle, runLabel, vocab } from "./labels.js";
 import { makePlot, redrawer, stepped } from "./plots.js";
-import { angle, bar, escapeHtml, fmt, lpm, METRICS, MODE_NAMES, mrad, runLabel, VALVES } from "./units.js";
+import { metricDefs, units } from "./units.js";
 
 const $ = (sel, root = document) => root.querySelector(sel);
 
@@ -15,14 +23,19 @@ export const SERIES_FIELDS = [
   "u1_pct", "u2_pct", "u3_pct", "u4_pct", "u5_pct", "mode",
   "theta1_hat", "theta2_hat", "theta3_hat", "theta4_hat", "thetaq_hat", "pump_flow_m3_s",
 ];
+const ACTIVE = new Set(["queued", "running"]);
 
 let root;
 const plots = {};
 let cols = null;
 let current = null; // the run record shown
+let reference = null; // bounds and true θ of the run shown
 let source = null; // EventSource of the followed run
 let sceneHook = null;
-const schedule = redrawer(() => drawAll());
+const schedule = redrawer(() => {
+  drawAll();
+  showConvergence();
+});
 
 const BOUND = { stroke: "#9a9a9a", dash: [5, 4], width: 1 };
 const TRUE = { stroke: "#2ca02c", dash: [2, 3], width: 2 };
@@ -31,59 +44,82 @@ export function initRunView(el, { onScene }) {
   root = el;
   sceneHook = onScene;
   buildPlots();
-  document.addEventListener("pv:angle-unit", () => {
-    buildPlots(); // the q axis is labelled in the new unit
+  buildModeKey();
+  document.addEventListener("pv:units", () => {
+    buildPlots();
     drawAll();
+    showCards(current);
+    showConvergence();
   });
   $("#rv-cancel", root).addEventListener("click", async () => {
     if (current) await api.cancelRun(current.id).catch((e) => setNote(e.message));
   });
   $("#rv-3d", root).addEventListener("click", () => current && sceneHook?.(current.id));
+  $("#rv-csv", root).addEventListener("click", () => current && saveSeriesCsv(current).catch((e) => setNote(e.message)));
+  $("#rv-json", root).addEventListener("click", () => current && saveConfigJson(current));
+}
+
+function onCursor(tS) {
+  if (!current || tS == null) return;
+  window.dispatchEvent(new CustomEvent("progvalve:cursor", { detail: { runId: current.id, tS } }));
+}
+
+function buildModeKey() {
+  $("#rv-mode-key", root).innerHTML = vocab.modes
+    .map((m) => `<span><b>${escapeHtml(m.name)}</b> ${escapeHtml(m.title)}</span>`)
+    .join("");
 }
 
 function buildPlots() {
   for (const p of Object.values(plots)) p.destroy();
   const sync = "run";
+  const P = units.label("pressure");
+  const Q = units.label("flow");
+  const common = { sync, onCursor };
   plots.q = makePlot($("#pl-q", root), {
-    key: "run.q", title: "joint angle q and reference q_d", yLabel: `q (${angle.label()})`, sync,
+    ...common, key: "run.q", title: "joint angle q and reference q_d", yLabel: `q (${units.angleLabel()})`,
     series: [{ label: "q", width: 2 }, { label: "q_d", stroke: "#555", dash: [6, 4] }],
   });
   plots.e = makePlot($("#pl-e", root), {
-    key: "run.e", title: "tracking error e = q − q_d", yLabel: "e (mrad)", sync,
-    series: [{ label: "e (mrad)", stroke: "#d62728", width: 1.5 }],
+    ...common, key: "run.e", title: "tracking error e = q − q_d", yLabel: `e (${units.eLabel()})`,
+    series: [{ label: `e (${units.eLabel()})`, stroke: "#d62728", width: 1.5 }],
   });
   plots.p = makePlot($("#pl-p", root), {
-    key: "run.p", title: "chamber pressures", yLabel: "P (bar)", sync,
-    series: [{ label: "P1 head (bar)", stroke: "#b2182b" }, { label: "P2 rod (bar)", stroke: "#2166ac" }],
+    ...common, key: "run.p", title: "chamber pressures", yLabel: `P (${P})`,
+    series: [{ label: `P1 head (${P})`, stroke: "#b2182b" }, { label: `P2 rod (${P})`, stroke: "#2166ac" }],
   });
   plots.u = makePlot($("#pl-u", root), {
-    key: "run.u", title: "valve commands u1–u5", yLabel: "u (%)", sync, yRange: [0, 100],
-    series: VALVES.map((v) => ({ label: `u${v}`, width: 1.5 })),
+    ...common, key: "run.u", title: "valve commands u1–u5", yLabel: "u (%)", yRange: [0, 100],
+    series: vocab.valves.map((v) => ({ label: `u${v} (%)`, width: 1.5 })),
   });
   plots.mode = makePlot($("#pl-mode", root), {
-    key: "run.mode", title: "working mode", yLabel: "mode", sync, height: 170,
-    yRange: [-0.4, 4.4], ySplits: () => [0, 1, 2, 3, 4],
-    yValues: (u, splits) => splits.map((v) => MODE_NAMES[v] ?? ""),
-    series: [{ label: "mode", width: 2, stroke: "#6a3d9a", paths: stepped(), value: (u, v) => (v == null ? "–" : MODE_NAMES[v]) }],
+    ...common, key: "run.mode", title: "working mode", yLabel: "mode", height: 170,
+    yRange: [-0.4, vocab.modes.length - 0.6], ySplits: () => vocab.modes.map((m) => m.value),
+    yValues: (u, splits) => splits.map((v) => modeName(v)),
+    series: [{
+      label: "mode", width: 2, stroke: "#6a3d9a", paths: stepped(),
+      value: (u, v) => (v == null ? "–" : `${modeName(v)} (${modeTitle(v)})`),
+    }],
   });
   plots.th1 = makePlot($("#pl-th1", root), {
-    key: "run.theta1", title: "θ̂1 = J_c / (J_c + m_L l_e²)  (payload)", yLabel: "θ̂1 (–)", sync,
+    ...common, key: "run.theta1", title: "θ̂1 = J_c / (J_c + m_L l_e²)  (payload)", yLabel: "θ̂1 (–)",
     series: [{ label: "θ̂1", width: 2 }, { label: "θ1 min", ...BOUND }, { label: "θ1 max", ...BOUND }, { label: "θ1 true", ...TRUE }],
   });
+  const a2 = units.angleLabel(2);
   plots.th2 = makePlot($("#pl-th2", root), {
-    key: "run.theta2", title: "θ̂2 = T_n / (J_c + m_L l_e²)  (slow disturbance)", yLabel: "θ̂2 (rad/s²)", sync,
-    series: [{ label: "θ̂2", width: 2, stroke: "#ff7f0e" }, { label: "θ2 min", ...BOUND }, { label: "θ2 max", ...BOUND }, { label: "θ2 true", ...TRUE }],
+    ...common, key: "run.theta2", title: "θ̂2 = T_n / (J_c + m_L l_e²)  (slow disturbance)", yLabel: `θ̂2 (${a2})`,
+    series: [{ label: `θ̂2 (${a2})`, width: 2, stroke: "#ff7f0e" }, { label: "θ2 min", ...BOUND }, { label: "θ2 max", ...BOUND }, { label: "θ2 true", ...TRUE }],
   });
   plots.th3 = makePlot($("#pl-th3", root), {
-    key: "run.theta3", title: "θ̂3 = Q̃1n  (head-side flow-map error)", yLabel: "θ̂3 (L/min)", sync,
-    series: [{ label: "θ̂3 (L/min)", width: 2, stroke: "#2ca02c" }, { label: "θ3 min", ...BOUND }, { label: "θ3 max", ...BOUND }],
+    ...common, key: "run.theta3", title: "θ̂3 = Q̃1n  (head-side flow-map error)", yLabel: `θ̂3 (${Q})`,
+    series: [{ label: `θ̂3 (${Q})`, width: 2, stroke: "#2ca02c" }, { label: "θ3 min", ...BOUND }, { label: "θ3 max", ...BOUND }, { label: "θ3 true", ...TRUE }],
   });
   plots.th4 = makePlot($("#pl-th4", root), {
-    key: "run.theta4", title: "θ̂4 = Q̃2n and θ̂_Q  (rod-side flow-map error)", yLabel: "(L/min)", sync,
+    ...common, key: "run.theta4", title: "θ̂4 = Q̃2n and θ̂_Q  (rod-side flow-map error)", yLabel: `(${Q})`,
     series: [
-      { label: "θ̂4 (L/min)", width: 2, stroke: "#d62728" },
-      { label: "θ̂_Q (L/min)", width: 1.5, stroke: "#9467bd" },
-      { label: "θ4 min", ...BOUND }, { label: "θ4 max", ...BOUND },
+      { label: `θ̂4 (${Q})`, width: 2, stroke: "#d62728" },
+      { label: `θ̂_Q (${Q})`, width: 1.5, stroke: "#9467bd" },
+      { label: "θ4 min", ...BOUND }, { label: "θ4 max", ...BOUND }, { label: "θ4 true", ...TRUE },
     ],
   });
 }
@@ -98,21 +134,21 @@ const constant = (t, v) => t.map(() => (v == null ? null : v));
 function drawAll() {
   if (!cols) return;
   const t = cols.t_s;
-  const m = current?.metrics || {};
-  const b = m.theta_bounds || {};
-  const tt = m.theta_true || {};
-  const lo = b.lo || [];
-  const hi = b.hi || [];
-  plots.q.u.setData([t, map(cols.q_rad, (v) => angle.show(v)), map(cols.qd_rad, (v) => angle.show(v))]);
-  plots.e.u.setData([t, map(cols.e_rad, mrad)]);
-  plots.p.u.setData([t, map(cols.p1_pa, bar), map(cols.p2_pa, bar)]);
+  const r = reference || { lo: [], hi: [], true: {} };
+  const lo = r.lo;
+  const hi = r.hi;
+  const tt = r.true || {};
+  plots.q.u.setData([t, map(cols.q_rad, units.a), map(cols.qd_rad, units.a)]);
+  plots.e.u.setData([t, map(cols.e_rad, (v) => units.e(v))]);
+  plots.p.u.setData([t, map(cols.p1_pa, units.p), map(cols.p2_pa, units.p)]);
   plots.u.u.setData([t, cols.u1_pct, cols.u2_pct, cols.u3_pct, cols.u4_pct, cols.u5_pct]);
   plots.mode.u.setData([t, cols.mode]);
   plots.th1.u.setData([t, cols.theta1_hat, constant(t, lo[0]), constant(t, hi[0]), constant(t, tt.theta1)]);
-  plots.th2.u.setData([t, cols.theta2_hat, constant(t, lo[1]), constant(t, hi[1]), constant(t, tt.theta2)]);
-  plots.th3.u.setData([t, map(cols.theta3_hat, lpm), constant(t, lpm(lo[2])), constant(t, lpm(hi[2]))]);
+  plots.th2.u.setData([t, map(cols.theta2_hat, units.a), constant(t, units.a(lo[1])), constant(t, units.a(hi[1])), constant(t, units.a(tt.theta2))]);
+  plots.th3.u.setData([t, map(cols.theta3_hat, units.q), constant(t, units.q(lo[2])), constant(t, units.q(hi[2])), constant(t, units.q(tt.theta3))]);
   plots.th4.u.setData([
-    t, map(cols.theta4_hat, lpm), map(cols.thetaq_hat, lpm), constant(t, lpm(lo[3])), constant(t, lpm(hi[3])),
+    t, map(cols.theta4_hat, units.q), map(cols.thetaq_hat, units.q), constant(t, units.q(lo[3])), constant(t, units.q(hi[3])),
+    constant(t, units.q(tt.theta4)),
   ]);
 }
 
@@ -121,43 +157,85 @@ function setNote(text) {
 }
 
 function showHeader(run) {
-  $("#rv-title", root).innerHTML = `${escapeHtml(runLabel(run))} <span class="muted">${run.id}</span>`;
+  $("#rv-title", root).innerHTML = `${escapeHtml(runLabel(run))} <span class="muted small">${escapeHtml(run.id)}</span>`;
   const st = $("#rv-status", root);
   st.textContent = run.status;
   st.className = `badge st-${run.status}`;
   $("#rv-progress", root).value = run.progress ?? 0;
-  const active = run.status === "queued" || run.status === "running";
+  const active = ACTIVE.has(run.status);
   $("#rv-cancel", root).hidden = !active;
   $("#rv-3d", root).disabled = false;
-  const csv = $("#rv-csv", root);
-  csv.hidden = active;
-  csv.href = api.seriesCsvUrl(run.id);
-  $("#rv-error", root).textContent = run.error || "";
-  $("#rv-error", root).hidden = !run.error;
+  $("#rv-exports", root).hidden = active || run.status === "failed";
+  $("#rv-mat", root).href = api.seriesMatUrl(run.id);
+  const failed = run.status === "failed";
+  $("#rv-error", root).textContent = failed ? run.error || "failed" : "";
+  $("#rv-error", root).hidden = !failed;
+  $("#rv-cancelled", root).hidden = run.status !== "cancelled";
 }
 
 function showCards(run) {
   const cards = $("#rv-cards", root);
-  const m = run.metrics;
+  const m = run?.metrics;
   if (!m) {
     cards.replaceChildren();
     return;
   }
-  const items = METRICS.map((d) => ({ label: d.label, value: fmt(d.conv(m[d.key]), 4), unit: d.unit }));
+  const items = metricDefs().map((d) => ({ label: d.label, value: fmt(d.conv(m[d.key]), 4), unit: d.unit }));
   if (run.wall_s != null) items.push({ label: "wall time", value: fmt(run.wall_s, 3), unit: "s" });
-  const th1 = cols?.theta1_hat?.at(-1);
-  if (th1 != null && m.theta_true?.theta1 != null) {
-    items.push({ label: "θ̂1 final / true", value: `${fmt(th1, 3)} / ${fmt(m.theta_true.theta1, 3)}`, unit: "" });
-  }
   cards.innerHTML = items
-    .map((c) => `<div class="card"><div class="card-label">${escapeHtml(c.label)}</div><div class="card-value">${c.value}<span class="unit"> ${c.unit}</span></div></div>`)
+    .map((c) => `<div class="card"><div class="card-label">${escapeHtml(c.label)}</div><div class="card-value">${c.value}<span class="unit"> ${escapeHtml(c.unit)}</span></div></div>`)
     .join("");
+}
+
+/** Per estimate: settled within ±5 % (and when), or how far off; θ̂2 drift warning. */
+function showConvergence() {
+  const box = $("#rv-conv", root);
+  if (!cols || !reference || !cols.t_s.length) {
+    box.replaceChildren();
+    window.pv.convergence = null;
+    return;
+  }
+  const t = cols.t_s;
+  const rows = [
+    ["θ̂1", "theta1_hat", 0, "theta1"],
+    ["θ̂2", "theta2_hat", 1, "theta2"],
+    ["θ̂3", "theta3_hat", 2, "theta3"],
+    ["θ̂4", "theta4_hat", 3, "theta4"],
+  ];
+  const out = {};
+  const html = rows.map(([label, key, i, tkey]) => {
+    const truth = reference.true?.[tkey];
+    const tol = band(truth, reference.lo[i], reference.hi[i]);
+    const s = settling(t, cols[key], truth, tol);
+    out[key] = { ...s, truth };
+    let text;
+    let cls = "";
+    if (truth == null) {
+      text = "no single true value (the valve errors vary with the operating point)";
+      cls = "muted";
+    } else if (s.settledAt != null) {
+      text = `within ±5 % from t = ${fmt(s.settledAt, 3)} s`;
+      cls = "ok";
+    } else {
+      const rel = truth !== 0 ? `${fmt((100 * s.error) / Math.abs(truth), 3)} % off` : `${fmt(s.error, 3)} off`;
+      text = `not within ±5 % yet (${rel})`;
+      cls = "warn";
+    }
+    return `<div class="conv-row ${cls}" data-estimate="${key}"><b>${label}</b> ${escapeHtml(text)}</div>`;
+  });
+  const d = drift(t, cols.theta2_hat, reference.lo[1], reference.hi[1]);
+  out.theta2_drift = d;
+  if (d.drifting && out.theta2_hat.settledAt == null) {
+    html.push(`<div class="conv-row warn drift" data-estimate="theta2_drift"><b>⚠ θ̂2 drifting</b> moved ${escapeHtml(fmt(units.a(d.change), 3))} ${escapeHtml(units.angleLabel(2))} in one direction over the last ${escapeHtml(fmt(d.seconds, 3))} s without settling</div>`);
+  }
+  window.pv.convergence = out;
+  box.innerHTML = html.join("");
 }
 
 function showLive(ev) {
   const parts = [`t = ${fmt(ev.t_s, 3)} s`];
-  if (ev.mode_name) parts.push(`mode ${ev.mode_name}`);
-  if (ev.z1 != null) parts.push(`z1 = ${fmt(mrad(ev.z1), 3)} mrad`);
+  if (ev.mode != null) parts.push(`mode ${modeName(ev.mode)}`);
+  if (ev.z1 != null) parts.push(`z1 = ${fmt(units.e(ev.z1), 3)} ${units.eLabel()}`);
   if (ev.theta_hat?.[0] != null) parts.push(`θ̂1 = ${fmt(ev.theta_hat[0], 4)}`);
   setNote(parts.join(" · "));
 }
@@ -166,24 +244,35 @@ function showLive(ev) {
 export async function showRun(runId) {
   source?.close();
   source = null;
-  const run = await api.run(runId);
+  const [run, ref] = await Promise.all([api.run(runId), api.reference(runId).catch(() => null)]);
   current = run;
+  reference = ref;
   history.replaceState(null, "", `#run=${encodeURIComponent(runId)}`);
+  window.dispatchEvent(new CustomEvent("progvalve:run", { detail: { runId } }));
   showHeader(run);
   showCards(run);
   setNote("");
-  if (run.status === "queued" || run.status === "running") {
+  if (ACTIVE.has(run.status)) {
     cols = emptyCols();
     drawAll();
-    follow(runId);
+    await follow(runId);
   } else {
     await loadStored(run);
   }
 }
 
-function follow(runId) {
+function appendRow(row) {
+  if (row && cols && row.t_s != null && (cols.t_s.length === 0 || row.t_s > cols.t_s.at(-1))) {
+    for (const f of SERIES_FIELDS) cols[f].push(row[f] ?? null);
+    return true;
+  }
+  return false;
+}
+
+async function follow(runId) {
   const es = new EventSource(api.liveUrl(runId));
   source = es;
+  let buffered = []; // rows that arrive while the history is read
   es.addEventListener("status", (e) => {
     const d = JSON.parse(e.data);
     current = { ...current, status: d.status, progress: d.progress };
@@ -193,9 +282,11 @@ function follow(runId) {
     const d = JSON.parse(e.data);
     $("#rv-progress", root).value = d.progress;
     showLive(d);
-    const row = d.row;
-    if (row && cols && (cols.t_s.length === 0 || row.t_s > cols.t_s.at(-1))) {
-      for (const f of SERIES_FIELDS) cols[f].push(row[f] ?? null);
+    if (buffered) {
+      buffered.push(d.row);
+      return;
+    }
+    if (appendRow(d.row)) {
       window.pv.liveRows = (window.pv.liveRows || 0) + 1; // read by the browser tests
       schedule();
     }
@@ -214,13 +305,25 @@ function follow(runId) {
   es.onerror = () => {
     if (es.readyState === EventSource.CLOSED) setNote("live stream closed; reload to reconnect");
   };
+  try {
+    const past = await api.liveSeries(runId);
+    if (current?.id !== runId || !cols) return;
+    const names = past.fields;
+    for (let i = 0; i < past.length; i++) {
+      appendRow(Object.fromEntries(names.map((n) => [n, past.columns[n][i]])));
+    }
+    window.pv.historyRows = past.length; // read by the browser tests
+  } catch (err) {
+    if (err.status !== 409) console.warn(err); // 409: it has just finished
+  }
+  const rows = buffered;
+  buffered = null;
+  for (const row of rows) appendRow(row);
+  schedule();
 }
 
 async function loadStored(run) {
   current = run;
-  if (!run.metrics && run.status !== "done") {
-    cols = emptyCols();
-  }
   try {
     const duration = run.config?.duration_s ?? 12;
     const s = await api.series(run.id, { fields: SERIES_FIELDS, every: everyFor(duration) });
@@ -232,6 +335,7 @@ async function loadStored(run) {
   }
   drawAll();
   showCards(run);
+  showConvergence();
   setNote(run.status === "done" ? `${cols.t_s.length} samples shown` : `run ${run.status}`);
 }
 

@@ -1,83 +1,104 @@
-// Engineer units at the edge of the page; the API speaks SI (rad, Pa, m³/s, J, fractions).
+// Display units. The API speaks SI (rad, Pa, m³/s, J, fractions); the page shows the units
+// chosen in the header (pressure bar/psi/MPa, flow L/min/gpm, angle deg/rad), kept in this
+// browser's localStorage. Every panel and the CSV export convert through `units`.
+// Conversion factors: 1 bar = 1e5 Pa, 1 psi = 6894.757293168 Pa, 1 US gal = 3.785411784 L
+// (exact, as progvalve.units).
 
-export const PA_PER_BAR = 1e5;
-export const M3_S_PER_LPM = 1e-3 / 60;
-export const DEG_PER_RAD = 180 / Math.PI;
-
-export const MODE_NAMES = ["HOLD", "SE", "HSRE", "SR", "LSRR"];
-export const MODE_TITLES = {
-  HOLD: "hold",
-  SE: "standard extension",
-  HSRE: "high-side regeneration extension",
-  SR: "standard retraction",
-  LSRR: "low-side regeneration retraction",
-};
-export const VALVES = [
-  "1 head → tank",
-  "2 supply → head",
-  "3 head ↔ rod (cross-port)",
-  "4 supply → rod",
-  "5 rod → tank",
-];
-
-export const bar = (pa) => (pa == null ? null : pa / PA_PER_BAR);
-export const lpm = (m3s) => (m3s == null ? null : m3s / M3_S_PER_LPM);
-export const mrad = (rad) => (rad == null ? null : rad * 1e3);
-export const deg = (rad) => (rad == null ? null : rad * DEG_PER_RAD);
-
-/** Angle unit of the page: "deg" or "rad" (the toggle in the run setup). */
-export const angle = {
-  unit: localStorage.getItem("pv.angleUnit") || "deg",
-  set(u) {
-    this.unit = u;
-    localStorage.setItem("pv.angleUnit", u);
-    document.dispatchEvent(new CustomEvent("pv:angle-unit", { detail: u }));
+export const CHOICES = {
+  pressure: {
+    bar: { label: "bar", slug: "bar", si: 1e5 },
+    psi: { label: "psi", slug: "psi", si: 6894.757293168 },
+    MPa: { label: "MPa", slug: "mpa", si: 1e6 },
   },
-  /** Display value of an SI angle (or angular rate, acceleration, jerk). */
-  show(rad) {
-    return rad == null ? null : this.unit === "deg" ? rad * DEG_PER_RAD : rad;
+  flow: {
+    lpm: { label: "L/min", slug: "lpm", si: 1e-3 / 60 },
+    gpm: { label: "gpm", slug: "gpm", si: 3.785411784e-3 / 60 },
+  },
+  angle: {
+    deg: { label: "°", slug: "deg", si: Math.PI / 180 },
+    rad: { label: "rad", slug: "rad", si: 1 },
+  },
+};
+
+const DEFAULTS = { pressure: "bar", flow: "lpm", angle: "deg" };
+const KEY = "pv.units";
+
+function load() {
+  try {
+    const saved = JSON.parse(localStorage.getItem(KEY) || "{}");
+    const out = { ...DEFAULTS };
+    for (const k of Object.keys(DEFAULTS)) if (CHOICES[k][saved[k]]) out[k] = saved[k];
+    return out;
+  } catch {
+    return { ...DEFAULTS };
+  }
+}
+
+const POW = ["", "/s", "/s²", "/s³"];
+
+export const units = {
+  chosen: load(),
+  /** Choose a unit ("pressure", "psi"); panels redraw on the "pv:units" event. */
+  set(kind, key) {
+    if (!CHOICES[kind]?.[key]) return;
+    this.chosen = { ...this.chosen, [kind]: key };
+    localStorage.setItem(KEY, JSON.stringify(this.chosen));
+    document.dispatchEvent(new CustomEvent("pv:units", { detail: this.chosen }));
+  },
+  def(kind) {
+    return CHOICES[kind][this.chosen[kind]];
+  },
+  /** Display value of an SI value of `kind`. */
+  show(kind, si) {
+    return si == null ? null : si / this.def(kind).si;
   },
   /** SI value of a displayed one. */
-  si(v) {
-    return this.unit === "deg" ? v / DEG_PER_RAD : v;
+  si(kind, shown) {
+    return shown * this.def(kind).si;
   },
-  label(power = 0) {
-    const u = this.unit === "deg" ? "°" : "rad";
-    return power === 0 ? u : `${u}/s${power > 1 ? (power === 2 ? "²" : "³") : ""}`;
+  label(kind) {
+    return this.def(kind).label;
+  },
+  p: (pa) => units.show("pressure", pa),
+  q: (m3s) => units.show("flow", m3s),
+  /** An angle or its 1st/2nd/3rd time derivative in the display unit. */
+  a: (rad) => units.show("angle", rad),
+  angleLabel(power = 0) {
+    return `${this.label("angle")}${POW[power]}`;
+  },
+  /** Small angles (tracking error): mrad, or ° when the page shows degrees. */
+  e(rad) {
+    if (rad == null) return null;
+    return this.chosen.angle === "rad" ? rad * 1e3 : rad / CHOICES.angle.deg.si;
+  },
+  eLabel() {
+    return this.chosen.angle === "rad" ? "mrad" : "°";
   },
 };
 
-/** A number for a table cell or card (about 4 significant digits, no exponent if avoidable). */
-export function fmt(v, digits = 4) {
-  if (v == null || Number.isNaN(v)) return "–";
-  if (typeof v !== "number") return String(v);
-  if (v === 0) return "0";
-  const a = Math.abs(v);
-  if (a >= 1e5 || a < 1e-3) return v.toExponential(digits - 1);
-  return Number(v.toPrecision(digits)).toString();
+/** Conversion of one logged series by its quantity (from the vocabulary): value and unit. */
+export function seriesUnit(quantity) {
+  switch (quantity) {
+    case "pressure": return { conv: units.p, unit: units.label("pressure"), slug: units.def("pressure").slug };
+    case "flow": return { conv: units.q, unit: units.label("flow"), slug: units.def("flow").slug };
+    case "angle": return { conv: units.a, unit: units.angleLabel(0), slug: units.def("angle").slug };
+    case "angular_rate": return { conv: units.a, unit: units.angleLabel(1), slug: `${units.def("angle").slug}_s` };
+    case "angular_accel": return { conv: units.a, unit: units.angleLabel(2), slug: `${units.def("angle").slug}_s2` };
+    case "force": return { conv: (v) => v, unit: "N", slug: "n" };
+    case "time": return { conv: (v) => v, unit: "s", slug: "s" };
+    case "command": return { conv: (v) => v, unit: "%", slug: "pct" };
+    default: return { conv: (v) => v, unit: "", slug: "" };
+  }
 }
 
-/** Metric definitions shown as cards and table columns: SI name → label, unit, converter. */
-export const METRICS = [
-  { key: "e_max_rad", label: "max |e|", unit: "mrad", conv: mrad },
-  { key: "e_final_rad", label: "final |e| (last 0.5 s)", unit: "mrad", conv: mrad },
-  { key: "e_rms_rad", label: "rms e", unit: "mrad", conv: mrad },
-  { key: "energy_j", label: "supply energy", unit: "kJ", conv: (j) => (j == null ? null : j / 1e3) },
-  {
-    key: "pump_volume_m3",
-    label: "pump volume",
-    unit: "L",
-    conv: (v) => (v == null ? null : v * 1e3),
-  },
-  { key: "duration_s", label: "duration", unit: "s", conv: (s) => s },
-];
-
-export function runLabel(run) {
-  const c = (run.controller || run.config?.controller || "?").toUpperCase();
-  const kg = run.payload_kg ?? run.config?.payload_kg ?? 0;
-  return `${c} ${fmt(kg, 3)} kg`;
-}
-
-export function escapeHtml(s) {
-  return String(s).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" })[c]);
+/** Metrics shown as cards and table columns: SI name → label, unit, converter (display units). */
+export function metricDefs() {
+  return [
+    { key: "e_max_rad", label: "max |e|", unit: units.eLabel(), conv: (v) => units.e(v) },
+    { key: "e_final_rad", label: "final |e| (last 0.5 s)", unit: units.eLabel(), conv: (v) => units.e(v) },
+    { key: "e_rms_rad", label: "rms e", unit: units.eLabel(), conv: (v) => units.e(v) },
+    { key: "energy_j", label: "supply energy", unit: "kJ", conv: (j) => (j == null ? null : j / 1e3) },
+    { key: "pump_volume_m3", label: "pump volume", unit: "L", conv: (v) => (v == null ? null : v * 1e3) },
+    { key: "duration_s", label: "duration", unit: "s", conv: (s) => s },
+  ];
 }
