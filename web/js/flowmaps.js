@@ -49,7 +49,7 @@ export function initFlowmaps(el, h = {}) {
   document.addEventListener("pv:units", () => selected && drawFamily(selected));
   api.health().then((hl) => {
     maxBytes = hl.limits?.max_upload_bytes ?? null;
-    if (maxBytes) $("#fm-limit", root).textContent = `at most ${sizeText(maxBytes)}`;
+    if (maxBytes) $("#fm-limit", root).textContent = `Files of at most ${sizeText(maxBytes)}.`;
   }).catch(() => {});
   refreshList();
 }
