@@ -22,7 +22,7 @@ PANELS = (
 
 OVERFLOWING = """(sel) => [...document.querySelectorAll(sel)]
   .filter((el) => el.offsetParent !== null && el.scrollWidth > el.clientWidth)
-  .map((el) => `${el.tagName.toLowerCase()}#${el.id}.${el.className}: ${el.scrollWidth} > ${el.clientWidth}`)"""
+  .map((el) => `${el.tagName}#${el.id}.${el.className}: ${el.scrollWidth} > ${el.clientWidth}`)"""
 
 
 @pytest.fixture(scope="module")
