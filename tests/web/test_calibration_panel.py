@@ -26,8 +26,21 @@ def test_calibration_preset_estimates_and_curves(page: Any) -> None:
     assert href and href.endswith("/amplifier.csv")
     ARTIFACTS.mkdir(exist_ok=True)
     page.screenshot(path=str(ARTIFACTS / "calibration-panel.png"), full_page=True)
+    # gain errors in %: the Fig. 3 valve 1 is +12 %, its estimate near it, not 0.12
+    first = page.locator("#cal-estimates tbody tr").first.locator("td")
+    assert first.nth(3).text_content() == "12"
+    assert abs(float((first.nth(2).text_content() or "").split("±")[0]) - 12.0) < 3.0
     page.click("#cal-use")
     expect(page.locator("#cal-status")).to_contain_text("calibrated maps", timeout=15_000)
+    expect(page.locator("#rv-title")).to_contain_text("calibrated maps")  # the default label
+    # the calibrated maps are kept apart from the catalogue maps
+    open_tab(page, "flowmaps")
+    expect(page.locator("#fm-cal-list tbody tr")).to_have_count(5)
+    expect(page.locator("#fm-list tbody tr", has_text="calibrated")).to_have_count(0)
+    options = page.eval_on_selector_all(
+        '[data-field="flowmap_id"] option', "os => os.map((o) => o.textContent)"
+    )
+    assert not any("calibrated" in o for o in options)
 
 
 def test_tuning_panel_plots_history_and_applies_gains(page: Any) -> None:

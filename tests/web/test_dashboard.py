@@ -111,6 +111,17 @@ def test_arc_run_from_the_form_finishes_with_estimates_plotted(page: Any) -> Non
     # every other plot of the run view has the stored series too
     for key in ("run.q", "run.e", "run.p", "run.u", "run.mode", "run.theta3", "run.theta4"):
         assert len(plot_data(page, key)[1]) == len(t), key
+    # the plot cursor tells the 3D scene which instant of which run it is at
+    page.evaluate(
+        "window.pv.cursorEvents = [];"
+        "window.addEventListener('progvalve:cursor', (e) => window.pv.cursorEvents.push(e.detail))"
+    )
+    box = page.locator("#pl-e .u-over").bounding_box()
+    page.mouse.move(box["x"] + 0.5 * box["width"], box["y"] + 0.5 * box["height"])
+    page.wait_for_function("window.pv.cursorEvents.length > 0")
+    ev = page.evaluate("window.pv.cursorEvents.at(-1)")
+    assert ev["runId"] == page.evaluate("location.hash").removeprefix("#run=")
+    assert 0.5 < ev["tS"] < 2.5
     assert page.request_log.urls and any("/live" in u for u in page.request_log.urls)
     assert page.evaluate("window.pv.liveRows || 0") > 0  # rows were plotted while running
 

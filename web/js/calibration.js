@@ -149,6 +149,7 @@ async function startCalibration(runIds) {
     const cal = await waitFor(`/api/calibrations/${created.id}`);
     status(cal.status === "done" ? "" : `calibration ${cal.status}: ${cal.error || ""}`);
     await refreshCalList();
+    if (cal.status === "done") document.dispatchEvent(new CustomEvent("pv:flowmaps-changed", { detail: { from: "calibration" } }));
     await showCalibration(cal);
   } catch (err) {
     showError(box, err);

@@ -47,6 +47,9 @@ export function initFlowmaps(el, h = {}) {
   });
   $("#fm-upload", root).addEventListener("click", () => uploadPending());
   document.addEventListener("pv:units", () => selected && drawFamily(selected));
+  document.addEventListener("pv:flowmaps-changed", (e) => {
+    if (e.detail?.from !== "flowmaps") refreshList();
+  });
   api.health().then((hl) => {
     maxBytes = hl.limits?.max_upload_bytes ?? null;
     if (maxBytes) $("#fm-limit", root).textContent = `Files of at most ${sizeText(maxBytes)}.`;
@@ -107,7 +110,7 @@ async function uploadPending() {
     $("#fm-file-name", root).textContent = `stored “${fm.name}” (${fm.n_dp} ΔP curves × ${fm.n_u} commands)`;
     selectedId = fm.id;
     await refreshList();
-    document.dispatchEvent(new CustomEvent("pv:flowmaps-changed", { detail: fm }));
+    document.dispatchEvent(new CustomEvent("pv:flowmaps-changed", { detail: { ...fm, from: "flowmaps" } }));
   } catch (err) {
     if (err instanceof ApiError && err.status === 409 && err.body?.existing) offerExisting(err);
     else reportUploadError(err);
@@ -236,7 +239,7 @@ async function deleteMap(fm) {
     await api.deleteFlowmap(fm.id);
     if (selectedId === fm.id) selectedId = null;
     await refreshList();
-    document.dispatchEvent(new CustomEvent("pv:flowmaps-changed"));
+    document.dispatchEvent(new CustomEvent("pv:flowmaps-changed", { detail: { from: "flowmaps" } }));
   } catch (err) {
     clearError();
     showError(err.message);
