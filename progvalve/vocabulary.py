@@ -145,6 +145,8 @@ def presets() -> tuple[Preset, ...]:
 def theta_reference(cfg: RunConfig, boom: BoomParams | None = None) -> dict[str, Any]:
     """Bounds of θ̂ and the true θ where the config defines it, before the run starts.
 
+    Also the machine's constant pressures (supply P_s, tank, the off-side set-point P0).
+
     θ1 and θ2 are constants of the machine and the payload (SPEC §5.2). θ3 = Q̃1n and
     θ4 = Q̃2n are the slow flow-map errors of the chambers: they are constants only when every
     true valve equals the catalogue map (no gain error, shift, hysteresis or lag), and then
@@ -170,6 +172,9 @@ def theta_reference(cfg: RunConfig, boom: BoomParams | None = None) -> dict[str,
         "q_lo": bounds.q_lo,
         "q_hi": bounds.q_hi,
         "true": truth,
+        "p_supply_pa": b.p_supply_pa,
+        "p_tank_pa": b.p_tank_pa,
+        "p0_pa": b.p0_pa,
     }
 
 

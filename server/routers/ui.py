@@ -174,11 +174,12 @@ def _config_of(run: RunRecord) -> RunConfig:
 @api_router.get(
     "/{run_id}/reference",
     responses=responses(404),
-    summary="Bounds of θ̂ and the true θ, from the run's config",
+    summary="Bounds of θ̂, the true θ and the machine's pressures, from the run's config",
     description=(
         "`lo`, `hi`: θ_min and θ_max of θ1…θ4 (θ3, θ4 in m³/s); `q_lo`, `q_hi`: bounds of "
         "θ̂_Q; `true`: θ1 and θ2, and θ3, θ4 when the true valves equal the catalogue map "
-        "(else null). Known before the run starts."
+        "(else null); `p_supply_pa`, `p_tank_pa`, `p0_pa`: the machine's supply and tank "
+        "pressures and the off-side set-point. Known before the run starts."
     ),
 )
 async def get_reference(run: Annotated[RunRecord, Depends(existing_run)]) -> dict[str, Any]:

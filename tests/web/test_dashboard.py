@@ -96,8 +96,14 @@ def test_arc_run_from_the_form_finishes_with_estimates_plotted(page: Any) -> Non
     page.select_option('[data-field="controller"]', "arc")
     page.fill('[data-field="duration_s"]', "3")
     page.uncheck("#rf-follow-3d")
+    page.evaluate(
+        "window.pv.runEvents = [];"
+        "window.addEventListener('progvalve:run', (e) => window.pv.runEvents.push(e.detail))"
+    )
     page.click("#rf-start")
     expect(page.locator("#rv-status")).to_have_text("done", timeout=60_000)
+    shown = page.evaluate("location.hash").removeprefix("#run=")
+    assert page.evaluate("window.pv.runEvents") == [{"runId": shown}]  # for the 3D scene
     expect(page.locator("#rv-cards")).to_contain_text("supply energy")
     expect(page.locator("#rv-cards")).to_contain_text("kJ")
     t, theta1, lo, hi, true = plot_data(page, "run.theta1")

@@ -166,6 +166,7 @@ def test_each_export_downloads_and_parses(page: Any, server: Server) -> None:
     page.wait_for_function("window.pv && window.pv.ready === true")
     expect(page.locator("#rv-status")).to_have_text("done")
     expect(page.locator("#pl-p .u-legend")).to_contain_text("P1 head (psi)")
+    expect(page.locator("#rv-cards")).to_contain_text("supply pressure P_s1000 psi")  # 6.895 MPa
     si = server.api.get(f"/api/runs/{run['id']}/series").json()["columns"]
 
     with page.expect_download() as dl:

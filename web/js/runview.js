@@ -86,7 +86,11 @@ function buildPlots() {
   });
   plots.p = makePlot($("#pl-p", root), {
     ...common, key: "run.p", title: "chamber pressures", yLabel: `P (${P})`,
-    series: [{ label: `P1 head (${P})`, stroke: "#b2182b" }, { label: `P2 rod (${P})`, stroke: "#2166ac" }],
+    series: [
+      { label: `P1 head (${P})`, stroke: "#b2182b" }, { label: `P2 rod (${P})`, stroke: "#2166ac" },
+      { label: `P_s supply (${P})`, stroke: "#555", dash: [8, 4], width: 1 },
+      { label: `P0 off-side set-point (${P})`, stroke: "#2166ac", dash: [2, 4], width: 1 },
+    ],
   });
   plots.u = makePlot($("#pl-u", root), {
     ...common, key: "run.u", title: "valve commands u1–u5", yLabel: "u (%)", yRange: [0, 100],
@@ -140,7 +144,10 @@ function drawAll() {
   const tt = r.true || {};
   plots.q.u.setData([t, map(cols.q_rad, units.a), map(cols.qd_rad, units.a)]);
   plots.e.u.setData([t, map(cols.e_rad, (v) => units.e(v))]);
-  plots.p.u.setData([t, map(cols.p1_pa, units.p), map(cols.p2_pa, units.p)]);
+  plots.p.u.setData([
+    t, map(cols.p1_pa, units.p), map(cols.p2_pa, units.p),
+    constant(t, units.p(r.p_supply_pa)), constant(t, units.p(r.p0_pa)),
+  ]);
   plots.u.u.setData([t, cols.u1_pct, cols.u2_pct, cols.u3_pct, cols.u4_pct, cols.u5_pct]);
   plots.mode.u.setData([t, cols.mode]);
   plots.th1.u.setData([t, cols.theta1_hat, constant(t, lo[0]), constant(t, hi[0]), constant(t, tt.theta1)]);
@@ -182,6 +189,9 @@ function showCards(run) {
   }
   const items = metricDefs().map((d) => ({ label: d.label, value: fmt(d.conv(m[d.key]), 4), unit: d.unit }));
   if (run.wall_s != null) items.push({ label: "wall time", value: fmt(run.wall_s, 3), unit: "s" });
+  if (reference?.p_supply_pa != null) {
+    items.push({ label: "supply pressure P_s", value: fmt(units.p(reference.p_supply_pa), 4), unit: units.label("pressure") });
+  }
   cards.innerHTML = items
     .map((c) => `<div class="card"><div class="card-label">${escapeHtml(c.label)}</div><div class="card-value">${c.value}<span class="unit"> ${escapeHtml(c.unit)}</span></div></div>`)
     .join("");
