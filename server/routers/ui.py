@@ -57,7 +57,7 @@ router = APIRouter(include_in_schema=False)
 api_router = APIRouter(prefix="/runs", tags=["runs"])
 vocabulary_router = APIRouter(tags=["dashboard"])
 
-MAX_LIVE_ROWS = 20_000
+MAX_LIVE_ROWS = 10_000
 """Most live rows kept per running run; beyond it every second row is dropped."""
 
 
@@ -203,11 +203,10 @@ async def get_live_series(
     if run.finished:
         raise ConflictError(f"run {run.id!r} is {run.status}; read its stored series")
     rows = hub.rows(run.id) if isinstance(hub, LiveHistoryHub) else []
+    values = np.array(rows, dtype=float).reshape(len(rows), len(SERIES_NAMES))
     columns = {
-        name: [None if v != v else v for v in col]
-        for name, col in zip(
-            SERIES_NAMES, zip(*rows, strict=True) if rows else [()] * len(SERIES_NAMES), strict=True
-        )
+        name: [float(v) if np.isfinite(v) else None for v in values[:, j]]
+        for j, name in enumerate(SERIES_NAMES)
     }
     return {"id": run.id, "length": len(rows), "fields": list(SERIES_NAMES), "columns": columns}
 
