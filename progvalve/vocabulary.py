@@ -147,8 +147,8 @@ def theta_reference(cfg: RunConfig, boom: BoomParams | None = None) -> dict[str,
 
     Also the machine's constant pressures (supply P_s, tank, the off-side set-point P0).
 
-    θ1 and θ2 are constants of the machine and the payload (SPEC §5.2). θ3 = Q̃1n and
-    θ4 = Q̃2n are the slow flow-map errors of the chambers: they are constants only when every
+    θ1 and θ2 are constants of the machine and the payload (paper §III-C, with eq. (6)).
+    θ3 = Q̃1n and θ4 = Q̃2n are the slow flow-map errors of the chambers: constants only when every
     true valve equals the catalogue map (no gain error, shift, hysteresis or lag), and then
     equal the constant flow offsets ``flow_offset_lpm``; otherwise they vary with the
     operating point and have no single reference (None). Flows in m³/s.

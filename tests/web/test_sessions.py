@@ -44,6 +44,10 @@ def test_the_untouched_form_sends_the_apis_default_config(page: Any, server: Ser
         if isinstance(got, dict):
             for k, v in got.items():
                 same(v, want[k], f"{path}.{k}")
+        elif isinstance(got, list):
+            assert len(got) == len(want), path
+            for i, (g, w) in enumerate(zip(got, want, strict=True)):
+                same(g, w, f"{path}[{i}]")
         else:
             assert got == want, path
 
@@ -147,6 +151,19 @@ def test_a_500_degree_target_is_refused_naming_the_field(page: Any, server: Serv
     expect(slot).to_contain_text("41.4°")
     expect(page.locator('[data-field="trajectory.q_end_rad"]')).to_have_class("num invalid")
     assert len(server.api.get("/api/runs", params={"limit": 1000}).json()) == n_runs
+
+
+def test_the_duration_limit_has_one_wording_and_number(page: Any, server: Server) -> None:
+    limit = server.api.get("/api/health").json()["limits"]["max_duration_s"]
+    expect(page.locator("#rf-duration-limit")).to_have_text(
+        f"> 0 s and at most {limit:g} s on this server"
+    )
+    for value in (limit + 1, 1e9):
+        page.fill('[data-field="duration_s"]', f"{value:g}")
+        page.click("#rf-start")
+        expect(page.locator('.field-error[data-for="duration_s"]')).to_have_text(
+            f"must be > 0 s and at most {limit:g} s, got {int(value)!r}"  # JSON integers
+        )
 
 
 def test_a_gain_error_message_speaks_percent(page: Any) -> None:

@@ -126,6 +126,10 @@ export async function initRunForm(el, { onStarted }) {
   });
   await refreshFlowmapOptions();
   if (!restore()) applyPreset("reference");
+  api.health().then((h) => {
+    const max = h.limits?.max_duration_s;
+    if (max != null) $("#rf-duration-limit", root).textContent = `> 0 s and at most ${max} s on this server`;
+  }).catch(() => {});
   root.querySelectorAll("[data-field]").forEach((input) => {
     input.addEventListener("input", () => {
       clearFieldError(input.dataset.field);
@@ -191,7 +195,8 @@ export function collect() {
     setPath(cfg, pathParts(input.dataset.field), v);
   });
   if (cfg.valves) {
-    cfg.valves = Array.from({ length: vocab.valves.length }, (_, i) => ({ ...defaults.valve, ...(cfg.valves[i] || {}) }));
+    // only the settings the form shows: a valve's other fields keep the API's own defaults
+    cfg.valves = Array.from({ length: vocab.valves.length }, (_, i) => ({ ...(cfg.valves[i] || {}) }));
   }
   if (cfg.adaptation?.gamma) {
     cfg.adaptation.gamma = defaults.adaptation.gamma.map((g, i) => cfg.adaptation.gamma[i] ?? g);
