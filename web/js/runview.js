@@ -59,8 +59,12 @@ export function initRunView(el, { onScene }) {
   $("#rv-json", root).addEventListener("click", () => current && saveConfigJson(current));
 }
 
+let lastCursor = null;
+
+/** One event per cursor move (the synchronised plots all report the same instant). */
 function onCursor(tS) {
-  if (!current || tS == null) return;
+  if (!current || tS == null || tS === lastCursor) return;
+  lastCursor = tS;
   window.dispatchEvent(new CustomEvent("progvalve:cursor", { detail: { runId: current.id, tS } }));
 }
 
