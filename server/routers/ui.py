@@ -33,6 +33,7 @@ import scipy.io
 from fastapi import APIRouter, Depends, FastAPI
 from fastapi.responses import FileResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
+from pydantic import BaseModel, Field
 from starlette.responses import Response
 from starlette.staticfiles import StaticFiles
 from starlette.types import Scope
@@ -52,6 +53,69 @@ from server.worker import load_series
 WEB_DIR = Path(__file__).resolve().parents[2] / "web"
 """The dashboard's files (``web/`` next to ``server/``)."""
 NO_CACHE = {"Cache-Control": "no-cache"}
+
+
+class ModeWord(BaseModel):
+    value: int = Field(description="The value logged in the `mode` series.")
+    name: str = Field(description="Short name, e.g. HSRE.")
+    title: str = Field(description="Full name, e.g. high-side regeneration extension.")
+
+
+class ValveWord(BaseModel):
+    index: int = Field(description="0-based index in the run config's `valves`.")
+    label: str
+
+
+class SeriesWord(BaseModel):
+    name: str = Field(description="Logged series name; the SI unit is in the name.")
+    quantity: str = Field(description="What it measures (pressure, flow, angle, …).")
+
+
+class PresetOut(BaseModel):
+    key: str
+    label: str
+    config: dict[str, Any] = Field(description="Run-config fields merged over the defaults.")
+
+
+class VocabularyOut(BaseModel):
+    """The words the dashboard shows, defined once in :mod:`progvalve.vocabulary`."""
+
+    modes: list[ModeWord]
+    valves: list[ValveWord]
+    series: list[SeriesWord]
+    field_units: dict[str, str] = Field(description="Unit of each gain and adaptation rate.")
+    presets: list[PresetOut]
+    fig3_valves: list[dict[str, float]] = Field(description="The paper's Fig. 3 valve errors.")
+
+
+class ThetaTruth(BaseModel):
+    theta1: float
+    theta2: float
+    theta3: float | None = Field(description="m³/s; null when the true valves vary it.")
+    theta4: float | None = Field(description="m³/s; null when the true valves vary it.")
+
+
+class ReferenceOut(BaseModel):
+    """What the estimates should converge to, and the machine's constant pressures."""
+
+    lo: list[float] = Field(description="θ_min of θ1…θ4 (θ3, θ4 in m³/s).")
+    hi: list[float] = Field(description="θ_max of θ1…θ4.")
+    q_lo: float = Field(description="Lower bound of θ̂_Q (m³/s).")
+    q_hi: float = Field(description="Upper bound of θ̂_Q (m³/s).")
+    true: ThetaTruth
+    p_supply_pa: float
+    p_tank_pa: float
+    p0_pa: float = Field(description="Set-point of the off-side chamber pressure.")
+
+
+class LiveSeriesOut(BaseModel):
+    """The rows a running run's live stream has carried, as columns (SI units)."""
+
+    id: str
+    length: int
+    fields: list[str]
+    columns: dict[str, list[float | None]]
+
 
 router = APIRouter(include_in_schema=False)
 api_router = APIRouter(prefix="/runs", tags=["runs"])
@@ -160,10 +224,11 @@ async def run_live(
 
 @vocabulary_router.get(
     "/vocabulary",
+    response_model=VocabularyOut,
     summary="Mode names, valve labels, series quantities, units of gains and rates, presets",
 )
-async def get_vocabulary() -> dict[str, Any]:
-    return vocabulary()
+async def get_vocabulary() -> VocabularyOut:
+    return VocabularyOut.model_validate(vocabulary())
 
 
 def _config_of(run: RunRecord) -> RunConfig:
@@ -173,6 +238,7 @@ def _config_of(run: RunRecord) -> RunConfig:
 
 @api_router.get(
     "/{run_id}/reference",
+    response_model=ReferenceOut,
     responses=responses(404),
     summary="Bounds of θ̂, the true θ and the machine's pressures, from the run's config",
     description=(
@@ -182,13 +248,13 @@ def _config_of(run: RunRecord) -> RunConfig:
         "pressures and the off-side set-point. Known before the run starts."
     ),
 )
-async def get_reference(run: Annotated[RunRecord, Depends(existing_run)]) -> dict[str, Any]:
-    out: dict[str, Any] = finite(theta_reference(_config_of(run)))
-    return out
+async def get_reference(run: Annotated[RunRecord, Depends(existing_run)]) -> ReferenceOut:
+    return ReferenceOut.model_validate(finite(theta_reference(_config_of(run))))
 
 
 @api_router.get(
     "/{run_id}/live/series",
+    response_model=LiveSeriesOut,
     responses=responses(404, 409),
     summary="The rows the live stream of a running run has carried so far",
     description=(
@@ -199,7 +265,7 @@ async def get_reference(run: Annotated[RunRecord, Depends(existing_run)]) -> dic
 )
 async def get_live_series(
     run: Annotated[RunRecord, Depends(existing_run)], hub: HubDep
-) -> dict[str, Any]:
+) -> LiveSeriesOut:
     if run.finished:
         raise ConflictError(f"run {run.id!r} is {run.status}; read its stored series")
     rows = hub.rows(run.id) if isinstance(hub, LiveHistoryHub) else []
@@ -208,7 +274,7 @@ async def get_live_series(
         name: [float(v) if np.isfinite(v) else None for v in values[:, j]]
         for j, name in enumerate(SERIES_NAMES)
     }
-    return {"id": run.id, "length": len(rows), "fields": list(SERIES_NAMES), "columns": columns}
+    return LiveSeriesOut(id=run.id, length=len(rows), fields=list(SERIES_NAMES), columns=columns)
 
 
 @api_router.get(
