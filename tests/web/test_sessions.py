@@ -273,3 +273,20 @@ def test_units_apply_to_every_panel(page: Any, server: Server) -> None:
     time.sleep(0.1)
     page.click('nav.tabs button[data-tab="run"]')
     expect(page.locator('[data-field="trajectory.q_start_rad"]')).to_have_value("-17.188734")
+
+
+def test_a_psi_map_shows_its_own_units(page: Any, tmp_path: Path) -> None:
+    from tests.server.conftest import psi_gpm_csv
+
+    csv = tmp_path / "vendor-psi.csv"
+    csv.write_bytes(psi_gpm_csv())
+    page.select_option("#unit-pressure", "psi")
+    page.select_option("#unit-flow", "gpm")
+    page.click('nav.tabs button[data-tab="flowmaps"]')
+    page.set_input_files("#fm-file", str(csv))
+    page.click("#fm-upload")
+    expect(page.locator("#fm-file-name")).to_contain_text("stored", timeout=15_000)
+    expect(page.locator("#fm-info .fm-original")).to_contain_text("command_pct, dp_psi, q_gpm")
+    first_dp = float(psi_gpm_csv().decode().splitlines()[2].split(",")[1])
+    expect(page.locator("#fm-plot .u-legend")).to_contain_text(f"ΔP {first_dp:.4g} psi")
+    assert page.evaluate("window.pv.plots['flowmap.family'].axes[1].label") == "Q (gpm)"
