@@ -351,6 +351,11 @@ async function loadStored(run) {
   showCards(run);
   showConvergence();
   setNote(run.status === "done" ? `${cols.t_s.length} samples shown` : `run ${run.status}`);
+  if (run.status === "cancelled") {
+    $("#rv-cancelled", root).textContent = cols.t_s.length
+      ? `This run was cancelled at t = ${fmt(cols.t_s.at(-1), 3)} s; its series up to then are shown.`
+      : "This run was cancelled before it logged anything.";
+  }
 }
 
 export function currentRun() {
