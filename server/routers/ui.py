@@ -6,9 +6,9 @@
   comes from a CDN: the page works offline.
 * ``GET /api/runs/{id}/live`` is the dashboard's live stream, a superset of
   ``/api/runs/{id}/events``: the same ``status``, ``progress`` and ``end`` events, and each
-  ``progress`` event also carries ``row``, every logged series of SPEC §6 (plus ``z1``…``z3``)
-  at that instant, in SI units. The run view plots these rows while the run runs and swaps in
-  the stored series (``GET /api/runs/{id}/series?every=…``) when it ends.
+  ``progress`` event also carries ``row``, every logged series (``progvalve.SERIES_NAMES``,
+  with ``z1``…``z3``) at that instant, in SI units. The run view plots these rows while the
+  run runs and swaps in the stored series (``GET /api/runs/{id}/series?every=…``) when it ends.
 * ``GET /api/runs/{id}/live/series`` is what a running run's live stream has carried so far
   (kept by :class:`LiveHistoryHub`), so a page opened or reloaded mid-run draws the whole run
   before it follows ``/live``.
@@ -201,9 +201,9 @@ async def existing_run(run_id: str, repo: RepoDep) -> RunRecord:
     summary="Live stream with every logged series (Server-Sent Events)",
     description=(
         "The events of `GET /api/runs/{id}/events` (`status`, `progress`, `end`); each "
-        "`progress` event also holds `row`: every logged series (SPEC §6 names, SI units, "
-        "plus z1, z2, z3) at that instant, or null. About 50 events per second of wall time "
-        "while the run runs; the stored series are complete once `end` has come."
+        "`progress` event also holds `row`: every logged series (the names of "
+        "`/api/vocabulary`, SI units) at that instant, or null. About 50 events per second "
+        "of wall time while the run runs; the stored series are complete once `end` has come."
     ),
 )
 async def run_live(
