@@ -81,6 +81,13 @@ MIGRATIONS: tuple[str, ...] = (
     """
     ALTER TABLE series ADD COLUMN fields_json TEXT  -- ["t_s", ...], or NULL: read the data
     """,
+    # 4: names of runs and batches; catalogue maps apart from calibrated ones
+    """
+    ALTER TABLE runs ADD COLUMN name TEXT;
+    ALTER TABLE runs ADD COLUMN label TEXT;
+    ALTER TABLE batches ADD COLUMN name TEXT;
+    ALTER TABLE flowmaps ADD COLUMN kind TEXT NOT NULL DEFAULT 'catalogue';
+    """,
 )
 """Migration ``i`` (0-based) brings the schema from version ``i`` to ``i + 1``."""
 

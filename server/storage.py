@@ -30,6 +30,7 @@ from typing import Any, BinaryIO, Literal, Protocol
 from server import db
 from server.exceptions import ConflictError, NotFoundError, StorageError
 
+FlowMapKind = Literal["catalogue", "calibrated"]
 RunStatus = Literal["queued", "running", "done", "failed", "cancelled"]
 RUN_STATUSES: tuple[RunStatus, ...] = ("queued", "running", "done", "failed", "cancelled")
 ACTIVE_STATUSES: tuple[RunStatus, ...] = ("queued", "running")
@@ -56,6 +57,9 @@ class FlowMapRecord:
     comments: tuple[str, ...]
     max_current_ma: float | None
     grid: dict[str, Any]
+    kind: FlowMapKind = "catalogue"
+    """``catalogue``: a manufacturer's map (uploaded or shipped); ``calibrated``: estimated
+    from logged runs by a calibration."""
 
 
 @dataclass(frozen=True)
@@ -79,6 +83,10 @@ class RunRecord:
     batch_id: str | None = None
     batch_index: int | None = None
     swept: dict[str, Any] | None = None
+    name: str | None = None
+    """The name given to the run when it was created, if any."""
+    label: str | None = None
+    """Default label composed at creation (controller, payload, map, valves, ...)."""
 
     @property
     def finished(self) -> bool:
@@ -95,6 +103,7 @@ class BatchRecord:
     sweep: tuple[tuple[str, tuple[Any, ...]], ...]
     n_runs: int
     created_at: str
+    name: str | None = None
 
 
 @dataclass(frozen=True)
@@ -250,11 +259,11 @@ def _is_storage_failure(exc: BaseException) -> bool:
 _RUN_COLUMNS = (
     "id, status, progress, config_json, metrics_json, error, created_at, started_at, "
     "finished_at, wall_s, flowmap_id, flowmap_sha256, progvalve_version, seed, batch_id, "
-    "batch_index, swept_json"
+    "batch_index, swept_json, name, label"
 )
 _FLOWMAP_COLUMNS = (
     "id, name, sha256, source, length(csv) AS size_bytes, grid_json, warnings_json, "
-    "comments_json, max_current_ma, created_at"
+    "comments_json, max_current_ma, created_at, kind"
 )
 
 
@@ -358,7 +367,8 @@ class SqliteRepository:
         with self._tx() as c:
             c.execute(
                 "INSERT INTO flowmaps (id, name, sha256, source, csv, grid_json, warnings_json, "
-                "comments_json, max_current_ma, created_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "comments_json, max_current_ma, created_at, kind) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     rec.id,
                     rec.name,
@@ -370,6 +380,7 @@ class SqliteRepository:
                     json.dumps(list(rec.comments)),
                     rec.max_current_ma,
                     rec.created_at,
+                    rec.kind,
                 ),
             )
 
@@ -422,18 +433,19 @@ class SqliteRepository:
                     raise NotFoundError("flow map", fm)
             if batch is not None:
                 c.execute(
-                    "INSERT INTO batches (id, base_json, sweep_json, n_runs, created_at) "
-                    "VALUES (?, ?, ?, ?, ?)",
+                    "INSERT INTO batches (id, base_json, sweep_json, n_runs, created_at, name) "
+                    "VALUES (?, ?, ?, ?, ?, ?)",
                     (
                         batch.id,
                         json.dumps(batch.base),
                         json.dumps([[p, list(v)] for p, v in batch.sweep]),
                         batch.n_runs,
                         batch.created_at,
+                        batch.name,
                     ),
                 )
             c.executemany(
-                f"INSERT INTO runs ({_RUN_COLUMNS}) VALUES ({', '.join('?' * 17)})",
+                f"INSERT INTO runs ({_RUN_COLUMNS}) VALUES ({', '.join('?' * 19)})",
                 [
                     (
                         r.id,
@@ -453,6 +465,8 @@ class SqliteRepository:
                         r.batch_id,
                         r.batch_index,
                         None if r.swept is None else json.dumps(r.swept),
+                        r.name,
+                        r.label,
                     )
                     for r in runs
                 ],
@@ -690,6 +704,7 @@ def _flowmap(r: sqlite3.Row) -> FlowMapRecord:
         comments=tuple(json.loads(r["comments_json"])),
         max_current_ma=r["max_current_ma"],
         grid=json.loads(r["grid_json"]),
+        kind=r["kind"],
     )
 
 
@@ -712,6 +727,8 @@ def _run(r: sqlite3.Row) -> RunRecord:
         batch_id=r["batch_id"],
         batch_index=r["batch_index"],
         swept=None if r["swept_json"] is None else json.loads(r["swept_json"]),
+        name=r["name"],
+        label=r["label"],
     )
 
 
@@ -723,4 +740,5 @@ def _batch(r: sqlite3.Row) -> BatchRecord:
         sweep=sweep,
         n_runs=int(r["n_runs"]),
         created_at=r["created_at"],
+        name=r["name"],
     )

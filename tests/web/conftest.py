@@ -9,11 +9,9 @@ if any of them left this machine. Each test leaves a screenshot in ``tests/web/a
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
-import socket
-import subprocess
-import sys
 import time
 import urllib.parse
 from collections.abc import Iterator
@@ -23,6 +21,8 @@ from typing import Any
 
 import httpx
 import pytest
+
+from tests.server.serverproc import running_server, server_env
 
 REPO = Path(__file__).resolve().parents[2]
 ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
@@ -41,13 +41,6 @@ LOCAL_HOSTS = frozenset({"127.0.0.1", "localhost"})
 LOCAL_SCHEMES = frozenset({"data", "blob", "about"})
 FINISHED = ("done", "failed", "cancelled")
 VIEWPORT = {"width": 1600, "height": 1000}
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 @dataclass
@@ -75,54 +68,16 @@ class Server:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
-    """``python -m progvalve.cli serve`` on a free port and a fresh data dir."""
+    """``progvalve serve`` on a free port and a fresh data dir, with the 3D scene, 2 workers."""
     data_dir = tmp_path_factory.mktemp("web-store")
-    port = free_port()
-    env = {**os.environ, "PROGVALVE_WORKERS": "2", "PYTHONPATH": str(REPO)}
     log_path = data_dir / "server.log"
-    with log_path.open("w") as log:
-        proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "progvalve.cli",
-                "serve",
-                "--host",
-                "127.0.0.1",
-                "--port",
-                str(port),
-                "--data-dir",
-                str(data_dir),
-            ],
-            cwd=REPO,
-            env=env,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-        )
-    url = f"http://127.0.0.1:{port}"
-    api = httpx.Client(base_url=url, timeout=10.0)
-    try:
-        deadline = time.monotonic() + 60.0
-        while True:
-            if proc.poll() is not None:
-                pytest.fail(f"progvalve serve exited ({proc.returncode}):\n{log_path.read_text()}")
-            try:
-                if api.get("/api/health").status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if time.monotonic() > deadline:
-                pytest.fail(f"progvalve serve did not start:\n{log_path.read_text()}")
-            time.sleep(0.1)
-        yield Server(url, api, log_path)
-    finally:
-        api.close()
-        proc.terminate()
+    env = server_env(PROGVALVE_SCENE="true", PROGVALVE_WORKERS="2")
+    with running_server(data_dir, log_path, env=env) as proc:
+        api = httpx.Client(base_url=proc.url, timeout=10.0)
         try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
+            yield Server(proc.url, api, log_path)
+        finally:
+            api.close()
 
 
 @pytest.fixture(scope="session")
@@ -168,9 +123,20 @@ SCENE_STUB = (
 
 
 def _open_dashboard(
-    browser: Any, server: Server, request: pytest.FixtureRequest, *, real_scene: bool
+    browser: Any,
+    server: Server,
+    request: pytest.FixtureRequest,
+    *,
+    real_scene: bool,
+    viewport: dict[str, int] | None = None,
+    context: Any = None,
+    shot: str | None = None,
 ) -> Iterator[Any]:
-    context = browser.new_context(viewport=VIEWPORT, base_url=server.url)
+    own_context = context is None
+    if context is None:
+        context = browser.new_context(
+            viewport=viewport or VIEWPORT, base_url=server.url, accept_downloads=True
+        )
     if not real_scene:
         # viser's client takes ~10 s of CPU to start under software WebGL, and a same-origin
         # iframe shares the page's main thread: tests that do not look at the scene get a stub
@@ -179,6 +145,8 @@ def _open_dashboard(
             lambda route: route.fulfill(body=SCENE_STUB, content_type="text/html"),
         )
     pg = context.new_page()
+    if not own_context and viewport is not None:
+        pg.set_viewport_size(viewport)
     log = RequestLog()
     pg.on("request", lambda r: log.urls.append(r.url))
     pg.on("websocket", lambda ws: log.urls.append(ws.url))
@@ -190,11 +158,20 @@ def _open_dashboard(
         yield pg
     finally:
         ARTIFACTS.mkdir(exist_ok=True)
-        pg.screenshot(path=str(ARTIFACTS / f"{request.node.name}.png"), full_page=True)
-        context.close()
+        pg.screenshot(path=str(ARTIFACTS / f"{shot or request.node.name}.png"), full_page=True)
+        if own_context:
+            context.close()
+        else:
+            pg.close()
     assert log.urls, "the request log is empty"
     assert log.external() == [], f"requests left 127.0.0.1: {log.external()}"
     assert log.page_errors == [], f"errors in the page: {log.page_errors}"
+
+
+open_dashboard = contextlib.contextmanager(_open_dashboard)
+"""``with open_dashboard(browser, server, request, real_scene=False, viewport=...) as page``:
+a dashboard tab at a given size (or in a given context), checked and screenshotted like
+``page``."""
 
 
 @pytest.fixture

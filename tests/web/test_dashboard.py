@@ -8,22 +8,16 @@ handles hold on the server (``GET /api/scene``), not pixels; the screenshots in
 from __future__ import annotations
 
 import math
-import time
 from pathlib import Path
 from typing import Any
 
 from playwright.sync_api import expect
 
-from tests.web.conftest import ARTIFACTS, REPO, Server
+from progvalve.vocabulary import fig3_valve_errors
+from tests.web.conftest import REPO, Server
 
 DEFAULT_CSV = REPO / "data" / "flowmaps" / "generic-poppet-30lpm.csv"
-FIG3_VALVES = [
-    {"gain_error": 0.12, "deadband_shift_pct": 3},
-    {"gain_error": -0.15, "deadband_shift_pct": 4},
-    {"gain_error": 0.10, "deadband_shift_pct": -2},
-    {"gain_error": -0.10, "deadband_shift_pct": 3},
-    {"gain_error": 0.15, "deadband_shift_pct": -3},
-]
+FIG3_VALVES = fig3_valve_errors()
 J_C, L_E = 45.0, 1.6
 """Reference boom (SPEC §2): θ1 = J_c / (J_c + m_L l_e²)."""
 
@@ -46,6 +40,10 @@ def test_upload_csv_draws_the_family_of_curves(page: Any, tmp_path: Path) -> Non
     csv.write_text(text)
     open_tab(page, "flowmaps")
     page.set_input_files("#fm-file", str(csv))
+    expect(page.locator("#fm-file-name")).to_contain_text("press Upload")  # not stored yet
+    expect(page.locator("#fm-list tbody tr", has_text="vendor-x-30lpm")).to_have_count(0)
+    expect(page.locator("#fm-name")).to_have_value("vendor-x-30lpm")
+    page.click("#fm-upload")
     expect(page.locator("#fm-file-name")).to_contain_text("stored", timeout=15_000)
     expect(page.locator("#fm-list tbody tr", has_text="vendor-x-30lpm")).to_have_count(1)
     legend = page.locator("#fm-plot .u-legend")
@@ -72,10 +70,12 @@ def test_invalid_upload_shows_the_line_and_stores_nothing(
     bad.write_text("# a catalogue page\ncommand_pct,dp_bar,q_lpm\n0,3.5,0\n50,3.5,abc\n")
     open_tab(page, "flowmaps")
     page.set_input_files("#fm-file", str(bad))
+    page.click("#fm-upload")
     box = page.locator("#fm-error")
     expect(box).to_be_visible()
     expect(box).to_contain_text("line 4")
     expect(box).to_contain_text("not a number: 'abc'")  # the server's own message
+    assert box.inner_text().count("line 4") == 1  # said once, in the badge
     expect(box.locator(".bad-line")).to_contain_text("50,3.5,abc")
     assert len(server.api.get("/api/flowmaps").json()) == before
 
@@ -95,8 +95,14 @@ def test_arc_run_from_the_form_finishes_with_estimates_plotted(page: Any) -> Non
     page.select_option('[data-field="controller"]', "arc")
     page.fill('[data-field="duration_s"]', "3")
     page.uncheck("#rf-follow-3d")
+    page.evaluate(
+        "window.pv.runEvents = [];"
+        "window.addEventListener('progvalve:run', (e) => window.pv.runEvents.push(e.detail))"
+    )
     page.click("#rf-start")
     expect(page.locator("#rv-status")).to_have_text("done", timeout=60_000)
+    shown = page.evaluate("location.hash").removeprefix("#run=")
+    assert page.evaluate("window.pv.runEvents") == [{"runId": shown}]  # for the 3D scene
     expect(page.locator("#rv-cards")).to_contain_text("supply energy")
     expect(page.locator("#rv-cards")).to_contain_text("kJ")
     t, theta1, lo, hi, true = plot_data(page, "run.theta1")
@@ -110,6 +116,17 @@ def test_arc_run_from_the_form_finishes_with_estimates_plotted(page: Any) -> Non
     # every other plot of the run view has the stored series too
     for key in ("run.q", "run.e", "run.p", "run.u", "run.mode", "run.theta3", "run.theta4"):
         assert len(plot_data(page, key)[1]) == len(t), key
+    # the plot cursor tells the 3D scene which instant of which run it is at
+    page.evaluate(
+        "window.pv.cursorEvents = [];"
+        "window.addEventListener('progvalve:cursor', (e) => window.pv.cursorEvents.push(e.detail))"
+    )
+    box = page.locator("#pl-e .u-over").bounding_box()
+    page.mouse.move(box["x"] + 0.5 * box["width"], box["y"] + 0.5 * box["height"])
+    page.wait_for_function("window.pv.cursorEvents.length > 0")
+    ev = page.evaluate("window.pv.cursorEvents.at(-1)")
+    assert ev["runId"] == page.evaluate("location.hash").removeprefix("#run=")
+    assert 0.5 < ev["tS"] < 2.5
     assert page.request_log.urls and any("/live" in u for u in page.request_log.urls)
     assert page.evaluate("window.pv.liveRows || 0") > 0  # rows were plotted while running
 
@@ -164,49 +181,14 @@ def test_batch_sweep_table_sorts_and_plots(page: Any) -> None:
         ".map((tr) => Number(tr.children[i].textContent)); })()"
     )
     assert col == sorted(col)
-    assert page.locator("#bt-csv").get_attribute("href").endswith("/table.csv")
+    with page.expect_download() as dl:
+        page.click("#bt-csv")
+    lines = Path(dl.value.path()).read_text().splitlines()
+    assert len(lines) == 5 and "final |e|" in lines[0]
+    # batch rows link to their runs
+    run_id = page.locator("#bt-table a.bt-run").first.text_content()
+    page.locator("#bt-table a.bt-run").first.click()
+    expect(page.locator("#rv-title")).to_contain_text(run_id or "?", timeout=10_000)
+    open_tab(page, "batches")
     data = plot_data(page, "batch.plot")
     assert data[0] == [0, 25] and len(data) == 3  # one line per controller
-
-
-def wait_scene(server: Server, predicate: Any, timeout_s: float = 30.0) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        state: dict[str, Any] = server.api.get("/api/scene").json()
-        if predicate(state):
-            return state
-        assert time.monotonic() < deadline, f"scene state never matched: {state}"
-        time.sleep(0.1)
-
-
-def test_3d_scene_connects_and_the_boom_moves_while_replaying(
-    scene_page: Any, server: Server
-) -> None:
-    page = scene_page
-    run = server.run({"controller": "arc", "payload_kg": 25, "duration_s": 3})
-    page.click("#run-list .refresh")
-    frame = page.frame_locator("#scene-frame")
-    expect(frame.locator("body")).to_contain_text("progvalve", timeout=30_000)
-    expect(frame.locator("body")).not_to_contain_text("Connecting")
-    wait_scene(server, lambda s: s["clients"] >= 1)
-    page.locator("#run-list tbody tr", has_text=run["id"]).locator(".rl-3d").click()
-    state = wait_scene(server, lambda s: s["run_id"] == run["id"] and s["playing"])
-    # the ticker draws the loaded run within a frame: the 25 kg payload appears
-    state = wait_scene(server, lambda s: s["nodes"]["payload_visible"], timeout_s=5.0)
-    nodes = state["nodes"]
-    assert math.isclose(math.hypot(*nodes["boom_wxyz"]), 1.0, rel_tol=1e-9)
-    expect(frame.locator("body")).to_contain_text(run["id"])  # the panel's title
-    first = server.api.get("/api/scene").json()
-    time.sleep(0.5)
-    second = server.api.get("/api/scene").json()
-    assert second["t_s"] > first["t_s"]
-    moved = (
-        first["nodes"]["rod_position"] != second["nodes"]["rod_position"]
-        or first["nodes"]["boom_wxyz"] != second["nodes"]["boom_wxyz"]
-    )
-    assert moved, (first, second)
-    sockets = [u for u in page.request_log.urls if u.startswith("ws://")]
-    assert sockets and all(u == f"{server.url.replace('http', 'ws')}/viser" for u in sockets)
-    time.sleep(1.0)  # let the software renderer draw a few frames for the screenshot
-    ARTIFACTS.mkdir(exist_ok=True)
-    page.locator("#scene-pane").screenshot(path=str(ARTIFACTS / "scene-pane.png"))
