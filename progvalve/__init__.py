@@ -15,7 +15,7 @@ from progvalve.flowmap import FlowMap, load_default_flowmap, parse_flowmap_csv
 from progvalve.modes import Mode
 from progvalve.sim import SERIES_NAMES, SimResult, simulate
 from progvalve.trajectory import Trajectory, TrajectoryParams
-from progvalve.valves import ValveError
+from progvalve.valves import ValveDeviation
 
 __version__ = "0.1.0"
 
@@ -35,7 +35,7 @@ __all__ = [
     "Trajectory",
     "TrajectoryParams",
     "Uncertainty",
-    "ValveError",
+    "ValveDeviation",
     "__version__",
     "load_default_flowmap",
     "parse_flowmap_csv",

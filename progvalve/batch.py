@@ -56,7 +56,7 @@ from progvalve.config import RunConfig
 from progvalve.errors import ConfigError
 from progvalve.flowmap import FlowMap, load_default_flowmap
 from progvalve.sim import Engine, simulate
-from progvalve.valves import N_VALVES, ValveError
+from progvalve.valves import N_VALVES, ValveDeviation
 
 __all__ = [
     "SCHEDULER_ENV",
@@ -362,7 +362,7 @@ def monte_carlo_configs(
     out = []
     for k in range(n):
         valves = tuple(
-            ValveError(
+            ValveDeviation(
                 gain_error=float(gains[k, i]),
                 deadband_shift_pct=float(shifts[k, i]),
                 hysteresis_pct=v.hysteresis_pct,

@@ -7,17 +7,24 @@ paper, eq. (1)-(3):
     V1/β_e · Ṗ1 = −A1 ∂x/∂q q̇ + Q1,    Q1 = Qv2 − Qv1 − Qv3
     V2/β_e · Ṗ2 =  A2 ∂x/∂q q̇ − Q2,    Q2 = −Qv3 − Qv4 + Qv5
 
-State vector ``(q_rad, qdot_rad_s, p1_pa, p2_pa)``. All functions are pure and scalar (they run
-in the inner loop of the reference simulation); a batched or compiled kernel can reuse the same
-formulas.
+Each equation is one kernel (:mod:`progvalve.jit`) on the machine's record (``b``, a
+:func:`~progvalve.records.to_record` of :class:`BoomParams`, see :attr:`BoomParams.record`); the
+functions without a ``_`` suffix of the same names below are their entry points for Python
+callers, which take the dataclass itself.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
 
 from progvalve.errors import ConfigError
+from progvalve.jit import kernel
+from progvalve.records import to_record
 
 G_M_S2 = 9.81
 """Standard gravity used throughout (m/s²)."""
@@ -88,13 +95,18 @@ class BoomParams:
         ):
             if getattr(self, name) <= 0.0:
                 raise ConfigError(f"boom.{name}", f"must be > 0, got {getattr(self, name)!r}")
+        object.__setattr__(self, "_record", to_record(self))
 
-    # -- kinematics (SPEC §2) --------------------------------------------------------------
+    @property
+    def record(self) -> Any:
+        """The parameters as the kernels take them (:mod:`progvalve.records`)."""
+        return self.__dict__["_record"]
+
+    # -- kinematics (docs/model/boom.md) --------------------------------------------------------------
 
     def pin_length_m(self, q_rad: float) -> float:
         """Cylinder pin-to-pin length x(q) = √(a² + b² − 2ab cos θ), θ = q + α0."""
-        th = q_rad + self.alpha0_rad
-        return math.sqrt(self.a_m**2 + self.b_m**2 - 2.0 * self.a_m * self.b_m * math.cos(th))
+        return kinematics(self, q_rad).x_m
 
     def q_from_piston_m(self, s_m: float) -> float:
         """Joint angle at piston position s (inverse kinematics, θ in (0, π))."""
@@ -129,69 +141,79 @@ class Kinematics:
     """Rod-chamber volume V2 = Vh2 + A2 (L_s − s)."""
 
 
-def kinematics(p: BoomParams, q_rad: float) -> Kinematics:
-    """Kinematics of SPEC §2 at ``q_rad``; the piston position is clipped to the stroke."""
-    th = q_rad + p.alpha0_rad
-    ab = p.a_m * p.b_m
-    x = math.sqrt(p.a_m**2 + p.b_m**2 - 2.0 * ab * math.cos(th))
+# -- kernels ----------------------------------------------------------------------------------
+
+
+@kernel
+def kinematics_(b: Any, q_rad: float) -> tuple[float, float, float, float, float]:
+    """(x, ∂x/∂q, ∂²x/∂q², V1, V2) at ``q_rad``; the piston position is clipped to the stroke.
+
+    x(q) = √(a² + b² − 2ab cos θ), θ = q + α0 (docs/model/boom.md, §Kinematics).
+    """
+    th = q_rad + b.alpha0_rad
+    ab = b.a_m * b.b_m
+    x = math.sqrt(b.a_m**2 + b.b_m**2 - 2.0 * ab * math.cos(th))
     dxdq = ab * math.sin(th) / x
     d2xdq2 = ab * math.cos(th) / x - dxdq * dxdq / x
-    s = min(max(x - p.x_min_m, 0.0), p.stroke_m)
-    return Kinematics(
-        x_m=x,
-        dxdq_m=dxdq,
-        d2xdq2_m=d2xdq2,
-        v1_m3=p.vh1_m3 + p.a1_m2 * s,
-        v2_m3=p.vh2_m3 + p.a2_m2 * (p.stroke_m - s),
-    )
+    s = min(max(x - b.x_min_m, 0.0), b.stroke_m)
+    return x, dxdq, d2xdq2, b.vh1_m3 + b.a1_m2 * s, b.vh2_m3 + b.a2_m2 * (b.stroke_m - s)
 
 
-def arm_gravity_nm(p: BoomParams, q_rad: float) -> float:
-    """G_c(q) = m g r cos(q − phase): gravity torque of the arm without payload (SPEC §2)."""
-    return p.g_c_mass_kg * G_M_S2 * p.g_c_arm_m * math.cos(q_rad - p.g_c_phase_rad)
+@kernel
+def arm_gravity_nm_(b: Any, q_rad: float) -> float:
+    """G_c(q) = m g r cos(q − phase): gravity torque of the arm without payload."""
+    return b.g_c_mass_kg * G_M_S2 * b.g_c_arm_m * math.cos(q_rad - b.g_c_phase_rad)
 
 
-def arm_gravity_dq(p: BoomParams, q_rad: float) -> float:
+@kernel
+def arm_gravity_dq_(b: Any, q_rad: float) -> float:
     """∂G_c/∂q."""
-    return -p.g_c_mass_kg * G_M_S2 * p.g_c_arm_m * math.sin(q_rad - p.g_c_phase_rad)
+    return -b.g_c_mass_kg * G_M_S2 * b.g_c_arm_m * math.sin(q_rad - b.g_c_phase_rad)
 
 
-def payload_arm_m(p: BoomParams, q_rad: float) -> float:
-    """Payload gravity arm l_g(q) = l_e cos(q − 0.5) (SPEC §2)."""
-    return p.l_e_m * math.cos(q_rad - p.l_g_phase_rad)
+@kernel
+def payload_arm_m_(b: Any, q_rad: float) -> float:
+    """Payload gravity arm l_g(q) = l_e cos(q − phase)."""
+    return b.l_e_m * math.cos(q_rad - b.l_g_phase_rad)
 
 
-def payload_arm_dq(p: BoomParams, q_rad: float) -> float:
+@kernel
+def payload_arm_dq_(b: Any, q_rad: float) -> float:
     """∂l_g/∂q."""
-    return -p.l_e_m * math.sin(q_rad - p.l_g_phase_rad)
+    return -b.l_e_m * math.sin(q_rad - b.l_g_phase_rad)
 
 
-def valve_pressure_drops(
-    p: BoomParams, p1_pa: float, p2_pa: float
-) -> tuple[float, float, float, float, float]:
-    """Signed pressure drops across valves 1..5 in their nominal flow direction (SPEC §2).
+@kernel
+def inertia_kg_m2(b: Any, payload_kg: float) -> float:
+    """J_c + m_L l_e², the inertia of eq. (1) about the boom pivot."""
+    return b.j_c_kg_m2 + payload_kg * b.l_e_m**2
+
+
+@kernel
+def valve_pressure_drops_(b: Any, p1_pa: Any, p2_pa: Any) -> tuple[Any, Any, Any, Any, Any]:
+    """Signed pressure drops across valves 1..5 in their nominal flow direction.
 
     1 head→tank (P1 − P_r), 2 supply→head (P_s − P1), 3 head→rod (P1 − P2),
-    4 supply→rod (P_s − P2), 5 rod→tank (P2 − P_r).
+    4 supply→rod (P_s − P2), 5 rod→tank (P2 − P_r). Scalars or arrays.
     """
     return (
-        p1_pa - p.p_tank_pa,
-        p.p_supply_pa - p1_pa,
+        p1_pa - b.p_tank_pa,
+        b.p_supply_pa - p1_pa,
         p1_pa - p2_pa,
-        p.p_supply_pa - p2_pa,
-        p2_pa - p.p_tank_pa,
+        b.p_supply_pa - p2_pa,
+        p2_pa - b.p_tank_pa,
     )
 
 
-def chamber_flows(
-    qv: tuple[float, float, float, float, float] | list[float],
-) -> tuple[float, float]:
+@kernel
+def chamber_flows(qv: NDArray[np.float64]) -> tuple[float, float]:
     """Q1 = Qv2 − Qv1 − Qv3 (into the head) and Q2 = −Qv3 − Qv4 + Qv5 (out of the rod), eq. (3)."""
     return qv[1] - qv[0] - qv[2], -qv[2] - qv[3] + qv[4]
 
 
+@kernel
 def boom_derivative(
-    p: BoomParams,
+    b: Any,
     payload_kg: float,
     q_rad: float,
     qdot_rad_s: float,
@@ -203,21 +225,58 @@ def boom_derivative(
 ) -> tuple[float, float, float, float]:
     """Time derivative of ``(q, q̇, P1, P2)`` for given chamber flows, paper eq. (1)-(2).
 
-    The end stops and the cavitation clamp act as constraints: at a stop the motion into the
-    stop is held at zero, and a pressure at 0 Pa cannot fall further (SPEC §2).
+    The cavitation clamp acts as a constraint: a pressure at 0 Pa cannot fall further
+    (docs/model/boom.md, §Constraints).
     """
-    k = kinematics(p, q_rad)
-    p_l = p1_pa * p.a1_m2 - p2_pa * p.a2_m2
-    inertia = p.j_c_kg_m2 + payload_kg * p.l_e_m**2
+    _, dxdq, _, v1, v2 = kinematics_(b, q_rad)
+    p_l = p1_pa * b.a1_m2 - p2_pa * b.a2_m2
     torque = (
-        k.dxdq_m * p_l
-        - arm_gravity_nm(p, q_rad)
-        - payload_kg * G_M_S2 * payload_arm_m(p, q_rad)
-        - p.d_f_nms_rad * qdot_rad_s
+        dxdq * p_l
+        - arm_gravity_nm_(b, q_rad)
+        - payload_kg * G_M_S2 * payload_arm_m_(b, q_rad)
+        - b.d_f_nms_rad * qdot_rad_s
         + torque_nm
     )
-    qddot = torque / inertia
-    xdot = k.dxdq_m * qdot_rad_s
-    dp1 = p.beta_e_pa / k.v1_m3 * (-p.a1_m2 * xdot + q1_m3_s)
-    dp2 = p.beta_e_pa / k.v2_m3 * (p.a2_m2 * xdot - q2_m3_s)
+    qddot = torque / inertia_kg_m2(b, payload_kg)
+    xdot = dxdq * qdot_rad_s
+    dp1 = b.beta_e_pa / v1 * (-b.a1_m2 * xdot + q1_m3_s)
+    dp2 = b.beta_e_pa / v2 * (b.a2_m2 * xdot - q2_m3_s)
+    # cavitation clamp: a pressure at 0 cannot fall further
+    if not (p1_pa > 0.0 or dp1 > 0.0):
+        dp1 = 0.0
+    if not (p2_pa > 0.0 or dp2 > 0.0):
+        dp2 = 0.0
     return qdot_rad_s, qddot, dp1, dp2
+
+
+# -- entry points for Python callers (take the dataclass) ---------------------------------
+
+
+def kinematics(p: BoomParams, q_rad: float) -> Kinematics:
+    """:class:`Kinematics` at ``q_rad`` (the kernel :func:`kinematics_`)."""
+    return Kinematics(*(float(v) for v in kinematics_(p.record, float(q_rad))))
+
+
+def arm_gravity_nm(p: BoomParams, q_rad: float) -> float:
+    """G_c(q), N·m (the kernel :func:`arm_gravity_nm_`)."""
+    return float(arm_gravity_nm_(p.record, float(q_rad)))
+
+
+def arm_gravity_dq(p: BoomParams, q_rad: float) -> float:
+    """∂G_c/∂q (the kernel :func:`arm_gravity_dq_`)."""
+    return float(arm_gravity_dq_(p.record, float(q_rad)))
+
+
+def payload_arm_m(p: BoomParams, q_rad: float) -> float:
+    """l_g(q), m (the kernel :func:`payload_arm_m_`)."""
+    return float(payload_arm_m_(p.record, float(q_rad)))
+
+
+def payload_arm_dq(p: BoomParams, q_rad: float) -> float:
+    """∂l_g/∂q (the kernel :func:`payload_arm_dq_`)."""
+    return float(payload_arm_dq_(p.record, float(q_rad)))
+
+
+def valve_pressure_drops(p: BoomParams, p1_pa: Any, p2_pa: Any) -> tuple[Any, ...]:
+    """The five valves' pressure drops (the kernel :func:`valve_pressure_drops_`)."""
+    return tuple(valve_pressure_drops_(p.record, p1_pa, p2_pa))

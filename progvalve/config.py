@@ -19,7 +19,7 @@ from typing import Any, Literal, get_args, get_origin, get_type_hints
 from progvalve.errors import ConfigError
 from progvalve.modes import ModeParams
 from progvalve.trajectory import TrajectoryParams
-from progvalve.valves import N_VALVES, ValveError
+from progvalve.valves import N_VALVES, ValveDeviation
 
 ControllerKind = Literal["arc", "drc", "pid"]
 ModesSetting = Literal["auto", "standard"]
@@ -137,7 +137,7 @@ class RunConfig:
     duration_s: float = 12.0
     flowmap_id: str | None = None
     """Identifier of the catalogue map in a store; the library itself receives the map object."""
-    valves: tuple[ValveError, ...] = field(default_factory=lambda: (ValveError(),) * N_VALVES)
+    valves: tuple[ValveDeviation, ...] = field(default_factory=lambda: (ValveDeviation(),) * N_VALVES)
     gains: Gains = field(default_factory=Gains)
     adaptation: Adaptation = field(default_factory=Adaptation)
     uncertainty: Uncertainty = field(default_factory=Uncertainty)

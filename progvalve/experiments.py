@@ -16,17 +16,17 @@ from typing import Any
 from progvalve.config import ControllerKind, PIDGains, RunConfig
 from progvalve.flowmap import FlowMap
 from progvalve.sim import SimResult, simulate
-from progvalve.valves import ValveError
+from progvalve.valves import ValveDeviation
 
 FIG3_GAIN_ERRORS = (0.12, -0.15, 0.10, -0.10, 0.15)
 FIG3_SHIFTS_PCT = (3.0, 4.0, -2.0, 3.0, -3.0)
 FIG3_PAYLOADS_KG = (0.0, 25.0)
 
 
-def fig3_valves() -> tuple[ValveError, ...]:
+def fig3_valves() -> tuple[ValveDeviation, ...]:
     """True-valve deviations of SPEC §8."""
     return tuple(
-        ValveError(gain_error=g, deadband_shift_pct=s)
+        ValveDeviation(gain_error=g, deadband_shift_pct=s)
         for g, s in zip(FIG3_GAIN_ERRORS, FIG3_SHIFTS_PCT)
     )
 

@@ -1,4 +1,4 @@
-"""Manufacturer flow maps of a cartridge valve: grid, interpolation, inverse and CSV (SPEC §3).
+"""Manufacturer flow maps of a cartridge valve: grid, f_m and its inverse (docs/model/flowmap.md).
 
 A catalogue gives the flow Q through one valve as a family of curves, flow against command u
 at several pressure drops ΔP. :class:`FlowMap` holds that grid in SI units and evaluates the
@@ -12,44 +12,42 @@ interpolated map f_m(ΔP, u) and its inverse u = f_m⁻¹(Q, ΔP):
   g(ΔP) = ΔP/(4√d)·(5 − (ΔP/d)²) for |ΔP| < d = ``dp_reg_pa``, which matches sign(ΔP)·√|ΔP|
   in value and slope at ±d, so f_m is C¹ in ΔP with a finite slope at 0.
 
-So f_m(ΔP, u) = K(|ΔP|, u)·g(ΔP). Every evaluation exists twice: a numpy version that
-broadcasts over arrays, and a scalar version on Python floats for the simulation's inner loop.
-Both perform the same floating-point operations in the same order, so they agree exactly.
+So f_m(ΔP, u) = K(|ΔP|, u)·g(ΔP). Each step is one kernel (:mod:`progvalve.jit`) on a
+:class:`MapBank`, the tables of one or several maps (one row per valve); the plant, the
+controllers and the methods of :class:`FlowMap` all call these kernels. The CSV dialects are
+read by :mod:`progvalve.flowmap_csv`.
 """
 
 from __future__ import annotations
 
-import csv
 import functools
-import itertools
 import math
 import os
-import re
-from bisect import bisect_right
 from dataclasses import dataclass, field
 from importlib import resources
 from importlib.resources.abc import Traversable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from progvalve.errors import FlowMapError
-from progvalve.units import (
-    M3_S_PER_GPM,
-    M3_S_PER_LPM,
-    PA_PER_BAR,
-    PA_PER_MPA,
-    PA_PER_PSI,
-)
+from progvalve.flowmap_csv import read_flowmap_csv
+from progvalve.jit import kernel
+from progvalve.units import M3_S_PER_LPM, PA_PER_BAR
 
 __all__ = [
     "DEFAULT_FLOWMAP_NAME",
     "FlowMap",
+    "MapBank",
+    "command_for_flow",
     "default_flowmap_paths",
+    "flow",
+    "full_open_dp",
     "load_default_flowmap",
     "load_flowmap_csv",
+    "map_bank",
     "parse_flowmap_csv",
 ]
 
@@ -57,11 +55,273 @@ DEFAULT_FLOWMAP_NAME = "generic-poppet-30lpm"
 """Name of the shipped catalogue-style map (synthetic, see its comments)."""
 
 FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+DP_SEARCH_MAX_PA = 4.0e7
+"""Upper end of the full-open pressure-drop search (400 bar)."""
+
+
+class MapBank(NamedTuple):
+    """The tables of n flow maps, row v for valve v, padded to the largest grid.
+
+    ``k[v, i, j]`` is the conductance K = Q/√ΔP of curve i at grid command j, ``dk`` its
+    difference to the next command; ``dc``, ``ddp`` the grid steps (padded with 0).
+    """
+
+    n_u: IntArray
+    n_dp: IntArray
+    c: FloatArray
+    dc: FloatArray
+    dp: FloatArray
+    ddp: FloatArray
+    k: FloatArray
+    dk: FloatArray
+    reg_d: FloatArray
+    reg_c1: FloatArray
+
+
+# -- kernels: f_m and its inverse ----------------------------------------------------------
+
+
+@kernel
+def bisect_right(a: FloatArray, v: int, n: int, x: float) -> int:
+    """Insertion index of ``x`` after equal entries of the ascending ``a[v, :n]``."""
+    lo = 0
+    hi = n
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if x < a[v, mid]:
+            hi = mid
+        else:
+            lo = mid + 1
+    return lo
+
+
+@kernel
+def lerp(a: float, b: float, t: float) -> float:
+    """(1 − t)·a + t·b: the linear interpolation used between commands and between curves."""
+    return (1.0 - t) * a + t * b
+
+
+@kernel
+def command_segment(m: MapBank, v: int, u_pct: float) -> tuple[int, float]:
+    """Command segment j and weight w in [0, 1] of u on valve v's grid (clipped; NaN kept)."""
+    n_u = m.n_u[v]
+    if u_pct <= m.c[v, 0]:
+        return 0, 0.0
+    if u_pct < m.c[v, n_u - 1]:
+        j = bisect_right(m.c, v, n_u, u_pct) - 1
+        return j, (u_pct - m.c[v, j]) / m.dc[v, j]
+    # at or above the last command, or NaN
+    return n_u - 2, 1.0 if u_pct >= m.c[v, n_u - 1] else math.nan
+
+
+@kernel
+def dp_segment(m: MapBank, v: int, a: float) -> tuple[int, float]:
+    """Curve segment i and weight t in [0, 1] of |ΔP| = a (clipped to the curves; NaN → last)."""
+    n_dp = m.n_dp[v]
+    if a <= m.dp[v, 0]:
+        return 0, 0.0
+    if a < m.dp[v, n_dp - 1]:
+        i = bisect_right(m.dp, v, n_dp, a) - 1
+        return i, (a - m.dp[v, i]) / m.ddp[v, i]
+    return n_dp - 2, 1.0
+
+
+@kernel
+def curve_conductance(m: MapBank, v: int, i: int, j: int, w: float) -> float:
+    """K of curve i at command weight (j, w), linear in u, capped at the next grid node."""
+    kk = m.k[v, i, j] + w * m.dk[v, i, j]
+    nxt = m.k[v, i, j + 1]
+    return nxt if kk > nxt else kk
+
+
+@kernel
+def sqrt_reg(m: MapBank, v: int, a: float) -> float:
+    """g(a) for a = |ΔP| ≥ 0: √a above the laminar half-width d, the odd cubic below it."""
+    d = m.reg_d[v]
+    if a >= d:
+        return math.sqrt(a)
+    r = a / d
+    return a * m.reg_c1[v] * (5.0 - r * r)
+
+
+@kernel
+def flow_at(m: MapBank, v: int, j: int, w: float, dp_pa: float) -> float:
+    """f_m(ΔP, u) with the command given as its segment (j, w) (:func:`command_segment`)."""
+    a = -dp_pa if dp_pa < 0.0 else dp_pa
+    i, t = dp_segment(m, v, a)
+    kk = lerp(curve_conductance(m, v, i, j, w), curve_conductance(m, v, i + 1, j, w), t)
+    q = kk * sqrt_reg(m, v, a)
+    return -q if dp_pa < 0.0 else q
+
+
+@kernel
+def flow(m: MapBank, v: int, dp_pa: float, u_pct: float) -> float:
+    """Interpolated flow f_m(ΔP, u) of valve v, m³/s; negative ΔP gives reverse flow."""
+    j, w = command_segment(m, v, u_pct)
+    return flow_at(m, v, j, w, dp_pa)
+
+
+@kernel
+def command_for_flow(m: MapBank, v: int, q_m3_s: float, dp_pa: float) -> float:
+    """Inverse map u = f_m⁻¹(Q, ΔP) of valve v, %.
+
+    The smallest command whose flow reaches Q at ΔP, solved on the blended curve (piecewise
+    linear in u at fixed ΔP). 0.0 where the valve cannot pass that flow (Q = 0, ΔP = 0, or
+    Q and ΔP of opposite signs); 100.0 above the flow at 100 %; NaN for a NaN input.
+    """
+    if q_m3_s > 0.0 and dp_pa > 0.0:
+        qa = q_m3_s
+        a = dp_pa
+    elif q_m3_s < 0.0 and dp_pa < 0.0:
+        qa = -q_m3_s
+        a = -dp_pa
+    elif q_m3_s == q_m3_s and dp_pa == dp_pa:
+        return 0.0
+    else:
+        return math.nan
+    g = sqrt_reg(m, v, a)
+    if not g > 0.0:
+        return 0.0
+    kt = qa / g
+    i, t = dp_segment(m, v, a)
+    n_u = m.n_u[v]
+    if lerp(m.k[v, i, n_u - 1], m.k[v, i + 1, n_u - 1], t) < kt:
+        return 100.0
+    lo = 0
+    hi = n_u - 1
+    while lo < hi:  # smallest grid command whose blended conductance reaches kt
+        mid = (lo + hi) >> 1
+        if lerp(m.k[v, i, mid], m.k[v, i + 1, mid], t) < kt:
+            lo = mid + 1
+        else:
+            hi = mid
+    if lo == 0:
+        return 0.0
+    k0 = lerp(m.k[v, i, lo - 1], m.k[v, i + 1, lo - 1], t)
+    k1 = lerp(m.k[v, i, lo], m.k[v, i + 1, lo], t)
+    return m.c[v, lo - 1] + (kt - k0) / (k1 - k0) * m.dc[v, lo - 1]
+
+
+@kernel
+def full_open_slope(m: MapBank, v: int, a: float) -> float:
+    """∂f_m/∂ΔP at 100 % command and ΔP = a ≥ 0 (the Newton step of :func:`full_open_dp`)."""
+    n_u = m.n_u[v]
+    i, t = dp_segment(m, v, a)
+    ka = curve_conductance(m, v, i, n_u - 2, 1.0)
+    kb = curve_conductance(m, v, i + 1, n_u - 2, 1.0)
+    kk = lerp(ka, kb, t)
+    inside = m.dp[v, 0] < a < m.dp[v, m.n_dp[v] - 1]
+    dk = (kb - ka) / m.ddp[v, i] if inside else 0.0
+    d = m.reg_d[v]
+    if a >= d:
+        g = math.sqrt(a)
+        dg = 0.5 / g
+    else:
+        r = a / d
+        g = a * m.reg_c1[v] * (5.0 - r * r)
+        dg = m.reg_c1[v] * (5.0 - 3.0 * r * r)
+    return dk * g + kk * dg
+
+
+@kernel
+def full_open_dp(m: MapBank, v: int, q_m3_s: float) -> float:
+    """Pressure drop at which valve v fully open passes ``q_m3_s`` (Pa; inf if never, ≤ 40 MPa).
+
+    The root of f_m(ΔP, 100 %) = Q by Newton's method safeguarded by a bracket: a step that
+    leaves the bracket [f < Q, f ≥ Q] is replaced by bisection, so it converges on any map,
+    monotone or not, and to rounding in a few evaluations on a monotone one.
+    """
+    if q_m3_s <= 0.0:
+        return 0.0
+    hi = DP_SEARCH_MAX_PA
+    if not flow(m, v, hi, 100.0) >= q_m3_s:
+        return math.inf if q_m3_s == q_m3_s else math.nan
+    lo = 0.0
+    k0 = curve_conductance(m, v, 0, m.n_u[v] - 2, 1.0)
+    a = (q_m3_s / k0) ** 2 if k0 > 0.0 else 0.5 * hi
+    if not lo < a < hi:
+        a = 0.5 * (lo + hi)
+    for _ in range(200):
+        f = flow(m, v, a, 100.0)
+        if f >= q_m3_s:
+            hi = a
+        else:
+            lo = a
+        slope = full_open_slope(m, v, a)
+        a_new = a - (f - q_m3_s) / slope if slope > 0.0 else -1.0
+        if not lo < a_new < hi:
+            a_new = 0.5 * (lo + hi)
+        if abs(a_new - a) <= 1.0e-13 * a or hi - lo <= 1.0e-13 * hi:
+            return a_new
+        a = a_new
+    return hi
+
+
+@kernel
+def flow_many(m: MapBank, v: int, dp_pa: FloatArray, u_pct: FloatArray, out: FloatArray) -> None:
+    """``out[n] = f_m(dp_pa[n], u_pct[n])`` of valve v (flat arrays)."""
+    for n in range(out.shape[0]):
+        out[n] = flow(m, v, dp_pa[n], u_pct[n])
+
+
+@kernel
+def command_for_flow_many(
+    m: MapBank, v: int, q_m3_s: FloatArray, dp_pa: FloatArray, out: FloatArray
+) -> None:
+    """``out[n] = f_m⁻¹(q_m3_s[n], dp_pa[n])`` of valve v (flat arrays)."""
+    for n in range(out.shape[0]):
+        out[n] = command_for_flow(m, v, q_m3_s[n], dp_pa[n])
+
+
+# -- tables ---------------------------------------------------------------------------------
+
+
+def _bank(maps: tuple[FlowMap, ...]) -> MapBank:
+    nv = len(maps)
+    nu = max(fm.command_pct.size for fm in maps)
+    nd = max(fm.dp_pa.size for fm in maps)
+    c = np.zeros((nv, nu))
+    dc = np.zeros((nv, nu))
+    dp = np.zeros((nv, nd))
+    ddp = np.zeros((nv, nd))
+    k = np.zeros((nv, nd, nu))
+    dk = np.zeros((nv, nd, nu))
+    for v, fm in enumerate(maps):
+        n_u, n_dp = fm.command_pct.size, fm.dp_pa.size
+        c[v, :n_u] = fm.command_pct
+        dc[v, : n_u - 1] = np.diff(fm.command_pct)
+        dp[v, :n_dp] = fm.dp_pa
+        ddp[v, : n_dp - 1] = np.diff(fm.dp_pa)
+        kv = fm.q_m3_s / np.sqrt(fm.dp_pa)[:, None]  # K = Q/√ΔP
+        k[v, :n_dp, :n_u] = kv
+        dk[v, :n_dp, : n_u - 1] = np.diff(kv, axis=1)
+    return MapBank(
+        n_u=np.array([fm.command_pct.size for fm in maps], dtype=np.int64),
+        n_dp=np.array([fm.dp_pa.size for fm in maps], dtype=np.int64),
+        c=c,
+        dc=dc,
+        dp=dp,
+        ddp=ddp,
+        k=k,
+        dk=dk,
+        reg_d=np.array([fm.dp_reg_pa for fm in maps]),
+        reg_c1=np.array([0.25 / math.sqrt(fm.dp_reg_pa) for fm in maps]),
+    )
+
+
+@functools.lru_cache(maxsize=64)
+def map_bank(maps: tuple[FlowMap, ...]) -> MapBank:
+    """The tables of ``maps`` (row v = ``maps[v]``), built once per tuple of map objects."""
+    return _bank(maps)
+
+
+# -- the map object ------------------------------------------------------------------------
 
 
 @dataclass(frozen=True, eq=False)
 class FlowMap:
-    """A catalogue flow map Q = f_m(ΔP, u) on a full grid, in SI units (SPEC §3).
+    """A catalogue flow map Q = f_m(ΔP, u) on a full grid, in SI units (docs/model/flowmap.md).
 
     Parameters
     ----------
@@ -88,6 +348,8 @@ class FlowMap:
         where the curve leaves zero (0.0 for a curve open at every command, the parser warns).
         ``cracking_command_pct`` (the minimum) is closed at every ΔP, ``cracking_pct_max``
         open at every ΔP ≠ 0 above it.
+    bank:
+        The map's tables as a one-row :class:`MapBank` for the kernels.
 
     The arrays are copied and made read-only. Construction checks the grid and raises
     :class:`FlowMapError` naming the field.
@@ -102,29 +364,13 @@ class FlowMap:
     dp_reg_pa: float = 0.5e5
 
     cracking_pct: FloatArray = field(init=False, repr=False)
-    # Precomputed tables; the *_l lists serve the scalar path, the arrays the numpy path.
-    _c_l: list[float] = field(init=False, repr=False)
-    _dc_l: list[float] = field(init=False, repr=False)
-    _dp_l: list[float] = field(init=False, repr=False)
-    _ddp_l: list[float] = field(init=False, repr=False)
-    _k_l: list[list[float]] = field(init=False, repr=False)
-    _dk_l: list[list[float]] = field(init=False, repr=False)
-    _dc: FloatArray = field(init=False, repr=False)
-    _ddp: FloatArray = field(init=False, repr=False)
-    _k: FloatArray = field(init=False, repr=False)
-    _dk: FloatArray = field(init=False, repr=False)
-    _reg_c1: float = field(init=False, repr=False)
+    bank: MapBank = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         c, dp, q = _checked_grid(self.command_pct, self.dp_pa, self.q_m3_s)
         reg = float(self.dp_reg_pa)
         if not (math.isfinite(reg) and reg > 0.0):
             raise FlowMapError(f"must be > 0, got {self.dp_reg_pa!r}", column="dp_reg_pa")
-        # K = Q/√ΔP, the conductance interpolated between curves (SPEC §3)
-        k = q / np.sqrt(dp)[:, None]
-        dk = np.diff(k, axis=1)
-        dc = np.diff(c)
-        ddp = np.diff(dp)
         cracking = np.empty(dp.size)
         for i, row in enumerate(q):
             open_ = row > 0.0
@@ -142,22 +388,12 @@ class FlowMap:
             "warnings": tuple(str(s) for s in self.warnings),
             "dp_reg_pa": reg,
             "cracking_pct": cracking,
-            "_c_l": c.tolist(),
-            "_dc_l": dc.tolist(),
-            "_dp_l": dp.tolist(),
-            "_ddp_l": ddp.tolist(),
-            "_k_l": k.tolist(),
-            "_dk_l": dk.tolist(),
-            "_dc": dc,
-            "_ddp": ddp,
-            "_k": k,
-            "_dk": dk,
-            "_reg_c1": 0.25 / math.sqrt(reg),
         }
         for key, value in values.items():
             if isinstance(value, np.ndarray):
                 value.flags.writeable = False
             object.__setattr__(self, key, value)
+        object.__setattr__(self, "bank", _bank((self,)))
 
     def __repr__(self) -> str:
         return (
@@ -165,8 +401,6 @@ class FlowMap:
             f"dp={self.dp_pa[0] / PA_PER_BAR:g}..{self.dp_pa[-1] / PA_PER_BAR:g} bar, "
             f"q_max={self.q_m3_s.max() / M3_S_PER_LPM:g} L/min, warnings={len(self.warnings)})"
         )
-
-    # ----------------------------------------------------------------------------- properties
 
     @property
     def cracking_command_pct(self) -> float:
@@ -178,225 +412,60 @@ class FlowMap:
         """Command, %, above which every curve is open: the maximum of ``cracking_pct``."""
         return float(self.cracking_pct.max())
 
-    # ----------------------------------------------------------------------------- forward map
-
     def flow(self, dp_pa: ArrayLike, u_pct: ArrayLike) -> FloatArray:
-        """Interpolated flow f_m(ΔP, u), m³/s (SPEC §3), vectorised.
+        """Interpolated flow f_m(ΔP, u), m³/s, of the broadcast shape (0-d for scalars).
 
-        Parameters
-        ----------
-        dp_pa:
-            Pressure drop, Pa, any shape; negative gives reverse (negative) flow.
-        u_pct:
-            Command, %, broadcastable with ``dp_pa``; clipped to the grid within [0, 100].
-
-        Returns
-        -------
-        Flow, m³/s, of the broadcast shape (0-d for scalar inputs). Equal to
-        :meth:`flow_scalar` element by element.
+        ``dp_pa`` in Pa (negative gives reverse flow), ``u_pct`` in % (clipped to the grid).
         """
         dp, u = np.broadcast_arrays(
             np.asarray(dp_pa, dtype=np.float64), np.asarray(u_pct, dtype=np.float64)
         )
-        a = np.abs(dp)
-        c = self.command_pct
-        n_u = c.size
-        uc = np.clip(u, c[0], c[-1])
-        j = np.clip(np.searchsorted(c, uc, side="right") - 1, 0, n_u - 2)
-        w = (uc - c[j]) / self._dc[j]
-        i, v = self._dp_segment(a)
-        k, dk = self._k, self._dk
-        ka = np.minimum(k[i, j] + w * dk[i, j], k[i, j + 1])
-        kb = np.minimum(k[i + 1, j] + w * dk[i + 1, j], k[i + 1, j + 1])
-        with np.errstate(invalid="ignore"):  # 0·∞ at infinite ΔP gives NaN, as in flow_scalar
-            q = ((1.0 - v) * ka + v * kb) * self._sqrt_reg(a)
-        out: FloatArray = np.where(dp < 0.0, -q, q)
+        out = np.empty(dp.shape)
+        flow_many(
+            self.bank, 0, np.ascontiguousarray(dp).ravel(), np.ascontiguousarray(u).ravel(),
+            out.reshape(-1),
+        )
         return out
 
     def flow_scalar(self, dp_pa: float, u_pct: float) -> float:
-        """Interpolated flow f_m(ΔP, u), m³/s, for one Python float pair (SPEC §3).
-
-        The fast path of :meth:`flow` (same arithmetic, same result) for the simulation loop.
-
-        Parameters
-        ----------
-        dp_pa:
-            Pressure drop, Pa; negative gives reverse flow.
-        u_pct:
-            Command, %; clipped to the grid within [0, 100].
-        """
-        c = self._c_l
-        if u_pct <= c[0]:
-            j = 0
-            w = 0.0
-        elif u_pct < c[-1]:
-            j = bisect_right(c, u_pct) - 1
-            w = (u_pct - c[j]) / self._dc_l[j]
-        else:  # at or above the last command, or NaN
-            j = len(c) - 2
-            w = 1.0 if u_pct >= c[-1] else math.nan
-        a = -dp_pa if dp_pa < 0.0 else dp_pa
-        dps = self._dp_l
-        k_l = self._k_l
-        dk_l = self._dk_l
-        if a <= dps[0]:
-            row = k_l[0]
-            k = row[j] + w * dk_l[0][j]
-            if k > row[j + 1]:
-                k = row[j + 1]
-        elif a < dps[-1]:
-            i = bisect_right(dps, a) - 1
-            v = (a - dps[i]) / self._ddp_l[i]
-            row = k_l[i]
-            ka = row[j] + w * dk_l[i][j]
-            if ka > row[j + 1]:
-                ka = row[j + 1]
-            row = k_l[i + 1]
-            kb = row[j] + w * dk_l[i + 1][j]
-            if kb > row[j + 1]:
-                kb = row[j + 1]
-            k = (1.0 - v) * ka + v * kb
-        else:  # at or beyond the last curve, or NaN
-            row = k_l[-1]
-            k = row[j] + w * dk_l[-1][j]
-            if k > row[j + 1]:
-                k = row[j + 1]
-        d = self.dp_reg_pa
-        if a >= d:
-            g = math.sqrt(a)
-        else:
-            r = a / d
-            g = a * self._reg_c1 * (5.0 - r * r)
-        q = k * g
-        return -q if dp_pa < 0.0 else q
+        """f_m(ΔP, u), m³/s, for one pair (the kernel :func:`flow`)."""
+        return float(flow(self.bank, 0, float(dp_pa), float(u_pct)))
 
     def max_flow(self, dp_pa: ArrayLike) -> FloatArray:
         """Flow at 100 % command, m³/s, at pressure drop ``dp_pa`` (Pa, any shape)."""
         return self.flow(dp_pa, 100.0)
 
     def max_flow_scalar(self, dp_pa: float) -> float:
-        """Flow at 100 % command, m³/s, at pressure drop ``dp_pa`` (Pa), scalar fast path."""
+        """Flow at 100 % command, m³/s, at pressure drop ``dp_pa`` (Pa)."""
         return self.flow_scalar(dp_pa, 100.0)
 
-    # ----------------------------------------------------------------------------- inverse map
-
     def command_for_flow(self, q_m3_s: ArrayLike, dp_pa: ArrayLike) -> FloatArray:
-        """Inverse map u = f_m⁻¹(Q, ΔP), %, vectorised (SPEC §3).
+        """Inverse map u = f_m⁻¹(Q, ΔP), %, of the broadcast shape (:func:`command_for_flow`).
 
-        The smallest command whose flow reaches ``q_m3_s`` at ``dp_pa``, solved segment by
-        segment on the map, which is piecewise linear in u at fixed ΔP; hence
         ``flow(dp, command_for_flow(q, dp)) == q`` to rounding for 0 < |q| < max flow with q
-        and ΔP of the same sign.
-
-        Parameters
-        ----------
-        q_m3_s:
-            Wanted flow, m³/s, any shape.
-        dp_pa:
-            Pressure drop, Pa, broadcastable with ``q_m3_s``.
-
-        Returns
-        -------
-        Command, %, of the broadcast shape: 0.0 (closed) where the valve cannot pass that flow
-        (q = 0, ΔP = 0, or q and ΔP of opposite signs); 100.0 where |q| exceeds the flow at
-        100 %; NaN where an input is NaN. Equal to :meth:`command_for_flow_scalar` elementwise.
+        and ΔP of the same sign; 0.0 where the valve cannot pass the flow, 100.0 above the
+        flow at 100 %, NaN where an input is NaN.
         """
         q, dp = np.broadcast_arrays(
             np.asarray(q_m3_s, dtype=np.float64), np.asarray(dp_pa, dtype=np.float64)
         )
-        a = np.abs(dp)
-        g = self._sqrt_reg(a)
-        active = (((q > 0.0) & (dp > 0.0)) | ((q < 0.0) & (dp < 0.0))) & (g > 0.0)
-        i, v = self._dp_segment(a)
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            kt = np.abs(q) / g
-            # conductance of the blended curve at every grid command, shape (..., n_u)
-            nodes = (1.0 - v)[..., None] * self._k[i] + v[..., None] * self._k[i + 1]
-            j = np.sum(nodes < kt[..., None], axis=-1)
-            n_u = self.command_pct.size
-            jj = np.clip(j, 1, n_u - 1)
-            k0 = np.take_along_axis(nodes, (jj - 1)[..., None], axis=-1)[..., 0]
-            k1 = np.take_along_axis(nodes, jj[..., None], axis=-1)[..., 0]
-            u = self.command_pct[jj - 1] + (kt - k0) / (k1 - k0) * self._dc[jj - 1]
-        u = np.where(j >= n_u, 100.0, np.where(j == 0, 0.0, u))
-        out: FloatArray = np.where(active, u, 0.0)
-        out = np.where(np.isnan(q) | np.isnan(dp), np.nan, out)
+        out = np.empty(q.shape)
+        command_for_flow_many(
+            self.bank, 0, np.ascontiguousarray(q).ravel(), np.ascontiguousarray(dp).ravel(),
+            out.reshape(-1),
+        )
         return out
 
     def command_for_flow_scalar(self, q_m3_s: float, dp_pa: float) -> float:
-        """Inverse map u = f_m⁻¹(Q, ΔP), %, for one Python float pair (SPEC §3).
+        """Inverse map u = f_m⁻¹(Q, ΔP), %, for one pair (the kernel :func:`command_for_flow`)."""
+        return float(command_for_flow(self.bank, 0, float(q_m3_s), float(dp_pa)))
 
-        The fast path of :meth:`command_for_flow` (same arithmetic, same result).
-
-        Parameters
-        ----------
-        q_m3_s:
-            Wanted flow, m³/s.
-        dp_pa:
-            Pressure drop, Pa.
-        """
-        if q_m3_s > 0.0 and dp_pa > 0.0:
-            qa = q_m3_s
-            a = dp_pa
-        elif q_m3_s < 0.0 and dp_pa < 0.0:
-            qa = -q_m3_s
-            a = -dp_pa
-        elif q_m3_s == q_m3_s and dp_pa == dp_pa:
-            return 0.0
-        else:
-            return math.nan
-        d = self.dp_reg_pa
-        if a >= d:
-            g = math.sqrt(a)
-        else:
-            r = a / d
-            g = a * self._reg_c1 * (5.0 - r * r)
-        if not g > 0.0:
-            return 0.0
-        kt = qa / g
-        dps = self._dp_l
-        k_l = self._k_l
-        n_u = len(self._c_l)
-        if a <= dps[0] or a >= dps[-1]:
-            row = k_l[0] if a <= dps[0] else k_l[-1]
-            if row[-1] < kt:
-                return 100.0
-            lo, hi = 0, n_u - 1
-            while lo < hi:  # smallest j with row[j] >= kt
-                mid = (lo + hi) >> 1
-                if row[mid] < kt:
-                    lo = mid + 1
-                else:
-                    hi = mid
-            if lo == 0:
-                return 0.0
-            k0 = row[lo - 1]
-            k1 = row[lo]
-        else:
-            i = bisect_right(dps, a) - 1
-            v = (a - dps[i]) / self._ddp_l[i]
-            omv = 1.0 - v
-            ra = k_l[i]
-            rb = k_l[i + 1]
-            if omv * ra[-1] + v * rb[-1] < kt:
-                return 100.0
-            lo, hi = 0, n_u - 1
-            while lo < hi:
-                mid = (lo + hi) >> 1
-                if omv * ra[mid] + v * rb[mid] < kt:
-                    lo = mid + 1
-                else:
-                    hi = mid
-            if lo == 0:
-                return 0.0
-            k0 = omv * ra[lo - 1] + v * rb[lo - 1]
-            k1 = omv * ra[lo] + v * rb[lo]
-        return self._c_l[lo - 1] + (kt - k0) / (k1 - k0) * self._dc_l[lo - 1]
-
-    # ----------------------------------------------------------------------------- CSV
+    def full_open_dp_pa(self, q_m3_s: float) -> float:
+        """Pressure drop at which the fully open valve passes ``q_m3_s`` (:func:`full_open_dp`)."""
+        return float(full_open_dp(self.bank, 0, float(q_m3_s)))
 
     def to_csv(self) -> str:
-        """The map as CSV text, ``command_pct,dp_bar,q_lpm``, comments first (SPEC §3).
+        """The map as CSV text, ``command_pct,dp_bar,q_lpm``, comments first.
 
         Numbers carry 15 significant digits, so :func:`parse_flowmap_csv` reads back the same
         grid to rounding.
@@ -405,33 +474,15 @@ class FlowMap:
         lines.append("command_pct,dp_bar,q_lpm")
         for dp, row in zip(self.dp_pa.tolist(), self.q_m3_s.tolist(), strict=True):
             dp_bar = dp / PA_PER_BAR
-            for u, q in zip(self._c_l, row, strict=True):
+            for u, q in zip(self.command_pct.tolist(), row, strict=True):
                 lines.append(f"{u:.15g},{dp_bar:.15g},{q / M3_S_PER_LPM:.15g}")
         return "\n".join(lines) + "\n"
-
-    # ----------------------------------------------------------------------------- helpers
-
-    def _dp_segment(self, a: FloatArray) -> tuple[NDArray[np.intp], FloatArray]:
-        """Curve segment index i and weight v in [0, 1] for |ΔP| = ``a``, clipped to the grid."""
-        dps = self.dp_pa
-        ac = np.clip(a, dps[0], dps[-1])
-        i = np.clip(np.searchsorted(dps, ac, side="right") - 1, 0, dps.size - 2)
-        v: FloatArray = (ac - dps[i]) / self._ddp[i]
-        return i, v
-
-    def _sqrt_reg(self, a: FloatArray) -> FloatArray:
-        """Regularised √|ΔP| for ``a`` = |ΔP| ≥ 0: the laminar cubic below ``dp_reg_pa``."""
-        d = self.dp_reg_pa
-        a_in = np.minimum(a, d)  # the cubic only matters (and is only evaluated) below d
-        r = a_in / d
-        g: FloatArray = np.where(a >= d, np.sqrt(a), a_in * self._reg_c1 * (5.0 - r * r))
-        return g
 
 
 def _checked_grid(
     command_pct: ArrayLike, dp_pa: ArrayLike, q_m3_s: ArrayLike
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Copies of the grid arrays as float64, validated (SPEC §3); raises FlowMapError."""
+    """Copies of the grid arrays as float64, validated; raises FlowMapError."""
     arrays = []
     for name, value, ndim in (
         ("command_pct", command_pct, 1),
@@ -467,98 +518,7 @@ def _checked_grid(
     return c, dp, q + 0.0  # + 0.0 turns any -0.0 into 0.0
 
 
-# --------------------------------------------------------------------------------- CSV parsing
-
-_COMMAND_COLUMNS = ("command_pct", "current_ma")
-_DP_COLUMNS = {"dp_bar": PA_PER_BAR, "dp_psi": PA_PER_PSI, "dp_mpa": PA_PER_MPA}
-_Q_COLUMNS = {"q_lpm": M3_S_PER_LPM, "q_gpm": M3_S_PER_GPM}
-_LINE_BREAK = re.compile(r"\r\n|\r|\n")
-_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
-_DECIMAL_COMMA = re.compile(r"[+-]?(?:\d+,?\d*|,\d+)(?:[eE][+-]?\d+)?")
-_DELIMITERS = (",", ";", "\t")
-"""Field separators recognised in the header; a decimal comma is read only with ``;``."""
-_SEP_DIRECTIVE = re.compile(r"\s*sep=(.)\s*", re.IGNORECASE)
-"""Excel's optional first line ``sep=;`` naming the separator."""
-_UNIT_HEADER = re.compile(r"(?P<name>[^\[\]()]*?)\s*[\[(]\s*(?P<unit>[^\[\]()]*?)\s*[\])]\s*")
-"""A header field with its unit in brackets: ``Q [l/min]``, ``dp (bar)``."""
-
-# Header fields with units in brackets: quantity names (lower case, without spaces, ``_``,
-# ``-`` and ``.``; Δ read as d) and, per quantity, the units mapped to the canonical columns.
-_QUANTITY_NAMES: dict[str, frozenset[str]] = {
-    "command": frozenset(
-        {"command", "cmd", "u", "signal", "input", "current", "i", "coilcurrent", "controlsignal"}
-    ),
-    "pressure drop": frozenset(
-        {
-            "dp",
-            "deltap",
-            "p",
-            "pressure",
-            "pressuredrop",
-            "pressuredifference",
-            "differentialpressure",
-        }
-    ),
-    "flow": frozenset({"q", "flow", "flowrate", "qv"}),
-}
-_UNITS: dict[str, dict[str, str]] = {
-    "command": {
-        "%": "command_pct",
-        "pct": "command_pct",
-        "percent": "command_pct",
-        "ma": "current_ma",
-    },
-    "pressure drop": {"bar": "dp_bar", "psi": "dp_psi", "psid": "dp_psi", "mpa": "dp_mpa"},
-    "flow": {
-        "l/min": "q_lpm",
-        "lpm": "q_lpm",
-        "dm3/min": "q_lpm",
-        "dm³/min": "q_lpm",
-        "gpm": "q_gpm",
-        "gal/min": "q_gpm",
-        "usgpm": "q_gpm",
-        "usgal/min": "q_gpm",
-    },
-}
-_CANONICAL: dict[str, tuple[str, ...]] = {
-    "command": _COMMAND_COLUMNS,
-    "pressure drop": tuple(_DP_COLUMNS),
-    "flow": tuple(_Q_COLUMNS),
-}
-_MAX_DP_PA = 1.0e9
-"""Largest plausible pressure drop of a catalogue point (10 000 bar); larger is a unit error."""
-_MAX_Q_M3_S = 1.0e5 * M3_S_PER_LPM
-"""Largest plausible flow of a catalogue point (100 000 L/min)."""
-
-
-@dataclass(frozen=True)
-class _Point:
-    u: float  # command in the file's unit (% or mA)
-    dp: float  # ΔP in the file's unit
-    q: float  # flow in the file's unit
-    line: int
-
-
-@dataclass(frozen=True)
-class _Header:
-    n_fields: int
-    index: tuple[int, int, int]  # command, ΔP, flow field positions
-    names: tuple[str, str, str]  # as written in the file
-    keys: tuple[str, str, str]  # canonical lower-case names
-    delimiter: str = ","
-
-    @property
-    def decimal_comma(self) -> bool:
-        """Numbers may use a decimal comma (only in ``;``-separated files)."""
-        return self.delimiter == ";"
-
-
-@dataclass(frozen=True)
-class _Decoded:
-    text: str
-    latin1: bool = False  # not UTF-8: read as Latin-1
-    bad_byte: tuple[int, int, int] | None = None  # (line, offset, byte) of the first non-UTF-8
-    bad_lines: frozenset[int] = frozenset()  # lines with bytes >= 0x80 in a Latin-1 read
+# -- CSV files and the shipped maps ---------------------------------------------------------
 
 
 def parse_flowmap_csv(
@@ -569,459 +529,16 @@ def parse_flowmap_csv(
     max_bytes: int = 2 * 1024 * 1024,
     max_rows: int = 20000,
 ) -> FlowMap:
-    """Parse and validate a long-format flow-map CSV into SI units (SPEC §3).
-
-    One point per row; a header names the columns: command ``command_pct`` or ``current_ma``,
-    pressure drop ``dp_bar``, ``dp_psi`` or ``dp_mpa``, flow ``q_lpm`` or ``q_gpm`` (case and
-    surrounding spaces ignored, extra columns ignored). A header may instead give the unit in
-    brackets, as spreadsheets do: ``command [%]``, ``I [mA]``, ``dp [bar]``, ``p [psi]``,
-    ``Q [l/min]``, ``Q [gpm]``; a known quantity with an unknown unit is refused. Lines
-    starting with ``#`` are comments, blank lines are skipped.
-
-    Spreadsheet exports are read as they come: UTF-8 with or without a byte-order mark,
-    UTF-16 with one, or, failing UTF-8, Latin-1 (with a warning); CRLF, CR or LF line ends;
-    fields separated by ``,``, ``;`` or tabs (detected from the header, or from an Excel
-    ``sep=`` first line); decimal commas in ``;``-separated files (``0,56``); trailing empty
-    fields.
-
-    Parameters
-    ----------
-    data:
-        File contents (bytes, or already decoded text).
-    name:
-        Label of the resulting map.
-    max_current_ma:
-        Full-scale coil current, mA, required when the command column is ``current_ma``.
-    max_bytes, max_rows:
-        Size limit of the file in bytes and of the number of data rows.
-
-    Returns
-    -------
-    The validated :class:`FlowMap`; non-fatal findings (flow decreasing with ΔP at some
-    command, a curve that never closes or never opens, a Latin-1 file) are in its ``warnings``.
-
-    Raises
-    ------
-    FlowMapError
-        With ``line`` (1-based physical line) and ``column`` (header name) where they apply.
-    """
-    decoded = _decode(data, max_bytes)
-    try:
-        fm = _parse_text(decoded.text, name=name, max_current_ma=max_current_ma, max_rows=max_rows)
-    except FlowMapError as exc:
-        if not decoded.latin1:
-            raise
-        assert decoded.bad_byte is not None
-        bad_line, offset, byte = decoded.bad_byte
-        if exc.line is None or exc.line in decoded.bad_lines:
-            # the refused line holds non-UTF-8 bytes: the encoding is the likelier culprit
-            raise FlowMapError(
-                f"not valid UTF-8 (byte 0x{byte:02x} at offset {offset}); read as Latin-1 "
-                f"it is refused too: {exc}; save the file as UTF-8",
-                line=bad_line,
-            ) from None
-        raise FlowMapError(
-            f"{exc.message} (the file is not valid UTF-8 and was read as Latin-1)",
-            line=exc.line,
-            column=exc.column,
-        ) from None
-    if decoded.latin1:
-        assert decoded.bad_byte is not None
-        bad_line, offset, byte = decoded.bad_byte
-        note = (
-            f"the file is not valid UTF-8 (byte 0x{byte:02x} on line {bad_line}); it was read "
-            "as Latin-1 (ISO 8859-1): check the text of its comments and header"
-        )
-        fm = FlowMap(
-            name=fm.name,
-            command_pct=fm.command_pct,
-            dp_pa=fm.dp_pa,
-            q_m3_s=fm.q_m3_s,
-            comments=fm.comments,
-            warnings=(note, *fm.warnings),
-            dp_reg_pa=fm.dp_reg_pa,
-        )
-    return fm
-
-
-def _parse_text(text: str, *, name: str, max_current_ma: float | None, max_rows: int) -> FlowMap:
-    comments: list[str] = []
-    header: _Header | None = None
-    header_line = 0
-    delimiter: str | None = None
-    points: dict[tuple[float, float], _Point] = {}
-    for line_no, line in enumerate(_LINE_BREAK.split(text), start=1):
-        stripped = line.strip()
-        if not stripped:
-            continue
-        if stripped.startswith("#"):
-            comments.append(stripped[1:].strip())
-            continue
-        if header is None:
-            sep = _SEP_DIRECTIVE.fullmatch(line)
-            if sep is not None and delimiter is None:
-                delimiter = sep.group(1)
-                if delimiter not in _DELIMITERS:
-                    raise FlowMapError(
-                        f"unsupported separator {delimiter!r} in {stripped!r}; use ',', ';' "
-                        "or a tab",
-                        line=line_no,
-                    )
-                continue
-            header = _parse_header(line, line_no, max_current_ma, delimiter)
-            header_line = line_no
-            continue
-        if len(points) >= max_rows:
-            raise FlowMapError(f"more than {max_rows} data rows", line=line_no)
-        point = _parse_row(
-            _split_fields(line, line_no, header.delimiter), line_no, header, max_current_ma
-        )
-        key = (point.dp, point.u)
-        if key in points:
-            first = points[key]
-            same = "the same flow" if first.q == point.q else f"flow {first.q:g}"
-            raise FlowMapError(
-                f"duplicate point ({header.names[1]} = {point.dp:g}, "
-                f"{header.names[0]} = {point.u:g}), first given on line {first.line} with "
-                f"{same}; give each point once",
-                line=line_no,
-                column=header.names[0],
-            )
-        points[key] = point
-    if header is None:
-        what = "the file is empty" if not text.strip() else "only comments and blank lines"
-        raise FlowMapError(f"empty flow map: no header row ({what})")
-    if not points:
-        raise FlowMapError("no data rows after the header", line=header_line)
-    grid, warnings = _build_grid(points, header)
-    u_col, dp_col, q_col = header.keys
-    command_pct = np.array(grid[0], dtype=np.float64)
-    if u_col == "current_ma":
-        assert max_current_ma is not None  # checked with the header
-        command_pct = command_pct / max_current_ma * 100.0
-    return FlowMap(
+    """Parse and validate a flow-map CSV into a :class:`FlowMap` (dialects:
+    :func:`progvalve.flowmap_csv.read_flowmap_csv`, whose arguments these are)."""
+    return read_flowmap_csv(
+        data,
         name=name,
-        command_pct=command_pct,
-        dp_pa=np.array(grid[1], dtype=np.float64) * _DP_COLUMNS[dp_col],
-        q_m3_s=np.array(grid[2], dtype=np.float64) * _Q_COLUMNS[q_col],
-        comments=tuple(comments),
-        warnings=tuple(warnings),
+        build=FlowMap,
+        max_current_ma=max_current_ma,
+        max_bytes=max_bytes,
+        max_rows=max_rows,
     )
-
-
-def _decode(data: bytes | str, max_bytes: int) -> _Decoded:
-    """Text of the file: UTF-8 (BOM allowed), UTF-16 with a BOM, else Latin-1."""
-    if isinstance(data, str):
-        size = len(data.encode("utf-8", errors="surrogatepass"))
-    else:
-        data = bytes(data)
-        size = len(data)
-    if size > max_bytes:
-        raise FlowMapError(f"file is {size} bytes, more than the limit of {max_bytes} bytes")
-    if isinstance(data, str):
-        return _Decoded(_text_checked(data.removeprefix("\ufeff")))
-    if data.startswith((b"\xff\xfe", b"\xfe\xff")):
-        try:
-            return _Decoded(_text_checked(data.decode("utf-16").removeprefix("\ufeff")))
-        except UnicodeDecodeError as exc:
-            raise FlowMapError(
-                f"starts with a UTF-16 byte-order mark but is not valid UTF-16 ({exc.reason} "
-                f"at offset {exc.start}); save the file as UTF-8",
-                line=data.count(b"\n", 0, exc.start) + 1,
-            ) from None
-    try:
-        return _Decoded(_text_checked(data.decode("utf-8-sig")))
-    except UnicodeDecodeError as exc:
-        line = data.count(b"\n", 0, exc.start) + 1
-        bad_byte = (line, exc.start, data[exc.start])
-    text = _text_checked(data.decode("latin-1"))
-    bad_lines = frozenset(
-        n
-        for n, raw in enumerate(_LINE_BREAK.split(text), start=1)
-        if any(ord(ch) >= 0x80 for ch in raw)
-    )
-    return _Decoded(text, latin1=True, bad_byte=bad_byte, bad_lines=bad_lines)
-
-
-def _text_checked(text: str) -> str:
-    nul = text.find("\x00")
-    if nul >= 0:
-        raise FlowMapError(
-            "contains NUL characters: not a text CSV (a UTF-16 file needs its byte-order mark)",
-            line=len(_LINE_BREAK.split(text[:nul])),
-        )
-    return text
-
-
-def _split_fields(line: str, line_no: int, delimiter: str) -> list[str]:
-    if '"' not in line:
-        return line.split(delimiter)
-    try:
-        return next(csv.reader([line], delimiter=delimiter, strict=True))
-    except csv.Error as exc:
-        raise FlowMapError(f"malformed CSV quoting: {exc}", line=line_no) from None
-
-
-def _normalise_name(name: str) -> str:
-    s = name.strip().lower().replace("δ", "d").replace("∆", "d")
-    return re.sub(r"[\s_\-.]+", "", s)
-
-
-def _column_key(field_text: str, line_no: int) -> str | None:
-    """Canonical column of a header field (``q_lpm``, ...), None for an extra column.
-
-    Raises FlowMapError for a known quantity with an unknown unit.
-    """
-    key = field_text.strip().lower()
-    for options in _CANONICAL.values():
-        if key in options:
-            return key
-    m = _UNIT_HEADER.fullmatch(field_text.strip())
-    if m is None:
-        return None
-    name = _normalise_name(m.group("name"))
-    unit = re.sub(r"\s+", "", m.group("unit")).lower()
-    for what, names in _QUANTITY_NAMES.items():
-        canonical = _CANONICAL[what]
-        if name in names or name in {_normalise_name(c) for c in canonical}:
-            column = _UNITS[what].get(unit)
-            if column is None:
-                known = ", ".join(sorted({u for u in _UNITS[what]}))
-                raise FlowMapError(
-                    f"unknown unit {m.group('unit')!r} for a {what} column; known units: {known}",
-                    line=line_no,
-                    column=field_text.strip(),
-                )
-            return column
-    return None
-
-
-def _split_header(line: str, line_no: int, delimiter: str | None) -> tuple[list[str], str]:
-    """Header fields and the separator (given, or the one that finds the most columns)."""
-    if delimiter is not None:
-        return _split_fields(line, line_no, delimiter), delimiter
-    best: tuple[int, int, int] | None = None
-    chosen: tuple[list[str], str] = ([line], ",")
-    for rank, sep in enumerate(_DELIMITERS):
-        try:
-            fields = _split_fields(line, line_no, sep)
-        except FlowMapError:
-            continue
-        found = 0
-        for f in fields:
-            try:
-                found += _column_key(f, line_no) is not None
-            except FlowMapError:
-                found += 1  # a recognised quantity (its unit is reported below)
-        score = (found, len(fields), -rank)
-        if best is None or score > best:
-            best, chosen = score, (fields, sep)
-    if best is None:  # the quoting is malformed under every separator
-        _split_fields(line, line_no, ",")
-    return chosen
-
-
-def _parse_header(
-    line: str, line_no: int, max_current_ma: float | None, delimiter: str | None = None
-) -> _Header:
-    fields, sep = _split_header(line, line_no, delimiter)
-    while len(fields) > 1 and not fields[-1].strip():  # trailing separators of a spreadsheet
-        fields.pop()
-    keys = [_column_key(f, line_no) for f in fields]
-    _by_unit_only(fields, keys)
-    index: list[int] = []
-    missing: list[str] = []
-    for what, options in _CANONICAL.items():
-        found = [n for n, key in enumerate(keys) if key in options]
-        if len(found) > 1:
-            listed = ", ".join(fields[n].strip() for n in found)
-            raise FlowMapError(f"several {what} columns ({listed}); give exactly one", line=line_no)
-        if found:
-            index.append(found[0])
-        else:
-            missing.append(f"{what} ({' or '.join(options)})")
-    if missing:
-        raise FlowMapError(
-            f"missing required column(s): {', '.join(missing)}; "
-            f"the header has {', '.join(repr(f.strip()) for f in fields)} "
-            "(fields separated by commas, semicolons or tabs; units may be given in brackets, "
-            "e.g. 'Q [l/min]')",
-            line=line_no,
-        )
-    u_i, dp_i, q_i = index
-    names = (fields[u_i].strip(), fields[dp_i].strip(), fields[q_i].strip())
-    canon = (str(keys[u_i]), str(keys[dp_i]), str(keys[q_i]))
-    if canon[0] == "current_ma" and not (
-        max_current_ma is not None and math.isfinite(max_current_ma) and max_current_ma > 0.0
-    ):
-        raise FlowMapError(
-            "commands given as current need the maximum coil current (max_current_ma > 0), "
-            f"got {max_current_ma!r}",
-            line=line_no,
-            column=names[0],
-        )
-    return _Header(len(fields), (u_i, dp_i, q_i), names, canon, sep)
-
-
-def _by_unit_only(fields: list[str], keys: list[str | None]) -> None:
-    """Fill in a missing quantity from the one unnamed column carrying its unit, in place.
-
-    ``Druck [bar]`` or ``Durchfluss [l/min]`` name no known quantity, but their units do.
-    """
-    for what, options in _CANONICAL.items():
-        if any(key in options for key in keys):
-            continue
-        candidates = []
-        for n, (text, key) in enumerate(zip(fields, keys)):
-            m = _UNIT_HEADER.fullmatch(text.strip())
-            if key is None and m is not None:
-                unit = re.sub(r"\s+", "", m.group("unit")).lower()
-                if unit in _UNITS[what]:
-                    candidates.append((n, _UNITS[what][unit]))
-        if len(candidates) == 1:
-            n, column = candidates[0]
-            keys[n] = column
-
-
-def _parse_number(text: str, line_no: int, column: str, decimal_comma: bool = False) -> float:
-    s = text.strip()
-    if decimal_comma and "," in s and _DECIMAL_COMMA.fullmatch(s) is not None:
-        s = s.replace(",", ".")
-    if _NUMBER.fullmatch(s) is None:
-        try:
-            value = float(s)
-        except ValueError:
-            value = 0.0  # not a number at all; reported below
-        else:
-            if not math.isfinite(value):
-                raise FlowMapError(f"non-finite number {s!r}", line=line_no, column=column)
-        hint = ""
-        if "," in s and not decimal_comma:
-            hint = " (a decimal comma is read only in ';'-separated files)"
-        elif "," in s and "." in s:
-            hint = " (thousands separators are not supported)"
-        raise FlowMapError(f"not a number: {s!r}{hint}", line=line_no, column=column)
-    value = float(s)
-    if not math.isfinite(value):
-        raise FlowMapError(f"non-finite number {s!r}", line=line_no, column=column)
-    return value + 0.0
-
-
-def _parse_row(
-    fields: list[str], line_no: int, header: _Header, max_current_ma: float | None
-) -> _Point:
-    if len(fields) > header.n_fields and not any(f.strip() for f in fields[header.n_fields :]):
-        fields = fields[: header.n_fields]  # trailing empty fields of a spreadsheet export
-    if len(fields) != header.n_fields:
-        hint = ""
-        if len(fields) > header.n_fields and header.delimiter == ",":
-            hint = " (decimal commas need ';' as the separator)"
-        raise FlowMapError(
-            f"expected {header.n_fields} fields as in the header, got {len(fields)}{hint}",
-            line=line_no,
-        )
-    u_name, dp_name, q_name = header.names
-    comma = header.decimal_comma
-    u = _parse_number(fields[header.index[0]], line_no, u_name, comma)
-    dp = _parse_number(fields[header.index[1]], line_no, dp_name, comma)
-    q = _parse_number(fields[header.index[2]], line_no, q_name, comma)
-    u_max = 100.0 if header.keys[0] == "command_pct" else float(max_current_ma or 0.0)
-    if not 0.0 <= u <= u_max:
-        raise FlowMapError(f"command {u:g} is outside [0, {u_max:g}]", line=line_no, column=u_name)
-    if not dp > 0.0:
-        raise FlowMapError(f"pressure drop must be > 0, got {dp:g}", line=line_no, column=dp_name)
-    dp_limit = _MAX_DP_PA / _DP_COLUMNS[header.keys[1]]
-    if dp > dp_limit:
-        raise FlowMapError(
-            f"pressure drop {dp:g} is beyond the plausible maximum of {dp_limit:g} "
-            f"(10000 bar); check the unit",
-            line=line_no,
-            column=dp_name,
-        )
-    if q < 0.0:
-        raise FlowMapError(f"flow must be >= 0, got {q:g}", line=line_no, column=q_name)
-    q_limit = _MAX_Q_M3_S / _Q_COLUMNS[header.keys[2]]
-    if q > q_limit:
-        raise FlowMapError(
-            f"flow {q:g} is beyond the plausible maximum of {q_limit:g} (100000 L/min); "
-            "check the unit",
-            line=line_no,
-            column=q_name,
-        )
-    return _Point(u, dp, q, line_no)
-
-
-def _build_grid(
-    points: dict[tuple[float, float], _Point], header: _Header
-) -> tuple[tuple[list[float], list[float], list[list[float]]], list[str]]:
-    """Arrange points on the (ΔP, command) grid and check it; returns grid and warnings."""
-    u_name, dp_name, q_name = header.names
-    curves: dict[float, dict[float, _Point]] = {}
-    for (dp, u), point in points.items():
-        curves.setdefault(dp, {})[u] = point
-    dps = sorted(curves)
-    commands = sorted({u for _, u in points})
-    for dp in dps:
-        curve = curves[dp]
-        if len(curve) != len(commands):
-            u_missing = next(u for u in commands if u not in curve)
-            other = next(points[(d, u_missing)] for d in dps if (d, u_missing) in points)
-            raise FlowMapError(
-                f"not a full grid: the curve at {dp_name} = {dp:g} has no point at "
-                f"{u_name} = {u_missing:g} (the curve at {dp_name} = {other.dp:g} has it, "
-                f"line {other.line}); every curve needs the same commands",
-                line=min(p.line for p in curve.values()),
-                column=u_name,
-            )
-    if len(dps) < 2:
-        raise FlowMapError(
-            f"only {len(dps)} pressure-drop curve ({dp_name} = {dps[0]:g}); need at least 2",
-            column=dp_name,
-        )
-    if len(commands) < 3:
-        raise FlowMapError(
-            f"only {len(commands)} commands per curve; need at least 3", column=u_name
-        )
-    rows = [[curves[dp][u] for u in commands] for dp in dps]
-    warnings: list[str] = []
-    for dp, row in zip(dps, rows, strict=True):
-        for prev, point in itertools.pairwise(row):
-            if point.q < prev.q:
-                raise FlowMapError(
-                    f"flow decreases with command on the curve at {dp_name} = {dp:g}: "
-                    f"{q_name} = {point.q:g} at {u_name} = {point.u:g} is below "
-                    f"{prev.q:g} at {u_name} = {prev.u:g} (line {prev.line})",
-                    line=point.line,
-                    column=q_name,
-                )
-        if row[0].q > 0.0:
-            warnings.append(
-                f"the curve at {dp_name} = {dp:g} is open at its lowest command "
-                f"({q_name} = {row[0].q:g} at {u_name} = {row[0].u:g}, line {row[0].line}): "
-                "the valve never closes"
-            )
-        elif row[-1].q == 0.0:
-            warnings.append(
-                f"the curve at {dp_name} = {dp:g} has zero flow at every command: "
-                "the valve never opens"
-            )
-    for j, u in enumerate(commands):
-        drops = [(a[j], b[j]) for a, b in itertools.pairwise(rows) if b[j].q < a[j].q]
-        if drops:
-            text = "; ".join(
-                f"{a.q:g} at {dp_name} = {a.dp:g} (line {a.line}) to {b.q:g} at "
-                f"{dp_name} = {b.dp:g} (line {b.line})"
-                for a, b in drops
-            )
-            warnings.append(
-                f"flow is not monotone in pressure drop at {u_name} = {u:g}: {q_name} falls "
-                f"from {text}"
-            )
-    grid = (commands, dps, [[p.q for p in row] for row in rows])
-    return grid, warnings
-
-
-# --------------------------------------------------------------------------------- shipped maps
 
 
 def default_flowmap_paths() -> list[Traversable]:
@@ -1039,7 +556,7 @@ def load_flowmap_csv(
     name: str | None = None,
     max_current_ma: float | None = None,
 ) -> FlowMap:
-    """Read and parse a flow-map CSV file (SPEC §3); ``name`` defaults to the file's stem."""
+    """Read and parse a flow-map CSV file; ``name`` defaults to the file's stem."""
     if isinstance(path, str | os.PathLike):
         path = Path(path)
     data = path.read_bytes()
@@ -1049,7 +566,7 @@ def load_flowmap_csv(
 
 @functools.cache
 def load_default_flowmap() -> FlowMap:
-    """The shipped catalogue-style map ``generic-poppet-30lpm`` (synthetic; SPEC §3).
+    """The shipped catalogue-style map ``generic-poppet-30lpm`` (synthetic).
 
     Rated 30 L/min at 14 bar and 100 %, cracking at 30 %, 7 curves × 21 commands. Loaded once
     from package data and shared (the map is immutable).

@@ -30,16 +30,24 @@ t_c = 0.4 s, t_v = 0.2 s and T = 1.4 s; with a 0.5 s hold and 1.5 s dwells the m
 
 from __future__ import annotations
 
-import bisect
 import math
 from dataclasses import dataclass, fields
+from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
 
 from progvalve.errors import ConfigError
+from progvalve.jit import kernel
 
-__all__ = ["MoveProfile", "Trajectory", "TrajectoryParams", "plan_move"]
+__all__ = [
+    "MoveProfile",
+    "Trajectory",
+    "TrajectoryParams",
+    "TrajectoryTable",
+    "plan_move",
+    "reference_at",
+]
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -231,6 +239,59 @@ def _move_segments(profile: MoveProfile, t0_s: float, q0_rad: float, sign: float
     return out
 
 
+class TrajectoryTable(NamedTuple):
+    """The reference as the kernels take it: one cycle's cubic segments and the timing.
+
+    ``coef[s]`` = (t0, c0, c1, c2, c3, 2·c2, 3·c3, 6·c3) of segment s, with
+    q(t) = c0 + c1·τ + c2·τ² + c3·τ³, τ = t − t0 within the cycle; ``starts[s]`` = t0.
+    """
+
+    starts: FloatArray
+    coef: FloatArray
+    hold_s: float
+    cycle_s: float
+    q_start_rad: float
+    constant: bool
+
+
+@kernel
+def reference_at(tr: TrajectoryTable, t_s: float) -> tuple[float, float, float, float]:
+    """(q_d, q̇_d, q̈_d, q⃛_d) at ``t_s`` (negative times count as 0; docs/model/trajectory.md)."""
+    if t_s < 0.0:
+        t_s = 0.0
+    tau = t_s - tr.hold_s
+    if tau < 0.0 or tr.constant:
+        return tr.q_start_rad, 0.0, 0.0, 0.0
+    tau = np.fmod(tau, tr.cycle_s)  # C fmod (exact), in both the compiled and Python runs
+    lo = 0
+    hi = tr.starts.shape[0]
+    while lo < hi:  # bisect_right over the segment start times
+        mid = (lo + hi) // 2
+        if tau < tr.starts[mid]:
+            hi = mid
+        else:
+            lo = mid + 1
+    c = tr.coef[lo - 1]
+    x = tau - c[0]
+    return (
+        c[1] + x * (c[2] + x * (c[3] + x * c[4])),
+        c[2] + x * (c[5] + x * c[6]),
+        c[5] + x * c[7],
+        c[7],
+    )
+
+
+@kernel
+def reference_many(tr: TrajectoryTable, t_s: FloatArray, out: FloatArray) -> None:
+    """``out[:, n]`` = the reference at ``t_s[n]`` (out has shape (4, n))."""
+    for n in range(t_s.shape[0]):
+        q, qd, qdd, qddd = reference_at(tr, t_s[n])
+        out[0, n] = q
+        out[1, n] = qd
+        out[2, n] = qdd
+        out[3, n] = qddd
+
+
 class Trajectory:
     """Periodic jerk-limited point-to-point reference q_d(t) (SPEC §4).
 
@@ -278,13 +339,19 @@ class Trajectory:
         kept = [
             s for k, s in enumerate(segments) if k + 1 == len(segments) or segments[k + 1][0] > s[0]
         ]
-        self._starts: list[float] = [s[0] for s in kept]
-        # Precomputed per segment: (t0, c0, c1, c2, c3, 2·c2, 3·c3, 6·c3).
-        self._table: list[tuple[float, ...]] = [
-            (t0, c0, c1, c2, c3, 2.0 * c2, 3.0 * c3, 6.0 * c3) for t0, c0, c1, c2, c3 in kept
-        ]
-        self._coef: FloatArray = np.array(self._table, dtype=np.float64)
-        self._starts_arr: FloatArray = np.array(self._starts, dtype=np.float64)
+        coef = np.array(
+            [(t0, c0, c1, c2, c3, 2.0 * c2, 3.0 * c3, 6.0 * c3) for t0, c0, c1, c2, c3 in kept],
+            dtype=np.float64,
+        ).reshape(len(kept), 8)
+        self.table = TrajectoryTable(
+            starts=np.ascontiguousarray(coef[:, 0]),
+            coef=coef,
+            hold_s=self._hold_s,
+            cycle_s=float(self._cycle_s),
+            q_start_rad=self._q_start,
+            constant=self._constant,
+        )
+        """The reference as the kernels take it (:func:`reference_at`)."""
 
     @property
     def move_duration_s(self) -> float:
@@ -309,63 +376,17 @@ class Trajectory:
         return out
 
     def eval_scalar(self, t_s: float) -> tuple[float, float, float, float]:
-        """Reference at one time instant (fast path for the control loop).
+        """``(q_d [rad], q̇_d [rad/s], q̈_d [rad/s²], q⃛_d [rad/s³])`` at ``t_s`` [s].
 
-        Parameters
-        ----------
-        t_s:
-            Time [s]; negative values are treated as 0.
-
-        Returns
-        -------
-        tuple
-            ``(q_d [rad], q̇_d [rad/s], q̈_d [rad/s²], q⃛_d [rad/s³])``.
+        Negative times count as 0 (the kernel :func:`reference_at`).
         """
-        if t_s < 0.0:
-            t_s = 0.0
-        tau = t_s - self._hold_s
-        if tau < 0.0 or self._constant:
-            return (self._q_start, 0.0, 0.0, 0.0)
-        tau = math.fmod(tau, self._cycle_s)
-        t0, c0, c1, c2, c3, d2, d3, e3 = self._table[bisect.bisect_right(self._starts, tau) - 1]
-        x = tau - t0
-        return (
-            c0 + x * (c1 + x * (c2 + x * c3)),
-            c1 + x * (d2 + x * d3),
-            d2 + x * e3,
-            e3,
-        )
+        q, qd, qdd, qddd = reference_at(self.table, float(t_s))
+        return (float(q), float(qd), float(qdd), float(qddd))
 
     def evaluate(self, t_s: npt.ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        """Vectorised reference; agrees with :meth:`eval_scalar` element by element.
-
-        Parameters
-        ----------
-        t_s:
-            Times [s], any shape; negative values are treated as 0.
-
-        Returns
-        -------
-        tuple of ndarray
-            ``(q_d, q̇_d, q̈_d, q⃛_d)`` [rad, rad/s, rad/s², rad/s³], each of the shape of ``t_s``.
-        """
-        t = np.maximum(np.asarray(t_s, dtype=np.float64), 0.0)
-        tau = t - self._hold_s
-        if self._constant:
-            tau = np.zeros_like(t)
-            in_hold = np.ones(t.shape, dtype=bool)
-        else:
-            in_hold = tau < 0.0
-            tau = np.fmod(np.maximum(tau, 0.0), self._cycle_s)
-        idx = np.searchsorted(self._starts_arr, tau, side="right") - 1
-        t0, c0, c1, c2, c3, d2, d3, e3 = (self._coef[idx, k] for k in range(8))
-        x = tau - t0
-        q = c0 + x * (c1 + x * (c2 + x * c3))
-        qd = c1 + x * (d2 + x * d3)
-        qdd = d2 + x * e3
-        qddd = e3.copy()
-        q = np.where(in_hold, self._q_start, q)
-        qd = np.where(in_hold, 0.0, qd)
-        qdd = np.where(in_hold, 0.0, qdd)
-        qddd = np.where(in_hold, 0.0, qddd)
+        """Vectorised reference: ``(q_d, q̇_d, q̈_d, q⃛_d)``, each of the shape of ``t_s``."""
+        t = np.asarray(t_s, dtype=np.float64)
+        out = np.empty((4, t.size))
+        reference_many(self.table, np.ascontiguousarray(t).ravel(), out)
+        q, qd, qdd, qddd = (out[i].reshape(t.shape) for i in range(4))
         return q, qd, qdd, qddd

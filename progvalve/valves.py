@@ -1,4 +1,4 @@
-"""True cartridge valves: the catalogue map plus each real valve's deviation (SPEC §3).
+"""True cartridge valves: the catalogue map plus each real valve's deviation (docs/model/valves.md).
 
 A real proportional poppet valve differs from its catalogue curves. Each of the five valves has
 
@@ -7,23 +7,36 @@ A real proportional poppet valve differs from its catalogue curves. Each of the 
 where ``u_eff`` is the command after an optional magnetic hysteresis (a play of width
 ``hysteresis_pct``) and an optional first-order lag with time constant ``lag_s``. The plant uses
 these valves; the controller only ever sees the catalogue map ``f_m``.
+
+The kernels take the five deviations as one record of arrays (``dev``, the
+:func:`~progvalve.records.to_record` form of ``RunConfig.valves``: ``dev.gain_error[i]``, ...)
+and the catalogue maps as a :class:`~progvalve.flowmap.MapBank`.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
 
 from progvalve.errors import ConfigError
-from progvalve.flowmap import FlowMap
+from progvalve.flowmap import FlowMap, MapBank, command_segment, flow_at, map_bank
+from progvalve.jit import kernel
+from progvalve.records import to_array_record
 
 N_VALVES = 5
 VALVE_NAMES = ("head→tank", "supply→head", "head→rod", "supply→rod", "rod→tank")
 """Valves 1..5 of the programmable-valve manifold (paper Fig. 1)."""
 
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
+
 
 @dataclass(frozen=True)
-class ValveError:
+class ValveDeviation:
     """How one real valve deviates from the catalogue map.
 
     ``gain_error`` is a fraction (+0.12 = 12 % more flow), ``deadband_shift_pct`` shifts the
@@ -59,8 +72,70 @@ class ValveError:
             raise ConfigError(f"{prefix}.lag_s", f"must be in [0, 1] s, got {self.lag_s}")
 
 
+# -- kernels ----------------------------------------------------------------------------------
+
+
+@kernel
+def valve_play(u_pct: float, u_play: float, half_play_pct: float) -> float:
+    """Command after a play (backlash) of half-width ``half_play_pct`` around ``u_play``."""
+    if u_pct > u_play + half_play_pct:
+        return u_pct - half_play_pct
+    if u_pct < u_play - half_play_pct:
+        return u_pct + half_play_pct
+    return u_play
+
+
+@kernel
+def valve_lag(u_in: float, u_eff: float, lag_s: float, dt_s: float) -> float:
+    """First-order lag over ``dt_s`` with the input held: the exact response, e^(−dt/τ)."""
+    if lag_s > 0.0:
+        return u_in + (u_eff - u_in) * math.exp(-dt_s / lag_s)
+    return u_in
+
+
+@kernel
+def apply_commands(
+    dev: Any, u_pct: FloatArray, u_play: FloatArray, u_eff: FloatArray, dt_s: float
+) -> None:
+    """Advance play and lag of the five valves over one hold interval with commands ``u_pct``."""
+    for i in range(u_pct.shape[0]):
+        u_play[i] = valve_play(u_pct[i], u_play[i], 0.5 * dev.hysteresis_pct[i])
+        u_eff[i] = valve_lag(u_play[i], u_eff[i], dev.lag_s[i], dt_s)
+
+
+@kernel
+def hold_segments(
+    m: MapBank, dev: Any, u_eff: FloatArray, seg_j: IntArray, seg_w: FloatArray
+) -> None:
+    """Command segment of each valve's u_eff − shift, for the samples' many flow evaluations.
+
+    ``seg_j[i] < 0`` marks a closed valve (u_eff ≤ 0).
+    """
+    for i in range(u_eff.shape[0]):
+        if u_eff[i] <= 0.0:
+            seg_j[i] = -1
+            seg_w[i] = 0.0
+        else:
+            j, w = command_segment(m, i, u_eff[i] - dev.deadband_shift_pct[i])
+            seg_j[i] = j
+            seg_w[i] = w
+
+
+@kernel
+def true_flow(
+    m: MapBank, dev: Any, seg_j: IntArray, seg_w: FloatArray, i: int, dp_pa: float
+) -> float:
+    """Q_true of valve i = (1 + gain_error)·f_m(ΔP, u_eff − shift) at the held command."""
+    if seg_j[i] < 0:
+        return 0.0
+    return (1.0 + dev.gain_error[i]) * flow_at(m, i, seg_j[i], seg_w[i], dp_pa)
+
+
+# -- a valve set for Python callers ------------------------------------------------------
+
+
 class TrueValveBank:
-    """The five real valves of one run: catalogue maps plus their errors, with command state.
+    """The five real valves of one run: catalogue maps plus their deviations, with state.
 
     Parameters
     ----------
@@ -70,48 +145,52 @@ class TrueValveBank:
         The deviation of each real valve from its catalogue map.
     """
 
-    def __init__(self, maps: tuple[FlowMap, ...], errors: tuple[ValveError, ...]) -> None:
+    def __init__(self, maps: tuple[FlowMap, ...], errors: tuple[ValveDeviation, ...]) -> None:
         if len(maps) != N_VALVES or len(errors) != N_VALVES:
             raise ConfigError("valves", f"need exactly {N_VALVES} valves, got {len(errors)}")
         self.maps = maps
         self.errors = errors
-        self._gain = [1.0 + e.gain_error for e in errors]
-        self._shift = [e.deadband_shift_pct for e in errors]
-        self._half_play = [0.5 * e.hysteresis_pct for e in errors]
-        self._lag = [e.lag_s for e in errors]
-        self.u_play = [0.0] * N_VALVES
+        self._bank = map_bank(maps)
+        self._dev = _deviation_record(errors)
+        self.u_play = np.zeros(N_VALVES)
         """Command after the hysteresis play, %."""
-        self.u_eff = [0.0] * N_VALVES
+        self.u_eff = np.zeros(N_VALVES)
         """Command seen by the poppet after play and lag, %."""
+        self._j = np.full(N_VALVES, -1, dtype=np.int64)
+        self._w = np.zeros(N_VALVES)
 
     def apply_command(self, u_pct: list[float], dt_s: float) -> None:
         """Advance play and lag over one hold interval of ``dt_s`` with command ``u_pct``."""
-        for i in range(N_VALVES):
-            h = self._half_play[i]
-            up = self.u_play[i]
-            if u_pct[i] > up + h:
-                up = u_pct[i] - h
-            elif u_pct[i] < up - h:
-                up = u_pct[i] + h
-            self.u_play[i] = up
-            tau = self._lag[i]
-            if tau > 0.0:
-                # exact response of a first-order lag to a constant input over dt
-                self.u_eff[i] = up + (self.u_eff[i] - up) * math.exp(-dt_s / tau)
-            else:
-                self.u_eff[i] = up
+        apply_commands(self._dev, np.asarray(u_pct, dtype=np.float64), self.u_play, self.u_eff, dt_s)
+        hold_segments(self._bank, self._dev, self.u_eff, self._j, self._w)
 
     def reset(self, u_pct: list[float]) -> None:
         """Set the valve state to a steady command (no play or lag transient)."""
-        self.u_play = list(u_pct)
-        self.u_eff = list(u_pct)
+        self.u_play[:] = u_pct
+        self.u_eff[:] = u_pct
+        hold_segments(self._bank, self._dev, self.u_eff, self._j, self._w)
 
     def flows(self, dp_pa: tuple[float, ...]) -> list[float]:
         """True signed flows Qv1..Qv5 (m³/s) at the given valve pressure drops (Pa)."""
-        out = [0.0] * N_VALVES
-        for i in range(N_VALVES):
-            u = self.u_eff[i]
-            if u <= 0.0:
-                continue
-            out[i] = self._gain[i] * self.maps[i].flow_scalar(dp_pa[i], u - self._shift[i])
-        return out
+        return [
+            float(true_flow(self._bank, self._dev, self._j, self._w, i, float(dp_pa[i])))
+            for i in range(N_VALVES)
+        ]
+
+
+def _deviation_record(errors: tuple[ValveDeviation, ...]) -> Any:
+    """The five deviations as the kernels take them (a record of arrays)."""
+    return to_array_record(ValveDeviation, errors)
+
+
+__all__ = [
+    "N_VALVES",
+    "VALVE_NAMES",
+    "TrueValveBank",
+    "ValveDeviation",
+    "apply_commands",
+    "hold_segments",
+    "true_flow",
+    "valve_lag",
+    "valve_play",
+]

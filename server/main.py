@@ -101,7 +101,7 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
 
 
 def _with_run_config_schemas(app: FastAPI) -> None:
-    """Add the run config's nested schemas (Gains, ValveError, ...) to the OpenAPI document."""
+    """Add the run config's nested schemas (Gains, ValveDeviation, ...) to the OpenAPI document."""
     build = app.openapi
 
     def openapi() -> dict[str, Any]:

@@ -8,7 +8,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from progvalve import RunConfig, ValveError, simulate
+from progvalve import RunConfig, ValveDeviation, simulate
 from progvalve.batch import (
     SCHEDULER_ENV,
     DaskExecutor,
@@ -25,7 +25,7 @@ KEYS = ("e_max_rad", "e_final_rad", "e_rms_rad", "energy_j", "pump_volume_m3")
 
 
 def test_monte_carlo_configs_ranges_and_determinism() -> None:
-    base = RunConfig(duration_s=2.0, valves=(ValveError(hysteresis_pct=1.0, lag_s=0.01),) * 5)
+    base = RunConfig(duration_s=2.0, valves=(ValveDeviation(hysteresis_pct=1.0, lag_s=0.01),) * 5)
     a = monte_carlo_configs(200, seed=5, base=base)
     assert a == monte_carlo_configs(200, seed=5, base=base)
     assert a != monte_carlo_configs(200, seed=6, base=base)

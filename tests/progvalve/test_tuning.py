@@ -9,7 +9,7 @@ import numpy as np
 from progvalve.config import RunConfig
 from progvalve.experiments import fig3_config
 from progvalve.tuning import CostWeights, chatter_pct_s, evaluate, tune
-from progvalve.valves import ValveError
+from progvalve.valves import ValveDeviation
 
 
 def test_chatter_is_total_variation_per_second() -> None:
@@ -31,7 +31,7 @@ def test_tuning_improves_and_generalises() -> None:
         payload_kg=10.0,
         duration_s=4.0,
         valves=tuple(
-            ValveError(g, s) for g, s in zip((-0.1, 0.1, -0.05, 0.12, -0.12), (-2, 3, 2, -3, 4))
+            ValveDeviation(g, s) for g, s in zip((-0.1, 0.1, -0.05, 0.12, -0.12), (-2, 3, 2, -3, 4))
         ),
     )
     cost_tuned, cost_default = evaluate(other, res.gains, res.adaptation)

@@ -44,7 +44,7 @@ def test_openapi_lists_the_contract(client: TestClient) -> None:
     body = paths["/api/runs"]["post"]["requestBody"]["content"]["application/json"]
     assert "payload_kg" in body["schema"]["properties"]
     assert body["schema"]["properties"]["payload_kg"]["default"] == RunConfig().payload_kg
-    assert "ValveError" in doc["components"]["schemas"]
+    assert "ValveDeviation" in doc["components"]["schemas"]
     assert (
         "text/event-stream"
         in paths["/api/runs/{run_id}/events"]["get"]["responses"]["200"]["content"]

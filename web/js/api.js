@@ -145,7 +145,7 @@ export async function runDefaults() {
       gains: { ...FALLBACK.gains, ...propsDefaults(comps.Gains) },
       adaptation: { ...FALLBACK.adaptation, ...propsDefaults(comps.Adaptation) },
       trajectory: { ...FALLBACK.trajectory, ...propsDefaults(comps.TrajectoryParams) },
-      valve: { ...FALLBACK.valve, ...propsDefaults(comps.ValveError) },
+      valve: { ...FALLBACK.valve, ...propsDefaults(comps.ValveDeviation) },
     };
   } catch (err) {
     console.warn("OpenAPI defaults unavailable, using built-in ones", err);

@@ -1,0 +1,137 @@
+"""The one simulation engine, compiled or not: the ``kernel`` decorator.
+
+Every equation of the plant and of the controllers is a plain Python function on scalars,
+float arrays and parameter records (:mod:`progvalve.records`), decorated with :func:`kernel`.
+numba compiles it (``numba.njit``, cached on disk); the very same function run by the Python
+interpreter is the readable reference, used in two ways:
+
+* ``simulate(..., engine="python")`` runs :func:`python_version` of the loop: a copy of each
+  kernel's Python function whose calls go to the Python copies of the other kernels. Same code
+  objects, so a debugger stops on the lines of the source files.
+* ``NUMBA_DISABLE_JIT=1`` makes numba return the Python functions themselves: everything,
+  including the default engine, then runs uncompiled.
+
+Cache. numba's ``cache=True`` checks only the modification time of the file that defines a
+function, not of the files it calls into. So the cache lives in a directory named after a
+hash of every kernel source file (and the numba version): editing any of them starts a fresh
+cache. Directory: ``$PROGVALVE_CACHE_DIR`` if set, else ``$NUMBA_CACHE_DIR/progvalve``, else
+``$XDG_CACHE_HOME/progvalve/numba`` (``~/.cache/progvalve/numba``); under it one
+``<numba version>-<source hash>`` subdirectory.
+
+``error_model="numpy"``: a division by zero gives inf/NaN, which the loop reports as a failed
+run naming the quantity that went non-finite (:mod:`progvalve.sim`); the Python version
+raises ZeroDivisionError instead, which the loop turns into the same failure.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import sys
+import types
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, TypeVar
+
+import numba
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+_numba_config: Any = numba.config
+_HERE = Path(__file__).resolve().parent
+KERNEL_MODULES = (
+    "jit",
+    "records",
+    "flowmap",
+    "boom",
+    "valves",
+    "trajectory",
+    "modes",
+    "arc",
+    "pid",
+    "sim",
+)
+"""Modules of :mod:`progvalve` that define kernels (their sources key the cache)."""
+
+JIT_OPTIONS: dict[str, Any] = {"cache": True, "error_model": "numpy", "nogil": True}
+
+COMPILED = not _numba_config.DISABLE_JIT
+"""False under ``NUMBA_DISABLE_JIT=1``: every kernel is then its Python function."""
+
+
+def source_hash() -> str:
+    """SHA-256 (16 hex digits) over the kernel modules' sources."""
+    h = hashlib.sha256()
+    for name in KERNEL_MODULES:
+        h.update(name.encode())
+        h.update((_HERE / f"{name}.py").read_bytes())
+    return h.hexdigest()[:16]
+
+
+def cache_dir() -> Path:
+    """Directory of this version of the compiled kernels (see the module docstring)."""
+    if base := os.environ.get("PROGVALVE_CACHE_DIR"):
+        root = Path(base)
+    elif base := os.environ.get("NUMBA_CACHE_DIR"):
+        root = Path(base) / "progvalve"
+    else:
+        xdg = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+        root = Path(xdg) / "progvalve" / "numba"
+    return root / f"{numba.__version__}-{source_hash()}"
+
+
+_CACHE_DIR = str(cache_dir())
+_KERNELS: list[Any] = []
+"""Every kernel, in definition order (the dispatchers when compiled)."""
+
+
+def kernel(fn: F) -> F:
+    """``numba.njit(cache=True, error_model="numpy", nogil=True)``, cached in :func:`cache_dir`.
+
+    numba picks a function's cache location when it is decorated, from its config; it is set
+    for that moment only, so other numba code in the process keeps its own cache location.
+    """
+    prev = _numba_config.CACHE_DIR
+    _numba_config.CACHE_DIR = _CACHE_DIR
+    try:
+        out: F = numba.njit(**JIT_OPTIONS)(fn)
+    finally:
+        _numba_config.CACHE_DIR = prev
+    _KERNELS.append(out)
+    return out
+
+
+def _py_func(k: Any) -> types.FunctionType:
+    fn = getattr(k, "py_func", k)
+    assert isinstance(fn, types.FunctionType)
+    return fn
+
+
+_TWINS: dict[int, types.FunctionType] = {}
+
+
+def python_version(k: F) -> F:
+    """The uncompiled twin of kernel ``k``: its Python function, calling Python twins.
+
+    Each twin is the kernel's own code object with a copy of its module's globals in which
+    every kernel is replaced by its twin; built once for all kernels defined so far.
+    """
+    if not COMPILED:
+        return k
+    if id(k) not in _TWINS:
+        spaces: dict[str, dict[str, Any]] = {}
+        made: dict[int, types.FunctionType] = {}
+        for d in _KERNELS:
+            fn = _py_func(d)
+            space = spaces.setdefault(fn.__module__, {})
+            made[id(d)] = types.FunctionType(
+                fn.__code__, space, fn.__name__, fn.__defaults__, fn.__closure__
+            )
+            made[id(d)].__doc__ = fn.__doc__
+        for name, space in spaces.items():
+            for key, value in vars(sys.modules[name]).items():
+                space[key] = made.get(id(value), value)
+        _TWINS.clear()
+        _TWINS.update(made)
+    out: F = _TWINS[id(k)]  # type: ignore[assignment]
+    return out
