@@ -1,4 +1,4 @@
-"""Valve level: adaptive robust control (ARC) of the programmable valves (paper §III, SPEC §5).
+"""Valve level: adaptive robust control (ARC) of the programmable valves (paper §III).
 
 The valve-level controller has two parts, one per chamber:
 
@@ -10,7 +10,7 @@ The valve-level controller has two parts, one per chamber:
 Both use the discontinuous projection adaptation of eq. (7)-(9). With all rates zero the same
 controller is the deterministic robust controller (DRC) of the paper's experiment.
 
-Notation follows the paper, with the typos of SPEC §5 fixed: ψ uses g l_g/l_e², θ_Q is in flow
+Notation follows the paper, with the paper's typos fixed (docs/model/controller.md, §Errata): ψ uses g l_g/l_e², θ_Q is in flow
 units, θ̂1 (not θ1) appears in eq. (27). One interpretation is ours: the robust gain k3s of
 eq. (30) uses the componentwise bound h3 = Σ|φ3,i|·θM,i + B with k3s = h3²/(4ε3), which meets
 the same robust condition (28) as the paper's ‖φ3‖²‖θ_M‖² form but does not mix the units of
@@ -23,38 +23,109 @@ term of eq. (27) becomes s_F²·θ̂1/J_c ∂x/∂q z2, the adaptation function 
 τ = φ2 z2 + φ3 z3/s_F² with φ3,1 = s_F² ∂x/∂q z2/J_c − ∂P_Ld/∂q̇ ψ, and k3s = h3²/(4 ε3 s_F²).
 Without it the N-sized z3 swamps every adaptation function, and θ̂1 learns the payload from
 pressure transients instead of from the motion.
+
+Each part is a kernel (:mod:`progvalve.jit`): :func:`arc_step` runs one sample on the
+controller's memory (a float vector with the columns :data:`CTRL_STATE`) and writes the
+commands and logged values into a vector with the columns :data:`CTRL_OUT`. Its constants
+come from :class:`ARCSetup`, built once per run from the config. :class:`ARCController` is the
+entry point for Python callers.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
 
 from progvalve.boom import (
     G_M_S2,
     BoomParams,
     Kinematics,
-    arm_gravity_dq,
-    arm_gravity_nm,
-    kinematics,
-    payload_arm_dq,
-    payload_arm_m,
-    valve_pressure_drops,
+    arm_gravity_dq_,
+    arm_gravity_nm_,
+    kinematics_,
+    payload_arm_dq_,
+    payload_arm_m_,
+    valve_pressure_drops_,
 )
-from progvalve.config import RunConfig
-from progvalve.flowmap import FlowMap
-from progvalve.modes import Mode, ModeSelector, allocate
+from progvalve.config import Gains, RunConfig
+from progvalve.flowmap import FlowMap, MapBank, flow, map_bank
+from progvalve.jit import kernel
+from progvalve.modes import (
+    HOLD,
+    HSRE,
+    MODE_STATE,
+    ModeParams,
+    allocate_commands,
+    new_mode_state,
+    select_mode,
+)
+from progvalve.records import index, to_record
 from progvalve.units import M3_S_PER_LPM
 
+FloatArray = NDArray[np.float64]
 N_THETA = 4
 S1 = (-1.0, 1.0, -1.0, 0.0, 0.0)
 """Sign of each valve flow in Q1 = Qv2 − Qv1 − Qv3 (eq. 3)."""
 S2 = (0.0, 0.0, -1.0, -1.0, 1.0)
 """Sign of each valve flow in Q2 = −Qv3 − Qv4 + Qv5 (eq. 3)."""
 
+CTRL_STATE = index(
+    (
+        "theta1",
+        "theta2",
+        "theta3",
+        "theta4",
+        "thetaq",
+        "p2_ref_pa",
+        "c1",
+        "c2",
+        "c3",
+        "c4",
+        "c5",
+        "u_prev1",
+        "u_prev2",
+        "u_prev3",
+        "u_prev4",
+        "u_prev5",
+        "pid_integral",
+    ),
+    "ControllerStateColumns",
+)
+"""Columns of the controller's memory: θ̂ (eq. 7), θ̂_Q (eq. 14), the off-side set-point,
+the per-valve gain corrections ĉ_i and the commands they were learnt at, the PID integral."""
+
+CTRL_OUT = index(
+    (
+        "u1_pct",
+        "u2_pct",
+        "u3_pct",
+        "u4_pct",
+        "u5_pct",
+        "mode",
+        "z1",
+        "z2",
+        "z3",
+        "p_ld_n",
+        "q1m_m3_s",
+        "q2m_m3_s",
+        "theta1_hat",
+        "theta2_hat",
+        "theta3_hat",
+        "theta4_hat",
+        "thetaq_hat",
+    ),
+    "ControllerOutputColumns",
+)
+"""Columns of one sample's output: the five commands and the values worth logging."""
+
 
 @dataclass(frozen=True)
 class ThetaBounds:
-    """θ_min ≤ θ ≤ θ_max of SPEC §5.2 (paper Assumptions 1-3)."""
+    """θ_min ≤ θ ≤ θ_max (paper Assumptions 1-3)."""
 
     lo: tuple[float, float, float, float]
     hi: tuple[float, float, float, float]
@@ -79,45 +150,441 @@ class ThetaBounds:
     def contains(self, theta: tuple[float, ...] | list[float]) -> bool:
         return all(lo <= t <= hi for t, lo, hi in zip(theta, self.lo, self.hi))
 
+    def to_dict(self) -> dict[str, list[float]]:
+        """``{"lo": θ_min, "hi": θ_max, "q": [θ_Q min, θ_Q max]}`` (the run metrics' form)."""
+        return {"lo": list(self.lo), "hi": list(self.hi), "q": [self.q_lo, self.q_hi]}
 
-def proj(
-    theta_hat: list[float] | tuple[float, ...],
-    v: list[float] | tuple[float, ...],
-    lo: tuple[float, ...],
-    hi: tuple[float, ...],
-) -> list[float]:
-    """Discontinuous projection Proj_θ̂(•) of eq. (8), componentwise.
+
+@dataclass(frozen=True)
+class ARCSetup:
+    """The constants of one run's ARC/DRC: gains, bounds, rates, robust-term bounds.
+
+    Built by :meth:`from_config`; the kernels take its record (:mod:`progvalve.records`).
+    """
+
+    gains: Gains
+    task: ModeParams
+    lo: tuple[float, float, float, float]
+    hi: tuple[float, float, float, float]
+    q_lo: float
+    q_hi: float
+    theta_m: tuple[float, float, float, float]
+    """θ_M = θ_max − θ_min."""
+    theta_m_sq: float
+    """‖θ_M‖²."""
+    gamma: tuple[float, float, float, float]
+    """Γ (zero for DRC; θ3, θ4 zero with per-valve adaptation)."""
+    gamma_q: float
+    delta: float
+    """δ: bound of the fast disturbance as an acceleration (eq. 21)."""
+    delta_q: float
+    """δ_Q: bound of the fast flow error of a chamber, m³/s (eq. 13)."""
+    p2_ref_rate_pa_s: float
+    per_valve: bool
+    c_bound: float
+    gamma_c: float
+    kappa: float
+    """γ_Q/γ4: weight of the regulator's part in the per-valve adaptation function."""
+    standard_only: bool
+    dt_s: float
+
+    @classmethod
+    def from_config(cls, boom: BoomParams, cfg: RunConfig) -> ARCSetup:
+        a, u = cfg.adaptation, cfg.uncertainty
+        adaptive = cfg.controller == "arc"
+        per_valve = a.flow_errors == "per_valve"
+        bounds = ThetaBounds.from_config(boom, cfg)
+        width = bounds.width
+        gamma = a.gamma if adaptive else (0.0,) * N_THETA
+        gamma_q = a.gamma_q if adaptive else 0.0
+        if per_valve:
+            gamma = (gamma[0], gamma[1], 0.0, 0.0)
+            gamma_q = 0.0
+        return cls(
+            gains=cfg.gains,
+            task=cfg.task,
+            lo=bounds.lo,
+            hi=bounds.hi,
+            q_lo=bounds.q_lo,
+            q_hi=bounds.q_hi,
+            theta_m=(width[0], width[1], width[2], width[3]),
+            theta_m_sq=sum(w * w for w in width),
+            gamma=(gamma[0], gamma[1], gamma[2], gamma[3]),
+            gamma_q=gamma_q,
+            delta=u.fast_accel_bound_rad_s2,
+            delta_q=u.fast_flow_bound_lpm * M3_S_PER_LPM,
+            p2_ref_rate_pa_s=cfg.task.p2_ref_rate_bar_s * 1.0e5,
+            per_valve=per_valve,
+            c_bound=u.valve_gain_error_bound,
+            gamma_c=a.gamma_valve if adaptive else 0.0,
+            kappa=a.gamma_q / a.gamma[3] if a.gamma[3] > 0.0 else 0.0,
+            standard_only=cfg.modes == "standard",
+            dt_s=cfg.dt_control_s,
+        )
+
+
+def new_controller_state(boom: BoomParams, cfg: RunConfig) -> FloatArray:
+    """The controller's memory at t = 0: θ̂(0) clamped to its bounds, set-point P0."""
+    bounds = ThetaBounds.from_config(boom, cfg)
+    cs = np.zeros(len(CTRL_STATE))
+    th0 = cfg.adaptation.theta0
+    for i in range(N_THETA):
+        cs[CTRL_STATE.theta1 + i] = min(max(th0[i], bounds.lo[i]), bounds.hi[i])
+    cs[CTRL_STATE.thetaq] = min(max(th0[3], bounds.q_lo), bounds.q_hi)
+    cs[CTRL_STATE.p2_ref_pa] = boom.p0_pa
+    return cs
+
+
+# -- kernels: projection and adaptation (eq. 7-9) ------------------------------------------
+
+
+@kernel
+def proj_rate(theta_hat: float, rate: float, lo: float, hi: float) -> float:
+    """Discontinuous projection Proj_θ̂(•) of eq. (8), one component.
 
     A component at (or beyond) its upper bound may not grow, one at its lower bound may not
     shrink; otherwise the update passes unchanged.
     """
-    out = list(v)
-    for i, (th, vi) in enumerate(zip(theta_hat, v)):
-        if (th >= hi[i] and vi > 0.0) or (th <= lo[i] and vi < 0.0):
-            out[i] = 0.0
-    return out
+    if (theta_hat >= hi and rate > 0.0) or (theta_hat <= lo and rate < 0.0):
+        return 0.0
+    return rate
 
 
-def adapt_step(
-    theta_hat: list[float],
-    gamma: tuple[float, ...],
-    tau: list[float],
-    lo: tuple[float, ...],
-    hi: tuple[float, ...],
-    dt_s: float,
-) -> list[float]:
-    """One sampled step of θ̂̇ = Proj(Γτ), eq. (7).
+@kernel
+def adapt(theta_hat: float, rate: float, lo: float, hi: float, dt_s: float) -> float:
+    """One sampled step of θ̂̇ = Proj(Γτ), eq. (7), one component (``rate`` = Γτ).
 
     The Euler step is followed by a clamp to [θ_min, θ_max]: in discrete time a component can
     step past its bound within one sample, and P1 of eq. (9) must hold at every sample.
     """
-    rate = proj(theta_hat, [g * t for g, t in zip(gamma, tau)], lo, hi)
-    return [min(max(th + dt_s * r, lo[i]), hi[i]) for i, (th, r) in enumerate(zip(theta_hat, rate))]
+    return min(max(theta_hat + dt_s * proj_rate(theta_hat, rate, lo, hi), lo), hi)
+
+
+# -- kernels: step 1, the load force law (eq. 16-21) ---------------------------------------
+
+
+@kernel
+def load_force_law_(
+    b: Any,
+    k1: float,
+    k2: float,
+    eps2: float,
+    delta: float,
+    theta_m_sq: float,
+    th1: float,
+    th2: float,
+    th1_min: float,
+    q: float,
+    qdot: float,
+    qd: float,
+    qd_dot: float,
+    qd_ddot: float,
+    qd_dddot: float,
+    jp: float,
+    jpp: float,
+) -> tuple[float, float, float, float, float, float, float, float, float]:
+    """P_Ld = P_Lda + P_Lds of eq. (18) and (21), with analytic partial derivatives.
+
+    ``jp``, ``jpp`` are ∂x/∂q and ∂²x/∂q² at q. With w(q) = g l_g(q)/l_e² and a_d = q̈_r − z1,
+    the adaptive part simplifies to ψ(q, q̇, P_Lda) = (w − θ̂2 + a_d)/θ̂1 and
+    ∂x/∂q·P_Lda = G_c + D_f q̇ + J_c (ψ − w). k2s = (‖φ2‖²‖θ_M‖² + δ²)/(2ε2) with
+    φ2 = [ψ, 1, 0, 0] (eq. 21). Returns (z1, z2, φ21, k2s, P_Lda, P_Ld, ∂P_Ld/∂q,
+    ∂P_Ld/∂q̇, ∂P_Ld/∂t), the last through the reference.
+    """
+    jc, le2 = b.j_c_kg_m2, b.l_e_m**2
+    # reference errors, eq. (16)
+    z1 = q - qd
+    e_dot = qdot - qd_dot
+    z2 = e_dot + k1 * z1
+    a_d = qd_ddot - k1 * e_dot - z1  # q̈_r − z1
+    # gravity terms
+    w = G_M_S2 * payload_arm_m_(b, q) / le2
+    w_q = G_M_S2 * payload_arm_dq_(b, q) / le2
+    gc = arm_gravity_nm_(b, q)
+    gc_q = arm_gravity_dq_(b, q)
+    # φ21 and its partials
+    phi21 = (w - th2 + a_d) / th1
+    phi21_q = (w_q - 1.0) / th1
+    phi21_qd = -k1 / th1
+    phi21_t = (qd_dddot + k1 * qd_ddot + qd_dot) / th1
+    # adaptive model compensation P_Lda, eq. (18)
+    n_a = gc + b.d_f_nms_rad * qdot + jc * (phi21 - w)
+    p_lda = n_a / jp
+    n_a_q = gc_q + jc * (phi21_q - w_q)
+    n_a_qd = b.d_f_nms_rad + jc * phi21_qd
+    n_a_t = jc * phi21_t
+    p_lda_q = n_a_q / jp - n_a * jpp / (jp * jp)
+    p_lda_qd = n_a_qd / jp
+    p_lda_t = n_a_t / jp
+    # robust part P_Lds = −(J_c/θ1min)(∂x/∂q)⁻¹ (k2 + k2s) z2, eq. (18), (21)
+    k2s = ((phi21 * phi21 + 1.0) * theta_m_sq + delta * delta) / (2.0 * eps2)
+    k2s_scale = phi21 * theta_m_sq / eps2  # ∂k2s/∂φ21
+    c = jc / th1_min
+    kk = k2 + k2s
+    p_lds = -c * kk * z2 / jp
+    z2_q, z2_qd = k1, 1.0
+    z2_t = -qd_ddot - k1 * qd_dot
+    p_lds_q = -c * (k2s_scale * phi21_q * z2 + kk * z2_q) / jp + c * kk * z2 * jpp / (jp * jp)
+    p_lds_qd = -c * (k2s_scale * phi21_qd * z2 + kk * z2_qd) / jp
+    p_lds_t = -c * (k2s_scale * phi21_t * z2 + kk * z2_t) / jp
+    return (
+        z1,
+        z2,
+        phi21,
+        k2s,
+        p_lda,
+        p_lda + p_lds,
+        p_lda_q + p_lds_q,
+        p_lda_qd + p_lds_qd,
+        p_lda_t + p_lds_t,
+    )
+
+
+@kernel
+def required_load_force_n(
+    b: Any, th1: float, th2: float, qd: float, qd_dot: float, qd_ddot: float
+) -> float:
+    """Load force the reference motion needs under the current estimates (P_Lda at z = 0)."""
+    dxdq = kinematics_(b, qd)[1]
+    w = G_M_S2 * payload_arm_m_(b, qd) / b.l_e_m**2
+    psi = (w - th2 + qd_ddot) / th1
+    n = arm_gravity_nm_(b, qd) + b.d_f_nms_rad * qd_dot + b.j_c_kg_m2 * (psi - w)
+    return n / dxdq
+
+
+# -- kernels: the valve-level controller ----------------------------------------------------
+
+
+@kernel
+def off_side_regulator(
+    c: Any,
+    b: Any,
+    cs: FloatArray,
+    jp: float,
+    v2: float,
+    qdot: float,
+    p2: float,
+) -> tuple[float, float]:
+    """Desired rod flow Q2M of eq. (11) and the adaptation of θ̂_Q (eq. 14); returns (Q2M, e_p).
+
+    Leaving HSRE the rod is far above P0; its set-point returns to P0 at a bounded rate
+    instead of as a step, so e_p stays a regulation error and θ̂_Q does not integrate a
+    mode-switch transient (docs/model/controller.md, §Off-side regulator). With a constant
+    set-point this is eq. (11); the robust gain kps is that of eq. (13).
+    """
+    g = c.gains
+    beta = b.beta_e_pa
+    dt_s = c.dt_s
+    step = c.p2_ref_rate_pa_s * dt_s
+    p2_ref = cs[CTRL_STATE.p2_ref_pa]
+    p2_ref_dot = 0.0
+    if p2_ref > b.p0_pa + step:
+        p2_ref_dot = -c.p2_ref_rate_pa_s
+    elif p2_ref < b.p0_pa - step:
+        p2_ref_dot = c.p2_ref_rate_pa_s
+    p2_ref = p2_ref + p2_ref_dot * dt_s if p2_ref_dot != 0.0 else b.p0_pa
+    cs[CTRL_STATE.p2_ref_pa] = p2_ref
+    e_p = p2 - p2_ref
+    bv2 = beta / v2
+    theta_qm = c.q_hi - c.q_lo
+    kps = bv2 * bv2 * (theta_qm**2 + c.delta_q**2) / (2.0 * g.eps_p)
+    thq = cs[CTRL_STATE.thetaq]
+    q2m = b.a2_m2 * jp * qdot - thq + v2 / beta * ((g.kp + kps) * e_p - p2_ref_dot)
+    tau_q = -bv2 * e_p
+    cs[CTRL_STATE.thetaq] = adapt(thq, c.gamma_q * tau_q, c.q_lo, c.q_hi, dt_s)
+    return q2m, e_p
+
+
+@kernel
+def adapt_valve_gains(
+    c: Any,
+    b: Any,
+    m: MapBank,
+    cs: FloatArray,
+    p1: float,
+    p2: float,
+    v1: float,
+    v2: float,
+    z3w: float,
+    e_p: float,
+    mode: int,
+) -> tuple[float, float]:
+    """Per-valve gain corrections ĉ_i in place of the lumped θ3, θ4 (and θ_Q).
+
+    The controller's valve model is (1 + ĉ_i) f_m(ΔP_i, u_i). Its error enters the chamber
+    flows of eq. (5) as Q̃1 = Σ s1_i c̃_i f_m,i and Q̃2 = Σ s2_i c̃_i f_m,i, with the signs
+    s1, s2 of eq. (3), so the regressor of ĉ_i in ż3 (eq. 23) is
+    φ_ci = β (A1/V1 s1_i + A2/V2 s2_i) f_m,i, and in ė_p (eq. 10) −β/V2 s2_i f_m,i. Its
+    adaptation function adds both, the regulator's part weighted by γ_Q/γ4 as in the lumped
+    design: τ_ci = φ_ci z3/s_F² − κ β/V2 e_p s2_i f_m,i, with projection onto ±bound.
+    Returns the equivalent lumped errors Σ s1_i ĉ_i f_m,i and Σ s2_i ĉ_i f_m,i (m³/s).
+    """
+    beta = b.beta_e_pa
+    dps = valve_pressure_drops_(b, p1, p2)
+    k1, k2 = beta * b.a1_m2 / v1, beta * b.a2_m2 / v2
+    reg = 0.0 if mode == HSRE else -c.kappa * beta / v2 * e_p
+    eq3 = 0.0
+    eq4 = 0.0
+    for i in range(5):
+        u_prev = cs[CTRL_STATE.u_prev1 + i]
+        fm = flow(m, i, dps[i], u_prev) if u_prev > 0.0 else 0.0
+        tau = (k1 * S1[i] + k2 * S2[i]) * fm * z3w + reg * S2[i] * fm
+        ci = adapt(cs[CTRL_STATE.c1 + i], c.gamma_c * tau, -c.c_bound, c.c_bound, c.dt_s)
+        cs[CTRL_STATE.c1 + i] = ci
+        eq3 += S1[i] * ci * fm
+        eq4 += S2[i] * ci * fm
+    return eq3, eq4
+
+
+@kernel
+def arc_step(
+    c: Any,
+    b: Any,
+    m: MapBank,
+    cs: FloatArray,
+    ms: FloatArray,
+    gain: FloatArray,
+    t_s: float,
+    q: float,
+    qdot: float,
+    p1: float,
+    p2: float,
+    qd: float,
+    qd_dot: float,
+    qd_ddot: float,
+    qd_dddot: float,
+    out: FloatArray,
+) -> None:
+    """One ARC/DRC sample: mode, Q2M (eq. 11), P_Ld (eq. 18), Q1M (eq. 27), adaptation (31).
+
+    ``c`` is the :class:`ARCSetup` record, ``m`` the controller's maps, ``cs`` and ``ms`` the
+    controller's and the mode selector's memory, ``gain`` scratch for the allocation's valve
+    gains; the commands and logged values go to ``out`` (:data:`CTRL_OUT`).
+    """
+    g = c.gains
+    beta = b.beta_e_pa
+    jc = b.j_c_kg_m2
+    _, jp, jpp, v1, v2 = kinematics_(b, q)
+    th1 = cs[CTRL_STATE.theta1]
+    th2 = cs[CTRL_STATE.theta2]
+    th3 = cs[CTRL_STATE.theta3]
+    th4 = cs[CTRL_STATE.theta4]
+    z1, z2, phi21, _, _, p_ld, ld_q, ld_qd, ld_t = load_force_law_(
+        b,
+        g.k1,
+        g.k2,
+        g.eps2,
+        c.delta,
+        c.theta_m_sq,
+        th1,
+        th2,
+        c.lo[0],
+        q,
+        qdot,
+        qd,
+        qd_dot,
+        qd_ddot,
+        qd_dddot,
+        jp,
+        jpp,
+    )
+    p_l = p1 * b.a1_m2 - p2 * b.a2_m2
+    z3 = p_l - p_ld
+
+    # task level; the required load force matters only while the reference moves
+    p_l_req = 0.0
+    if abs(qd_dot) > c.task.v_moving_rad_s:
+        p_l_req = required_load_force_n(b, th1, th2, qd, qd_dot, qd_ddot)
+    mode = select_mode(c.task, c.standard_only, b, m, ms, t_s, qd_dot, jp, p_l_req, z1, qdot)
+    out[CTRL_OUT.mode] = mode
+    out[CTRL_OUT.z1] = z1
+    out[CTRL_OUT.z2] = z2
+    out[CTRL_OUT.z3] = z3
+    out[CTRL_OUT.p_ld_n] = p_ld
+    out[CTRL_OUT.theta1_hat] = th1
+    out[CTRL_OUT.theta2_hat] = th2
+    out[CTRL_OUT.theta3_hat] = th3
+    out[CTRL_OUT.theta4_hat] = th4
+    if mode == HOLD:
+        for i in range(5):
+            out[CTRL_OUT.u1_pct + i] = 0.0
+        out[CTRL_OUT.q1m_m3_s] = 0.0
+        out[CTRL_OUT.q2m_m3_s] = 0.0
+        out[CTRL_OUT.thetaq_hat] = cs[CTRL_STATE.thetaq]
+        return
+
+    # off-side: rod pressure regulator, eq. (10)-(14); in HSRE the rod follows the head
+    e_p = 0.0
+    if mode == HSRE:
+        q2m = -flow(m, 2, p1 - p2, 100.0)
+        if c.per_valve:
+            q2m *= 1.0 + cs[CTRL_STATE.c3]
+        cs[CTRL_STATE.p2_ref_pa] = p2
+    else:
+        q2m, e_p = off_side_regulator(c, b, cs, jp, v2, qdot, p2)
+    out[CTRL_OUT.thetaq_hat] = cs[CTRL_STATE.thetaq]
+
+    # working side, step 2: Q1M of eq. (27) with Ṗ_Ldc of eq. (24)-(25)
+    w = G_M_S2 * payload_arm_m_(b, q) / b.l_e_m**2
+    psi_pl = (jp * p_l - arm_gravity_nm_(b, q) - b.d_f_nms_rad * qdot) / jc + w
+    qddot_hat = th1 * psi_pl + th2 - w
+    p_ldc_dot = ld_q * qdot + ld_qd * qddot_hat + ld_t
+    sf2 = g.z3_scale_n * g.z3_scale_n
+    phi3_1 = sf2 * jp * z2 / jc - ld_qd * psi_pl
+    phi3_2 = -ld_qd
+    phi3_3 = beta * b.a1_m2 / v1
+    phi3_4 = beta * b.a2_m2 / v2
+    big_b = beta * (b.a1_m2 / v1 + b.a2_m2 / v2) * c.delta_q + abs(ld_qd) * c.delta
+    h3 = (
+        abs(phi3_1) * c.theta_m[0]
+        + abs(phi3_2) * c.theta_m[1]
+        + abs(phi3_3) * c.theta_m[2]
+        + abs(phi3_4) * c.theta_m[3]
+    ) + big_b
+    k3s = h3 * h3 / (4.0 * g.eps3 * sf2)
+    q1m = (
+        -th3
+        + v1
+        / b.a1_m2
+        * (
+            (b.a1_m2**2 / v1 + b.a2_m2**2 / v2) * jp * qdot
+            - b.a2_m2 / v2 * (q2m + th4)
+            + (p_ldc_dot - sf2 * th1 / jc * jp * z2) / beta
+        )
+        - v1 / (b.a1_m2 * beta) * (g.k3 + k3s) * z3
+    )
+    out[CTRL_OUT.q1m_m3_s] = q1m
+    out[CTRL_OUT.q2m_m3_s] = q2m
+
+    # adaptation, eq. (7) and (31): τ = φ2 z2 + φ3 z3/s_F²
+    z3w = z3 / sf2
+    dt_s = c.dt_s
+    cs[CTRL_STATE.theta1] = adapt(th1, c.gamma[0] * (phi21 * z2 + phi3_1 * z3w), c.lo[0], c.hi[0], dt_s)
+    cs[CTRL_STATE.theta2] = adapt(th2, c.gamma[1] * (z2 + phi3_2 * z3w), c.lo[1], c.hi[1], dt_s)
+    cs[CTRL_STATE.theta3] = adapt(th3, c.gamma[2] * (phi3_3 * z3w), c.lo[2], c.hi[2], dt_s)
+    cs[CTRL_STATE.theta4] = adapt(th4, c.gamma[3] * (phi3_4 * z3w), c.lo[3], c.hi[3], dt_s)
+    if c.per_valve:
+        eq3, eq4 = adapt_valve_gains(c, b, m, cs, p1, p2, v1, v2, z3w, e_p, mode)
+        out[CTRL_OUT.theta3_hat] = eq3
+        out[CTRL_OUT.theta4_hat] = eq4
+        for i in range(5):
+            gain[i] = 1.0 + cs[CTRL_STATE.c1 + i]
+    else:
+        for i in range(5):
+            gain[i] = 1.0
+    u = out[CTRL_OUT.u1_pct : CTRL_OUT.u5_pct + 1]
+    allocate_commands(mode, q1m, q2m, p1, p2, b, m, gain, u)
+    if c.per_valve:
+        for i in range(5):
+            cs[CTRL_STATE.u_prev1 + i] = u[i]
+
+
+# -- entry points for Python callers ------------------------------------------------------
 
 
 @dataclass(frozen=True)
 class Reference:
-    """The desired trajectory at one instant (SPEC §4): q_d and its first three derivatives."""
+    """The desired trajectory at one instant: q_d and its first three derivatives."""
 
     q_rad: float
     qdot_rad_s: float
@@ -160,61 +627,59 @@ def load_force_law(
     ref: Reference,
     kin: Kinematics | None = None,
 ) -> LoadForceLaw:
-    """P_Ld = P_Lda + P_Lds of eq. (18) and (21), with analytic partial derivatives.
-
-    With w(q) = g l_g(q)/l_e² and a_d = q̈_r − z1, the adaptive part simplifies to
-    ψ(q, q̇, P_Lda) = (w − θ̂2 + a_d)/θ̂1 and ∂x/∂q·P_Lda = G_c + D_f q̇ + J_c (ψ − w).
-    k2s = (‖φ2‖²‖θ_M‖² + δ²)/(2ε2) with φ2 = [ψ, 1, 0, 0] (eq. 21).
-    """
-    k = kin if kin is not None else kinematics(boom, q)
-    jc, le2 = boom.j_c_kg_m2, boom.l_e_m**2
-    # reference errors, eq. (16)
-    z1 = q - ref.q_rad
-    e_dot = qdot - ref.qdot_rad_s
-    z2 = e_dot + k1 * z1
-    a_d = ref.qddot_rad_s2 - k1 * e_dot - z1  # q̈_r − z1
-    # gravity terms
-    w = G_M_S2 * payload_arm_m(boom, q) / le2
-    w_q = G_M_S2 * payload_arm_dq(boom, q) / le2
-    gc = arm_gravity_nm(boom, q)
-    gc_q = arm_gravity_dq(boom, q)
-    # φ21 and its partials
-    phi21 = (w - th2 + a_d) / th1
-    phi21_q = (w_q - 1.0) / th1
-    phi21_qd = -k1 / th1
-    phi21_t = (ref.qdddot_rad_s3 + k1 * ref.qddot_rad_s2 + ref.qdot_rad_s) / th1
-    # adaptive model compensation P_Lda, eq. (18)
-    jp, jpp = k.dxdq_m, k.d2xdq2_m
-    n_a = gc + boom.d_f_nms_rad * qdot + jc * (phi21 - w)
-    p_lda = n_a / jp
-    n_a_q = gc_q + jc * (phi21_q - w_q)
-    n_a_qd = boom.d_f_nms_rad + jc * phi21_qd
-    n_a_t = jc * phi21_t
-    p_lda_q = n_a_q / jp - n_a * jpp / (jp * jp)
-    p_lda_qd = n_a_qd / jp
-    p_lda_t = n_a_t / jp
-    # robust part P_Lds = −(J_c/θ1min)(∂x/∂q)⁻¹ (k2 + k2s) z2, eq. (18), (21)
-    k2s = ((phi21 * phi21 + 1.0) * theta_m_sq + delta * delta) / (2.0 * eps2)
-    k2s_scale = phi21 * theta_m_sq / eps2  # ∂k2s/∂φ21
-    c = jc / th1_min
-    kk = k2 + k2s
-    p_lds = -c * kk * z2 / jp
-    z2_q, z2_qd = k1, 1.0
-    z2_t = -ref.qddot_rad_s2 - k1 * ref.qdot_rad_s
-    p_lds_q = -c * (k2s_scale * phi21_q * z2 + kk * z2_q) / jp + c * kk * z2 * jpp / (jp * jp)
-    p_lds_qd = -c * (k2s_scale * phi21_qd * z2 + kk * z2_qd) / jp
-    p_lds_t = -c * (k2s_scale * phi21_t * z2 + kk * z2_t) / jp
-    return LoadForceLaw(
-        z1=z1,
-        z2=z2,
-        phi21=phi21,
-        k2s=k2s,
-        p_lda_n=p_lda,
-        p_ld_n=p_lda + p_lds,
-        dq=p_lda_q + p_lds_q,
-        dqdot=p_lda_qd + p_lds_qd,
-        dt=p_lda_t + p_lds_t,
+    """:class:`LoadForceLaw` at (q, q̇) for the reference ``ref`` (the kernel
+    :func:`load_force_law_`)."""
+    _, jp, jpp, _, _ = kinematics_(boom.record, float(q))
+    if kin is not None:
+        jp, jpp = kin.dxdq_m, kin.d2xdq2_m
+    vals = load_force_law_(
+        boom.record,
+        float(k1),
+        float(k2),
+        float(eps2),
+        float(delta),
+        float(theta_m_sq),
+        float(th1),
+        float(th2),
+        float(th1_min),
+        float(q),
+        float(qdot),
+        float(ref.q_rad),
+        float(ref.qdot_rad_s),
+        float(ref.qddot_rad_s2),
+        float(ref.qdddot_rad_s3),
+        float(jp),
+        float(jpp),
     )
+    return LoadForceLaw(*(float(v) for v in vals))
+
+
+def proj(
+    theta_hat: list[float] | tuple[float, ...],
+    v: list[float] | tuple[float, ...],
+    lo: tuple[float, ...],
+    hi: tuple[float, ...],
+) -> list[float]:
+    """Proj_θ̂(v) of eq. (8), componentwise (the kernel :func:`proj_rate`)."""
+    return [
+        float(proj_rate(float(th), float(vi), float(lo[i]), float(hi[i])))
+        for i, (th, vi) in enumerate(zip(theta_hat, v))
+    ]
+
+
+def adapt_step(
+    theta_hat: list[float],
+    gamma: tuple[float, ...],
+    tau: list[float],
+    lo: tuple[float, ...],
+    hi: tuple[float, ...],
+    dt_s: float,
+) -> list[float]:
+    """One sampled step of θ̂̇ = Proj(Γτ), eq. (7), componentwise (the kernel :func:`adapt`)."""
+    return [
+        float(adapt(float(th), float(g) * float(t), float(lo[i]), float(hi[i]), float(dt_s)))
+        for i, (th, g, t) in enumerate(zip(theta_hat, gamma, tau))
+    ]
 
 
 @dataclass
@@ -232,9 +697,33 @@ class ControlOutput:
     theta_hat: tuple[float, float, float, float]
     thetaq_hat: float
 
+    @classmethod
+    def from_vector(cls, out: FloatArray) -> ControlOutput:
+        """From a :data:`CTRL_OUT` vector."""
+        o = CTRL_OUT
+        return cls(
+            u_pct=[float(x) for x in out[o.u1_pct : o.u5_pct + 1]],
+            mode=int(out[o.mode]),
+            q1m_m3_s=float(out[o.q1m_m3_s]),
+            q2m_m3_s=float(out[o.q2m_m3_s]),
+            z1=float(out[o.z1]),
+            z2=float(out[o.z2]),
+            z3=float(out[o.z3]),
+            p_ld_n=float(out[o.p_ld_n]),
+            theta_hat=(
+                float(out[o.theta1_hat]),
+                float(out[o.theta2_hat]),
+                float(out[o.theta3_hat]),
+                float(out[o.theta4_hat]),
+            ),
+            thetaq_hat=float(out[o.thetaq_hat]),
+        )
+
 
 class ARCController:
     """Two-level controller: task-level modes plus the valve-level ARC (or DRC).
+
+    The kernel :func:`arc_step` with its memory, for Python callers.
 
     Parameters
     ----------
@@ -257,219 +746,60 @@ class ARCController:
     ) -> None:
         self.boom = boom
         self.maps = maps
-        self.g = cfg.gains
-        self.bounds = ThetaBounds.from_config(boom, cfg)
-        self.gamma = cfg.adaptation.gamma if adaptive else (0.0,) * N_THETA
-        self.gamma_q = cfg.adaptation.gamma_q if adaptive else 0.0
-        lo, hi = self.bounds.lo, self.bounds.hi
-        self.theta_hat = [min(max(t, lo[i]), hi[i]) for i, t in enumerate(cfg.adaptation.theta0)]
-        self.thetaq_hat = min(max(cfg.adaptation.theta0[3], self.bounds.q_lo), self.bounds.q_hi)
-        self.theta_m = self.bounds.width
-        self.theta_m_sq = sum(w * w for w in self.theta_m)
-        u = cfg.uncertainty
-        self.delta = u.fast_accel_bound_rad_s2
-        self.delta_q = u.fast_flow_bound_lpm * M3_S_PER_LPM
-        self.selector = ModeSelector(boom, maps, cfg.modes == "standard", cfg.task)
-        self.dt_s = cfg.dt_control_s
-        self.p2_ref_pa = boom.p0_pa
-        """Off-side set-point: P0, or on its way back to P0 after HSRE."""
-        self.p2_ref_rate_pa_s = cfg.task.p2_ref_rate_bar_s * 1.0e5
-        # per-valve gain corrections (replace the lumped θ3, θ4, θ_Q when enabled)
-        a = cfg.adaptation
-        self.per_valve = a.flow_errors == "per_valve"
-        self.c_hat = [0.0] * 5
-        self.u_prev = [0.0] * 5
-        self.c_bound = cfg.uncertainty.valve_gain_error_bound
-        self.gamma_c = a.gamma_valve if adaptive else 0.0
-        self.kappa = a.gamma_q / a.gamma[3] if a.gamma[3] > 0.0 else 0.0
-        if self.per_valve:
-            self.gamma = (self.gamma[0], self.gamma[1], 0.0, 0.0)
-            self.gamma_q = 0.0
+        self.setup = ARCSetup.from_config(
+            boom, cfg if adaptive == (cfg.controller == "arc") else _as_kind(cfg, adaptive)
+        )
+        self._rec = to_record(self.setup)
+        self._bank = map_bank(maps)
+        self.state = new_controller_state(boom, cfg)
+        self.mode_state = new_mode_state()
+        self._gain = np.ones(5)
+        self._out = np.zeros(len(CTRL_OUT))
 
-    def required_load_force_n(self, ref: Reference) -> float:
-        """Load force the reference motion needs under the current estimates (P_Lda at z = 0)."""
-        b = self.boom
-        th1, th2 = self.theta_hat[0], self.theta_hat[1]
-        k = kinematics(b, ref.q_rad)
-        w = G_M_S2 * payload_arm_m(b, ref.q_rad) / b.l_e_m**2
-        psi = (w - th2 + ref.qddot_rad_s2) / th1
-        n = arm_gravity_nm(b, ref.q_rad) + b.d_f_nms_rad * ref.qdot_rad_s + b.j_c_kg_m2 * (psi - w)
-        return n / k.dxdq_m
+    @property
+    def theta_hat(self) -> list[float]:
+        return [float(self.state[CTRL_STATE.theta1 + i]) for i in range(N_THETA)]
+
+    @property
+    def thetaq_hat(self) -> float:
+        return float(self.state[CTRL_STATE.thetaq])
+
+    @property
+    def c_hat(self) -> list[float]:
+        """Per-valve gain corrections ĉ_i (zero unless per-valve adaptation is on)."""
+        return [float(self.state[CTRL_STATE.c1 + i]) for i in range(5)]
+
+    @property
+    def mode(self) -> int:
+        return int(self.mode_state[MODE_STATE.mode])
 
     def step(
         self, t_s: float, q: float, qdot: float, p1: float, p2: float, ref: Reference
     ) -> ControlOutput:
-        """One controller sample: mode, Q2M (eq. 11), P_Ld (eq. 18), Q1M (eq. 27), adaptation."""
-        b, g = self.boom, self.g
-        beta = b.beta_e_pa
-        kin = kinematics(b, q)
-        jp, v1, v2 = kin.dxdq_m, kin.v1_m3, kin.v2_m3
-        th = self.theta_hat
-        law = load_force_law(
-            b,
-            g.k1,
-            g.k2,
-            g.eps2,
-            self.delta,
-            self.theta_m_sq,
-            th[0],
-            th[1],
-            self.bounds.lo[0],
-            q,
-            qdot,
-            ref,
-            kin,
+        """One controller sample (:func:`arc_step`)."""
+        arc_step(
+            self._rec,
+            self.boom.record,
+            self._bank,
+            self.state,
+            self.mode_state,
+            self._gain,
+            float(t_s),
+            float(q),
+            float(qdot),
+            float(p1),
+            float(p2),
+            float(ref.q_rad),
+            float(ref.qdot_rad_s),
+            float(ref.qddot_rad_s2),
+            float(ref.qdddot_rad_s3),
+            self._out,
         )
-        p_l = p1 * b.a1_m2 - p2 * b.a2_m2
-        z3 = p_l - law.p_ld_n
+        return ControlOutput.from_vector(self._out)
 
-        mode = self.selector.select(
-            t_s, ref.qdot_rad_s, jp, self.required_load_force_n(ref), law.z1, qdot
-        )
-        if mode == Mode.HOLD:
-            return ControlOutput(
-                [0.0] * 5,
-                int(mode),
-                0.0,
-                0.0,
-                law.z1,
-                law.z2,
-                z3,
-                law.p_ld_n,
-                (th[0], th[1], th[2], th[3]),
-                self.thetaq_hat,
-            )
 
-        # off-side: rod pressure regulator, eq. (10)-(14); in HSRE the rod follows the head
-        e_p = 0.0
-        if mode == Mode.HSRE:
-            q2m = -self.maps[2].flow_scalar(p1 - p2, 100.0)
-            if self.per_valve:
-                q2m *= 1.0 + self.c_hat[2]
-            self.p2_ref_pa = p2
-        else:
-            # Leaving HSRE the rod is far above P0; its set-point returns to P0 at a bounded
-            # rate instead of as a step, so e_p stays a regulation error and θ̂_Q does not
-            # integrate a mode-switch transient. With a constant set-point this is eq. (11).
-            step = self.p2_ref_rate_pa_s * self.dt_s
-            p2_ref_dot = 0.0
-            if self.p2_ref_pa > b.p0_pa + step:
-                p2_ref_dot = -self.p2_ref_rate_pa_s
-            elif self.p2_ref_pa < b.p0_pa - step:
-                p2_ref_dot = self.p2_ref_rate_pa_s
-            self.p2_ref_pa = (
-                self.p2_ref_pa + p2_ref_dot * self.dt_s if p2_ref_dot != 0.0 else b.p0_pa
-            )
-            e_p = p2 - self.p2_ref_pa
-            bv2 = beta / v2
-            theta_qm = self.bounds.q_hi - self.bounds.q_lo
-            kps = bv2 * bv2 * (theta_qm**2 + self.delta_q**2) / (2.0 * g.eps_p)
-            q2m = (
-                b.a2_m2 * jp * qdot
-                - self.thetaq_hat
-                + v2 / beta * ((g.kp + kps) * e_p - p2_ref_dot)
-            )
-            tau_q = -bv2 * e_p
-            self.thetaq_hat = adapt_step(
-                [self.thetaq_hat],
-                (self.gamma_q,),
-                [tau_q],
-                (self.bounds.q_lo,),
-                (self.bounds.q_hi,),
-                self.dt_s,
-            )[0]
+def _as_kind(cfg: RunConfig, adaptive: bool) -> RunConfig:
+    return cfg.replace(controller="arc" if adaptive else "drc")
 
-        # working side, step 2: Q1M of eq. (27) with Ṗ_Ldc of eq. (24)-(25)
-        w = G_M_S2 * payload_arm_m(b, q) / b.l_e_m**2
-        psi_pl = (jp * p_l - arm_gravity_nm(b, q) - b.d_f_nms_rad * qdot) / b.j_c_kg_m2 + w
-        qddot_hat = th[0] * psi_pl + th[1] - w
-        p_ldc_dot = law.dq * qdot + law.dqdot * qddot_hat + law.dt
-        sf2 = g.z3_scale_n * g.z3_scale_n
-        phi3 = (
-            sf2 * jp * law.z2 / b.j_c_kg_m2 - law.dqdot * psi_pl,
-            -law.dqdot,
-            beta * b.a1_m2 / v1,
-            beta * b.a2_m2 / v2,
-        )
-        big_b = beta * (b.a1_m2 / v1 + b.a2_m2 / v2) * self.delta_q + abs(law.dqdot) * self.delta
-        h3 = sum(abs(f) * m for f, m in zip(phi3, self.theta_m)) + big_b
-        k3s = h3 * h3 / (4.0 * g.eps3 * sf2)
-        q1m = (
-            -th[2]
-            + v1
-            / b.a1_m2
-            * (
-                (b.a1_m2**2 / v1 + b.a2_m2**2 / v2) * jp * qdot
-                - b.a2_m2 / v2 * (q2m + th[3])
-                + (p_ldc_dot - sf2 * th[0] / b.j_c_kg_m2 * jp * law.z2) / beta
-            )
-            - v1 / (b.a1_m2 * beta) * (g.k3 + k3s) * z3
-        )
 
-        # adaptation, eq. (7) and (31): τ = φ2 z2 + φ3 z3/s_F²
-        z3w = z3 / sf2
-        tau = [
-            law.phi21 * law.z2 + phi3[0] * z3w,
-            law.z2 + phi3[1] * z3w,
-            phi3[2] * z3w,
-            phi3[3] * z3w,
-        ]
-        self.theta_hat = adapt_step(th, self.gamma, tau, self.bounds.lo, self.bounds.hi, self.dt_s)
-        if not self.per_valve:
-            u = allocate(mode, q1m, q2m, p1, p2, b, self.maps)
-            return ControlOutput(
-                u,
-                int(mode),
-                q1m,
-                q2m,
-                law.z1,
-                law.z2,
-                z3,
-                law.p_ld_n,
-                (th[0], th[1], th[2], th[3]),
-                self.thetaq_hat,
-            )
-        eq3, eq4 = self._adapt_valve_gains(p1, p2, v1, v2, z3w, e_p, mode)
-        u = allocate(mode, q1m, q2m, p1, p2, b, self.maps, tuple(1.0 + c for c in self.c_hat))
-        self.u_prev = u
-        return ControlOutput(
-            u,
-            int(mode),
-            q1m,
-            q2m,
-            law.z1,
-            law.z2,
-            z3,
-            law.p_ld_n,
-            (th[0], th[1], eq3, eq4),
-            self.thetaq_hat,
-        )
 
-    def _adapt_valve_gains(
-        self, p1: float, p2: float, v1: float, v2: float, z3w: float, e_p: float, mode: Mode
-    ) -> tuple[float, float]:
-        """Per-valve gain corrections ĉ_i in place of the lumped θ3, θ4 (and θ_Q).
-
-        The controller's valve model is (1 + ĉ_i) f_m(ΔP_i, u_i). Its error enters the chamber
-        flows of eq. (5) as Q̃1 = Σ s1_i c̃_i f_m,i and Q̃2 = Σ s2_i c̃_i f_m,i, with the signs
-        s1, s2 of eq. (3), so the regressor of ĉ_i in ż3 (eq. 23) is
-        φ_ci = β (A1/V1 s1_i + A2/V2 s2_i) f_m,i, and in ė_p (eq. 10) −β/V2 s2_i f_m,i. Its
-        adaptation function adds both, the regulator's part weighted by γ_Q/γ4 as in the lumped
-        design: τ_ci = φ_ci z3/s_F² − κ β/V2 e_p s2_i f_m,i, with projection onto ±bound.
-        Returns the equivalent lumped errors Σ s1_i ĉ_i f_m,i and Σ s2_i ĉ_i f_m,i (m³/s).
-        """
-        b = self.boom
-        beta = b.beta_e_pa
-        dps = valve_pressure_drops(b, p1, p2)
-        fm = [
-            self.maps[i].flow_scalar(dps[i], self.u_prev[i]) if self.u_prev[i] > 0.0 else 0.0
-            for i in range(5)
-        ]
-        k1, k2 = beta * b.a1_m2 / v1, beta * b.a2_m2 / v2
-        reg = 0.0 if mode == Mode.HSRE else -self.kappa * beta / v2 * e_p
-        tau = [(k1 * S1[i] + k2 * S2[i]) * fm[i] * z3w + reg * S2[i] * fm[i] for i in range(5)]
-        lo, hi = (-self.c_bound,) * 5, (self.c_bound,) * 5
-        self.c_hat = adapt_step(self.c_hat, (self.gamma_c,) * 5, tau, lo, hi, self.dt_s)
-        eq3 = sum(S1[i] * self.c_hat[i] * fm[i] for i in range(5))
-        eq4 = sum(S2[i] * self.c_hat[i] * fm[i] for i in range(5))
-        return eq3, eq4

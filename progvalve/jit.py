@@ -91,10 +91,23 @@ def kernel(fn: F) -> F:
     numba picks a function's cache location when it is decorated, from its config; it is set
     for that moment only, so other numba code in the process keeps its own cache location.
     """
+    return _decorate(fn, JIT_OPTIONS)
+
+
+def inlined_kernel(fn: F) -> F:
+    """:func:`kernel` that numba inlines into its callers (``inline="always"``).
+
+    For the functions of the inner loop that take the run's records: inlined, numba sees the
+    records' arrays are borrowed and drops the reference counting a call would pay for each.
+    """
+    return _decorate(fn, {**JIT_OPTIONS, "inline": "always"})
+
+
+def _decorate(fn: F, options: dict[str, Any]) -> F:
     prev = _numba_config.CACHE_DIR
     _numba_config.CACHE_DIR = _CACHE_DIR
     try:
-        out: F = numba.njit(**JIT_OPTIONS)(fn)
+        out: F = numba.njit(**options)(fn)
     finally:
         _numba_config.CACHE_DIR = prev
     _KERNELS.append(out)

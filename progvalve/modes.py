@@ -1,4 +1,4 @@
-"""Task level: working-mode selection and valve allocation (SPEC §5.1).
+"""Task level: working-mode selection and valve allocation (docs/model/controller.md, §Modes).
 
 The head chamber is the working side of this boom in every mode (gravity always loads it), the
 rod chamber the off-side. Modes:
@@ -15,7 +15,13 @@ HOLD     —        0                   all valves closed
 
 Selection predicts the load force the motion needs from the desired trajectory and the current
 estimates, and picks the cheapest mode whose valves can deliver it at the available pressure
-drops, with hysteresis and a minimum dwell so that modes do not chatter.
+drops, with hysteresis and a minimum dwell so that modes do not chatter. What a mode can
+deliver is computed from the full-open pressure drop of its valves, the root of
+f_m(ΔP, 100 %) = Q (:func:`progvalve.flowmap.full_open_dp`).
+
+The selection and the allocation are kernels (:mod:`progvalve.jit`); the selector's memory is a
+float vector with the columns :data:`MODE_STATE`. :class:`ModeSelector` and :func:`allocate`
+are their entry points for Python callers.
 """
 
 from __future__ import annotations
@@ -23,9 +29,24 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
 
 from progvalve.boom import BoomParams
-from progvalve.flowmap import FlowMap
+from progvalve.flowmap import (
+    FlowMap,
+    MapBank,
+    command_for_flow,
+    flow,
+    full_open_dp,
+    map_bank,
+)
+from progvalve.jit import kernel
+from progvalve.records import index, to_record
+
+FloatArray = NDArray[np.float64]
 
 
 class Mode(enum.IntEnum):
@@ -39,6 +60,14 @@ class Mode(enum.IntEnum):
 
 
 MODE_LABELS = {m.value: m.name for m in Mode}
+HOLD, SE, HSRE, SR, LSRR = (int(m) for m in Mode)
+"""The modes as plain integers, as the kernels compare them."""
+
+MODE_STATE = index(
+    ("mode", "last_switch_s", "has_still", "still_since_s", "last_motion"), "ModeStateColumns"
+)
+"""Columns of the selector's memory: current mode, time of the last switch, whether and since
+when the motion has been still (for HOLD), the last motion mode."""
 
 
 @dataclass(frozen=True)
@@ -75,24 +104,183 @@ class ModeParams:
             raise ConfigError("task.enter_margin", "must not exceed task.leave_margin")
 
 
-def full_open_dp_pa(fm: FlowMap, q_m3_s: float) -> float:
-    """Smallest pressure drop at which the fully open valve passes ``q_m3_s`` (bisection)."""
-    if q_m3_s <= 0.0:
-        return 0.0
-    lo, hi = 0.0, 4.0e7
-    if fm.flow_scalar(hi, 100.0) < q_m3_s:
-        return math.inf
-    for _ in range(40):
-        mid = 0.5 * (lo + hi)
-        if fm.flow_scalar(mid, 100.0) >= q_m3_s:
-            hi = mid
+def new_mode_state() -> FloatArray:
+    """The selector's memory at the start of a run: HOLD, never switched."""
+    ms = np.zeros(len(MODE_STATE))
+    ms[MODE_STATE.mode] = HOLD
+    ms[MODE_STATE.last_switch_s] = -math.inf
+    ms[MODE_STATE.last_motion] = HOLD
+    return ms
+
+
+# -- kernels ----------------------------------------------------------------------------------
+
+
+@kernel
+def hsre_capacity_n(b: Any, m: MapBank, xdot_m_s: float) -> float:
+    """Largest load force P_L that HSRE can hold while extending at ``xdot_m_s``.
+
+    The head is fed through valve 2 with (A1 − A2)ẋ and the rod regenerates A2 ẋ through
+    valve 3, both fully open: P_L ≤ (P_s − ΔP2)(A1 − A2) − A2 ΔP3.
+    """
+    dp2 = full_open_dp(m, 1, (b.a1_m2 - b.a2_m2) * xdot_m_s)
+    dp3 = full_open_dp(m, 2, b.a2_m2 * xdot_m_s)
+    p1_max = b.p_supply_pa - dp2
+    return p1_max * (b.a1_m2 - b.a2_m2) - b.a2_m2 * dp3
+
+
+@kernel
+def lsrr_margin_pa(b: Any, m: MapBank, p_l_req_n: float, xdot_m_s: float) -> float:
+    """Head pressure left over in LSRR to push the rod inflow through valve 3 (Pa)."""
+    p1 = (p_l_req_n + b.p0_pa * b.a2_m2) / b.a1_m2
+    dp3 = full_open_dp(m, 2, b.a2_m2 * abs(xdot_m_s))
+    return p1 - b.p0_pa - dp3
+
+
+@kernel
+def switch_mode(ms: FloatArray, mode: int, t_s: float) -> None:
+    """Enter ``mode`` at ``t_s`` (no-op if already in it); remembers the last motion mode."""
+    if mode != ms[MODE_STATE.mode]:
+        ms[MODE_STATE.mode] = mode
+        ms[MODE_STATE.last_switch_s] = t_s
+        if mode != HOLD:
+            ms[MODE_STATE.last_motion] = mode
+
+
+@kernel
+def select_mode(
+    task: Any,
+    standard_only: bool,
+    b: Any,
+    m: MapBank,
+    ms: FloatArray,
+    t_s: float,
+    qd_dot_rad_s: float,
+    dxdq_m: float,
+    p_l_req_n: float,
+    z1_rad: float,
+    qdot_rad_s: float,
+) -> int:
+    """Mode for this sample, from the reference velocity and the predicted load force.
+
+    ``p_l_req_n`` is the load force the desired motion needs under the current estimates;
+    ``task`` the record of :class:`ModeParams`; ``ms`` the memory (:data:`MODE_STATE`).
+    """
+    mode = int(ms[MODE_STATE.mode])
+    moving = abs(qd_dot_rad_s) > task.v_moving_rad_s
+    if not moving:
+        # dwell: regeneration has nothing to save without motion, so HSRE hands over to SE
+        # (the rod returns to P0 under the off-side regulator); otherwise keep the last
+        # motion mode (both flow signs are covered in every mode) and lock the load with
+        # all valves closed once the error has settled.
+        if mode == HSRE:
+            switch_mode(ms, SE, t_s)
+            mode = SE
+        small = (
+            task.hold_tol_rad > 0.0
+            and abs(z1_rad) < task.hold_tol_rad
+            and abs(qdot_rad_s) < task.hold_vel_rad_s
+        )
+        if mode == HOLD:
+            if abs(z1_rad) > 2.0 * task.hold_tol_rad:
+                last = int(ms[MODE_STATE.last_motion])
+                switch_mode(ms, last if last != HOLD else SE, t_s)
+                ms[MODE_STATE.has_still] = 0.0
+            return int(ms[MODE_STATE.mode])
+        if small:
+            if ms[MODE_STATE.has_still] == 0.0:
+                ms[MODE_STATE.has_still] = 1.0
+                ms[MODE_STATE.still_since_s] = t_s
+            elif t_s - ms[MODE_STATE.still_since_s] >= task.hold_settle_s:
+                switch_mode(ms, HOLD, t_s)
         else:
-            lo = mid
-    return hi
+            ms[MODE_STATE.has_still] = 0.0
+        return int(ms[MODE_STATE.mode])
+    ms[MODE_STATE.has_still] = 0.0
+    extending = qd_dot_rad_s > 0.0
+    xdot = dxdq_m * qd_dot_rad_s
+    if extending:
+        want = SE
+        if not standard_only:
+            cap = hsre_capacity_n(b, m, xdot)
+            margin = task.leave_margin if mode == HSRE else task.enter_margin
+            if p_l_req_n <= margin * cap:
+                want = HSRE
+    else:
+        want = SR
+        if not standard_only:
+            margin_pa = lsrr_margin_pa(b, m, p_l_req_n, xdot)
+            need = 0.0 if mode == LSRR else 0.2 * b.p0_pa
+            if margin_pa > need:
+                want = LSRR
+    if want != mode:
+        same_direction = (mode == SE or mode == HSRE) == extending
+        if (
+            mode == HOLD
+            or not same_direction
+            or t_s - ms[MODE_STATE.last_switch_s] >= task.min_dwell_s
+        ):
+            switch_mode(ms, want, t_s)
+    return int(ms[MODE_STATE.mode])
+
+
+@kernel
+def allocate_commands(
+    mode: int,
+    q1m_m3_s: float,
+    q2m_m3_s: float,
+    p1_pa: float,
+    p2_pa: float,
+    b: Any,
+    m: MapBank,
+    gain: FloatArray,
+    u: FloatArray,
+) -> None:
+    """Five valve commands ``u`` (%) that deliver the desired chamber flows under ``mode``.
+
+    ``q1m_m3_s`` is the desired flow into the head, ``q2m_m3_s`` the desired flow out of the rod
+    (the signs of eq. 3). Each valve flow is turned into a command by the inverse map of
+    ``gain[i]``·f_m at the measured pressure drop (gain 1 = the catalogue); within a mode a
+    chamber flow of the opposite sign uses that chamber's other valve. In HSRE valve 3 is
+    fully open and ``q2m_m3_s`` is ignored (the rod follows the head).
+    """
+    for i in range(5):
+        u[i] = 0.0
+    if mode == HOLD:
+        return
+    ps, pr = b.p_supply_pa, b.p_tank_pa
+    qv3 = 0.0
+    if mode == HSRE:
+        u[2] = 100.0
+        qv3 = gain[2] * flow(m, 2, p1_pa - p2_pa, 100.0)
+    elif mode == LSRR and q2m_m3_s < 0.0 and p1_pa > p2_pa:
+        # the rod inflow comes from the head through the cross-port valve
+        qv3 = -q2m_m3_s
+        u[2] = command_for_flow(m, 2, qv3 / gain[2], p1_pa - p2_pa)
+        qv3 = gain[2] * flow(m, 2, p1_pa - p2_pa, u[2])
+    elif q2m_m3_s >= 0.0:
+        # rod side by valves 5 (out) and 4 (in)
+        u[4] = command_for_flow(m, 4, q2m_m3_s / gain[4], p2_pa - pr)
+    else:
+        u[3] = command_for_flow(m, 3, -q2m_m3_s / gain[3], ps - p2_pa)
+    # head side: Qv2 − Qv1 = Q1M + Qv3
+    r = q1m_m3_s + qv3
+    if r >= 0.0:
+        u[1] = command_for_flow(m, 1, r / gain[1], ps - p1_pa)
+    else:
+        u[0] = command_for_flow(m, 0, -r / gain[0], p1_pa - pr)
+
+
+# -- entry points for Python callers ------------------------------------------------------
+
+
+def full_open_dp_pa(fm: FlowMap, q_m3_s: float) -> float:
+    """Pressure drop at which the fully open valve passes ``q_m3_s`` (:func:`full_open_dp`)."""
+    return fm.full_open_dp_pa(q_m3_s)
 
 
 class ModeSelector:
-    """The task-level state machine (SPEC §5.1).
+    """The task-level state machine (the kernel :func:`select_mode` with its memory).
 
     Parameters
     ----------
@@ -115,25 +303,13 @@ class ModeSelector:
         self.maps = maps
         self.standard_only = standard_only
         self.p = params or ModeParams()
-        self.mode = Mode.HOLD
-        self.last_switch_s = -math.inf
-        self._still_since_s: float | None = None
-        self.last_motion_mode = Mode.HOLD
+        self.state = new_mode_state()
+        self._task = to_record(self.p)
+        self._bank = map_bank(maps)
 
-    def _hsre_capacity_n(self, xdot_m_s: float) -> float:
-        """Largest load force P_L that HSRE can hold while extending at ``xdot_m_s``."""
-        b = self.boom
-        dp2 = full_open_dp_pa(self.maps[1], (b.a1_m2 - b.a2_m2) * xdot_m_s)
-        dp3 = full_open_dp_pa(self.maps[2], b.a2_m2 * xdot_m_s)
-        p1_max = b.p_supply_pa - dp2
-        return p1_max * (b.a1_m2 - b.a2_m2) - b.a2_m2 * dp3
-
-    def _lsrr_margin_pa(self, p_l_req_n: float, xdot_m_s: float) -> float:
-        """Head pressure left over in LSRR to push the rod inflow through valve 3 (Pa)."""
-        b = self.boom
-        p1 = (p_l_req_n + b.p0_pa * b.a2_m2) / b.a1_m2
-        dp3 = full_open_dp_pa(self.maps[2], b.a2_m2 * abs(xdot_m_s))
-        return p1 - b.p0_pa - dp3
+    @property
+    def mode(self) -> Mode:
+        return Mode(int(self.state[MODE_STATE.mode]))
 
     def select(
         self,
@@ -144,73 +320,22 @@ class ModeSelector:
         z1_rad: float,
         qdot_rad_s: float,
     ) -> Mode:
-        """Mode for this sample, from the reference velocity and the predicted load force.
-
-        ``p_l_req_n`` is the load force the desired motion needs under the current estimates.
-        """
-        p = self.p
-        moving = abs(qd_dot_rad_s) > p.v_moving_rad_s
-        if not moving:
-            # dwell: regeneration has nothing to save without motion, so HSRE hands over to SE
-            # (the rod returns to P0 under the off-side regulator); otherwise keep the last
-            # motion mode (both flow signs are covered in every mode) and lock the load with
-            # all valves closed once the error has settled.
-            if self.mode == Mode.HSRE:
-                self._switch(Mode.SE, t_s)
-            small = (
-                p.hold_tol_rad > 0.0
-                and abs(z1_rad) < p.hold_tol_rad
-                and abs(qdot_rad_s) < p.hold_vel_rad_s
+        """Mode for this sample (see :func:`select_mode`)."""
+        return Mode(
+            select_mode(
+                self._task,
+                self.standard_only,
+                self.boom.record,
+                self._bank,
+                self.state,
+                float(t_s),
+                float(qd_dot_rad_s),
+                float(dxdq_m),
+                float(p_l_req_n),
+                float(z1_rad),
+                float(qdot_rad_s),
             )
-            if self.mode == Mode.HOLD:
-                if abs(z1_rad) > 2.0 * p.hold_tol_rad:
-                    self._switch(
-                        self.last_motion_mode if self.last_motion_mode != Mode.HOLD else Mode.SE,
-                        t_s,
-                    )
-                    self._still_since_s = None
-                return self.mode
-            if small:
-                if self._still_since_s is None:
-                    self._still_since_s = t_s
-                elif t_s - self._still_since_s >= p.hold_settle_s:
-                    self._switch(Mode.HOLD, t_s)
-            else:
-                self._still_since_s = None
-            return self.mode
-        self._still_since_s = None
-        extending = qd_dot_rad_s > 0.0
-        xdot = dxdq_m * qd_dot_rad_s
-        if extending:
-            want = Mode.SE
-            if not self.standard_only:
-                cap = self._hsre_capacity_n(xdot)
-                margin = p.leave_margin if self.mode == Mode.HSRE else p.enter_margin
-                if p_l_req_n <= margin * cap:
-                    want = Mode.HSRE
-        else:
-            want = Mode.SR
-            if not self.standard_only:
-                m = self._lsrr_margin_pa(p_l_req_n, xdot)
-                need = 0.0 if self.mode == Mode.LSRR else 0.2 * self.boom.p0_pa
-                if m > need:
-                    want = Mode.LSRR
-        if want != self.mode:
-            same_direction = (self.mode in (Mode.SE, Mode.HSRE)) == extending
-            if (
-                self.mode == Mode.HOLD
-                or not same_direction
-                or t_s - self.last_switch_s >= p.min_dwell_s
-            ):
-                self._switch(want, t_s)
-        return self.mode
-
-    def _switch(self, mode: Mode, t_s: float) -> None:
-        if mode != self.mode:
-            self.mode = mode
-            self.last_switch_s = t_s
-            if mode != Mode.HOLD:
-                self.last_motion_mode = mode
+        )
 
 
 def allocate(
@@ -223,67 +348,22 @@ def allocate(
     maps: tuple[FlowMap, ...],
     gain: tuple[float, ...] | None = None,
 ) -> list[float]:
-    """Five valve commands (%) that deliver the desired chamber flows under ``mode``.
+    """Five valve commands (%) for the chamber flows under ``mode`` (:func:`allocate_commands`).
 
-    ``q1m_m3_s`` is the desired flow into the head, ``q2m_m3_s`` the desired flow out of the rod
-    (the signs of eq. 3). Each valve flow is turned into a command by the inverse catalogue map
-    at the measured pressure drop; within a mode a chamber flow of the opposite sign uses that
-    chamber's other valve (SPEC §5.1). In HSRE valve 3 is fully open and ``q2m_m3_s`` is ignored
-    (the rod follows the head). ``gain`` (1 + ĉ_i per valve) scales the catalogue maps when
-    the controller estimates each valve's gain error.
+    ``gain`` (1 + ĉ_i per valve) scales the catalogue maps when the controller estimates each
+    valve's gain error.
     """
-    if gain is not None:
-        return _allocate_scaled(mode, q1m_m3_s, q2m_m3_s, p1_pa, p2_pa, boom, maps, gain)
-    u = [0.0, 0.0, 0.0, 0.0, 0.0]
-    if mode == Mode.HOLD:
-        return u
-    ps, pr = boom.p_supply_pa, boom.p_tank_pa
-    qv3 = 0.0
-    if mode == Mode.HSRE:
-        u[2] = 100.0
-        qv3 = maps[2].flow_scalar(p1_pa - p2_pa, 100.0)
-    elif mode == Mode.LSRR and q2m_m3_s < 0.0 and p1_pa > p2_pa:
-        # the rod inflow comes from the head through the cross-port valve
-        qv3 = -q2m_m3_s
-        u[2] = maps[2].command_for_flow_scalar(qv3, p1_pa - p2_pa)
-        qv3 = maps[2].flow_scalar(p1_pa - p2_pa, u[2])
-    else:
-        # rod side by valves 5 (out) and 4 (in)
-        if q2m_m3_s >= 0.0:
-            u[4] = maps[4].command_for_flow_scalar(q2m_m3_s, p2_pa - pr)
-        else:
-            u[3] = maps[3].command_for_flow_scalar(-q2m_m3_s, ps - p2_pa)
-    # head side: Qv2 − Qv1 = Q1M + Qv3
-    r = q1m_m3_s + qv3
-    if r >= 0.0:
-        u[1] = maps[1].command_for_flow_scalar(r, ps - p1_pa)
-    else:
-        u[0] = maps[0].command_for_flow_scalar(-r, p1_pa - pr)
-    return u
-
-
-class _ScaledMap:
-    """A catalogue map scaled by an estimated gain: Q = k · f_m(ΔP, u)."""
-
-    def __init__(self, fm: FlowMap, k: float) -> None:
-        self.fm, self.k = fm, k
-
-    def flow_scalar(self, dp_pa: float, u_pct: float) -> float:
-        return self.k * self.fm.flow_scalar(dp_pa, u_pct)
-
-    def command_for_flow_scalar(self, q_m3_s: float, dp_pa: float) -> float:
-        return self.fm.command_for_flow_scalar(q_m3_s / self.k, dp_pa)
-
-
-def _allocate_scaled(
-    mode: Mode,
-    q1m: float,
-    q2m: float,
-    p1: float,
-    p2: float,
-    boom: BoomParams,
-    maps: tuple[FlowMap, ...],
-    gain: tuple[float, ...],
-) -> list[float]:
-    scaled = tuple(_ScaledMap(fm, k) for fm, k in zip(maps, gain))
-    return allocate(mode, q1m, q2m, p1, p2, boom, scaled)  # type: ignore[arg-type]
+    u = np.zeros(5)
+    k = np.ones(5) if gain is None else np.array(gain, dtype=np.float64)
+    allocate_commands(
+        int(mode),
+        float(q1m_m3_s),
+        float(q2m_m3_s),
+        float(p1_pa),
+        float(p2_pa),
+        boom.record,
+        map_bank(maps),
+        k,
+        u,
+    )
+    return [float(x) for x in u]

@@ -9,19 +9,90 @@ feed-forward), with the rod side at P0.
 
 Its gains are not guessed: :func:`progvalve.experiments.tune_pid` searches them for the lowest
 ``e_rms_rad`` on the no-payload case and the defaults below are the result (README, "Baseline").
+
+The controller is the kernel :func:`pid_step` (:mod:`progvalve.jit`); :class:`PIDController`
+is its entry point for Python callers.
 """
 
 from __future__ import annotations
 
-from progvalve.arc import ControlOutput, Reference
-from progvalve.boom import BoomParams, arm_gravity_nm, kinematics
-from progvalve.config import PIDGains, RunConfig
-from progvalve.flowmap import FlowMap
-from progvalve.modes import Mode
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from progvalve.arc import CTRL_OUT, CTRL_STATE, ControlOutput, Reference, new_controller_state
+from progvalve.boom import BoomParams, arm_gravity_nm_, kinematics_
+from progvalve.config import RunConfig
+from progvalve.flowmap import FlowMap, MapBank, command_for_flow, map_bank
+from progvalve.jit import kernel
+from progvalve.modes import SE, SR
+from progvalve.records import to_record
+
+FloatArray = NDArray[np.float64]
+
+
+@kernel
+def pid_step(
+    g: Any,
+    theta0: tuple[float, float, float, float],
+    b: Any,
+    m: MapBank,
+    cs: FloatArray,
+    dt_s: float,
+    q: float,
+    qdot: float,
+    qd: float,
+    qd_dot: float,
+    out: FloatArray,
+) -> None:
+    """One PID sample: head flow from PID + feed-forward, rod flow A2/A1 of it, standard pairs.
+
+    ``g`` is the record of :class:`~progvalve.config.PIDGains`; commands and logged values go to
+    ``out`` (:data:`~progvalve.arc.CTRL_OUT`), the integral lives in ``cs``.
+    """
+    e = qd - q
+    e_dot = qd_dot - qdot
+    v_cmd = (
+        g.kff * qd_dot + g.kp_1_s * e + g.ki_1_s2 * cs[CTRL_STATE.pid_integral] + g.kd * e_dot
+    )
+    dxdq = kinematics_(b, q)[1]
+    q_head = b.a1_m2 * dxdq * v_cmd
+    q_rod = b.a2_m2 / b.a1_m2 * q_head
+    # gravity feed-forward: the head pressure that holds the nominal arm, rod at P0
+    p1_ff = (arm_gravity_nm_(b, q) / dxdq + b.p0_pa * b.a2_m2) / b.a1_m2
+    u = out[CTRL_OUT.u1_pct : CTRL_OUT.u5_pct + 1]
+    for i in range(5):
+        u[i] = 0.0
+    if q_head > 0.0:
+        out[CTRL_OUT.mode] = SE
+        u[1] = command_for_flow(m, 1, q_head, b.p_supply_pa - p1_ff)
+        u[4] = command_for_flow(m, 4, q_rod, b.p0_pa - b.p_tank_pa)
+    else:
+        out[CTRL_OUT.mode] = SR
+        u[0] = command_for_flow(m, 0, -q_head, p1_ff - b.p_tank_pa)
+        u[3] = command_for_flow(m, 3, -q_rod, b.p_supply_pa - b.p0_pa)
+    # anti-windup: integrate only while no valve is saturated
+    if max(u[0], u[1], u[2], u[3], u[4]) < 100.0:
+        cs[CTRL_STATE.pid_integral] += e * dt_s
+    out[CTRL_OUT.q1m_m3_s] = q_head
+    out[CTRL_OUT.q2m_m3_s] = q_rod
+    out[CTRL_OUT.z1] = q - qd
+    out[CTRL_OUT.z2] = qdot - qd_dot
+    out[CTRL_OUT.z3] = 0.0
+    out[CTRL_OUT.p_ld_n] = 0.0
+    out[CTRL_OUT.theta1_hat] = theta0[0]
+    out[CTRL_OUT.theta2_hat] = theta0[1]
+    out[CTRL_OUT.theta3_hat] = theta0[2]
+    out[CTRL_OUT.theta4_hat] = theta0[3]
+    out[CTRL_OUT.thetaq_hat] = 0.0
 
 
 class PIDController:
-    """PID + velocity and gravity feed-forward driving the standard pairs (SE/SR)."""
+    """PID + velocity and gravity feed-forward driving the standard pairs (SE/SR).
+
+    The kernel :func:`pid_step` with its integral, for Python callers.
+    """
 
     def __init__(
         self,
@@ -31,45 +102,33 @@ class PIDController:
     ) -> None:
         self.boom = boom
         self.maps = maps
-        self.gains: PIDGains = cfg.pid
+        self.gains = cfg.pid
         self.dt_s = cfg.dt_control_s
-        self.integral = 0.0
         self.theta0 = cfg.adaptation.theta0
+        self._rec = to_record(cfg.pid)
+        self._bank = map_bank(maps)
+        self.state = new_controller_state(boom, cfg)
+        self._out = np.zeros(len(CTRL_OUT))
+
+    @property
+    def integral(self) -> float:
+        return float(self.state[CTRL_STATE.pid_integral])
 
     def step(
         self, t_s: float, q: float, qdot: float, p1: float, p2: float, ref: Reference
     ) -> ControlOutput:
-        b, g = self.boom, self.gains
-        e = ref.q_rad - q
-        e_dot = ref.qdot_rad_s - qdot
-        v_cmd = g.kff * ref.qdot_rad_s + g.kp_1_s * e + g.ki_1_s2 * self.integral + g.kd * e_dot
-        kin = kinematics(b, q)
-        q_head = b.a1_m2 * kin.dxdq_m * v_cmd
-        q_rod = b.a2_m2 / b.a1_m2 * q_head
-        # gravity feed-forward: the head pressure that holds the nominal arm, rod at P0
-        p1_ff = (arm_gravity_nm(b, q) / kin.dxdq_m + b.p0_pa * b.a2_m2) / b.a1_m2
-        u = [0.0] * 5
-        if q_head > 0.0:
-            mode = Mode.SE
-            u[1] = self.maps[1].command_for_flow_scalar(q_head, b.p_supply_pa - p1_ff)
-            u[4] = self.maps[4].command_for_flow_scalar(q_rod, b.p0_pa - b.p_tank_pa)
-        else:
-            mode = Mode.SR
-            u[0] = self.maps[0].command_for_flow_scalar(-q_head, p1_ff - b.p_tank_pa)
-            u[3] = self.maps[3].command_for_flow_scalar(-q_rod, b.p_supply_pa - b.p0_pa)
-        # anti-windup: integrate only while no valve is saturated
-        if max(u) < 100.0:
-            self.integral += e * self.dt_s
-        z1 = q - ref.q_rad
-        return ControlOutput(
-            u,
-            int(mode),
-            q_head,
-            q_rod,
-            z1,
-            qdot - ref.qdot_rad_s,
-            0.0,
-            0.0,
-            (self.theta0[0], self.theta0[1], self.theta0[2], self.theta0[3]),
-            0.0,
+        """One sample (:func:`pid_step`); ``t_s``, ``p1``, ``p2`` are not used."""
+        pid_step(
+            self._rec,
+            tuple(float(x) for x in self.theta0),
+            self.boom.record,
+            self._bank,
+            self.state,
+            float(self.dt_s),
+            float(q),
+            float(qdot),
+            float(ref.q_rad),
+            float(ref.qdot_rad_s),
+            self._out,
         )
+        return ControlOutput.from_vector(self._out)

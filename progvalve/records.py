@@ -9,13 +9,16 @@ attribute (``b.a1_m2``), exactly as the Python code does:
 * a ``Literal`` field becomes its position among the allowed values (:func:`codes` names
   them, e.g. ``CONTROLLER.pid``);
 * a nested dataclass becomes a nested record;
-* a tuple of dataclasses (the five valves) becomes one record of float64 arrays, one per field,
-  indexed by the position in the tuple;
+* a tuple of dataclasses (the five valves) becomes a tuple of records
+  (:func:`to_array_record` gives the same as one record of float64 arrays, one per field);
 * a string or ``None``-able field (labels such as ``flowmap_id``) is left out.
 
 :func:`index` names the columns of a state vector or log the same way: ``index(("q_rad",
 "qdot_rad_s"))`` gives a tuple with ``.q_rad == 0``, ``.qdot_rad_s == 1``; numba freezes such
 a global into the machine code. Nothing here is maintained by hand.
+
+Records hold numbers only (no arrays), so compiled code copies them freely; tables such as the
+flow maps travel as arrays of their own, passed directly to the kernels that read them.
 """
 
 from __future__ import annotations
@@ -97,7 +100,7 @@ def _value(tp: Any, value: Any) -> Any:
         args = get_args(tp)
         inner = args[0]
         if dataclasses.is_dataclass(inner):
-            return to_array_record(inner, value)  # type: ignore[arg-type]
+            return tuple(to_record(v) for v in value)
         return tuple(_value(inner, v) for v in value)
     if tp is bool:
         return int(value)

@@ -1,10 +1,21 @@
-"""Simulation loop: sampled controller, fixed-step plant, logging and metrics (SPEC §6).
+"""Simulation loop: sampled controller, fixed-step plant, logging and metrics (docs/model/simulation.md).
 
 The controller runs at 1/``dt_control_s`` (1 kHz by default) and holds its five commands
 between samples (zero-order hold). The plant is integrated with ``plant_substeps`` classic RK4
 steps per sample. End stops are hard: a state that steps past a stop is put back on it with
 the velocity into the stop removed; pressures are clamped at 0 Pa (cavitation). A run whose
-state goes non-finite stops and is reported as failed with the reason.
+state or controller output goes non-finite stops and is reported as failed, naming it.
+
+There is one engine: the kernels of :mod:`progvalve.flowmap`, :mod:`progvalve.boom`,
+:mod:`progvalve.valves`, :mod:`progvalve.trajectory`, :mod:`progvalve.modes`,
+:mod:`progvalve.arc` and :mod:`progvalve.pid`, driven by :func:`run_samples` below.
+``engine="compiled"`` (the default) runs it compiled by numba, ``engine="python"`` runs the
+very same functions in the interpreter (:func:`progvalve.jit.python_version`): the readable,
+debuggable reference, two to three orders of magnitude slower.
+
+The plant state, the controller's memory and the log are float vectors whose columns are named
+by generated indices (:data:`PLANT_STATE`, :data:`~progvalve.arc.CTRL_STATE`, :data:`LOG`); a
+new plant state is one more name there and one more line in :func:`plant_derivative`.
 """
 
 from __future__ import annotations
@@ -13,26 +24,44 @@ import math
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
+from numpy.typing import NDArray
 
-from progvalve.arc import ARCController, Reference, ThetaBounds
+from progvalve.arc import (
+    CTRL_OUT,
+    CTRL_STATE,
+    ARCSetup,
+    ThetaBounds,
+    arc_step,
+    new_controller_state,
+)
 from progvalve.boom import (
+    G_M_S2,
     BoomParams,
+    arm_gravity_nm_,
     boom_derivative,
     chamber_flows,
-    kinematics,
-    valve_pressure_drops,
+    inertia_kg_m2,
+    kinematics_,
+    payload_arm_m_,
+    valve_pressure_drops_,
 )
-from progvalve.config import RunConfig
+from progvalve.config import ControllerKind, RunConfig
 from progvalve.errors import ConfigError
-from progvalve.flowmap import FlowMap, load_default_flowmap
+from progvalve.flowmap import FlowMap, MapBank, load_default_flowmap, map_bank
+from progvalve.jit import COMPILED, kernel, python_version
 from progvalve.metrics import compute_metrics
-from progvalve.pid import PIDController
-from progvalve.trajectory import Trajectory
+from progvalve.modes import new_mode_state
+from progvalve.pid import pid_step
+from progvalve.records import codes, index, to_array_record, to_record
+from progvalve.trajectory import Trajectory, TrajectoryTable, reference_at
 from progvalve.units import M3_S_PER_LPM
-from progvalve.valves import N_VALVES, TrueValveBank
+from progvalve.valves import N_VALVES, ValveDeviation, apply_commands, hold_segments, true_flow
+
+FloatArray = NDArray[np.float64]
+IntArray = NDArray[np.int64]
 
 SERIES_NAMES = (
     "t_s",
@@ -61,17 +90,46 @@ SERIES_NAMES = (
     "z2",
     "z3",
 )
-"""Logged series (SPEC §6 names, plus the backstepping errors z1, z2, z3)."""
+"""Logged series (the service's names, plus the backstepping errors z1, z2, z3)."""
+
+LOG = index(SERIES_NAMES, "SeriesColumns")
+"""Row of each series in the log array."""
+PLANT_STATE = index(("q_rad", "qdot_rad_s", "p1_pa", "p2_pa"), "PlantStateColumns")
+"""The integrated plant state: joint angle, velocity and the two chamber pressures."""
+TOTALS = index(("pump_volume_m3", "energy_j", "i_log", "k", "phase"), "RunTotalsColumns")
+"""What a run accumulates besides the state: supplied volume and energy, log rows written,
+and where it is: the sample k and the phase (:data:`PHASE_CONTROL` or :data:`PHASE_PLANT`)."""
+PHASE_CONTROL = 1.0
+PHASE_PLANT = 2.0
+CONTROLLER = codes(ControllerKind)
+"""The controller kinds as integer codes (``CONTROLLER.pid``, ...)."""
+
+RUN_PAUSED = 0
+"""The samples asked for are done; call again from the state."""
+RUN_DONE = 1
+RUN_NONFINITE_STATE = 2
+RUN_NONFINITE_CONTROL = 3
+RUN_DIVERGED = 4
 
 Status = Literal["done", "failed", "cancelled"]
-Engine = Literal["auto", "reference", "fast"]
-ENGINES: tuple[Engine, ...] = ("auto", "reference", "fast")
-"""``reference``: the readable loop below. ``fast``: the compiled core of
-:mod:`progvalve.fast` (numba, optional): the same numbers, two orders of magnitude
-quicker (``benchmarks/RESULTS.md``). ``auto``: fast when numba is installed and the run uses
-only what the compiled core implements, else reference."""
+Engine = Literal["compiled", "python", "auto", "fast", "reference"]
+ENGINES: tuple[Engine, ...] = ("compiled", "python", "auto", "fast", "reference")
+"""``compiled`` (default): the kernels compiled by numba. ``python``: the same kernels run
+uncompiled, the readable reference. ``auto`` and ``fast`` are older names of ``compiled``,
+``reference`` of ``python``; they stay accepted because stored batch and tuning requests use
+them."""
+_ENGINE_ALIASES: dict[str, str] = {
+    "compiled": "compiled",
+    "auto": "compiled",
+    "fast": "compiled",
+    "python": "python",
+    "reference": "python",
+}
+ARITHMETIC_ERRORS = (ZeroDivisionError, OverflowError, ValueError, FloatingPointError)
+"""What the uncompiled engine raises where the compiled one produces inf or NaN."""
 ProgressFn = Callable[[float, Mapping[str, float]], None]
-"""Called with (fraction done, latest logged values) about every ``progress_every_s``."""
+"""Called with (fraction done, latest logged values) about every ``progress_every_s``, and
+once at the end with the final values."""
 CancelFn = Callable[[], bool]
 """Returns True to stop the run."""
 
@@ -89,26 +147,405 @@ class SimResult:
     info: dict[str, Any] = field(default_factory=dict)
 
 
+class RunConstants(NamedTuple):
+    """What one run's kernels read and never write."""
+
+    cfg: Any
+    """The :class:`RunConfig` record."""
+    arc: Any
+    """The :class:`~progvalve.arc.ARCSetup` record."""
+    boom: Any
+    """The :class:`BoomParams` record."""
+    plant_maps: MapBank
+    """The catalogue maps the true valves are built on."""
+    ctrl_maps: MapBank
+    """The maps the controller believes."""
+    dev: Any
+    """The true valves' deviations, a record of arrays."""
+    traj: TrajectoryTable
+    noise: FloatArray
+    """Standard-normal sensor noise, (n + 1, 3): q, P1, P2 per sample (or (0, 3))."""
+    n_samples: int
+    q_min_rad: float
+    q_max_rad: float
+
+
+class RunState(NamedTuple):
+    """Everything a run carries from sample to sample (and from one kernel call to the next),
+    plus scratch vectors allocated once per run."""
+
+    x: FloatArray
+    """Plant state, :data:`PLANT_STATE`."""
+    totals: FloatArray
+    """:data:`TOTALS`."""
+    cs: FloatArray
+    """Controller memory, :data:`~progvalve.arc.CTRL_STATE`."""
+    ms: FloatArray
+    """Mode-selector memory, :data:`~progvalve.modes.MODE_STATE`."""
+    out: FloatArray
+    """Latest controller output, :data:`~progvalve.arc.CTRL_OUT`."""
+    u_play: FloatArray
+    u_eff: FloatArray
+    seg_j: IntArray
+    seg_w: FloatArray
+    gain: FloatArray
+    qv: FloatArray
+    qv_log: FloatArray
+    dx: FloatArray
+    stages: FloatArray
+    """RK4 scratch: rows k1..k4 and the stage state."""
+    log: FloatArray
+    """(len(SERIES_NAMES), n // log_every + 1)."""
+
+
+# -- kernels: plant -------------------------------------------------------------------------
+
+
+@kernel
+def disturbance_torque_nm(cfg: Any, t_s: float) -> float:
+    """T(t) = T_n + A sin(2π f t), the disturbance torque of eq. (1)."""
+    if cfg.disturbance_amp_nm == 0.0:
+        return cfg.disturbance_nm
+    return cfg.disturbance_nm + cfg.disturbance_amp_nm * math.sin(
+        2.0 * math.pi * cfg.disturbance_freq_hz * t_s
+    )
+
+
+@kernel
+def plant_derivative(
+    cfg: Any,
+    b: Any,
+    m: MapBank,
+    dev: Any,
+    seg_j: IntArray,
+    seg_w: FloatArray,
+    t_s: float,
+    x: FloatArray,
+    dx: FloatArray,
+    qv: FloatArray,
+) -> None:
+    """ẋ of the plant at (t, x) with the valves' held commands; the valve flows go to ``qv``.
+
+    True valve flows at the pressure drops (docs/model/valves.md), chamber flows of eq. (3)
+    plus the configured flow offsets, eq. (1)-(2) (:func:`~progvalve.boom.boom_derivative`).
+    ``cfg`` and ``b`` are the records of the run config and the boom, ``m`` the catalogue maps
+    of the true valves and ``dev`` their deviations.
+    """
+    P = PLANT_STATE
+    dps = valve_pressure_drops_(b, x[P.p1_pa], x[P.p2_pa])
+    qv[0] = true_flow(m, dev, seg_j, seg_w, 0, dps[0])
+    qv[1] = true_flow(m, dev, seg_j, seg_w, 1, dps[1])
+    qv[2] = true_flow(m, dev, seg_j, seg_w, 2, dps[2])
+    qv[3] = true_flow(m, dev, seg_j, seg_w, 3, dps[3])
+    qv[4] = true_flow(m, dev, seg_j, seg_w, 4, dps[4])
+    q1, q2 = chamber_flows(qv)
+    d = boom_derivative(
+        b,
+        cfg.payload_kg,
+        x[P.q_rad],
+        x[P.qdot_rad_s],
+        x[P.p1_pa],
+        x[P.p2_pa],
+        q1 + cfg.flow_offset_lpm[0] * M3_S_PER_LPM,
+        q2 + cfg.flow_offset_lpm[1] * M3_S_PER_LPM,
+        disturbance_torque_nm(cfg, t_s),
+    )
+    dx[P.q_rad] = d[0]
+    dx[P.qdot_rad_s] = d[1]
+    dx[P.p1_pa] = d[2]
+    dx[P.p2_pa] = d[3]
+
+
+@kernel
+def apply_constraints(q_min_rad: float, q_max_rad: float, x: FloatArray) -> None:
+    """Hard end stops at s = 0 and s = L_s and the cavitation clamp (docs/model/boom.md)."""
+    P = PLANT_STATE
+    if x[P.q_rad] < q_min_rad:
+        x[P.q_rad] = q_min_rad
+        x[P.qdot_rad_s] = max(x[P.qdot_rad_s], 0.0)
+    elif x[P.q_rad] > q_max_rad:
+        x[P.q_rad] = q_max_rad
+        x[P.qdot_rad_s] = min(x[P.qdot_rad_s], 0.0)
+    x[P.p1_pa] = max(x[P.p1_pa], 0.0)
+    x[P.p2_pa] = max(x[P.p2_pa], 0.0)
+
+
+@kernel
+def hold_interval(
+    cfg: Any,
+    b: Any,
+    m: MapBank,
+    dev: Any,
+    seg_j: IntArray,
+    seg_w: FloatArray,
+    q_min_rad: float,
+    q_max_rad: float,
+    t_s: float,
+    x: FloatArray,
+    k: FloatArray,
+    qv: FloatArray,
+    qv_log: FloatArray,
+    totals: FloatArray,
+) -> None:
+    """RK4 over one controller sample with the commands held, as ``plant_substeps`` steps.
+
+    Each classic RK4 step is followed by the constraints; the supplied volume and energy are
+    integrated by the trapezoidal rule over each step (into ``totals``). ``k`` is scratch:
+    rows 0-3 the stage derivatives, row 4 the stage state. The valve flows of the first stage
+    (the sample's own flows, for the log) go to ``qv_log``.
+    """
+    h = cfg.dt_control_s / cfg.plant_substeps
+    half_h = 0.5 * h
+    h6 = h / 6.0
+    n = x.shape[0]
+    xs = k[4]
+    for j in range(cfg.plant_substeps):
+        ts = t_s + j * h
+        plant_derivative(cfg, b, m, dev, seg_j, seg_w, ts, x, k[0], qv)
+        qa2, qa4 = qv[1], qv[3]
+        if j == 0:
+            for i in range(5):
+                qv_log[i] = qv[i]
+        for i in range(n):
+            xs[i] = x[i] + half_h * k[0, i]
+        plant_derivative(cfg, b, m, dev, seg_j, seg_w, ts + half_h, xs, k[1], qv)
+        for i in range(n):
+            xs[i] = x[i] + half_h * k[1, i]
+        plant_derivative(cfg, b, m, dev, seg_j, seg_w, ts + half_h, xs, k[2], qv)
+        for i in range(n):
+            xs[i] = x[i] + h * k[2, i]
+        plant_derivative(cfg, b, m, dev, seg_j, seg_w, ts + h, xs, k[3], qv)
+        for i in range(n):
+            x[i] = x[i] + h6 * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
+        apply_constraints(q_min_rad, q_max_rad, x)
+        # supply flow by the trapezoidal rule over the step
+        qs = 0.5 * (qa2 + qa4 + qv[1] + qv[3])
+        totals[TOTALS.pump_volume_m3] += qs * h
+        totals[TOTALS.energy_j] += b.p_supply_pa * qs * h
+
+
+# -- kernels: the sampled loop --------------------------------------------------------------
+
+
+@kernel
+def control_sample(
+    cfg: Any,
+    arc: Any,
+    b: Any,
+    cm: MapBank,
+    traj: TrajectoryTable,
+    noise: FloatArray,
+    cs: FloatArray,
+    ms: FloatArray,
+    gain: FloatArray,
+    out: FloatArray,
+    x: FloatArray,
+    k: int,
+    t_s: float,
+) -> bool:
+    """Measure, run the controller, check its output; True when every output is finite.
+
+    ``cm`` are the maps the controller believes; ``cs``, ``ms`` its memory, ``out`` its output.
+    """
+    P = PLANT_STATE
+    qd, qd_dot, qd_ddot, qd_dddot = reference_at(traj, t_s)
+    qm, qdm, p1m, p2m = x[P.q_rad], x[P.qdot_rad_s], x[P.p1_pa], x[P.p2_pa]
+    if noise.shape[0] > 0:
+        qm += cfg.sensor_noise_q_rad * noise[k, 0]
+        p1m += cfg.sensor_noise_p_pa * noise[k, 1]
+        p2m += cfg.sensor_noise_p_pa * noise[k, 2]
+    if cfg.controller == CONTROLLER.pid:
+        pid_step(cfg.pid, cfg.adaptation.theta0, b, cm, cs, cfg.dt_control_s, qm, qdm, qd, qd_dot, out)
+    else:
+        arc_step(
+            arc, b, cm, cs, ms, gain, t_s, qm, qdm, p1m, p2m, qd, qd_dot, qd_ddot, qd_dddot, out
+        )
+    ok = True
+    for i in range(out.shape[0]):
+        if not math.isfinite(out[i]):
+            ok = False
+    return ok
+
+
+@kernel
+def log_sample(
+    b: Any,
+    log: FloatArray,
+    col: int,
+    t_s: float,
+    qd: float,
+    x: FloatArray,
+    out: FloatArray,
+    qv: FloatArray,
+) -> None:
+    """Write column ``col`` of the log from the state, the controller output and the flows."""
+    P, O, L = PLANT_STATE, CTRL_OUT, LOG
+    q1, q2 = chamber_flows(qv)
+    log[L.t_s, col] = t_s
+    log[L.q_rad, col] = x[P.q_rad]
+    log[L.qd_rad, col] = qd
+    log[L.e_rad, col] = x[P.q_rad] - qd
+    log[L.qdot_rad_s, col] = x[P.qdot_rad_s]
+    log[L.p1_pa, col] = x[P.p1_pa]
+    log[L.p2_pa, col] = x[P.p2_pa]
+    log[L.pl_n, col] = x[P.p1_pa] * b.a1_m2 - x[P.p2_pa] * b.a2_m2
+    for i in range(5):
+        log[L.u1_pct + i, col] = out[O.u1_pct + i]
+    log[L.q1_m3_s, col] = q1
+    log[L.q2_m3_s, col] = q2
+    log[L.mode, col] = out[O.mode]
+    for i in range(4):
+        log[L.theta1_hat + i, col] = out[O.theta1_hat + i]
+    log[L.thetaq_hat, col] = out[O.thetaq_hat]
+    log[L.pump_flow_m3_s, col] = qv[1] + qv[3]
+    log[L.z1, col] = out[O.z1]
+    log[L.z2, col] = out[O.z2]
+    log[L.z3, col] = out[O.z3]
+
+
+@kernel
+def run_samples(r: RunConstants, s: RunState, k_begin: int, k_end: int) -> tuple[int, int, int]:
+    """Advance the run over samples ``k_begin … k_end − 1``; returns (status, sample, column).
+
+    ``status`` is RUN_PAUSED (sample = ``k_end``, continue from there), RUN_DONE (the last
+    sample was logged), RUN_NONFINITE_CONTROL (output ``column`` of :data:`CTRL_OUT` was not
+    finite at ``sample``), RUN_NONFINITE_STATE (state ``column`` after ``sample``'s interval)
+    or RUN_DIVERGED (a pressure beyond 10× supply after ``sample``'s interval).
+    """
+    cfg, arc, b, m, cm, dev = r.cfg, r.arc, r.boom, r.plant_maps, r.ctrl_maps, r.dev
+    traj, noise, n, q_min, q_max = r.traj, r.noise, r.n_samples, r.q_min_rad, r.q_max_rad
+    x, totals, cs, ms, out = s.x, s.totals, s.cs, s.ms, s.out
+    u_play, u_eff, seg_j, seg_w, gain = s.u_play, s.u_eff, s.seg_j, s.seg_w, s.gain
+    qv, qv_log, dx, stages, log = s.qv, s.qv_log, s.dx, s.stages, s.log
+    P = PLANT_STATE
+    dt = cfg.dt_control_s
+    u = out[CTRL_OUT.u1_pct : CTRL_OUT.u5_pct + 1]
+    x_log = stages[5]
+    for k in range(k_begin, k_end):
+        t = k * dt
+        totals[TOTALS.k] = k
+        totals[TOTALS.phase] = PHASE_CONTROL
+        if not control_sample(cfg, arc, b, cm, traj, noise, cs, ms, gain, out, x, k, t):
+            for i in range(out.shape[0]):
+                if not math.isfinite(out[i]):
+                    return RUN_NONFINITE_CONTROL, k, i
+        totals[TOTALS.phase] = PHASE_PLANT
+        apply_commands(dev, u, u_play, u_eff, dt)
+        hold_segments(m, dev, u_eff, seg_j, seg_w)
+        qd = reference_at(traj, t)[0]
+        col = int(totals[TOTALS.i_log])
+        if k == n:
+            # the last sample is logged, not integrated
+            plant_derivative(cfg, b, m, dev, seg_j, seg_w, t, x, dx, qv_log)
+            if k % cfg.log_every == 0:
+                log_sample(b, log, col, t, qd, x, out, qv_log)
+                totals[TOTALS.i_log] = col + 1
+            return RUN_DONE, k, 0
+        for i in range(x.shape[0]):
+            x_log[i] = x[i]
+        hold_interval(cfg, b, m, dev, seg_j, seg_w, q_min, q_max, t, x, stages, qv, qv_log, totals)
+        if k % cfg.log_every == 0:
+            # the log shows the state at the sample, before its interval
+            log_sample(b, log, col, t, qd, x_log, out, qv_log)
+            totals[TOTALS.i_log] = col + 1
+        for i in range(x.shape[0]):
+            if not math.isfinite(x[i]):
+                return RUN_NONFINITE_STATE, k, i
+        if x[P.p1_pa] > 10.0 * b.p_supply_pa or x[P.p2_pa] > 10.0 * b.p_supply_pa:
+            return RUN_DIVERGED, k, 0
+    return RUN_PAUSED, k_end, 0
+
+
+# -- setup and driver -----------------------------------------------------------------------
+
+
 def true_theta(boom: BoomParams, cfg: RunConfig) -> dict[str, float]:
     """The true θ1 and θ2 of a run (θ3, θ4 are not constants: the flow errors vary)."""
-    inertia = boom.j_c_kg_m2 + cfg.payload_kg * boom.l_e_m**2
+    inertia = float(inertia_kg_m2(boom.record, cfg.payload_kg))
     return {"theta1": boom.j_c_kg_m2 / inertia, "theta2": cfg.disturbance_nm / inertia}
 
 
 def initial_state(boom: BoomParams, cfg: RunConfig, q0_rad: float) -> tuple[float, ...]:
-    """At rest at q_d(0), P2 = P0 and P1 balancing gravity (SPEC §6)."""
-    k = kinematics(boom, q0_rad)
-    from progvalve.boom import G_M_S2, arm_gravity_nm, payload_arm_m
-
+    """At rest at q0, P2 = P0 and P1 balancing gravity and the constant disturbance."""
+    b = boom.record
+    dxdq = float(kinematics_(b, q0_rad)[1])
     torque = (
-        arm_gravity_nm(boom, q0_rad)
-        + cfg.payload_kg * G_M_S2 * payload_arm_m(boom, q0_rad)
+        float(arm_gravity_nm_(b, q0_rad))
+        + cfg.payload_kg * G_M_S2 * float(payload_arm_m_(b, q0_rad))
         - cfg.disturbance_nm
     )
-    p_l = torque / k.dxdq_m
+    p_l = torque / dxdq
     p2 = boom.p0_pa
     p1 = max((p_l + p2 * boom.a2_m2) / boom.a1_m2, 0.0)
     return (q0_rad, 0.0, p1, p2)
+
+
+def prepare_run(
+    cfg: RunConfig,
+    boom: BoomParams,
+    valve_maps: tuple[FlowMap, ...],
+    controller_maps: tuple[FlowMap, ...] | None = None,
+) -> tuple[RunConstants, RunState]:
+    """The records and vectors of one run at t = 0 (``cfg`` validated against ``boom``)."""
+    traj = Trajectory(cfg.trajectory)
+    n = round(cfg.duration_s / cfg.dt_control_s)
+    q_min, q_max = boom.q_min_rad, boom.q_max_rad
+    if cfg.sensor_noise_q_rad > 0.0 or cfg.sensor_noise_p_pa > 0.0:
+        rng = np.random.default_rng(cfg.seed)
+        noise = rng.standard_normal(3 * (n + 1)).reshape(n + 1, 3)
+    else:
+        noise = np.zeros((0, 3))
+    plant_maps = map_bank(valve_maps)
+    ctrl = map_bank(controller_maps) if controller_maps is not None else plant_maps
+    consts = RunConstants(
+        cfg=_config_record(cfg),
+        arc=to_record(ARCSetup.from_config(boom, cfg)),
+        boom=boom.record,
+        plant_maps=plant_maps,
+        ctrl_maps=ctrl,
+        dev=to_array_record(ValveDeviation, cfg.valves),
+        traj=traj.table,
+        noise=noise,
+        n_samples=n,
+        q_min_rad=q_min,
+        q_max_rad=q_max,
+    )
+    qd0 = traj.eval_scalar(0.0)[0]
+    q0 = min(max(qd0 + cfg.q0_offset_rad, q_min), q_max)
+    n_x = len(PLANT_STATE)
+    state = RunState(
+        x=np.array(initial_state(boom, cfg, q0), dtype=np.float64),
+        totals=np.zeros(len(TOTALS)),
+        cs=new_controller_state(boom, cfg),
+        ms=new_mode_state(),
+        out=np.zeros(len(CTRL_OUT)),
+        u_play=np.zeros(N_VALVES),
+        u_eff=np.zeros(N_VALVES),
+        seg_j=np.full(N_VALVES, -1, dtype=np.int64),
+        seg_w=np.zeros(N_VALVES),
+        gain=np.ones(N_VALVES),
+        qv=np.zeros(N_VALVES),
+        qv_log=np.zeros(N_VALVES),
+        dx=np.zeros(n_x),
+        stages=np.zeros((6, n_x)),
+        log=np.empty((len(SERIES_NAMES), n // cfg.log_every + 1)),
+    )
+    return consts, state
+
+
+_RECORDS: dict[int, tuple[RunConfig, Any]] = {}
+
+
+def _config_record(cfg: RunConfig) -> Any:
+    """The config's record, kept for the last few configs (a run asks for it twice)."""
+    hit = _RECORDS.get(id(cfg))
+    if hit is not None and hit[0] is cfg:
+        return hit[1]
+    rec = to_record(cfg)
+    if len(_RECORDS) > 16:
+        _RECORDS.clear()
+    _RECORDS[id(cfg)] = (cfg, rec)
+    return rec
 
 
 def simulate(
@@ -120,30 +557,28 @@ def simulate(
     progress: ProgressFn | None = None,
     cancel: CancelFn | None = None,
     progress_every_s: float = 0.5,
-    engine: Engine = "reference",
+    engine: Engine = "compiled",
     controller_maps: tuple[FlowMap, ...] | None = None,
 ) -> SimResult:
-    """Run one simulation of the boom under ARC, DRC or PID (SPEC §6-7).
+    """Run one simulation of the boom under ARC, DRC or PID.
 
     Parameters
     ----------
     config:
-        A :class:`RunConfig` or a JSON-like dict of one (SPEC §7); ``None`` = all defaults.
+        A :class:`RunConfig` or a JSON-like dict of one; ``None`` = all defaults.
     flowmap:
         The catalogue map of all five valves (default: the shipped synthetic map).
     valve_maps:
         One catalogue map per valve, overriding ``flowmap`` (e.g. calibrated maps).
     boom:
-        Machine parameters (default: the reference boom of SPEC §2).
+        Machine parameters (default: the reference boom).
     progress, cancel:
         Hooks for a service: ``progress`` gets (fraction, latest values) every
-        ``progress_every_s`` of simulated time; ``cancel()`` returning True stops the run.
+        ``progress_every_s`` of simulated time and once at the end with the final values;
+        ``cancel()`` returning True stops the run.
     engine:
-        ``"reference"`` (this module's loop) or ``"fast"`` (the compiled core of
-        :mod:`progvalve.fast`; needs numba, raises
-        :class:`~progvalve.errors.EngineUnavailableError` without it). Both give the same
-        result; the fast engine calls the hooks at the same samples. ``"auto"`` picks fast
-        where it can.
+        ``"compiled"`` (default) or ``"python"``: the same kernels compiled by numba or run
+        by the interpreter, with the same results (:data:`ENGINES`).
     controller_maps:
         The maps the controller believes, one per valve (e.g. calibrated maps), when they
         differ from the catalogue maps the true valves are built on (default: the same).
@@ -156,204 +591,124 @@ def simulate(
     if valve_maps is None:
         fm = flowmap or load_default_flowmap()
         valve_maps = (fm,) * N_VALVES
+    if len(valve_maps) != N_VALVES:
+        raise ConfigError("valve_maps", f"need {N_VALVES} maps, got {len(valve_maps)}")
     if controller_maps is not None and len(controller_maps) != N_VALVES:
         raise ConfigError("controller_maps", f"need {N_VALVES} maps, got {len(controller_maps)}")
-    unsupported = _fast_unsupported(cfg, valve_maps, controller_maps)
-    if engine == "auto":
-        engine = "fast" if unsupported is None and _numba_available() else "reference"
-    if engine == "fast":
-        if unsupported is not None:
-            raise ConfigError(unsupported[0], unsupported[1])
-        from progvalve.fast.engine import simulate_fast
-
-        return simulate_fast(cfg, b, valve_maps, progress, cancel, progress_every_s)
-    run = _Run(cfg, b, valve_maps, controller_maps)
-    return run.run(progress, cancel, progress_every_s)
-
-
-def _fast_unsupported(
-    cfg: RunConfig, maps: tuple[FlowMap, ...], controller_maps: tuple[FlowMap, ...] | None
-) -> tuple[str, str] | None:
-    """(field, reason) when the compiled core cannot run this config, else None."""
-    if cfg.adaptation.flow_errors != "lumped":
-        return ("adaptation.flow_errors", "per_valve adaptation runs on the reference engine only")
-    if controller_maps is not None and any(c is not m for c, m in zip(controller_maps, maps)):
-        return ("controller_maps", "separate controller maps run on the reference engine only")
-    return None
-
-
-def _numba_available() -> bool:
-    import importlib.util
-
-    return importlib.util.find_spec("numba") is not None
+    kind = _ENGINE_ALIASES[engine]
+    wall0 = time.perf_counter()
+    consts, state = prepare_run(cfg, b, valve_maps, controller_maps)
+    step = run_samples if kind == "compiled" else python_version(run_samples)
+    status, error = _drive(step, cfg, consts, state, progress, cancel, progress_every_s)
+    i_log = int(state.totals[TOTALS.i_log])
+    series = {name: state.log[c, :i_log] for c, name in enumerate(SERIES_NAMES)}
+    metrics = compute_metrics(
+        series,
+        energy_j=float(state.totals[TOTALS.energy_j]),
+        pump_volume_m3=float(state.totals[TOTALS.pump_volume_m3]),
+    )
+    metrics["theta_true"] = true_theta(b, cfg)
+    metrics["theta_bounds"] = ThetaBounds.from_config(b, cfg).to_dict()
+    if cfg.controller != "pid" and cfg.adaptation.flow_errors == "per_valve":
+        metrics["valve_gain_hat"] = [float(state.cs[CTRL_STATE.c1 + i]) for i in range(N_VALVES)]
+    return SimResult(
+        config=cfg,
+        status=status,
+        metrics=metrics,
+        series=series,
+        error=error,
+        wall_s=time.perf_counter() - wall0,
+        info={"engine": kind if COMPILED else "python"},
+    )
 
 
-class _Run:
-    def __init__(
-        self,
-        cfg: RunConfig,
-        boom: BoomParams,
-        maps: tuple[FlowMap, ...],
-        controller_maps: tuple[FlowMap, ...] | None = None,
-    ) -> None:
-        self.cfg = cfg
-        self.b = boom
-        self.maps = maps
-        self.traj = Trajectory(cfg.trajectory)
-        self.valves = TrueValveBank(maps, cfg.valves)
-        self.ctrl: ARCController | PIDController
-        believed = controller_maps or maps
-        if cfg.controller == "pid":
-            self.ctrl = PIDController(boom, believed, cfg)
-        else:
-            self.ctrl = ARCController(boom, believed, cfg, adaptive=cfg.controller == "arc")
-        self.rng = np.random.default_rng(cfg.seed)
-        self.offset1 = cfg.flow_offset_lpm[0] * M3_S_PER_LPM
-        self.offset2 = cfg.flow_offset_lpm[1] * M3_S_PER_LPM
+def _drive(
+    step: Callable[..., tuple[int, int, int]],
+    cfg: RunConfig,
+    consts: RunConstants,
+    state: RunState,
+    progress: ProgressFn | None,
+    cancel: CancelFn | None,
+    progress_every_s: float,
+) -> tuple[Status, str | None]:
+    """Run the kernel in chunks between the hooks' samples; returns (status, error).
 
-    def _torque(self, t_s: float) -> float:
-        c = self.cfg
-        return c.disturbance_nm + c.disturbance_amp_nm * math.sin(
-            2.0 * math.pi * c.disturbance_freq_hz * t_s
-        )
-
-    def _deriv(
-        self, t_s: float, x: tuple[float, float, float, float]
-    ) -> tuple[tuple[float, float, float, float], list[float]]:
-        b = self.b
-        qv = self.valves.flows(valve_pressure_drops(b, x[2], x[3]))
-        q1, q2 = chamber_flows(qv)
-        q1 += self.offset1
-        q2 += self.offset2
-        d = boom_derivative(
-            b, self.cfg.payload_kg, x[0], x[1], x[2], x[3], q1, q2, self._torque(t_s)
-        )
-        # cavitation clamp: a pressure at 0 cannot fall further
-        dp1 = d[2] if x[2] > 0.0 or d[2] > 0.0 else 0.0
-        dp2 = d[3] if x[3] > 0.0 or d[3] > 0.0 else 0.0
-        return (d[0], d[1], dp1, dp2), qv
-
-    def _constrain(self, x: list[float]) -> None:
-        """Hard end stops at s = 0 and s = L_s, and the cavitation clamp (SPEC §2)."""
-        if x[0] < self.q_min:
-            x[0] = self.q_min
-            x[1] = max(x[1], 0.0)
-        elif x[0] > self.q_max:
-            x[0] = self.q_max
-            x[1] = min(x[1], 0.0)
-        x[2] = max(x[2], 0.0)
-        x[3] = max(x[3], 0.0)
-
-    def run(
-        self, progress: ProgressFn | None, cancel: CancelFn | None, progress_every_s: float
-    ) -> SimResult:
-        cfg, b = self.cfg, self.b
-        wall0 = time.perf_counter()
-        self.q_min, self.q_max = b.q_min_rad, b.q_max_rad
-        dt = cfg.dt_control_s
-        n = round(cfg.duration_s / dt)
-        h = dt / cfg.plant_substeps
-        qd0 = self.traj.eval_scalar(0.0)[0]
-        q0 = min(max(qd0 + cfg.q0_offset_rad, self.q_min), self.q_max)
-        x = list(initial_state(b, cfg, q0))
-        n_log = n // cfg.log_every + 1
-        log = {name: np.zeros(n_log) for name in SERIES_NAMES}
-        pump_volume = 0.0
-        energy = 0.0
-        status: Status = "done"
-        error: str | None = None
-        every = max(1, round(progress_every_s / dt))
-        nq, npr = cfg.sensor_noise_q_rad, cfg.sensor_noise_p_pa
-        i_log = 0
-        k = 0
-        for k in range(n + 1):
-            t = k * dt
-            qd = self.traj.eval_scalar(t)
-            ref = Reference(qd[0], qd[1], qd[2], qd[3])
-            qm, qdm, p1m, p2m = x
-            if nq > 0.0 or npr > 0.0:
-                qm += nq * float(self.rng.standard_normal())
-                p1m += npr * float(self.rng.standard_normal())
-                p2m += npr * float(self.rng.standard_normal())
-            out = self.ctrl.step(t, qm, qdm, p1m, p2m, ref)
-            self.valves.apply_command(out.u_pct, dt)
-            qv_now = self.valves.flows(valve_pressure_drops(b, x[2], x[3]))
-            if k % cfg.log_every == 0:
-                q1, q2 = chamber_flows(qv_now)
-                row = {
-                    "t_s": t,
-                    "q_rad": x[0],
-                    "qd_rad": qd[0],
-                    "e_rad": x[0] - qd[0],
-                    "qdot_rad_s": x[1],
-                    "p1_pa": x[2],
-                    "p2_pa": x[3],
-                    "pl_n": x[2] * b.a1_m2 - x[3] * b.a2_m2,
-                    "u1_pct": out.u_pct[0],
-                    "u2_pct": out.u_pct[1],
-                    "u3_pct": out.u_pct[2],
-                    "u4_pct": out.u_pct[3],
-                    "u5_pct": out.u_pct[4],
-                    "q1_m3_s": q1,
-                    "q2_m3_s": q2,
-                    "mode": float(out.mode),
-                    "theta1_hat": out.theta_hat[0],
-                    "theta2_hat": out.theta_hat[1],
-                    "theta3_hat": out.theta_hat[2],
-                    "theta4_hat": out.theta_hat[3],
-                    "thetaq_hat": out.thetaq_hat,
-                    "pump_flow_m3_s": qv_now[1] + qv_now[3],
-                    "z1": out.z1,
-                    "z2": out.z2,
-                    "z3": out.z3,
-                }
-                for name, value in row.items():
-                    log[name][i_log] = value
-                i_log += 1
-                if progress is not None and (k // cfg.log_every) % every == 0:
-                    progress(k / n, row)
-            if k == n:
-                break
-            # RK4 over one sample with the commands held (zero-order hold)
-            for j in range(cfg.plant_substeps):
-                ts = t + j * h
-                x0 = (x[0], x[1], x[2], x[3])
-                k1, qa = self._deriv(ts, x0)
-                k2, _ = self._deriv(ts + 0.5 * h, tuple(x0[i] + 0.5 * h * k1[i] for i in range(4)))  # type: ignore[arg-type]
-                k3, _ = self._deriv(ts + 0.5 * h, tuple(x0[i] + 0.5 * h * k2[i] for i in range(4)))  # type: ignore[arg-type]
-                k4, qb = self._deriv(ts + h, tuple(x0[i] + h * k3[i] for i in range(4)))  # type: ignore[arg-type]
-                for i in range(4):
-                    x[i] = x0[i] + h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
-                self._constrain(x)
-                # supply flow by the trapezoidal rule over the substep
-                qs = 0.5 * (qa[1] + qa[3] + qb[1] + qb[3])
-                pump_volume += qs * h
-                energy += b.p_supply_pa * qs * h
-            if not all(math.isfinite(v) for v in x):
-                status, error = "failed", f"state became non-finite at t = {t + dt:.4f} s"
-                break
-            if x[2] > 10.0 * b.p_supply_pa or x[3] > 10.0 * b.p_supply_pa:
-                status = "failed"
-                error = f"chamber pressure diverged beyond 10× supply at t = {t + dt:.4f} s"
-                break
-            if cancel is not None and k % every == 0 and cancel():
-                status, error = "cancelled", f"cancelled at t = {t:.4f} s"
-                break
-        series = {name: arr[:i_log].copy() for name, arr in log.items()}
-        metrics = compute_metrics(series, energy_j=energy, pump_volume_m3=pump_volume)
-        metrics["theta_true"] = true_theta(b, cfg)
-        metrics["theta_bounds"] = _bounds_dict(ThetaBounds.from_config(b, cfg))
-        if isinstance(self.ctrl, ARCController) and self.ctrl.per_valve:
-            metrics["valve_gain_hat"] = list(self.ctrl.c_hat)
-        return SimResult(
-            config=cfg,
-            status=status,
-            metrics=metrics,
-            series=series,
-            error=error,
-            wall_s=time.perf_counter() - wall0,
-        )
+    With hooks the run is cut after every sample k that is a multiple of
+    ``round(progress_every_s / dt)``: there ``progress`` gets the latest logged values (when
+    that sample was logged) and ``cancel()`` is asked. The state is carried from chunk to
+    chunk, so the result does not depend on the chunking.
+    """
+    n, dt = consts.n_samples, cfg.dt_control_s
+    every = max(1, round(progress_every_s / dt))
+    hooks = progress is not None or cancel is not None
+    last_reported = -1
+    k = k_last = 0
+    status: Status = "done"
+    error: str | None = None
+    while True:
+        k_end = min(-(-k // every) * every + 1, n + 1) if hooks else n + 1
+        try:
+            code, k_stop, column = step(consts, state, k, k_end)
+        except ARITHMETIC_ERRORS as exc:
+            # only uncompiled: Python raises where compiled code gives inf or NaN
+            k_last = int(state.totals[TOTALS.k])
+            where = "controller" if state.totals[TOTALS.phase] == PHASE_CONTROL else "plant"
+            status = "failed"
+            error = (
+                f"{where} became non-finite at t = {k_last * dt:.4f} s "
+                f"({type(exc).__name__}: {exc})"
+            )
+            break
+        k_last = k_end - 1 if code == RUN_PAUSED else k_stop
+        i_log = int(state.totals[TOTALS.i_log])
+        if (
+            progress is not None
+            and k_last % cfg.log_every == 0
+            and (k_last // cfg.log_every) % every == 0
+            and code in (RUN_PAUSED, RUN_DONE)
+        ):
+            progress(k_last / n, _row(state, i_log - 1))
+            last_reported = i_log - 1
+        if code == RUN_DONE:
+            break
+        if code == RUN_NONFINITE_CONTROL:
+            status = "failed"
+            error = (
+                f"controller output {CTRL_OUT._fields[column]} became non-finite at "
+                f"t = {k_last * dt:.4f} s (a division by zero or an overflow in the controller)"
+            )
+            break
+        if code == RUN_NONFINITE_STATE:
+            status = "failed"
+            error = (
+                f"state {PLANT_STATE._fields[column]} became non-finite at "
+                f"t = {k_last * dt + dt:.4f} s"
+            )
+            break
+        if code == RUN_DIVERGED:
+            status = "failed"
+            error = f"chamber pressure diverged beyond 10× supply at t = {k_last * dt + dt:.4f} s"
+            break
+        if cancel is not None and cancel():
+            status, error = "cancelled", f"cancelled at t = {k_last * dt:.4f} s"
+            break
+        k = k_end
+    i_log = int(state.totals[TOTALS.i_log])
+    if progress is not None and i_log > 0 and last_reported != i_log - 1:
+        progress(min(k_last / n, 1.0), _row(state, i_log - 1))
+    return status, error
 
 
-def _bounds_dict(bounds: ThetaBounds) -> dict[str, list[float]]:
-    return {"lo": list(bounds.lo), "hi": list(bounds.hi), "q": [bounds.q_lo, bounds.q_hi]}
+def _row(state: RunState, col: int) -> dict[str, float]:
+    return {name: float(state.log[c, col]) for c, name in enumerate(SERIES_NAMES)}
+
+
+def warm_up() -> float:
+    """Compile the engine, or load it from the on-disk cache, by running 10 ms; returns wall s.
+
+    Every controller kind is run once, so that no kernel is compiled later in a run.
+    """
+    t0 = time.perf_counter()
+    for kind in ("arc", "pid"):
+        simulate(RunConfig(controller=kind, duration_s=0.01))  # type: ignore[arg-type]
+    return time.perf_counter() - t0
