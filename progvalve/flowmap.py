@@ -27,19 +27,20 @@ from dataclasses import dataclass, field
 from importlib import resources
 from importlib.resources.abc import Traversable
 from pathlib import Path
-from typing import Any, NamedTuple
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from progvalve.errors import FlowMapError
 from progvalve.flowmap_csv import read_flowmap_csv
-from progvalve.jit import kernel
+from progvalve.jit import inlined_kernel, kernel
 from progvalve.units import M3_S_PER_LPM, PA_PER_BAR
 
 __all__ = [
     "DEFAULT_FLOWMAP_NAME",
     "FlowMap",
+    "MAP_TABLES",
     "MapBank",
     "command_for_flow",
     "default_flowmap_paths",
@@ -60,29 +61,21 @@ DP_SEARCH_MAX_PA = 4.0e7
 """Upper end of the full-open pressure-drop search (400 bar)."""
 
 
-class MapBank(NamedTuple):
-    """The tables of n flow maps, row v for valve v, padded to the largest grid.
+MAP_TABLES = ("n_u", "n_dp", "c", "dc", "dp", "ddp", "k", "dk", "reg_d", "reg_c1")
+"""The tables of a :data:`MapBank`, per valve v: grid sizes; grid commands c (%) and their steps
+dc; curve pressure drops dp (Pa) and their steps ddp; ``k[v, i, j]`` the conductance
+K = Q/√ΔP of curve i at grid command j and ``dk`` its step to the next command; the laminar
+half-width d (Pa) and 1/(4√d). Padded with 0 to the largest grid."""
 
-    ``k[v, i, j]`` is the conductance K = Q/√ΔP of curve i at grid command j, ``dk`` its
-    difference to the next command; ``dc``, ``ddp`` the grid steps (padded with 0).
-    """
-
-    n_u: IntArray
-    n_dp: IntArray
-    c: FloatArray
-    dc: FloatArray
-    dp: FloatArray
-    ddp: FloatArray
-    k: FloatArray
-    dk: FloatArray
-    reg_d: FloatArray
-    reg_c1: FloatArray
+MapBank = np.record
+"""The tables of n flow maps (one row per valve, :data:`MAP_TABLES`) as one record of a
+structured array: compiled code passes it by reference, whatever the grids' sizes."""
 
 
 # -- kernels: f_m and its inverse ----------------------------------------------------------
 
 
-@kernel
+@inlined_kernel
 def bisect_right(a: FloatArray, v: int, n: int, x: float) -> int:
     """Insertion index of ``x`` after equal entries of the ascending ``a[v, :n]``."""
     lo = 0
@@ -96,13 +89,13 @@ def bisect_right(a: FloatArray, v: int, n: int, x: float) -> int:
     return lo
 
 
-@kernel
+@inlined_kernel
 def lerp(a: float, b: float, t: float) -> float:
     """(1 − t)·a + t·b: the linear interpolation used between commands and between curves."""
     return (1.0 - t) * a + t * b
 
 
-@kernel
+@inlined_kernel
 def command_segment(m: MapBank, v: int, u_pct: float) -> tuple[int, float]:
     """Command segment j and weight w in [0, 1] of u on valve v's grid (clipped; NaN kept)."""
     n_u = m.n_u[v]
@@ -115,7 +108,7 @@ def command_segment(m: MapBank, v: int, u_pct: float) -> tuple[int, float]:
     return n_u - 2, 1.0 if u_pct >= m.c[v, n_u - 1] else math.nan
 
 
-@kernel
+@inlined_kernel
 def dp_segment(m: MapBank, v: int, a: float) -> tuple[int, float]:
     """Curve segment i and weight t in [0, 1] of |ΔP| = a (clipped to the curves; NaN → last)."""
     n_dp = m.n_dp[v]
@@ -127,7 +120,7 @@ def dp_segment(m: MapBank, v: int, a: float) -> tuple[int, float]:
     return n_dp - 2, 1.0
 
 
-@kernel
+@inlined_kernel
 def curve_conductance(m: MapBank, v: int, i: int, j: int, w: float) -> float:
     """K of curve i at command weight (j, w), linear in u, capped at the next grid node."""
     kk = m.k[v, i, j] + w * m.dk[v, i, j]
@@ -135,7 +128,7 @@ def curve_conductance(m: MapBank, v: int, i: int, j: int, w: float) -> float:
     return nxt if kk > nxt else kk
 
 
-@kernel
+@inlined_kernel
 def sqrt_reg(m: MapBank, v: int, a: float) -> float:
     """g(a) for a = |ΔP| ≥ 0: √a above the laminar half-width d, the odd cubic below it."""
     d = m.reg_d[v]
@@ -145,7 +138,7 @@ def sqrt_reg(m: MapBank, v: int, a: float) -> float:
     return a * m.reg_c1[v] * (5.0 - r * r)
 
 
-@kernel
+@inlined_kernel
 def flow_at(m: MapBank, v: int, j: int, w: float, dp_pa: float) -> float:
     """f_m(ΔP, u) with the command given as its segment (j, w) (:func:`command_segment`)."""
     a = -dp_pa if dp_pa < 0.0 else dp_pa
@@ -281,33 +274,30 @@ def _bank(maps: tuple[FlowMap, ...]) -> MapBank:
     nv = len(maps)
     nu = max(fm.command_pct.size for fm in maps)
     nd = max(fm.dp_pa.size for fm in maps)
-    c = np.zeros((nv, nu))
-    dc = np.zeros((nv, nu))
-    dp = np.zeros((nv, nd))
-    ddp = np.zeros((nv, nd))
-    k = np.zeros((nv, nd, nu))
-    dk = np.zeros((nv, nd, nu))
+    shapes = {"c": (nv, nu), "dc": (nv, nu), "dp": (nv, nd), "ddp": (nv, nd)}
+    shapes |= {"k": (nv, nd, nu), "dk": (nv, nd, nu)}
+    dtype = np.dtype(
+        [
+            (name, np.int64 if name.startswith("n_") else np.float64, shapes.get(name, (nv,)))
+            for name in MAP_TABLES
+        ],
+        align=True,
+    )
+    t = np.rec.array(np.zeros(1, dtype=dtype))[0]
     for v, fm in enumerate(maps):
         n_u, n_dp = fm.command_pct.size, fm.dp_pa.size
-        c[v, :n_u] = fm.command_pct
-        dc[v, : n_u - 1] = np.diff(fm.command_pct)
-        dp[v, :n_dp] = fm.dp_pa
-        ddp[v, : n_dp - 1] = np.diff(fm.dp_pa)
+        t.n_u[v] = n_u
+        t.n_dp[v] = n_dp
+        t.c[v, :n_u] = fm.command_pct
+        t.dc[v, : n_u - 1] = np.diff(fm.command_pct)
+        t.dp[v, :n_dp] = fm.dp_pa
+        t.ddp[v, : n_dp - 1] = np.diff(fm.dp_pa)
         kv = fm.q_m3_s / np.sqrt(fm.dp_pa)[:, None]  # K = Q/√ΔP
-        k[v, :n_dp, :n_u] = kv
-        dk[v, :n_dp, : n_u - 1] = np.diff(kv, axis=1)
-    return MapBank(
-        n_u=np.array([fm.command_pct.size for fm in maps], dtype=np.int64),
-        n_dp=np.array([fm.dp_pa.size for fm in maps], dtype=np.int64),
-        c=c,
-        dc=dc,
-        dp=dp,
-        ddp=ddp,
-        k=k,
-        dk=dk,
-        reg_d=np.array([fm.dp_reg_pa for fm in maps]),
-        reg_c1=np.array([0.25 / math.sqrt(fm.dp_reg_pa) for fm in maps]),
-    )
+        t.k[v, :n_dp, :n_u] = kv
+        t.dk[v, :n_dp, : n_u - 1] = np.diff(kv, axis=1)
+        t.reg_d[v] = fm.dp_reg_pa
+        t.reg_c1[v] = 0.25 / math.sqrt(fm.dp_reg_pa)
+    return t
 
 
 @functools.lru_cache(maxsize=64)

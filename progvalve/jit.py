@@ -53,7 +53,7 @@ KERNEL_MODULES = (
 )
 """Modules of :mod:`progvalve` that define kernels (their sources key the cache)."""
 
-JIT_OPTIONS: dict[str, Any] = {"cache": True, "error_model": "numpy", "nogil": True}
+JIT_OPTIONS: dict[str, Any] = {"cache": True, "error_model": "numpy", "nogil": True, "_nrt": False}
 
 COMPILED = not _numba_config.DISABLE_JIT
 """False under ``NUMBA_DISABLE_JIT=1``: every kernel is then its Python function."""

@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 
 from progvalve.errors import ConfigError
 from progvalve.flowmap import FlowMap, MapBank, command_segment, flow_at, map_bank
-from progvalve.jit import kernel
+from progvalve.jit import inlined_kernel, kernel
 from progvalve.records import to_array_record
 
 N_VALVES = 5
@@ -121,7 +121,7 @@ def hold_segments(
             seg_w[i] = w
 
 
-@kernel
+@inlined_kernel
 def true_flow(
     m: MapBank, dev: Any, seg_j: IntArray, seg_w: FloatArray, i: int, dp_pa: float
 ) -> float:
