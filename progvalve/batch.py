@@ -104,10 +104,9 @@ class Executor(Protocol):
 
 def _warm_worker() -> None:
     """Pool initializer: load the compiled core from its cache before the first run."""
-    from progvalve.fast import available, warm_up
+    from progvalve.sim import warm_up
 
-    if available():
-        warm_up()
+    warm_up()
 
 
 class LocalExecutor:
@@ -225,9 +224,7 @@ def _run_chunk(chunk: _Chunk) -> list[BatchRunResult]:
     if chunk.engine == "fast":
         engine = "fast"
     elif chunk.engine == "auto":
-        from progvalve.fast import available
-
-        engine = "fast" if available() else "reference"
+        engine = "compiled"
     out = []
     for i, cfg in enumerate(chunk.configs):
         r = simulate(cfg, valve_maps=chunk.valve_maps, boom=chunk.boom, engine=engine)

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from progvalve.errors import ConfigError
-from progvalve.jit import kernel
+from progvalve.jit import kernel, python_version
 from progvalve.records import to_record
 
 G_M_S2 = 9.81
@@ -278,5 +278,9 @@ def payload_arm_dq(p: BoomParams, q_rad: float) -> float:
 
 
 def valve_pressure_drops(p: BoomParams, p1_pa: Any, p2_pa: Any) -> tuple[Any, ...]:
-    """The five valves' pressure drops (the kernel :func:`valve_pressure_drops_`)."""
-    return tuple(valve_pressure_drops_(p.record, p1_pa, p2_pa))
+    """The five valves' pressure drops (the kernel :func:`valve_pressure_drops_`).
+
+    Scalars or numpy arrays: run uncompiled (numpy does the arrays; compiled kernels do not
+    allocate).
+    """
+    return tuple(python_version(valve_pressure_drops_)(p.record, p1_pa, p2_pa))

@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from importlib import resources
 from importlib.resources.abc import Traversable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -40,7 +40,6 @@ from progvalve.units import M3_S_PER_LPM, PA_PER_BAR
 __all__ = [
     "DEFAULT_FLOWMAP_NAME",
     "FlowMap",
-    "MAP_TABLES",
     "MapBank",
     "command_for_flow",
     "default_flowmap_paths",
@@ -61,15 +60,26 @@ DP_SEARCH_MAX_PA = 4.0e7
 """Upper end of the full-open pressure-drop search (400 bar)."""
 
 
-MAP_TABLES = ("n_u", "n_dp", "c", "dc", "dp", "ddp", "k", "dk", "reg_d", "reg_c1")
-"""The tables of a :data:`MapBank`, per valve v: grid sizes; grid commands c (%) and their steps
-dc; curve pressure drops dp (Pa) and their steps ddp; ``k[v, i, j]`` the conductance
-K = Q/√ΔP of curve i at grid command j and ``dk`` its step to the next command; the laminar
-half-width d (Pa) and 1/(4√d). Padded with 0 to the largest grid."""
+class MapBank(NamedTuple):
+    """The tables of n flow maps, row v for valve v, padded with 0 to the largest grid.
 
-MapBank = np.record
-"""The tables of n flow maps (one row per valve, :data:`MAP_TABLES`) as one record of a
-structured array: compiled code passes it by reference, whatever the grids' sizes."""
+    Per valve v: the grid sizes; grid commands ``c`` (%) and their steps ``dc``; curve pressure
+    drops ``dp`` (Pa) and their steps ``ddp``; ``k[v, i, j]`` the conductance K = Q/√ΔP of
+    curve i at grid command j and ``dk`` its step to the next command; the laminar half-width
+    ``reg_d`` (Pa) and ``reg_c1`` = 1/(4√d). Array shapes are not part of the compiled type, so
+    maps of any grid run on the same compiled code.
+    """
+
+    n_u: IntArray
+    n_dp: IntArray
+    c: FloatArray
+    dc: FloatArray
+    dp: FloatArray
+    ddp: FloatArray
+    k: FloatArray
+    dk: FloatArray
+    reg_d: FloatArray
+    reg_c1: FloatArray
 
 
 # -- kernels: f_m and its inverse ----------------------------------------------------------
@@ -274,16 +284,18 @@ def _bank(maps: tuple[FlowMap, ...]) -> MapBank:
     nv = len(maps)
     nu = max(fm.command_pct.size for fm in maps)
     nd = max(fm.dp_pa.size for fm in maps)
-    shapes = {"c": (nv, nu), "dc": (nv, nu), "dp": (nv, nd), "ddp": (nv, nd)}
-    shapes |= {"k": (nv, nd, nu), "dk": (nv, nd, nu)}
-    dtype = np.dtype(
-        [
-            (name, np.int64 if name.startswith("n_") else np.float64, shapes.get(name, (nv,)))
-            for name in MAP_TABLES
-        ],
-        align=True,
+    t = MapBank(
+        n_u=np.zeros(nv, dtype=np.int64),
+        n_dp=np.zeros(nv, dtype=np.int64),
+        c=np.zeros((nv, nu)),
+        dc=np.zeros((nv, nu)),
+        dp=np.zeros((nv, nd)),
+        ddp=np.zeros((nv, nd)),
+        k=np.zeros((nv, nd, nu)),
+        dk=np.zeros((nv, nd, nu)),
+        reg_d=np.zeros(nv),
+        reg_c1=np.zeros(nv),
     )
-    t = np.rec.array(np.zeros(1, dtype=dtype))[0]
     for v, fm in enumerate(maps):
         n_u, n_dp = fm.command_pct.size, fm.dp_pa.size
         t.n_u[v] = n_u

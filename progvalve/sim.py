@@ -51,7 +51,7 @@ from progvalve.boom import (
 from progvalve.config import ControllerKind, RunConfig
 from progvalve.errors import ConfigError
 from progvalve.flowmap import FlowMap, MapBank, load_default_flowmap, map_bank
-from progvalve.jit import inlined_kernel, COMPILED, kernel, python_version
+from progvalve.jit import COMPILED, kernel, python_version
 from progvalve.metrics import compute_metrics
 from progvalve.modes import new_mode_state
 from progvalve.pid import pid_step
@@ -256,7 +256,7 @@ def plant_derivative(
     dx[P.p2_pa] = d[3]
 
 
-@inlined_kernel
+@kernel
 def apply_constraints(q_min_rad: float, q_max_rad: float, x: FloatArray) -> None:
     """Hard end stops at s = 0 and s = L_s and the cavitation clamp (docs/model/boom.md)."""
     P = PLANT_STATE

@@ -64,14 +64,11 @@ def test_per_valve_estimates_reported_and_bounded() -> None:
     assert len(c) == 5 and all(abs(v) <= 0.3 for v in c) and any(v != 0.0 for v in c)
 
 
-def test_fast_engine_refuses_per_valve_and_auto_falls_back() -> None:
-    import pytest
-
-    from progvalve import ConfigError
-
-    cfg = fig3_config("arc", 0.0, duration_s=1.0).replace(
+def test_per_valve_runs_on_both_engines_alike() -> None:
+    cfg = fig3_config("arc", 0.0, duration_s=0.8).replace(
         adaptation=Adaptation(flow_errors="per_valve")
     )
-    with pytest.raises(ConfigError, match=r"^adaptation\.flow_errors: "):
-        simulate(cfg, engine="fast")
-    assert "valve_gain_hat" in simulate(cfg, engine="auto").metrics
+    a, b = simulate(cfg), simulate(cfg, engine="python")
+    assert a.metrics == b.metrics and "valve_gain_hat" in a.metrics
+    for name, series in a.series.items():
+        np.testing.assert_array_equal(series, b.series[name], err_msg=name)
