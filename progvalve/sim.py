@@ -648,7 +648,8 @@ def _drive(
     while True:
         k_end = min(-(-k // every) * every + 1, n + 1) if hooks else n + 1
         try:
-            code, k_stop, column = step(consts, state, k, k_end)
+            with np.errstate(all="ignore"):  # uncompiled, numpy scalars: inf and NaN as compiled
+                code, k_stop, column = step(consts, state, k, k_end)
         except ARITHMETIC_ERRORS as exc:
             # only uncompiled: Python raises where compiled code gives inf or NaN
             k_last = int(state.totals[TOTALS.k])

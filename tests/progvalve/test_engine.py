@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import subprocess
 import sys
 from typing import Any
@@ -21,6 +22,7 @@ from hypothesis import strategies as st
 
 from progvalve import BoomParams, FlowMap, RunConfig, ValveDeviation, load_default_flowmap, simulate
 from progvalve.arc import (
+    CTRL_OUT,
     ARCSetup,
     adapt,
     load_force_law_,
@@ -39,7 +41,9 @@ from progvalve.trajectory import TrajectoryParams
 FM = load_default_flowmap()
 BOOM = BoomParams()
 # short, quick moves: extend, dwell, retract and hold all happen within 0.8 s
-QUICK = TrajectoryParams(q_start_rad=-0.30, q_end_rad=-0.05, hold_s=0.05, dwell_s=0.08)
+QUICK = TrajectoryParams(
+    q_start_rad=-0.30, q_end_rad=-0.15, a_max_rad_s2=8.0, jerk_max_rad_s3=200.0, hold_s=0.05, dwell_s=0.1
+)
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -162,12 +166,15 @@ def test_non_finite_state_fails_naming_it() -> None:
     assert_identical(a, b)
 
 
-def test_non_finite_controller_output_fails_naming_it() -> None:
-    cfg = quick(gains=Gains(k3=1.0e305))
+def test_division_by_zero_in_the_controller_fails_naming_it() -> None:
+    # s_F² underflows to 0: the robust gain k3s of eq. (30) divides by it
+    cfg = quick(gains=Gains(z3_scale_n=1.0e-200))
     a, b = both(cfg)
-    assert a.status == "failed"
-    assert a.error is not None
-    assert a.error.startswith("controller output ") and "became non-finite at t = " in a.error
+    assert a.status == b.status == "failed"
+    assert a.error is not None and b.error is not None
+    m = re.fullmatch(r"controller output (\w+) became non-finite at t = (\S+) s \(.*\)", a.error)
+    assert m is not None and m.group(1) in CTRL_OUT._fields and float(m.group(2)) > 0.0
+    # uncompiled, the kernels divide numpy scalars: the same inf, the same report
     assert_identical(a, b)
 
 
@@ -241,6 +248,13 @@ def test_kernels_load_from_the_cache_in_a_fresh_process() -> None:
 
 def same(a: float, b: float) -> bool:
     return (math.isnan(a) and math.isnan(b)) or a == b
+
+
+@pytest.fixture(autouse=True)
+def _quiet_numpy() -> Any:
+    # the uncompiled kernels see numpy scalars: inf·0 gives NaN as compiled code does, silently
+    with np.errstate(all="ignore"):
+        yield
 
 
 BANK = map_bank((FM, *OTHER_MAPS[1:]))
