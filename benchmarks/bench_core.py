@@ -1,24 +1,24 @@
-"""Side-by-side benchmark of the simulation cores and of batch scaling (issue 5).
+"""Side-by-side benchmark of the simulation engine and of batch scaling.
 
 Run from the repository root::
 
     python benchmarks/bench_core.py            # writes benchmarks/RESULTS.md
     python benchmarks/bench_core.py --quick    # fewer repetitions and a 200-run batch
 
-In one process it times the 12 s fig3 ARC run with 25 kg (SPEC §8) on
+In one process it times the 12 s fig3 ARC run with 25 kg on
 
-1. the compiled core (``simulate(..., engine="fast")``, :mod:`progvalve.fast`);
-2. the readable reference loop (``simulate(...)``, :mod:`progvalve.sim`);
-3. ``scipy.integrate.solve_ivp`` (RK45) on the same plant, with the reference ARC controller
-   sampled at 1 kHz and its commands held between samples: every 1 ms interval is one
-   ``solve_ivp`` call (:func:`simulate_solve_ivp`);
+1. the default ``progvalve.simulate(cfg)``: the engine compiled by numba, the whole call
+   (setup, kernel, metrics), and the kernel call alone;
+2. the same kernels uncompiled (``simulate(cfg, engine="python")``);
+3. ``scipy.integrate.solve_ivp`` (RK45) on the same plant derivative (the compiled kernel
+   :func:`progvalve.sim.plant_derivative`), with the ARC controller sampled at 1 kHz and its
+   commands held between samples: every 1 ms interval is one ``solve_ivp`` call
+   (:func:`simulate_solve_ivp`);
 
 then the compile time and the on-disk cache (two fresh processes), and a Monte Carlo batch
 (:func:`progvalve.batch.monte_carlo_configs`) on a warm local pool of 1 and of 2 workers.
-Times are medians of the repetitions (the machine is shared; the table also gives the minimum
-and the load average). Peak memory: tracemalloc's peak of Python allocations for one run
-(measured in a separate pass, since tracing slows the Python loops) and the peak resident set
-size of the processes (``resource.getrusage``).
+Times are medians of the repetitions (the machine is shared; the table also gives the minimum,
+the CPU time and the load average).
 """
 
 from __future__ import annotations
@@ -46,20 +46,23 @@ sys.path.insert(0, str(ROOT))
 
 from progvalve.arc import ARCController, Reference  # noqa: E402
 from progvalve.batch import LocalExecutor, monte_carlo_configs, run_batch  # noqa: E402
-from progvalve.boom import (  # noqa: E402
-    BoomParams,
-    boom_derivative,
-    chamber_flows,
-    valve_pressure_drops,
-)
+from progvalve.boom import BoomParams  # noqa: E402
 from progvalve.config import RunConfig  # noqa: E402
 from progvalve.experiments import fig3_config  # noqa: E402
 from progvalve.flowmap import load_default_flowmap  # noqa: E402
 from progvalve.metrics import compute_metrics  # noqa: E402
-from progvalve.sim import initial_state, simulate  # noqa: E402
+from progvalve.sim import (  # noqa: E402
+    PLANT_STATE,
+    TOTALS,
+    apply_constraints,
+    plant_derivative,
+    prepare_run,
+    run_samples,
+    simulate,
+    warm_up,
+)
 from progvalve.trajectory import Trajectory  # noqa: E402
-from progvalve.units import M3_S_PER_LPM  # noqa: E402
-from progvalve.valves import N_VALVES, TrueValveBank  # noqa: E402
+from progvalve.valves import N_VALVES, apply_commands, hold_segments  # noqa: E402
 
 # -- the solve_ivp baseline -------------------------------------------------------------------
 
@@ -67,56 +70,49 @@ from progvalve.valves import N_VALVES, TrueValveBank  # noqa: E402
 def simulate_solve_ivp(
     cfg: RunConfig, *, rtol: float = 1e-6, boom: BoomParams | None = None
 ) -> dict[str, Any]:
-    """The reference plant under ``solve_ivp`` (RK45), ARC sampled at 1 kHz with ZOH.
+    """The plant under ``solve_ivp`` (RK45), ARC sampled at 1 kHz with ZOH.
 
-    Same machine, true valves, trajectory and controller objects as :mod:`progvalve.sim`;
-    the supply volume is a fifth state. After every interval the end stops and the
-    cavitation clamp are applied as in the reference. Returns the metrics and the RHS count.
+    The right-hand side is the engine's own compiled plant derivative; the supply volume is a
+    fifth state. After every interval the end stops and the cavitation clamp are applied as
+    in the engine. Returns the metrics and the RHS count.
     """
     from scipy.integrate import solve_ivp
 
     b = boom or BoomParams()
     maps = (load_default_flowmap(),) * N_VALVES
+    r, s = prepare_run(cfg, b, maps)
     traj = Trajectory(cfg.trajectory)
-    valves = TrueValveBank(maps, cfg.valves)
     ctrl = ARCController(b, maps, cfg, adaptive=cfg.controller == "arc")
-    off1 = cfg.flow_offset_lpm[0] * M3_S_PER_LPM
-    off2 = cfg.flow_offset_lpm[1] * M3_S_PER_LPM
-    omega = 2.0 * math.pi * cfg.disturbance_freq_hz
+    dx = np.zeros(len(PLANT_STATE))
+    qv = np.zeros(N_VALVES)
 
-    def rhs(t: float, y: np.ndarray) -> list[float]:
-        qv = valves.flows(valve_pressure_drops(b, y[2], y[3]))
-        q1, q2 = chamber_flows(qv)
-        torque = cfg.disturbance_nm + cfg.disturbance_amp_nm * math.sin(omega * t)
-        d = boom_derivative(b, cfg.payload_kg, y[0], y[1], y[2], y[3], q1 + off1, q2 + off2, torque)
-        dp1 = d[2] if y[2] > 0.0 or d[2] > 0.0 else 0.0
-        dp2 = d[3] if y[3] > 0.0 or d[3] > 0.0 else 0.0
-        return [d[0], d[1], dp1, dp2, qv[1] + qv[3]]
+    def rhs(t: float, y: np.ndarray) -> np.ndarray:
+        x = np.ascontiguousarray(y[:4])
+        plant_derivative(r.cfg, r.boom, r.plant_maps, r.dev, s.seg_j, s.seg_w, t, x, dx, qv)
+        return np.array([dx[0], dx[1], dx[2], dx[3], qv[1] + qv[3]])
 
     dt = cfg.dt_control_s
     n = round(cfg.duration_s / dt)
-    x = [*initial_state(b, cfg, traj.eval_scalar(0.0)[0]), 0.0]
+    x = np.array([*s.x, 0.0])
     atol = [1e-9, 1e-8, 1.0, 1.0, 1e-12]
     t_log = np.empty(n + 1)
     e_log = np.empty(n + 1)
     nfev = 0
-    q_min, q_max = b.q_min_rad, b.q_max_rad
     for k in range(n + 1):
         t = k * dt
         qd = traj.eval_scalar(t)
         out = ctrl.step(t, x[0], x[1], x[2], x[3], Reference(*qd))
-        valves.apply_command(out.u_pct, dt)
+        apply_commands(r.dev, np.array(out.u_pct), s.u_play, s.u_eff, dt)
+        hold_segments(r.plant_maps, r.dev, s.u_eff, s.seg_j, s.seg_w)
         t_log[k], e_log[k] = t, x[0] - qd[0]
         if k == n:
             break
         sol = solve_ivp(rhs, (t, t + dt), x, method="RK45", rtol=rtol, atol=atol)
         nfev += sol.nfev
-        x = [float(v) for v in sol.y[:, -1]]
-        if x[0] < q_min:
-            x[0], x[1] = q_min, max(x[1], 0.0)
-        elif x[0] > q_max:
-            x[0], x[1] = q_max, min(x[1], 0.0)
-        x[2], x[3] = max(x[2], 0.0), max(x[3], 0.0)
+        x = np.ascontiguousarray(sol.y[:, -1])
+        xs = np.ascontiguousarray(x[:4])
+        apply_constraints(r.q_min_rad, r.q_max_rad, xs)
+        x[:4] = xs
     metrics = compute_metrics(
         {"t_s": t_log, "e_rad": e_log}, energy_j=b.p_supply_pa * x[4], pump_volume_m3=x[4]
     )
@@ -133,6 +129,11 @@ class Timing:
     times_s: list[float]
     peak_traced_mb: float = math.nan
     metrics: dict[str, Any] | None = None
+    cpu_s: list[float] | None = None
+
+    @property
+    def cpu_median_s(self) -> float:
+        return statistics.median(self.cpu_s) if self.cpu_s else math.nan
 
     @property
     def median_s(self) -> float:
@@ -143,13 +144,14 @@ class Timing:
         return min(self.times_s)
 
 
-def repeat(fn: Callable[[], Any], n: int) -> tuple[list[float], Any]:
-    times, out = [], None
+def repeat(fn: Callable[[], Any], n: int) -> tuple[list[float], Any, list[float]]:
+    times, cpu, out = [], [], None
     for _ in range(n):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = fn()
         times.append(time.perf_counter() - t0)
-    return times, out
+        cpu.append(time.process_time() - c0)
+    return times, out, cpu
 
 
 def traced_peak_mb(fn: Callable[[], Any]) -> float:
@@ -205,9 +207,9 @@ def load_average() -> str:
 _CHILD = """
 import time, sys
 t0 = time.perf_counter()
-from progvalve.fast import warm_up, kernel_function
+from progvalve.sim import warm_up, run_samples
 w = warm_up()
-st = kernel_function().stats
+st = run_samples.stats
 print(time.perf_counter() - t0, w, sum(st.cache_hits.values()), sum(st.cache_misses.values()))
 """
 
@@ -292,7 +294,7 @@ def report(
     load_after: str,
     kernel_only: Timing,
 ) -> str:
-    fast, ref, ivp = runs
+    comp, py, ivp = runs
     sim_s = 12.0
     lines = [
         "# Simulation core benchmark",
@@ -307,33 +309,37 @@ def report(
         f"| load average before / after | {load_before} / {load_after} |",
         "",
         "The machine is shared with other work (see the load average): compare medians and",
-        "ratios, not single numbers.",
+        "ratios, not single numbers; the CPU time of this process is less sensitive to the load",
+        "than the wall time.",
         "",
-        "## One run: fig3 scenario, ARC, 25 kg, 12 s simulated (SPEC §8)",
+        "## One run: fig3 scenario, ARC, 25 kg, 12 s simulated",
         "",
-        "| core | reps | median wall | min wall | real-time factor (median) "
-        "| × fast | peak traced alloc |",
-        "|---|---|---|---|---|---|---|",
+        "One engine (`progvalve.jit`): the default `progvalve.simulate(cfg)` runs its kernels",
+        'compiled by numba, `engine="python"` the same functions uncompiled.',
+        "",
+        "| engine | reps | median wall | min wall | median CPU | real-time factor (median wall) "
+        "| × compiled | peak traced alloc |",
+        "|---|---|---|---|---|---|---|---|",
     ]
-    for t in runs:
+    for t in [comp, kernel_only, py, ivp]:
         lines.append(
             f"| {t.label} | {len(t.times_s)} | {fmt_s(t.median_s)} | {fmt_s(t.min_s)} "
-            f"| {sim_s / t.median_s:,.0f}× | {t.median_s / fast.median_s:,.1f} "
-            f"| {t.peak_traced_mb:.1f} MB |"
+            f"| {fmt_s(t.cpu_median_s)} | {sim_s / t.median_s:,.0f}× "
+            f"| {t.median_s / comp.median_s:,.2f} | {t.peak_traced_mb:.1f} MB |"
         )
+    overhead = comp.median_s - kernel_only.median_s
     lines += [
-        f"| fast, kernel call only (no packing, no metrics) | {len(kernel_only.times_s)} "
-        f"| {fmt_s(kernel_only.median_s)} | {fmt_s(kernel_only.min_s)} "
-        f"| {sim_s / kernel_only.median_s:,.0f}× | {kernel_only.median_s / fast.median_s:.2f} "
-        "| — |",
         "",
-        f"Ratios of medians: reference / fast = {ref.median_s / fast.median_s:,.0f}, "
-        f"solve_ivp / fast = {ivp.median_s / fast.median_s:,.0f}, "
-        f"solve_ivp / reference = {ivp.median_s / ref.median_s:.1f}.",
+        f"Per-call overhead of `simulate()` besides the kernel (config records, trajectory "
+        f"table, arrays, metrics): {fmt_s(overhead)} of {fmt_s(comp.median_s)} (median wall).",
         "",
-        "Same run, metrics of each core (the fast core equals the reference bit for bit):",
+        f"Ratios of medians: python / compiled = {py.median_s / comp.median_s:,.0f}, "
+        f"solve_ivp / compiled = {ivp.median_s / comp.median_s:,.0f}, "
+        f"solve_ivp / python = {ivp.median_s / py.median_s:.2f}.",
         "",
-        "| core | e_max_rad | e_rms_rad | e_final_rad | energy_j |",
+        "Same run, metrics of each (compiled and python are identical bit for bit):",
+        "",
+        "| engine | e_max_rad | e_rms_rad | e_final_rad | energy_j |",
         "|---|---|---|---|---|",
     ]
     for t in runs:
@@ -346,7 +352,7 @@ def report(
     lines += [
         "",
         f"solve_ivp used rtol 1e-6 and {ivp.metrics['nfev']:,} right-hand-side evaluations "
-        "(the fixed-step cores use 16 per 1 ms sample, 192,000 per run).",
+        "(the engine's fixed-step RK4 uses 16 per 1 ms sample, 192,000 per run).",
         "",
         "## Compile and cache",
         "",
@@ -367,9 +373,14 @@ def report(
         f"| (python -c 'import progvalve', for scale) | {fmt_s(cache['bare_python_import_s'])} "
         "| | | |",
         "",
+    ]
+    if not batch:
+        lines += ["(Batch not run: `--no-batch`.)", ""]
+        return "\n".join(lines)
+    lines += [
         f"## Batch: {batch['n_runs']}-run Monte Carlo (gain ±15 %, shift ±5 %, payload 0-45 kg)",
         "",
-        "Fast engine, 12 s runs, metrics only, on warm local pools (started and warmed before "
+        "Compiled engine, 12 s runs, metrics only, on warm local pools (started and warmed before "
         "the clock starts; the start-up is listed separately). The two pool sizes alternate "
         f"for {batch['rounds']} rounds; runs/s is from each one's best round.",
         "",
@@ -401,48 +412,55 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="fewer repetitions, 200-run batch")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "RESULTS.md")
     ap.add_argument("--runs", type=int, default=None, help="batch size (default 1000)")
+    ap.add_argument("--no-batch", action="store_true", help="skip the batch (report without it)")
     args = ap.parse_args()
-    reps_fast, reps_ref, reps_ivp = (11, 3, 1) if args.quick else (101, 5, 5)
+    reps_fast, reps_ref, reps_ivp = (11, 1, 1) if args.quick else (101, 3, 3)
     n_batch = args.runs or (200 if args.quick else 1000)
     load_before = load_average()
     info = machine()
     cfg = fig3_config("arc", 25.0)
 
-    from progvalve.fast import layout as lay
-    from progvalve.fast import warm_up
-    from progvalve.fast.engine import run_packed
-    from progvalve.fast.pack import pack_run
-
     warm_up()
-    print("fast core ...", flush=True)
-    times, r_fast = repeat(lambda: simulate(cfg, engine="fast"), reps_fast)
-    fast = Timing("fast (numba)", times, metrics=r_fast.metrics)
-    pk = pack_run(cfg, BoomParams(), (load_default_flowmap(),) * N_VALVES)
+    print("compiled engine ...", flush=True)
+    times, r_comp, cpu = repeat(lambda: simulate(cfg), reps_fast)
+    comp = Timing("compiled (default)", times, metrics=r_comp.metrics, cpu_s=cpu)
+    maps = (load_default_flowmap(),) * N_VALVES
 
     def kernel() -> None:
-        log = np.empty((lay.N_SERIES, pk.n_log))
-        run_packed(pk, 0, pk.n_samples + 1, pk.state0.copy(), log)
+        consts, state = prepare_run(cfg, BoomParams(), maps)
+        t0, c0 = time.perf_counter(), time.process_time()
+        run_samples(consts, state, 0, consts.n_samples + 1)
+        kernel_t.append(time.perf_counter() - t0)
+        kernel_c.append(time.process_time() - c0)
+        assert int(state.totals[TOTALS.i_log]) == consts.n_samples + 1
 
-    kernel_only = Timing("kernel", repeat(kernel, reps_fast)[0])
-    print("reference loop ...", flush=True)
-    times, r_ref = repeat(lambda: simulate(cfg), reps_ref)
-    ref = Timing("reference (Python)", times, metrics=r_ref.metrics)
+    kernel_t: list[float] = []
+    kernel_c: list[float] = []
+    repeat(kernel, reps_fast)
+    kernel_only = Timing("compiled, kernel call only", kernel_t, cpu_s=kernel_c)
+    print("uncompiled ...", flush=True)
+    times, r_py, cpu = repeat(lambda: simulate(cfg, engine="python"), reps_ref)
+    py = Timing("python (same kernels, uncompiled)", times, metrics=r_py.metrics, cpu_s=cpu)
+    assert r_py.metrics == r_comp.metrics
     print("solve_ivp ...", flush=True)
-    times, m_ivp = repeat(lambda: simulate_solve_ivp(cfg), reps_ivp)
-    ivp = Timing("solve_ivp RK45 + ZOH", times, metrics=m_ivp)
+    times, m_ivp, cpu = repeat(lambda: simulate_solve_ivp(cfg), reps_ivp)
+    ivp = Timing("solve_ivp RK45 + ZOH", times, metrics=m_ivp, cpu_s=cpu)
     print("memory ...", flush=True)
-    fast.peak_traced_mb = traced_peak_mb(lambda: simulate(cfg, engine="fast"))
-    ref.peak_traced_mb = traced_peak_mb(lambda: simulate(cfg))
+    comp.peak_traced_mb = traced_peak_mb(lambda: simulate(cfg))
+    py.peak_traced_mb = traced_peak_mb(
+        lambda: simulate(cfg.replace(duration_s=2.0), engine="python")
+    )
+    py.label += " (memory of 2 s)"
     ivp.peak_traced_mb = traced_peak_mb(lambda: simulate_solve_ivp(cfg.replace(duration_s=2.0)))
     ivp.label += " (memory of 2 s)"
     print("compile and cache ...", flush=True)
     cache = compile_and_cache()
     print(f"batch of {n_batch} ...", flush=True)
-    batch = batch_scaling(n_batch, seed=2026)
+    batch = batch_scaling(n_batch, seed=2026) if not args.no_batch else {}
     load_after = load_average()
     command = "python benchmarks/bench_core.py" + (" --quick" if args.quick else "")
     text = report(
-        info, [fast, ref, ivp], cache, batch, command, load_before, load_after, kernel_only
+        info, [comp, py, ivp], cache, batch, command, load_before, load_after, kernel_only
     )
     args.out.write_text(text)
     print(text)

@@ -10,7 +10,8 @@ The valve-level controller has two parts, one per chamber:
 Both use the discontinuous projection adaptation of eq. (7)-(9). With all rates zero the same
 controller is the deterministic robust controller (DRC) of the paper's experiment.
 
-Notation follows the paper, with the paper's typos fixed (docs/model/controller.md, §Errata): ψ uses g l_g/l_e², θ_Q is in flow
+Notation follows the paper, with its typos fixed (docs/model/controller.md, §Errata):
+ψ uses g l_g/l_e², θ_Q is in flow
 units, θ̂1 (not θ1) appears in eq. (27). One interpretation is ours: the robust gain k3s of
 eq. (30) uses the componentwise bound h3 = Σ|φ3,i|·θM,i + B with k3s = h3²/(4ε3), which meets
 the same robust condition (28) as the paper's ‖φ3‖²‖θ_M‖² form but does not mix the units of
@@ -33,7 +34,6 @@ entry point for Python callers.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -349,7 +349,8 @@ def required_load_force_n(
     w = G_M_S2 * payload_arm_m_(b, qd) / b.l_e_m**2
     psi = (w - th2 + qd_ddot) / th1
     n = arm_gravity_nm_(b, qd) + b.d_f_nms_rad * qd_dot + b.j_c_kg_m2 * (psi - w)
-    return n / dxdq
+    p_l: float = n / dxdq
+    return p_l
 
 
 # -- kernels: the valve-level controller ----------------------------------------------------
@@ -559,7 +560,9 @@ def arc_step(
     # adaptation, eq. (7) and (31): τ = φ2 z2 + φ3 z3/s_F²
     z3w = z3 / sf2
     dt_s = c.dt_s
-    cs[CTRL_STATE.theta1] = adapt(th1, c.gamma[0] * (phi21 * z2 + phi3_1 * z3w), c.lo[0], c.hi[0], dt_s)
+    cs[CTRL_STATE.theta1] = adapt(
+        th1, c.gamma[0] * (phi21 * z2 + phi3_1 * z3w), c.lo[0], c.hi[0], dt_s
+    )
     cs[CTRL_STATE.theta2] = adapt(th2, c.gamma[1] * (z2 + phi3_2 * z3w), c.lo[1], c.hi[1], dt_s)
     cs[CTRL_STATE.theta3] = adapt(th3, c.gamma[2] * (phi3_3 * z3w), c.lo[2], c.hi[2], dt_s)
     cs[CTRL_STATE.theta4] = adapt(th4, c.gamma[3] * (phi3_4 * z3w), c.lo[3], c.hi[3], dt_s)
@@ -800,6 +803,3 @@ class ARCController:
 
 def _as_kind(cfg: RunConfig, adaptive: bool) -> RunConfig:
     return cfg.replace(controller="arc" if adaptive else "drc")
-
-
-

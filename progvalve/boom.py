@@ -102,7 +102,7 @@ class BoomParams:
         """The parameters as the kernels take them (:mod:`progvalve.records`)."""
         return self.__dict__["_record"]
 
-    # -- kinematics (docs/model/boom.md) --------------------------------------------------------------
+    # -- kinematics (docs/model/boom.md) ------------------------------------------------------
 
     def pin_length_m(self, q_rad: float) -> float:
         """Cylinder pin-to-pin length x(q) = √(a² + b² − 2ab cos θ), θ = q + α0."""
@@ -162,31 +162,36 @@ def kinematics_(b: Any, q_rad: float) -> tuple[float, float, float, float, float
 @kernel
 def arm_gravity_nm_(b: Any, q_rad: float) -> float:
     """G_c(q) = m g r cos(q − phase): gravity torque of the arm without payload."""
-    return b.g_c_mass_kg * G_M_S2 * b.g_c_arm_m * math.cos(q_rad - b.g_c_phase_rad)
+    g_c: float = b.g_c_mass_kg * G_M_S2 * b.g_c_arm_m * math.cos(q_rad - b.g_c_phase_rad)
+    return g_c
 
 
 @kernel
 def arm_gravity_dq_(b: Any, q_rad: float) -> float:
     """∂G_c/∂q."""
-    return -b.g_c_mass_kg * G_M_S2 * b.g_c_arm_m * math.sin(q_rad - b.g_c_phase_rad)
+    d: float = -b.g_c_mass_kg * G_M_S2 * b.g_c_arm_m * math.sin(q_rad - b.g_c_phase_rad)
+    return d
 
 
 @kernel
 def payload_arm_m_(b: Any, q_rad: float) -> float:
     """Payload gravity arm l_g(q) = l_e cos(q − phase)."""
-    return b.l_e_m * math.cos(q_rad - b.l_g_phase_rad)
+    l_g: float = b.l_e_m * math.cos(q_rad - b.l_g_phase_rad)
+    return l_g
 
 
 @kernel
 def payload_arm_dq_(b: Any, q_rad: float) -> float:
     """∂l_g/∂q."""
-    return -b.l_e_m * math.sin(q_rad - b.l_g_phase_rad)
+    d: float = -b.l_e_m * math.sin(q_rad - b.l_g_phase_rad)
+    return d
 
 
 @kernel
 def inertia_kg_m2(b: Any, payload_kg: float) -> float:
     """J_c + m_L l_e², the inertia of eq. (1) about the boom pivot."""
-    return b.j_c_kg_m2 + payload_kg * b.l_e_m**2
+    j: float = b.j_c_kg_m2 + payload_kg * b.l_e_m**2
+    return j
 
 
 @kernel

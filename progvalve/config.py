@@ -137,7 +137,9 @@ class RunConfig:
     duration_s: float = 12.0
     flowmap_id: str | None = None
     """Identifier of the catalogue map in a store; the library itself receives the map object."""
-    valves: tuple[ValveDeviation, ...] = field(default_factory=lambda: (ValveDeviation(),) * N_VALVES)
+    valves: tuple[ValveDeviation, ...] = field(
+        default_factory=lambda: (ValveDeviation(),) * N_VALVES
+    )
     gains: Gains = field(default_factory=Gains)
     adaptation: Adaptation = field(default_factory=Adaptation)
     uncertainty: Uncertainty = field(default_factory=Uncertainty)

@@ -135,7 +135,8 @@ def curve_conductance(m: MapBank, v: int, i: int, j: int, w: float) -> float:
     """K of curve i at command weight (j, w), linear in u, capped at the next grid node."""
     kk = m.k[v, i, j] + w * m.dk[v, i, j]
     nxt = m.k[v, i, j + 1]
-    return nxt if kk > nxt else kk
+    out: float = nxt if kk > nxt else kk
+    return out
 
 
 @inlined_kernel
@@ -145,7 +146,8 @@ def sqrt_reg(m: MapBank, v: int, a: float) -> float:
     if a >= d:
         return math.sqrt(a)
     r = a / d
-    return a * m.reg_c1[v] * (5.0 - r * r)
+    g: float = a * m.reg_c1[v] * (5.0 - r * r)
+    return g
 
 
 @inlined_kernel
@@ -203,7 +205,8 @@ def command_for_flow(m: MapBank, v: int, q_m3_s: float, dp_pa: float) -> float:
         return 0.0
     k0 = lerp(m.k[v, i, lo - 1], m.k[v, i + 1, lo - 1], t)
     k1 = lerp(m.k[v, i, lo], m.k[v, i + 1, lo], t)
-    return m.c[v, lo - 1] + (kt - k0) / (k1 - k0) * m.dc[v, lo - 1]
+    u: float = m.c[v, lo - 1] + (kt - k0) / (k1 - k0) * m.dc[v, lo - 1]
+    return u
 
 
 @kernel
@@ -424,7 +427,10 @@ class FlowMap:
         )
         out = np.empty(dp.shape)
         flow_many(
-            self.bank, 0, np.ascontiguousarray(dp).ravel(), np.ascontiguousarray(u).ravel(),
+            self.bank,
+            0,
+            np.ascontiguousarray(dp).ravel(),
+            np.ascontiguousarray(u).ravel(),
             out.reshape(-1),
         )
         return out
@@ -453,7 +459,10 @@ class FlowMap:
         )
         out = np.empty(q.shape)
         command_for_flow_many(
-            self.bank, 0, np.ascontiguousarray(q).ravel(), np.ascontiguousarray(dp).ravel(),
+            self.bank,
+            0,
+            np.ascontiguousarray(q).ravel(),
+            np.ascontiguousarray(dp).ravel(),
             out.reshape(-1),
         )
         return out

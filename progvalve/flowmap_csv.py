@@ -166,8 +166,9 @@ def read_flowmap_csv(
 
     Returns
     -------
-    The map ``build`` returns (a validated :class:`~progvalve.flowmap.FlowMap`); non-fatal findings (flow decreasing with ΔP at some
-    command, a curve that never closes or never opens, a Latin-1 file) are in its ``warnings``.
+    The map ``build`` returns (a validated :class:`~progvalve.flowmap.FlowMap`); non-fatal
+    findings (flow decreasing with ΔP at some command, a curve that never closes or never
+    opens, a Latin-1 file) are in its ``warnings``.
 
     Raises
     ------

@@ -126,7 +126,8 @@ def hsre_capacity_n(b: Any, m: MapBank, xdot_m_s: float) -> float:
     dp2 = full_open_dp(m, 1, (b.a1_m2 - b.a2_m2) * xdot_m_s)
     dp3 = full_open_dp(m, 2, b.a2_m2 * xdot_m_s)
     p1_max = b.p_supply_pa - dp2
-    return p1_max * (b.a1_m2 - b.a2_m2) - b.a2_m2 * dp3
+    cap: float = p1_max * (b.a1_m2 - b.a2_m2) - b.a2_m2 * dp3
+    return cap
 
 
 @kernel
@@ -134,7 +135,8 @@ def lsrr_margin_pa(b: Any, m: MapBank, p_l_req_n: float, xdot_m_s: float) -> flo
     """Head pressure left over in LSRR to push the rod inflow through valve 3 (Pa)."""
     p1 = (p_l_req_n + b.p0_pa * b.a2_m2) / b.a1_m2
     dp3 = full_open_dp(m, 2, b.a2_m2 * abs(xdot_m_s))
-    return p1 - b.p0_pa - dp3
+    margin: float = p1 - b.p0_pa - dp3
+    return margin
 
 
 @kernel
@@ -214,7 +216,7 @@ def select_mode(
             if margin_pa > need:
                 want = LSRR
     if want != mode:
-        same_direction = (mode == SE or mode == HSRE) == extending
+        same_direction = (mode in (SE, HSRE)) == extending
         if (
             mode == HOLD
             or not same_direction

@@ -53,9 +53,7 @@ def pid_step(
     """
     e = qd - q
     e_dot = qd_dot - qdot
-    v_cmd = (
-        g.kff * qd_dot + g.kp_1_s * e + g.ki_1_s2 * cs[CTRL_STATE.pid_integral] + g.kd * e_dot
-    )
+    v_cmd = g.kff * qd_dot + g.kp_1_s * e + g.ki_1_s2 * cs[CTRL_STATE.pid_integral] + g.kd * e_dot
     dxdq = kinematics_(b, q)[1]
     q_head = b.a1_m2 * dxdq * v_cmd
     q_rod = b.a2_m2 / b.a1_m2 * q_head
@@ -106,6 +104,8 @@ class PIDController:
         self.dt_s = cfg.dt_control_s
         self.theta0 = cfg.adaptation.theta0
         self._rec = to_record(cfg.pid)
+        th = cfg.adaptation.theta0
+        self._theta0 = (float(th[0]), float(th[1]), float(th[2]), float(th[3]))
         self._bank = map_bank(maps)
         self.state = new_controller_state(boom, cfg)
         self._out = np.zeros(len(CTRL_OUT))
@@ -120,7 +120,7 @@ class PIDController:
         """One sample (:func:`pid_step`); ``t_s``, ``p1``, ``p2`` are not used."""
         pid_step(
             self._rec,
-            tuple(float(x) for x in self.theta0),
+            self._theta0,
             self.boom.record,
             self._bank,
             self.state,

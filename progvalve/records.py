@@ -60,21 +60,19 @@ def codes(literal: Any) -> Any:
 def _skipped(tp: Any) -> bool:
     if tp is str:
         return True
-    if get_origin(tp) in (types.UnionType, typing.Union):
-        return True
-    return False
+    return get_origin(tp) in (types.UnionType, typing.Union)
 
 
 @functools.cache
-def record_type(cls: type) -> type:
+def record_type(cls: Any) -> Any:
     """The named-tuple type of a frozen dataclass (fields as described in the module doc)."""
-    hints = get_type_hints(cls)
+    hints = _hints(cls)
     names = tuple(f.name for f in dataclasses.fields(cls) if not _skipped(hints[f.name]))
     return _register(f"{cls.__name__}Record", names)
 
 
 @functools.cache
-def _array_record_type(cls: type) -> type:
+def _array_record_type(cls: Any) -> Any:
     names = tuple(f.name for f in dataclasses.fields(cls))
     return _register(f"{cls.__name__}Arrays", names)
 
@@ -111,7 +109,12 @@ def _value(tp: Any, value: Any) -> Any:
 
 def to_record(obj: Any) -> Any:
     """The record of a frozen dataclass instance (see the module doc)."""
-    cls = type(obj)
+    cls: Any = type(obj)
     rtype = record_type(cls)
-    hints = get_type_hints(cls)
+    hints = _hints(cls)
     return rtype(*(_value(hints[n], getattr(obj, n)) for n in rtype._fields))
+
+
+@functools.cache
+def _hints(cls: Any) -> dict[str, Any]:
+    return get_type_hints(cls)

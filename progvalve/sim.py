@@ -1,4 +1,6 @@
-"""Simulation loop: sampled controller, fixed-step plant, logging and metrics (docs/model/simulation.md).
+"""Simulation loop: sampled controller, fixed-step plant, log and metrics.
+
+docs/model/simulation.md describes the loop.
 
 The controller runs at 1/``dt_control_s`` (1 kHz by default) and holds its five commands
 between samples (zero-order hold). The plant is integrated with ``plant_substeps`` classic RK4
@@ -204,11 +206,12 @@ class RunState(NamedTuple):
 @kernel
 def disturbance_torque_nm(cfg: Any, t_s: float) -> float:
     """T(t) = T_n + A sin(2π f t), the disturbance torque of eq. (1)."""
-    if cfg.disturbance_amp_nm == 0.0:
-        return cfg.disturbance_nm
-    return cfg.disturbance_nm + cfg.disturbance_amp_nm * math.sin(
-        2.0 * math.pi * cfg.disturbance_freq_hz * t_s
-    )
+    torque: float = cfg.disturbance_nm
+    if cfg.disturbance_amp_nm != 0.0:
+        torque = cfg.disturbance_nm + cfg.disturbance_amp_nm * math.sin(
+            2.0 * math.pi * cfg.disturbance_freq_hz * t_s
+        )
+    return torque
 
 
 @kernel
@@ -355,7 +358,9 @@ def control_sample(
         p1m += cfg.sensor_noise_p_pa * noise[k, 1]
         p2m += cfg.sensor_noise_p_pa * noise[k, 2]
     if cfg.controller == CONTROLLER.pid:
-        pid_step(cfg.pid, cfg.adaptation.theta0, b, cm, cs, cfg.dt_control_s, qm, qdm, qd, qd_dot, out)
+        pid_step(
+            cfg.pid, cfg.adaptation.theta0, b, cm, cs, cfg.dt_control_s, qm, qdm, qd, qd_dot, out
+        )
     else:
         arc_step(
             arc, b, cm, cs, ms, gain, t_s, qm, qdm, p1m, p2m, qd, qd_dot, qd_ddot, qd_dddot, out
@@ -711,5 +716,5 @@ def warm_up() -> float:
     """
     t0 = time.perf_counter()
     for kind in ("arc", "pid"):
-        simulate(RunConfig(controller=kind, duration_s=0.01))  # type: ignore[arg-type]
+        simulate(RunConfig(controller=kind, duration_s=0.01))
     return time.perf_counter() - t0

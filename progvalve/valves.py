@@ -128,7 +128,8 @@ def true_flow(
     """Q_true of valve i = (1 + gain_error)·f_m(ΔP, u_eff − shift) at the held command."""
     if seg_j[i] < 0:
         return 0.0
-    return (1.0 + dev.gain_error[i]) * flow_at(m, i, seg_j[i], seg_w[i], dp_pa)
+    q: float = (1.0 + dev.gain_error[i]) * flow_at(m, i, seg_j[i], seg_w[i], dp_pa)
+    return q
 
 
 # -- a valve set for Python callers ------------------------------------------------------
@@ -161,7 +162,9 @@ class TrueValveBank:
 
     def apply_command(self, u_pct: list[float], dt_s: float) -> None:
         """Advance play and lag over one hold interval of ``dt_s`` with command ``u_pct``."""
-        apply_commands(self._dev, np.asarray(u_pct, dtype=np.float64), self.u_play, self.u_eff, dt_s)
+        apply_commands(
+            self._dev, np.asarray(u_pct, dtype=np.float64), self.u_play, self.u_eff, dt_s
+        )
         hold_segments(self._bank, self._dev, self.u_eff, self._j, self._w)
 
     def reset(self, u_pct: list[float]) -> None:

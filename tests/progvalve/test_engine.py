@@ -35,14 +35,19 @@ from progvalve.flowmap import command_for_flow, flow, full_open_dp, map_bank
 from progvalve.jit import python_version
 from progvalve.modes import MODE_STATE, Mode, allocate_commands, new_mode_state, select_mode
 from progvalve.records import to_record
-from progvalve.sim import SERIES_NAMES, SimResult, warm_up
+from progvalve.sim import SERIES_NAMES, Engine, SimResult, warm_up
 from progvalve.trajectory import TrajectoryParams
 
 FM = load_default_flowmap()
 BOOM = BoomParams()
 # short, quick moves: extend, dwell, retract and hold all happen within 0.8 s
 QUICK = TrajectoryParams(
-    q_start_rad=-0.30, q_end_rad=-0.15, a_max_rad_s2=8.0, jerk_max_rad_s3=200.0, hold_s=0.05, dwell_s=0.1
+    q_start_rad=-0.30,
+    q_end_rad=-0.15,
+    a_max_rad_s2=8.0,
+    jerk_max_rad_s3=200.0,
+    hold_s=0.05,
+    dwell_s=0.1,
 )
 
 
@@ -180,15 +185,20 @@ def test_division_by_zero_in_the_controller_fails_naming_it() -> None:
 
 def test_progress_gets_the_final_values_and_cancel_stops() -> None:
     cfg = quick(duration_s=0.55)
-    for engine in ("compiled", "python"):
+    engines: tuple[Engine, ...] = ("compiled", "python")
+    for engine in engines:
         calls: list[tuple[float, dict[str, float]]] = []
-        r = simulate(
-            cfg,
-            engine=engine,  # type: ignore[arg-type]
-            progress=lambda f, row, calls=calls: calls.append((f, dict(row))),
-            progress_every_s=0.2,
-        )
-        assert [round(f, 6) for f, _ in calls] == [0.0, round(200 / 550, 6), round(400 / 550, 6), 1.0]
+
+        def progress(f: float, row: Any, calls: list[Any] = calls) -> None:
+            calls.append((f, dict(row)))
+
+        r = simulate(cfg, engine=engine, progress=progress, progress_every_s=0.2)
+        assert [round(f, 6) for f, _ in calls] == [
+            0.0,
+            round(200 / 550, 6),
+            round(400 / 550, 6),
+            1.0,
+        ]
         assert calls[-1][1] == {k: float(v[-1]) for k, v in r.series.items()}
 
     def cancel_after(n: int) -> Any:
@@ -219,7 +229,7 @@ def test_engine_names_and_errors() -> None:
     cfg = quick(duration_s=0.1)
     ref = simulate(cfg)
     for alias in ("auto", "fast"):
-        assert simulate(cfg, engine=alias).metrics == ref.metrics  # type: ignore[arg-type]
+        assert simulate(cfg, engine=alias).metrics == ref.metrics
     assert simulate(cfg, engine="reference").info["engine"] == "python"
     with pytest.raises(ConfigError, match=r"^engine: must be one of compiled, python"):
         simulate(cfg, engine="turbo")  # type: ignore[arg-type]
@@ -282,7 +292,7 @@ def test_flow_map_forward(v: int, dp: float, u: float) -> None:
 def test_flow_map_inverse(v: int, q: float, dp: float) -> None:
     a = command_for_flow(BANK, v, q, dp)
     assert same(a, python_version(command_for_flow)(BANK, v, q, dp))
-    if 0.0 < q and 0.0 < dp < 1e7 and q < 0.999 * flow(BANK, v, dp, 100.0) and a > 0.0:
+    if q > 0.0 and 0.0 < dp < 1e7 and q < 0.999 * flow(BANK, v, dp, 100.0) and a > 0.0:
         assert flow(BANK, v, dp, a) == pytest.approx(q, rel=1e-9)
 
 
@@ -309,10 +319,10 @@ ARC = to_record(ARCSetup.from_config(BOOM, RunConfig()))
 def test_load_force_law(q, qdot, ref, th) -> None:
     b = BOOM.record
     g = ARC.gains
-    args = (b, g.k1, g.k2, g.eps2, ARC.delta, ARC.theta_m_sq, *th, ARC.lo[0], q, qdot, *ref)
-    jp, jpp = 0.2, -0.05
-    a = load_force_law_(*args, jp, jpp)
-    b_ = python_version(load_force_law_)(*args, jp, jpp)
+    args: tuple[Any, ...] = (b, g.k1, g.k2, g.eps2, ARC.delta, ARC.theta_m_sq, *th, ARC.lo[0])
+    args += (q, qdot, *ref, 0.2, -0.05)  # ∂x/∂q, ∂²x/∂q²
+    a = load_force_law_(*args)
+    b_ = python_version(load_force_law_)(*args)
     assert all(same(x, y) for x, y in zip(a, b_))
 
 
@@ -333,8 +343,11 @@ def test_projection_and_adaptation(th, rate, lo, hi) -> None:
 @props
 @given(
     state=st.tuples(
-        st.sampled_from([int(m) for m in Mode]), st.floats(0.0, 1.0), st.booleans(),
-        st.floats(0.0, 1.0), st.sampled_from([int(m) for m in Mode]),
+        st.sampled_from([int(m) for m in Mode]),
+        st.floats(0.0, 1.0),
+        st.booleans(),
+        st.floats(0.0, 1.0),
+        st.sampled_from([int(m) for m in Mode]),
     ),
     t=st.floats(0.0, 2.0),
     qd_dot=st.floats(-1.2, 1.2),
@@ -371,4 +384,4 @@ def test_allocation(mode, q1, q2, p1, p2, gain) -> None:
     allocate_commands(mode, q1, q2, p1, p2, BOOM.record, BANK, k, u)
     python_version(allocate_commands)(mode, q1, q2, p1, p2, BOOM.record, BANK, k, u2)
     np.testing.assert_array_equal(u, u2)
-    assert np.all((0.0 <= u) & (u <= 100.0))
+    assert np.all((u >= 0.0) & (u <= 100.0))
