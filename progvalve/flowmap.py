@@ -151,13 +151,32 @@ def sqrt_reg(m: MapBank, v: int, a: float) -> float:
 
 
 @inlined_kernel
-def flow_at(m: MapBank, v: int, j: int, w: float, dp_pa: float) -> float:
-    """f_m(ΔP, u) with the command given as its segment (j, w) (:func:`command_segment`)."""
+def dp_segment_near(m: MapBank, v: int, a: float, i0: int) -> tuple[int, float]:
+    """:func:`dp_segment`, trying segment ``i0`` first (where the last lookup found it).
+
+    The segment with dp[i] ≤ a < dp[i + 1] is unique, so the result is the same; within a
+    sample the pressure drops barely move, so the search is mostly skipped.
+    """
+    if m.dp[v, i0] <= a < m.dp[v, i0 + 1]:
+        return i0, (a - m.dp[v, i0]) / m.ddp[v, i0]
+    return dp_segment(m, v, a)
+
+
+@inlined_kernel
+def flow_on(m: MapBank, v: int, j: int, w: float, i: int, t: float, dp_pa: float) -> float:
+    """f_m(ΔP, u) at command segment (j, w) and |ΔP| segment (i, t): K(|ΔP|, u)·g(ΔP)."""
     a = -dp_pa if dp_pa < 0.0 else dp_pa
-    i, t = dp_segment(m, v, a)
     kk = lerp(curve_conductance(m, v, i, j, w), curve_conductance(m, v, i + 1, j, w), t)
     q = kk * sqrt_reg(m, v, a)
-    return -q if dp_pa < 0.0 else q
+    out: float = -q if dp_pa < 0.0 else q
+    return out
+
+
+@inlined_kernel
+def flow_at(m: MapBank, v: int, j: int, w: float, dp_pa: float) -> float:
+    """f_m(ΔP, u) with the command given as its segment (j, w) (:func:`command_segment`)."""
+    i, t = dp_segment(m, v, -dp_pa if dp_pa < 0.0 else dp_pa)
+    return flow_on(m, v, j, w, i, t, dp_pa)
 
 
 @kernel

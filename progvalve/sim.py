@@ -149,11 +149,35 @@ class SimResult:
     info: dict[str, Any] = field(default_factory=dict)
 
 
+class PlantLoads(NamedTuple):
+    """What acts on the plant besides the valves, in SI units: the payload, the flow offsets
+    added to Q1 and Q2 and the disturbance torque T(t) = T_n + A sin(ω t) of eq. (1)."""
+
+    payload_kg: float
+    q1_offset_m3_s: float
+    q2_offset_m3_s: float
+    torque_nm: float
+    torque_amp_nm: float
+    torque_omega_rad_s: float
+
+    @classmethod
+    def from_config(cls, cfg: RunConfig) -> PlantLoads:
+        return cls(
+            payload_kg=cfg.payload_kg,
+            q1_offset_m3_s=cfg.flow_offset_lpm[0] * M3_S_PER_LPM,
+            q2_offset_m3_s=cfg.flow_offset_lpm[1] * M3_S_PER_LPM,
+            torque_nm=cfg.disturbance_nm,
+            torque_amp_nm=cfg.disturbance_amp_nm,
+            torque_omega_rad_s=2.0 * math.pi * cfg.disturbance_freq_hz,
+        )
+
+
 class RunConstants(NamedTuple):
     """What one run's kernels read and never write."""
 
     cfg: Any
     """The :class:`RunConfig` record."""
+    loads: PlantLoads
     arc: Any
     """The :class:`~progvalve.arc.ARCSetup` record."""
     boom: Any
@@ -190,6 +214,7 @@ class RunState(NamedTuple):
     u_eff: FloatArray
     seg_j: IntArray
     seg_w: FloatArray
+    seg_i: IntArray
     gain: FloatArray
     qv: FloatArray
     qv_log: FloatArray
@@ -204,24 +229,23 @@ class RunState(NamedTuple):
 
 
 @kernel
-def disturbance_torque_nm(cfg: Any, t_s: float) -> float:
-    """T(t) = T_n + A sin(2π f t), the disturbance torque of eq. (1)."""
-    torque: float = cfg.disturbance_nm
-    if cfg.disturbance_amp_nm != 0.0:
-        torque = cfg.disturbance_nm + cfg.disturbance_amp_nm * math.sin(
-            2.0 * math.pi * cfg.disturbance_freq_hz * t_s
-        )
+def disturbance_torque_nm(loads: PlantLoads, t_s: float) -> float:
+    """T(t) = T_n + A sin(ω t), the disturbance torque of eq. (1)."""
+    torque: float = loads.torque_nm
+    if loads.torque_amp_nm != 0.0:
+        torque = loads.torque_nm + loads.torque_amp_nm * math.sin(loads.torque_omega_rad_s * t_s)
     return torque
 
 
 @kernel
 def plant_derivative(
-    cfg: Any,
+    loads: PlantLoads,
     b: Any,
     m: MapBank,
     dev: Any,
     seg_j: IntArray,
     seg_w: FloatArray,
+    seg_i: IntArray,
     t_s: float,
     x: FloatArray,
     dx: FloatArray,
@@ -230,28 +254,27 @@ def plant_derivative(
     """ẋ of the plant at (t, x) with the valves' held commands; the valve flows go to ``qv``.
 
     True valve flows at the pressure drops (docs/model/valves.md), chamber flows of eq. (3)
-    plus the configured flow offsets, eq. (1)-(2) (:func:`~progvalve.boom.boom_derivative`).
-    ``cfg`` and ``b`` are the records of the run config and the boom, ``m`` the catalogue maps
-    of the true valves and ``dev`` their deviations.
+    plus the flow offsets, eq. (1)-(2) (:func:`~progvalve.boom.boom_derivative`). ``b`` is the
+    boom's record, ``m`` the catalogue maps of the true valves and ``dev`` their deviations.
     """
     P = PLANT_STATE
     dps = valve_pressure_drops_(b, x[P.p1_pa], x[P.p2_pa])
-    qv[0] = true_flow(m, dev, seg_j, seg_w, 0, dps[0])
-    qv[1] = true_flow(m, dev, seg_j, seg_w, 1, dps[1])
-    qv[2] = true_flow(m, dev, seg_j, seg_w, 2, dps[2])
-    qv[3] = true_flow(m, dev, seg_j, seg_w, 3, dps[3])
-    qv[4] = true_flow(m, dev, seg_j, seg_w, 4, dps[4])
+    qv[0] = true_flow(m, dev, seg_j, seg_w, seg_i, 0, dps[0])
+    qv[1] = true_flow(m, dev, seg_j, seg_w, seg_i, 1, dps[1])
+    qv[2] = true_flow(m, dev, seg_j, seg_w, seg_i, 2, dps[2])
+    qv[3] = true_flow(m, dev, seg_j, seg_w, seg_i, 3, dps[3])
+    qv[4] = true_flow(m, dev, seg_j, seg_w, seg_i, 4, dps[4])
     q1, q2 = chamber_flows(qv)
     d = boom_derivative(
         b,
-        cfg.payload_kg,
+        loads.payload_kg,
         x[P.q_rad],
         x[P.qdot_rad_s],
         x[P.p1_pa],
         x[P.p2_pa],
-        q1 + cfg.flow_offset_lpm[0] * M3_S_PER_LPM,
-        q2 + cfg.flow_offset_lpm[1] * M3_S_PER_LPM,
-        disturbance_torque_nm(cfg, t_s),
+        q1 + loads.q1_offset_m3_s,
+        q2 + loads.q2_offset_m3_s,
+        disturbance_torque_nm(loads, t_s),
     )
     dx[P.q_rad] = d[0]
     dx[P.qdot_rad_s] = d[1]
@@ -275,14 +298,17 @@ def apply_constraints(q_min_rad: float, q_max_rad: float, x: FloatArray) -> None
 
 @kernel
 def hold_interval(
-    cfg: Any,
+    loads: PlantLoads,
     b: Any,
     m: MapBank,
     dev: Any,
     seg_j: IntArray,
     seg_w: FloatArray,
+    seg_i: IntArray,
     q_min_rad: float,
     q_max_rad: float,
+    dt_s: float,
+    substeps: int,
     t_s: float,
     x: FloatArray,
     k: FloatArray,
@@ -297,27 +323,27 @@ def hold_interval(
     rows 0-3 the stage derivatives, row 4 the stage state. The valve flows of the first stage
     (the sample's own flows, for the log) go to ``qv_log``.
     """
-    h = cfg.dt_control_s / cfg.plant_substeps
+    h = dt_s / substeps
     half_h = 0.5 * h
     h6 = h / 6.0
     n = x.shape[0]
     xs = k[4]
-    for j in range(cfg.plant_substeps):
+    for j in range(substeps):
         ts = t_s + j * h
-        plant_derivative(cfg, b, m, dev, seg_j, seg_w, ts, x, k[0], qv)
+        plant_derivative(loads, b, m, dev, seg_j, seg_w, seg_i, ts, x, k[0], qv)
         qa2, qa4 = qv[1], qv[3]
         if j == 0:
             for i in range(5):
                 qv_log[i] = qv[i]
         for i in range(n):
             xs[i] = x[i] + half_h * k[0, i]
-        plant_derivative(cfg, b, m, dev, seg_j, seg_w, ts + half_h, xs, k[1], qv)
+        plant_derivative(loads, b, m, dev, seg_j, seg_w, seg_i, ts + half_h, xs, k[1], qv)
         for i in range(n):
             xs[i] = x[i] + half_h * k[1, i]
-        plant_derivative(cfg, b, m, dev, seg_j, seg_w, ts + half_h, xs, k[2], qv)
+        plant_derivative(loads, b, m, dev, seg_j, seg_w, seg_i, ts + half_h, xs, k[2], qv)
         for i in range(n):
             xs[i] = x[i] + h * k[2, i]
-        plant_derivative(cfg, b, m, dev, seg_j, seg_w, ts + h, xs, k[3], qv)
+        plant_derivative(loads, b, m, dev, seg_j, seg_w, seg_i, ts + h, xs, k[3], qv)
         for i in range(n):
             x[i] = x[i] + h6 * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
         apply_constraints(q_min_rad, q_max_rad, x)
@@ -417,13 +443,15 @@ def run_samples(r: RunConstants, s: RunState, k_begin: int, k_end: int) -> tuple
     finite at ``sample``), RUN_NONFINITE_STATE (state ``column`` after ``sample``'s interval)
     or RUN_DIVERGED (a pressure beyond 10× supply after ``sample``'s interval).
     """
-    cfg, arc, b, m, cm, dev = r.cfg, r.arc, r.boom, r.plant_maps, r.ctrl_maps, r.dev
+    cfg, loads, arc, b, m, cm, dev = r.cfg, r.loads, r.arc, r.boom, r.plant_maps, r.ctrl_maps, r.dev
     traj, noise, n, q_min, q_max = r.traj, r.noise, r.n_samples, r.q_min_rad, r.q_max_rad
     x, totals, cs, ms, out = s.x, s.totals, s.cs, s.ms, s.out
     u_play, u_eff, seg_j, seg_w, gain = s.u_play, s.u_eff, s.seg_j, s.seg_w, s.gain
+    seg_i = s.seg_i
     qv, qv_log, dx, stages, log = s.qv, s.qv_log, s.dx, s.stages, s.log
     P = PLANT_STATE
     dt = cfg.dt_control_s
+    substeps = cfg.plant_substeps
     u = out[CTRL_OUT.u1_pct : CTRL_OUT.u5_pct + 1]
     x_log = stages[5]
     for k in range(k_begin, k_end):
@@ -441,14 +469,17 @@ def run_samples(r: RunConstants, s: RunState, k_begin: int, k_end: int) -> tuple
         col = int(totals[TOTALS.i_log])
         if k == n:
             # the last sample is logged, not integrated
-            plant_derivative(cfg, b, m, dev, seg_j, seg_w, t, x, dx, qv_log)
+            plant_derivative(loads, b, m, dev, seg_j, seg_w, seg_i, t, x, dx, qv_log)
             if k % cfg.log_every == 0:
                 log_sample(b, log, col, t, qd, x, out, qv_log)
                 totals[TOTALS.i_log] = col + 1
             return RUN_DONE, k, 0
         for i in range(x.shape[0]):
             x_log[i] = x[i]
-        hold_interval(cfg, b, m, dev, seg_j, seg_w, q_min, q_max, t, x, stages, qv, qv_log, totals)
+        hold_interval(
+            loads, b, m, dev, seg_j, seg_w, seg_i, q_min, q_max, dt, substeps, t, x, stages, qv,
+            qv_log, totals,
+        )
         if k % cfg.log_every == 0:
             # the log shows the state at the sample, before its interval
             log_sample(b, log, col, t, qd, x_log, out, qv_log)
@@ -504,6 +535,7 @@ def prepare_run(
     ctrl = map_bank(controller_maps) if controller_maps is not None else plant_maps
     consts = RunConstants(
         cfg=_config_record(cfg),
+        loads=PlantLoads.from_config(cfg),
         arc=to_record(ARCSetup.from_config(boom, cfg)),
         boom=boom.record,
         plant_maps=plant_maps,
@@ -528,6 +560,7 @@ def prepare_run(
         u_eff=np.zeros(N_VALVES),
         seg_j=np.full(N_VALVES, -1, dtype=np.int64),
         seg_w=np.zeros(N_VALVES),
+        seg_i=np.zeros(N_VALVES, dtype=np.int64),
         gain=np.ones(N_VALVES),
         qv=np.zeros(N_VALVES),
         qv_log=np.zeros(N_VALVES),

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from progvalve.errors import ConfigError
-from progvalve.flowmap import FlowMap, MapBank, command_segment, flow_at, map_bank
+from progvalve.flowmap import FlowMap, MapBank, command_segment, dp_segment_near, flow_on, map_bank
 from progvalve.jit import inlined_kernel, kernel
 from progvalve.records import to_array_record
 
@@ -123,12 +123,23 @@ def hold_segments(
 
 @inlined_kernel
 def true_flow(
-    m: MapBank, dev: Any, seg_j: IntArray, seg_w: FloatArray, i: int, dp_pa: float
+    m: MapBank,
+    dev: Any,
+    seg_j: IntArray,
+    seg_w: FloatArray,
+    seg_i: IntArray,
+    i: int,
+    dp_pa: float,
 ) -> float:
-    """Q_true of valve i = (1 + gain_error)·f_m(ΔP, u_eff − shift) at the held command."""
+    """Q_true of valve i = (1 + gain_error)·f_m(ΔP, u_eff − shift) at the held command.
+
+    ``seg_i[i]`` remembers the valve's last |ΔP| segment (:func:`dp_segment_near`).
+    """
     if seg_j[i] < 0:
         return 0.0
-    q: float = (1.0 + dev.gain_error[i]) * flow_at(m, i, seg_j[i], seg_w[i], dp_pa)
+    ci, t = dp_segment_near(m, i, -dp_pa if dp_pa < 0.0 else dp_pa, seg_i[i])
+    seg_i[i] = ci
+    q: float = (1.0 + dev.gain_error[i]) * flow_on(m, i, seg_j[i], seg_w[i], ci, t, dp_pa)
     return q
 
 
@@ -159,6 +170,7 @@ class TrueValveBank:
         """Command seen by the poppet after play and lag, %."""
         self._j = np.full(N_VALVES, -1, dtype=np.int64)
         self._w = np.zeros(N_VALVES)
+        self._i = np.zeros(N_VALVES, dtype=np.int64)
 
     def apply_command(self, u_pct: list[float], dt_s: float) -> None:
         """Advance play and lag over one hold interval of ``dt_s`` with command ``u_pct``."""
@@ -176,7 +188,7 @@ class TrueValveBank:
     def flows(self, dp_pa: tuple[float, ...]) -> list[float]:
         """True signed flows Qv1..Qv5 (m³/s) at the given valve pressure drops (Pa)."""
         return [
-            float(true_flow(self._bank, self._dev, self._j, self._w, i, float(dp_pa[i])))
+            float(true_flow(self._bank, self._dev, self._j, self._w, self._i, i, float(dp_pa[i])))
             for i in range(N_VALVES)
         ]
 
