@@ -89,7 +89,7 @@ def simulate_solve_ivp(
     def rhs(t: float, y: np.ndarray) -> np.ndarray:
         x = np.ascontiguousarray(y[:4])
         plant_derivative(
-            r.loads, r.boom, r.plant_maps, r.dev, s.seg_j, s.seg_w, s.seg_i, t, x, dx, qv
+            r.loads, r.boom, r.plant_maps, r.dev, s.seg_j, s.kc, s.seg_i, t, x, dx, qv
         )
         return np.array([dx[0], dx[1], dx[2], dx[3], qv[1] + qv[3]])
 
@@ -105,7 +105,7 @@ def simulate_solve_ivp(
         qd = traj.eval_scalar(t)
         out = ctrl.step(t, x[0], x[1], x[2], x[3], Reference(*qd))
         apply_commands(r.dev, np.array(out.u_pct), s.u_play, s.u_eff, dt)
-        hold_segments(r.plant_maps, r.dev, s.u_eff, s.seg_j, s.seg_w)
+        hold_segments(r.plant_maps, r.dev, s.u_eff, s.seg_j, s.seg_w, s.kc)
         t_log[k], e_log[k] = t, x[0] - qd[0]
         if k == n:
             break

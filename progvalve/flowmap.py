@@ -163,11 +163,11 @@ def dp_segment_near(m: MapBank, v: int, a: float, i0: int) -> tuple[int, float]:
 
 
 @inlined_kernel
-def flow_on(m: MapBank, v: int, j: int, w: float, i: int, t: float, dp_pa: float) -> float:
-    """f_m(ΔP, u) at command segment (j, w) and |ΔP| segment (i, t): K(|ΔP|, u)·g(ΔP)."""
+def flow_between(m: MapBank, v: int, ka: float, kb: float, t: float, dp_pa: float) -> float:
+    """f_m(ΔP, u) = K(|ΔP|, u)·g(ΔP) from the conductances ka, kb of the two curves around
+    |ΔP| at the command and the weight t between them (:func:`dp_segment`)."""
     a = -dp_pa if dp_pa < 0.0 else dp_pa
-    kk = lerp(curve_conductance(m, v, i, j, w), curve_conductance(m, v, i + 1, j, w), t)
-    q = kk * sqrt_reg(m, v, a)
+    q = lerp(ka, kb, t) * sqrt_reg(m, v, a)
     out: float = -q if dp_pa < 0.0 else q
     return out
 
@@ -176,7 +176,9 @@ def flow_on(m: MapBank, v: int, j: int, w: float, i: int, t: float, dp_pa: float
 def flow_at(m: MapBank, v: int, j: int, w: float, dp_pa: float) -> float:
     """f_m(ΔP, u) with the command given as its segment (j, w) (:func:`command_segment`)."""
     i, t = dp_segment(m, v, -dp_pa if dp_pa < 0.0 else dp_pa)
-    return flow_on(m, v, j, w, i, t, dp_pa)
+    ka = curve_conductance(m, v, i, j, w)
+    kb = curve_conductance(m, v, i + 1, j, w)
+    return flow_between(m, v, ka, kb, t, dp_pa)
 
 
 @kernel

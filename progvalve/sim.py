@@ -53,7 +53,7 @@ from progvalve.boom import (
 from progvalve.config import ControllerKind, RunConfig
 from progvalve.errors import ConfigError
 from progvalve.flowmap import FlowMap, MapBank, load_default_flowmap, map_bank
-from progvalve.jit import COMPILED, kernel, python_version
+from progvalve.jit import COMPILED, inlined_kernel, kernel, python_version
 from progvalve.metrics import compute_metrics
 from progvalve.modes import new_mode_state
 from progvalve.pid import pid_step
@@ -215,6 +215,8 @@ class RunState(NamedTuple):
     seg_j: IntArray
     seg_w: FloatArray
     seg_i: IntArray
+    kc: FloatArray
+    """Per valve, each curve's conductance at the held command."""
     gain: FloatArray
     qv: FloatArray
     qv_log: FloatArray
@@ -237,14 +239,14 @@ def disturbance_torque_nm(loads: PlantLoads, t_s: float) -> float:
     return torque
 
 
-@kernel
+@inlined_kernel
 def plant_derivative(
     loads: PlantLoads,
     b: Any,
     m: MapBank,
     dev: Any,
     seg_j: IntArray,
-    seg_w: FloatArray,
+    kc: FloatArray,
     seg_i: IntArray,
     t_s: float,
     x: FloatArray,
@@ -259,11 +261,11 @@ def plant_derivative(
     """
     P = PLANT_STATE
     dps = valve_pressure_drops_(b, x[P.p1_pa], x[P.p2_pa])
-    qv[0] = true_flow(m, dev, seg_j, seg_w, seg_i, 0, dps[0])
-    qv[1] = true_flow(m, dev, seg_j, seg_w, seg_i, 1, dps[1])
-    qv[2] = true_flow(m, dev, seg_j, seg_w, seg_i, 2, dps[2])
-    qv[3] = true_flow(m, dev, seg_j, seg_w, seg_i, 3, dps[3])
-    qv[4] = true_flow(m, dev, seg_j, seg_w, seg_i, 4, dps[4])
+    qv[0] = true_flow(m, dev, seg_j, kc, seg_i, 0, dps[0])
+    qv[1] = true_flow(m, dev, seg_j, kc, seg_i, 1, dps[1])
+    qv[2] = true_flow(m, dev, seg_j, kc, seg_i, 2, dps[2])
+    qv[3] = true_flow(m, dev, seg_j, kc, seg_i, 3, dps[3])
+    qv[4] = true_flow(m, dev, seg_j, kc, seg_i, 4, dps[4])
     q1, q2 = chamber_flows(qv)
     d = boom_derivative(
         b,
@@ -303,7 +305,7 @@ def hold_interval(
     m: MapBank,
     dev: Any,
     seg_j: IntArray,
-    seg_w: FloatArray,
+    kc: FloatArray,
     seg_i: IntArray,
     q_min_rad: float,
     q_max_rad: float,
@@ -330,20 +332,21 @@ def hold_interval(
     xs = k[4]
     for j in range(substeps):
         ts = t_s + j * h
-        plant_derivative(loads, b, m, dev, seg_j, seg_w, seg_i, ts, x, k[0], qv)
-        qa2, qa4 = qv[1], qv[3]
-        if j == 0:
-            for i in range(5):
-                qv_log[i] = qv[i]
-        for i in range(n):
-            xs[i] = x[i] + half_h * k[0, i]
-        plant_derivative(loads, b, m, dev, seg_j, seg_w, seg_i, ts + half_h, xs, k[1], qv)
-        for i in range(n):
-            xs[i] = x[i] + half_h * k[1, i]
-        plant_derivative(loads, b, m, dev, seg_j, seg_w, seg_i, ts + half_h, xs, k[2], qv)
-        for i in range(n):
-            xs[i] = x[i] + h * k[2, i]
-        plant_derivative(loads, b, m, dev, seg_j, seg_w, seg_i, ts + h, xs, k[3], qv)
+        qa2 = qa4 = 0.0
+        for st in range(4):  # the four stages of classic RK4
+            src = x
+            if st > 0:
+                step = h if st == 3 else half_h
+                for i in range(n):
+                    xs[i] = x[i] + step * k[st - 1, i]
+                src = xs
+            tt = ts if st == 0 else (ts + h if st == 3 else ts + half_h)
+            plant_derivative(loads, b, m, dev, seg_j, kc, seg_i, tt, src, k[st], qv)
+            if st == 0:
+                qa2, qa4 = qv[1], qv[3]
+                if j == 0:
+                    for i in range(5):
+                        qv_log[i] = qv[i]
         for i in range(n):
             x[i] = x[i] + h6 * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
         apply_constraints(q_min_rad, q_max_rad, x)
@@ -447,7 +450,7 @@ def run_samples(r: RunConstants, s: RunState, k_begin: int, k_end: int) -> tuple
     traj, noise, n, q_min, q_max = r.traj, r.noise, r.n_samples, r.q_min_rad, r.q_max_rad
     x, totals, cs, ms, out = s.x, s.totals, s.cs, s.ms, s.out
     u_play, u_eff, seg_j, seg_w, gain = s.u_play, s.u_eff, s.seg_j, s.seg_w, s.gain
-    seg_i = s.seg_i
+    seg_i, kc = s.seg_i, s.kc
     qv, qv_log, dx, stages, log = s.qv, s.qv_log, s.dx, s.stages, s.log
     P = PLANT_STATE
     dt = cfg.dt_control_s
@@ -464,12 +467,12 @@ def run_samples(r: RunConstants, s: RunState, k_begin: int, k_end: int) -> tuple
                     return RUN_NONFINITE_CONTROL, k, i
         totals[TOTALS.phase] = PHASE_PLANT
         apply_commands(dev, u, u_play, u_eff, dt)
-        hold_segments(m, dev, u_eff, seg_j, seg_w)
+        hold_segments(m, dev, u_eff, seg_j, seg_w, kc)
         qd = reference_at(traj, t)[0]
         col = int(totals[TOTALS.i_log])
         if k == n:
             # the last sample is logged, not integrated
-            plant_derivative(loads, b, m, dev, seg_j, seg_w, seg_i, t, x, dx, qv_log)
+            plant_derivative(loads, b, m, dev, seg_j, kc, seg_i, t, x, dx, qv_log)
             if k % cfg.log_every == 0:
                 log_sample(b, log, col, t, qd, x, out, qv_log)
                 totals[TOTALS.i_log] = col + 1
@@ -477,7 +480,7 @@ def run_samples(r: RunConstants, s: RunState, k_begin: int, k_end: int) -> tuple
         for i in range(x.shape[0]):
             x_log[i] = x[i]
         hold_interval(
-            loads, b, m, dev, seg_j, seg_w, seg_i, q_min, q_max, dt, substeps, t, x, stages, qv,
+            loads, b, m, dev, seg_j, kc, seg_i, q_min, q_max, dt, substeps, t, x, stages, qv,
             qv_log, totals,
         )
         if k % cfg.log_every == 0:
@@ -561,6 +564,7 @@ def prepare_run(
         seg_j=np.full(N_VALVES, -1, dtype=np.int64),
         seg_w=np.zeros(N_VALVES),
         seg_i=np.zeros(N_VALVES, dtype=np.int64),
+        kc=np.zeros((N_VALVES, int(plant_maps.n_dp.max()))),
         gain=np.ones(N_VALVES),
         qv=np.zeros(N_VALVES),
         qv_log=np.zeros(N_VALVES),

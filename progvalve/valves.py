@@ -23,7 +23,15 @@ import numpy as np
 from numpy.typing import NDArray
 
 from progvalve.errors import ConfigError
-from progvalve.flowmap import FlowMap, MapBank, command_segment, dp_segment_near, flow_on, map_bank
+from progvalve.flowmap import (
+    FlowMap,
+    MapBank,
+    command_segment,
+    curve_conductance,
+    dp_segment_near,
+    flow_between,
+    map_bank,
+)
 from progvalve.jit import inlined_kernel, kernel
 from progvalve.records import to_array_record
 
@@ -105,11 +113,13 @@ def apply_commands(
 
 @kernel
 def hold_segments(
-    m: MapBank, dev: Any, u_eff: FloatArray, seg_j: IntArray, seg_w: FloatArray
+    m: MapBank, dev: Any, u_eff: FloatArray, seg_j: IntArray, seg_w: FloatArray, kc: FloatArray
 ) -> None:
-    """Command segment of each valve's u_eff − shift, for the samples' many flow evaluations.
+    """Per valve, what the plant's flow evaluations of one sample share at the held command.
 
-    ``seg_j[i] < 0`` marks a closed valve (u_eff ≤ 0).
+    The command segment (j, w) of u_eff − shift (``seg_j[i] < 0`` marks a closed valve,
+    u_eff ≤ 0) and each curve's conductance there, ``kc[i, c]``
+    (:func:`~progvalve.flowmap.curve_conductance`).
     """
     for i in range(u_eff.shape[0]):
         if u_eff[i] <= 0.0:
@@ -119,6 +129,8 @@ def hold_segments(
             j, w = command_segment(m, i, u_eff[i] - dev.deadband_shift_pct[i])
             seg_j[i] = j
             seg_w[i] = w
+            for c in range(m.n_dp[i]):
+                kc[i, c] = curve_conductance(m, i, c, j, w)
 
 
 @inlined_kernel
@@ -126,20 +138,21 @@ def true_flow(
     m: MapBank,
     dev: Any,
     seg_j: IntArray,
-    seg_w: FloatArray,
+    kc: FloatArray,
     seg_i: IntArray,
     i: int,
     dp_pa: float,
 ) -> float:
     """Q_true of valve i = (1 + gain_error)·f_m(ΔP, u_eff − shift) at the held command.
 
-    ``seg_i[i]`` remembers the valve's last |ΔP| segment (:func:`dp_segment_near`).
+    From the held curve conductances ``kc`` (:func:`hold_segments`); ``seg_i[i]`` remembers
+    the valve's last |ΔP| segment (:func:`~progvalve.flowmap.dp_segment_near`).
     """
     if seg_j[i] < 0:
         return 0.0
-    ci, t = dp_segment_near(m, i, -dp_pa if dp_pa < 0.0 else dp_pa, seg_i[i])
-    seg_i[i] = ci
-    q: float = (1.0 + dev.gain_error[i]) * flow_on(m, i, seg_j[i], seg_w[i], ci, t, dp_pa)
+    c, t = dp_segment_near(m, i, -dp_pa if dp_pa < 0.0 else dp_pa, seg_i[i])
+    seg_i[i] = c
+    q: float = (1.0 + dev.gain_error[i]) * flow_between(m, i, kc[i, c], kc[i, c + 1], t, dp_pa)
     return q
 
 
@@ -171,24 +184,25 @@ class TrueValveBank:
         self._j = np.full(N_VALVES, -1, dtype=np.int64)
         self._w = np.zeros(N_VALVES)
         self._i = np.zeros(N_VALVES, dtype=np.int64)
+        self._kc = np.zeros((N_VALVES, int(self._bank.n_dp.max())))
 
     def apply_command(self, u_pct: list[float], dt_s: float) -> None:
         """Advance play and lag over one hold interval of ``dt_s`` with command ``u_pct``."""
         apply_commands(
             self._dev, np.asarray(u_pct, dtype=np.float64), self.u_play, self.u_eff, dt_s
         )
-        hold_segments(self._bank, self._dev, self.u_eff, self._j, self._w)
+        hold_segments(self._bank, self._dev, self.u_eff, self._j, self._w, self._kc)
 
     def reset(self, u_pct: list[float]) -> None:
         """Set the valve state to a steady command (no play or lag transient)."""
         self.u_play[:] = u_pct
         self.u_eff[:] = u_pct
-        hold_segments(self._bank, self._dev, self.u_eff, self._j, self._w)
+        hold_segments(self._bank, self._dev, self.u_eff, self._j, self._w, self._kc)
 
     def flows(self, dp_pa: tuple[float, ...]) -> list[float]:
         """True signed flows Qv1..Qv5 (m³/s) at the given valve pressure drops (Pa)."""
         return [
-            float(true_flow(self._bank, self._dev, self._j, self._w, self._i, i, float(dp_pa[i])))
+            float(true_flow(self._bank, self._dev, self._j, self._kc, self._i, i, float(dp_pa[i])))
             for i in range(N_VALVES)
         ]
 
