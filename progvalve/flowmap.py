@@ -252,12 +252,13 @@ def full_open_slope(m: MapBank, v: int, a: float) -> float:
 
 
 @kernel
-def full_open_dp(m: MapBank, v: int, q_m3_s: float) -> float:
+def full_open_dp(m: MapBank, v: int, q_m3_s: float, guess_pa: float = 0.0) -> float:
     """Pressure drop at which valve v fully open passes ``q_m3_s`` (Pa; inf if never, ≤ 40 MPa).
 
     The root of f_m(ΔP, 100 %) = Q by Newton's method safeguarded by a bracket: a step that
     leaves the bracket [f < Q, f ≥ Q] is replaced by bisection, so it converges on any map,
-    monotone or not, and to rounding in a few evaluations on a monotone one.
+    monotone or not, and to rounding in a few evaluations on a monotone one. ``guess_pa`` > 0
+    starts it there (e.g. the previous sample's root), else from the first curve's K.
     """
     if q_m3_s <= 0.0:
         return 0.0
@@ -266,7 +267,9 @@ def full_open_dp(m: MapBank, v: int, q_m3_s: float) -> float:
         return math.inf if q_m3_s == q_m3_s else math.nan
     lo = 0.0
     k0 = curve_conductance(m, v, 0, m.n_u[v] - 2, 1.0)
-    a = (q_m3_s / k0) ** 2 if k0 > 0.0 else 0.5 * hi
+    a = guess_pa
+    if not lo < a < hi:
+        a = (q_m3_s / k0) ** 2 if k0 > 0.0 else 0.5 * hi
     if not lo < a < hi:
         a = 0.5 * (lo + hi)
     for _ in range(200):

@@ -64,10 +64,20 @@ HOLD, SE, HSRE, SR, LSRR = (int(m) for m in Mode)
 """The modes as plain integers, as the kernels compare them."""
 
 MODE_STATE = index(
-    ("mode", "last_switch_s", "has_still", "still_since_s", "last_motion"), "ModeStateColumns"
+    (
+        "mode",
+        "last_switch_s",
+        "has_still",
+        "still_since_s",
+        "last_motion",
+        "dp2_full_pa",
+        "dp3_full_pa",
+    ),
+    "ModeStateColumns",
 )
 """Columns of the selector's memory: current mode, time of the last switch, whether and since
-when the motion has been still (for HOLD), the last motion mode."""
+when the motion has been still (for HOLD), the last motion mode, and the last full-open
+pressure drops of valves 2 and 3 (where the next sample's root search starts)."""
 
 
 @dataclass(frozen=True)
@@ -117,24 +127,27 @@ def new_mode_state() -> FloatArray:
 
 
 @kernel
-def hsre_capacity_n(b: Any, m: MapBank, xdot_m_s: float) -> float:
+def hsre_capacity_n(b: Any, m: MapBank, ms: FloatArray, xdot_m_s: float) -> float:
     """Largest load force P_L that HSRE can hold while extending at ``xdot_m_s``.
 
     The head is fed through valve 2 with (A1 − A2)ẋ and the rod regenerates A2 ẋ through
     valve 3, both fully open: P_L ≤ (P_s − ΔP2)(A1 − A2) − A2 ΔP3.
     """
-    dp2 = full_open_dp(m, 1, (b.a1_m2 - b.a2_m2) * xdot_m_s)
-    dp3 = full_open_dp(m, 2, b.a2_m2 * xdot_m_s)
+    dp2 = full_open_dp(m, 1, (b.a1_m2 - b.a2_m2) * xdot_m_s, ms[MODE_STATE.dp2_full_pa])
+    dp3 = full_open_dp(m, 2, b.a2_m2 * xdot_m_s, ms[MODE_STATE.dp3_full_pa])
+    ms[MODE_STATE.dp2_full_pa] = dp2
+    ms[MODE_STATE.dp3_full_pa] = dp3
     p1_max = b.p_supply_pa - dp2
     cap: float = p1_max * (b.a1_m2 - b.a2_m2) - b.a2_m2 * dp3
     return cap
 
 
 @kernel
-def lsrr_margin_pa(b: Any, m: MapBank, p_l_req_n: float, xdot_m_s: float) -> float:
+def lsrr_margin_pa(b: Any, m: MapBank, ms: FloatArray, p_l_req_n: float, xdot_m_s: float) -> float:
     """Head pressure left over in LSRR to push the rod inflow through valve 3 (Pa)."""
     p1 = (p_l_req_n + b.p0_pa * b.a2_m2) / b.a1_m2
-    dp3 = full_open_dp(m, 2, b.a2_m2 * abs(xdot_m_s))
+    dp3 = full_open_dp(m, 2, b.a2_m2 * abs(xdot_m_s), ms[MODE_STATE.dp3_full_pa])
+    ms[MODE_STATE.dp3_full_pa] = dp3
     margin: float = p1 - b.p0_pa - dp3
     return margin
 
@@ -204,14 +217,14 @@ def select_mode(
     if extending:
         want = SE
         if not standard_only:
-            cap = hsre_capacity_n(b, m, xdot)
+            cap = hsre_capacity_n(b, m, ms, xdot)
             margin = task.leave_margin if mode == HSRE else task.enter_margin
             if p_l_req_n <= margin * cap:
                 want = HSRE
     else:
         want = SR
         if not standard_only:
-            margin_pa = lsrr_margin_pa(b, m, p_l_req_n, xdot)
+            margin_pa = lsrr_margin_pa(b, m, ms, p_l_req_n, xdot)
             need = 0.0 if mode == LSRR else 0.2 * b.p0_pa
             if margin_pa > need:
                 want = LSRR

@@ -480,8 +480,23 @@ def run_samples(r: RunConstants, s: RunState, k_begin: int, k_end: int) -> tuple
         for i in range(x.shape[0]):
             x_log[i] = x[i]
         hold_interval(
-            loads, b, m, dev, seg_j, kc, seg_i, q_min, q_max, dt, substeps, t, x, stages, qv,
-            qv_log, totals,
+            loads,
+            b,
+            m,
+            dev,
+            seg_j,
+            kc,
+            seg_i,
+            q_min,
+            q_max,
+            dt,
+            substeps,
+            t,
+            x,
+            stages,
+            qv,
+            qv_log,
+            totals,
         )
         if k % cfg.log_every == 0:
             # the log shows the state at the sample, before its interval
