@@ -318,14 +318,15 @@ def report(
         'compiled by numba, `engine="python"` the same functions uncompiled.',
         "",
         "| engine | reps | median wall | min wall | median CPU | real-time factor (median wall) "
-        "| × compiled | peak traced alloc |",
+        "| × compiled | peak traced alloc (python, solve_ivp: of a 2 s run) |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for t in [comp, kernel_only, py, ivp]:
         lines.append(
             f"| {t.label} | {len(t.times_s)} | {fmt_s(t.median_s)} | {fmt_s(t.min_s)} "
             f"| {fmt_s(t.cpu_median_s)} | {sim_s / t.median_s:,.0f}× "
-            f"| {t.median_s / comp.median_s:,.2f} | {t.peak_traced_mb:.1f} MB |"
+            f"| {t.median_s / comp.median_s:,.2f} "
+            f"| {'—' if math.isnan(t.peak_traced_mb) else f'{t.peak_traced_mb:.1f} MB'} |"
         )
     overhead = comp.median_s - kernel_only.median_s
     lines += [
@@ -450,9 +451,7 @@ def main() -> None:
     py.peak_traced_mb = traced_peak_mb(
         lambda: simulate(cfg.replace(duration_s=2.0), engine="python")
     )
-    py.label += " (memory of 2 s)"
     ivp.peak_traced_mb = traced_peak_mb(lambda: simulate_solve_ivp(cfg.replace(duration_s=2.0)))
-    ivp.label += " (memory of 2 s)"
     print("compile and cache ...", flush=True)
     cache = compile_and_cache()
     print(f"batch of {n_batch} ...", flush=True)
