@@ -1,8 +1,9 @@
 """progvalve: adaptive robust control of programmable valves on a simulated boom.
 
 The domain library: flow maps, true valves, the boom, the reference trajectory, the two-level
-ARC controller and the simulation loop. It depends on numpy and scipy only (matplotlib is used
-lazily by :mod:`progvalve.plots`) and never imports web code.
+ARC controller and the simulation loop, one set of kernels compiled by numba
+(:mod:`progvalve.jit`). It depends on numpy, scipy and numba (matplotlib is used lazily by
+:mod:`progvalve.plots`) and never imports web code.
 
 Reference: S. Liu and B. Yao, "Adaptive Robust Control of Programmable Valves with Manufacturer
 Supplied Flow Mapping Only" (the paper of ``SPEC.md``).

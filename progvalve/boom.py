@@ -1,7 +1,7 @@
 """The reference boom: single-rod cylinder, boom kinematics and chamber pressures.
 
-SPEC §2 gives the machine (the Purdue three-DOF arm, boom joint only) and the dynamics of the
-paper, eq. (1)-(3):
+docs/model/boom.md gives the machine (the Purdue three-DOF arm, boom joint only) and the
+dynamics of the paper, eq. (1)-(3):
 
     (J_c + m_L l_e²) q̈ = ∂x/∂q · P_L − G_c(q) − m_L g l_g(q) − D_f q̇ + T(t),  P_L = P1 A1 − P2 A2
     V1/β_e · Ṗ1 = −A1 ∂x/∂q q̇ + Q1,    Q1 = Qv2 − Qv1 − Qv3
@@ -32,7 +32,7 @@ G_M_S2 = 9.81
 
 @dataclass(frozen=True)
 class BoomParams:
-    """Reference machine of SPEC §2 (SI units; *est.* values are consistent estimates)."""
+    """Reference machine of docs/model/boom.md (SI; *est.* values are consistent estimates)."""
 
     a1_m2: float = 2.0268e-3
     """Head-side piston area A1 (2 in bore)."""

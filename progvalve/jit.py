@@ -54,6 +54,9 @@ KERNEL_MODULES = (
 """Modules of :mod:`progvalve` that define kernels (their sources key the cache)."""
 
 JIT_OPTIONS: dict[str, Any] = {"cache": True, "error_model": "numpy", "nogil": True, "_nrt": False}
+"""``_nrt=False``: no reference counting. The kernels allocate nothing (every array comes from
+the caller), and numba's counting of the arrays inside the records passed from call to call
+would otherwise cost two atomic operations per array per call, more than the arithmetic."""
 
 COMPILED = not _numba_config.DISABLE_JIT
 """False under ``NUMBA_DISABLE_JIT=1``: every kernel is then its Python function."""
@@ -97,8 +100,10 @@ def kernel(fn: F) -> F:
 def inlined_kernel(fn: F) -> F:
     """:func:`kernel` that numba inlines into its callers (``inline="always"``).
 
-    For the functions of the inner loop that take the run's records: inlined, numba sees the
-    records' arrays are borrowed and drops the reference counting a call would pay for each.
+    For the small functions of the inner loop: numba passes named tuples (the records, the
+    flow-map tables) to a called function as flattened arguments, a copy per call; inlined,
+    there is no call and no copy. Each call site compiles its own copy, so this is kept for
+    functions with few call sites.
     """
     return _decorate(fn, {**JIT_OPTIONS, "inline": "always"})
 
