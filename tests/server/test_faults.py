@@ -41,14 +41,14 @@ def _healthy(client: TestClient) -> None:
             r"chamber pressure diverged",
         ),
         # values that pass validation but overflow or divide by zero inside the model
-        ({"gains": {"z3_scale_n": 1e-300}}, r"simulation error: ZeroDivisionError"),
+        ({"gains": {"z3_scale_n": 1e-300}}, r"controller output \w+ became non-finite at t"),
         (
             {"trajectory": {"v_max_rad_s": 1e300, "a_max_rad_s2": 1e300, "jerk_max_rad_s3": 1e300}},
             r"simulation error: OverflowError",
         ),
         (
             {"uncertainty": {"disturbance_bound_nm": 1e300, "flow_error_bound_lpm": 1e300}},
-            r"simulation error: OverflowError",
+            r"controller output \w+ became non-finite at t",
         ),
     ],
     ids=["flow-offset", "flow-offset-coarse-steps", "z3-scale", "trajectory", "bounds"],
