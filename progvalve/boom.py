@@ -15,6 +15,7 @@ callers, which take the dataclass itself.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -95,12 +96,11 @@ class BoomParams:
         ):
             if getattr(self, name) <= 0.0:
                 raise ConfigError(f"boom.{name}", f"must be > 0, got {getattr(self, name)!r}")
-        object.__setattr__(self, "_record", to_record(self))
 
     @property
     def record(self) -> Any:
         """The parameters as the kernels take them (:mod:`progvalve.records`)."""
-        return self.__dict__["_record"]
+        return _boom_record(self)
 
     # -- kinematics (docs/model/boom.md) ------------------------------------------------------
 
@@ -123,6 +123,11 @@ class BoomParams:
     def q_max_rad(self) -> float:
         """Joint angle at s = L_s (fully extended end stop)."""
         return self.q_from_piston_m(self.stroke_m)
+
+
+@functools.lru_cache(maxsize=256)
+def _boom_record(p: BoomParams) -> Any:
+    return to_record(p)
 
 
 @dataclass(frozen=True)

@@ -33,7 +33,7 @@ from typing import Any, Literal, get_args, get_origin, get_type_hints
 
 import numpy as np
 
-__all__ = ["codes", "index", "record_type", "to_array_record", "to_record"]
+__all__ = ["array_record_type", "codes", "index", "record_type", "to_array_record", "to_record"]
 
 _THIS = sys.modules[__name__]
 
@@ -72,14 +72,15 @@ def record_type(cls: Any) -> Any:
 
 
 @functools.cache
-def _array_record_type(cls: Any) -> Any:
+def array_record_type(cls: Any) -> Any:
+    """The record-of-arrays type of a frozen dataclass (:func:`to_array_record`)."""
     names = tuple(f.name for f in dataclasses.fields(cls))
     return _register(f"{cls.__name__}Arrays", names)
 
 
 def to_array_record(cls: type, items: Any) -> Any:
     """A tuple of ``cls`` instances as one record of float64 arrays, one per field."""
-    arr_cls = _array_record_type(cls)
+    arr_cls = array_record_type(cls)
     return arr_cls(
         *(
             np.array([float(getattr(v, f.name)) for v in items], dtype=np.float64)

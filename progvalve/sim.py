@@ -57,7 +57,14 @@ from progvalve.jit import COMPILED, inlined_kernel, kernel, python_version
 from progvalve.metrics import compute_metrics
 from progvalve.modes import new_mode_state
 from progvalve.pid import pid_step
-from progvalve.records import codes, index, to_array_record, to_record
+from progvalve.records import (
+    array_record_type,
+    codes,
+    index,
+    record_type,
+    to_array_record,
+    to_record,
+)
 from progvalve.trajectory import Trajectory, TrajectoryTable, reference_at
 from progvalve.units import M3_S_PER_LPM
 from progvalve.valves import N_VALVES, ValveDeviation, apply_commands, hold_segments, true_flow
@@ -105,6 +112,12 @@ PHASE_CONTROL = 1.0
 PHASE_PLANT = 2.0
 CONTROLLER = codes(ControllerKind)
 """The controller kinds as integer codes (``CONTROLLER.pid``, ...)."""
+
+# the record types of every kernel argument exist from import on, so that numba's on-disk
+# cache, which names them, can be read in a fresh process before any record is built
+for _cls in (RunConfig, BoomParams, ARCSetup):
+    record_type(_cls)
+array_record_type(ValveDeviation)
 
 RUN_PAUSED = 0
 """The samples asked for are done; call again from the state."""
