@@ -19,8 +19,10 @@ cache. Directory: ``$PROGVALVE_CACHE_DIR`` if set, else ``$NUMBA_CACHE_DIR/progv
 ``<numba version>-<source hash>`` subdirectory.
 
 ``error_model="numpy"``: a division by zero gives inf/NaN, which the loop reports as a failed
-run naming the quantity that went non-finite (:mod:`progvalve.sim`); the Python version
-raises ZeroDivisionError instead, which the loop turns into the same failure.
+run naming the quantity that went non-finite (:mod:`progvalve.sim`). Uncompiled, the kernels
+mostly compute on numpy scalars (read from the state vectors), which give the same inf/NaN
+(the loop silences numpy's warnings); where a Python float raises instead (ZeroDivisionError,
+OverflowError), the loop reports the run failed at that sample, naming the exception.
 """
 
 from __future__ import annotations
