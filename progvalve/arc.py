@@ -53,7 +53,7 @@ from progvalve.boom import (
 )
 from progvalve.config import Gains, RunConfig
 from progvalve.flowmap import FlowMap, MapBank, flow, map_bank
-from progvalve.jit import kernel
+from progvalve.jit import inlined_kernel, kernel
 from progvalve.modes import (
     HOLD,
     HSRE,
@@ -437,7 +437,7 @@ def adapt_valve_gains(
     return eq3, eq4
 
 
-@kernel
+@inlined_kernel
 def arc_step(
     c: Any,
     b: Any,

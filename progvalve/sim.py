@@ -372,7 +372,7 @@ def hold_interval(
 # -- kernels: the sampled loop --------------------------------------------------------------
 
 
-@kernel
+@inlined_kernel
 def control_sample(
     cfg: Any,
     arc: Any,
@@ -414,7 +414,7 @@ def control_sample(
     return ok
 
 
-@kernel
+@inlined_kernel
 def log_sample(
     b: Any,
     log: FloatArray,
