@@ -25,7 +25,7 @@ from progvalve.arc import CTRL_OUT, CTRL_STATE, ControlOutput, Reference, new_co
 from progvalve.boom import BoomParams, arm_gravity_nm_, kinematics_
 from progvalve.config import RunConfig
 from progvalve.flowmap import FlowMap, MapBank, command_for_flow, map_bank
-from progvalve.jit import inlined_kernel, kernel
+from progvalve.jit import inlined_kernel
 from progvalve.modes import SE, SR
 from progvalve.records import to_record
 
