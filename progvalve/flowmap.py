@@ -231,13 +231,16 @@ def command_for_flow(m: MapBank, v: int, q_m3_s: float, dp_pa: float) -> float:
 
 
 @kernel
-def full_open_slope(m: MapBank, v: int, a: float) -> float:
-    """∂f_m/∂ΔP at 100 % command and ΔP = a ≥ 0 (the Newton step of :func:`full_open_dp`)."""
+def full_open_flow_slope(m: MapBank, v: int, a: float) -> tuple[float, float]:
+    """f_m(ΔP, 100 %) and ∂f_m/∂ΔP at ΔP = a ≥ 0 (the Newton step of :func:`full_open_dp`).
+
+    The flow is :func:`flow_between` on the curves at 100 % (equal to ``flow(m, v, a, 100)``).
+    """
     n_u = m.n_u[v]
     i, t = dp_segment(m, v, a)
     ka = curve_conductance(m, v, i, n_u - 2, 1.0)
     kb = curve_conductance(m, v, i + 1, n_u - 2, 1.0)
-    kk = lerp(ka, kb, t)
+    f = flow_between(m, v, ka, kb, t, a)
     inside = m.dp[v, 0] < a < m.dp[v, m.n_dp[v] - 1]
     dk = (kb - ka) / m.ddp[v, i] if inside else 0.0
     d = m.reg_d[v]
@@ -248,7 +251,7 @@ def full_open_slope(m: MapBank, v: int, a: float) -> float:
         r = a / d
         g = a * m.reg_c1[v] * (5.0 - r * r)
         dg = m.reg_c1[v] * (5.0 - 3.0 * r * r)
-    return dk * g + kk * dg
+    return f, dk * g + lerp(ka, kb, t) * dg
 
 
 @kernel
@@ -273,12 +276,11 @@ def full_open_dp(m: MapBank, v: int, q_m3_s: float, guess_pa: float = 0.0) -> fl
     if not lo < a < hi:
         a = 0.5 * (lo + hi)
     for _ in range(200):
-        f = flow(m, v, a, 100.0)
+        f, slope = full_open_flow_slope(m, v, a)
         if f >= q_m3_s:
             hi = a
         else:
             lo = a
-        slope = full_open_slope(m, v, a)
         a_new = a - (f - q_m3_s) / slope if slope > 0.0 else -1.0
         if not lo < a_new < hi:
             a_new = 0.5 * (lo + hi)
