@@ -56,7 +56,7 @@ from progvalve.config import RunConfig
 from progvalve.errors import ConfigError
 from progvalve.flowmap import FlowMap, load_default_flowmap
 from progvalve.sim import Engine, simulate
-from progvalve.valves import N_VALVES, ValveError
+from progvalve.valves import N_VALVES, ValveDeviation
 
 __all__ = [
     "SCHEDULER_ENV",
@@ -104,10 +104,9 @@ class Executor(Protocol):
 
 def _warm_worker() -> None:
     """Pool initializer: load the compiled core from its cache before the first run."""
-    from progvalve.fast import available, warm_up
+    from progvalve.sim import warm_up
 
-    if available():
-        warm_up()
+    warm_up()
 
 
 class LocalExecutor:
@@ -225,9 +224,7 @@ def _run_chunk(chunk: _Chunk) -> list[BatchRunResult]:
     if chunk.engine == "fast":
         engine = "fast"
     elif chunk.engine == "auto":
-        from progvalve.fast import available
-
-        engine = "fast" if available() else "reference"
+        engine = "compiled"
     out = []
     for i, cfg in enumerate(chunk.configs):
         r = simulate(cfg, valve_maps=chunk.valve_maps, boom=chunk.boom, engine=engine)
@@ -362,7 +359,7 @@ def monte_carlo_configs(
     out = []
     for k in range(n):
         valves = tuple(
-            ValveError(
+            ValveDeviation(
                 gain_error=float(gains[k, i]),
                 deadband_shift_pct=float(shifts[k, i]),
                 hysteresis_pct=v.hysteresis_pct,
