@@ -120,7 +120,7 @@ def simulate(
     progress: ProgressFn | None = None,
     cancel: CancelFn | None = None,
     progress_every_s: float = 0.5,
-    engine: Engine = "reference",
+    engine: Engine = "auto",
     controller_maps: tuple[FlowMap, ...] | None = None,
 ) -> SimResult:
     """Run one simulation of the boom under ARC, DRC or PID (SPEC §6-7).
@@ -142,8 +142,8 @@ def simulate(
         ``"reference"`` (this module's loop) or ``"fast"`` (the compiled core of
         :mod:`progvalve.fast`; needs numba, raises
         :class:`~progvalve.errors.EngineUnavailableError` without it). Both give the same
-        result; the fast engine calls the hooks at the same samples. ``"auto"`` picks fast
-        where it can.
+        result; the fast engine calls the hooks at the same samples. ``"auto"`` (the default)
+        picks fast where it can: everything but the options listed by ``_fast_unsupported``.
     controller_maps:
         The maps the controller believes, one per valve (e.g. calibrated maps), when they
         differ from the catalogue maps the true valves are built on (default: the same).
@@ -180,6 +180,13 @@ def _fast_unsupported(
     if controller_maps is not None and any(c is not m for c, m in zip(controller_maps, maps)):
         return ("controller_maps", "separate controller maps run on the reference engine only")
     return None
+
+
+def warm_up() -> float:
+    """Load the compiled core (from its on-disk cache, or compile it); returns wall s."""
+    from progvalve.fast import warm_up as fast_warm_up
+
+    return fast_warm_up()
 
 
 def _numba_available() -> bool:
