@@ -9,7 +9,7 @@ Backends
 --------
 :class:`LocalExecutor`
     A process pool on this machine (``spawn`` start method; ``workers`` processes, default
-    ``os.cpu_count()``). The default.
+    ``os.cpu_count()``), one task per process at a time. The default.
 :class:`DaskExecutor`
     The workers of a running Dask cluster, through ``dask.distributed.Client(address)``.
     The workers need progvalve (and numba for the fast engine) importable.
@@ -34,19 +34,29 @@ payload_range_kg=(0.0, 45.0)) -> list[RunConfig]``
     The issue's Monte Carlo: every valve's gain error uniform in ±15 % and dead-band shift
     uniform in ±5 %, the payload uniform in 0-45 kg, drawn from ``default_rng(seed)``.
 ``Executor``
-    The protocol: ``map(fn, items)`` yields ``fn(item)`` for every item in item order, and
-    ``close()`` releases the workers. ``fn`` and the items must pickle.
+    The protocol: ``submit(fn, item)`` returns a :class:`concurrent.futures.Future` of
+    ``fn(item)``, ``map(fn, items)`` yields ``fn(item)`` for every item in item order, and
+    ``close()`` releases the workers. ``fn`` and the items must pickle. On the local pool a
+    worker process that dies fails only its own task (:class:`WorkerCrashedError`).
 
 This module imports numpy and the standard library; Dask is imported only by
-:class:`DaskExecutor`.
+:class:`DaskExecutor`. The service (``server.jobs``) runs its runs, calibrations and tunings
+through the same executors.
 """
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import math
+import multiprocessing
 import os
+import threading
+from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
+from concurrent.futures import Future
 from dataclasses import dataclass, field, replace
+from multiprocessing.connection import Connection, wait
 from typing import Any, Literal, Protocol
 
 import numpy as np
@@ -64,6 +74,7 @@ __all__ = [
     "DaskExecutor",
     "Executor",
     "LocalExecutor",
+    "WorkerCrashedError",
     "make_executor",
     "monte_carlo_configs",
     "run_batch",
@@ -94,67 +105,269 @@ class BatchRunResult:
     series: dict[str, np.ndarray] | None = field(default=None, repr=False)
 
 
+class WorkerCrashedError(RuntimeError):
+    """The process running a task died (killed, out of memory); only that task fails."""
+
+
 class Executor(Protocol):
-    """Where a batch runs: ``map`` yields ``fn(item)`` per item in item order."""
+    """Where work runs: ``submit`` one task, ``map`` many, ``close`` to release the workers.
+
+    ``submit(fn, item)`` returns a :class:`concurrent.futures.Future` of ``fn(item)``;
+    ``map`` yields ``fn(item)`` for every item in item order. ``fn`` and the items must
+    pickle (``fn`` at module level).
+    """
+
+    @property
+    def workers(self) -> int:
+        """How many tasks run at once."""
+        ...
+
+    def submit(self, fn: Callable[[Any], Any], item: Any) -> Future[Any]: ...
 
     def map(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> Iterator[Any]: ...
 
     def close(self) -> None: ...
 
 
+def _map_with(ex: Executor, fn: Callable[[Any], Any], items: Sequence[Any]) -> Iterator[Any]:
+    futures = [ex.submit(fn, item) for item in items]
+    try:
+        for f in futures:
+            yield f.result()
+    finally:
+        for f in futures:
+            f.cancel()
+
+
 def _warm_worker() -> None:
-    """Pool initializer: load the compiled core from its cache before the first run."""
+    """Default start-up of a worker: load the compiled core before the first task."""
     from progvalve.fast import available, warm_up
 
     if available():
         warm_up()
 
 
+def _worker_main(
+    conn: Connection, initializer: Callable[[], None] | None, env: dict[str, str]
+) -> None:
+    """A worker process: set its environment, start up, then run tasks until told to stop."""
+    os.environ.update(env)
+    if initializer is not None:
+        initializer()
+    conn.send(("ready", os.getpid()))
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):  # the parent is gone
+            return
+        if msg is None:
+            return
+        task_id, fn, item = msg
+        try:
+            reply: tuple[int, bool, Any] = (task_id, True, fn(item))
+        except BaseException as exc:
+            reply = (task_id, False, exc)
+        try:
+            conn.send(reply)
+        except (EOFError, OSError):
+            return
+        except Exception as exc:  # the result or the exception does not pickle
+            conn.send((task_id, False, RuntimeError(f"result does not pickle: {exc!r}")))
+
+
+@dataclass
+class _Proc:
+    process: Any
+    conn: Connection
+    ready: bool = False
+    task: tuple[int, Future[Any]] | None = None
+
+
 class LocalExecutor:
     """A pool of ``workers`` processes on this machine (default ``os.cpu_count()``).
 
-    Processes are started with ``spawn`` (no state inherited from the caller) and load the
-    compiled core once when they start.
+    Processes are started with ``spawn`` (no state inherited from the caller), get ``env``
+    added to their environment, and run ``initializer`` once before their first task (default:
+    load the compiled core). Each task goes to one idle process; a process that dies (e.g.
+    ``kill -9``) fails only the task it was running, with :class:`WorkerCrashedError`, and is
+    replaced. Workers exit by themselves when this process dies (their pipe closes).
     """
 
-    def __init__(self, workers: int | None = None) -> None:
+    def __init__(
+        self,
+        workers: int | None = None,
+        *,
+        initializer: Callable[[], None] | None = _warm_worker,
+        env: Mapping[str, str] | None = None,
+    ) -> None:
         n = (os.cpu_count() or 1) if workers is None else workers
         if not (isinstance(n, int) and n >= 1):
             raise ConfigError("workers", f"must be an integer >= 1, got {workers!r}")
         self.workers = n
-        self._pool: Any = None
+        self._initializer = initializer
+        self._env = dict(env or {})
+        self._ctx = multiprocessing.get_context("spawn")
+        self._lock = threading.Lock()
+        self._pending: deque[tuple[int, Future[Any], Callable[[Any], Any], Any]] = deque()
+        self._procs: list[_Proc] = []
+        self._ids = itertools.count()
+        self._thread: threading.Thread | None = None
+        self._wake_r, self._wake_w = self._ctx.Pipe(duplex=False)
+        self._closed = False
 
-    def _ensure(self) -> Any:
-        if self._pool is None:
-            import multiprocessing
-            from concurrent.futures import ProcessPoolExecutor
+    # -------------------------------------------------------------------- public
 
-            self._pool = ProcessPoolExecutor(
-                self.workers,
-                mp_context=multiprocessing.get_context("spawn"),
-                initializer=_warm_worker,
-            )
-        return self._pool
+    def start(self) -> None:
+        """Start the worker processes now (else at the first task)."""
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("the executor is closed")
+            if self._thread is None:
+                for _ in range(self.workers):
+                    self._procs.append(self._spawn())
+                self._thread = threading.Thread(
+                    target=self._loop, name="progvalve-pool", daemon=True
+                )
+                self._thread.start()
+
+    def submit(self, fn: Callable[[Any], Any], item: Any) -> Future[Any]:
+        self.start()
+        future: Future[Any] = Future()
+        with self._lock:
+            self._pending.append((next(self._ids), future, fn, item))
+        self._wake()
+        return future
 
     def map(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> Iterator[Any]:
-        futures = [self._ensure().submit(fn, item) for item in items]
-        try:
-            for f in futures:
-                yield f.result()
-        finally:
-            for f in futures:
-                f.cancel()
+        return _map_with(self, fn, items)
+
+    def pids(self) -> list[int]:
+        """Process ids of the live workers."""
+        with self._lock:
+            return sorted(int(p.process.pid) for p in self._procs if p.process.pid is not None)
 
     def close(self) -> None:
-        if self._pool is not None:
-            self._pool.shutdown(wait=True, cancel_futures=True)
-            self._pool = None
+        """Stop the workers (a running task is abandoned) and cancel the tasks not started."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            thread = self._thread
+        self._wake()
+        if thread is not None:
+            thread.join(timeout=30.0)
+        with self._lock:
+            procs, self._procs = self._procs, []
+            pending, self._pending = list(self._pending), deque()
+        for p in procs:
+            with contextlib.suppress(OSError, ValueError):
+                p.conn.send(None)
+        for p in procs:
+            p.process.join(timeout=5.0)
+            if p.process.is_alive():
+                p.process.kill()
+                p.process.join(timeout=5.0)
+            p.conn.close()
+            if p.task is not None and not p.task[1].done():
+                p.task[1].set_exception(WorkerCrashedError("the executor was closed"))
+        for _, future, _, _ in pending:
+            future.cancel()
+        self._wake_r.close()
+        self._wake_w.close()
 
     def __enter__(self) -> LocalExecutor:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    # -------------------------------------------------------------------- internals
+
+    def _wake(self) -> None:
+        with contextlib.suppress(OSError, ValueError):
+            self._wake_w.send_bytes(b"")
+
+    def _spawn(self) -> _Proc:
+        parent, child = self._ctx.Pipe()
+        process = self._ctx.Process(
+            target=_worker_main,
+            args=(child, self._initializer, self._env),
+            name="progvalve-worker",
+            daemon=True,
+        )
+        process.start()
+        child.close()
+        return _Proc(process, parent)
+
+    def _loop(self) -> None:
+        while True:
+            with self._lock:
+                if self._closed:
+                    return
+                self._dispatch()
+                procs = list(self._procs)
+            waitables: list[Any] = [self._wake_r]
+            for p in procs:
+                waitables += [p.conn, p.process.sentinel]
+            ready = wait(waitables)
+            if self._wake_r in ready:
+                with contextlib.suppress(EOFError, OSError):
+                    while self._wake_r.poll():
+                        self._wake_r.recv_bytes()
+            for p in procs:
+                if p.conn in ready or p.process.sentinel in ready:
+                    self._serve(p)
+
+    def _dispatch(self) -> None:
+        """Give pending tasks to idle ready workers (holding the lock)."""
+        for p in self._procs:
+            if not self._pending:
+                return
+            if not p.ready or p.task is not None:
+                continue
+            while self._pending:
+                task_id, future, fn, item = self._pending.popleft()
+                if not future.set_running_or_notify_cancel():
+                    continue  # cancelled while pending
+                try:
+                    p.conn.send((task_id, fn, item))
+                except Exception as exc:  # the task does not pickle, or the worker is gone
+                    future.set_exception(exc)
+                    continue
+                p.task = (task_id, future)
+                break
+
+    def _serve(self, p: _Proc) -> None:
+        """Read what a worker sent, or replace it when it died."""
+        try:
+            while p.conn.poll():
+                msg = p.conn.recv()
+                if msg[0] == "ready":
+                    p.ready = True
+                    continue
+                task_id, ok, value = msg
+                task, p.task = p.task, None
+                if task is not None and task[0] == task_id:
+                    if ok:
+                        task[1].set_result(value)
+                    else:
+                        task[1].set_exception(value)
+            if p.process.is_alive():
+                return
+        except (EOFError, OSError):
+            pass
+        p.process.join(timeout=5.0)
+        code = p.process.exitcode
+        with self._lock:
+            if p in self._procs:
+                self._procs.remove(p)
+            if not self._closed:
+                self._procs.append(self._spawn())
+        p.conn.close()
+        if p.task is not None and not p.task[1].done():
+            p.task[1].set_exception(
+                WorkerCrashedError(f"worker process {p.process.pid} died (exit code {code})")
+            )
 
 
 class DaskExecutor:
@@ -178,16 +391,47 @@ class DaskExecutor:
         client_cls: Any = Client
         self._own = not isinstance(address, client_cls)
         self.client: Any = client_cls(address) if self._own else address
+        self._live: dict[int, Any] = {}
+        """Dask futures of unfinished tasks (a released future would cancel its task)."""
+        self._lock = threading.Lock()
+
+    @property
+    def workers(self) -> int:
+        """Number of workers of the cluster (threads count as workers)."""
+        try:
+            info = self.client.scheduler_info()
+            return max(1, sum(int(w.get("nthreads", 1)) for w in info["workers"].values()))
+        except Exception:
+            return 1
+
+    def submit(self, fn: Callable[[Any], Any], item: Any) -> Future[Any]:
+        out: Future[Any] = Future()
+        out.set_running_or_notify_cancel()
+        remote = self.client.submit(fn, item, pure=False)
+        key = id(remote)
+        with self._lock:
+            self._live[key] = remote
+
+        def done(f: Any) -> None:
+            with self._lock:
+                self._live.pop(key, None)
+            try:
+                out.set_result(f.result())
+            except BaseException as exc:
+                out.set_exception(exc)
+
+        remote.add_done_callback(done)
+        return out
 
     def map(self, fn: Callable[[Any], Any], items: Sequence[Any]) -> Iterator[Any]:
-        futures = self.client.map(fn, list(items), pure=False)
-        try:
-            for f in futures:
-                yield f.result()
-        finally:
-            self.client.cancel(futures)
+        return _map_with(self, fn, items)
 
     def close(self) -> None:
+        with self._lock:
+            live, self._live = list(self._live.values()), {}
+        if live:
+            with contextlib.suppress(Exception):
+                self.client.cancel(live)
         if self._own:
             self.client.close()
 
@@ -198,12 +442,22 @@ class DaskExecutor:
         self.close()
 
 
-def make_executor(scheduler: str | None = None, workers: int | None = None) -> Executor:
-    """The Dask backend if a scheduler address is given (argument or env), else the pool."""
+def make_executor(
+    scheduler: str | None = None,
+    workers: int | None = None,
+    *,
+    initializer: Callable[[], None] | None = _warm_worker,
+    env: Mapping[str, str] | None = None,
+) -> Executor:
+    """The Dask backend if a scheduler address is given (argument or env), else the pool.
+
+    ``initializer`` and ``env`` apply to the local pool's processes; a Dask cluster's workers
+    are set up by whoever runs the cluster.
+    """
     address = scheduler or os.environ.get(SCHEDULER_ENV) or None
     if address:
         return DaskExecutor(address)
-    return LocalExecutor(workers)
+    return LocalExecutor(workers, initializer=initializer, env=env)
 
 
 @dataclass(frozen=True)
@@ -302,7 +556,7 @@ def run_batch(
         return []
     own = executor is None
     ex = make_executor(scheduler, workers) if executor is None else executor
-    n_workers = getattr(ex, "workers", None) or os.cpu_count() or 1
+    n_workers = ex.workers
     size = chunk_size or max(1, math.ceil(len(cfgs) / (8 * n_workers)))
     chunks = [
         _Chunk(

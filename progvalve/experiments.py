@@ -11,8 +11,9 @@ from __future__ import annotations
 import itertools
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar
 
+from progvalve.batch import make_executor
 from progvalve.config import ControllerKind, PIDGains, RunConfig
 from progvalve.flowmap import FlowMap
 from progvalve.sim import SimResult, simulate
@@ -39,6 +40,22 @@ def fig3_config(controller: ControllerKind, payload_kg: float, **changes: Any) -
         valves=fig3_valves(),
         **changes,
     )
+
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+
+def _run_all(fn: Callable[[T], R], jobs: list[T], workers: int) -> list[R]:
+    """``fn`` of every job, in order: here, or on a :mod:`progvalve.batch` executor of
+    ``workers`` processes (a Dask cluster when ``PROGVALVE_DASK_SCHEDULER`` names one)."""
+    if workers <= 1:
+        return [fn(j) for j in jobs]
+    ex = make_executor(workers=workers)
+    try:
+        return list(ex.map(fn, jobs))
+    finally:
+        ex.close()
 
 
 @dataclass
@@ -75,13 +92,7 @@ def run_fig3(
     if on_run is not None:
         for label, *_ in cases:
             on_run(label)
-    if workers > 1:
-        from concurrent.futures import ProcessPoolExecutor
-
-        with ProcessPoolExecutor(workers) as ex:
-            results = list(ex.map(_fig3_case, jobs))
-    else:
-        results = [_fig3_case(j) for j in jobs]
+    results = _run_all(_fig3_case, jobs, workers)
     return [Fig3Run(label, c, m, modes, res) for (label, c, m, modes), res in zip(cases, results)]
 
 
@@ -123,12 +134,6 @@ def tune_pid(
         for kp, ki, kd in itertools.product(kp_grid, ki_grid, kd_grid)
     ]
     jobs = [(g, payload_kg, flowmap) for g in grid]
-    if workers > 1:
-        from concurrent.futures import ProcessPoolExecutor
-
-        with ProcessPoolExecutor(workers) as ex:
-            costs = list(ex.map(_pid_case, jobs))
-    else:
-        costs = [_pid_case(j) for j in jobs]
+    costs = _run_all(_pid_case, jobs, workers)
     tried = sorted(zip(grid, costs), key=lambda gv: gv[1])
     return tried

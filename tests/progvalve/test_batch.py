@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import signal
+import time
 from collections.abc import Iterator
+from concurrent.futures import Future
 from typing import Any
 
 import numpy as np
@@ -13,6 +17,7 @@ from progvalve.batch import (
     SCHEDULER_ENV,
     DaskExecutor,
     LocalExecutor,
+    WorkerCrashedError,
     make_executor,
     monte_carlo_configs,
     run_batch,
@@ -42,7 +47,14 @@ def test_monte_carlo_configs_ranges_and_determinism() -> None:
 
 
 class _InProcess:
-    """A trivial executor: the protocol needs nothing more than map and close."""
+    """A trivial executor: tasks run in the caller, at submit."""
+
+    workers = 1
+
+    def submit(self, fn: Any, item: Any) -> Future[Any]:
+        f: Future[Any] = Future()
+        f.set_result(fn(item))
+        return f
 
     def map(self, fn: Any, items: Any) -> Iterator[Any]:
         return (fn(item) for item in items)
@@ -119,3 +131,24 @@ def test_dask_equals_local_pool(dask_cluster: Any, monkeypatch: pytest.MonkeyPat
         assert a.metrics == b.metrics
         assert {k: b.metrics[k] for k in KEYS} == {k: a.metrics[k] for k in KEYS}
     assert remote[0].series is not None and remote[0].series["t_s"].size == 41
+
+
+def _die_or_echo(item: str) -> str:
+    """A task for the crash test: ``die`` ends its worker process as ``kill -9`` would."""
+    if item == "die":
+        os.kill(os.getpid(), signal.SIGKILL)
+    if item == "slow":
+        time.sleep(0.5)
+    return item
+
+
+def test_a_killed_worker_fails_only_its_own_task() -> None:
+    with LocalExecutor(2, initializer=None) as ex:
+        slow = ex.submit(_die_or_echo, "slow")
+        dead = ex.submit(_die_or_echo, "die")
+        with pytest.raises(WorkerCrashedError, match="died"):
+            dead.result(timeout=60)
+        assert slow.result(timeout=60) == "slow"
+        assert [ex.submit(_die_or_echo, s).result(timeout=60) for s in "ab"] == ["a", "b"]
+        assert list(ex.map(_die_or_echo, ["x", "y", "z"])) == ["x", "y", "z"]
+        assert len(ex.pids()) == 2
