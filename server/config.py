@@ -15,6 +15,9 @@ variable                       meaning
 ``PROGVALVE_MAX_BATCH_RUNS``   largest batch (default 1000, at most 10000)
 ``PROGVALVE_SCENE``            start the viser 3D scene, served at ``/viser/`` (default true)
 ``PROGVALVE_SCENE_PORT``       local port of the viser server on 127.0.0.1 (default 0: free)
+``PROGVALVE_DASK_SCHEDULER``   Dask scheduler address for all work (unset: local spawn pool)
+``PROGVALVE_MAX_ATTEMPTS``     most starts of a run interrupted by a crash (default 3)
+``PROGVALVE_CACHE_DIR``        compiled-kernel cache (default ``<data_dir>/kernel-cache``)
 =============================  ===============================================================
 """
 
@@ -26,6 +29,7 @@ from pydantic import Field, SecretStr
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 DATABASE_FILE = "progvalve.sqlite3"
+CACHE_DIR = "kernel-cache"
 MAX_BATCH_RUNS = 10_000
 """Hard ceiling of the ``max_batch_runs`` setting."""
 
@@ -96,6 +100,28 @@ class Settings(BaseSettings):
         le=65535,
         description="Port of the viser server, bound to 127.0.0.1 only (0 = a free port).",
     )
+
+    dask_scheduler: str | None = Field(
+        default=None,
+        description="Address of a Dask scheduler (e.g. tcp://10.0.0.5:8786): runs, "
+        "calibrations and tunings go to its workers. Unset: the local spawn pool.",
+    )
+    max_attempts: int = Field(
+        default=3,
+        ge=1,
+        le=100,
+        description="Most times a run is started: a run left running by a crash of the "
+        "service is queued again at the next start until it has been started this often.",
+    )
+    cache_dir: Path | None = Field(
+        default=None,
+        description="Cache of the compiled kernels of the workers; default under data_dir.",
+    )
+
+    @property
+    def resolved_cache_dir(self) -> Path:
+        """The kernel cache directory, defaulting to ``<data_dir>/kernel-cache``."""
+        return (self.cache_dir or self.data_dir / CACHE_DIR).resolve()
 
     @property
     def cors_origin_list(self) -> list[str]:

@@ -76,6 +76,35 @@ MIGRATIONS: tuple[str, ...] = (
     CREATE INDEX runs_flowmap ON runs(flowmap_id, status);
     CREATE INDEX flowmaps_sha256 ON flowmaps(sha256);
     """,
+    # 3: calibrations and tunings join the store (older releases created these two tables
+    # outside the migrations, with these columns: kept as they are); runs record how often
+    # they were started, a note on their history and their final live values
+    """
+    CREATE TABLE IF NOT EXISTS calibrations (
+        id TEXT PRIMARY KEY,
+        status TEXT NOT NULL,            -- queued, running, done, failed
+        request_json TEXT NOT NULL,      -- run ids, catalogue map id/sha256, max current
+        result_json TEXT,
+        error TEXT,
+        created_at TEXT NOT NULL,
+        finished_at TEXT
+    );
+    CREATE TABLE IF NOT EXISTS tunings (
+        id TEXT PRIMARY KEY,
+        status TEXT NOT NULL,            -- queued, running, done, failed, cancelled
+        request_json TEXT NOT NULL,
+        progress_json TEXT NOT NULL,
+        result_json TEXT,
+        error TEXT,
+        created_at TEXT NOT NULL,
+        finished_at TEXT
+    );
+    CREATE INDEX IF NOT EXISTS calibrations_status ON calibrations(status);
+    CREATE INDEX IF NOT EXISTS tunings_status ON tunings(status);
+    ALTER TABLE runs ADD COLUMN attempts INTEGER NOT NULL DEFAULT 0;
+    ALTER TABLE runs ADD COLUMN note TEXT;
+    ALTER TABLE runs ADD COLUMN final_json TEXT  -- {fraction, row}: the last live values
+    """,
 )
 """Migration ``i`` (0-based) brings the schema from version ``i`` to ``i + 1``."""
 

@@ -1,21 +1,26 @@
-"""Background execution of runs: a fair queue in front of a spawn process pool.
+"""Background execution of runs: a fair queue in front of a :mod:`progvalve.batch` executor.
 
 Runs move queued → running → done, failed or cancelled. The runner keeps at most ``workers``
-jobs in the :class:`~concurrent.futures.ProcessPoolExecutor` (``spawn`` context) and holds the
-rest itself in :class:`FairQueue`, one lane per batch plus one for single runs, served round
-robin, so a large sweep does not starve a single run or another batch.
+runs on the executor (the local spawn pool, or a Dask cluster when a scheduler is set) and
+holds the rest itself in :class:`FairQueue`, one lane per batch plus one for single runs,
+served round robin, so a large sweep does not starve a single run or another batch.
+Calibrations and tunings are submitted to the same executor (:meth:`JobRunner.submit_task`);
+nothing CPU-bound runs in the API process.
 
-Progress and cancellation cross the process boundary through a ``multiprocessing.Manager``:
-workers put ``(run_id, fraction, row)`` on a queue that a listener thread drains into the live
-state and the :class:`EventHub`; :meth:`JobRunner.cancel` sets a flag in a managed dict that
-the worker polls. A worker that dies (``BrokenProcessPool``) fails the runs it had and the pool
-is recreated for the next run. A result that cannot be stored (full disk, unserialisable
-metrics) fails its run with the reason instead of leaving it ``running``. Workers and the
-manager exit by themselves when the service process dies (:mod:`server.orphans`).
+Progress and cancellation cross the process boundary through each job's link
+(:mod:`server.channel`): the worker sends ``(fraction, row)`` messages that go into the live
+state and the :class:`EventHub`, and :meth:`JobRunner.cancel` sends the job a stop message. A
+run's last live values also come back with its result and are published as a last
+``progress`` event before ``end``, so a run of a few milliseconds streams correctly. A worker
+process that dies fails only the run it was running. A result that cannot be stored (full
+disk, unserialisable metrics) fails its run with the reason instead of leaving it ``running``.
+Workers exit by themselves when the service process dies.
 
-At start the runner re-queues the store's queued runs and marks runs left ``running`` by a
-previous process failed with the error ``"interrupted"``; at stop it does the same to its own
-running runs (their workers are told to stop), while queued runs stay queued for next time.
+At start the runner re-queues the store's queued runs, and runs left ``running`` by a process
+that died are queued again while they have been started fewer than ``max_attempts`` times
+(their ``note`` says so; past the limit they fail ``"interrupted"``). Runs are deterministic
+from their stored config and seed, so a re-run gives the same result. At stop the runner
+tells its running runs to stop and puts them back in the queue.
 """
 
 from __future__ import annotations
@@ -25,19 +30,18 @@ import contextlib
 import functools
 import logging
 import math
-import multiprocessing
 import threading
 import time
 from collections import OrderedDict, deque
 from collections.abc import Callable, Mapping
-from concurrent.futures import CancelledError, Future, ProcessPoolExecutor
-from concurrent.futures.process import BrokenProcessPool
+from concurrent.futures import CancelledError, Future
 from dataclasses import dataclass, field
-from multiprocessing.managers import SyncManager
 from typing import Any
 
 import progvalve
-from server import orphans, worker
+from progvalve.batch import Executor, LocalExecutor, WorkerCrashedError, make_executor
+from server import worker
+from server.channel import JobLink, LinkHub
 from server.exceptions import NotFoundError
 from server.jsonsafe import finite
 from server.storage import (
@@ -47,6 +51,7 @@ from server.storage import (
     RunRecord,
     RunStatus,
     SeriesBlob,
+    utc_now,
 )
 
 log = logging.getLogger("progvalve.server.jobs")
@@ -189,9 +194,10 @@ class LiveProgress:
 @dataclass
 class _InFlight:
     run_id: str
-    future: Future[worker.JobResult] | None = None
+    future: Future[Any] | None = None
     live: LiveProgress | None = None
     db_written_at: float = 0.0
+    finished: bool = False
 
 
 def progress_event(run_id: str, fraction: float, row: Mapping[str, float]) -> dict[str, Any]:
@@ -221,8 +227,13 @@ def progress_event(run_id: str, fraction: float, row: Mapping[str, float]) -> di
     }
 
 
+FINISHED_LIVE_KEPT = 1000
+"""How many finished runs keep their last live values in memory (for late live streams)."""
+
+
 class JobRunner:
-    """Runs queued runs in a process pool, fairly, with progress and cancellation.
+    """Runs queued runs on a :mod:`progvalve.batch` executor, fairly, with progress and
+    cancellation; calibrations and tunings go to the same executor (:meth:`submit_task`).
 
     Parameters
     ----------
@@ -231,15 +242,22 @@ class JobRunner:
     hub:
         Where live events go.
     workers:
-        Number of worker processes (concurrent runs).
+        Number of worker processes of the local pool (concurrent runs).
     progress_interval_s:
         Wall-clock interval of progress messages from a worker, s.
     flowmap_source:
         ``flowmap_id -> (csv bytes, name, max_current_ma)`` of a job's catalogue map.
     target:
-        The job function (a module-level function the spawned workers can import).
+        The job function (a module-level function the workers can import).
     prestart:
         Start the worker processes at once instead of at the first run.
+    scheduler:
+        Address of a Dask scheduler; None = the local spawn pool.
+    cache_dir:
+        Directory of the compiled kernels' cache, given to the local pool's workers.
+    max_attempts:
+        Most times a run is started: a run interrupted by a crash of the service is queued
+        again at the next start until it has been started this often.
     """
 
     def __init__(
@@ -252,6 +270,9 @@ class JobRunner:
         flowmap_source: Callable[[str], tuple[bytes, str, float | None]],
         target: JobTarget = worker.run_job,
         prestart: bool = False,
+        scheduler: str | None = None,
+        cache_dir: str | None = None,
+        max_attempts: int = 3,
     ) -> None:
         self._repo = repo
         self._hub = hub
@@ -260,30 +281,38 @@ class JobRunner:
         self._flowmap_source = flowmap_source
         self._target = target
         self._prestart = prestart
-        self._ctx = multiprocessing.get_context("spawn")
+        self._scheduler = scheduler
+        self._env = {"PROGVALVE_CACHE_DIR": cache_dir} if cache_dir else {}
+        self._max_attempts = max_attempts
         self._cond = threading.Condition()
         self._queue = FairQueue()
         self._inflight: dict[str, _InFlight] = {}
-        self._pool: ProcessPoolExecutor | None = None
-        self._pool_broken = False
-        self._manager: Any = None
-        self._progress_q: Any = None
-        self._cancel_flags: Any = None
+        self._finished_live: OrderedDict[str, LiveProgress] = OrderedDict()
+        self._executor: Executor | None = None
+        self._links: LinkHub | None = None
+        self._progress_handlers: dict[str, Callable[[Any], None]] = {}
         self._stopping = False
         self._threads: list[threading.Thread] = []
-        self._listener: threading.Thread | None = None
         self._cancel_requested: set[str] = set()
-        self._pool_lock = threading.Lock()
-        """Guards the pool and the manager; held while they start (seconds), so never while
-        holding ``_cond``, which the request handlers take."""
+        self._exec_lock = threading.Lock()
+        """Guards the executor; held while it starts (seconds), so never while holding
+        ``_cond``, which the request handlers take."""
 
     # -------------------------------------------------------------------- lifecycle
 
     def start(self) -> None:
         """Recover the store's runs and start dispatching."""
-        interrupted = self._repo.fail_running(INTERRUPTED)
-        if interrupted:
-            log.warning("marked %d interrupted run(s) failed: %s", len(interrupted), interrupted)
+        self._links = LinkHub(self._on_progress)
+        requeued, failed = self._repo.recover_interrupted(self._max_attempts)
+        if requeued:
+            log.warning("queued %d interrupted run(s) again: %s", len(requeued), requeued)
+        if failed:
+            log.warning(
+                "marked %d interrupted run(s) failed after %d attempts: %s",
+                len(failed),
+                self._max_attempts,
+                failed,
+            )
         queued = self._repo.queued_runs()
         with self._cond:
             for run in queued:
@@ -297,7 +326,8 @@ class JobRunner:
             self._threads.append(t)
 
     def stop(self) -> None:
-        """Stop dispatching; running runs end failed "interrupted", queued ones stay queued."""
+        """Stop dispatching; running runs are told to stop and go back to the queue (with a
+        note), queued ones stay queued for next time."""
         with self._cond:
             if self._stopping:
                 return
@@ -306,63 +336,41 @@ class JobRunner:
             self._cond.notify_all()
         for t in self._threads:
             t.join(timeout=10.0)
-        with self._pool_lock:  # no pool or manager starts from here on
-            pool, self._pool = self._pool, None
-            manager, self._manager = self._manager, None
+        with self._exec_lock:  # no executor starts from here on
+            executor, self._executor = self._executor, None
         if running:
-            if self._cancel_flags is not None:
-                with contextlib.suppress(OSError, EOFError):  # the manager may be gone
-                    for rid in running:
-                        self._cancel_flags[rid] = True
-            self._repo.fail_running(INTERRUPTED, running)
-            for rid in running:
-                self._publish_end(rid)
-        if pool is not None:
-            pool.shutdown(wait=True, cancel_futures=True)
-        if self._progress_q is not None:
-            with contextlib.suppress(OSError, EOFError):
-                self._progress_q.put(None)
-        if self._listener is not None:
-            self._listener.join(timeout=5.0)
-        if manager is not None:
-            manager.shutdown()
+            if self._links is not None:
+                for rid in running:
+                    self._links.cancel(rid)
+            note = f"the service stopped at {utc_now()} during this run; queued again"
+            for rid in self._repo.requeue_running(running, note):
+                self._hub.publish(
+                    rid, RunEvent("status", {"id": rid, "status": "queued", "progress": 0.0})
+                )
+        if executor is not None:
+            executor.close()
+        if self._links is not None:
+            self._links.close()
 
-    def _ensure_pool(self) -> ProcessPoolExecutor:
-        """The live pool, created (with the manager) on first use or after a crash."""
-        with self._pool_lock:
+    def _ensure_executor(self) -> Executor:
+        """The executor, created on first use."""
+        with self._exec_lock:
             if self._stopping:
                 raise RuntimeError("the job runner is stopping")
-            if self._manager is None:
-                manager = SyncManager(ctx=self._ctx)
-                manager.start(initializer=orphans.watch_parent)  # ends if this process dies
-                self._manager = manager
-                self._progress_q = self._manager.Queue()
-                self._cancel_flags = self._manager.dict()
-                self._listener = threading.Thread(
-                    target=self._listen,
-                    args=(self._progress_q,),
-                    name="progvalve-progress",
-                    daemon=True,
-                )
-                self._listener.start()
-            if self._pool is not None and self._pool_broken:
-                log.warning("worker pool broken; starting a new one")
-                self._pool.shutdown(wait=False, cancel_futures=True)
-                self._pool = None
-            if self._pool is None:
-                self._pool = ProcessPoolExecutor(
-                    max_workers=self._workers,
-                    mp_context=self._ctx,
+            if self._executor is None:
+                self._executor = make_executor(
+                    self._scheduler,
+                    self._workers,
                     initializer=worker.init_worker,
+                    env=self._env,
                 )
-                self._pool_broken = False
-            return self._pool
+            return self._executor
 
     def _warm(self) -> None:
         try:
-            pool = self._ensure_pool()
-            for _ in range(self._workers):
-                pool.submit(worker.ping)
+            ex = self._ensure_executor()
+            if isinstance(ex, LocalExecutor):
+                ex.start()  # the workers load the compiled kernels as they start
         except Exception:  # warming is an optimisation only
             log.exception("could not start the worker processes")
 
@@ -382,15 +390,14 @@ class JobRunner:
             inflight = not was_queued and run_id in self._inflight
             if inflight:
                 self._cancel_requested.add(run_id)
-            flags = self._cancel_flags
         if was_queued:  # out of the queue: nothing else touches it, store outside the lock
             outcome = RunOutcome("cancelled", None, "cancelled before start", None)
             stored = self._repo.finish_run(run_id, outcome, only_if="queued")
             if stored:
                 self._publish_end(run_id)
             return stored
-        if inflight and flags is not None:
-            flags[run_id] = True
+        if inflight and self._links is not None:
+            self._links.cancel(run_id)
         return inflight
 
     def queued_count(self) -> int:
@@ -399,17 +406,42 @@ class JobRunner:
             return len(self._queue)
 
     def worker_pids(self) -> list[int]:
-        """Process ids of the live pool's workers (empty before the pool starts)."""
-        with self._pool_lock:
-            pool = self._pool
-        processes = getattr(pool, "_processes", None) or {}
-        return sorted(int(pid) for pid in processes)
+        """Process ids of the local pool's workers (empty before it starts, or on Dask)."""
+        with self._exec_lock:
+            ex = self._executor
+        return ex.pids() if isinstance(ex, LocalExecutor) else []
 
     def live(self, run_id: str) -> LiveProgress | None:
-        """Latest progress of a running run, or None."""
+        """Latest progress of a running run, or the last one of a run finished lately."""
         with self._cond:
             job = self._inflight.get(run_id)
-            return None if job is None else job.live
+            if job is not None:
+                return job.live
+            return self._finished_live.get(run_id)
+
+    def submit_task(self, fn: Callable[[Any], Any], spec: Any) -> Future[Any]:
+        """Run ``fn(spec)`` on the executor (calibrations and tunings)."""
+        return self._ensure_executor().submit(fn, spec)
+
+    def link(self, job_id: str, on_progress: Callable[[Any], None] | None = None) -> JobLink:
+        """A link for a job that is not a run; ``on_progress(payload)`` gets its progress."""
+        assert self._links is not None, "the runner is not started"
+        if on_progress is not None:
+            with self._cond:
+                self._progress_handlers[job_id] = on_progress
+        return self._links.link(job_id)
+
+    def cancel_job(self, job_id: str) -> None:
+        """Ask a job started with :meth:`link` to stop."""
+        if self._links is not None:
+            self._links.cancel(job_id)
+
+    def forget_job(self, job_id: str) -> None:
+        """A job started with :meth:`link` has finished."""
+        with self._cond:
+            self._progress_handlers.pop(job_id, None)
+        if self._links is not None:
+            self._links.forget(job_id)
 
     # -------------------------------------------------------------------- internals
 
@@ -452,11 +484,8 @@ class JobRunner:
             None if fm_id is None else self._flowmap_source(fm_id)
             for fm_id in run.config.get("valve_flowmap_ids") or ()
         )
-        pool = self._ensure_pool()
-        with self._cond:
-            cancel_now = run_id in self._cancel_requested
-        if cancel_now:
-            self._cancel_flags[run_id] = True
+        ex = self._ensure_executor()
+        assert self._links is not None
         spec = worker.JobSpec(
             run_id=run_id,
             config=run.config,
@@ -464,15 +493,10 @@ class JobRunner:
             flowmap_name=name,
             max_current_ma=max_ma,
             progress_interval_s=self._interval,
-            progress_queue=self._progress_q,
-            cancel_flags=self._cancel_flags,
+            link=self._links.link(run_id),
             valve_flowmaps=valve_maps or None,
         )
-        try:
-            future = pool.submit(self._target, spec)
-        except BrokenProcessPool:
-            self._pool_broken = True
-            future = self._ensure_pool().submit(self._target, spec)
+        future = ex.submit(self._target, spec)
         with self._cond:
             job = self._inflight.get(run_id)
             if job is not None:
@@ -482,19 +506,23 @@ class JobRunner:
     def _on_done(self, run_id: str, future: Future[worker.JobResult]) -> None:
         try:
             result = future.result()
-        except BrokenProcessPool as exc:
-            self._pool_broken = True  # the next _ensure_pool replaces it
-            result = worker.JobResult("failed", None, f"worker process crashed: {exc}", 0.0)
         except CancelledError:
             result = worker.JobResult("failed", None, INTERRUPTED, 0.0)
         except Exception as exc:
-            result = worker.JobResult("failed", None, f"worker error: {exc!r}", 0.0)
+            if isinstance(exc, WorkerCrashedError) or type(exc).__name__ == "KilledWorker":
+                reason = f"worker process crashed: {exc}"
+            else:
+                reason = f"worker error: {exc!r}"
+            result = worker.JobResult("failed", None, reason, 0.0)
         self._finish(run_id, result)
 
     def _finish(self, run_id: str, result: worker.JobResult) -> None:
         try:
             with self._cond:
                 stopping = self._stopping
+                job = self._inflight.get(run_id)
+                if job is not None:
+                    job.finished = True  # late progress messages are dropped from here on
             if not stopping:
                 series = (
                     SeriesBlob("npz", result.n_rows, result.series_npz)
@@ -506,7 +534,9 @@ class JobRunner:
                     status = "done"
                 elif result.status == "cancelled":
                     status = "cancelled"
-                outcome = RunOutcome(status, result.metrics, result.error, result.wall_s, series)
+                outcome = RunOutcome(
+                    status, result.metrics, result.error, result.wall_s, series, final=result.final
+                )
                 try:
                     stored = self._repo.finish_run(run_id, outcome, only_if="running")
                 except Exception as exc:
@@ -516,10 +546,20 @@ class JobRunner:
                     reason = f"could not store the result: {exc}"
                     stored = self._repo.finish_run(
                         run_id,
-                        RunOutcome("failed", None, reason, result.wall_s),
+                        RunOutcome("failed", None, reason, result.wall_s, final=result.final),
                         only_if="running",
                     )
                 if stored:
+                    if result.final is not None:
+                        live = LiveProgress(float(result.final["fraction"]), result.final["row"])
+                        with self._cond:
+                            self._finished_live[run_id] = live
+                            while len(self._finished_live) > FINISHED_LIVE_KEPT:
+                                self._finished_live.popitem(last=False)
+                        self._hub.publish(
+                            run_id,
+                            RunEvent("progress", progress_event(run_id, live.fraction, live.row)),
+                        )
                     self._publish_end(run_id)
         except Exception:
             log.exception("could not store the failure of run %s", run_id)
@@ -531,10 +571,8 @@ class JobRunner:
             self._inflight.pop(run_id, None)
             self._cancel_requested.discard(run_id)
             self._cond.notify_all()
-        flags = self._cancel_flags
-        if flags is not None:
-            with contextlib.suppress(OSError, EOFError):
-                flags.pop(run_id, None)
+        if self._links is not None:
+            self._links.forget(run_id)
 
     def _publish_end(self, run_id: str) -> None:
         try:
@@ -543,31 +581,32 @@ class JobRunner:
             return
         self._hub.publish(run_id, RunEvent("end", end_event(run)))
 
-    def _listen(self, q: Any) -> None:
-        while True:
-            try:
-                msg = q.get()
-            except (OSError, EOFError):
-                return
-            if msg is None:
-                return
-            run_id, fraction, row = msg
-            write_db = False
-            with self._cond:
-                job = self._inflight.get(run_id)
-                if job is None:
-                    continue
+    def _on_progress(self, job_id: str, payload: Any) -> None:
+        """A message from a job's link (the link hub's reader threads)."""
+        write_db = False
+        with self._cond:
+            job = self._inflight.get(job_id)
+            handler = None if job is not None else self._progress_handlers.get(job_id)
+            if job is not None:
+                if job.finished:
+                    return
+                fraction, row = payload
                 now = time.monotonic()
                 job.live = LiveProgress(fraction, row, now)
                 if now - job.db_written_at >= DB_PROGRESS_EVERY_S:
                     job.db_written_at = now
                     write_db = True
-            self._hub.publish(run_id, RunEvent("progress", progress_event(run_id, fraction, row)))
-            if write_db:
-                try:
-                    self._repo.set_progress(run_id, fraction)
-                except Exception:
-                    log.exception("could not store progress of run %s", run_id)
+        if handler is not None:
+            handler(payload)
+            return
+        if job is None:
+            return
+        self._hub.publish(job_id, RunEvent("progress", progress_event(job_id, fraction, row)))
+        if write_db:
+            try:
+                self._repo.set_progress(job_id, fraction)
+            except Exception:
+                log.exception("could not store progress of run %s", job_id)
 
 
 def end_event(run: RunRecord) -> dict[str, Any]:
@@ -579,3 +618,90 @@ def end_event(run: RunRecord) -> dict[str, Any]:
         "error": run.error,
         "metrics": finite(run.metrics),
     }
+
+
+# ------------------------------------------------------------------ one-at-a-time jobs
+
+
+class SerialJobs:
+    """Jobs of one kind (calibrations, tunings), one at a time in arrival order, each
+    submitted to the runner's executor by ``launch``.
+
+    ``launch(job_id)`` marks the job running and returns the future of its task, or None when
+    the job is no longer queued; ``complete(job_id, future)`` stores the outcome. Both run
+    outside the lock; ``complete`` runs in the executor's callback thread.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        launch: Callable[[str], Future[Any] | None],
+        complete: Callable[[str, Future[Any] | None, BaseException | None], None],
+    ) -> None:
+        self.name = name
+        self._launch = launch
+        self._complete = complete
+        self._lock = threading.Lock()
+        self._queue: deque[str] = deque()
+        self._busy: str | None = None
+        self._closed = False
+
+    def push(self, job_id: str) -> None:
+        with self._lock:
+            self._queue.append(job_id)
+        self._next()
+
+    def remove(self, job_id: str) -> bool:
+        """Take a job out of the queue; False if it is not waiting there."""
+        with self._lock:
+            if job_id in self._queue:
+                self._queue.remove(job_id)
+                return True
+            return False
+
+    def running(self) -> str | None:
+        with self._lock:
+            return self._busy
+
+    def close(self) -> None:
+        """Start nothing more (the service stops; queued jobs stay queued in the store)."""
+        with self._lock:
+            self._closed = True
+            self._queue.clear()
+
+    def _next(self) -> None:
+        while True:
+            with self._lock:
+                if self._closed or self._busy is not None or not self._queue:
+                    return
+                job_id = self._queue.popleft()
+                self._busy = job_id
+            try:
+                future = self._launch(job_id)
+            except Exception as exc:
+                log.exception("could not start %s %s", self.name, job_id)
+                self._finished(job_id, None, exc)
+                continue
+            if future is None:
+                with self._lock:
+                    self._busy = None
+                continue
+            future.add_done_callback(functools.partial(self._finished, job_id))
+            return
+
+    def _finished(
+        self, job_id: str, future: Future[Any] | None, error: BaseException | None = None
+    ) -> None:
+        try:
+            with self._lock:
+                closed = self._closed
+            if not closed:
+                self._complete(job_id, future, error)
+        except Exception:
+            log.exception("could not store the outcome of %s %s", self.name, job_id)
+        finally:
+            with self._lock:
+                if self._busy == job_id:
+                    self._busy = None
+        if future is not None:  # from the callback: start the next one
+            self._next()

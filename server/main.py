@@ -12,6 +12,7 @@ from fastapi import FastAPI
 
 import progvalve
 from server import services
+from server.calibration_jobs import CalibrationJobs
 from server.config import Settings
 from server.deps import AppState
 from server.errors import install_error_handlers
@@ -24,6 +25,7 @@ from server.routers import tunings as tunings_router
 from server.schemas import run_config_defs
 from server.security import install_security
 from server.storage import check_store, open_repository
+from server.tuning_jobs import TuningJobs
 from server.worker import run_job
 
 DESCRIPTION = """\
@@ -54,9 +56,18 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
             flowmap_source=lambda fm_id: services.flowmap_source(repo, fm_id),
             target=job_target,
             prestart=settings.prestart_workers,
+            scheduler=settings.dask_scheduler or None,
+            cache_dir=str(settings.resolved_cache_dir),
+            max_attempts=settings.max_attempts,
         )
         runner.start()
         app.state.progvalve = AppState(settings=settings, repo=repo, runner=runner, hub=hub)
+        app.state.calibrations = CalibrationJobs(
+            repo, runner, max_upload_bytes=settings.max_upload_bytes
+        )
+        app.state.tunings = TuningJobs(repo, runner)
+        app.state.calibrations.recover()
+        app.state.tunings.recover()
         app.state.scene = None
         if settings.scene:  # viser is imported only when the 3D scene is on
             from server.viser_scene import SceneController
@@ -75,6 +86,8 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
             if app.state.scene is not None:
                 await asyncio.to_thread(app.state.scene.stop)
             hub.close()
+            app.state.calibrations.close()
+            app.state.tunings.close()
             await asyncio.to_thread(runner.stop)
             repo.close()
 

@@ -18,7 +18,16 @@ from progvalve import RunConfig
 from progvalve.units import M3_S_PER_LPM, PA_PER_BAR
 from server.jobs import LiveProgress, progress_event
 from server.jsonsafe import finite
-from server.storage import RUN_STATUSES, BatchRecord, FlowMapRecord, RunRecord, RunStatus
+from server.storage import (
+    RUN_STATUSES,
+    BatchRecord,
+    CalibrationRecord,
+    FlowMapRecord,
+    JobStatus,
+    RunRecord,
+    RunStatus,
+    TuningRecord,
+)
 
 log = logging.getLogger("progvalve.server")
 
@@ -45,7 +54,26 @@ def run_config_schema() -> dict[str, Any]:
         return {"type": "object", "title": "RunConfig"}
     schema.pop("$defs", None)
     schema["additionalProperties"] = False  # from_dict refuses unknown fields
+    schema.setdefault("properties", {})["valve_flowmap_ids"] = VALVE_FLOWMAP_IDS_SCHEMA
     return schema
+
+
+VALVE_FLOWMAP_IDS_SCHEMA: dict[str, Any] = {
+    "title": "Valve Flowmap Ids",
+    "description": "The map the controller believes for each of the five valves (e.g. the "
+    "calibrated maps of a calibration's flowmap_ids); null = the catalogue map. The true "
+    "valves keep the catalogue map. A run field of the service, not of the library's config.",
+    "anyOf": [
+        {
+            "type": "array",
+            "items": {"anyOf": [{"type": "string"}, {"type": "null"}]},
+            "minItems": 5,
+            "maxItems": 5,
+        },
+        {"type": "null"},
+    ],
+    "default": None,
+}
 
 
 def run_config_defs() -> dict[str, Any]:
@@ -358,4 +386,159 @@ def batch_out(rec: BatchRecord, runs: list[RunRecord]) -> BatchOut:
         sweep={p: list(v) for p, v in rec.sweep},
         run_ids=[r.id for r in runs],
         table=batch_table(rec, runs),
+    )
+
+
+# ------------------------------------------------------------- calibrations and tunings
+
+
+class JobCreated(BaseModel):
+    """A calibration or tuning accepted and queued."""
+
+    id: str
+    status: JobStatus
+
+
+class TrueValve(BaseModel):
+    gain_error: float
+    deadband_shift_pct: float
+
+
+class ValveEstimateOut(BaseModel):
+    """One valve's estimated deviation from the catalogue map, and how well the data showed it."""
+
+    valve: int = Field(description="Valve number, 1 to 5.")
+    identified: bool
+    gain_error: float
+    deadband_shift_pct: float
+    gain_error_std: float
+    deadband_shift_std_pct: float
+    n_open_samples: int
+    dp_range_bar: list[float]
+    command_range_pct: list[float]
+    reason: str | None = Field(None, description="Why the valve could not be identified.")
+
+
+class AmplifierSettingsOut(BaseModel):
+    """What to set on a valve amplifier, from the (calibrated) map; mA with a coil current."""
+
+    valve: int
+    threshold_pct: float
+    max_pct: float
+    rated_flow_lpm: float
+    rated_dp_bar: float
+    rated_command_pct: float
+    threshold_ma: float | None = None
+    max_ma: float | None = None
+    rated_command_ma: float | None = None
+
+
+class CalibrationOut(BaseModel):
+    """A calibration: its request, status and, once done, estimates, maps and settings."""
+
+    id: str
+    status: JobStatus
+    error: str | None
+    created_at: datetime
+    finished_at: datetime | None
+    run_ids: list[str]
+    flowmap_id: str | None = Field(description="The catalogue map (None: the library default).")
+    flowmap_sha256: str | None
+    true_valves: list[TrueValve] | None = Field(
+        description="The runs' simulated valve errors, when they all share them."
+    )
+    valves: list[ValveEstimateOut] | None
+    flowmap_ids: list[str | None] | None = Field(
+        description="Calibrated map per valve (None where the valve was not identified); "
+        "use them as a run's valve_flowmap_ids."
+    )
+    amplifier_settings: list[AmplifierSettingsOut] | None
+    n_samples: int | None
+    rms_residual_lpm: float | None
+
+
+class TuningProgress(BaseModel):
+    evaluation: int = Field(description="Simulations done so far.")
+    n: int | None = Field(description="Most simulations of the search.")
+    best_cost: float | None
+
+
+class TuningValidation(BaseModel):
+    cost_tuned: float
+    cost_default: float
+    improvement: float | None
+
+
+class TuningOut(BaseModel):
+    """A tuning: progress while it runs; gains, costs and validation once done."""
+
+    id: str
+    status: JobStatus
+    error: str | None
+    created_at: datetime
+    finished_at: datetime | None
+    progress: TuningProgress
+    history: list[float | None] = Field(description="Cost of every evaluation, in order.")
+    weights: dict[str, float] | None
+    max_evals: int | None
+    max_factor: float | None
+    gains: dict[str, float] | None
+    adaptation: dict[str, Any] | None
+    cost: float | None
+    default_cost: float | None
+    improvement: float | None
+    validation: TuningValidation | None
+    best_metrics: dict[str, float | None] | None
+    default_metrics: dict[str, float | None] | None
+
+
+def calibration_out(rec: CalibrationRecord) -> CalibrationOut:
+    req = rec.request
+    res = rec.result or {}
+    return CalibrationOut(
+        id=rec.id,
+        status=rec.status,
+        error=rec.error,
+        created_at=datetime.fromisoformat(rec.created_at),
+        finished_at=_ts(rec.finished_at),
+        run_ids=req.get("run_ids", []),
+        flowmap_id=req.get("flowmap_id"),
+        flowmap_sha256=req.get("flowmap_sha256"),
+        true_valves=req.get("true_valves"),
+        valves=res.get("valves"),
+        flowmap_ids=res.get("flowmap_ids"),
+        amplifier_settings=res.get("amplifier_settings"),
+        n_samples=res.get("n_samples"),
+        rms_residual_lpm=finite(res.get("rms_residual_lpm")),
+    )
+
+
+def tuning_out(rec: TuningRecord) -> TuningOut:
+    req = rec.request
+    res = rec.result or {}
+    prog = rec.progress
+    history = [h["cost"] for h in res["history"]] if res.get("history") else prog.get("history")
+    return TuningOut(
+        id=rec.id,
+        status=rec.status,
+        error=rec.error,
+        created_at=datetime.fromisoformat(rec.created_at),
+        finished_at=_ts(rec.finished_at),
+        progress=TuningProgress(
+            evaluation=prog.get("evaluation", 0),
+            n=prog.get("n", req.get("max_evals")),
+            best_cost=finite(prog.get("best_cost")),
+        ),
+        history=finite(history or []),
+        weights=req.get("weights"),
+        max_evals=req.get("max_evals"),
+        max_factor=req.get("max_factor"),
+        gains=res.get("gains"),
+        adaptation=res.get("adaptation"),
+        cost=finite(res.get("cost")),
+        default_cost=finite(res.get("default_cost")),
+        improvement=finite(res.get("improvement")),
+        validation=res.get("validation"),
+        best_metrics=finite(res.get("best_metrics")),
+        default_metrics=finite(res.get("default_metrics")),
     )

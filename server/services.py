@@ -20,6 +20,7 @@ from typing import Any
 import progvalve
 from progvalve import ConfigError, RunConfig, parse_flowmap_csv
 from progvalve.flowmap import DEFAULT_FLOWMAP_NAME, default_flowmap_paths
+from progvalve.valves import N_VALVES
 from server.config import Settings
 from server.exceptions import (
     InvalidInputError,
@@ -122,6 +123,30 @@ def flowmap_source(repo: Repository, flowmap_id: str) -> tuple[bytes, str, float
     """CSV bytes, name and max current of a stored map, for a worker."""
     rec = repo.get_flowmap(flowmap_id)
     return repo.get_flowmap_csv(flowmap_id), rec.name, rec.max_current_ma
+
+
+def flowmap_sha256(repo: Repository, flowmap_id: str | None) -> str:
+    """SHA-256 of a stored map's CSV, or of the library's default map for None."""
+    if flowmap_id is None:
+        return library_default_sha256()
+    return repo.get_flowmap(flowmap_id).sha256
+
+
+def check_valve_flowmap_ids(repo: Repository, ids: Any) -> list[str | None]:
+    """Validate a run's ``valve_flowmap_ids``: five stored map ids or nulls (422 otherwise)."""
+    loc: tuple[str | int, ...] = ("body", "valve_flowmap_ids")
+    if not isinstance(ids, list) or len(ids) != N_VALVES:
+        raise InvalidInputError(
+            loc, f"must be a list of {N_VALVES} flow-map ids or nulls, got {ids!r}"
+        )
+    out: list[str | None] = []
+    for i, fm_id in enumerate(ids):
+        if fm_id is not None and not isinstance(fm_id, str):
+            raise InvalidInputError((*loc, i), f"must be a flow-map id or null, got {fm_id!r}")
+        if fm_id is not None and not repo.flowmap_exists(fm_id):
+            raise InvalidInputError((*loc, i), f"unknown flow map {fm_id!r}")
+        out.append(fm_id)
+    return out
 
 
 # ---------------------------------------------------------------------------------- runs
@@ -234,8 +259,6 @@ def create_run(
     _check_duration(cfg, limits, ("body", "duration_s"))
     rec = _run_record(repo, cfg, flowmap_loc=("body", "flowmap_id"))
     if valve_ids is not None:
-        from server.analysis import check_valve_flowmap_ids
-
         ids = check_valve_flowmap_ids(repo, valve_ids)
         rec = dataclasses.replace(rec, config={**rec.config, "valve_flowmap_ids": ids})
     with _admission:

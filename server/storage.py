@@ -1,4 +1,4 @@
-"""Persistent store of flow maps, runs, their series and batches.
+"""Persistent store of flow maps, runs, their series, batches, calibrations and tunings.
 
 :class:`Repository` is the interface the routers and the job runner use; it speaks in the
 record dataclasses below and never in SQL. :class:`SqliteRepository` implements it on a
@@ -77,6 +77,12 @@ class RunRecord:
     batch_id: str | None = None
     batch_index: int | None = None
     swept: dict[str, Any] | None = None
+    attempts: int = 0
+    """How many times a worker started the run."""
+    note: str | None = None
+    """What happened to the run besides its status, e.g. re-queued after an interruption."""
+    final: dict[str, Any] | None = None
+    """The last live values of the run, ``{"fraction": f, "row": {...}}``, once finished."""
 
     @property
     def finished(self) -> bool:
@@ -114,6 +120,43 @@ class RunOutcome:
     wall_s: float | None
     series: SeriesBlob | None = None
     finished_at: str = field(default_factory=utc_now)
+    final: dict[str, Any] | None = None
+    """The run's last live values (see :attr:`RunRecord.final`)."""
+
+
+JobStatus = Literal["queued", "running", "done", "failed", "cancelled"]
+"""States of a calibration or a tuning."""
+
+
+@dataclass(frozen=True)
+class CalibrationRecord:
+    """A stored calibration: its request (run ids, catalogue map) and, once done, its result."""
+
+    id: str
+    status: JobStatus
+    request: dict[str, Any]
+    created_at: str
+    result: dict[str, Any] | None = None
+    error: str | None = None
+    finished_at: str | None = None
+
+
+@dataclass(frozen=True)
+class TuningRecord:
+    """A stored tuning: its request, its progress while it runs and, once done, its result."""
+
+    id: str
+    status: JobStatus
+    request: dict[str, Any]
+    progress: dict[str, Any]
+    created_at: str
+    result: dict[str, Any] | None = None
+    error: str | None = None
+    finished_at: str | None = None
+
+
+JobKind = Literal["calibrations", "tunings"]
+"""The two kinds of analysis jobs; also the names of their tables."""
 
 
 class Repository(Protocol):
@@ -152,6 +195,28 @@ class Repository(Protocol):
     def fail_running(self, error: str, run_ids: Sequence[str] | None = None) -> list[str]: ...
     def queued_runs(self) -> list[RunRecord]: ...
     def get_series(self, run_id: str) -> SeriesBlob | None: ...
+    def recover_interrupted(self, max_attempts: int) -> tuple[list[str], list[str]]: ...
+    def requeue_running(self, run_ids: Sequence[str], note: str) -> list[str]: ...
+
+    # calibrations and tunings
+    def add_calibration(self, rec: CalibrationRecord) -> None: ...
+    def get_calibration(self, calibration_id: str) -> CalibrationRecord: ...
+    def list_calibrations(self, limit: int = 100) -> list[CalibrationRecord]: ...
+    def add_tuning(self, rec: TuningRecord) -> None: ...
+    def get_tuning(self, tuning_id: str) -> TuningRecord: ...
+    def list_tunings(self, limit: int = 100) -> list[TuningRecord]: ...
+    def set_tuning_progress(self, tuning_id: str, progress: dict[str, Any]) -> None: ...
+    def count_active_jobs(self, kind: JobKind) -> int: ...
+    def start_job(self, kind: JobKind, job_id: str) -> bool: ...
+    def finish_job(
+        self,
+        kind: JobKind,
+        job_id: str,
+        status: JobStatus,
+        result: dict[str, Any] | None,
+        error: str | None,
+    ) -> bool: ...
+    def requeue_jobs(self, kind: JobKind) -> list[str]: ...
 
     # batches
     def get_batch(self, batch_id: str) -> BatchRecord: ...
@@ -229,7 +294,7 @@ def _is_storage_failure(exc: BaseException) -> bool:
 _RUN_COLUMNS = (
     "id, status, progress, config_json, metrics_json, error, created_at, started_at, "
     "finished_at, wall_s, flowmap_id, flowmap_sha256, progvalve_version, seed, batch_id, "
-    "batch_index, swept_json"
+    "batch_index, swept_json, attempts, note, final_json"
 )
 _FLOWMAP_COLUMNS = (
     "id, name, sha256, source, length(csv) AS size_bytes, grid_json, warnings_json, "
@@ -412,7 +477,7 @@ class SqliteRepository:
                     ),
                 )
             c.executemany(
-                f"INSERT INTO runs ({_RUN_COLUMNS}) VALUES ({', '.join('?' * 17)})",
+                f"INSERT INTO runs ({_RUN_COLUMNS}) VALUES ({', '.join('?' * 20)})",
                 [
                     (
                         r.id,
@@ -432,6 +497,9 @@ class SqliteRepository:
                         r.batch_id,
                         r.batch_index,
                         None if r.swept is None else json.dumps(r.swept),
+                        r.attempts,
+                        r.note,
+                        None if r.final is None else json.dumps(r.final),
                     )
                     for r in runs
                 ],
@@ -480,8 +548,8 @@ class SqliteRepository:
     def mark_running(self, run_id: str) -> bool:
         with self._tx() as c:
             cur = c.execute(
-                "UPDATE runs SET status = 'running', started_at = ?, progress = 0 "
-                "WHERE id = ? AND status = 'queued'",
+                "UPDATE runs SET status = 'running', started_at = ?, progress = 0, "
+                "attempts = attempts + 1 WHERE id = ? AND status = 'queued'",
                 (utc_now(), run_id),
             )
             return cur.rowcount == 1
@@ -498,7 +566,8 @@ class SqliteRepository:
         with self._tx() as c:
             cur = c.execute(
                 "UPDATE runs SET status = ?, metrics_json = ?, error = ?, wall_s = ?, "
-                "finished_at = ?, progress = CASE WHEN ? = 'done' THEN 1.0 ELSE progress END "
+                "finished_at = ?, final_json = ?, "
+                "progress = CASE WHEN ? = 'done' THEN 1.0 ELSE progress END "
                 "WHERE id = ? AND status = ?",
                 (
                     outcome.status,
@@ -506,6 +575,7 @@ class SqliteRepository:
                     outcome.error,
                     outcome.wall_s,
                     outcome.finished_at,
+                    None if outcome.final is None else json.dumps(outcome.final),
                     outcome.status,
                     run_id,
                     only_if,
@@ -554,6 +624,167 @@ class SqliteRepository:
             return None
         r = rows[0]
         return SeriesBlob(str(r["format"]), int(r["n_rows"]), bytes(r["data"]))
+
+    # ------------------------------------------------------------- interrupted runs
+
+    def recover_interrupted(self, max_attempts: int) -> tuple[list[str], list[str]]:
+        """Runs left ``running`` by a process that died: queue each again while it has been
+        started fewer than ``max_attempts`` times, else fail it ``interrupted``.
+
+        Returns (re-queued ids, failed ids); the note of each run says which and why.
+        """
+        with self._tx() as c:
+            rows = c.execute(
+                "SELECT id, attempts FROM runs WHERE status = 'running' ORDER BY rowid"
+            ).fetchall()
+            now = utc_now()
+            requeued, failed = [], []
+            for r in rows:
+                n = int(r["attempts"])
+                if n < max_attempts:
+                    note = (
+                        f"interrupted during attempt {n} (the service stopped unexpectedly); "
+                        f"queued again at {now}"
+                    )
+                    c.execute(
+                        "UPDATE runs SET status = 'queued', progress = 0, started_at = NULL, "
+                        "note = ? WHERE id = ?",
+                        (note, r["id"]),
+                    )
+                    requeued.append(str(r["id"]))
+                else:
+                    note = f"interrupted {n} times, the limit is {max_attempts}: not queued again"
+                    c.execute(
+                        "UPDATE runs SET status = 'failed', error = ?, finished_at = ?, "
+                        "note = ? WHERE id = ?",
+                        (INTERRUPTED, now, note, r["id"]),
+                    )
+                    failed.append(str(r["id"]))
+            return requeued, failed
+
+    def requeue_running(self, run_ids: Sequence[str], note: str) -> list[str]:
+        """Put running runs back in the queue (the service stops), with ``note``."""
+        with self._tx() as c:
+            done = []
+            for rid in run_ids:
+                cur = c.execute(
+                    "UPDATE runs SET status = 'queued', progress = 0, started_at = NULL, "
+                    "note = ? WHERE id = ? AND status = 'running'",
+                    (note, rid),
+                )
+                if cur.rowcount:
+                    done.append(rid)
+            return done
+
+    # ----------------------------------------------------------- calibrations, tunings
+
+    def add_calibration(self, rec: CalibrationRecord) -> None:
+        with self._tx() as c:
+            c.execute(
+                "INSERT INTO calibrations (id, status, request_json, result_json, error, "
+                "created_at, finished_at) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                (
+                    rec.id,
+                    rec.status,
+                    json.dumps(rec.request),
+                    None if rec.result is None else json.dumps(rec.result),
+                    rec.error,
+                    rec.created_at,
+                    rec.finished_at,
+                ),
+            )
+
+    def get_calibration(self, calibration_id: str) -> CalibrationRecord:
+        rows = self._query("SELECT * FROM calibrations WHERE id = ?", (calibration_id,))
+        if not rows:
+            raise NotFoundError("calibration", calibration_id)
+        return _calibration(rows[0])
+
+    def list_calibrations(self, limit: int = 100) -> list[CalibrationRecord]:
+        rows = self._query("SELECT * FROM calibrations ORDER BY rowid DESC LIMIT ?", (limit,))
+        return [_calibration(r) for r in rows]
+
+    def add_tuning(self, rec: TuningRecord) -> None:
+        with self._tx() as c:
+            c.execute(
+                "INSERT INTO tunings (id, status, request_json, progress_json, result_json, "
+                "error, created_at, finished_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (
+                    rec.id,
+                    rec.status,
+                    json.dumps(rec.request),
+                    json.dumps(rec.progress),
+                    None if rec.result is None else json.dumps(rec.result),
+                    rec.error,
+                    rec.created_at,
+                    rec.finished_at,
+                ),
+            )
+
+    def get_tuning(self, tuning_id: str) -> TuningRecord:
+        rows = self._query("SELECT * FROM tunings WHERE id = ?", (tuning_id,))
+        if not rows:
+            raise NotFoundError("tuning", tuning_id)
+        return _tuning(rows[0])
+
+    def list_tunings(self, limit: int = 100) -> list[TuningRecord]:
+        rows = self._query("SELECT * FROM tunings ORDER BY rowid DESC LIMIT ?", (limit,))
+        return [_tuning(r) for r in rows]
+
+    def set_tuning_progress(self, tuning_id: str, progress: dict[str, Any]) -> None:
+        with self._tx() as c:
+            c.execute(
+                "UPDATE tunings SET progress_json = ? WHERE id = ? AND status = 'running'",
+                (json.dumps(progress), tuning_id),
+            )
+
+    def count_active_jobs(self, kind: JobKind) -> int:
+        table = _job_table(kind)
+        rows = self._query(f"SELECT count(*) FROM {table} WHERE status IN ('queued', 'running')")
+        return int(rows[0][0])
+
+    def start_job(self, kind: JobKind, job_id: str) -> bool:
+        """queued → running; False if the job is no longer queued."""
+        with self._tx() as c:
+            cur = c.execute(
+                f"UPDATE {_job_table(kind)} SET status = 'running' "
+                "WHERE id = ? AND status = 'queued'",
+                (job_id,),
+            )
+            return cur.rowcount == 1
+
+    def finish_job(
+        self,
+        kind: JobKind,
+        job_id: str,
+        status: JobStatus,
+        result: dict[str, Any] | None,
+        error: str | None,
+    ) -> bool:
+        """Store the outcome of a queued or running job; False if it had already finished."""
+        with self._tx() as c:
+            cur = c.execute(
+                f"UPDATE {_job_table(kind)} SET status = ?, result_json = ?, error = ?, "
+                "finished_at = ? WHERE id = ? AND status IN ('queued', 'running')",
+                (
+                    status,
+                    None if result is None else json.dumps(result),
+                    error,
+                    utc_now(),
+                    job_id,
+                ),
+            )
+            return cur.rowcount == 1
+
+    def requeue_jobs(self, kind: JobKind) -> list[str]:
+        """Jobs a previous process left queued or running, all queued again, oldest first."""
+        with self._tx() as c:
+            table = _job_table(kind)
+            c.execute(f"UPDATE {table} SET status = 'queued' WHERE status = 'running'")
+            rows = c.execute(
+                f"SELECT id FROM {table} WHERE status = 'queued' ORDER BY rowid"
+            ).fetchall()
+            return [str(r["id"]) for r in rows]
 
     # --------------------------------------------------------------------------- batches
 
@@ -621,6 +852,44 @@ def _run(r: sqlite3.Row) -> RunRecord:
         batch_id=r["batch_id"],
         batch_index=r["batch_index"],
         swept=None if r["swept_json"] is None else json.loads(r["swept_json"]),
+        attempts=int(r["attempts"]),
+        note=r["note"],
+        final=_json_or_none(r["final_json"]),
+    )
+
+
+def _job_table(kind: JobKind) -> str:
+    if kind not in ("calibrations", "tunings"):
+        raise ValueError(f"unknown job kind {kind!r}")
+    return kind
+
+
+def _json_or_none(raw: str | None) -> Any:
+    return None if raw is None else json.loads(raw)
+
+
+def _calibration(r: sqlite3.Row) -> CalibrationRecord:
+    return CalibrationRecord(
+        id=r["id"],
+        status=r["status"],
+        request=json.loads(r["request_json"]),
+        created_at=r["created_at"],
+        result=_json_or_none(r["result_json"]),
+        error=r["error"],
+        finished_at=r["finished_at"],
+    )
+
+
+def _tuning(r: sqlite3.Row) -> TuningRecord:
+    return TuningRecord(
+        id=r["id"],
+        status=r["status"],
+        request=json.loads(r["request_json"]),
+        progress=json.loads(r["progress_json"]),
+        created_at=r["created_at"],
+        result=_json_or_none(r["result_json"]),
+        error=r["error"],
+        finished_at=r["finished_at"],
     )
 
 

@@ -1,15 +1,19 @@
-"""Code that runs inside the simulation worker processes.
+"""Code that runs inside the worker processes (the local pool's, or a Dask cluster's).
 
-Imported by spawned pool processes, so it imports the domain library and numpy only (no web
-framework, no 3D scene). A job is one :func:`progvalve.simulate` call. Progress leaves the
-process through a ``multiprocessing.Manager`` queue as ``(run_id, fraction, row)`` tuples at
-most every ``progress_interval_s`` of wall time; cancellation arrives through a manager dict
-of flags (``flags[run_id] = True``) that the job polls about every 50 ms of wall time.
+Imported by the workers, so it imports the domain library and numpy only (no web framework,
+no 3D scene). Three jobs: :func:`run_job` (one :func:`progvalve.simulate` call),
+:func:`calibrate_job` and :func:`tune_job`. Each gets its inputs in a picklable spec and
+returns a picklable result; nothing here reads the store. Progress leaves the worker through
+the job's :class:`~server.channel.JobLink` at most every ``progress_interval_s`` of wall time,
+and cancellation arrives through it (polled about every 50 ms of wall time). A run's last live
+values also come back in its result, so even a run of a few milliseconds reports them.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import hashlib
 import io
 import os
 import time
@@ -21,8 +25,17 @@ from typing import Any
 import numpy as np
 
 import progvalve
+from progvalve.calibration import (
+    ValveEstimate,
+    amplifier_settings,
+    amplifier_settings_csv,
+    calibrate,
+    calibrated_map,
+)
 from progvalve.flowmap import FlowMap, parse_flowmap_csv
+from progvalve.tuning import CostWeights, evaluate, tune
 from server import orphans
+from server.channel import JobLink, LinkClient
 
 PROGRESS_EVERY_SIM_S = 0.01
 """Simulated-time interval of the progress hook; the wall-clock throttle sits on top."""
@@ -41,10 +54,8 @@ class JobSpec:
     flowmap_name: str
     max_current_ma: float | None
     progress_interval_s: float
-    progress_queue: Any = None
-    """Manager queue proxy receiving ``(run_id, fraction, row)``; None = no progress."""
-    cancel_flags: Any = None
-    """Manager dict proxy; ``cancel_flags.get(run_id)`` true = stop."""
+    link: JobLink | None = None
+    """Where progress ``(fraction, row)`` goes and cancellation comes from; None = neither."""
     valve_flowmaps: tuple[tuple[bytes, str, float | None] | None, ...] | None = None
     """(CSV, name, max current) of the map the controller uses for each valve (None = the
     catalogue map), from the run's ``valve_flowmap_ids``; the true valves keep the catalogue."""
@@ -60,6 +71,8 @@ class JobResult:
     wall_s: float
     series_npz: bytes | None = None
     n_rows: int = 0
+    final: dict[str, Any] | None = None
+    """The last live values, ``{"fraction": f, "row": {...}}`` (None if none were logged)."""
 
 
 WORKER_NICENESS = 10
@@ -67,11 +80,18 @@ WORKER_NICENESS = 10
 
 
 def init_worker() -> None:
-    """Initializer of a pool process: lower its priority, exit when the service dies."""
+    """Start-up of a pool process: lower its priority, exit when the service dies, and load
+    the compiled kernels (from the cache directory of ``PROGVALVE_CACHE_DIR``)."""
     if hasattr(os, "nice"):
         with contextlib.suppress(OSError):
             os.nice(WORKER_NICENESS)
     orphans.watch_parent()
+    try:
+        from progvalve.sim import warm_up
+
+        warm_up()
+    except Exception:  # no compiled core here: runs use the readable engine
+        traceback.print_exc()
 
 
 def ping() -> int:
@@ -123,37 +143,50 @@ def _controller_maps(spec: JobSpec, catalogue: FlowMap | None) -> tuple[FlowMap,
     )
 
 
+class _Poller:
+    """The job's view of its link: throttled progress out, throttled cancellation checks."""
+
+    def __init__(self, link: JobLink | None, interval_s: float) -> None:
+        self.client = LinkClient(link)
+        self.interval_s = interval_s
+        self.last_sent = -1.0e9
+        self.last_poll = -1.0e9
+        self.cancelled = False
+
+    def progress(self, payload: Any, *, force: bool = False) -> None:
+        now = time.perf_counter()
+        if force or now - self.last_sent >= self.interval_s:
+            self.last_sent = now
+            self.client.send(payload)
+
+    def cancel(self) -> bool:
+        if not self.cancelled:
+            now = time.perf_counter()
+            if now - self.last_poll >= CANCEL_POLL_S:
+                self.last_poll = now
+                self.cancelled = self.client.cancelled()
+        return self.cancelled
+
+
 def run_job(spec: JobSpec) -> JobResult:
     """Run one simulation; any error ends as a failed result, never as an exception."""
     wall0 = time.perf_counter()
-    last_progress = -1.0e9
-    last_poll = -1.0e9
-    cancelled = False
+    link = _Poller(spec.link, spec.progress_interval_s)
+    last: list[Any] = [None, None]
 
     def progress(fraction: float, row: Mapping[str, float]) -> None:
-        nonlocal last_progress
-        if spec.progress_queue is None:
+        last[0], last[1] = fraction, row
+        if time.perf_counter() - link.last_sent < spec.progress_interval_s and fraction < 1.0:
             return
-        now = time.perf_counter()
-        if now - last_progress < spec.progress_interval_s and fraction < 1.0:
-            return
-        last_progress = now
-        spec.progress_queue.put(
-            (spec.run_id, float(fraction), {k: float(v) for k, v in row.items()})
-        )
+        link.progress((float(fraction), {k: float(v) for k, v in row.items()}), force=True)
 
-    def cancel() -> bool:
-        nonlocal last_poll, cancelled
-        if cancelled or spec.cancel_flags is None:
-            return cancelled
-        now = time.perf_counter()
-        if now - last_poll >= CANCEL_POLL_S:
-            last_poll = now
-            cancelled = bool(spec.cancel_flags.get(spec.run_id, False))
-        return cancelled
+    def final() -> dict[str, Any] | None:
+        if last[1] is None:
+            return None
+        return {"fraction": float(last[0]), "row": {k: float(v) for k, v in last[1].items()}}
 
     try:
-        if cancel():
+        if link.cancel():
             return JobResult(
                 "cancelled", None, "cancelled before start", time.perf_counter() - wall0
             )
@@ -165,7 +198,7 @@ def run_job(spec: JobSpec) -> JobResult:
             flowmap=catalogue,
             controller_maps=_controller_maps(spec, catalogue),
             progress=progress,
-            cancel=cancel,
+            cancel=link.cancel,
             progress_every_s=PROGRESS_EVERY_SIM_S,
         )
         n_rows = len(result.series.get("t_s", ()))
@@ -176,7 +209,181 @@ def run_job(spec: JobSpec) -> JobResult:
             wall_s=time.perf_counter() - wall0,
             series_npz=compress_series(result.series) if n_rows else None,
             n_rows=n_rows,
+            final=final(),
         )
     except Exception as exc:  # a bug or a divergence must end the run, not the worker
         detail = traceback.format_exception_only(type(exc), exc)[-1].strip()
-        return JobResult("failed", None, f"simulation error: {detail}", time.perf_counter() - wall0)
+        return JobResult(
+            "failed",
+            None,
+            f"simulation error: {detail}",
+            time.perf_counter() - wall0,
+            final=final(),
+        )
+    finally:
+        link.client.close()
+
+
+# ------------------------------------------------------------------------- calibrations
+
+FlowMapSource = tuple[bytes, str, float | None]
+"""(CSV bytes, name, max current in mA) of a stored map."""
+
+
+def _parse(src: FlowMapSource | None) -> FlowMap:
+    if src is None:
+        return progvalve.load_default_flowmap()
+    return parse_flowmap_csv(src[0], name=src[1], max_current_ma=src[2], max_bytes=len(src[0]))
+
+
+@dataclass(frozen=True)
+class CalibrationSpec:
+    """A calibration's inputs: the runs' compressed series and the catalogue map."""
+
+    calibration_id: str
+    run_ids: tuple[str, ...]
+    series_npz: tuple[bytes, ...]
+    catalogue: FlowMapSource | None
+    """None = the library's default map."""
+    catalogue_label: str
+    """How the provenance comment names the catalogue map (its id and sha256)."""
+    max_current_ma: float | None
+
+
+@dataclass(frozen=True)
+class CalibrationOutput:
+    """What a calibration found: estimates, calibrated maps' CSV (None where not identified),
+    amplifier settings. The API process stores the maps."""
+
+    valves: list[dict[str, Any]]
+    n_samples: int
+    rms_residual_lpm: float
+    map_csv: tuple[str | None, ...]
+    map_names: tuple[str, ...]
+    amplifier_settings: list[dict[str, Any]]
+    amplifier_csv: str
+    catalogue_sha256: str
+
+
+def _estimate(est: ValveEstimate) -> dict[str, Any]:
+    d = dataclasses.asdict(est)
+    d["dp_range_bar"] = list(est.dp_range_bar)
+    d["command_range_pct"] = list(est.command_range_pct)
+    return d
+
+
+def calibrate_job(spec: CalibrationSpec) -> CalibrationOutput:
+    """Fit the five valves to the runs' series (:func:`progvalve.calibration.calibrate`)."""
+    catalogue = _parse(spec.catalogue)
+    series = [load_series(blob) for blob in spec.series_npz]
+    result = calibrate(series, catalogue)
+    provenance = (
+        f" Provenance: calibration {spec.calibration_id} from runs {', '.join(spec.run_ids)}; "
+        f"catalogue map {spec.catalogue_label}."
+    )
+    csvs: list[str | None] = []
+    names: list[str] = []
+    amps = []
+    for est in result.valves:
+        fm = catalogue
+        name = f"{catalogue.name} calibrated valve {est.valve} ({spec.calibration_id})"
+        if est.identified:
+            cal = calibrated_map(catalogue, est, name=f"{catalogue.name} cal {est.valve}")
+            fm = dataclasses.replace(cal, comments=(provenance, *cal.comments))
+            csvs.append(fm.to_csv())
+        else:
+            csvs.append(None)
+        names.append(name)
+        amps.append(amplifier_settings(fm, est.valve, max_current_ma=spec.max_current_ma))
+    return CalibrationOutput(
+        valves=[_estimate(e) for e in result.valves],
+        n_samples=result.n_samples,
+        rms_residual_lpm=result.rms_residual_lpm,
+        map_csv=tuple(csvs),
+        map_names=tuple(names),
+        amplifier_settings=[dataclasses.asdict(a) for a in amps],
+        amplifier_csv=amplifier_settings_csv(amps),
+        catalogue_sha256=hashlib.sha256(catalogue.to_csv().encode()).hexdigest(),
+    )
+
+
+# ------------------------------------------------------------------------------ tunings
+
+
+@dataclass(frozen=True)
+class TuningSpec:
+    """A tuning's inputs: scenario, weights, search bounds and the maps its runs use."""
+
+    tuning_id: str
+    scenario: dict[str, Any]
+    weights: dict[str, float]
+    max_evals: int
+    max_factor: float
+    validate_on: dict[str, Any] | None
+    scenario_map: FlowMapSource | None
+    validate_map: FlowMapSource | None
+    link: JobLink | None = None
+    """Progress ``{evaluation, n, cost, best_cost, history}`` out, cancellation in."""
+    progress_interval_s: float = 0.2
+
+
+def _scalars(metrics: Mapping[str, Any]) -> dict[str, float]:
+    return {
+        k: float(v)
+        for k, v in metrics.items()
+        if isinstance(v, int | float) and not isinstance(v, bool)
+    }
+
+
+def tune_job(spec: TuningSpec) -> tuple[str, dict[str, Any]]:
+    """Search the ARC gains (:func:`progvalve.tuning.tune`); returns (status, result), status
+    ``done`` or ``cancelled`` (the best gains so far are kept)."""
+    link = _Poller(spec.link, spec.progress_interval_s)
+    history: list[float] = []
+    try:
+        cfg = progvalve.RunConfig.from_dict(spec.scenario)
+        fm = None if spec.scenario_map is None else _parse(spec.scenario_map)
+        weights = CostWeights(**spec.weights)
+
+        def progress(i: int, n: int, cost: float, best: float) -> None:
+            history.append(float(cost))
+            payload = {"evaluation": i, "n": n, "cost": cost, "best_cost": best}
+            link.progress({**payload, "history": list(history)}, force=i >= n)
+
+        try:
+            res = tune(
+                cfg,
+                weights=weights,
+                max_factor=spec.max_factor,
+                max_evals=spec.max_evals,
+                flowmap=fm,
+                progress=progress,
+                cancel=link.cancel,
+            )
+        except Exception:
+            if link.cancel():  # stopped before a first result
+                return "cancelled", {}
+            raise
+        out: dict[str, Any] = {
+            "gains": dataclasses.asdict(res.gains),
+            "adaptation": dataclasses.asdict(res.adaptation),
+            "cost": res.cost,
+            "default_cost": res.default_cost,
+            "improvement": res.improvement,
+            "history": res.history,
+            "best_metrics": _scalars(res.best_metrics),
+            "default_metrics": _scalars(res.default_metrics),
+            "validation": None,
+        }
+        if spec.validate_on is not None and not link.cancel():
+            vcfg = progvalve.RunConfig.from_dict(spec.validate_on)
+            vfm = None if spec.validate_map is None else _parse(spec.validate_map)
+            tuned, default = evaluate(vcfg, res.gains, res.adaptation, weights, flowmap=vfm)
+            out["validation"] = {
+                "cost_tuned": tuned,
+                "cost_default": default,
+                "improvement": 1.0 - tuned / default if default else None,
+            }
+        return ("cancelled" if link.cancel() else "done"), out
+    finally:
+        link.client.close()

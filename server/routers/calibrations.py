@@ -2,24 +2,30 @@
 
 A calibration fits per-valve gain errors and deadband shifts to stored runs (logged at every
 sample), stores one calibrated flow map per identified valve and derives amplifier settings.
-It runs in a background thread of the service (see :mod:`server.analysis`).
+It runs in a worker of the service's executor (see :mod:`server.calibration_jobs`).
 """
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated
 
-from fastapi import APIRouter, Depends, Query, Response
+from fastapi import APIRouter, Depends, Query, Request, Response
 from pydantic import BaseModel, Field
 
-from server import analysis
-from server.deps import RepoDep, SettingsDep
+from server.calibration_jobs import CalibrationJobs
 from server.errors import responses
-from server.exceptions import ConflictError
+from server.schemas import CalibrationOut, JobCreated, calibration_out
 from server.security import content_disposition
 
 router = APIRouter(prefix="/calibrations", tags=["calibrations"])
-StoreDep = Annotated[analysis.AnalysisStore, Depends(analysis.get_store)]
+
+
+async def get_calibrations(request: Request) -> CalibrationJobs:
+    jobs: CalibrationJobs = request.app.state.calibrations
+    return jobs
+
+
+JobsDep = Annotated[CalibrationJobs, Depends(get_calibrations)]
 
 
 class CalibrationIn(BaseModel):
@@ -34,11 +40,6 @@ class CalibrationIn(BaseModel):
     )
 
 
-class JobCreated(BaseModel):
-    id: str
-    status: str
-
-
 @router.post(
     "",
     status_code=202,
@@ -46,34 +47,26 @@ class JobCreated(BaseModel):
     responses=responses(404, 409, 422, 429),
     summary="Calibrate the five valves from stored runs",
 )
-def create_calibration(
-    body: CalibrationIn, repo: RepoDep, store: StoreDep, settings: SettingsDep
-) -> JobCreated:
-    out = analysis.create_calibration(
-        store,
-        repo,
-        body.run_ids,
-        body.flowmap_id,
-        body.max_current_ma,
-        max_upload_bytes=settings.max_upload_bytes,
-    )
-    return JobCreated(**out)
+def create_calibration(body: CalibrationIn, jobs: JobsDep) -> JobCreated:
+    rec = jobs.create(body.run_ids, body.flowmap_id, body.max_current_ma)
+    return JobCreated(id=rec.id, status=rec.status)
 
 
-@router.get("", summary="List calibrations, newest first")
+@router.get("", response_model=list[CalibrationOut], summary="List calibrations, newest first")
 def list_calibrations(
-    store: StoreDep, limit: Annotated[int, Query(ge=1, le=1000)] = 100
-) -> list[dict[str, Any]]:
-    return [analysis.calibration_out(r) for r in store.list("calibrations", limit)]
+    jobs: JobsDep, limit: Annotated[int, Query(ge=1, le=1000)] = 100
+) -> list[CalibrationOut]:
+    return [calibration_out(r) for r in jobs.list(limit)]
 
 
 @router.get(
     "/{calibration_id}",
+    response_model=CalibrationOut,
     responses=responses(404),
     summary="A calibration: status, per-valve estimates, calibrated map ids, amplifier settings",
 )
-def get_calibration(calibration_id: str, store: StoreDep) -> dict[str, Any]:
-    return analysis.calibration_out(store.get("calibrations", calibration_id, "calibration"))
+def get_calibration(calibration_id: str, jobs: JobsDep) -> CalibrationOut:
+    return calibration_out(jobs.get(calibration_id))
 
 
 @router.get(
@@ -82,12 +75,9 @@ def get_calibration(calibration_id: str, store: StoreDep) -> dict[str, Any]:
     responses={200: {"content": {"text/csv": {}}}, **responses(404, 409)},
     summary="Amplifier settings of the five valves as CSV",
 )
-def get_amplifier_csv(calibration_id: str, store: StoreDep) -> Response:
-    rec = store.get("calibrations", calibration_id, "calibration")
-    if rec["status"] != "done":
-        raise ConflictError(f"calibration {calibration_id!r} is {rec['status']}")
+def get_amplifier_csv(calibration_id: str, jobs: JobsDep) -> Response:
     return Response(
-        content=rec["result"]["amplifier_csv"],
+        content=jobs.amplifier_csv(calibration_id),
         media_type="text/csv",
         headers={"Content-Disposition": content_disposition(f"{calibration_id}-amplifier.csv")},
     )

@@ -28,7 +28,7 @@ from server import services
 from server.deps import HubDep, RepoDep, RunnerDep, SettingsDep
 from server.errors import responses
 from server.exceptions import ConflictError, InvalidInputError, NotFoundError
-from server.jobs import EventHub, end_event
+from server.jobs import EventHub, end_event, progress_event
 from server.schemas import (
     RUN_EXAMPLES,
     RunCreated,
@@ -277,6 +277,11 @@ async def stream_run_events(
             return
         yield _status_event(current)
         if current.finished:
+            if current.final is not None:  # the last live values, for a run already over
+                data = progress_event(
+                    run_id, float(current.final["fraction"]), current.final["row"]
+                )
+                yield ServerSentEvent(event="progress", data=enrich(data) if enrich else data)
             yield ServerSentEvent(event="end", data=end_event(current))
             return
         while True:

@@ -1,24 +1,31 @@
 """Tunings: ``/api/tunings`` (start, list), ``/{id}`` and ``/{id}/cancel``.
 
 A tuning searches the ARC gains of a scenario (bounded Powell on log-gains) against a cost of
-tracking error, supply energy and command chattering, in a background thread of the service
-(see :mod:`server.analysis`); ``GET /api/tunings/{id}`` shows its progress while it runs.
+tracking error, supply energy and command chattering, in a worker of the service's executor
+(see :mod:`server.tuning_jobs`); ``GET /api/tunings/{id}`` shows its progress while it runs.
 """
 
 from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, Query
+from fastapi import APIRouter, Depends, Query, Request
 from pydantic import BaseModel, Field
 
-from server import analysis
-from server.deps import RepoDep, SettingsDep
+from server.deps import SettingsDep
 from server.errors import responses
-from server.routers.calibrations import JobCreated
+from server.schemas import JobCreated, TuningOut, tuning_out
+from server.tuning_jobs import TuningJobs
 
 router = APIRouter(prefix="/tunings", tags=["tunings"])
-StoreDep = Annotated[analysis.AnalysisStore, Depends(analysis.get_store)]
+
+
+async def get_tunings(request: Request) -> TuningJobs:
+    jobs: TuningJobs = request.app.state.tunings
+    return jobs
+
+
+JobsDep = Annotated[TuningJobs, Depends(get_tunings)]
 
 
 class TuningIn(BaseModel):
@@ -42,12 +49,8 @@ class TuningIn(BaseModel):
     responses=responses(422, 429),
     summary="Tune the ARC gains of a scenario",
 )
-def create_tuning(
-    body: TuningIn, repo: RepoDep, store: StoreDep, settings: SettingsDep
-) -> JobCreated:
-    out = analysis.create_tuning(
-        store,
-        repo,
+def create_tuning(body: TuningIn, jobs: JobsDep, settings: SettingsDep) -> JobCreated:
+    rec = jobs.create(
         body.scenario,
         body.weights,
         body.max_evals,
@@ -55,26 +58,32 @@ def create_tuning(
         body.validate_on,
         max_duration_s=settings.max_duration_s,
     )
-    return JobCreated(**out)
+    return JobCreated(id=rec.id, status=rec.status)
 
 
-@router.get("", summary="List tunings, newest first")
+@router.get("", response_model=list[TuningOut], summary="List tunings, newest first")
 def list_tunings(
-    store: StoreDep, limit: Annotated[int, Query(ge=1, le=1000)] = 100
-) -> list[dict[str, Any]]:
-    return [analysis.tuning_out(r) for r in store.list("tunings", limit)]
+    jobs: JobsDep, limit: Annotated[int, Query(ge=1, le=1000)] = 100
+) -> list[TuningOut]:
+    return [tuning_out(r) for r in jobs.list(limit)]
 
 
-@router.get("/{tuning_id}", responses=responses(404), summary="A tuning: progress and result")
-def get_tuning(tuning_id: str, store: StoreDep) -> dict[str, Any]:
-    return analysis.tuning_out(store.get("tunings", tuning_id, "tuning"))
+@router.get(
+    "/{tuning_id}",
+    response_model=TuningOut,
+    responses=responses(404),
+    summary="A tuning: progress and result",
+)
+def get_tuning(tuning_id: str, jobs: JobsDep) -> TuningOut:
+    return tuning_out(jobs.get(tuning_id))
 
 
 @router.post(
     "/{tuning_id}/cancel",
     status_code=202,
+    response_model=TuningOut,
     responses=responses(404, 409),
     summary="Stop a tuning (its best gains so far are kept)",
 )
-def cancel_tuning(tuning_id: str, store: StoreDep) -> dict[str, Any]:
-    return analysis.cancel_tuning(store, tuning_id)
+def cancel_tuning(tuning_id: str, jobs: JobsDep) -> TuningOut:
+    return tuning_out(jobs.cancel(tuning_id))

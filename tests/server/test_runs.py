@@ -135,17 +135,21 @@ def test_events_stream(run_client: TestClient) -> None:
     end = events[-1][1]
     assert end["status"] == "done" and end["metrics"]["e_max_rad"] >= 0
     progress = [d for k, d in events if k == "progress"]
-    assert len(progress) >= 10
+    assert progress, "at least the final progress event"
     p = progress[len(progress) // 2]
     assert len(p["theta_hat"]) == 4 and "z1" in p and "mode_name" in p
     fractions = [d["progress"] for d in progress]
     assert fractions == sorted(fractions)
-    run = run_client.get(f"/api/runs/{rid}").json()
-    wall = run["wall_s"]
-    assert len(progress) / wall >= 10.0, (len(progress), wall)
-    # a finished run: status and end at once
+    # the last progress event holds the final estimates: the last logged sample
+    last = progress[-1]
+    assert last["progress"] == 1.0 and last["t_s"] == pytest.approx(4.0)
+    series = run_client.get(f"/api/runs/{rid}/series", params={"fields": "theta1_hat,z1"}).json()
+    assert last["theta_hat"][0] == series["columns"]["theta1_hat"][-1]
+    assert last["z1"] == series["columns"]["z1"][-1]
+    # a finished run: status, its final values and the end at once
     again = parse_sse(run_client.get(f"/api/runs/{rid}/events").text)
-    assert [k for k, _ in again] == ["status", "end"]
+    assert [k for k, _ in again] == ["status", "progress", "end"]
+    assert again[1][1] == last
 
 
 def test_cancel_running_and_queued(run_client: TestClient) -> None:

@@ -1,0 +1,217 @@
+"""Calibration jobs: validate a request, store it, run it on the executor, store its result.
+
+A calibration fits the five valves' gain errors and dead-band shifts to stored runs (logged at
+every sample, :func:`progvalve.calibration.calibrate`), stores one calibrated flow map per
+identified valve and derives amplifier settings. The fit runs in a worker
+(:func:`server.worker.calibrate_job`) on the same executor as the runs; this module only reads
+its inputs from the store and writes the outcome back. Calibrations run one at a time
+(the others wait, ``queued``); at most :data:`MAX_ACTIVE` may be queued or running, more gets
+429. Calibrations left queued or running by a previous process are queued again at start.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from concurrent.futures import Future
+from typing import Any
+
+from server import services, worker
+from server.exceptions import ConflictError, InvalidInputError, NotFoundError, QueueFullError
+from server.jobs import JobRunner, SerialJobs
+from server.storage import CalibrationRecord, JobKind, Repository, RunRecord, utc_now
+
+log = logging.getLogger("progvalve.server")
+
+KIND: JobKind = "calibrations"
+MAX_ACTIVE = 4
+"""Most calibrations queued or running at once."""
+
+
+def _true_valves(runs: Sequence[RunRecord]) -> list[dict[str, float]] | None:
+    """The runs' simulated valve errors when they all share them (the 'true' settings)."""
+    valves = [r.config.get("valves") for r in runs]
+    if not valves or any(v != valves[0] for v in valves) or not isinstance(valves[0], list):
+        return None
+    return [
+        {
+            "gain_error": float(v.get("gain_error", 0.0)),
+            "deadband_shift_pct": float(v.get("deadband_shift_pct", 0.0)),
+        }
+        for v in valves[0]
+    ]
+
+
+class CalibrationJobs:
+    """The service's calibrations: creation, execution through the runner, and lookup."""
+
+    def __init__(self, repo: Repository, runner: JobRunner, *, max_upload_bytes: int) -> None:
+        self._repo = repo
+        self._runner = runner
+        self._max_upload_bytes = max_upload_bytes
+        self._serial = SerialJobs("calibration", self._launch, self._complete)
+
+    def recover(self) -> None:
+        """Queue again the calibrations a previous process left queued or running."""
+        for cal_id in self._repo.requeue_jobs(KIND):
+            self._serial.push(cal_id)
+
+    def close(self) -> None:
+        self._serial.close()
+
+    # ---------------------------------------------------------------------- requests
+
+    def create(
+        self, run_ids: Sequence[str], flowmap_id: str | None, max_current_ma: float | None
+    ) -> CalibrationRecord:
+        """Validate the request (nothing stored on refusal), store it and queue it."""
+        repo = self._repo
+        if not run_ids:
+            raise InvalidInputError(("body", "run_ids"), "give at least one run id")
+        runs: list[RunRecord] = []
+        missing: list[str] = []
+        for rid in run_ids:
+            try:
+                runs.append(repo.get_run(rid))
+            except NotFoundError:
+                missing.append(rid)
+        if missing:
+            raise NotFoundError("runs", ", ".join(missing))
+        not_done = [f"{r.id} ({r.status})" for r in runs if r.status != "done"]
+        if not_done:
+            raise ConflictError(
+                f"runs must be done before calibrating from them: {', '.join(not_done)}"
+            )
+        sparse = [
+            f"{r.id} (log_every={r.config.get('log_every')})"
+            for r in runs
+            if int(r.config.get("log_every", 1)) != 1
+        ]
+        if sparse:
+            raise InvalidInputError(
+                ("body", "run_ids"),
+                "calibration needs runs logged at every sample (log_every=1); these were not: "
+                + ", ".join(sparse),
+            )
+        no_series = [r.id for r in runs if repo.get_series(r.id) is None]
+        if no_series:
+            raise InvalidInputError(("body", "run_ids"), f"runs without series: {no_series}")
+        if flowmap_id is None:
+            used = sorted({r.flowmap_id or "" for r in runs})
+            if len(used) > 1:
+                names = ", ".join(u or "default" for u in used)
+                raise InvalidInputError(
+                    ("body", "flowmap_id"),
+                    f"the runs use different flow maps ({names}); "
+                    "name the catalogue map with flowmap_id",
+                )
+            flowmap_id = runs[0].flowmap_id
+            if flowmap_id is not None and not repo.flowmap_exists(flowmap_id):
+                raise InvalidInputError(
+                    ("body", "flowmap_id"),
+                    f"the runs' flow map {flowmap_id!r} was deleted; name a catalogue map",
+                )
+        elif not repo.flowmap_exists(flowmap_id):
+            raise InvalidInputError(("body", "flowmap_id"), f"unknown flow map {flowmap_id!r}")
+        n = repo.count_active_jobs(KIND)
+        if n >= MAX_ACTIVE:
+            raise QueueFullError(
+                f"{n} calibrations are queued or running, the limit is {MAX_ACTIVE}; "
+                "retry when one has finished"
+            )
+        rec = CalibrationRecord(
+            id=services.new_id("cal"),
+            status="queued",
+            request={
+                "run_ids": list(run_ids),
+                "flowmap_id": flowmap_id,
+                "flowmap_sha256": services.flowmap_sha256(repo, flowmap_id),
+                "max_current_ma": max_current_ma,
+                "true_valves": _true_valves(runs),
+            },
+            created_at=utc_now(),
+        )
+        repo.add_calibration(rec)
+        self._serial.push(rec.id)
+        return repo.get_calibration(rec.id)
+
+    def get(self, calibration_id: str) -> CalibrationRecord:
+        return self._repo.get_calibration(calibration_id)
+
+    def list(self, limit: int = 100) -> list[CalibrationRecord]:
+        return self._repo.list_calibrations(limit)
+
+    def amplifier_csv(self, calibration_id: str) -> str:
+        """The amplifier settings as CSV (409 until the calibration is done)."""
+        rec = self._repo.get_calibration(calibration_id)
+        if rec.status != "done" or rec.result is None:
+            raise ConflictError(f"calibration {calibration_id!r} is {rec.status}")
+        return str(rec.result["amplifier_csv"])
+
+    # --------------------------------------------------------------------- execution
+
+    def _launch(self, cal_id: str) -> Future[Any] | None:
+        repo = self._repo
+        if not repo.start_job(KIND, cal_id):
+            return None
+        req = repo.get_calibration(cal_id).request
+        blobs = []
+        for rid in req["run_ids"]:
+            blob = repo.get_series(rid)
+            if blob is None:
+                raise RuntimeError(f"the series of run {rid} are gone")
+            blobs.append(blob.data)
+        fm_id = req["flowmap_id"]
+        spec = worker.CalibrationSpec(
+            calibration_id=cal_id,
+            run_ids=tuple(req["run_ids"]),
+            series_npz=tuple(blobs),
+            catalogue=None if fm_id is None else services.flowmap_source(repo, fm_id),
+            catalogue_label=f"{fm_id or 'library default'} sha256 {req['flowmap_sha256']}",
+            max_current_ma=req.get("max_current_ma"),
+        )
+        return self._runner.submit_task(worker.calibrate_job, spec)
+
+    def _complete(
+        self, cal_id: str, future: Future[Any] | None, error: BaseException | None
+    ) -> None:
+        repo = self._repo
+        out: worker.CalibrationOutput | None = None
+        if error is None and future is not None:
+            try:
+                out = future.result()
+            except BaseException as exc:
+                error = exc
+        if out is None:
+            reason = f"{type(error).__name__}: {error}" if error is not None else "no result"
+            log.error("calibration %s failed: %s", cal_id, reason)
+            repo.finish_job(KIND, cal_id, "failed", None, reason)
+            return
+        req = repo.get_calibration(cal_id).request
+        flowmap_ids: list[str | None] = []
+        for csv, name in zip(out.map_csv, out.map_names, strict=True):
+            if csv is None:
+                flowmap_ids.append(None)
+                continue
+            data = csv.encode()
+            stored = services.store_flowmap(
+                repo,
+                data,
+                name=name,
+                max_current_ma=None,
+                max_bytes=max(self._max_upload_bytes, len(data)),
+            )
+            flowmap_ids.append(stored.id)
+        result = {
+            "valves": out.valves,
+            "n_samples": out.n_samples,
+            "rms_residual_lpm": out.rms_residual_lpm,
+            "flowmap_ids": flowmap_ids,
+            "amplifier_settings": out.amplifier_settings,
+            "amplifier_csv": out.amplifier_csv,
+            "catalogue_flowmap_id": req["flowmap_id"],
+            "catalogue_sha256": out.catalogue_sha256
+            if req["flowmap_id"] is None
+            else req["flowmap_sha256"],
+        }
+        repo.finish_job(KIND, cal_id, "done", result, None)
