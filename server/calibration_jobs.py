@@ -133,7 +133,7 @@ class CalibrationJobs:
         )
         repo.add_calibration(rec)
         self._serial.push(rec.id)
-        return repo.get_calibration(rec.id)
+        return rec
 
     def get(self, calibration_id: str) -> CalibrationRecord:
         return self._repo.get_calibration(calibration_id)

@@ -214,6 +214,12 @@ class RunOut(RunSummary):
     live: dict[str, Any] | None = Field(
         None, description="Latest live values (t_s, θ̂, z1, mode) while running."
     )
+    attempts: int = Field(0, description="How many times a worker started the run.")
+    note: str | None = Field(
+        None,
+        description="The run's history besides its status, e.g. queued again after the "
+        "service stopped during it.",
+    )
 
 
 class SeriesOut(BaseModel):
@@ -328,6 +334,8 @@ def run_out(rec: RunRecord, live: LiveProgress | None = None) -> RunOut:
         config=rec.config,
         wall_s=rec.wall_s,
         live=live_values,
+        attempts=rec.attempts,
+        note=rec.note,
         provenance=Provenance(
             flowmap_id=rec.flowmap_id,
             flowmap_sha256=rec.flowmap_sha256,

@@ -129,7 +129,7 @@ class TuningJobs:
         )
         repo.add_tuning(rec)
         self._serial.push(rec.id)
-        return repo.get_tuning(rec.id)
+        return rec
 
     def get(self, tuning_id: str) -> TuningRecord:
         return self._repo.get_tuning(tuning_id)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import sqlite3
 import time
 from pathlib import Path
@@ -99,23 +101,31 @@ def _stale_run(run_id: str, status: RunStatus) -> RunRecord:
     )
 
 
-def test_restart_requeues_queued_and_fails_running(tmp_path: Path) -> None:
-    settings = make_settings(tmp_path)
+def test_restart_requeues_interrupted_runs_up_to_the_attempt_limit(tmp_path: Path) -> None:
+    settings = make_settings(tmp_path, max_attempts=2)
     repo = open_repository(settings.resolved_database_url)
     assert isinstance(repo, SqliteRepository)
     try:
         repo.add_runs(
-            [_stale_run("run-was-running", "running"), _stale_run("run-was-queued", "queued")]
+            [
+                dataclasses.replace(_stale_run("run-was-running", "running"), attempts=1),
+                dataclasses.replace(_stale_run("run-gave-up", "running"), attempts=2),
+                _stale_run("run-was-queued", "queued"),
+            ]
         )
     finally:
         repo.close()
     with TestClient(create_app(settings)) as c:
-        run = c.get("/api/runs/run-was-running").json()
-        assert run["status"] == "failed"
-        assert run["error"] == "interrupted"
-        assert run["finished_at"] is not None
+        gave_up = c.get("/api/runs/run-gave-up").json()
+        assert gave_up["status"] == "failed" and gave_up["error"] == "interrupted"
+        assert gave_up["finished_at"] is not None
+        assert gave_up["attempts"] == 2 and "limit is 2" in gave_up["note"]
+        again = wait_run(c, "run-was-running")
+        assert again["status"] == "done" and again["error"] is None
+        assert again["attempts"] == 2
+        assert "interrupted during attempt 1" in again["note"] and "queued again" in again["note"]
         done = wait_run(c, "run-was-queued")
-        assert done["status"] == "done"
+        assert done["status"] == "done" and done["attempts"] == 1 and done["note"] is None
         assert (
             c.get("/api/runs/run-was-queued/series", params={"fields": "t_s"}).json()["length"] > 0
         )
@@ -127,7 +137,7 @@ def test_results_survive_restart(tmp_path: Path) -> None:
         rid = c.post("/api/runs", json=SHORT).json()["id"]
         first = wait_run(c, rid)
         series = c.get(f"/api/runs/{rid}/series", params={"every": 50}).json()
-        # a long run still running at shutdown ends "interrupted", a queued one stays queued
+        # a long run still running at shutdown goes back to the queue, as does a queued one
         long = c.post("/api/runs", json={"duration_s": 300}).json()["id"]
         queued = c.post("/api/runs", json={"duration_s": 300}).json()["id"]
         deadline = time.monotonic() + 30
@@ -136,11 +146,13 @@ def test_results_survive_restart(tmp_path: Path) -> None:
             time.sleep(0.02)
     repo = open_repository(settings.resolved_database_url)
     try:
-        assert repo.get_run(long).status == "failed"
-        assert repo.get_run(long).error == "interrupted"
+        stopped = repo.get_run(long)
+        assert stopped.status == "queued" and stopped.error is None
+        assert stopped.note is not None and "the service stopped" in stopped.note
         assert repo.get_run(queued).status == "queued"
-        # keep the next start from running it
-        repo.finish_run(queued, RunOutcome("cancelled", None, "test", None), only_if="queued")
+        # keep the next start from running them
+        for rid_ in (long, queued):
+            repo.finish_run(rid_, RunOutcome("cancelled", None, "test", None), only_if="queued")
     finally:
         repo.close()
     with TestClient(create_app(settings)) as c:
@@ -148,3 +160,69 @@ def test_results_survive_restart(tmp_path: Path) -> None:
         assert again["metrics"] == first["metrics"]
         assert again["config"] == first["config"]
         assert c.get(f"/api/runs/{rid}/series", params={"every": 50}).json() == series
+
+
+OLD_ANALYSIS_TABLES = (
+    """CREATE TABLE IF NOT EXISTS calibrations (
+        id TEXT PRIMARY KEY, status TEXT NOT NULL, request_json TEXT NOT NULL,
+        result_json TEXT, error TEXT, created_at TEXT NOT NULL, finished_at TEXT)""",
+    """CREATE TABLE IF NOT EXISTS tunings (
+        id TEXT PRIMARY KEY, status TEXT NOT NULL, request_json TEXT NOT NULL,
+        progress_json TEXT NOT NULL, result_json TEXT, error TEXT,
+        created_at TEXT NOT NULL, finished_at TEXT)""",
+)
+"""The two tables as the previous release created them, outside the migrations."""
+
+
+def test_a_store_of_the_previous_release_migrates_with_its_records(tmp_path: Path) -> None:
+    settings = make_settings(tmp_path)
+    url = settings.resolved_database_url
+    conn = db.open_connection(url)
+    try:
+        assert db.migrate(conn, target=2) == 2
+        for stmt in OLD_ANALYSIS_TABLES:
+            conn.execute(stmt)
+        conn.execute(
+            "INSERT INTO calibrations VALUES ('cal-old', 'done', ?, ?, NULL, ?, ?)",
+            (
+                json.dumps({"run_ids": ["run-x"], "flowmap_id": None, "flowmap_sha256": "ab"}),
+                json.dumps({"valves": [], "flowmap_ids": [None] * 5, "n_samples": 7}),
+                utc_now(),
+                utc_now(),
+            ),
+        )
+        conn.execute(
+            "INSERT INTO tunings VALUES ('tune-old', 'failed', ?, ?, NULL, 'interrupted', ?, ?)",
+            (
+                json.dumps({"max_evals": 3, "weights": {"tracking": 1.0}}),
+                json.dumps({"evaluation": 1, "n": 3, "best_cost": 2.0, "history": [2.0]}),
+                utc_now(),
+                utc_now(),
+            ),
+        )
+        conn.execute(
+            "INSERT INTO runs (id, status, progress, config_json, created_at, flowmap_sha256, "
+            "progvalve_version, seed) VALUES ('run-old', 'done', 1, '{}', ?, 'ab', '0', 0)",
+            (utc_now(),),
+        )
+    finally:
+        conn.close()
+    repo = open_repository(url)
+    try:
+        assert repo.get_calibration("cal-old").result == {
+            "valves": [],
+            "flowmap_ids": [None] * 5,
+            "n_samples": 7,
+        }
+        assert repo.get_tuning("tune-old").progress["history"] == [2.0]
+        old = repo.get_run("run-old")
+        assert old.attempts == 0 and old.note is None and old.final is None
+    finally:
+        repo.close()
+    with TestClient(create_app(settings)) as c:
+        cal = c.get("/api/calibrations/cal-old").json()
+        assert cal["status"] == "done" and cal["n_samples"] == 7 and cal["run_ids"] == ["run-x"]
+        tune = c.get("/api/tunings/tune-old").json()
+        assert tune["status"] == "failed" and tune["history"] == [2.0]
+        assert tune["progress"] == {"evaluation": 1, "n": 3, "best_cost": 2.0}
+        assert c.get("/api/runs/run-old").json()["attempts"] == 0
