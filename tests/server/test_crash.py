@@ -1,9 +1,10 @@
 """The real server as a subprocess: ``kill -9`` during a batch and restart, start-up on a
 read-only or unusable data directory, a disk that fills up, and the default bind address.
 
-After a crash the restarted service marks the runs that were running ``failed`` with the
-error ``"interrupted"``, queues the queued ones again (they then run to ``done``), and keeps
-every finished result byte for byte; the SQLite file passes ``PRAGMA integrity_check``.
+After a crash the restarted service queues the runs that were running again (their record
+counts the attempts and says why), queues the queued ones again, and keeps every finished
+result byte for byte; every run then ends ``done`` with the metrics of an uninterrupted run,
+and the SQLite file passes ``PRAGMA integrity_check``.
 """
 
 from __future__ import annotations
@@ -29,8 +30,12 @@ from tests.server.serverproc import (
     server_env,
 )
 
-BATCH = {"base": {"duration_s": 4.0}, "sweep": {"payload_kg": [0, 5, 10, 15, 20, 25, 30, 35]}}
-"""8 runs of about 1 s of wall time each, two at a time."""
+BATCH = {
+    "base": {"duration_s": 120.0, "log_every": 10, "sensor_noise_q_rad": 1e-4},
+    "sweep": {"payload_kg": [0, 5, 10, 15, 20, 25, 30, 35], "seed": [1, 2]},
+}
+"""16 runs of 120 s of simulated time (a few hundred ms of wall time each), two at a time;
+sensor noise makes each run depend on its seed."""
 
 
 def integrity(data_dir: Path) -> str:
@@ -53,7 +58,24 @@ def _series(http: httpx.Client, run_id: str) -> dict[str, Any]:
     return data
 
 
-def test_kill9_during_a_batch_then_restart(tmp_path: Path) -> None:
+def _wait_batch(http: httpx.Client, batch_id: str) -> dict[str, Any]:
+    deadline = time.monotonic() + 300
+    while True:
+        batch: dict[str, Any] = http.get(f"/api/batches/{batch_id}").json()
+        if batch["status"] == "done":
+            return batch
+        assert time.monotonic() < deadline, batch["counts"]
+        time.sleep(0.1)
+
+
+def _by_index(http: httpx.Client, batch: dict[str, Any]) -> list[dict[str, Any]]:
+    return [http.get(f"/api/runs/{rid}").json() for rid in batch["run_ids"]]
+
+
+def test_kill9_during_a_batch_then_restart_loses_no_work(tmp_path: Path) -> None:
+    """kill -9 of the server mid-batch, restart on the same data dir: every run ends done,
+    the interrupted ones queued again (their record says so), and every run's metrics and
+    series equal those of the same batch run without interruption."""
     data_dir, log = tmp_path / "store", tmp_path / "server.log"
     env = server_env(PROGVALVE_WORKERS="2")
     server = ServerProcess(data_dir, log, env=env)
@@ -62,23 +84,21 @@ def test_kill9_during_a_batch_then_restart(tmp_path: Path) -> None:
         with httpx.Client(base_url=server.url, timeout=30.0) as http:
             batch_id = http.post("/api/batches", json=BATCH).json()["id"]
             deadline = time.monotonic() + 120
-            while True:  # some runs done, one early in its run: kill now
+            while True:  # some runs done, some running: kill now
                 runs = _runs(http, batch_id)
                 done = [r for r in runs.values() if r["status"] == "done"]
-                young = [
-                    r for r in runs.values() if r["status"] == "running" and r["progress"] < 0.5
-                ]
-                if len(done) >= 2 and young:
+                running = [r for r in runs.values() if r["status"] == "running"]
+                if len(done) >= 2 and running:
                     break
                 assert time.monotonic() < deadline, runs
-                time.sleep(0.02)
+                time.sleep(0.01)
             kept = {
                 r["id"]: (http.get(f"/api/runs/{r['id']}").json(), _series(http, r["id"]))
                 for r in done
             }
         server.kill9()
         assert server.proc.returncode == -9
-        # the pool's workers and the manager notice and exit by themselves
+        # the pool's workers notice and exit by themselves
         deadline = time.monotonic() + 15
         while server.group_alive():
             assert time.monotonic() < deadline, "orphaned worker processes"
@@ -86,33 +106,51 @@ def test_kill9_during_a_batch_then_restart(tmp_path: Path) -> None:
     finally:
         server.cleanup()
     assert integrity(data_dir) == "ok"
+    was_running = {r["id"] for r in _runs_offline(data_dir, batch_id, "running")}
+    assert was_running, "the kill should catch a run in the middle"
 
     with (
         running_server(data_dir, log, env=env) as again,
         httpx.Client(base_url=again.url, timeout=30.0) as http,
     ):
-        after = _runs(http, batch_id)
-        assert set(after) == set(runs)
-        interrupted = [r for r in after.values() if r["error"] == "interrupted"]
-        assert young[0]["id"] in {r["id"] for r in interrupted}
-        for r in interrupted:
-            assert r["status"] == "failed" and r["finished_at"] is not None
-        for rid, (run, series) in kept.items():
+        interrupted = _wait_batch(http, batch_id)
+        assert interrupted["counts"]["done"] == 16, interrupted["counts"]
+        for rid, (run, series) in kept.items():  # finished results are kept as they were
             now = http.get(f"/api/runs/{rid}").json()
-            assert now["status"] == "done"
             assert now["metrics"] == run["metrics"] and now["config"] == run["config"]
+            assert now["attempts"] == 1 and now["note"] is None
             assert _series(http, rid) == series
-        # the re-queued runs run to the end; nothing stays running
-        deadline = time.monotonic() + 120
-        while http.get(f"/api/batches/{batch_id}").json()["status"] != "done":
-            assert time.monotonic() < deadline
-            time.sleep(0.1)
-        final = _runs(http, batch_id)
-        assert {r["status"] for r in final.values()} <= {"done", "failed"}
-        assert all(r["status"] == "done" for r in final.values() if r["error"] != "interrupted")
-        assert len([r for r in final.values() if r["status"] == "done"]) == 8 - len(interrupted)
+        for rid in was_running:  # re-run, and the record says so
+            now = http.get(f"/api/runs/{rid}").json()
+            assert now["status"] == "done" and now["error"] is None
+            assert now["attempts"] == 2
+            assert "interrupted during attempt 1" in now["note"], now["note"]
+        # the same batch without interruption gives the same numbers, run for run
+        clean_id = http.post("/api/batches", json=BATCH).json()["id"]
+        clean = _wait_batch(http, clean_id)
+        assert clean["counts"]["done"] == 16
+        runs_a, runs_b = _by_index(http, interrupted), _by_index(http, clean)
+        for a, b in zip(runs_a, runs_b, strict=True):
+            assert a["config"] == b["config"]
+            assert a["metrics"] == b["metrics"], (a["id"], b["id"])
+        for a, b in zip(runs_a, runs_b, strict=True):
+            if a["id"] in was_running:
+                assert _series(http, a["id"])["columns"] == _series(http, b["id"])["columns"]
     assert integrity(data_dir) == "ok"
-    assert "marked" in log.read_text() and "interrupted" in log.read_text()
+    assert "queued" in log.read_text() and "interrupted run(s) again" in log.read_text()
+
+
+def _runs_offline(data_dir: Path, batch_id: str, status: str) -> list[dict[str, Any]]:
+    """The batch's runs in ``status``, read from the SQLite file while no server runs."""
+    conn = sqlite3.connect(data_dir / DATABASE_FILE)
+    conn.row_factory = sqlite3.Row
+    try:
+        rows = conn.execute(
+            "SELECT id, attempts FROM runs WHERE batch_id = ? AND status = ?", (batch_id, status)
+        ).fetchall()
+        return [dict(r) for r in rows]
+    finally:
+        conn.close()
 
 
 # ---------------------------------------------------------------------------- start-up
