@@ -1,0 +1,96 @@
+"""The service on a Dask cluster: ``PROGVALVE_DASK_SCHEDULER`` names a ``LocalCluster`` that
+this test starts; runs go to its workers, with live progress and cancellation, and a batch
+gives the same metrics as on the local pool."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+
+from tests.server.serverproc import running_server, server_env
+
+BATCH = {
+    "base": {"duration_s": 2.0, "sensor_noise_q_rad": 1e-4},
+    "sweep": {"payload_kg": [0, 5, 10, 15, 20, 25, 30, 35, 40, 45], "seed": [3, 4]},
+}
+"""20 runs; sensor noise makes each depend on its seed."""
+SLOW = {"duration_s": 600.0, "adaptation": {"flow_errors": "per_valve"}}
+"""A run long enough to be cancelled while it runs (about a minute of wall time)."""
+
+
+@pytest.fixture(scope="module")
+def dask_cluster() -> Iterator[Any]:
+    distributed = pytest.importorskip("dask.distributed")
+    cluster = distributed.LocalCluster(
+        n_workers=2,
+        threads_per_worker=1,
+        processes=False,
+        protocol="tcp",
+        host="127.0.0.1",
+        dashboard_address=None,
+    )
+    try:
+        yield cluster
+    finally:
+        cluster.close()
+
+
+def _batch_metrics(http: httpx.Client) -> list[dict[str, Any]]:
+    r = http.post("/api/batches", json=BATCH)
+    assert r.status_code == 202, r.text
+    batch_id = r.json()["id"]
+    deadline = time.monotonic() + 300
+    while True:
+        batch = http.get(f"/api/batches/{batch_id}").json()
+        if batch["status"] == "done":
+            break
+        assert time.monotonic() < deadline, batch["counts"]
+        time.sleep(0.1)
+    assert batch["counts"]["done"] == 20, batch["counts"]
+    runs = [http.get(f"/api/runs/{rid}").json() for rid in batch["run_ids"]]
+    return [{"config": r["config"], "metrics": r["metrics"]} for r in runs]
+
+
+def _wait(http: httpx.Client, run_id: str, until: Any) -> dict[str, Any]:
+    deadline = time.monotonic() + 120
+    while True:
+        run: dict[str, Any] = http.get(f"/api/runs/{run_id}").json()
+        if until(run):
+            return run
+        assert time.monotonic() < deadline, run
+        time.sleep(0.05)
+
+
+def test_batch_and_cancel_on_a_dask_cluster(tmp_path: Path, dask_cluster: Any) -> None:
+    with (
+        running_server(tmp_path / "local", tmp_path / "local.log") as local,
+        httpx.Client(base_url=local.url, timeout=30.0) as http,
+    ):
+        on_pool = _batch_metrics(http)
+
+    env = server_env(
+        PROGVALVE_DASK_SCHEDULER=str(dask_cluster.scheduler_address), PROGVALVE_WORKERS="2"
+    )
+    with (
+        running_server(tmp_path / "dask", tmp_path / "dask.log", env=env) as server,
+        httpx.Client(base_url=server.url, timeout=30.0) as http,
+    ):
+        on_dask = _batch_metrics(http)
+        assert on_dask == on_pool
+        prefixes = dask_cluster.scheduler.task_prefixes
+        assert "run_job" in prefixes  # the runs went to the cluster's workers
+        assert sum(prefixes["run_job"].state_counts.values()) >= 20
+
+        # a run on the cluster reports live progress and stops when cancelled
+        rid = http.post("/api/runs", json=SLOW).json()["id"]
+        running = _wait(http, rid, lambda r: r["live"] is not None)
+        assert running["status"] == "running" and running["live"]["t_s"] >= 0
+        assert http.post(f"/api/runs/{rid}/cancel").status_code == 202
+        run = _wait(http, rid, lambda r: r["status"] not in ("queued", "running"))
+        assert run["status"] == "cancelled", run
+        assert server.proc.poll() is None
