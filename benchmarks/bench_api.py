@@ -16,10 +16,7 @@ import argparse
 import asyncio
 import json
 import os
-import signal
-import socket
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -29,13 +26,9 @@ from typing import Any
 import httpx
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
+if str(REPO) not in sys.path:  # run as a script: the tests' server helper is importable
+    sys.path.insert(0, str(REPO))
+from tests.server.serverproc import ServerProcess, server_env  # noqa: E402
 
 
 def percentile(values: list[float], q: float) -> float:
@@ -83,40 +76,13 @@ def main() -> int:
     ap.add_argument("--clients", type=int, default=20)
     ap.add_argument("--requests", type=int, default=100, help="requests per client")
     args = ap.parse_args()
-    port = free_port()
-    url = f"http://127.0.0.1:{port}"
     with tempfile.TemporaryDirectory() as tmp:
         log = Path(tmp) / "server.log"
-        env = {**os.environ, "PYTHONPATH": str(REPO), "PROGVALVE_WORKERS": "2"}
-        with log.open("wb") as fh:
-            proc = subprocess.Popen(
-                [
-                    sys.executable,
-                    "-m",
-                    "progvalve.cli",
-                    "serve",
-                    "--port",
-                    str(port),
-                    "--data-dir",
-                    str(Path(tmp) / "store"),
-                ],
-                cwd=REPO,
-                env=env,
-                stdout=fh,
-                stderr=subprocess.STDOUT,
-            )
+        proc = ServerProcess(Path(tmp) / "store", log, env=server_env(PROGVALVE_WORKERS="2"))
+        url = proc.url
         try:
+            proc.wait_healthy()
             http = httpx.Client(base_url=url, timeout=30.0)
-            deadline = time.monotonic() + 60
-            while True:
-                try:
-                    if http.get("/api/health").status_code == 200:
-                        break
-                except httpx.TransportError:
-                    pass
-                if time.monotonic() > deadline or proc.poll() is not None:
-                    raise RuntimeError(f"server did not start:\n{log.read_text()}")
-                time.sleep(0.1)
             time.sleep(2.0)  # let the pre-started workers finish importing
 
             # the 12 s reference run, alone: POST → done
@@ -141,11 +107,7 @@ def main() -> int:
                 http.post(f"/api/runs/{b}/cancel")
             http.close()
         finally:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+            proc.stop()
     n = sum(len(v) for v in lat.values())
     result = {
         "clients": args.clients,

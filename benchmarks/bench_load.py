@@ -24,9 +24,6 @@ import asyncio
 import contextlib
 import json
 import os
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -38,17 +35,14 @@ from typing import Any
 import httpx
 
 REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # run as a script: the tests' server helper is importable
+    sys.path.insert(0, str(REPO))
+from tests.server.serverproc import ServerProcess, server_env  # noqa: E402
+
 LONG_RUN = {"duration_s": 600.0}
 """The longest run the API takes: about 2 min of wall time on the reference engine, 30 s on
 the compiled one. Six are queued so that both workers stay busy; all are cancelled at the end."""
 N_LONG = 6
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 def percentile(values: list[float], q: float) -> float:
@@ -163,43 +157,13 @@ def wait_status(http: httpx.Client, run_id: str, wanted: set[str], timeout_s: fl
 @contextlib.contextmanager
 def server(data_dir: Path, *, scene: bool, workers: int = 2) -> Iterator[str]:
     """A ``progvalve serve`` subprocess on a free loopback port; yields its URL."""
-    port = free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PROGVALVE_")}
-    env.update(
-        PYTHONPATH=os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
-        PROGVALVE_WORKERS=str(workers),
-        PROGVALVE_SCENE="true" if scene else "false",
-    )
-    log = data_dir.parent / "server.log"
-    cmd = [sys.executable, "-m", "progvalve.cli", "serve", "--port", str(port)]
-    cmd += ["--data-dir", str(data_dir)]
-    with log.open("wb") as out:
-        proc = subprocess.Popen(
-            cmd, cwd=REPO, env=env, stdout=out, stderr=subprocess.STDOUT, start_new_session=True
-        )
-    url = f"http://127.0.0.1:{port}"
+    env = server_env(PROGVALVE_WORKERS=str(workers), PROGVALVE_SCENE="true" if scene else "false")
+    proc = ServerProcess(data_dir, data_dir.parent / "server.log", env=env)
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(f"{url}/api/health", timeout=1.0).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if time.monotonic() > deadline or proc.poll() is not None:
-                raise RuntimeError(f"server did not start:\n{log.read_text()}")
-            time.sleep(0.1)
-        yield url
+        proc.wait_healthy()
+        yield proc.url
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGKILL)
+        proc.stop()
 
 
 def measure(

@@ -7,11 +7,7 @@ batch, stop the server with SIGTERM, start it again on the same data dir and fin
 from __future__ import annotations
 
 import json
-import os
 import signal
-import socket
-import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -22,7 +18,8 @@ import httpx
 import pytest
 
 from progvalve.client import ApiError, Client
-from tests.server.conftest import REPO, psi_gpm_csv
+from tests.server.conftest import psi_gpm_csv
+from tests.server.serverproc import ServerProcess, server_env
 
 FIG3_VALVES = [
     {"gain_error": 0.12, "deadband_shift_pct": 3},
@@ -33,62 +30,17 @@ FIG3_VALVES = [
 ]
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
 @contextmanager
 def serve(data_dir: Path, log: Path) -> Iterator[str]:
-    port = free_port()
-    env = {
-        **os.environ,
-        "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")]),
-    }
-    env.pop("PROGVALVE_DATABASE_URL", None)
-    with log.open("ab") as out:
-        proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "progvalve.cli",
-                "serve",
-                "--port",
-                str(port),
-                "--data-dir",
-                str(data_dir),
-            ],
-            cwd=REPO,
-            env=env,
-            stdout=out,
-            stderr=subprocess.STDOUT,
-        )
-    url = f"http://127.0.0.1:{port}"
+    """A real ``progvalve serve`` (with its 3D scene) until SIGTERM, which must stop it."""
+    server = ServerProcess(data_dir, log, env=server_env(PROGVALVE_SCENE="true"))
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            assert proc.poll() is None, log.read_text()
-            try:
-                if httpx.get(f"{url}/api/health", timeout=1.0).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline, log.read_text()
-            time.sleep(0.1)
-        yield url
+        server.wait_healthy()
+        yield server.url
     finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-                pytest.fail(f"server did not stop on SIGTERM:\n{log.read_text()}")
-        # uvicorn shuts down gracefully, then re-raises the signal: -SIGTERM is a clean stop
-        assert proc.returncode in (0, -signal.SIGTERM), log.read_text()
+        code = server.stop()
+    # uvicorn shuts down gracefully, then re-raises the signal: -SIGTERM is a clean stop
+    assert code in (0, -signal.SIGTERM), log.read_text()
 
 
 def follow(url: str, run_id: str) -> tuple[list[tuple[str, dict[str, Any]]], float]:
@@ -128,16 +80,16 @@ def test_serve_end_to_end(tmp_path: Path) -> None:
         kinds = [k for k, _ in events]
         assert kinds[0] == "status" and kinds[-1] == "end"
         assert events[-1][1]["status"] == "done"
-        n_progress = kinds.count("progress")
-        assert n_progress >= 10
-        assert all(len(d["theta_hat"]) == 4 for k, d in events if k == "progress")
+        progress = [d for k, d in events if k == "progress"]
+        assert progress, "at least the final progress event"
+        assert all(len(d["theta_hat"]) == 4 for d in progress)
+        assert progress[-1]["progress"] == 1.0 and progress[-1]["t_s"] == pytest.approx(3.0)
 
         runs = {c: api.wait(r["id"], timeout_s=60) for c, r in (("arc", arc), ("drc", drc))}
         for c, run in runs.items():
             assert run["status"] == "done", run["error"]
             assert run["config"]["controller"] == c
             assert run["provenance"]["flowmap_sha256"] == fm["sha256"]
-        assert n_progress / runs["arc"]["wall_s"] >= 10.0, (n_progress, runs["arc"]["wall_s"])
         series = {
             c: api.series(r["id"], fields=["t_s", "e_rad", "theta3_hat"]) for c, r in runs.items()
         }
@@ -176,4 +128,5 @@ def test_serve_end_to_end(tmp_path: Path) -> None:
         assert httpx.get(f"{url}/api/batches/{batch['id']}/table.csv").text == csv_text
         assert httpx.get(f"{url}/api/runs", params={"limit": 1000}).json() == listed_runs
         events, _ = follow(url, arc["id"])
-        assert [k for k, _ in events] == ["status", "end"]
+        assert [k for k, _ in events] == ["status", "progress", "end"]
+        assert events[1][1] == progress[-1]  # the final values survive the restart

@@ -10,9 +10,6 @@ if any of them left this machine. Each test leaves a screenshot in ``tests/web/a
 from __future__ import annotations
 
 import os
-import socket
-import subprocess
-import sys
 import time
 import urllib.parse
 from collections.abc import Iterator
@@ -22,6 +19,8 @@ from typing import Any
 
 import httpx
 import pytest
+
+from tests.server.serverproc import ServerProcess, server_env
 
 REPO = Path(__file__).resolve().parents[2]
 ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
@@ -40,13 +39,6 @@ LOCAL_HOSTS = frozenset({"127.0.0.1", "localhost"})
 LOCAL_SCHEMES = frozenset({"data", "blob", "about"})
 FINISHED = ("done", "failed", "cancelled")
 VIEWPORT = {"width": 1600, "height": 1000}
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
 
 
 @dataclass
@@ -74,54 +66,19 @@ class Server:
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
-    """``python -m progvalve.cli serve`` on a free port and a fresh data dir."""
+    """``python -m progvalve.cli serve`` (with its 3D scene) on a free port and a fresh data
+    dir."""
     data_dir = tmp_path_factory.mktemp("web-store")
-    port = free_port()
-    env = {**os.environ, "PROGVALVE_WORKERS": "2", "PYTHONPATH": str(REPO)}
     log_path = data_dir / "server.log"
-    with log_path.open("w") as log:
-        proc = subprocess.Popen(
-            [
-                sys.executable,
-                "-m",
-                "progvalve.cli",
-                "serve",
-                "--host",
-                "127.0.0.1",
-                "--port",
-                str(port),
-                "--data-dir",
-                str(data_dir),
-            ],
-            cwd=REPO,
-            env=env,
-            stdout=log,
-            stderr=subprocess.STDOUT,
-        )
-    url = f"http://127.0.0.1:{port}"
-    api = httpx.Client(base_url=url, timeout=10.0)
+    env = server_env(PROGVALVE_WORKERS="2", PROGVALVE_SCENE="true")
+    proc = ServerProcess(data_dir, log_path, env=env)
+    api = httpx.Client(base_url=proc.url, timeout=10.0)
     try:
-        deadline = time.monotonic() + 60.0
-        while True:
-            if proc.poll() is not None:
-                pytest.fail(f"progvalve serve exited ({proc.returncode}):\n{log_path.read_text()}")
-            try:
-                if api.get("/api/health").status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if time.monotonic() > deadline:
-                pytest.fail(f"progvalve serve did not start:\n{log_path.read_text()}")
-            time.sleep(0.1)
-        yield Server(url, api, log_path)
+        proc.wait_healthy()
+        yield Server(proc.url, api, log_path)
     finally:
         api.close()
-        proc.terminate()
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait(timeout=10)
+        proc.stop()
 
 
 @pytest.fixture(scope="session")
