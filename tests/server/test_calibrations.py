@@ -207,3 +207,41 @@ def test_too_many_tunings_get_429(run_client: TestClient) -> None:
     r = run_client.post("/api/tunings", json={"max_evals": 1})
     assert r.status_code == 202
     assert wait_job(run_client, f"/api/tunings/{r.json()['id']}")["status"] == "done"
+
+
+def test_openapi_documents_calibrations_tunings_and_valve_maps(run_client: TestClient) -> None:
+    doc = run_client.get("/openapi.json").json()
+    schemas = doc["components"]["schemas"]
+    for name in ("CalibrationOut", "TuningOut", "ValveEstimateOut", "AmplifierSettingsOut"):
+        assert name in schemas, name
+    assert set(schemas["CalibrationOut"]["properties"]) >= {"valves", "flowmap_ids", "status"}
+
+    def ref(path: str, method: str = "get") -> str:
+        content = doc["paths"][path][method]["responses"]["200"]["content"]
+        return str(content["application/json"]["schema"])
+
+    assert "CalibrationOut" in ref("/api/calibrations/{calibration_id}")
+    assert "CalibrationOut" in ref("/api/calibrations")
+    assert "TuningOut" in ref("/api/tunings/{tuning_id}")
+    body = doc["paths"]["/api/runs"]["post"]["requestBody"]["content"]["application/json"]
+    assert "valve_flowmap_ids" in body["schema"]["properties"]
+
+
+def test_a_running_tuning_stops_when_cancelled(run_client: TestClient) -> None:
+    body = {"scenario": {"duration_s": 20.0}, "max_evals": 200}
+    url = f"/api/tunings/{run_client.post('/api/tunings', json=body).json()['id']}"
+    deadline = time.monotonic() + 120
+    while True:  # the worker reports its evaluations while it searches
+        tuning = run_client.get(url).json()
+        if tuning["progress"]["evaluation"] >= 2:
+            break
+        assert tuning["status"] in ("queued", "running"), tuning
+        assert time.monotonic() < deadline, tuning
+        time.sleep(0.05)
+    assert tuning["status"] == "running" and len(tuning["history"]) >= 2
+    r = run_client.post(f"{url}/cancel")
+    assert r.status_code == 202 and r.json()["id"] == url.rsplit("/", 1)[1]
+    stopped = wait_job(run_client, url)
+    assert stopped["status"] == "cancelled", stopped
+    assert stopped["progress"]["evaluation"] < 200
+    assert run_client.post(f"{url}/cancel").status_code == 409

@@ -220,3 +220,19 @@ def test_series_size_cap(
     assert r.json()["detail"][0]["loc"] == ["query", "every"]
     ok = run_client.get(f"/api/runs/{rid}/series", params={"fields": "t_s", "every": 2})
     assert ok.status_code == 200
+
+
+def test_live_stream_of_a_run_of_milliseconds(run_client: TestClient) -> None:
+    """A run that is over before (or just as) the stream starts still shows its final
+    values, with the dashboard's row, before the end."""
+    for _ in range(3):
+        rid = run_client.post("/api/runs", json={"duration_s": 0.5}).json()["id"]
+        events = parse_sse(run_client.get(f"/api/runs/{rid}/live").text)
+        kinds = [k for k, _ in events]
+        assert kinds[0] == "status" and kinds[-1] == "end" and kinds.count("end") == 1
+        assert "progress" in kinds
+        last = [d for k, d in events if k == "progress"][-1]
+        assert last["progress"] == 1.0 and last["t_s"] == pytest.approx(0.5)
+        assert last["row"] is not None and last["row"]["t_s"] == pytest.approx(0.5)
+        assert last["row"]["theta1_hat"] == last["theta_hat"][0]
+        assert events[-1][1]["status"] == "done"
