@@ -18,6 +18,7 @@ import io
 import os
 import time
 import traceback
+import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -37,8 +38,10 @@ from progvalve.tuning import CostWeights, evaluate, tune
 from server import orphans
 from server.channel import JobLink, LinkClient
 
-PROGRESS_EVERY_SIM_S = 0.01
-"""Simulated-time interval of the progress hook; the wall-clock throttle sits on top."""
+PROGRESS_EVERY_SIM_S = 0.05
+"""Simulated-time interval of the progress hook; the wall-clock throttle sits on top. The
+compiled engine runs in chunks between two calls: 50 ms of simulated time keeps that overhead
+small (under 1 ms for a 12 s run) and still gives live values many times a second."""
 CANCEL_POLL_S = 0.05
 """Wall-clock interval between two looks at the cancellation flag."""
 
@@ -99,11 +102,23 @@ def ping() -> int:
     return 0
 
 
+SERIES_COMPRESS_LEVEL = 1
+"""zlib level of the stored series: float series shrink about as much at 1 as at the
+default 6 (within 1 %), in half the time."""
+
+
 def compress_series(series: Mapping[str, np.ndarray]) -> bytes:
-    """The series as ``np.savez_compressed`` bytes (column order kept)."""
+    """The series as ``.npz`` bytes (a zip of ``.npy`` arrays, deflated, column order kept),
+    as ``np.savez_compressed`` writes them but at :data:`SERIES_COMPRESS_LEVEL`."""
     buf = io.BytesIO()
-    arrays: dict[str, Any] = {k: np.asarray(v, dtype=np.float64) for k, v in series.items()}
-    np.savez_compressed(buf, **arrays)
+    with zipfile.ZipFile(
+        buf, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=SERIES_COMPRESS_LEVEL
+    ) as z:
+        for name, values in series.items():
+            with z.open(f"{name}.npy", "w", force_zip64=True) as f:
+                np.lib.format.write_array(
+                    f, np.asarray(values, dtype=np.float64), allow_pickle=False
+                )
     return buf.getvalue()
 
 
