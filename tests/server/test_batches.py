@@ -73,7 +73,7 @@ def test_single_run_is_not_starved_by_a_batch(run_client: TestClient) -> None:
 
 def test_cancel_batch(run_client: TestClient) -> None:
     batch = run_client.post(
-        "/api/batches", json={"base": {"duration_s": 30}, "sweep": {"seed": [1, 2, 3]}}
+        "/api/batches", json={"base": {"duration_s": 600}, "sweep": {"seed": [1, 2, 3]}}
     ).json()
     r = run_client.post(f"/api/batches/{batch['id']}/cancel")
     assert r.status_code == 202
