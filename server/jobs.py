@@ -412,7 +412,14 @@ class JobRunner:
         return ex.pids() if isinstance(ex, LocalExecutor) else []
 
     def live(self, run_id: str) -> LiveProgress | None:
-        """Latest progress of a running run, or the last one of a run finished lately."""
+        """Latest progress of a running run, or None."""
+        with self._cond:
+            job = self._inflight.get(run_id)
+            return None if job is None else job.live
+
+    def latest(self, run_id: str) -> LiveProgress | None:
+        """Latest progress of a running run, or the last one of a run finished lately (the
+        last :data:`FINISHED_LIVE_KEPT` runs), or None."""
         with self._cond:
             job = self._inflight.get(run_id)
             if job is not None:

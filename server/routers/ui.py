@@ -88,7 +88,7 @@ async def run_live(
     run_id = run.id
 
     def add_row(data: dict[str, Any]) -> dict[str, Any]:
-        live = runner.live(run_id)
+        live = runner.latest(run_id)  # a run of milliseconds is over by now
         return {**data, "row": finite(dict(live.row)) if live is not None else None}
 
     async for ev in stream_run_events(run_id, repo, hub, enrich=add_row):

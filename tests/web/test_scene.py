@@ -242,8 +242,10 @@ def test_live_stream_carries_every_series(client: TestClient) -> None:
     t = [r["t_s"] for r in rows]
     assert t == sorted(t)
     assert events[-1][1]["metrics"]["energy_j"] > 0
-    # a finished run: status and end at once
-    assert [k for k, _ in _events(client, f"/api/runs/{rid}/live")] == ["status", "end"]
+    # a finished run: status, its final values and end at once
+    again = _events(client, f"/api/runs/{rid}/live")
+    assert [k for k, _ in again] == ["status", "progress", "end"]
+    assert again[1][1]["t_s"] == rows[-1]["t_s"]
 
 
 def test_dashboard_files_are_local_and_not_cached(client: TestClient) -> None:
