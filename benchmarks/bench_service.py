@@ -78,10 +78,14 @@ def batch_wall_s(http: httpx.Client, seed0: int) -> tuple[float, dict[str, int]]
         time.sleep(0.05)
 
 
-def service(reps: int, rounds: int) -> dict[str, Any]:
+def service(reps: int, rounds: int, niceness: int) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         log = Path(tmp) / "server.log"
-        env = server_env(PROGVALVE_WORKERS="2", PROGVALVE_MAX_QUEUED="100000")
+        env = server_env(
+            PROGVALVE_WORKERS="2",
+            PROGVALVE_MAX_QUEUED="100000",
+            PROGVALVE_WORKER_NICENESS=str(niceness),
+        )
         proc = ServerProcess(Path(tmp) / "store", log, env=env)
         try:
             proc.wait_healthy()
@@ -148,9 +152,18 @@ def main() -> int:
     ap.add_argument("--reps", type=int, default=21, help="POST → end repetitions")
     ap.add_argument("--rounds", type=int, default=3, help="rounds of each 1000-run batch")
     ap.add_argument("--skip-monte-carlo", action="store_true")
+    ap.add_argument(
+        "--worker-niceness",
+        type=int,
+        default=10,
+        help="niceness of the service's workers (the setting's default is 10)",
+    )
     args = ap.parse_args()
     load_before = os.getloadavg()
-    out: dict[str, Any] = {"service": service(args.reps, args.rounds)}
+    out: dict[str, Any] = {
+        "worker_niceness": args.worker_niceness,
+        "service": service(args.reps, args.rounds, args.worker_niceness),
+    }
     if not args.skip_monte_carlo:
         out["monte_carlo"] = monte_carlo(args.rounds)
     out["machine"] = {

@@ -18,6 +18,7 @@ variable                       meaning
 ``PROGVALVE_DASK_SCHEDULER``   Dask scheduler address for all work (unset: local spawn pool)
 ``PROGVALVE_MAX_ATTEMPTS``     most starts of a run interrupted by a crash (default 3)
 ``PROGVALVE_CACHE_DIR``        compiled-kernel cache (default ``<data_dir>/kernel-cache``)
+``PROGVALVE_WORKER_NICENESS``  CPU niceness of the local pool's workers (default 10)
 =============================  ===============================================================
 """
 
@@ -112,6 +113,13 @@ class Settings(BaseSettings):
         le=100,
         description="Most times a run is started: a run left running by a crash of the "
         "service is queued again at the next start until it has been started this often.",
+    )
+    worker_niceness: int = Field(
+        default=10,
+        ge=0,
+        le=19,
+        description="CPU niceness of the local pool's workers (higher: the API process and "
+        "other programs come first).",
     )
     cache_dir: Path | None = Field(
         default=None,

@@ -258,6 +258,8 @@ class JobRunner:
     max_attempts:
         Most times a run is started: a run interrupted by a crash of the service is queued
         again at the next start until it has been started this often.
+    worker_niceness:
+        CPU niceness of the local pool's workers.
     """
 
     def __init__(
@@ -273,6 +275,7 @@ class JobRunner:
         scheduler: str | None = None,
         cache_dir: str | None = None,
         max_attempts: int = 3,
+        worker_niceness: int = worker.WORKER_NICENESS,
     ) -> None:
         self._repo = repo
         self._hub = hub
@@ -282,7 +285,9 @@ class JobRunner:
         self._target = target
         self._prestart = prestart
         self._scheduler = scheduler
-        self._env = {"PROGVALVE_CACHE_DIR": cache_dir} if cache_dir else {}
+        self._env = {worker.NICENESS_ENV: str(worker_niceness)}
+        if cache_dir:
+            self._env["PROGVALVE_CACHE_DIR"] = cache_dir
         self._max_attempts = max_attempts
         self._cond = threading.Condition()
         self._queue = FairQueue()

@@ -59,6 +59,7 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
             scheduler=settings.dask_scheduler or None,
             cache_dir=str(settings.resolved_cache_dir),
             max_attempts=settings.max_attempts,
+            worker_niceness=settings.worker_niceness,
         )
         runner.start()
         app.state.progvalve = AppState(settings=settings, repo=repo, runner=runner, hub=hub)

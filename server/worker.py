@@ -79,15 +79,20 @@ class JobResult:
 
 
 WORKER_NICENESS = 10
-"""Workers run at a lower CPU priority than the API process, which stays responsive."""
+"""Workers run at a lower CPU priority than the API process, which stays responsive
+(``PROGVALVE_WORKER_NICENESS`` in a worker's environment overrides it)."""
+NICENESS_ENV = "PROGVALVE_WORKER_NICENESS"
 
 
 def init_worker() -> None:
     """Start-up of a pool process: lower its priority, exit when the service dies, and load
     the compiled kernels (from the cache directory of ``PROGVALVE_CACHE_DIR``)."""
-    if hasattr(os, "nice"):
+    niceness = WORKER_NICENESS
+    with contextlib.suppress(ValueError):
+        niceness = int(os.environ.get(NICENESS_ENV, WORKER_NICENESS))
+    if hasattr(os, "nice") and niceness > 0:
         with contextlib.suppress(OSError):
-            os.nice(WORKER_NICENESS)
+            os.nice(niceness)
     orphans.watch_parent()
     try:
         from progvalve.sim import warm_up

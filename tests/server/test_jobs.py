@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 from fastapi.testclient import TestClient
@@ -36,3 +37,15 @@ def test_simulation_errors_end_as_failed_runs(tmp_path: Path) -> None:
     result = run_job(spec)
     assert result.status == "failed"
     assert result.error is not None and "duration_s" in result.error
+
+
+def test_workers_run_at_the_niceness_setting(tmp_path: Path) -> None:
+    app = create_app(make_settings(tmp_path, worker_niceness=7))
+    with TestClient(app) as c:
+        rid = c.post("/api/runs", json=SHORT).json()["id"]
+        assert wait_run(c, rid)["status"] == "done"  # the worker has started up
+        pids = app.state.progvalve.runner.worker_pids()
+        assert pids
+        own = os.getpriority(os.PRIO_PROCESS, 0)
+        for pid in pids:
+            assert os.getpriority(os.PRIO_PROCESS, pid) == min(own + 7, 19)
