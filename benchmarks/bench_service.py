@@ -78,6 +78,18 @@ def batch_wall_s(http: httpx.Client, seed0: int) -> tuple[float, dict[str, int]]
         time.sleep(0.05)
 
 
+def cpu_s(pid: int) -> dict[str, float]:
+    """CPU seconds (user + system) of the server process and of its child processes."""
+    try:
+        import psutil  # type: ignore[import-untyped]
+    except ImportError:  # the CPU accounting is optional
+        return {}
+    parent = psutil.Process(pid)
+    out = {"api": sum(parent.cpu_times()[:2])}
+    out["workers"] = sum(sum(c.cpu_times()[:2]) for c in parent.children(recursive=True))
+    return out
+
+
 def service(reps: int, rounds: int, niceness: int) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
         log = Path(tmp) / "server.log"
@@ -100,17 +112,28 @@ def service(reps: int, rounds: int, niceness: int) -> dict[str, Any]:
                     run = http.get(f"/api/runs/{end['id']}").json()
                     worker_s.append(float(run["wall_s"]))
                 batches = []
+                cpu0 = cpu_s(proc.proc.pid)
                 for k in range(rounds):
                     wall, counts = batch_wall_s(http, 1000 * (k + 1))
                     assert counts["done"] == N_BATCH, counts
                     batches.append(wall)
+                cpu1 = cpu_s(proc.proc.pid)
         finally:
             proc.stop()
+    n_runs = rounds * N_BATCH
+    cpu_ms = {k: (cpu1[k] - cpu0[k]) / n_runs * 1e3 for k in cpu0}
     return {
         "post_to_end_ms": {k: v * 1e3 if k != "n" else v for k, v in quartiles(walls).items()},
         "worker_wall_ms": {k: v * 1e3 if k != "n" else v for k, v in quartiles(worker_s).items()},
         "batch_wall_s": batches,
         "batch_runs_per_s": [N_BATCH / w for w in batches],
+        "batch_cpu_ms_per_run": cpu_ms,
+        # what two idle cores would allow: API and workers share them, two workers at most
+        "batch_cpu_bound_runs_per_s": (
+            min(2e3 / (cpu_ms["api"] + cpu_ms["workers"]), 2e3 / cpu_ms["workers"])
+            if cpu_ms
+            else None
+        ),
     }
 
 

@@ -125,6 +125,37 @@ def test_killed_worker_process_fails_its_run_and_the_pool_recovers(tmp_path: Pat
         assert set(runner.worker_pids()).isdisjoint(pids)
 
 
+def test_killed_worker_fails_only_its_own_run(tmp_path: Path) -> None:
+    """Two runs on two workers: kill -9 one worker; its run fails, the other ends done."""
+    app = create_app(make_settings(tmp_path, scene=False, workers=2, prestart_workers=True))
+    with TestClient(app) as c:
+        long = {"duration_s": 600, "adaptation": {"flow_errors": "per_valve"}}
+        ids = [c.post("/api/runs", json={**long, "seed": s}).json()["id"] for s in (1, 2)]
+        runner = app.state.progvalve.runner
+        deadline = time.monotonic() + 60
+        while any(c.get(f"/api/runs/{rid}").json()["live"] is None for rid in ids):
+            assert time.monotonic() < deadline  # both workers are simulating
+            time.sleep(0.02)
+        pids = runner.worker_pids()
+        assert len(pids) == 2
+        os.kill(pids[0], signal.SIGKILL)
+        deadline = time.monotonic() + 30
+        while True:  # the killed worker's run fails; the other one keeps running
+            runs = [c.get(f"/api/runs/{rid}").json() for rid in ids]
+            failed = [r for r in runs if r["status"] == "failed"]
+            if failed:
+                break
+            assert time.monotonic() < deadline, runs
+            time.sleep(0.02)
+        assert len(failed) == 1 and "worker process crashed" in failed[0]["error"]
+        other = next(r for r in runs if r["id"] != failed[0]["id"])
+        assert other["status"] == "running", other
+        c.post(f"/api/runs/{other['id']}/cancel")
+        assert wait_run(c, other["id"])["status"] == "cancelled"
+        assert pids[1] in runner.worker_pids() and pids[0] not in runner.worker_pids()
+        _healthy(c)
+
+
 # ------------------------------------------------------------ full disk, read-only, I/O error
 
 
