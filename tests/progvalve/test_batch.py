@@ -106,7 +106,7 @@ def test_scheduler_setting_picks_the_backend(monkeypatch: pytest.MonkeyPatch) ->
 def dask_cluster() -> Iterator[Any]:
     distributed = pytest.importorskip("dask.distributed")
     cluster = distributed.LocalCluster(
-        n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None
+        n_workers=2, processes=True, threads_per_worker=1, dashboard_address=":0"
     )
     try:
         yield cluster
