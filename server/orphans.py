@@ -1,10 +1,10 @@
 """Child processes that end when the service process dies (standard library only).
 
-The simulation pool's workers and the ``multiprocessing`` manager are children of the service
-process. If that process is killed (``kill -9``, an out-of-memory kill), nothing tells them to
-stop: an idle worker would wait for work forever. :func:`watch_parent`, run in each child at
-start, polls the parent's pid and exits the child once it changes (the child was re-parented).
-The module imports nothing heavy, so the manager process starts quickly.
+The simulation pool's workers are children of the service process. If that process is killed
+(``kill -9``, an out-of-memory kill), a worker busy with a long run would go on with it.
+:func:`watch_parent`, run in each child at start, polls the parent's pid and exits the child
+once it changes (the child was re-parented). An idle worker also exits as soon as its pipe to
+the service closes. The module imports nothing heavy.
 """
 
 from __future__ import annotations
