@@ -20,6 +20,10 @@ variable                       meaning
 ``PROGVALVE_LIST_CACHE_S``     how long a rendered list response is served again (0.25 s)
 ``PROGVALVE_SCENE``            start the viser 3D scene, served at ``/viser/`` (default true)
 ``PROGVALVE_SCENE_PORT``       local port of the viser server on 127.0.0.1 (default 0: free)
+``PROGVALVE_DASK_SCHEDULER``   Dask scheduler address for all work (unset: local spawn pool)
+``PROGVALVE_MAX_ATTEMPTS``     most starts of a run interrupted by a crash (default 3)
+``PROGVALVE_CACHE_DIR``        compiled-kernel cache (default ``<data_dir>/kernel-cache``)
+``PROGVALVE_WORKER_NICENESS``  CPU niceness of the local pool's workers (default 10)
 =============================  ===============================================================
 """
 
@@ -31,6 +35,7 @@ from pydantic import Field, SecretStr, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 DATABASE_FILE = "progvalve.sqlite3"
+CACHE_DIR = "kernel-cache"
 MAX_BATCH_RUNS = 10_000
 """Hard ceiling of the ``max_batch_runs`` setting."""
 
@@ -145,6 +150,35 @@ class Settings(BaseSettings):
                 "PROGVALVE_API_TOKEN may hold only visible ASCII characters (no spaces inside)"
             )
         return SecretStr(token)
+
+    dask_scheduler: str | None = Field(
+        default=None,
+        description="Address of a Dask scheduler (e.g. tcp://10.0.0.5:8786): runs, "
+        "calibrations and tunings go to its workers. Unset: the local spawn pool.",
+    )
+    max_attempts: int = Field(
+        default=3,
+        ge=1,
+        le=100,
+        description="Most times a run is started: a run left running by a crash of the "
+        "service is queued again at the next start until it has been started this often.",
+    )
+    worker_niceness: int = Field(
+        default=10,
+        ge=0,
+        le=19,
+        description="CPU niceness of the local pool's workers (higher: the API process and "
+        "other programs come first).",
+    )
+    cache_dir: Path | None = Field(
+        default=None,
+        description="Cache of the compiled kernels of the workers; default under data_dir.",
+    )
+
+    @property
+    def resolved_cache_dir(self) -> Path:
+        """The kernel cache directory, defaulting to ``<data_dir>/kernel-cache``."""
+        return (self.cache_dir or self.data_dir / CACHE_DIR).resolve()
 
     @property
     def cors_origin_list(self) -> list[str]:

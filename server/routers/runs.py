@@ -27,8 +27,8 @@ from server import series_stream, services
 from server.config import Settings
 from server.deps import HubDep, RepoDep, RunnerDep, SettingsDep
 from server.error_responses import responses
-from server.exceptions import ConflictError, NotFoundError
-from server.jobs import EventHub, end_event
+from server.exceptions import ConflictError, InvalidInputError, NotFoundError
+from server.jobs import EventHub, end_event, progress_event
 from server.schemas import (
     RUN_EXAMPLES,
     RunCreated,
@@ -268,6 +268,11 @@ async def stream_run_events(
             return
         yield _status_event(current)
         if current.finished:
+            if current.final is not None:  # the last live values, for a run already over
+                data = progress_event(
+                    run_id, float(current.final["fraction"]), current.final["row"]
+                )
+                yield ServerSentEvent(event="progress", data=enrich(data) if enrich else data)
             yield ServerSentEvent(event="end", data=end_event(current))
             return
         while True:

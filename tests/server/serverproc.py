@@ -62,13 +62,14 @@ class ServerProcess:
         env: dict[str, str] | None = None,
         prefix: Sequence[str] = (),
         extra: Sequence[str] = (),
+        cwd: Path = REPO,
     ) -> None:
         self.port = free_port()
         self.log = log
         with log.open("ab") as out:
             self.proc = subprocess.Popen(
                 [*prefix, *serve_command(self.port, data_dir, *extra)],
-                cwd=REPO,
+                cwd=cwd,
                 env=env or server_env(),
                 stdout=out,
                 stderr=subprocess.STDOUT,

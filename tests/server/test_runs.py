@@ -135,17 +135,21 @@ def test_events_stream(run_client: TestClient) -> None:
     end = events[-1][1]
     assert end["status"] == "done" and end["metrics"]["e_max_rad"] >= 0
     progress = [d for k, d in events if k == "progress"]
-    assert len(progress) >= 10
+    assert progress, "at least the final progress event"
     p = progress[len(progress) // 2]
     assert len(p["theta_hat"]) == 4 and "z1" in p and "mode_name" in p
     fractions = [d["progress"] for d in progress]
     assert fractions == sorted(fractions)
-    run = run_client.get(f"/api/runs/{rid}").json()
-    wall = run["wall_s"]
-    assert len(progress) / wall >= 10.0, (len(progress), wall)
-    # a finished run: status and end at once
+    # the last progress event holds the final estimates: the last logged sample
+    last = progress[-1]
+    assert last["progress"] == 1.0 and last["t_s"] == pytest.approx(4.0)
+    series = run_client.get(f"/api/runs/{rid}/series", params={"fields": "theta1_hat,z1"}).json()
+    assert last["theta_hat"][0] == series["columns"]["theta1_hat"][-1]
+    assert last["z1"] == series["columns"]["z1"][-1]
+    # a finished run: status, its final values and the end at once
     again = parse_sse(run_client.get(f"/api/runs/{rid}/events").text)
-    assert [k for k, _ in again] == ["status", "end"]
+    assert [k for k, _ in again] == ["status", "progress", "end"]
+    assert again[1][1] == last
 
 
 def test_cancel_running_and_queued(run_client: TestClient) -> None:
@@ -216,3 +220,19 @@ def test_series_size_cap(
     assert r.json()["detail"][0]["loc"] == ["query", "every"]
     ok = run_client.get(f"/api/runs/{rid}/series", params={"fields": "t_s", "every": 2})
     assert ok.status_code == 200
+
+
+def test_live_stream_of_a_run_of_milliseconds(run_client: TestClient) -> None:
+    """A run that is over before (or just as) the stream starts still shows its final
+    values, with the dashboard's row, before the end."""
+    for _ in range(3):
+        rid = run_client.post("/api/runs", json={"duration_s": 0.5}).json()["id"]
+        events = parse_sse(run_client.get(f"/api/runs/{rid}/live").text)
+        kinds = [k for k, _ in events]
+        assert kinds[0] == "status" and kinds[-1] == "end" and kinds.count("end") == 1
+        assert "progress" in kinds
+        last = [d for k, d in events if k == "progress"][-1]
+        assert last["progress"] == 1.0 and last["t_s"] == pytest.approx(0.5)
+        assert last["row"] is not None and last["row"]["t_s"] == pytest.approx(0.5)
+        assert last["row"]["theta1_hat"] == last["theta_hat"][0]
+        assert events[-1][1]["status"] == "done"
