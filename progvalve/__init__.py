@@ -6,7 +6,7 @@ ARC controller and the simulation loop, one set of kernels compiled by numba
 :mod:`progvalve.plots`) and never imports web code.
 
 Reference: S. Liu and B. Yao, "Adaptive Robust Control of Programmable Valves with Manufacturer
-Supplied Flow Mapping Only" (the paper of ``SPEC.md``).
+Supplied Flow Mapping Only".
 """
 
 from progvalve.boom import BoomParams

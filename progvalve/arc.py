@@ -10,12 +10,12 @@ The valve-level controller has two parts, one per chamber:
 Both use the discontinuous projection adaptation of eq. (7)-(9). With all rates zero the same
 controller is the deterministic robust controller (DRC) of the paper's experiment.
 
-Notation follows the paper, with its typos fixed (docs/model/controller.md, §Errata):
-ψ uses g l_g/l_e², θ_Q is in flow
-units, θ̂1 (not θ1) appears in eq. (27). One interpretation is ours: the robust gain k3s of
-eq. (30) uses the componentwise bound h3 = Σ|φ3,i|·θM,i + B with k3s = h3²/(4ε3), which meets
-the same robust condition (28) as the paper's ‖φ3‖²‖θ_M‖² form but does not mix the units of
-the four parameters (P_L is in N, θ1 is dimensionless, θ3 in m³/s).
+Notation follows the paper, with its typos fixed
+(docs/model/interpretations.md, §Corrections of misprints): ψ uses g l_g/l_e², θ_Q is in
+flow units, θ̂1 (not θ1) appears in eq. (27). One interpretation is ours: the robust gain
+k3s of eq. (30) uses the componentwise bound h3 = Σ|φ3,i|·θM,i + B with k3s = h3²/(4ε3),
+which meets the same robust condition (28) as the paper's ‖φ3‖²‖θ_M‖² form but does not mix
+the units of the four parameters (P_L is in N, θ1 is dimensionless, θ3 in m³/s).
 
 The paper's V3 = ½(z1² + z2² + z3²) adds rad², rad²/s² and N². We keep its design but measure
 z3 in units of a force scale s_F (``gains.z3_scale_n``), i.e. V3 = ½(z1² + z2² + (z3/s_F)²);
@@ -370,7 +370,7 @@ def off_side_regulator(
 
     Leaving HSRE the rod is far above P0; its set-point returns to P0 at a bounded rate
     instead of as a step, so e_p stays a regulation error and θ̂_Q does not integrate a
-    mode-switch transient (docs/model/controller.md, §Off-side regulator). With a constant
+    mode-switch transient (docs/model/controller.md, §Off-side pressure regulator). With a constant
     set-point this is eq. (11); the robust gain kps is that of eq. (13).
     """
     g = c.gains

@@ -2,7 +2,8 @@
 
 A batch is a list of run configs. :func:`run_batch` cuts it into chunks, runs every chunk on
 an :class:`Executor` and returns one :class:`BatchRunResult` per config, in config order, with
-the metrics of every run (SPEC §6) and its series only on request (``keep_series=True``,
+the metrics of every run (docs/model/simulation.md, §Simulation) and its series only on request
+(``keep_series=True``,
 thinned by ``series_every``), so that a thousand-run batch stays small in memory.
 
 Backends
@@ -91,7 +92,8 @@ class BatchRunResult:
     """One run of a batch: its config, status and metrics, and its series if kept.
 
     ``series`` is None unless the batch was run with ``keep_series=True``; then it holds every
-    ``series_every``-th logged sample of each series (SPEC §6 names).
+    ``series_every``-th logged sample of each series
+    (names of docs/model/simulation.md, §Simulation).
     """
 
     index: int
@@ -592,13 +594,13 @@ def monte_carlo_configs(
     shift_spread_pct: float = 5.0,
     payload_range_kg: tuple[float, float] = (0.0, 45.0),
 ) -> list[RunConfig]:
-    """``n`` configs with random true-valve errors and payloads (issue 5's Monte Carlo).
+    """``n`` configs with random true-valve errors and payloads (the Monte Carlo).
 
     From ``np.random.default_rng(seed)``, in this order: the ``n`` payloads (uniform in
     ``payload_range_kg``), the (n, 5) gain errors (uniform in ±``gain_spread``), the (n, 5)
     dead-band shifts (uniform in ±``shift_spread_pct`` %). Everything else, including any
     hysteresis or lag of the valves and the run's seed, comes from ``base`` (default: the
-    reference ARC run, SPEC §7).
+    reference ARC run, docs/service/api.md, §HTTP API).
     """
     if not (isinstance(n, int) and n >= 0):
         raise ConfigError("n", f"must be an integer >= 0, got {n!r}")

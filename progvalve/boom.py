@@ -236,7 +236,7 @@ def boom_derivative(
     """Time derivative of ``(q, q̇, P1, P2)`` for given chamber flows, paper eq. (1)-(2).
 
     The cavitation clamp acts as a constraint: a pressure at 0 Pa cannot fall further
-    (docs/model/boom.md, §Constraints).
+    (docs/model/boom.md, §End stops and cavitation).
     """
     _, dxdq, _, v1, v2 = kinematics_(b, q_rad)
     p_l = p1_pa * b.a1_m2 - p2_pa * b.a2_m2

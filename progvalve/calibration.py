@@ -2,14 +2,16 @@
 
 The paper adapts only the lumped chamber flow errors and names per-valve flow-map estimation
 as future work; this module does it offline from logged runs. The chamber flow balances of
-SPEC §2 (paper eq. 2) give the flows that actually entered the chambers over each controller
+docs/model/boom.md, §The reference boom (paper eq. 2) give the flows that actually entered the
+chambers over each controller
 sample,
 
     Q1 = V1/β_e · ΔP1/Δt + A1 · Δx/Δt,        Q2 = A2 · Δx/Δt − V2/β_e · ΔP2/Δt,
 
 and eq. (3) splits them over the valves the working mode had open:
 Q1 = Qv2 − Qv1 − Qv3, Q2 = −Qv3 − Qv4 + Qv5. Each valve is modelled as its true-valve form
-(SPEC §3) Qvi = (1 + g_i) f_m(ΔP_i, u_i − s_i), and (g_i, s_i) of all valves the data
+(docs/model/flowmaps.md, §Flow maps) Qvi = (1 + g_i) f_m(ΔP_i, u_i − s_i), and (g_i, s_i) of all
+valves the data
 exercised are fitted jointly by robust (soft-L1) nonlinear least squares. A valve with too few
 open samples, or too narrow a command range to tell gain from deadband, is reported as not
 identified instead of being given a number.
@@ -293,7 +295,8 @@ def amplifier_settings(
     rated_flow_lpm: float | None = None,
     max_current_ma: float | None = None,
 ) -> AmplifierSettings:
-    """Amplifier settings of one valve from its map (SPEC §3 conventions).
+    """Amplifier settings of one valve from its map
+    (conventions of docs/model/flowmaps.md, §Flow maps).
 
     ``rated_flow_lpm`` defaults to the map's flow at 100 % and ``rated_dp_bar``; a calibrated
     valve weaker than its catalogue is then given the catalogue's rated flow to aim for.

@@ -4,7 +4,7 @@
 entry-point group (see :data:`PLUGIN_GROUP`).
 
 ``run`` prints the metrics of one simulation as one JSON object on stdout and a short human
-summary on stderr (SPEC §7).
+summary on stderr (docs/service/api.md, §HTTP API).
 """
 
 from __future__ import annotations

@@ -1,7 +1,9 @@
-"""Run configuration: the typed form of the run config of SPEC §7.
+"""Run configuration: the typed form of the run config of docs/service/api.md, §HTTP API.
 
-Every field is optional; the defaults are the reference machine of SPEC §2, the trajectory of
-SPEC §4 and the controller of SPEC §5. :func:`RunConfig.from_dict` converts a JSON-like dict
+Every field is optional; the defaults are the reference machine of
+docs/model/boom.md, §The reference boom, the trajectory of
+docs/model/trajectory.md, §Reference trajectory and the controller of
+docs/model/controller.md, §The controller. :func:`RunConfig.from_dict` converts a JSON-like dict
 (as the CLI and the service receive it) and raises :class:`~progvalve.errors.ConfigError`
 naming the offending field, e.g. ``valves[2].gain_error``.
 """
@@ -93,7 +95,8 @@ ModesSetting = Literal["auto", "standard"]
 
 @dataclass(frozen=True)
 class Gains:
-    """Feedback gains of the ARC/DRC valve-level controller (SPEC §5.3-5.4).
+    """Feedback gains of the ARC/DRC valve-level controller
+    (docs/model/controller.md, §Off-side pressure regulator and §Working-side motion controller).
 
     ``k1`` (1/s), ``k2`` (1/s) and ``k3`` (1/s) are the backstepping gains of eq. (16), (18) and
     (27); ``kp`` (1/s) the off-side pressure-loop gain of eq. (11). ``eps2``, ``eps3`` and
@@ -102,7 +105,8 @@ class Gains:
     in which z3 = P_L − P_Ld enters V3 (:mod:`progvalve.arc`); ``eps3`` is in those units.
 
     Default rule: the innermost (pressure) loop rate k3 stays near the cartridge valves'
-    bandwidth (≈ 30 Hz ≈ 190 1/s, which the plant neglects, SPEC §2), and k1 = k2 = k3/10.
+    bandwidth (≈ 30 Hz ≈ 190 1/s, which the plant neglects,
+    docs/model/boom.md, §The reference boom), and k1 = k2 = k3/10.
     Higher gains track better still in this noise-free model but would excite the valve
     dynamics a real machine has.
     """
@@ -127,7 +131,8 @@ class Gains:
 class Adaptation:
     """Adaptation of eq. (7)-(9): rates Γ = diag(gamma) and the initial estimates θ̂(0).
 
-    θ = [θ1, θ2, θ3, θ4] (SPEC §5.2): θ1 = J_c/(J_c + m_L l_e²) (1), θ2 = T_n/(J_c + m_L l_e²)
+    θ = [θ1, θ2, θ3, θ4] (docs/model/controller.md, §Parameters and adaptation): θ1 = J_c/(J_c + m_L
+    l_e²) (1), θ2 = T_n/(J_c + m_L l_e²)
     (rad/s²), θ3 = Q̃1n and θ4 = Q̃2n (m³/s). ``gamma_q`` is the rate of the off-side
     regulator's own estimate θ̂_Q of Q̃2n (eq. 14). ``theta0`` defaults to the nominal
     [1, 0, 0, 0]; the regulator starts at θ̂_Q = theta0[3].
@@ -196,7 +201,8 @@ class Uncertainty:
 
 @dataclass(frozen=True)
 class RunConfig:
-    """Everything one simulation run needs, defaults = the reference case (SPEC §7)."""
+    """Everything one simulation run needs, defaults = the reference case
+    (docs/service/api.md, §HTTP API)."""
 
     controller: ControllerKind = "arc"
     payload_kg: float = 0.0
@@ -232,7 +238,7 @@ class RunConfig:
     sensor_noise_p_pa: float = 0.0
     """Standard deviation of the pressure measurement noise."""
     dt_control_s: float = 1.0e-3
-    """Controller sample time (1 kHz, zero-order hold; SPEC §6)."""
+    """Controller sample time (1 kHz, zero-order hold; docs/model/simulation.md, §Simulation)."""
     plant_substeps: int = 4
     """Fixed RK4 steps of the plant per controller sample."""
     log_every: int = 1

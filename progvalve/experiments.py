@@ -1,8 +1,10 @@
-"""The paper's experiment (SPEC §8) and the baseline's gain search.
+"""The paper's experiment (docs/model/simulation.md, §The Fig. 3 experiment) and the baseline's gain
+search.
 
 ``fig3`` compares ARC with DRC (adaptation off) on the default point-to-point trajectory with
 and without a 25 kg payload, using the catalogue map only, with the true-valve deviations of
-SPEC §8. It also runs the PID baseline and the ``standard`` (no regeneration) modes so that the
+docs/model/simulation.md, §The Fig. 3 experiment. It also runs the PID baseline and the ``standard``
+(no regeneration) modes so that the
 published "order of magnitude" claim and the energy saved by regeneration can be checked.
 """
 
@@ -25,7 +27,7 @@ FIG3_PAYLOADS_KG = (0.0, 25.0)
 
 
 def fig3_valves() -> tuple[ValveDeviation, ...]:
-    """True-valve deviations of SPEC §8."""
+    """True-valve deviations of docs/model/simulation.md, §The Fig. 3 experiment."""
     return tuple(
         ValveDeviation(gain_error=g, deadband_shift_pct=s)
         for g, s in zip(FIG3_GAIN_ERRORS, FIG3_SHIFTS_PCT)

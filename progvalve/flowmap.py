@@ -1,4 +1,4 @@
-"""Manufacturer flow maps of a cartridge valve: grid, f_m and its inverse (docs/model/flowmap.md).
+"""Manufacturer flow maps of a cartridge valve: grid, f_m and its inverse (docs/model/flowmaps.md).
 
 A catalogue gives the flow Q through one valve as a family of curves, flow against command u
 at several pressure drops ΔP. :class:`FlowMap` holds that grid in SI units and evaluates the
@@ -352,7 +352,7 @@ def map_bank(maps: tuple[FlowMap, ...]) -> MapBank:
 
 @dataclass(frozen=True, eq=False)
 class FlowMap:
-    """A catalogue flow map Q = f_m(ΔP, u) on a full grid, in SI units (docs/model/flowmap.md).
+    """A catalogue flow map Q = f_m(ΔP, u) on a full grid, in SI units (docs/model/flowmaps.md).
 
     Parameters
     ----------

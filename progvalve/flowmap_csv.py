@@ -138,7 +138,7 @@ def read_flowmap_csv(
     max_bytes: int = 2 * 1024 * 1024,
     max_rows: int = 20000,
 ) -> M:
-    """Parse and validate a long-format flow-map CSV into SI units (docs/model/flowmap.md).
+    """Parse and validate a long-format flow-map CSV into SI units (docs/model/flowmaps.md).
 
     One point per row; a header names the columns: command ``command_pct`` or ``current_ma``,
     pressure drop ``dp_bar``, ``dp_psi`` or ``dp_mpa``, flow ``q_lpm`` or ``q_gpm`` (case and

@@ -1,4 +1,5 @@
-"""Run metrics (SPEC §6): tracking errors, supply energy and pump volume."""
+"""Run metrics (docs/model/simulation.md, §Simulation): tracking errors, supply energy and pump
+volume."""
 
 from __future__ import annotations
 
@@ -13,7 +14,8 @@ FINAL_WINDOW_S = 0.5
 def compute_metrics(
     series: dict[str, np.ndarray], *, energy_j: float, pump_volume_m3: float
 ) -> dict[str, Any]:
-    """Metrics of SPEC §6 from the logged series and the integrated supply energy."""
+    """Metrics of docs/model/simulation.md, §Simulation from the logged series and the integrated
+    supply energy."""
     t, e = series["t_s"], series["e_rad"]
     if t.size == 0:
         nan = float("nan")

@@ -1,4 +1,4 @@
-"""Task level: working-mode selection and valve allocation (docs/model/controller.md, §Modes).
+"""Task level: working-mode selection and valve allocation (docs/model/modes.md, §Working modes).
 
 The head chamber is the working side of this boom in every mode (gravity always loads it), the
 rod chamber the off-side. Modes:

@@ -1,4 +1,4 @@
-"""Reference trajectory of the boom joint (SPEC §4).
+"""Reference trajectory of the boom joint (docs/model/trajectory.md, §Reference trajectory).
 
 The reference is a sequence of repeated rest-to-rest point-to-point moves between
 ``q_start_rad`` and ``q_end_rad`` with dwells between them::
@@ -8,7 +8,8 @@ The reference is a sequence of repeated rest-to-rest point-to-point moves betwee
 Each move is a symmetric jerk-limited "S-curve" with seven segments (jerk ``+j, 0, -j, 0, -j,
 0, +j`` times the direction of the move), so that q_d, q̇_d and q̈_d are continuous, the jerk
 q⃛_d is piecewise constant and bounded by ``jerk_max_rad_s3``, ``|q̇_d| ≤ v_max_rad_s`` and
-``|q̈_d| ≤ a_max_rad_s2``. The controller (SPEC §5) uses all four signals.
+``|q̈_d| ≤ a_max_rad_s2``. The controller (docs/model/controller.md, §The controller) uses all four
+signals.
 
 Segment durations of one move of distance ``D`` with limits ``v``, ``a``, ``j``
 (see :func:`plan_move`)::
@@ -57,7 +58,8 @@ _DURATION_FIELDS = ("dwell_s", "hold_s")
 
 @dataclass(frozen=True)
 class TrajectoryParams:
-    """Parameters of the reference trajectory (SPEC §4; defaults are the reference run).
+    """Parameters of the reference trajectory (docs/model/trajectory.md, §Reference trajectory;
+    defaults are the reference run).
 
     Parameters
     ----------
@@ -108,7 +110,8 @@ class TrajectoryParams:
 
 @dataclass(frozen=True)
 class MoveProfile:
-    """Timing of one symmetric jerk-limited rest-to-rest move (SPEC §4).
+    """Timing of one symmetric jerk-limited rest-to-rest move
+    (docs/model/trajectory.md, §Reference trajectory).
 
     Parameters
     ----------
@@ -151,7 +154,8 @@ class MoveProfile:
 def plan_move(
     distance_rad: float, v_max_rad_s: float, a_max_rad_s2: float, jerk_max_rad_s3: float
 ) -> MoveProfile:
-    """Time-optimal symmetric S-curve for a rest-to-rest move (SPEC §4).
+    """Time-optimal symmetric S-curve for a rest-to-rest move
+    (docs/model/trajectory.md, §Reference trajectory).
 
     Parameters
     ----------
@@ -293,7 +297,8 @@ def reference_many(tr: TrajectoryTable, t_s: FloatArray, out: FloatArray) -> Non
 
 
 class Trajectory:
-    """Periodic jerk-limited point-to-point reference q_d(t) (SPEC §4).
+    """Periodic jerk-limited point-to-point reference q_d(t)
+    (docs/model/trajectory.md, §Reference trajectory).
 
     Parameters
     ----------

@@ -1,4 +1,5 @@
-"""Unit conversions at the edges of the library (SPEC §3, style practice 5).
+"""Unit conversions at the edges of the library (docs/model/flowmaps.md, §Flow maps, style practice
+5).
 
 Everything inside progvalve is SI: pressures in Pa, flows in m³/s, commands in % of the full
 command. bar, psi, MPa, L/min, US gpm and mA appear only where data enters or leaves (CSV

@@ -1,4 +1,5 @@
-"""The one place that turns errors into HTTP responses (SPEC §7: 4xx for bad input, never 500).
+"""The one place that turns errors into HTTP responses (docs/service/api.md, §HTTP API: 4xx for bad
+input, never 500).
 
 ==============================  ======  ======================================================
 error                           status  ``detail``

@@ -201,7 +201,8 @@ class _InFlight:
 
 
 def progress_event(run_id: str, fraction: float, row: Mapping[str, float]) -> dict[str, Any]:
-    """Payload of a ``progress`` event: progress, θ̂, z1 and the working mode (SPEC §7)."""
+    """Payload of a ``progress`` event: progress, θ̂, z1 and the working mode
+    (docs/service/api.md, §HTTP API)."""
     mode = int(row.get("mode", 0.0))
     try:
         mode_name = progvalve.Mode(mode).name

@@ -238,7 +238,8 @@ class RunOut(RunSummary):
 
 
 class SeriesOut(BaseModel):
-    """Logged series as columns; names carry their SI unit (SPEC §6)."""
+    """Logged series as columns; names carry their SI unit
+    (docs/model/simulation.md, §Simulation)."""
 
     id: str
     every: int

@@ -21,8 +21,8 @@ import progvalve
 from progvalve import ConfigError, RunConfig, parse_flowmap_csv
 from progvalve.config import duration_message
 from progvalve.flowmap import DEFAULT_FLOWMAP_NAME, default_flowmap_paths
-from progvalve.vocabulary import run_label
 from progvalve.valves import N_VALVES
+from progvalve.vocabulary import run_label
 from server.config import Settings
 from server.exceptions import (
     InvalidInputError,

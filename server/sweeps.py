@@ -1,6 +1,7 @@
 """Batch sweeps: dotted/indexed paths into a run config and their cartesian product.
 
-A path names one field of the run config of SPEC §7: ``payload_kg``, ``gains.k1``,
+A path names one field of the run config of docs/service/api.md, §HTTP API: ``payload_kg``,
+``gains.k1``,
 ``valves[2].gain_error``, ``adaptation.gamma[0]``. A sweep maps paths to lists of values; the
 batch is every combination (:func:`itertools.product` in the order the paths were given, the
 last path varying fastest), each validated as a run config before anything is stored.

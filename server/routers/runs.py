@@ -27,7 +27,7 @@ from server import series_stream, services
 from server.config import Settings
 from server.deps import HubDep, RepoDep, RunnerDep, SettingsDep
 from server.error_responses import responses
-from server.exceptions import ConflictError, InvalidInputError, NotFoundError
+from server.exceptions import ConflictError, NotFoundError
 from server.jobs import EventHub, end_event, progress_event
 from server.schemas import (
     RUN_EXAMPLES,

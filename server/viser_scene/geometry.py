@@ -1,4 +1,5 @@
-"""Geometry of the 3D boom: where each part sits for a joint angle q (SPEC §2).
+"""Geometry of the 3D boom: where each part sits for a joint angle q
+(docs/model/boom.md, §The reference boom).
 
 World frame: x forward, z up, the boom moves in the x–z plane (y = 0), the boom pivot is the
 origin. The cylinder base sits at distance ``a`` from the pivot and the rod pin on the boom at

@@ -1,6 +1,7 @@
 """Series of one run as the scene plays them: a finished run's stored series or live rows.
 
-A :class:`Timeline` holds the columns the scene needs (SPEC §6 names), sorted by ``t_s``. A
+A :class:`Timeline` holds the columns the scene needs
+(names of docs/model/simulation.md, §Simulation), sorted by ``t_s``. A
 finished run is loaded once, thinned to at most :data:`MAX_REPLAY_HZ`; a running run grows row
 by row from the job runner's live values. :class:`Playback` is the clock that replays it (time,
 play/pause, speed). Both are plain Python with no viser import, guarded by the scene's lock.

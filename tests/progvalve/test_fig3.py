@@ -1,4 +1,5 @@
-"""The paper's experiment (SPEC §8) through the real CLI: floors of issue "core"."""
+"""The paper's experiment (docs/model/simulation.md, §The Fig. 3 experiment) through the real CLI:
+floors of issue "core"."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Flow map: parsing, interpolation, inverse and CSV round trip (SPEC §3)."""
+"""Flow map: parsing, interpolation, inverse and CSV round trip
+(docs/model/flowmaps.md, §Flow maps)."""
 
 from __future__ import annotations
 

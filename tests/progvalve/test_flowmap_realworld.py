@@ -382,7 +382,8 @@ def test_ten_megabyte_file_is_refused_naming_its_size() -> None:
 
 
 def _check_valid(fm: FlowMap) -> None:
-    """What a parsed map guarantees (SPEC §3), beyond its constructor's checks."""
+    """What a parsed map guarantees (docs/model/flowmaps.md, §Flow maps), beyond its constructor's
+    checks."""
     n_dp, n_u = fm.q_m3_s.shape
     assert n_dp >= 2 and n_u >= 3
     for arr in (fm.command_pct, fm.dp_pa, fm.q_m3_s, fm.cracking_pct):

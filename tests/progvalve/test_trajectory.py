@@ -1,4 +1,5 @@
-"""Tests of the jerk-limited reference trajectory (SPEC §4)."""
+"""Tests of the jerk-limited reference trajectory
+(docs/model/trajectory.md, §Reference trajectory)."""
 
 from __future__ import annotations
 

@@ -19,7 +19,7 @@ from tests.web.conftest import REPO, Server
 DEFAULT_CSV = REPO / "data" / "flowmaps" / "generic-poppet-30lpm.csv"
 FIG3_VALVES = fig3_valve_errors()
 J_C, L_E = 45.0, 1.6
-"""Reference boom (SPEC §2): θ1 = J_c / (J_c + m_L l_e²)."""
+"""Reference boom (docs/model/boom.md, §The reference boom): θ1 = J_c / (J_c + m_L l_e²)."""
 
 
 def plot_data(page: Any, key: str) -> list[list[float | None]]:
