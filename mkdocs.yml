@@ -92,6 +92,7 @@ nav:
   - API reference:
       - progvalve: reference/progvalve.md
       - Batches: reference/batch.md
+      - Engine: reference/engine.md
       - Calibration and tuning: reference/calibration.md
       - Experiments: reference/experiments.md
       - REST client: reference/client.md
