@@ -32,8 +32,9 @@ chunk_size=None, on_result=None, cancel=None) -> list[BatchRunResult]``
     started come back with status ``cancelled``.
 ``monte_carlo_configs(n, seed=0, base=None, gain_spread=0.15, shift_spread_pct=5.0,
 payload_range_kg=(0.0, 45.0)) -> list[RunConfig]``
-    The issue's Monte Carlo: every valve's gain error uniform in ±15 % and dead-band shift
-    uniform in ±5 %, the payload uniform in 0-45 kg, drawn from ``default_rng(seed)``.
+    A Monte Carlo over valve errors and payload: every valve's gain error uniform in
+    ±15 % and dead-band shift uniform in ±5 %, the payload uniform in 0-45 kg, drawn from
+    ``default_rng(seed)``.
 ``Executor``
     The protocol: ``submit(fn, item)`` returns a :class:`concurrent.futures.Future` of
     ``fn(item)``, ``map(fn, items)`` yields ``fn(item)`` for every item in item order, and
