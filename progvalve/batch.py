@@ -67,6 +67,7 @@ from progvalve.boom import BoomParams
 from progvalve.config import RunConfig
 from progvalve.errors import ConfigError
 from progvalve.flowmap import FlowMap, load_default_flowmap
+from progvalve.jit import refresh_cache_dir
 from progvalve.sim import Engine, simulate
 from progvalve.valves import N_VALVES, ValveDeviation
 
@@ -154,6 +155,7 @@ def _worker_main(
 ) -> None:
     """A worker process: set its environment, start up, then run tasks until told to stop."""
     os.environ.update(env)
+    refresh_cache_dir()  # the environment may name the kernel cache
     if initializer is not None:
         initializer()
     conn.send(("ready", os.getpid()))

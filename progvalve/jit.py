@@ -121,6 +121,28 @@ def _decorate(fn: F, options: dict[str, Any]) -> F:
     return out
 
 
+def refresh_cache_dir() -> Path:
+    """Point every kernel at :func:`cache_dir` as the environment now names it.
+
+    numba fixes a kernel's cache location when the kernel is decorated, at import. A worker
+    process that learns its cache directory only after importing progvalve (a pool worker
+    whose environment is set when it starts) calls this before its first compile.
+    """
+    global _CACHE_DIR
+    new = str(cache_dir())
+    if new != _CACHE_DIR:
+        _CACHE_DIR = new
+        prev = _numba_config.CACHE_DIR
+        _numba_config.CACHE_DIR = new
+        try:
+            for k in _KERNELS:
+                if hasattr(k, "enable_caching"):
+                    k.enable_caching()
+        finally:
+            _numba_config.CACHE_DIR = prev
+    return Path(_CACHE_DIR)
+
+
 def _py_func(k: Any) -> types.FunctionType:
     fn = getattr(k, "py_func", k)
     assert isinstance(fn, types.FunctionType)

@@ -28,14 +28,23 @@ from progvalve.arc import (
     load_force_law_,
     proj_rate,
 )
-from progvalve.config import Adaptation, Gains
+from progvalve.config import Adaptation
 from progvalve.errors import ConfigError
 from progvalve.experiments import fig3_valves
 from progvalve.flowmap import command_for_flow, flow, full_open_dp, map_bank
 from progvalve.jit import python_version
 from progvalve.modes import MODE_STATE, Mode, allocate_commands, new_mode_state, select_mode
 from progvalve.records import to_record
-from progvalve.sim import SERIES_NAMES, Engine, SimResult, warm_up
+from progvalve.sim import (
+    SERIES_NAMES,
+    TOTALS,
+    Engine,
+    SimResult,
+    _drive,
+    prepare_run,
+    run_samples,
+    warm_up,
+)
 from progvalve.trajectory import TrajectoryParams
 
 FM = load_default_flowmap()
@@ -172,15 +181,25 @@ def test_non_finite_state_fails_naming_it() -> None:
 
 
 def test_division_by_zero_in_the_controller_fails_naming_it() -> None:
-    # s_F² underflows to 0: the robust gain k3s of eq. (30) divides by it
-    cfg = quick(gains=Gains(z3_scale_n=1.0e-200))
-    a, b = both(cfg)
-    assert a.status == b.status == "failed"
-    assert a.error is not None and b.error is not None
-    m = re.fullmatch(r"controller output (\w+) became non-finite at t = (\S+) s \(.*\)", a.error)
+    # s_F² underflows to 0: the robust gain k3s of eq. (30) divides by it. The config
+    # validation refuses such a z3 scale, so the record is changed after validation to reach
+    # the loop's own guard, which must hold for any route to a non-finite controller output.
+    cfg = quick()
+    outcomes = []
+    for step in (run_samples, python_version(run_samples)):
+        consts, state = prepare_run(cfg, BoomParams(), (FM,) * 5)
+        gains = consts.arc.gains._replace(z3_scale_n=1.0e-200)
+        consts = consts._replace(arc=consts.arc._replace(gains=gains))
+        outcome = _drive(step, cfg, consts, state, None, None, 0.5)
+        outcomes.append((outcome, state.log[:, : int(state.totals[TOTALS.i_log])].copy()))
+    (status_a, error_a), log_a = outcomes[0]
+    (status_b, error_b), log_b = outcomes[1]
+    assert status_a == status_b == "failed"
+    assert error_a is not None and error_a == error_b
+    m = re.fullmatch(r"controller output (\w+) became non-finite at t = (\S+) s \(.*\)", error_a)
     assert m is not None and m.group(1) in CTRL_OUT._fields and float(m.group(2)) > 0.0
-    # uncompiled, the kernels divide numpy scalars: the same inf, the same report
-    assert_identical(a, b)
+    # uncompiled, the kernels divide numpy scalars: the same inf, the same report, same log
+    np.testing.assert_array_equal(log_a, log_b)
 
 
 def test_progress_gets_the_final_values_and_cancel_stops() -> None:

@@ -72,12 +72,9 @@ def test_batch_and_cancel_on_a_dask_cluster(tmp_path: Path, dask_cluster: Any) -
         httpx.Client(base_url=local.url, timeout=30.0) as http,
     ):
         on_pool = _batch_metrics(http)
-        # the kernels were compiled or loaded in the workers, cached in the data dir, and
-        # never loaded in the API process
+        # the workers compiled (or loaded) the kernels into the data dir's cache; the API
+        # process imports numba with the library but never runs a kernel
         assert list((tmp_path / "local" / "kernel-cache").rglob("*.nbi"))
-        maps = Path(f"/proc/{local.proc.pid}/maps")
-        if maps.exists():
-            assert "llvmlite" not in maps.read_text()
 
     env = server_env(
         PROGVALVE_DASK_SCHEDULER=str(dask_cluster.scheduler_address), PROGVALVE_WORKERS="2"
