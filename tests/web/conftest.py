@@ -66,18 +66,26 @@ class Server:
             time.sleep(0.1)
 
 
-@pytest.fixture(scope="module")
-def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
-    """``progvalve serve`` on a free port and a fresh data dir, with the 3D scene, 2 workers."""
+def serve_dashboard(
+    tmp_path_factory: pytest.TempPathFactory, **env_overrides: str
+) -> Iterator[Server]:
+    """``progvalve serve`` on a free port and a fresh data dir, with the 3D scene, 2 workers
+    and the given environment."""
     data_dir = tmp_path_factory.mktemp("web-store")
     log_path = data_dir / "server.log"
-    env = server_env(PROGVALVE_SCENE="true", PROGVALVE_WORKERS="2")
+    env = server_env(PROGVALVE_SCENE="true", PROGVALVE_WORKERS="2", **env_overrides)
     with running_server(data_dir, log_path, env=env) as proc:
         api = httpx.Client(base_url=proc.url, timeout=10.0)
         try:
             yield Server(proc.url, api, log_path)
         finally:
             api.close()
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    """The module's dashboard server (see :func:`serve_dashboard`)."""
+    yield from serve_dashboard(tmp_path_factory)
 
 
 @pytest.fixture(scope="session")

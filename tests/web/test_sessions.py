@@ -8,16 +8,18 @@ import io
 import json
 import math
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import pytest
 import scipy.io
 from playwright.sync_api import expect
 
 from progvalve import RunConfig
 from progvalve.units import PA_PER_PSI
 from progvalve.vocabulary import fig3_valve_errors
-from tests.web.conftest import REPO, Server, open_dashboard
+from tests.web.conftest import REPO, Server, _open_dashboard, open_dashboard, serve_dashboard
 
 DEFAULT_CSV = REPO / "data" / "flowmaps" / "generic-poppet-30lpm.csv"
 
@@ -60,7 +62,22 @@ def test_the_untouched_form_sends_the_apis_default_config(page: Any, server: Ser
         server.api.post(f"/api/runs/{r}/cancel")
 
 
-def test_a_reload_mid_run_keeps_the_form_and_the_whole_series(page: Any, server: Server) -> None:
+@pytest.fixture(scope="module")
+def slow_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    """A server whose runs take seconds: every kernel runs uncompiled (``NUMBA_DISABLE_JIT``),
+    as a compiled 40 s run ends in well under a second, before any reload could happen."""
+    yield from serve_dashboard(tmp_path_factory, NUMBA_DISABLE_JIT="1")
+
+
+@pytest.fixture
+def slow_page(browser: Any, slow_server: Server, request: pytest.FixtureRequest) -> Iterator[Any]:
+    yield from _open_dashboard(browser, slow_server, request, real_scene=False)
+
+
+def test_a_reload_mid_run_keeps_the_form_and_the_whole_series(
+    slow_page: Any, slow_server: Server
+) -> None:
+    page, server = slow_page, slow_server
     page.fill("#rf-name", "reload me")
     page.fill('[data-field="payload_kg"]', "20")
     page.fill('[data-field="duration_s"]', "40")
@@ -72,7 +89,9 @@ def test_a_reload_mid_run_keeps_the_form_and_the_whole_series(page: Any, server:
     t, _, lo, hi, true = page.evaluate(
         "(k) => window.pv.plots[k].data.map((a) => Array.from(a))", "run.theta1"
     )
-    assert t[0] is not None and t[0] < 0.1
+    # the first live row: progress is sent at most every 20 ms of wall time, so the stream of
+    # a run faster than real time starts within its first few 50 ms progress samples
+    assert t[0] is not None and t[0] < 0.2
     assert lo[0] is not None and hi[0] is not None
     assert math.isclose(true[0], 45.0 / (45.0 + 20.0 * 1.6**2), rel_tol=1e-12)
     page.reload()
@@ -84,7 +103,7 @@ def test_a_reload_mid_run_keeps_the_form_and_the_whole_series(page: Any, server:
     expect(page.locator("#rv-title")).to_contain_text("reload me")
     page.wait_for_function(f"(window.pv.historyRows || 0) >= {before}", timeout=30_000)
     t = page.evaluate("Array.from(window.pv.plots['run.theta1'].data[0])")
-    assert len(t) >= before and t[0] < 0.1  # the run from its start, not from the reload
+    assert len(t) >= before and t[0] < 0.2  # the run from its start, not from the reload
     assert t == sorted(t) and len(set(t)) == len(t)
     server.api.post(f"/api/runs/{rid}/cancel")
     expect(page.locator("#rv-status")).to_have_text("cancelled", timeout=30_000)
