@@ -98,7 +98,16 @@ def test_failing_job_code_ends_the_run_and_the_service_goes_on(
 # ------------------------------------------------------------------- a killed worker process
 
 
-def test_killed_worker_process_fails_its_run_and_the_pool_recovers(tmp_path: Path) -> None:
+def _slow_workers(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Workers run the kernels uncompiled, so a run lasts seconds of wall time and can be
+    caught running (compiled, a 600 s run ends in about a second)."""
+    monkeypatch.setenv("NUMBA_DISABLE_JIT", "1")
+
+
+def test_killed_worker_process_fails_its_run_and_the_pool_recovers(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    _slow_workers(monkeypatch)
     app = create_app(make_settings(tmp_path, scene=False, workers=1))
     with TestClient(app) as c:
         rid = c.post("/api/runs", json={"duration_s": 60}).json()["id"]
@@ -120,8 +129,11 @@ def test_killed_worker_process_fails_its_run_and_the_pool_recovers(tmp_path: Pat
         assert set(runner.worker_pids()).isdisjoint(pids)
 
 
-def test_killed_worker_fails_only_its_own_run(tmp_path: Path) -> None:
+def test_killed_worker_fails_only_its_own_run(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """Two runs on two workers: kill -9 one worker; its run fails, the other ends done."""
+    _slow_workers(monkeypatch)
     app = create_app(make_settings(tmp_path, scene=False, workers=2, prestart_workers=True))
     with TestClient(app) as c:
         long = {"duration_s": 600, "adaptation": {"flow_errors": "per_valve"}}
