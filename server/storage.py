@@ -759,57 +759,55 @@ class SqliteRepository:
     # ----------------------------------------------------------- calibrations, tunings
 
     def add_calibration(self, rec: CalibrationRecord) -> None:
-        with self._tx() as c:
-            c.execute(
-                "INSERT INTO calibrations (id, status, request_json, result_json, error, "
-                "created_at, finished_at) VALUES (?, ?, ?, ?, ?, ?, ?)",
-                (
-                    rec.id,
-                    rec.status,
-                    json.dumps(rec.request),
-                    None if rec.result is None else json.dumps(rec.result),
-                    rec.error,
-                    rec.created_at,
-                    rec.finished_at,
-                ),
-            )
+        self._add_job("calibrations", rec)
 
     def get_calibration(self, calibration_id: str) -> CalibrationRecord:
-        rows = self._query("SELECT * FROM calibrations WHERE id = ?", (calibration_id,))
-        if not rows:
-            raise NotFoundError("calibration", calibration_id)
-        return _calibration(rows[0])
+        return _calibration(self._job_row("calibrations", calibration_id))
 
     def list_calibrations(self, limit: int = 100) -> list[CalibrationRecord]:
-        rows = self._query("SELECT * FROM calibrations ORDER BY rowid DESC LIMIT ?", (limit,))
-        return [_calibration(r) for r in rows]
+        return [_calibration(r) for r in self._job_rows("calibrations", limit)]
 
     def add_tuning(self, rec: TuningRecord) -> None:
-        with self._tx() as c:
-            c.execute(
-                "INSERT INTO tunings (id, status, request_json, progress_json, result_json, "
-                "error, created_at, finished_at) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
-                (
-                    rec.id,
-                    rec.status,
-                    json.dumps(rec.request),
-                    json.dumps(rec.progress),
-                    None if rec.result is None else json.dumps(rec.result),
-                    rec.error,
-                    rec.created_at,
-                    rec.finished_at,
-                ),
-            )
+        self._add_job("tunings", rec)
 
     def get_tuning(self, tuning_id: str) -> TuningRecord:
-        rows = self._query("SELECT * FROM tunings WHERE id = ?", (tuning_id,))
-        if not rows:
-            raise NotFoundError("tuning", tuning_id)
-        return _tuning(rows[0])
+        return _tuning(self._job_row("tunings", tuning_id))
 
     def list_tunings(self, limit: int = 100) -> list[TuningRecord]:
-        rows = self._query("SELECT * FROM tunings ORDER BY rowid DESC LIMIT ?", (limit,))
-        return [_tuning(r) for r in rows]
+        return [_tuning(r) for r in self._job_rows("tunings", limit)]
+
+    def _add_job(self, kind: JobKind, rec: CalibrationRecord | TuningRecord) -> None:
+        columns: dict[str, Any] = {
+            "id": rec.id,
+            "status": rec.status,
+            "request_json": json.dumps(rec.request),
+        }
+        if isinstance(rec, TuningRecord):
+            columns["progress_json"] = json.dumps(rec.progress)
+        columns.update(
+            result_json=None if rec.result is None else json.dumps(rec.result),
+            error=rec.error,
+            created_at=rec.created_at,
+            finished_at=rec.finished_at,
+        )
+        names = ", ".join(columns)
+        marks = ", ".join("?" * len(columns))
+        with self._tx() as c:
+            c.execute(
+                f"INSERT INTO {_job_table(kind)} ({names}) VALUES ({marks})",
+                tuple(columns.values()),
+            )
+
+    def _job_row(self, kind: JobKind, job_id: str) -> sqlite3.Row:
+        rows = self._query(f"SELECT * FROM {_job_table(kind)} WHERE id = ?", (job_id,))
+        if not rows:
+            raise NotFoundError(_JOB_NOUNS[kind], job_id)
+        return rows[0]
+
+    def _job_rows(self, kind: JobKind, limit: int) -> list[sqlite3.Row]:
+        return self._query(
+            f"SELECT * FROM {_job_table(kind)} ORDER BY rowid DESC LIMIT ?", (limit,)
+        )
 
     def set_tuning_progress(self, tuning_id: str, progress: dict[str, Any]) -> None:
         with self._tx() as c:
@@ -966,6 +964,10 @@ def _run(r: sqlite3.Row) -> RunRecord:
     )
 
 
+_JOB_NOUNS: dict[str, str] = {"calibrations": "calibration", "tunings": "tuning"}
+"""What a missing job of each kind is called in a not-found error."""
+
+
 def _job_table(kind: JobKind) -> str:
     if kind not in ("calibrations", "tunings"):
         raise ValueError(f"unknown job kind {kind!r}")
@@ -976,29 +978,25 @@ def _json_or_none(raw: str | None) -> Any:
     return None if raw is None else json.loads(raw)
 
 
+def _job_fields(r: sqlite3.Row) -> dict[str, Any]:
+    """The fields a calibration and a tuning row have in common."""
+    return {
+        "id": r["id"],
+        "status": r["status"],
+        "request": json.loads(r["request_json"]),
+        "created_at": r["created_at"],
+        "result": _json_or_none(r["result_json"]),
+        "error": r["error"],
+        "finished_at": r["finished_at"],
+    }
+
+
 def _calibration(r: sqlite3.Row) -> CalibrationRecord:
-    return CalibrationRecord(
-        id=r["id"],
-        status=r["status"],
-        request=json.loads(r["request_json"]),
-        created_at=r["created_at"],
-        result=_json_or_none(r["result_json"]),
-        error=r["error"],
-        finished_at=r["finished_at"],
-    )
+    return CalibrationRecord(**_job_fields(r))
 
 
 def _tuning(r: sqlite3.Row) -> TuningRecord:
-    return TuningRecord(
-        id=r["id"],
-        status=r["status"],
-        request=json.loads(r["request_json"]),
-        progress=json.loads(r["progress_json"]),
-        created_at=r["created_at"],
-        result=_json_or_none(r["result_json"]),
-        error=r["error"],
-        finished_at=r["finished_at"],
-    )
+    return TuningRecord(progress=json.loads(r["progress_json"]), **_job_fields(r))
 
 
 def _batch(r: sqlite3.Row) -> BatchRecord:
