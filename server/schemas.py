@@ -463,14 +463,19 @@ class AmplifierSettingsOut(BaseModel):
     rated_command_ma: float | None = None
 
 
-class CalibrationOut(BaseModel):
-    """A calibration: its request, status and, once done, estimates, maps and settings."""
+class _JobOut(BaseModel):
+    """The fields every calibration and tuning has (they come first in each)."""
 
     id: str
     status: JobStatus
     error: str | None
     created_at: datetime
     finished_at: datetime | None
+
+
+class CalibrationOut(_JobOut):
+    """A calibration: its request, status and, once done, estimates, maps and settings."""
+
     run_ids: list[str]
     flowmap_id: str | None = Field(description="The catalogue map (None: the library default).")
     flowmap_sha256: str | None
@@ -499,14 +504,9 @@ class TuningValidation(BaseModel):
     improvement: float | None
 
 
-class TuningOut(BaseModel):
+class TuningOut(_JobOut):
     """A tuning: progress while it runs; gains, costs and validation once done."""
 
-    id: str
-    status: JobStatus
-    error: str | None
-    created_at: datetime
-    finished_at: datetime | None
     progress: TuningProgress
     history: list[float | None] = Field(description="Cost of every evaluation, in order.")
     weights: dict[str, float] | None
@@ -522,15 +522,22 @@ class TuningOut(BaseModel):
     default_metrics: dict[str, float | None] | None
 
 
+def _job_fields(rec: CalibrationRecord | TuningRecord) -> dict[str, Any]:
+    """The :class:`_JobOut` fields of a stored calibration or tuning."""
+    return {
+        "id": rec.id,
+        "status": rec.status,
+        "error": rec.error,
+        "created_at": datetime.fromisoformat(rec.created_at),
+        "finished_at": _ts(rec.finished_at),
+    }
+
+
 def calibration_out(rec: CalibrationRecord) -> CalibrationOut:
     req = rec.request
     res = rec.result or {}
     return CalibrationOut(
-        id=rec.id,
-        status=rec.status,
-        error=rec.error,
-        created_at=datetime.fromisoformat(rec.created_at),
-        finished_at=_ts(rec.finished_at),
+        **_job_fields(rec),
         run_ids=req.get("run_ids", []),
         flowmap_id=req.get("flowmap_id"),
         flowmap_sha256=req.get("flowmap_sha256"),
@@ -549,11 +556,7 @@ def tuning_out(rec: TuningRecord) -> TuningOut:
     prog = rec.progress
     history = [h["cost"] for h in res["history"]] if res.get("history") else prog.get("history")
     return TuningOut(
-        id=rec.id,
-        status=rec.status,
-        error=rec.error,
-        created_at=datetime.fromisoformat(rec.created_at),
-        finished_at=_ts(rec.finished_at),
+        **_job_fields(rec),
         progress=TuningProgress(
             evaluation=prog.get("evaluation", 0),
             n=prog.get("n", req.get("max_evals")),
