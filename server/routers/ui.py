@@ -26,11 +26,11 @@ import json
 import threading
 from collections.abc import AsyncIterable
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Any
 
 import numpy as np
 import scipy.io
-from fastapi import APIRouter, Depends, FastAPI
+from fastapi import APIRouter, FastAPI
 from fastapi.responses import FileResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 from pydantic import BaseModel, Field
@@ -45,7 +45,7 @@ from server.error_responses import responses
 from server.exceptions import ConflictError, NotFoundError
 from server.jobs import EventHub, JobRunner, RunEvent
 from server.jsonsafe import finite
-from server.routers.runs import stream_run_events
+from server.routers.runs import RunDep, stream_run_events
 from server.security import content_disposition
 from server.storage import RunRecord
 from server.worker import load_series
@@ -189,11 +189,6 @@ async def dashboard() -> FileResponse:
     return FileResponse(WEB_DIR / "index.html", headers=NO_CACHE)
 
 
-async def existing_run(run_id: str, repo: RepoDep) -> RunRecord:
-    """The run of the path, or 404 before the stream starts."""
-    return repo.get_run(run_id)
-
-
 @api_router.get(
     "/{run_id}/live",
     response_class=EventSourceResponse,
@@ -207,7 +202,7 @@ async def existing_run(run_id: str, repo: RepoDep) -> RunRecord:
     ),
 )
 async def run_live(
-    run: Annotated[RunRecord, Depends(existing_run)],
+    run: RunDep,
     repo: RepoDep,
     hub: HubDep,
     runner: RunnerDep,
@@ -248,7 +243,7 @@ def _config_of(run: RunRecord) -> RunConfig:
         "pressures and the off-side set-point. Known before the run starts."
     ),
 )
-async def get_reference(run: Annotated[RunRecord, Depends(existing_run)]) -> ReferenceOut:
+async def get_reference(run: RunDep) -> ReferenceOut:
     return ReferenceOut.model_validate(finite(theta_reference(_config_of(run))))
 
 
@@ -263,9 +258,7 @@ async def get_reference(run: Annotated[RunRecord, Depends(existing_run)]) -> Ref
         "has finished: its stored series are then complete."
     ),
 )
-async def get_live_series(
-    run: Annotated[RunRecord, Depends(existing_run)], hub: HubDep
-) -> LiveSeriesOut:
+async def get_live_series(run: RunDep, hub: HubDep) -> LiveSeriesOut:
     if run.finished:
         raise ConflictError(f"run {run.id!r} is {run.status}; read its stored series")
     rows = hub.rows(run.id) if isinstance(hub, LiveHistoryHub) else []
@@ -290,7 +283,7 @@ async def get_live_series(
     },
     summary="Logged series as a MATLAB .mat file",
 )
-def get_series_mat(run: Annotated[RunRecord, Depends(existing_run)], repo: RepoDep) -> Response:
+def get_series_mat(run: RunDep, repo: RepoDep) -> Response:
     if not run.finished:
         raise ConflictError(f"run {run.id!r} is {run.status}; its series are stored when it ends")
     blob = repo.get_series(run.id)
