@@ -5,6 +5,7 @@ run with its reason; the service stays healthy and stores no half-written record
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import re
 import signal
@@ -25,7 +26,7 @@ from server.storage import SqliteRepository
 from server.worker import load_series
 from tests.server.conftest import DEFAULT_CSV, SHORT, make_settings, snapshot, wait_run
 from tests.server.jobtargets import non_finite_metrics, raise_error, unstorable_metrics
-from tests.server.serverproc import ServerProcess, running_server, server_env
+from tests.server.serverproc import ServerProcess, free_port, running_server, server_env
 
 
 def _healthy(client: TestClient) -> None:
@@ -432,21 +433,23 @@ def test_a_prompt_client_on_a_kept_alive_connection_is_served(
             time.sleep(0.5)  # idle between requests, within the keep-alive time
 
 
-@pytest.fixture
-def live_app(tmp_path: Path) -> Iterator[tuple[int, Any]]:
-    """The app under uvicorn in this process (so a test can plant a bug), on a free port."""
+@contextlib.contextmanager
+def uvicorn_in_thread(app: Any, *, head_timeout_s: float, body_timeout_s: float) -> Iterator[int]:
+    """``app`` under uvicorn in a thread of this process, with the service's request
+    deadlines; yields its free port once it has started."""
     import threading
 
     import uvicorn
 
     from server.limits import http_protocol
 
-    app = create_app(make_settings(tmp_path, scene=False))
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
+    port = free_port()
     config = uvicorn.Config(
-        app, host="127.0.0.1", port=port, log_level="warning", http=http_protocol(10.0, 60.0)
+        app,
+        host="127.0.0.1",
+        port=port,
+        log_level="warning",
+        http=http_protocol(head_timeout_s, body_timeout_s),
     )
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, daemon=True)
@@ -456,10 +459,18 @@ def live_app(tmp_path: Path) -> Iterator[tuple[int, Any]]:
         assert time.monotonic() < deadline and thread.is_alive()
         time.sleep(0.05)
     try:
-        yield port, app
+        yield port
     finally:
         server.should_exit = True
         thread.join(timeout=30)
+
+
+@pytest.fixture
+def live_app(tmp_path: Path) -> Iterator[tuple[int, Any]]:
+    """The app under uvicorn in this process (so a test can plant a bug), on a free port."""
+    app = create_app(make_settings(tmp_path, scene=False))
+    with uvicorn_in_thread(app, head_timeout_s=10.0, body_timeout_s=60.0) as port:
+        yield port, app
 
 
 def test_an_escaping_exception_is_a_json_500_and_the_connection_stays_usable(
@@ -492,12 +503,7 @@ def test_an_escaping_exception_is_a_json_500_and_the_connection_stays_usable(
 
 def test_a_websocket_outlives_the_request_deadlines() -> None:
     """An upgraded connection (the 3D scene's) is not cut at the head or body deadline."""
-    import threading
-
-    import uvicorn
     from websockets.sync.client import connect
-
-    from server.limits import http_protocol
 
     async def echo(scope: Any, receive: Any, send: Any) -> None:
         if scope["type"] == "lifespan":
@@ -515,25 +521,11 @@ def test_a_websocket_outlives_the_request_deadlines() -> None:
             else:
                 return
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    config = uvicorn.Config(
-        echo, host="127.0.0.1", port=port, log_level="warning", http=http_protocol(0.5, 0.5)
-    )
-    server = uvicorn.Server(config)
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 30
-    while not server.started:
-        assert time.monotonic() < deadline and thread.is_alive()
-        time.sleep(0.05)
-    try:
-        with connect(f"ws://127.0.0.1:{port}/", open_timeout=10) as ws:
-            for _ in range(3):
-                time.sleep(0.6)  # past both deadlines
-                ws.send("still here")
-                assert ws.recv(timeout=10) == "still here"
-    finally:
-        server.should_exit = True
-        thread.join(timeout=30)
+    with (
+        uvicorn_in_thread(echo, head_timeout_s=0.5, body_timeout_s=0.5) as port,
+        connect(f"ws://127.0.0.1:{port}/", open_timeout=10) as ws,
+    ):
+        for _ in range(3):
+            time.sleep(0.6)  # past both deadlines
+            ws.send("still here")
+            assert ws.recv(timeout=10) == "still here"
