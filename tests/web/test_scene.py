@@ -160,6 +160,17 @@ def project(
     return float(d @ right) / (depth * t * aspect), float(d @ up) / (depth * t)
 
 
+def assert_in_view(extent: g.Extent, camera: dict[str, Any], aspect: float) -> None:
+    """The four corners of ``extent`` (the whole sweep of the boom) lie inside the canvas
+    of the reported ``camera``."""
+    for x in (extent.x_min, extent.x_max):
+        for z in (extent.z_min, extent.z_max):
+            u, v = project(
+                (x, 0.0, z), camera["position"], camera["look_at"], camera["fov_rad"], aspect
+            )
+            assert abs(u) < 1.0 and abs(v) < 1.0, (x, z, u, v)
+
+
 # ------------------------------------------------------------------------------ the app
 
 SUBPROTOCOL = f"viser-v{viser.__version__}"
@@ -354,17 +365,7 @@ def test_the_camera_frames_the_boom_in_the_canvas_the_tab_reports(
         camera = wait_tab(client, tab, lambda s: s["camera"] is not None)["camera"]
         assert camera["canvas_px"] == [width, height]
         assert camera["panel_minimized"] is minimized
-        extent = g.scene_extent(P)
-        for x in (extent.x_min, extent.x_max):
-            for z in (extent.z_min, extent.z_max):
-                u, v = project(
-                    (x, 0.0, z),
-                    camera["position"],
-                    camera["look_at"],
-                    camera["fov_rad"],
-                    width / height,
-                )
-                assert abs(u) < 1.0 and abs(v) < 1.0, (x, z, u, v)
+        assert_in_view(g.scene_extent(P), camera, width / height)
 
 
 def test_a_view_without_a_tab_id_gets_a_scene_of_its_own(client: TestClient) -> None:

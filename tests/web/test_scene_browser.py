@@ -23,7 +23,7 @@ from server.viser_scene.text import plain
 from tests.server.serverproc import running_server, server_env
 from tests.web import viser_wire
 from tests.web.conftest import ARTIFACTS, RequestLog, Server
-from tests.web.test_scene import project
+from tests.web.test_scene import assert_in_view
 from tests.web.viser_mitm import ViserMitm
 
 MIN_FRAME_PX = 640
@@ -112,17 +112,7 @@ def test_at_1366x768_the_boom_is_framed_clear_of_the_panel(
     # the canvas the client reported is the iframe less the minimized panel's rail
     assert camera["panel_minimized"] is True
     assert MIN_FRAME_PX - 60 < width <= MIN_FRAME_PX and 0 < height <= box["height"] / scale + 1
-    extent = g.scene_extent(BoomParams())
-    for x in (extent.x_min, extent.x_max):
-        for z in (extent.z_min, extent.z_max):
-            u, v = project(
-                (x, 0.0, z),
-                camera["position"],
-                camera["look_at"],
-                camera["fov_rad"],
-                width / height,
-            )
-            assert abs(u) < 1.0 and abs(v) < 1.0, (x, z, u, v)
+    assert_in_view(g.scene_extent(BoomParams()), camera, width / height)
     time.sleep(1.5)  # a few frames of the software renderer for the screenshot
     ARTIFACTS.mkdir(exist_ok=True)
     page.locator("#scene-pane").screenshot(path=str(ARTIFACTS / "scene-1366x768.png"))
