@@ -44,6 +44,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from benchmarks.pools import alternate_pools  # noqa: E402
 from progvalve.arc import ARCController, Reference  # noqa: E402
 from progvalve.batch import LocalExecutor, monte_carlo_configs, run_batch  # noqa: E402
 from progvalve.boom import BoomParams  # noqa: E402
@@ -245,24 +246,16 @@ def batch_scaling(n_runs: int, seed: int, rounds: int = 2) -> dict[str, Any]:
     """
     cfgs = monte_carlo_configs(n_runs, seed=seed)
     out: dict[str, Any] = {"n_runs": n_runs, "rounds": rounds}
-    metrics: dict[int, list[dict[str, Any]]] = {}
-    pools = {w: LocalExecutor(w) for w in (1, 2)}
-    try:
-        for w, ex in pools.items():
-            t0 = time.perf_counter()
-            run_batch(cfgs[: 4 * w], executor=ex, chunk_size=1)  # start and warm the pool
-            out[f"start_{w}_s"] = time.perf_counter() - t0
-        walls: dict[int, list[float]] = {1: [], 2: []}
-        for _ in range(rounds):
-            for w, ex in pools.items():
-                t0 = time.perf_counter()
-                res = run_batch(cfgs, executor=ex)
-                walls[w].append(time.perf_counter() - t0)
-                metrics[w] = [r.metrics for r in res]
-                out[f"failed_{w}"] = sum(r.status != "done" for r in res)
-    finally:
-        for ex in pools.values():
-            ex.close()
+
+    def warm(w: int, ex: LocalExecutor) -> None:
+        t0 = time.perf_counter()
+        run_batch(cfgs[: 4 * w], executor=ex, chunk_size=1)  # start and warm the pool
+        out[f"start_{w}_s"] = time.perf_counter() - t0
+
+    walls, last = alternate_pools(cfgs, rounds, warm)
+    metrics = {w: [r.metrics for r in res] for w, res in last.items()}
+    for w, res in last.items():
+        out[f"failed_{w}"] = sum(r.status != "done" for r in res)
     for w in (1, 2):
         out[f"walls_{w}_s"] = walls[w]
         out[f"wall_{w}_s"] = min(walls[w])

@@ -138,25 +138,17 @@ def service(reps: int, rounds: int, niceness: int) -> dict[str, Any]:
 
 
 def monte_carlo(rounds: int) -> dict[str, Any]:
+    from benchmarks.pools import alternate_pools
     from progvalve.batch import LocalExecutor, monte_carlo_configs, run_batch
 
     cfgs = monte_carlo_configs(N_BATCH, seed=0)
-    pools = {w: LocalExecutor(w) for w in (1, 2)}
-    walls: dict[int, list[float]] = {1: [], 2: []}
-    metrics: dict[int, list[dict[str, Any]]] = {}
-    try:
-        for w, ex in pools.items():  # start and warm every worker before the clock starts
-            list(ex.map(_noop, list(range(4 * w))))
-            run_batch(cfgs[: 2 * w], executor=ex)
-        for _ in range(rounds):
-            for w, ex in pools.items():
-                t0 = time.perf_counter()
-                res = run_batch(cfgs, executor=ex)
-                walls[w].append(time.perf_counter() - t0)
-                metrics[w] = [r.metrics for r in res]
-    finally:
-        for ex in pools.values():
-            ex.close()
+
+    def warm(w: int, ex: LocalExecutor) -> None:  # start and warm every worker
+        list(ex.map(_noop, list(range(4 * w))))
+        run_batch(cfgs[: 2 * w], executor=ex)
+
+    walls, last = alternate_pools(cfgs, rounds, warm)
+    metrics = {w: [r.metrics for r in res] for w, res in last.items()}
     med = {w: statistics.median(v) for w, v in walls.items()}
     return {
         "wall_s": walls,
