@@ -11,18 +11,15 @@ its inputs from the store and writes the outcome back. Calibrations run one at a
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Sequence
 from concurrent.futures import Future
 from typing import Any
 
 from server import services, worker
-from server.exceptions import ConflictError, InvalidInputError, NotFoundError, QueueFullError
-from server.jobs import JobRunner, SerialJobs
+from server.exceptions import ConflictError, InvalidInputError, NotFoundError
+from server.jobs import JobRunner, SerialJobs, check_job_room, job_result
 from server.security import neutralise_csv
 from server.storage import CalibrationRecord, JobKind, Repository, RunRecord, utc_now
-
-log = logging.getLogger("progvalve.server")
 
 KIND: JobKind = "calibrations"
 MAX_ACTIVE = 4
@@ -114,12 +111,7 @@ class CalibrationJobs:
                 )
         elif not repo.flowmap_exists(flowmap_id):
             raise InvalidInputError(("body", "flowmap_id"), f"unknown flow map {flowmap_id!r}")
-        n = repo.count_active_jobs(KIND)
-        if n >= MAX_ACTIVE:
-            raise QueueFullError(
-                f"{n} calibrations are queued or running, the limit is {MAX_ACTIVE}; "
-                "retry when one has finished"
-            )
+        check_job_room(repo, KIND, MAX_ACTIVE)
         rec = CalibrationRecord(
             id=services.new_id("cal"),
             status="queued",
@@ -177,16 +169,8 @@ class CalibrationJobs:
         self, cal_id: str, future: Future[Any] | None, error: BaseException | None
     ) -> None:
         repo = self._repo
-        out: worker.CalibrationOutput | None = None
-        if error is None and future is not None:
-            try:
-                out = future.result()
-            except BaseException as exc:
-                error = exc
+        out: worker.CalibrationOutput | None = job_result(repo, KIND, cal_id, future, error)
         if out is None:
-            reason = f"{type(error).__name__}: {error}" if error is not None else "no result"
-            log.error("calibration %s failed: %s", cal_id, reason)
-            repo.finish_job(KIND, cal_id, "failed", None, reason)
             return
         req = repo.get_calibration(cal_id).request
         flowmap_ids: list[str | None] = []

@@ -42,10 +42,12 @@ import progvalve
 from progvalve.batch import Executor, LocalExecutor, WorkerCrashedError, make_executor
 from server import worker
 from server.channel import JobLink, LinkHub
-from server.exceptions import NotFoundError
+from server.exceptions import NotFoundError, QueueFullError
 from server.jsonsafe import finite
 from server.storage import (
     INTERRUPTED,
+    JOB_NOUNS,
+    JobKind,
     Repository,
     RunOutcome,
     RunRecord,
@@ -634,6 +636,38 @@ def end_event(run: RunRecord) -> dict[str, Any]:
 
 
 # ------------------------------------------------------------------ one-at-a-time jobs
+
+
+def check_job_room(repo: Repository, kind: JobKind, max_active: int) -> None:
+    """Refuse a new job (429) while ``max_active`` jobs of its kind are queued or running."""
+    n = repo.count_active_jobs(kind)
+    if n >= max_active:
+        raise QueueFullError(
+            f"{n} {kind} are queued or running, the limit is {max_active}; "
+            "retry when one has finished"
+        )
+
+
+def job_result(
+    repo: Repository,
+    kind: JobKind,
+    job_id: str,
+    future: Future[Any] | None,
+    error: BaseException | None,
+) -> Any:
+    """The result of a job's finished task; None once the job is stored as failed (its task
+    could not start, raised, or returned nothing)."""
+    result: Any = None
+    if error is None and future is not None:
+        try:
+            result = future.result()
+        except BaseException as exc:
+            error = exc
+    if result is None:
+        reason = f"{type(error).__name__}: {error}" if error is not None else "no result"
+        log.error("%s %s failed: %s", JOB_NOUNS[kind], job_id, reason)
+        repo.finish_job(kind, job_id, "failed", None, reason)
+    return result
 
 
 class SerialJobs:

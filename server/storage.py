@@ -801,7 +801,7 @@ class SqliteRepository:
     def _job_row(self, kind: JobKind, job_id: str) -> sqlite3.Row:
         rows = self._query(f"SELECT * FROM {_job_table(kind)} WHERE id = ?", (job_id,))
         if not rows:
-            raise NotFoundError(_JOB_NOUNS[kind], job_id)
+            raise NotFoundError(JOB_NOUNS[kind], job_id)
         return rows[0]
 
     def _job_rows(self, kind: JobKind, limit: int) -> list[sqlite3.Row]:
@@ -964,8 +964,8 @@ def _run(r: sqlite3.Row) -> RunRecord:
     )
 
 
-_JOB_NOUNS: dict[str, str] = {"calibrations": "calibration", "tunings": "tuning"}
-"""What a missing job of each kind is called in a not-found error."""
+JOB_NOUNS: dict[JobKind, str] = {"calibrations": "calibration", "tunings": "tuning"}
+"""What one job of each kind is called (in errors and logs)."""
 
 
 def _job_table(kind: JobKind) -> str:

@@ -13,7 +13,6 @@ process are queued again at start.
 from __future__ import annotations
 
 import dataclasses
-import logging
 from collections.abc import Mapping
 from concurrent.futures import Future
 from typing import Any
@@ -21,11 +20,9 @@ from typing import Any
 from progvalve import RunConfig
 from progvalve.tuning import CostWeights
 from server import services, worker
-from server.exceptions import ConflictError, InvalidInputError, QueueFullError
-from server.jobs import JobRunner, SerialJobs
+from server.exceptions import ConflictError, InvalidInputError
+from server.jobs import JobRunner, SerialJobs, check_job_room, job_result
 from server.storage import ACTIVE_STATUSES, JobKind, Repository, TuningRecord, utc_now
-
-log = logging.getLogger("progvalve.server")
 
 KIND: JobKind = "tunings"
 MAX_ACTIVE = 4
@@ -108,12 +105,7 @@ class TuningJobs:
                 raise InvalidInputError(
                     ("body", where, "flowmap_id"), f"unknown flow map {c.flowmap_id!r}"
                 )
-        n = repo.count_active_jobs(KIND)
-        if n >= MAX_ACTIVE:
-            raise QueueFullError(
-                f"{n} tunings are queued or running, the limit is {MAX_ACTIVE}; "
-                "retry when one has finished"
-            )
+        check_job_room(repo, KIND, MAX_ACTIVE)
         rec = TuningRecord(
             id=services.new_id("tune"),
             status="queued",
@@ -181,16 +173,10 @@ class TuningJobs:
         self, tune_id: str, future: Future[Any] | None, error: BaseException | None
     ) -> None:
         self._runner.forget_job(tune_id)
-        outcome: tuple[str, dict[str, Any]] | None = None
-        if error is None and future is not None:
-            try:
-                outcome = future.result()
-            except BaseException as exc:
-                error = exc
+        outcome: tuple[str, dict[str, Any]] | None = job_result(
+            self._repo, KIND, tune_id, future, error
+        )
         if outcome is None:
-            reason = f"{type(error).__name__}: {error}" if error is not None else "no result"
-            log.error("tuning %s failed: %s", tune_id, reason)
-            self._repo.finish_job(KIND, tune_id, "failed", None, reason)
             return
         status, result = outcome
         self._repo.finish_job(

@@ -3,11 +3,17 @@
 from __future__ import annotations
 
 import os
+from concurrent.futures import Future
 from pathlib import Path
+from typing import Any
 
+import pytest
 from fastapi.testclient import TestClient
 
+from server.exceptions import QueueFullError
+from server.jobs import check_job_room, job_result
 from server.main import create_app
+from server.storage import SqliteRepository, TuningRecord, utc_now
 from tests.server.conftest import SHORT, make_settings, wait_run
 from tests.server.jobtargets import CRASH_SEED, crash_on_seed
 
@@ -49,3 +55,33 @@ def test_workers_run_at_the_niceness_setting(tmp_path: Path) -> None:
         own = os.getpriority(os.PRIO_PROCESS, 0)
         for pid in pids:
             assert os.getpriority(os.PRIO_PROCESS, pid) == min(own + 7, 19)
+
+
+def test_a_job_without_a_result_is_stored_as_failed_with_the_reason(tmp_path: Path) -> None:
+    repo = SqliteRepository(f"sqlite:///{tmp_path / 'store.sqlite3'}")
+    for i in range(4):
+        repo.add_tuning(
+            TuningRecord(f"t{i}", "running", {}, {"evaluation": 0}, created_at=utc_now())
+        )
+    raised: Future[Any] = Future()
+    raised.set_exception(ValueError("bad gains"))
+    empty: Future[Any] = Future()
+    empty.set_result(None)
+    done: Future[Any] = Future()
+    done.set_result(("done", {"cost": 1.0}))
+    assert job_result(repo, "tunings", "t0", raised, None) is None
+    assert job_result(repo, "tunings", "t1", None, RuntimeError("could not start")) is None
+    assert job_result(repo, "tunings", "t2", empty, None) is None
+    assert job_result(repo, "tunings", "t3", done, None) == ("done", {"cost": 1.0})
+    stored = {t.id: (t.status, t.error) for t in repo.list_tunings()}
+    assert stored == {
+        "t0": ("failed", "ValueError: bad gains"),
+        "t1": ("failed", "RuntimeError: could not start"),
+        "t2": ("failed", "no result"),
+        "t3": ("running", None),  # the caller stores a result
+    }
+    with pytest.raises(QueueFullError, match="1 tunings are queued or running, the limit is 1"):
+        check_job_room(repo, "tunings", 1)
+    check_job_room(repo, "tunings", 2)
+    check_job_room(repo, "calibrations", 1)
+    repo.close()
