@@ -22,8 +22,6 @@ import argparse
 import contextlib
 import json
 import os
-import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -38,6 +36,10 @@ import httpx
 import psutil
 
 REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # run as a script: the tests' server helper is importable
+    sys.path.insert(0, str(REPO))
+from tests.server.serverproc import running_server  # noqa: E402
+
 DURATION_S = 600.0
 EVERY = 4
 RUN_ID = "run-bench600s"
@@ -77,13 +79,6 @@ def simulate_series(path: Path) -> None:
     np.savez(path, **res.series)
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port: int = s.getsockname()[1]
-        return port
-
-
 def code_env(code: Path) -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("PROGVALVE_")}
     env["PYTHONPATH"] = os.pathsep.join([str(code), os.environ.get("PYTHONPATH", "")])
@@ -95,42 +90,9 @@ def code_env(code: Path) -> dict[str, str]:
 
 @contextlib.contextmanager
 def serve(code: Path, data_dir: Path) -> Iterator[tuple[str, psutil.Process]]:
-    port = free_port()
     log = data_dir.parent / "server.log"
-    cmd = [sys.executable, "-m", "progvalve.cli", "serve", "--port", str(port)]
-    cmd += ["--data-dir", str(data_dir)]
-    with log.open("wb") as out:
-        proc = subprocess.Popen(
-            cmd,
-            cwd=code,
-            env=code_env(code),
-            stdout=out,
-            stderr=subprocess.STDOUT,
-            start_new_session=True,
-        )
-    url = f"http://127.0.0.1:{port}"
-    try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                if httpx.get(f"{url}/api/health", timeout=1.0).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            if time.monotonic() > deadline or proc.poll() is not None:
-                raise RuntimeError(f"server did not start:\n{log.read_text()}")
-            time.sleep(0.1)
-        yield url, psutil.Process(proc.pid)
-    finally:
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGKILL)
+    with running_server(data_dir, log, env=code_env(code), cwd=code) as server:
+        yield server.url, psutil.Process(server.proc.pid)
 
 
 def one_round(url: str, proc: psutil.Process, clients: int) -> dict[str, Any]:

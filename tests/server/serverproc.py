@@ -128,9 +128,9 @@ class ServerProcess:
 
 @contextlib.contextmanager
 def running_server(
-    data_dir: Path, log: Path, *, env: dict[str, str] | None = None
+    data_dir: Path, log: Path, *, env: dict[str, str] | None = None, cwd: Path = REPO
 ) -> Iterator[ServerProcess]:
-    server = ServerProcess(data_dir, log, env=env)
+    server = ServerProcess(data_dir, log, env=env, cwd=cwd)
     try:
         server.wait_healthy()
         yield server
