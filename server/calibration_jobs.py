@@ -17,7 +17,7 @@ from typing import Any
 
 from server import services, worker
 from server.exceptions import ConflictError, InvalidInputError, NotFoundError
-from server.jobs import JobRunner, SerialJobs, check_job_room, job_result
+from server.jobs import JobRunner, SerialJobService, check_job_room, job_result
 from server.security import neutralise_csv
 from server.storage import CalibrationRecord, JobKind, Repository, RunRecord, utc_now
 
@@ -40,22 +40,12 @@ def _true_valves(runs: Sequence[RunRecord]) -> list[dict[str, float]] | None:
     ]
 
 
-class CalibrationJobs:
+class CalibrationJobs(SerialJobService):
     """The service's calibrations: creation, execution through the runner, and lookup."""
 
     def __init__(self, repo: Repository, runner: JobRunner, *, max_upload_bytes: int) -> None:
-        self._repo = repo
-        self._runner = runner
         self._max_upload_bytes = max_upload_bytes
-        self._serial = SerialJobs("calibration", self._launch, self._complete)
-
-    def recover(self) -> None:
-        """Queue again the calibrations a previous process left queued or running."""
-        for cal_id in self._repo.requeue_jobs(KIND):
-            self._serial.push(cal_id)
-
-    def close(self) -> None:
-        self._serial.close()
+        super().__init__(repo, runner, KIND)
 
     # ---------------------------------------------------------------------- requests
 

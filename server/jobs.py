@@ -638,6 +638,34 @@ def end_event(run: RunRecord) -> dict[str, Any]:
 # ------------------------------------------------------------------ one-at-a-time jobs
 
 
+class SerialJobService:
+    """What the calibration and tuning services share: the store, the runner and one
+    :class:`SerialJobs` queue for their kind; subclasses provide ``_launch`` and ``_complete``
+    (as :class:`SerialJobs` calls them)."""
+
+    def __init__(self, repo: Repository, runner: JobRunner, kind: JobKind) -> None:
+        self._repo = repo
+        self._runner = runner
+        self._kind = kind
+        self._serial = SerialJobs(JOB_NOUNS[kind], self._launch, self._complete)
+
+    def recover(self) -> None:
+        """Queue again the jobs a previous process left queued or running."""
+        for job_id in self._repo.requeue_jobs(self._kind):
+            self._serial.push(job_id)
+
+    def close(self) -> None:
+        self._serial.close()
+
+    def _launch(self, job_id: str) -> Future[Any] | None:
+        raise NotImplementedError
+
+    def _complete(
+        self, job_id: str, future: Future[Any] | None, error: BaseException | None
+    ) -> None:
+        raise NotImplementedError
+
+
 def check_job_room(repo: Repository, kind: JobKind, max_active: int) -> None:
     """Refuse a new job (429) while ``max_active`` jobs of its kind are queued or running."""
     n = repo.count_active_jobs(kind)

@@ -21,7 +21,7 @@ from progvalve import RunConfig
 from progvalve.tuning import CostWeights
 from server import services, worker
 from server.exceptions import ConflictError, InvalidInputError
-from server.jobs import JobRunner, SerialJobs, check_job_room, job_result
+from server.jobs import JobRunner, SerialJobService, check_job_room, job_result
 from server.storage import ACTIVE_STATUSES, JobKind, Repository, TuningRecord, utc_now
 
 KIND: JobKind = "tunings"
@@ -61,21 +61,11 @@ def _scenario(raw: Mapping[str, Any], where: str, max_duration_s: float) -> RunC
     return cfg
 
 
-class TuningJobs:
+class TuningJobs(SerialJobService):
     """The service's tunings: creation, execution through the runner, cancel and lookup."""
 
     def __init__(self, repo: Repository, runner: JobRunner) -> None:
-        self._repo = repo
-        self._runner = runner
-        self._serial = SerialJobs("tuning", self._launch, self._complete)
-
-    def recover(self) -> None:
-        """Queue again the tunings a previous process left queued or running."""
-        for tune_id in self._repo.requeue_jobs(KIND):
-            self._serial.push(tune_id)
-
-    def close(self) -> None:
-        self._serial.close()
+        super().__init__(repo, runner, KIND)
 
     # ---------------------------------------------------------------------- requests
 
