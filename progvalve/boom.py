@@ -201,16 +201,25 @@ def inertia_kg_m2(b: Any, payload_kg: float) -> float:
 
 @kernel
 def valve_pressure_drops_(b: Any, p1_pa: Any, p2_pa: Any) -> tuple[Any, Any, Any, Any, Any]:
+    """Signed pressure drops across valves 1..5 at the constant supply pressure P_s."""
+    return valve_pressure_drops_at_(b, b.p_supply_pa, p1_pa, p2_pa)
+
+
+@kernel
+def valve_pressure_drops_at_(
+    b: Any, ps_pa: Any, p1_pa: Any, p2_pa: Any
+) -> tuple[Any, Any, Any, Any, Any]:
     """Signed pressure drops across valves 1..5 in their nominal flow direction.
 
     1 head→tank (P1 − P_r), 2 supply→head (P_s − P1), 3 head→rod (P1 − P2),
-    4 supply→rod (P_s − P2), 5 rod→tank (P2 − P_r). Scalars or arrays.
+    4 supply→rod (P_s − P2), 5 rod→tank (P2 − P_r), at supply pressure ``ps_pa`` (the
+    constant P_s, or the rig's supply-line state, docs/model/rig.md). Scalars or arrays.
     """
     return (
         p1_pa - b.p_tank_pa,
-        b.p_supply_pa - p1_pa,
+        ps_pa - p1_pa,
         p1_pa - p2_pa,
-        b.p_supply_pa - p2_pa,
+        ps_pa - p2_pa,
         p2_pa - b.p_tank_pa,
     )
 
@@ -219,6 +228,39 @@ def valve_pressure_drops_(b: Any, p1_pa: Any, p2_pa: Any) -> tuple[Any, Any, Any
 def chamber_flows(qv: NDArray[np.float64]) -> tuple[float, float]:
     """Q1 = Qv2 − Qv1 − Qv3 (into the head) and Q2 = −Qv3 − Qv4 + Qv5 (out of the rod), eq. (3)."""
     return qv[1] - qv[0] - qv[2], -qv[2] - qv[3] + qv[4]
+
+
+@kernel
+def boom_acceleration_(
+    b: Any,
+    payload_kg: float,
+    q_rad: float,
+    qdot_rad_s: float,
+    dxdq_m: float,
+    p1_pa: float,
+    p2_pa: float,
+    torque_nm: float,
+) -> float:
+    """q̈ of eq. (1) with P_L = P1 A1 − P2 A2 and the external torque ``torque_nm``."""
+    p_l = p1_pa * b.a1_m2 - p2_pa * b.a2_m2
+    torque = (
+        dxdq_m * p_l
+        - arm_gravity_nm_(b, q_rad)
+        - payload_kg * G_M_S2 * payload_arm_m_(b, q_rad)
+        - b.d_f_nms_rad * qdot_rad_s
+        + torque_nm
+    )
+    qddot: float = torque / inertia_kg_m2(b, payload_kg)
+    return qddot
+
+
+@kernel
+def chamber_net_flows_(
+    b: Any, dxdq_m: float, qdot_rad_s: float, q1_m3_s: float, q2_m3_s: float
+) -> tuple[float, float]:
+    """Net volume rate into each chamber, the bracket of eq. (2): V_i/β_e · Ṗ_i = this."""
+    xdot = dxdq_m * qdot_rad_s
+    return -b.a1_m2 * xdot + q1_m3_s, b.a2_m2 * xdot - q2_m3_s
 
 
 @kernel
@@ -239,18 +281,10 @@ def boom_derivative(
     (docs/model/boom.md, §End stops and cavitation).
     """
     _, dxdq, _, v1, v2 = kinematics_(b, q_rad)
-    p_l = p1_pa * b.a1_m2 - p2_pa * b.a2_m2
-    torque = (
-        dxdq * p_l
-        - arm_gravity_nm_(b, q_rad)
-        - payload_kg * G_M_S2 * payload_arm_m_(b, q_rad)
-        - b.d_f_nms_rad * qdot_rad_s
-        + torque_nm
-    )
-    qddot = torque / inertia_kg_m2(b, payload_kg)
-    xdot = dxdq * qdot_rad_s
-    dp1 = b.beta_e_pa / v1 * (-b.a1_m2 * xdot + q1_m3_s)
-    dp2 = b.beta_e_pa / v2 * (b.a2_m2 * xdot - q2_m3_s)
+    qddot = boom_acceleration_(b, payload_kg, q_rad, qdot_rad_s, dxdq, p1_pa, p2_pa, torque_nm)
+    n1, n2 = chamber_net_flows_(b, dxdq, qdot_rad_s, q1_m3_s, q2_m3_s)
+    dp1 = b.beta_e_pa / v1 * n1
+    dp2 = b.beta_e_pa / v2 * n2
     # cavitation clamp: a pressure at 0 cannot fall further
     if not (p1_pa > 0.0 or dp1 > 0.0):
         dp1 = 0.0

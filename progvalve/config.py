@@ -199,12 +199,184 @@ class Uncertainty:
                 raise ConfigError(f"uncertainty.{f.name}", f"must be >= 0, got {v!r}")
 
 
+Profile = Literal["ideal", "rig"]
+"""``ideal``: the model of docs/model/boom.md exactly; ``rig``: with the imperfections of real
+hardware (docs/model/rig.md)."""
+
+SENSOR_RANGES: dict[str, tuple[float, float]] = {
+    "q_resolution_rad": (0.0, 0.1),
+    "p_noise_pa": (0.0, 1.0e7),
+    "p_filter_hz": (0.0, 1.0e5),
+    "velocity_filter_hz": (0.0, 1.0e5),
+    "delay_samples": (0, 100),
+}
+"""Ranges of the sensor fields (docs/model/rig.md, §Sensors); 0 switches an effect off."""
+
+PLANT_RANGES: dict[str, tuple[float, float]] = {
+    "coulomb_friction_n": (0.0, 1.0e5),
+    "friction_velocity_m_s": (1.0e-6, 1.0),
+    "leakage_m3_s_pa": (0.0, 1.0e-9),
+    "air_fraction": (0.0, 0.5),
+    "relief_pa": (1.0e5, 1.0e8),
+    "pump_max_flow_lpm": (0.1, 1.0e4),
+    "compensator_band_pa": (1.0e3, 1.0e7),
+    "supply_volume_m3": (1.0e-6, 1.0),
+    "line_relief_pa": (1.0e5, 1.0e8),
+}
+"""Ranges of the rig plant's fields (docs/model/rig.md)."""
+
+TRUE_BOOM_RANGE = (0.1, 10.0)
+"""Range of each factor of ``plant.true_boom``."""
+
+
+@dataclass(frozen=True)
+class Sensors:
+    """What the controller measures (docs/model/rig.md, §Sensors). ``None`` = the profile's
+    default (:data:`RIG_SENSORS` on the rig, every effect off on the ideal profile)."""
+
+    q_resolution_rad: float | None = None
+    """Encoder quantisation step of the measured angle (0 = exact)."""
+    p_noise_pa: float | None = None
+    """Standard deviation of the white noise on each chamber-pressure sensor."""
+    p_filter_hz: float | None = None
+    """Corner of the first-order filter after the pressure sensors (0 = none)."""
+    velocity_filter_hz: float | None = None
+    """Corner of the filter on the differentiated measured angle (0 = the true q̇ is seen)."""
+    delay_samples: int | None = None
+    """Samples from measurement to command."""
+
+    def resolved(self, profile: str) -> dict[str, float]:
+        rig = profile == "rig"
+        return {
+            k: float(v if v is not None else (RIG_SENSORS[k] if rig else 0.0))
+            for k, v in dataclasses.asdict(self).items()
+        }
+
+    def validate(self) -> None:
+        for name, (lo, hi) in SENSOR_RANGES.items():
+            v = getattr(self, name)
+            if v is not None and not lo <= v <= hi:
+                raise ConfigError(f"sensors.{name}", f"must be in [{lo:g}, {hi:g}], got {v!r}")
+
+
+RIG_SENSORS: dict[str, float] = {
+    "q_resolution_rad": 5.0e-5,
+    "p_noise_pa": 2.0e4,
+    "p_filter_hz": 200.0,
+    "velocity_filter_hz": 50.0,
+    "delay_samples": 1,
+}
+"""The rig profile's sensors (docs/model/rig.md, §Sensors)."""
+
+
+@dataclass(frozen=True)
+class TrueBoom:
+    """The rig plant's parameters as factors on the nominal machine the controller uses."""
+
+    j_c: float = 1.10
+    d_f: float = 1.3
+    beta_e: float = 0.8
+    v_h: float = 1.15
+    """On both dead volumes Vh1, Vh2."""
+
+    def validate(self) -> None:
+        lo, hi = TRUE_BOOM_RANGE
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if not lo <= v <= hi:
+                raise ConfigError(
+                    f"plant.true_boom.{f.name}", f"must be in [{lo:g}, {hi:g}], got {v!r}"
+                )
+
+    def apply(self, boom: BoomParams) -> BoomParams:
+        """The true machine: ``boom`` with these factors."""
+        return dataclasses.replace(
+            boom,
+            j_c_kg_m2=boom.j_c_kg_m2 * self.j_c,
+            d_f_nms_rad=boom.d_f_nms_rad * self.d_f,
+            beta_e_pa=boom.beta_e_pa * self.beta_e,
+            vh1_m3=boom.vh1_m3 * self.v_h,
+            vh2_m3=boom.vh2_m3 * self.v_h,
+        )
+
+
+@dataclass(frozen=True)
+class Plant:
+    """The rig plant's imperfections (docs/model/rig.md); only the rig profile has them, so
+    setting one on the ideal profile is refused. ``None`` = the rig default."""
+
+    coulomb_friction_n: float | None = None
+    """Seal (Coulomb) friction force at the rod."""
+    friction_velocity_m_s: float | None = None
+    """Rod speed of the tanh regularisation of the Coulomb friction."""
+    leakage_m3_s_pa: float | None = None
+    """Internal leakage coefficient across the piston."""
+    air_fraction: float | None = None
+    """Entrained air, volume fraction at atmospheric pressure."""
+    relief_pa: float | None = None
+    """Cracking pressure of the supply relief (default P_s + 1.5 MPa)."""
+    pump_max_flow_lpm: float | None = None
+    """Largest pump delivery."""
+    compensator_band_pa: float | None = None
+    """Pressure band over which the pump's compensator goes from full flow to none."""
+    supply_volume_m3: float | None = None
+    """Volume of the supply line between pump and valves (hose and manifold)."""
+    line_relief_pa: float | None = None
+    """Cracking pressure of each chamber's line relief."""
+    true_boom: TrueBoom | None = None
+    """The plant's parameters as factors on the nominal ones."""
+
+    def resolved(self, p_supply_pa: float) -> dict[str, float]:
+        out = {}
+        for f in dataclasses.fields(self):
+            if f.name == "true_boom":
+                continue
+            v = getattr(self, f.name)
+            out[f.name] = float(v if v is not None else RIG_PLANT[f.name])
+        if self.relief_pa is None:
+            out["relief_pa"] = p_supply_pa + RIG_RELIEF_MARGIN_PA
+        return out
+
+    def validate(self) -> None:
+        for name, (lo, hi) in PLANT_RANGES.items():
+            v = getattr(self, name)
+            if v is not None and not lo <= v <= hi:
+                raise ConfigError(f"plant.{name}", f"must be in [{lo:g}, {hi:g}], got {v!r}")
+        if self.true_boom is not None:
+            self.true_boom.validate()
+
+    def explicit(self) -> str | None:
+        """The first field set explicitly (for the ideal profile's refusal), or None."""
+        for f in dataclasses.fields(self):
+            if getattr(self, f.name) is not None:
+                return f.name
+        return None
+
+
+RIG_RELIEF_MARGIN_PA = 1.5e6
+"""The supply relief cracks this far above P_s by default."""
+RIG_PLANT: dict[str, float] = {
+    "coulomb_friction_n": 300.0,
+    "friction_velocity_m_s": 1.0e-3,
+    "leakage_m3_s_pa": 1.0e-13,
+    "air_fraction": 0.005,
+    "relief_pa": math.nan,  # P_s + RIG_RELIEF_MARGIN_PA
+    "pump_max_flow_lpm": 40.0,
+    "compensator_band_pa": 2.0e5,
+    "supply_volume_m3": 1.0e-3,
+    "line_relief_pa": 21.0e6,
+}
+"""The rig profile's plant defaults (docs/model/rig.md gives each one's source)."""
+
+
 @dataclass(frozen=True)
 class RunConfig:
     """Everything one simulation run needs, defaults = the reference case
     (docs/service/api.md, §HTTP API)."""
 
     controller: ControllerKind = "arc"
+    profile: Profile = "ideal"
+    """``ideal`` or ``rig`` (docs/model/rig.md)."""
     payload_kg: float = 0.0
     duration_s: float = 12.0
     flowmap_id: str | None = None
@@ -237,6 +409,10 @@ class RunConfig:
     """Standard deviation of the angle measurement noise."""
     sensor_noise_p_pa: float = 0.0
     """Standard deviation of the pressure measurement noise."""
+    sensors: Sensors = field(default_factory=Sensors)
+    """Sensor imperfections (docs/model/rig.md, §Sensors), on either profile."""
+    plant: Plant = field(default_factory=Plant)
+    """The rig plant's imperfections (docs/model/rig.md); rig profile only."""
     dt_control_s: float = 1.0e-3
     """Controller sample time (1 kHz, zero-order hold; docs/model/simulation.md, §Simulation)."""
     plant_substeps: int = 4
@@ -253,6 +429,12 @@ class RunConfig:
             raise ConfigError(
                 "controller", f"must be one of arc, drc, pid; got {self.controller!r}"
             )
+        if self.profile not in get_args(Profile):
+            raise ConfigError("profile", f"must be 'ideal' or 'rig', got {self.profile!r}")
+        self.sensors.validate()
+        self.plant.validate()
+        if self.profile == "ideal" and (name := self.plant.explicit()) is not None:
+            raise ConfigError(f"plant.{name}", "applies to the rig profile only (profile: 'rig')")
         if self.modes not in get_args(ModesSetting):
             raise ConfigError("modes", f"must be 'auto' or 'standard', got {self.modes!r}")
         if not 0.0 <= self.payload_kg <= payload_max_kg:
@@ -326,6 +508,10 @@ class RunConfig:
         """Build a config from a JSON-like mapping, naming the field of any bad value."""
         cfg: RunConfig = _build(cls, data, "")
         return cfg
+
+    def effective_valves(self) -> tuple[ValveDeviation, ...]:
+        """The true valves with the profile's defaults filled in."""
+        return tuple(v.resolved(self.profile == "rig") for v in self.valves)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict that :meth:`from_dict` turns back into an equal config."""

@@ -193,6 +193,7 @@ def select_mode(
             mode = SE
         small = (
             task.hold_tol_rad > 0.0
+            and task.hold_settle_s > 0.0
             and abs(z1_rad) < task.hold_tol_rad
             and abs(qdot_rad_s) < task.hold_vel_rad_s
         )

@@ -11,7 +11,8 @@ attribute (``b.a1_m2``), exactly as the Python code does:
 * a nested dataclass becomes a nested record;
 * a tuple of dataclasses (the five valves) becomes a tuple of records
   (:func:`to_array_record` gives the same as one record of float64 arrays, one per field);
-* a string or ``None``-able field (labels such as ``flowmap_id``) is left out.
+* a string or ``None``-able field (labels such as ``flowmap_id``, settings whose default
+  depends on the profile) is left out, and so is a nested dataclass of such fields only.
 
 :func:`index` names the columns of a state vector or log the same way: ``index(("q_rad",
 "qdot_rad_s"))`` gives a tuple with ``.q_rad == 0``, ``.qdot_rad_s == 1``; numba freezes such
@@ -60,6 +61,10 @@ def codes(literal: Any) -> Any:
 def _skipped(tp: Any) -> bool:
     if tp is str:
         return True
+    if isinstance(tp, type) and dataclasses.is_dataclass(tp):
+        # a nested record with no numbers is left out too
+        hints = _hints(tp)
+        return all(_skipped(hints[f.name]) for f in dataclasses.fields(tp))
     return get_origin(tp) in (types.UnionType, typing.Union)
 
 

@@ -43,14 +43,17 @@ from progvalve.boom import (
     G_M_S2,
     BoomParams,
     arm_gravity_nm_,
+    boom_acceleration_,
     boom_derivative,
     chamber_flows,
+    chamber_net_flows_,
     inertia_kg_m2,
     kinematics_,
     payload_arm_m_,
     valve_pressure_drops_,
+    valve_pressure_drops_at_,
 )
-from progvalve.config import ControllerKind, RunConfig
+from progvalve.config import ControllerKind, RunConfig, TrueBoom
 from progvalve.errors import ConfigError
 from progvalve.flowmap import FlowMap, MapBank, load_default_flowmap, map_bank
 from progvalve.jit import COMPILED, inlined_kernel, kernel, python_version
@@ -67,7 +70,14 @@ from progvalve.records import (
 )
 from progvalve.trajectory import Trajectory, TrajectoryTable, reference_at
 from progvalve.units import M3_S_PER_LPM
-from progvalve.valves import N_VALVES, ValveDeviation, apply_commands, hold_segments, true_flow
+from progvalve.valves import (
+    N_VALVES,
+    ValveDeviation,
+    apply_commands,
+    apply_play,
+    hold_segments,
+    true_flow,
+)
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -98,13 +108,59 @@ SERIES_NAMES = (
     "z1",
     "z2",
     "z3",
+    "q_meas_rad",
+    "p1_meas_pa",
+    "p2_meas_pa",
+    "qdot_est_rad_s",
+    "ps_pa",
+    "u1_eff_pct",
+    "u2_eff_pct",
+    "u3_eff_pct",
+    "u4_eff_pct",
+    "u5_eff_pct",
 )
-"""Logged series (the service's names, plus the backstepping errors z1, z2, z3)."""
+"""Logged series (the service's names, plus the backstepping errors z1, z2, z3, and what the
+controller saw, the supply pressure and the valves' effective openings, docs/model/rig.md)."""
 
 LOG = index(SERIES_NAMES, "SeriesColumns")
 """Row of each series in the log array."""
-PLANT_STATE = index(("q_rad", "qdot_rad_s", "p1_pa", "p2_pa"), "PlantStateColumns")
-"""The integrated plant state: joint angle, velocity and the two chamber pressures."""
+PLANT_STATE = index(
+    (
+        "q_rad",
+        "qdot_rad_s",
+        "p1_pa",
+        "p2_pa",
+        "ps_pa",
+        "u1_eff_pct",
+        "u2_eff_pct",
+        "u3_eff_pct",
+        "u4_eff_pct",
+        "u5_eff_pct",
+        "void1_m3",
+        "void2_m3",
+    ),
+    "PlantStateColumns",
+)
+"""The integrated plant state: joint angle, velocity and the two chamber pressures (the ideal
+profile's state is these four), and on the rig also the supply pressure, the five valves'
+openings and the chambers' void volumes (docs/model/rig.md)."""
+N_IDEAL_STATES = 4
+SENSOR_STATE = index(("started", "q_prev_rad", "qdot_est_rad_s", "p1_pa", "p2_pa"), "SensorCols")
+"""The sensors' memory: the last measured angle, the velocity estimate and the filtered
+pressures (docs/model/rig.md, §Sensors)."""
+SEEN = index(("q_rad", "qdot_rad_s", "p1_pa", "p2_pa"), "SeenColumns")
+"""What the controller receives at a sample (after the delay)."""
+AUX = index(("pump_flow_m3_s", "pump_power_w"), "PlantAuxColumns")
+"""The rig's pump delivery and hydraulic power at one plant evaluation."""
+P_ATM_PA = 101325.0
+"""Atmospheric pressure: gauge pressures plus this are absolute (the air model)."""
+P_VAPOUR_PA = 0.0
+"""Gauge pressure of a cavitating chamber: the ideal model's floor (docs/model/rig.md,
+§Cavitation)."""
+AIR_POLYTROPIC = 1.4
+"""Polytropic index of the entrained air (adiabatic compression; docs/model/rig.md)."""
+RELIEF_OVERRIDE_PA = 0.5e6
+"""Pressure override at which a relief passes the pump's full flow (estimate)."""
 TOTALS = index(("pump_volume_m3", "energy_j", "i_log", "k", "phase"), "RunTotalsColumns")
 """What a run accumulates besides the state: supplied volume and energy, log rows written,
 and where it is: the sample k and the phase (:data:`PHASE_CONTROL` or :data:`PHASE_PLANT`)."""
@@ -185,6 +241,69 @@ class PlantLoads(NamedTuple):
         )
 
 
+class RigSetup(NamedTuple):
+    """The rig plant's numbers, SI (docs/model/rig.md); ``on == 0`` on the ideal profile."""
+
+    on: int
+    coulomb_friction_n: float
+    friction_velocity_m_s: float
+    leakage_m3_s_pa: float
+    air_fraction: float
+    relief_pa: float
+    relief_conductance_m3_s_pa: float
+    pump_max_flow_m3_s: float
+    compensator_band_pa: float
+    supply_volume_m3: float
+    line_relief_pa: float
+
+    @classmethod
+    def from_config(cls, cfg: RunConfig, boom: BoomParams) -> RigSetup:
+        v = cfg.plant.resolved(boom.p_supply_pa)
+        q_max = v["pump_max_flow_lpm"] * M3_S_PER_LPM
+        return cls(
+            on=int(cfg.profile == "rig"),
+            coulomb_friction_n=v["coulomb_friction_n"],
+            friction_velocity_m_s=v["friction_velocity_m_s"],
+            leakage_m3_s_pa=v["leakage_m3_s_pa"],
+            air_fraction=v["air_fraction"],
+            relief_pa=v["relief_pa"],
+            relief_conductance_m3_s_pa=q_max / RELIEF_OVERRIDE_PA,
+            pump_max_flow_m3_s=q_max,
+            compensator_band_pa=v["compensator_band_pa"],
+            supply_volume_m3=v["supply_volume_m3"],
+            line_relief_pa=v["line_relief_pa"],
+        )
+
+
+class SensorSetup(NamedTuple):
+    """The sensors of a run (docs/model/rig.md, §Sensors), as the kernels read them."""
+
+    q_resolution_rad: float
+    p_noise_pa: float
+    p_filter_alpha: float
+    """Step of the discrete first-order pressure filter, 1 − e^(−2π f dt) (1 = no filter)."""
+    velocity_filter_alpha: float
+    """The same for the velocity estimate; 0 = the controller sees the true q̇."""
+    delay_samples: int
+
+    @classmethod
+    def from_config(cls, cfg: RunConfig) -> SensorSetup:
+        v = cfg.sensors.resolved(cfg.profile)
+        dt = cfg.dt_control_s
+
+        def alpha(f_hz: float) -> float:
+            return 1.0 - math.exp(-2.0 * math.pi * f_hz * dt) if f_hz > 0.0 else 0.0
+
+        fp = alpha(v["p_filter_hz"])
+        return cls(
+            q_resolution_rad=v["q_resolution_rad"],
+            p_noise_pa=v["p_noise_pa"],
+            p_filter_alpha=fp if fp > 0.0 else 1.0,
+            velocity_filter_alpha=alpha(v["velocity_filter_hz"]),
+            delay_samples=int(v["delay_samples"]),
+        )
+
+
 class RunConstants(NamedTuple):
     """What one run's kernels read and never write."""
 
@@ -194,7 +313,11 @@ class RunConstants(NamedTuple):
     arc: Any
     """The :class:`~progvalve.arc.ARCSetup` record."""
     boom: Any
-    """The :class:`BoomParams` record."""
+    """The :class:`BoomParams` record the controller uses."""
+    plant_boom: Any
+    """The record of the true machine (``boom`` itself on the ideal profile)."""
+    rig: RigSetup
+    sensors: SensorSetup
     plant_maps: MapBank
     """The catalogue maps the true valves are built on."""
     ctrl_maps: MapBank
@@ -236,6 +359,15 @@ class RunState(NamedTuple):
     dx: FloatArray
     stages: FloatArray
     """RK4 scratch: rows k1..k4 and the stage state."""
+    sens: FloatArray
+    """:data:`SENSOR_STATE`."""
+    delay_buf: FloatArray
+    """(delay_samples + 1, 4): the last measurements, :data:`SEEN` columns."""
+    seen: FloatArray
+    """:data:`SEEN` at the current sample."""
+    aux: FloatArray
+    aux_log: FloatArray
+    """:data:`AUX` of a plant evaluation, and of the first one of the sample (for the log)."""
     log: FloatArray
     """(len(SERIES_NAMES), n // log_every + 1)."""
 
@@ -252,26 +384,142 @@ def disturbance_torque_nm(loads: PlantLoads, t_s: float) -> float:
     return torque
 
 
+@kernel
+def relief_flow_m3_s(p_pa: float, crack_pa: float, conductance_m3_s_pa: float) -> float:
+    """Flow through a relief valve: linear above its cracking pressure (docs/model/rig.md)."""
+    if p_pa > crack_pa:
+        q: float = conductance_m3_s_pa * (p_pa - crack_pa)
+        return q
+    return 0.0
+
+
+@kernel
+def air_bulk_modulus_pa(beta_liquid_pa: float, p_pa: float, air_fraction: float) -> float:
+    """Effective bulk modulus of oil with entrained air at gauge pressure ``p_pa``.
+
+    β = β_l (1 + r) / (1 + r β_l / (n p)),  r = α (p_a / p)^(1/n), p absolute
+    (docs/model/rig.md, §Entrained air; Yu, Chen & Lu 1994, after Merritt 1967).
+    """
+    if air_fraction <= 0.0:
+        return beta_liquid_pa
+    p_abs = max(p_pa, 0.0) + P_ATM_PA
+    r = air_fraction * (P_ATM_PA / p_abs) ** (1.0 / AIR_POLYTROPIC)
+    beta: float = beta_liquid_pa * (1.0 + r) / (1.0 + r * beta_liquid_pa / (AIR_POLYTROPIC * p_abs))
+    return beta
+
+
+@kernel
+def chamber_rates(
+    rig: RigSetup, beta_liquid_pa: float, p_pa: float, void_m3: float, v_m3: float, net_m3_s: float
+) -> tuple[float, float]:
+    """(Ṗ, rate of the void volume) of one rig chamber with net inflow ``net_m3_s``.
+
+    Mass-conserving cavitation (docs/model/rig.md, §Cavitation): a chamber at vapour pressure
+    that loses volume, or that still holds a void, keeps its pressure and the void takes the
+    difference, d(V − V_void)/dt = the liquid's net inflow; otherwise eq. (2) with the
+    air-laden bulk modulus and the liquid volume V − V_void.
+    """
+    if void_m3 > 0.0 or (p_pa <= P_VAPOUR_PA and net_m3_s < 0.0):
+        return 0.0, -net_m3_s
+    beta = air_bulk_modulus_pa(beta_liquid_pa, p_pa, rig.air_fraction)
+    return beta / (v_m3 - void_m3) * net_m3_s, 0.0
+
+
 @inlined_kernel
-def plant_derivative(
+def rig_plant_derivative(
     loads: PlantLoads,
+    rig: RigSetup,
     b: Any,
     m: MapBank,
     dev: Any,
+    u_play: FloatArray,
     seg_j: IntArray,
+    seg_w: FloatArray,
     kc: FloatArray,
     seg_i: IntArray,
     t_s: float,
     x: FloatArray,
     dx: FloatArray,
     qv: FloatArray,
+    aux: FloatArray,
+) -> None:
+    """ẋ of the rig plant (docs/model/rig.md): the ideal plant's equations with valve lag
+    states, seal friction, leakage, line reliefs, entrained air, cavitation voids and a
+    supply line fed by a pressure-compensated pump through a check valve."""
+    P = PLANT_STATE
+    n_valves = u_play.shape[0]
+    hold_segments(m, dev, x[P.u1_eff_pct : P.u1_eff_pct + n_valves], seg_j, seg_w, kc)
+    q, qdot, p1, p2, ps = x[P.q_rad], x[P.qdot_rad_s], x[P.p1_pa], x[P.p2_pa], x[P.ps_pa]
+    dps = valve_pressure_drops_at_(b, ps, p1, p2)
+    qv[0] = true_flow(m, dev, seg_j, kc, seg_i, 0, dps[0])
+    qv[1] = true_flow(m, dev, seg_j, kc, seg_i, 1, dps[1])
+    qv[2] = true_flow(m, dev, seg_j, kc, seg_i, 2, dps[2])
+    qv[3] = true_flow(m, dev, seg_j, kc, seg_i, 3, dps[3])
+    qv[4] = true_flow(m, dev, seg_j, kc, seg_i, 4, dps[4])
+    q1, q2 = chamber_flows(qv)
+    leak = rig.leakage_m3_s_pa * (p1 - p2)
+    k_r = rig.relief_conductance_m3_s_pa
+    r1 = relief_flow_m3_s(p1, rig.line_relief_pa, k_r)
+    r2 = relief_flow_m3_s(p2, rig.line_relief_pa, k_r)
+    _, dxdq, _, v1, v2 = kinematics_(b, q)
+    friction_n = rig.coulomb_friction_n * math.tanh(dxdq * qdot / rig.friction_velocity_m_s)
+    torque = disturbance_torque_nm(loads, t_s) - dxdq * friction_n
+    n1, n2 = chamber_net_flows_(
+        b,
+        dxdq,
+        qdot,
+        q1 + loads.q1_offset_m3_s - leak - r1,
+        q2 + loads.q2_offset_m3_s - leak + r2,
+    )
+    dx[P.q_rad] = qdot
+    dx[P.qdot_rad_s] = boom_acceleration_(b, loads.payload_kg, q, qdot, dxdq, p1, p2, torque)
+    dx[P.p1_pa], dx[P.void1_m3] = chamber_rates(rig, b.beta_e_pa, p1, x[P.void1_m3], v1, n1)
+    dx[P.p2_pa], dx[P.void2_m3] = chamber_rates(rig, b.beta_e_pa, p2, x[P.void2_m3], v2, n2)
+    # supply line: the compensator's proportional band below P_s; the check valve keeps the
+    # pump's delivery >= 0; what the valves return raises ps until the relief opens
+    q_pump = rig.pump_max_flow_m3_s * min(
+        max((b.p_supply_pa - ps) / rig.compensator_band_pa, 0.0), 1.0
+    )
+    q_out = qv[1] + qv[3] + relief_flow_m3_s(ps, rig.relief_pa, k_r)
+    beta_s = air_bulk_modulus_pa(b.beta_e_pa, ps, rig.air_fraction)
+    dx[P.ps_pa] = beta_s / rig.supply_volume_m3 * (q_pump - q_out)
+    aux[AUX.pump_flow_m3_s] = q_pump
+    aux[AUX.pump_power_w] = ps * q_pump
+    for i in range(n_valves):
+        tau = dev.lag_s[i]
+        dx[P.u1_eff_pct + i] = (u_play[i] - x[P.u1_eff_pct + i]) / tau if tau > 0.0 else 0.0
+
+
+@inlined_kernel
+def plant_derivative(
+    loads: PlantLoads,
+    rig: RigSetup,
+    b: Any,
+    m: MapBank,
+    dev: Any,
+    u_play: FloatArray,
+    seg_j: IntArray,
+    seg_w: FloatArray,
+    kc: FloatArray,
+    seg_i: IntArray,
+    t_s: float,
+    x: FloatArray,
+    dx: FloatArray,
+    qv: FloatArray,
+    aux: FloatArray,
 ) -> None:
     """ẋ of the plant at (t, x) with the valves' held commands; the valve flows go to ``qv``.
 
     True valve flows at the pressure drops (docs/model/valves.md), chamber flows of eq. (3)
     plus the flow offsets, eq. (1)-(2) (:func:`~progvalve.boom.boom_derivative`). ``b`` is the
-    boom's record, ``m`` the catalogue maps of the true valves and ``dev`` their deviations.
+    true boom's record, ``m`` the catalogue maps of the true valves and ``dev`` their
+    deviations. On the rig profile, :func:`rig_plant_derivative`.
     """
+    if rig.on:
+        rig_plant_derivative(
+            loads, rig, b, m, dev, u_play, seg_j, seg_w, kc, seg_i, t_s, x, dx, qv, aux
+        )
+        return
     P = PLANT_STATE
     dps = valve_pressure_drops_(b, x[P.p1_pa], x[P.p2_pa])
     qv[0] = true_flow(m, dev, seg_j, kc, seg_i, 0, dps[0])
@@ -299,7 +547,8 @@ def plant_derivative(
 
 @kernel
 def apply_constraints(q_min_rad: float, q_max_rad: float, x: FloatArray) -> None:
-    """Hard end stops at s = 0 and s = L_s and the cavitation clamp (docs/model/boom.md)."""
+    """Hard end stops at s = 0 and s = L_s and the cavitation clamp (docs/model/boom.md); on
+    the rig's longer state also the supply pressure >= 0 and void volumes >= 0."""
     P = PLANT_STATE
     if x[P.q_rad] < q_min_rad:
         x[P.q_rad] = q_min_rad
@@ -309,15 +558,22 @@ def apply_constraints(q_min_rad: float, q_max_rad: float, x: FloatArray) -> None
         x[P.qdot_rad_s] = min(x[P.qdot_rad_s], 0.0)
     x[P.p1_pa] = max(x[P.p1_pa], 0.0)
     x[P.p2_pa] = max(x[P.p2_pa], 0.0)
+    if x.shape[0] > N_IDEAL_STATES:
+        x[P.ps_pa] = max(x[P.ps_pa], 0.0)
+        x[P.void1_m3] = max(x[P.void1_m3], 0.0)
+        x[P.void2_m3] = max(x[P.void2_m3], 0.0)
 
 
 @kernel
 def hold_interval(
     loads: PlantLoads,
+    rig: RigSetup,
     b: Any,
     m: MapBank,
     dev: Any,
+    u_play: FloatArray,
     seg_j: IntArray,
+    seg_w: FloatArray,
     kc: FloatArray,
     seg_i: IntArray,
     q_min_rad: float,
@@ -329,6 +585,8 @@ def hold_interval(
     k: FloatArray,
     qv: FloatArray,
     qv_log: FloatArray,
+    aux: FloatArray,
+    aux_log: FloatArray,
     totals: FloatArray,
 ) -> None:
     """RK4 over one controller sample with the commands held, as ``plant_substeps`` steps.
@@ -336,7 +594,10 @@ def hold_interval(
     Each classic RK4 step is followed by the constraints; the supplied volume and energy are
     integrated by the trapezoidal rule over each step (into ``totals``). ``k`` is scratch:
     rows 0-3 the stage derivatives, row 4 the stage state. The valve flows of the first stage
-    (the sample's own flows, for the log) go to ``qv_log``.
+    (the sample's own flows, for the log) go to ``qv_log``, and on the rig its pump flow to
+    ``aux_log``. The energy is the supply's: P_s times the valves' supply flow on the ideal
+    profile (an ideal source, which also takes flow back), the pump's delivery p_s·Q_pump >= 0
+    on the rig (docs/model/rig.md, §Supply).
     """
     h = dt_s / substeps
     half_h = 0.5 * h
@@ -345,7 +606,7 @@ def hold_interval(
     xs = k[4]
     for j in range(substeps):
         ts = t_s + j * h
-        qa2 = qa4 = 0.0
+        qa2 = qa4 = pw0 = qp0 = 0.0
         for st in range(4):  # the four stages of classic RK4
             src = x
             if st > 0:
@@ -354,27 +615,88 @@ def hold_interval(
                     xs[i] = x[i] + step * k[st - 1, i]
                 src = xs
             tt = ts if st == 0 else (ts + h if st == 3 else ts + half_h)
-            plant_derivative(loads, b, m, dev, seg_j, kc, seg_i, tt, src, k[st], qv)
+            plant_derivative(
+                loads, rig, b, m, dev, u_play, seg_j, seg_w, kc, seg_i, tt, src, k[st], qv, aux
+            )
             if st == 0:
                 qa2, qa4 = qv[1], qv[3]
+                pw0, qp0 = aux[AUX.pump_power_w], aux[AUX.pump_flow_m3_s]
                 if j == 0:
                     for i in range(5):
                         qv_log[i] = qv[i]
+                    for i in range(aux.shape[0]):
+                        aux_log[i] = aux[i]
         for i in range(n):
             x[i] = x[i] + h6 * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
         apply_constraints(q_min_rad, q_max_rad, x)
         # supply flow by the trapezoidal rule over the step
-        qs = 0.5 * (qa2 + qa4 + qv[1] + qv[3])
-        totals[TOTALS.pump_volume_m3] += qs * h
-        totals[TOTALS.energy_j] += b.p_supply_pa * qs * h
+        if rig.on:
+            totals[TOTALS.pump_volume_m3] += 0.5 * (qp0 + aux[AUX.pump_flow_m3_s]) * h
+            totals[TOTALS.energy_j] += 0.5 * (pw0 + aux[AUX.pump_power_w]) * h
+        else:
+            qs = 0.5 * (qa2 + qa4 + qv[1] + qv[3])
+            totals[TOTALS.pump_volume_m3] += qs * h
+            totals[TOTALS.energy_j] += b.p_supply_pa * qs * h
 
 
 # -- kernels: the sampled loop --------------------------------------------------------------
 
 
+@kernel
+def measure(
+    cfg: Any,
+    sn: SensorSetup,
+    noise: FloatArray,
+    sens: FloatArray,
+    delay_buf: FloatArray,
+    seen: FloatArray,
+    x: FloatArray,
+    k: int,
+) -> None:
+    """What the controller receives at sample ``k`` into ``seen`` (docs/model/rig.md, §Sensors).
+
+    Angle: plus noise, quantised to the encoder's step; velocity: the true q̇, or the measured
+    angle differentiated and filtered; pressures: plus white noise, then a first-order filter;
+    all of it ``delay_samples`` samples old. Every effect is off when its setting is 0.
+    """
+    P, S, V = PLANT_STATE, SENSOR_STATE, SEEN
+    qm, qdm, p1m, p2m = x[P.q_rad], x[P.qdot_rad_s], x[P.p1_pa], x[P.p2_pa]
+    if noise.shape[0] > 0:
+        qm += cfg.sensor_noise_q_rad * noise[k, 0]
+        p1m += (cfg.sensor_noise_p_pa + sn.p_noise_pa) * noise[k, 1]
+        p2m += (cfg.sensor_noise_p_pa + sn.p_noise_pa) * noise[k, 2]
+    if sn.q_resolution_rad > 0.0:
+        qm = sn.q_resolution_rad * math.floor(qm / sn.q_resolution_rad + 0.5)
+    if sens[S.started] == 0.0:
+        sens[S.started] = 1.0
+        sens[S.q_prev_rad] = qm
+        sens[S.qdot_est_rad_s] = 0.0
+        sens[S.p1_pa] = p1m
+        sens[S.p2_pa] = p2m
+    if sn.p_filter_alpha < 1.0:
+        sens[S.p1_pa] += sn.p_filter_alpha * (p1m - sens[S.p1_pa])
+        sens[S.p2_pa] += sn.p_filter_alpha * (p2m - sens[S.p2_pa])
+        p1m, p2m = sens[S.p1_pa], sens[S.p2_pa]
+    if sn.velocity_filter_alpha > 0.0:
+        raw = (qm - sens[S.q_prev_rad]) / cfg.dt_control_s
+        sens[S.qdot_est_rad_s] += sn.velocity_filter_alpha * (raw - sens[S.qdot_est_rad_s])
+        sens[S.q_prev_rad] = qm
+        qdm = sens[S.qdot_est_rad_s]
+    n_buf = delay_buf.shape[0]
+    row = k % n_buf
+    delay_buf[row, V.q_rad] = qm
+    delay_buf[row, V.qdot_rad_s] = qdm
+    delay_buf[row, V.p1_pa] = p1m
+    delay_buf[row, V.p2_pa] = p2m
+    src = (k - sn.delay_samples if k >= sn.delay_samples else 0) % n_buf
+    for i in range(seen.shape[0]):
+        seen[i] = delay_buf[src, i]
+
+
 @inlined_kernel
 def control_sample(
     cfg: Any,
+    sn: SensorSetup,
     arc: Any,
     b: Any,
     cm: MapBank,
@@ -383,6 +705,9 @@ def control_sample(
     cs: FloatArray,
     ms: FloatArray,
     gain: FloatArray,
+    sens: FloatArray,
+    delay_buf: FloatArray,
+    seen: FloatArray,
     out: FloatArray,
     x: FloatArray,
     k: int,
@@ -390,15 +715,13 @@ def control_sample(
 ) -> bool:
     """Measure, run the controller, check its output; True when every output is finite.
 
-    ``cm`` are the maps the controller believes; ``cs``, ``ms`` its memory, ``out`` its output.
+    ``cm`` are the maps the controller believes; ``cs``, ``ms`` its memory, ``out`` its output;
+    ``b`` the machine the controller believes (:func:`measure` for the rest).
     """
-    P = PLANT_STATE
     qd, qd_dot, qd_ddot, qd_dddot = reference_at(traj, t_s)
-    qm, qdm, p1m, p2m = x[P.q_rad], x[P.qdot_rad_s], x[P.p1_pa], x[P.p2_pa]
-    if noise.shape[0] > 0:
-        qm += cfg.sensor_noise_q_rad * noise[k, 0]
-        p1m += cfg.sensor_noise_p_pa * noise[k, 1]
-        p2m += cfg.sensor_noise_p_pa * noise[k, 2]
+    measure(cfg, sn, noise, sens, delay_buf, seen, x, k)
+    V = SEEN
+    qm, qdm, p1m, p2m = seen[V.q_rad], seen[V.qdot_rad_s], seen[V.p1_pa], seen[V.p2_pa]
     if cfg.controller == CONTROLLER.pid:
         pid_step(
             cfg.pid, cfg.adaptation.theta0, b, cm, cs, cfg.dt_control_s, qm, qdm, qd, qd_dot, out
@@ -424,8 +747,15 @@ def log_sample(
     x: FloatArray,
     out: FloatArray,
     qv: FloatArray,
+    seen: FloatArray,
+    u_eff: FloatArray,
+    aux: FloatArray,
 ) -> None:
-    """Write column ``col`` of the log from the state, the controller output and the flows."""
+    """Write column ``col`` of the log from the state, the controller output and the flows.
+
+    On the ideal profile (state of four) the supply pressure is the constant P_s, the valve
+    openings ``u_eff`` and the pump flow the valves' supply flow; on the rig they are states
+    and the pump's delivery ``aux``."""
     P, O, L = PLANT_STATE, CTRL_OUT, LOG
     q1, q2 = chamber_flows(qv)
     log[L.t_s, col] = t_s
@@ -444,10 +774,23 @@ def log_sample(
     for i in range(4):
         log[L.theta1_hat + i, col] = out[O.theta1_hat + i]
     log[L.thetaq_hat, col] = out[O.thetaq_hat]
-    log[L.pump_flow_m3_s, col] = qv[1] + qv[3]
     log[L.z1, col] = out[O.z1]
     log[L.z2, col] = out[O.z2]
     log[L.z3, col] = out[O.z3]
+    log[L.q_meas_rad, col] = seen[SEEN.q_rad]
+    log[L.qdot_est_rad_s, col] = seen[SEEN.qdot_rad_s]
+    log[L.p1_meas_pa, col] = seen[SEEN.p1_pa]
+    log[L.p2_meas_pa, col] = seen[SEEN.p2_pa]
+    if x.shape[0] > N_IDEAL_STATES:
+        log[L.pump_flow_m3_s, col] = aux[AUX.pump_flow_m3_s]
+        log[L.ps_pa, col] = x[P.ps_pa]
+        for i in range(5):
+            log[L.u1_eff_pct + i, col] = x[P.u1_eff_pct + i]
+    else:
+        log[L.pump_flow_m3_s, col] = qv[1] + qv[3]
+        log[L.ps_pa, col] = b.p_supply_pa
+        for i in range(5):
+            log[L.u1_eff_pct + i, col] = u_eff[i]
 
 
 @kernel
@@ -460,11 +803,13 @@ def run_samples(r: RunConstants, s: RunState, k_begin: int, k_end: int) -> tuple
     or RUN_DIVERGED (a pressure beyond 10× supply after ``sample``'s interval).
     """
     cfg, loads, arc, b, m, cm, dev = r.cfg, r.loads, r.arc, r.boom, r.plant_maps, r.ctrl_maps, r.dev
+    bp, rig, sn = r.plant_boom, r.rig, r.sensors
     traj, noise, n, q_min, q_max = r.traj, r.noise, r.n_samples, r.q_min_rad, r.q_max_rad
     x, totals, cs, ms, out = s.x, s.totals, s.cs, s.ms, s.out
     u_play, u_eff, seg_j, seg_w, gain = s.u_play, s.u_eff, s.seg_j, s.seg_w, s.gain
     seg_i, kc = s.seg_i, s.kc
     qv, qv_log, dx, stages, log = s.qv, s.qv_log, s.dx, s.stages, s.log
+    sens, delay_buf, seen, aux, aux_log = s.sens, s.delay_buf, s.seen, s.aux, s.aux_log
     P = PLANT_STATE
     dt = cfg.dt_control_s
     substeps = cfg.plant_substeps
@@ -474,30 +819,44 @@ def run_samples(r: RunConstants, s: RunState, k_begin: int, k_end: int) -> tuple
         t = k * dt
         totals[TOTALS.k] = k
         totals[TOTALS.phase] = PHASE_CONTROL
-        if not control_sample(cfg, arc, b, cm, traj, noise, cs, ms, gain, out, x, k, t):
+        if not control_sample(
+            cfg, sn, arc, b, cm, traj, noise, cs, ms, gain, sens, delay_buf, seen, out, x, k, t
+        ):
             for i in range(out.shape[0]):
                 if not math.isfinite(out[i]):
                     return RUN_NONFINITE_CONTROL, k, i
         totals[TOTALS.phase] = PHASE_PLANT
-        apply_commands(dev, u, u_play, u_eff, dt)
-        hold_segments(m, dev, u_eff, seg_j, seg_w, kc)
+        if rig.on:
+            # play per sample; the lag is a plant state (rig_plant_derivative)
+            apply_play(dev, u, u_play)
+            for i in range(u_play.shape[0]):
+                if dev.lag_s[i] <= 0.0:
+                    x[P.u1_eff_pct + i] = u_play[i]
+        else:
+            apply_commands(dev, u, u_play, u_eff, dt)
+            hold_segments(m, dev, u_eff, seg_j, seg_w, kc)
         qd = reference_at(traj, t)[0]
         col = int(totals[TOTALS.i_log])
         if k == n:
             # the last sample is logged, not integrated
-            plant_derivative(loads, b, m, dev, seg_j, kc, seg_i, t, x, dx, qv_log)
+            plant_derivative(
+                loads, rig, bp, m, dev, u_play, seg_j, seg_w, kc, seg_i, t, x, dx, qv_log, aux_log
+            )
             if k % cfg.log_every == 0:
-                log_sample(b, log, col, t, qd, x, out, qv_log)
+                log_sample(bp, log, col, t, qd, x, out, qv_log, seen, u_eff, aux_log)
                 totals[TOTALS.i_log] = col + 1
             return RUN_DONE, k, 0
         for i in range(x.shape[0]):
             x_log[i] = x[i]
         hold_interval(
             loads,
-            b,
+            rig,
+            bp,
             m,
             dev,
+            u_play,
             seg_j,
+            seg_w,
             kc,
             seg_i,
             q_min,
@@ -509,11 +868,13 @@ def run_samples(r: RunConstants, s: RunState, k_begin: int, k_end: int) -> tuple
             stages,
             qv,
             qv_log,
+            aux,
+            aux_log,
             totals,
         )
         if k % cfg.log_every == 0:
             # the log shows the state at the sample, before its interval
-            log_sample(b, log, col, t, qd, x_log, out, qv_log)
+            log_sample(bp, log, col, t, qd, x_log, out, qv_log, seen, u_eff, aux_log)
             totals[TOTALS.i_log] = col + 1
         for i in range(x.shape[0]):
             if not math.isfinite(x[i]):
@@ -557,7 +918,11 @@ def prepare_run(
     traj = Trajectory(cfg.trajectory)
     n = round(cfg.duration_s / cfg.dt_control_s)
     q_min, q_max = boom.q_min_rad, boom.q_max_rad
-    if cfg.sensor_noise_q_rad > 0.0 or cfg.sensor_noise_p_pa > 0.0:
+    rig = RigSetup.from_config(cfg, boom)
+    sensors = SensorSetup.from_config(cfg)
+    plant_boom = cfg.plant.true_boom or TrueBoom()
+    true_boom = plant_boom.apply(boom) if rig.on else boom
+    if cfg.sensor_noise_q_rad > 0.0 or cfg.sensor_noise_p_pa > 0.0 or sensors.p_noise_pa > 0.0:
         rng = np.random.default_rng(cfg.seed)
         noise = rng.standard_normal(3 * (n + 1)).reshape(n + 1, 3)
     else:
@@ -569,9 +934,12 @@ def prepare_run(
         loads=PlantLoads.from_config(cfg),
         arc=to_record(ARCSetup.from_config(boom, cfg)),
         boom=boom.record,
+        plant_boom=true_boom.record,
+        rig=rig,
+        sensors=sensors,
         plant_maps=plant_maps,
         ctrl_maps=ctrl,
-        dev=to_array_record(ValveDeviation, cfg.valves),
+        dev=to_array_record(ValveDeviation, cfg.effective_valves()),
         traj=traj.table,
         noise=noise,
         n_samples=n,
@@ -580,9 +948,13 @@ def prepare_run(
     )
     qd0 = traj.eval_scalar(0.0)[0]
     q0 = min(max(qd0 + cfg.q0_offset_rad, q_min), q_max)
-    n_x = len(PLANT_STATE)
+    n_x = len(PLANT_STATE) if rig.on else N_IDEAL_STATES
+    x0 = np.zeros(n_x)
+    x0[:N_IDEAL_STATES] = initial_state(true_boom, cfg, q0)
+    if rig.on:
+        x0[PLANT_STATE.ps_pa] = boom.p_supply_pa
     state = RunState(
-        x=np.array(initial_state(boom, cfg, q0), dtype=np.float64),
+        x=x0,
         totals=np.zeros(len(TOTALS)),
         cs=new_controller_state(boom, cfg),
         ms=new_mode_state(),
@@ -598,6 +970,11 @@ def prepare_run(
         qv_log=np.zeros(N_VALVES),
         dx=np.zeros(n_x),
         stages=np.zeros((6, n_x)),
+        sens=np.zeros(len(SENSOR_STATE)),
+        delay_buf=np.zeros((sensors.delay_samples + 1, len(SEEN))),
+        seen=np.zeros(len(SEEN)),
+        aux=np.zeros(len(AUX)),
+        aux_log=np.zeros(len(AUX)),
         log=np.empty((len(SERIES_NAMES), n // cfg.log_every + 1)),
     )
     return consts, state

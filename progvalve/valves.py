@@ -49,35 +49,55 @@ class ValveDeviation:
 
     ``gain_error`` is a fraction (+0.12 = 12 % more flow), ``deadband_shift_pct`` shifts the
     command axis in % (+3 = the valve cracks 3 % later), ``hysteresis_pct`` is the full width of
-    the command play, ``lag_s`` the time constant of a first-order lag (0 = none).
+    the command play, ``lag_s`` the time constant of a first-order lag (0 = none). ``None``
+    (the default) for the last two means the run's profile default (docs/model/rig.md):
+    0 on the ideal profile, :data:`RIG_HYSTERESIS_PCT` and :data:`RIG_LAG_S` on the rig.
     """
 
     gain_error: float = 0.0
     deadband_shift_pct: float = 0.0
-    hysteresis_pct: float = 0.0
-    lag_s: float = 0.0
+    hysteresis_pct: float | None = None
+    lag_s: float | None = None
+
+    def resolved(self, rig: bool) -> ValveDeviation:
+        """This deviation with the profile defaults filled in (no ``None`` left)."""
+        return ValveDeviation(
+            gain_error=self.gain_error,
+            deadband_shift_pct=self.deadband_shift_pct,
+            hysteresis_pct=_or(self.hysteresis_pct, RIG_HYSTERESIS_PCT if rig else 0.0),
+            lag_s=_or(self.lag_s, RIG_LAG_S if rig else 0.0),
+        )
 
     def validate(self, prefix: str) -> None:
         """Raise :class:`ConfigError` naming ``prefix.field`` for an unusable setting."""
+        d = self.resolved(False)
         for name in ("gain_error", "deadband_shift_pct", "hysteresis_pct", "lag_s"):
-            v = getattr(self, name)
+            v = getattr(d, name)
             if not isinstance(v, int | float) or not math.isfinite(v):
                 raise ConfigError(f"{prefix}.{name}", f"must be a finite number, got {v!r}")
-        if not -0.9 <= self.gain_error <= 2.0:
-            raise ConfigError(
-                f"{prefix}.gain_error", f"must be in [-0.9, 2.0], got {self.gain_error}"
-            )
-        if not -50.0 <= self.deadband_shift_pct <= 50.0:
+        if not -0.9 <= d.gain_error <= 2.0:
+            raise ConfigError(f"{prefix}.gain_error", f"must be in [-0.9, 2.0], got {d.gain_error}")
+        if not -50.0 <= d.deadband_shift_pct <= 50.0:
             raise ConfigError(
                 f"{prefix}.deadband_shift_pct",
-                f"must be in [-50, 50] %, got {self.deadband_shift_pct}",
+                f"must be in [-50, 50] %, got {d.deadband_shift_pct}",
             )
-        if not 0.0 <= self.hysteresis_pct <= 50.0:
-            raise ConfigError(
-                f"{prefix}.hysteresis_pct", f"must be in [0, 50] %, got {self.hysteresis_pct}"
-            )
-        if not 0.0 <= self.lag_s <= 1.0:
-            raise ConfigError(f"{prefix}.lag_s", f"must be in [0, 1] s, got {self.lag_s}")
+        hyst, lag = _or(d.hysteresis_pct, 0.0), _or(d.lag_s, 0.0)
+        if not 0.0 <= hyst <= 50.0:
+            raise ConfigError(f"{prefix}.hysteresis_pct", f"must be in [0, 50] %, got {hyst}")
+        if not 0.0 <= lag <= 1.0:
+            raise ConfigError(f"{prefix}.lag_s", f"must be in [0, 1] s, got {lag}")
+
+
+RIG_LAG_S = 0.006
+"""Rig default valve time constant: ≈ 27 Hz bandwidth, an estimate for small proportional
+poppet cartridges (docs/model/rig.md, §Valve dynamics)."""
+RIG_HYSTERESIS_PCT = 2.0
+"""Rig default command play, full width (docs/model/rig.md, §Valve hysteresis)."""
+
+
+def _or(value: float | None, default: float) -> float:
+    return default if value is None else value
 
 
 # -- kernels ----------------------------------------------------------------------------------
@@ -102,12 +122,24 @@ def valve_lag(u_in: float, u_eff: float, lag_s: float, dt_s: float) -> float:
 
 
 @kernel
+def apply_play(dev: Any, u_pct: FloatArray, u_play: FloatArray) -> None:
+    """The five valves' commands ``u_pct`` through their plays (hysteresis)."""
+    for i in range(u_pct.shape[0]):
+        u_play[i] = valve_play(u_pct[i], u_play[i], 0.5 * dev.hysteresis_pct[i])
+
+
+@kernel
 def apply_commands(
     dev: Any, u_pct: FloatArray, u_play: FloatArray, u_eff: FloatArray, dt_s: float
 ) -> None:
-    """Advance play and lag of the five valves over one hold interval with commands ``u_pct``."""
+    """Advance play and lag of the five valves over one hold interval with commands ``u_pct``.
+
+    The lag's value at the end of the interval is applied over the whole interval (the ideal
+    profile's held lag, kept as it was; the rig integrates the lag as a plant state,
+    docs/model/rig.md, §Valve dynamics).
+    """
+    apply_play(dev, u_pct, u_play)
     for i in range(u_pct.shape[0]):
-        u_play[i] = valve_play(u_pct[i], u_play[i], 0.5 * dev.hysteresis_pct[i])
         u_eff[i] = valve_lag(u_play[i], u_eff[i], dev.lag_s[i], dt_s)
 
 
@@ -209,7 +241,7 @@ class TrueValveBank:
 
 def _deviation_record(errors: tuple[ValveDeviation, ...]) -> Any:
     """The five deviations as the kernels take them (a record of arrays)."""
-    return to_array_record(ValveDeviation, errors)
+    return to_array_record(ValveDeviation, tuple(v.resolved(False) for v in errors))
 
 
 __all__ = [
@@ -218,6 +250,7 @@ __all__ = [
     "TrueValveBank",
     "ValveDeviation",
     "apply_commands",
+    "apply_play",
     "hold_segments",
     "true_flow",
     "valve_lag",

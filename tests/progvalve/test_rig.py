@@ -16,13 +16,11 @@ import numpy as np
 import pytest
 
 from progvalve import simulate
+from progvalve.sim import SERIES_NAMES
 
 GOLDEN = json.loads((Path(__file__).parent / "data" / "ideal_golden.json").read_text())
-GOLDEN_SERIES = (
-    "t_s q_rad qd_rad e_rad qdot_rad_s p1_pa p2_pa pl_n u1_pct u2_pct u3_pct u4_pct u5_pct "
-    "q1_m3_s q2_m3_s mode theta1_hat theta2_hat theta3_hat theta4_hat thetaq_hat "
-    "pump_flow_m3_s z1 z2 z3"
-).split()
+GOLDEN_SERIES = SERIES_NAMES[: SERIES_NAMES.index("z3") + 1]
+"""The series that existed before the rig profile."""
 GOLDEN_METRICS = ("e_max_rad", "e_final_rad", "e_rms_rad", "energy_j", "pump_volume_m3")
 
 
