@@ -80,6 +80,16 @@ SERIES_QUANTITIES: dict[str, Quantity] = {
     "z1": "angle",
     "z2": "angular_rate",
     "z3": "force",
+    "q_meas_rad": "angle",
+    "p1_meas_pa": "pressure",
+    "p2_meas_pa": "pressure",
+    "qdot_est_rad_s": "angular_rate",
+    "ps_pa": "pressure",
+    "u1_eff_pct": "command",
+    "u2_eff_pct": "command",
+    "u3_eff_pct": "command",
+    "u4_eff_pct": "command",
+    "u5_eff_pct": "command",
 }
 """Quantity of each logged series; the SI unit is in the series name."""
 
@@ -139,6 +149,11 @@ def presets() -> tuple[Preset, ...]:
             "Standard modes only (no regeneration), Fig. 3 valve errors",
             {"modes": "standard", "valves": fig3},
         ),
+        Preset(
+            "rig_25",
+            "Rig profile (real hardware's imperfections), Fig. 3 valve errors, 25 kg",
+            {"profile": "rig", "payload_kg": 25.0, "valves": fig3},
+        ),
     )
 
 
@@ -148,7 +163,8 @@ def theta_reference(cfg: RunConfig, boom: BoomParams | None = None) -> dict[str,
     Also the machine's constant pressures (supply P_s, tank, the off-side set-point P0).
 
     θ1 and θ2 are constants of the machine and the payload (paper §III-C, with eq. (6)).
-    θ3 = Q̃1n and θ4 = Q̃2n are the slow flow-map errors of the chambers: constants only when every
+    θ3 = Q̃1n and θ4 = Q̃2n are the slow flow-map errors of the chambers: constants only on the
+    ideal profile when every
     true valve equals the catalogue map (no gain error, shift, hysteresis or lag), and then
     equal the constant flow offsets ``flow_offset_lpm``; otherwise they vary with the
     operating point and have no single reference (None). Flows in m³/s.
@@ -156,12 +172,12 @@ def theta_reference(cfg: RunConfig, boom: BoomParams | None = None) -> dict[str,
     b = boom or BoomParams()
     bounds = ThetaBounds.from_config(b, cfg)
     truth: dict[str, float | None] = {**true_theta(b, cfg), "theta3": None, "theta4": None}
-    exact = all(
+    exact = cfg.profile == "ideal" and all(
         v.gain_error == 0.0
         and v.deadband_shift_pct == 0.0
         and v.hysteresis_pct == 0.0
         and v.lag_s == 0.0
-        for v in cfg.valves
+        for v in cfg.effective_valves()
     )
     if exact:
         truth["theta3"] = cfg.flow_offset_lpm[0] * M3_S_PER_LPM
@@ -199,7 +215,9 @@ def describe_valves(valves: Any) -> str:
     entries = [dict(v) for v in valves or ()]
     gains = [float(v.get("gain_error", 0.0)) for v in entries]
     shifts = [float(v.get("deadband_shift_pct", 0.0)) for v in entries]
-    others = any(float(v.get("hysteresis_pct", 0.0)) or float(v.get("lag_s", 0.0)) for v in entries)
+    others = any(
+        float(v.get("hysteresis_pct") or 0.0) or float(v.get("lag_s") or 0.0) for v in entries
+    )
     fig3 = fig3_valve_errors()
     if (
         not others
@@ -235,7 +253,7 @@ def run_label(config: Any, map_name: str | None = None) -> str:
         describe_valves(config.get("valves")),
     ]
     profile = config.get("profile")
-    if profile:
+    if profile and profile != "ideal":
         parts.append(
             f"profile {profile.get('name', profile) if isinstance(profile, dict) else profile}"
         )

@@ -15,8 +15,24 @@ from typing import Any
 import numpy as np
 import pytest
 
-from progvalve import simulate
-from progvalve.sim import SERIES_NAMES
+from progvalve import BoomParams, RunConfig, ValveDeviation, simulate
+from progvalve.config import Plant, Sensors, TrueBoom
+from progvalve.errors import ConfigError
+from progvalve.experiments import fig3_valves
+from progvalve.jit import python_version
+from progvalve.modes import Mode, ModeParams
+from progvalve.records import to_record
+from progvalve.sim import (
+    RELIEF_OVERRIDE_PA,
+    SENSOR_STATE,
+    SERIES_NAMES,
+    RigSetup,
+    SensorSetup,
+    air_bulk_modulus_pa,
+    chamber_rates,
+    measure,
+)
+from progvalve.trajectory import TrajectoryParams
 
 GOLDEN = json.loads((Path(__file__).parent / "data" / "ideal_golden.json").read_text())
 GOLDEN_SERIES = SERIES_NAMES[: SERIES_NAMES.index("z3") + 1]
@@ -39,3 +55,217 @@ def test_ideal_profile_is_bit_for_bit_the_engine_before_the_rig(case: str) -> No
     assert res.status == g["status"]
     assert _digest(res.series) == g["sha256"]
     assert {k: float(res.metrics[k]).hex() for k in GOLDEN_METRICS} == g["metrics"]
+
+
+# -- the rig profile ------------------------------------------------------------------------
+
+QUICK = TrajectoryParams(
+    q_start_rad=-0.30,
+    q_end_rad=-0.15,
+    a_max_rad_s2=8.0,
+    jerk_max_rad_s3=200.0,
+    hold_s=0.05,
+    dwell_s=0.1,
+)
+
+
+def rig(**changes: Any) -> RunConfig:
+    base: dict[str, Any] = {
+        "profile": "rig",
+        "duration_s": 0.5,
+        "trajectory": QUICK,
+        "valves": fig3_valves(),
+        "payload_kg": 25.0,
+    }
+    return RunConfig(**(base | changes))
+
+
+@pytest.mark.parametrize("controller", ["arc", "pid"])
+def test_rig_compiled_equals_uncompiled(controller: str) -> None:
+    cfg = rig(controller=controller, sensors=Sensors(delay_samples=2), seed=4)
+    a, b = simulate(cfg), simulate(cfg, engine="python")
+    assert a.status == b.status == "done"
+    assert a.info["engine"] == "compiled" and b.info["engine"] == "python"
+    for name in SERIES_NAMES:
+        np.testing.assert_array_equal(a.series[name], b.series[name], err_msg=name)
+    assert a.metrics["energy_j"] == b.metrics["energy_j"]
+
+
+def test_new_series_equal_the_true_values_on_the_ideal_profile() -> None:
+    res = simulate(RunConfig(duration_s=0.3, trajectory=QUICK))
+    s = res.series
+    for meas, true in (
+        ("q_meas_rad", "q_rad"),
+        ("p1_meas_pa", "p1_pa"),
+        ("p2_meas_pa", "p2_pa"),
+        ("qdot_est_rad_s", "qdot_rad_s"),
+    ):
+        np.testing.assert_array_equal(s[meas], s[true], err_msg=meas)
+    assert np.all(s["ps_pa"] == BoomParams().p_supply_pa)
+    for i in range(1, 6):
+        np.testing.assert_array_equal(s[f"u{i}_eff_pct"], s[f"u{i}_pct"])
+
+
+def test_valve_state_lags_the_command_by_its_time_constant() -> None:
+    tau = 0.02
+    res = simulate(rig(valves=(ValveDeviation(lag_s=tau, hysteresis_pct=0.0),) * 5))
+    s = res.series
+    dt = 1.0e-3
+    # one sample of the exact first-order response to the held command, at every sample
+    u, ue = s["u2_pct"][:-1], s["u2_eff_pct"]
+    predicted = u + (ue[:-1] - u) * np.exp(-dt / tau)
+    assert np.abs(ue).max() > 5.0
+    np.testing.assert_allclose(ue[1:], predicted, atol=1e-6 * np.abs(ue).max())
+
+
+def test_hysteresis_is_a_play_of_its_width() -> None:
+    res = simulate(rig(valves=(ValveDeviation(hysteresis_pct=4.0, lag_s=0.0),) * 5))
+    s = res.series
+    for i in range(1, 6):
+        gap = s[f"u{i}_pct"] - s[f"u{i}_eff_pct"]
+        assert np.abs(gap).max() <= 2.0 + 1e-12
+        assert np.abs(gap).max() > 1.9
+
+
+def test_encoder_quantisation_steps_are_the_resolution() -> None:
+    res_rad = 1.0e-3
+    s = simulate(rig(sensors=Sensors(q_resolution_rad=res_rad, delay_samples=0))).series
+    steps = np.diff(s["q_meas_rad"])
+    steps = steps[steps != 0.0]
+    assert steps.size > 10
+    np.testing.assert_allclose(np.abs(steps) / res_rad, np.round(np.abs(steps) / res_rad))
+    assert np.abs(s["q_meas_rad"] - s["q_rad"]).max() <= 0.5 * res_rad + 1e-12
+    assert np.abs(s["q_meas_rad"] - s["q_rad"]).max() > 0.4 * res_rad
+
+
+def test_delay_and_estimated_velocity() -> None:
+    s = simulate(rig(sensors=Sensors(q_resolution_rad=1e-6, delay_samples=3))).series
+    # three samples old
+    np.testing.assert_allclose(s["q_meas_rad"][3:], s["q_rad"][:-3], atol=0.6e-6)
+    # the filtered derivative follows the slow move: small error against the peak speed
+    est, true = s["qdot_est_rad_s"][3:], s["qdot_rad_s"][:-3]
+    assert np.abs(est - true).max() < 0.1 * np.abs(true).max()
+
+
+@pytest.mark.parametrize("f_hz", [0.0, 50.0, 200.0])
+def test_pressure_noise_and_its_filter(f_hz: float) -> None:
+    cfg = RunConfig(profile="rig", sensors=Sensors(p_filter_hz=f_hz, delay_samples=0))
+    sn = SensorSetup.from_config(cfg)
+    n = 4000
+    noise = np.random.default_rng(1).standard_normal((n, 3))
+    x = np.array([0.1, 0.0, 3.0e6, 1.0e6])
+    sens, buf, seen = np.zeros(len(SENSOR_STATE)), np.zeros((1, 4)), np.zeros(4)
+    p1 = np.empty(n)
+    for k in range(n):
+        python_version(measure)(to_record(cfg), sn, noise, sens, buf, seen, x, k)
+        p1[k] = seen[2]
+    alpha = 1.0 - np.exp(-2.0 * np.pi * f_hz * 1e-3) if f_hz > 0.0 else 1.0
+    expected = 2.0e4 * np.sqrt(alpha / (2.0 - alpha))  # first-order filter of white noise
+    assert abs(np.std(p1[100:]) / expected - 1.0) < 0.1
+    assert abs(np.mean(p1[100:]) - 3.0e6) < 0.1 * expected
+
+
+def test_check_valve_and_supply_relief() -> None:
+    # a pump too small for the move: the supply sags, and never flows back into the pump
+    res = simulate(rig(plant=Plant(pump_max_flow_lpm=2.0)))
+    s = res.series
+    assert np.all(s["pump_flow_m3_s"] >= 0.0)
+    assert s["ps_pa"].min() < 0.8 * BoomParams().p_supply_pa
+    assert res.metrics["energy_j"] > 0.0
+    # energy counts the pump's delivery only
+    full = simulate(rig(controller="pid"))
+    assert np.all(full.series["pump_flow_m3_s"] >= 0.0)
+
+
+def test_line_relief_caps_the_chamber_pressure() -> None:
+    # the off-side set-point P0 is 1 MPa: a line relief below it must cap P2 there
+    relief = 0.6e6
+    s = simulate(rig(plant=Plant(line_relief_pa=relief))).series
+    over = RELIEF_OVERRIDE_PA * 0.5
+    assert s["p2_pa"][0] == BoomParams().p0_pa  # starts above the relief, at P0
+    assert s["p2_pa"][50:].max() <= relief + over
+    assert s["p2_pa"].max() > 0.9 * relief
+
+
+def test_cavitation_keeps_the_void_volume() -> None:
+    r = RigSetup.from_config(RunConfig(profile="rig"), BoomParams())
+    rates = python_version(chamber_rates)
+    # at vapour pressure and losing volume: the pressure stays, the void takes the volume
+    assert rates(r, 7e8, 0.0, 0.0, 1e-3, -2e-5) == (0.0, 2e-5)
+    # a void refills before the pressure rises again
+    assert rates(r, 7e8, 0.0, 1e-6, 1e-3, 3e-5) == (0.0, -3e-5)
+    dp, dvoid = rates(r, 7e8, 1e6, 0.0, 1e-3, 3e-5)
+    assert dp > 0.0 and dvoid == 0.0
+    # a run starved of supply flow (chambers cavitate) completes, pressures at or above vapour
+    res = simulate(rig(plant=Plant(pump_max_flow_lpm=0.1), duration_s=0.4))
+    assert res.status == "done"
+    assert res.series["p1_pa"].min() >= 0.0
+
+
+def test_air_lowers_the_bulk_modulus_at_low_pressure() -> None:
+    beta = python_version(air_bulk_modulus_pa)
+    assert beta(7e8, 1e6, 0.0) == 7e8
+    low, high = beta(7e8, 2e5, 0.005), beta(7e8, 20e6, 0.005)
+    assert low < 0.25 * 7e8 and high > 0.9 * 7e8
+
+
+def test_friction_and_mismatch_change_the_run() -> None:
+    base = simulate(rig()).metrics["e_rms_rad"]
+    no_fric = simulate(rig(plant=Plant(coulomb_friction_n=0.0))).metrics["e_rms_rad"]
+    exact = simulate(
+        rig(plant=Plant(true_boom=TrueBoom(j_c=1.0, d_f=1.0, beta_e=1.0, v_h=1.0)))
+    ).metrics["e_rms_rad"]
+    assert base != no_fric and base != exact
+
+
+@pytest.mark.parametrize(
+    ("data", "field"),
+    [
+        ({"profile": "real"}, "profile"),
+        ({"sensors": {"q_resolution_rad": -1.0}}, "sensors.q_resolution_rad"),
+        ({"sensors": {"p_noise_pa": 1e9}}, "sensors.p_noise_pa"),
+        ({"sensors": {"p_filter_hz": -1.0}}, "sensors.p_filter_hz"),
+        ({"sensors": {"velocity_filter_hz": float("nan")}}, "sensors.velocity_filter_hz"),
+        ({"sensors": {"delay_samples": 1.5}}, "sensors.delay_samples"),
+        ({"sensors": {"delay_samples": 101}}, "sensors.delay_samples"),
+        ({"profile": "rig", "plant": {"coulomb_friction_n": -1.0}}, "plant.coulomb_friction_n"),
+        (
+            {"profile": "rig", "plant": {"friction_velocity_m_s": 0.0}},
+            "plant.friction_velocity_m_s",
+        ),
+        ({"profile": "rig", "plant": {"leakage_m3_s_pa": -1e-13}}, "plant.leakage_m3_s_pa"),
+        ({"profile": "rig", "plant": {"air_fraction": 0.9}}, "plant.air_fraction"),
+        ({"profile": "rig", "plant": {"relief_pa": 0.0}}, "plant.relief_pa"),
+        ({"profile": "rig", "plant": {"pump_max_flow_lpm": 0.0}}, "plant.pump_max_flow_lpm"),
+        ({"profile": "rig", "plant": {"compensator_band_pa": 0.0}}, "plant.compensator_band_pa"),
+        ({"profile": "rig", "plant": {"supply_volume_m3": 0.0}}, "plant.supply_volume_m3"),
+        ({"profile": "rig", "plant": {"line_relief_pa": 1e3}}, "plant.line_relief_pa"),
+        ({"profile": "rig", "plant": {"true_boom": {"j_c": 0.0}}}, "plant.true_boom.j_c"),
+        ({"profile": "rig", "plant": {"true_boom": {"v_h": 20}}}, "plant.true_boom.v_h"),
+        ({"profile": "rig", "plant": {"true_boom": {"mass": 1}}}, "plant.true_boom.mass"),
+        ({"plant": {"air_fraction": 0.01}}, "plant.air_fraction"),  # ideal has no air
+        ({"valves": [{"lag_s": -1.0}] + [{}] * 4}, "valves[0].lag_s"),
+    ],
+)
+def test_config_refuses_bad_rig_fields_naming_them(data: dict[str, Any], field: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        RunConfig.from_dict(data)
+    assert err.value.field == field
+
+
+def test_profile_defaults_and_overrides() -> None:
+    cfg = RunConfig.from_dict({"profile": "rig", "valves": [{"lag_s": 0.0}] + [{}] * 4})
+    v = cfg.effective_valves()
+    assert (v[0].lag_s, v[1].lag_s, v[1].hysteresis_pct) == (0.0, 0.006, 2.0)
+    assert RunConfig().effective_valves()[0].lag_s == 0.0
+    assert RunConfig.from_dict(cfg.to_dict()) == cfg
+
+
+def test_hold_settle_zero_disables_hold() -> None:
+    base = {"duration_s": 0.8, "trajectory": QUICK}
+    held = simulate(RunConfig(**base)).series["mode"]
+    never = simulate(RunConfig(**base, task=ModeParams(hold_settle_s=0.0))).series["mode"]
+    # every run starts in HOLD; what matters is HOLD after the first motion
+    first = int(np.argmax(never != Mode.HOLD))
+    assert first > 0 and np.any(held[first:] == Mode.HOLD)
+    assert not np.any(never[first:] == Mode.HOLD)
