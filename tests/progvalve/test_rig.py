@@ -262,7 +262,7 @@ def test_profile_defaults_and_overrides() -> None:
 
 
 def test_hold_settle_zero_disables_hold() -> None:
-    base = {"duration_s": 0.8, "trajectory": QUICK}
+    base: dict[str, Any] = {"duration_s": 0.8, "trajectory": QUICK}
     held = simulate(RunConfig(**base)).series["mode"]
     never = simulate(RunConfig(**base, task=ModeParams(hold_settle_s=0.0))).series["mode"]
     # every run starts in HOLD; what matters is HOLD after the first motion
