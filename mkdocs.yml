@@ -77,6 +77,7 @@ nav:
       - Working modes: model/modes.md
       - Controller: model/controller.md
       - Simulation: model/simulation.md
+      - The rig profile: model/rig.md
       - Interpretations of the paper: model/interpretations.md
   - The service:
       - HTTP API: service/api.md
