@@ -88,7 +88,23 @@ def simulate_solve_ivp(
 
     def rhs(t: float, y: np.ndarray) -> np.ndarray:
         x = np.ascontiguousarray(y[:4])
-        plant_derivative(r.loads, r.boom, r.plant_maps, r.dev, s.seg_j, s.kc, s.seg_i, t, x, dx, qv)
+        plant_derivative(
+            r.loads,
+            r.rig,
+            r.plant_boom,
+            r.plant_maps,
+            r.dev,
+            s.u_play,
+            s.seg_j,
+            s.seg_w,
+            s.kc,
+            s.seg_i,
+            t,
+            x,
+            dx,
+            qv,
+            s.aux,
+        )
         return np.array([dx[0], dx[1], dx[2], dx[3], qv[1] + qv[3]])
 
     dt = cfg.dt_control_s

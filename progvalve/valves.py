@@ -188,6 +188,26 @@ def true_flow(
     return q
 
 
+@inlined_kernel
+def true_flow_at(
+    m: MapBank, dev: Any, seg_i: IntArray, i: int, u_eff_pct: float, dp_pa: float
+) -> float:
+    """Q_true of valve i at opening ``u_eff_pct``: :func:`true_flow` without the held segments.
+
+    For openings that change within a sample (the rig's valve states, docs/model/rig.md):
+    the command segment and the two curve conductances the pressure drop needs, found here.
+    """
+    if u_eff_pct <= 0.0:
+        return 0.0
+    j, w = command_segment(m, i, u_eff_pct - dev.deadband_shift_pct[i])
+    c, t = dp_segment_near(m, i, -dp_pa if dp_pa < 0.0 else dp_pa, seg_i[i])
+    seg_i[i] = c
+    k0 = curve_conductance(m, i, c, j, w)
+    k1 = curve_conductance(m, i, c + 1, j, w)
+    q: float = (1.0 + dev.gain_error[i]) * flow_between(m, i, k0, k1, t, dp_pa)
+    return q
+
+
 # -- a valve set for Python callers ------------------------------------------------------
 
 
@@ -253,6 +273,7 @@ __all__ = [
     "apply_play",
     "hold_segments",
     "true_flow",
+    "true_flow_at",
     "valve_lag",
     "valve_play",
 ]

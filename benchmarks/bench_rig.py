@@ -1,0 +1,133 @@
+"""The rig profile: wall time of a 12 s run against the ideal profile, and the fig3 scenario.
+
+Run from the repository root::
+
+    python benchmarks/bench_rig.py                       # prints the two Markdown tables
+    python benchmarks/bench_rig.py --reps 21 --base DIR  # also times the ideal run of the
+                                                         # checkout in DIR (e.g. the commit
+                                                         # before the rig profile)
+
+1. Wall time of the fig3 ARC 25 kg run (12 s simulated, compiled engine, the whole
+   ``simulate`` call) on ``profile: "ideal"`` and ``profile: "rig"``, the two interleaved
+   (ideal, rig, ideal, rig, ...) so that the shared machine's load falls on both alike:
+   median, minimum, real-time factor and the ratio of the medians.
+2. The fig3 scenario (docs/model/simulation.md, §The Fig. 3 experiment) on the rig: ARC, DRC
+   and PID at 0 and 25 kg. θ1 "true" is given twice: the nominal machine's
+   J_c/(J_c + m_L l_e²) (``metrics.theta_true``), and J_c/(J_c,true + m_L l_e²) with the
+   rig's true inertia, which is what θ1 must be for the controller's nominal J_c to give the
+   true plant's inertia (docs/model/rig.md, §Parameter mismatch).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+TIMING = """
+import json, statistics, sys, time
+from progvalve.experiments import fig3_config
+from progvalve.sim import simulate
+profiles, reps = sys.argv[1].split(","), int(sys.argv[2])
+cfgs = {p: fig3_config("arc", 25.0) if p == "ideal" else fig3_config("arc", 25.0, profile=p)
+        for p in profiles}
+for c in cfgs.values():
+    simulate(c)
+walls = {p: [] for p in profiles}
+for _ in range(reps):
+    for p, c in cfgs.items():
+        t0 = time.perf_counter()
+        simulate(c)
+        walls[p].append(time.perf_counter() - t0)
+print(json.dumps(walls))
+"""
+
+
+def timings(profiles: str, reps: int, path: Path) -> dict[str, list[float]]:
+    env = {**os.environ, "PYTHONPATH": str(path)}
+    if path != ROOT:
+        env["PROGVALVE_CACHE_DIR"] = str(Path("/tmp") / "progvalve-bench-base-cache")
+    out = subprocess.run(
+        [sys.executable, "-c", TIMING, profiles, str(reps)],
+        env=env,
+        cwd=path,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    walls: dict[str, list[float]] = json.loads(out.stdout.strip().splitlines()[-1])
+    return walls
+
+
+def row(label: str, walls: list[float], ref: float) -> str:
+    med = statistics.median(walls)
+    return (
+        f"| {label} | {len(walls)} | {med * 1e3:.2f} ms | {min(walls) * 1e3:.2f} ms "
+        f"| {12.0 / med:.0f}× | {med / ref:.2f} |"
+    )
+
+
+def fig3_table() -> list[str]:
+    sys.path.insert(0, str(ROOT))
+    from progvalve.boom import BoomParams
+    from progvalve.experiments import fig3_config
+    from progvalve.sim import simulate
+
+    b = BoomParams()
+    lines = [
+        "| controller | payload | e_max | e_final | e_rms | θ̂1 final | θ1 nominal | "
+        "θ1 true inertia | energy |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for controller in ("arc", "drc", "pid"):
+        for payload in (0.0, 25.0):
+            cfg = fig3_config(controller, payload, profile="rig")  # type: ignore[arg-type]
+            res = simulate(cfg)
+            m = res.metrics
+            assert cfg.plant.true_boom is None  # the rig default factors
+            j_true = b.j_c_kg_m2 * 1.10 + payload * b.l_e_m**2
+            th_hat = float(res.series["theta1_hat"][-1])
+            lines.append(
+                f"| {controller.upper()} | {payload:g} kg | {m['e_max_rad'] * 1e3:.2f} mrad "
+                f"| {m['e_final_rad'] * 1e3:.3f} mrad | {m['e_rms_rad'] * 1e3:.3f} mrad "
+                f"| {th_hat:.3f} | {m['theta_true']['theta1']:.3f} "
+                f"| {b.j_c_kg_m2 / j_true:.3f} | {m['energy_j']:.0f} J |"
+            )
+    return lines
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--reps", type=int, default=21)
+    ap.add_argument("--base", type=Path, default=None, help="a checkout without the rig")
+    args = ap.parse_args()
+    load0 = " ".join(f"{v:.2f}" for v in os.getloadavg())
+    walls = timings("ideal,rig", args.reps, ROOT)
+    base = timings("ideal", args.reps, args.base.resolve())["ideal"] if args.base else None
+    load1 = " ".join(f"{v:.2f}" for v in os.getloadavg())
+    ref = statistics.median(walls["ideal"])
+    print(f"load average before / after: {load0} / {load1}\n")
+    print(
+        "| run (fig3 ARC 25 kg, 12 s) | reps | median wall | min wall | real-time factor "
+        "| × ideal |"
+    )
+    print("|---|---|---|---|---|---|")
+    print(row("ideal profile", walls["ideal"], ref))
+    print(row("rig profile", walls["rig"], ref))
+    if base is not None:
+        print(row("ideal, the engine before the rig profile", base, ref))
+    print()
+    t0 = time.perf_counter()
+    print("\n".join(fig3_table()))
+    print(f"\n(fig3 table: {time.perf_counter() - t0:.1f} s)")
+
+
+if __name__ == "__main__":
+    main()
