@@ -158,8 +158,6 @@ P_ATM_PA = 101325.0
 P_VAPOUR_PA = 0.0
 """Gauge pressure of a cavitating chamber: the ideal model's floor (docs/model/rig.md,
 §Cavitation)."""
-AIR_POLYTROPIC = 1.4
-"""Polytropic index of the entrained air (adiabatic compression; docs/model/rig.md)."""
 RELIEF_OVERRIDE_PA = 0.5e6
 """Pressure override at which a relief passes the pump's full flow (estimate)."""
 TOTALS = index(("pump_volume_m3", "energy_j", "i_log", "k", "phase"), "RunTotalsColumns")
@@ -398,14 +396,15 @@ def relief_flow_m3_s(p_pa: float, crack_pa: float, conductance_m3_s_pa: float) -
 def air_bulk_modulus_pa(beta_liquid_pa: float, p_pa: float, air_fraction: float) -> float:
     """Effective bulk modulus of oil with entrained air at gauge pressure ``p_pa``.
 
-    β = β_l (1 + r) / (1 + r β_l / (n p)),  r = α (p_a / p)^(1/n), p absolute
-    (docs/model/rig.md, §Entrained air; Yu, Chen & Lu 1994, after Merritt 1967).
+    β = β_l (1 + r) / (1 + r β_l / (n p)),  r = α (p_a / p)^(1/n), p absolute, with the
+    isothermal index n = 1 (docs/model/rig.md, §Entrained air; Yu, Chen & Lu 1994, after
+    Merritt 1967).
     """
     if air_fraction <= 0.0:
         return beta_liquid_pa
     p_abs = max(p_pa, 0.0) + P_ATM_PA
-    r = air_fraction * (P_ATM_PA / p_abs) ** (1.0 / AIR_POLYTROPIC)
-    beta: float = beta_liquid_pa * (1.0 + r) / (1.0 + r * beta_liquid_pa / (AIR_POLYTROPIC * p_abs))
+    r = air_fraction * P_ATM_PA / p_abs
+    beta: float = beta_liquid_pa * (1.0 + r) / (1.0 + r * beta_liquid_pa / p_abs)
     return beta
 
 
