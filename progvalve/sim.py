@@ -8,6 +8,11 @@ steps per sample. End stops are hard: a state that steps past a stop is put back
 the velocity into the stop removed; pressures are clamped at 0 Pa (cavitation). A run whose
 state or controller output goes non-finite stops and is reported as failed, naming it.
 
+``profile: "rig"`` (docs/model/rig.md) integrates a longer plant state (supply pressure, valve
+openings, cavitation voids) with friction, leakage, air, pump and reliefs
+(:func:`rig_plant_derivative`), and a plant whose parameters differ from the controller's;
+the sensors (:func:`measure`) quantise, filter and delay what the controller receives.
+
 There is one engine: the kernels of :mod:`progvalve.flowmap`, :mod:`progvalve.boom`,
 :mod:`progvalve.valves`, :mod:`progvalve.trajectory`, :mod:`progvalve.modes`,
 :mod:`progvalve.arc` and :mod:`progvalve.pid`, driven by :func:`run_samples` below.
