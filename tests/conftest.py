@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -10,7 +11,13 @@ from typing import Any
 
 import pytest
 
+from progvalve.jit import cache_dir
+
 REPO = Path(__file__).resolve().parents[1]
+
+# One kernel cache for every test process, served app and worker: the service's default, a
+# cache in its data dir, would compile the kernels again for each test's fresh store.
+os.environ.setdefault("PROGVALVE_CACHE_DIR", str(cache_dir().parent))
 
 
 @pytest.fixture(scope="session")

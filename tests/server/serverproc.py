@@ -30,7 +30,11 @@ def free_port() -> int:
 
 def server_env(**overrides: str) -> dict[str, str]:
     """The test process's environment, with the repository importable and no stray settings."""
-    env = {k: v for k, v in os.environ.items() if not k.startswith("PROGVALVE_")}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if not k.startswith("PROGVALVE_") or k == "PROGVALVE_CACHE_DIR"  # the tests' kernels
+    }
     env["PYTHONPATH"] = os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])
     env["PROGVALVE_SCENE"] = "false"  # the 3D scene is not under test here
     env.update(overrides)

@@ -67,8 +67,10 @@ def _wait(http: httpx.Client, run_id: str, until: Any) -> dict[str, Any]:
 
 
 def test_batch_and_cancel_on_a_dask_cluster(tmp_path: Path, dask_cluster: Any) -> None:
+    own_cache = server_env()  # the service's default kernel cache: in its data dir
+    own_cache.pop("PROGVALVE_CACHE_DIR", None)
     with (
-        running_server(tmp_path / "local", tmp_path / "local.log") as local,
+        running_server(tmp_path / "local", tmp_path / "local.log", env=own_cache) as local,
         httpx.Client(base_url=local.url, timeout=30.0) as http,
     ):
         on_pool = _batch_metrics(http)
