@@ -429,10 +429,11 @@ class JobRunner:
         """Latest progress of a running run, or the last one of a run finished lately (the
         last :data:`FINISHED_LIVE_KEPT` runs), or None."""
         with self._cond:
+            final = self._finished_live.get(run_id)  # set before the final progress event
+            if final is not None:
+                return final
             job = self._inflight.get(run_id)
-            if job is not None:
-                return job.live
-            return self._finished_live.get(run_id)
+            return job.live if job is not None else None
 
     def submit_task(self, fn: Callable[[Any], Any], spec: Any) -> Future[Any]:
         """Run ``fn(spec)`` on the executor (calibrations and tunings)."""
