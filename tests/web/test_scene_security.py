@@ -237,6 +237,10 @@ def token_client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClien
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
+def _both_applied(state: dict[str, Any]) -> bool:
+    return bool(state["loop"]) and state["speed"] == 4.0
+
+
 def test_with_a_token_only_a_tab_opened_with_it_controls_its_scene(
     token_client: TestClient,
 ) -> None:
@@ -260,7 +264,7 @@ def test_with_a_token_only_a_tab_opened_with_it_controls_its_scene(
             view.send(viser_wire.gui_update(gui["loop"]["uuid"], value=True))
             view.send(viser_wire.gui_update(gui["speed"]["uuid"], value="4×"))
             deadline = time.monotonic() + 3.0
-            while control and not tab_state(c, tab)["loop"]:
+            while control and not _both_applied(tab_state(c, tab)):  # both updates arrive
                 assert time.monotonic() < deadline
                 time.sleep(0.05)
             time.sleep(0.3)
