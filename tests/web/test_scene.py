@@ -317,13 +317,16 @@ def test_two_tabs_each_keep_their_own_scene(client: TestClient, done_run: dict[s
     a, b = new_tab(client), new_tab(client)
     with view(client, a) as (view_a, gui_a), view(client, b) as (view_b, gui_b):
         assert gui_a["Pause"]["uuid"] != gui_b["Pause"]["uuid"]  # handles of their own
+        drawn = {}
         for tab, t in ((a, 1.2), (b, 0.2)):
             client.post(
                 f"/api/scene/tabs/{tab}/load", json={"run_id": done_run["id"], "play": False}
             )
+            drawn[tab] = client.get(f"/api/scene/tabs/{tab}").json()["frames"]
             client.post(f"/api/scene/tabs/{tab}/playback", json={"t_s": t})
-        sa = wait_tab(client, a, lambda s: s["t_s"] == 1.2 and s["frames"] > 1)
-        sb = wait_tab(client, b, lambda s: s["t_s"] == 0.2 and s["frames"] > 1)
+        # each tab has drawn a frame since its seek
+        sa = wait_tab(client, a, lambda s: s["t_s"] == 1.2 and s["frames"] > drawn[a])
+        sb = wait_tab(client, b, lambda s: s["t_s"] == 0.2 and s["frames"] > drawn[b])
         assert sa["nodes"]["rod_position"][2] > sb["nodes"]["rod_position"][2] + 0.01
         # tab A plays from its own Play button; tab B stays where it was
         view_a.send(viser_wire.gui_update(gui_a["Play"]["uuid"], value=True))
