@@ -31,7 +31,9 @@ def _bench() -> ModuleType:
 
 def test_fifty_clients_for_ten_seconds_without_an_error(tmp_path: Path) -> None:
     bench = _bench()
-    env = server_env(PROGVALVE_WORKERS="2")
+    # uncompiled kernels: the two 600 s runs keep both workers busy for the whole 10 s (the
+    # compiled engine finishes each in about a second)
+    env = server_env(PROGVALVE_WORKERS="2", NUMBA_DISABLE_JIT="1")
     with running_server(tmp_path / "store", tmp_path / "server.log", env=env) as server:
         out = bench.measure(server.url, clients=50, seconds=10.0, max_requests=5_000)
         assert httpx.get(f"{server.url}/api/health").json()["status"] == "ok"
