@@ -34,6 +34,7 @@ entry point for Python callers.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -68,6 +69,8 @@ from progvalve.units import M3_S_PER_LPM
 
 FloatArray = NDArray[np.float64]
 N_THETA = 4
+N_LS = 5
+"""Parameters of the least-squares motion model: θ1, gravity, viscous, Coulomb, constant."""
 S1 = (-1.0, 1.0, -1.0, 0.0, 0.0)
 """Sign of each valve flow in Q1 = Qv2 − Qv1 − Qv3 (eq. 3)."""
 S2 = (0.0, 0.0, -1.0, -1.0, 1.0)
@@ -92,6 +95,19 @@ CTRL_STATE = index(
         "u_prev4",
         "u_prev5",
         "pid_integral",
+        # least-squares estimate of the motion equation (docs/model/controller.md,
+        # §Least-squares motion estimator): filter states, parameters, covariance
+        "ls_samples",
+        "ls_qf1",
+        "ls_qf2",
+        "ls_qf2_1",
+        "ls_qf2_2",
+        *(f"ls_rf1_{i}" for i in range(N_LS)),
+        *(f"ls_rf2_{i}" for i in range(N_LS)),
+        *(f"ls_phi_{i}" for i in range(N_LS)),
+        *(f"ls_pphi_{i}" for i in range(N_LS)),
+        *(f"ls_theta_{i}" for i in range(N_LS)),
+        *(f"ls_p_{i}" for i in range(N_LS * N_LS)),
     ),
     "ControllerStateColumns",
 )
@@ -187,6 +203,17 @@ class ARCSetup:
     """γ_Q/γ4: weight of the regulator's part in the per-valve adaptation function."""
     standard_only: bool
     dt_s: float
+    ls_on: bool
+    """θ̂1 from the least-squares estimator instead of the gradient law."""
+    ls_alpha: float
+    """Step of the discrete first-order filters, 1 − e^(−2π f Δt)."""
+    ls_lambda: float
+    """Forgetting factor per sample."""
+    ls_p0: float
+    ls_p_max: float
+    ls_v_s_m_s: float
+    ls_scale: tuple[float, float, float, float, float]
+    """Normalising scale of each regressor (the normalised parameter is θ_i·s_i)."""
 
     @classmethod
     def from_config(cls, boom: BoomParams, cfg: RunConfig) -> ARCSetup:
@@ -220,6 +247,13 @@ class ARCSetup:
             kappa=a.gamma_q / a.gamma[3] if a.gamma[3] > 0.0 else 0.0,
             standard_only=cfg.modes == "standard",
             dt_s=cfg.dt_control_s,
+            ls_on=adaptive and a.resolved_estimator(cfg.profile) == "least_squares",
+            ls_alpha=1.0 - math.exp(-2.0 * math.pi * a.ls_filter_hz * cfg.dt_control_s),
+            ls_lambda=math.exp(-cfg.dt_control_s / a.ls_memory_s),
+            ls_p0=a.ls_p0,
+            ls_p_max=a.ls_p_max,
+            ls_v_s_m_s=a.ls_friction_velocity_m_s,
+            ls_scale=motion_ls_scales(boom, cfg),
         )
 
 
@@ -232,7 +266,20 @@ def new_controller_state(boom: BoomParams, cfg: RunConfig) -> FloatArray:
         cs[CTRL_STATE.theta1 + i] = min(max(th0[i], bounds.lo[i]), bounds.hi[i])
     cs[CTRL_STATE.thetaq] = min(max(th0[3], bounds.q_lo), bounds.q_hi)
     cs[CTRL_STATE.p2_ref_pa] = boom.p0_pa
+    # the least-squares estimator starts at θ̂1(0), the other parameters at 0, P = p0 I
+    cs[CTRL_STATE.ls_theta_0] = cs[CTRL_STATE.theta1]
+    for i in range(N_LS):
+        cs[CTRL_STATE.ls_p_0 + i * (N_LS + 1)] = cfg.adaptation.ls_p0
     return cs
+
+
+def motion_ls_scales(boom: BoomParams, cfg: RunConfig) -> tuple[float, float, float, float, float]:
+    """Typical size of each least-squares regressor (docs/model/controller.md,
+    §Least-squares motion estimator): g/l_e for the two accelerations, 1 rad/s, ∂x/∂q at
+    mid-range, 1 rad/s²."""
+    q_mid = 0.5 * (boom.q_min_rad + boom.q_max_rad)
+    acc = G_M_S2 / boom.l_e_m
+    return (acc, acc, 1.0, abs(kinematics_(boom.record, q_mid)[1]), 1.0)
 
 
 # -- kernels: projection and adaptation (eq. 7-9) ------------------------------------------
@@ -258,6 +305,89 @@ def adapt(theta_hat: float, rate: float, lo: float, hi: float, dt_s: float) -> f
     step past its bound within one sample, and P1 of eq. (9) must hold at every sample.
     """
     return min(max(theta_hat + dt_s * proj_rate(theta_hat, rate, lo, hi), lo), hi)
+
+
+@kernel
+def motion_ls_update(
+    c: Any, b: Any, cs: FloatArray, q: float, qdot: float, p_l: float, jp: float, qd_dot: float
+) -> tuple[float, float]:
+    """One sample of the least-squares estimate of the motion equation; returns (θ̂1, θ̂2).
+
+    docs/model/controller.md, §Least-squares motion estimator: the boom's equation (1), divided
+    by the true inertia J, is linear in five parameters,
+    q̈ = θ1 ψ_a + θ_w w + θ_v q̇ + θ_c ∂x/∂q tanh(ẋ/v) + θ_0, with ψ_a = (∂x/∂q P_L − G_c −
+    D_f q̇)/J_c and θ1 = J_c/J. Both sides pass through the same two first-order filters H;
+    the filtered angle's central second difference gives H q̈ one sample late, so it is paired
+    with the filtered regressors of the previous sample. Recursive least squares with
+    forgetting λ, the covariance bounded by ``ls_p_max`` (no forgetting beyond it), on the
+    normalised parameters θ_i s_i; θ̂1 is projected onto its bounds. θ̂2 is what the fitted
+    equation adds to the controller's model θ1 ψ + θ2 − w, (θ_w + 1 − θ1) w + θ_v q̇ +
+    θ_c ∂x/∂q tanh(ẋ/v) + θ_0, at the reference velocity q̇_d (a feed-forward of the friction
+    the fit found), projected onto the bounds of θ2.
+    """
+    S = CTRL_STATE
+    a = c.ls_alpha
+    sc = c.ls_scale
+    xdot = jp * qdot
+    r0 = (jp * p_l - arm_gravity_nm_(b, q) - b.d_f_nms_rad * qdot) / b.j_c_kg_m2
+    r1 = G_M_S2 * payload_arm_m_(b, q) / b.l_e_m**2
+    r2 = qdot
+    r3 = jp * math.tanh(xdot / c.ls_v_s_m_s)
+    r4 = 1.0
+    n = cs[S.ls_samples]
+    if n == 0.0:
+        cs[S.ls_qf1] = cs[S.ls_qf2] = cs[S.ls_qf2_1] = cs[S.ls_qf2_2] = q
+        for i, r in enumerate((r0, r1, r2, r3, r4)):
+            cs[S.ls_rf1_0 + i] = cs[S.ls_rf2_0 + i] = cs[S.ls_phi_0 + i] = r
+        cs[S.ls_samples] = 1.0
+        return cs[S.theta1], cs[S.theta2]
+    # the filters, H q and H φ
+    cs[S.ls_qf1] += a * (q - cs[S.ls_qf1])
+    cs[S.ls_qf2] += a * (cs[S.ls_qf1] - cs[S.ls_qf2])
+    y = (cs[S.ls_qf2] - 2.0 * cs[S.ls_qf2_1] + cs[S.ls_qf2_2]) / (c.dt_s * c.dt_s)
+    cs[S.ls_qf2_2] = cs[S.ls_qf2_1]
+    cs[S.ls_qf2_1] = cs[S.ls_qf2]
+    # recursive least squares on the normalised parameters, with the previous sample's
+    # regressor (ls_phi, normalised here in place)
+    run = n >= 2.0
+    err = y
+    for i in range(N_LS):
+        cs[S.ls_phi_0 + i] /= sc[i]
+        err -= cs[S.ls_phi_0 + i] * cs[S.ls_theta_0 + i] * sc[i]
+    den = c.ls_lambda
+    for i in range(N_LS):
+        acc = 0.0
+        for j in range(N_LS):
+            acc += cs[S.ls_p_0 + N_LS * i + j] * cs[S.ls_phi_0 + j]
+        cs[S.ls_pphi_0 + i] = acc
+        den += cs[S.ls_phi_0 + i] * acc
+    for i, r in enumerate((r0, r1, r2, r3, r4)):
+        cs[S.ls_rf1_0 + i] += a * (r - cs[S.ls_rf1_0 + i])
+        cs[S.ls_rf2_0 + i] += a * (cs[S.ls_rf1_0 + i] - cs[S.ls_rf2_0 + i])
+        cs[S.ls_phi_0 + i] = cs[S.ls_rf2_0 + i]
+    cs[S.ls_samples] = n + 1.0
+    if not run:
+        return cs[S.theta1], cs[S.theta2]
+    trace = 0.0
+    for i in range(N_LS):
+        cs[S.ls_theta_0 + i] += cs[S.ls_pphi_0 + i] / den * err / sc[i]
+        for j in range(N_LS):
+            cs[S.ls_p_0 + N_LS * i + j] -= cs[S.ls_pphi_0 + i] * cs[S.ls_pphi_0 + j] / den
+        trace += cs[S.ls_p_0 + (N_LS + 1) * i]
+    if trace < c.ls_p_max:
+        for i in range(N_LS * N_LS):
+            cs[S.ls_p_0 + i] /= c.ls_lambda
+    th1: float = min(max(cs[S.ls_theta_0], c.lo[0]), c.hi[0])
+    cs[S.ls_theta_0] = th1
+    jp_d = jp
+    th2 = (
+        (cs[S.ls_theta_1] + 1.0 - th1) * r1
+        + cs[S.ls_theta_2] * qd_dot
+        + cs[S.ls_theta_3] * jp_d * math.tanh(jp_d * qd_dot / c.ls_v_s_m_s)
+        + cs[S.ls_theta_4]
+    )
+    th2_clamped: float = min(max(th2, c.lo[1]), c.hi[1])
+    return th1, th2_clamped
 
 
 # -- kernels: step 1, the load force law (eq. 16-21) ---------------------------------------
@@ -560,10 +690,15 @@ def arc_step(
     # adaptation, eq. (7) and (31): τ = φ2 z2 + φ3 z3/s_F²
     z3w = z3 / sf2
     dt_s = c.dt_s
-    cs[CTRL_STATE.theta1] = adapt(
-        th1, c.gamma[0] * (phi21 * z2 + phi3_1 * z3w), c.lo[0], c.hi[0], dt_s
-    )
-    cs[CTRL_STATE.theta2] = adapt(th2, c.gamma[1] * (z2 + phi3_2 * z3w), c.lo[1], c.hi[1], dt_s)
+    if c.ls_on:
+        th1_ls, th2_ls = motion_ls_update(c, b, cs, q, qdot, p_l, jp, qd_dot)
+        cs[CTRL_STATE.theta1] = th1_ls
+        cs[CTRL_STATE.theta2] = th2_ls
+    else:
+        cs[CTRL_STATE.theta1] = adapt(
+            th1, c.gamma[0] * (phi21 * z2 + phi3_1 * z3w), c.lo[0], c.hi[0], dt_s
+        )
+        cs[CTRL_STATE.theta2] = adapt(th2, c.gamma[1] * (z2 + phi3_2 * z3w), c.lo[1], c.hi[1], dt_s)
     cs[CTRL_STATE.theta3] = adapt(th3, c.gamma[2] * (phi3_3 * z3w), c.lo[2], c.hi[2], dt_s)
     cs[CTRL_STATE.theta4] = adapt(th4, c.gamma[3] * (phi3_4 * z3w), c.lo[3], c.hi[3], dt_s)
     if c.per_valve:

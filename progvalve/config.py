@@ -91,6 +91,9 @@ def check_joint_range(traj: TrajectoryParams, boom: BoomParams) -> None:
 
 
 ModesSetting = Literal["auto", "standard"]
+Estimator = Literal["gradient", "least_squares"]
+LS_SETTINGS = ("ls_filter_hz", "ls_memory_s", "ls_p0", "ls_p_max", "ls_friction_velocity_m_s")
+"""The least-squares estimator's settings, each a finite number > 0."""
 
 
 @dataclass(frozen=True)
@@ -108,7 +111,9 @@ class Gains:
     bandwidth (≈ 30 Hz ≈ 190 1/s, which the plant neglects,
     docs/model/boom.md, §The reference boom), and k1 = k2 = k3/10.
     Higher gains track better still in this noise-free model but would excite the valve
-    dynamics a real machine has.
+    dynamics a real machine has. ``eps3`` makes the head loop's prescribed accuracy
+    s_F √(ε3/k3) equal to the rod set-point's force A1·P0 (docs/model/controller.md, §Default
+    gains): ε3 = k3 (A1 P0 / s_F)² = 8.2, rounded to 8.
     """
 
     k1: float = 20.0
@@ -116,7 +121,7 @@ class Gains:
     k3: float = 200.0
     kp: float = 50.0
     eps2: float = 200.0
-    eps3: float = 200.0
+    eps3: float = 8.0
     eps_p: float = 2.0e15
     z3_scale_n: float = 1.0e4
 
@@ -146,8 +151,40 @@ class Adaptation:
     valve in their place (:meth:`progvalve.arc.ARCController._adapt_valve_gains`)."""
     gamma_valve: float = 2.0
     """Adaptation rate of the per-valve gain corrections."""
+    estimator: Estimator | None = None
+    """How θ̂1 and θ̂2 are estimated (docs/model/controller.md,
+    §Least-squares motion estimator): ``gradient`` is the paper's law of eq. (7) and (31);
+    ``least_squares`` fits the boom's motion equation to the measured angle and pressures
+    (indirect adaptation), and θ̂3, θ̂4, θ̂_Q keep the paper's law. ``None`` = the profile's
+    default: the paper's law on the ideal profile, where its theorem holds; least squares on
+    the rig."""
+    ls_filter_hz: float = 3.0
+    """Cut-off of the two first-order filters that make the motion equation causal."""
+    ls_memory_s: float = 5.0
+    """Time constant of the least-squares forgetting, λ = e^(−Δt/T)."""
+    ls_p0: float = 1.0e-2
+    """Initial covariance of the normalised parameters (a rate, like Γ)."""
+    ls_p_max: float = 1.0
+    """Bound on the trace of the normalised covariance (no forgetting beyond it)."""
+    ls_friction_velocity_m_s: float = 5.0e-3
+    """Rod speed that regularises the Coulomb-friction regressor tanh(ẋ/v)."""
+
+    def resolved_estimator(self, profile: str) -> Estimator:
+        """The estimator in use on ``profile`` (:attr:`estimator`, or the profile's default)."""
+        if self.estimator is not None:
+            return self.estimator
+        return "least_squares" if profile == "rig" else "gradient"
 
     def validate(self) -> None:
+        if self.estimator is not None and self.estimator not in get_args(Estimator):
+            raise ConfigError(
+                "adaptation.estimator",
+                f"must be 'gradient' or 'least_squares', got {self.estimator!r}",
+            )
+        for name in LS_SETTINGS:
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0.0):
+                raise ConfigError(f"adaptation.{name}", f"must be a finite number > 0, got {v!r}")
         for i, g in enumerate(self.gamma):
             if not g >= 0.0:
                 raise ConfigError(f"adaptation.gamma[{i}]", f"must be >= 0, got {g!r}")
