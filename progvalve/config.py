@@ -147,6 +147,22 @@ class Adaptation:
     gamma_valve: float = 2.0
     """Adaptation rate of the per-valve gain corrections."""
 
+    def scaled(self, factor: float) -> Adaptation:
+        """A copy with every adaptation rate multiplied by ``factor`` (finite, >= 0): Γ
+        (``gamma``), ``gamma_q`` and ``gamma_valve``; the initial estimates are kept."""
+        if isinstance(factor, bool) or not isinstance(factor, int | float):
+            raise ConfigError("factor", f"must be a number, got {factor!r}")
+        if not (math.isfinite(factor) and factor >= 0.0):
+            raise ConfigError("factor", f"must be finite and >= 0, got {factor!r}")
+        f = float(factor)
+        g = self.gamma
+        return dataclasses.replace(
+            self,
+            gamma=(g[0] * f, g[1] * f, g[2] * f, g[3] * f),
+            gamma_q=self.gamma_q * f,
+            gamma_valve=self.gamma_valve * f,
+        )
+
     def validate(self) -> None:
         for i, g in enumerate(self.gamma):
             if not g >= 0.0:
