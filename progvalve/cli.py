@@ -1,4 +1,5 @@
-"""Command line: ``progvalve run``, ``progvalve experiment fig3``, ``progvalve flowmap``.
+"""Command line: ``progvalve run``, ``progvalve experiment fig3|robustness``,
+``progvalve flowmap``.
 
 ``progvalve serve`` comes from the service package through the ``progvalve.cli``
 entry-point group (see :data:`PLUGIN_GROUP`).
@@ -67,19 +68,39 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0 if res.status == "done" else 1
 
 
-def _cmd_fig3(args: argparse.Namespace) -> int:
-    from progvalve.experiments import fig3_metrics_table, run_fig3
+def _cmd_experiment(args: argparse.Namespace) -> int:
+    from progvalve.config import MAX_DURATION_S, duration_message
+
+    if args.duration_s is not None and not 0.0 < args.duration_s <= MAX_DURATION_S:
+        msg = duration_message(args.duration_s, MAX_DURATION_S)
+        print(f"error: --duration-s {msg}", file=sys.stderr)
+        return 2
+    out = Path(args.out or f"out/{args.name}")
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        if args.name == "robustness":
+            return _robustness(args, out)
+        return _fig3(args, out)
+    except ProgvalveError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+
+
+def _fig3(args: argparse.Namespace, out: Path) -> int:
+    from progvalve.experiments import FIG3_DURATION_S, fig3_metrics_table, run_fig3
     from progvalve.plots import plot_estimates, plot_fig3
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     runs = run_fig3(
-        on_run=lambda label: print(f"queued {label}", file=sys.stderr), workers=args.workers
+        on_run=lambda label: print(f"queued {label}", file=sys.stderr),
+        workers=args.workers,
+        profile=args.profile,
+        duration_s=args.duration_s or FIG3_DURATION_S,
     )
     rows = fig3_metrics_table(runs)
     (out / "metrics.json").write_text(json.dumps(rows, indent=2))
     plot_fig3(runs, out / "fig3.png")
     plot_estimates(runs, out / "estimates.png")
+    print(f"profile: {args.profile}", file=sys.stderr)
     print(
         f"{'run':32s} {'e_max':>9s} {'e_final':>9s} {'e_rms':>9s} {'energy':>8s}", file=sys.stderr
     )
@@ -102,6 +123,38 @@ def _cmd_fig3(args: argparse.Namespace) -> int:
         f"wrote {out / 'metrics.json'}, {out / 'fig3.png'}, {out / 'estimates.png'}",
         file=sys.stderr,
     )
+    return 0
+
+
+def _robustness(args: argparse.Namespace, out: Path) -> int:
+    from progvalve.experiments import (
+        FIG3_DURATION_S,
+        THETA1_TOLERANCE,
+        run_robustness,
+        write_robustness_csv,
+    )
+    from progvalve.plots import plot_robustness
+
+    def progress(done: int, total: int) -> None:
+        print(f"cells {done}/{total}", file=sys.stderr, flush=True)
+
+    res = run_robustness(
+        profile=args.profile,
+        duration_s=args.duration_s or FIG3_DURATION_S,
+        workers=args.workers,
+        on_cell=progress,
+    )
+    write_robustness_csv(res.rows, out / "robustness.csv")
+    plot_robustness(res, out / "robustness.png")
+    s = res.summary
+    print(
+        f"profile: {res.profile}; {int(s['cells'])} cells, {int(s['failed_cells'])} with a "
+        f"failed run; ARC e_final <= DRC e_final in {s['arc_not_worse_fraction']:.1%}; "
+        f"|theta1_hat error| <= {THETA1_TOLERANCE:g} in {s['theta1_converged_fraction']:.1%}; "
+        f"theta1_hat at a bound in {s['theta1_at_bound_fraction']:.1%}",
+        file=sys.stderr,
+    )
+    print(f"wrote {out / 'robustness.csv'}, {out / 'robustness.png'}", file=sys.stderr)
     return 0
 
 
@@ -148,16 +201,31 @@ def build_parser() -> argparse.ArgumentParser:
         help="max coil current of a current_ma flow map",
     )
     r.set_defaults(func=_cmd_run)
-    e = sub.add_parser("experiment", help="reproduce the paper's experiment")
-    e.add_argument("name", choices=["fig3"])
-    e.add_argument("--out", default="out/fig3", help="output directory")
+    e = sub.add_parser(
+        "experiment",
+        help="reproduce the paper's experiment (fig3) or map ARC's robustness (robustness)",
+    )
+    e.add_argument("name", choices=["fig3", "robustness"])
+    e.add_argument("--out", default=None, help="output directory (default out/NAME)")
     e.add_argument(
         "--workers",
         type=int,
         default=min(4, os.cpu_count() or 1),
         help="processes to run the cases in",
     )
-    e.set_defaults(func=_cmd_fig3)
+    e.add_argument(
+        "--profile",
+        choices=["rig", "ideal"],
+        default="rig",
+        help="plant profile of every run (default rig, docs/model/rig.md)",
+    )
+    e.add_argument(
+        "--duration-s",
+        type=float,
+        default=None,
+        help="length of every run in s (default 12, the whole trajectory)",
+    )
+    e.set_defaults(func=_cmd_experiment)
     f = sub.add_parser("flowmap", help="check a catalogue flow-map CSV and plot its curves")
     f.add_argument("csv", help="flow-map CSV file")
     f.add_argument("--plot", help="write the family of curves to this PNG")

@@ -14,7 +14,7 @@ import numpy as np
 from progvalve.units import PA_PER_BAR, m3_s_to_lpm
 
 if TYPE_CHECKING:
-    from progvalve.experiments import Fig3Run
+    from progvalve.experiments import Fig3Run, RobustnessResult
     from progvalve.flowmap import FlowMap
 
 
@@ -25,6 +25,11 @@ def _pyplot() -> Any:
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def _profile(runs: Sequence[Fig3Run]) -> str:
+    """The profile of the runs ("rig", "ideal", or both names when they differ)."""
+    return "/".join(sorted({r.profile for r in runs}))
 
 
 def plot_flowmap(fm: FlowMap, path: str | Path) -> None:
@@ -57,7 +62,9 @@ def plot_fig3(runs: Sequence[Fig3Run], path: str | Path) -> None:
     ref = sel[0].result.series
     axes[0].plot(ref["t_s"], ref["qd_rad"], "k", lw=1.2, label="q_d")
     axes[0].set_ylabel("q (rad)")
-    axes[0].set_title("Desired trajectory and tracking errors (fig3 valve errors)")
+    axes[0].set_title(
+        f"Desired trajectory and tracking errors (fig3 valve errors, {_profile(sel)} profile)"
+    )
     axes[0].grid(True, alpha=0.3)
     for ax, m in zip(axes[1:], payloads):
         for r in sel:
@@ -101,8 +108,78 @@ def plot_estimates(runs: Sequence[Fig3Run], path: str | Path) -> None:
             ax.set_ylabel(label, fontsize=8)
             ax.grid(True, alpha=0.3)
     axes[0].legend(fontsize=8, loc="right")
-    axes[0].set_title("ARC estimates (dashed: projection bounds, dotted: true θ1)")
+    axes[0].set_title(
+        f"ARC estimates, {_profile(sel)} profile (dashed: projection bounds, dotted: true θ1)"
+    )
     axes[-1].set_xlabel("t (s)")
     fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_robustness(res: RobustnessResult, path: str | Path) -> None:
+    """Heat maps of the robustness map, one column of panels per payload, lag × rate factor.
+
+    Top row: ARC/DRC ratio of ``e_final`` (log colour scale, < 1 where ARC ends closer);
+    bottom row: θ̂1 error at the end of the run (θ̂1 − θ1). Each cell is annotated with its
+    value, ``b`` marking a θ̂1 at a projection bound and ``fail`` a run that failed.
+    """
+    from matplotlib.colors import LogNorm, TwoSlopeNorm
+
+    from progvalve.experiments import THETA1_TOLERANCE
+
+    plt = _pyplot()
+    lags, factors, payloads = res.lags_ms, res.rate_factors, res.payloads_kg
+    cell = {(r["lag_ms"], r["rate_factor"], r["payload_kg"]): r for r in res.rows}
+
+    def grid(m: float, key: str) -> np.ndarray:
+        return np.array([[float(cell[(lag, f, m)][key]) for lag in lags] for f in factors])
+
+    ratios = np.array([grid(m, "e_final_ratio") for m in payloads])
+    errors = np.array([grid(m, "theta1_error") for m in payloads])
+    finite = ratios[np.isfinite(ratios) & (ratios > 0)]
+    lo, hi = (float(finite.min()), float(finite.max())) if finite.size else (0.1, 10.0)
+    span = max(abs(np.log10(lo)), abs(np.log10(hi)), 0.1)
+    ratio_norm = LogNorm(vmin=10.0**-span, vmax=10.0**span)
+    emax = float(np.nanmax(np.abs(errors[np.isfinite(errors)]))) if np.isfinite(errors).any() else 1
+    error_norm = TwoSlopeNorm(vcenter=0.0, vmin=-max(emax, 1e-3), vmax=max(emax, 1e-3))
+    n = len(payloads)
+    fig, axes = plt.subplots(
+        2, n, figsize=(3.6 * n + 1.2, 6.4), squeeze=False, layout="constrained"
+    )
+    rows = (
+        (ratios, ratio_norm, "RdYlGn_r", "e_final ARC/DRC", "{:.2g}"),
+        (errors, error_norm, "coolwarm", "θ̂1 − θ1 at the end", "{:+.2f}"),
+    )
+    for i, (data, norm, cmap, label, fmt) in enumerate(rows):
+        image = None
+        for j, m in enumerate(payloads):
+            ax = axes[i][j]
+            shown = np.where(np.isfinite(data[j]), data[j], np.nan)
+            image = ax.imshow(shown, cmap=cmap, norm=norm, aspect="auto", origin="lower")
+            for a, f in enumerate(factors):
+                for b, lag in enumerate(lags):
+                    r = cell[(lag, f, m)]
+                    v = data[j][a][b]
+                    text = fmt.format(v) if np.isfinite(v) else "inf"
+                    if r["status"] != "done":
+                        text = "fail"
+                    elif i == 1 and r["theta1_at_bound"]:
+                        text += " b"
+                    ax.text(b, a, text, ha="center", va="center", fontsize=7)
+            ax.set_xticks(range(len(lags)), [f"{v:g}" for v in lags])
+            ax.set_yticks(range(len(factors)), [f"{v:g}" for v in factors])
+            ax.set_xlabel("valve lag (ms)", fontsize=8)
+            if j == 0:
+                ax.set_ylabel("adaptation-rate factor", fontsize=8)
+            ax.set_title(f"{label}, {m:g} kg", fontsize=9)
+        fig.colorbar(image, ax=list(axes[i]), shrink=0.9)
+    s = res.summary
+    fig.suptitle(
+        f"ARC robustness, {res.profile} profile, fig3 valve errors: ARC e_final ≤ DRC in "
+        f"{s['arc_not_worse_fraction']:.0%} of cells, |θ̂1 error| ≤ {THETA1_TOLERANCE:g} in "
+        f"{s['theta1_converged_fraction']:.0%}",
+        fontsize=10,
+    )
     fig.savefig(path, dpi=110)
     plt.close(fig)
