@@ -175,13 +175,19 @@ class Adaptation:
 
 @dataclass(frozen=True)
 class PIDGains:
-    """Gains of the PID baseline (:mod:`progvalve.pid`), on the error e = q_d − q (rad)."""
+    """Gains of the PID baseline (:mod:`progvalve.pid`), on the error e = q_d − q (rad).
 
-    kp_1_s: float = 32.0
+    The defaults are the result of :func:`progvalve.experiments.tune_pid` with its default
+    arguments: on the rig profile, the fig3 scenario at 0 and 25 kg, the gains with the lowest
+    worst-case ``e_rms_rad`` (2.90 mrad) of a coarse grid and its refinements
+    (docs/tuning.md, §The PID baseline's gains). A test re-runs the search.
+    """
+
+    kp_1_s: float = 19.0
     """Proportional gain (rad/s per rad)."""
-    ki_1_s2: float = 720.0
+    ki_1_s2: float = 190.0
     """Integral gain (rad/s per rad·s)."""
-    kd: float = 0.1
+    kd: float = 0.48
     """Derivative gain (rad/s per rad/s)."""
     kff: float = 1.0
     """Velocity feed-forward gain (1 = nominal)."""

@@ -7,8 +7,9 @@ area-ratio metering would. No pressure sensors are used: the pressure drops at w
 catalogue map is inverted are predicted from the nominal gravity load of the arm (the gravity
 feed-forward), with the rod side at P0.
 
-Its gains are not guessed: :func:`progvalve.experiments.tune_pid` searches them for the lowest
-``e_rms_rad`` on the no-payload case and the defaults below are the result (README, "Baseline").
+Its gains are not guessed: :func:`progvalve.experiments.tune_pid` searches them on the rig
+profile for the lowest worst-case ``e_rms_rad`` over 0 and 25 kg, and the defaults of
+:class:`~progvalve.config.PIDGains` are the result (docs/tuning.md, §The PID baseline's gains).
 
 The controller is the kernel :func:`pid_step` (:mod:`progvalve.jit`); :class:`PIDController`
 is its entry point for Python callers.

@@ -2,7 +2,8 @@
 
 ``data/ideal_golden.json`` holds, for a few ideal-profile runs, a SHA-256 over every series
 that the engine logged before the rig profile existed, and the metrics as exact hex floats;
-it was written by the engine of that time and is never regenerated.
+it was written by the engine of that time and is never regenerated. A config names every
+setting whose default has changed since (``fig3_pid_25`` the PID gains of that time).
 """
 
 from __future__ import annotations
