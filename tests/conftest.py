@@ -22,7 +22,8 @@ os.environ.setdefault("PROGVALVE_CACHE_DIR", str(cache_dir().parent))
 
 @pytest.fixture(scope="session")
 def fig3_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """Output directory of one ``progvalve experiment fig3`` run (the real CLI)."""
+    """Output directory of one ``progvalve experiment fig3 --profile ideal`` run (the real CLI):
+    the floors of the paper's experiment hold on the ideal model of docs/model/boom.md."""
     out = tmp_path_factory.mktemp("fig3")
     proc = subprocess.run(
         [
@@ -33,6 +34,8 @@ def fig3_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
             "fig3",
             "--out",
             str(out),
+            "--profile",
+            "ideal",
             "--workers",
             "2",
         ],

@@ -21,6 +21,13 @@ def test_all_runs_done(fig3_metrics: dict[Key, dict[str, Any]]) -> None:
     assert all(r["status"] == "done" for r in fig3_metrics.values())
 
 
+def test_runs_are_on_the_ideal_profile(
+    fig3_dir: Path, fig3_metrics: dict[Key, dict[str, Any]]
+) -> None:
+    assert {r["profile"] for r in fig3_metrics.values()} == {"ideal"}
+    assert "profile: ideal" in (fig3_dir / "stderr.txt").read_text()
+
+
 def test_arc_final_error_within_tolerance(fig3_metrics: dict[Key, dict[str, Any]]) -> None:
     for m in (0.0, 25.0):
         arc = fig3_metrics[("arc", m, "auto")]
