@@ -149,7 +149,11 @@ class Adaptation:
 
     def scaled(self, factor: float) -> Adaptation:
         """A copy with every adaptation rate multiplied by ``factor`` (finite, >= 0): Γ
-        (``gamma``), ``gamma_q`` and ``gamma_valve``; the initial estimates are kept."""
+        (``gamma``), ``gamma_q`` and ``gamma_valve``; the initial estimates are kept.
+
+        The robustness map's rate factor (docs/model/simulation.md, §Robustness map); a rate
+        added to this class belongs here too.
+        """
         if isinstance(factor, bool) or not isinstance(factor, int | float):
             raise ConfigError("factor", f"must be a number, got {factor!r}")
         if not (math.isfinite(factor) and factor >= 0.0):
