@@ -175,6 +175,26 @@ class Adaptation:
             return self.estimator
         return "least_squares" if profile == "rig" else "gradient"
 
+    def scaled(self, factor: float) -> Adaptation:
+        """A copy with every adaptation rate multiplied by ``factor`` (finite, >= 0): Γ
+        (``gamma``), ``gamma_q`` and ``gamma_valve``; the initial estimates are kept.
+
+        The robustness map's rate factor (docs/model/simulation.md, §Robustness map); a rate
+        added to this class belongs here too.
+        """
+        if isinstance(factor, bool) or not isinstance(factor, int | float):
+            raise ConfigError("factor", f"must be a number, got {factor!r}")
+        if not (math.isfinite(factor) and factor >= 0.0):
+            raise ConfigError("factor", f"must be finite and >= 0, got {factor!r}")
+        f = float(factor)
+        g = self.gamma
+        return dataclasses.replace(
+            self,
+            gamma=(g[0] * f, g[1] * f, g[2] * f, g[3] * f),
+            gamma_q=self.gamma_q * f,
+            gamma_valve=self.gamma_valve * f,
+        )
+
     def validate(self) -> None:
         if self.estimator is not None and self.estimator not in get_args(Estimator):
             raise ConfigError(
@@ -196,13 +216,19 @@ class Adaptation:
 
 @dataclass(frozen=True)
 class PIDGains:
-    """Gains of the PID baseline (:mod:`progvalve.pid`), on the error e = q_d − q (rad)."""
+    """Gains of the PID baseline (:mod:`progvalve.pid`), on the error e = q_d − q (rad).
 
-    kp_1_s: float = 32.0
+    The defaults are the result of :func:`progvalve.experiments.tune_pid` with its default
+    arguments: on the rig profile, the fig3 scenario at 0 and 25 kg, the gains with the lowest
+    worst-case ``e_rms_rad`` (2.90 mrad) of a coarse grid and its refinements
+    (docs/tuning.md, §The PID baseline's gains). A test re-runs the search.
+    """
+
+    kp_1_s: float = 19.0
     """Proportional gain (rad/s per rad)."""
-    ki_1_s2: float = 720.0
+    ki_1_s2: float = 190.0
     """Integral gain (rad/s per rad·s)."""
-    kd: float = 0.1
+    kd: float = 0.48
     """Derivative gain (rad/s per rad/s)."""
     kff: float = 1.0
     """Velocity feed-forward gain (1 = nominal)."""
