@@ -495,8 +495,11 @@ def off_side_regulator(
     v2: float,
     qdot: float,
     p2: float,
+    excited: float,
 ) -> tuple[float, float]:
     """Desired rod flow Q2M of eq. (11) and the adaptation of θ̂_Q (eq. 14); returns (Q2M, e_p).
+
+    ``excited`` (1 or 0) switches the adaptation on or off (:func:`arc_step`).
 
     Leaving HSRE the rod is far above P0; its set-point returns to P0 at a bounded rate
     instead of as a step, so e_p stays a regulation error and θ̂_Q does not integrate a
@@ -522,7 +525,7 @@ def off_side_regulator(
     thq = cs[CTRL_STATE.thetaq]
     q2m = b.a2_m2 * jp * qdot - thq + v2 / beta * ((g.kp + kps) * e_p - p2_ref_dot)
     tau_q = -bv2 * e_p
-    cs[CTRL_STATE.thetaq] = adapt(thq, c.gamma_q * tau_q, c.q_lo, c.q_hi, dt_s)
+    cs[CTRL_STATE.thetaq] = adapt(thq, excited * c.gamma_q * tau_q, c.q_lo, c.q_hi, dt_s)
     return q2m, e_p
 
 
@@ -644,6 +647,10 @@ def arc_step(
         out[CTRL_OUT.thetaq_hat] = cs[CTRL_STATE.thetaq]
         return
 
+    # the flow-map errors are excited only while the reference moves: with the least-squares
+    # estimator, θ̂3, θ̂4 and θ̂_Q learn nothing at rest, where their regressors hold only
+    # noise (docs/model/controller.md, §Least-squares motion estimator)
+    excited = 1.0 if (not c.ls_on or abs(qd_dot) > c.task.v_moving_rad_s) else 0.0
     # off-side: rod pressure regulator, eq. (10)-(14); in HSRE the rod follows the head
     e_p = 0.0
     if mode == HSRE:
@@ -652,7 +659,7 @@ def arc_step(
             q2m *= 1.0 + cs[CTRL_STATE.c3]
         cs[CTRL_STATE.p2_ref_pa] = p2
     else:
-        q2m, e_p = off_side_regulator(c, b, cs, jp, v2, qdot, p2)
+        q2m, e_p = off_side_regulator(c, b, cs, jp, v2, qdot, p2, excited)
     out[CTRL_OUT.thetaq_hat] = cs[CTRL_STATE.thetaq]
 
     # working side, step 2: Q1M of eq. (27) with Ṗ_Ldc of eq. (24)-(25)
@@ -699,8 +706,12 @@ def arc_step(
             th1, c.gamma[0] * (phi21 * z2 + phi3_1 * z3w), c.lo[0], c.hi[0], dt_s
         )
         cs[CTRL_STATE.theta2] = adapt(th2, c.gamma[1] * (z2 + phi3_2 * z3w), c.lo[1], c.hi[1], dt_s)
-    cs[CTRL_STATE.theta3] = adapt(th3, c.gamma[2] * (phi3_3 * z3w), c.lo[2], c.hi[2], dt_s)
-    cs[CTRL_STATE.theta4] = adapt(th4, c.gamma[3] * (phi3_4 * z3w), c.lo[3], c.hi[3], dt_s)
+    cs[CTRL_STATE.theta3] = adapt(
+        th3, excited * c.gamma[2] * (phi3_3 * z3w), c.lo[2], c.hi[2], dt_s
+    )
+    cs[CTRL_STATE.theta4] = adapt(
+        th4, excited * c.gamma[3] * (phi3_4 * z3w), c.lo[3], c.hi[3], dt_s
+    )
     if c.per_valve:
         eq3, eq4 = adapt_valve_gains(c, b, m, cs, p1, p2, v1, v2, z3w, e_p, mode)
         out[CTRL_OUT.theta3_hat] = eq3

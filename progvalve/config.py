@@ -92,8 +92,10 @@ def check_joint_range(traj: TrajectoryParams, boom: BoomParams) -> None:
 
 ModesSetting = Literal["auto", "standard"]
 Estimator = Literal["gradient", "least_squares"]
-LS_SETTINGS = ("ls_filter_hz", "ls_memory_s", "ls_p0", "ls_p_max", "ls_friction_velocity_m_s")
-"""The least-squares estimator's settings, each a finite number > 0."""
+LS_SETTINGS = ("ls_filter_hz", "ls_memory_s", "ls_friction_velocity_m_s")
+"""The least-squares estimator's settings that must be finite numbers > 0."""
+LS_RATES = ("ls_p0", "ls_p_max")
+"""Its rates, finite numbers >= 0 (0 = no adaptation, as Γ = 0)."""
 
 
 @dataclass(frozen=True)
@@ -177,7 +179,9 @@ class Adaptation:
 
     def scaled(self, factor: float) -> Adaptation:
         """A copy with every adaptation rate multiplied by ``factor`` (finite, >= 0): Γ
-        (``gamma``), ``gamma_q`` and ``gamma_valve``; the initial estimates are kept.
+        (``gamma``), ``gamma_q``, ``gamma_valve``, and the least-squares estimator's initial
+        covariance and covariance bound (``ls_p0``, ``ls_p_max``, its rates); the initial
+        estimates are kept.
 
         The robustness map's rate factor (docs/model/simulation.md, §Robustness map); a rate
         added to this class belongs here too.
@@ -193,6 +197,8 @@ class Adaptation:
             gamma=(g[0] * f, g[1] * f, g[2] * f, g[3] * f),
             gamma_q=self.gamma_q * f,
             gamma_valve=self.gamma_valve * f,
+            ls_p0=self.ls_p0 * f,
+            ls_p_max=self.ls_p_max * f,
         )
 
     def validate(self) -> None:
@@ -201,10 +207,14 @@ class Adaptation:
                 "adaptation.estimator",
                 f"must be 'gradient' or 'least_squares', got {self.estimator!r}",
             )
-        for name in LS_SETTINGS:
+        for name in LS_SETTINGS + LS_RATES:
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0.0):
-                raise ConfigError(f"adaptation.{name}", f"must be a finite number > 0, got {v!r}")
+            low_ok = v >= 0.0 if name in LS_RATES else v > 0.0
+            if not (isinstance(v, int | float) and math.isfinite(v) and low_ok):
+                bound = ">= 0" if name in LS_RATES else "> 0"
+                raise ConfigError(
+                    f"adaptation.{name}", f"must be a finite number {bound}, got {v!r}"
+                )
         for i, g in enumerate(self.gamma):
             if not g >= 0.0:
                 raise ConfigError(f"adaptation.gamma[{i}]", f"must be >= 0, got {g!r}")

@@ -140,6 +140,10 @@ CASES: dict[str, tuple[RunConfig, dict[str, Any]]] = {
     ),
     "valve-maps-of-different-grids": (quick(payload_kg=25.0), {"valve_maps": OTHER_MAPS}),
     "separate-controller-maps": (quick(payload_kg=25.0), {"controller_maps": OTHER_MAPS}),
+    "rig-least-squares-estimator": (
+        quick(payload_kg=25.0, profile="rig", adaptation=Adaptation(estimator="least_squares")),
+        {},
+    ),
     "per-valve-with-controller-maps": (
         quick(adaptation=Adaptation(flow_errors="per_valve")),
         {"controller_maps": OTHER_MAPS},
