@@ -1,10 +1,14 @@
-"""The paper's experiment (docs/model/simulation.md, §The Fig. 3 experiment) through the real CLI:
-floors of issue "core"."""
+"""The paper's experiment (docs/model/simulation.md, §The Fig. 3 experiment) through the real CLI,
+on the ideal profile, and its floors."""
 
 from __future__ import annotations
 
 from pathlib import Path
 from typing import Any
+
+from progvalve import simulate
+from progvalve.config import PIDGains
+from progvalve.experiments import fig3_config
 
 Key = tuple[str, float, str]
 
@@ -41,18 +45,34 @@ def test_drc_keeps_steady_error_with_payload(fig3_metrics: dict[Key, dict[str, A
     assert drc["e_final_rad"] >= 3.0 * arc["e_final_rad"]
 
 
-def test_arc_against_tuned_pid(fig3_metrics: dict[Key, dict[str, Any]]) -> None:
-    """The published claim: more than an order of magnitude less tracking error.
+IDEAL_0KG_PID = PIDGains(kp_1_s=32.0, ki_1_s2=720.0, kd=0.1)
+"""The PID gains the published claim was first checked against: tuned on the ideal profile
+for the lowest e_rms at 0 kg only."""
 
-    The baseline's gains come from a grid search for the lowest e_rms at 0 kg
-    (progvalve.experiments.tune_pid). With the unknown 25 kg payload its gravity feed-forward
-    is wrong and ARC is more than 10x better; at 0 kg, in this noise-free simulation, the
-    tuned PID comes within a factor of about 5 (README, "Results").
-    """
+
+def test_arc_against_the_pid_tuned_at_0_kg(fig3_metrics: dict[Key, dict[str, Any]]) -> None:
+    """The published claim: more than an order of magnitude less tracking error than a PID
+    tuned at 0 kg. With the unknown 25 kg payload its gravity feed-forward is wrong and ARC is
+    more than 10x better; at 0 kg, in this noise-free simulation, the PID comes within a
+    factor of about 5."""
+    arc25 = fig3_metrics[("arc", 25.0, "auto")]
+    arc0 = fig3_metrics[("arc", 0.0, "auto")]
+    pid25, pid0 = (
+        simulate(fig3_config("pid", m, profile="ideal", modes="standard", pid=IDEAL_0KG_PID))
+        for m in (25.0, 0.0)
+    )
+    assert pid25.metrics["e_rms_rad"] >= 10.0 * arc25["e_rms_rad"]
+    assert pid0.metrics["e_rms_rad"] >= 3.0 * arc0["e_rms_rad"]
+
+
+def test_arc_against_the_fair_pid(fig3_metrics: dict[Key, dict[str, Any]]) -> None:
+    """Against the baseline of the default gains, searched for the best worst case over 0 and
+    25 kg on the rig (docs/tuning.md, §The PID baseline's gains), the order of magnitude holds
+    at 0 kg only: at 25 kg ARC's rms error is 1.8x smaller on this ideal plant."""
     arc25, pid25 = fig3_metrics[("arc", 25.0, "auto")], fig3_metrics[("pid", 25.0, "standard")]
-    assert pid25["e_rms_rad"] >= 10.0 * arc25["e_rms_rad"]
     arc0, pid0 = fig3_metrics[("arc", 0.0, "auto")], fig3_metrics[("pid", 0.0, "standard")]
-    assert pid0["e_rms_rad"] >= 3.0 * arc0["e_rms_rad"]
+    assert pid25["e_rms_rad"] >= 1.5 * arc25["e_rms_rad"]
+    assert pid0["e_rms_rad"] >= 10.0 * arc0["e_rms_rad"]
 
 
 def test_regeneration_saves_energy(fig3_metrics: dict[Key, dict[str, Any]]) -> None:
