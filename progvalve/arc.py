@@ -309,7 +309,7 @@ def adapt(theta_hat: float, rate: float, lo: float, hi: float, dt_s: float) -> f
 
 @kernel
 def motion_ls_update(
-    c: Any, b: Any, cs: FloatArray, q: float, qdot: float, p_l: float, jp: float, qd_dot: float
+    c: Any, b: Any, cs: FloatArray, q: float, qdot: float, p_l: float, jp: float, qr_dot: float
 ) -> tuple[float, float]:
     """One sample of the least-squares estimate of the motion equation; returns (θ̂1, θ̂2).
 
@@ -322,8 +322,8 @@ def motion_ls_update(
     forgetting λ, the covariance bounded by ``ls_p_max`` (no forgetting beyond it), on the
     normalised parameters θ_i s_i; θ̂1 is projected onto its bounds. θ̂2 is what the fitted
     equation adds to the controller's model θ1 ψ + θ2 − w, (θ_w + 1 − θ1) w + θ_v q̇ +
-    θ_c ∂x/∂q tanh(ẋ/v) + θ_0, at the reference velocity q̇_d (a feed-forward of the friction
-    the fit found), projected onto the bounds of θ2.
+    θ_c ∂x/∂q tanh(ẋ/v) + θ_0, at the backstepping's reference velocity ``qr_dot`` = q̇_d −
+    k1 z1 (a compensation of the friction the fit found), projected onto the bounds of θ2.
     """
     S = CTRL_STATE
     a = c.ls_alpha
@@ -382,8 +382,8 @@ def motion_ls_update(
     jp_d = jp
     th2 = (
         (cs[S.ls_theta_1] + 1.0 - th1) * r1
-        + cs[S.ls_theta_2] * qd_dot
-        + cs[S.ls_theta_3] * jp_d * math.tanh(jp_d * qd_dot / c.ls_v_s_m_s)
+        + cs[S.ls_theta_2] * qr_dot
+        + cs[S.ls_theta_3] * jp_d * math.tanh(jp_d * qr_dot / c.ls_v_s_m_s)
         + cs[S.ls_theta_4]
     )
     th2_clamped: float = min(max(th2, c.lo[1]), c.hi[1])
@@ -698,7 +698,9 @@ def arc_step(
     z3w = z3 / sf2
     dt_s = c.dt_s
     if c.ls_on:
-        th1_ls, th2_ls = motion_ls_update(c, b, cs, q, qdot, p_l, jp, qd_dot)
+        # the fitted friction and damping at the reference velocity q̇_r = q̇_d − k1 z1 (eq. 16)
+        qr_dot = qd_dot - g.k1 * z1
+        th1_ls, th2_ls = motion_ls_update(c, b, cs, q, qdot, p_l, jp, qr_dot)
         cs[CTRL_STATE.theta1] = th1_ls
         cs[CTRL_STATE.theta2] = th2_ls
     else:
