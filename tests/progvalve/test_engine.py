@@ -177,7 +177,8 @@ def test_per_valve_and_controller_maps_change_the_run() -> None:
 
 
 def test_non_finite_state_fails_naming_it() -> None:
-    a, b = both({"duration_s": 1.0}, boom=BoomParams(beta_e_pa=7.0e10))
+    # an oil this stiff puts the chambers beyond the RK4 step's stability limit
+    a, b = both({"duration_s": 1.0}, boom=BoomParams(beta_e_pa=2.0e11))
     assert a.status == b.status == "failed"
     assert a.error is not None and b.error is not None
     assert a.error.startswith(("state ", "chamber pressure diverged"))
