@@ -114,8 +114,8 @@ class Gains:
     docs/model/boom.md, §The reference boom), and k1 = k2 = k3/10.
     Higher gains track better still in this noise-free model but would excite the valve
     dynamics a real machine has. ``eps3`` makes the head loop's prescribed accuracy
-    s_F √(ε3/k3) equal to the rod set-point's force A1·P0 (docs/model/controller.md, §Default
-    gains): ε3 = k3 (A1 P0 / s_F)² = 8.2, rounded to 8.
+    s_F √(ε3/k3) equal to the rod set-point's force A1·P0
+    (docs/model/controller.md, §Default gains): ε3 = k3 (A1 P0 / s_F)² = 8.2, rounded to 8.
     """
 
     k1: float = 20.0

@@ -3,7 +3,8 @@
 ``data/ideal_golden.json`` holds, for a few ideal-profile runs, a SHA-256 over every series
 that the engine logged before the rig profile existed, and the metrics as exact hex floats;
 it was written by the engine of that time and is never regenerated. A config names every
-setting whose default has changed since (``fig3_pid_25`` the PID gains of that time).
+setting whose default has changed since (``fig3_pid_25`` the PID gains of that time, the
+others ε3).
 """
 
 from __future__ import annotations
@@ -120,7 +121,8 @@ def test_valve_state_lags_the_command_by_its_time_constant() -> None:
 
 
 def test_hysteresis_is_a_play_of_its_width() -> None:
-    res = simulate(rig(valves=(ValveDeviation(hysteresis_pct=4.0, lag_s=0.0),) * 5))
+    # 0.8 s: long enough for every mode, so every valve opens and closes
+    res = simulate(rig(valves=(ValveDeviation(hysteresis_pct=4.0, lag_s=0.0),) * 5, duration_s=0.8))
     s = res.series
     for i in range(1, 6):
         gap = s[f"u{i}_pct"] - s[f"u{i}_eff_pct"]

@@ -79,8 +79,8 @@ def test_halving_the_step_changes_erms_below_one_percent() -> None:
 
 
 def test_divergent_config_fails_with_reason() -> None:
-    # oil 100× stiffer than the reference makes the default plant step unstable
-    r = simulate({"duration_s": 3.0}, boom=BoomParams(beta_e_pa=7.0e10))
+    # oil 300× stiffer than the reference makes the default plant step unstable
+    r = simulate({"duration_s": 3.0}, boom=BoomParams(beta_e_pa=2.0e11))
     assert r.status == "failed"
     assert r.error and "t =" in r.error
     assert len(r.series["t_s"]) < 3001
