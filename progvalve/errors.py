@@ -1,7 +1,8 @@
 """Error hierarchy of the domain library.
 
 Every error raised for bad input names what was wrong: the field of a run config, or the line
-and column of a flow-map CSV. The service maps these to 4xx responses in one place.
+and column of an uploaded CSV (a flow map or a measured log). The service maps these to 4xx
+responses in one place.
 """
 
 from __future__ import annotations
@@ -28,8 +29,9 @@ class ConfigError(ProgvalveError):
         super().__init__(f"{field}: {message}")
 
 
-class FlowMapError(ProgvalveError):
-    """A flow-map CSV is malformed or physically inconsistent.
+class CsvFileError(ProgvalveError):
+    """An uploaded CSV file (a flow map, a measured log) is malformed or physically
+    inconsistent.
 
     Parameters
     ----------
@@ -52,6 +54,16 @@ class FlowMapError(ProgvalveError):
             where.append(f"column '{column}'")
         prefix = ", ".join(where)
         super().__init__(f"{prefix}: {message}" if prefix else message)
+
+
+class FlowMapError(CsvFileError):
+    """A flow-map CSV is malformed or physically inconsistent (line and column as in
+    :class:`CsvFileError`)."""
+
+
+class MeasuredLogError(CsvFileError):
+    """A measured log from a rig is malformed or outside the machine's range (line and
+    column as in :class:`CsvFileError`)."""
 
 
 class SimulationError(RuntimeError):

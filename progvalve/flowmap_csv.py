@@ -10,7 +10,6 @@ This module knows nothing of the map's interpolation.
 
 from __future__ import annotations
 
-import csv
 import itertools
 import math
 import re
@@ -20,6 +19,8 @@ from typing import Any, TypeVar
 
 import numpy as np
 
+from progvalve import csv_dialect as dialect
+from progvalve.csv_dialect import UNIT_HEADER as _UNIT_HEADER
 from progvalve.errors import FlowMapError
 from progvalve.units import (
     M3_S_PER_GPM,
@@ -40,16 +41,6 @@ Build = Callable[..., M]
 _COMMAND_COLUMNS = ("command_pct", "current_ma")
 _DP_COLUMNS = {"dp_bar": PA_PER_BAR, "dp_psi": PA_PER_PSI, "dp_mpa": PA_PER_MPA}
 _Q_COLUMNS = {"q_lpm": M3_S_PER_LPM, "q_gpm": M3_S_PER_GPM}
-_LINE_BREAK = re.compile(r"\r\n|\r|\n")
-_NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
-_DECIMAL_COMMA = re.compile(r"[+-]?(?:\d+,?\d*|,\d+)(?:[eE][+-]?\d+)?")
-_DELIMITERS = (",", ";", "\t")
-"""Field separators recognised in the header; a decimal comma is read only with ``;``."""
-_SEP_DIRECTIVE = re.compile(r"\s*sep=(.)\s*", re.IGNORECASE)
-"""Excel's optional first line ``sep=;`` naming the separator."""
-_UNIT_HEADER = re.compile(r"(?P<name>[^\[\]()]*?)\s*[\[(]\s*(?P<unit>[^\[\]()]*?)\s*[\])]\s*")
-"""A header field with its unit in brackets: ``Q [l/min]``, ``dp (bar)``."""
-
 # Header fields with units in brackets: quantity names (lower case, without spaces, ``_``,
 # ``-`` and ``.``; Δ read as d) and, per quantity, the units mapped to the canonical columns.
 _QUANTITY_NAMES: dict[str, frozenset[str]] = {
@@ -121,14 +112,6 @@ class _Header:
         return self.delimiter == ";"
 
 
-@dataclass(frozen=True)
-class _Decoded:
-    text: str
-    latin1: bool = False  # not UTF-8: read as Latin-1
-    bad_byte: tuple[int, int, int] | None = None  # (line, offset, byte) of the first non-UTF-8
-    bad_lines: frozenset[int] = frozenset()  # lines with bytes >= 0x80 in a Latin-1 read
-
-
 def read_flowmap_csv(
     data: bytes | str,
     *,
@@ -175,7 +158,7 @@ def read_flowmap_csv(
     FlowMapError
         With ``line`` (1-based physical line) and ``column`` (header name) where they apply.
     """
-    decoded = _decode(data, max_bytes)
+    decoded = dialect.decode(data, max_bytes, FlowMapError)
     try:
         fm = _parse_text(
             decoded.text, name=name, build=build, max_current_ma=max_current_ma, max_rows=max_rows
@@ -183,27 +166,9 @@ def read_flowmap_csv(
     except FlowMapError as exc:
         if not decoded.latin1:
             raise
-        assert decoded.bad_byte is not None
-        bad_line, offset, byte = decoded.bad_byte
-        if exc.line is None or exc.line in decoded.bad_lines:
-            # the refused line holds non-UTF-8 bytes: the encoding is the likelier culprit
-            raise FlowMapError(
-                f"not valid UTF-8 (byte 0x{byte:02x} at offset {offset}); read as Latin-1 "
-                f"it is refused too: {exc}; save the file as UTF-8",
-                line=bad_line,
-            ) from None
-        raise FlowMapError(
-            f"{exc.message} (the file is not valid UTF-8 and was read as Latin-1)",
-            line=exc.line,
-            column=exc.column,
-        ) from None
+        raise dialect.encoding_error(decoded, exc) from None
     if decoded.latin1:
-        assert decoded.bad_byte is not None
-        bad_line, offset, byte = decoded.bad_byte
-        note = (
-            f"the file is not valid UTF-8 (byte 0x{byte:02x} on line {bad_line}); it was read "
-            "as Latin-1 (ISO 8859-1): check the text of its comments and header"
-        )
+        note = dialect.latin1_note(decoded)
         f: Any = fm
         fm = build(
             name=f.name,
@@ -220,36 +185,22 @@ def read_flowmap_csv(
 def _parse_text(
     text: str, *, name: str, build: Build[M], max_current_ma: float | None, max_rows: int
 ) -> M:
-    comments: list[str] = []
+    lines = dialect.split_lines(text, FlowMapError)
+    comments = lines.comments
     header: _Header | None = None
-    header_line = 0
-    delimiter: str | None = None
+    header_line = lines.header_line
     points: dict[tuple[float, float], _Point] = {}
-    for line_no, line in enumerate(_LINE_BREAK.split(text), start=1):
-        stripped = line.strip()
-        if not stripped:
-            continue
-        if stripped.startswith("#"):
-            comments.append(stripped[1:].strip())
-            continue
-        if header is None:
-            sep = _SEP_DIRECTIVE.fullmatch(line)
-            if sep is not None and delimiter is None:
-                delimiter = sep.group(1)
-                if delimiter not in _DELIMITERS:
-                    raise FlowMapError(
-                        f"unsupported separator {delimiter!r} in {stripped!r}; use ',', ';' "
-                        "or a tab",
-                        line=line_no,
-                    )
-                continue
-            header = _parse_header(line, line_no, max_current_ma, delimiter)
-            header_line = line_no
-            continue
+    if lines.header is not None:
+        header = _parse_header(lines.header, header_line, max_current_ma, lines.delimiter)
+    for line_no, line in lines.body:
+        assert header is not None
         if len(points) >= max_rows:
             raise FlowMapError(f"more than {max_rows} data rows", line=line_no)
         point = _parse_row(
-            _split_fields(line, line_no, header.delimiter), line_no, header, max_current_ma
+            dialect.split_fields(line, line_no, header.delimiter, FlowMapError),
+            line_no,
+            header,
+            max_current_ma,
         )
         key = (point.dp, point.u)
         if key in points:
@@ -282,59 +233,6 @@ def _parse_text(
         comments=tuple(comments),
         warnings=tuple(warnings),
     )
-
-
-def _decode(data: bytes | str, max_bytes: int) -> _Decoded:
-    """Text of the file: UTF-8 (BOM allowed), UTF-16 with a BOM, else Latin-1."""
-    if isinstance(data, str):
-        size = len(data.encode("utf-8", errors="surrogatepass"))
-    else:
-        data = bytes(data)
-        size = len(data)
-    if size > max_bytes:
-        raise FlowMapError(f"file is {size} bytes, more than the limit of {max_bytes} bytes")
-    if isinstance(data, str):
-        return _Decoded(_text_checked(data.removeprefix("\ufeff")))
-    if data.startswith((b"\xff\xfe", b"\xfe\xff")):
-        try:
-            return _Decoded(_text_checked(data.decode("utf-16").removeprefix("\ufeff")))
-        except UnicodeDecodeError as exc:
-            raise FlowMapError(
-                f"starts with a UTF-16 byte-order mark but is not valid UTF-16 ({exc.reason} "
-                f"at offset {exc.start}); save the file as UTF-8",
-                line=data.count(b"\n", 0, exc.start) + 1,
-            ) from None
-    try:
-        return _Decoded(_text_checked(data.decode("utf-8-sig")))
-    except UnicodeDecodeError as exc:
-        line = data.count(b"\n", 0, exc.start) + 1
-        bad_byte = (line, exc.start, data[exc.start])
-    text = _text_checked(data.decode("latin-1"))
-    bad_lines = frozenset(
-        n
-        for n, raw in enumerate(_LINE_BREAK.split(text), start=1)
-        if any(ord(ch) >= 0x80 for ch in raw)
-    )
-    return _Decoded(text, latin1=True, bad_byte=bad_byte, bad_lines=bad_lines)
-
-
-def _text_checked(text: str) -> str:
-    nul = text.find("\x00")
-    if nul >= 0:
-        raise FlowMapError(
-            "contains NUL characters: not a text CSV (a UTF-16 file needs its byte-order mark)",
-            line=len(_LINE_BREAK.split(text[:nul])),
-        )
-    return text
-
-
-def _split_fields(line: str, line_no: int, delimiter: str) -> list[str]:
-    if '"' not in line:
-        return line.split(delimiter)
-    try:
-        return next(csv.reader([line], delimiter=delimiter, strict=True))
-    except csv.Error as exc:
-        raise FlowMapError(f"malformed CSV quoting: {exc}", line=line_no) from None
 
 
 def _normalise_name(name: str) -> str:
@@ -371,35 +269,12 @@ def _column_key(field_text: str, line_no: int) -> str | None:
     return None
 
 
-def _split_header(line: str, line_no: int, delimiter: str | None) -> tuple[list[str], str]:
-    """Header fields and the separator (given, or the one that finds the most columns)."""
-    if delimiter is not None:
-        return _split_fields(line, line_no, delimiter), delimiter
-    best: tuple[int, int, int] | None = None
-    chosen: tuple[list[str], str] = ([line], ",")
-    for rank, sep in enumerate(_DELIMITERS):
-        try:
-            fields = _split_fields(line, line_no, sep)
-        except FlowMapError:
-            continue
-        found = 0
-        for f in fields:
-            try:
-                found += _column_key(f, line_no) is not None
-            except FlowMapError:
-                found += 1  # a recognised quantity (its unit is reported below)
-        score = (found, len(fields), -rank)
-        if best is None or score > best:
-            best, chosen = score, (fields, sep)
-    if best is None:  # the quoting is malformed under every separator
-        _split_fields(line, line_no, ",")
-    return chosen
-
-
 def _parse_header(
     line: str, line_no: int, max_current_ma: float | None, delimiter: str | None = None
 ) -> _Header:
-    fields, sep = _split_header(line, line_no, delimiter)
+    fields, sep = dialect.choose_delimiter(
+        line, line_no, delimiter, lambda f: _column_key(f, line_no) is not None, FlowMapError
+    )
     while len(fields) > 1 and not fields[-1].strip():  # trailing separators of a spreadsheet
         fields.pop()
     keys = [_column_key(f, line_no) for f in fields]
@@ -459,27 +334,7 @@ def _by_unit_only(fields: list[str], keys: list[str | None]) -> None:
 
 
 def _parse_number(text: str, line_no: int, column: str, decimal_comma: bool = False) -> float:
-    s = text.strip()
-    if decimal_comma and "," in s and _DECIMAL_COMMA.fullmatch(s) is not None:
-        s = s.replace(",", ".")
-    if _NUMBER.fullmatch(s) is None:
-        try:
-            value = float(s)
-        except ValueError:
-            value = 0.0  # not a number at all; reported below
-        else:
-            if not math.isfinite(value):
-                raise FlowMapError(f"non-finite number {s!r}", line=line_no, column=column)
-        hint = ""
-        if "," in s and not decimal_comma:
-            hint = " (a decimal comma is read only in ';'-separated files)"
-        elif "," in s and "." in s:
-            hint = " (thousands separators are not supported)"
-        raise FlowMapError(f"not a number: {s!r}{hint}", line=line_no, column=column)
-    value = float(s)
-    if not math.isfinite(value):
-        raise FlowMapError(f"non-finite number {s!r}", line=line_no, column=column)
-    return value + 0.0
+    return dialect.parse_number(text, line_no, column, decimal_comma, FlowMapError)
 
 
 def _parse_row(
