@@ -1,0 +1,703 @@
+"""Measured logs from a real rig: read, validate and convert to SI; write a run as one.
+
+A measured log is a CSV with one row per sample and units in the header names
+(docs/calibration.md, §Measured logs): time ``t_s``/``t_ms``; the boom angle ``q_rad``/``q_deg``
+or the cylinder's pin-to-pin length ``x_m``/``x_mm``; chamber pressures ``p1_*``, ``p2_*`` and
+optionally supply and tank pressure ``ps_*``, ``pr_*`` in ``_pa``, ``_bar``, ``_psi`` or
+``_mpa``; the five valve commands ``u1_pct … u5_pct`` or ``u1_ma … u5_ma``; optionally the
+working ``mode``. It is read in every dialect of :mod:`progvalve.csv_dialect`.
+
+:func:`read_measured_log` returns a :class:`MeasuredLog` whose series carry the SI names of a
+run's logged series (``t_s``, ``q_rad``, ``p1_pa``, ..., ``u1_pct``); a bad file raises
+:class:`~progvalve.errors.MeasuredLogError` naming the line, the column and the problem.
+:func:`write_measured_log` writes the *measured* series of a simulated run
+(``q_meas_rad``, ``p1_meas_pa``, ...) as such a file, in chosen units and rate.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import math
+import os
+import re
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import IO, Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from progvalve import csv_dialect as dialect
+from progvalve.boom import BoomParams
+from progvalve.config import RIG_PLANT
+from progvalve.errors import ConfigError, MeasuredLogError
+from progvalve.modes import Mode
+from progvalve.units import PA_PER_BAR, PA_PER_MPA, PA_PER_PSI
+from progvalve.valves import N_VALVES
+
+__all__ = [
+    "ANGLE_MARGIN_RAD",
+    "LOG_SERIES",
+    "MAX_LOG_BYTES",
+    "MIN_ROWS",
+    "P_MAX_PA",
+    "P_MIN_PA",
+    "UNIFORM_TOLERANCE",
+    "MeasuredLog",
+    "read_measured_log",
+    "resolution",
+    "write_measured_log",
+]
+
+FloatArray = NDArray[np.float64]
+
+MAX_LOG_BYTES = 50 * 1024 * 1024
+"""Largest log file read by default (50 MiB)."""
+MIN_ROWS = 10
+"""Fewest samples of a log: fewer give neither a sample rate nor a derivative worth the name."""
+P_MIN_PA = -101_325.0
+"""Lowest gauge pressure a sensor can read: absolute vacuum (−1 standard atmosphere)."""
+P_MAX_PA = 1.2 * RIG_PLANT["line_relief_pa"]
+"""Highest pressure accepted: the machine's line relief setting (docs/model/rig.md) plus 20 %
+for the override of a relief valve at full flow; above it the unit is wrong or the sensor
+broken."""
+ANGLE_MARGIN_RAD = 0.05
+"""Angles (and the equivalent cylinder lengths) may lie this far outside the joint range
+(end-stop compliance, an encoder's zero offset)."""
+X_MARGIN_M = 0.005
+"""Pin-to-pin lengths may lie this far outside ``x_min … x_min + stroke``."""
+UNIFORM_TOLERANCE = 0.01
+"""Sampling is uniform when every interval is within this fraction of the median interval."""
+
+LOG_SERIES: tuple[str, ...] = (
+    "t_s",
+    "q_rad",
+    "p1_pa",
+    "p2_pa",
+    "ps_pa",
+    "pr_pa",
+    *(f"u{i}_pct" for i in range(1, N_VALVES + 1)),
+)
+"""SI series of every log, in this order; ``mode`` follows when the file has the column."""
+
+_PRESSURE_UNITS = {"pa": 1.0, "bar": PA_PER_BAR, "psi": PA_PER_PSI, "mpa": PA_PER_MPA}
+_QUANTITIES: dict[str, tuple[str, Mapping[str, float | None]]] = {
+    # header name: (SI series, {unit: factor to SI}); None: mA, scaled by the max current
+    "t": ("t_s", {"s": 1.0, "ms": 1.0e-3}),
+    "q": ("q_rad", {"rad": 1.0, "deg": math.pi / 180.0}),
+    "x": ("x_m", {"m": 1.0, "mm": 1.0e-3}),
+    "p1": ("p1_pa", _PRESSURE_UNITS),
+    "p2": ("p2_pa", _PRESSURE_UNITS),
+    "ps": ("ps_pa", _PRESSURE_UNITS),
+    "pr": ("pr_pa", _PRESSURE_UNITS),
+    **{f"u{i}": (f"u{i}_pct", {"pct": 1.0, "ma": None}) for i in range(1, N_VALVES + 1)},
+}
+_UNIT_ALIASES = {"%": "pct", "percent": "pct", "°": "deg", "degree": "deg", "degrees": "deg"}
+"""Units in brackets (``u1 [%]``, ``q [°]``) and their names in ``name_unit`` headers."""
+_GROUPS = {"q": "angle", "x": "angle"}
+"""Header names that give the same quantity: only one may be present."""
+_REQUIRED = ("t", "angle", "p1", "p2", *(f"u{i}" for i in range(1, N_VALVES + 1)))
+_NUMERIC_CHARS = re.compile(r"[^0-9eE+\-.\s]")
+"""A cell with any other character is checked by the strict number parser."""
+
+TimeUnit = Literal["s", "ms"]
+AngleUnit = Literal["rad", "deg", "m", "mm"]
+PressureUnit = Literal["pa", "bar", "psi", "mpa"]
+CommandUnit = Literal["pct", "ma"]
+_DECIMALS: dict[str, int] = {
+    "s": 6,
+    "ms": 3,
+    "rad": 6,
+    "deg": 4,
+    "m": 6,
+    "mm": 3,
+    "pa": 0,
+    "bar": 4,
+    "psi": 2,
+    "mpa": 6,
+    "pct": 3,
+    "ma": 4,
+}
+"""Decimals written by :func:`write_measured_log` per unit (see :func:`resolution`)."""
+
+
+def resolution(unit: str, max_current_ma: float | None = None) -> float:
+    """The step, in SI units (s, rad, m, Pa, %), of a value written in ``unit`` by
+    :func:`write_measured_log`: reading it back is within half of it."""
+    if unit not in _DECIMALS:
+        raise ConfigError("units", f"unknown unit {unit!r}; known: {', '.join(_DECIMALS)}")
+    step = 10.0 ** -_DECIMALS[unit]
+    if unit == "ma":
+        if max_current_ma is None:
+            raise ConfigError("max_current_ma", "commands in mA need max_current_ma")
+        return step / max_current_ma * 100.0
+    factors: dict[str, float] = {
+        **_PRESSURE_UNITS,
+        "s": 1.0,
+        "ms": 1.0e-3,
+        "rad": 1.0,
+        "deg": math.pi / 180.0,
+        "m": 1.0,
+        "mm": 1.0e-3,
+        "pct": 1.0,
+    }
+    return step * factors[unit]
+
+
+@dataclass(frozen=True)
+class MeasuredLog:
+    """A parsed, validated measured log in SI units (docs/calibration.md, §Measured logs)."""
+
+    series: dict[str, FloatArray]
+    """:data:`LOG_SERIES` (and ``mode``, the :class:`~progvalve.modes.Mode` value, when the
+    file gives it), each ``n_rows`` float64 values."""
+    duration_s: float
+    """Time from the first to the last sample."""
+    sample_rate_hz: float
+    """1 / the median sampling interval."""
+    uniform: bool
+    """Every interval within :data:`UNIFORM_TOLERANCE` of the median."""
+    dt_min_s: float
+    dt_max_s: float
+    columns: tuple[str, ...]
+    """The file's header fields that were read, as written."""
+    sources: dict[str, str]
+    """Per SI series, the file column it came from, or ``"default"``."""
+    warnings: tuple[str, ...] = ()
+    comments: tuple[str, ...] = ()
+    ignored_columns: tuple[str, ...] = ()
+    max_current_ma: float | None = None
+
+    @property
+    def n_rows(self) -> int:
+        return int(self.series["t_s"].size)
+
+    @property
+    def mode(self) -> NDArray[np.int64] | None:
+        """The logged working mode per sample, or None when the file has no ``mode`` column
+        (then it is to be inferred from the commands)."""
+        m = self.series.get("mode")
+        return None if m is None else m.astype(np.int64)
+
+    @property
+    def ranges(self) -> dict[str, tuple[float, float]]:
+        """Smallest and largest value of each series."""
+        return {k: (float(v.min()), float(v.max())) for k, v in self.series.items()}
+
+    def metadata(self) -> dict[str, Any]:
+        """Everything but the series, as JSON-ready values."""
+        return {
+            "n_rows": self.n_rows,
+            "duration_s": self.duration_s,
+            "sample_rate_hz": self.sample_rate_hz,
+            "uniform": self.uniform,
+            "dt_min_s": self.dt_min_s,
+            "dt_max_s": self.dt_max_s,
+            "columns": list(self.columns),
+            "sources": dict(self.sources),
+            "ranges": {k: list(v) for k, v in self.ranges.items()},
+            "fields": list(self.series),
+            "has_mode": "mode" in self.series,
+            "warnings": list(self.warnings),
+            "comments": list(self.comments),
+            "ignored_columns": list(self.ignored_columns),
+            "max_current_ma": self.max_current_ma,
+        }
+
+
+@dataclass(frozen=True)
+class _Column:
+    index: int
+    name: str  # as written
+    quantity: str  # header quantity: t, q, x, p1, ..., mode
+    unit: str | None
+    factor: float | None  # to SI; None for mA
+
+
+@dataclass
+class _Header:
+    fields: list[str]
+    delimiter: str
+    columns: dict[str, _Column] = field(default_factory=dict)  # by quantity group
+    ignored: list[str] = field(default_factory=list)
+
+    @property
+    def decimal_comma(self) -> bool:
+        return self.delimiter == ";"
+
+
+def _split_name(text: str) -> tuple[str, str | None]:
+    """(quantity name, unit) of a header field: ``p1_bar``, ``P1 [bar]``, ``u1 [%]``."""
+    s = text.strip()
+    m = dialect.UNIT_HEADER.fullmatch(s)
+    if m is not None:
+        name = re.sub(r"[\s_\-.]+", "", m.group("name")).lower()
+        unit = re.sub(r"\s+", "", m.group("unit")).lower()
+        return name, _UNIT_ALIASES.get(unit, unit)
+    name, sep, unit = s.lower().partition("_")
+    return name.strip(), (_UNIT_ALIASES.get(unit, unit) if sep else None)
+
+
+def _column(text: str, index: int, line_no: int) -> _Column | None:
+    """The column a header field reads, None for an extra column; an unknown unit raises."""
+    name, unit = _split_name(text)
+    if name == "mode" and unit is None:
+        return _Column(index, text.strip(), "mode", None, 1.0)
+    if name not in _QUANTITIES:
+        return None
+    units = _QUANTITIES[name][1]
+    if unit is None or unit not in units:
+        got = "no unit" if unit is None else f"unknown unit {unit!r}"
+        known = ", ".join(f"{name}_{u}" for u in units)
+        raise MeasuredLogError(f"{got} for {name}; use one of {known}", line=line_no, column=text)
+    return _Column(index, text.strip(), name, unit, units[unit])
+
+
+def _parse_header(
+    line: str, line_no: int, delimiter: str | None, max_current_ma: float | None
+) -> _Header:
+    def known(f: str) -> bool:
+        return _column(f, 0, line_no) is not None
+
+    fields, sep = dialect.choose_delimiter(line, line_no, delimiter, known, MeasuredLogError)
+    while len(fields) > 1 and not fields[-1].strip():  # trailing separators of a spreadsheet
+        fields.pop()
+    header = _Header(fields, sep)
+    for i, text in enumerate(fields):
+        col = _column(text, i, line_no)
+        if col is None:
+            header.ignored.append(text.strip())
+            continue
+        group = _GROUPS.get(col.quantity, col.quantity)
+        first = header.columns.get(group)
+        if first is not None:
+            same = first.quantity == col.quantity and first.unit == col.unit
+            problem = "duplicate column" if same else "conflicting columns"
+            raise MeasuredLogError(
+                f"{problem}: {first.name!r} and {col.name!r} both give the "
+                f"{'angle' if group == 'angle' else col.quantity}; give it once",
+                line=line_no,
+                column=col.name,
+            )
+        header.columns[group] = col
+    missing = [q for q in _REQUIRED if q not in header.columns]
+    if missing:
+        alternatives = {
+            "t": "t_s or t_ms",
+            "angle": "q_rad, q_deg, x_m or x_mm",
+            "p1": "p1_pa, p1_bar, p1_psi or p1_mpa",
+            "p2": "p2_pa, p2_bar, p2_psi or p2_mpa",
+            **{f"u{i}": f"u{i}_pct or u{i}_ma" for i in range(1, N_VALVES + 1)},
+        }
+        listed = "; ".join(alternatives[q] for q in missing)
+        raise MeasuredLogError(
+            f"missing required column(s): {listed}; the header has "
+            f"{', '.join(repr(f.strip()) for f in fields)}",
+            line=line_no,
+            column=alternatives[missing[0]].split(" ")[0].rstrip(","),
+        )
+    for col in header.columns.values():
+        if col.unit == "ma" and not (
+            max_current_ma is not None and math.isfinite(max_current_ma) and max_current_ma > 0.0
+        ):
+            raise MeasuredLogError(
+                "commands given as current need the coil's maximum current "
+                f"(max_current_ma > 0), got {max_current_ma!r}",
+                line=line_no,
+                column=col.name,
+            )
+    return header
+
+
+def _columns(body: list[tuple[int, str]], header: _Header) -> list[list[str]]:
+    """The cells of the data lines, column by column, each line as many as the header.
+
+    Plain lines are split all at once; a line with quotes or another number of separators
+    goes through :func:`progvalve.csv_dialect.split_fields` alone (which names its line).
+    """
+    n, sep = len(header.fields), header.delimiter
+    texts = [line for _, line in body]
+    for k, (line_no, line) in enumerate(body):
+        if line.count(sep) == n - 1 and '"' not in line:
+            continue
+        cells = dialect.split_fields(line, line_no, sep, MeasuredLogError)
+        if len(cells) > n and not any(c.strip() for c in cells[n:]):
+            cells = cells[:n]  # trailing empty fields of a spreadsheet export
+        if len(cells) != n:
+            hint = ""
+            if len(cells) > n and sep == ",":
+                hint = " (decimal commas need ';' as the separator)"
+            raise MeasuredLogError(
+                f"expected {n} fields as in the header, got {len(cells)}{hint}", line=line_no
+            )
+        for j, cell in enumerate(cells):
+            if sep in cell:
+                raise MeasuredLogError(
+                    f"the quoted cell {cell!r} holds the separator {sep!r}",
+                    line=line_no,
+                    column=header.fields[j].strip(),
+                )
+        texts[k] = sep.join(cells)
+    flat = sep.join(texts).split(sep)
+    return [flat[j::n] for j in range(n)]
+
+
+def _numbers(
+    cells: Sequence[str], lines: NDArray[np.int64], header: _Header, col: _Column
+) -> FloatArray:
+    """A column's cells as float64: vectorised for plain numbers, each cell through the strict
+    parser of :mod:`progvalve.csv_dialect` where anything else appears (to name the line)."""
+    comma = header.decimal_comma
+    values: Sequence[str] = [c.replace(",", ".") for c in cells] if comma else cells
+    if _NUMERIC_CHARS.search("".join(values)) is None and all(values):
+        try:
+            return np.array(values, dtype=np.float64)
+        except ValueError:
+            pass  # a malformed number: the strict parser below names it
+    return np.array(
+        [
+            dialect.parse_number(c, n, col.name, comma, MeasuredLogError)
+            for c, n in zip(cells, lines.tolist(), strict=True)
+        ],
+        dtype=np.float64,
+    )
+
+
+def _first(mask: NDArray[np.bool_]) -> int | None:
+    idx = np.flatnonzero(mask)
+    return int(idx[0]) if idx.size else None
+
+
+def _fmt_range(lo: float, hi: float, col: _Column) -> str:
+    factor = col.factor
+    if factor is None or col.unit is None:  # already in the file's unit
+        return f"[{lo:g}, {hi:g}] {col.unit or ''}".rstrip()
+    return f"[{lo / factor:.6g}, {hi / factor:.6g}] {col.unit}"
+
+
+def read_measured_log(
+    data: bytes | str,
+    boom: BoomParams | None = None,
+    max_current_ma: float | None = None,
+    *,
+    max_bytes: int = MAX_LOG_BYTES,
+) -> MeasuredLog:
+    """Parse and validate a measured log into SI units (docs/calibration.md, §Measured logs).
+
+    Parameters
+    ----------
+    data:
+        File contents (bytes, or already decoded text), in any dialect of
+        :mod:`progvalve.csv_dialect`.
+    boom:
+        The machine: its kinematics turn a cylinder length into the angle, its joint range
+        bounds the angle, its P_s and P_r stand in for missing ``ps_*``/``pr_*`` columns.
+        Default: the reference boom.
+    max_current_ma:
+        Full-scale coil current, mA, needed when the commands are ``u*_ma``.
+    max_bytes:
+        Size limit of the file.
+
+    Raises
+    ------
+    MeasuredLogError
+        With ``line`` (1-based physical line) and ``column`` (as written in the header) where
+        they apply.
+    """
+    boom = boom or BoomParams()
+    decoded = dialect.decode(data, max_bytes, MeasuredLogError)
+    try:
+        log = _parse_text(decoded.text, boom, max_current_ma)
+    except MeasuredLogError as exc:
+        if not decoded.latin1:
+            raise
+        raise dialect.encoding_error(decoded, exc) from None
+    if decoded.latin1:
+        log = _with_warning(log, dialect.latin1_note(decoded))
+    return log
+
+
+def _with_warning(log: MeasuredLog, note: str) -> MeasuredLog:
+    return dataclasses.replace(log, warnings=(note, *log.warnings))
+
+
+def _parse_text(text: str, boom: BoomParams, max_current_ma: float | None) -> MeasuredLog:
+    lines = dialect.split_lines(text, MeasuredLogError)
+    if lines.header is None:
+        what = "the file is empty" if not text.strip() else "only comments and blank lines"
+        raise MeasuredLogError(f"empty log: no header row ({what})")
+    header = _parse_header(lines.header, lines.header_line, lines.delimiter, max_current_ma)
+    if len(lines.body) < MIN_ROWS:
+        raise MeasuredLogError(
+            f"only {len(lines.body)} data rows; a log needs at least {MIN_ROWS}",
+            line=lines.body[-1][0] if lines.body else lines.header_line,
+        )
+    cells_by_index = _columns(lines.body, header)
+    line_nos = np.fromiter((n for n, _ in lines.body), dtype=np.int64, count=len(lines.body))
+    series: dict[str, FloatArray] = {}
+    sources: dict[str, str] = {}
+    warnings: list[str] = []
+
+    def numbers(col: _Column) -> FloatArray:
+        return _numbers(cells_by_index[col.index], line_nos, header, col)
+
+    # time
+    tcol = header.columns["t"]
+    t_raw = numbers(tcol)
+    t_s = t_raw * float(tcol.factor or 1.0)
+    dt = np.diff(t_s)
+    i = _first(~(dt > 0.0))
+    if i is not None:
+        raise MeasuredLogError(
+            f"time does not increase: {t_raw[i + 1]:g} {tcol.unit} after {t_raw[i]:g} on "
+            f"line {int(line_nos[i])}; samples must be in strictly increasing time",
+            line=int(line_nos[i + 1]),
+            column=tcol.name,
+        )
+    series["t_s"], sources["t_s"] = t_s, tcol.name
+
+    # angle, from the angle itself or the cylinder's length (docs/model/boom.md, §Kinematics)
+    acol = header.columns["angle"]
+    a_raw = numbers(acol)
+    a_si = a_raw * float(acol.factor or 1.0)
+    if acol.quantity == "x":
+        x_lo, x_hi = boom.x_min_m - X_MARGIN_M, boom.x_min_m + boom.stroke_m + X_MARGIN_M
+        i = _first((a_si < x_lo) | (a_si > x_hi))
+        if i is not None:
+            raise MeasuredLogError(
+                f"cylinder length {a_raw[i]:g} {acol.unit} is outside the machine's range "
+                f"{_fmt_range(x_lo, x_hi, acol)} (retracted length {boom.x_min_m:g} m, stroke "
+                f"{boom.stroke_m:g} m, ± {X_MARGIN_M * 1e3:g} mm)",
+                line=int(line_nos[i]),
+                column=acol.name,
+            )
+        q_rad = np.fromiter(
+            (boom.q_from_piston_m(x - boom.x_min_m) for x in a_si.tolist()),
+            dtype=np.float64,
+            count=a_si.size,
+        )
+    else:
+        q_lo, q_hi = boom.q_min_rad - ANGLE_MARGIN_RAD, boom.q_max_rad + ANGLE_MARGIN_RAD
+        i = _first((a_si < q_lo) | (a_si > q_hi))
+        if i is not None:
+            raise MeasuredLogError(
+                f"angle {a_raw[i]:g} {acol.unit} is outside the machine's range "
+                f"{_fmt_range(q_lo, q_hi, acol)} (the joint range ± {ANGLE_MARGIN_RAD:g} rad)",
+                line=int(line_nos[i]),
+                column=acol.name,
+            )
+        q_rad = a_si
+    series["q_rad"], sources["q_rad"] = q_rad, acol.name
+
+    # pressures
+    for name, default in (
+        ("p1", None),
+        ("p2", None),
+        ("ps", boom.p_supply_pa),
+        ("pr", boom.p_tank_pa),
+    ):
+        key = f"{name}_pa"
+        pcol = header.columns.get(name)
+        if pcol is None:
+            assert default is not None
+            series[key], sources[key] = np.full(t_s.size, default), "default"
+            warnings.append(
+                f"no {name}_* column: {'supply' if name == 'ps' else 'tank'} pressure taken as "
+                f"the boom's {default / PA_PER_BAR:g} bar"
+            )
+            continue
+        raw = numbers(pcol)
+        p_pa = raw * float(pcol.factor or 1.0)
+        i = _first((p_pa < P_MIN_PA) | (p_pa > P_MAX_PA))
+        if i is not None:
+            raise MeasuredLogError(
+                f"pressure {raw[i]:g} {pcol.unit} is outside the machine's range "
+                f"{_fmt_range(P_MIN_PA, P_MAX_PA, pcol)} (vacuum to the line relief + 20 %)",
+                line=int(line_nos[i]),
+                column=pcol.name,
+            )
+        series[key], sources[key] = p_pa, pcol.name
+
+    # commands
+    for v in range(1, N_VALVES + 1):
+        ucol = header.columns[f"u{v}"]
+        raw = numbers(ucol)
+        top = 100.0 if ucol.unit == "pct" else float(max_current_ma or 0.0)
+        i = _first((raw < 0.0) | (raw > top))
+        if i is not None:
+            raise MeasuredLogError(
+                f"command {raw[i]:g} {'%' if ucol.unit == 'pct' else 'mA'} is outside [0, {top:g}]",
+                line=int(line_nos[i]),
+                column=ucol.name,
+            )
+        u_pct = raw if ucol.unit == "pct" else raw / top * 100.0
+        series[f"u{v}_pct"], sources[f"u{v}_pct"] = u_pct + 0.0, ucol.name
+
+    # working mode
+    mcol = header.columns.get("mode")
+    if mcol is not None:
+        codes = np.empty(t_s.size, dtype=np.float64)
+        for k, (cell, line_no) in enumerate(zip(cells_by_index[mcol.index], line_nos.tolist())):
+            label = cell.strip().strip('"').upper()
+            try:
+                codes[k] = Mode[label].value
+            except KeyError:
+                known = ", ".join(m.name for m in Mode)
+                what = "empty cell" if not label else f"unknown mode {cell.strip()!r}"
+                raise MeasuredLogError(
+                    f"{what}; a mode is one of {known}", line=line_no, column=mcol.name
+                ) from None
+        series["mode"], sources["mode"] = codes, mcol.name
+    else:
+        warnings.append("no mode column: the working mode is to be inferred from the commands")
+
+    dt_med = float(np.median(dt))
+    uniform = bool(np.all(np.abs(dt - dt_med) <= UNIFORM_TOLERANCE * dt_med))
+    if not uniform:
+        warnings.append(
+            f"non-uniform sampling: intervals from {dt.min() * 1e3:.6g} to "
+            f"{dt.max() * 1e3:.6g} ms (median {dt_med * 1e3:.6g} ms)"
+        )
+    if header.ignored:
+        warnings.append(f"ignored column(s): {', '.join(repr(c) for c in header.ignored)}")
+    used = sorted(header.columns.values(), key=lambda c: c.index)
+    return MeasuredLog(
+        series=series,
+        duration_s=float(t_s[-1] - t_s[0]),
+        sample_rate_hz=1.0 / dt_med,
+        uniform=uniform,
+        dt_min_s=float(dt.min()),
+        dt_max_s=float(dt.max()),
+        columns=tuple(c.name for c in used),
+        sources=sources,
+        warnings=tuple(warnings),
+        comments=tuple(lines.comments),
+        ignored_columns=tuple(header.ignored),
+        max_current_ma=max_current_ma
+        if any(c.unit == "ma" for c in header.columns.values())
+        else None,
+    )
+
+
+# ------------------------------------------------------------------------------- writing
+
+_MEASURED = {"q": "q_meas_rad", "p1": "p1_meas_pa", "p2": "p2_meas_pa", "ps": "ps_pa"}
+"""The series of a run that a rig's sensors would have recorded."""
+_UNIT_CHOICES: dict[str, tuple[str, ...]] = {
+    "time": ("s", "ms"),
+    "angle": ("rad", "deg", "m", "mm"),
+    "pressure": ("pa", "bar", "psi", "mpa"),
+    "command": ("pct", "ma"),
+}
+_DEFAULT_UNITS = {"time": "s", "angle": "rad", "pressure": "bar", "command": "pct"}
+
+
+def write_measured_log(
+    result: Any,
+    path_or_buffer: str | os.PathLike[str] | IO[str],
+    *,
+    units: Mapping[str, str] | None = None,
+    every: int = 1,
+    rate_hz: float | None = None,
+    mode: bool = False,
+    supply: bool = True,
+    max_current_ma: float | None = None,
+    delimiter: str = ",",
+    boom: BoomParams | None = None,
+    comments: Sequence[str] = (),
+) -> None:
+    """Write the measured series of a run (a :class:`progvalve.sim.SimResult`) as a log CSV.
+
+    The columns are what a rig records: the angle sensor's ``q_meas_rad`` (as an angle or,
+    for ``angle`` ``m``/``mm``, as the cylinder length of the boom's kinematics), the pressure
+    sensors' ``p1_meas_pa``, ``p2_meas_pa``, the supply pressure ``ps_pa`` (``supply``), the
+    five commands and optionally the ``mode``. Each value is written with the decimals of its
+    unit (:func:`resolution` gives the step).
+
+    Parameters
+    ----------
+    units:
+        ``{"time": "s"|"ms", "angle": "rad"|"deg"|"m"|"mm", "pressure": "pa"|"bar"|"psi"|"mpa",
+        "command": "pct"|"ma"}``; missing keys: s, rad, bar, pct.
+    every, rate_hz:
+        Keep every ``every``-th sample, or thin to ``rate_hz`` (the run's rate divided by a
+        whole number).
+    max_current_ma:
+        The coil's full-scale current, for commands in mA.
+    delimiter:
+        ``,``, ``;`` (then with decimal commas) or a tab.
+    """
+    chosen = {**_DEFAULT_UNITS, **dict(units or {})}
+    for key, unit in chosen.items():
+        if key not in _UNIT_CHOICES:
+            raise ConfigError(
+                f"units.{key}", f"unknown quantity; known: {', '.join(_UNIT_CHOICES)}"
+            )
+        if unit not in _UNIT_CHOICES[key]:
+            raise ConfigError(
+                f"units.{key}", f"unknown unit {unit!r}; known: {', '.join(_UNIT_CHOICES[key])}"
+            )
+    if delimiter not in dialect.DELIMITERS:
+        raise ConfigError("delimiter", f"must be ',', ';' or a tab, got {delimiter!r}")
+    if chosen["command"] == "ma" and not (
+        max_current_ma is not None and math.isfinite(max_current_ma) and max_current_ma > 0.0
+    ):
+        raise ConfigError("max_current_ma", f"commands in mA need it > 0, got {max_current_ma!r}")
+    s = result.series
+    for name in ("t_s", *_MEASURED.values(), *(f"u{i}_pct" for i in range(1, N_VALVES + 1))):
+        if name not in s and not (name == "ps_pa" and not supply):
+            raise ConfigError("result", f"the run has no {name!r} series (a rig-profile run has)")
+    t = np.asarray(s["t_s"], dtype=np.float64)
+    if rate_hz is not None:
+        dt = float(np.median(np.diff(t)))
+        ratio = 1.0 / (dt * rate_hz) if math.isfinite(rate_hz) and rate_hz > 0 else math.nan
+        if not (math.isfinite(ratio) and ratio >= 1.0 - 1e-9 and abs(ratio - round(ratio)) < 1e-6):
+            raise ConfigError(
+                "rate_hz",
+                f"must divide the run's {1.0 / dt:g} Hz by a whole number, got {rate_hz!r}",
+            )
+        every = round(ratio)
+    if every < 1:
+        raise ConfigError("every", f"must be >= 1, got {every!r}")
+    boom = boom or BoomParams()
+    keep = slice(None, None, every)
+
+    columns: list[tuple[str, FloatArray, int]] = []  # header, values in the unit, decimals
+    tu, au, pu, cu = chosen["time"], chosen["angle"], chosen["pressure"], chosen["command"]
+    columns.append((f"t_{tu}", t[keep] / (1.0e-3 if tu == "ms" else 1.0), _DECIMALS[tu]))
+    q = np.asarray(s[_MEASURED["q"]], dtype=np.float64)[keep]
+    if au in ("m", "mm"):
+        x = np.fromiter((boom.pin_length_m(v) for v in q.tolist()), np.float64, q.size)
+        columns.append((f"x_{au}", x / (1.0e-3 if au == "mm" else 1.0), _DECIMALS[au]))
+    else:
+        columns.append((f"q_{au}", np.degrees(q) if au == "deg" else q, _DECIMALS[au]))
+    names = ("p1", "p2", "ps") if supply else ("p1", "p2")
+    for name in names:
+        p = np.asarray(s[_MEASURED[name]], dtype=np.float64)[keep]
+        columns.append((f"{name}_{pu}", p / _PRESSURE_UNITS[pu], _DECIMALS[pu]))
+    for i in range(1, N_VALVES + 1):
+        u = np.asarray(s[f"u{i}_pct"], dtype=np.float64)[keep]
+        if cu == "ma":
+            assert max_current_ma is not None
+            u = u / 100.0 * max_current_ma
+        columns.append((f"u{i}_{cu}", u, _DECIMALS[cu]))
+    text_columns = [np.char.mod(f"%.{d}f", v) for _, v, d in columns]
+    if delimiter == ";":
+        text_columns = [np.char.replace(c, ".", ",") for c in text_columns]
+    header = [c[0] for c in columns]
+    if mode:
+        codes = np.asarray(s["mode"], dtype=np.float64)[keep]
+        text_columns.append(np.array([Mode(int(c)).name for c in codes.tolist()]))
+        header.append("mode")
+    out = io.StringIO()
+    for line in comments:
+        out.write(f"# {line}\n")
+    out.write(delimiter.join(header) + "\n")
+    for row in zip(*(c.tolist() for c in text_columns), strict=True):
+        out.write(delimiter.join(row) + "\n")
+    if isinstance(path_or_buffer, str | os.PathLike):
+        with open(path_or_buffer, "w", encoding="utf-8", newline="") as f:
+            f.write(out.getvalue())
+    else:
+        path_or_buffer.write(out.getvalue())
