@@ -352,9 +352,12 @@ def _numbers(
     values: Sequence[str] = [c.replace(",", ".") for c in cells] if comma else cells
     if _NUMERIC_CHARS.search("".join(values)) is None and all(values):
         try:
-            return np.array(values, dtype=np.float64)
+            out = np.array(values, dtype=np.float64)
         except ValueError:
             pass  # a malformed number: the strict parser below names it
+        else:
+            if np.isfinite(out).all():
+                return out  # else an overflow such as 1e999, named below
     return np.array(
         [
             dialect.parse_number(c, n, col.name, comma, MeasuredLogError)
