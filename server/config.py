@@ -7,6 +7,7 @@ variable                       meaning
 ``PROGVALVE_DATABASE_URL``     ``sqlite:///PATH``; default ``sqlite:///<data_dir>/progvalve.sqlite3``
 ``PROGVALVE_WORKERS``          size of the simulation process pool (default 2)
 ``PROGVALVE_MAX_UPLOAD_BYTES`` largest accepted flow-map CSV (default 2 MiB)
+``PROGVALVE_MAX_LOG_BYTES``    largest accepted measured log (default 50 MiB)
 ``PROGVALVE_HOST``/``_PORT``   where ``progvalve serve`` listens (127.0.0.1:8000)
 ``PROGVALVE_API_TOKEN``        bearer token required by mutating ``/api`` requests (unset: none)
 ``PROGVALVE_CORS_ORIGINS``     comma-separated origins allowed by CORS (unset: CORS closed)
@@ -54,6 +55,9 @@ class Settings(BaseSettings):
     workers: int = Field(default=2, ge=1, le=64, description="Simulation processes.")
     max_upload_bytes: int = Field(
         default=2 * 1024 * 1024, ge=1, description="Flow-map CSV size limit."
+    )
+    max_log_bytes: int = Field(
+        default=50 * 1024 * 1024, ge=1, description="Measured-log CSV size limit."
     )
     host: str = Field(default="127.0.0.1", description="Interface that `progvalve serve` binds.")
     port: int = Field(

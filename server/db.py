@@ -117,6 +117,29 @@ MIGRATIONS: tuple[str, ...] = (
     ALTER TABLE runs ADD COLUMN note TEXT;
     ALTER TABLE runs ADD COLUMN final_json TEXT  -- {fraction, row}: the last live values
     """,
+    # 6: measured logs from a rig: metadata, and apart from it the uploaded file and the
+    # parsed series (so that listing reads no blob)
+    """
+    CREATE TABLE measurements (
+        id TEXT PRIMARY KEY,
+        name TEXT NOT NULL,
+        sha256 TEXT NOT NULL,            -- of the uploaded bytes
+        size_bytes INTEGER NOT NULL,
+        created_at TEXT NOT NULL,
+        flowmap_id TEXT,                 -- the rig's catalogue map, not a foreign key
+        max_current_ma REAL,
+        meta_json TEXT NOT NULL          -- duration, sample rate, columns, ranges, warnings
+    );
+    CREATE TABLE measurement_data (
+        measurement_id TEXT PRIMARY KEY REFERENCES measurements(id) ON DELETE CASCADE,
+        original BLOB NOT NULL,          -- the uploaded file, byte for byte
+        format TEXT NOT NULL,            -- 'npz': numpy savez_compressed of the SI series
+        n_rows INTEGER NOT NULL,
+        fields_json TEXT NOT NULL,       -- ["t_s", "q_rad", ...]
+        series BLOB NOT NULL
+    );
+    CREATE INDEX measurements_sha256 ON measurements(sha256)
+    """,
 )
 """Migration ``i`` (0-based) brings the schema from version ``i`` to ``i + 1``."""
 

@@ -6,6 +6,7 @@ error                           status  ``detail``
 ==============================  ======  ======================================================
 ``ConfigError`` (run config)    422     ``[{loc, msg, type: "config_error", field}]``
 ``FlowMapError`` (CSV)          422     ``[{loc, msg, type: "flowmap_error", line, column}]``
+``MeasuredLogError`` (CSV)      422     ``[{loc, msg, type: "measured_log_error", line, column}]``
 other ``ProgvalveError``        422     ``[{loc, msg, type: "value_error"}]``
 ``InvalidInputError``           422     ``[{loc, msg, type, field}]`` (type config_error for
                                         a run-config value, else value_error)
@@ -45,7 +46,13 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from progvalve.errors import ConfigError, FlowMapError, ProgvalveError
+from progvalve.errors import (
+    ConfigError,
+    CsvFileError,
+    FlowMapError,
+    MeasuredLogError,
+    ProgvalveError,
+)
 from server.exceptions import (
     ConflictError,
     InvalidInputError,
@@ -77,14 +84,16 @@ async def _config_error(request: Request, exc: Exception) -> JSONResponse:
     )
 
 
-async def _flowmap_error(request: Request, exc: Exception) -> JSONResponse:
-    assert isinstance(exc, FlowMapError)
+async def _csv_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, CsvFileError)
     return _unprocessable(
         [
             {
                 "loc": ["body", "file"],
                 "msg": str(exc),
-                "type": "flowmap_error",
+                "type": "measured_log_error"
+                if isinstance(exc, MeasuredLogError)
+                else "flowmap_error",
                 "line": exc.line,
                 "column": exc.column,
             }
@@ -247,7 +256,8 @@ def install_error_handlers(app: FastAPI) -> None:
     """
     app.add_middleware(InternalErrorGuard)
     app.add_exception_handler(ConfigError, _config_error)
-    app.add_exception_handler(FlowMapError, _flowmap_error)
+    app.add_exception_handler(FlowMapError, _csv_error)
+    app.add_exception_handler(MeasuredLogError, _csv_error)
     app.add_exception_handler(ProgvalveError, _progvalve_error)
     app.add_exception_handler(InvalidInputError, _invalid_input)
     app.add_exception_handler(RequestValidationError, _request_validation)

@@ -16,7 +16,8 @@ log = logging.getLogger("progvalve.server")
 
 
 class BodySizeLimit:
-    """Refuse request bodies over ``max_body_bytes`` with 413.
+    """Refuse request bodies over ``max_body_bytes`` (or, for a path under a prefix of
+    ``path_limits``, that prefix's limit) with 413.
 
     A declared ``Content-Length`` over the limit is refused before the body is read. A body
     without one (``Transfer-Encoding: chunked``) is counted as it arrives: past the limit,
@@ -25,20 +26,32 @@ class BodySizeLimit:
     size was the problem.
     """
 
-    def __init__(self, app: ASGIApp, max_body_bytes: int) -> None:
+    def __init__(
+        self, app: ASGIApp, max_body_bytes: int, path_limits: dict[str, int] | None = None
+    ) -> None:
         self.app = app
         self.max_body_bytes = max_body_bytes
+        self.path_limits = dict(path_limits or {})
 
-    def _detail(self, size: int | str) -> str:
-        return f"request body of {size} bytes is over the limit of {self.max_body_bytes} bytes"
+    def _limit(self, scope: Scope) -> int:
+        path = str(scope.get("path", ""))
+        for prefix, limit in self.path_limits.items():
+            if path == prefix or path.startswith(prefix.rstrip("/") + "/"):
+                return limit
+        return self.max_body_bytes
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        limit = self._limit(scope)
+
+        def detail(size: int | str) -> str:
+            return f"request body of {size} bytes is over the limit of {limit} bytes"
+
         declared = Headers(scope=scope).get("content-length")
-        if declared is not None and declared.isdigit() and int(declared) > self.max_body_bytes:
-            response = JSONResponse({"detail": self._detail(int(declared))}, status_code=413)
+        if declared is not None and declared.isdigit() and int(declared) > limit:
+            response = JSONResponse({"detail": detail(int(declared))}, status_code=413)
             await response(scope, receive, send)
             return
         total = 0
@@ -50,8 +63,8 @@ class BodySizeLimit:
             message = await receive()
             if message["type"] == "http.request":
                 total += len(message.get("body", b""))
-                if total > self.max_body_bytes:
-                    too_large = self._detail(f"more than {total}")
+                if total > limit:
+                    too_large = detail(f"more than {total}")
                     raise HTTPException(413, too_large)
             return message
 

@@ -20,7 +20,7 @@ from server.exceptions import StorageError
 from server.jobs import JobRunner, JobTarget
 from server.limits import BodySizeLimit, http_protocol
 from server.response_cache import ListCache
-from server.routers import batches, flowmaps, health, runs, ui, viser_proxy
+from server.routers import batches, flowmaps, health, measurements, runs, ui, viser_proxy
 from server.routers import calibrations as calibrations_router
 from server.routers import tunings as tunings_router
 from server.schemas import run_config_defs
@@ -101,11 +101,13 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
     )
     app.add_middleware(ListCache, ttl_s=settings.list_cache_s)  # innermost: sees every write
     app.add_middleware(
-        BodySizeLimit, max_body_bytes=settings.max_upload_bytes + MULTIPART_OVERHEAD_BYTES
+        BodySizeLimit,
+        max_body_bytes=settings.max_upload_bytes + MULTIPART_OVERHEAD_BYTES,
+        path_limits={"/api/measurements": settings.max_log_bytes + MULTIPART_OVERHEAD_BYTES},
     )
     install_security(app, settings)  # token on mutating /api requests; CORS only if set
     install_error_handlers(app)
-    for module in (health, flowmaps, runs, batches):
+    for module in (health, flowmaps, measurements, runs, batches):
         app.include_router(module.router, prefix="/api")
     app.include_router(calibrations_router.router, prefix="/api")
     app.include_router(tunings_router.router, prefix="/api")

@@ -19,6 +19,7 @@ from progvalve.units import M3_S_PER_LPM, PA_PER_BAR
 from progvalve.vocabulary import fig3_valve_errors, run_label
 from server.jobs import LiveProgress, progress_event
 from server.jsonsafe import finite
+from server.measurement_store import MeasurementRecord
 from server.storage import (
     RUN_STATUSES,
     BatchRecord,
@@ -248,6 +249,40 @@ class SeriesOut(BaseModel):
     columns: dict[str, list[float | None]]
 
 
+class MeasurementSummary(BaseModel):
+    """A stored measured log without its series (docs/calibration.md, §Measured logs)."""
+
+    id: str
+    name: str
+    sha256: str = Field(description="SHA-256 of the uploaded file's bytes.")
+    size_bytes: int
+    created_at: datetime
+    flowmap_id: str | None = Field(description="The catalogue map of the rig's valves.")
+    max_current_ma: float | None = None
+    n_rows: int
+    duration_s: float = Field(description="Time from the first to the last sample.")
+    sample_rate_hz: float = Field(description="1 / the median sampling interval.")
+    uniform: bool = Field(description="Every interval within 1 % of the median.")
+    has_mode: bool = Field(description="The log gives the working mode per sample.")
+    warnings: list[str]
+
+
+class MeasurementDetail(MeasurementSummary):
+    """A measured log's metadata: columns, where each series came from, ranges."""
+
+    dt_min_s: float
+    dt_max_s: float
+    columns: list[str] = Field(description="The file's columns that were read, as written.")
+    sources: dict[str, str] = Field(
+        description="Per SI series, the file column it came from, or `default` (the boom's "
+        "supply or tank pressure)."
+    )
+    ranges: dict[str, list[float]] = Field(description="[min, max] of each SI series.")
+    fields: list[str] = Field(description="The SI series served by `/series`.")
+    comments: list[str]
+    ignored_columns: list[str]
+
+
 class BatchCreate(BaseModel):
     """A sweep: every combination of the listed values applied to ``base``."""
 
@@ -282,6 +317,40 @@ class BatchOut(BatchSummary):
 
 
 # -------------------------------------------------------------------------- conversions
+
+
+def measurement_summary(rec: MeasurementRecord) -> MeasurementSummary:
+    m = rec.meta
+    return MeasurementSummary(
+        id=rec.id,
+        name=rec.name,
+        sha256=rec.sha256,
+        size_bytes=rec.size_bytes,
+        created_at=datetime.fromisoformat(rec.created_at),
+        flowmap_id=rec.flowmap_id,
+        max_current_ma=rec.max_current_ma,
+        n_rows=m["n_rows"],
+        duration_s=m["duration_s"],
+        sample_rate_hz=m["sample_rate_hz"],
+        uniform=m["uniform"],
+        has_mode=m["has_mode"],
+        warnings=m["warnings"],
+    )
+
+
+def measurement_detail(rec: MeasurementRecord) -> MeasurementDetail:
+    m = rec.meta
+    return MeasurementDetail(
+        **measurement_summary(rec).model_dump(),
+        dt_min_s=m["dt_min_s"],
+        dt_max_s=m["dt_max_s"],
+        columns=m["columns"],
+        sources=m["sources"],
+        ranges=m["ranges"],
+        fields=m["fields"],
+        comments=m["comments"],
+        ignored_columns=m["ignored_columns"],
+    )
 
 
 def flowmap_summary(rec: FlowMapRecord) -> FlowMapSummary:

@@ -26,11 +26,14 @@ import json
 import logging
 import threading
 from collections.abc import AsyncGenerator, Callable, Generator, Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
+from typing import Any, BinaryIO
 
 import numpy as np
 import pydantic_core
 from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import StreamingResponse
 
 from server.exceptions import ConflictError, InvalidInputError, NotFoundError, ServiceBusyError
 from server.security import safe_cell
@@ -52,7 +55,8 @@ BUSY_RETRY_AFTER_S = 2
 
 @dataclass(frozen=True)
 class SeriesRequest:
-    """A checked series request: which run, which series, every how many samples."""
+    """A checked series request: whose series (a run's or a measurement's id), which
+    series, every how many samples."""
 
     run_id: str
     names: tuple[str, ...]
@@ -79,7 +83,16 @@ def check_request(
     info = repo.series_info(run.id)
     if info is None:
         raise NotFoundError("series of run", run.id)
-    stored = list(info.fields)
+    return check_fields(run.id, info.fields, info.n_rows, fields, every)
+
+
+def check_fields(
+    ident: str, stored_fields: Sequence[str], n_rows: int, fields: str | None, every: int
+) -> SeriesRequest:
+    """The request for ``fields`` (comma-separated, None: all) of a stored series of
+    ``stored_fields`` × ``n_rows`` values: 422 for an unknown field or a response over the
+    size limit."""
+    stored = list(stored_fields)
     if fields is None or not fields.strip():
         names = stored
     else:
@@ -89,9 +102,9 @@ def check_request(
                 raise InvalidInputError(
                     ("query", "fields"), f"unknown series {name!r}; known: {', '.join(stored)}"
                 )
-    req = SeriesRequest(run.id, tuple(names), every, info.n_rows)
+    req = SeriesRequest(ident, tuple(names), every, n_rows)
     if req.n_values > MAX_SERIES_VALUES:
-        need = -(-info.n_rows * len(names) // MAX_SERIES_VALUES)
+        need = -(-n_rows * len(names) // MAX_SERIES_VALUES)
         raise InvalidInputError(
             ("query", "every"),
             f"{req.n_values} values requested, more than {MAX_SERIES_VALUES}; "
@@ -142,10 +155,20 @@ def _numbers(values: np.ndarray) -> bytes:
 
 
 def json_chunks(repo: Repository, req: SeriesRequest) -> Generator[bytes, None, None]:
-    """The response ``{id, every, length, fields, columns: {name: [...]}}``, piece by piece."""
+    """A run's series as :func:`json_columns`."""
+    yield from json_columns(req, lambda: repo.open_series(req.run_id))
+
+
+OpenBlob = Callable[[], AbstractContextManager[BinaryIO | None]]
+"""Opens a stored ``npz`` series archive in place (None once it is gone)."""
+
+
+def json_columns(req: SeriesRequest, open_blob: OpenBlob) -> Generator[bytes, None, None]:
+    """The response ``{id, every, length, fields, columns: {name: [...]}}``, piece by piece,
+    from the archive ``open_blob`` opens."""
     head = {"id": req.run_id, "every": req.every, "length": req.length, "fields": req.names}
     yield (json.dumps(head)[:-1] + ', "columns": {').encode()
-    with repo.open_series(req.run_id) as blob:
+    with open_blob() as blob:
         if blob is None:  # deleted in between: the columns end empty
             yield b"}}"
             return
@@ -175,6 +198,24 @@ def csv_chunks(repo: Repository, req: SeriesRequest) -> Generator[bytes, None, N
             block = np.column_stack([c[start : start + CHUNK_ROWS] for c in columns])
             np.savetxt(buf, block, delimiter=",", fmt="%.9g")
             yield buf.getvalue().encode()
+
+
+def response(
+    app_state: Any,
+    max_large_series: int,
+    req: SeriesRequest,
+    chunks: Generator[bytes, None, None],
+    media_type: str,
+    headers: dict[str, str] | None = None,
+) -> StreamingResponse:
+    """The streamed response of a checked request; a large one takes one of the app's
+    :class:`ResponseSlots` (``app_state.series_slots``, made on first use) or gets 503."""
+    on_end: list[Callable[[], None]] = []
+    if req.n_values > LARGE_SERIES_VALUES:
+        if getattr(app_state, "series_slots", None) is None:
+            app_state.series_slots = ResponseSlots(max_large_series)
+        on_end += [app_state.series_slots.take(), release_memory]
+    return StreamingResponse(stream(chunks, on_end), media_type=media_type, headers=headers)
 
 
 async def stream(

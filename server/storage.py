@@ -29,6 +29,7 @@ from typing import Any, BinaryIO, Literal, Protocol
 
 from server import db
 from server.exceptions import ConflictError, NotFoundError, StorageError
+from server.measurement_store import MeasurementRepository, SqliteMeasurements
 
 FlowMapKind = Literal["catalogue", "calibrated"]
 RunStatus = Literal["queued", "running", "done", "failed", "cancelled"]
@@ -187,7 +188,7 @@ JobKind = Literal["calibrations", "tunings"]
 """The two kinds of analysis jobs; also the names of their tables."""
 
 
-class Repository(Protocol):
+class Repository(MeasurementRepository, Protocol):
     """Storage interface of the service (one implementation per database backend)."""
 
     def close(self) -> None: ...
@@ -332,7 +333,7 @@ _FLOWMAP_COLUMNS = (
 )
 
 
-class SqliteRepository:
+class SqliteRepository(SqliteMeasurements):
     """:class:`Repository` on a SQLite file, one connection per thread.
 
     In WAL mode readers never wait for the writer, so the event loop can read while a worker

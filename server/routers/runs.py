@@ -164,14 +164,8 @@ async def _series_response(
     headers: dict[str, str] | None = None,
 ) -> StreamingResponse:
     req = await run_in_threadpool(series_stream.check_request, run, repo, fields, every)
-    on_end: list[Callable[[], None]] = []
-    if req.n_values > series_stream.LARGE_SERIES_VALUES:
-        state = request.app.state
-        if getattr(state, "series_slots", None) is None:
-            state.series_slots = series_stream.ResponseSlots(settings.max_large_series)
-        on_end += [state.series_slots.take(), series_stream.release_memory]
-    return StreamingResponse(
-        series_stream.stream(produce(repo, req), on_end), media_type=media_type, headers=headers
+    return series_stream.response(
+        request.app.state, settings.max_large_series, req, produce(repo, req), media_type, headers
     )
 
 

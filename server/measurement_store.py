@@ -1,0 +1,196 @@
+"""Stored measured logs: their metadata, the uploaded file byte for byte, the parsed series.
+
+A measurement is one row of ``measurements`` (metadata) and one of ``measurement_data``: the
+original file and the SI series as an ``npz`` archive (as a run's series are stored), so that
+``GET /api/measurements/{id}/series`` reads in place without parsing the file again. Both are
+written in one transaction; the original is copied into its blob in chunks from the uploaded
+file on disk.
+
+:class:`MeasurementRepository` is the interface; :class:`SqliteMeasurements` implements it on
+the SQLite store of :class:`server.storage.SqliteRepository`, which inherits it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import sqlite3
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import Any, BinaryIO, Protocol
+
+from server import db
+from server.exceptions import NotFoundError, StorageError
+
+COPY_CHUNK_BYTES = 1024 * 1024
+"""Chunk of the copy of an uploaded file into its blob."""
+
+
+@dataclass(frozen=True)
+class MeasurementRecord:
+    """A stored measured log; ``meta`` is :meth:`progvalve.measured_log.MeasuredLog.metadata`."""
+
+    id: str
+    name: str
+    sha256: str
+    size_bytes: int
+    created_at: str
+    flowmap_id: str | None
+    max_current_ma: float | None
+    meta: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class MeasurementSeries:
+    """The parsed series of a measurement: an ``npz`` archive of ``fields`` × ``n_rows``."""
+
+    n_rows: int
+    fields: tuple[str, ...]
+    data: bytes
+    format: str = "npz"
+
+
+class MeasurementRepository(Protocol):
+    """Storage of measured logs (one implementation per database backend)."""
+
+    def add_measurement(
+        self, rec: MeasurementRecord, original: BinaryIO, series: MeasurementSeries
+    ) -> None: ...
+    def get_measurement(self, measurement_id: str) -> MeasurementRecord: ...
+    def list_measurements(self) -> list[MeasurementRecord]: ...
+    def delete_measurement(self, measurement_id: str) -> None: ...
+    def measurement_series_info(self, measurement_id: str) -> tuple[int, tuple[str, ...]]: ...
+    def open_measurement_series(
+        self, measurement_id: str
+    ) -> contextlib.AbstractContextManager[BinaryIO | None]: ...
+
+
+_COLUMNS = "id, name, sha256, size_bytes, created_at, flowmap_id, max_current_ma, meta_json"
+
+
+class SqliteMeasurements:
+    """:class:`MeasurementRepository` for :class:`server.storage.SqliteRepository` (a mixin:
+    it uses the repository's transactions, queries and URL)."""
+
+    _url: str
+
+    def _tx(self) -> contextlib.AbstractContextManager[sqlite3.Connection]:
+        raise NotImplementedError  # provided by SqliteRepository
+
+    def _query(self, sql: str, params: Sequence[Any] = ()) -> list[sqlite3.Row]:
+        raise NotImplementedError  # provided by SqliteRepository
+
+    def add_measurement(
+        self, rec: MeasurementRecord, original: BinaryIO, series: MeasurementSeries
+    ) -> None:
+        """Store metadata, the file (read from ``original``, ``rec.size_bytes`` bytes, in
+        chunks) and the series, all or nothing."""
+        with self._tx() as c:
+            c.execute(
+                f"INSERT INTO measurements ({_COLUMNS}) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                (
+                    rec.id,
+                    rec.name,
+                    rec.sha256,
+                    rec.size_bytes,
+                    rec.created_at,
+                    rec.flowmap_id,
+                    rec.max_current_ma,
+                    json.dumps(rec.meta),
+                ),
+            )
+            cur = c.execute(
+                "INSERT INTO measurement_data (measurement_id, original, format, n_rows, "
+                "fields_json, series) VALUES (?, zeroblob(?), ?, ?, ?, ?)",
+                (
+                    rec.id,
+                    rec.size_bytes,
+                    series.format,
+                    series.n_rows,
+                    json.dumps(list(series.fields)),
+                    series.data,
+                ),
+            )
+            rowid = cur.lastrowid
+            assert rowid is not None
+            written = 0
+            with c.blobopen("measurement_data", "original", rowid) as blob:
+                while written < rec.size_bytes:
+                    chunk = original.read(min(COPY_CHUNK_BYTES, rec.size_bytes - written))
+                    if not chunk:
+                        raise StorageError(
+                            f"the uploaded file ended after {written} of {rec.size_bytes} bytes"
+                        )
+                    blob.write(chunk)
+                    written += len(chunk)
+
+    def get_measurement(self, measurement_id: str) -> MeasurementRecord:
+        rows = self._query(f"SELECT {_COLUMNS} FROM measurements WHERE id = ?", (measurement_id,))
+        if not rows:
+            raise NotFoundError("measurement", measurement_id)
+        return _record(rows[0])
+
+    def list_measurements(self) -> list[MeasurementRecord]:
+        return [
+            _record(r) for r in self._query(f"SELECT {_COLUMNS} FROM measurements ORDER BY rowid")
+        ]
+
+    def delete_measurement(self, measurement_id: str) -> None:
+        with self._tx() as c:
+            cur = c.execute("DELETE FROM measurements WHERE id = ?", (measurement_id,))
+            if cur.rowcount == 0:
+                raise NotFoundError("measurement", measurement_id)
+
+    def measurement_series_info(self, measurement_id: str) -> tuple[int, tuple[str, ...]]:
+        """(n_rows, fields) of the stored series, from the metadata alone."""
+        rows = self._query(
+            "SELECT n_rows, fields_json FROM measurement_data WHERE measurement_id = ?",
+            (measurement_id,),
+        )
+        if not rows:
+            raise NotFoundError("measurement", measurement_id)
+        return int(rows[0]["n_rows"]), tuple(json.loads(rows[0]["fields_json"]))
+
+    @contextmanager
+    def open_measurement_series(self, measurement_id: str) -> Iterator[BinaryIO | None]:
+        """The stored series archive as a read-only file (None once deleted), read in place
+        under one read snapshot of a connection of its own."""
+        from server.storage import _BlobFile, _is_storage_failure, storage_error
+
+        try:
+            conn = db.open_connection(self._url)
+        except (sqlite3.Error, OSError) as exc:
+            if not _is_storage_failure(exc):
+                raise
+            raise storage_error(exc, "cannot open the store") from exc
+        try:
+            conn.execute("BEGIN")
+            row = conn.execute(
+                "SELECT rowid FROM measurement_data WHERE measurement_id = ?", (measurement_id,)
+            ).fetchone()
+            if row is None:
+                yield None
+                return
+            with conn.blobopen("measurement_data", "series", int(row[0]), readonly=True) as b:
+                yield io.BufferedReader(_BlobFile(b), buffer_size=256 * 1024)
+        except sqlite3.Error as exc:
+            if not _is_storage_failure(exc):
+                raise
+            raise storage_error(exc, "cannot read the store") from exc
+        finally:
+            conn.close()
+
+
+def _record(r: sqlite3.Row) -> MeasurementRecord:
+    return MeasurementRecord(
+        id=r["id"],
+        name=r["name"],
+        sha256=r["sha256"],
+        size_bytes=int(r["size_bytes"]),
+        created_at=r["created_at"],
+        flowmap_id=r["flowmap_id"],
+        max_current_ma=r["max_current_ma"],
+        meta=json.loads(r["meta_json"]),
+    )

@@ -1,0 +1,157 @@
+"""Measured logs from a rig: ``/api/measurements`` (list, upload), ``/api/measurements/{id}``
+(metadata, delete) and ``/api/measurements/{id}/series`` (the SI series as JSON columns).
+
+An upload is a multipart ``file`` (the log CSV, docs/calibration.md, §Measured logs) with an
+optional ``name``, ``max_current_ma`` (the coils' full-scale current, for commands in mA) and
+``flowmap_id`` (the catalogue map of the rig's valves, which must be stored). The body arrives
+in a temporary file on disk (the multipart parser spools it there in chunks); it is read into
+memory once to be parsed, hashed and stored with its series in one transaction, so a refused
+file (422 naming the line and the column, 413 over the size limit) stores nothing.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from typing import Annotated
+
+from fastapi import APIRouter, File, Form, Request, Response, UploadFile
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import StreamingResponse
+
+from progvalve.measured_log import read_measured_log
+from server import series_stream
+from server.deps import RepoDep, SettingsDep
+from server.error_responses import responses
+from server.exceptions import InvalidInputError, PayloadTooLargeError
+from server.measurement_store import MeasurementRecord, MeasurementSeries
+from server.routers.runs import EveryQuery, FieldsQuery
+from server.schemas import (
+    MeasurementDetail,
+    MeasurementSummary,
+    SeriesOut,
+    measurement_detail,
+    measurement_summary,
+)
+from server.security import label_from_upload
+from server.services import new_id
+from server.storage import Repository, utc_now
+from server.worker import compress_series
+
+router = APIRouter(prefix="/measurements", tags=["measurements"])
+
+
+@router.get("", response_model=list[MeasurementSummary], summary="List the stored measured logs")
+async def list_measurements(repo: RepoDep) -> list[MeasurementSummary]:
+    return [measurement_summary(r) for r in repo.list_measurements()]
+
+
+@router.post(
+    "",
+    status_code=201,
+    response_model=MeasurementDetail,
+    responses=responses(413, 422),
+    summary="Upload a measured log from a rig",
+    description=(
+        "Multipart upload of a log CSV: one row per sample, `t_s`/`t_ms`, `q_rad`/`q_deg` or "
+        "`x_m`/`x_mm`, `p1_*` and `p2_*` (`_pa`, `_bar`, `_psi`, `_mpa`), optional `ps_*`, "
+        "`pr_*`, `u1_pct … u5_pct` or `u1_ma … u5_ma` (with `max_current_ma`), optional "
+        "`mode`. A refused file gets 422 naming the line and the column, and nothing is "
+        "stored; a file over the size limit (`PROGVALVE_MAX_LOG_BYTES`, 50 MiB) gets 413."
+    ),
+)
+def upload_measurement(
+    repo: RepoDep,
+    settings: SettingsDep,
+    file: Annotated[UploadFile, File(description="The log CSV.")],
+    name: Annotated[
+        str | None,
+        Form(max_length=1000, description="Label; default: the file name (sanitised)."),
+    ] = None,
+    max_current_ma: Annotated[
+        float | None,
+        Form(
+            gt=0.0,
+            allow_inf_nan=False,
+            description="Full-scale coil current, for commands given in mA.",
+        ),
+    ] = None,
+    flowmap_id: Annotated[
+        str | None,
+        Form(max_length=200, description="The stored catalogue map of the rig's valves."),
+    ] = None,
+) -> MeasurementDetail:
+    limit = settings.max_log_bytes
+    if flowmap_id is not None and not repo.flowmap_exists(flowmap_id):
+        raise InvalidInputError(("body", "flowmap_id"), f"unknown flow map {flowmap_id!r}")
+    data = file.file.read(limit + 1)  # the one read into memory
+    if len(data) > limit:
+        raise PayloadTooLargeError(f"the file is over the limit of {limit} bytes")
+    log = read_measured_log(data, max_current_ma=max_current_ma, max_bytes=limit)
+    rec = MeasurementRecord(
+        id=new_id("ms"),
+        name=label_from_upload(name, file.filename),
+        sha256=hashlib.sha256(data).hexdigest(),
+        size_bytes=len(data),
+        created_at=utc_now(),
+        flowmap_id=flowmap_id,
+        max_current_ma=max_current_ma,
+        meta=log.metadata(),
+    )
+    del data  # the blob is filled from the file on disk, in chunks
+    series = MeasurementSeries(
+        n_rows=log.n_rows, fields=tuple(log.series), data=compress_series(log.series)
+    )
+    file.file.seek(0)
+    repo.add_measurement(rec, file.file, series)
+    return measurement_detail(rec)
+
+
+@router.get(
+    "/{measurement_id}",
+    response_model=MeasurementDetail,
+    responses=responses(404),
+    summary="A measured log's metadata: duration, sample rate, columns, ranges, warnings",
+)
+async def get_measurement(measurement_id: str, repo: RepoDep) -> MeasurementDetail:
+    return measurement_detail(repo.get_measurement(measurement_id))
+
+
+@router.delete(
+    "/{measurement_id}",
+    status_code=204,
+    responses=responses(404),
+    summary="Delete a measured log, its file and its series",
+)
+def delete_measurement(measurement_id: str, repo: RepoDep) -> Response:
+    repo.delete_measurement(measurement_id)
+    return Response(status_code=204)
+
+
+def _check(
+    repo: Repository, measurement_id: str, fields: str | None, every: int
+) -> series_stream.SeriesRequest:
+    n_rows, stored = repo.measurement_series_info(measurement_id)
+    return series_stream.check_fields(measurement_id, stored, n_rows, fields, every)
+
+
+@router.get(
+    "/{measurement_id}/series",
+    response_model=SeriesOut,
+    responses=responses(404, 422, 503),
+    summary="The log's series as JSON columns (SI names, as a run's series)",
+    description="`t_s, q_rad, p1_pa, p2_pa, ps_pa, pr_pa, u1_pct … u5_pct` and `mode` when the "
+    "log gives it; `fields` and `every` as for a run's series.",
+)
+async def get_measurement_series(
+    request: Request,
+    measurement_id: str,
+    repo: RepoDep,
+    settings: SettingsDep,
+    fields: FieldsQuery = None,
+    every: EveryQuery = 1,
+) -> StreamingResponse:
+    req = await run_in_threadpool(_check, repo, measurement_id, fields, every)
+    chunks = series_stream.json_columns(req, lambda: repo.open_measurement_series(req.run_id))
+    return series_stream.response(
+        request.app.state, settings.max_large_series, req, chunks, "application/json"
+    )
