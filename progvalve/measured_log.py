@@ -59,7 +59,7 @@ MIN_ROWS = 10
 P_MIN_PA = -101_325.0
 """Lowest gauge pressure a sensor can read: absolute vacuum (−1 standard atmosphere)."""
 P_MAX_PA = 1.2 * RIG_PLANT["line_relief_pa"]
-"""Highest pressure accepted: the machine's line relief setting (docs/model/rig.md) plus 20 %
+"""Highest pressure accepted: the line relief setting (docs/model/rig.md, §Line reliefs) plus 20 %
 for the override of a relief valve at full flow; above it the unit is wrong or the sensor
 broken."""
 ANGLE_MARGIN_RAD = 0.05

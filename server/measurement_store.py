@@ -13,15 +13,12 @@ the SQLite store of :class:`server.storage.SqliteRepository`, which inherits it.
 from __future__ import annotations
 
 import contextlib
-import io
 import json
 import sqlite3
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, BinaryIO, Protocol
 
-from server import db
 from server.exceptions import NotFoundError, StorageError
 
 COPY_CHUNK_BYTES = 1024 * 1024
@@ -72,14 +69,17 @@ _COLUMNS = "id, name, sha256, size_bytes, created_at, flowmap_id, max_current_ma
 
 class SqliteMeasurements:
     """:class:`MeasurementRepository` for :class:`server.storage.SqliteRepository` (a mixin:
-    it uses the repository's transactions, queries and URL)."""
-
-    _url: str
+    it uses the repository's transactions, queries and blob reads)."""
 
     def _tx(self) -> contextlib.AbstractContextManager[sqlite3.Connection]:
         raise NotImplementedError  # provided by SqliteRepository
 
     def _query(self, sql: str, params: Sequence[Any] = ()) -> list[sqlite3.Row]:
+        raise NotImplementedError  # provided by SqliteRepository
+
+    def _open_blob(
+        self, table: str, key_column: str, key: str, blob_column: str
+    ) -> contextlib.AbstractContextManager[BinaryIO | None]:
         raise NotImplementedError  # provided by SqliteRepository
 
     def add_measurement(
@@ -153,34 +153,12 @@ class SqliteMeasurements:
             raise NotFoundError("measurement", measurement_id)
         return int(rows[0]["n_rows"]), tuple(json.loads(rows[0]["fields_json"]))
 
-    @contextmanager
-    def open_measurement_series(self, measurement_id: str) -> Iterator[BinaryIO | None]:
+    def open_measurement_series(
+        self, measurement_id: str
+    ) -> contextlib.AbstractContextManager[BinaryIO | None]:
         """The stored series archive as a read-only file (None once deleted), read in place
         under one read snapshot of a connection of its own."""
-        from server.storage import _BlobFile, _is_storage_failure, storage_error
-
-        try:
-            conn = db.open_connection(self._url)
-        except (sqlite3.Error, OSError) as exc:
-            if not _is_storage_failure(exc):
-                raise
-            raise storage_error(exc, "cannot open the store") from exc
-        try:
-            conn.execute("BEGIN")
-            row = conn.execute(
-                "SELECT rowid FROM measurement_data WHERE measurement_id = ?", (measurement_id,)
-            ).fetchone()
-            if row is None:
-                yield None
-                return
-            with conn.blobopen("measurement_data", "series", int(row[0]), readonly=True) as b:
-                yield io.BufferedReader(_BlobFile(b), buffer_size=256 * 1024)
-        except sqlite3.Error as exc:
-            if not _is_storage_failure(exc):
-                raise
-            raise storage_error(exc, "cannot read the store") from exc
-        finally:
-            conn.close()
+        return self._open_blob("measurement_data", "measurement_id", measurement_id, "series")
 
 
 def _record(r: sqlite3.Row) -> MeasurementRecord:

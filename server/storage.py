@@ -685,6 +685,15 @@ class SqliteRepository(SqliteMeasurements):
         A connection of its own holds one read snapshot for as long as the file is open, so
         a long response neither loads the whole blob into memory nor sees it change.
         """
+        with self._open_blob("series", "run_id", run_id, "data") as blob:
+            yield blob
+
+    @contextmanager
+    def _open_blob(
+        self, table: str, key_column: str, key: str, blob_column: str
+    ) -> Iterator[BinaryIO | None]:
+        """The blob ``blob_column`` of the row of ``table`` whose ``key_column`` is ``key``,
+        as a read-only file under a read snapshot of its own (None without the row)."""
         try:
             conn = db.open_connection(self._url)
         except (sqlite3.Error, OSError) as exc:
@@ -693,11 +702,13 @@ class SqliteRepository(SqliteMeasurements):
             raise storage_error(exc, "cannot open the store") from exc
         try:
             conn.execute("BEGIN")
-            row = conn.execute("SELECT rowid FROM series WHERE run_id = ?", (run_id,)).fetchone()
+            row = conn.execute(
+                f"SELECT rowid FROM {table} WHERE {key_column} = ?", (key,)
+            ).fetchone()
             if row is None:
                 yield None
                 return
-            with conn.blobopen("series", "data", int(row[0]), readonly=True) as blob:
+            with conn.blobopen(table, blob_column, int(row[0]), readonly=True) as blob:
                 yield io.BufferedReader(_BlobFile(blob), buffer_size=256 * 1024)
         except sqlite3.Error as exc:
             if not _is_storage_failure(exc):
