@@ -12,10 +12,10 @@ Run from the repository root::
    (ideal, rig, ideal, rig, ...) so that the shared machine's load falls on both alike:
    median, minimum, real-time factor and the ratio of the medians.
 2. The fig3 scenario (docs/model/simulation.md, §The Fig. 3 experiment) on the rig: ARC, DRC
-   and PID at 0 and 25 kg. θ1 "true" is given twice: the nominal machine's
-   J_c/(J_c + m_L l_e²) (``metrics.theta_true``), and J_c/(J_c,true + m_L l_e²) with the
-   rig's true inertia, which is what θ1 must be for the controller's nominal J_c to give the
-   true plant's inertia (docs/model/rig.md, §Parameter mismatch).
+   and PID at 0 and 25 kg. θ1 is given twice: the nominal machine's J_c/(J_c + m_L l_e²),
+   and J_c/(J_c,true + m_L l_e²) with the rig's true inertia (``metrics.theta_true``), which
+   is what θ1 must be for the controller's nominal J_c to give the true plant's inertia
+   (docs/model/rig.md, §True parameters).
 """
 
 from __future__ import annotations
@@ -32,11 +32,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 TIMING = """
-import json, statistics, sys, time
+import dataclasses, json, statistics, sys, time
+from progvalve.config import RunConfig
 from progvalve.experiments import fig3_config
 from progvalve.sim import simulate
 profiles, reps = sys.argv[1].split(","), int(sys.argv[2])
-cfgs = {p: fig3_config("arc", 25.0) if p == "ideal" else fig3_config("arc", 25.0, profile=p)
+# a checkout from before the profiles has the ideal model only, and no profile field
+has_profile = "profile" in {f.name for f in dataclasses.fields(RunConfig)}
+cfgs = {p: fig3_config("arc", 25.0, **({"profile": p} if has_profile else {}))
         for p in profiles}
 for c in cfgs.values():
     simulate(c)
@@ -92,13 +95,13 @@ def fig3_table() -> list[str]:
             res = simulate(cfg)
             m = res.metrics
             assert cfg.plant.true_boom is None  # the rig default factors
-            j_true = b.j_c_kg_m2 * 1.10 + payload * b.l_e_m**2
+            j_nominal = b.j_c_kg_m2 + payload * b.l_e_m**2
             th_hat = float(res.series["theta1_hat"][-1])
             lines.append(
                 f"| {controller.upper()} | {payload:g} kg | {m['e_max_rad'] * 1e3:.2f} mrad "
                 f"| {m['e_final_rad'] * 1e3:.3f} mrad | {m['e_rms_rad'] * 1e3:.3f} mrad "
-                f"| {th_hat:.3f} | {m['theta_true']['theta1']:.3f} "
-                f"| {b.j_c_kg_m2 / j_true:.3f} | {m['energy_j']:.0f} J |"
+                f"| {th_hat:.3f} | {b.j_c_kg_m2 / j_nominal:.3f} "
+                f"| {m['theta_true']['theta1']:.3f} | {m['energy_j']:.0f} J |"
             )
     return lines
 

@@ -75,7 +75,8 @@ def plot_fig3(runs: Sequence[Fig3Run], path: str | Path) -> None:
 
 
 def plot_estimates(runs: Sequence[Fig3Run], path: str | Path) -> None:
-    """θ̂1..θ̂4 and θ̂_Q of the ARC runs over time, with their bounds and the true θ1."""
+    """θ̂1..θ̂4 and θ̂_Q of the ARC runs over time, with their bounds and each true θ the run
+    defines (``metrics["theta_true"]``, docs/model/rig.md, §True parameters)."""
     plt = _pyplot()
     sel = [r for r in runs if r.controller == "arc" and r.modes == "auto"]
     names = [
@@ -89,19 +90,19 @@ def plot_estimates(runs: Sequence[Fig3Run], path: str | Path) -> None:
     for r in sel:
         s = r.result.series
         b = r.result.metrics["theta_bounds"]
+        truth = r.result.metrics.get("theta_true") or {}
         for j, (ax, (key, label, scale)) in enumerate(zip(axes, names)):
             (line,) = ax.plot(s["t_s"], scale * s[key], lw=1.0, label=f"{r.payload_kg:g} kg")
-            if j == 0:
-                ax.axhline(
-                    r.result.metrics["theta_true"]["theta1"], color=line.get_color(), ls=":", lw=1
-                )
+            true = truth.get(key.removesuffix("_hat"))
+            if true is not None:
+                ax.axhline(scale * true, color=line.get_color(), ls=":", lw=1)
             lo, hi = b["q"] if key == "thetaq_hat" else (b["lo"][min(j, 3)], b["hi"][min(j, 3)])
             ax.axhline(scale * lo, color="grey", ls="--", lw=0.8)
             ax.axhline(scale * hi, color="grey", ls="--", lw=0.8)
             ax.set_ylabel(label, fontsize=8)
             ax.grid(True, alpha=0.3)
     axes[0].legend(fontsize=8, loc="right")
-    axes[0].set_title("ARC estimates (dashed: projection bounds, dotted: true θ1)")
+    axes[0].set_title("ARC estimates (dashed: projection bounds, dotted: true θ)")
     axes[-1].set_xlabel("t (s)")
     fig.tight_layout()
     fig.savefig(path, dpi=110)

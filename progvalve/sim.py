@@ -60,10 +60,10 @@ from progvalve.boom import (
 )
 from progvalve.config import ControllerKind, RunConfig, TrueBoom
 from progvalve.errors import ConfigError
-from progvalve.flowmap import FlowMap, MapBank, load_default_flowmap, map_bank
+from progvalve.flowmap import FlowMap, MapBank, flow, load_default_flowmap, map_bank
 from progvalve.jit import COMPILED, inlined_kernel, kernel, python_version
-from progvalve.metrics import compute_metrics
-from progvalve.modes import new_mode_state
+from progvalve.metrics import FINAL_WINDOW_S, compute_metrics
+from progvalve.modes import HOLD, HSRE, new_mode_state
 from progvalve.pid import pid_step
 from progvalve.records import (
     array_record_type,
@@ -889,13 +889,200 @@ def run_samples(r: RunConstants, s: RunState, k_begin: int, k_end: int) -> tuple
     return RUN_PAUSED, k_end, 0
 
 
+# -- kernels: the true parameters ----------------------------------------------------------
+
+RESIDUAL = index(("torque_nm", "head_m3_s", "rod_m3_s"), "ModelResidualColumns")
+"""Rows of :func:`model_residuals`' output: what the true plant has beyond the controller's
+model, as a torque and as the head and rod chamber flows."""
+
+
+@kernel
+def model_residuals(
+    r: RunConstants,
+    s: RunState,
+    loads: PlantLoads,
+    col0: int,
+    totals: FloatArray,
+    res: FloatArray,
+) -> None:
+    """Per logged column ``col0 + j``: what the true plant has beyond the controller's model.
+
+    The plant's derivative at the logged true state and commands, against the controller's
+    model of eq. (15) with the nominal parameters (docs/model/rig.md, §True parameters):
+    ``res[RESIDUAL.torque_nm, j]`` is τ_r = J q̈ − J_n q̈_n + (J_c,true − J_c) g l_g/l_e² (J, q̈
+    the plant's inertia and acceleration, J_n, q̈_n the nominal machine's with the payload),
+    ``res[RESIDUAL.head_m3_s, j]`` and
+    ``res[RESIDUAL.rod_m3_s, j]`` the θ3 and θ4 that close the two pressure equations with the
+    catalogue map's flows at the commands (eq. 4-5).
+
+    The derivative is the first RK4 stage of :func:`hold_interval` (one step from the state,
+    which is :func:`plant_derivative` with ``loads`` at that state; the step itself is
+    discarded). The log holds no void volumes: the state is rebuilt with none. ``s`` is a
+    finished run's state, whose scratch vectors are used; ``totals`` is scratch.
+    """
+    P, L, R = PLANT_STATE, LOG, RESIDUAL
+    b, bp, log = r.boom, r.plant_boom, s.log
+    x, k, u_eff, qm = s.stages[5], s.stages, s.u_eff, s.qv_log
+    dxdt = k[0]
+    m_kg = loads.payload_kg
+    j_true = inertia_kg_m2(bp, m_kg)
+    j_nom = inertia_kg_m2(b, m_kg)
+    dj = bp.j_c_kg_m2 - b.j_c_kg_m2
+    one_step: Any = np.int64(1)  # not a literal: the plant's own compiled hold_interval is called
+    for j in range(res.shape[1]):
+        c = col0 + j
+        for i in range(x.shape[0]):
+            x[i] = 0.0
+        q, qdot = log[L.q_rad, c], log[L.qdot_rad_s, c]
+        p1, p2 = log[L.p1_pa, c], log[L.p2_pa, c]
+        x[P.q_rad], x[P.qdot_rad_s], x[P.p1_pa], x[P.p2_pa] = q, qdot, p1, p2
+        if x.shape[0] > N_IDEAL_STATES:
+            x[P.ps_pa] = log[L.ps_pa, c]
+            for i in range(N_VALVES):
+                x[P.u1_eff_pct + i] = log[L.u1_eff_pct + i, c]
+        else:
+            for i in range(N_VALVES):
+                u_eff[i] = log[L.u1_eff_pct + i, c]
+            hold_segments(r.plant_maps, r.dev, u_eff, s.seg_j, s.seg_w, s.kc)
+        hold_interval(
+            loads,
+            r.rig,
+            bp,
+            r.plant_maps,
+            r.dev,
+            s.u_play,
+            s.seg_j,
+            s.seg_w,
+            s.kc,
+            s.seg_i,
+            r.q_min_rad,
+            r.q_max_rad,
+            r.cfg.dt_control_s,
+            one_step,
+            log[L.t_s, c],
+            x,
+            k,
+            s.qv,
+            s.qv,
+            s.aux,
+            s.aux,
+            totals,
+        )
+        # the motion model, eq. (15) first line, with θ1 = J_c/J
+        _, jp, _, v1, v2 = kinematics_(b, q)
+        qddot_nom = boom_acceleration_(b, m_kg, q, qdot, jp, p1, p2, loads.torque_nm)
+        w = G_M_S2 * payload_arm_m_(b, q) / b.l_e_m**2
+        res[R.torque_nm, j] = j_true * dxdt[P.qdot_rad_s] - j_nom * qddot_nom + dj * w
+        # the pressure equations, eq. (15), with Q1M, Q2M of eq. (4)-(5)
+        dps = valve_pressure_drops_(b, p1, p2)
+        for i in range(N_VALVES):
+            u = log[L.u1_pct + i, c]
+            qm[i] = flow(r.ctrl_maps, i, dps[i], u) if u > 0.0 else 0.0
+        q1m, q2m = chamber_flows(qm)
+        xdot = jp * qdot
+        res[R.head_m3_s, j] = v1 / b.beta_e_pa * dxdt[P.p1_pa] + b.a1_m2 * xdot - q1m
+        res[R.rod_m3_s, j] = -v2 / b.beta_e_pa * dxdt[P.p2_pa] + b.a2_m2 * xdot - q2m
+
+
 # -- setup and driver -----------------------------------------------------------------------
 
 
-def true_theta(boom: BoomParams, cfg: RunConfig) -> dict[str, float]:
-    """The true θ1 and θ2 of a run (θ3, θ4 are not constants: the flow errors vary)."""
-    inertia = float(inertia_kg_m2(boom.record, cfg.payload_kg))
-    return {"theta1": boom.j_c_kg_m2 / inertia, "theta2": cfg.disturbance_nm / inertia}
+THETA_KEYS = ("theta1", "theta2", "theta3", "theta4", "thetaq")
+"""The keys of ``metrics["theta_true"]``: θ1 … θ4 of eq. (15) and the regulator's θ_Q."""
+
+
+def true_theta(boom: BoomParams, cfg: RunConfig) -> dict[str, float | None]:
+    """The true θ that the config alone fixes, before the run; None where it depends on the
+    motion (docs/model/rig.md, §True parameters).
+
+    θ1 = J_c/J with the plant's inertia J = J_c,true + m_L l_e². On the ideal profile the
+    plant is the controller's model, so θ2 = T_n/J, and with every true valve equal to the
+    catalogue map (no gain error, shift, hysteresis or lag) θ3 = θ4 = θ_Q are the constant flow
+    offsets ``flow_offset_lpm``. Everything else is known only from the run
+    (:func:`run_true_theta`).
+    """
+    plant = (cfg.plant.true_boom or TrueBoom()).apply(boom) if cfg.profile == "rig" else boom
+    inertia = float(inertia_kg_m2(plant.record, cfg.payload_kg))
+    out: dict[str, float | None] = dict.fromkeys(THETA_KEYS)
+    out["theta1"] = boom.j_c_kg_m2 / inertia
+    if cfg.profile == "ideal":
+        out["theta2"] = cfg.disturbance_nm / inertia
+        exact = all(
+            v.gain_error == 0.0
+            and v.deadband_shift_pct == 0.0
+            and v.hysteresis_pct == 0.0
+            and v.lag_s == 0.0
+            for v in cfg.effective_valves()
+        )
+        if exact:
+            out["theta3"] = cfg.flow_offset_lpm[0] * M3_S_PER_LPM
+            out["theta4"] = out["thetaq"] = cfg.flow_offset_lpm[1] * M3_S_PER_LPM
+    return out
+
+
+def _last_window(t_s: FloatArray, mask: NDArray[np.bool_]) -> NDArray[np.bool_]:
+    """``mask`` within the last :data:`~progvalve.metrics.FINAL_WINDOW_S` of its samples."""
+    if not mask.any():
+        return mask
+    t_last = t_s[mask][-1]
+    out: NDArray[np.bool_] = mask & (t_s >= t_last - FINAL_WINDOW_S)
+    return out
+
+
+def _mean_or_none(values: FloatArray) -> float | None:
+    if values.size == 0:
+        return None
+    v = float(np.mean(values))
+    return v if math.isfinite(v) else None
+
+
+def run_true_theta(
+    consts: RunConstants, state: RunState, compiled: bool = True
+) -> dict[str, float | None]:
+    """``metrics["theta_true"]`` of a run from its log (docs/model/rig.md, §True parameters).
+
+    θ1 = J_c/J (the nominal J_c, the plant's J). θ2 = (T_n + τ_r)/J, θ3 and θ4 are means,
+    over the last 0.5 s of the samples in which the valve level ran (mode ≠ HOLD; all samples
+    if it never did), of the values that close the controller's model at each sample
+    (:func:`model_residuals`, τ_r the mean torque); θ_Q the same as θ4 over the samples in
+    which the off-side regulator ran (also ≠ HSRE). A chamber at vapour pressure
+    has no pressure equation to close: its samples are left out of θ3 (head) or θ4 and θ_Q
+    (rod); a θ with no sample left, or not finite, is None.
+    """
+    b, bp, loads = consts.boom, consts.plant_boom, consts.loads
+    inertia = float(inertia_kg_m2(bp, loads.payload_kg))
+    out: dict[str, float | None] = dict.fromkeys(THETA_KEYS)
+    out["theta1"] = float(b.j_c_kg_m2) / inertia
+    n = int(state.totals[TOTALS.i_log])
+    if n == 0:
+        return out
+    t, mode = state.log[LOG.t_s, :n], state.log[LOG.mode, :n]
+    ran = mode != HOLD
+    if not ran.any():
+        ran = np.ones(n, dtype=bool)
+    motion = _last_window(t, ran)
+    regulated = _last_window(t, ran & (mode != HSRE))
+    cols = np.flatnonzero(motion | regulated)
+    c0, c1 = int(cols[0]), int(cols[-1]) + 1
+    res = np.zeros((len(RESIDUAL), c1 - c0))
+    step = model_residuals if compiled else python_version(model_residuals)
+    slow = loads._replace(torque_amp_nm=0.0)  # the fast part Δ of eq. (6) is not θ2's
+    try:
+        with np.errstate(all="ignore"):
+            step(consts, state, slow, c0, np.zeros(len(TOTALS)), res)
+    except ARITHMETIC_ERRORS:
+        return out
+    head_liquid = state.log[LOG.p1_pa, c0:c1] > P_VAPOUR_PA
+    rod_liquid = state.log[LOG.p2_pa, c0:c1] > P_VAPOUR_PA
+    motion, regulated = motion[c0:c1], regulated[c0:c1]
+    torque = _mean_or_none(res[RESIDUAL.torque_nm, motion])
+    if torque is not None:
+        theta2 = (loads.torque_nm + torque) / inertia
+        out["theta2"] = theta2 if math.isfinite(theta2) else None
+    out["theta3"] = _mean_or_none(res[RESIDUAL.head_m3_s, motion & head_liquid])
+    out["theta4"] = _mean_or_none(res[RESIDUAL.rod_m3_s, motion & rod_liquid])
+    out["thetaq"] = _mean_or_none(res[RESIDUAL.rod_m3_s, regulated & rod_liquid])
+    return out
 
 
 def initial_state(boom: BoomParams, cfg: RunConfig, q0_rad: float) -> tuple[float, ...]:
@@ -1059,7 +1246,7 @@ def simulate(
         energy_j=float(state.totals[TOTALS.energy_j]),
         pump_volume_m3=float(state.totals[TOTALS.pump_volume_m3]),
     )
-    metrics["theta_true"] = true_theta(b, cfg)
+    metrics["theta_true"] = run_true_theta(consts, state, kind == "compiled")
     metrics["theta_bounds"] = ThetaBounds.from_config(b, cfg).to_dict()
     if cfg.controller != "pid" and cfg.adaptation.flow_errors == "per_valve":
         metrics["valve_gain_hat"] = [float(state.cs[CTRL_STATE.c1 + i]) for i in range(N_VALVES)]

@@ -11,11 +11,12 @@ valve errors are written here and nowhere else.
 * the units of every gain and adaptation rate of the run config;
 * presets of the run config, among them the paper's Fig. 3 scenario;
 * :func:`theta_reference`: what each estimate θ̂ should converge to, known from the config
-  before the run starts.
+  before the run starts and from the run's metrics once it has ended.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -24,8 +25,7 @@ from progvalve.boom import BoomParams
 from progvalve.config import RunConfig
 from progvalve.experiments import FIG3_GAIN_ERRORS, FIG3_SHIFTS_PCT
 from progvalve.modes import Mode
-from progvalve.sim import SERIES_NAMES, true_theta
-from progvalve.units import M3_S_PER_LPM
+from progvalve.sim import SERIES_NAMES, THETA_KEYS, true_theta
 from progvalve.valves import N_VALVES, VALVE_NAMES
 
 Quantity = Literal[
@@ -157,31 +157,29 @@ def presets() -> tuple[Preset, ...]:
     )
 
 
-def theta_reference(cfg: RunConfig, boom: BoomParams | None = None) -> dict[str, Any]:
-    """Bounds of θ̂ and the true θ where the config defines it, before the run starts.
+def theta_reference(
+    cfg: RunConfig,
+    boom: BoomParams | None = None,
+    theta_true: Mapping[str, float | None] | None = None,
+) -> dict[str, Any]:
+    """Bounds of θ̂ and the true θ, known from the config before the run and from the run's
+    ``metrics["theta_true"]`` once it has ended.
 
     Also the machine's constant pressures (supply P_s, tank, the off-side set-point P0).
 
-    θ1 and θ2 are constants of the machine and the payload (paper §III-C, with eq. (6)).
-    θ3 = Q̃1n and θ4 = Q̃2n are the slow flow-map errors of the chambers: constants only on the
-    ideal profile when every
-    true valve equals the catalogue map (no gain error, shift, hysteresis or lag), and then
-    equal the constant flow offsets ``flow_offset_lpm``; otherwise they vary with the
-    operating point and have no single reference (None). Flows in m³/s.
+    ``true`` has θ1 … θ4 and θ_Q (``thetaq``), the values that make the controller's model equal
+    to the run's plant (docs/model/rig.md, §True parameters). Before the run only what the
+    config fixes (:func:`progvalve.sim.true_theta`): θ1; on the ideal profile θ2, and with exact
+    valves θ3, θ4, θ_Q. ``theta_true``, a finished run's metrics entry, fills in the rest; a
+    value still unknown is None. Flows in m³/s.
     """
     b = boom or BoomParams()
     bounds = ThetaBounds.from_config(b, cfg)
-    truth: dict[str, float | None] = {**true_theta(b, cfg), "theta3": None, "theta4": None}
-    exact = cfg.profile == "ideal" and all(
-        v.gain_error == 0.0
-        and v.deadband_shift_pct == 0.0
-        and v.hysteresis_pct == 0.0
-        and v.lag_s == 0.0
-        for v in cfg.effective_valves()
-    )
-    if exact:
-        truth["theta3"] = cfg.flow_offset_lpm[0] * M3_S_PER_LPM
-        truth["theta4"] = cfg.flow_offset_lpm[1] * M3_S_PER_LPM
+    truth = true_theta(b, cfg)
+    for key in THETA_KEYS:
+        if truth[key] is None and theta_true is not None:
+            value = theta_true.get(key)
+            truth[key] = None if value is None else float(value)
     return {
         "lo": list(bounds.lo),
         "hi": list(bounds.hi),

@@ -12,8 +12,8 @@
 * ``GET /api/runs/{id}/live/series`` is what a running run's live stream has carried so far
   (kept by :class:`LiveHistoryHub`), so a page opened or reloaded mid-run draws the whole run
   before it follows ``/live``.
-* ``GET /api/runs/{id}/reference``: the bounds of θ̂ and the true θ known from the run's config,
-  so the convergence plots show them from the first sample.
+* ``GET /api/runs/{id}/reference``: the bounds of θ̂ and the true θ, known from the run's config
+  so the convergence plots show them from the first sample, and from its metrics once it ended.
 * ``GET /api/runs/{id}/series.mat``: the stored series as a MATLAB file.
 * ``GET /api/vocabulary``: mode names, valve labels, series quantities, units of the gains and
   rates, presets (:mod:`progvalve.vocabulary`), the one source of the dashboard's labels.
@@ -89,10 +89,16 @@ class VocabularyOut(BaseModel):
 
 
 class ThetaTruth(BaseModel):
+    """The values that make the controller's model equal to the run's plant (docs/model/rig.md,
+    §True parameters); null while only the finished run can tell."""
+
     theta1: float
-    theta2: float
-    theta3: float | None = Field(description="m³/s; null when the true valves vary it.")
-    theta4: float | None = Field(description="m³/s; null when the true valves vary it.")
+    theta2: float | None = Field(description="rad/s²; null on the rig until the run has ended.")
+    theta3: float | None = Field(description="m³/s; null until the run has ended (or undefined).")
+    theta4: float | None = Field(description="m³/s; null until the run has ended (or undefined).")
+    thetaq: float | None = Field(
+        None, description="θ_Q of the off-side regulator, m³/s; null as θ4."
+    )
 
 
 class ReferenceOut(BaseModel):
@@ -238,13 +244,18 @@ def _config_of(run: RunRecord) -> RunConfig:
     summary="Bounds of θ̂, the true θ and the machine's pressures, from the run's config",
     description=(
         "`lo`, `hi`: θ_min and θ_max of θ1…θ4 (θ3, θ4 in m³/s); `q_lo`, `q_hi`: bounds of "
-        "θ̂_Q; `true`: θ1 and θ2, and θ3, θ4 when the true valves equal the catalogue map "
-        "(else null); `p_supply_pa`, `p_tank_pa`, `p0_pa`: the machine's supply and tank "
-        "pressures and the off-side set-point. Known before the run starts."
+        "θ̂_Q; `true`: θ1…θ4 and θ_Q (`thetaq`), the values that make the controller's model "
+        "equal to the run's plant: before the run ends, θ1 and what else the config fixes "
+        "(θ2 on the ideal profile, θ3, θ4, θ_Q with exact valves there), the rest null; once "
+        "it has ended, the run's `metrics.theta_true` fills them in. `p_supply_pa`, "
+        "`p_tank_pa`, `p0_pa`: the machine's supply and tank pressures and the off-side "
+        "set-point."
     ),
 )
 async def get_reference(run: RunDep) -> ReferenceOut:
-    return ReferenceOut.model_validate(finite(theta_reference(_config_of(run))))
+    theta_true = (run.metrics or {}).get("theta_true")
+    ref = theta_reference(_config_of(run), theta_true=theta_true or None)
+    return ReferenceOut.model_validate(finite(ref))
 
 
 @api_router.get(

@@ -16,9 +16,11 @@ import numpy as np
 import pytest
 
 from progvalve import BoomParams, RunConfig, ValveDeviation, simulate
+from progvalve.boom import arm_gravity_nm, kinematics, payload_arm_m
 from progvalve.config import Plant, Sensors, TrueBoom
 from progvalve.errors import ConfigError
 from progvalve.experiments import fig3_valves
+from progvalve.flowmap import load_default_flowmap
 from progvalve.jit import python_version
 from progvalve.modes import Mode, ModeParams
 from progvalve.records import to_record
@@ -31,6 +33,7 @@ from progvalve.sim import (
     air_bulk_modulus_pa,
     chamber_rates,
     measure,
+    true_theta,
 )
 from progvalve.trajectory import TrajectoryParams
 
@@ -89,6 +92,7 @@ def test_rig_compiled_equals_uncompiled(controller: str) -> None:
     for name in SERIES_NAMES:
         np.testing.assert_array_equal(a.series[name], b.series[name], err_msg=name)
     assert a.metrics["energy_j"] == b.metrics["energy_j"]
+    assert a.metrics["theta_true"] == b.metrics["theta_true"]
 
 
 def test_new_series_equal_the_true_values_on_the_ideal_profile() -> None:
@@ -269,3 +273,106 @@ def test_hold_settle_zero_disables_hold() -> None:
     first = int(np.argmax(never != Mode.HOLD))
     assert first > 0 and np.any(held[first:] == Mode.HOLD)
     assert not np.any(never[first:] == Mode.HOLD)
+
+
+# -- the true parameters (docs/model/rig.md, §True parameters) -------------------------------
+
+P_ATM = 101325.0
+
+
+def final_window(s: dict[str, np.ndarray], *, regulated: bool = False) -> Any:
+    """The samples of the last 0.5 s in which the valve level (or the regulator) ran."""
+    ran = s["mode"] != Mode.HOLD
+    if regulated:
+        ran &= s["mode"] != Mode.HSRE
+    assert ran.any()
+    t = s["t_s"]
+    return ran & (t >= t[ran][-1] - 0.5)
+
+
+def catalogue_chamber_flows(s: dict[str, np.ndarray], b: BoomParams) -> tuple[Any, Any]:
+    """Q1M, Q2M of eq. (4)-(5): the catalogue map's flows at the commands, the true chamber
+    pressures and the nominal supply pressure."""
+    fm = load_default_flowmap()
+    p1, p2 = s["p1_pa"], s["p2_pa"]
+    dps = (p1 - b.p_tank_pa, b.p_supply_pa - p1, p1 - p2, b.p_supply_pa - p2, p2 - b.p_tank_pa)
+    qm = [
+        np.where(s[f"u{i + 1}_pct"] > 0.0, fm.flow(dp, s[f"u{i + 1}_pct"]), 0.0)
+        for i, dp in enumerate(dps)
+    ]
+    return qm[1] - qm[0] - qm[2], -qm[2] - qm[3] + qm[4]
+
+
+def test_theta1_true_is_the_plants_inertia_ratio() -> None:
+    b = BoomParams()
+    m_kg = 25.0
+    res = simulate(rig(duration_s=0.05))
+    assert res.metrics["theta_true"]["theta1"] == pytest.approx(
+        b.j_c_kg_m2 / (1.1 * b.j_c_kg_m2 + m_kg * b.l_e_m**2), rel=1e-12
+    )
+    heavy = rig(duration_s=0.05, plant=Plant(true_boom=TrueBoom(j_c=1.6)))
+    expected = b.j_c_kg_m2 / (1.6 * b.j_c_kg_m2 + m_kg * b.l_e_m**2)
+    assert simulate(heavy).metrics["theta_true"]["theta1"] == pytest.approx(expected, rel=1e-12)
+    assert true_theta(b, heavy)["theta1"] == pytest.approx(expected, rel=1e-12)
+    # the rest depends on the motion: known only from the run
+    assert true_theta(b, heavy)["theta2"] is None and true_theta(b, heavy)["theta3"] is None
+
+
+def test_theta_true_closes_the_controllers_model_on_the_rig() -> None:
+    """θ2 closes q̈ = θ1 ψ + θ2 − w (eq. 15) with the true acceleration, and θ3, θ4 the two
+    pressure equations with the true pressure rates, each written out here from the rig's
+    equations (friction, mismatch, air, leakage) and averaged over the final window."""
+    t_n, off = 20.0, (0.4, -0.3)
+    cfg = rig(disturbance_nm=t_n, disturbance_amp_nm=15.0, flow_offset_lpm=off, seed=3)
+    res = simulate(cfg)
+    assert res.status == "done"
+    th, s = res.metrics["theta_true"], res.series
+    b, bt = BoomParams(), TrueBoom().apply(BoomParams())
+    m_kg, g = cfg.payload_kg, 9.81
+    win = final_window(s)
+    assert win.sum() > 100
+    q, qdot, p1, p2 = s["q_rad"], s["qdot_rad_s"], s["p1_pa"], s["p2_pa"]
+    kin_n = [kinematics(b, v) for v in q]
+    kin_t = [kinematics(bt, v) for v in q]
+    jp = np.array([k.dxdq_m for k in kin_n])
+    xdot = jp * qdot
+    p_l = p1 * b.a1_m2 - p2 * b.a2_m2
+    g_c = np.array([arm_gravity_nm(b, v) for v in q])
+    l_g = np.array([payload_arm_m(b, v) for v in q])
+    # the true acceleration: eq. (1) of the true machine with the seal friction, T_n only
+    friction = 300.0 * np.tanh(xdot / 1.0e-3)
+    j_true = bt.j_c_kg_m2 + m_kg * b.l_e_m**2
+    qddot = (jp * p_l - g_c - m_kg * g * l_g - bt.d_f_nms_rad * qdot + t_n - jp * friction) / j_true
+    # the controller's model
+    w = g * l_g / b.l_e_m**2
+    psi = (jp * p_l - g_c - b.d_f_nms_rad * qdot) / b.j_c_kg_m2 + w
+    theta1 = b.j_c_kg_m2 / j_true
+    assert th["theta1"] == pytest.approx(theta1, rel=1e-12)
+    assert th["theta2"] == pytest.approx(np.mean((qddot - theta1 * psi + w)[win]), rel=1e-9)
+    assert abs(th["theta2"] - t_n / j_true) > 0.01  # the mismatch and the friction count
+    # the true pressure rates: air-laden oil, true volumes, leakage (no relief reached); a
+    # chamber at vapour pressure is left out
+    assert max(p1.max(), p2.max()) < 21.0e6
+    head, rod = win & (p1 > 0.0), win & (p2 > 0.0)
+    assert head.sum() > 100 and rod.sum() > 100
+
+    def beta(p: np.ndarray) -> Any:
+        p_abs = np.maximum(p, 0.0) + P_ATM
+        r = 0.005 * P_ATM / p_abs
+        return bt.beta_e_pa * (1.0 + r) / (1.0 + r * bt.beta_e_pa / p_abs)
+
+    leak = 1.0e-13 * (p1 - p2)
+    q1, q2 = s["q1_m3_s"] + off[0] / 60000.0, s["q2_m3_s"] + off[1] / 60000.0
+    dp1 = beta(p1) / np.array([k.v1_m3 for k in kin_t]) * (-b.a1_m2 * xdot + q1 - leak)
+    dp2 = beta(p2) / np.array([k.v2_m3 for k in kin_t]) * (b.a2_m2 * xdot - (q2 - leak))
+    v1 = np.array([k.v1_m3 for k in kin_n])
+    v2 = np.array([k.v2_m3 for k in kin_n])
+    q1m, q2m = catalogue_chamber_flows(s, b)
+    theta3 = v1 / b.beta_e_pa * dp1 + b.a1_m2 * xdot - q1m
+    theta4 = -v2 / b.beta_e_pa * dp2 + b.a2_m2 * xdot - q2m
+    assert th["theta3"] == pytest.approx(np.mean(theta3[head]), rel=1e-9, abs=1e-13)
+    assert th["theta4"] == pytest.approx(np.mean(theta4[rod]), rel=1e-9, abs=1e-13)
+    reg = final_window(s, regulated=True) & (p2 > 0.0)
+    assert th["thetaq"] == pytest.approx(np.mean(theta4[reg]), rel=1e-9, abs=1e-13)
+    # and on both engines alike
+    assert simulate(cfg, engine="python").metrics["theta_true"] == th

@@ -12,7 +12,8 @@ import pytest
 
 from progvalve import BoomParams, ConfigError, RunConfig, simulate
 from progvalve.experiments import fig3_config
-from progvalve.sim import SERIES_NAMES
+from progvalve.flowmap import load_default_flowmap
+from progvalve.sim import SERIES_NAMES, true_theta
 
 SHORT = {"duration_s": 2.5}
 
@@ -179,3 +180,47 @@ def test_importing_progvalve_pulls_no_web_code() -> None:
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_theta_true_on_the_ideal_profile() -> None:
+    """The plant is the controller's model: θ1 = J_c/(J_c + m_L l_e²) and θ2 = T_n/J to the
+    last bit (the fast disturbance is not θ2's), and θ3, θ4 are the valves' flow errors at the
+    commands plus the offsets (docs/model/rig.md, §True parameters)."""
+    b = BoomParams()
+    off = (0.5, -0.4)
+    cfg = fig3_config(
+        "arc",
+        25.0,
+        profile="ideal",
+        duration_s=4.0,
+        disturbance_nm=20.0,
+        disturbance_amp_nm=10.0,
+        flow_offset_lpm=off,
+    )
+    res = simulate(cfg)
+    th, s = res.metrics["theta_true"], res.series
+    inertia = b.j_c_kg_m2 + 25.0 * b.l_e_m**2
+    assert th["theta1"] == b.j_c_kg_m2 / inertia
+    assert th["theta2"] == 20.0 / inertia
+    # θ3, θ4: Q_true − Q_M at the sample plus the offset, over the final window
+    ran = s["mode"] != 0
+    win = ran & (s["t_s"] >= s["t_s"][ran][-1] - 0.5)
+    fm = load_default_flowmap()
+    p1, p2 = s["p1_pa"], s["p2_pa"]
+    dps = (p1 - b.p_tank_pa, b.p_supply_pa - p1, p1 - p2, b.p_supply_pa - p2, p2 - b.p_tank_pa)
+    qm = [
+        np.where(s[f"u{i + 1}_pct"] > 0.0, fm.flow(dp, s[f"u{i + 1}_pct"]), 0.0)
+        for i, dp in enumerate(dps)
+    ]
+    head = s["q1_m3_s"] + off[0] / 60000.0 - (qm[1] - qm[0] - qm[2])
+    rod = s["q2_m3_s"] + off[1] / 60000.0 - (-qm[2] - qm[3] + qm[4])
+    assert np.all(p1[win] > 0.0) and np.all(p2[win] > 0.0)
+    assert th["theta3"] == pytest.approx(np.mean(head[win]), rel=1e-9, abs=1e-13)
+    assert th["theta4"] == pytest.approx(np.mean(rod[win]), rel=1e-9, abs=1e-13)
+    assert abs(th["theta3"] - off[0] / 60000.0) > 1e-6  # the Fig. 3 valves' errors count
+    # exact valves: the offsets themselves, as known before the run
+    exact = simulate(cfg.replace(valves=RunConfig().valves)).metrics["theta_true"]
+    known = true_theta(b, cfg.replace(valves=RunConfig().valves))
+    for key in ("theta3", "theta4", "thetaq"):
+        assert exact[key] == pytest.approx(known[key], rel=1e-9)
+    assert (exact["theta1"], exact["theta2"]) == (known["theta1"], known["theta2"])

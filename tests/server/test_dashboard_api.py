@@ -140,6 +140,26 @@ def test_theta_reference_is_known_before_the_run_starts(client: TestClient) -> N
     assert ref["true"]["theta3"] is None and ref["true"]["theta4"] is None
 
 
+def test_theta_reference_of_a_finished_rig_run_is_its_theta_true(run_client: TestClient) -> None:
+    rig = RunConfig(profile="rig", payload_kg=25.0)
+    cfg = {"profile": "rig", "payload_kg": 25, "duration_s": 2.0}
+    rid = run_client.post("/api/runs", json=cfg).json()["id"]
+    run = wait_run(run_client, rid)
+    assert run["status"] == "done"
+    ref = run_client.get(f"/api/runs/{rid}/reference").json()["true"]
+    theta_true = run["metrics"]["theta_true"]
+    # θ1 from the config (the rig's true inertia), the rest from the finished run
+    assert ref["theta1"] == theta_true["theta1"] == true_theta(BOOM, rig)["theta1"]
+    assert ref["theta1"] == pytest.approx(
+        BOOM.j_c_kg_m2 / (1.1 * BOOM.j_c_kg_m2 + 25.0 * BOOM.l_e_m**2), rel=1e-12
+    )
+    for key in ("theta2", "theta3", "theta4", "thetaq"):
+        assert ref[key] == theta_true[key] and ref[key] is not None, key
+    # before a rig run ends, only θ1 is known: what a config alone fixes
+    known = true_theta(BOOM, rig)
+    assert [known[k] for k in ("theta2", "theta3", "theta4", "thetaq")] == [None] * 4
+
+
 def test_series_mat_holds_every_series_and_the_config(run_client: TestClient) -> None:
     rid = run_client.post("/api/runs", json={"duration_s": 0.5}).json()["id"]
     assert wait_run(run_client, rid)["status"] == "done"

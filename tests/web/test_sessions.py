@@ -20,6 +20,7 @@ from progvalve import RunConfig
 from progvalve.units import PA_PER_PSI
 from progvalve.vocabulary import fig3_valve_errors
 from tests.web.conftest import REPO, Server, _open_dashboard, open_dashboard, serve_dashboard
+from tests.web.test_dashboard import plot_data
 
 DEFAULT_CSV = REPO / "data" / "flowmaps" / "generic-poppet-30lpm.csv"
 
@@ -250,12 +251,19 @@ def test_convergence_at_a_glance(page: Any, server: Server) -> None:
     page.reload()
     page.wait_for_function("window.pv && window.pv.convergence")
     conv = page.evaluate("window.pv.convergence")
-    assert conv["theta1_hat"]["truth"] is not None
-    assert conv["theta3_hat"]["truth"] is None  # the Fig. 3 valves leave no single θ3
+    # the run's own true θ (docs/model/rig.md, §True parameters): θ1 from its config, the
+    # rest closing the controller's model over the run's last 0.5 s
+    truth = run["metrics"]["theta_true"]
+    for key in ("theta1", "theta2", "theta3", "theta4", "thetaq"):
+        assert truth[key] is not None and conv[f"{key}_hat"]["truth"] == truth[key], key
     expect(page.locator('#rv-conv [data-estimate="theta1_hat"]')).to_contain_text("θ̂1")
-    expect(page.locator('#rv-conv [data-estimate="theta3_hat"]')).to_contain_text(
-        "no single true value"
-    )
+    expect(page.locator('#rv-conv [data-estimate="theta3_hat"]')).to_contain_text("±5 %")
+    expect(page.locator('#rv-conv [data-estimate="thetaq_hat"]')).to_contain_text("θ̂_Q")
+    # the θ3 and θ_Q plots draw the true values as lines (in L/min, the default unit)
+    th3, th4 = plot_data(page, "run.theta3"), plot_data(page, "run.theta4")
+    assert th3[-1][0] == pytest.approx(truth["theta3"] * 6.0e4, rel=1e-9)
+    assert th4[-1][0] == pytest.approx(truth["thetaq"] * 6.0e4, rel=1e-9)
+    assert th4[-2][0] == pytest.approx(truth["theta4"] * 6.0e4, rel=1e-9)
     expect(page.locator("#rv-mode-key")).to_contain_text("high-side regeneration extension")
     # the rules themselves, on made-up samples
     result = page.evaluate(

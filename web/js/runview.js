@@ -5,7 +5,8 @@
 // stream is opened first, then the rows it has carried so far are read
 // (GET /api/runs/{id}/live/series) and the buffered events appended after them, so a page opened
 // or reloaded mid-run draws the whole run. At `end` the stored series replace the live rows.
-// Bounds and true values of θ̂ come from GET /api/runs/{id}/reference before the first sample.
+// Bounds and true values of θ̂ come from GET /api/runs/{id}/reference before the first sample
+// (what the config fixes) and again at `end` (the values that close the model for this run).
 //
 // Events for the 3D scene: `progvalve:run` {runId} when a run is shown, `progvalve:cursor`
 // {runId, tS} when the plot cursor moves.
@@ -39,6 +40,7 @@ const schedule = redrawer(() => {
 
 const BOUND = { stroke: "#9a9a9a", dash: [5, 4], width: 1 };
 const TRUE = { stroke: "#2ca02c", dash: [2, 3], width: 2 };
+const TRUE_Q = { stroke: "#9467bd", dash: [2, 3], width: 1.5 };
 
 export function initRunView(el, { onScene }) {
   root = el;
@@ -128,6 +130,7 @@ function buildPlots() {
       { label: `θ̂4 (${Q})`, width: 2, stroke: "#d62728" },
       { label: `θ̂_Q (${Q})`, width: 1.5, stroke: "#9467bd" },
       { label: "θ4 min", ...BOUND }, { label: "θ4 max", ...BOUND }, { label: "θ4 true", ...TRUE },
+      { label: "θ_Q true", ...TRUE_Q },
     ],
   });
 }
@@ -159,7 +162,7 @@ function drawAll() {
   plots.th3.u.setData([t, map(cols.theta3_hat, units.q), constant(t, units.q(lo[2])), constant(t, units.q(hi[2])), constant(t, units.q(tt.theta3))]);
   plots.th4.u.setData([
     t, map(cols.theta4_hat, units.q), map(cols.thetaq_hat, units.q), constant(t, units.q(lo[3])), constant(t, units.q(hi[3])),
-    constant(t, units.q(tt.theta4)),
+    constant(t, units.q(tt.theta4)), constant(t, units.q(tt.thetaq)),
   ]);
 }
 
@@ -215,17 +218,21 @@ function showConvergence() {
     ["θ̂2", "theta2_hat", 1, "theta2"],
     ["θ̂3", "theta3_hat", 2, "theta3"],
     ["θ̂4", "theta4_hat", 3, "theta4"],
+    ["θ̂_Q", "thetaq_hat", "q", "thetaq"],
   ];
   const out = {};
   const html = rows.map(([label, key, i, tkey]) => {
     const truth = reference.true?.[tkey];
-    const tol = band(truth, reference.lo[i], reference.hi[i]);
+    const [lo, hi] = i === "q" ? [reference.q_lo, reference.q_hi] : [reference.lo[i], reference.hi[i]];
+    const tol = band(truth, lo, hi);
     const s = settling(t, cols[key], truth, tol);
     out[key] = { ...s, truth };
     let text;
     let cls = "";
     if (truth == null) {
-      text = "no single true value (the valve errors vary with the operating point)";
+      text = ACTIVE.has(current?.status)
+        ? "true value known when the run ends (it closes the model over its last 0.5 s)"
+        : "no true value for this run (docs/model/rig.md, §True parameters)";
       cls = "muted";
     } else if (s.settledAt != null) {
       text = `within ±5 % from t = ${fmt(s.settledAt, 3)} s`;
@@ -309,9 +316,10 @@ async function follow(runId) {
     es.close();
     if (source !== es) return;
     source = null;
-    const run = await api.run(runId);
+    const [run, ref] = await Promise.all([api.run(runId), api.reference(runId).catch(() => null)]);
     if (current?.id !== runId) return;
     current = run;
+    if (ref) reference = ref; // the run's own true θ, now that it has ended
     showHeader(run);
     await loadStored(run);
     document.dispatchEvent(new CustomEvent("pv:run-finished", { detail: run }));
