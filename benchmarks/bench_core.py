@@ -5,7 +5,8 @@ Run from the repository root::
     python benchmarks/bench_core.py            # writes benchmarks/RESULTS.md
     python benchmarks/bench_core.py --quick    # fewer repetitions and a 200-run batch
 
-In one process it times the 12 s fig3 ARC run with 25 kg on
+In one process it times the 12 s fig3 ARC run with 25 kg, on the ideal model
+(``profile="ideal"``, the plant of docs/model/boom.md; benchmarks/bench_rig.py times the rig), on
 
 1. the default ``progvalve.simulate(cfg)``: the engine compiled by numba, the whole call
    (setup, kernel, metrics), and the kernel call alone;
@@ -260,7 +261,7 @@ def batch_scaling(n_runs: int, seed: int, rounds: int = 2) -> dict[str, Any]:
     The two pool sizes alternate for ``rounds`` rounds and each keeps its best round, so
     that other work on the machine biases neither.
     """
-    cfgs = monte_carlo_configs(n_runs, seed=seed)
+    cfgs = monte_carlo_configs(n_runs, seed=seed, base=RunConfig(profile="ideal"))
     out: dict[str, Any] = {"n_runs": n_runs, "rounds": rounds}
 
     def warm(w: int, ex: LocalExecutor) -> None:
@@ -321,7 +322,7 @@ def report(
         "ratios, not single numbers; the CPU time of this process is less sensitive to the load",
         "than the wall time.",
         "",
-        "## One run: fig3 scenario, ARC, 25 kg, 12 s simulated",
+        "## One run: fig3 scenario on the ideal model, ARC, 25 kg, 12 s simulated",
         "",
         "One engine (`progvalve.jit`): the default `progvalve.simulate(cfg)` runs its kernels",
         'compiled by numba, `engine="python"` the same functions uncompiled.',
@@ -428,7 +429,7 @@ def main() -> None:
     n_batch = args.runs or (200 if args.quick else 1000)
     load_before = load_average()
     info = machine()
-    cfg = fig3_config("arc", 25.0)
+    cfg = fig3_config("arc", 25.0, profile="ideal")  # the ideal model (solve_ivp's plant)
 
     warm_up()
     print("compiled engine ...", flush=True)

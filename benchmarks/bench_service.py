@@ -1,7 +1,8 @@
 """Service benchmarks: one run's POST → ``end`` event, a 1000-run batch through the REST
 API, and a 1000-run Monte Carlo on ``progvalve.batch`` with 1 and 2 workers.
 
-1. **POST → end** of the 12 s reference run (all defaults) through a real ``progvalve serve``
+1. **POST → end** of the 12 s reference run (all defaults: the rig profile) through a real
+   ``progvalve serve``
    with two warm workers: the clock starts before ``POST /api/runs`` and stops when the
    run's ``end`` event arrives on ``GET /api/runs/{id}/events`` (read from the stream, not by
    polling). Median and quartiles over ``--reps`` runs, after warm-up runs.

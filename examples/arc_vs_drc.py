@@ -11,7 +11,9 @@ only push back in proportion to the error, so the error settles where the two ba
 ARC adapts θ̂ by θ̂̇ = Proj(Γτ) (paper eq. 7, τ of eq. 31): the steady error drives τ until the
 estimates absorb the payload and the flow offsets, and the error falls towards zero (the
 paper's Theorem 2B). The script runs both on the paper's scenario (25 kg payload, the valve
-errors of the experiment) and compares the largest error over the final dwell, e_final_rad.
+errors of the experiment) on the ideal model (``profile="ideal"``: the paper's equations, the
+plant the controller's model describes) and compares the largest error over the final dwell,
+e_final_rad.
 
 Run:  python examples/arc_vs_drc.py [--out DIR] [--payload-kg 25]
 Prints e_final and e_rms of both and their ratio, writes DIR/arc_vs_drc.png.
@@ -44,7 +46,9 @@ def main() -> None:
     duration_s = 4.0 if QUICK else 12.0  # the default trajectory ends every run in a dwell
     results = {}
     for controller in ("arc", "drc"):
-        cfg = fig3_config(controller, payload_kg=args.payload_kg, duration_s=duration_s)
+        cfg = fig3_config(
+            controller, payload_kg=args.payload_kg, duration_s=duration_s, profile="ideal"
+        )
         results[controller] = progvalve.simulate(cfg)
 
     fig, ax = plt.subplots(figsize=(8, 4))

@@ -16,7 +16,8 @@ Where the logs come from: ``--log FILE.csv`` reads logs with the logged series' 
 units, one column each (``t_s, q_rad, p1_pa, p2_pa, u1_pct … u5_pct, mode, ...``, as written by
 ``progvalve run --series`` or ``GET /api/runs/{id}/series.csv``). Without ``--log`` the script
 makes its own: four simulated DRC runs over most of the stroke, slow and fast, with and
-without regeneration, on valves with the paper's errors — so the estimates can be checked
+without regeneration, on valves with the paper's errors, on the ideal model
+(``profile="ideal"``: exact sensors, no lag or hysteresis) — so the estimates can be checked
 against the truth. Then it runs DRC once with the catalogue map and once believing the
 calibrated maps, and compares the final tracking error.
 
@@ -56,7 +57,9 @@ def simulated_logs(duration_s: float) -> list[dict[str, np.ndarray]]:
     for modes in ("auto", "standard"):
         for v_max in (0.4, 1.0):
             traj = progvalve.TrajectoryParams(v_max_rad_s=v_max, q_start_rad=-0.4, q_end_rad=0.65)
-            cfg = fig3_config("drc", 25.0, modes=modes, trajectory=traj, duration_s=duration_s)
+            cfg = fig3_config(
+                "drc", 25.0, modes=modes, trajectory=traj, duration_s=duration_s, profile="ideal"
+            )
             logs.append(progvalve.simulate(cfg).series)
     return logs
 
@@ -100,7 +103,7 @@ def main() -> None:
         return
     # What the calibration is for: the controller believes the calibrated maps (the true
     # valves stay what they are). DRC cannot adapt, so it shows the map error most plainly.
-    cfg = fig3_config("drc", 0.0, duration_s=4.0 if QUICK else 12.0)
+    cfg = fig3_config("drc", 0.0, duration_s=4.0 if QUICK else 12.0, profile="ideal")
     before = progvalve.simulate(cfg).metrics["e_final_rad"]
     after = progvalve.simulate(cfg, controller_maps=maps).metrics["e_final_rad"]
     print(f"DRC 0 kg e_final_rad: catalogue map {before:.4g}, calibrated maps {after:.4g}")

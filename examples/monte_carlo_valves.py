@@ -7,6 +7,8 @@ and draw, for each run, every valve's gain error g uniformly in ±15 % and its d
 shift s uniformly in ±5 %, and the payload uniformly in 0 … 45 kg
 (``progvalve.batch.monte_carlo_configs``). The controller sees none of this: it has the
 catalogue map only, and adapts the lumped chamber flow errors θ3, θ4 and the payload θ1.
+The runs are on the ideal model (``profile="ideal"``), so the spread is the valves' alone;
+drop it for the default rig profile (docs/model/rig.md).
 
 ``progvalve.batch.run_batch`` runs the configs on a local process pool (or on a Dask cluster
 when ``PROGVALVE_DASK_SCHEDULER`` names a scheduler) and returns one result per config, in
@@ -44,7 +46,9 @@ def main() -> None:
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
 
-    base = RunConfig.from_dict({"controller": "arc", "duration_s": 3.0 if QUICK else 12.0})
+    base = RunConfig.from_dict(
+        {"controller": "arc", "profile": "ideal", "duration_s": 3.0 if QUICK else 12.0}
+    )
     configs = monte_carlo_configs(args.runs, seed=args.seed, base=base)
     results = run_batch(configs, workers=args.workers)
 

@@ -6,6 +6,8 @@ every combination, validates all of them before storing anything, queues them fa
 other work and fills a metrics table as runs finish (docs/service/api.md, §Batches). Here:
 ARC and DRC, each at 0 and 25 kg, with the valve errors of the paper's experiment — the
 paper's Fig. 3 as four queued jobs — and the ratio DRC/ARC of the final error at each payload.
+The base config asks for the ideal model (``"profile": "ideal"``, the paper's); the service's
+default is the rig profile (docs/model/rig.md).
 
 Start a service first (``bash scripts/serve.sh``), then
 
@@ -40,7 +42,7 @@ def main() -> None:
     )
     args = ap.parse_args()
 
-    base = {"duration_s": 3.0 if QUICK else 12.0, "valves": FIG3_VALVES}
+    base = {"profile": "ideal", "duration_s": 3.0 if QUICK else 12.0, "valves": FIG3_VALVES}
     payloads_kg = [0, 25]
     sweep: dict[str, list[Any]] = {"controller": ["arc", "drc"], "payload_kg": payloads_kg}
     with Client(args.url) as api:

@@ -12,6 +12,11 @@ controller (ARC) knows only the catalogue map. It adapts four parameters
 so with J_c = 45 kg·m², l_e = 1.6 m and m_L = 25 kg the estimate θ̂1 should move from its
 nominal 1 towards 45 / (45 + 25·1.6²) = 0.413 while the tracking error e = q − q_d shrinks.
 
+The run is on the ideal model (``profile="ideal"``, the paper's equations exactly), where the
+controller knows the machine; the default rig profile adds real hardware's imperfections and a
+plant whose parameters differ from the controller's (docs/model/rig.md, §True parameters gives
+the true θ there). ``metrics["theta_true"]`` holds the true values of either.
+
 Run:  python examples/simulate_and_plot.py [--out DIR]
 Prints the run's metrics and writes DIR/simulate_and_plot.png.
 """
@@ -40,14 +45,13 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
 
     # The default run is 12 s: two up/down cycles of the jerk-limited reference trajectory.
-    cfg = fig3_config("arc", payload_kg=25.0, duration_s=4.0 if QUICK else 12.0)
+    cfg = fig3_config("arc", payload_kg=25.0, duration_s=4.0 if QUICK else 12.0, profile="ideal")
     res = progvalve.simulate(cfg)
     print(f"status: {res.status}")
     for name in ("e_max_rad", "e_final_rad", "e_rms_rad", "energy_j"):
         print(f"{name}: {res.metrics[name]:.6g}")
 
-    boom = progvalve.BoomParams()
-    theta1_true = boom.j_c_kg_m2 / (boom.j_c_kg_m2 + cfg.payload_kg * boom.l_e_m**2)
+    theta1_true = res.metrics["theta_true"]["theta1"]  # J_c / (J_c + m_L l_e²) here
     s = res.series
     print(f"theta1_hat final: {s['theta1_hat'][-1]:.4f} (true {theta1_true:.4f})")
 
@@ -63,7 +67,7 @@ def main() -> None:
     ax[2].set_ylabel("θ̂1")
     ax[2].set_xlabel("t (s)")
     ax[2].legend()
-    fig.suptitle("ARC, 25 kg, valve errors of the paper's experiment")
+    fig.suptitle("ARC, 25 kg, valve errors of the paper's experiment (ideal model)")
     fig.tight_layout()
     png = args.out / "simulate_and_plot.png"
     fig.savefig(png, dpi=100)

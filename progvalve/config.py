@@ -200,8 +200,8 @@ class Uncertainty:
 
 
 Profile = Literal["ideal", "rig"]
-"""``ideal``: the model of docs/model/boom.md exactly; ``rig``: with the imperfections of real
-hardware (docs/model/rig.md)."""
+"""``ideal``: the model of docs/model/boom.md exactly; ``rig`` (the default): with the
+imperfections of real hardware (docs/model/rig.md)."""
 
 SENSOR_RANGES: dict[str, tuple[float, float]] = {
     "q_resolution_rad": (0.0, 0.1),
@@ -375,8 +375,9 @@ class RunConfig:
     (docs/service/api.md, §HTTP API)."""
 
     controller: ControllerKind = "arc"
-    profile: Profile = "ideal"
-    """``ideal`` or ``rig`` (docs/model/rig.md)."""
+    profile: Profile = "rig"
+    """``rig`` (the default: the plant with real hardware's imperfections) or ``ideal`` (the
+    paper's model exactly), docs/model/rig.md."""
     payload_kg: float = 0.0
     duration_s: float = 12.0
     flowmap_id: str | None = None

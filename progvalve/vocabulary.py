@@ -17,7 +17,7 @@ valve errors are written here and nowhere else.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Any, Literal
 
 from progvalve.arc import ThetaBounds
@@ -150,9 +150,9 @@ def presets() -> tuple[Preset, ...]:
             {"modes": "standard", "valves": fig3},
         ),
         Preset(
-            "rig_25",
-            "Rig profile (real hardware's imperfections), Fig. 3 valve errors, 25 kg",
-            {"profile": "rig", "payload_kg": 25.0, "valves": fig3},
+            "ideal_25",
+            "Ideal model (the paper's, no hardware imperfections), Fig. 3 valve errors, 25 kg",
+            {"profile": "ideal", "payload_kg": 25.0, "valves": fig3},
         ),
     )
 
@@ -238,6 +238,10 @@ def describe_valves(valves: Any) -> str:
     return "valve " + ", ".join(parts)
 
 
+DEFAULT_PROFILE = next(f.default for f in fields(RunConfig) if f.name == "profile")
+"""The run config's default profile: a label names the profile only when it is another."""
+
+
 def run_label(config: Any, map_name: str | None = None) -> str:
     """A run's default label: controller, payload, map, valve errors, profile, calibrated maps.
 
@@ -251,7 +255,7 @@ def run_label(config: Any, map_name: str | None = None) -> str:
         describe_valves(config.get("valves")),
     ]
     profile = config.get("profile")
-    if profile and profile != "ideal":
+    if profile and profile != DEFAULT_PROFILE:
         parts.append(
             f"profile {profile.get('name', profile) if isinstance(profile, dict) else profile}"
         )

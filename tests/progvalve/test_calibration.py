@@ -18,7 +18,8 @@ def calibration_runs() -> list[dict[str, np.ndarray]]:
     for modes in ("auto", "standard"):
         for v in (0.4, 1.0):
             traj = TrajectoryParams(v_max_rad_s=v, q_start_rad=-0.4, q_end_rad=0.65)
-            runs.append(simulate(fig3_config("drc", 25.0, modes=modes, trajectory=traj)).series)
+            cfg = fig3_config("drc", 25.0, modes=modes, trajectory=traj, profile="ideal")
+            runs.append(simulate(cfg).series)
     return runs
 
 
@@ -100,7 +101,7 @@ def test_calibrated_maps_remove_drc_steady_error(
     res = calibrate(calibration_runs, cat)
     cal = tuple(calibrated_map(cat, est) for est in res.valves)
     for m, factor in ((0.0, 0.5), (25.0, 1.0)):
-        cfg = fig3_config("drc", m)
+        cfg = fig3_config("drc", m, profile="ideal")
         base = simulate(cfg)
         tuned = simulate(cfg, controller_maps=cal)
         assert tuned.status == base.status == "done"

@@ -83,7 +83,13 @@ def assert_identical(a: SimResult, b: SimResult) -> None:
 
 
 def quick(**changes: Any) -> RunConfig:
-    base: dict[str, Any] = {"duration_s": 0.8, "trajectory": QUICK, "valves": fig3_valves()}
+    # the ideal profile's engine, every path of it (test_rig.py compares the rig's)
+    base: dict[str, Any] = {
+        "profile": "ideal",
+        "duration_s": 0.8,
+        "trajectory": QUICK,
+        "valves": fig3_valves(),
+    }
     return RunConfig(**(base | changes))
 
 
@@ -173,7 +179,7 @@ def test_per_valve_and_controller_maps_change_the_run() -> None:
 
 
 def test_non_finite_state_fails_naming_it() -> None:
-    a, b = both({"duration_s": 1.0}, boom=BoomParams(beta_e_pa=7.0e10))
+    a, b = both({"duration_s": 1.0, "profile": "ideal"}, boom=BoomParams(beta_e_pa=7.0e10))
     assert a.status == b.status == "failed"
     assert a.error is not None and b.error is not None
     assert a.error.startswith(("state ", "chamber pressure diverged"))

@@ -45,7 +45,7 @@ def test_scaled_gain_opens_a_weaker_valve_further() -> None:
 
 def test_per_valve_adaptation_in_fig3() -> None:
     for m in (0.0, 25.0):
-        cfg = fig3_config("arc", m)
+        cfg = fig3_config("arc", m, profile="ideal")  # the ideal model's fig3 floors
         per = simulate(cfg.replace(adaptation=Adaptation(flow_errors="per_valve")))
         assert per.status == "done"
         # the lumped estimates are replaced: θ̂3, θ̂4 now log the per-valve equivalents

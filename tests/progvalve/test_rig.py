@@ -54,7 +54,7 @@ def _digest(series: dict[str, Any]) -> str:
 @pytest.mark.parametrize("case", sorted(GOLDEN))
 def test_ideal_profile_is_bit_for_bit_the_engine_before_the_rig(case: str) -> None:
     g = GOLDEN[case]
-    res = simulate(g["config"])
+    res = simulate({**g["config"], "profile": "ideal"})  # the configs predate the profiles
     assert res.status == g["status"]
     assert _digest(res.series) == g["sha256"]
     assert {k: float(res.metrics[k]).hex() for k in GOLDEN_METRICS} == g["metrics"]
@@ -96,7 +96,7 @@ def test_rig_compiled_equals_uncompiled(controller: str) -> None:
 
 
 def test_new_series_equal_the_true_values_on_the_ideal_profile() -> None:
-    res = simulate(RunConfig(duration_s=0.3, trajectory=QUICK))
+    res = simulate(RunConfig(profile="ideal", duration_s=0.3, trajectory=QUICK))
     s = res.series
     for meas, true in (
         ("q_meas_rad", "q_rad"),
@@ -247,7 +247,7 @@ def test_friction_and_mismatch_change_the_run() -> None:
         ({"profile": "rig", "plant": {"true_boom": {"j_c": 0.0}}}, "plant.true_boom.j_c"),
         ({"profile": "rig", "plant": {"true_boom": {"v_h": 20}}}, "plant.true_boom.v_h"),
         ({"profile": "rig", "plant": {"true_boom": {"mass": 1}}}, "plant.true_boom.mass"),
-        ({"plant": {"air_fraction": 0.01}}, "plant.air_fraction"),  # ideal has no air
+        ({"profile": "ideal", "plant": {"air_fraction": 0.01}}, "plant.air_fraction"),
         ({"valves": [{"lag_s": -1.0}] + [{}] * 4}, "valves[0].lag_s"),
     ],
 )
@@ -261,12 +261,15 @@ def test_profile_defaults_and_overrides() -> None:
     cfg = RunConfig.from_dict({"profile": "rig", "valves": [{"lag_s": 0.0}] + [{}] * 4})
     v = cfg.effective_valves()
     assert (v[0].lag_s, v[1].lag_s, v[1].hysteresis_pct) == (0.0, 0.006, 2.0)
-    assert RunConfig().effective_valves()[0].lag_s == 0.0
+    assert RunConfig(profile="ideal").effective_valves()[0].lag_s == 0.0
     assert RunConfig.from_dict(cfg.to_dict()) == cfg
+    # the rig is the default profile, of the library and of a config read from JSON
+    assert RunConfig().profile == RunConfig.from_dict({}).profile == "rig"
+    assert RunConfig().effective_valves()[0].lag_s == 0.006
 
 
 def test_hold_settle_zero_disables_hold() -> None:
-    base: dict[str, Any] = {"duration_s": 0.8, "trajectory": QUICK}
+    base: dict[str, Any] = {"profile": "ideal", "duration_s": 0.8, "trajectory": QUICK}
     held = simulate(RunConfig(**base)).series["mode"]
     never = simulate(RunConfig(**base, task=ModeParams(hold_settle_s=0.0))).series["mode"]
     # every run starts in HOLD; what matters is HOLD after the first motion

@@ -19,7 +19,7 @@ SHORT = {"duration_s": 2.5}
 
 
 def test_series_and_metrics_names() -> None:
-    r = simulate(SHORT)
+    r = simulate({**SHORT, "profile": "ideal"})  # the ideal supply: energy = P_s × volume
     assert r.status == "done"
     spec = [
         "t_s",
@@ -57,7 +57,7 @@ def test_series_and_metrics_names() -> None:
 
 def test_deterministic_for_a_config() -> None:
     cfg = fig3_config("arc", 25.0, duration_s=3.0, sensor_noise_q_rad=1e-5, seed=7)
-    a, b = simulate(cfg), simulate(cfg)
+    a, b = simulate(cfg), simulate(cfg)  # the default (rig) profile
     for k in SERIES_NAMES:
         np.testing.assert_array_equal(a.series[k], b.series[k])
     c = simulate(cfg.replace(seed=8))
@@ -65,14 +65,14 @@ def test_deterministic_for_a_config() -> None:
 
 
 def test_initial_state_at_rest_balancing_gravity() -> None:
-    r = simulate({"duration_s": 0.4, "payload_kg": 25.0})
-    # the first 0.5 s is a hold: the boom must not move
+    r = simulate({"duration_s": 0.4, "payload_kg": 25.0, "profile": "ideal"})
+    # the first 0.5 s is a hold: the boom must not move (the ideal model has no leakage)
     assert np.max(np.abs(r.series["e_rad"])) < 1e-6
     assert abs(r.series["p2_pa"][0] - 1.0e6) < 1.0
 
 
 def test_halving_the_step_changes_erms_below_one_percent() -> None:
-    base = fig3_config("arc", 25.0)
+    base = fig3_config("arc", 25.0, profile="ideal")
     coarse = simulate(base)
     fine = simulate(base.replace(plant_substeps=2 * base.plant_substeps))
     rel = abs(coarse.metrics["e_rms_rad"] - fine.metrics["e_rms_rad"]) / fine.metrics["e_rms_rad"]
@@ -81,7 +81,7 @@ def test_halving_the_step_changes_erms_below_one_percent() -> None:
 
 def test_divergent_config_fails_with_reason() -> None:
     # oil 100× stiffer than the reference makes the default plant step unstable
-    r = simulate({"duration_s": 3.0}, boom=BoomParams(beta_e_pa=7.0e10))
+    r = simulate({"duration_s": 3.0, "profile": "ideal"}, boom=BoomParams(beta_e_pa=7.0e10))
     assert r.status == "failed"
     assert r.error and "t =" in r.error
     assert len(r.series["t_s"]) < 3001
@@ -131,6 +131,7 @@ def test_theorem_2b_parametric_uncertainty_only() -> None:
     """Constant flow offsets and an unknown payload, no fast disturbance: ARC's error at the end
     of a long dwell keeps shrinking toward 0, DRC keeps a steady error (Theorem 2B)."""
     cfg = {
+        "profile": "ideal",
         "payload_kg": 25.0,
         "duration_s": 12.0,
         "flow_offset_lpm": [1.5, -1.0],
@@ -157,7 +158,11 @@ def test_theorem_2a_transient_bound() -> None:
     adaptation make the continuous-time rate only approximately attainable).
     """
     cfg = RunConfig(
-        duration_s=3.0, q0_offset_rad=0.02, disturbance_amp_nm=30.0, disturbance_freq_hz=3.0
+        profile="ideal",
+        duration_s=3.0,
+        q0_offset_rad=0.02,
+        disturbance_amp_nm=30.0,
+        disturbance_freq_hz=3.0,
     )
     r = simulate(cfg)
     assert r.status == "done"

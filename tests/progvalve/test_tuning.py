@@ -20,7 +20,7 @@ def test_chatter_is_total_variation_per_second() -> None:
 
 
 def test_tuning_improves_and_generalises() -> None:
-    tuned_on = fig3_config("arc", 25.0, duration_s=4.0)
+    tuned_on = fig3_config("arc", 25.0, duration_s=4.0, profile="ideal")
     seen: list[tuple[int, float]] = []
     res = tune(tuned_on, max_evals=14, progress=lambda i, n, c, best: seen.append((i, best)))
     assert len(res.history) == len(seen) <= 14
@@ -28,6 +28,7 @@ def test_tuning_improves_and_generalises() -> None:
     assert all(b2 <= b1 for (_, b1), (_, b2) in itertools.pairwise(seen))  # best only improves
     assert isinstance(res.gains.k1, float)
     other = RunConfig(
+        profile="ideal",
         payload_kg=10.0,
         duration_s=4.0,
         valves=tuple(

@@ -57,11 +57,12 @@ def test_the_default_label_names_what_differs() -> None:
 
 
 def test_theta_references_where_the_true_valves_define_them() -> None:
-    ref = theta_reference(RunConfig(flow_offset_lpm=(3.0, 0.0)))
+    ref = theta_reference(RunConfig(profile="ideal", flow_offset_lpm=(3.0, 0.0)))
     assert ref["true"]["theta3"] == pytest.approx(3.0e-3 / 60.0, rel=1e-15)
     assert ref["true"]["theta4"] == 0.0
-    assert theta_reference(RunConfig(valves=tuple(RunConfig().valves)))["true"]["theta3"] == 0.0
-    errs = RunConfig.from_dict({"valves": fig3_valve_errors()})
+    exact = RunConfig(profile="ideal", valves=tuple(RunConfig().valves))
+    assert theta_reference(exact)["true"]["theta3"] == 0.0
+    errs = RunConfig.from_dict({"profile": "ideal", "valves": fig3_valve_errors()})
     assert theta_reference(errs)["true"]["theta3"] is None
 
 

@@ -19,6 +19,7 @@ FIG3_VALVES = [
 def excitation_config(v_max: float, modes: str) -> dict[str, Any]:
     return {
         "controller": "drc",
+        "profile": "ideal",  # the ideal model: exact sensors, the valves' errors only
         "payload_kg": 25.0,
         "modes": modes,
         "valves": FIG3_VALVES,
@@ -94,7 +95,7 @@ def test_calibration_matches_true_valves(
 def test_calibrated_maps_shrink_drc_error(
     run_client: TestClient, calibration: dict[str, Any]
 ) -> None:
-    cfg = fig3_config("drc", 0.0).to_dict()
+    cfg = fig3_config("drc", 0.0, profile="ideal").to_dict()  # where the maps were fitted
     base = start_run(run_client, cfg)
     cal = start_run(run_client, {**cfg, "valve_flowmap_ids": calibration["flowmap_ids"]})
     base_run, cal_run = wait_run(run_client, base), wait_run(run_client, cal)
@@ -144,10 +145,10 @@ def test_calibration_refuses_unfinished_runs(run_client: TestClient) -> None:
 
 def test_tuning_lowers_cost_and_reports_progress(run_client: TestClient) -> None:
     body = {
-        "scenario": {"duration_s": 3.0, "payload_kg": 25.0},
+        "scenario": {"profile": "ideal", "duration_s": 3.0, "payload_kg": 25.0},
         "weights": {"tracking": 1.0, "energy": 0.2, "chatter": 0.2},
         "max_evals": 12,
-        "validate_on": {"duration_s": 3.0, "payload_kg": 0.0},
+        "validate_on": {"profile": "ideal", "duration_s": 3.0, "payload_kg": 0.0},
     }
     r = run_client.post("/api/tunings", json=body)
     assert r.status_code == 202, r.text

@@ -127,15 +127,19 @@ def test_the_vocabulary_is_served_once(client: TestClient) -> None:
 
 
 def test_theta_reference_is_known_before_the_run_starts(client: TestClient) -> None:
-    exact = client.post("/api/runs", json={"payload_kg": 25, "flow_offset_lpm": [1.5, -2.0]})
+    exact = client.post(
+        "/api/runs", json={"profile": "ideal", "payload_kg": 25, "flow_offset_lpm": [1.5, -2.0]}
+    )
     ref = client.get(f"/api/runs/{exact.json()['id']}/reference").json()
-    truth = true_theta(BOOM, RunConfig(payload_kg=25.0))
+    truth = true_theta(BOOM, RunConfig(profile="ideal", payload_kg=25.0))
     assert ref["true"]["theta1"] == pytest.approx(truth["theta1"], rel=1e-15)
     assert ref["true"]["theta3"] == pytest.approx(1.5e-3 / 60.0, rel=1e-12)
     assert ref["true"]["theta4"] == pytest.approx(-2.0e-3 / 60.0, rel=1e-12)
     assert ref["lo"][0] < ref["true"]["theta1"] < ref["hi"][0]
     assert ref["p_supply_pa"] == BOOM.p_supply_pa and ref["p0_pa"] == BOOM.p0_pa
-    fig3 = client.post("/api/runs", json={"valves": [{"gain_error": 0.1}] * 5}).json()
+    fig3 = client.post(
+        "/api/runs", json={"profile": "ideal", "valves": [{"gain_error": 0.1}] * 5}
+    ).json()
     ref = client.get(f"/api/runs/{fig3['id']}/reference").json()
     assert ref["true"]["theta3"] is None and ref["true"]["theta4"] is None
 

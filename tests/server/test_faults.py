@@ -40,10 +40,19 @@ def _healthy(client: TestClient) -> None:
 @pytest.mark.parametrize(
     ("config", "reason"),
     [
-        # constant flow into the head and out of the rod: the chamber pressure runs away
-        ({"flow_offset_lpm": [100, -100]}, r"chamber pressure diverged beyond 10× supply at t"),
+        # constant flow into the head and out of the rod: on the ideal model (no line reliefs)
+        # the chamber pressure runs away
         (
-            {"flow_offset_lpm": [100, -100], "dt_control_s": 0.01, "plant_substeps": 1},
+            {"profile": "ideal", "flow_offset_lpm": [100, -100]},
+            r"chamber pressure diverged beyond 10× supply at t",
+        ),
+        (
+            {
+                "profile": "ideal",
+                "flow_offset_lpm": [100, -100],
+                "dt_control_s": 0.01,
+                "plant_substeps": 1,
+            },
             r"chamber pressure diverged",
         ),
     ],
@@ -61,7 +70,7 @@ def test_diverging_configs_end_failed_with_a_reason(
 
 def test_diverged_run_keeps_its_series_up_to_the_failure(run_client: TestClient) -> None:
     rid = run_client.post(
-        "/api/runs", json={"duration_s": 2.0, "flow_offset_lpm": [100, -100]}
+        "/api/runs", json={"profile": "ideal", "duration_s": 2.0, "flow_offset_lpm": [100, -100]}
     ).json()["id"]
     run = wait_run(run_client, rid)
     assert run["status"] == "failed"

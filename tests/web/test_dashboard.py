@@ -93,6 +93,7 @@ def test_bad_field_shows_the_server_message_next_to_it(page: Any, server: Server
 def test_arc_run_from_the_form_finishes_with_estimates_plotted(page: Any) -> None:
     page.select_option("#rf-preset", "fig3_25")
     page.select_option('[data-field="controller"]', "arc")
+    page.select_option('[data-field="profile"]', "ideal")  # the ideal model's θ1 and adaptation
     page.fill('[data-field="duration_s"]', "3")
     page.uncheck("#rf-follow-3d")
     page.evaluate(

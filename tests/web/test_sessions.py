@@ -80,6 +80,7 @@ def test_a_reload_mid_run_keeps_the_form_and_the_whole_series(
 ) -> None:
     page, server = slow_page, slow_server
     page.fill("#rf-name", "reload me")
+    page.select_option('[data-field="profile"]', "ideal")  # θ1 true of the nominal machine
     page.fill('[data-field="payload_kg"]', "20")
     page.fill('[data-field="duration_s"]', "40")
     page.uncheck("#rf-follow-3d")
@@ -100,6 +101,7 @@ def test_a_reload_mid_run_keeps_the_form_and_the_whole_series(
     expect(page.locator("#rf-name")).to_have_value("reload me")
     expect(page.locator('[data-field="payload_kg"]')).to_have_value("20")
     expect(page.locator('[data-field="duration_s"]')).to_have_value("40")
+    expect(page.locator('[data-field="profile"]')).to_have_value("ideal")
     assert page.evaluate("location.hash") == f"#run={rid}"
     expect(page.locator("#rv-title")).to_contain_text("reload me")
     page.wait_for_function(f"(window.pv.historyRows || 0) >= {before}", timeout=30_000)

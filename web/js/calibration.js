@@ -110,6 +110,7 @@ async function presetRuns() {
       for (const v of [0.4, 1.0]) {
         const cfg = {
           controller: "drc",
+          profile: base.profile, // the plant chosen in the form
           payload_kg: base.payload_kg ?? 25,
           modes,
           valves: base.valves,
