@@ -12,13 +12,14 @@ import pytest
 
 from progvalve import BoomParams, ConfigError, RunConfig, simulate
 from progvalve.experiments import fig3_config
-from progvalve.sim import SERIES_NAMES
+from progvalve.flowmap import load_default_flowmap
+from progvalve.sim import SERIES_NAMES, true_theta
 
 SHORT = {"duration_s": 2.5}
 
 
 def test_series_and_metrics_names() -> None:
-    r = simulate(SHORT)
+    r = simulate({**SHORT, "profile": "ideal"})  # the ideal supply: energy = P_s × volume
     assert r.status == "done"
     spec = [
         "t_s",
@@ -56,7 +57,7 @@ def test_series_and_metrics_names() -> None:
 
 def test_deterministic_for_a_config() -> None:
     cfg = fig3_config("arc", 25.0, duration_s=3.0, sensor_noise_q_rad=1e-5, seed=7)
-    a, b = simulate(cfg), simulate(cfg)
+    a, b = simulate(cfg), simulate(cfg)  # the default (rig) profile
     for k in SERIES_NAMES:
         np.testing.assert_array_equal(a.series[k], b.series[k])
     c = simulate(cfg.replace(seed=8))
@@ -64,14 +65,14 @@ def test_deterministic_for_a_config() -> None:
 
 
 def test_initial_state_at_rest_balancing_gravity() -> None:
-    r = simulate({"duration_s": 0.4, "payload_kg": 25.0})
-    # the first 0.5 s is a hold: the boom must not move
+    r = simulate({"duration_s": 0.4, "payload_kg": 25.0, "profile": "ideal"})
+    # the first 0.5 s is a hold: the boom must not move (the ideal model has no leakage)
     assert np.max(np.abs(r.series["e_rad"])) < 1e-6
     assert abs(r.series["p2_pa"][0] - 1.0e6) < 1.0
 
 
 def test_halving_the_step_changes_erms_below_one_percent() -> None:
-    base = fig3_config("arc", 25.0)
+    base = fig3_config("arc", 25.0, profile="ideal")
     coarse = simulate(base)
     fine = simulate(base.replace(plant_substeps=2 * base.plant_substeps))
     rel = abs(coarse.metrics["e_rms_rad"] - fine.metrics["e_rms_rad"]) / fine.metrics["e_rms_rad"]
@@ -80,7 +81,7 @@ def test_halving_the_step_changes_erms_below_one_percent() -> None:
 
 def test_divergent_config_fails_with_reason() -> None:
     # oil 300× stiffer than the reference makes the default plant step unstable
-    r = simulate({"duration_s": 3.0}, boom=BoomParams(beta_e_pa=2.0e11))
+    r = simulate({"duration_s": 3.0, "profile": "ideal"}, boom=BoomParams(beta_e_pa=2.0e11))
     assert r.status == "failed"
     assert r.error and "t =" in r.error
     assert len(r.series["t_s"]) < 3001
@@ -130,6 +131,7 @@ def test_theorem_2b_parametric_uncertainty_only() -> None:
     """Constant flow offsets and an unknown payload, no fast disturbance: ARC's error at the end
     of a long dwell keeps shrinking toward 0, DRC keeps a steady error (Theorem 2B)."""
     cfg = {
+        "profile": "ideal",
         "payload_kg": 25.0,
         "duration_s": 12.0,
         "flow_offset_lpm": [1.5, -1.0],
@@ -156,7 +158,11 @@ def test_theorem_2a_transient_bound() -> None:
     adaptation make the continuous-time rate only approximately attainable).
     """
     cfg = RunConfig(
-        duration_s=3.0, q0_offset_rad=0.02, disturbance_amp_nm=30.0, disturbance_freq_hz=3.0
+        profile="ideal",
+        duration_s=3.0,
+        q0_offset_rad=0.02,
+        disturbance_amp_nm=30.0,
+        disturbance_freq_hz=3.0,
     )
     r = simulate(cfg)
     assert r.status == "done"
@@ -179,3 +185,47 @@ def test_importing_progvalve_pulls_no_web_code() -> None:
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_theta_true_on_the_ideal_profile() -> None:
+    """The plant is the controller's model: θ1 = J_c/(J_c + m_L l_e²) and θ2 = T_n/J to the
+    last bit (the fast disturbance is not θ2's), and θ3, θ4 are the valves' flow errors at the
+    commands plus the offsets (docs/model/rig.md, §True parameters)."""
+    b = BoomParams()
+    off = (0.5, -0.4)
+    cfg = fig3_config(
+        "arc",
+        25.0,
+        profile="ideal",
+        duration_s=4.0,
+        disturbance_nm=20.0,
+        disturbance_amp_nm=10.0,
+        flow_offset_lpm=off,
+    )
+    res = simulate(cfg)
+    th, s = res.metrics["theta_true"], res.series
+    inertia = b.j_c_kg_m2 + 25.0 * b.l_e_m**2
+    assert th["theta1"] == b.j_c_kg_m2 / inertia
+    assert th["theta2"] == 20.0 / inertia
+    # θ3, θ4: Q_true − Q_M at the sample plus the offset, over the final window
+    ran = s["mode"] != 0
+    win = ran & (s["t_s"] >= s["t_s"][ran][-1] - 0.5)
+    fm = load_default_flowmap()
+    p1, p2 = s["p1_pa"], s["p2_pa"]
+    dps = (p1 - b.p_tank_pa, b.p_supply_pa - p1, p1 - p2, b.p_supply_pa - p2, p2 - b.p_tank_pa)
+    qm = [
+        np.where(s[f"u{i + 1}_pct"] > 0.0, fm.flow(dp, s[f"u{i + 1}_pct"]), 0.0)
+        for i, dp in enumerate(dps)
+    ]
+    head = s["q1_m3_s"] + off[0] / 60000.0 - (qm[1] - qm[0] - qm[2])
+    rod = s["q2_m3_s"] + off[1] / 60000.0 - (-qm[2] - qm[3] + qm[4])
+    assert np.all(p1[win] > 0.0) and np.all(p2[win] > 0.0)
+    assert th["theta3"] == pytest.approx(np.mean(head[win]), rel=1e-9, abs=1e-13)
+    assert th["theta4"] == pytest.approx(np.mean(rod[win]), rel=1e-9, abs=1e-13)
+    assert abs(th["theta3"] - off[0] / 60000.0) > 1e-6  # the Fig. 3 valves' errors count
+    # exact valves: the offsets themselves, as known before the run
+    exact = simulate(cfg.replace(valves=RunConfig().valves)).metrics["theta_true"]
+    known = true_theta(b, cfg.replace(valves=RunConfig().valves))
+    for key in ("theta3", "theta4", "thetaq"):
+        assert exact[key] == pytest.approx(known[key], rel=1e-9)
+    assert (exact["theta1"], exact["theta2"]) == (known["theta1"], known["theta2"])

@@ -127,17 +127,41 @@ def test_the_vocabulary_is_served_once(client: TestClient) -> None:
 
 
 def test_theta_reference_is_known_before_the_run_starts(client: TestClient) -> None:
-    exact = client.post("/api/runs", json={"payload_kg": 25, "flow_offset_lpm": [1.5, -2.0]})
+    exact = client.post(
+        "/api/runs", json={"profile": "ideal", "payload_kg": 25, "flow_offset_lpm": [1.5, -2.0]}
+    )
     ref = client.get(f"/api/runs/{exact.json()['id']}/reference").json()
-    truth = true_theta(BOOM, RunConfig(payload_kg=25.0))
+    truth = true_theta(BOOM, RunConfig(profile="ideal", payload_kg=25.0))
     assert ref["true"]["theta1"] == pytest.approx(truth["theta1"], rel=1e-15)
     assert ref["true"]["theta3"] == pytest.approx(1.5e-3 / 60.0, rel=1e-12)
     assert ref["true"]["theta4"] == pytest.approx(-2.0e-3 / 60.0, rel=1e-12)
     assert ref["lo"][0] < ref["true"]["theta1"] < ref["hi"][0]
     assert ref["p_supply_pa"] == BOOM.p_supply_pa and ref["p0_pa"] == BOOM.p0_pa
-    fig3 = client.post("/api/runs", json={"valves": [{"gain_error": 0.1}] * 5}).json()
+    fig3 = client.post(
+        "/api/runs", json={"profile": "ideal", "valves": [{"gain_error": 0.1}] * 5}
+    ).json()
     ref = client.get(f"/api/runs/{fig3['id']}/reference").json()
     assert ref["true"]["theta3"] is None and ref["true"]["theta4"] is None
+
+
+def test_theta_reference_of_a_finished_rig_run_is_its_theta_true(run_client: TestClient) -> None:
+    rig = RunConfig(profile="rig", payload_kg=25.0)
+    cfg = {"profile": "rig", "payload_kg": 25, "duration_s": 2.0}
+    rid = run_client.post("/api/runs", json=cfg).json()["id"]
+    run = wait_run(run_client, rid)
+    assert run["status"] == "done"
+    ref = run_client.get(f"/api/runs/{rid}/reference").json()["true"]
+    theta_true = run["metrics"]["theta_true"]
+    # θ1 from the config (the rig's true inertia), the rest from the finished run
+    assert ref["theta1"] == theta_true["theta1"] == true_theta(BOOM, rig)["theta1"]
+    assert ref["theta1"] == pytest.approx(
+        BOOM.j_c_kg_m2 / (1.1 * BOOM.j_c_kg_m2 + 25.0 * BOOM.l_e_m**2), rel=1e-12
+    )
+    for key in ("theta2", "theta3", "theta4", "thetaq"):
+        assert ref[key] == theta_true[key] and ref[key] is not None, key
+    # before a rig run ends, only θ1 is known: what a config alone fixes
+    known = true_theta(BOOM, rig)
+    assert [known[k] for k in ("theta2", "theta3", "theta4", "thetaq")] == [None] * 4
 
 
 def test_series_mat_holds_every_series_and_the_config(run_client: TestClient) -> None:
