@@ -154,7 +154,14 @@ def test_calibration_example_reads_a_logged_run(tmp_path: Path) -> None:
         for g, d in zip(FIG3_GAIN_ERRORS, FIG3_SHIFTS_PCT, strict=True)
     ]
     trajectory = {"q_start_rad": -0.4, "q_end_rad": 0.65, "v_max_rad_s": 0.4}
-    run = {"controller": "drc", "payload_kg": 25, "duration_s": 7, "trajectory": trajectory}
+    # the run-based calibration reads exact sensors: the ideal profile, as the example says
+    run = {
+        "controller": "drc",
+        "payload_kg": 25,
+        "duration_s": 7,
+        "trajectory": trajectory,
+        "profile": "ideal",
+    }
     config.write_text(json.dumps({**run, "valves": valves}))
     log = tmp_path / "log.csv"
     proc = subprocess.run(
