@@ -918,9 +918,10 @@ def prepare_run(
     boom: BoomParams,
     valve_maps: tuple[FlowMap, ...],
     controller_maps: tuple[FlowMap, ...] | None = None,
+    reference: TrajectoryTable | None = None,
 ) -> tuple[RunConstants, RunState]:
     """The records and vectors of one run at t = 0 (``cfg`` validated against ``boom``)."""
-    traj = Trajectory(cfg.trajectory)
+    table = Trajectory(cfg.trajectory).table if reference is None else reference
     n = round(cfg.duration_s / cfg.dt_control_s)
     q_min, q_max = boom.q_min_rad, boom.q_max_rad
     rig = RigSetup.from_config(cfg, boom)
@@ -945,13 +946,13 @@ def prepare_run(
         plant_maps=plant_maps,
         ctrl_maps=ctrl,
         dev=to_array_record(ValveDeviation, cfg.effective_valves()),
-        traj=traj.table,
+        traj=table,
         noise=noise,
         n_samples=n,
         q_min_rad=q_min,
         q_max_rad=q_max,
     )
-    qd0 = traj.eval_scalar(0.0)[0]
+    qd0 = float(reference_at(table, 0.0)[0])
     q0 = min(max(qd0 + cfg.q0_offset_rad, q_min), q_max)
     n_x = len(PLANT_STATE) if rig.on else N_IDEAL_STATES
     x0 = np.zeros(n_x)
@@ -1011,6 +1012,7 @@ def simulate(
     progress_every_s: float = 0.5,
     engine: Engine = "compiled",
     controller_maps: tuple[FlowMap, ...] | None = None,
+    reference: TrajectoryTable | None = None,
 ) -> SimResult:
     """Run one simulation of the boom under ARC, DRC or PID.
 
@@ -1034,6 +1036,9 @@ def simulate(
     controller_maps:
         The maps the controller believes, one per valve (e.g. calibrated maps), when they
         differ from the catalogue maps the true valves are built on (default: the same).
+    reference:
+        A reference table that replaces ``config.trajectory`` (e.g. an excitation plan,
+        :func:`progvalve.excitation.excitation_plan`; docs/model/trajectory.md).
     """
     if engine not in ENGINES:
         raise ConfigError("engine", f"must be one of {', '.join(ENGINES)}; got {engine!r}")
@@ -1049,7 +1054,7 @@ def simulate(
         raise ConfigError("controller_maps", f"need {N_VALVES} maps, got {len(controller_maps)}")
     kind = _ENGINE_ALIASES[engine]
     wall0 = time.perf_counter()
-    consts, state = prepare_run(cfg, b, valve_maps, controller_maps)
+    consts, state = prepare_run(cfg, b, valve_maps, controller_maps, reference)
     step = run_samples if kind == "compiled" else python_version(run_samples)
     status, error = _drive(step, cfg, consts, state, progress, cancel, progress_every_s)
     i_log = int(state.totals[TOTALS.i_log])

@@ -395,3 +395,43 @@ class Trajectory:
         reference_many(self.table, np.ascontiguousarray(t).ravel(), out)
         q, qd, qdd, qddd = (out[i].reshape(t.shape) for i in range(4))
         return q, qd, qdd, qddd
+
+
+def table_from_moves(
+    q0_rad: float,
+    moves: list[tuple[float, float, float, float, float]],
+    hold_s: float = 0.0,
+) -> TrajectoryTable:
+    """A non-repeating reference from a list of rest-to-rest moves
+    (docs/model/trajectory.md, §Reference from a list of moves).
+
+    ``moves[k]`` = (target_rad, v_max_rad_s, a_max_rad_s2, jerk_max_rad_s3, dwell_s): move
+    from rest to ``target_rad`` with the S-curve of :func:`plan_move` under these limits, then
+    rest ``dwell_s``. The reference rests at ``q0_rad`` for ``hold_s`` first and at the last
+    target after the last dwell (the table's cycle is longer than any run).
+    """
+    segments: list[_Segment] = [(0.0, float(q0_rad), 0.0, 0.0, 0.0)]
+    t, q = 0.0, float(q0_rad)
+    for target, v, a, j, dwell in moves:
+        prof = plan_move(abs(target - q), v, a, j)
+        if prof.distance_rad > 0.0:
+            segments += _move_segments(prof, t, q, 1.0 if target >= q else -1.0)
+            t += prof.duration_s
+            q = float(target)
+        segments.append((t, q, 0.0, 0.0, 0.0))
+        t += dwell
+    kept = [
+        s for k, s in enumerate(segments) if k + 1 == len(segments) or segments[k + 1][0] > s[0]
+    ]
+    coef = np.array(
+        [(t0, c0, c1, c2, c3, 2.0 * c2, 3.0 * c3, 6.0 * c3) for t0, c0, c1, c2, c3 in kept],
+        dtype=np.float64,
+    ).reshape(len(kept), 8)
+    return TrajectoryTable(
+        starts=np.ascontiguousarray(coef[:, 0]),
+        coef=coef,
+        hold_s=float(hold_s),
+        cycle_s=1.0e9,
+        q_start_rad=float(q0_rad),
+        constant=False,
+    )
