@@ -454,8 +454,8 @@ def calibrate_log(
     """Each valve's gain error and deadband shift from a measured log
     (docs/calibration.md, §Calibration from a measured log).
 
-    ``log`` is a :class:`~progvalve.measured_log.MeasuredLog` (or anything with its
-    ``series``). The chamber balances of eq. (2) are integrated over windows of ``window_s``
+    ``log`` is a :class:`~progvalve.measured_log.MeasuredLog` or a mapping of its SI series.
+    The chamber balances of eq. (2) are integrated over windows of ``window_s``
     (flow volumes, not differences of noisy samples): into the head
     ``∫Q1 dt = A1·Δx + Σ V1/β_e·ΔP1 + C_l·∫(P1 − P2) dt``, out of the rod
     ``∫Q2 dt = A2·Δx − Σ V2/β_e·ΔP2 + C_l·∫(P1 − P2) dt``, and compared with the integrals of
@@ -480,7 +480,7 @@ def calibrate_log(
             raise ConfigError(name, f"must be within {least:g} … {most:g}, got {value!r}")
     b = boom or BoomParams()
     fmaps = tuple(maps) if not isinstance(maps, FlowMap) else (maps,) * N_VALVES
-    s = log.series
+    s = log.series if hasattr(log, "series") else log
     t = np.asarray(s["t_s"], dtype=float)
     q = np.asarray(s["q_rad"], dtype=float)
     p1 = np.asarray(s["p1_pa"], dtype=float)

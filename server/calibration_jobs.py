@@ -1,7 +1,8 @@
 """Calibration jobs: validate a request, store it, run it on the executor, store its result.
 
 A calibration fits the five valves' gain errors and dead-band shifts to stored runs (logged at
-every sample, :func:`progvalve.calibration.calibrate`), stores one calibrated flow map per
+every sample, :func:`progvalve.calibration.calibrate`) or to one stored measured log
+(:func:`progvalve.calibration.calibrate_log`), stores one calibrated flow map per
 identified valve and derives amplifier settings. The fit runs in a worker
 (:func:`server.worker.calibrate_job`) on the same executor as the runs; this module only reads
 its inputs from the store and writes the outcome back. Calibrations run one at a time
@@ -15,6 +16,7 @@ from collections.abc import Sequence
 from concurrent.futures import Future
 from typing import Any
 
+from progvalve.valves import RIG_HYSTERESIS_PCT, RIG_LAG_S
 from server import services, worker
 from server.exceptions import ConflictError, InvalidInputError, NotFoundError
 from server.jobs import JobRunner, SerialJobService, check_job_room, job_result
@@ -50,12 +52,24 @@ class CalibrationJobs(SerialJobService):
     # ---------------------------------------------------------------------- requests
 
     def create(
-        self, run_ids: Sequence[str], flowmap_id: str | None, max_current_ma: float | None
+        self,
+        run_ids: Sequence[str],
+        flowmap_id: str | None,
+        max_current_ma: float | None,
+        measurement_ids: Sequence[str] = (),
+        lag_s: float = RIG_LAG_S,
+        hysteresis_pct: float = RIG_HYSTERESIS_PCT,
     ) -> CalibrationRecord:
         """Validate the request (nothing stored on refusal), store it and queue it."""
         repo = self._repo
+        if measurement_ids:
+            return self._create_measured(
+                run_ids, measurement_ids, flowmap_id, max_current_ma, lag_s, hysteresis_pct
+            )
         if not run_ids:
-            raise InvalidInputError(("body", "run_ids"), "give at least one run id")
+            raise InvalidInputError(
+                ("body", "run_ids"), "give at least one run id or one measurement id"
+            )
         runs: list[RunRecord] = []
         missing: list[str] = []
         for rid in run_ids:
@@ -118,6 +132,60 @@ class CalibrationJobs(SerialJobService):
         self._serial.push(rec.id)
         return rec
 
+    def _create_measured(
+        self,
+        run_ids: Sequence[str],
+        measurement_ids: Sequence[str],
+        flowmap_id: str | None,
+        max_current_ma: float | None,
+        lag_s: float,
+        hysteresis_pct: float,
+    ) -> CalibrationRecord:
+        """A calibration from one stored measured log (docs/calibration.md, §Calibration from
+        a measured log)."""
+        repo = self._repo
+        if run_ids:
+            raise InvalidInputError(
+                ("body", "measurement_ids"), "give run_ids or measurement_ids, not both"
+            )
+        if len(measurement_ids) != 1:
+            raise InvalidInputError(
+                ("body", "measurement_ids"),
+                f"a calibration fits one measured log; got {len(measurement_ids)}",
+            )
+        mid = measurement_ids[0]
+        meas = repo.get_measurement(mid)  # NotFoundError → 404 naming it
+        if flowmap_id is None:
+            flowmap_id = meas.flowmap_id
+            if flowmap_id is not None and not repo.flowmap_exists(flowmap_id):
+                raise InvalidInputError(
+                    ("body", "flowmap_id"),
+                    f"the measurement's flow map {flowmap_id!r} was deleted; name a catalogue map",
+                )
+        elif not repo.flowmap_exists(flowmap_id):
+            raise InvalidInputError(("body", "flowmap_id"), f"unknown flow map {flowmap_id!r}")
+        check_job_room(repo, KIND, MAX_ACTIVE)
+        rec = CalibrationRecord(
+            id=services.new_id("cal"),
+            status="queued",
+            request={
+                "run_ids": [],
+                "measurement_ids": [mid],
+                "flowmap_id": flowmap_id,
+                "flowmap_sha256": services.flowmap_sha256(repo, flowmap_id),
+                "max_current_ma": max_current_ma
+                if max_current_ma is not None
+                else meas.max_current_ma,
+                "lag_s": lag_s,
+                "hysteresis_pct": hysteresis_pct,
+                "true_valves": None,
+            },
+            created_at=utc_now(),
+        )
+        repo.add_calibration(rec)
+        self._serial.push(rec.id)
+        return rec
+
     def get(self, calibration_id: str) -> CalibrationRecord:
         return self._repo.get_calibration(calibration_id)
 
@@ -144,14 +212,23 @@ class CalibrationJobs(SerialJobService):
             if blob is None:
                 raise RuntimeError(f"the series of run {rid} are gone")
             blobs.append(blob.data)
+        measured = list(req.get("measurement_ids") or [])
+        for mid in measured:
+            with repo.open_measurement_series(mid) as f:
+                if f is None:
+                    raise RuntimeError(f"the measurement {mid} is gone")
+                blobs.append(f.read())
         fm_id = req["flowmap_id"]
         spec = worker.CalibrationSpec(
             calibration_id=cal_id,
-            run_ids=tuple(req["run_ids"]),
+            run_ids=tuple(req["run_ids"] or measured),
             series_npz=tuple(blobs),
             catalogue=None if fm_id is None else services.flowmap_source(repo, fm_id),
             catalogue_label=f"{fm_id or 'library default'} sha256 {req['flowmap_sha256']}",
             max_current_ma=req.get("max_current_ma"),
+            measured=bool(measured),
+            lag_s=float(req.get("lag_s", 0.0)),
+            hysteresis_pct=float(req.get("hysteresis_pct", 0.0)),
         )
         return self._runner.submit_task(worker.calibrate_job, spec)
 

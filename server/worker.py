@@ -31,6 +31,7 @@ from progvalve.calibration import (
     amplifier_settings,
     amplifier_settings_csv,
     calibrate,
+    calibrate_log,
     calibrated_map,
 )
 from progvalve.flowmap import FlowMap, parse_flowmap_csv
@@ -268,6 +269,12 @@ class CalibrationSpec:
     catalogue_label: str
     """How the provenance comment names the catalogue map (its id and sha256)."""
     max_current_ma: float | None
+    measured: bool = False
+    """``series_npz`` holds one measured log's SI series (``run_ids`` its measurement id),
+    fitted by :func:`progvalve.calibration.calibrate_log` with the valves' ``lag_s`` and
+    ``hysteresis_pct``."""
+    lag_s: float = 0.0
+    hysteresis_pct: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -296,9 +303,15 @@ def calibrate_job(spec: CalibrationSpec) -> CalibrationOutput:
     """Fit the five valves to the runs' series (:func:`progvalve.calibration.calibrate`)."""
     catalogue = _parse(spec.catalogue)
     series = [load_series(blob) for blob in spec.series_npz]
-    result = calibrate(series, catalogue)
+    if spec.measured:
+        result = calibrate_log(
+            series[0], catalogue, lag_s=spec.lag_s, hysteresis_pct=spec.hysteresis_pct
+        ).result
+    else:
+        result = calibrate(series, catalogue)
+    source = "measurement" if spec.measured else "runs"
     provenance = (
-        f" Provenance: calibration {spec.calibration_id} from runs {', '.join(spec.run_ids)}; "
+        f" Provenance: calibration {spec.calibration_id} from {source} {', '.join(spec.run_ids)}; "
         f"catalogue map {spec.catalogue_label}."
     )
     csvs: list[str | None] = []

@@ -1,7 +1,8 @@
 """Calibrations: ``/api/calibrations`` (start, list), ``/{id}`` and ``/{id}/amplifier.csv``.
 
 A calibration fits per-valve gain errors and deadband shifts to stored runs (logged at every
-sample), stores one calibrated flow map per identified valve and derives amplifier settings.
+sample) or to one stored measured log, stores one calibrated flow map per identified valve and
+derives amplifier settings.
 It runs in a worker of the service's executor (see :mod:`server.calibration_jobs`).
 """
 
@@ -12,6 +13,7 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, Query, Request, Response
 from pydantic import BaseModel, Field
 
+from progvalve.valves import RIG_HYSTERESIS_PCT, RIG_LAG_S
 from server.calibration_jobs import CalibrationJobs
 from server.error_responses import responses
 from server.schemas import CalibrationOut, JobCreated, calibration_out
@@ -30,7 +32,24 @@ JobsDep = Annotated[CalibrationJobs, Depends(get_calibrations)]
 
 class CalibrationIn(BaseModel):
     run_ids: list[Annotated[str, Field(max_length=200)]] = Field(
-        min_length=1, max_length=50, description="Stored, finished runs (log_every = 1)."
+        default_factory=list,
+        max_length=50,
+        description="Stored, finished runs (log_every = 1).",
+    )
+    measurement_ids: list[Annotated[str, Field(max_length=200)]] = Field(
+        default_factory=list,
+        max_length=50,
+        description="Or one stored measured log (instead of run_ids).",
+    )
+    lag_s: float = Field(
+        RIG_LAG_S, ge=0.0, le=1.0, allow_inf_nan=False, description="Valve lag of a measured log."
+    )
+    hysteresis_pct: float = Field(
+        RIG_HYSTERESIS_PCT,
+        ge=0.0,
+        le=50.0,
+        allow_inf_nan=False,
+        description="Valve play (full width) of a measured log.",
     )
     flowmap_id: str | None = Field(
         None, max_length=200, description="Catalogue map; default: the map of the runs."
@@ -45,10 +64,17 @@ class CalibrationIn(BaseModel):
     status_code=202,
     response_model=JobCreated,
     responses=responses(404, 409, 422, 429),
-    summary="Calibrate the five valves from stored runs",
+    summary="Calibrate the five valves from stored runs or a stored measured log",
 )
 def create_calibration(body: CalibrationIn, jobs: JobsDep) -> JobCreated:
-    rec = jobs.create(body.run_ids, body.flowmap_id, body.max_current_ma)
+    rec = jobs.create(
+        body.run_ids,
+        body.flowmap_id,
+        body.max_current_ma,
+        body.measurement_ids,
+        body.lag_s,
+        body.hysteresis_pct,
+    )
     return JobCreated(id=rec.id, status=rec.status)
 
 
