@@ -1,4 +1,5 @@
-"""Calibrations: ``/api/calibrations`` (start, list), ``/{id}`` and ``/{id}/amplifier.csv``.
+"""Calibrations: ``/api/calibrations`` (start, list), ``/{id}``, ``/{id}/amplifier.csv`` and the
+deployable parameter set ``/{id}/controller.json`` / ``/{id}/controller.h``.
 
 A calibration fits per-valve gain errors and deadband shifts to stored runs (logged at every
 sample), stores one calibrated flow map per identified valve and derives amplifier settings.
@@ -7,12 +8,15 @@ It runs in a worker of the service's executor (see :mod:`server.calibration_jobs
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Query, Request, Response
 from pydantic import BaseModel, Field
 
+from progvalve.deploy import controller_header
 from server.calibration_jobs import CalibrationJobs
+from server.controller_export import calibration_document
+from server.deps import RepoDep
 from server.error_responses import responses
 from server.schemas import CalibrationOut, JobCreated, calibration_out
 from server.security import content_disposition
@@ -80,4 +84,27 @@ def get_amplifier_csv(calibration_id: str, jobs: JobsDep) -> Response:
         content=jobs.amplifier_csv(calibration_id),
         media_type="text/csv",
         headers={"Content-Disposition": content_disposition(f"{calibration_id}-amplifier.csv")},
+    )
+
+
+@router.get(
+    "/{calibration_id}/controller.json",
+    responses=responses(404, 409),
+    summary="Deployable parameter set: calibrated maps, amplifier settings, gains, bounds",
+)
+def get_controller_json(calibration_id: str, repo: RepoDep) -> dict[str, Any]:
+    return calibration_document(repo, calibration_id)
+
+
+@router.get(
+    "/{calibration_id}/controller.h",
+    response_class=Response,
+    responses={200: {"content": {"text/x-c": {}}}, **responses(404, 409)},
+    summary="The deployable parameter set as a C header",
+)
+def get_controller_h(calibration_id: str, repo: RepoDep) -> Response:
+    return Response(
+        content=controller_header(calibration_document(repo, calibration_id)),
+        media_type="text/x-c",
+        headers={"Content-Disposition": content_disposition(f"{calibration_id}-controller.h")},
     )

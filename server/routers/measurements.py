@@ -1,5 +1,6 @@
 """Measured logs from a rig: ``/api/measurements`` (list, upload), ``/api/measurements/{id}``
-(metadata, delete) and ``/api/measurements/{id}/series`` (the SI series as JSON columns).
+(metadata, delete), ``/api/measurements/{id}/series`` (the SI series as JSON columns) and
+``/api/measurements/{id}/series.mat`` (the same as a MATLAB file).
 
 An upload is a multipart ``file`` (the log CSV, docs/calibration.md, §Measured logs) with an
 optional ``name``, ``max_current_ma`` (the coils' full-scale current, for commands in mA) and
@@ -12,7 +13,7 @@ file (422 naming the line and the column, 413 over the size limit) stores nothin
 from __future__ import annotations
 
 import hashlib
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, File, Form, Request, Response, UploadFile
 from fastapi.concurrency import run_in_threadpool
@@ -22,7 +23,8 @@ from progvalve.measured_log import read_measured_log
 from server import series_stream
 from server.deps import RepoDep, SettingsDep
 from server.error_responses import responses
-from server.exceptions import InvalidInputError, PayloadTooLargeError
+from server.exceptions import InvalidInputError, NotFoundError, PayloadTooLargeError
+from server.matfile import series_mat
 from server.measurement_store import MeasurementRecord, MeasurementSeries
 from server.routers.runs import EveryQuery, FieldsQuery
 from server.schemas import (
@@ -32,10 +34,10 @@ from server.schemas import (
     measurement_detail,
     measurement_summary,
 )
-from server.security import label_from_upload
+from server.security import content_disposition, label_from_upload
 from server.services import new_id
 from server.storage import Repository, utc_now
-from server.worker import compress_series
+from server.worker import compress_series, load_series
 
 router = APIRouter(prefix="/measurements", tags=["measurements"])
 
@@ -154,4 +156,37 @@ async def get_measurement_series(
     chunks = series_stream.json_columns(req, lambda: repo.open_measurement_series(req.run_id))
     return series_stream.response(
         request.app.state, settings.max_large_series, req, chunks, "application/json"
+    )
+
+
+def measurement_series(repo: Repository, measurement_id: str) -> dict[str, Any]:
+    """The stored SI series of a measurement (404 when there is none)."""
+    with repo.open_measurement_series(measurement_id) as f:
+        if f is None:
+            raise NotFoundError("series of measurement", measurement_id)
+        return load_series(f.read())
+
+
+@router.get(
+    "/{measurement_id}/series.mat",
+    response_class=Response,
+    responses={
+        200: {
+            "content": {"application/x-matlab-data": {}},
+            "description": "MATLAB 5 file: one variable per series (SI names), "
+            "`measurement_id` and `name`",
+        },
+        **responses(404),
+    },
+    summary="The log's series as a MATLAB .mat file",
+)
+def get_measurement_series_mat(measurement_id: str, repo: RepoDep) -> Response:
+    rec = repo.get_measurement(measurement_id)
+    content = series_mat(
+        measurement_series(repo, measurement_id), measurement_id=rec.id, name=rec.name
+    )
+    return Response(
+        content=content,
+        media_type="application/x-matlab-data",
+        headers={"Content-Disposition": content_disposition(f"{rec.id}-series.mat")},
     )

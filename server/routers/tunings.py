@@ -1,4 +1,5 @@
-"""Tunings: ``/api/tunings`` (start, list), ``/{id}`` and ``/{id}/cancel``.
+"""Tunings: ``/api/tunings`` (start, list), ``/{id}``, ``/{id}/cancel`` and the deployable
+parameter set ``/{id}/controller.json`` / ``/{id}/controller.h`` with the tuned gains.
 
 A tuning searches the ARC gains of a scenario (bounded Powell on log-gains) against a cost of
 tracking error, supply energy and command chattering, in a worker of the service's executor
@@ -10,16 +11,19 @@ from __future__ import annotations
 import dataclasses
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, Query, Request
+from fastapi import APIRouter, Depends, Query, Request, Response
 from pydantic import BaseModel, Field
 
 from progvalve import RunConfig
+from progvalve.deploy import controller_header
 from progvalve.errors import ConfigError
 from progvalve.tuning import MAX_MAX_FACTOR, MIN_MAX_FACTOR, CostWeights, check_tuning
-from server.deps import SettingsDep
+from server.controller_export import tuning_document
+from server.deps import RepoDep, SettingsDep
 from server.error_responses import responses
 from server.exceptions import InvalidInputError
 from server.schemas import JobCreated, TuningOut, tuning_out
+from server.security import content_disposition
 from server.sweeps import field_loc
 from server.tuning_jobs import TuningJobs
 
@@ -119,3 +123,26 @@ def get_tuning(tuning_id: str, jobs: JobsDep) -> TuningOut:
 )
 def cancel_tuning(tuning_id: str, jobs: JobsDep) -> TuningOut:
     return tuning_out(jobs.cancel(tuning_id))
+
+
+@router.get(
+    "/{tuning_id}/controller.json",
+    responses=responses(404, 409),
+    summary="Deployable parameter set with the tuned gains",
+)
+def get_controller_json(tuning_id: str, repo: RepoDep) -> dict[str, Any]:
+    return tuning_document(repo, tuning_id)
+
+
+@router.get(
+    "/{tuning_id}/controller.h",
+    response_class=Response,
+    responses={200: {"content": {"text/x-c": {}}}, **responses(404, 409)},
+    summary="The deployable parameter set of a tuning as a C header",
+)
+def get_controller_h(tuning_id: str, repo: RepoDep) -> Response:
+    return Response(
+        content=controller_header(tuning_document(repo, tuning_id)),
+        media_type="text/x-c",
+        headers={"Content-Disposition": content_disposition(f"{tuning_id}-controller.h")},
+    )

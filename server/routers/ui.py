@@ -21,7 +21,6 @@
 
 from __future__ import annotations
 
-import io
 import json
 import threading
 from collections.abc import AsyncIterable
@@ -29,7 +28,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import scipy.io
 from fastapi import APIRouter, FastAPI
 from fastapi.responses import FileResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
@@ -45,6 +43,7 @@ from server.error_responses import responses
 from server.exceptions import ConflictError, NotFoundError
 from server.jobs import EventHub, JobRunner, RunEvent
 from server.jsonsafe import finite
+from server.matfile import series_mat
 from server.routers.runs import RunDep, stream_run_events
 from server.security import content_disposition
 from server.storage import RunRecord
@@ -289,16 +288,9 @@ def get_series_mat(run: RunDep, repo: RepoDep) -> Response:
     blob = repo.get_series(run.id)
     if blob is None:
         raise NotFoundError("series of run", run.id)
-    variables: dict[str, Any] = {
-        name: np.asarray(values, dtype=float).reshape(-1, 1)
-        for name, values in load_series(blob.data).items()
-    }
-    variables["run_id"] = run.id
-    variables["config_json"] = json.dumps(run.config)
-    buf = io.BytesIO()
-    scipy.io.savemat(buf, variables, do_compression=True, oned_as="column")
+    content = series_mat(load_series(blob.data), run_id=run.id, config_json=json.dumps(run.config))
     return Response(
-        content=buf.getvalue(),
+        content=content,
         media_type="application/x-matlab-data",
         headers={"Content-Disposition": content_disposition(f"{run.id}-series.mat")},
     )
