@@ -1,7 +1,7 @@
 """Model validation: replay a measured log through the valve and chamber model.
 
 The log's measured boom angle and valve commands drive the model's chamber pressures
-(docs/model/boom.md, §The reference boom, paper eq. 2-3): over each logged interval the five
+(paper eq. 2-3, docs/model/boom.md, §Dynamics (eq. 1–3)): over each logged interval the five
 commands are held, each valve passes its flow at the *predicted* chamber pressures and the
 logged supply pressure (docs/model/valves.md), and the chamber equations integrate P1, P2 with
 the volumes and piston speed of the measured angle. The same kernels as the simulator

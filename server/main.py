@@ -20,7 +20,16 @@ from server.exceptions import StorageError
 from server.jobs import JobRunner, JobTarget
 from server.limits import BodySizeLimit, http_protocol
 from server.response_cache import ListCache
-from server.routers import batches, flowmaps, health, measurements, runs, ui, viser_proxy
+from server.routers import (
+    batches,
+    flowmaps,
+    health,
+    measurements,
+    runs,
+    ui,
+    validations,
+    viser_proxy,
+)
 from server.routers import calibrations as calibrations_router
 from server.routers import tunings as tunings_router
 from server.schemas import run_config_defs
@@ -107,7 +116,7 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
     )
     install_security(app, settings)  # token on mutating /api requests; CORS only if set
     install_error_handlers(app)
-    for module in (health, flowmaps, measurements, runs, batches):
+    for module in (health, flowmaps, measurements, runs, batches, validations):
         app.include_router(module.router, prefix="/api")
     app.include_router(calibrations_router.router, prefix="/api")
     app.include_router(tunings_router.router, prefix="/api")

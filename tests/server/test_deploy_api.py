@@ -199,3 +199,47 @@ def test_measurement_series_mat_loads_with_the_json_series(
     assert run_client.delete(f"/api/measurements/{mid}").status_code == 204
     assert run_client.get(f"/api/measurements/{mid}/series.mat").status_code == 404
 
+
+def _upload(client: TestClient, data: bytes) -> str:
+    r = client.post("/api/measurements", files={"file": ("rig.csv", data, "text/csv")})
+    assert r.status_code == 201, r.text
+    mid: str = r.json()["id"]
+    return mid
+
+
+def test_validation_replays_the_log_and_fits_better_with_calibrated_maps(
+    run_client: TestClient, rig_log: bytes, calibration: dict[str, Any]
+) -> None:
+    from progvalve.measured_log import read_measured_log
+    from progvalve.validation import validate_log
+
+    mid = _upload(run_client, rig_log)
+    r = run_client.post("/api/validations", json={"measurement_id": mid})
+    assert r.status_code == 200, r.text
+    cat = r.json()
+    assert cat["n_samples"] == 1001 and [m["source"] for m in cat["maps"]] == ["catalogue"] * 5
+    # the service's figures are the library's on the same log
+    lib = validate_log(read_measured_log(rig_log).series)
+    assert cat["fit_p1_pct"] == pytest.approx(lib.fit_p1_pct, rel=1e-12)
+    assert cat["fit_p2_pct"] == pytest.approx(lib.fit_p2_pct, rel=1e-12)
+    assert cat["columns"]["p1_pred_pa"] == lib.p1_predicted_pa.tolist()
+    assert cat["columns"]["p1_meas_pa"][0] == cat["columns"]["p1_pred_pa"][0]
+
+    body = {"measurement_id": mid, "calibration_id": calibration["id"], "every": 10}
+    cal = run_client.post("/api/validations", json=body).json()
+    assert "calibrated" in [m["source"] for m in cal["maps"]]
+    assert len(cal["columns"]["t_s"]) == 101
+    assert cal["fit_p1_pct"] > cat["fit_p1_pct"]
+    assert cal["fit_p2_pct"] > cat["fit_p2_pct"]
+
+
+def test_bad_validation_requests(run_client: TestClient, rig_log: bytes) -> None:
+    r = run_client.post("/api/validations", json={"measurement_id": "nope"})
+    assert r.status_code == 404 and "nope" in r.json()["detail"]
+    mid = _upload(run_client, rig_log)
+    r = run_client.post("/api/validations", json={"measurement_id": mid, "calibration_id": "x"})
+    assert r.status_code == 404
+    r = run_client.post("/api/validations", json={})
+    assert r.status_code == 422 and "measurement_id" in r.text
+    r = run_client.post("/api/validations", json={"measurement_id": mid, "every": 0})
+    assert r.status_code == 422 and "every" in r.text

@@ -1,0 +1,84 @@
+"""Model validation: ``POST /api/validations`` replays a stored measured log through the valve
+and chamber model (:func:`progvalve.validation.validate_log`) and answers with predicted
+against measured chamber pressures and a fit per chamber.
+
+The maps are a calibration's (its calibrated map per identified valve, the catalogue map for
+the others) when ``calibration_id`` is given, else the catalogue map of the log
+(its ``flowmap_id``, or the library's default). The replay of a 60 s log at 500 Hz takes well
+under a second, so the answer is synchronous and nothing is stored.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter
+from pydantic import BaseModel, Field
+
+from progvalve.errors import ConfigError
+from progvalve.validation import validate_log
+from server.controller_export import calibration_maps, stored_flowmap
+from server.deps import RepoDep
+from server.error_responses import responses
+from server.exceptions import InvalidInputError
+from server.jsonsafe import finite
+from server.routers.measurements import measurement_series
+
+router = APIRouter(prefix="/validations", tags=["validations"])
+
+
+class ValidationIn(BaseModel):
+    measurement_id: Annotated[str, Field(max_length=200, description="A stored measured log.")]
+    calibration_id: str | None = Field(
+        None, max_length=200, description="Use this calibration's maps; default the catalogue."
+    )
+    every: int = Field(1, ge=1, le=100000, description="Thin the returned series.")
+
+
+class ValidationOut(BaseModel):
+    measurement_id: str
+    calibration_id: str | None
+    maps: list[dict[str, Any]] = Field(description="Per valve: the map used and its source.")
+    n_samples: int
+    fit_p1_pct: float | None = Field(description="100 (1 − ‖y − ŷ‖ / ‖y − mean y‖), head side.")
+    fit_p2_pct: float | None = Field(description="The same for the rod side.")
+    rmse_p1_pa: float
+    rmse_p2_pa: float
+    fields: list[str]
+    columns: dict[str, list[float | None]]
+
+
+@router.post(
+    "",
+    response_model=ValidationOut,
+    responses=responses(404, 409, 422),
+    summary="Replay a measured log through the model: predicted vs measured chamber pressures",
+)
+def create_validation(body: ValidationIn, repo: RepoDep) -> ValidationOut:
+    rec = repo.get_measurement(body.measurement_id)
+    series = measurement_series(repo, rec.id)
+    if body.calibration_id is not None:
+        maps, sources = calibration_maps(repo, body.calibration_id)
+    else:
+        cat = stored_flowmap(repo, rec.flowmap_id)
+        maps, sources = [cat] * 5, ["catalogue"] * 5
+    try:
+        res = validate_log(series, maps)
+    except ConfigError as exc:
+        raise InvalidInputError(("body", "measurement_id"), exc.message, field=exc.field) from None
+    cols = {k: finite(v[:: body.every].tolist()) for k, v in res.series.items()}
+    return ValidationOut(
+        measurement_id=rec.id,
+        calibration_id=body.calibration_id,
+        maps=[
+            {"valve": i + 1, "name": fm.name, "source": src}
+            for i, (fm, src) in enumerate(zip(maps, sources, strict=True))
+        ],
+        n_samples=int(res.t_s.size),
+        fit_p1_pct=finite(res.fit_p1_pct),
+        fit_p2_pct=finite(res.fit_p2_pct),
+        rmse_p1_pa=res.rmse_p1_pa,
+        rmse_p2_pa=res.rmse_p2_pa,
+        fields=list(cols),
+        columns=cols,
+    )
