@@ -52,6 +52,7 @@ KERNEL_MODULES = (
     "arc",
     "pid",
     "sim",
+    "validation",
 )
 """Modules of :mod:`progvalve` that define kernels (their sources key the cache)."""
 
