@@ -28,6 +28,7 @@ from server.routers import (
     measurements,
     runs,
     ui,
+    validations,
     viser_proxy,
 )
 from server.routers import calibrations as calibrations_router
@@ -116,7 +117,7 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
     )
     install_security(app, settings)  # token on mutating /api requests; CORS only if set
     install_error_handlers(app)
-    for module in (health, flowmaps, measurements, runs, batches, excitation):
+    for module in (health, flowmaps, measurements, runs, batches, excitation, validations):
         app.include_router(module.router, prefix="/api")
     app.include_router(calibrations_router.router, prefix="/api")
     app.include_router(tunings_router.router, prefix="/api")

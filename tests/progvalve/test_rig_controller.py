@@ -124,7 +124,8 @@ def test_estimator_settings_are_checked() -> None:
         RunConfig(adaptation=Adaptation(estimator="kalman")).validate()  # type: ignore[arg-type]
     for name in ("ls_filter_hz", "ls_memory_s", "ls_friction_velocity_m_s"):
         with pytest.raises(ConfigError, match=rf"adaptation\.{name}"):
-            RunConfig(adaptation=dataclasses.replace(Adaptation(), **{name: 0.0})).validate()
+            changes: dict[str, Any] = {name: 0.0}
+            RunConfig(adaptation=dataclasses.replace(Adaptation(), **changes)).validate()
     with pytest.raises(ConfigError, match=r"adaptation\.ls_p0"):
         RunConfig(adaptation=Adaptation(ls_p0=float("nan"))).validate()
     RunConfig(adaptation=Adaptation(ls_p0=0.0, ls_p_max=0.0)).validate()
