@@ -119,6 +119,19 @@ def command_segment(m: MapBank, v: int, u_pct: float) -> tuple[int, float]:
 
 
 @inlined_kernel
+def command_segment_near(m: MapBank, v: int, u_pct: float, j0: int) -> tuple[int, float]:
+    """:func:`command_segment`, trying segment ``j0`` first (where the last lookup found it).
+
+    The segment with c[j] ≤ u < c[j + 1] is unique, so the result is the same; ``j0`` outside
+    0 … n_u − 2 (e.g. −1, none yet) is not tried. For an opening that moves within a sample,
+    whose lookups mostly stay in one segment.
+    """
+    if 0 <= j0 < m.n_u[v] - 1 and m.c[v, j0] <= u_pct < m.c[v, j0 + 1]:
+        return j0, (u_pct - m.c[v, j0]) / m.dc[v, j0]
+    return command_segment(m, v, u_pct)
+
+
+@inlined_kernel
 def dp_segment(m: MapBank, v: int, a: float) -> tuple[int, float]:
     """Curve segment i and weight t in [0, 1] of |ΔP| = a (clipped to the curves; NaN → last)."""
     n_dp = m.n_dp[v]

@@ -456,11 +456,11 @@ def rig_plant_derivative(
     U = P.u1_eff_pct
     q, qdot, p1, p2, ps = x[P.q_rad], x[P.qdot_rad_s], x[P.p1_pa], x[P.p2_pa], x[P.ps_pa]
     dps = valve_pressure_drops_at_(b, ps, p1, p2)
-    qv[0] = true_flow_at(m, dev, seg_i, 0, x[U], dps[0])
-    qv[1] = true_flow_at(m, dev, seg_i, 1, x[U + 1], dps[1])
-    qv[2] = true_flow_at(m, dev, seg_i, 2, x[U + 2], dps[2])
-    qv[3] = true_flow_at(m, dev, seg_i, 3, x[U + 3], dps[3])
-    qv[4] = true_flow_at(m, dev, seg_i, 4, x[U + 4], dps[4])
+    qv[0] = true_flow_at(m, dev, seg_j, seg_i, 0, x[U], dps[0])
+    qv[1] = true_flow_at(m, dev, seg_j, seg_i, 1, x[U + 1], dps[1])
+    qv[2] = true_flow_at(m, dev, seg_j, seg_i, 2, x[U + 2], dps[2])
+    qv[3] = true_flow_at(m, dev, seg_j, seg_i, 3, x[U + 3], dps[3])
+    qv[4] = true_flow_at(m, dev, seg_j, seg_i, 4, x[U + 4], dps[4])
     q1, q2 = chamber_flows(qv)
     leak = rig.leakage_m3_s_pa * (p1 - p2)
     k_r = rig.relief_conductance_m3_s_pa

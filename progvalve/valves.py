@@ -27,6 +27,7 @@ from progvalve.flowmap import (
     FlowMap,
     MapBank,
     command_segment,
+    command_segment_near,
     curve_conductance,
     dp_segment_near,
     flow_between,
@@ -190,16 +191,26 @@ def true_flow(
 
 @inlined_kernel
 def true_flow_at(
-    m: MapBank, dev: Any, seg_i: IntArray, i: int, u_eff_pct: float, dp_pa: float
+    m: MapBank,
+    dev: Any,
+    seg_j: IntArray,
+    seg_i: IntArray,
+    i: int,
+    u_eff_pct: float,
+    dp_pa: float,
 ) -> float:
     """Q_true of valve i at opening ``u_eff_pct``: :func:`true_flow` without the held segments.
 
     For openings that change within a sample (the rig's valve states, docs/model/rig.md):
     the command segment and the two curve conductances the pressure drop needs, found here.
+    ``seg_j[i]`` and ``seg_i[i]`` remember the valve's last command and |ΔP| segments
+    (:func:`~progvalve.flowmap.command_segment_near`,
+    :func:`~progvalve.flowmap.dp_segment_near`): only a lookup that leaves them searches.
     """
     if u_eff_pct <= 0.0:
         return 0.0
-    j, w = command_segment(m, i, u_eff_pct - dev.deadband_shift_pct[i])
+    j, w = command_segment_near(m, i, u_eff_pct - dev.deadband_shift_pct[i], seg_j[i])
+    seg_j[i] = j
     c, t = dp_segment_near(m, i, -dp_pa if dp_pa < 0.0 else dp_pa, seg_i[i])
     seg_i[i] = c
     k0 = curve_conductance(m, i, c, j, w)
