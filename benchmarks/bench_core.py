@@ -2,13 +2,15 @@
 
 Run from the repository root::
 
-    python benchmarks/bench_core.py            # writes benchmarks/RESULTS.md
+    python benchmarks/bench_core.py            # writes its part of benchmarks/RESULTS.md
     python benchmarks/bench_core.py --quick    # fewer repetitions and a 200-run batch
 
 In one process it times the 12 s fig3 ARC run with 25 kg on
 
 1. the default ``progvalve.simulate(cfg)``: the engine compiled by numba, the whole call
-   (setup, kernel, metrics), and the kernel call alone;
+   (setup, kernel, metrics), and the kernel call alone; the same run on ``profile: "rig"``
+   (docs/model/rig.md), interleaved with the ideal one (ideal, rig, ideal, rig, ...) so that
+   the shared machine's load falls on both alike;
 2. the same kernels uncompiled (``simulate(cfg, engine="python")``);
 3. ``scipy.integrate.solve_ivp`` (RK45) on the same plant derivative (the compiled kernel
    :func:`progvalve.sim.plant_derivative`), with the ARC controller sampled at 1 kHz and its
@@ -19,6 +21,9 @@ then the compile time and the on-disk cache (two fresh processes), and a Monte C
 (:func:`progvalve.batch.monte_carlo_configs`) on a warm local pool of 1 and of 2 workers.
 Times are medians of the repetitions (the machine is shared; the table also gives the minimum,
 the CPU time and the load average).
+
+``benchmarks/RESULTS.md`` holds the results of several scripts: this one replaces only its own
+part, between the markers :data:`BEGIN` and :data:`END` (:func:`write_own_section`).
 """
 
 from __future__ import annotations
@@ -139,6 +144,44 @@ def simulate_solve_ivp(
 
 # -- measurement helpers ----------------------------------------------------------------------
 
+BEGIN = "<!-- bench_core.py writes from here to its end marker; other scripts own the rest -->"
+END = "<!-- end of bench_core.py -->"
+OWN_HEADINGS = ("Machine", "One run", "Compile and cache", "Batch")
+"""The ``## `` sections this script writes (to find its part in a file without markers)."""
+IDEAL_GOAL_X = 1000.0
+RIG_GOAL_X = 500.0
+"""Real-time factors asked of one 12 s run: ideal profile and rig profile."""
+
+
+def write_own_section(path: Path, text: str) -> None:
+    """Replace this script's part of ``path`` with ``text``, keeping every other section.
+
+    The part is marked by :data:`BEGIN` and :data:`END`. In a file without the markers (as
+    written before), it is the top of the file down to the first ``## `` heading that is not
+    one of :data:`OWN_HEADINGS`.
+    """
+    own = f"{BEGIN}\n{text.rstrip()}\n{END}\n"
+    if not path.exists():
+        path.write_text(own)
+        return
+    old = path.read_text()
+    if BEGIN in old and END in old:
+        head, rest = old.split(BEGIN, 1)
+        tail = rest.split(END, 1)[1].lstrip("\n")
+        path.write_text(head + own + ("\n" + tail if tail else ""))
+        return
+    lines = old.splitlines(keepends=True)
+    cut = next(
+        (
+            i
+            for i, line in enumerate(lines)
+            if line.startswith("## ") and not line[3:].startswith(OWN_HEADINGS)
+        ),
+        len(lines),
+    )
+    rest_text = "".join(lines[cut:])
+    path.write_text(own + ("\n" + rest_text if rest_text else ""))
+
 
 @dataclass
 class Timing:
@@ -169,6 +212,32 @@ def repeat(fn: Callable[[], Any], n: int) -> tuple[list[float], Any, list[float]
         times.append(time.perf_counter() - t0)
         cpu.append(time.process_time() - c0)
     return times, out, cpu
+
+
+def repeat_interleaved(
+    fns: list[Callable[[], Any]], n: int
+) -> list[tuple[list[float], Any, list[float]]]:
+    """:func:`repeat` of several functions taking turns (a, b, a, b, ...), one result each."""
+    runs: list[tuple[list[float], Any, list[float]]] = [([], None, []) for _ in fns]
+    for _ in range(n):
+        for i, fn in enumerate(fns):
+            times, _, cpu = runs[i]
+            t0, c0 = time.perf_counter(), time.process_time()
+            out = fn()
+            times.append(time.perf_counter() - t0)
+            cpu.append(time.process_time() - c0)
+            runs[i] = (times, out, cpu)
+    return runs
+
+
+def goal_line(what: str, t: Timing, goal_x: float, sim_s: float) -> str:
+    """Whether ``t`` (a 12 s run) reaches ``goal_x`` times real time, by its median."""
+    met = sim_s / t.median_s >= goal_x
+    return (
+        f"Goal ≥ {goal_x:,.0f}× real time for {what} (≤ {sim_s / goal_x * 1e3:.0f} ms for the "
+        f"whole call): **{'met' if met else 'not met'}**, {fmt_s(t.median_s)} median "
+        f"({sim_s / t.median_s:,.0f}×), {fmt_s(t.min_s)} minimum ({sim_s / t.min_s:,.0f}×)."
+    )
 
 
 def traced_peak_mb(fn: Callable[[], Any]) -> float:
@@ -302,6 +371,7 @@ def report(
     load_before: str,
     load_after: str,
     kernel_only: Timing,
+    rig: Timing,
 ) -> str:
     comp, py, ivp = runs
     sim_s = 12.0
@@ -324,13 +394,15 @@ def report(
         "## One run: fig3 scenario, ARC, 25 kg, 12 s simulated",
         "",
         "One engine (`progvalve.jit`): the default `progvalve.simulate(cfg)` runs its kernels",
-        'compiled by numba, `engine="python"` the same functions uncompiled.',
+        'compiled by numba, `engine="python"` the same functions uncompiled. The rig row is',
+        'the same scenario on `profile: "rig"` (docs/model/rig.md), timed in turns with the',
+        "first row (ideal, rig, ideal, rig, ...).",
         "",
         "| engine | reps | median wall | min wall | median CPU | real-time factor (median wall) "
         "| × compiled | peak traced alloc (python, solve_ivp: of a 2 s run) |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for t in [comp, kernel_only, py, ivp]:
+    for t in [comp, kernel_only, rig, py, ivp]:
         lines.append(
             f"| {t.label} | {len(t.times_s)} | {fmt_s(t.median_s)} | {fmt_s(t.min_s)} "
             f"| {fmt_s(t.cpu_median_s)} | {sim_s / t.median_s:,.0f}× "
@@ -342,6 +414,12 @@ def report(
         "",
         f"Per-call overhead of `simulate()` besides the kernel (config records, trajectory "
         f"table, arrays, metrics): {fmt_s(overhead)} of {fmt_s(comp.median_s)} (median wall).",
+        "",
+        goal_line("the ideal run", comp, IDEAL_GOAL_X, sim_s),
+        "",
+        goal_line("the rig run", rig, RIG_GOAL_X, sim_s)
+        + f" Rig / ideal: {rig.median_s / comp.median_s:.2f} (medians), "
+        f"{rig.min_s / comp.min_s:.2f} (minima).",
         "",
         f"Ratios of medians: python / compiled = {py.median_s / comp.median_s:,.0f}, "
         f"solve_ivp / compiled = {ivp.median_s / comp.median_s:,.0f}, "
@@ -430,10 +508,17 @@ def main() -> None:
     info = machine()
     cfg = fig3_config("arc", 25.0)
 
+    cfg_rig = fig3_config("arc", 25.0, profile="rig")
+
     warm_up()
-    print("compiled engine ...", flush=True)
-    times, r_comp, cpu = repeat(lambda: simulate(cfg), reps_fast)
+    print("compiled engine, ideal and rig ...", flush=True)
+    (times, r_comp, cpu), (times_rig, r_rig, cpu_rig) = repeat_interleaved(
+        [lambda: simulate(cfg), lambda: simulate(cfg_rig)], reps_fast
+    )
     comp = Timing("compiled (default)", times, metrics=r_comp.metrics, cpu_s=cpu)
+    rig = Timing(
+        "compiled, rig profile (same scenario)", times_rig, metrics=r_rig.metrics, cpu_s=cpu_rig
+    )
     maps = (load_default_flowmap(),) * N_VALVES
 
     def kernel() -> None:
@@ -468,9 +553,9 @@ def main() -> None:
     load_after = load_average()
     command = "python benchmarks/bench_core.py" + (" --quick" if args.quick else "")
     text = report(
-        info, [comp, py, ivp], cache, batch, command, load_before, load_after, kernel_only
+        info, [comp, py, ivp], cache, batch, command, load_before, load_after, kernel_only, rig
     )
-    args.out.write_text(text)
+    write_own_section(args.out, text)
     print(text)
 
 

@@ -3,14 +3,17 @@
 Run from the repository root::
 
     python benchmarks/bench_rig.py                       # prints the two Markdown tables
-    python benchmarks/bench_rig.py --reps 21 --base DIR  # also times the ideal run of the
-                                                         # checkout in DIR (e.g. the commit
-                                                         # before the rig profile)
+    python benchmarks/bench_rig.py --reps 21 --base DIR  # also times the checkout in DIR
+                                                         # (e.g. an earlier commit: both
+                                                         # profiles, or the ideal one where
+                                                         # DIR has no rig profile)
 
 1. Wall time of the fig3 ARC 25 kg run (12 s simulated, compiled engine, the whole
    ``simulate`` call) on ``profile: "ideal"`` and ``profile: "rig"``, the two interleaved
    (ideal, rig, ideal, rig, ...) so that the shared machine's load falls on both alike:
-   median, minimum, real-time factor and the ratio of the medians.
+   median, minimum, real-time factor and the ratio of the medians. With ``--base DIR`` the
+   same on the code in DIR (before/after), in processes that take turns with this code's
+   (``--rounds`` of each, every round in the other order).
 2. The fig3 scenario (docs/model/simulation.md, §The Fig. 3 experiment) on the rig: ARC, DRC
    and PID at 0 and 25 kg. θ1 "true" is given twice: the nominal machine's
    J_c/(J_c + m_L l_e²) (``metrics.theta_true``), and J_c/(J_c,true + m_L l_e²) with the
@@ -51,8 +54,9 @@ print(json.dumps(walls))
 
 
 def timings(profiles: str, reps: int, path: Path) -> dict[str, list[float]]:
-    env = {**os.environ, "PYTHONPATH": str(path)}
-    if path != ROOT:
+    env = {**os.environ, "PYTHONPATH": str(path), "PYTHONDONTWRITEBYTECODE": "1"}
+    if path != ROOT and "PROGVALVE_CACHE_DIR" not in os.environ:
+        # the kernel cache is keyed by a hash of the kernel sources: sharing one is safe
         env["PROGVALVE_CACHE_DIR"] = str(Path("/tmp") / "progvalve-bench-base-cache")
     out = subprocess.run(
         [sys.executable, "-c", TIMING, profiles, str(reps)],
@@ -88,7 +92,7 @@ def fig3_table() -> list[str]:
     ]
     for controller in ("arc", "drc", "pid"):
         for payload in (0.0, 25.0):
-            cfg = fig3_config(controller, payload, profile="rig")  # type: ignore[arg-type]
+            cfg = fig3_config(controller, payload, profile="rig")
             res = simulate(cfg)
             m = res.metrics
             assert cfg.plant.true_boom is None  # the rig default factors
@@ -105,12 +109,38 @@ def fig3_table() -> list[str]:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--reps", type=int, default=21)
-    ap.add_argument("--base", type=Path, default=None, help="a checkout without the rig")
+    ap.add_argument("--reps", type=int, default=21, help="runs of each profile per process")
+    ap.add_argument(
+        "--rounds", type=int, default=1, help="processes of each code, taking turns with --base"
+    )
+    ap.add_argument(
+        "--base", type=Path, default=None, help="another checkout, timed just after (before/after)"
+    )
     args = ap.parse_args()
     load0 = " ".join(f"{v:.2f}" for v in os.getloadavg())
-    walls = timings("ideal,rig", args.reps, ROOT)
-    base = timings("ideal", args.reps, args.base.resolve())["ideal"] if args.base else None
+    walls: dict[str, list[float]] = {"ideal": [], "rig": []}
+    base: dict[str, list[float]] | None = None
+    base_profiles = "ideal,rig"
+    for r in range(args.rounds):
+        # this code and the base take turns, each round in the other order
+        for path in (ROOT, args.base) if r % 2 == 0 else (args.base, ROOT):
+            if path is None:
+                continue
+            if path == ROOT:
+                got = timings("ideal,rig", args.reps, ROOT)
+                for p, w in got.items():
+                    walls[p] += w
+                continue
+            try:
+                got = timings(base_profiles, args.reps, path.resolve())
+            except subprocess.CalledProcessError:  # a checkout without the rig profile
+                if base_profiles == "ideal":
+                    raise
+                base_profiles = "ideal"
+                got = timings(base_profiles, args.reps, path.resolve())
+            base = base or {}
+            for p, w in got.items():
+                base[p] = base.get(p, []) + w
     load1 = " ".join(f"{v:.2f}" for v in os.getloadavg())
     ref = statistics.median(walls["ideal"])
     print(f"load average before / after: {load0} / {load1}\n")
@@ -122,7 +152,9 @@ def main() -> None:
     print(row("ideal profile", walls["ideal"], ref))
     print(row("rig profile", walls["rig"], ref))
     if base is not None:
-        print(row("ideal, the engine before the rig profile", base, ref))
+        print(row(f"ideal profile, the code in {args.base}", base["ideal"], ref))
+        if "rig" in base:
+            print(row(f"rig profile, the code in {args.base}", base["rig"], ref))
     print()
     t0 = time.perf_counter()
     print("\n".join(fig3_table()))
