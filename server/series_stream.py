@@ -97,6 +97,8 @@ def check_fields(
         names = stored
     else:
         names = [f.strip() for f in fields.split(",") if f.strip()]
+        if not names:
+            raise InvalidInputError(("query", "fields"), "names no series; leave it out for all")
         for name in names:
             if name not in stored:
                 raise InvalidInputError(

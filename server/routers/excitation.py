@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, Query
-from fastapi.responses import PlainTextResponse
+from fastapi.responses import Response
 
 from progvalve.excitation import MAX_PLAN_S, MIN_PLAN_S, excitation_plan
 
@@ -13,14 +13,15 @@ router = APIRouter(tags=["calibrations"])
 
 @router.get(
     "/excitation.csv",
-    response_class=PlainTextResponse,
+    response_class=Response,
+    responses={200: {"content": {"text/csv": {}}, "description": "The plan as CSV"}},
     summary="Excitation plan (t_s, q_d_rad, qd_dot_rad_s, mode) on the reference boom, as CSV",
 )
 async def excitation_csv(
     duration_s: float = Query(40.0, ge=MIN_PLAN_S, le=MAX_PLAN_S, description="Plan length [s]"),
-) -> PlainTextResponse:
+) -> Response:
     plan = excitation_plan(duration_s)
-    return PlainTextResponse(
+    return Response(
         plan.to_csv(),
         media_type="text/csv",
         headers={"Content-Disposition": 'attachment; filename="excitation.csv"'},

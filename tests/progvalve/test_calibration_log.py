@@ -93,13 +93,7 @@ def test_rig_log_in_psi_deg_ma_calibrates_to_the_true_valves(
         assert math.isfinite(v.gain_error_std) and v.gain_error_std > 0.0
         assert v.command_range_pct[1] - v.command_range_pct[0] > 15.0
         assert v.n_open_samples > 200
-        if v.valve != 4:
-            # valve 4 (supply to rod) is opened only up to ~55 % on this boom, where its
-            # gain and deadband are the least separable; the others meet the floors
-            assert err_g <= 0.03, v
-            assert err_s <= 1.0, v
-    # and the fit reports valve 4 as its least certain gain
-    stds = [v.gain_error_std for v in cal.result.valves]
-    assert max(stds) == stds[3]
+        assert err_g <= 0.03, v
+        assert err_s <= 1.0, v
     # the plant's β_e is 0.8 of the nominal one (docs/model/rig.md)
     assert 0.6 * 7.0e8 < cal.beta_e_pa < 0.95 * 7.0e8

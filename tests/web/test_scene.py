@@ -319,10 +319,12 @@ def test_two_tabs_each_keep_their_own_scene(client: TestClient, done_run: dict[s
         assert gui_a["Pause"]["uuid"] != gui_b["Pause"]["uuid"]  # handles of their own
         drawn = {}
         for tab, t in ((a, 1.2), (b, 0.2)):
+            before = client.get(f"/api/scene/tabs/{tab}").json()["frames"]
             client.post(
                 f"/api/scene/tabs/{tab}/load", json={"run_id": done_run["id"], "play": False}
             )
-            drawn[tab] = client.get(f"/api/scene/tabs/{tab}").json()["frames"]
+            # the load draws its own first frame; only a frame after that shows the seek
+            drawn[tab] = wait_tab(client, tab, lambda s, n=before: s["frames"] > n)["frames"]
             client.post(f"/api/scene/tabs/{tab}/playback", json={"t_s": t})
         # each tab has drawn a frame since its seek
         sa = wait_tab(client, a, lambda s: s["t_s"] == 1.2 and s["frames"] > drawn[a])

@@ -110,7 +110,9 @@ async function presetRuns() {
       for (const v of [0.4, 1.0]) {
         const cfg = {
           controller: "drc",
-          profile: base.profile, // the plant chosen in the form
+          // calibration from runs reads their exact states through the ideal model; a rig is
+          // calibrated from its measured log (docs/calibration.md)
+          profile: "ideal",
           payload_kg: base.payload_kg ?? 25,
           modes,
           valves: base.valves,
