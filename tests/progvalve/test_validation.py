@@ -26,7 +26,9 @@ TRUE = [ValveDeviation(**v) for v in VALVES]
 def ideal_series() -> dict[str, Any]:
     """A run of the ideal plant: its own states are a noise-free 'log'."""
     return dict(
-        simulate({"profile": "ideal", "duration_s": 4.0, "payload_kg": 10.0, "valves": VALVES}).series
+        simulate(
+            {"profile": "ideal", "duration_s": 4.0, "payload_kg": 10.0, "valves": VALVES}
+        ).series
     )
 
 
