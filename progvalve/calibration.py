@@ -132,6 +132,50 @@ def _model(
     return q1, q2
 
 
+def _fit_spread(jac: FloatArray, r: FloatArray) -> tuple[float, FloatArray]:
+    """(rms residual, standard errors) of a least-squares fit from its Jacobian and residuals:
+    σ² = rᵀr/(m − n), std = √diag((JᵀJ)⁻¹ σ²), inf where JᵀJ is singular."""
+    rms = float(np.sqrt(np.mean(r * r)))
+    sigma2 = float(r @ r) / max(r.size - jac.shape[1], 1)
+    try:
+        std = np.sqrt(np.abs(np.diag(np.linalg.inv(jac.T @ jac))) * sigma2)
+    except np.linalg.LinAlgError:
+        std = np.full(jac.shape[1], math.inf)
+    return rms, std
+
+
+def _valve_estimates(
+    coverage: Sequence[tuple[int, tuple[float, float], tuple[float, float], str | None]],
+    free: Sequence[int],
+    x: FloatArray,
+    std: FloatArray,
+) -> list[ValveEstimate]:
+    """One :class:`ValveEstimate` per valve: the fitted (g, s) pairs of the ``free`` valves,
+    stored in ``x`` in their order, and "not identified" with its reason for the others."""
+    ests = []
+    for i, (n_open, dpr, ur, reason) in enumerate(coverage):
+        if i in free:
+            j = free.index(i)
+            ests.append(
+                ValveEstimate(
+                    i + 1,
+                    True,
+                    float(x[2 * j]),
+                    float(x[2 * j + 1]),
+                    float(std[2 * j]),
+                    float(std[2 * j + 1]),
+                    n_open,
+                    dpr,
+                    ur,
+                )
+            )
+        else:
+            ests.append(
+                ValveEstimate(i + 1, False, 0.0, 0.0, math.nan, math.nan, n_open, dpr, ur, reason)
+            )
+    return ests
+
+
 def calibrate(
     runs: Sequence[Mapping[str, FloatArray]],
     maps: FlowMap | Sequence[FlowMap],
@@ -206,39 +250,11 @@ def calibrate(
             diff_step=1e-4,
         )
         x0 = sol.x
-        r = residuals(sol.x)
-        rms = float(np.sqrt(np.mean(r * r)))
-        m, n = r.size, sol.x.size
-        jtj = sol.jac.T @ sol.jac
-        sigma2 = float(r @ r) / max(m - n, 1)
-        try:
-            std = np.sqrt(np.diag(np.linalg.inv(jtj)) * sigma2)
-        except np.linalg.LinAlgError:
-            std = np.full(n, math.inf)
+        rms, std = _fit_spread(sol.jac, residuals(sol.x))
     elif samples.q1_m3_s.size:
         r = residuals(x0)
         rms = float(np.sqrt(np.mean(r * r)))
-    ests = []
-    for i, (n_open, dpr, ur, reason) in enumerate(coverage):
-        if i in free:
-            j = free.index(i)
-            ests.append(
-                ValveEstimate(
-                    i + 1,
-                    True,
-                    float(x0[2 * j]),
-                    float(x0[2 * j + 1]),
-                    float(std[2 * j]),
-                    float(std[2 * j + 1]),
-                    n_open,
-                    dpr,
-                    ur,
-                )
-            )
-        else:
-            ests.append(
-                ValveEstimate(i + 1, False, 0.0, 0.0, math.nan, math.nan, n_open, dpr, ur, reason)
-            )
+    ests = _valve_estimates(coverage, free, x0, std)
     return CalibrationResult(tuple(ests), int(samples.q1_m3_s.size), rms)
 
 
@@ -667,38 +683,11 @@ def calibrate_log(
             diff_step=1e-4,
         )
         x0 = sol.x
-        r = residuals(sol.x)
-        rms = float(np.sqrt(np.mean(r * r)))
-        jtj = sol.jac.T @ sol.jac
-        sigma2 = float(r @ r) / max(r.size - x0.size, 1)
-        try:
-            std = np.sqrt(np.abs(np.diag(np.linalg.inv(jtj))) * sigma2)
-        except np.linalg.LinAlgError:
-            std = np.full(x0.size, math.inf)
+        rms, std = _fit_spread(sol.jac, residuals(sol.x))
     elif starts.size:
         r = residuals(x0)
         rms = float(np.sqrt(np.mean(r * r)))
-    ests = []
-    for i, (n_open, dpr, ur, reason) in enumerate(coverage):
-        if i in free:
-            j = free.index(i)
-            ests.append(
-                ValveEstimate(
-                    i + 1,
-                    True,
-                    float(x0[2 * j]),
-                    float(x0[2 * j + 1]),
-                    float(std[2 * j]),
-                    float(std[2 * j + 1]),
-                    n_open,
-                    dpr,
-                    ur,
-                )
-            )
-        else:
-            ests.append(
-                ValveEstimate(i + 1, False, 0.0, 0.0, math.nan, math.nan, n_open, dpr, ur, reason)
-            )
+    ests = _valve_estimates(coverage, free, x0, std)
     _, _, k_beta, air, c_l, delay = unpack(x0)
     k_std = float(std[n_v]) if fit_beta else 0.0
     beta = b.beta_e_pa * k_beta
