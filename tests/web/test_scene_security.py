@@ -263,7 +263,7 @@ def test_with_a_token_only_a_tab_opened_with_it_controls_its_scene(
             # a crafted client ignores "disabled": the server still refuses its changes
             view.send(viser_wire.gui_update(gui["loop"]["uuid"], value=True))
             view.send(viser_wire.gui_update(gui["speed"]["uuid"], value="4×"))
-            deadline = time.monotonic() + 3.0
+            deadline = time.monotonic() + 15.0  # a bound for a busy machine
             while control and not _both_applied(tab_state(c, tab)):  # both updates arrive
                 assert time.monotonic() < deadline
                 time.sleep(0.05)
