@@ -345,7 +345,8 @@ def test_two_tabs_each_keep_their_own_scene(client: TestClient, done_run: dict[s
         assert client.get(f"/api/scene/tabs/{b}").json()["t_s"] == 0.2
         nodes_b = client.get(f"/api/scene/tabs/{b}").json()["nodes"]
         assert nodes_b == sb["nodes"]  # A's replay never moved B's boom
-    assert client.get(f"/api/scene/tabs/{a}").json()["connected"] is False
+    # the tab notices its viewer's close shortly after
+    assert wait_tab(client, a, lambda s: s["connected"] is False)["connected"] is False
 
 
 def test_a_tab_follows_a_running_run_then_shows_its_end(client: TestClient) -> None:
