@@ -42,6 +42,21 @@ def _true_valves(runs: Sequence[RunRecord]) -> list[dict[str, float]] | None:
     ]
 
 
+def _catalogue_map(repo: Any, asked: str | None, inherited: str | None, whose: str) -> str | None:
+    """The catalogue map of a calibration: ``asked`` (which must exist), else the one its
+    source was made with (``inherited``, None = the default map), which must still exist."""
+    if asked is not None:
+        if not repo.flowmap_exists(asked):
+            raise InvalidInputError(("body", "flowmap_id"), f"unknown flow map {asked!r}")
+        return asked
+    if inherited is not None and not repo.flowmap_exists(inherited):
+        raise InvalidInputError(
+            ("body", "flowmap_id"),
+            f"{whose} flow map {inherited!r} was deleted; name a catalogue map",
+        )
+    return inherited
+
+
 class CalibrationJobs(SerialJobService):
     """The service's calibrations: creation, execution through the runner, and lookup."""
 
@@ -107,14 +122,7 @@ class CalibrationJobs(SerialJobService):
                     f"the runs use different flow maps ({names}); "
                     "name the catalogue map with flowmap_id",
                 )
-            flowmap_id = runs[0].flowmap_id
-            if flowmap_id is not None and not repo.flowmap_exists(flowmap_id):
-                raise InvalidInputError(
-                    ("body", "flowmap_id"),
-                    f"the runs' flow map {flowmap_id!r} was deleted; name a catalogue map",
-                )
-        elif not repo.flowmap_exists(flowmap_id):
-            raise InvalidInputError(("body", "flowmap_id"), f"unknown flow map {flowmap_id!r}")
+        flowmap_id = _catalogue_map(repo, flowmap_id, runs[0].flowmap_id, "the runs'")
         check_job_room(repo, KIND, MAX_ACTIVE)
         rec = CalibrationRecord(
             id=services.new_id("cal"),
@@ -155,15 +163,7 @@ class CalibrationJobs(SerialJobService):
             )
         mid = measurement_ids[0]
         meas = repo.get_measurement(mid)  # NotFoundError → 404 naming it
-        if flowmap_id is None:
-            flowmap_id = meas.flowmap_id
-            if flowmap_id is not None and not repo.flowmap_exists(flowmap_id):
-                raise InvalidInputError(
-                    ("body", "flowmap_id"),
-                    f"the measurement's flow map {flowmap_id!r} was deleted; name a catalogue map",
-                )
-        elif not repo.flowmap_exists(flowmap_id):
-            raise InvalidInputError(("body", "flowmap_id"), f"unknown flow map {flowmap_id!r}")
+        flowmap_id = _catalogue_map(repo, flowmap_id, meas.flowmap_id, "the measurement's")
         check_job_room(repo, KIND, MAX_ACTIVE)
         rec = CalibrationRecord(
             id=services.new_id("cal"),
