@@ -449,6 +449,23 @@ class LogCalibration:
     mode_mismatch_samples: int = 0
     """Samples where the logged mode and the open valves disagree (0 when inferred)."""
 
+    def plant_parameters(self) -> dict[str, float]:
+        """The plant parameters the fit identified or assumed, SI, with standard errors (0
+        for one not fitted): what a model of this machine needs beside the valves' maps
+        (docs/calibration.md, §Model validation)."""
+        return {
+            "beta_e_pa": self.beta_e_pa,
+            "beta_e_std_pa": self.beta_e_std_pa,
+            "air_fraction": self.air_fraction,
+            "air_fraction_std": self.air_fraction_std,
+            "leakage_m3_s_pa": self.leakage_m3_s_pa,
+            "leakage_std_m3_s_pa": self.leakage_std_m3_s_pa,
+            "sensor_delay_s": self.sensor_delay_s,
+            "sensor_delay_std_s": self.sensor_delay_std_s,
+            "lag_s": self.lag_s,
+            "hysteresis_pct": self.hysteresis_pct,
+        }
+
 
 def calibrate_log(
     log: Any,

@@ -56,6 +56,16 @@ UNITS: dict[str, str] = {
     "theta_bounds.hi[2]": "m³/s",
     "theta_bounds.hi[3]": "m³/s",
     "theta_bounds.q": "m³/s",
+    "plant.beta_e_pa": "Pa",
+    "plant.beta_e_std_pa": "Pa",
+    "plant.air_fraction": "1",
+    "plant.air_fraction_std": "1",
+    "plant.leakage_m3_s_pa": "m³/(s·Pa)",
+    "plant.leakage_std_m3_s_pa": "m³/(s·Pa)",
+    "plant.sensor_delay_s": "s",
+    "plant.sensor_delay_std_s": "s",
+    "plant.lag_s": "s",
+    "plant.hysteresis_pct": "%",
 }
 """Unit of every number of the document, by its path (``[]``: each entry of a list)."""
 
@@ -72,12 +82,17 @@ def controller_document(
     adaptation: Adaptation,
     bounds: ThetaBounds,
     provenance: Mapping[str, Any],
+    plant: Mapping[str, float] | None = None,
 ) -> dict[str, Any]:
     """The parameter set as a JSON-ready dict (a pure function of its arguments).
 
     ``valve_maps`` are the five valves' maps (the calibrated map of an identified valve, else
     the catalogue), ``valve_sources`` says which, per valve (e.g. ``"calibrated"`` or
-    ``"catalogue"``); ``provenance`` is merged after the progvalve version.
+    ``"catalogue"``); ``provenance`` is merged after the progvalve version. ``plant`` is what
+    a calibration from a measured log identified of the machine (effective bulk modulus,
+    entrained air, leakage, sensor delay, with standard errors, and the valves' lag and play
+    it assumed; :meth:`~progvalve.calibration.LogCalibration.plant_parameters`), ``null`` in
+    the document when there is none.
     """
     if len(valve_maps) != N_VALVES or len(valve_sources) != N_VALVES:
         raise ConfigError("valve_maps", f"need exactly {N_VALVES} valves, got {len(valve_maps)}")
@@ -114,6 +129,7 @@ def controller_document(
             "gamma_valve": adaptation.gamma_valve,
         },
         "theta_bounds": bounds.to_dict(),
+        "plant": None if plant is None else {k: float(v) for k, v in plant.items()},
         "units": dict(UNITS),
     }
 
@@ -190,6 +206,10 @@ def controller_header(doc: Mapping[str, Any], guard: str = "PROGVALVE_CONTROLLER
     lines.append(_array(f"{p.lower()}_theta_lo", tb["lo"]))
     lines.append(_array(f"{p.lower()}_theta_hi", tb["hi"]))
     lines.append(_array(f"{p.lower()}_theta_q_bounds", tb["q"]))
+    if doc.get("plant"):
+        lines.append("/* the machine's plant parameters identified with the valves (SI) */")
+        for k, v in doc["plant"].items():
+            lines.append(f"#define {p}_PLANT_{c_identifier(k).upper()} {c_number(float(v))}")
     lines += ["", f"#endif /* {guard} */", ""]
     return "\n".join(lines)
 

@@ -644,6 +644,37 @@ def hold_interval(
             totals[TOTALS.energy_j] += b.p_supply_pa * qs * h
 
 
+@kernel
+def command_valves(
+    rig: RigSetup,
+    m: MapBank,
+    dev: Any,
+    u_pct: FloatArray,
+    u_play: FloatArray,
+    u_eff: FloatArray,
+    seg_j: IntArray,
+    seg_w: FloatArray,
+    kc: FloatArray,
+    x: FloatArray,
+    dt_s: float,
+) -> None:
+    """The valves take the commands ``u_pct`` that hold over the next ``dt_s``.
+
+    On the rig the play acts per sample and the lag is a plant state
+    (:func:`rig_plant_derivative`), so a valve without lag opens at once; on the ideal profile
+    play and held lag give the held openings ``u_eff`` and their map segments
+    (:func:`~progvalve.valves.apply_commands`, :func:`~progvalve.valves.hold_segments`).
+    """
+    if rig.on:
+        apply_play(dev, u_pct, u_play)
+        for i in range(u_play.shape[0]):
+            if dev.lag_s[i] <= 0.0:
+                x[PLANT_STATE.u1_eff_pct + i] = u_play[i]
+    else:
+        apply_commands(dev, u_pct, u_play, u_eff, dt_s)
+        hold_segments(m, dev, u_eff, seg_j, seg_w, kc)
+
+
 # -- kernels: the sampled loop --------------------------------------------------------------
 
 
@@ -831,15 +862,7 @@ def run_samples(r: RunConstants, s: RunState, k_begin: int, k_end: int) -> tuple
                 if not math.isfinite(out[i]):
                     return RUN_NONFINITE_CONTROL, k, i
         totals[TOTALS.phase] = PHASE_PLANT
-        if rig.on:
-            # play per sample; the lag is a plant state (rig_plant_derivative)
-            apply_play(dev, u, u_play)
-            for i in range(u_play.shape[0]):
-                if dev.lag_s[i] <= 0.0:
-                    x[P.u1_eff_pct + i] = u_play[i]
-        else:
-            apply_commands(dev, u, u_play, u_eff, dt)
-            hold_segments(m, dev, u_eff, seg_j, seg_w, kc)
+        command_valves(rig, m, dev, u, u_play, u_eff, seg_j, seg_w, kc, x, dt)
         qd = reference_at(traj, t)[0]
         col = int(totals[TOTALS.i_log])
         if k == n:

@@ -1,14 +1,14 @@
 """Model validation: replay a measured log through the valve and chamber model.
 
 The log's measured boom angle and valve commands drive the model's chamber pressures
-(paper eq. 2-3, docs/model/boom.md, §Dynamics (eq. 1–3)): over each logged interval the five
-commands are held, each valve passes its flow at the *predicted* chamber pressures and the
-logged supply pressure (docs/model/valves.md), and the chamber equations integrate P1, P2 with
-the volumes and piston speed of the measured angle. The same kernels as the simulator
-(:func:`~progvalve.valves.apply_commands`, :func:`~progvalve.valves.hold_segments`,
-:func:`~progvalve.valves.true_flow`, :func:`~progvalve.boom.valve_pressure_drops_at_`,
-:func:`~progvalve.boom.boom_derivative`, :func:`~progvalve.sim.apply_constraints`) do it; only
-the angle comes from the log instead of eq. (1).
+(docs/calibration.md, §Model validation). The plant is the simulator's own,
+:func:`~progvalve.sim.plant_derivative` (eq. 2-3 with the valves of docs/model/valves.md; on
+the rig profile also valve lag, entrained air, leakage, line reliefs and cavitation voids,
+docs/model/rig.md), with its motion taken from the log: the angle and its speed (and on the
+rig the supply pressure) are the logged ones instead of eq. (1), and only the other states are
+integrated. The valves take the logged commands through :func:`~progvalve.sim.command_valves`,
+as in a run. A calibration from a log brings the parameters fitted with the valves
+(:class:`ReplayPlant`).
 
 The fit of each chamber is the normalised RMS error fit of system-identification tools,
 
@@ -19,6 +19,7 @@ The fit of each chamber is the normalised RMS error fit of system-identification
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -27,19 +28,23 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from progvalve.boom import BoomParams, boom_derivative, chamber_flows, valve_pressure_drops_at_
+from progvalve.boom import BoomParams
+from progvalve.calibration import LogCalibration
+from progvalve.config import Plant, RunConfig
 from progvalve.errors import ConfigError
 from progvalve.flowmap import FlowMap, MapBank, load_default_flowmap, map_bank
 from progvalve.jit import kernel, python_version
-from progvalve.sim import apply_constraints
-from progvalve.valves import (
-    N_VALVES,
-    ValveDeviation,
-    _deviation_record,
-    apply_commands,
-    hold_segments,
-    true_flow,
+from progvalve.sim import (
+    AUX,
+    N_IDEAL_STATES,
+    PLANT_STATE,
+    PlantLoads,
+    RigSetup,
+    apply_constraints,
+    command_valves,
+    plant_derivative,
 )
+from progvalve.valves import N_VALVES, ValveDeviation, _deviation_record
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -50,36 +55,9 @@ MAX_STEP_S = 2.5e-4
 
 
 @kernel
-def chamber_pressure_rates(
-    b: Any,
-    m: MapBank,
-    dev: Any,
-    seg_j: IntArray,
-    kc: FloatArray,
-    seg_i: IntArray,
-    ps_pa: float,
-    q_rad: float,
-    qdot_rad_s: float,
-    p1_pa: float,
-    p2_pa: float,
-    qv: FloatArray,
-) -> tuple[float, float]:
-    """(Ṗ1, Ṗ2) at the given angle, speed and pressures with the valves' held commands:
-    true-valve flows at the pressure drops, eq. (3), and eq. (2) of
-    :func:`~progvalve.boom.boom_derivative` (its q̈ is not used)."""
-    dps = valve_pressure_drops_at_(b, ps_pa, p1_pa, p2_pa)
-    qv[0] = true_flow(m, dev, seg_j, kc, seg_i, 0, dps[0])
-    qv[1] = true_flow(m, dev, seg_j, kc, seg_i, 1, dps[1])
-    qv[2] = true_flow(m, dev, seg_j, kc, seg_i, 2, dps[2])
-    qv[3] = true_flow(m, dev, seg_j, kc, seg_i, 3, dps[3])
-    qv[4] = true_flow(m, dev, seg_j, kc, seg_i, 4, dps[4])
-    q1, q2 = chamber_flows(qv)
-    d = boom_derivative(b, 0.0, q_rad, qdot_rad_s, p1_pa, p2_pa, q1, q2, 0.0)
-    return d[2], d[3]
-
-
-@kernel
 def replay_chambers(
+    loads: PlantLoads,
+    rig: RigSetup,
     b: Any,
     m: MapBank,
     dev: Any,
@@ -98,61 +76,72 @@ def replay_chambers(
     kc: FloatArray,
     seg_i: IntArray,
     qv: FloatArray,
+    aux: FloatArray,
     x: FloatArray,
+    stages: FloatArray,
     p1_out: FloatArray,
     p2_out: FloatArray,
     qv_out: FloatArray,
 ) -> int:
-    """Predicted P1, P2 at every logged sample from ``x = (q, q̇, P1, P2)`` at the first.
+    """Predicted P1, P2 at every logged sample from the plant state ``x`` at the first.
 
-    Over interval k the commands ``u_pct[k]`` are held (play and lag of the valves,
-    :func:`~progvalve.valves.apply_commands`), the angle and speed go linearly from sample k
-    to k+1, and classic RK4 steps of at most ``max_step_s`` integrate the pressures, each
-    followed by the constraints of :func:`~progvalve.sim.apply_constraints`. The valve flows
-    at each sample go to ``qv_out[k]``. Returns the index of the first sample whose
-    prediction is not finite, or the number of samples.
+    The plant is the simulator's (:func:`~progvalve.sim.plant_derivative`) with its motion
+    taken from the log: at every RK4 stage the angle and speed (and on the rig the supply
+    pressure) are the log's, linear over each interval, and only the other states (chamber
+    pressures; on the rig the valves' openings and the void volumes) are integrated. Over
+    interval k the valves hold the commands ``u_pct[k]``
+    (:func:`~progvalve.sim.command_valves`), and classic RK4 steps of at most ``max_step_s``,
+    each followed by :func:`~progvalve.sim.apply_constraints`, integrate the state. The
+    valve flows at each sample go to ``qv_out[k]``. Returns the index of the first sample
+    whose prediction is not finite, or the number of samples.
     """
+    P = PLANT_STATE
     n: int = t_s.shape[0]
-    p1_out[0] = x[2]
-    p2_out[0] = x[3]
+    nx = x.shape[0]
+    xs = stages[4]
+    p1_out[0] = x[P.p1_pa]
+    p2_out[0] = x[P.p2_pa]
     for k in range(n - 1):
         dt = t_s[k + 1] - t_s[k]
-        apply_commands(dev, u_pct[k], u_play, u_eff, dt)
-        hold_segments(m, dev, u_eff, seg_j, seg_w, kc)
+        command_valves(rig, m, dev, u_pct[k], u_play, u_eff, seg_j, seg_w, kc, x, dt)
         steps = max(1, math.ceil(dt / max_step_s - 1e-9))
         h = dt / steps
         dq = q_rad[k + 1] - q_rad[k]
         dqd = qdot_rad_s[k + 1] - qdot_rad_s[k]
-        ps = ps_pa[k]
+        dps = ps_pa[k + 1] - ps_pa[k]
         for j in range(steps):
-            f0 = j / steps
-            fm = (j + 0.5) / steps
+            for st in range(4):  # the four stages of classic RK4
+                src = x
+                if st > 0:
+                    step = h if st == 3 else 0.5 * h
+                    for i in range(nx):
+                        xs[i] = x[i] + step * stages[st - 1, i]
+                    src = xs
+                f = (j + (0.0 if st == 0 else (1.0 if st == 3 else 0.5))) / steps
+                src[P.q_rad] = q_rad[k] + f * dq
+                src[P.qdot_rad_s] = qdot_rad_s[k] + f * dqd
+                if rig.on:
+                    src[P.ps_pa] = ps_pa[k] + f * dps
+                plant_derivative(
+                    loads, rig, b, m, dev, u_play, seg_j, seg_w, kc, seg_i,
+                    t_s[k] + f * dt, src, stages[st], qv, aux,
+                )  # fmt: skip
+                if st == 0 and j == 0:
+                    for i in range(qv.shape[0]):
+                        qv_out[k, i] = qv[i]
+            for i in range(nx):
+                x[i] = x[i] + h / 6.0 * (
+                    stages[0, i] + 2.0 * stages[1, i] + 2.0 * stages[2, i] + stages[3, i]
+                )
             f1 = (j + 1.0) / steps
-            qa, qda = q_rad[k] + f0 * dq, qdot_rad_s[k] + f0 * dqd
-            qm, qdm = q_rad[k] + fm * dq, qdot_rad_s[k] + fm * dqd
-            qb, qdb = q_rad[k] + f1 * dq, qdot_rad_s[k] + f1 * dqd
-            p1, p2 = x[2], x[3]
-            a1, a2 = chamber_pressure_rates(b, m, dev, seg_j, kc, seg_i, ps, qa, qda, p1, p2, qv)
-            if j == 0:
-                for i in range(qv.shape[0]):
-                    qv_out[k, i] = qv[i]
-            b1, b2 = chamber_pressure_rates(
-                b, m, dev, seg_j, kc, seg_i, ps, qm, qdm, p1 + 0.5 * h * a1, p2 + 0.5 * h * a2, qv
-            )
-            c1, c2 = chamber_pressure_rates(
-                b, m, dev, seg_j, kc, seg_i, ps, qm, qdm, p1 + 0.5 * h * b1, p2 + 0.5 * h * b2, qv
-            )
-            d1, d2 = chamber_pressure_rates(
-                b, m, dev, seg_j, kc, seg_i, ps, qb, qdb, p1 + h * c1, p2 + h * c2, qv
-            )
-            x[0] = qb
-            x[1] = qdb
-            x[2] = p1 + h / 6.0 * (a1 + 2.0 * b1 + 2.0 * c1 + d1)
-            x[3] = p2 + h / 6.0 * (a2 + 2.0 * b2 + 2.0 * c2 + d2)
+            x[P.q_rad] = q_rad[k] + f1 * dq
+            x[P.qdot_rad_s] = qdot_rad_s[k] + f1 * dqd
+            if rig.on:
+                x[P.ps_pa] = ps_pa[k] + f1 * dps
             apply_constraints(q_min_rad, q_max_rad, x)
-        p1_out[k + 1] = x[2]
-        p2_out[k + 1] = x[3]
-        if not (math.isfinite(x[2]) and math.isfinite(x[3])):
+        p1_out[k + 1] = x[P.p1_pa]
+        p2_out[k + 1] = x[P.p2_pa]
+        if not (math.isfinite(x[P.p1_pa]) and math.isfinite(x[P.p2_pa])):
             return k + 1
     for i in range(qv.shape[0]):
         qv_out[n - 1, i] = qv[i]
@@ -210,12 +199,99 @@ class ValidationResult:
         }
 
 
+@dataclass(frozen=True)
+class ReplayPlant:
+    """The plant a log is replayed through, beside the valves and the boom's geometry
+    (docs/calibration.md, §Model validation).
+
+    ``profile="rig"`` (the default) is the rig plant's chamber side (docs/model/rig.md):
+    valve lag as a state, entrained air, leakage across the piston, line reliefs and
+    cavitation voids, at the logged supply pressure. ``profile="ideal"`` is the ideal model of
+    eq. (2)-(3) with the ideal supply. ``None`` is the boom's nominal β_e and the rig's default
+    air and leakage; a calibration from a log gives fitted values
+    (:meth:`from_calibration`). ``sensor_delay_s`` is how far the logged sensors lag the
+    logged commands: the model's pressures are compared with those logged that much later.
+    """
+
+    profile: Literal["rig", "ideal"] = "rig"
+    beta_e_pa: float | None = None
+    air_fraction: float | None = None
+    leakage_m3_s_pa: float | None = None
+    sensor_delay_s: float = 0.0
+    lag_s: float | None = None
+    """The valves' lag where their deviations leave it ``None`` (default: the profile's)."""
+    hysteresis_pct: float | None = None
+    """The same for their play."""
+
+    @classmethod
+    def from_parameters(cls, values: Mapping[str, float]) -> ReplayPlant:
+        """The rig plant of a calibration's identified parameters
+        (:meth:`~progvalve.calibration.LogCalibration.plant_parameters`)."""
+        return cls(
+            profile="rig",
+            beta_e_pa=float(values["beta_e_pa"]),
+            air_fraction=float(values["air_fraction"]),
+            leakage_m3_s_pa=float(values["leakage_m3_s_pa"]),
+            sensor_delay_s=float(values["sensor_delay_s"]),
+            lag_s=float(values["lag_s"]),
+            hysteresis_pct=float(values["hysteresis_pct"]),
+        )
+
+    @classmethod
+    def from_calibration(cls, cal: LogCalibration) -> ReplayPlant:
+        """The plant parameters fitted with the valves by
+        :func:`~progvalve.calibration.calibrate_log`."""
+        return cls.from_parameters(cal.plant_parameters())
+
+    def validate(self) -> None:
+        if self.profile not in ("rig", "ideal"):
+            raise ConfigError("plant.profile", f"must be 'rig' or 'ideal', got {self.profile!r}")
+        checks = (
+            ("beta_e_pa", self.beta_e_pa, 1.0e7, 1.0e10),
+            ("air_fraction", self.air_fraction, 0.0, 0.5),
+            ("leakage_m3_s_pa", self.leakage_m3_s_pa, 0.0, 1.0e-9),
+            ("sensor_delay_s", self.sensor_delay_s, 0.0, 0.5),
+            ("lag_s", self.lag_s, 0.0, 1.0),
+            ("hysteresis_pct", self.hysteresis_pct, 0.0, 50.0),
+        )
+        for name, v, lo, hi in checks:
+            if v is None:
+                continue
+            if not (isinstance(v, int | float) and math.isfinite(v) and lo <= v <= hi):
+                raise ConfigError(f"plant.{name}", f"must be within {lo:g} … {hi:g}, got {v!r}")
+        if self.profile == "ideal":
+            for name in ("air_fraction", "leakage_m3_s_pa"):
+                if getattr(self, name) is not None:
+                    raise ConfigError(f"plant.{name}", "the ideal model has none; use the rig")
+
+    def valve(self, d: ValveDeviation) -> ValveDeviation:
+        """``d`` with this plant's lag and play where it leaves them ``None``."""
+        return dataclasses.replace(
+            d,
+            lag_s=self.lag_s if d.lag_s is None else d.lag_s,
+            hysteresis_pct=self.hysteresis_pct if d.hysteresis_pct is None else d.hysteresis_pct,
+        )
+
+    def setup(self, boom: BoomParams) -> tuple[BoomParams, RigSetup]:
+        """The replay's boom (β_e replaced where given) and rig numbers."""
+        if self.beta_e_pa is not None:
+            boom = dataclasses.replace(boom, beta_e_pa=float(self.beta_e_pa))
+        plant = (
+            Plant(air_fraction=self.air_fraction, leakage_m3_s_pa=self.leakage_m3_s_pa)
+            if self.profile == "rig"
+            else Plant()
+        )
+        cfg = RunConfig(profile=self.profile, plant=plant)
+        return boom, RigSetup.from_config(cfg, boom)
+
+
 def validate_log(
     series: Mapping[str, Any],
     maps: FlowMap | Sequence[FlowMap] | None = None,
     *,
     valves: Sequence[ValveDeviation] | None = None,
     boom: BoomParams | None = None,
+    plant: ReplayPlant | None = None,
     engine: Literal["compiled", "python"] = "compiled",
     max_step_s: float = MAX_STEP_S,
 ) -> ValidationResult:
@@ -224,12 +300,15 @@ def validate_log(
 
     ``maps`` are the valves' flow maps (one for all five, or five: e.g. a calibration's maps),
     default the library's catalogue map; ``valves`` optional deviations of the real valves
-    from them (default none). The angular speed is the central difference of the measured
-    angle (``numpy.gradient``).
+    from them, with their lag and play (default none, and the profile's lag and play);
+    ``plant`` the rest of the plant (default :class:`ReplayPlant`: the rig's, nominal). The
+    angular speed is the central difference of the measured angle (``numpy.gradient``).
     """
     if engine not in ("compiled", "python"):
         raise ConfigError("engine", f"must be 'compiled' or 'python', got {engine!r}")
     boom = boom or BoomParams()
+    plant = plant or ReplayPlant()
+    plant.validate()
     if maps is None:
         maps = load_default_flowmap()
     fms = (maps,) * N_VALVES if isinstance(maps, FlowMap) else tuple(maps)
@@ -269,18 +348,33 @@ def validate_log(
             raise ConfigError(f"series.{name}", f"has {arr.shape[0]} samples, t_s has {n}")
         if not np.all(np.isfinite(arr)):
             raise ConfigError(f"series.{name}", "has non-finite values")
-    qdot = np.ascontiguousarray(np.gradient(q, t))
 
+    # the sensors lag the commands: the plant's state at t is what they logged at t + delay
+    delay = float(plant.sensor_delay_s)
+    ts = np.minimum(t + delay, t[-1])
+    q_s, ps_s, p1_s, p2_s = (np.interp(ts, t, y) for y in (q, ps, p1, p2))
+    qdot = np.ascontiguousarray(np.gradient(q_s, t))
+
+    rig_on = plant.profile == "rig"
+    b, rig = plant.setup(boom)
     bank = map_bank(fms)
-    dev = _deviation_record(devs)
+    dev = _deviation_record(tuple(plant.valve(d).resolved(rig_on) for d in devs))
+    loads = PlantLoads(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    n_x = len(PLANT_STATE) if rig_on else N_IDEAL_STATES
+    x = np.zeros(n_x)
+    x[:N_IDEAL_STATES] = (q_s[0], qdot[0], p1_s[0], p2_s[0])
     u_play = u[0].copy()
     u_eff = u[0].copy()
+    if rig_on:
+        x[PLANT_STATE.ps_pa] = ps_s[0]
+        x[PLANT_STATE.u1_eff_pct : PLANT_STATE.u5_eff_pct + 1] = u[0]
     seg_j = np.full(N_VALVES, -1, dtype=np.int64)
     seg_w = np.zeros(N_VALVES)
     seg_i = np.zeros(N_VALVES, dtype=np.int64)
     kc = np.zeros((N_VALVES, int(bank.n_dp.max())))
     qv = np.zeros(N_VALVES)
-    x = np.array([q[0], qdot[0], p1[0], p2[0]])
+    aux = np.zeros(len(AUX))
+    stages = np.zeros((5, n_x))
     p1_hat = np.zeros(n)
     p2_hat = np.zeros(n)
     qv_out = np.zeros((n, N_VALVES))
@@ -288,13 +382,18 @@ def validate_log(
     with np.errstate(all="ignore"):
         done = int(
             fn(
-                boom.record, bank, dev, boom.q_min_rad, boom.q_max_rad, float(max_step_s),
-                t, q, qdot, ps, u, u_play, u_eff, seg_j, seg_w, kc, seg_i, qv, x,
-                p1_hat, p2_hat, qv_out,
+                loads, rig, b.record, bank, dev, b.q_min_rad, b.q_max_rad, float(max_step_s),
+                t, np.ascontiguousarray(q_s), qdot, np.ascontiguousarray(ps_s), u, u_play,
+                u_eff, seg_j, seg_w, kc, seg_i, qv, aux, x, stages, p1_hat, p2_hat, qv_out,
             )
         )  # fmt: skip
     if done < n:
         raise ConfigError("series", f"the predicted pressures went non-finite at t = {t[done]} s")
+    if delay > 0.0:
+        # on the log's own time: what the sensors would show, the model's state delay earlier
+        back = np.maximum(t - delay, t[0])
+        p1_hat, p2_hat = np.interp(back, t, p1_hat), np.interp(back, t, p2_hat)
+        qv_out = np.column_stack([np.interp(back, t, qv_out[:, i]) for i in range(N_VALVES)])
     return ValidationResult(
         t_s=t,
         p1_measured_pa=p1,
@@ -311,8 +410,8 @@ def validate_log(
 
 __all__ = [
     "MAX_STEP_S",
+    "ReplayPlant",
     "ValidationResult",
-    "chamber_pressure_rates",
     "nrmse_fit_pct",
     "replay_chambers",
     "validate_log",

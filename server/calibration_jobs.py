@@ -266,5 +266,6 @@ class CalibrationJobs(SerialJobService):
             "catalogue_sha256": out.catalogue_sha256
             if req["flowmap_id"] is None
             else req["flowmap_sha256"],
+            "plant": out.plant,
         }
         repo.finish_job(KIND, cal_id, "done", result, None)

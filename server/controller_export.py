@@ -98,6 +98,7 @@ def calibration_document(repo: Repository, calibration_id: str) -> dict[str, Any
             "calibrated_flowmap_ids": list(res["flowmap_ids"]),
             "gains_from": "source runs" if shared else "defaults",
         },
+        plant=res.get("plant"),
     )
 
 

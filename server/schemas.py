@@ -542,10 +542,27 @@ class _JobOut(BaseModel):
     finished_at: datetime | None
 
 
+class IdentifiedPlantOut(BaseModel):
+    """The plant parameters a calibration from a measured log fitted with the valves (SI),
+    with standard errors (0 for one it did not fit), and the valves' assumed lag and play."""
+
+    beta_e_pa: float | None
+    beta_e_std_pa: float | None
+    air_fraction: float | None
+    air_fraction_std: float | None
+    leakage_m3_s_pa: float | None
+    leakage_std_m3_s_pa: float | None
+    sensor_delay_s: float | None
+    sensor_delay_std_s: float | None
+    lag_s: float | None
+    hysteresis_pct: float | None
+
+
 class CalibrationOut(_JobOut):
     """A calibration: its request, status and, once done, estimates, maps and settings."""
 
     run_ids: list[str]
+    measurement_ids: list[str] = Field(description="The measured log it fits, if any.")
     flowmap_id: str | None = Field(description="The catalogue map (None: the library default).")
     flowmap_sha256: str | None
     true_valves: list[TrueValve] | None = Field(
@@ -559,6 +576,11 @@ class CalibrationOut(_JobOut):
     amplifier_settings: list[AmplifierSettingsOut] | None
     n_samples: int | None
     rms_residual_lpm: float | None
+    plant: IdentifiedPlantOut | None = Field(
+        None,
+        description="From a measured log: effective bulk modulus, entrained air, leakage and "
+        "sensor delay fitted with the valves; model validations with this calibration use them.",
+    )
 
 
 class TuningProgress(BaseModel):
@@ -616,6 +638,10 @@ def calibration_out(rec: CalibrationRecord) -> CalibrationOut:
         amplifier_settings=res.get("amplifier_settings"),
         n_samples=res.get("n_samples"),
         rms_residual_lpm=finite(res.get("rms_residual_lpm")),
+        measurement_ids=list(req.get("measurement_ids") or []),
+        plant=None
+        if res.get("plant") is None
+        else IdentifiedPlantOut(**{k: finite(v) for k, v in res["plant"].items()}),
     )
 
 

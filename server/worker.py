@@ -290,6 +290,9 @@ class CalibrationOutput:
     amplifier_settings: list[dict[str, Any]]
     amplifier_csv: str
     catalogue_sha256: str
+    plant: dict[str, float] | None = None
+    """From a measured log: the plant parameters fitted with the valves
+    (:meth:`progvalve.calibration.LogCalibration.plant_parameters`)."""
 
 
 def _estimate(est: ValveEstimate) -> dict[str, Any]:
@@ -303,10 +306,12 @@ def calibrate_job(spec: CalibrationSpec) -> CalibrationOutput:
     """Fit the five valves to the runs' series (:func:`progvalve.calibration.calibrate`)."""
     catalogue = _parse(spec.catalogue)
     series = [load_series(blob) for blob in spec.series_npz]
+    plant: dict[str, float] | None = None
     if spec.measured:
-        result = calibrate_log(
+        fit = calibrate_log(
             series[0], catalogue, lag_s=spec.lag_s, hysteresis_pct=spec.hysteresis_pct
-        ).result
+        )
+        result, plant = fit.result, fit.plant_parameters()
     else:
         result = calibrate(series, catalogue)
     source = "measurement" if spec.measured else "runs"
@@ -337,6 +342,7 @@ def calibrate_job(spec: CalibrationSpec) -> CalibrationOutput:
         amplifier_settings=[dataclasses.asdict(a) for a in amps],
         amplifier_csv=amplifier_settings_csv(amps),
         catalogue_sha256=hashlib.sha256(catalogue.to_csv().encode()).hexdigest(),
+        plant=plant,
     )
 
 

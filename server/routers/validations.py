@@ -4,19 +4,23 @@ against measured chamber pressures and a fit per chamber.
 
 The maps are a calibration's (its calibrated map per identified valve, the catalogue map for
 the others) when ``calibration_id`` is given, else the catalogue map of the log
-(its ``flowmap_id``, or the library's default). The replay of a 60 s log at 500 Hz takes well
-under a second, so the answer is synchronous and nothing is stored.
+(its ``flowmap_id``, or the library's default). The plant is the rig's chamber side
+(:class:`progvalve.validation.ReplayPlant`): with the effective bulk modulus, entrained air,
+leakage and sensor delay a calibration from a measured log fitted, else the nominal ones;
+``profile: "ideal"`` replays through the ideal model instead. The replay of a 60 s log at
+500 Hz takes well under a second, so the answer is synchronous and nothing is stored.
 """
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+import dataclasses
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter
 from pydantic import BaseModel, Field
 
 from progvalve.errors import ConfigError
-from progvalve.validation import validate_log
+from progvalve.validation import ReplayPlant, validate_log
 from server.controller_export import calibration_maps, stored_flowmap
 from server.deps import RepoDep
 from server.error_responses import responses
@@ -32,6 +36,11 @@ class ValidationIn(BaseModel):
     calibration_id: str | None = Field(
         None, max_length=200, description="Use this calibration's maps; default the catalogue."
     )
+    profile: Literal["rig", "ideal"] = Field(
+        "rig",
+        description="`rig`: the rig's chamber side (valve lag, air, leakage, reliefs, voids) "
+        "with the calibration's fitted plant where it has one; `ideal`: eq. (2)-(3) alone.",
+    )
     every: int = Field(1, ge=1, le=100000, description="Thin the returned series.")
 
 
@@ -39,6 +48,10 @@ class ValidationOut(BaseModel):
     measurement_id: str
     calibration_id: str | None
     maps: list[dict[str, Any]] = Field(description="Per valve: the map used and its source.")
+    plant: dict[str, Any] = Field(
+        description="The plant replayed: profile, β_e, air, leakage, sensor delay, valve lag "
+        "and play (null: the nominal value), and `source` (`calibration` or `nominal`)."
+    )
     n_samples: int
     fit_p1_pct: float | None = Field(description="100 (1 − ‖y − ŷ‖ / ‖y − mean y‖), head side.")
     fit_p2_pct: float | None = Field(description="The same for the rod side.")
@@ -57,13 +70,19 @@ class ValidationOut(BaseModel):
 def create_validation(body: ValidationIn, repo: RepoDep) -> ValidationOut:
     rec = repo.get_measurement(body.measurement_id)
     series = measurement_series(repo, rec.id)
+    fitted: dict[str, float] | None = None
     if body.calibration_id is not None:
         maps, sources = calibration_maps(repo, body.calibration_id)
+        fitted = (repo.get_calibration(body.calibration_id).result or {}).get("plant")
     else:
         cat = stored_flowmap(repo, rec.flowmap_id)
         maps, sources = [cat] * 5, ["catalogue"] * 5
+    if body.profile == "ideal":
+        plant = ReplayPlant(profile="ideal")
+    else:
+        plant = ReplayPlant() if fitted is None else ReplayPlant.from_parameters(fitted)
     try:
-        res = validate_log(series, maps)
+        res = validate_log(series, maps, plant=plant)
     except ConfigError as exc:
         raise InvalidInputError(("body", "measurement_id"), exc.message, field=exc.field) from None
     cols = {k: finite(v[:: body.every].tolist()) for k, v in res.series.items()}
@@ -74,6 +93,10 @@ def create_validation(body: ValidationIn, repo: RepoDep) -> ValidationOut:
             {"valve": i + 1, "name": fm.name, "source": src}
             for i, (fm, src) in enumerate(zip(maps, sources, strict=True))
         ],
+        plant={
+            **dataclasses.asdict(plant),
+            "source": "calibration" if fitted is not None and body.profile == "rig" else "nominal",
+        },
         n_samples=int(res.t_s.size),
         fit_p1_pct=finite(res.fit_p1_pct),
         fit_p2_pct=finite(res.fit_p2_pct),

@@ -97,3 +97,46 @@ def test_rig_log_in_psi_deg_ma_calibrates_to_the_true_valves(
         assert err_s <= 1.0, v
     # the plant's β_e is 0.8 of the nominal one (docs/model/rig.md)
     assert 0.6 * 7.0e8 < cal.beta_e_pa < 0.95 * 7.0e8
+
+
+def test_calibrated_model_predicts_a_fresh_log_of_the_machine(
+    rig_log_run: tuple[object, np.ndarray, np.ndarray],
+) -> None:
+    """The calibration of one log (maps and fitted plant) replays another log of the same
+    machine, recorded on another day (another plan length, other noise), with a pressure fit
+    of at least 90 % per chamber, and better than the catalogue maps do."""
+    from progvalve.calibration import calibrated_map
+    from progvalve.validation import ReplayPlant, validate_log
+
+    res, g, sh = rig_log_run
+    units = {"angle": "deg", "pressure": "psi", "command": "ma"}
+    buf = io.StringIO()
+    write_measured_log(res, buf, units=units, rate_hz=500.0, max_current_ma=800.0)
+    cat = load_default_flowmap()
+    cal = calibrate_log(
+        read_measured_log(buf.getvalue(), max_current_ma=800.0), cat, lag_s=0.006,
+        hysteresis_pct=2.0,
+    )  # fmt: skip
+    maps = [calibrated_map(cat, e) for e in cal.result.valves]
+    valves = tuple(
+        ValveDeviation(gain_error=float(a), deadband_shift_pct=float(b))
+        for a, b in zip(g, sh, strict=True)
+    )
+    fresh = simulate(
+        RunConfig(profile="rig", duration_s=45.0, seed=99, valves=valves),
+        reference=excitation_plan(45.0).table,
+    )
+    buf = io.StringIO()
+    write_measured_log(fresh, buf, units=units, rate_hz=500.0, max_current_ma=800.0)
+    log = read_measured_log(buf.getvalue(), max_current_ma=800.0).series
+    calibrated = validate_log(log, maps, plant=ReplayPlant.from_calibration(cal))
+    catalogue = validate_log(log, cat)
+    assert calibrated.fit_p1_pct >= 90.0 and calibrated.fit_p2_pct >= 90.0, calibrated.summary()
+    assert calibrated.fit_p1_pct > catalogue.fit_p1_pct + 20.0
+    assert calibrated.fit_p2_pct > catalogue.fit_p2_pct + 20.0
+    # the fitted plant matters: the same maps on the nominal plant predict worse
+    nominal = validate_log(log, maps)
+    assert calibrated.fit_p1_pct > nominal.fit_p1_pct and calibrated.fit_p2_pct > nominal.fit_p2_pct
+    params = cal.plant_parameters()
+    assert params["lag_s"] == 0.006 and params["hysteresis_pct"] == 2.0
+    assert params["beta_e_pa"] == cal.beta_e_pa and params["sensor_delay_s"] >= 0.0

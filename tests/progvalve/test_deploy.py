@@ -44,7 +44,22 @@ def doc() -> dict[str, object]:
         adaptation=Adaptation(),
         bounds=ThetaBounds.from_config(BoomParams(), RunConfig()),
         provenance={"calibration_id": "cal-x */ int evil;", "created_at": "2026-01-01T00:00:00Z"},
+        plant=PLANT,
     )
+
+
+PLANT = {
+    "beta_e_pa": 5.1e8,
+    "beta_e_std_pa": 2.0e6,
+    "air_fraction": 0.0054,
+    "air_fraction_std": 1.0e-4,
+    "leakage_m3_s_pa": 1.0e-13,
+    "leakage_std_m3_s_pa": 0.0,
+    "sensor_delay_s": 8.4e-4,
+    "sensor_delay_std_s": 1.0e-5,
+    "lag_s": 0.006,
+    "hysteresis_pct": 2.0,
+}
 
 
 def test_document_holds_the_maps_and_a_unit_for_every_number(doc: dict[str, object]) -> None:
@@ -67,6 +82,9 @@ def test_document_holds_the_maps_and_a_unit_for_every_number(doc: dict[str, obje
                 assert f"{key}.{name}" in units, (key, name)
     for name in d["amplifier"][0]:
         assert name == "valve" or f"amplifier[].{name}" in units
+    assert d["plant"] == PLANT
+    for name in d["plant"]:
+        assert f"plant.{name}" in units, name
 
 
 def _arrays(header: str) -> dict[str, list[float]]:
@@ -92,6 +110,8 @@ def test_header_numbers_equal_the_document(doc: dict[str, object]) -> None:
     defines = dict(re.findall(r"#define (PV_GAIN_\w+) (\S+)", h))
     assert float(defines["PV_GAIN_K3"]) == 1.0 / 3.0
     assert float(defines["PV_GAIN_K1"]) == 13.7
+    plant = dict(re.findall(r"#define PV_PLANT_(\w+) (\S+)", h))
+    assert {k.lower(): float(v) for k, v in plant.items()} == d["plant"]
     assert "int evil" not in h.split("*/", 1)[1]  # the provenance comment cannot be closed early
 
 
@@ -102,7 +122,8 @@ def test_header_compiles(doc: dict[str, object], tmp_path: Path) -> None:
     src.write_text(
         '#include "controller.h"\n'
         "double use(void) { return pv_v1_q_m3_s[PV_V1_N_DP - 1][PV_V1_N_CMD - 1]"
-        " + PV_GAIN_K1 + pv_theta_hi[0] + pv_amp_max_pct[PV_N_VALVES - 1]; }\n"
+        " + PV_GAIN_K1 + pv_theta_hi[0] + pv_amp_max_pct[PV_N_VALVES - 1]"
+        " + PV_PLANT_BETA_E_PA; }\n"
     )
     proc = subprocess.run(
         [

@@ -32,22 +32,56 @@ def api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[httpx.Client]:
         yield c
 
 
-@pytest.fixture(scope="module")
-def truth_and_log() -> tuple[np.ndarray, np.ndarray, bytes]:
-    rng = np.random.default_rng(1)
+def _valves(seed: int) -> tuple[np.ndarray, np.ndarray, tuple[ValveDeviation, ...]]:
+    rng = np.random.default_rng(seed)
     g, sh = rng.uniform(-0.15, 0.15, 5), rng.uniform(-3.0, 3.0, 5)
     valves = tuple(
         ValveDeviation(gain_error=float(a), deadband_shift_pct=float(b))
         for a, b in zip(g, sh, strict=True)
     )
-    plan = excitation_plan(40.0)
+    return g, sh, valves
+
+
+def _rig_log(valves: tuple[ValveDeviation, ...], duration_s: float, seed: int) -> bytes:
+    plan = excitation_plan(duration_s)
     res = simulate(
-        RunConfig(profile="rig", duration_s=40.0, seed=1, valves=valves), reference=plan.table
+        RunConfig(profile="rig", duration_s=duration_s, seed=seed, valves=valves),
+        reference=plan.table,
     )
     buf = io.StringIO()
     units = {"angle": "deg", "pressure": "psi", "command": "ma"}
     write_measured_log(res, buf, units=units, rate_hz=500.0, max_current_ma=800.0)
-    return g, sh, buf.getvalue().encode()
+    return buf.getvalue().encode()
+
+
+@pytest.fixture(scope="module")
+def truth_and_log() -> tuple[np.ndarray, np.ndarray, bytes]:
+    g, sh, valves = _valves(1)
+    return g, sh, _rig_log(valves, 40.0, seed=1)
+
+
+def _upload(api: httpx.Client, data: bytes) -> str:
+    up = api.post(
+        "/api/measurements",
+        files={"file": ("rig.csv", data, "text/csv")},
+        data={"max_current_ma": "800"},
+    )
+    assert up.status_code == 201, up.text
+    mid: str = up.json()["id"]
+    return mid
+
+
+@pytest.fixture(scope="module")
+def measured_calibration(
+    api: httpx.Client, truth_and_log: tuple[np.ndarray, np.ndarray, bytes]
+) -> dict[str, Any]:
+    mid = _upload(api, truth_and_log[2])
+    r = api.post("/api/calibrations", json={"measurement_ids": [mid]})
+    assert r.status_code == 202, r.text
+    job = wait_job(api, f"/api/calibrations/{r.json()['id']}")
+    assert job["status"] == "done", job.get("error")
+    assert job["measurement_ids"] == [mid]
+    return job
 
 
 def wait_job(api: httpx.Client, url: str, timeout_s: float = 300.0) -> dict[str, Any]:
@@ -61,20 +95,10 @@ def wait_job(api: httpx.Client, url: str, timeout_s: float = 300.0) -> dict[str,
 
 
 def test_measured_log_calibrates_to_the_true_valves(
-    api: httpx.Client, truth_and_log: tuple[np.ndarray, np.ndarray, bytes]
+    measured_calibration: dict[str, Any], truth_and_log: tuple[np.ndarray, np.ndarray, bytes]
 ) -> None:
-    g, sh, data = truth_and_log
-    up = api.post(
-        "/api/measurements",
-        files={"file": ("rig.csv", data, "text/csv")},
-        data={"max_current_ma": "800"},
-    )
-    assert up.status_code == 201, up.text
-    mid = up.json()["id"]
-    r = api.post("/api/calibrations", json={"measurement_ids": [mid]})
-    assert r.status_code == 202, r.text
-    job = wait_job(api, f"/api/calibrations/{r.json()['id']}")
-    assert job["status"] == "done", job.get("error")
+    g, sh, _ = truth_and_log
+    job = measured_calibration
     for v in job["valves"]:
         assert v["identified"], v["reason"]
         i = v["valve"] - 1
@@ -83,6 +107,55 @@ def test_measured_log_calibrates_to_the_true_valves(
             assert abs(v["deadband_shift_pct"] - sh[i]) <= 1.0, v
     assert all(fid is not None for fid in job["flowmap_ids"])
     assert job["true_valves"] is None
+    # the plant fitted with the valves is kept with the calibration
+    plant = job["plant"]
+    assert 0.6 * 7.0e8 < plant["beta_e_pa"] < 0.95 * 7.0e8  # the rig's β_e is 0.8 × nominal
+    assert plant["beta_e_std_pa"] > 0.0 and plant["sensor_delay_s"] >= 0.0
+    assert plant["lag_s"] == 0.006 and plant["hysteresis_pct"] == 2.0  # the data-sheet values
+
+
+def test_the_calibration_predicts_a_fresh_log_of_the_machine(
+    api: httpx.Client, measured_calibration: dict[str, Any]
+) -> None:
+    """Validation of another log of the same valves (another plan length and noise) with the
+    calibration: its maps and its fitted plant, against the catalogue maps and the nominal
+    plant (docs/calibration.md, §Model validation)."""
+    from progvalve.measured_log import read_measured_log
+    from progvalve.validation import ReplayPlant, validate_log
+
+    fresh = _rig_log(_valves(1)[2], 30.0, seed=7)
+    mid = _upload(api, fresh)
+    cat = api.post("/api/validations", json={"measurement_id": mid})
+    assert cat.status_code == 200, cat.text
+    assert cat.json()["plant"]["source"] == "nominal"
+    body = {"measurement_id": mid, "calibration_id": measured_calibration["id"]}
+    r = api.post("/api/validations", json=body)
+    assert r.status_code == 200, r.text
+    cal = r.json()
+    assert cal["plant"]["source"] == "calibration"
+    assert cal["plant"]["beta_e_pa"] == measured_calibration["plant"]["beta_e_pa"]
+    assert [m["source"] for m in cal["maps"]] == ["calibrated"] * 5
+    assert cal["fit_p1_pct"] >= 90.0 and cal["fit_p2_pct"] >= 90.0, cal["fit_p1_pct"]
+    assert cal["fit_p1_pct"] > cat.json()["fit_p1_pct"]
+    assert cal["fit_p2_pct"] > cat.json()["fit_p2_pct"]
+    # the service's figures are the library's replay of the stored maps and parameters
+    from progvalve.flowmap import parse_flowmap_csv
+
+    maps = [
+        parse_flowmap_csv(api.get(f"/api/flowmaps/{fid}/csv").content, name=fid)
+        for fid in measured_calibration["flowmap_ids"]
+    ]
+    series = read_measured_log(fresh, max_current_ma=800.0).series
+    lib = validate_log(
+        series, maps, plant=ReplayPlant.from_parameters(measured_calibration["plant"])
+    )
+    assert cal["fit_p1_pct"] == pytest.approx(lib.fit_p1_pct, rel=1e-9)
+    assert cal["fit_p2_pct"] == pytest.approx(lib.fit_p2_pct, rel=1e-9)
+    ideal = api.post("/api/validations", json={**body, "profile": "ideal"}).json()
+    assert ideal["plant"]["profile"] == "ideal" and ideal["plant"]["source"] == "nominal"
+    assert ideal["fit_p1_pct"] < cal["fit_p1_pct"]
+    bad = api.post("/api/validations", json={**body, "profile": "real"})
+    assert bad.status_code == 422 and "profile" in bad.text
 
 
 def test_measured_calibration_refusals_store_nothing(api: httpx.Client) -> None:
