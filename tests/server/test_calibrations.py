@@ -5,6 +5,7 @@ from __future__ import annotations
 import time
 from typing import Any
 
+import httpx
 import pytest
 from fastapi.testclient import TestClient
 
@@ -34,7 +35,9 @@ def start_run(client: TestClient, config: dict[str, Any]) -> str:
     return run_id
 
 
-def wait_job(client: TestClient, url: str, timeout_s: float = 60.0) -> dict[str, Any]:
+def wait_job(
+    client: TestClient | httpx.Client, url: str, timeout_s: float = 60.0
+) -> dict[str, Any]:
     deadline = time.monotonic() + timeout_s
     while True:
         job: dict[str, Any] = client.get(url).json()

@@ -5,7 +5,6 @@ refusals name the field and store nothing."""
 from __future__ import annotations
 
 import io
-import time
 from collections.abc import Iterator
 from typing import Any
 
@@ -19,6 +18,7 @@ from progvalve.measured_log import write_measured_log
 from progvalve.sim import simulate
 from progvalve.valves import ValveDeviation
 from tests.server.serverproc import running_server, server_env
+from tests.server.test_calibrations import wait_job
 
 
 @pytest.fixture(scope="module")
@@ -78,20 +78,10 @@ def measured_calibration(
     mid = _upload(api, truth_and_log[2])
     r = api.post("/api/calibrations", json={"measurement_ids": [mid]})
     assert r.status_code == 202, r.text
-    job = wait_job(api, f"/api/calibrations/{r.json()['id']}")
+    job = wait_job(api, f"/api/calibrations/{r.json()['id']}", timeout_s=300.0)
     assert job["status"] == "done", job.get("error")
     assert job["measurement_ids"] == [mid]
     return job
-
-
-def wait_job(api: httpx.Client, url: str, timeout_s: float = 300.0) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        job: dict[str, Any] = api.get(url).json()
-        if job["status"] in ("done", "failed", "cancelled"):
-            return job
-        assert time.monotonic() < deadline, f"{url} stuck in {job['status']}"
-        time.sleep(0.2)
 
 
 def test_measured_log_calibrates_to_the_true_valves(

@@ -75,7 +75,7 @@ def _seed_records(client: TestClient) -> dict[str, list[str]]:
     fm = client.post("/api/flowmaps", files={"file": ("real.csv", DEFAULT_CSV)}).json()
     run = client.post("/api/runs", json={"duration_s": 1.0, "flowmap_id": fm["id"]}).json()
     batch = client.post("/api/batches", json={"sweep": {"payload_kg": [0, 10]}}).json()
-    deadline = time.monotonic() + 60
+    deadline = time.monotonic() + 600  # a cold worker compiles the kernels first
     while client.get(f"/api/batches/{batch['id']}").json()["status"] != "done" or (
         client.get(f"/api/runs/{run['id']}").json()["status"] != "done"
     ):

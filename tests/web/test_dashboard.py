@@ -106,6 +106,8 @@ def test_arc_run_from_the_form_finishes_with_estimates_plotted(page: Any) -> Non
     assert page.evaluate("window.pv.runEvents") == [{"runId": shown}]  # for the 3D scene
     expect(page.locator("#rv-cards")).to_contain_text("supply energy")
     expect(page.locator("#rv-cards")).to_contain_text("kJ")
+    # "done" shows before the stored series are read and drawn
+    page.wait_for_function("(window.pv.plots['run.theta1']?.data[0]?.length || 0) > 1000")
     t, theta1, lo, hi, true = plot_data(page, "run.theta1")
     assert len(t) > 1000 and math.isclose(t[-1] or 0.0, 3.0, abs_tol=0.01)
     expected = J_C / (J_C + 25.0 * L_E**2)
@@ -128,8 +130,8 @@ def test_arc_run_from_the_form_finishes_with_estimates_plotted(page: Any) -> Non
     ev = page.evaluate("window.pv.cursorEvents.at(-1)")
     assert ev["runId"] == page.evaluate("location.hash").removeprefix("#run=")
     assert 0.5 < ev["tS"] < 2.5
-    assert page.request_log.urls and any("/live" in u for u in page.request_log.urls)
-    assert page.evaluate("window.pv.liveRows || 0") > 0  # rows were plotted while running
+    # whether rows were plotted live depends on whether the warm worker finished the run before
+    # the page asked for it; test_sessions follows a run slowed to be sure it is still running
 
 
 def test_compare_overlays_two_runs_with_a_shared_cursor(page: Any, server: Server) -> None:
