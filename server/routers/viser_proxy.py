@@ -17,8 +17,9 @@
 * ``POST /api/scene/tabs``: a new tab id that may control its scene (it needs the API token
   when one is set, like every POST; with a token set, a view under any other id is
   read-only). ``GET /api/scene/tabs/<tab>``, ``POST .../load`` and ``POST .../playback``:
-  which run that tab shows and its replay clock, and the state of its main handles, which
-  tests read. ``GET /api/scene`` says whether the scene is on and how many tabs it serves.
+  which run or measured log that tab shows and its replay clock, and the state of its main
+  handles, which tests read. ``GET /api/scene`` says whether the scene is on and how many
+  tabs it serves.
 
 viser runs its own thread and event loop and is not an ASGI app, hence the relay (see
 ``docs/service/dashboard.md``). The scene is off when ``PROGVALVE_SCENE=false``: the pages
@@ -37,7 +38,7 @@ import math
 import re
 from functools import cache
 from pathlib import Path
-from typing import Annotated, Any, Protocol
+from typing import Annotated, Any, Literal, Protocol
 from urllib.parse import urlsplit
 
 import websockets
@@ -52,6 +53,7 @@ from websockets.asyncio.client import ClientConnection, connect
 from websockets.typing import Subprotocol
 
 from server.error_responses import responses
+from server.exceptions import InvalidInputError
 
 router = APIRouter(include_in_schema=False)
 api_router = APIRouter(prefix="/scene", tags=["scene"])
@@ -98,6 +100,7 @@ class Tab(Protocol):
     def control(self) -> bool: ...
     def state(self) -> dict[str, Any]: ...
     def load_run(self, run_id: str, *, play: bool = True) -> dict[str, Any]: ...
+    def load_measurement(self, measurement_id: str, *, play: bool = True) -> dict[str, Any]: ...
     def set_playback(
         self,
         *,
@@ -361,12 +364,16 @@ class SceneState(BaseModel):
 
 
 class TabState(BaseModel):
-    """Which run one tab's 3D scene shows and its replay clock."""
+    """Which run or measured log one tab's 3D scene shows and its replay clock."""
 
     tab_id: str
     connected: bool = Field(description="The tab's viser client is connected.")
     control: bool = Field(description="The tab's client may change its scene.")
+    source: Literal["run", "measurement"] | None = Field(
+        default=None, description="What the tab shows: a run, a measured log, or nothing yet."
+    )
     run_id: str | None = None
+    measurement_id: str | None = Field(default=None, description="The measured log shown.")
     label: str = ""
     status: str | None = None
     following: bool = Field(
@@ -377,7 +384,8 @@ class TabState(BaseModel):
     speed: float = 1.0
     loop: bool = False
     t_s: float = 0.0
-    duration_s: float = 0.0
+    start_s: float = Field(default=0.0, description="Time of the first sample (s).")
+    duration_s: float = Field(default=0.0, description="Time of the last sample (s).")
     samples: int = 0
     payload_kg: float = 0.0
     frames: int = Field(default=0, description="Frames drawn for this tab since it opened.")
@@ -386,8 +394,15 @@ class TabState(BaseModel):
 
 
 class SceneLoad(BaseModel):
-    run_id: str = Field(
-        max_length=200, description="A finished run is replayed, a queued or running one followed."
+    """One of ``run_id`` and ``measurement_id``."""
+
+    run_id: str | None = Field(
+        default=None,
+        max_length=200,
+        description="A finished run is replayed, a queued or running one followed.",
+    )
+    measurement_id: str | None = Field(
+        default=None, max_length=200, description="Or a stored measured log, replayed."
     )
     play: bool = Field(default=True, description="Start replaying at once.")
 
@@ -439,11 +454,18 @@ def scene_tab(tab_id: TabId, scene: SceneDep) -> TabState:
 @api_router.post(
     "/tabs/{tab_id}/load",
     response_model=TabState,
-    responses=responses(404, 409),
-    summary="Show a run in one tab's 3D scene (replay a finished one, follow a running one)",
+    responses=responses(404, 409, 422),
+    summary="Show a run or a measured log in one tab's 3D scene (replay a finished run or a "
+    "log, follow a running run)",
 )
 def scene_load(tab_id: TabId, body: SceneLoad, scene: SceneDep) -> TabState:
-    return TabState(**scene.tab(tab_id).load_run(body.run_id, play=body.play))
+    if (body.run_id is None) == (body.measurement_id is None):
+        raise InvalidInputError(("body", "run_id"), "give run_id or measurement_id, not both")
+    tab = scene.tab(tab_id)
+    if body.measurement_id is not None:
+        return TabState(**tab.load_measurement(body.measurement_id, play=body.play))
+    assert body.run_id is not None
+    return TabState(**tab.load_run(body.run_id, play=body.play))
 
 
 @api_router.post(

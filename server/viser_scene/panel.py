@@ -1,4 +1,5 @@
-"""One browser tab's viser GUI panel: playback, a run picker and plots of θ̂ and z1.
+"""One browser tab's viser GUI panel: playback, a picker of runs and measured logs, and plots
+of θ̂ and z1.
 
 Built on the tab's own ``client.gui`` when it connects, so that its controls move only its
 own scene. Runs are started from the dashboard's Run setup, not here. The callbacks run on
@@ -36,7 +37,7 @@ READ_ONLY_NOTE = (
     "This server requires an API token and this view has none: it shows the scene but "
     "does not control it. Enter the token in the dashboard and reload the 3D view."
 )
-NOT_LISTED = "**Refused:** that is not one of the listed runs."
+NOT_LISTED = "**Refused:** that is not one of the listed runs or logs."
 
 
 def set_value(handle: viser.GuiInputHandle[Any], value: Any) -> None:
@@ -55,6 +56,7 @@ class SceneActions(Protocol):
     @property
     def client_id(self) -> int | None: ...
     def load_run(self, run_id: str, *, play: bool = True) -> dict[str, Any]: ...
+    def load_measurement(self, measurement_id: str, *, play: bool = True) -> dict[str, Any]: ...
     def set_playback(
         self,
         *,
@@ -63,7 +65,7 @@ class SceneActions(Protocol):
         t_s: float | None = None,
         loop: bool | None = None,
     ) -> dict[str, Any]: ...
-    def recent_runs(self) -> list[tuple[str, str]]: ...
+    def recent_sources(self) -> Sequence[tuple[str, str, str]]: ...
 
 
 def speed_label(s: float) -> str:
@@ -78,8 +80,8 @@ class ScenePanel:
 
     def __init__(self, gui: viser.GuiApi, actions: SceneActions) -> None:
         self._actions = actions
-        self._run_of_option: dict[str, str] = {}
-        """The run picker's options as this panel sent them, and the run each one names."""
+        self._source_of_option: dict[str, tuple[str, str]] = {}
+        """The picker's options as this panel sent them, and the (kind, id) each one names."""
         gui.configure_theme(
             show_share_button=False,  # the share tunnel would leave this machine
             control_width="medium",
@@ -100,7 +102,7 @@ class ScenePanel:
             )
             self.loop = gui.add_checkbox("loop", initial_value=False)
             self.readout = gui.add_markdown("")
-        with gui.add_folder("Load a run", expand_by_default=False):
+        with gui.add_folder("Load a run or log", expand_by_default=False):
             self.run_pick = gui.add_dropdown("run", [NO_RUN], initial_value=NO_RUN)
             self.refresh = gui.add_button("Refresh list", icon=viser.Icon.REFRESH)
             self.load = gui.add_button("Load", icon=viser.Icon.PLAYER_PLAY)
@@ -184,20 +186,24 @@ class ScenePanel:
         @self.refresh.on_click
         def _(event: viser.GuiEvent[Any]) -> None:
             if event.client is not None:
-                self.set_run_options(a.recent_runs())
+                self.set_options(a.recent_sources())
 
         @self.load.on_click
         def _(event: viser.GuiEvent[Any]) -> None:
             if not person(event):
                 return
-            run_id = self._run_of_option.get(self.run_pick.value)
-            if run_id is None:  # a value this panel never offered
+            source = self._source_of_option.get(self.run_pick.value)
+            if source is None:  # a value this panel never offered
                 self.message.content = NOT_LISTED
                 return
+            kind, source_id = source
             try:
-                a.load_run(run_id)
+                if kind == "measurement":
+                    a.load_measurement(source_id)
+                else:
+                    a.load_run(source_id)
             except Exception as exc:  # shown to the user, not raised into viser's pool
-                self.message.content = f"**Could not load {plain(run_id)}:** {plain(exc)}"
+                self.message.content = f"**Could not load {plain(source_id)}:** {plain(exc)}"
                 return
             self.message.content = ""
 
@@ -220,15 +226,16 @@ class ScenePanel:
             self._minimized = True
             self._gui.main_panel.minimize()
 
-    def set_run_options(self, runs: Sequence[tuple[str, str]]) -> None:
-        """Offer these (id, label) runs; an option's text is only ever shown as text."""
-        run_of_option: dict[str, str] = {}
-        for rid, label in runs:
-            run_of_option[f"{rid} · {label}"] = rid
-        self._run_of_option = run_of_option
-        options = list(run_of_option) or [NO_RUN]
+    def set_options(self, sources: Sequence[tuple[str, str, str]]) -> None:
+        """Offer these (kind, id, label) runs and logs; an option's text is only ever shown
+        as text."""
+        source_of_option: dict[str, tuple[str, str]] = {}
+        for kind, sid, label in sources:
+            source_of_option[f"{sid} · {label}"] = (kind, sid)
+        self._source_of_option = source_of_option
+        options = list(source_of_option) or [NO_RUN]
         self.run_pick.options = options
-        if self.run_pick.value not in run_of_option:
+        if self.run_pick.value not in source_of_option:
             set_value(self.run_pick, options[0])
 
     def set_title(self, run_id: str | None, label: str, *, following: bool) -> None:
@@ -240,11 +247,14 @@ class ScenePanel:
         if self.title.content != text:  # every assignment is a message to the browser
             self.title.content = text
 
-    def set_time(self, t_s: float, duration_s: float) -> None:
-        hi = max(duration_s, 0.01)
+    def set_time(self, t_s: float, duration_s: float, *, start_s: float = 0.0) -> None:
+        lo = math.floor(start_s * 100.0) / 100.0  # on the slider's 0.01 s steps
+        hi = max(duration_s, lo + 0.01)
+        if self.time.min != lo:
+            self.time.min = lo
         if self.time.max != hi:
             self.time.max = hi
-        set_value(self.time, round(min(t_s, hi), 2))
+        set_value(self.time, round(min(max(t_s, lo), hi), 2))
 
     def set_playback_controls(self, *, speed: float, loop: bool) -> None:
         label = speed_label(speed)
@@ -277,18 +287,30 @@ MODE_NAMES = ("HOLD", "SE", "HSRE", "SR", "LSRR")
 
 
 def readout_text(v: Mapping[str, float]) -> str:
-    """The numbers at the shown time (built from numbers only, so no escaping is needed)."""
+    """The numbers at the shown time (built from numbers only, so no escaping is needed).
+
+    A value the shown series lack (a measured log has no q_d, no e, perhaps no mode) is left
+    out rather than shown as NaN.
+    """
     if not v:
         return ""
+
+    def ok(name: str) -> bool:
+        return math.isfinite(v.get(name, math.nan))
+
     mode = v.get("mode", math.nan)
-    mode_name = MODE_NAMES[int(mode)] if math.isfinite(mode) and 0 <= mode < 5 else "?"
-    us = " / ".join(f"{v.get(f'u{i}_pct', math.nan):.0f}" for i in range(1, 6))
-    return (
-        f"t = {v.get('t_s', 0.0):.2f} s · mode **{mode_name}**  \n"
-        f"q = {math.degrees(v.get('q_rad', math.nan)):.2f}° "
-        f"(q_d {math.degrees(v.get('qd_rad', math.nan)):.2f}°), "
-        f"e = {1e3 * v.get('e_rad', math.nan):.3f} mrad  \n"
-        f"P1 = {v.get('p1_pa', math.nan) / 1e5:.1f} bar, "
-        f"P2 = {v.get('p2_pa', math.nan) / 1e5:.1f} bar  \n"
-        f"u1…u5 = {us} %"
+    head = f"t = {v.get('t_s', 0.0):.2f} s"
+    if math.isfinite(mode):
+        head += f" · mode **{MODE_NAMES[int(mode)] if 0 <= mode < 5 else '?'}**"
+    angle = f"q = {math.degrees(v.get('q_rad', math.nan)):.2f}°"
+    if ok("qd_rad"):
+        angle += f" (q_d {math.degrees(v['qd_rad']):.2f}°)"
+    if ok("e_rad"):
+        angle += f", e = {1e3 * v['e_rad']:.3f} mrad"
+    pressures = ", ".join(
+        f"{label} = {v[name] / 1e5:.1f} bar"
+        for label, name in (("P1", "p1_pa"), ("P2", "p2_pa"))
+        if ok(name)
     )
+    us = " / ".join(f"{v[f'u{i}_pct']:.0f}" if ok(f"u{i}_pct") else "–" for i in range(1, 6))
+    return "  \n".join(line for line in (head, angle, pressures, f"u1…u5 = {us} %") if line)

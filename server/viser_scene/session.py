@@ -1,4 +1,5 @@
-"""One browser tab's scene: its run, its replay clock, and the viser handles that show them.
+"""One browser tab's scene: its run or measured log, its replay clock, and the viser handles
+that show them.
 
 A :class:`TabScene` is keyed by the tab id in the dashboard's iframe URL
 (``/viser/tab/<id>/``); the dashboard's REST calls name the same id, so they drive this tab
@@ -7,6 +8,12 @@ client; the handles (:class:`~server.viser_scene.nodes.BoomNodes` on ``client.sc
 :class:`~server.viser_scene.panel.ScenePanel` on ``client.gui``) are built when the client
 connects and dropped when it disconnects. The scene's ticker thread calls :meth:`tick`; every
 other caller only changes state under the tab's lock and marks the frame dirty.
+
+A run and a measured log reach the scene through the same path: each is turned into a
+:class:`_Source` (its id, label and :class:`~server.viser_scene.timeline.Timeline`) that
+:meth:`TabScene._show` puts on screen. A log has fewer series than a run (no reference, no
+estimates, perhaps no mode); the timeline holds NaN for those and the nodes and the readout
+leave them out.
 """
 
 from __future__ import annotations
@@ -15,13 +22,14 @@ import math
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import viser
 
 from progvalve import BoomParams
 from server.exceptions import ConflictError, NotFoundError
 from server.jobs import JobRunner
+from server.measurement_store import MeasurementRecord
 from server.storage import Repository, RunRecord
 from server.viser_scene import geometry as g
 from server.viser_scene.nodes import BoomNodes
@@ -33,7 +41,11 @@ STATUS_CHECK_S = 0.25
 """While following, how often the stored status is read when no live row is there."""
 MAX_SPEED = 16.0
 RECENT_RUNS = 30
-"""Runs offered in the panel's run picker."""
+"""Runs offered in the panel's picker."""
+RECENT_LOGS = 30
+"""Measured logs offered in the panel's picker."""
+
+SourceKind = Literal["run", "measurement"]
 
 
 def run_label(run: RunRecord) -> str:
@@ -47,6 +59,29 @@ def run_label(run: RunRecord) -> str:
     parts = [str(name)] if name else []
     parts += [controller, f"{payload:g} kg", run.status]
     return " · ".join(parts)
+
+
+def measurement_label(rec: MeasurementRecord) -> str:
+    """What a measured log is called in the scene: its name, "measured log", its length.
+
+    Shown only through :func:`server.viser_scene.text.plain` or as a dropdown option.
+    """
+    duration_s = float(rec.meta.get("duration_s", 0.0))
+    return f"{rec.name} · measured log · {duration_s:.4g} s"
+
+
+@dataclass(frozen=True)
+class _Source:
+    """What a tab is told to show: a run or a measured log, with its series."""
+
+    kind: SourceKind
+    id: str
+    label: str
+    status: str | None
+    payload_kg: float
+    timeline: Timeline
+    following: bool
+    progress: float
 
 
 @dataclass
@@ -80,7 +115,9 @@ class TabScene:
         self._control = control
         self._timeline = Timeline()
         self._clock = Playback()
+        self._kind: SourceKind = "run"
         self._run_id: str | None = None
+        """The id of the run or measured log shown (``_kind`` says which)."""
         self._label = ""
         self._status: str | None = None
         self._payload_kg = 0.0
@@ -117,7 +154,7 @@ class TabScene:
         """Build this tab's handles on ``client`` (a new connection of the tab's iframe)."""
         nodes = BoomNodes(client.scene, client.atomic, self._params)
         panel = ScenePanel(client.gui, self)
-        panel.set_run_options(self.recent_runs())
+        panel.set_options(self.recent_sources())
         view = _View(client, nodes, panel)
 
         @client.camera.on_update
@@ -161,23 +198,66 @@ class TabScene:
         stored no series.
         """
         run = self._repo.get_run(run_id)
-        timeline = Timeline()
-        if run.finished:
-            timeline = self._stored_timeline(run)
+        timeline = self._stored_timeline(run) if run.finished else Timeline()
+        return self._show(
+            _Source(
+                kind="run",
+                id=run.id,
+                label=run_label(run),
+                status=run.status,
+                payload_kg=float(run.config.get("payload_kg", 0.0)),
+                timeline=timeline,
+                following=not run.finished,
+                progress=run.progress,
+            ),
+            play=play,
+        )
+
+    def load_measurement(self, measurement_id: str, *, play: bool = True) -> dict[str, Any]:
+        """Replay a stored measured log (from t = 0): the boom at its angle, the hoses at its
+        pressures, the valves at its commands.
+
+        Raises NotFoundError for an unknown log (or one deleted while it is read).
+        """
+        rec = self._repo.get_measurement(measurement_id)
+        _, stored = self._repo.measurement_series_info(rec.id)
+        names = [n for n in SCENE_FIELDS if n in set(stored)]
+        with self._repo.open_measurement_series(rec.id) as f:
+            if f is None:
+                raise NotFoundError("series of measurement", rec.id)
+            series = load_series(f.read(), names)
+        return self._show(
+            _Source(
+                kind="measurement",
+                id=rec.id,
+                label=measurement_label(rec),
+                status=None,
+                payload_kg=0.0,  # a log does not say what the boom carried
+                timeline=Timeline.from_series(series),
+                following=False,
+                progress=1.0,
+            ),
+            play=play,
+        )
+
+    def _show(self, src: _Source, *, play: bool) -> dict[str, Any]:
+        """Put a run or a log on screen; a finished one starts at t = 0."""
         with self._lock:
-            self._run_id = run.id
-            self._label = run_label(run)
-            self._status = run.status
-            self._payload_kg = float(run.config.get("payload_kg", 0.0))
-            self._timeline = timeline
-            self._following = not run.finished
-            self._progress = run.progress
+            self._kind = src.kind
+            self._run_id = src.id
+            self._label = src.label
+            self._status = src.status
+            self._payload_kg = src.payload_kg
+            self._timeline = src.timeline
+            self._following = src.following
+            self._progress = src.progress
             self._clock = Playback(
-                t_s=0.0,
-                playing=play and run.finished,
+                t_s=src.timeline.start_s,
+                playing=play and not src.following,
                 speed=self._clock.speed,
                 loop=self._clock.loop,
-                duration_s=timeline.duration_s,
+                duration_s=src.timeline.duration_s,
+                start_s=src.timeline.start_s,
             )
             self._dirty = True
             self._plots_dirty = True
@@ -207,8 +287,8 @@ class TabScene:
                 self._dirty = True
             if playing is not None and not self._following:
                 if playing and clock.t_s >= clock.duration_s:
-                    clock.t_s = 0.0  # play again from the start
-                clock.playing = playing and clock.duration_s > 0.0
+                    clock.t_s = clock.start_s  # play again from the start
+                clock.playing = playing and clock.duration_s > clock.start_s
                 self._dirty = True
             view = self._view
             speed_now, loop_now = clock.speed, clock.loop
@@ -216,9 +296,14 @@ class TabScene:
             view.panel.set_playback_controls(speed=speed_now, loop=loop_now)
         return self.state()
 
-    def recent_runs(self) -> list[tuple[str, str]]:
-        """(id, label) of the newest runs, for the run picker."""
-        return [(r.id, run_label(r)) for r in self._repo.list_runs(limit=RECENT_RUNS)]
+    def recent_sources(self) -> list[tuple[SourceKind, str, str]]:
+        """(kind, id, label) of the newest runs, then the newest measured logs, for the
+        panel's picker."""
+        runs = self._repo.list_runs(limit=RECENT_RUNS)
+        logs = self._repo.list_measurements()[-RECENT_LOGS:][::-1]
+        out: list[tuple[SourceKind, str, str]] = [("run", r.id, run_label(r)) for r in runs]
+        out += [("measurement", m.id, measurement_label(m)) for m in logs]
+        return out
 
     def state(self) -> dict[str, Any]:
         """What this tab shows now (run, clock, and the handle state sent to its browser)."""
@@ -229,7 +314,9 @@ class TabScene:
                 "tab_id": self.tab_id,
                 "connected": view is not None,
                 "control": self._control,
-                "run_id": self._run_id,
+                "source": None if self._run_id is None else self._kind,
+                "run_id": self._run_id if self._kind == "run" else None,
+                "measurement_id": self._run_id if self._kind == "measurement" else None,
                 "label": self._label,
                 "status": self._status,
                 "following": self._following,
@@ -238,6 +325,7 @@ class TabScene:
                 "speed": clock.speed,
                 "loop": clock.loop,
                 "t_s": clock.t_s,
+                "start_s": clock.start_s,
                 "duration_s": clock.duration_s,
                 "samples": len(self._timeline),
                 "payload_kg": self._payload_kg,
@@ -275,7 +363,8 @@ class TabScene:
             if self._plots_dirty and plot_due:
                 plots = self._timeline.thinned(PLOT_POINTS)
                 self._plots_dirty = False
-            t_s, duration_s, payload_kg = self._clock.t_s, self._clock.duration_s, self._payload_kg
+            t_s, start_s, duration_s = self._clock.t_s, self._clock.start_s, self._clock.duration_s
+            payload_kg = self._payload_kg
             run_id, label, following = self._run_id, self._label, self._following
             self._frames += pose
         if values is not None:
@@ -284,7 +373,7 @@ class TabScene:
                     view.nodes.show(values, payload_kg=payload_kg)
                 else:
                     view.nodes.set_payload(payload_kg)
-                view.panel.set_time(t_s, duration_s)
+                view.panel.set_time(t_s, duration_s, start_s=start_s)
             if text:
                 view.nodes.show_labels(values)
                 view.panel.set_readout(values)

@@ -74,7 +74,14 @@ class Timeline:
         return len(self._cols["t_s"])
 
     @property
+    def start_s(self) -> float:
+        """Time of the first sample (0 for a run; a measured log may start later)."""
+        t = self._cols["t_s"]
+        return t[0] if t else 0.0
+
+    @property
     def duration_s(self) -> float:
+        """Time of the last sample (the end of the replay)."""
         t = self._cols["t_s"]
         return t[-1] if t else 0.0
 
@@ -134,13 +141,17 @@ SPEEDS = (0.1, 0.25, 0.5, 1.0, 2.0, 4.0)
 
 @dataclass
 class Playback:
-    """Replay clock: the shown time, whether it advances, and how fast."""
+    """Replay clock: the shown time, whether it advances, and how fast.
+
+    It runs from ``start_s`` (the first sample) to ``duration_s`` (the last one).
+    """
 
     t_s: float = 0.0
     playing: bool = False
     speed: float = 1.0
     loop: bool = False
     duration_s: float = 0.0
+    start_s: float = 0.0
     _last_wall: float | None = field(default=None, repr=False)
 
     def tick(self, now_wall_s: float) -> bool:
@@ -150,8 +161,9 @@ class Playback:
             return False
         t = self.t_s + (now_wall_s - last) * self.speed
         if t >= self.duration_s:
-            if self.loop and self.duration_s > 0.0:
-                t = t % self.duration_s
+            span = self.duration_s - self.start_s
+            if self.loop and span > 0.0:
+                t = self.start_s + (t - self.start_s) % span
             else:
                 t = self.duration_s
                 self.playing = False
@@ -160,4 +172,4 @@ class Playback:
         return changed
 
     def seek(self, t_s: float) -> None:
-        self.t_s = min(max(t_s, 0.0), self.duration_s)
+        self.t_s = min(max(t_s, self.start_s), self.duration_s)

@@ -27,7 +27,10 @@ from progvalve.boom import BoomParams, kinematics, payload_arm_m
 from server.config import Settings
 from server.main import create_app
 from server.viser_scene import geometry as g
+from server.viser_scene.panel import NO_RUN
+from server.viser_scene.text import plain
 from server.viser_scene.timeline import MAX_REPLAY_HZ, Playback, Timeline
+from tests.progvalve.test_measured_log import Q_RAD, T_S, _log, _text
 from tests.web import viser_wire
 from tests.web.viser_wire import ViewClient
 
@@ -117,6 +120,13 @@ def test_playback_clock() -> None:
     loop.tick(0.0)
     loop.tick(2.5)
     assert loop.t_s == pytest.approx(0.5) and loop.playing
+    # a measured log that starts at t = 100 s: the clock stays within its samples
+    late = Playback(t_s=100.0, start_s=100.0, duration_s=102.0, playing=True, loop=True)
+    late.tick(0.0)
+    late.tick(2.5)
+    assert late.t_s == pytest.approx(100.5)
+    late.seek(3.0)
+    assert late.t_s == 100.0
 
 
 # ------------------------------------------------------------------------------ camera
@@ -311,6 +321,88 @@ def test_a_tab_replays_a_run_and_seeks(client: TestClient, done_run: dict[str, A
         assert played["playing"] and played["speed"] == 4
         for bad in ({"speed": 0}, {"speed": 100}, {"t_s": "x"}):
             assert client.post(f"{base}/playback", json=bad).status_code == 422, bad
+
+
+LOG_NAME = '<img src=x onerror="parent.pvPwned=1"> rig *log* [a](javascript:x)'
+"""A log name with markup of every kind the scene's markdown could render."""
+
+
+def test_a_tab_replays_a_measured_log_through_the_same_path(client: TestClient) -> None:
+    """A stored log (angle, pressures and commands only; no q_d, estimates or mode) loads
+    like a run: REST or the panel's picker, the boom at the log's angle, the name as text."""
+    up = client.post(
+        "/api/measurements",
+        files={"file": ("rig.csv", _text(_log()).encode(), "text/csv")},
+        data={"name": LOG_NAME},
+    )
+    assert up.status_code == 201, up.text
+    mid = up.json()["id"]
+    tab = new_tab(client)
+    base = f"/api/scene/tabs/{tab}"
+    with view(client, tab) as (v, gui):
+        for bad in ({}, {"run_id": "run-x", "measurement_id": mid}):
+            r = client.post(f"{base}/load", json=bad)
+            assert r.status_code == 422 and "run_id or measurement_id" in r.text, bad
+        assert client.post(f"{base}/load", json={"measurement_id": "ms-nope"}).status_code == 404
+        r = client.post(f"{base}/load", json={"measurement_id": mid, "play": False})
+        assert r.status_code == 200, r.text
+        state = r.json()
+        assert state["source"] == "measurement" and state["measurement_id"] == mid
+        assert state["run_id"] is None and state["following"] is False
+        assert state["start_s"] == pytest.approx(T_S[0]) and state["t_s"] == state["start_s"]
+        assert state["duration_s"] == pytest.approx(T_S[-1])
+        assert state["samples"] == 11  # the 500 Hz log thinned to 200 Hz (every 2nd, and the last)
+        assert state["payload_kg"] == 0.0
+        rods = []
+        for t in (float(T_S[0]), float(T_S[-1])):  # the log's angle goes from -0.3 to 0.5 rad
+            drawn = client.get(base).json()["frames"]
+            client.post(f"{base}/playback", json={"t_s": t})
+            rods.append(wait_tab(client, tab, lambda s, f=drawn: s["frames"] > f)["nodes"])
+        assert rods[1]["rod_position"][2] > rods[0]["rod_position"][2] + 0.01
+        assert Q_RAD[-1] > Q_RAD[0]
+        # the readout leaves out what the log lacks, and the name reaches markdown as text
+        v.wait_for(lambda ms: any("P1 = " in m for m in ViewClient.markdown_of(ms)))
+        texts = v.markdown()
+        readout = [m for m in texts if "P1 = " in m][-1]
+        assert "nan" not in readout and "q_d" not in readout and "mode" not in readout
+        v.wait_for(lambda ms: any(plain(LOG_NAME) in m for m in ViewClient.markdown_of(ms)))
+        for text in v.markdown():
+            assert "<img" not in text and "](" not in text, text
+        # the panel's picker offers the log beside the runs, and its Load shows it
+        client.post(f"{base}/load", json={"run_id": _any_run(client), "play": False})
+        v.send(viser_wire.gui_update(gui["Refresh list"]["uuid"], value=True))
+        v.wait_for(lambda ms: any(mid in o for o in _options(ms, gui["run"]["uuid"])))
+        option = next(o for o in _options(v.snapshot(), gui["run"]["uuid"]) if mid in o)
+        assert "measured log" in option
+        v.send(viser_wire.gui_update(gui["run"]["uuid"], value=option))
+        v.send(viser_wire.gui_update(gui["Load"]["uuid"], value=True))
+        state = wait_tab(client, tab, lambda s: s["measurement_id"] == mid)
+        assert state["source"] == "measurement" and state["playing"] is True
+    # deleting the log leaves the scene showing what it loaded, and a new load says 404
+    assert client.delete(f"/api/measurements/{mid}").status_code == 204
+    assert client.post(f"{base}/load", json={"measurement_id": mid}).status_code == 404
+
+
+def _any_run(client: TestClient) -> str:
+    runs = client.get("/api/runs").json()
+    if runs:
+        return str(runs[0]["id"])
+    rid = client.post("/api/runs", json={"duration_s": 1.0, "controller": "drc"}).json()["id"]
+    wait_run(client, rid)
+    return str(rid)
+
+
+def _options(messages: list[dict[str, Any]], uuid: str) -> list[str]:
+    """The options of a dropdown as the browser last heard them."""
+    options: list[str] = [NO_RUN]
+    for m in messages:
+        if m.get("uuid") != uuid:
+            continue
+        if m["type"] == "GuiUpdateMessage" and "options" in m["updates"]:
+            options = list(m["updates"]["options"])
+        elif isinstance(m.get("props"), dict) and "options" in m["props"]:
+            options = list(m["props"]["options"])
+    return options
 
 
 def test_two_tabs_each_keep_their_own_scene(client: TestClient, done_run: dict[str, Any]) -> None:
