@@ -546,6 +546,9 @@ class CalibrationOut(_JobOut):
     """A calibration: its request, status and, once done, estimates, maps and settings."""
 
     run_ids: list[str]
+    measurement_ids: list[str] = Field(
+        default_factory=list, description="The measured log it was fitted to (instead of runs)."
+    )
     flowmap_id: str | None = Field(description="The catalogue map (None: the library default).")
     flowmap_sha256: str | None
     true_valves: list[TrueValve] | None = Field(
@@ -608,6 +611,7 @@ def calibration_out(rec: CalibrationRecord) -> CalibrationOut:
     return CalibrationOut(
         **_job_fields(rec),
         run_ids=req.get("run_ids", []),
+        measurement_ids=req.get("measurement_ids") or [],
         flowmap_id=req.get("flowmap_id"),
         flowmap_sha256=req.get("flowmap_sha256"),
         true_valves=req.get("true_valves"),

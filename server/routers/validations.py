@@ -3,8 +3,9 @@ and chamber model (:func:`progvalve.validation.validate_log`) and answers with p
 against measured chamber pressures and a fit per chamber.
 
 The maps are a calibration's (its calibrated map per identified valve, the catalogue map for
-the others) when ``calibration_id`` is given, else the catalogue map of the log
-(its ``flowmap_id``, or the library's default). The replay of a 60 s log at 500 Hz takes well
+the others) when ``calibration_id`` is given, a stored catalogue map for all five valves when
+``flowmap_id`` is given, else the catalogue map of the log (its ``flowmap_id``, or the
+library's default). The replay of a 60 s log at 500 Hz takes well
 under a second, so the answer is synchronous and nothing is stored.
 """
 
@@ -32,6 +33,11 @@ class ValidationIn(BaseModel):
     calibration_id: str | None = Field(
         None, max_length=200, description="Use this calibration's maps; default the catalogue."
     )
+    flowmap_id: str | None = Field(
+        None,
+        max_length=200,
+        description="Or this stored catalogue map for every valve; default the log's map.",
+    )
     every: int = Field(1, ge=1, le=100000, description="Thin the returned series.")
 
 
@@ -57,10 +63,16 @@ class ValidationOut(BaseModel):
 def create_validation(body: ValidationIn, repo: RepoDep) -> ValidationOut:
     rec = repo.get_measurement(body.measurement_id)
     series = measurement_series(repo, rec.id)
+    if body.calibration_id is not None and body.flowmap_id is not None:
+        raise InvalidInputError(
+            ("body", "flowmap_id"), "give calibration_id or flowmap_id, not both"
+        )
+    if body.flowmap_id is not None and not repo.flowmap_exists(body.flowmap_id):
+        raise InvalidInputError(("body", "flowmap_id"), f"unknown flow map {body.flowmap_id!r}")
     if body.calibration_id is not None:
         maps, sources = calibration_maps(repo, body.calibration_id)
     else:
-        cat = stored_flowmap(repo, rec.flowmap_id)
+        cat = stored_flowmap(repo, body.flowmap_id or rec.flowmap_id)
         maps, sources = [cat] * 5, ["catalogue"] * 5
     try:
         res = validate_log(series, maps)

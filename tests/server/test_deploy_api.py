@@ -17,7 +17,7 @@ import pytest
 import scipy.io
 from fastapi.testclient import TestClient
 
-from tests.server.conftest import wait_run
+from tests.server.conftest import REPO, wait_run
 from tests.server.test_calibrations import excitation_config, start_run, wait_job
 
 
@@ -243,3 +243,33 @@ def test_bad_validation_requests(run_client: TestClient, rig_log: bytes) -> None
     assert r.status_code == 422 and "measurement_id" in r.text
     r = run_client.post("/api/validations", json={"measurement_id": mid, "every": 0})
     assert r.status_code == 422 and "every" in r.text
+    r = run_client.post("/api/validations", json={"measurement_id": mid, "flowmap_id": "fm-x"})
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "flowmap_id"]
+    both = {"measurement_id": mid, "flowmap_id": "fm-x", "calibration_id": "cal-x"}
+    r = run_client.post("/api/validations", json=both)
+    assert r.status_code == 422 and "not both" in r.text
+
+
+def test_validation_with_a_chosen_catalogue_map(run_client: TestClient, rig_log: bytes) -> None:
+    mid = _upload(run_client, rig_log)
+    default = run_client.post("/api/validations", json={"measurement_id": mid}).json()
+    text = (REPO / "data" / "flowmaps" / "generic-poppet-30lpm.csv").read_text()
+    wider = text.replace("# ", "# scaled: 20 % more flow\n# ", 1)
+    rows = [ln.split(",") for ln in wider.splitlines()]
+    head = next(i for i, r in enumerate(rows) if not r[0].startswith("#"))
+    q = rows[head].index("q_lpm")
+    for r in rows[head + 1 :]:
+        r[q] = repr(1.2 * float(r[q]))
+    up = run_client.post(
+        "/api/flowmaps",
+        files={"file": ("wide.csv", "\n".join(",".join(r) for r in rows) + "\n", "text/csv")},
+        data={"name": "wide"},
+    )
+    assert up.status_code == 201, up.text
+    body = {"measurement_id": mid, "flowmap_id": up.json()["id"]}
+    r = run_client.post("/api/validations", json=body)
+    assert r.status_code == 200, r.text
+    wide = r.json()
+    assert [m["name"] for m in wide["maps"]] == ["wide"] * 5
+    assert wide["columns"]["p1_meas_pa"] == default["columns"]["p1_meas_pa"]
+    assert wide["columns"]["p1_pred_pa"] != default["columns"]["p1_pred_pa"]
