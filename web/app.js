@@ -6,9 +6,10 @@ import { initCalibration } from "./js/calibration.js";
 import { initCompare, refreshList as refreshCompare } from "./js/compare.js";
 import { initFlowmaps } from "./js/flowmaps.js";
 import { loadVocabulary } from "./js/labels.js";
+import { initLogs } from "./js/logs.js";
 import { initRunForm, useFlowmap } from "./js/runform.js";
 import { initRunList } from "./js/runs.js";
-import { currentRun, initRunView, showRun } from "./js/runview.js";
+import { currentRun, initRunView, showMeasurement, showRun } from "./js/runview.js";
 import { initScene, loadInScene } from "./js/scene.js";
 import { initTuning } from "./js/tuning.js";
 import { units } from "./js/units.js";
@@ -38,6 +39,17 @@ async function viewRun(id) {
 async function sceneRun(id) {
   showTab("run");
   await Promise.all([loadInScene(id), currentRun()?.id === id ? null : showRun(id)]);
+}
+
+/** A measured log in the Run view's plots (and, through its events, in the 3D scene). */
+async function viewLog(id) {
+  showTab("run");
+  await showMeasurement(id);
+}
+
+async function sceneLog(id) {
+  showTab("run");
+  await Promise.all([loadInScene(id, "measurement"), currentRun()?.id === id ? null : showMeasurement(id)]);
 }
 
 function initUnits() {
@@ -78,7 +90,7 @@ async function main() {
   initUnits();
   initSceneToggle();
   await initScene($("#scene-pane"));
-  initRunView($("#run-view"), { onScene: sceneRun });
+  initRunView($("#run-view"), { onScene: (id, kind) => (kind === "measurement" ? sceneLog(id) : sceneRun(id)) });
   initRunList($("#run-list"), { onView: viewRun, onScene: sceneRun });
   await initRunForm($("#run-setup"), {
     onStarted: async (id) => {
@@ -93,13 +105,16 @@ async function main() {
       showTab("run");
     },
   });
+  initLogs($("#tab-logs"), { onView: viewLog, onScene: sceneLog });
   initCompare($("#tab-compare"));
   initBatches($("#tab-batches"), { onView: viewRun });
   initCalibration($("#tab-calibration"), { onRunStarted: viewRun });
   initTuning($("#tab-tuning"));
   const m = location.hash.match(/^#run=(.+)$/);
+  const log = location.hash.match(/^#log=(.+)$/);
   showTab(location.hash.startsWith("#tab=") ? location.hash.slice(5) : "run");
   if (m) await showRun(decodeURIComponent(m[1]));
+  else if (log) await showMeasurement(decodeURIComponent(log[1])).catch((err) => console.warn(err));
   window.pv.ready = true;
 }
 

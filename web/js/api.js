@@ -101,6 +101,20 @@ export const api = {
   createBatch: (body) => post("/api/batches", body),
   batchCsvUrl: (id) => `/api/batches/${encodeURIComponent(id)}/table.csv`,
   scene: () => get("/api/scene"),
+  measurements: () => get("/api/measurements"),
+  measurement: (id) => get(`/api/measurements/${encodeURIComponent(id)}`),
+  uploadMeasurement: (form) => upload("/api/measurements", form),
+  deleteMeasurement: (id) => del(`/api/measurements/${encodeURIComponent(id)}`),
+  measurementSeries: (id, { fields, every } = {}) => {
+    const q = new URLSearchParams();
+    if (fields) q.set("fields", fields.join(","));
+    if (every) q.set("every", String(every));
+    return get(`/api/measurements/${encodeURIComponent(id)}/series?${q}`);
+  },
+  measurementMatUrl: (id) => `/api/measurements/${encodeURIComponent(id)}/series.mat`,
+  excitationCsvUrl: (durationS) => `/api/excitation.csv?${new URLSearchParams({ duration_s: String(durationS) })}`,
+  validate: (body) => post("/api/validations", body),
+  calibrations: (limit = 50) => get(`/api/calibrations?limit=${limit}`),
 };
 
 /** Thin factor that keeps a series response near `points` samples per run. */

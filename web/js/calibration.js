@@ -1,5 +1,6 @@
-// Calibration panel: pick stored runs (or create the excitation set), POST /api/calibrations,
-// then show the per-valve estimates against the runs' true settings (gain errors in %),
+// Calibration panel: pick stored runs (or create the excitation set) or one stored measured
+// log, POST /api/calibrations (run_ids or measurement_ids; the server refuses a mix, in its
+// own words), then show the per-valve estimates against the runs' true settings (gain errors in %),
 // estimated vs catalogue curves and the amplifier settings in the displayed units, and start a
 // run whose controller uses the calibrated maps.
 import { api, get, post } from "./api.js";
@@ -48,20 +49,61 @@ const mapCache = new Map();
 export function initCalibration(el, opts = {}) {
   calRoot = el;
   calOpts = opts;
-  $("#cal-refresh", el).addEventListener("click", refreshRunPicker);
-  $("#cal-start", el).addEventListener("click", () => startCalibration(pickedRuns()));
+  $("#cal-refresh", el).addEventListener("click", () => Promise.all([refreshRunPicker(), refreshLogPicker()]));
+  $("#cal-start", el).addEventListener("click", () => startCalibration(pickedRuns(), pickedLogs()));
   $("#cal-preset", el).addEventListener("click", presetRuns);
   $("#cal-valve", el).addEventListener("change", drawCurves);
   $("#cal-dp", el).addEventListener("change", drawCurves);
   $("#cal-use", el).addEventListener("click", useCalibratedMaps);
   document.addEventListener("pv:run-started", () => refreshRunPicker());
+  document.addEventListener("pv:measurements-changed", () => refreshLogPicker());
   document.addEventListener("pv:units", () => lastCal && showCalibration(lastCal));
   refreshRunPicker();
+  refreshLogPicker();
   refreshCalList();
+  logDefaults();
 }
 
 function pickedRuns() {
   return [...calRoot.querySelectorAll("#cal-runs input:checked")].map((c) => c.value);
+}
+
+function pickedLogs() {
+  return [...calRoot.querySelectorAll("#cal-logs input:checked")].map((c) => c.value);
+}
+
+/** The valves' lag and play assumed for a log when left blank: the API's defaults. */
+async function logDefaults() {
+  try {
+    const doc = await get("/openapi.json");
+    const props = doc.components.schemas.CalibrationIn.properties;
+    $("#cal-lag-ms", calRoot).placeholder = `default ${props.lag_s.default * 1e3}`;
+    $("#cal-play-pct", calRoot).placeholder = `default ${props.hysteresis_pct.default}`;
+  } catch (err) {
+    console.warn(err);
+  }
+}
+
+async function refreshLogPicker() {
+  const tbody = $("#cal-logs tbody", calRoot);
+  const keep = new Set(pickedLogs());
+  const logs = (await api.measurements()).reverse();
+  tbody.replaceChildren();
+  for (const m of logs) {
+    const tr = cellRow(["", m.name, m.duration_s, m.id]);
+    const box = document.createElement("input");
+    box.type = "checkbox";
+    box.value = m.id;
+    box.checked = keep.has(m.id);
+    tr.firstChild.replaceChildren(box);
+    tbody.append(tr);
+  }
+}
+
+/** What a calibration was fitted to, in a few words. */
+function sourceText(c) {
+  if (c.measurement_ids?.length) return `log ${c.measurement_ids.join(", ")}`;
+  return `runs ${c.run_ids.join(", ")}`;
 }
 
 async function refreshRunPicker() {
@@ -85,7 +127,7 @@ async function refreshCalList() {
   const cals = await get("/api/calibrations?limit=20");
   tbody.replaceChildren();
   for (const c of cals) {
-    const tr = cellRow([c.id, c.run_ids.length, c.status, ""]);
+    const tr = cellRow([c.id, c.measurement_ids?.length ? "1 log" : `${c.run_ids.length} runs`, c.status, ""]);
     const btn = document.createElement("button");
     btn.className = "btn small";
     btn.textContent = "show";
@@ -136,14 +178,22 @@ async function presetRuns() {
   }
 }
 
-async function startCalibration(runIds) {
+async function startCalibration(runIds, logIds = []) {
   const box = $("#cal-error", calRoot);
   showError(box, null);
-  if (!runIds.length) {
-    showError(box, new Error("pick at least one stored run"));
+  if (!runIds.length && !logIds.length) {
+    showError(box, new Error("pick stored runs or a measured log"));
     return;
   }
-  const body = { run_ids: runIds };
+  const body = {};
+  if (runIds.length) body.run_ids = runIds;
+  if (logIds.length) {
+    body.measurement_ids = logIds;
+    const lag = $("#cal-lag-ms", calRoot).value.trim();
+    const play = $("#cal-play-pct", calRoot).value.trim();
+    if (lag) body.lag_s = Number(lag) / 1e3;
+    if (play) body.hysteresis_pct = Number(play);
+  }
   const ma = Number($("#cal-max-ma", calRoot).value);
   if (ma > 0) body.max_current_ma = ma;
   try {
@@ -180,7 +230,7 @@ async function showCalibration(cal) {
   window.pv.calibration = cal;
   const detail = $("#cal-detail", calRoot);
   detail.hidden = false;
-  $("#cal-title", calRoot).textContent = `${cal.id} — ${cal.status} (runs ${cal.run_ids.join(", ")})`;
+  $("#cal-title", calRoot).textContent = `${cal.id} — ${cal.status} (${sourceText(cal)})`;
   if (cal.status !== "done") return;
   const truth = cal.true_valves;
   const est = $("#cal-estimates tbody", calRoot);

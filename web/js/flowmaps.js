@@ -21,10 +21,23 @@ let maxBytes = null;
 export function initFlowmaps(el, h = {}) {
   root = el;
   hooks = h;
-  const drop = $("#fm-drop", root);
-  const input = $("#fm-file", root);
+  dropZone($("#fm-drop", root), $("#fm-file", root), takeFile);
+  $("#fm-upload", root).addEventListener("click", () => uploadPending());
+  document.addEventListener("pv:units", () => selected && drawFamily(selected));
+  document.addEventListener("pv:flowmaps-changed", (e) => {
+    if (e.detail?.from !== "flowmaps") refreshList();
+  });
+  api.health().then((hl) => {
+    maxBytes = hl.limits?.max_upload_bytes ?? null;
+    if (maxBytes) $("#fm-limit", root).textContent = `Files of at most ${sizeText(maxBytes)}.`;
+  }).catch(() => {});
+  refreshList();
+}
+
+/** A drop zone with a file input: `onFile(file)` for a picked or dropped file. */
+export function dropZone(drop, input, onFile) {
   input.addEventListener("change", () => {
-    if (input.files?.length) takeFile(input.files[0]);
+    if (input.files?.length) onFile(input.files[0]);
   });
   for (const ev of ["dragenter", "dragover"]) {
     drop.addEventListener(ev, (e) => {
@@ -40,24 +53,28 @@ export function initFlowmaps(el, h = {}) {
   }
   drop.addEventListener("drop", (e) => {
     const f = e.dataTransfer?.files?.[0];
-    if (f) takeFile(f);
+    if (f) onFile(f);
   });
   drop.addEventListener("click", (e) => {
     if (e.target === drop || e.target.classList.contains("drop-hint")) input.click();
   });
-  $("#fm-upload", root).addEventListener("click", () => uploadPending());
-  document.addEventListener("pv:units", () => selected && drawFamily(selected));
-  document.addEventListener("pv:flowmaps-changed", (e) => {
-    if (e.detail?.from !== "flowmaps") refreshList();
-  });
-  api.health().then((hl) => {
-    maxBytes = hl.limits?.max_upload_bytes ?? null;
-    if (maxBytes) $("#fm-limit", root).textContent = `Files of at most ${sizeText(maxBytes)}.`;
-  }).catch(() => {});
-  refreshList();
 }
 
-function sizeText(bytes) {
+/** The lines around `line` (1-based) of a file's text, the bad one marked (text only). */
+export function csvExcerpt(text, line) {
+  const lines = text.split(/\r?\n/);
+  const pre = document.createElement("pre");
+  pre.className = "csv-excerpt";
+  for (let i = Math.max(1, line - 2); i <= Math.min(lines.length, line + 1); i++) {
+    const row = document.createElement("div");
+    row.className = i === line ? "bad-line" : "";
+    row.textContent = `${String(i).padStart(4)} | ${lines[i - 1]}`;
+    pre.append(row);
+  }
+  return pre;
+}
+
+export function sizeText(bytes) {
   return bytes >= 1024 * 1024 ? `${fmt(bytes / 1024 / 1024, 3)} MiB (${bytes} bytes)` : `${fmt(bytes / 1024, 3)} KiB (${bytes} bytes)`;
 }
 
@@ -181,18 +198,7 @@ function showError(msg, field = null, line = null, column = null) {
       ? `<span class="badge bad">line ${line}${column ? `, column ${escapeHtml(column)}` : ""}</span> ${escapeHtml(withoutWhere(msg, line))}`
       : escapeHtml(msg);
   box.append(head);
-  if (line != null && pendingText) {
-    const lines = pendingText.split(/\r?\n/);
-    const pre = document.createElement("pre");
-    pre.className = "csv-excerpt";
-    for (let i = Math.max(1, line - 2); i <= Math.min(lines.length, line + 1); i++) {
-      const row = document.createElement("div");
-      row.className = i === line ? "bad-line" : "";
-      row.textContent = `${String(i).padStart(4)} | ${lines[i - 1]}`;
-      pre.append(row);
-    }
-    box.append(pre);
-  }
+  if (line != null && pendingText) box.append(csvExcerpt(pendingText, line));
 }
 
 function listRows(tbody, list, { deletable }) {

@@ -8,8 +8,12 @@
 // Bounds and true values of θ̂ come from GET /api/runs/{id}/reference before the first sample
 // (what the config fixes) and again at `end` (the values that close the model for this run).
 //
-// Events for the 3D scene: `progvalve:run` {runId} when a run is shown, `progvalve:cursor`
-// {runId, tS} when the plot cursor moves.
+// A measured log (GET /api/measurements/{id}/series) is shown by the same plots: what a log has
+// (q, P1, P2, P_s, u1…u5, the mode when logged) is drawn, the plots of what only a run has
+// (q_d, e, θ̂) are hidden.
+//
+// Events for the 3D scene: `progvalve:run` {runId} (or {measurementId}) when a run (a log) is
+// shown, `progvalve:cursor` {runId, tS} (or {measurementId, tS}) when the plot cursor moves.
 import { api, everyFor } from "./api.js";
 import { band, drift, settling } from "./convergence.js";
 import { saveConfigJson, saveSeriesCsv } from "./exports.js";
@@ -29,7 +33,7 @@ const ACTIVE = new Set(["queued", "running"]);
 let root;
 const plots = {};
 let cols = null;
-let current = null; // the run record shown
+let current = null; // the run record shown, or a log's metadata (with kind "measurement")
 let reference = null; // bounds and true θ of the run shown
 let source = null; // EventSource of the followed run
 let sceneHook = null;
@@ -53,21 +57,29 @@ export function initRunView(el, { onScene }) {
     showCards(current);
     showConvergence();
   });
+  document.addEventListener("pv:measurements-changed", (e) => {
+    if (isLog(current) && e.detail?.deleted === current.id) setNote("this log has been deleted");
+  });
   $("#rv-cancel", root).addEventListener("click", async () => {
     if (current) await api.cancelRun(current.id).catch((e) => setNote(e.message));
   });
-  $("#rv-3d", root).addEventListener("click", () => current && sceneHook?.(current.id));
+  $("#rv-3d", root).addEventListener("click", () => current && sceneHook?.(current.id, kindOf(current)));
   $("#rv-csv", root).addEventListener("click", () => current && saveSeriesCsv(current).catch((e) => setNote(e.message)));
   $("#rv-json", root).addEventListener("click", () => current && saveConfigJson(current));
 }
 
 let lastCursor = null;
 
+const isLog = (shown) => shown?.kind === "measurement";
+const kindOf = (shown) => (isLog(shown) ? "measurement" : "run");
+/** What the 3D scene is told is shown: {runId} or {measurementId}. */
+const sceneDetail = (shown) => (isLog(shown) ? { measurementId: shown.id } : { runId: shown.id });
+
 /** One event per cursor move (the synchronised plots all report the same instant). */
 function onCursor(tS) {
   if (!current || tS == null || tS === lastCursor) return;
   lastCursor = tS;
-  window.dispatchEvent(new CustomEvent("progvalve:cursor", { detail: { runId: current.id, tS } }));
+  window.dispatchEvent(new CustomEvent("progvalve:cursor", { detail: { ...sceneDetail(current), tS } }));
 }
 
 function buildModeKey() {
@@ -151,9 +163,10 @@ function drawAll() {
   const tt = r.true || {};
   plots.q.u.setData([t, map(cols.q_rad, units.a), map(cols.qd_rad, units.a)]);
   plots.e.u.setData([t, map(cols.e_rad, (v) => units.e(v))]);
+  // a log gives its supply pressure as a series; a run's is the config's constant
+  const ps = cols.ps_pa ? map(cols.ps_pa, units.p) : constant(t, units.p(r.p_supply_pa));
   plots.p.u.setData([
-    t, map(cols.p1_pa, units.p), map(cols.p2_pa, units.p),
-    constant(t, units.p(r.p_supply_pa)), constant(t, units.p(r.p0_pa)),
+    t, map(cols.p1_pa, units.p), map(cols.p2_pa, units.p), ps, constant(t, units.p(r.p0_pa)),
   ]);
   plots.u.u.setData([t, cols.u1_pct, cols.u2_pct, cols.u3_pct, cols.u4_pct, cols.u5_pct]);
   plots.mode.u.setData([t, cols.mode]);
@@ -170,8 +183,19 @@ function setNote(text) {
   $("#rv-note", root).textContent = text || "";
 }
 
+/** Show only the plots whose data the shown run or log has. */
+function showPlotsFor(shown) {
+  const log = isLog(shown);
+  for (const id of ["#pl-e", "#pl-th1", "#pl-th2", "#pl-th3", "#pl-th4"]) $(id, root).hidden = log;
+  $("#pl-mode", root).closest(".plot-with-key").hidden = log && !shown.has_mode;
+  $("#rv-conv", root).hidden = log;
+}
+
 function showHeader(run) {
+  showPlotsFor(run);
   $("#rv-title", root).innerHTML = `${escapeHtml(runLabel(run))} <span class="muted small">${escapeHtml(run.id)}</span>`;
+  $("#rv-csv", root).hidden = false;
+  $("#rv-json", root).hidden = false;
   const st = $("#rv-status", root);
   st.textContent = run.status;
   st.className = `badge st-${run.status}`;
@@ -187,8 +211,23 @@ function showHeader(run) {
   $("#rv-cancelled", root).hidden = run.status !== "cancelled";
 }
 
+function cardHtml(c) {
+  return `<div class="card"><div class="card-label">${escapeHtml(c.label)}</div><div class="card-value">${escapeHtml(c.value)}<span class="unit"> ${escapeHtml(c.unit)}</span></div></div>`;
+}
+
 function showCards(run) {
   const cards = $("#rv-cards", root);
+  if (isLog(run)) {
+    const items = [
+      { label: "duration", value: fmt(run.duration_s, 4), unit: "s" },
+      { label: "sample rate", value: fmt(run.sample_rate_hz, 4), unit: "Hz" },
+      { label: "samples", value: String(run.n_rows), unit: "" },
+      { label: "mode", value: run.has_mode ? "logged" : "not logged", unit: "" },
+    ];
+    if (run.warnings.length) items.push({ label: "warnings", value: String(run.warnings.length), unit: "" });
+    cards.innerHTML = items.map(cardHtml).join("");
+    return;
+  }
   const m = run?.metrics;
   if (!m) {
     cards.replaceChildren();
@@ -261,6 +300,56 @@ function showLive(ev) {
   setNote(parts.join(" · "));
 }
 
+/** Fields of a log's series that the run view draws (what a run has more stays empty). */
+const LOG_FIELDS = ["t_s", "q_rad", "p1_pa", "p2_pa", "ps_pa", "u1_pct", "u2_pct", "u3_pct", "u4_pct", "u5_pct", "mode"];
+
+/** Show a stored measured log with the run's plots (no live part, no reference, no θ̂). */
+export async function showMeasurement(measurementId) {
+  source?.close();
+  source = null;
+  const m = await api.measurement(measurementId);
+  const shown = { ...m, kind: "measurement" };
+  current = shown;
+  reference = null;
+  lastCursor = null;
+  history.replaceState(null, "", `#log=${encodeURIComponent(m.id)}`);
+  window.dispatchEvent(new CustomEvent("progvalve:run", { detail: sceneDetail(shown) }));
+  showPlotsFor(shown);
+  const title = $("#rv-title", root);
+  title.replaceChildren(
+    document.createTextNode(`${m.name} `),
+    Object.assign(document.createElement("span"), { className: "muted small", textContent: `measured log ${m.id}` }),
+  );
+  const st = $("#rv-status", root);
+  st.textContent = "measured log";
+  st.className = "badge";
+  $("#rv-progress", root).value = 1;
+  $("#rv-cancel", root).hidden = true;
+  $("#rv-3d", root).disabled = false;
+  $("#rv-exports", root).hidden = false;
+  $("#rv-csv", root).hidden = true;
+  $("#rv-json", root).hidden = true;
+  $("#rv-mat", root).href = api.measurementMatUrl(m.id);
+  $("#rv-error", root).hidden = true;
+  $("#rv-cancelled", root).hidden = true;
+  showCards(shown);
+  setNote("");
+  const fields = LOG_FIELDS.filter((f) => m.fields.includes(f));
+  try {
+    const s = await api.measurementSeries(m.id, { fields, every: Math.max(1, Math.floor(m.n_rows / 3000)) });
+    if (current !== shown) return;
+    cols = { ...emptyCols(), ...s.columns };
+    for (const f of SERIES_FIELDS) if (!(f in s.columns)) cols[f] = cols.t_s.map(() => null);
+  } catch (err) {
+    if (current !== shown) return;
+    setNote(`no stored series: ${err.message}`);
+    cols = emptyCols();
+  }
+  drawAll();
+  showConvergence();
+  setNote(`${cols.t_s.length} of ${m.n_rows} samples shown`);
+}
+
 /** Show a run: follow it live if it is queued or running, else load its stored series. */
 export async function showRun(runId) {
   source?.close();
@@ -268,6 +357,7 @@ export async function showRun(runId) {
   const [run, ref] = await Promise.all([api.run(runId), api.reference(runId).catch(() => null)]);
   current = run;
   reference = ref;
+  lastCursor = null;
   history.replaceState(null, "", `#run=${encodeURIComponent(runId)}`);
   window.dispatchEvent(new CustomEvent("progvalve:run", { detail: { runId } }));
   showHeader(run);

@@ -5,8 +5,10 @@
 // this tab's viser client, and the REST calls below name the same id, so this tab's Load,
 // Play or seek never moves another tab's boom. The 3D time follows the plots: the dashboard
 // dispatches "progvalve:cursor" ({runId, tS}) when the plot cursor moves and "progvalve:run"
-// ({runId}) when the Run view shows a run. With an API token set on the server and none in
-// this browser, the scene is a read-only view (it shows, but nothing here drives it).
+// ({runId}) when the Run view shows a run; a measured log shown there names itself as
+// {measurementId} instead and loads through the same call ({"measurement_id"}). With an API
+// token set on the server and none in this browser, the scene is a read-only view (it shows,
+// but nothing here drives it).
 import { api, auth, get, post } from "./api.js";
 
 const $ = (sel, root = document) => root.querySelector(sel);
@@ -21,11 +23,25 @@ let root;
 let enabled = true;
 let tabId = null;
 let control = false;
-let shownRun = null; // the run this tab's scene was last told to show
+let shownRun = null; // key ("run:<id>" or "measurement:<id>") of what this tab's scene shows
 let busy = false; // one cursor request at a time; later cursor moves replace the waiting one
 let waiting = null;
 
 const tabPath = () => `/api/scene/tabs/${encodeURIComponent(tabId)}`;
+
+/** What an event names: a run or a measured log, its key and the body of a load. */
+function sourceOf(detail) {
+  if (detail?.measurementId) {
+    return { key: `measurement:${detail.measurementId}`, body: { measurement_id: detail.measurementId } };
+  }
+  if (detail?.runId) return { key: `run:${detail.runId}`, body: { run_id: detail.runId } };
+  return null;
+}
+
+function keyOfState(s) {
+  if (s.source === "measurement") return `measurement:${s.measurement_id}`;
+  return s.run_id ? `run:${s.run_id}` : null;
+}
 
 function randomId() {
   const bytes = crypto.getRandomValues(new Uint8Array(12));
@@ -72,7 +88,7 @@ export async function initScene(el) {
   });
   window.addEventListener("progvalve:cursor", (e) => follow(e.detail));
   window.addEventListener("progvalve:run", (e) => {
-    if (e.detail?.runId) follow({ runId: e.detail.runId, tS: null });
+    if (sourceOf(e.detail)) follow({ ...e.detail, tS: null });
   });
   setInterval(() => {
     if (!document.hidden) get(tabPath()).then(showState).catch(() => {});
@@ -112,18 +128,20 @@ function note(text) {
 }
 
 function showState(s) {
-  if (!waiting && !busy) shownRun = s.run_id; // the panel's own Load may have changed it
-  if (!s.run_id) {
+  if (!waiting && !busy) shownRun = keyOfState(s); // the panel's own Load may have changed it
+  const id = s.source === "measurement" ? s.measurement_id : s.run_id;
+  if (!id) {
     note(control ? "no run loaded; press 3D on a run" : "read-only 3D view: the server needs an API token");
     return;
   }
   const what = s.following ? "following live" : s.playing ? `replaying at ${s.speed}×` : `t = ${s.t_s.toFixed(2)} s`;
-  note(`${s.label} · ${s.run_id} · ${what}${control ? "" : " · read-only"}`);
+  note(`${s.label} · ${id} · ${what}${control ? "" : " · read-only"}`);
 }
 
-/** Show the run and time of the plot cursor (coalesced: only the latest waiting move is sent). */
+/** Show the run (or log) and time of the plot cursor (coalesced: only the latest waiting move
+ * is sent). */
 function follow(detail) {
-  if (!enabled || !control || !detail?.runId) return;
+  if (!enabled || !control || !sourceOf(detail)) return;
   waiting = detail;
   if (!busy) drain();
 }
@@ -132,13 +150,14 @@ async function drain() {
   busy = true;
   try {
     while (waiting) {
-      const { runId, tS } = waiting;
+      const { tS } = waiting;
+      const src = sourceOf(waiting);
       waiting = null;
       try {
         let s = null;
-        if (runId !== shownRun) {
-          s = await post(`${tabPath()}/load`, { run_id: runId, play: false });
-          shownRun = runId;
+        if (src.key !== shownRun) {
+          s = await post(`${tabPath()}/load`, { ...src.body, play: false });
+          shownRun = src.key;
         }
         if (Number.isFinite(tS)) s = await post(`${tabPath()}/playback`, { t_s: tS, playing: false });
         if (s) showState(s);
@@ -151,16 +170,18 @@ async function drain() {
   }
 }
 
-/** Show a run in this tab's 3D scene: a finished one replays, a running one is followed live. */
-export async function loadInScene(runId) {
+/** Show a run in this tab's 3D scene: a finished one replays, a running one is followed live;
+ * kind "measurement": a stored measured log, replayed. */
+export async function loadInScene(id, kind = "run") {
   if (!enabled) return null;
   if (!control) {
     note("read-only 3D view: enter the server's API token and reload to drive it");
     return null;
   }
+  const src = sourceOf(kind === "measurement" ? { measurementId: id } : { runId: id });
   try {
-    const s = await post(`${tabPath()}/load`, { run_id: runId, play: true });
-    shownRun = runId;
+    const s = await post(`${tabPath()}/load`, { ...src.body, play: true });
+    shownRun = src.key;
     showState(s);
     $("#scene-frame", root).scrollIntoView({ block: "nearest", behavior: "smooth" });
     return s;

@@ -1,0 +1,379 @@
+// Logs panel: the excitation plan to run on the machine (GET /api/excitation.csv), upload of a
+// measured log (picker or drop zone, optional name, coil current and catalogue map; the
+// server's refusal shown as it words it, with the offending lines of the file), the stored
+// logs (View in the Run tab, 3D, .mat, Delete), and model validation of the selected log
+// (POST /api/validations): predicted against measured P1 and P2 with the fit per chamber.
+// Text from the server or the file reaches the page only through textContent.
+import { api, ApiError } from "./api.js";
+import { saveBlob } from "./exports.js";
+import { csvExcerpt, dropZone, sizeText } from "./flowmaps.js";
+import { fmt } from "./labels.js";
+import { makePlot } from "./plots.js";
+import { units } from "./units.js";
+
+const $ = (sel, el = root) => el.querySelector(sel);
+
+/** Samples a validation asks for (the fit is computed on every sample regardless). */
+const VALIDATION_POINTS = 3000;
+
+let root;
+let hooks;
+let pendingFile = null;
+let pendingText = "";
+let selected = null; // the log shown in the detail pane (GET /api/measurements/{id})
+let valPlot = null;
+let lastValidation = null;
+
+window.pv = window.pv || {};
+
+export function initLogs(el, h = {}) {
+  root = el;
+  hooks = h;
+  dropZone($("#lg-drop"), $("#lg-file"), takeFile);
+  $("#lg-upload").addEventListener("click", () => uploadPending());
+  $("#lg-refresh").addEventListener("click", () => refreshList());
+  $("#lg-excitation").addEventListener("click", () => downloadExcitation());
+  $("#lg-view").addEventListener("click", () => selected && hooks.onView?.(selected.id));
+  $("#lg-3d").addEventListener("click", () => selected && hooks.onScene?.(selected.id));
+  $("#lg-validate").addEventListener("click", () => validate());
+  $("#lg-name").addEventListener("input", () => {
+    $("#lg-name").dataset.auto = "0";
+  });
+  document.addEventListener("pv:flowmaps-changed", () => {
+    refreshMaps();
+    if (selected) refreshValidationMaps();
+  });
+  document.addEventListener("pv:units", () => {
+    if (lastValidation) showValidation(lastValidation);
+  });
+  refreshMaps();
+  refreshList();
+}
+
+function make(tag, props = {}, children = []) {
+  const node = Object.assign(document.createElement(tag), props);
+  node.append(...children);
+  return node;
+}
+
+function errorBox(id, text) {
+  const box = $(id);
+  box.replaceChildren();
+  box.hidden = !text;
+  if (text) box.textContent = text;
+  return box;
+}
+
+// ------------------------------------------------------------------ excitation plan
+
+async function downloadExcitation() {
+  errorBox("#lg-exc-error", null);
+  const raw = $("#lg-exc-duration").value.trim();
+  const url = api.excitationCsvUrl(raw === "" ? "40" : raw);
+  try {
+    const resp = await fetch(url);
+    if (!resp.ok) {
+      const body = await resp.json().catch(() => null);
+      throw new ApiError(resp.status, body?.detail);
+    }
+    saveBlob(await resp.blob(), "excitation.csv");
+    window.pv.excitationUrl = url; // read by the browser tests
+  } catch (err) {
+    errorBox("#lg-exc-error", err.message);
+  }
+}
+
+// ------------------------------------------------------------------ upload
+
+async function refreshMaps() {
+  const sel = $("#lg-flowmap");
+  const keep = sel.value;
+  let maps = [];
+  try {
+    maps = await api.flowmaps("catalogue");
+  } catch (err) {
+    console.warn(err);
+  }
+  sel.replaceChildren(make("option", { value: "", textContent: "not given (the library's default map)" }));
+  for (const fm of maps) sel.append(make("option", { value: fm.id, textContent: fm.name }));
+  if ([...sel.options].some((o) => o.value === keep)) sel.value = keep;
+}
+
+async function takeFile(file) {
+  pendingFile = file;
+  clearUploadErrors();
+  $("#lg-file-name").textContent = `${file.name} (${sizeText(file.size)}): press Upload to store it`;
+  const name = $("#lg-name");
+  if (!name.value.trim() || name.dataset.auto === "1") {
+    name.value = file.name.replace(/\.[^.]+$/, "");
+    name.dataset.auto = "1";
+  }
+  pendingText = await file.text();
+  const header = pendingText.split(/\r?\n/).find((l) => l.trim() && !l.trim().startsWith("#")) || "";
+  const needsCurrent = /_ma\b|\[ma\]/i.test(header);
+  $("#lg-max-current").closest(".field").classList.toggle("needed", needsCurrent);
+}
+
+function clearUploadErrors() {
+  errorBox("#lg-error", null);
+  root.querySelectorAll("aside .field-error").forEach((e) => {
+    e.textContent = "";
+  });
+}
+
+async function uploadPending() {
+  clearUploadErrors();
+  if (!pendingFile) {
+    errorBox("#lg-error", "Choose or drop a log CSV first.");
+    return;
+  }
+  const form = new FormData();
+  form.append("file", pendingFile, pendingFile.name);
+  const name = $("#lg-name").value.trim();
+  if (name) form.append("name", name);
+  const maxMa = $("#lg-max-current").value.trim();
+  if (maxMa) form.append("max_current_ma", maxMa);
+  const fm = $("#lg-flowmap").value;
+  if (fm) form.append("flowmap_id", fm);
+  const btn = $("#lg-upload");
+  btn.disabled = true;
+  try {
+    const m = await api.uploadMeasurement(form);
+    // stored: the form is emptied for the next log (on a refusal it is kept as it was)
+    pendingFile = null;
+    pendingText = "";
+    $("#lg-file").value = "";
+    $("#lg-name").value = "";
+    $("#lg-name").dataset.auto = "0";
+    $("#lg-file-name").textContent =
+      `stored “${m.name}”: ${m.n_rows} rows, ${fmt(m.duration_s, 4)} s at ${fmt(m.sample_rate_hz, 4)} Hz`;
+    await refreshList();
+    await selectLog(m.id);
+    document.dispatchEvent(new CustomEvent("pv:measurements-changed", { detail: m }));
+  } catch (err) {
+    reportUploadError(err);
+  } finally {
+    btn.disabled = false;
+  }
+}
+
+/** The server's refusal as it words it: a form field's next to it, a file's with its lines. */
+function reportUploadError(err) {
+  const box = $("#lg-error");
+  if (!(err instanceof ApiError) || !err.items.length) {
+    errorBox("#lg-error", err.message || String(err));
+    return;
+  }
+  box.replaceChildren();
+  for (const item of err.items) {
+    const field = (item.loc || []).at(-1);
+    const slot = root.querySelector(`aside .field-error[data-for="${field}"]`);
+    if (slot && item.line == null) {
+      slot.textContent = item.msg;
+      continue;
+    }
+    box.append(make("div", { className: "error-head", textContent: item.msg }));
+    if (item.line != null && pendingText) box.append(csvExcerpt(pendingText, item.line));
+  }
+  box.hidden = box.childElementCount === 0;
+}
+
+// ------------------------------------------------------------------ stored logs
+
+function when(iso) {
+  const d = new Date(iso);
+  return Number.isNaN(d.getTime()) ? "" : d.toLocaleString([], { hour12: false });
+}
+
+export async function refreshList() {
+  const tbody = $("#lg-list tbody");
+  errorBox("#lg-list-error", null);
+  let logs;
+  try {
+    logs = (await api.measurements()).reverse(); // newest first
+  } catch (err) {
+    errorBox("#lg-list-error", err.message);
+    return [];
+  }
+  tbody.replaceChildren();
+  for (const m of logs) {
+    const open = make("a", { href: "#", className: "lg-open", textContent: m.name });
+    open.addEventListener("click", (e) => {
+      e.preventDefault();
+      selectLog(m.id);
+    });
+    const view = make("button", { className: "btn small lg-view", textContent: "View", title: "plots in the Run tab" });
+    view.addEventListener("click", () => hooks.onView?.(m.id));
+    const scene = make("button", { className: "btn small lg-3d", textContent: "3D", title: "replay in the 3D scene" });
+    scene.addEventListener("click", () => hooks.onScene?.(m.id));
+    const mat = make("a", { className: "btn small lg-mat", href: api.measurementMatUrl(m.id), textContent: ".mat" });
+    mat.setAttribute("download", "");
+    const drop = make("button", { className: "btn small danger lg-delete", textContent: "Delete" });
+    drop.addEventListener("click", () => deleteLog(m));
+    const tr = make("tr", {}, [
+      make("td", {}, [make("div", { className: "run-label" }, [open]), make("div", { className: "muted small", textContent: m.id })]),
+      make("td", { className: "num", textContent: fmt(m.duration_s, 4) }),
+      make("td", { className: "num", textContent: fmt(m.sample_rate_hz, 4) }),
+      make("td", { className: "num", textContent: String(m.n_rows) }),
+      make("td", { textContent: when(m.created_at) }),
+      make("td", { className: "actions" }, [view, scene, mat, drop]),
+    ]);
+    tr.dataset.id = m.id;
+    if (m.id === selected?.id) tr.classList.add("selected");
+    tbody.append(tr);
+  }
+  $("#lg-count").textContent = `${logs.length} stored`;
+  if (selected && !logs.some((m) => m.id === selected.id)) showNone();
+  return logs;
+}
+
+async function deleteLog(m) {
+  if (!confirm(`Delete the measured log “${m.name}” (${m.id})?`)) return;
+  try {
+    await api.deleteMeasurement(m.id);
+  } catch (err) {
+    errorBox("#lg-list-error", err.message);
+    return;
+  }
+  if (selected?.id === m.id) showNone();
+  await refreshList();
+  document.dispatchEvent(new CustomEvent("pv:measurements-changed", { detail: { deleted: m.id } }));
+}
+
+function showNone() {
+  selected = null;
+  lastValidation = null;
+  $("#lg-detail").hidden = true;
+  $("#lg-none").hidden = false;
+}
+
+function kv(label, value) {
+  return make("div", { className: "kv" }, [make("span", { textContent: label }), value]);
+}
+
+/** Show a stored log's metadata and its validation form. */
+export async function selectLog(id) {
+  const m = await api.measurement(id);
+  if (selected?.id !== m.id) {
+    lastValidation = null;
+    valPlot?.destroy();
+    valPlot = null;
+    $("#lg-val-cards").replaceChildren();
+    errorBox("#lg-val-error", null);
+    $("#lg-val-status").textContent = "";
+  }
+  selected = m;
+  root.querySelectorAll("#lg-list tbody tr").forEach((tr) => tr.classList.toggle("selected", tr.dataset.id === m.id));
+  $("#lg-none").hidden = true;
+  $("#lg-detail").hidden = false;
+  $("#lg-title").textContent = m.name;
+  $("#lg-mat").href = api.measurementMatUrl(m.id);
+  const sources = Object.entries(m.sources).map(([si, col]) => `${si} ← ${col}`).join(", ");
+  const info = [
+    kv("id", make("code", { textContent: m.id })),
+    kv("samples", document.createTextNode(
+      `${m.n_rows} over ${fmt(m.duration_s, 4)} s at ${fmt(m.sample_rate_hz, 4)} Hz${m.uniform ? "" : " (not uniform)"}`)),
+    kv("columns", document.createTextNode(m.columns.join(", "))),
+    kv("series", document.createTextNode(sources)),
+    kv("mode", document.createTextNode(m.has_mode ? "logged" : "not logged (inferred from the commands)")),
+    kv("flow map", document.createTextNode(m.flowmap_id || "not given (the library's default)")),
+  ];
+  if (m.max_current_ma) info.push(kv("coil", document.createTextNode(`${fmt(m.max_current_ma)} mA full scale`)));
+  if (m.comments.length) info.push(make("div", { className: "comments" }, m.comments.map((c) => make("div", { textContent: `# ${c}` }))));
+  for (const w of m.warnings) info.push(make("div", { className: "warning", textContent: `⚠ ${w}` }));
+  $("#lg-info").replaceChildren(...info);
+  await refreshValidationMaps();
+  return m;
+}
+
+// ------------------------------------------------------------------ validation
+
+async function refreshValidationMaps() {
+  const sel = $("#lg-val-maps");
+  const keep = sel.value;
+  const [maps, cals] = await Promise.all([
+    api.flowmaps("catalogue").catch(() => []),
+    api.calibrations().catch(() => []),
+  ]);
+  const own = maps.find((f) => f.id === selected?.flowmap_id);
+  sel.replaceChildren(make("option", {
+    value: "",
+    textContent: `catalogue: the log's map (${own ? own.name : "the library's default"})`,
+  }));
+  for (const fm of maps) sel.append(make("option", { value: `fm:${fm.id}`, textContent: `catalogue: ${fm.name}` }));
+  for (const c of cals.filter((x) => x.status === "done")) {
+    const from = c.measurement_ids?.length ? `log ${c.measurement_ids.join(", ")}` : `${c.run_ids.length} runs`;
+    sel.append(make("option", { value: `cal:${c.id}`, textContent: `calibration ${c.id} (from ${from})` }));
+  }
+  if ([...sel.options].some((o) => o.value === keep)) sel.value = keep;
+}
+
+/** The request body of the validation chosen in the form (also read by the browser tests). */
+function validationBody() {
+  const body = { measurement_id: selected.id };
+  const choice = $("#lg-val-maps").value;
+  if (choice.startsWith("fm:")) body.flowmap_id = choice.slice(3);
+  else if (choice.startsWith("cal:")) body.calibration_id = choice.slice(4);
+  const every = Math.max(1, Math.floor(selected.n_rows / VALIDATION_POINTS));
+  if (every > 1) body.every = every;
+  return body;
+}
+
+async function validate() {
+  if (!selected) return;
+  errorBox("#lg-val-error", null);
+  const body = validationBody();
+  const status = $("#lg-val-status");
+  status.textContent = "replaying the log through the model…";
+  const btn = $("#lg-validate");
+  btn.disabled = true;
+  try {
+    const res = await api.validate(body);
+    if (res.measurement_id !== selected?.id) return;
+    lastValidation = res;
+    window.pv.validation = { body, result: res }; // read by the browser tests
+    showValidation(res);
+    status.textContent = `${res.n_samples} samples replayed`;
+  } catch (err) {
+    status.textContent = "";
+    errorBox("#lg-val-error", err.message);
+  } finally {
+    btn.disabled = false;
+  }
+}
+
+function card(id, label, value, exact, unit) {
+  const v = make("div", { className: "card-value" }, [
+    make("span", { id, textContent: value }),
+    make("span", { className: "unit", textContent: ` ${unit}` }),
+  ]);
+  v.firstChild.dataset.value = exact == null ? "" : String(exact);
+  return make("div", { className: "card" }, [make("div", { className: "card-label", textContent: label }), v]);
+}
+
+function showValidation(res) {
+  const P = units.label("pressure");
+  const pct = (v) => (v == null ? "–" : v.toFixed(2));
+  $("#lg-val-cards").replaceChildren(
+    card("lg-fit-p1", "fit P1 (head)", pct(res.fit_p1_pct), res.fit_p1_pct, "%"),
+    card("lg-fit-p2", "fit P2 (rod)", pct(res.fit_p2_pct), res.fit_p2_pct, "%"),
+    card("lg-rmse-p1", "rms error P1", fmt(units.p(res.rmse_p1_pa), 4), res.rmse_p1_pa, P),
+    card("lg-rmse-p2", "rms error P2", fmt(units.p(res.rmse_p2_pa), 4), res.rmse_p2_pa, P),
+    card("lg-val-maps-used", "maps", [...new Set(res.maps.map((m) => m.source))].join(", "), null, ""),
+  );
+  const c = res.columns;
+  valPlot?.destroy();
+  valPlot = makePlot($("#lg-val-plot"), {
+    key: "log.validation",
+    title: "chamber pressures: measured and predicted by the model",
+    yLabel: `P (${P})`,
+    series: [
+      { label: `P1 measured (${P})`, stroke: "#b2182b", width: 1.5 },
+      { label: `P1 predicted (${P})`, stroke: "#f4a582", width: 2, dash: [6, 4] },
+      { label: `P2 measured (${P})`, stroke: "#2166ac", width: 1.5 },
+      { label: `P2 predicted (${P})`, stroke: "#92c5de", width: 2, dash: [6, 4] },
+    ],
+    data: [c.t_s, ...["p1_meas_pa", "p1_pred_pa", "p2_meas_pa", "p2_pred_pa"].map((k) => c[k].map(units.p))],
+    height: 320,
+  });
+}
