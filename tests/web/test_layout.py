@@ -11,10 +11,11 @@ import pytest
 from playwright.sync_api import expect
 
 from progvalve.vocabulary import fig3_valve_errors
+from tests.progvalve.test_measured_log import _log, _text
 from tests.web.conftest import ARTIFACTS, Server, open_dashboard
 
 SIZES = [(1000, 800), (1366, 768), (1920, 1080)]
-TABS = ["run", "flowmaps", "compare", "batches", "calibration", "tuning"]
+TABS = ["run", "flowmaps", "logs", "compare", "batches", "calibration", "tuning"]
 PANELS = (
     "header.top, nav.tabs, section.tab:not([hidden]) :is(aside.side, main.content, .plot, "
     ".scene-col, .runbar, .info, .cards, .conv, .plot-grid, .top-grid)"
@@ -36,7 +37,12 @@ def data(server: Server) -> Iterator[dict[str, Any]]:
     ).json()
     for rid in batch["run_ids"]:
         server.wait(rid)
-    yield {"runs": [a["id"], b["id"]], "batch": batch["id"]}
+    log = server.api.post(
+        "/api/measurements",
+        files={"file": ("layout-rig.csv", _text(_log(mode=True)).encode(), "text/csv")},
+        data={"name": "a measured log with a rather long name from the rig in hall B"},
+    ).json()
+    yield {"runs": [a["id"], b["id"]], "batch": batch["id"], "log": log["id"]}
 
 
 def plot_widths(page: Any) -> dict[str, int]:
@@ -60,6 +66,10 @@ def show_tab(page: Any, tab: str, data: dict[str, Any]) -> None:
         page.wait_for_function("window.pv.plots['batch.plot'] !== undefined")
     elif tab == "flowmaps":
         page.wait_for_function("window.pv.plots['flowmap.family'] !== undefined")
+    elif tab == "logs":
+        page.locator("#lg-list tbody tr", has_text=data["log"]).locator(".lg-open").click()
+        page.click("#lg-validate")
+        page.wait_for_function("window.pv.plots['log.validation'] !== undefined")
 
 
 @pytest.mark.parametrize(("width", "height"), SIZES, ids=[f"{w}x{h}" for w, h in SIZES])

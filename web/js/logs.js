@@ -211,12 +211,15 @@ export async function refreshList() {
     const drop = make("button", { className: "btn small danger lg-delete", textContent: "Delete" });
     drop.addEventListener("click", () => deleteLog(m));
     const tr = make("tr", {}, [
-      make("td", {}, [make("div", { className: "run-label" }, [open]), make("div", { className: "muted small", textContent: m.id })]),
+      make("td", {}, [
+        make("div", { className: "run-label" }, [open]),
+        make("div", { className: "muted small", textContent: m.id }),
+        make("div", { className: "muted small lg-created", textContent: `created ${when(m.created_at)}` }),
+        make("div", { className: "lg-actions" }, [view, scene, mat, drop]),
+      ]),
       make("td", { className: "num", textContent: fmt(m.duration_s, 4) }),
       make("td", { className: "num", textContent: fmt(m.sample_rate_hz, 4) }),
       make("td", { className: "num", textContent: String(m.n_rows) }),
-      make("td", { textContent: when(m.created_at) }),
-      make("td", { className: "actions" }, [view, scene, mat, drop]),
     ]);
     tr.dataset.id = m.id;
     if (m.id === selected?.id) tr.classList.add("selected");
