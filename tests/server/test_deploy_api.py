@@ -256,13 +256,13 @@ def test_validation_with_a_chosen_catalogue_map(run_client: TestClient, rig_log:
     text = (REPO / "data" / "flowmaps" / "generic-poppet-30lpm.csv").read_text()
     wider = text.replace("# ", "# scaled: 20 % more flow\n# ", 1)
     rows = [ln.split(",") for ln in wider.splitlines()]
-    head = next(i for i, r in enumerate(rows) if not r[0].startswith("#"))
+    head = next(i for i, cells in enumerate(rows) if not cells[0].startswith("#"))
     q = rows[head].index("q_lpm")
-    for r in rows[head + 1 :]:
-        r[q] = repr(1.2 * float(r[q]))
+    for cells in rows[head + 1 :]:
+        cells[q] = repr(1.2 * float(cells[q]))
     up = run_client.post(
         "/api/flowmaps",
-        files={"file": ("wide.csv", "\n".join(",".join(r) for r in rows) + "\n", "text/csv")},
+        files={"file": ("wide.csv", "\n".join(",".join(c) for c in rows) + "\n", "text/csv")},
         data={"name": "wide"},
     )
     assert up.status_code == 201, up.text
