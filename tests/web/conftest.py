@@ -51,12 +51,13 @@ class Server:
     api: httpx.Client
     log_path: Path
 
-    def run(self, config: dict[str, Any], timeout_s: float = 60.0) -> dict[str, Any]:
-        """Start a run through the API and wait until it has finished."""
+    def run(self, config: dict[str, Any], timeout_s: float = 600.0) -> dict[str, Any]:
+        """Start a run through the API and wait until it has finished (the bound is for a
+        hang, not a speed: a cold server compiles its kernels first)."""
         rid = self.api.post("/api/runs", json=config).raise_for_status().json()["id"]
         return self.wait(rid, timeout_s)
 
-    def wait(self, run_id: str, timeout_s: float = 60.0) -> dict[str, Any]:
+    def wait(self, run_id: str, timeout_s: float = 600.0) -> dict[str, Any]:
         deadline = time.monotonic() + timeout_s
         while True:
             run: dict[str, Any] = self.api.get(f"/api/runs/{run_id}").json()
