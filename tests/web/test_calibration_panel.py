@@ -17,6 +17,7 @@ def test_calibration_preset_estimates_and_curves(page: Any) -> None:
     rows = page.locator("#cal-estimates tbody tr")
     expect(rows).to_have_count(5, timeout=90_000)
     expect(page.locator("#cal-amp tbody tr")).to_have_count(5)
+    expect(page.locator("#cal-plant-box")).to_be_hidden()  # runs are read exactly: no plant fit
     cal = page.evaluate("window.pv.calibration")
     assert cal["status"] == "done" and all(cal["flowmap_ids"])
     expect(page.locator("#cal-plot canvas")).to_have_count(1)

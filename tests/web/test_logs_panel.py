@@ -284,6 +284,17 @@ def test_validation_shows_the_api_s_fits_and_draws_both_chambers(
     assert close(p2p, [v / 1e5 for v in c["p2_pred_pa"]])
     assert p1p != p1m  # the prediction is the model's, not the measurement
     expect(page.locator("#lg-val-plot .u-legend")).to_contain_text("P1 predicted (bar)")
+    expect(page.locator("#lg-val-plant")).to_have_text("rig, nominal")
+    # the ideal model instead: the request says so and the page shows the API's other fit
+    page.select_option("#lg-val-profile", "ideal")
+    page.click("#lg-validate")
+    expect(page.locator("#lg-val-plant")).to_have_text("ideal, nominal")
+    ideal_body = page.evaluate("window.pv.validation.body")
+    assert ideal_body == {**body, "profile": "ideal"}
+    ideal = server.api.post("/api/validations", json=ideal_body).json()
+    assert ideal["fit_p1_pct"] != api["fit_p1_pct"]
+    cell = page.locator("#lg-fit-p1")
+    assert float(cell.get_attribute("data-value") or "nan") == ideal["fit_p1_pct"]
     # a 4xx: the server's own text (the log was deleted meanwhile)
     server.api.delete(f"/api/measurements/{rec['id']}")
     page.click("#lg-validate")
@@ -306,6 +317,14 @@ def test_calibration_from_a_stored_log(page: Any, server: Server, rig_log: bytes
     assert cal["run_ids"] == [] and cal["true_valves"] is None
     expect(page.locator("#cal-title")).to_contain_text(f"log {rec['id']}")
     expect(page.locator("#cal-amp tbody tr")).to_have_count(5)
+    # the plant fitted with the valves, in the page's units (β_e in bar, the delay in ms)
+    expect(page.locator("#cal-plant-box")).to_be_visible()
+    plant_rows = page.locator("#cal-plant tbody tr")
+    expect(plant_rows).to_have_count(6)
+    beta = plant_rows.nth(0).locator("td").nth(1).text_content() or ""
+    assert float(beta) == pytest.approx(cal["plant"]["beta_e_pa"] / 1e5, rel=1e-3)
+    delay = plant_rows.nth(3).locator("td").nth(1).text_content() or ""
+    assert float(delay) == pytest.approx(1e3 * cal["plant"]["sensor_delay_s"], rel=1e-3, abs=1e-6)
     # a log and runs together: the server's refusal, in its words
     runs = server.api.get("/api/runs", params={"status": "done"}).json()
     page.click("#cal-refresh")

@@ -251,6 +251,7 @@ async function showCalibration(cal) {
       ]),
     );
   });
+  showPlant(cal.plant);
   const amp = $("#cal-amp tbody", calRoot);
   amp.replaceChildren();
   for (const a of cal.amplifier_settings) {
@@ -271,6 +272,24 @@ async function showCalibration(cal) {
   if ([...dpSel.options].some((o) => o.value === keep)) dpSel.value = keep;
   else if (dpSel.options.length) dpSel.value = String(Math.floor(dpSel.options.length / 2));
   await drawCurves();
+}
+
+/** The plant parameters a calibration from a measured log fitted (hidden for one from runs). */
+function showPlant(plant) {
+  $("#cal-plant-box", calRoot).hidden = !plant;
+  const body = $("#cal-plant tbody", calRoot);
+  body.replaceChildren();
+  if (!plant) return;
+  const P = units.label("pressure");
+  const rows = [
+    ["effective bulk modulus β_e", units.p(plant.beta_e_pa), units.p(plant.beta_e_std_pa), P],
+    ["entrained air (at 1 atm)", 100 * plant.air_fraction, 100 * plant.air_fraction_std, "%"],
+    ["leakage across the piston", plant.leakage_m3_s_pa * 1e5 * 6e4, plant.leakage_std_m3_s_pa * 1e5 * 6e4, "L/min per bar"],
+    ["sensor delay", 1e3 * plant.sensor_delay_s, 1e3 * plant.sensor_delay_std_s, "ms"],
+    ["valve lag (assumed)", 1e3 * plant.lag_s, null, "ms"],
+    ["valve play (assumed)", plant.hysteresis_pct, null, "%"],
+  ];
+  for (const [name, v, std, unit] of rows) body.append(cellRow([name, v, std, unit]));
 }
 
 async function drawCurves() {

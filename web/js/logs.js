@@ -317,6 +317,7 @@ function validationBody() {
   const choice = $("#lg-val-maps").value;
   if (choice.startsWith("fm:")) body.flowmap_id = choice.slice(3);
   else if (choice.startsWith("cal:")) body.calibration_id = choice.slice(4);
+  if ($("#lg-val-profile").value === "ideal") body.profile = "ideal";
   const every = Math.max(1, Math.floor(selected.n_rows / VALIDATION_POINTS));
   if (every > 1) body.every = every;
   return body;
@@ -363,6 +364,7 @@ function showValidation(res) {
     card("lg-rmse-p1", "rms error P1", fmt(units.p(res.rmse_p1_pa), 4), res.rmse_p1_pa, P),
     card("lg-rmse-p2", "rms error P2", fmt(units.p(res.rmse_p2_pa), 4), res.rmse_p2_pa, P),
     card("lg-val-maps-used", "maps", [...new Set(res.maps.map((m) => m.source))].join(", "), null, ""),
+    card("lg-val-plant", "plant", `${res.plant.profile}, ${res.plant.source}`, null, ""),
   );
   const c = res.columns;
   valPlot?.destroy();
