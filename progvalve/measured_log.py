@@ -380,7 +380,7 @@ def _fmt_range(lo: float, hi: float, col: _Column) -> str:
 
 
 def read_measured_log(
-    data: bytes | str,
+    data: dialect.Source,
     boom: BoomParams | None = None,
     max_current_ma: float | None = None,
     *,
@@ -388,11 +388,16 @@ def read_measured_log(
 ) -> MeasuredLog:
     """Parse and validate a measured log into SI units (docs/calibration.md, §Measured logs).
 
+    The file is read in chunks (:class:`progvalve.csv_dialect.TextSource`) and its numbers are
+    converted a chunk at a time into preallocated float64 columns, so a large log needs little
+    more memory than its series: neither its text nor a Python object per cell is held whole
+    (docs/calibration.md, §Large logs).
+
     Parameters
     ----------
     data:
-        File contents (bytes, or already decoded text), in any dialect of
-        :mod:`progvalve.csv_dialect`.
+        File contents (bytes, or already decoded text), a path or a seekable binary file, in
+        any dialect of :mod:`progvalve.csv_dialect`.
     boom:
         The machine: its kinematics turn a cylinder length into the angle, its joint range
         bounds the angle, its P_s and P_r stand in for missing ``ps_*``/``pr_*`` columns.
@@ -409,15 +414,15 @@ def read_measured_log(
         they apply.
     """
     boom = boom or BoomParams()
-    decoded = dialect.decode(data, max_bytes, MeasuredLogError)
-    try:
-        log = _parse_text(decoded.text, boom, max_current_ma)
-    except MeasuredLogError as exc:
-        if not decoded.latin1:
-            raise
-        raise dialect.encoding_error(decoded, exc) from None
-    if decoded.latin1:
-        log = _with_warning(log, dialect.latin1_note(decoded))
+    with dialect.TextSource(data, max_bytes, MeasuredLogError) as source:
+        try:
+            log = _parse(source, boom, max_current_ma)
+        except MeasuredLogError as exc:
+            if not source.latin1:
+                raise
+            raise dialect.encoding_error(source.decoded(), exc) from None
+        if source.latin1:
+            log = _with_warning(log, dialect.latin1_note(source.decoded()))
     return log
 
 
@@ -425,25 +430,131 @@ def _with_warning(log: MeasuredLog, note: str) -> MeasuredLog:
     return dataclasses.replace(log, warnings=(note, *log.warnings))
 
 
-def _parse_text(text: str, boom: BoomParams, max_current_ma: float | None) -> MeasuredLog:
-    lines = dialect.split_lines(text, MeasuredLogError)
-    if lines.header is None:
-        what = "the file is empty" if not text.strip() else "only comments and blank lines"
+class _Body:
+    """The data lines of a log, converted a batch at a time into float64 columns.
+
+    The columns are allocated once, for the most rows the file can hold
+    (:meth:`progvalve.csv_dialect.TextSource.max_rows`, about the number of its lines), and
+    filled in place: pages past the last row are never touched, so they take no memory, and
+    there is no second copy to join. A refusal is kept, not raised, until the whole file is
+    read, so that the error reported is the one a reading of the whole file at once reports:
+    too few rows first, then the first malformed line, then column by column (time, angle,
+    pressures, commands, mode) the first bad cell, each before that column's range checks.
+    """
+
+    def __init__(self, header: _Header, capacity: int) -> None:
+        self.header = header
+        self.used = sorted(header.columns.values(), key=lambda c: c.index)
+        self.n_rows = 0
+        """Data lines read."""
+        self.filled = 0
+        """Rows converted into the columns (all of them unless a line is malformed)."""
+        self.last_line = 0
+        self.malformed: MeasuredLogError | None = None
+        self.values: dict[int, FloatArray] = {c.index: np.empty(capacity) for c in self.used}
+        self.errors: dict[int, MeasuredLogError] = {}
+        self.lines = np.empty(capacity, dtype=np.int64)
+
+    def add(self, body: list[tuple[int, str]]) -> None:
+        self.n_rows += len(body)
+        self.last_line = body[-1][0]
+        if self.malformed is not None:
+            return
+        try:
+            cells_by_index = _columns(body, self.header)
+        except MeasuredLogError as exc:
+            self.malformed = exc  # nothing but this error is reported now
+            self.values.clear()
+            return
+        start, end = self.filled, self.filled + len(body)
+        if end > self.lines.size:  # not for a file read whole; kept for safety
+            self._grow(end)
+        line_nos = self.lines[start:end]
+        line_nos[:] = np.fromiter((n for n, _ in body), dtype=np.int64, count=len(body))
+        for col in self.used:
+            if col.index in self.errors:
+                continue
+            cells = cells_by_index[col.index]
+            try:
+                if col.quantity == "mode":
+                    values = _modes(cells, line_nos, col)
+                else:
+                    values = _numbers(cells, line_nos, self.header, col)
+            except MeasuredLogError as exc:
+                self.errors[col.index] = exc
+                del self.values[col.index]
+                continue
+            self.values[col.index][start:end] = values
+        self.filled = end
+
+    def _grow(self, end: int) -> None:
+        size = max(end, 2 * self.lines.size)
+        self.lines = np.resize(self.lines, size)
+        for index, values in self.values.items():
+            self.values[index] = np.resize(values, size)
+
+    def line_nos(self) -> NDArray[np.int64]:
+        return self.lines[: self.filled]
+
+    def column(self, col: _Column) -> FloatArray:
+        """The column's values (released from here), or its first bad cell's error."""
+        error = self.errors.get(col.index)
+        if error is not None:
+            raise error
+        return self.values.pop(col.index)[: self.filled]
+
+
+def _modes(cells: Sequence[str], lines: NDArray[np.int64], col: _Column) -> FloatArray:
+    """The working mode cells as :class:`~progvalve.modes.Mode` values (float64)."""
+    codes = np.empty(len(cells), dtype=np.float64)
+    for k, (cell, line_no) in enumerate(zip(cells, lines.tolist(), strict=True)):
+        label = cell.strip().strip('"').upper()
+        try:
+            codes[k] = Mode[label].value
+        except KeyError:
+            known = ", ".join(m.name for m in Mode)
+            what = "empty cell" if not label else f"unknown mode {cell.strip()!r}"
+            raise MeasuredLogError(
+                f"{what}; a mode is one of {known}", line=line_no, column=col.name
+            ) from None
+    return codes
+
+
+Q_CHUNK = 65_536
+"""Cylinder lengths converted to angles at a time (the kinematics are evaluated per value)."""
+
+
+def _parse(
+    source: dialect.TextSource, boom: BoomParams, max_current_ma: float | None
+) -> MeasuredLog:
+    lines = dialect.Lines()
+    body: _Body | None = None
+    for first_line_no, batch in source.lines():
+        dialect.sort_lines(lines, first_line_no, batch, MeasuredLogError)
+        if lines.header is not None and body is None:
+            header = _parse_header(lines.header, lines.header_line, lines.delimiter, max_current_ma)
+            body = _Body(header, source.max_rows(len(header.fields)))
+        if lines.body:
+            assert body is not None
+            body.add(lines.body)
+            lines.body = []
+    if body is None:
+        empty = not lines.comments and lines.delimiter is None
+        what = "the file is empty" if empty else "only comments and blank lines"
         raise MeasuredLogError(f"empty log: no header row ({what})")
-    header = _parse_header(lines.header, lines.header_line, lines.delimiter, max_current_ma)
-    if len(lines.body) < MIN_ROWS:
+    header = body.header
+    if body.n_rows < MIN_ROWS:
         raise MeasuredLogError(
-            f"only {len(lines.body)} data rows; a log needs at least {MIN_ROWS}",
-            line=lines.body[-1][0] if lines.body else lines.header_line,
+            f"only {body.n_rows} data rows; a log needs at least {MIN_ROWS}",
+            line=body.last_line if body.n_rows else lines.header_line,
         )
-    cells_by_index = _columns(lines.body, header)
-    line_nos = np.fromiter((n for n, _ in lines.body), dtype=np.int64, count=len(lines.body))
+    if body.malformed is not None:
+        raise body.malformed
+    line_nos = body.line_nos()
     series: dict[str, FloatArray] = {}
     sources: dict[str, str] = {}
     warnings: list[str] = []
-
-    def numbers(col: _Column) -> FloatArray:
-        return _numbers(cells_by_index[col.index], line_nos, header, col)
+    numbers = body.column
 
     # time
     tcol = header.columns["t"]
@@ -459,6 +570,7 @@ def _parse_text(text: str, boom: BoomParams, max_current_ma: float | None) -> Me
             column=tcol.name,
         )
     series["t_s"], sources["t_s"] = t_s, tcol.name
+    del t_raw  # each column's raw values only as long as its checks need them
 
     # angle, from the angle itself or the cylinder's length (docs/model/boom.md, §Kinematics)
     acol = header.columns["angle"]
@@ -475,11 +587,14 @@ def _parse_text(text: str, boom: BoomParams, max_current_ma: float | None) -> Me
                 line=int(line_nos[i]),
                 column=acol.name,
             )
-        q_rad = np.fromiter(
-            (boom.q_from_piston_m(x - boom.x_min_m) for x in a_si.tolist()),
-            dtype=np.float64,
-            count=a_si.size,
-        )
+        q_rad = np.empty_like(a_si)
+        for k in range(0, a_si.size, Q_CHUNK):
+            part = a_si[k : k + Q_CHUNK]
+            q_rad[k : k + Q_CHUNK] = np.fromiter(
+                (boom.q_from_piston_m(x - boom.x_min_m) for x in part.tolist()),
+                dtype=np.float64,
+                count=part.size,
+            )
     else:
         q_lo, q_hi = boom.q_min_rad - ANGLE_MARGIN_RAD, boom.q_max_rad + ANGLE_MARGIN_RAD
         i = _first((a_si < q_lo) | (a_si > q_hi))
@@ -492,6 +607,7 @@ def _parse_text(text: str, boom: BoomParams, max_current_ma: float | None) -> Me
             )
         q_rad = a_si
     series["q_rad"], sources["q_rad"] = q_rad, acol.name
+    del a_raw, a_si
 
     # pressures
     for name, default in (
@@ -521,6 +637,7 @@ def _parse_text(text: str, boom: BoomParams, max_current_ma: float | None) -> Me
                 column=pcol.name,
             )
         series[key], sources[key] = p_pa, pcol.name
+        del raw, p_pa
 
     # commands
     for v in range(1, N_VALVES + 1):
@@ -536,22 +653,12 @@ def _parse_text(text: str, boom: BoomParams, max_current_ma: float | None) -> Me
             )
         u_pct = raw if ucol.unit == "pct" else raw / top * 100.0
         series[f"u{v}_pct"], sources[f"u{v}_pct"] = u_pct + 0.0, ucol.name
+        del raw, u_pct
 
     # working mode
     mcol = header.columns.get("mode")
     if mcol is not None:
-        codes = np.empty(t_s.size, dtype=np.float64)
-        for k, (cell, line_no) in enumerate(zip(cells_by_index[mcol.index], line_nos.tolist())):
-            label = cell.strip().strip('"').upper()
-            try:
-                codes[k] = Mode[label].value
-            except KeyError:
-                known = ", ".join(m.name for m in Mode)
-                what = "empty cell" if not label else f"unknown mode {cell.strip()!r}"
-                raise MeasuredLogError(
-                    f"{what}; a mode is one of {known}", line=line_no, column=mcol.name
-                ) from None
-        series["mode"], sources["mode"] = codes, mcol.name
+        series["mode"], sources["mode"] = numbers(mcol), mcol.name
     else:
         warnings.append("no mode column: the working mode is to be inferred from the commands")
 
