@@ -3,8 +3,9 @@
 A measurement is one row of ``measurements`` (metadata) and one of ``measurement_data``: the
 original file and the SI series as an ``npz`` archive (as a run's series are stored), so that
 ``GET /api/measurements/{id}/series`` reads in place without parsing the file again. Both are
-written in one transaction; the original is copied into its blob in chunks from the uploaded
-file on disk.
+written in one transaction, each copied into its blob in chunks from a file on disk (the
+upload and the archive), so neither is held in memory whole. The file's SHA-256 is indexed: a
+second upload of the same file is refused unless asked for (:class:`DuplicateMeasurementError`).
 
 :class:`MeasurementRepository` is the interface; :class:`SqliteMeasurements` implements it on
 the SQLite store of :class:`server.storage.SqliteRepository`, which inherits it.
@@ -19,10 +20,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, BinaryIO, Protocol
 
-from server.exceptions import NotFoundError, StorageError
+from server.exceptions import ConflictError, NotFoundError, StorageError
 
 COPY_CHUNK_BYTES = 1024 * 1024
-"""Chunk of the copy of an uploaded file into its blob."""
+"""Chunk of the copy of an uploaded file (and of its series archive) into its blob."""
 
 
 @dataclass(frozen=True)
@@ -41,20 +42,39 @@ class MeasurementRecord:
 
 @dataclass(frozen=True)
 class MeasurementSeries:
-    """The parsed series of a measurement: an ``npz`` archive of ``fields`` × ``n_rows``."""
+    """The parsed series of a measurement: an ``npz`` archive of ``fields`` × ``n_rows``,
+    ``size_bytes`` bytes read from ``data`` (a file, copied into its blob in chunks)."""
 
     n_rows: int
     fields: tuple[str, ...]
-    data: bytes
+    data: BinaryIO
+    size_bytes: int
     format: str = "npz"
+
+
+class DuplicateMeasurementError(ConflictError):
+    """A log with the same SHA-256 is stored already (→ 409 naming it)."""
+
+    def __init__(self, existing: MeasurementRecord) -> None:
+        self.existing = existing
+        super().__init__(
+            f"this file is already stored as measured log {existing.name!r} ({existing.id}); "
+            "send allow_duplicate=true to store it again"
+        )
 
 
 class MeasurementRepository(Protocol):
     """Storage of measured logs (one implementation per database backend)."""
 
     def add_measurement(
-        self, rec: MeasurementRecord, original: BinaryIO, series: MeasurementSeries
+        self,
+        rec: MeasurementRecord,
+        original: BinaryIO,
+        series: MeasurementSeries,
+        *,
+        allow_duplicate: bool = False,
     ) -> None: ...
+    def measurement_by_sha256(self, sha256: str) -> MeasurementRecord | None: ...
     def get_measurement(self, measurement_id: str) -> MeasurementRecord: ...
     def list_measurements(self) -> list[MeasurementRecord]: ...
     def delete_measurement(self, measurement_id: str) -> None: ...
@@ -65,6 +85,7 @@ class MeasurementRepository(Protocol):
 
 
 _COLUMNS = "id, name, sha256, size_bytes, created_at, flowmap_id, max_current_ma, meta_json"
+_BY_SHA256 = f"SELECT {_COLUMNS} FROM measurements WHERE sha256 = ? ORDER BY rowid LIMIT 1"
 
 
 class SqliteMeasurements:
@@ -83,11 +104,23 @@ class SqliteMeasurements:
         raise NotImplementedError  # provided by SqliteRepository
 
     def add_measurement(
-        self, rec: MeasurementRecord, original: BinaryIO, series: MeasurementSeries
+        self,
+        rec: MeasurementRecord,
+        original: BinaryIO,
+        series: MeasurementSeries,
+        *,
+        allow_duplicate: bool = False,
     ) -> None:
-        """Store metadata, the file (read from ``original``, ``rec.size_bytes`` bytes, in
-        chunks) and the series, all or nothing."""
+        """Store metadata, the file (read from ``original``, ``rec.size_bytes`` bytes) and the
+        series archive (from ``series.data``), each copied into its blob in chunks, all or
+        nothing. Unless ``allow_duplicate``, a stored log with the same SHA-256 (looked up in
+        the same write transaction, so two uploads of one file cannot both pass) raises
+        :class:`DuplicateMeasurementError` and nothing is stored."""
         with self._tx() as c:
+            if not allow_duplicate:
+                same = c.execute(_BY_SHA256, (rec.sha256,)).fetchone()
+                if same is not None:
+                    raise DuplicateMeasurementError(_record(same))
             c.execute(
                 f"INSERT INTO measurements ({_COLUMNS}) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                 (
@@ -103,28 +136,25 @@ class SqliteMeasurements:
             )
             cur = c.execute(
                 "INSERT INTO measurement_data (measurement_id, original, format, n_rows, "
-                "fields_json, series) VALUES (?, zeroblob(?), ?, ?, ?, ?)",
+                "fields_json, series) VALUES (?, zeroblob(?), ?, ?, ?, zeroblob(?))",
                 (
                     rec.id,
                     rec.size_bytes,
                     series.format,
                     series.n_rows,
                     json.dumps(list(series.fields)),
-                    series.data,
+                    series.size_bytes,
                 ),
             )
             rowid = cur.lastrowid
             assert rowid is not None
-            written = 0
-            with c.blobopen("measurement_data", "original", rowid) as blob:
-                while written < rec.size_bytes:
-                    chunk = original.read(min(COPY_CHUNK_BYTES, rec.size_bytes - written))
-                    if not chunk:
-                        raise StorageError(
-                            f"the uploaded file ended after {written} of {rec.size_bytes} bytes"
-                        )
-                    blob.write(chunk)
-                    written += len(chunk)
+            _fill_blob(c, "original", rowid, original, rec.size_bytes, "the uploaded file")
+            _fill_blob(c, "series", rowid, series.data, series.size_bytes, "the series archive")
+
+    def measurement_by_sha256(self, sha256: str) -> MeasurementRecord | None:
+        """The first stored log whose file has this SHA-256, if any (by the sha256 index)."""
+        rows = self._query(_BY_SHA256, (sha256,))
+        return _record(rows[0]) if rows else None
 
     def get_measurement(self, measurement_id: str) -> MeasurementRecord:
         rows = self._query(f"SELECT {_COLUMNS} FROM measurements WHERE id = ?", (measurement_id,))
@@ -159,6 +189,20 @@ class SqliteMeasurements:
         """The stored series archive as a read-only file (None once deleted), read in place
         under one read snapshot of a connection of its own."""
         return self._open_blob("measurement_data", "measurement_id", measurement_id, "series")
+
+
+def _fill_blob(
+    c: sqlite3.Connection, column: str, rowid: int, src: BinaryIO, size: int, what: str
+) -> None:
+    """Copy ``size`` bytes of ``src`` into the (zero-filled) blob, a chunk at a time."""
+    written = 0
+    with c.blobopen("measurement_data", column, rowid) as blob:
+        while written < size:
+            chunk = src.read(min(COPY_CHUNK_BYTES, size - written))
+            if not chunk:
+                raise StorageError(f"{what} ended after {written} of {size} bytes")
+            blob.write(chunk)
+            written += len(chunk)
 
 
 def _record(r: sqlite3.Row) -> MeasurementRecord:

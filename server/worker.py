@@ -21,7 +21,7 @@ import traceback
 import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -113,18 +113,25 @@ SERIES_COMPRESS_LEVEL = 1
 default 6 (within 1 %), in half the time."""
 
 
-def compress_series(series: Mapping[str, np.ndarray]) -> bytes:
-    """The series as ``.npz`` bytes (a zip of ``.npy`` arrays, deflated, column order kept),
-    as ``np.savez_compressed`` writes them but at :data:`SERIES_COMPRESS_LEVEL`."""
-    buf = io.BytesIO()
+def write_series(series: Mapping[str, np.ndarray], out: BinaryIO) -> None:
+    """Write the series to ``out`` as an ``.npz`` archive (a zip of ``.npy`` arrays,
+    deflated, column order kept), as ``np.savez_compressed`` writes them but at
+    :data:`SERIES_COMPRESS_LEVEL`. Each column is deflated as it is written, so nothing but
+    the archive's output grows: written to a file, it needs no copy of the series."""
     with zipfile.ZipFile(
-        buf, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=SERIES_COMPRESS_LEVEL
+        out, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=SERIES_COMPRESS_LEVEL
     ) as z:
         for name, values in series.items():
             with z.open(f"{name}.npy", "w", force_zip64=True) as f:
                 np.lib.format.write_array(
                     f, np.asarray(values, dtype=np.float64), allow_pickle=False
                 )
+
+
+def compress_series(series: Mapping[str, np.ndarray]) -> bytes:
+    """The series as ``.npz`` bytes (:func:`write_series` into memory)."""
+    buf = io.BytesIO()
+    write_series(series, buf)
     return buf.getvalue()
 
 

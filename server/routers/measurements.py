@@ -4,20 +4,25 @@
 
 An upload is a multipart ``file`` (the log CSV, docs/calibration.md, §Measured logs) with an
 optional ``name``, ``max_current_ma`` (the coils' full-scale current, for commands in mA) and
-``flowmap_id`` (the catalogue map of the rig's valves, which must be stored). The body arrives
-in a temporary file on disk (the multipart parser spools it there in chunks); it is read into
-memory once to be parsed, hashed and stored with its series in one transaction, so a refused
-file (422 naming the line and the column, 413 over the size limit) stores nothing.
+``flowmap_id`` (the catalogue map of the rig's valves, which must be stored) and
+``allow_duplicate``. The body arrives in a temporary file on disk (the multipart parser spools
+it there in chunks) and is never read into memory whole: it is hashed in chunks, parsed in
+chunks (:func:`progvalve.measured_log.read_measured_log`), its series are deflated column by
+column into a temporary archive, and file and archive are copied into the store in chunks in
+one transaction (docs/service/api.md, §Measured logs). A refused file (422 naming the line
+and the column, 413 over the size limit) stores nothing; a file already stored (same SHA-256)
+gets 409 naming the stored log unless ``allow_duplicate`` is true.
 """
 
 from __future__ import annotations
 
 import hashlib
-from typing import Annotated, Any
+import tempfile
+from typing import Annotated, Any, BinaryIO
 
 from fastapi import APIRouter, File, Form, Request, Response, UploadFile
 from fastapi.concurrency import run_in_threadpool
-from fastapi.responses import StreamingResponse
+from fastapi.responses import JSONResponse, StreamingResponse
 
 from progvalve.measured_log import read_measured_log
 from server import series_stream
@@ -25,7 +30,12 @@ from server.deps import RepoDep, SettingsDep
 from server.error_responses import responses
 from server.exceptions import InvalidInputError, NotFoundError, PayloadTooLargeError
 from server.matfile import series_mat
-from server.measurement_store import MeasurementRecord, MeasurementSeries
+from server.measurement_store import (
+    COPY_CHUNK_BYTES,
+    DuplicateMeasurementError,
+    MeasurementRecord,
+    MeasurementSeries,
+)
 from server.routers.runs import EveryQuery, FieldsQuery
 from server.schemas import (
     MeasurementDetail,
@@ -37,7 +47,7 @@ from server.schemas import (
 from server.security import content_disposition, label_from_upload
 from server.services import new_id
 from server.storage import Repository, utc_now
-from server.worker import compress_series, load_series
+from server.worker import load_series, write_series
 
 router = APIRouter(prefix="/measurements", tags=["measurements"])
 
@@ -47,18 +57,60 @@ async def list_measurements(repo: RepoDep) -> list[MeasurementSummary]:
     return [measurement_summary(r) for r in repo.list_measurements()]
 
 
+DUPLICATE_RESPONSE: dict[int | str, dict[str, Any]] = {
+    409: {
+        "description": "The same file (SHA-256) is already stored as a measured log: `detail` "
+        "names it and `existing` is its summary; nothing was stored.",
+        "content": {
+            "application/json": {
+                "example": {
+                    "detail": "this file is already stored as measured log 'rig A' "
+                    "(ms-0123456789ab); send allow_duplicate=true to store it again",
+                    "existing": {"id": "ms-0123456789ab", "name": "rig A"},
+                }
+            }
+        },
+    }
+}
+
+
+def _duplicate(exc: DuplicateMeasurementError) -> JSONResponse:
+    return JSONResponse(
+        status_code=409,
+        content={
+            "detail": str(exc),
+            "existing": measurement_summary(exc.existing).model_dump(mode="json"),
+        },
+    )
+
+
+def _size_and_sha256(f: BinaryIO, limit: int) -> tuple[int, str]:
+    """Size and SHA-256 of the spooled upload, read in chunks (413 over ``limit``)."""
+    f.seek(0)
+    digest, size = hashlib.sha256(), 0
+    while chunk := f.read(COPY_CHUNK_BYTES):
+        size += len(chunk)
+        if size > limit:
+            raise PayloadTooLargeError(f"the file is over the limit of {limit} bytes")
+        digest.update(chunk)
+    return size, digest.hexdigest()
+
+
 @router.post(
     "",
     status_code=201,
     response_model=MeasurementDetail,
-    responses=responses(413, 422),
+    responses={**responses(413, 422), **DUPLICATE_RESPONSE},
     summary="Upload a measured log from a rig",
     description=(
         "Multipart upload of a log CSV: one row per sample, `t_s`/`t_ms`, `q_rad`/`q_deg` or "
         "`x_m`/`x_mm`, `p1_*` and `p2_*` (`_pa`, `_bar`, `_psi`, `_mpa`), optional `ps_*`, "
         "`pr_*`, `u1_pct … u5_pct` or `u1_ma … u5_ma` (with `max_current_ma`), optional "
         "`mode`. A refused file gets 422 naming the line and the column, and nothing is "
-        "stored; a file over the size limit (`PROGVALVE_MAX_LOG_BYTES`, 50 MiB) gets 413."
+        "stored; a file over the size limit (`PROGVALVE_MAX_LOG_BYTES`, 50 MiB) gets 413. "
+        "A file whose SHA-256 equals a stored log's gets 409 naming that log (`existing`) and "
+        "is not stored, unless `allow_duplicate` is true: then it is stored again. The file "
+        "is read in chunks, never whole: a 50 MB log needs about twice its size in memory."
     ),
 )
 def upload_measurement(
@@ -81,30 +133,49 @@ def upload_measurement(
         str | None,
         Form(max_length=200, description="The stored catalogue map of the rig's valves."),
     ] = None,
-) -> MeasurementDetail:
+    allow_duplicate: Annotated[
+        bool,
+        Form(
+            description="Store the file even when a log with the same SHA-256 is stored "
+            "(default: 409 naming that log)."
+        ),
+    ] = False,
+) -> MeasurementDetail | JSONResponse:
     limit = settings.max_log_bytes
     if flowmap_id is not None and not repo.flowmap_exists(flowmap_id):
         raise InvalidInputError(("body", "flowmap_id"), f"unknown flow map {flowmap_id!r}")
-    data = file.file.read(limit + 1)  # the one read into memory
-    if len(data) > limit:
-        raise PayloadTooLargeError(f"the file is over the limit of {limit} bytes")
-    log = read_measured_log(data, max_current_ma=max_current_ma, max_bytes=limit)
+    upload = file.file  # on disk; read in chunks from here on
+    size, sha256 = _size_and_sha256(upload, limit)
+    if not allow_duplicate:
+        same = repo.measurement_by_sha256(sha256)
+        if same is not None:  # answered before the parse; checked again when storing
+            return _duplicate(DuplicateMeasurementError(same))
+    log = read_measured_log(upload, max_current_ma=max_current_ma, max_bytes=limit)
     rec = MeasurementRecord(
         id=new_id("ms"),
         name=label_from_upload(name, file.filename),
-        sha256=hashlib.sha256(data).hexdigest(),
-        size_bytes=len(data),
+        sha256=sha256,
+        size_bytes=size,
         created_at=utc_now(),
         flowmap_id=flowmap_id,
         max_current_ma=max_current_ma,
         meta=log.metadata(),
     )
-    del data  # the blob is filled from the file on disk, in chunks
-    series = MeasurementSeries(
-        n_rows=log.n_rows, fields=tuple(log.series), data=compress_series(log.series)
-    )
-    file.file.seek(0)
-    repo.add_measurement(rec, file.file, series)
+    with tempfile.TemporaryFile() as archive:
+        write_series(log.series, archive)  # deflated column by column, onto disk
+        series = MeasurementSeries(
+            n_rows=log.n_rows,
+            fields=tuple(log.series),
+            data=archive,
+            size_bytes=archive.tell(),
+        )
+        del log  # only the files on disk from here on
+        archive.seek(0)
+        upload.seek(0)
+        try:
+            repo.add_measurement(rec, upload, series, allow_duplicate=allow_duplicate)
+        except DuplicateMeasurementError as exc:  # stored meanwhile by another upload
+            return _duplicate(exc)
     return measurement_detail(rec)
 
 

@@ -217,3 +217,89 @@ def test_foreign_origin_writes_are_refused(api: httpx.Client, server: tuple[Any,
     assert api.delete(f"/api/measurements/{mid}", headers=cross).status_code == 403
     assert api.get(f"/api/measurements/{mid}").status_code == 200
     assert np.isclose(api.get(f"/api/measurements/{mid}").json()["sample_rate_hz"], 500.0)
+
+
+def test_duplicate_is_409_naming_the_stored_log_unless_allowed(
+    api: httpx.Client, server: tuple[Any, Path]
+) -> None:
+    data_dir = server[1]
+    first = _upload(api, LOG, name="rig A, Monday")
+    assert first.status_code == 201, first.text
+    first_id = first.json()["id"]
+    before = _files(data_dir)
+    # the same bytes under another name and settings: refused, naming the stored log
+    again = _upload(api, LOG, name="rig A, again", max_current_ma=800)
+    assert again.status_code == 409, again.text
+    body = again.json()
+    assert first_id in body["detail"] and "'rig A, Monday'" in body["detail"]
+    assert "allow_duplicate" in body["detail"]
+    assert body["existing"]["id"] == first_id
+    assert body["existing"]["name"] == "rig A, Monday"
+    assert body["existing"]["sha256"] == hashlib.sha256(LOG).hexdigest()
+    assert [m["id"] for m in api.get("/api/measurements").json()] == [first_id]
+    assert _db_rows(data_dir) == (1, 1)
+    assert _files(data_dir) == before
+    # asked for, it is stored again, as a log of its own
+    allowed = _upload(api, LOG, name="rig A, again", allow_duplicate="true")
+    assert allowed.status_code == 201, allowed.text
+    second_id = allowed.json()["id"]
+    assert second_id != first_id and allowed.json()["sha256"] == body["existing"]["sha256"]
+    assert _db_rows(data_dir) == (2, 2)
+    # a third upload is refused naming the first stored
+    third = _upload(api, LOG, allow_duplicate="false")
+    assert third.status_code == 409 and third.json()["existing"]["id"] == first_id
+    # one byte more is another file
+    other = _upload(api, LOG + b"\n")
+    assert other.status_code == 201, other.text
+    # once the stored copies are deleted, the file is new again
+    for mid in (first_id, second_id, other.json()["id"]):
+        assert api.delete(f"/api/measurements/{mid}").status_code == 204
+    assert _upload(api, LOG).status_code == 201
+    # a value that is not a boolean is named
+    bad = _upload(api, LOG_MA, max_current_ma=800, allow_duplicate="perhaps")
+    assert bad.status_code == 422 and bad.json()["detail"][0]["loc"] == ["body", "allow_duplicate"]
+
+
+def _long_log(n_rows: int) -> bytes:
+    """A valid log of ``n_rows`` samples at 500 Hz in psi, degrees and %, CRLF line ends."""
+    t = np.arange(n_rows) * 0.002
+    cols = [
+        t,
+        np.degrees(0.2 * np.sin(t)),
+        (60e5 + 20e5 * np.sin(3 * t)) / 6894.757293168,
+        (15e5 + 5e5 * np.cos(2 * t)) / 6894.757293168,
+        *(50.0 + 40.0 * np.sin(t * (k + 1)) for k in range(5)),
+    ]
+    fmt = ",".join(["%.6f", "%.4f", "%.2f", "%.2f", *(["%.3f"] * 5)])
+    rows = "\r\n".join(fmt % row for row in zip(*cols, strict=True))
+    header = "t_s,q_deg,p1_psi,p2_psi,u1_pct,u2_pct,u3_pct,u4_pct,u5_pct"
+    return f"# rig B\r\n{header}\r\n{rows}\r\n".encode()
+
+
+@pytest.fixture(scope="module")
+def large_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServerProcess]:
+    data_dir = tmp_path_factory.mktemp("measurements-large")
+    env = server_env(PROGVALVE_WORKERS="1", PROGVALVE_PRESTART_WORKERS="false")
+    with running_server(data_dir, data_dir.parent / f"{data_dir.name}.log", env=env) as srv:
+        yield srv
+
+
+def test_log_of_several_chunks_is_read_and_stored_whole(large_server: ServerProcess) -> None:
+    data = _long_log(40_000)  # about 3 MB: three chunks of the reader, CRLFs split among them
+    assert len(data) > 2.5e6
+    expected = read_measured_log(data)
+    with httpx.Client(base_url=large_server.url, timeout=120.0) as api:
+        r = _upload(api, data)
+        assert r.status_code == 201, r.text
+        meta = r.json()
+        assert meta["n_rows"] == 40_000 and meta["size_bytes"] == len(data)
+        assert meta["sha256"] == hashlib.sha256(data).hexdigest()
+        assert meta["comments"] == ["rig B"]
+        assert meta["ranges"] == {k: list(v) for k, v in expected.ranges.items()}
+        fields = ["t_s", "q_rad", "p2_pa", "u5_pct"]
+        got = api.get(f"/api/measurements/{meta['id']}/series", params={"fields": ",".join(fields)})
+        for name in fields:
+            assert_allclose(got.json()["columns"][name], expected.series[name], rtol=0)
+        mat = api.get(f"/api/measurements/{meta['id']}/series.mat")
+        assert mat.status_code == 200
+        assert api.delete(f"/api/measurements/{meta['id']}").status_code == 204
