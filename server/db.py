@@ -140,6 +140,24 @@ MIGRATIONS: tuple[str, ...] = (
     );
     CREATE INDEX measurements_sha256 ON measurements(sha256)
     """,
+    # 7: the two blobs of a measurement last, series then original: a row inserted with both
+    # as zeroblob() then needs no buffer of their size (SQLite builds a record in memory,
+    # but keeps a run of zeros at its end implicit), and each is filled in chunks
+    """
+    CREATE TABLE measurement_data_7 (
+        measurement_id TEXT PRIMARY KEY REFERENCES measurements(id) ON DELETE CASCADE,
+        format TEXT NOT NULL,            -- 'npz': numpy savez_compressed of the SI series
+        n_rows INTEGER NOT NULL,
+        fields_json TEXT NOT NULL,       -- ["t_s", "q_rad", ...]
+        series BLOB NOT NULL,
+        original BLOB NOT NULL           -- the uploaded file, byte for byte
+    );
+    INSERT INTO measurement_data_7 (measurement_id, format, n_rows, fields_json, series, original)
+        SELECT measurement_id, format, n_rows, fields_json, series, original
+        FROM measurement_data;
+    DROP TABLE measurement_data;
+    ALTER TABLE measurement_data_7 RENAME TO measurement_data
+    """,
 )
 """Migration ``i`` (0-based) brings the schema from version ``i`` to ``i + 1``."""
 

@@ -134,16 +134,17 @@ class SqliteMeasurements:
                     json.dumps(rec.meta),
                 ),
             )
+            # the two blobs end the row (schema 7): their zeros take no memory here
             cur = c.execute(
-                "INSERT INTO measurement_data (measurement_id, original, format, n_rows, "
-                "fields_json, series) VALUES (?, zeroblob(?), ?, ?, ?, zeroblob(?))",
+                "INSERT INTO measurement_data (measurement_id, format, n_rows, fields_json, "
+                "series, original) VALUES (?, ?, ?, ?, zeroblob(?), zeroblob(?))",
                 (
                     rec.id,
-                    rec.size_bytes,
                     series.format,
                     series.n_rows,
                     json.dumps(list(series.fields)),
                     series.size_bytes,
+                    rec.size_bytes,
                 ),
             )
             rowid = cur.lastrowid

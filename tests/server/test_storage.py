@@ -8,6 +8,7 @@ import sqlite3
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
@@ -226,3 +227,51 @@ def test_a_store_of_the_previous_release_migrates_with_its_records(tmp_path: Pat
         assert tune["status"] == "failed" and tune["history"] == [2.0]
         assert tune["progress"] == {"evaluation": 1, "n": 3, "best_cost": 2.0}
         assert c.get("/api/runs/run-old").json()["attempts"] == 0
+
+
+def test_measurements_of_schema_6_keep_their_file_and_series(tmp_path: Path) -> None:
+    from server.worker import compress_series, load_series
+
+    url = f"sqlite:///{tmp_path / 'store.sqlite3'}"
+    conn = db.open_connection(url)
+    series = {"t_s": [0.0, 0.002, 0.004], "q_rad": [0.1, 0.2, 0.3]}
+    npz = compress_series({k: np.asarray(v) for k, v in series.items()})
+    original = b"t_s,q_rad\n0,0.1\n"
+    try:
+        assert db.migrate(conn, target=6) == 6
+        conn.execute(
+            "INSERT INTO measurements (id, name, sha256, size_bytes, created_at, flowmap_id, "
+            "max_current_ma, meta_json) VALUES ('ms-old', 'rig', 'ab', ?, ?, NULL, NULL, '{}')",
+            (len(original), utc_now()),
+        )
+        conn.execute(  # the columns of schema 6, the original file in the middle
+            "INSERT INTO measurement_data VALUES ('ms-old', ?, 'npz', 3, ?, ?)",
+            (original, json.dumps(list(series)), npz),
+        )
+    finally:
+        conn.close()
+    repo = open_repository(url)
+    try:
+        assert repo.get_measurement("ms-old").name == "rig"
+        assert repo.measurement_series_info("ms-old") == (3, ("t_s", "q_rad"))
+        with repo.open_measurement_series("ms-old") as f:
+            assert f is not None
+            got = load_series(f.read())
+        assert {k: v.tolist() for k, v in got.items()} == series
+        assert repo.measurement_by_sha256("ab") is not None
+        ro = sqlite3.connect(f"file:{tmp_path / 'store.sqlite3'}?mode=ro", uri=True)
+        try:
+            (kept,) = ro.execute("SELECT original FROM measurement_data").fetchone()
+        finally:
+            ro.close()
+        assert bytes(kept) == original
+        repo.delete_measurement("ms-old")  # the cascade still reaches the data
+    finally:
+        repo.close()
+    conn = sqlite3.connect(tmp_path / "store.sqlite3")
+    try:
+        cols = [r[1] for r in conn.execute("PRAGMA table_info(measurement_data)")]
+        assert cols[-2:] == ["series", "original"]
+        assert conn.execute("SELECT count(*) FROM measurement_data").fetchone()[0] == 0
+    finally:
+        conn.close()
