@@ -4,8 +4,9 @@ Writes a realistic measured log with the project's own writer
 (:func:`progvalve.measured_log.write_measured_log`): a synthetic rig recording at 500 Hz
 (slow boom swings with sensor noise, chamber and supply pressures in psi, the angle in
 degrees, the five commands in mA of an 800 mA coil, the working mode), about 600k rows ×
-11 columns (10 numbers and the mode), sized to just under 50 MB. Starts ``progvalve serve``
-on a fresh data dir (:mod:`tests.server.serverproc`), then per repetition:
+11 columns (10 numbers and the mode), sized to just under 50 MB. Then ``--servers`` times:
+starts ``progvalve serve`` on a fresh data dir (:mod:`tests.server.serverproc`) and uploads
+``--uploads`` such files one after the other, each as follows:
 
 1. one small request, 1 s of rest, the server's resident set size (``VmRSS``) as baseline;
 2. ``echo 5 > /proc/<pid>/clear_refs``, which resets the peak (``VmHWM``) to the current RSS;
@@ -13,19 +14,23 @@ on a fresh data dir (:mod:`tests.server.serverproc`), then per repetition:
 4. ``VmHWM`` after the answer is the peak; ``VmRSS`` is also sampled every 5 ms as a check;
 5. the stored log is deleted again.
 
-Each repetition uploads a file of its own (a comment line differs, so its SHA-256 differs
-and the store's duplicate check does not answer 409). Only the API process is measured: an
-upload runs in it; the worker processes are not started. Prints one JSON object: file size,
-rows, baseline RSS, peak growth (``VmHWM`` − baseline) and its ratio to the file size, median
-over ``--reps`` and each repetition.
+Each upload is a file of its own (a comment line differs, so its SHA-256 differs and the
+store's duplicate check does not answer 409). Only the API process is measured: an upload
+runs in it; the worker processes are not started. Two figures per server, both against the
+file's size: the growth of the first upload (its peak − the fresh server's baseline), and the
+highest peak of all its uploads above that same first baseline (memory freed by one upload
+but kept by the allocator shows here, not in a later upload's own growth, which starts from a
+higher baseline). Prints one JSON object: their medians over the servers, and every upload.
 
-    python benchmarks/bench_upload_memory.py [--reps 3] [--mb 50] [--code DIR]
+    python benchmarks/bench_upload_memory.py [--servers 3] [--uploads 3] [--mb 49.9] [--code DIR]
 
 ``--code DIR`` serves with the code of another checkout (e.g. ``git archive`` of an older
 commit), to measure before and after side by side.
 
-Figures (2 shared cores, a 49.9 MB log of 527,000 rows, medians of 3): see
-``benchmarks/RESULTS.md``, §Peak API memory of a 50 MB measured-log upload.
+Figures (2 shared cores; a 49.9 MB log of 599,323 rows; medians of 3 servers × 3 uploads),
+in ``benchmarks/RESULTS.md``, §Peak API memory of a 50 MB measured-log upload: before, the
+first upload grew the process by 841 MB (16.9× the file) and repeated uploads peaked 906 MB
+above the fresh baseline (18.2×); after, 94 MB (1.88×) and 98 MB (1.97×).
 """
 
 from __future__ import annotations
@@ -206,30 +211,53 @@ def one_upload(url: str, pid: int, path: Path) -> dict[str, Any]:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
-    ap.add_argument("--reps", type=int, default=3, help="uploads on one server (median)")
+    ap.add_argument("--servers", type=int, default=3, help="fresh servers (median)")
+    ap.add_argument("--uploads", type=int, default=3, help="uploads on each server")
     ap.add_argument("--mb", type=float, default=49.9, help="size of the log, MB (10^6 bytes)")
     ap.add_argument("--code", type=Path, default=REPO, help="checkout whose code serves")
     args = ap.parse_args()
+    servers = []
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         n = rows_for(int(args.mb * MB), tmp)
         files = []
-        for k in range(args.reps):
+        for k in range(args.uploads):
             path = tmp / f"rig-log-{k}.csv"
             write_log(path, n, f"rig A, recording {k + 1}")
             files.append(path)
-        data_dir = tmp / "store"
-        data_dir.mkdir()
-        with serve(args.code.resolve(), data_dir) as (url, pid):
-            rounds = [one_upload(url, pid, p) for p in files]
-    keys = ("baseline_rss_mb", "peak_growth_mb", "ratio", "polled_peak_rss_mb", "wall_s")
+        for s in range(args.servers):
+            data_dir = tmp / f"store-{s}"
+            data_dir.mkdir()
+            with serve(args.code.resolve(), data_dir) as (url, pid):
+                uploads = [one_upload(url, pid, p) for p in files]
+            first = uploads[0]
+            size_mb = first["file_mb"]
+            above = max(u["peak_rss_mb"] for u in uploads) - first["baseline_rss_mb"]
+            servers.append(
+                {
+                    "first_baseline_rss_mb": first["baseline_rss_mb"],
+                    "first_growth_mb": first["peak_growth_mb"],
+                    "first_ratio": first["ratio"],
+                    "max_peak_above_first_baseline_mb": round(above, 1),
+                    "max_ratio": round(above / size_mb, 2),
+                    "uploads": uploads,
+                }
+            )
+    keys = (
+        "first_baseline_rss_mb",
+        "first_growth_mb",
+        "first_ratio",
+        "max_peak_above_first_baseline_mb",
+        "max_ratio",
+    )
     out = {
         "code": str(args.code),
-        "file_mb": rounds[0]["file_mb"],
-        "rows": rounds[0]["rows"],
+        "file_mb": servers[0]["uploads"][0]["file_mb"],
+        "rows": servers[0]["uploads"][0]["rows"],
         "columns": 11,
-        **{f"median_{k}": statistics.median(r[k] for r in rounds) for k in keys},
-        "rounds": rounds,
+        **{f"median_{k}": statistics.median(s[k] for s in servers) for k in keys},
+        "median_wall_s": statistics.median(u["wall_s"] for s in servers for u in s["uploads"]),
+        "servers": servers,
     }
     print(json.dumps(out, indent=2))
     return 0
