@@ -12,6 +12,7 @@ A store written by a newer release than this one is refused rather than guessed 
 
 from __future__ import annotations
 
+import contextlib
 import sqlite3
 from pathlib import Path
 
@@ -221,7 +222,11 @@ def schema_version(conn: sqlite3.Connection) -> int:
 
 
 def migrate(conn: sqlite3.Connection, target: int = SCHEMA_VERSION) -> int:
-    """Apply the missing migrations up to ``target``; returns the resulting version."""
+    """Apply the missing migrations up to ``target``; returns the resulting version.
+
+    A new store is vacuumed afterwards: a migration that rebuilds a table leaves the old
+    one's pages free, and a new store starts without free pages (an older store reuses
+    them for its next writes)."""
     current = schema_version(conn)
     if current > SCHEMA_VERSION:
         raise SchemaTooNewError(
@@ -243,6 +248,9 @@ def migrate(conn: sqlite3.Connection, target: int = SCHEMA_VERSION) -> int:
     except BaseException:
         conn.execute("ROLLBACK")
         raise
+    if current == 0:  # a new store: drop the pages its rebuilt tables left free (a few)
+        with contextlib.suppress(sqlite3.OperationalError):  # busy: they are reused anyway
+            conn.execute("VACUUM")
     return target
 
 

@@ -201,7 +201,13 @@ def test_measurement_series_mat_loads_with_the_json_series(
 
 
 def _upload(client: TestClient, data: bytes) -> str:
-    r = client.post("/api/measurements", files={"file": ("rig.csv", data, "text/csv")})
+    """Store the log as a measurement of the calling test's own (the module's tests upload one
+    rig log each, which the store would otherwise refuse as a duplicate)."""
+    r = client.post(
+        "/api/measurements",
+        files={"file": ("rig.csv", data, "text/csv")},
+        data={"allow_duplicate": "true"},
+    )
     assert r.status_code == 201, r.text
     mid: str = r.json()["id"]
     return mid
