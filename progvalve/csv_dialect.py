@@ -12,6 +12,9 @@ What is recognised (docs/model/flowmaps.md, §Dialects):
   one under which the header has the most known columns;
 * decimal commas (``0,56``) in ``;``-separated files only; quoted fields.
 
+A small file is decoded whole (:func:`decode`, :func:`split_lines`); a large one is read in
+chunks by :class:`TextSource`, with the same checks and the same line numbers.
+
 Every function takes the error class of its caller (a :class:`~progvalve.errors.CsvFileError`),
 so a flow map's problem is a ``FlowMapError`` and a log's a ``MeasuredLogError``, each with
 the line and column.
@@ -110,6 +113,11 @@ class _Breaks:
         self.count += n
         self._cr = piece[-1] == "\r"
 
+    def copy(self) -> _Breaks:
+        out = _Breaks()
+        out.count, out._cr = self.count, self._cr
+        return out
+
 
 def _nul_error(error: ErrorType, line: int) -> CsvFileError:
     return error(
@@ -174,8 +182,7 @@ def _check_decoding(
         if nul_line is None:
             nul = piece.find("\x00")
             if nul >= 0:
-                prefix = _Breaks()
-                prefix.count, prefix._cr = breaks.count, breaks._cr
+                prefix = breaks.copy()
                 prefix.add(piece[:nul])
                 nul_line = prefix.count + 1
         breaks.add(piece)
