@@ -30,7 +30,7 @@ commit), to measure before and after side by side.
 Figures (2 shared cores; a 49.9 MB log of 599,323 rows; medians of 3 servers × 3 uploads),
 in ``benchmarks/RESULTS.md``, §Peak API memory of a 50 MB measured-log upload: before, the
 first upload grew the process by 841 MB (16.9× the file) and repeated uploads peaked 906 MB
-above the fresh baseline (18.2×); after, 94 MB (1.88×) and 98 MB (1.97×).
+above the fresh baseline (18.2×); after, 94 MB (1.89×) and 102 MB (2.05×).
 """
 
 from __future__ import annotations
