@@ -12,6 +12,7 @@ A store written by a newer release than this one is refused rather than guessed 
 
 from __future__ import annotations
 
+import contextlib
 import sqlite3
 from pathlib import Path
 
@@ -140,6 +141,24 @@ MIGRATIONS: tuple[str, ...] = (
     );
     CREATE INDEX measurements_sha256 ON measurements(sha256)
     """,
+    # 7: the two blobs of a measurement last, series then original: a row inserted with both
+    # as zeroblob() then needs no buffer of their size (SQLite builds a record in memory,
+    # but keeps a run of zeros at its end implicit), and each is filled in chunks
+    """
+    CREATE TABLE measurement_data_7 (
+        measurement_id TEXT PRIMARY KEY REFERENCES measurements(id) ON DELETE CASCADE,
+        format TEXT NOT NULL,            -- 'npz': numpy savez_compressed of the SI series
+        n_rows INTEGER NOT NULL,
+        fields_json TEXT NOT NULL,       -- ["t_s", "q_rad", ...]
+        series BLOB NOT NULL,
+        original BLOB NOT NULL           -- the uploaded file, byte for byte
+    );
+    INSERT INTO measurement_data_7 (measurement_id, format, n_rows, fields_json, series, original)
+        SELECT measurement_id, format, n_rows, fields_json, series, original
+        FROM measurement_data;
+    DROP TABLE measurement_data;
+    ALTER TABLE measurement_data_7 RENAME TO measurement_data
+    """,
 )
 """Migration ``i`` (0-based) brings the schema from version ``i`` to ``i + 1``."""
 
@@ -203,7 +222,11 @@ def schema_version(conn: sqlite3.Connection) -> int:
 
 
 def migrate(conn: sqlite3.Connection, target: int = SCHEMA_VERSION) -> int:
-    """Apply the missing migrations up to ``target``; returns the resulting version."""
+    """Apply the missing migrations up to ``target``; returns the resulting version.
+
+    A new store is vacuumed afterwards: a migration that rebuilds a table leaves the old
+    one's pages free, and a new store starts without free pages (an older store reuses
+    them for its next writes)."""
     current = schema_version(conn)
     if current > SCHEMA_VERSION:
         raise SchemaTooNewError(
@@ -225,6 +248,9 @@ def migrate(conn: sqlite3.Connection, target: int = SCHEMA_VERSION) -> int:
     except BaseException:
         conn.execute("ROLLBACK")
         raise
+    if current == 0:  # a new store: drop the pages its rebuilt tables left free (a few)
+        with contextlib.suppress(sqlite3.OperationalError):  # busy: they are reused anyway
+            conn.execute("VACUUM")
     return target
 
 
