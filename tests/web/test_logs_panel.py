@@ -161,6 +161,35 @@ def test_upload_list_view_plots_and_scene(page: Any, server: Server, log_file: P
     assert server.api.get(f"/api/measurements/{rec['id']}").status_code == 404
 
 
+def test_the_same_file_again_is_refused_naming_the_stored_log(
+    page: Any, server: Server, log_file: Path
+) -> None:
+    first = upload(server, log_file.read_bytes(), name="rig A, Monday", max_current_ma=800)
+    open_tab(page, "logs")
+    page.set_input_files("#lg-file", str(log_file))
+    page.fill("#lg-name", "rig A, again")
+    page.fill("#lg-max-current", "800")
+    page.click("#lg-upload")
+    detail = server.api.post(
+        "/api/measurements", files={"file": ("x.csv", log_file.read_bytes(), "text/csv")}
+    ).json()["detail"]
+    expect(page.locator("#lg-error")).to_have_text(detail)
+    assert first["id"] in detail
+    expect(page.locator("#lg-name")).to_have_value("rig A, again")  # the form is kept
+    assert [m["id"] for m in server.api.get("/api/measurements").json()] == [first["id"]]
+    page.click("#lg-open-existing")
+    expect(page.locator("#lg-title")).to_have_text("rig A, Monday")
+    expect(page.locator("#lg-error")).to_be_hidden()
+    # stored again on purpose: a second record of the same bytes
+    page.click("#lg-upload")
+    expect(page.locator("#lg-duplicate")).to_be_visible()
+    page.click("#lg-store-again")
+    expect(page.locator("#lg-file-name")).to_contain_text("stored", timeout=30_000)
+    stored = server.api.get("/api/measurements").json()
+    assert sorted(m["name"] for m in stored) == ["rig A, Monday", "rig A, again"]
+    assert len({m["sha256"] for m in stored}) == 1
+
+
 def test_a_refused_log_shows_the_line_and_column_and_keeps_the_form(
     page: Any, server: Server, tmp_path: Path
 ) -> None:

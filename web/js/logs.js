@@ -31,6 +31,12 @@ export function initLogs(el, h = {}) {
   hooks = h;
   dropZone($("#lg-drop"), $("#lg-file"), takeFile);
   $("#lg-upload").addEventListener("click", () => uploadPending());
+  $("#lg-store-again").addEventListener("click", () => uploadPending({ allowDuplicate: true }));
+  $("#lg-open-existing").addEventListener("click", async () => {
+    const id = $("#lg-open-existing").dataset.id;
+    clearUploadErrors();
+    if (id) await selectLog(id);
+  });
   $("#lg-refresh").addEventListener("click", () => refreshList());
   $("#lg-excitation").addEventListener("click", () => downloadExcitation());
   $("#lg-view").addEventListener("click", () => selected && hooks.onView?.(selected.id));
@@ -116,12 +122,13 @@ async function takeFile(file) {
 
 function clearUploadErrors() {
   errorBox("#lg-error", null);
+  $("#lg-duplicate").hidden = true;
   root.querySelectorAll("aside .field-error").forEach((e) => {
     e.textContent = "";
   });
 }
 
-async function uploadPending() {
+async function uploadPending({ allowDuplicate = false } = {}) {
   clearUploadErrors();
   if (!pendingFile) {
     errorBox("#lg-error", "Choose or drop a log CSV first.");
@@ -135,6 +142,7 @@ async function uploadPending() {
   if (maxMa) form.append("max_current_ma", maxMa);
   const fm = $("#lg-flowmap").value;
   if (fm) form.append("flowmap_id", fm);
+  if (allowDuplicate) form.append("allow_duplicate", "true");
   const btn = $("#lg-upload");
   btn.disabled = true;
   try {
@@ -160,6 +168,9 @@ async function uploadPending() {
 /** The server's refusal as it words it: a form field's next to it, a file's with its lines. */
 function reportUploadError(err) {
   const box = $("#lg-error");
+  const existing = err instanceof ApiError && err.status === 409 ? err.body?.existing : null;
+  $("#lg-duplicate").hidden = !existing;
+  $("#lg-open-existing").dataset.id = existing?.id || "";
   if (!(err instanceof ApiError) || !err.items.length) {
     errorBox("#lg-error", err.message || String(err));
     return;
