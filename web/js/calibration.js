@@ -89,15 +89,18 @@ async function refreshLogPicker() {
   const keep = new Set(pickedLogs());
   const logs = (await api.measurements()).reverse();
   tbody.replaceChildren();
-  for (const m of logs) {
-    const tr = cellRow(["", m.name, m.duration_s, m.id]);
-    const box = document.createElement("input");
-    box.type = "checkbox";
-    box.value = m.id;
-    box.checked = keep.has(m.id);
-    tr.firstChild.replaceChildren(box);
-    tbody.append(tr);
-  }
+  for (const m of logs) tbody.append(pickRow(m.id, [m.name, m.duration_s, m.id], keep));
+}
+
+/** A table row whose first cell is a checkbox for ``id`` (ticked when ``keep`` has it). */
+function pickRow(id, cells, keep) {
+  const tr = cellRow(["", ...cells]);
+  const box = document.createElement("input");
+  box.type = "checkbox";
+  box.value = id;
+  box.checked = keep.has(id);
+  tr.firstChild.replaceChildren(box);
+  return tr;
 }
 
 /** What a calibration was fitted to, in a few words. */
@@ -111,15 +114,7 @@ async function refreshRunPicker() {
   const keep = new Set(pickedRuns());
   const runs = await api.runs({ status: "done", limit: 50 });
   tbody.replaceChildren();
-  for (const r of runs) {
-    const tr = cellRow(["", runLabel(r), r.id]);
-    const box = document.createElement("input");
-    box.type = "checkbox";
-    box.value = r.id;
-    box.checked = keep.has(r.id);
-    tr.firstChild.replaceChildren(box);
-    tbody.append(tr);
-  }
+  for (const r of runs) tbody.append(pickRow(r.id, [runLabel(r), r.id], keep));
 }
 
 async function refreshCalList() {

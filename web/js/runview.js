@@ -238,9 +238,7 @@ function showCards(run) {
   if (reference?.p_supply_pa != null) {
     items.push({ label: "supply pressure P_s", value: fmt(units.p(reference.p_supply_pa), 4), unit: units.label("pressure") });
   }
-  cards.innerHTML = items
-    .map((c) => `<div class="card"><div class="card-label">${escapeHtml(c.label)}</div><div class="card-value">${c.value}<span class="unit"> ${escapeHtml(c.unit)}</span></div></div>`)
-    .join("");
+  cards.innerHTML = items.map(cardHtml).join("");
 }
 
 /** Per estimate: settled within ±5 % (and when), or how far off; θ̂2 drift warning. */
