@@ -736,7 +736,6 @@ def control_sample(
     arc: Any,
     b: Any,
     cm: MapBank,
-    traj: TrajectoryTable,
     noise: FloatArray,
     cs: FloatArray,
     ms: FloatArray,
@@ -748,13 +747,17 @@ def control_sample(
     x: FloatArray,
     k: int,
     t_s: float,
+    qd: float,
+    qd_dot: float,
+    qd_ddot: float,
+    qd_dddot: float,
 ) -> bool:
     """Measure, run the controller, check its output; True when every output is finite.
 
     ``cm`` are the maps the controller believes; ``cs``, ``ms`` its memory, ``out`` its output;
-    ``b`` the machine the controller believes (:func:`measure` for the rest).
+    ``b`` the machine the controller believes; ``qd`` … ``qd_dddot`` the reference at ``t_s``
+    (:func:`~progvalve.trajectory.reference_at`; :func:`measure` for the rest).
     """
-    qd, qd_dot, qd_ddot, qd_dddot = reference_at(traj, t_s)
     measure(cfg, sn, noise, sens, delay_buf, seen, x, k)
     V = SEEN
     qm, qdm, p1m, p2m = seen[V.q_rad], seen[V.qdot_rad_s], seen[V.p1_pa], seen[V.p2_pa]
@@ -855,15 +858,35 @@ def run_samples(r: RunConstants, s: RunState, k_begin: int, k_end: int) -> tuple
         t = k * dt
         totals[TOTALS.k] = k
         totals[TOTALS.phase] = PHASE_CONTROL
+        # the reference once per sample: for the controller and for the log
+        qd, qd_dot, qd_ddot, qd_dddot = reference_at(traj, t)
         if not control_sample(
-            cfg, sn, arc, b, cm, traj, noise, cs, ms, gain, sens, delay_buf, seen, out, x, k, t
+            cfg,
+            sn,
+            arc,
+            b,
+            cm,
+            noise,
+            cs,
+            ms,
+            gain,
+            sens,
+            delay_buf,
+            seen,
+            out,
+            x,
+            k,
+            t,
+            qd,
+            qd_dot,
+            qd_ddot,
+            qd_dddot,
         ):
             for i in range(out.shape[0]):
                 if not math.isfinite(out[i]):
                     return RUN_NONFINITE_CONTROL, k, i
         totals[TOTALS.phase] = PHASE_PLANT
         command_valves(rig, m, dev, u, u_play, u_eff, seg_j, seg_w, kc, x, dt)
-        qd = reference_at(traj, t)[0]
         col = int(totals[TOTALS.i_log])
         if k == n:
             # the last sample is logged, not integrated
