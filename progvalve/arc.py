@@ -309,7 +309,7 @@ def adapt(theta_hat: float, rate: float, lo: float, hi: float, dt_s: float) -> f
 
 @kernel
 def motion_ls_update(
-    c: Any, b: Any, cs: FloatArray, q: float, qdot: float, p_l: float, jp: float, qr_dot: float
+    c: Any, cs: FloatArray, q: float, qdot: float, jp: float, psi_a: float, w: float, qr_dot: float
 ) -> tuple[float, float]:
     """One sample of the least-squares estimate of the motion equation; returns (θ̂1, θ̂2).
 
@@ -324,13 +324,14 @@ def motion_ls_update(
     equation adds to the controller's model θ1 ψ + θ2 − w, (θ_w + 1 − θ1) w + θ_v q̇ +
     θ_c ∂x/∂q tanh(ẋ/v) + θ_0, at the backstepping's reference velocity ``qr_dot`` = q̇_d −
     k1 z1 (a compensation of the friction the fit found), projected onto the bounds of θ2.
+    ``psi_a`` and ``w`` are ψ_a and w at the sample, as :func:`arc_step` has them.
     """
     S = CTRL_STATE
     a = c.ls_alpha
     sc = c.ls_scale
     xdot = jp * qdot
-    r0 = (jp * p_l - arm_gravity_nm_(b, q) - b.d_f_nms_rad * qdot) / b.j_c_kg_m2
-    r1 = G_M_S2 * payload_arm_m_(b, q) / b.l_e_m**2
+    r0 = psi_a
+    r1 = w
     r2 = qdot
     r3 = jp * math.tanh(xdot / c.ls_v_s_m_s)
     r4 = 1.0
@@ -664,7 +665,8 @@ def arc_step(
 
     # working side, step 2: Q1M of eq. (27) with Ṗ_Ldc of eq. (24)-(25)
     w = G_M_S2 * payload_arm_m_(b, q) / b.l_e_m**2
-    psi_pl = (jp * p_l - arm_gravity_nm_(b, q) - b.d_f_nms_rad * qdot) / jc + w
+    psi_a = (jp * p_l - arm_gravity_nm_(b, q) - b.d_f_nms_rad * qdot) / jc  # ψ_a of the LS fit
+    psi_pl = psi_a + w
     qddot_hat = th1 * psi_pl + th2 - w
     p_ldc_dot = ld_q * qdot + ld_qd * qddot_hat + ld_t
     sf2 = g.z3_scale_n * g.z3_scale_n
@@ -700,7 +702,7 @@ def arc_step(
     if c.ls_on:
         # the fitted friction and damping at the reference velocity q̇_r = q̇_d − k1 z1 (eq. 16)
         qr_dot = qd_dot - g.k1 * z1
-        th1_ls, th2_ls = motion_ls_update(c, b, cs, q, qdot, p_l, jp, qr_dot)
+        th1_ls, th2_ls = motion_ls_update(c, cs, q, qdot, jp, psi_a, w, qr_dot)
         cs[CTRL_STATE.theta1] = th1_ls
         cs[CTRL_STATE.theta2] = th2_ls
     else:

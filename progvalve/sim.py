@@ -948,7 +948,6 @@ def model_residuals(
     s: RunState,
     loads: PlantLoads,
     col0: int,
-    totals: FloatArray,
     res: FloatArray,
 ) -> None:
     """Per logged column ``col0 + j``: what the true plant has beyond the controller's model.
@@ -961,10 +960,9 @@ def model_residuals(
     ``res[RESIDUAL.rod_m3_s, j]`` the θ3 and θ4 that close the two pressure equations with the
     catalogue map's flows at the commands (eq. 4-5).
 
-    The derivative is the first RK4 stage of :func:`hold_interval` (one step from the state,
-    which is :func:`plant_derivative` with ``loads`` at that state; the step itself is
-    discarded). The log holds no void volumes: the state is rebuilt with none. ``s`` is a
-    finished run's state, whose scratch vectors are used; ``totals`` is scratch.
+    The derivative is the first RK4 stage of :func:`hold_interval`: :func:`plant_derivative`
+    with ``loads`` at that state. The log holds no void volumes: the state is rebuilt with
+    none. ``s`` is a finished run's state, whose scratch vectors are used.
     """
     P, L, R = PLANT_STATE, LOG, RESIDUAL
     b, bp, log = r.boom, r.plant_boom, s.log
@@ -974,7 +972,6 @@ def model_residuals(
     j_true = inertia_kg_m2(bp, m_kg)
     j_nom = inertia_kg_m2(b, m_kg)
     dj = bp.j_c_kg_m2 - b.j_c_kg_m2
-    one_step: Any = np.int64(1)  # not a literal: the plant's own compiled hold_interval is called
     for j in range(res.shape[1]):
         c = col0 + j
         for i in range(x.shape[0]):
@@ -990,7 +987,7 @@ def model_residuals(
             for i in range(N_VALVES):
                 u_eff[i] = log[L.u1_eff_pct + i, c]
             hold_segments(r.plant_maps, r.dev, u_eff, s.seg_j, s.seg_w, s.kc)
-        hold_interval(
+        plant_derivative(
             loads,
             r.rig,
             bp,
@@ -1001,18 +998,11 @@ def model_residuals(
             s.seg_w,
             s.kc,
             s.seg_i,
-            r.q_min_rad,
-            r.q_max_rad,
-            r.cfg.dt_control_s,
-            one_step,
             log[L.t_s, c],
             x,
-            k,
-            s.qv,
+            dxdt,
             s.qv,
             s.aux,
-            s.aux,
-            totals,
         )
         # the motion model, eq. (15) first line, with θ1 = J_c/J
         _, jp, _, v1, v2 = kinematics_(b, q)
@@ -1115,7 +1105,7 @@ def run_true_theta(
     slow = loads._replace(torque_amp_nm=0.0)  # the fast part Δ of eq. (6) is not θ2's
     try:
         with np.errstate(all="ignore"):
-            step(consts, state, slow, c0, np.zeros(len(TOTALS)), res)
+            step(consts, state, slow, c0, res)
     except ARITHMETIC_ERRORS:
         return out
     head_liquid = state.log[LOG.p1_pa, c0:c1] > P_VAPOUR_PA
