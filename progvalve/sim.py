@@ -27,6 +27,7 @@ new plant state is one more name there and one more line in :func:`plant_derivat
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -1152,8 +1153,7 @@ def prepare_run(
     plant_boom = cfg.plant.true_boom or TrueBoom()
     true_boom = plant_boom.apply(boom) if rig.on else boom
     if cfg.sensor_noise_q_rad > 0.0 or cfg.sensor_noise_p_pa > 0.0 or sensors.p_noise_pa > 0.0:
-        rng = np.random.default_rng(cfg.seed)
-        noise = rng.standard_normal(3 * (n + 1)).reshape(n + 1, 3)
+        noise = sensor_noise(cfg.seed, n)
     else:
         noise = np.zeros((0, 3))
     plant_maps = map_bank(valve_maps)
@@ -1161,7 +1161,7 @@ def prepare_run(
     consts = RunConstants(
         cfg=_config_record(cfg),
         loads=PlantLoads.from_config(cfg),
-        arc=to_record(ARCSetup.from_config(boom, cfg)),
+        arc=_arc_record(cfg, boom),
         boom=boom.record,
         plant_boom=true_boom.record,
         rig=rig,
@@ -1209,6 +1209,19 @@ def prepare_run(
     return consts, state
 
 
+@functools.lru_cache(maxsize=4)
+def sensor_noise(seed: int, n: int) -> FloatArray:
+    """Standard-normal sensor noise of a run of ``n`` samples, (n + 1, 3): q, P1, P2 per sample.
+
+    Drawn from ``seed`` once and kept for the last few (seed, n): runs that differ only in
+    the controller or the plant (a sweep, a tuning, fig3) share the same noise. The kernels
+    read it and never write it (:class:`RunConstants`).
+    """
+    rng = np.random.default_rng(seed)
+    out: FloatArray = rng.standard_normal(3 * (n + 1)).reshape(n + 1, 3)
+    return out
+
+
 _RECORDS: dict[int, tuple[RunConfig, Any]] = {}
 
 
@@ -1221,6 +1234,22 @@ def _config_record(cfg: RunConfig) -> Any:
     if len(_RECORDS) > 16:
         _RECORDS.clear()
     _RECORDS[id(cfg)] = (cfg, rec)
+    return rec
+
+
+_ARC_RECORDS: dict[int, tuple[RunConfig, BoomParams, Any]] = {}
+
+
+def _arc_record(cfg: RunConfig, boom: BoomParams) -> Any:
+    """The :class:`~progvalve.arc.ARCSetup` record of ``cfg`` on ``boom``, kept for the last few
+    configs (as :func:`_config_record`)."""
+    hit = _ARC_RECORDS.get(id(cfg))
+    if hit is not None and hit[0] is cfg and hit[1] == boom:
+        return hit[2]
+    rec = to_record(ARCSetup.from_config(boom, cfg))
+    if len(_ARC_RECORDS) > 16:
+        _ARC_RECORDS.clear()
+    _ARC_RECORDS[id(cfg)] = (cfg, boom, rec)
     return rec
 
 

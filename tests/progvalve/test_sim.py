@@ -13,7 +13,7 @@ import pytest
 from progvalve import BoomParams, ConfigError, RunConfig, simulate
 from progvalve.experiments import fig3_config
 from progvalve.flowmap import load_default_flowmap
-from progvalve.sim import SERIES_NAMES, true_theta
+from progvalve.sim import SERIES_NAMES, sensor_noise, true_theta
 
 SHORT = {"duration_s": 2.5}
 
@@ -62,6 +62,20 @@ def test_deterministic_for_a_config() -> None:
         np.testing.assert_array_equal(a.series[k], b.series[k])
     c = simulate(cfg.replace(seed=8))
     assert not np.array_equal(a.series["u2_pct"], c.series["u2_pct"])
+
+
+def test_sensor_noise_is_the_seeds_draw_and_runs_leave_it_alone() -> None:
+    def fresh(seed: int, n: int) -> np.ndarray:
+        return np.random.default_rng(seed).standard_normal(3 * (n + 1)).reshape(n + 1, 3)
+
+    a = sensor_noise(7, 500)
+    np.testing.assert_array_equal(a, fresh(7, 500))
+    assert sensor_noise(7, 500) is a  # kept for the next run with the same seed and length
+    assert not np.array_equal(sensor_noise(8, 500), a)
+    # the rig's pressure sensors are noisy: the run reads the kept noise and must not write it
+    r = simulate(fig3_config("arc", 25.0, duration_s=0.5, seed=7))
+    assert r.status == "done"
+    np.testing.assert_array_equal(sensor_noise(7, 500), fresh(7, 500))
 
 
 def test_initial_state_at_rest_balancing_gravity() -> None:
