@@ -18,6 +18,14 @@ cache. Directory: ``$PROGVALVE_CACHE_DIR`` if set, else ``$NUMBA_CACHE_DIR/progv
 ``$XDG_CACHE_HOME/progvalve/numba`` (``~/.cache/progvalve/numba``); under it one
 ``<numba version>-<source hash>`` subdirectory.
 
+Loops. The kernels are compiled without LLVM's loop vectorizer. Their loops run over the
+few entries of a plant state, a stage derivative or the five valves that the code before them
+has just stored one by one; a vector load of such entries waits until those stores have
+reached the cache (a store cannot be forwarded to a wider load), and the vector loop's
+overlap checks come on top. Element by element the same operations run in the same order, so
+the results are the same bit for bit (no reduction is reordered: there is no fast-math);
+docs/performance.md gives the gain.
+
 ``error_model="numpy"``: a division by zero gives inf/NaN, which the loop reports as a failed
 run naming the quantity that went non-finite (:mod:`progvalve.sim`). Uncompiled, the kernels
 mostly compute on numpy scalars (read from the state vectors), which give the same inf/NaN
@@ -36,6 +44,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 import numba
+from numba.core.compiler_lock import global_compiler_lock
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -118,8 +127,32 @@ def _decorate(fn: F, options: dict[str, Any]) -> F:
         out: F = numba.njit(**options)(fn)
     finally:
         _numba_config.CACHE_DIR = prev
+    if hasattr(out, "compile"):  # not under NUMBA_DISABLE_JIT
+        _without_loop_vectorizer(out)
     _KERNELS.append(out)
     return out
+
+
+def _without_loop_vectorizer(dispatcher: Any) -> None:
+    """Make ``dispatcher`` compile with LLVM's loop vectorizer off (the module docstring, Loops).
+
+    numba reads ``LOOP_VECTORIZE`` from its config when it optimises a compiled library; it is
+    switched off while this kernel compiles (the kernels it calls compile inside that, and
+    their code is optimised with it), under numba's compiler lock, so other numba code in the
+    process keeps its setting.
+    """
+    compile_sig = dispatcher.compile
+
+    def compile_without_loop_vectorizer(sig: Any) -> Any:
+        with global_compiler_lock:
+            prev = _numba_config.LOOP_VECTORIZE
+            _numba_config.LOOP_VECTORIZE = 0
+            try:
+                return compile_sig(sig)
+            finally:
+                _numba_config.LOOP_VECTORIZE = prev
+
+    dispatcher.compile = compile_without_loop_vectorizer
 
 
 def refresh_cache_dir() -> Path:
