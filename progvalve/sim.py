@@ -27,6 +27,7 @@ new plant state is one more name there and one more line in :func:`plant_derivat
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -736,7 +737,6 @@ def control_sample(
     arc: Any,
     b: Any,
     cm: MapBank,
-    traj: TrajectoryTable,
     noise: FloatArray,
     cs: FloatArray,
     ms: FloatArray,
@@ -748,13 +748,17 @@ def control_sample(
     x: FloatArray,
     k: int,
     t_s: float,
+    qd: float,
+    qd_dot: float,
+    qd_ddot: float,
+    qd_dddot: float,
 ) -> bool:
     """Measure, run the controller, check its output; True when every output is finite.
 
     ``cm`` are the maps the controller believes; ``cs``, ``ms`` its memory, ``out`` its output;
-    ``b`` the machine the controller believes (:func:`measure` for the rest).
+    ``b`` the machine the controller believes; ``qd`` … ``qd_dddot`` the reference at ``t_s``
+    (:func:`~progvalve.trajectory.reference_at`; :func:`measure` for the rest).
     """
-    qd, qd_dot, qd_ddot, qd_dddot = reference_at(traj, t_s)
     measure(cfg, sn, noise, sens, delay_buf, seen, x, k)
     V = SEEN
     qm, qdm, p1m, p2m = seen[V.q_rad], seen[V.qdot_rad_s], seen[V.p1_pa], seen[V.p2_pa]
@@ -855,15 +859,35 @@ def run_samples(r: RunConstants, s: RunState, k_begin: int, k_end: int) -> tuple
         t = k * dt
         totals[TOTALS.k] = k
         totals[TOTALS.phase] = PHASE_CONTROL
+        # the reference once per sample: for the controller and for the log
+        qd, qd_dot, qd_ddot, qd_dddot = reference_at(traj, t)
         if not control_sample(
-            cfg, sn, arc, b, cm, traj, noise, cs, ms, gain, sens, delay_buf, seen, out, x, k, t
+            cfg,
+            sn,
+            arc,
+            b,
+            cm,
+            noise,
+            cs,
+            ms,
+            gain,
+            sens,
+            delay_buf,
+            seen,
+            out,
+            x,
+            k,
+            t,
+            qd,
+            qd_dot,
+            qd_ddot,
+            qd_dddot,
         ):
             for i in range(out.shape[0]):
                 if not math.isfinite(out[i]):
                     return RUN_NONFINITE_CONTROL, k, i
         totals[TOTALS.phase] = PHASE_PLANT
         command_valves(rig, m, dev, u, u_play, u_eff, seg_j, seg_w, kc, x, dt)
-        qd = reference_at(traj, t)[0]
         col = int(totals[TOTALS.i_log])
         if k == n:
             # the last sample is logged, not integrated
@@ -925,7 +949,6 @@ def model_residuals(
     s: RunState,
     loads: PlantLoads,
     col0: int,
-    totals: FloatArray,
     res: FloatArray,
 ) -> None:
     """Per logged column ``col0 + j``: what the true plant has beyond the controller's model.
@@ -938,10 +961,9 @@ def model_residuals(
     ``res[RESIDUAL.rod_m3_s, j]`` the θ3 and θ4 that close the two pressure equations with the
     catalogue map's flows at the commands (eq. 4-5).
 
-    The derivative is the first RK4 stage of :func:`hold_interval` (one step from the state,
-    which is :func:`plant_derivative` with ``loads`` at that state; the step itself is
-    discarded). The log holds no void volumes: the state is rebuilt with none. ``s`` is a
-    finished run's state, whose scratch vectors are used; ``totals`` is scratch.
+    The derivative is the first RK4 stage of :func:`hold_interval`: :func:`plant_derivative`
+    with ``loads`` at that state. The log holds no void volumes: the state is rebuilt with
+    none. ``s`` is a finished run's state, whose scratch vectors are used.
     """
     P, L, R = PLANT_STATE, LOG, RESIDUAL
     b, bp, log = r.boom, r.plant_boom, s.log
@@ -951,7 +973,6 @@ def model_residuals(
     j_true = inertia_kg_m2(bp, m_kg)
     j_nom = inertia_kg_m2(b, m_kg)
     dj = bp.j_c_kg_m2 - b.j_c_kg_m2
-    one_step: Any = np.int64(1)  # not a literal: the plant's own compiled hold_interval is called
     for j in range(res.shape[1]):
         c = col0 + j
         for i in range(x.shape[0]):
@@ -967,7 +988,7 @@ def model_residuals(
             for i in range(N_VALVES):
                 u_eff[i] = log[L.u1_eff_pct + i, c]
             hold_segments(r.plant_maps, r.dev, u_eff, s.seg_j, s.seg_w, s.kc)
-        hold_interval(
+        plant_derivative(
             loads,
             r.rig,
             bp,
@@ -978,18 +999,11 @@ def model_residuals(
             s.seg_w,
             s.kc,
             s.seg_i,
-            r.q_min_rad,
-            r.q_max_rad,
-            r.cfg.dt_control_s,
-            one_step,
             log[L.t_s, c],
             x,
-            k,
-            s.qv,
+            dxdt,
             s.qv,
             s.aux,
-            s.aux,
-            totals,
         )
         # the motion model, eq. (15) first line, with θ1 = J_c/J
         _, jp, _, v1, v2 = kinematics_(b, q)
@@ -1092,7 +1106,7 @@ def run_true_theta(
     slow = loads._replace(torque_amp_nm=0.0)  # the fast part Δ of eq. (6) is not θ2's
     try:
         with np.errstate(all="ignore"):
-            step(consts, state, slow, c0, np.zeros(len(TOTALS)), res)
+            step(consts, state, slow, c0, res)
     except ARITHMETIC_ERRORS:
         return out
     head_liquid = state.log[LOG.p1_pa, c0:c1] > P_VAPOUR_PA
@@ -1139,8 +1153,7 @@ def prepare_run(
     plant_boom = cfg.plant.true_boom or TrueBoom()
     true_boom = plant_boom.apply(boom) if rig.on else boom
     if cfg.sensor_noise_q_rad > 0.0 or cfg.sensor_noise_p_pa > 0.0 or sensors.p_noise_pa > 0.0:
-        rng = np.random.default_rng(cfg.seed)
-        noise = rng.standard_normal(3 * (n + 1)).reshape(n + 1, 3)
+        noise = sensor_noise(cfg.seed, n)
     else:
         noise = np.zeros((0, 3))
     plant_maps = map_bank(valve_maps)
@@ -1148,7 +1161,7 @@ def prepare_run(
     consts = RunConstants(
         cfg=_config_record(cfg),
         loads=PlantLoads.from_config(cfg),
-        arc=to_record(ARCSetup.from_config(boom, cfg)),
+        arc=_arc_record(cfg, boom),
         boom=boom.record,
         plant_boom=true_boom.record,
         rig=rig,
@@ -1196,6 +1209,19 @@ def prepare_run(
     return consts, state
 
 
+@functools.lru_cache(maxsize=4)
+def sensor_noise(seed: int, n: int) -> FloatArray:
+    """Standard-normal sensor noise of a run of ``n`` samples, (n + 1, 3): q, P1, P2 per sample.
+
+    Drawn from ``seed`` once and kept for the last few (seed, n): runs that differ only in
+    the controller or the plant (a sweep, a tuning, fig3) share the same noise. The kernels
+    read it and never write it (:class:`RunConstants`).
+    """
+    rng = np.random.default_rng(seed)
+    out: FloatArray = rng.standard_normal(3 * (n + 1)).reshape(n + 1, 3)
+    return out
+
+
 _RECORDS: dict[int, tuple[RunConfig, Any]] = {}
 
 
@@ -1208,6 +1234,22 @@ def _config_record(cfg: RunConfig) -> Any:
     if len(_RECORDS) > 16:
         _RECORDS.clear()
     _RECORDS[id(cfg)] = (cfg, rec)
+    return rec
+
+
+_ARC_RECORDS: dict[int, tuple[RunConfig, BoomParams, Any]] = {}
+
+
+def _arc_record(cfg: RunConfig, boom: BoomParams) -> Any:
+    """The :class:`~progvalve.arc.ARCSetup` record of ``cfg`` on ``boom``, kept for the last few
+    configs (as :func:`_config_record`)."""
+    hit = _ARC_RECORDS.get(id(cfg))
+    if hit is not None and hit[0] is cfg and hit[1] == boom:
+        return hit[2]
+    rec = to_record(ARCSetup.from_config(boom, cfg))
+    if len(_ARC_RECORDS) > 16:
+        _ARC_RECORDS.clear()
+    _ARC_RECORDS[id(cfg)] = (cfg, boom, rec)
     return rec
 
 
