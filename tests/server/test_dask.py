@@ -4,6 +4,7 @@ gives the same metrics as on the local pool."""
 
 from __future__ import annotations
 
+import shutil
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -12,6 +13,7 @@ from typing import Any
 import httpx
 import pytest
 
+from progvalve.jit import cache_dir
 from tests.server.serverproc import running_server, server_env
 
 BATCH = {
@@ -67,16 +69,28 @@ def _wait(http: httpx.Client, run_id: str, until: Any) -> dict[str, Any]:
 
 
 def test_batch_and_cancel_on_a_dask_cluster(tmp_path: Path, dask_cluster: Any) -> None:
-    own_cache = server_env()  # the service's default kernel cache: in its data dir
+    # The service's default kernel cache is in its data dir. It starts as a copy of the tests'
+    # cache (compiling the kernels again would take minutes); every other place a cache could
+    # be (numba's, the user's) is an empty folder of the test's, and stays empty.
+    shared = cache_dir()
+    own = tmp_path / "local" / "kernel-cache" / shared.name
+    if shared.is_dir():
+        shutil.copytree(shared, own)
+    elsewhere = tmp_path / "home"
+    own_cache = server_env(
+        HOME=str(elsewhere), XDG_CACHE_HOME=str(elsewhere / ".cache"),
+        NUMBA_CACHE_DIR=str(elsewhere / "numba"),
+    )  # fmt: skip
     own_cache.pop("PROGVALVE_CACHE_DIR", None)
     with (
         running_server(tmp_path / "local", tmp_path / "local.log", env=own_cache) as local,
         httpx.Client(base_url=local.url, timeout=30.0) as http,
     ):
         on_pool = _batch_metrics(http)
-        # the workers compiled (or loaded) the kernels into the data dir's cache; the API
-        # process imports numba with the library but never runs a kernel
-        assert list((tmp_path / "local" / "kernel-cache").rglob("*.nbi"))
+        # the workers found (or compiled) the kernels in the data dir's cache, nowhere else;
+        # the API process imports numba with the library but never runs a kernel
+        assert list(own.rglob("*.nbi"))
+        assert not list(elsewhere.rglob("*.nbi")) and not list(elsewhere.rglob("*.nbc"))
 
     env = server_env(
         PROGVALVE_DASK_SCHEDULER=str(dask_cluster.scheduler_address), PROGVALVE_WORKERS="2"
