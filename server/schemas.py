@@ -135,6 +135,7 @@ class Limits(BaseModel):
     """The server's resource limits (its settings), for clients that check before sending."""
 
     max_upload_bytes: int = Field(description="Largest flow-map CSV (bytes); larger → 413.")
+    max_log_bytes: int = Field(description="Largest measured-log CSV (bytes); larger → 413.")
     max_duration_s: float = Field(description="Longest `duration_s` of a run (s); more → 422.")
     max_batch_runs: int = Field(description="Most runs in one batch; more → 422.")
     max_queued: int = Field(description="Most queued runs; a request beyond it → 429.")

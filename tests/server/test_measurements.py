@@ -191,6 +191,7 @@ def test_over_the_size_limit_is_413_and_stores_nothing(
 ) -> None:
     data_dir = server[1]
     before = _files(data_dir)
+    assert api.get("/api/health").json()["limits"]["max_log_bytes"] == MAX_LOG_BYTES
     # within the body limit (which allows for the multipart overhead) but over the file limit
     just_over = _big_log(MAX_LOG_BYTES + 1)
     assert read_measured_log(just_over).n_rows == T_S.size  # valid but for its size

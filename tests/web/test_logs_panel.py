@@ -23,7 +23,7 @@ from playwright.sync_api import expect
 
 from progvalve.measured_log import write_measured_log
 from tests.progvalve.test_measured_log import _edit, _log, _text
-from tests.web.conftest import Server, open_dashboard
+from tests.web.conftest import Server, _open_dashboard, open_dashboard, serve_dashboard
 from tests.web.test_dashboard import open_tab, plot_data
 
 LOG_FIELDS = (
@@ -360,6 +360,40 @@ def test_calibration_from_a_stored_log(page: Any, server: Server, rig_log: bytes
     page.locator("#cal-runs tbody tr", has_text=runs[0]["id"]).locator("input").check()
     page.click("#cal-start")
     expect(page.locator("#cal-error")).to_contain_text("not both")
+
+
+@pytest.fixture(scope="module")
+def small_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    """A server that takes logs of at most 4000 bytes."""
+    yield from serve_dashboard(tmp_path_factory, PROGVALVE_MAX_LOG_BYTES="4000")
+
+
+def test_a_log_over_the_server_s_limit_is_refused_before_it_is_sent(
+    browser: Any,
+    small_server: Server,
+    request: pytest.FixtureRequest,
+    tmp_path: Path,
+    rig_log: bytes,
+) -> None:
+    limit = small_server.api.get("/api/health").json()["limits"]["max_log_bytes"]
+    assert limit == 4000
+    just_over = rig_log[: limit + 1]  # one byte over: the server reads it and says so
+    posts: list[str] = []
+    for page in _open_dashboard(browser, small_server, request, real_scene=False):
+        page.on("request", lambda r: posts.append(r.url) if r.method == "POST" else None)
+        open_tab(page, "logs")
+        expect(page.locator("#lg-limit")).to_contain_text("(4000 bytes)")
+        big = tmp_path / "big.csv"
+        big.write_bytes(just_over)
+        page.set_input_files("#lg-file", str(big))
+        page.click("#lg-upload")
+        expect(page.locator("#lg-error")).to_have_text("the file is over the limit of 4000 bytes")
+        assert not any("/api/measurements" in u for u in posts)  # refused before it was sent
+        # the server says the same of the same file
+        r = small_server.api.post("/api/measurements", files={"file": ("b.csv", just_over)})
+        assert r.status_code == 413
+        assert r.json()["detail"] == page.locator("#lg-error").text_content()
+        assert small_server.api.get("/api/measurements").json() == []
 
 
 @pytest.fixture(autouse=True)

@@ -19,6 +19,7 @@ const VALIDATION_POINTS = 3000;
 let root;
 let hooks;
 let pendingFile = null;
+let maxLogBytes = null; // GET /api/health → limits.max_log_bytes
 let pendingText = "";
 let selected = null; // the log shown in the detail pane (GET /api/measurements/{id})
 let valPlot = null;
@@ -52,6 +53,10 @@ export function initLogs(el, h = {}) {
   document.addEventListener("pv:units", () => {
     if (lastValidation) showValidation(lastValidation);
   });
+  api.health().then((hl) => {
+    maxLogBytes = hl.limits?.max_log_bytes ?? null;
+    if (maxLogBytes) $("#lg-limit").textContent = `Logs of at most ${sizeText(maxLogBytes)}.`;
+  }).catch(() => {});
   refreshMaps();
   refreshList();
 }
@@ -132,6 +137,11 @@ async function uploadPending({ allowDuplicate = false } = {}) {
   clearUploadErrors();
   if (!pendingFile) {
     errorBox("#lg-error", "Choose or drop a log CSV first.");
+    return;
+  }
+  if (maxLogBytes != null && pendingFile.size > maxLogBytes) {
+    // the server's own refusal (413), said before the file is sent
+    errorBox("#lg-error", `the file is over the limit of ${maxLogBytes} bytes`);
     return;
   }
   const form = new FormData();
