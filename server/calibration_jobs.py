@@ -219,7 +219,7 @@ class CalibrationJobs(SerialJobService):
                     raise RuntimeError(f"the measurement {mid} is gone")
                 blobs.append(f.read())
         fm_id = req["flowmap_id"]
-        spec = worker.CalibrationSpec(
+        inputs = worker.CalibrationInputs(
             calibration_id=cal_id,
             run_ids=tuple(req["run_ids"] or measured),
             series_npz=tuple(blobs),
@@ -230,7 +230,7 @@ class CalibrationJobs(SerialJobService):
             lag_s=float(req.get("lag_s", 0.0)),
             hysteresis_pct=float(req.get("hysteresis_pct", 0.0)),
         )
-        return self._runner.submit_task(worker.calibrate_job, spec)
+        return self._runner.submit_task(worker.calibrate_job, inputs)
 
     def _complete(
         self, cal_id: str, future: Future[Any] | None, error: BaseException | None

@@ -63,7 +63,7 @@ SINGLE_LANE = ""
 DB_PROGRESS_EVERY_S = 0.5
 """How often the live progress of a running run is written to the store."""
 
-JobTarget = Callable[[worker.JobSpec], worker.JobResult]
+JobTarget = Callable[[worker.JobInputs], worker.JobResult]
 
 
 # ------------------------------------------------------------------------------ live events
@@ -435,9 +435,9 @@ class JobRunner:
             job = self._inflight.get(run_id)
             return job.live if job is not None else None
 
-    def submit_task(self, fn: Callable[[Any], Any], spec: Any) -> Future[Any]:
-        """Run ``fn(spec)`` on the executor (calibrations and tunings)."""
-        return self._ensure_executor().submit(fn, spec)
+    def submit_task(self, fn: Callable[[Any], Any], inputs: Any) -> Future[Any]:
+        """Run ``fn(inputs)`` on the executor (calibrations and tunings)."""
+        return self._ensure_executor().submit(fn, inputs)
 
     def link(self, job_id: str, on_progress: Callable[[Any], None] | None = None) -> JobLink:
         """A link for a job that is not a run; ``on_progress(payload)`` gets its progress."""
@@ -502,7 +502,7 @@ class JobRunner:
         )
         ex = self._ensure_executor()
         assert self._links is not None
-        spec = worker.JobSpec(
+        inputs = worker.JobInputs(
             run_id=run_id,
             config=run.config,
             flowmap_csv=csv,
@@ -512,7 +512,7 @@ class JobRunner:
             link=self._links.link(run_id),
             valve_flowmaps=valve_maps or None,
         )
-        future = ex.submit(self._target, spec)
+        future = ex.submit(self._target, inputs)
         with self._cond:
             job = self._inflight.get(run_id)
             if job is not None:

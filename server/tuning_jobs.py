@@ -146,7 +146,7 @@ class TuningJobs(SerialJobService):
             if isinstance(payload, dict):
                 repo.set_tuning_progress(tune_id, payload)
 
-        spec = worker.TuningSpec(
+        inputs = worker.TuningInputs(
             tuning_id=tune_id,
             scenario=req["scenario"],
             weights=req["weights"],
@@ -157,7 +157,7 @@ class TuningJobs(SerialJobService):
             validate_map=self._source(req.get("validate_on")),
             link=self._runner.link(tune_id, on_progress),
         )
-        return self._runner.submit_task(worker.tune_job, spec)
+        return self._runner.submit_task(worker.tune_job, inputs)
 
     def _complete(
         self, tune_id: str, future: Future[Any] | None, error: BaseException | None

@@ -2,7 +2,7 @@
 
 Imported by the workers, so it imports the domain library and numpy only (no web framework,
 no 3D scene). Three jobs: :func:`run_job` (one :func:`progvalve.simulate` call),
-:func:`calibrate_job` and :func:`tune_job`. Each gets its inputs in a picklable spec and
+:func:`calibrate_job` and :func:`tune_job`. Each gets its inputs in one picklable record and
 returns a picklable result; nothing here reads the store. Progress leaves the worker through
 the job's :class:`~server.channel.JobLink` at most every ``progress_interval_s`` of wall time,
 and cancellation arrives through it (polled about every 50 ms of wall time). A run's last live
@@ -48,7 +48,7 @@ CANCEL_POLL_S = 0.05
 
 
 @dataclass(frozen=True)
-class JobSpec:
+class JobInputs:
     """Everything a worker needs for one run (picklable)."""
 
     run_id: str
@@ -147,27 +147,27 @@ def load_series(data: bytes, names: Sequence[str] | None = None) -> dict[str, np
         return {name: z[name] for name in (z.files if names is None else names)}
 
 
-def _flowmap(spec: JobSpec) -> FlowMap | None:
-    if spec.flowmap_csv is None:
+def _flowmap(inputs: JobInputs) -> FlowMap | None:
+    if inputs.flowmap_csv is None:
         return None
     return parse_flowmap_csv(
-        spec.flowmap_csv,
-        name=spec.flowmap_name,
-        max_current_ma=spec.max_current_ma,
-        max_bytes=max(len(spec.flowmap_csv), 1),
+        inputs.flowmap_csv,
+        name=inputs.flowmap_name,
+        max_current_ma=inputs.max_current_ma,
+        max_bytes=max(len(inputs.flowmap_csv), 1),
     )
 
 
-def _controller_maps(spec: JobSpec, catalogue: FlowMap | None) -> tuple[FlowMap, ...] | None:
+def _controller_maps(inputs: JobInputs, catalogue: FlowMap | None) -> tuple[FlowMap, ...] | None:
     """The per-valve maps the controller believes, or None (it uses the catalogue map)."""
-    if not spec.valve_flowmaps:
+    if not inputs.valve_flowmaps:
         return None
     base = catalogue if catalogue is not None else progvalve.load_default_flowmap()
     return tuple(
         base
         if src is None
         else parse_flowmap_csv(src[0], name=src[1], max_current_ma=src[2], max_bytes=len(src[0]))
-        for src in spec.valve_flowmaps
+        for src in inputs.valve_flowmaps
     )
 
 
@@ -196,15 +196,15 @@ class _Poller:
         return self.cancelled
 
 
-def run_job(spec: JobSpec) -> JobResult:
+def run_job(inputs: JobInputs) -> JobResult:
     """Run one simulation; any error ends as a failed result, never as an exception."""
     wall0 = time.perf_counter()
-    link = _Poller(spec.link, spec.progress_interval_s)
+    link = _Poller(inputs.link, inputs.progress_interval_s)
     last: list[Any] = [None, None]
 
     def progress(fraction: float, row: Mapping[str, float]) -> None:
         last[0], last[1] = fraction, row
-        if time.perf_counter() - link.last_sent < spec.progress_interval_s and fraction < 1.0:
+        if time.perf_counter() - link.last_sent < inputs.progress_interval_s and fraction < 1.0:
             return
         link.progress((float(fraction), {k: float(v) for k, v in row.items()}), force=True)
 
@@ -218,13 +218,13 @@ def run_job(spec: JobSpec) -> JobResult:
             return JobResult(
                 "cancelled", None, "cancelled before start", time.perf_counter() - wall0
             )
-        config = dict(spec.config)
+        config = dict(inputs.config)
         config.pop("valve_flowmap_ids", None)
-        catalogue = _flowmap(spec)
+        catalogue = _flowmap(inputs)
         result = progvalve.simulate(
             config,
             flowmap=catalogue,
-            controller_maps=_controller_maps(spec, catalogue),
+            controller_maps=_controller_maps(inputs, catalogue),
             progress=progress,
             cancel=link.cancel,
             progress_every_s=PROGRESS_EVERY_SIM_S,
@@ -265,7 +265,7 @@ def _parse(src: FlowMapSource | None) -> FlowMap:
 
 
 @dataclass(frozen=True)
-class CalibrationSpec:
+class CalibrationInputs:
     """A calibration's inputs: the runs' compressed series and the catalogue map."""
 
     calibration_id: str
@@ -309,29 +309,29 @@ def _estimate(est: ValveEstimate) -> dict[str, Any]:
     return d
 
 
-def calibrate_job(spec: CalibrationSpec) -> CalibrationOutput:
+def calibrate_job(inputs: CalibrationInputs) -> CalibrationOutput:
     """Fit the five valves to the runs' series (:func:`progvalve.calibration.calibrate`)."""
-    catalogue = _parse(spec.catalogue)
-    series = [load_series(blob) for blob in spec.series_npz]
+    catalogue = _parse(inputs.catalogue)
+    series = [load_series(blob) for blob in inputs.series_npz]
     plant: dict[str, float] | None = None
-    if spec.measured:
+    if inputs.measured:
         fit = calibrate_log(
-            series[0], catalogue, lag_s=spec.lag_s, hysteresis_pct=spec.hysteresis_pct
+            series[0], catalogue, lag_s=inputs.lag_s, hysteresis_pct=inputs.hysteresis_pct
         )
         result, plant = fit.result, fit.plant_parameters()
     else:
         result = calibrate(series, catalogue)
-    source = "measurement" if spec.measured else "runs"
+    source = "measurement" if inputs.measured else "runs"
     provenance = (
-        f" Provenance: calibration {spec.calibration_id} from {source} {', '.join(spec.run_ids)}; "
-        f"catalogue map {spec.catalogue_label}."
+        f" Provenance: calibration {inputs.calibration_id} from {source} "
+        f"{', '.join(inputs.run_ids)}; catalogue map {inputs.catalogue_label}."
     )
     csvs: list[str | None] = []
     names: list[str] = []
     amps = []
     for est in result.valves:
         fm = catalogue
-        name = f"{catalogue.name} calibrated valve {est.valve} ({spec.calibration_id})"
+        name = f"{catalogue.name} calibrated valve {est.valve} ({inputs.calibration_id})"
         if est.identified:
             cal = calibrated_map(catalogue, est, name=f"{catalogue.name} cal {est.valve}")
             fm = dataclasses.replace(cal, comments=(provenance, *cal.comments))
@@ -339,7 +339,7 @@ def calibrate_job(spec: CalibrationSpec) -> CalibrationOutput:
         else:
             csvs.append(None)
         names.append(name)
-        amps.append(amplifier_settings(fm, est.valve, max_current_ma=spec.max_current_ma))
+        amps.append(amplifier_settings(fm, est.valve, max_current_ma=inputs.max_current_ma))
     return CalibrationOutput(
         valves=[_estimate(e) for e in result.valves],
         n_samples=result.n_samples,
@@ -357,7 +357,7 @@ def calibrate_job(spec: CalibrationSpec) -> CalibrationOutput:
 
 
 @dataclass(frozen=True)
-class TuningSpec:
+class TuningInputs:
     """A tuning's inputs: scenario, weights, search bounds and the maps its runs use."""
 
     tuning_id: str
@@ -381,15 +381,15 @@ def _scalars(metrics: Mapping[str, Any]) -> dict[str, float]:
     }
 
 
-def tune_job(spec: TuningSpec) -> tuple[str, dict[str, Any]]:
+def tune_job(inputs: TuningInputs) -> tuple[str, dict[str, Any]]:
     """Search the ARC gains (:func:`progvalve.tuning.tune`); returns (status, result), status
     ``done`` or ``cancelled`` (the best gains so far are kept)."""
-    link = _Poller(spec.link, spec.progress_interval_s)
+    link = _Poller(inputs.link, inputs.progress_interval_s)
     history: list[float] = []
     try:
-        cfg = progvalve.RunConfig.from_dict(spec.scenario)
-        fm = None if spec.scenario_map is None else _parse(spec.scenario_map)
-        weights = CostWeights(**spec.weights)
+        cfg = progvalve.RunConfig.from_dict(inputs.scenario)
+        fm = None if inputs.scenario_map is None else _parse(inputs.scenario_map)
+        weights = CostWeights(**inputs.weights)
 
         def progress(i: int, n: int, cost: float, best: float) -> None:
             history.append(float(cost))
@@ -400,8 +400,8 @@ def tune_job(spec: TuningSpec) -> tuple[str, dict[str, Any]]:
             res = tune(
                 cfg,
                 weights=weights,
-                max_factor=spec.max_factor,
-                max_evals=spec.max_evals,
+                max_factor=inputs.max_factor,
+                max_evals=inputs.max_evals,
                 flowmap=fm,
                 progress=progress,
                 cancel=link.cancel,
@@ -421,9 +421,9 @@ def tune_job(spec: TuningSpec) -> tuple[str, dict[str, Any]]:
             "default_metrics": _scalars(res.default_metrics),
             "validation": None,
         }
-        if spec.validate_on is not None and not link.cancel():
-            vcfg = progvalve.RunConfig.from_dict(spec.validate_on)
-            vfm = None if spec.validate_map is None else _parse(spec.validate_map)
+        if inputs.validate_on is not None and not link.cancel():
+            vcfg = progvalve.RunConfig.from_dict(inputs.validate_on)
+            vfm = None if inputs.validate_map is None else _parse(inputs.validate_map)
             tuned, default = evaluate(vcfg, res.gains, res.adaptation, weights, flowmap=vfm)
             out["validation"] = {
                 "cost_tuned": tuned,

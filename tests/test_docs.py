@@ -100,10 +100,10 @@ def test_the_citation_check_finds_what_is_missing() -> None:
 
 @pytest.fixture(scope="module")
 def prose_ext() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("griffe_prose", DOCS / "griffe_prose.py")
-    assert spec and spec.loader
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    found = importlib.util.spec_from_file_location("griffe_prose", DOCS / "griffe_prose.py")
+    assert found and found.loader
+    mod = importlib.util.module_from_spec(found)
+    found.loader.exec_module(mod)
     return mod
 
 

@@ -75,10 +75,10 @@ def viser_version() -> str:
 @cache
 def client_index_html() -> bytes:
     """viser's prebuilt client page, read once (the package is located, not imported)."""
-    spec = importlib.util.find_spec("viser")
-    if spec is None or spec.origin is None:
+    found = importlib.util.find_spec("viser")
+    if found is None or found.origin is None:
         raise RuntimeError("viser is not installed")
-    return (Path(spec.origin).parent / "client" / "build" / "index.html").read_bytes()
+    return (Path(found.origin).parent / "client" / "build" / "index.html").read_bytes()
 
 
 TAB_ID_PATTERN = r"^[A-Za-z0-9_-]{8,64}$"

@@ -21,7 +21,7 @@ SHORT = {"duration_s": 2.5}
 def test_series_and_metrics_names() -> None:
     r = simulate({**SHORT, "profile": "ideal"})  # the ideal supply: energy = P_s × volume
     assert r.status == "done"
-    spec = [
+    expected = [
         "t_s",
         "q_rad",
         "qd_rad",
@@ -45,7 +45,7 @@ def test_series_and_metrics_names() -> None:
         "thetaq_hat",
         "pump_flow_m3_s",
     ]
-    assert set(spec) <= set(r.series) == set(SERIES_NAMES)
+    assert set(expected) <= set(r.series) == set(SERIES_NAMES)
     n = len(r.series["t_s"])
     assert n == 2501 and all(len(v) == n for v in r.series.values())
     for k in ("e_max_rad", "e_final_rad", "e_rms_rad", "energy_j", "pump_volume_m3", "theta_true"):

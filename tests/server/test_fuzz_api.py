@@ -49,7 +49,7 @@ from server.config import Settings
 from server.exceptions import InvalidInputError
 from server.jsonsafe import finite
 from server.main import create_app
-from server.worker import JobSpec, run_job
+from server.worker import JobInputs, run_job
 from tests.server.conftest import DEFAULT_CSV, REPO, make_settings
 from tests.server.jobtargets import quick_job
 from tests.server.serverproc import running_server
@@ -269,7 +269,7 @@ def test_every_accepted_run_config_runs_or_fails_for_a_physical_reason(
     cfg = _accepted(config)
     if cfg is None:
         return
-    spec = JobSpec(
+    inputs = JobInputs(
         run_id="run-prop",
         config=cfg.to_dict(),
         flowmap_csv=None,
@@ -277,7 +277,7 @@ def test_every_accepted_run_config_runs_or_fails_for_a_physical_reason(
         max_current_ma=None,
         progress_interval_s=1.0,
     )
-    result = run_job(spec)  # the worker's own code path
+    result = run_job(inputs)  # the worker's own code path
     assert result.status in ("done", "failed"), result
     assert not (result.error or "").startswith("simulation error"), (config, result.error)
     json.dumps(finite(result.metrics), allow_nan=False)  # storable as it is reported
@@ -320,11 +320,11 @@ def test_every_accepted_tuning_runs_without_an_exception(request: dict[str, Any]
 
 
 def _bench_module(name: str) -> ModuleType:
-    spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
+    found = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
+    assert found is not None and found.loader is not None
+    module = importlib.util.module_from_spec(found)
     sys.modules.setdefault(name, module)
-    spec.loader.exec_module(sys.modules[name])
+    found.loader.exec_module(sys.modules[name])
     return sys.modules[name]
 
 

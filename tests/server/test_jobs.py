@@ -30,9 +30,9 @@ def test_worker_crash_fails_the_run_and_the_pool_recovers(tmp_path: Path) -> Non
 
 
 def test_simulation_errors_end_as_failed_runs(tmp_path: Path) -> None:
-    from server.worker import JobSpec, run_job
+    from server.worker import JobInputs, run_job
 
-    spec = JobSpec(
+    inputs = JobInputs(
         run_id="r",
         config={"duration_s": "x"},
         flowmap_csv=None,
@@ -40,7 +40,7 @@ def test_simulation_errors_end_as_failed_runs(tmp_path: Path) -> None:
         max_current_ma=None,
         progress_interval_s=0.1,
     )
-    result = run_job(spec)
+    result = run_job(inputs)
     assert result.status == "failed"
     assert result.error is not None and "duration_s" in result.error
 

@@ -19,13 +19,13 @@ from tests.server.serverproc import running_server, server_env
 
 
 def _bench() -> ModuleType:
-    spec = importlib.util.spec_from_file_location(
+    found = importlib.util.spec_from_file_location(
         "bench_load", REPO / "benchmarks" / "bench_load.py"
     )
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
+    assert found is not None and found.loader is not None
+    module = importlib.util.module_from_spec(found)
     sys.modules.setdefault("bench_load", module)  # dataclasses look their module up
-    spec.loader.exec_module(sys.modules["bench_load"])
+    found.loader.exec_module(sys.modules["bench_load"])
     return sys.modules["bench_load"]
 
 
