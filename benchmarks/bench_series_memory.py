@@ -47,8 +47,8 @@ RUN_ID = "run-bench600s"
 
 PREPARE = r"""
 import sys, numpy as np, progvalve
-from server.storage import SqliteRepository, RunRecord, RunOutcome, SeriesBlob, utc_now
-from server.worker import compress_series
+from progvalve_server.storage import SqliteRepository, RunRecord, RunOutcome, SeriesBlob, utc_now
+from progvalve_server.worker import compress_series
 url, npz = sys.argv[1], sys.argv[2]
 with np.load(npz) as z:
     series = {k: z[k] for k in z.files}

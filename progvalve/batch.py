@@ -42,8 +42,8 @@ payload_range_kg=(0.0, 45.0)) -> list[RunConfig]``
     worker process that dies fails only its own task (:class:`WorkerCrashedError`).
 
 This module imports numpy and the standard library; Dask is imported only by
-:class:`DaskExecutor`. The service (``server.jobs``) runs its runs, calibrations and tunings
-through the same executors.
+:class:`DaskExecutor`. The service (``progvalve_server.jobs``) runs its runs, calibrations and
+tunings through the same executors.
 """
 
 from __future__ import annotations

@@ -592,8 +592,8 @@ def parse_flowmap_csv(
 
 
 def default_flowmap_paths() -> list[Traversable]:
-    """The flow-map CSVs shipped as package data (``progvalve/data/*.csv``), sorted by name."""
-    root = resources.files("progvalve") / "data"
+    """The flow-map CSVs shipped as package data (:mod:`progvalve.data`), sorted by name."""
+    root = resources.files("progvalve.data")
     return sorted(
         (p for p in root.iterdir() if p.is_file() and p.name.endswith(".csv")),
         key=lambda p: p.name,
@@ -621,5 +621,5 @@ def load_default_flowmap() -> FlowMap:
     Rated 30 L/min at 14 bar and 100 %, cracking at 30 %, 7 curves × 21 commands. Loaded once
     from package data and shared (the map is immutable).
     """
-    path = resources.files("progvalve") / "data" / f"{DEFAULT_FLOWMAP_NAME}.csv"
+    path = resources.files("progvalve.data") / f"{DEFAULT_FLOWMAP_NAME}.csv"
     return load_flowmap_csv(path, name=DEFAULT_FLOWMAP_NAME)

@@ -2,5 +2,5 @@
 
 Stores flow maps and run results in an embedded SQLite file, runs simulations in a process
 pool, streams live estimates over SSE and sweeps run-config fields as batches. Build the app
-with :func:`server.main.create_app`; ``progvalve serve`` runs it under uvicorn.
+with :func:`progvalve_server.main.create_app`; ``progvalve serve`` runs it under uvicorn.
 """

@@ -4,10 +4,10 @@ A calibration fits the five valves' gain errors and dead-band shifts to stored r
 every sample, :func:`progvalve.calibration.calibrate`) or to one stored measured log
 (:func:`progvalve.calibration.calibrate_log`), stores one calibrated flow map per
 identified valve and derives amplifier settings. The fit runs in a worker
-(:func:`server.worker.calibrate_job`) on the same executor as the runs; this module only reads
-its inputs from the store and writes the outcome back. Calibrations run one at a time
-(the others wait, ``queued``); at most :data:`MAX_ACTIVE` may be queued or running, more gets
-429. Calibrations left queued or running by a previous process are queued again at start.
+(:func:`progvalve_server.worker.calibrate_job`) on the same executor as the runs; this module only
+reads its inputs from the store and writes the outcome back. Calibrations run one at a time (the
+others wait, ``queued``); at most :data:`MAX_ACTIVE` may be queued or running, more gets 429.
+Calibrations left queued or running by a previous process are queued again at start.
 """
 
 from __future__ import annotations
@@ -17,11 +17,11 @@ from concurrent.futures import Future
 from typing import Any
 
 from progvalve.valves import RIG_HYSTERESIS_PCT, RIG_LAG_S
-from server import services, worker
-from server.exceptions import ConflictError, InvalidInputError, NotFoundError
-from server.jobs import JobRunner, SerialJobService, check_job_room, job_result
-from server.security import neutralise_csv
-from server.storage import CalibrationRecord, JobKind, Repository, RunRecord, utc_now
+from progvalve_server import services, worker
+from progvalve_server.exceptions import ConflictError, InvalidInputError, NotFoundError
+from progvalve_server.jobs import JobRunner, SerialJobService, check_job_room, job_result
+from progvalve_server.security import neutralise_csv
+from progvalve_server.storage import CalibrationRecord, JobKind, Repository, RunRecord, utc_now
 
 KIND: JobKind = "calibrations"
 MAX_ACTIVE = 4

@@ -26,9 +26,9 @@ def add_serve_command(sub: Any) -> None:
 
 def _cmd_serve(args: argparse.Namespace) -> int:
     try:
-        from server.config import Settings
-        from server.db import UnsupportedDatabaseError, sqlite_path
-        from server.main import serve
+        from progvalve_server.config import Settings
+        from progvalve_server.db import UnsupportedDatabaseError, sqlite_path
+        from progvalve_server.main import serve
     except ImportError as exc:
         print(
             f"error: the service needs its extra dependencies ({exc.name} is missing); "

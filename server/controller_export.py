@@ -18,9 +18,9 @@ from progvalve.config import Adaptation, Gains, RunConfig
 from progvalve.deploy import controller_document
 from progvalve.flowmap import FlowMap, parse_flowmap_csv
 from progvalve.valves import N_VALVES
-from server import services
-from server.exceptions import ConflictError, NotFoundError
-from server.storage import Repository
+from progvalve_server import services
+from progvalve_server.exceptions import ConflictError, NotFoundError
+from progvalve_server.storage import Repository
 
 
 def stored_flowmap(repo: Repository, flowmap_id: str | None) -> FlowMap:

@@ -179,7 +179,7 @@ def sqlite_path(url: str) -> str:
         scheme = url.split(":", 1)[0] if ":" in url else url
         raise UnsupportedDatabaseError(
             f"unsupported database URL {scheme + ':...'!r}: only sqlite:///PATH is implemented "
-            "(a PostgreSQL repository would plug in behind server.storage.Repository)"
+            "(a PostgreSQL repository would plug in behind progvalve_server.storage.Repository)"
         )
     path = url[len(SQLITE_PREFIX) :]
     if not path:

@@ -11,9 +11,9 @@ from typing import Annotated
 
 from fastapi import Depends, Request
 
-from server.config import Settings
-from server.jobs import EventHub, JobRunner
-from server.storage import Repository
+from progvalve_server.config import Settings
+from progvalve_server.jobs import EventHub, JobRunner
+from progvalve_server.storage import Repository
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,7 @@ any other exception             500     ``"internal error (ValueError) on POST /
                                         was logged"``: JSON, and the connection stays open
 ==============================  ======  ======================================================
 
-A missing or wrong API token gets 401 before any handler runs (:mod:`server.security`).
+A missing or wrong API token gets 401 before any handler runs (:mod:`progvalve_server.security`).
 
 422 details are always a list of objects with ``loc`` and ``msg`` (FastAPI's shape), extended
 with ``field`` (the run-config path such as ``valves[2].gain_error``) or ``line`` and
@@ -53,7 +53,7 @@ from progvalve.errors import (
     MeasuredLogError,
     ProgvalveError,
 )
-from server.exceptions import (
+from progvalve_server.exceptions import (
     ConflictError,
     InvalidInputError,
     NotFoundError,
@@ -62,8 +62,8 @@ from server.exceptions import (
     ServiceBusyError,
     StorageError,
 )
-from server.jsonsafe import finite
-from server.sweeps import field_loc
+from progvalve_server.jsonsafe import finite
+from progvalve_server.sweeps import field_loc
 
 
 def _unprocessable(items: list[dict[str, Any]]) -> JSONResponse:

@@ -1,7 +1,7 @@
 """Errors of the service layer, free of web-framework imports.
 
-:mod:`server.error_responses` maps them (and the domain errors of :mod:`progvalve.errors`) to HTTP
-responses in one place.
+:mod:`progvalve_server.error_responses` maps them (and the domain errors of
+:mod:`progvalve.errors`) to HTTP responses in one place.
 """
 
 from __future__ import annotations

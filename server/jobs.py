@@ -8,13 +8,13 @@ Calibrations and tunings are submitted to the same executor (:meth:`JobRunner.su
 nothing CPU-bound runs in the API process.
 
 Progress and cancellation cross the process boundary through each job's link
-(:mod:`server.channel`): the worker sends ``(fraction, row)`` messages that go into the live
-state and the :class:`EventHub`, and :meth:`JobRunner.cancel` sends the job a stop message. A
-run's last live values also come back with its result and are published as a last
-``progress`` event before ``end``, so a run of a few milliseconds streams correctly. A worker
-process that dies fails only the run it was running. A result that cannot be stored (full
-disk, unserialisable metrics) fails its run with the reason instead of leaving it ``running``.
-Workers exit by themselves when the service process dies.
+(:mod:`progvalve_server.channel`): the worker sends ``(fraction, row)`` messages that go into the
+live state and the :class:`EventHub`, and :meth:`JobRunner.cancel` sends the job a stop message. A
+run's last live values also come back with its result and are published as a last ``progress`` event
+before ``end``, so a run of a few milliseconds streams correctly. A worker process that dies fails
+only the run it was running. A result that cannot be stored (full disk, unserialisable metrics)
+fails its run with the reason instead of leaving it ``running``. Workers exit by themselves when the
+service process dies.
 
 At start the runner re-queues the store's queued runs, and runs left ``running`` by a process
 that died are queued again while they have been started fewer than ``max_attempts`` times
@@ -40,11 +40,11 @@ from typing import Any
 
 import progvalve
 from progvalve.batch import Executor, LocalExecutor, WorkerCrashedError, make_executor
-from server import worker
-from server.channel import JobLink, LinkHub
-from server.exceptions import NotFoundError, QueueFullError
-from server.jsonsafe import finite
-from server.storage import (
+from progvalve_server import worker
+from progvalve_server.channel import JobLink, LinkHub
+from progvalve_server.exceptions import NotFoundError, QueueFullError
+from progvalve_server.jsonsafe import finite
+from progvalve_server.storage import (
     INTERRUPTED,
     JOB_NOUNS,
     JobKind,

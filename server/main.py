@@ -11,16 +11,16 @@ from typing import Any
 from fastapi import FastAPI
 
 import progvalve
-from server import services
-from server.calibration_jobs import CalibrationJobs
-from server.config import Settings
-from server.deps import AppState
-from server.error_responses import install_error_handlers
-from server.exceptions import StorageError
-from server.jobs import JobRunner, JobTarget
-from server.limits import BodySizeLimit, http_protocol
-from server.response_cache import ListCache
-from server.routers import (
+from progvalve_server import services
+from progvalve_server.calibration_jobs import CalibrationJobs
+from progvalve_server.config import Settings
+from progvalve_server.deps import AppState
+from progvalve_server.error_responses import install_error_handlers
+from progvalve_server.exceptions import StorageError
+from progvalve_server.jobs import JobRunner, JobTarget
+from progvalve_server.limits import BodySizeLimit, http_protocol
+from progvalve_server.response_cache import ListCache
+from progvalve_server.routers import (
     batches,
     excitation,
     flowmaps,
@@ -31,13 +31,13 @@ from server.routers import (
     validations,
     viser_proxy,
 )
-from server.routers import calibrations as calibrations_router
-from server.routers import tunings as tunings_router
-from server.schemas import run_config_defs
-from server.security import install_security
-from server.storage import check_store, open_repository
-from server.tuning_jobs import TuningJobs
-from server.worker import run_job
+from progvalve_server.routers import calibrations as calibrations_router
+from progvalve_server.routers import tunings as tunings_router
+from progvalve_server.schemas import run_config_defs
+from progvalve_server.security import install_security
+from progvalve_server.storage import check_store, open_repository
+from progvalve_server.tuning_jobs import TuningJobs
+from progvalve_server.worker import run_job
 
 DESCRIPTION = """\
 Simulate an electro-hydraulic boom on five programmable poppet valves under adaptive robust
@@ -83,7 +83,7 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
         app.state.tunings.recover()
         app.state.scene = None
         if settings.scene:  # viser is imported only when the 3D scene is on
-            from server.viser_scene import SceneController
+            from progvalve_server.viser_scene import SceneController
 
             app.state.scene = await asyncio.to_thread(
                 SceneController.start,

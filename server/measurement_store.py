@@ -8,7 +8,7 @@ upload and the archive), so neither is held in memory whole. The file's SHA-256 
 second upload of the same file is refused unless asked for (:class:`DuplicateMeasurementError`).
 
 :class:`MeasurementRepository` is the interface; :class:`SqliteMeasurements` implements it on
-the SQLite store of :class:`server.storage.SqliteRepository`, which inherits it.
+the SQLite store of :class:`progvalve_server.storage.SqliteRepository`, which inherits it.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, BinaryIO, Protocol
 
-from server.exceptions import ConflictError, NotFoundError, StorageError
+from progvalve_server.exceptions import ConflictError, NotFoundError, StorageError
 
 COPY_CHUNK_BYTES = 1024 * 1024
 """Chunk of the copy of an uploaded file (and of its series archive) into its blob."""
@@ -89,8 +89,8 @@ _BY_SHA256 = f"SELECT {_COLUMNS} FROM measurements WHERE sha256 = ? ORDER BY row
 
 
 class SqliteMeasurements:
-    """:class:`MeasurementRepository` for :class:`server.storage.SqliteRepository` (a mixin:
-    it uses the repository's transactions, queries and blob reads)."""
+    """:class:`MeasurementRepository` for :class:`progvalve_server.storage.SqliteRepository` (a
+    mixin: it uses the repository's transactions, queries and blob reads)."""
 
     def _tx(self) -> contextlib.AbstractContextManager[sqlite3.Connection]:
         raise NotImplementedError  # provided by SqliteRepository

@@ -17,10 +17,10 @@ from pydantic import BaseModel, ConfigDict, Field
 from progvalve import RunConfig
 from progvalve.units import M3_S_PER_LPM, PA_PER_BAR
 from progvalve.vocabulary import fig3_valve_errors, run_label
-from server.jobs import LiveProgress, progress_event
-from server.jsonsafe import finite
-from server.measurement_store import MeasurementRecord
-from server.storage import (
+from progvalve_server.jobs import LiveProgress, progress_event
+from progvalve_server.jsonsafe import finite
+from progvalve_server.measurement_store import MeasurementRecord
+from progvalve_server.storage import (
     RUN_STATUSES,
     BatchRecord,
     CalibrationRecord,

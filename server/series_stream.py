@@ -35,9 +35,14 @@ import pydantic_core
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
 
-from server.exceptions import ConflictError, InvalidInputError, NotFoundError, ServiceBusyError
-from server.security import safe_cell
-from server.storage import Repository, RunRecord
+from progvalve_server.exceptions import (
+    ConflictError,
+    InvalidInputError,
+    NotFoundError,
+    ServiceBusyError,
+)
+from progvalve_server.security import safe_cell
+from progvalve_server.storage import Repository, RunRecord
 
 log = logging.getLogger("progvalve.server")
 

@@ -23,15 +23,15 @@ from progvalve.config import duration_message
 from progvalve.flowmap import DEFAULT_FLOWMAP_NAME, default_flowmap_paths
 from progvalve.valves import N_VALVES
 from progvalve.vocabulary import run_label
-from server.config import Settings
-from server.exceptions import (
+from progvalve_server.config import Settings
+from progvalve_server.exceptions import (
     InvalidInputError,
     NotFoundError,
     PayloadTooLargeError,
     QueueFullError,
 )
-from server.jobs import JobRunner
-from server.storage import (
+from progvalve_server.jobs import JobRunner
+from progvalve_server.storage import (
     BatchRecord,
     FlowMapKind,
     FlowMapRecord,
@@ -39,7 +39,7 @@ from server.storage import (
     RunRecord,
     utc_now,
 )
-from server.sweeps import expand, field_loc
+from progvalve_server.sweeps import expand, field_loc
 
 log = logging.getLogger("progvalve.server")
 

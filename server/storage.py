@@ -7,8 +7,8 @@ provide the same methods.
 
 Each method that changes state runs in one transaction, so a refused request changes nothing.
 A failing store (disk full, read-only data directory, I/O error, lock timeout) raises
-:class:`~server.exceptions.StorageError` after the transaction was rolled back, so a record is
-written whole or not at all.
+:class:`~progvalve_server.exceptions.StorageError` after the transaction was rolled back, so a
+record is written whole or not at all.
 """
 
 from __future__ import annotations
@@ -27,9 +27,9 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any, BinaryIO, Literal, Protocol
 
-from server import db
-from server.exceptions import ConflictError, NotFoundError, StorageError
-from server.measurement_store import MeasurementRepository, SqliteMeasurements
+from progvalve_server import db
+from progvalve_server.exceptions import ConflictError, NotFoundError, StorageError
+from progvalve_server.measurement_store import MeasurementRepository, SqliteMeasurements
 
 FlowMapKind = Literal["catalogue", "calibrated"]
 RunStatus = Literal["queued", "running", "done", "failed", "cancelled"]

@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from progvalve import ConfigError, RunConfig
-from server.exceptions import InvalidInputError
+from progvalve_server.exceptions import InvalidInputError
 
 PathToken = str | int
 _PATH = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(?:\.[A-Za-z_][A-Za-z0-9_]*|\[\d+\])*")

@@ -1,7 +1,7 @@
 """Tuning jobs: validate a request, store it, run it on the executor, store its result.
 
 A tuning searches the ARC gains of a scenario (:func:`progvalve.tuning.tune`) in a worker
-(:func:`server.worker.tune_job`) on the same executor as the runs. Its progress comes back
+(:func:`progvalve_server.worker.tune_job`) on the same executor as the runs. Its progress comes back
 through the job's link and is stored with the tuning, so ``GET /api/tunings/{id}`` shows it
 while it runs; a cancel request reaches the worker the same way, and the best gains found so
 far are kept. Tunings run one at a time (the others wait, ``queued``); at most
@@ -19,10 +19,10 @@ from typing import Any
 
 from progvalve import RunConfig
 from progvalve.tuning import CostWeights
-from server import services, worker
-from server.exceptions import ConflictError, InvalidInputError
-from server.jobs import JobRunner, SerialJobService, check_job_room, job_result
-from server.storage import ACTIVE_STATUSES, JobKind, Repository, TuningRecord, utc_now
+from progvalve_server import services, worker
+from progvalve_server.exceptions import ConflictError, InvalidInputError
+from progvalve_server.jobs import JobRunner, SerialJobService, check_job_room, job_result
+from progvalve_server.storage import ACTIVE_STATUSES, JobKind, Repository, TuningRecord, utc_now
 
 KIND: JobKind = "tunings"
 MAX_ACTIVE = 4

@@ -4,8 +4,8 @@ Imported by the workers, so it imports the domain library and numpy only (no web
 no 3D scene). Three jobs: :func:`run_job` (one :func:`progvalve.simulate` call),
 :func:`calibrate_job` and :func:`tune_job`. Each gets its inputs in one picklable record and
 returns a picklable result; nothing here reads the store. Progress leaves the worker through
-the job's :class:`~server.channel.JobLink` at most every ``progress_interval_s`` of wall time,
-and cancellation arrives through it (polled about every 50 ms of wall time). A run's last live
+the job's :class:`~progvalve_server.channel.JobLink` at most every ``progress_interval_s`` of wall
+time, and cancellation arrives through it (polled about every 50 ms of wall time). A run's last live
 values also come back in its result, so even a run of a few milliseconds reports them.
 """
 
@@ -36,8 +36,8 @@ from progvalve.calibration import (
 )
 from progvalve.flowmap import FlowMap, parse_flowmap_csv
 from progvalve.tuning import CostWeights, evaluate, tune
-from server import orphans
-from server.channel import JobLink, LinkClient
+from progvalve_server import orphans
+from progvalve_server.channel import JobLink, LinkClient
 
 PROGRESS_EVERY_SIM_S = 0.05
 """Simulated-time interval of the progress hook; the wall-clock throttle sits on top. The

@@ -13,15 +13,16 @@ from collections.abc import Iterator
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
-PACKAGES = ("progvalve", "server")
+PACKAGES = {"progvalve": "progvalve", "progvalve_server": "server"}
+"""Package name → its directory in the repository (the service ships as ``progvalve_server``)."""
 
 
 def module_files() -> dict[str, Path]:
     """Dotted module name → file, for every module of the packages."""
     out: dict[str, Path] = {}
-    for pkg in PACKAGES:
-        for path in sorted((REPO / pkg).rglob("*.py")):
-            parts = list(path.relative_to(REPO).with_suffix("").parts)
+    for pkg, folder in PACKAGES.items():
+        for path in sorted((REPO / folder).rglob("*.py")):
+            parts = [pkg, *path.relative_to(REPO / folder).with_suffix("").parts]
             if parts[-1] == "__init__":
                 parts.pop()
             out[".".join(parts)] = path
@@ -106,9 +107,10 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
 def test_the_cycle_finder_finds_a_cycle_through_a_function_level_import() -> None:
     graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
     assert cycles(graph) == [["a", "b", "c"]]
-    tree = ast.parse("def f():\n    from server import services\n")
-    found = {t for n in ast.walk(tree) for t in _targets(n, "server.x", False, {"server.services"})}
-    assert found == {"server.services"}
+    tree = ast.parse("def f():\n    from progvalve_server import services\n")
+    known = {"progvalve_server.services"}
+    found = {t for n in ast.walk(tree) for t in _targets(n, "progvalve_server.x", False, known)}
+    assert found == {"progvalve_server.services"}
     rel = ast.parse("from .engine import simulate_fast\nfrom . import pack\n")
     known = {"progvalve.fast.engine", "progvalve.fast.pack", "progvalve.fast"}
     found = {t for n in ast.walk(rel) for t in _targets(n, "progvalve.fast", True, known)}
@@ -117,7 +119,8 @@ def test_the_cycle_finder_finds_a_cycle_through_a_function_level_import() -> Non
 
 def test_the_graph_covers_both_packages() -> None:
     graph = import_graph()
-    assert "server.jobs" in graph and "progvalve.batch" in graph["server.jobs"]
+    assert "progvalve_server.jobs" in graph
+    assert "progvalve.batch" in graph["progvalve_server.jobs"]
     assert "progvalve.sim" in graph["progvalve.batch"]
 
 

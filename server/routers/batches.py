@@ -8,10 +8,10 @@ from typing import Annotated
 
 from fastapi import APIRouter, Body, Response
 
-from server import services
-from server.deps import RepoDep, RunnerDep, SettingsDep
-from server.error_responses import responses
-from server.schemas import (
+from progvalve_server import services
+from progvalve_server.deps import RepoDep, RunnerDep, SettingsDep
+from progvalve_server.error_responses import responses
+from progvalve_server.schemas import (
     BATCH_EXAMPLES,
     BatchCreate,
     BatchOut,
@@ -21,7 +21,7 @@ from server.schemas import (
     batch_table,
     table_columns,
 )
-from server.security import content_disposition, safe_cell
+from progvalve_server.security import content_disposition, safe_cell
 
 router = APIRouter(prefix="/batches", tags=["batches"])
 

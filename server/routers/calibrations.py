@@ -4,7 +4,7 @@ deployable parameter set ``/{id}/controller.json`` / ``/{id}/controller.h``.
 A calibration fits per-valve gain errors and deadband shifts to stored runs (logged at every
 sample) or to one stored measured log, stores one calibrated flow map per identified valve and
 derives amplifier settings.
-It runs in a worker of the service's executor (see :mod:`server.calibration_jobs`).
+It runs in a worker of the service's executor (see :mod:`progvalve_server.calibration_jobs`).
 """
 
 from __future__ import annotations
@@ -16,12 +16,12 @@ from pydantic import BaseModel, Field
 
 from progvalve.deploy import controller_header
 from progvalve.valves import RIG_HYSTERESIS_PCT, RIG_LAG_S
-from server.calibration_jobs import CalibrationJobs
-from server.controller_export import calibration_document
-from server.deps import RepoDep
-from server.error_responses import responses
-from server.schemas import CalibrationOut, JobCreated, calibration_out
-from server.security import content_disposition
+from progvalve_server.calibration_jobs import CalibrationJobs
+from progvalve_server.controller_export import calibration_document
+from progvalve_server.deps import RepoDep
+from progvalve_server.error_responses import responses
+from progvalve_server.schemas import CalibrationOut, JobCreated, calibration_out
+from progvalve_server.security import content_disposition
 
 router = APIRouter(prefix="/calibrations", tags=["calibrations"])
 

@@ -13,11 +13,11 @@ from typing import Annotated, Any, Literal
 from fastapi import APIRouter, File, Form, Response, UploadFile
 from fastapi.responses import JSONResponse
 
-from server import services
-from server.deps import RepoDep, SettingsDep
-from server.error_responses import responses
-from server.schemas import FlowMapDetail, FlowMapSummary, flowmap_detail, flowmap_summary
-from server.security import content_disposition, label_from_upload
+from progvalve_server import services
+from progvalve_server.deps import RepoDep, SettingsDep
+from progvalve_server.error_responses import responses
+from progvalve_server.schemas import FlowMapDetail, FlowMapSummary, flowmap_detail, flowmap_summary
+from progvalve_server.security import content_disposition, label_from_upload
 
 router = APIRouter(prefix="/flowmaps", tags=["flowmaps"])
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 import progvalve
-from server.deps import SettingsDep
-from server.schemas import Health, Limits
+from progvalve_server.deps import SettingsDep
+from progvalve_server.schemas import Health, Limits
 
 router = APIRouter(tags=["health"])
 

@@ -25,29 +25,29 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, StreamingResponse
 
 from progvalve.measured_log import read_measured_log
-from server import series_stream
-from server.deps import RepoDep, SettingsDep
-from server.error_responses import responses
-from server.exceptions import InvalidInputError, NotFoundError, PayloadTooLargeError
-from server.matfile import series_mat
-from server.measurement_store import (
+from progvalve_server import series_stream
+from progvalve_server.deps import RepoDep, SettingsDep
+from progvalve_server.error_responses import responses
+from progvalve_server.exceptions import InvalidInputError, NotFoundError, PayloadTooLargeError
+from progvalve_server.matfile import series_mat
+from progvalve_server.measurement_store import (
     COPY_CHUNK_BYTES,
     DuplicateMeasurementError,
     MeasurementRecord,
     MeasurementSeries,
 )
-from server.routers.runs import EveryQuery, FieldsQuery
-from server.schemas import (
+from progvalve_server.routers.runs import EveryQuery, FieldsQuery
+from progvalve_server.schemas import (
     MeasurementDetail,
     MeasurementSummary,
     SeriesOut,
     measurement_detail,
     measurement_summary,
 )
-from server.security import content_disposition, label_from_upload
-from server.services import new_id
-from server.storage import Repository, utc_now
-from server.worker import load_series, write_series
+from progvalve_server.security import content_disposition, label_from_upload
+from progvalve_server.services import new_id
+from progvalve_server.storage import Repository, utc_now
+from progvalve_server.worker import load_series, write_series
 
 router = APIRouter(prefix="/measurements", tags=["measurements"])
 

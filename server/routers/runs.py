@@ -23,13 +23,13 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 
-from server import series_stream, services
-from server.config import Settings
-from server.deps import HubDep, RepoDep, RunnerDep, SettingsDep
-from server.error_responses import responses
-from server.exceptions import ConflictError, NotFoundError
-from server.jobs import EventHub, end_event, progress_event
-from server.schemas import (
+from progvalve_server import series_stream, services
+from progvalve_server.config import Settings
+from progvalve_server.deps import HubDep, RepoDep, RunnerDep, SettingsDep
+from progvalve_server.error_responses import responses
+from progvalve_server.exceptions import ConflictError, NotFoundError
+from progvalve_server.jobs import EventHub, end_event, progress_event
+from progvalve_server.schemas import (
     RUN_EXAMPLES,
     RunCreated,
     RunOut,
@@ -39,8 +39,8 @@ from server.schemas import (
     run_out,
     run_summary,
 )
-from server.security import content_disposition
-from server.storage import Repository, RunRecord, RunStatus
+from progvalve_server.security import content_disposition
+from progvalve_server.storage import Repository, RunRecord, RunStatus
 
 router = APIRouter(prefix="/runs", tags=["runs"])
 

@@ -3,7 +3,8 @@ parameter set ``/{id}/controller.json`` / ``/{id}/controller.h`` with the tuned 
 
 A tuning searches the ARC gains of a scenario (bounded Powell on log-gains) against a cost of
 tracking error, supply energy and command chattering, in a worker of the service's executor
-(see :mod:`server.tuning_jobs`); ``GET /api/tunings/{id}`` shows its progress while it runs.
+(see :mod:`progvalve_server.tuning_jobs`); ``GET /api/tunings/{id}`` shows its progress while it
+runs.
 """
 
 from __future__ import annotations
@@ -18,14 +19,14 @@ from progvalve import RunConfig
 from progvalve.deploy import controller_header
 from progvalve.errors import ConfigError
 from progvalve.tuning import MAX_MAX_FACTOR, MIN_MAX_FACTOR, CostWeights, check_tuning
-from server.controller_export import tuning_document
-from server.deps import RepoDep, SettingsDep
-from server.error_responses import responses
-from server.exceptions import InvalidInputError
-from server.schemas import JobCreated, TuningOut, tuning_out
-from server.security import content_disposition
-from server.sweeps import field_loc
-from server.tuning_jobs import TuningJobs
+from progvalve_server.controller_export import tuning_document
+from progvalve_server.deps import RepoDep, SettingsDep
+from progvalve_server.error_responses import responses
+from progvalve_server.exceptions import InvalidInputError
+from progvalve_server.schemas import JobCreated, TuningOut, tuning_out
+from progvalve_server.security import content_disposition
+from progvalve_server.sweeps import field_loc
+from progvalve_server.tuning_jobs import TuningJobs
 
 router = APIRouter(prefix="/tunings", tags=["tunings"])
 

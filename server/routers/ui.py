@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import threading
 from collections.abc import AsyncIterable
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -38,19 +39,20 @@ from starlette.types import Scope
 
 from progvalve import SERIES_NAMES, RunConfig
 from progvalve.vocabulary import theta_reference, vocabulary
-from server.deps import HubDep, RepoDep, RunnerDep
-from server.error_responses import responses
-from server.exceptions import ConflictError, NotFoundError
-from server.jobs import EventHub, JobRunner, RunEvent
-from server.jsonsafe import finite
-from server.matfile import series_mat
-from server.routers.runs import RunDep, stream_run_events
-from server.security import content_disposition
-from server.storage import RunRecord
-from server.worker import load_series
+from progvalve_server.deps import HubDep, RepoDep, RunnerDep
+from progvalve_server.error_responses import responses
+from progvalve_server.exceptions import ConflictError, NotFoundError
+from progvalve_server.jobs import EventHub, JobRunner, RunEvent
+from progvalve_server.jsonsafe import finite
+from progvalve_server.matfile import series_mat
+from progvalve_server.routers.runs import RunDep, stream_run_events
+from progvalve_server.security import content_disposition
+from progvalve_server.storage import RunRecord
+from progvalve_server.worker import load_series
 
-WEB_DIR = Path(__file__).resolve().parents[2] / "web"
-"""The dashboard's files (``web/`` next to ``server/``)."""
+WEB_DIR = Path(str(resources.files("progvalve_server.web")))
+"""The dashboard's files: the package data :mod:`progvalve_server.web` (``web/`` of the
+repository), a directory on disk whether installed from a wheel or editable."""
 NO_CACHE = {"Cache-Control": "no-cache"}
 
 
@@ -185,8 +187,7 @@ def install(app: FastAPI) -> None:
     app.include_router(api_router, prefix="/api")
     app.include_router(vocabulary_router, prefix="/api")
     app.include_router(router)
-    if WEB_DIR.is_dir():
-        app.mount("/ui", _NoCacheStatic(directory=WEB_DIR), name="ui")
+    app.mount("/ui", _NoCacheStatic(directory=WEB_DIR), name="ui")
 
 
 @router.get("/")

@@ -22,12 +22,12 @@ from pydantic import BaseModel, Field
 
 from progvalve.errors import ConfigError
 from progvalve.validation import ReplayPlant, validate_log
-from server.controller_export import calibration_maps, stored_flowmap
-from server.deps import RepoDep
-from server.error_responses import responses
-from server.exceptions import InvalidInputError
-from server.jsonsafe import finite
-from server.routers.measurements import measurement_series
+from progvalve_server.controller_export import calibration_maps, stored_flowmap
+from progvalve_server.deps import RepoDep
+from progvalve_server.error_responses import responses
+from progvalve_server.exceptions import InvalidInputError
+from progvalve_server.jsonsafe import finite
+from progvalve_server.routers.measurements import measurement_series
 
 router = APIRouter(prefix="/validations", tags=["validations"])
 

@@ -52,8 +52,8 @@ from starlette.websockets import WebSocketDisconnect, WebSocketState
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.typing import Subprotocol
 
-from server.error_responses import responses
-from server.exceptions import InvalidInputError
+from progvalve_server.error_responses import responses
+from progvalve_server.exceptions import InvalidInputError
 
 router = APIRouter(include_in_schema=False)
 api_router = APIRouter(prefix="/scene", tags=["scene"])
@@ -82,17 +82,18 @@ def client_index_html() -> bytes:
 
 
 TAB_ID_PATTERN = r"^[A-Za-z0-9_-]{8,64}$"
-"""Tab ids as the scene accepts them (see ``server.viser_scene.controller.TAB_ID``)."""
+"""Tab ids as the scene accepts them (see ``progvalve_server.viser_scene.controller.TAB_ID``)."""
 TAB_HEADER = "x-progvalve-tab"
 KEY_HEADER = "x-progvalve-scene-key"
-"""Headers of the upstream connection (``server.viser_scene.controller``)."""
+"""Headers of the upstream connection (``progvalve_server.viser_scene.controller``)."""
 FOREIGN_ORIGIN = "the 3D scene accepts connections only from this service's own pages"
 LOOPBACK_NAMES = frozenset({"localhost", "127.0.0.1", "::1"})
 _TAB_ID = re.compile(TAB_ID_PATTERN)
 
 
 class Tab(Protocol):
-    """What the routes need of one tab's scene (:class:`server.viser_scene.session.TabScene`)."""
+    """What the routes need of one tab's scene
+    (:class:`progvalve_server.viser_scene.session.TabScene`)."""
 
     tab_id: str
 
@@ -112,7 +113,8 @@ class Tab(Protocol):
 
 
 class Scene(Protocol):
-    """What the routes need of :class:`server.viser_scene.SceneController` (no viser import)."""
+    """What the routes need of :class:`progvalve_server.viser_scene.SceneController` (no viser
+    import)."""
 
     @property
     def port(self) -> int: ...

@@ -30,10 +30,10 @@ from typing import TYPE_CHECKING, Any
 import viser
 
 from progvalve import BoomParams
-from server.exceptions import ConflictError, NotFoundError
-from server.jobs import JobRunner
-from server.storage import Repository
-from server.viser_scene.session import TabScene
+from progvalve_server.exceptions import ConflictError, NotFoundError
+from progvalve_server.jobs import JobRunner
+from progvalve_server.storage import Repository
+from progvalve_server.viser_scene.session import TabScene
 
 if TYPE_CHECKING:
     from viser.infra import WebsockClientConnection

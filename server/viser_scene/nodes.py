@@ -17,7 +17,7 @@ import numpy as np
 import viser
 
 from progvalve.boom import BoomParams
-from server.viser_scene import geometry as g
+from progvalve_server.viser_scene import geometry as g
 
 VALVE_NAMES = (
     "1 head→tank",

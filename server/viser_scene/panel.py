@@ -10,7 +10,7 @@ values set from Python (the ticker moving the time slider) also fire ``on_update
 What a client sends is checked here, not trusted: a dropdown value counts only if it is one
 of the options this panel offered (a crafted websocket message can carry any string), a
 client of a read-only tab changes nothing, and no text from outside reaches a markdown
-element except through :func:`server.viser_scene.text.plain`.
+element except through :func:`progvalve_server.viser_scene.text.plain`.
 """
 
 from __future__ import annotations
@@ -24,8 +24,8 @@ import viser
 import viser.uplot
 
 from progvalve.units import M3_S_PER_LPM
-from server.viser_scene.text import plain
-from server.viser_scene.timeline import SPEEDS
+from progvalve_server.viser_scene.text import plain
+from progvalve_server.viser_scene.timeline import SPEEDS
 
 NO_RUN = "(no run loaded)"
 PLOT_POINTS = 600

@@ -4,13 +4,13 @@ that show them.
 A :class:`TabScene` is keyed by the tab id in the dashboard's iframe URL
 (``/viser/tab/<id>/``); the dashboard's REST calls name the same id, so they drive this tab
 and no other. The state (run, timeline, clock) outlives a reconnect of the tab's viser
-client; the handles (:class:`~server.viser_scene.nodes.BoomNodes` on ``client.scene``,
-:class:`~server.viser_scene.panel.ScenePanel` on ``client.gui``) are built when the client
+client; the handles (:class:`~progvalve_server.viser_scene.nodes.BoomNodes` on ``client.scene``,
+:class:`~progvalve_server.viser_scene.panel.ScenePanel` on ``client.gui``) are built when the client
 connects and dropped when it disconnects. The scene's ticker thread calls :meth:`tick`; every
 other caller only changes state under the tab's lock and marks the frame dirty.
 
 A run and a measured log reach the scene through the same path: each is turned into a
-:class:`_Source` (its id, label and :class:`~server.viser_scene.timeline.Timeline`) that
+:class:`_Source` (its id, label and :class:`~progvalve_server.viser_scene.timeline.Timeline`) that
 :meth:`TabScene._show` puts on screen. A log has fewer series than a run (no reference, no
 estimates, perhaps no mode); the timeline holds NaN for those and the nodes and the readout
 leave them out.
@@ -27,15 +27,15 @@ from typing import Any, Literal
 import viser
 
 from progvalve import BoomParams
-from server.exceptions import ConflictError, NotFoundError
-from server.jobs import JobRunner
-from server.measurement_store import MeasurementRecord
-from server.storage import Repository, RunRecord
-from server.viser_scene import geometry as g
-from server.viser_scene.nodes import BoomNodes
-from server.viser_scene.panel import PLOT_POINTS, ScenePanel
-from server.viser_scene.timeline import SCENE_FIELDS, Playback, Timeline
-from server.worker import load_series, series_names
+from progvalve_server.exceptions import ConflictError, NotFoundError
+from progvalve_server.jobs import JobRunner
+from progvalve_server.measurement_store import MeasurementRecord
+from progvalve_server.storage import Repository, RunRecord
+from progvalve_server.viser_scene import geometry as g
+from progvalve_server.viser_scene.nodes import BoomNodes
+from progvalve_server.viser_scene.panel import PLOT_POINTS, ScenePanel
+from progvalve_server.viser_scene.timeline import SCENE_FIELDS, Playback, Timeline
+from progvalve_server.worker import load_series, series_names
 
 STATUS_CHECK_S = 0.25
 """While following, how often the stored status is read when no live row is there."""
@@ -51,7 +51,7 @@ SourceKind = Literal["run", "measurement"]
 def run_label(run: RunRecord) -> str:
     """What a run is called in the scene: its name if it has one, controller, payload, status.
 
-    Shown only through :func:`server.viser_scene.text.plain` or as a dropdown option.
+    Shown only through :func:`progvalve_server.viser_scene.text.plain` or as a dropdown option.
     """
     name = getattr(run, "name", None)
     controller = str(run.config.get("controller", "?")).upper()
@@ -64,7 +64,7 @@ def run_label(run: RunRecord) -> str:
 def measurement_label(rec: MeasurementRecord) -> str:
     """What a measured log is called in the scene: its name, "measured log", its length.
 
-    Shown only through :func:`server.viser_scene.text.plain` or as a dropdown option.
+    Shown only through :func:`progvalve_server.viser_scene.text.plain` or as a dropdown option.
     """
     duration_s = float(rec.meta.get("duration_s", 0.0))
     return f"{rec.name} · measured log · {duration_s:.4g} s"

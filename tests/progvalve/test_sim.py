@@ -194,7 +194,7 @@ def test_theorem_2a_transient_bound() -> None:
 def test_importing_progvalve_pulls_no_web_code() -> None:
     code = (
         "import sys, progvalve, progvalve.sim, progvalve.cli; "
-        "bad = [m for m in ('fastapi', 'viser', 'starlette', 'uvicorn', 'server') "
+        "bad = [m for m in ('fastapi', 'viser', 'starlette', 'uvicorn', 'progvalve_server') "
         "if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)"
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)

@@ -12,8 +12,8 @@ from fastapi.testclient import TestClient
 
 from progvalve.flowmap import load_default_flowmap
 from progvalve.units import M3_S_PER_GPM, PA_PER_PSI
-from server.config import Settings
-from server.main import create_app
+from progvalve_server.config import Settings
+from progvalve_server.main import create_app
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_CSV = (REPO / "data" / "flowmaps" / "generic-poppet-30lpm.csv").read_bytes()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 import os
 
-from server.worker import JobInputs, JobResult, run_job
+from progvalve_server.worker import JobInputs, JobResult, run_job
 
 CRASH_SEED = 13
 

@@ -8,7 +8,7 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
-from server.config import Settings
+from progvalve_server.config import Settings
 from tests.server.conftest import DEFAULT_CSV, snapshot, wait_run
 
 HEADER_LINE = 5  # four comment lines, then the header

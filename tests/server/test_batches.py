@@ -8,7 +8,7 @@ from typing import Any
 
 from fastapi.testclient import TestClient
 
-from server.jobs import SINGLE_LANE, FairQueue
+from progvalve_server.jobs import SINGLE_LANE, FairQueue
 from tests.server.conftest import wait_batch, wait_run
 
 SWEEP = {"payload_kg": [0, 25], "controller": ["arc", "drc"], "valves[2].gain_error": [0.0, 0.1]}

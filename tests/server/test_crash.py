@@ -20,7 +20,7 @@ from typing import Any
 import httpx
 import pytest
 
-from server.config import DATABASE_FILE
+from progvalve_server.config import DATABASE_FILE
 from tests.server.conftest import DEFAULT_CSV, REPO
 from tests.server.serverproc import (
     ServerProcess,
@@ -193,7 +193,7 @@ def test_read_only_data_dir_is_a_clear_error_at_start(tmp_path: Path, existing: 
     data_dir = tmp_path / "store"
     data_dir.mkdir()
     if existing:
-        from server.storage import open_repository
+        from progvalve_server.storage import open_repository
 
         repo = open_repository(f"sqlite:///{data_dir / DATABASE_FILE}")
         repo.close()

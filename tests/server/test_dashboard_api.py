@@ -20,7 +20,7 @@ from progvalve.boom import BoomParams
 from progvalve.experiments import FIG3_GAIN_ERRORS
 from progvalve.modes import Mode
 from progvalve.sim import SERIES_NAMES, true_theta
-from server.storage import FlowMapRecord
+from progvalve_server.storage import FlowMapRecord
 from tests.server.conftest import DEFAULT_CSV, snapshot, wait_run
 
 BOOM = BoomParams()

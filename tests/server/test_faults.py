@@ -20,10 +20,10 @@ import httpx
 import pytest
 from fastapi.testclient import TestClient
 
-from server import db, series_stream
-from server.main import create_app
-from server.storage import SqliteRepository
-from server.worker import load_series
+from progvalve_server import db, series_stream
+from progvalve_server.main import create_app
+from progvalve_server.storage import SqliteRepository
+from progvalve_server.worker import load_series
 from tests.server.conftest import DEFAULT_CSV, SHORT, make_settings, snapshot, wait_run
 from tests.server.jobtargets import non_finite_metrics, raise_error, unstorable_metrics
 from tests.server.serverproc import ServerProcess, free_port, running_server, server_env
@@ -462,7 +462,7 @@ def uvicorn_in_thread(app: Any, *, head_timeout_s: float, body_timeout_s: float)
 
     import uvicorn
 
-    from server.limits import http_protocol
+    from progvalve_server.limits import http_protocol
 
     port = free_port()
     config = uvicorn.Config(
@@ -500,7 +500,7 @@ def test_an_escaping_exception_is_a_json_500_and_the_connection_stays_usable(
     import http.client
     import json
 
-    from server import services
+    from progvalve_server import services
 
     def buggy(*args: Any, **kwargs: Any) -> Any:
         raise RuntimeError("a bug")

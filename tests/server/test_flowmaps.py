@@ -11,7 +11,7 @@ from numpy.testing import assert_allclose
 
 from progvalve.flowmap import default_flowmap_paths, load_default_flowmap
 from progvalve.units import M3_S_PER_LPM
-from server.main import create_app
+from progvalve_server.main import create_app
 from tests.server.conftest import DEFAULT_CSV, make_settings, psi_gpm_csv
 
 

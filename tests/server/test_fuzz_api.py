@@ -44,12 +44,12 @@ import progvalve
 from progvalve import RunConfig
 from progvalve.errors import ConfigError
 from progvalve.tuning import CostWeights, check_tuning, tune
-from server import services
-from server.config import Settings
-from server.exceptions import InvalidInputError
-from server.jsonsafe import finite
-from server.main import create_app
-from server.worker import JobInputs, run_job
+from progvalve_server import services
+from progvalve_server.config import Settings
+from progvalve_server.exceptions import InvalidInputError
+from progvalve_server.jsonsafe import finite
+from progvalve_server.main import create_app
+from progvalve_server.worker import JobInputs, run_job
 from tests.server.conftest import DEFAULT_CSV, REPO, make_settings
 from tests.server.jobtargets import quick_job
 from tests.server.serverproc import running_server

@@ -9,8 +9,8 @@ from fastapi.testclient import TestClient
 
 import progvalve
 from progvalve import RunConfig
-from server.schemas import BATCH_EXAMPLES, RUN_EXAMPLES
-from server.sweeps import expand
+from progvalve_server.schemas import BATCH_EXAMPLES, RUN_EXAMPLES
+from progvalve_server.sweeps import expand
 from tests.server.conftest import REPO
 
 
@@ -62,8 +62,9 @@ def test_examples_are_valid() -> None:
 
 def test_domain_library_does_not_import_the_service() -> None:
     code = (
-        "import sys, progvalve, progvalve.cli, progvalve.client, server.worker\n"
-        "bad = [m for m in ('fastapi', 'starlette', 'uvicorn', 'httpx', 'viser', 'server.main')"
+        "import sys, progvalve, progvalve.cli, progvalve.client, progvalve_server.worker\n"
+        "bad = [m for m in ('fastapi', 'starlette', 'uvicorn', 'httpx', 'viser',"
+        " 'progvalve_server.main')"
         " if m in sys.modules]\n"
         "assert not bad, bad\n"
     )

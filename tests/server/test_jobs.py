@@ -10,10 +10,10 @@ from typing import Any
 import pytest
 from fastapi.testclient import TestClient
 
-from server.exceptions import QueueFullError
-from server.jobs import check_job_room, job_result
-from server.main import create_app
-from server.storage import SqliteRepository, TuningRecord, utc_now
+from progvalve_server.exceptions import QueueFullError
+from progvalve_server.jobs import check_job_room, job_result
+from progvalve_server.main import create_app
+from progvalve_server.storage import SqliteRepository, TuningRecord, utc_now
 from tests.server.conftest import SHORT, make_settings, wait_run
 from tests.server.jobtargets import CRASH_SEED, crash_on_seed
 
@@ -30,7 +30,7 @@ def test_worker_crash_fails_the_run_and_the_pool_recovers(tmp_path: Path) -> Non
 
 
 def test_simulation_errors_end_as_failed_runs(tmp_path: Path) -> None:
-    from server.worker import JobInputs, run_job
+    from progvalve_server.worker import JobInputs, run_job
 
     inputs = JobInputs(
         run_id="r",

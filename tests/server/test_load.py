@@ -13,7 +13,7 @@ import httpx
 import pytest
 from fastapi.testclient import TestClient
 
-from server.main import create_app
+from progvalve_server.main import create_app
 from tests.server.conftest import DEFAULT_CSV, REPO, make_settings
 from tests.server.serverproc import running_server, server_env
 
@@ -48,7 +48,7 @@ def test_list_cache_serves_a_rendering_again_until_a_write_or_its_age(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     clock = [1000.0]
-    monkeypatch.setattr("server.response_cache.now_s", lambda: clock[0])
+    monkeypatch.setattr("progvalve_server.response_cache.now_s", lambda: clock[0])
     with TestClient(create_app(make_settings(tmp_path, scene=False, list_cache_s=1.0))) as c:
         repo = c.app.state.progvalve.repo  # type: ignore[attr-defined]
         first = c.get("/api/flowmaps").json()

@@ -14,7 +14,7 @@ from numpy.testing import assert_allclose
 
 import progvalve
 from progvalve import SERIES_NAMES
-from server.services import library_default_sha256
+from progvalve_server.services import library_default_sha256
 from tests.server.conftest import SHORT, wait_run
 
 
@@ -211,7 +211,7 @@ def test_run_with_uploaded_flowmap(run_client: TestClient) -> None:
 def test_series_size_cap(
     run_client: TestClient, done_run: dict[str, Any], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from server import series_stream
+    from progvalve_server import series_stream
 
     monkeypatch.setattr(series_stream, "MAX_SERIES_VALUES", 1000)
     rid = done_run["id"]

@@ -17,9 +17,9 @@ import pytest
 from fastapi.testclient import TestClient
 from pydantic import SecretStr
 
-from server.config import Settings
-from server.main import create_app
-from server.security import (
+from progvalve_server.config import Settings
+from progvalve_server.main import create_app
+from progvalve_server.security import (
     clean_label,
     content_disposition,
     neutralise_csv,

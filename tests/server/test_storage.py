@@ -13,10 +13,10 @@ import pytest
 from fastapi.testclient import TestClient
 
 import progvalve
-from server import db
-from server.config import Settings
-from server.main import create_app
-from server.storage import (
+from progvalve_server import db
+from progvalve_server.config import Settings
+from progvalve_server.main import create_app
+from progvalve_server.storage import (
     RunOutcome,
     RunRecord,
     RunStatus,
@@ -230,7 +230,7 @@ def test_a_store_of_the_previous_release_migrates_with_its_records(tmp_path: Pat
 
 
 def test_measurements_of_schema_6_keep_their_file_and_series(tmp_path: Path) -> None:
-    from server.worker import compress_series, load_series
+    from progvalve_server.worker import compress_series, load_series
 
     url = f"sqlite:///{tmp_path / 'store.sqlite3'}"
     conn = db.open_connection(url)

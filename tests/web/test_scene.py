@@ -24,12 +24,12 @@ from numpy.testing import assert_allclose
 from starlette.websockets import WebSocketDisconnect
 
 from progvalve.boom import BoomParams, kinematics, payload_arm_m
-from server.config import Settings
-from server.main import create_app
-from server.viser_scene import geometry as g
-from server.viser_scene.panel import NO_RUN
-from server.viser_scene.text import plain
-from server.viser_scene.timeline import MAX_REPLAY_HZ, Playback, Timeline
+from progvalve_server.config import Settings
+from progvalve_server.main import create_app
+from progvalve_server.viser_scene import geometry as g
+from progvalve_server.viser_scene.panel import NO_RUN
+from progvalve_server.viser_scene.text import plain
+from progvalve_server.viser_scene.timeline import MAX_REPLAY_HZ, Playback, Timeline
 from tests.progvalve.test_measured_log import Q_RAD, T_S, _log, _text
 from tests.web import viser_wire
 from tests.web.viser_wire import ViewClient

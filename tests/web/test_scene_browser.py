@@ -17,9 +17,9 @@ import pytest
 from playwright.sync_api import expect
 
 from progvalve.boom import BoomParams
-from server.viser_scene import geometry as g
-from server.viser_scene.panel import NOT_LISTED
-from server.viser_scene.text import plain
+from progvalve_server.viser_scene import geometry as g
+from progvalve_server.viser_scene.panel import NOT_LISTED
+from progvalve_server.viser_scene.text import plain
 from tests.server.serverproc import running_server, server_env
 from tests.web import viser_wire
 from tests.web.conftest import ARTIFACTS, RequestLog, Server

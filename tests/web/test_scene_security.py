@@ -27,11 +27,11 @@ from starlette.websockets import WebSocketDisconnect
 from websockets.sync.client import connect as ws_connect
 from websockets.typing import Subprotocol
 
-from server.config import Settings
-from server.main import create_app
-from server.viser_scene.controller import DIRECT_REFUSED, KEY_HEADER, MAX_TABS
-from server.viser_scene.panel import NOT_LISTED, READ_ONLY_NOTE
-from server.viser_scene.text import MAX_TEXT_CHARS, plain
+from progvalve_server.config import Settings
+from progvalve_server.main import create_app
+from progvalve_server.viser_scene.controller import DIRECT_REFUSED, KEY_HEADER, MAX_TABS
+from progvalve_server.viser_scene.panel import NOT_LISTED, READ_ONLY_NOTE
+from progvalve_server.viser_scene.text import MAX_TEXT_CHARS, plain
 from tests.web import viser_wire
 from tests.web.viser_wire import ViewClient
 
