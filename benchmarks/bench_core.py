@@ -14,7 +14,7 @@ In one process it times the 12 s fig3 ARC run with 25 kg, on the ideal model
    the shared machine's load falls on both alike;
 2. the same kernels uncompiled (``simulate(cfg, engine="python")``);
 3. ``scipy.integrate.solve_ivp`` (RK45) on the same plant derivative (the compiled kernel
-   :func:`progvalve.sim.plant_derivative`), with the ARC controller sampled at 1 kHz and its
+   :func:`progvalve.plant.plant_derivative`), with the ARC controller sampled at 1 kHz and its
    commands held between samples: every 1 ms interval is one ``solve_ivp`` call
    (:func:`simulate_solve_ivp`);
 
@@ -58,16 +58,8 @@ from progvalve.config import RunConfig  # noqa: E402
 from progvalve.experiments import fig3_config  # noqa: E402
 from progvalve.flowmap import load_default_flowmap  # noqa: E402
 from progvalve.metrics import compute_metrics  # noqa: E402
-from progvalve.sim import (  # noqa: E402
-    PLANT_STATE,
-    TOTALS,
-    apply_constraints,
-    plant_derivative,
-    prepare_run,
-    run_samples,
-    simulate,
-    warm_up,
-)
+from progvalve.plant import PLANT_STATE, apply_constraints, plant_derivative  # noqa: E402
+from progvalve.sim import TOTALS, prepare_run, run_samples, simulate, warm_up  # noqa: E402
 from progvalve.trajectory import Trajectory  # noqa: E402
 from progvalve.valves import N_VALVES, apply_commands, hold_segments  # noqa: E402
 
@@ -95,23 +87,7 @@ def simulate_solve_ivp(
 
     def rhs(t: float, y: np.ndarray) -> np.ndarray:
         x = np.ascontiguousarray(y[:4])
-        plant_derivative(
-            r.loads,
-            r.rig,
-            r.plant_boom,
-            r.plant_maps,
-            r.dev,
-            s.u_play,
-            s.seg_j,
-            s.seg_w,
-            s.kc,
-            s.seg_i,
-            t,
-            x,
-            dx,
-            qv,
-            s.aux,
-        )
+        plant_derivative(r.plant, s.hold, t, x, dx, qv, s.st.aux)
         return np.array([dx[0], dx[1], dx[2], dx[3], qv[1] + qv[3]])
 
     dt = cfg.dt_control_s
@@ -125,8 +101,9 @@ def simulate_solve_ivp(
         t = k * dt
         qd = traj.eval_scalar(t)
         out = ctrl.step(t, x[0], x[1], x[2], x[3], Reference(*qd))
-        apply_commands(r.dev, np.array(out.u_pct), s.u_play, s.u_eff, dt)
-        hold_segments(r.plant_maps, r.dev, s.u_eff, s.seg_j, s.seg_w, s.kc)
+        h = s.hold
+        apply_commands(r.plant.dev, np.array(out.u_pct), h.u_play, h.u_eff, dt)
+        hold_segments(r.plant.maps, r.plant.dev, h.u_eff, h.seg_j, h.seg_w, h.kc)
         t_log[k], e_log[k] = t, x[0] - qd[0]
         if k == n:
             break
@@ -134,7 +111,7 @@ def simulate_solve_ivp(
         nfev += sol.nfev
         x = np.ascontiguousarray(sol.y[:, -1])
         xs = np.ascontiguousarray(x[:4])
-        apply_constraints(r.q_min_rad, r.q_max_rad, xs)
+        apply_constraints(r.plant.q_min_rad, r.plant.q_max_rad, xs)
         x[:4] = xs
     metrics = compute_metrics(
         {"t_s": t_log, "e_rad": e_log}, energy_j=b.p_supply_pa * x[4], pump_volume_m3=x[4]

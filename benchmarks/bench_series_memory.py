@@ -72,7 +72,7 @@ def simulate_series(path: Path) -> None:
     import progvalve
 
     try:
-        res = progvalve.simulate({"duration_s": DURATION_S}, engine="fast")
+        res = progvalve.simulate({"duration_s": DURATION_S}, engine="compiled")
     except progvalve.errors.ProgvalveError:
         res = progvalve.simulate({"duration_s": DURATION_S})
     assert res.status == "done", res.error

@@ -13,7 +13,7 @@ Backends
     ``os.cpu_count()``), one task per process at a time. The default.
 :class:`DaskExecutor`
     The workers of a running Dask cluster, through ``dask.distributed.Client(address)``.
-    The workers need progvalve (and numba for the fast engine) importable.
+    The workers need progvalve (and numba for the compiled engine) importable.
 
 :func:`make_executor` picks one from a scheduler address: the ``scheduler`` argument or the
 ``PROGVALVE_DASK_SCHEDULER`` environment variable (e.g. ``tcp://10.0.0.5:8786``); without one
@@ -22,7 +22,7 @@ is deterministic (its sensor noise comes from its own ``seed``).
 
 API
 ---
-``run_batch(configs, *, executor=None, scheduler=None, workers=None, engine="auto",
+``run_batch(configs, *, executor=None, scheduler=None, workers=None, engine="compiled",
 keep_series=False, series_every=1, flowmap=None, valve_maps=None, boom=None,
 chunk_size=None, on_result=None, cancel=None) -> list[BatchRunResult]``
     Run the batch. Give an ``executor`` to reuse one (e.g. a pool kept warm by a service);
@@ -59,7 +59,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass, field, replace
 from multiprocessing.connection import Connection, wait
-from typing import Any, Literal, Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -68,7 +68,7 @@ from progvalve.config import RunConfig
 from progvalve.errors import ConfigError
 from progvalve.flowmap import FlowMap, load_default_flowmap
 from progvalve.jit import refresh_cache_dir
-from progvalve.sim import Engine, simulate
+from progvalve.sim import Engine, resolve_engine, simulate
 from progvalve.valves import N_VALVES, ValveDeviation
 
 __all__ = [
@@ -85,8 +85,6 @@ __all__ = [
 
 SCHEDULER_ENV = "PROGVALVE_DASK_SCHEDULER"
 """Environment variable with the address of a Dask scheduler; unset means the local pool."""
-
-BatchEngine = Literal["auto", "fast", "reference"]
 
 
 @dataclass
@@ -472,21 +470,16 @@ class _Chunk:
     configs: tuple[RunConfig, ...]
     valve_maps: tuple[FlowMap, ...]
     boom: BoomParams
-    engine: str
+    engine: Engine
     keep_series: bool
     series_every: int
 
 
 def _run_chunk(chunk: _Chunk) -> list[BatchRunResult]:
     """Run the configs of one chunk in this process (the task of every backend)."""
-    engine: Engine = "reference"
-    if chunk.engine == "fast":
-        engine = "fast"
-    elif chunk.engine == "auto":
-        engine = "compiled"
     out = []
     for i, cfg in enumerate(chunk.configs):
-        r = simulate(cfg, valve_maps=chunk.valve_maps, boom=chunk.boom, engine=engine)
+        r = simulate(cfg, valve_maps=chunk.valve_maps, boom=chunk.boom, engine=chunk.engine)
         series = None
         if chunk.keep_series:
             series = {k: np.array(v[:: chunk.series_every]) for k, v in r.series.items()}
@@ -510,7 +503,7 @@ def run_batch(
     executor: Executor | None = None,
     scheduler: str | None = None,
     workers: int | None = None,
-    engine: BatchEngine = "auto",
+    engine: str = "compiled",
     keep_series: bool = False,
     series_every: int = 1,
     flowmap: FlowMap | None = None,
@@ -529,7 +522,8 @@ def run_batch(
     executor, scheduler, workers:
         Where to run: an executor to reuse, else :func:`make_executor` (scheduler, workers).
     engine:
-        ``fast``, ``reference`` or ``auto`` (fast where numba is installed).
+        ``compiled`` (default) or ``python``, as for :func:`progvalve.simulate` (older names
+        are mapped by :func:`progvalve.sim.resolve_engine`).
     keep_series, series_every:
         Keep each run's series, every ``series_every``-th sample (≥ 1); default metrics only.
     flowmap, valve_maps, boom:
@@ -539,8 +533,7 @@ def run_batch(
     on_result, cancel:
         Hooks, see the module docstring.
     """
-    if engine not in ("auto", "fast", "reference"):
-        raise ConfigError("engine", f"must be auto, fast or reference; got {engine!r}")
+    kind = resolve_engine(engine)
     if not (isinstance(series_every, int) and series_every >= 1):
         raise ConfigError("series_every", f"must be an integer >= 1, got {series_every!r}")
     b = boom or BoomParams()
@@ -566,7 +559,7 @@ def run_batch(
             tuple(cfgs[start : start + size]),
             valve_maps,
             b,
-            engine,
+            kind,
             keep_series,
             series_every,
         )

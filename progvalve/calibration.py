@@ -500,7 +500,7 @@ def calibrate_log(
     from progvalve.boom import valve_pressure_drops_at_
     from progvalve.jit import python_version
     from progvalve.modes import Mode
-    from progvalve.sim import air_bulk_modulus_pa
+    from progvalve.plant import air_bulk_modulus_pa
 
     for name, value, least, most in (
         ("lag_s", lag_s, 0.0, 1.0),

@@ -60,6 +60,9 @@ KERNEL_MODULES = (
     "modes",
     "arc",
     "pid",
+    "metrics",
+    "plant",
+    "truetheta",
     "sim",
     "validation",
 )

@@ -12,7 +12,7 @@ points wears them and is heard.
 The search runs over log-scaled k1, k2, k3, kp, the robust-term ε (ε2 and ε3 together) and one
 factor on all adaptation rates, each within a bounded factor of its default, with Powell's
 method (derivative-free, bounded). A failed run costs ``FAILED_COST``. Runs use the compiled
-core when it is installed (``engine="auto"``): a tuning is hundreds of runs.
+engine (``engine="compiled"``, the default): a tuning is hundreds of runs.
 """
 
 from __future__ import annotations
@@ -169,7 +169,7 @@ def tune(
     flowmap: FlowMap | None = None,
     progress: Callable[[int, int, float, float], None] | None = None,
     cancel: Callable[[], bool] | None = None,
-    engine: Engine = "auto",
+    engine: Engine = "compiled",
 ) -> TuningResult:
     """Tune the ARC gains of ``scenario`` (its own gains are the starting point and the reference).
 
@@ -239,7 +239,7 @@ def evaluate(
     adaptation: Adaptation,
     weights: CostWeights | None = None,
     flowmap: FlowMap | None = None,
-    engine: Engine = "auto",
+    engine: Engine = "compiled",
 ) -> tuple[float, float]:
     """(cost with ``gains``, cost with the scenario's own gains) on another scenario."""
     w = weights or CostWeights()

@@ -2,11 +2,11 @@
 
 The log's measured boom angle and valve commands drive the model's chamber pressures
 (docs/calibration.md, §Model validation). The plant is the simulator's own,
-:func:`~progvalve.sim.plant_derivative` (eq. 2-3 with the valves of docs/model/valves.md; on
+:func:`~progvalve.plant.plant_derivative` (eq. 2-3 with the valves of docs/model/valves.md; on
 the rig profile also valve lag, entrained air, leakage, line reliefs and cavitation voids,
 docs/model/rig.md), with its motion taken from the log: the angle and its speed (and on the
 rig the supply pressure) are the logged ones instead of eq. (1), and only the other states are
-integrated. The valves take the logged commands through :func:`~progvalve.sim.command_valves`,
+integrated. The valves take the logged commands through :func:`~progvalve.plant.command_valves`,
 as in a run. A calibration from a log brings the parameters fitted with the valves
 (:class:`ReplayPlant`).
 
@@ -23,7 +23,7 @@ import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -32,18 +32,22 @@ from progvalve.boom import BoomParams
 from progvalve.calibration import LogCalibration
 from progvalve.config import Plant, RunConfig
 from progvalve.errors import ConfigError
-from progvalve.flowmap import FlowMap, MapBank, load_default_flowmap, map_bank
+from progvalve.flowmap import FlowMap, load_default_flowmap, map_bank
 from progvalve.jit import kernel, python_version
-from progvalve.sim import (
-    AUX,
+from progvalve.plant import (
     N_IDEAL_STATES,
     PLANT_STATE,
     PlantLoads,
+    PlantSetup,
     RigSetup,
-    apply_constraints,
+    Stages,
+    ValveHold,
     command_valves,
-    plant_derivative,
+    new_stages,
+    new_valve_hold,
+    rk4_step,
 )
+from progvalve.sim import resolve_engine
 from progvalve.valves import N_VALVES, ValveDeviation, _deviation_record
 
 FloatArray = NDArray[np.float64]
@@ -54,97 +58,83 @@ MAX_STEP_S = 2.5e-4
 (the simulator's plant step at its default 1 kHz control rate and 4 substeps)."""
 
 
+class ReplayLog(NamedTuple):
+    """The motion and commands of a measured log that drive :func:`replay_chambers`."""
+
+    t_s: FloatArray
+    q_rad: FloatArray
+    qdot_rad_s: FloatArray
+    ps_pa: FloatArray
+    u_pct: FloatArray
+    """(n, 5): the five commands at each sample."""
+
+
+class ReplayOut(NamedTuple):
+    """What :func:`replay_chambers` predicts at every logged sample."""
+
+    p1_pa: FloatArray
+    p2_pa: FloatArray
+    qv_m3_s: FloatArray
+    """(n, 5): the five valve flows."""
+
+
 @kernel
 def replay_chambers(
-    loads: PlantLoads,
-    rig: RigSetup,
-    b: Any,
-    m: MapBank,
-    dev: Any,
-    q_min_rad: float,
-    q_max_rad: float,
+    p: PlantSetup,
+    hold: ValveHold,
+    log: ReplayLog,
     max_step_s: float,
-    t_s: FloatArray,
-    q_rad: FloatArray,
-    qdot_rad_s: FloatArray,
-    ps_pa: FloatArray,
-    u_pct: FloatArray,
-    u_play: FloatArray,
-    u_eff: FloatArray,
-    seg_j: IntArray,
-    seg_w: FloatArray,
-    kc: FloatArray,
-    seg_i: IntArray,
-    qv: FloatArray,
-    aux: FloatArray,
     x: FloatArray,
-    stages: FloatArray,
-    p1_out: FloatArray,
-    p2_out: FloatArray,
-    qv_out: FloatArray,
+    st: Stages,
+    out: ReplayOut,
 ) -> int:
     """Predicted P1, P2 at every logged sample from the plant state ``x`` at the first.
 
-    The plant is the simulator's (:func:`~progvalve.sim.plant_derivative`) with its motion
+    The plant is the simulator's (:func:`~progvalve.plant.plant_derivative`) with its motion
     taken from the log: at every RK4 stage the angle and speed (and on the rig the supply
     pressure) are the log's, linear over each interval, and only the other states (chamber
     pressures; on the rig the valves' openings and the void volumes) are integrated. Over
-    interval k the valves hold the commands ``u_pct[k]``
-    (:func:`~progvalve.sim.command_valves`), and classic RK4 steps of at most ``max_step_s``,
-    each followed by :func:`~progvalve.sim.apply_constraints`, integrate the state. The
-    valve flows at each sample go to ``qv_out[k]``. Returns the index of the first sample
-    whose prediction is not finite, or the number of samples.
+    interval k the valves hold the commands ``log.u_pct[k]``
+    (:func:`~progvalve.plant.command_valves`), and steps of at most ``max_step_s`` of the
+    simulator's integrator (:func:`~progvalve.plant.rk4_step`, with the log's motion imposed)
+    integrate the state. The valve flows at each sample go to ``out.qv_m3_s[k]``. Returns the
+    index of the first sample whose prediction is not finite, or the number of samples.
     """
     P = PLANT_STATE
+    t_s, q_rad, qdot_rad_s, ps_pa = log.t_s, log.q_rad, log.qdot_rad_s, log.ps_pa
+    p1_out, p2_out, qv_out = out.p1_pa, out.p2_pa, out.qv_m3_s
+    motion = st.motion
     n: int = t_s.shape[0]
-    nx = x.shape[0]
-    xs = stages[4]
     p1_out[0] = x[P.p1_pa]
     p2_out[0] = x[P.p2_pa]
     for k in range(n - 1):
         dt = t_s[k + 1] - t_s[k]
-        command_valves(rig, m, dev, u_pct[k], u_play, u_eff, seg_j, seg_w, kc, x, dt)
+        command_valves(p, log.u_pct[k], hold, x, dt)
         steps = max(1, math.ceil(dt / max_step_s - 1e-9))
         h = dt / steps
         dq = q_rad[k + 1] - q_rad[k]
         dqd = qdot_rad_s[k + 1] - qdot_rad_s[k]
         dps = ps_pa[k + 1] - ps_pa[k]
         for j in range(steps):
-            for st in range(4):  # the four stages of classic RK4
-                src = x
-                if st > 0:
-                    step = h if st == 3 else 0.5 * h
-                    for i in range(nx):
-                        xs[i] = x[i] + step * stages[st - 1, i]
-                    src = xs
-                f = (j + (0.0 if st == 0 else (1.0 if st == 3 else 0.5))) / steps
-                src[P.q_rad] = q_rad[k] + f * dq
-                src[P.qdot_rad_s] = qdot_rad_s[k] + f * dqd
-                if rig.on:
-                    src[P.ps_pa] = ps_pa[k] + f * dps
-                plant_derivative(
-                    loads, rig, b, m, dev, u_play, seg_j, seg_w, kc, seg_i,
-                    t_s[k] + f * dt, src, stages[st], qv, aux,
-                )  # fmt: skip
-                if st == 0 and j == 0:
-                    for i in range(qv.shape[0]):
-                        qv_out[k, i] = qv[i]
-            for i in range(nx):
-                x[i] = x[i] + h / 6.0 * (
-                    stages[0, i] + 2.0 * stages[1, i] + 2.0 * stages[2, i] + stages[3, i]
-                )
-            f1 = (j + 1.0) / steps
-            x[P.q_rad] = q_rad[k] + f1 * dq
-            x[P.qdot_rad_s] = qdot_rad_s[k] + f1 * dqd
-            if rig.on:
-                x[P.ps_pa] = ps_pa[k] + f1 * dps
-            apply_constraints(q_min_rad, q_max_rad, x)
+            # the log's motion, linear over the interval, at the step's start, middle and end
+            for row in range(3):
+                f = (j + 0.5 * row) / steps
+                motion[row, 0] = q_rad[k] + f * dq
+                motion[row, 1] = qdot_rad_s[k] + f * dqd
+                motion[row, 2] = ps_pa[k] + f * dps
+            t0 = t_s[k] + (j + 0.0) / steps * dt
+            t_mid = t_s[k] + (j + 0.5) / steps * dt
+            t1 = t_s[k] + (j + 1.0) / steps * dt
+            rk4_step(p, hold, t0, t_mid, t1, h, True, x, st)
+            if j == 0:
+                for i in range(qv_out.shape[1]):
+                    qv_out[k, i] = st.qv0[i]
         p1_out[k + 1] = x[P.p1_pa]
         p2_out[k + 1] = x[P.p2_pa]
         if not (math.isfinite(x[P.p1_pa]) and math.isfinite(x[P.p2_pa])):
             return k + 1
-    for i in range(qv.shape[0]):
-        qv_out[n - 1, i] = qv[i]
+    for i in range(qv_out.shape[1]):
+        qv_out[n - 1, i] = st.qv[i]
     return n
 
 
@@ -292,7 +282,7 @@ def validate_log(
     valves: Sequence[ValveDeviation] | None = None,
     boom: BoomParams | None = None,
     plant: ReplayPlant | None = None,
-    engine: Literal["compiled", "python"] = "compiled",
+    engine: str = "compiled",
     max_step_s: float = MAX_STEP_S,
 ) -> ValidationResult:
     """Replay a measured log (the SI series of :class:`~progvalve.measured_log.MeasuredLog`:
@@ -304,8 +294,7 @@ def validate_log(
     ``plant`` the rest of the plant (default :class:`ReplayPlant`: the rig's, nominal). The
     angular speed is the central difference of the measured angle (``numpy.gradient``).
     """
-    if engine not in ("compiled", "python"):
-        raise ConfigError("engine", f"must be 'compiled' or 'python', got {engine!r}")
+    kind = resolve_engine(engine)
     boom = boom or BoomParams()
     plant = plant or ReplayPlant()
     plant.validate()
@@ -359,34 +348,36 @@ def validate_log(
     b, rig = plant.setup(boom)
     bank = map_bank(fms)
     dev = _deviation_record(tuple(plant.valve(d).resolved(rig_on) for d in devs))
-    loads = PlantLoads(0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    setup = PlantSetup(
+        loads=PlantLoads(0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+        rig=rig,
+        boom=b.record,
+        maps=bank,
+        dev=dev,
+        q_min_rad=b.q_min_rad,
+        q_max_rad=b.q_max_rad,
+    )
     n_x = len(PLANT_STATE) if rig_on else N_IDEAL_STATES
     x = np.zeros(n_x)
     x[:N_IDEAL_STATES] = (q_s[0], qdot[0], p1_s[0], p2_s[0])
-    u_play = u[0].copy()
-    u_eff = u[0].copy()
+    hold = new_valve_hold(bank)
+    hold.u_play[:] = u[0]
+    hold.u_eff[:] = u[0]
     if rig_on:
         x[PLANT_STATE.ps_pa] = ps_s[0]
         x[PLANT_STATE.u1_eff_pct : PLANT_STATE.u5_eff_pct + 1] = u[0]
-    seg_j = np.full(N_VALVES, -1, dtype=np.int64)
-    seg_w = np.zeros(N_VALVES)
-    seg_i = np.zeros(N_VALVES, dtype=np.int64)
-    kc = np.zeros((N_VALVES, int(bank.n_dp.max())))
-    qv = np.zeros(N_VALVES)
-    aux = np.zeros(len(AUX))
-    stages = np.zeros((5, n_x))
-    p1_hat = np.zeros(n)
-    p2_hat = np.zeros(n)
-    qv_out = np.zeros((n, N_VALVES))
-    fn = replay_chambers if engine == "compiled" else python_version(replay_chambers)
+    replay = ReplayLog(
+        t_s=t,
+        q_rad=np.ascontiguousarray(q_s),
+        qdot_rad_s=qdot,
+        ps_pa=np.ascontiguousarray(ps_s),
+        u_pct=u,
+    )
+    out = ReplayOut(p1_pa=np.zeros(n), p2_pa=np.zeros(n), qv_m3_s=np.zeros((n, N_VALVES)))
+    fn = replay_chambers if kind == "compiled" else python_version(replay_chambers)
     with np.errstate(all="ignore"):
-        done = int(
-            fn(
-                loads, rig, b.record, bank, dev, b.q_min_rad, b.q_max_rad, float(max_step_s),
-                t, np.ascontiguousarray(q_s), qdot, np.ascontiguousarray(ps_s), u, u_play,
-                u_eff, seg_j, seg_w, kc, seg_i, qv, aux, x, stages, p1_hat, p2_hat, qv_out,
-            )
-        )  # fmt: skip
+        done = int(fn(setup, hold, replay, float(max_step_s), x, new_stages(n_x), out))
+    p1_hat, p2_hat, qv_out = out.p1_pa, out.p2_pa, out.qv_m3_s
     if done < n:
         raise ConfigError("series", f"the predicted pressures went non-finite at t = {t[done]} s")
     if delay > 0.0:
@@ -410,6 +401,8 @@ def validate_log(
 
 __all__ = [
     "MAX_STEP_S",
+    "ReplayLog",
+    "ReplayOut",
     "ReplayPlant",
     "ValidationResult",
     "nrmse_fit_pct",

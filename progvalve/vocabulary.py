@@ -25,7 +25,8 @@ from progvalve.boom import BoomParams
 from progvalve.config import RunConfig
 from progvalve.experiments import FIG3_GAIN_ERRORS, FIG3_SHIFTS_PCT
 from progvalve.modes import Mode
-from progvalve.sim import SERIES_NAMES, THETA_KEYS, true_theta
+from progvalve.sim import SERIES_NAMES
+from progvalve.truetheta import THETA_KEYS, true_theta
 from progvalve.valves import N_VALVES, VALVE_NAMES
 
 Quantity = Literal[

@@ -68,12 +68,12 @@ def test_results_in_order_with_metrics_and_optional_series() -> None:
     res = run_batch(cfgs, executor=_InProcess(), chunk_size=2)
     assert [r.index for r in res] == list(range(5))
     assert all(r.status == "done" and r.series is None for r in res)
-    direct = simulate(cfgs[3], engine="fast")
+    direct = simulate(cfgs[3], engine="compiled")
     assert res[3].metrics == direct.metrics and res[3].config == cfgs[3]
     kept = run_batch(cfgs[:2], executor=_InProcess(), keep_series=True, series_every=10)
     assert kept[1].series is not None and set(kept[1].series) == set(SERIES_NAMES)
     np.testing.assert_array_equal(
-        kept[1].series["e_rad"], simulate(cfgs[1], engine="fast").series["e_rad"][::10]
+        kept[1].series["e_rad"], simulate(cfgs[1], engine="compiled").series["e_rad"][::10]
     )
 
 

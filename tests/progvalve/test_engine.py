@@ -262,7 +262,7 @@ def test_engine_names_and_errors() -> None:
         assert simulate(cfg, engine=alias).metrics == ref.metrics
     assert simulate(cfg, engine="reference").info["engine"] == "python"
     with pytest.raises(ConfigError, match=r"^engine: must be one of compiled, python"):
-        simulate(cfg, engine="turbo")  # type: ignore[arg-type]
+        simulate(cfg, engine="turbo")
     with pytest.raises(ConfigError, match="valve_maps"):
         simulate(cfg, valve_maps=(FM,) * 4)
     with pytest.raises(ConfigError, match="controller_maps"):

@@ -25,19 +25,11 @@ from progvalve.experiments import fig3_valves
 from progvalve.flowmap import load_default_flowmap
 from progvalve.jit import python_version
 from progvalve.modes import Mode, ModeParams
+from progvalve.plant import RELIEF_OVERRIDE_PA, RigSetup, air_bulk_modulus_pa, chamber_rates
 from progvalve.records import to_record
-from progvalve.sim import (
-    RELIEF_OVERRIDE_PA,
-    SENSOR_STATE,
-    SERIES_NAMES,
-    RigSetup,
-    SensorSetup,
-    air_bulk_modulus_pa,
-    chamber_rates,
-    measure,
-    true_theta,
-)
+from progvalve.sim import SENSOR_STATE, SERIES_NAMES, SensorMemory, SensorSetup, measure
 from progvalve.trajectory import TrajectoryParams
+from progvalve.truetheta import true_theta
 
 GOLDEN = json.loads((Path(__file__).parent / "data" / "ideal_golden.json").read_text())
 GOLDEN_SERIES = SERIES_NAMES[: SERIES_NAMES.index("z3") + 1]
@@ -161,11 +153,11 @@ def test_pressure_noise_and_its_filter(f_hz: float) -> None:
     n = 4000
     noise = np.random.default_rng(1).standard_normal((n, 3))
     x = np.array([0.1, 0.0, 3.0e6, 1.0e6])
-    sens, buf, seen = np.zeros(len(SENSOR_STATE)), np.zeros((1, 4)), np.zeros(4)
+    mem = SensorMemory(np.zeros(len(SENSOR_STATE)), np.zeros((1, 4)), np.zeros(4))
     p1 = np.empty(n)
     for k in range(n):
-        python_version(measure)(to_record(cfg), sn, noise, sens, buf, seen, x, k)
-        p1[k] = seen[2]
+        python_version(measure)(to_record(cfg), sn, noise, mem, x, k)
+        p1[k] = mem.seen[2]
     alpha = 1.0 - np.exp(-2.0 * np.pi * f_hz * 1e-3) if f_hz > 0.0 else 1.0
     expected = 2.0e4 * np.sqrt(alpha / (2.0 - alpha))  # first-order filter of white noise
     assert abs(np.std(p1[100:]) / expected - 1.0) < 0.1

@@ -13,7 +13,8 @@ import pytest
 from progvalve import BoomParams, ConfigError, RunConfig, simulate
 from progvalve.experiments import fig3_config
 from progvalve.flowmap import load_default_flowmap
-from progvalve.sim import SERIES_NAMES, sensor_noise, true_theta
+from progvalve.sim import SERIES_NAMES, sensor_noise
+from progvalve.truetheta import true_theta
 
 SHORT = {"duration_s": 2.5}
 

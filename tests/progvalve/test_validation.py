@@ -155,5 +155,5 @@ def test_bad_input_names_the_field(rig_log: dict[str, Any]) -> None:
         validate_log(bad)
     assert e.value.field == "series.p2_pa"
     with pytest.raises(ConfigError) as e:
-        validate_log(rig_log, engine="fast")  # type: ignore[arg-type]
+        validate_log(rig_log, engine="turbo")
     assert e.value.field == "engine"

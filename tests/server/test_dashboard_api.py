@@ -19,7 +19,8 @@ from progvalve import RunConfig
 from progvalve.boom import BoomParams
 from progvalve.experiments import FIG3_GAIN_ERRORS
 from progvalve.modes import Mode
-from progvalve.sim import SERIES_NAMES, true_theta
+from progvalve.sim import SERIES_NAMES
+from progvalve.truetheta import true_theta
 from progvalve_server.storage import FlowMapRecord
 from tests.server.conftest import DEFAULT_CSV, snapshot, wait_run
 
