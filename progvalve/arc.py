@@ -26,17 +26,18 @@ Without it the N-sized z3 swamps every adaptation function, and θ̂1 learns the
 pressure transients instead of from the motion.
 
 Each part is a kernel (:mod:`progvalve.jit`): :func:`arc_step` runs one sample on the
-controller's memory (a float vector with the columns :data:`CTRL_STATE`) and writes the
-commands and logged values into a vector with the columns :data:`CTRL_OUT`. Its constants
-come from :class:`ARCSetup`, built once per run from the config. :class:`ARCController` is the
-entry point for Python callers.
+controller's memory (:class:`ArcMemory`: float vectors with the columns :data:`ARC_STATE` and
+:data:`LS_STATE`, and the estimator's covariance) and writes the commands and logged values
+into a vector with the columns :data:`CTRL_OUT`. Its constants come from :class:`ARCSetup`,
+built once per run from the config. :class:`ARCController` is the entry point for Python
+callers.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -76,7 +77,7 @@ S1 = (-1.0, 1.0, -1.0, 0.0, 0.0)
 S2 = (0.0, 0.0, -1.0, -1.0, 1.0)
 """Sign of each valve flow in Q2 = −Qv3 − Qv4 + Qv5 (eq. 3)."""
 
-CTRL_STATE = index(
+ARC_STATE = index(
     (
         "theta1",
         "theta2",
@@ -94,25 +95,46 @@ CTRL_STATE = index(
         "u_prev3",
         "u_prev4",
         "u_prev5",
-        "pid_integral",
-        # least-squares estimate of the motion equation (docs/model/controller.md,
-        # §Least-squares motion estimator): filter states, parameters, covariance
-        "ls_samples",
-        "ls_qf1",
-        "ls_qf2",
-        "ls_qf2_1",
-        "ls_qf2_2",
-        *(f"ls_rf1_{i}" for i in range(N_LS)),
-        *(f"ls_rf2_{i}" for i in range(N_LS)),
-        *(f"ls_phi_{i}" for i in range(N_LS)),
-        *(f"ls_pphi_{i}" for i in range(N_LS)),
-        *(f"ls_theta_{i}" for i in range(N_LS)),
-        *(f"ls_p_{i}" for i in range(N_LS * N_LS)),
     ),
-    "ControllerStateColumns",
+    "ArcStateColumns",
 )
-"""Columns of the controller's memory: θ̂ (eq. 7), θ̂_Q (eq. 14), the off-side set-point,
-the per-valve gain corrections ĉ_i and the commands they were learnt at, the PID integral."""
+"""Columns of the ARC/DRC's own memory: θ̂ (eq. 7), θ̂_Q (eq. 14), the off-side set-point,
+the per-valve gain corrections ĉ_i and the commands they were learnt at."""
+LS_STATE = index(
+    (
+        "samples",
+        "qf1",
+        "qf2",
+        "qf2_1",
+        "qf2_2",
+        *(f"rf1_{i}" for i in range(N_LS)),
+        *(f"rf2_{i}" for i in range(N_LS)),
+        *(f"phi_{i}" for i in range(N_LS)),
+        *(f"pphi_{i}" for i in range(N_LS)),
+        *(f"theta_{i}" for i in range(N_LS)),
+    ),
+    "LeastSquaresColumns",
+)
+"""Columns of the least-squares motion estimator's memory (docs/model/controller.md,
+§Least-squares motion estimator): samples seen, filter states, the filtered and the
+normalised regressor, P φ, and the normalised parameters; its covariance is a matrix of its
+own (:class:`ArcMemory`)."""
+
+
+class ArcMemory(NamedTuple):
+    """What the ARC/DRC carries from one sample to the next."""
+
+    arc: FloatArray
+    """:data:`ARC_STATE`."""
+    ls: FloatArray
+    """:data:`LS_STATE`."""
+    ls_p: FloatArray
+    """(5, 5): the least-squares covariance of the normalised parameters."""
+    modes: FloatArray
+    """The task level's memory, :data:`~progvalve.modes.MODE_STATE`."""
+    gain: FloatArray
+    """Scratch: the allocation's valve gains 1 + ĉ_i of one sample."""
+
 
 CTRL_OUT = index(
     (
@@ -172,6 +194,21 @@ class ThetaBounds:
 
 
 @dataclass(frozen=True)
+class LoadLawSetup:
+    """What step 1, the load force law of eq. (16)-(21), reads besides the estimates."""
+
+    k1: float
+    k2: float
+    eps2: float
+    delta: float
+    """δ: bound of the fast disturbance as an acceleration (eq. 21)."""
+    theta_m_sq: float
+    """‖θ_M‖²."""
+    th1_min: float
+    """θ1's lower bound, the J_c/θ1min of the robust part P_Lds (eq. 18)."""
+
+
+@dataclass(frozen=True)
 class ARCSetup:
     """The constants of one run's ARC/DRC: gains, bounds, rates, robust-term bounds.
 
@@ -179,6 +216,7 @@ class ARCSetup:
     """
 
     gains: Gains
+    law: LoadLawSetup
     task: ModeParams
     lo: tuple[float, float, float, float]
     hi: tuple[float, float, float, float]
@@ -227,15 +265,26 @@ class ARCSetup:
         if per_valve:
             gamma = (gamma[0], gamma[1], 0.0, 0.0)
             gamma_q = 0.0
+        theta_m_sq = sum(w * w for w in width)
+        g = cfg.gains
+        law = LoadLawSetup(
+            k1=g.k1,
+            k2=g.k2,
+            eps2=g.eps2,
+            delta=u.fast_accel_bound_rad_s2,
+            theta_m_sq=theta_m_sq,
+            th1_min=bounds.lo[0],
+        )
         return cls(
             gains=cfg.gains,
+            law=law,
             task=cfg.task,
             lo=bounds.lo,
             hi=bounds.hi,
             q_lo=bounds.q_lo,
             q_hi=bounds.q_hi,
             theta_m=(width[0], width[1], width[2], width[3]),
-            theta_m_sq=sum(w * w for w in width),
+            theta_m_sq=theta_m_sq,
             gamma=(gamma[0], gamma[1], gamma[2], gamma[3]),
             gamma_q=gamma_q,
             delta=u.fast_accel_bound_rad_s2,
@@ -257,20 +306,25 @@ class ARCSetup:
         )
 
 
-def new_controller_state(boom: BoomParams, cfg: RunConfig) -> FloatArray:
-    """The controller's memory at t = 0: θ̂(0) clamped to its bounds, set-point P0."""
+def new_arc_memory(boom: BoomParams, cfg: RunConfig) -> ArcMemory:
+    """The controller's memory at t = 0: θ̂(0) clamped to its bounds, set-point P0, the
+    least-squares estimator at θ̂1(0) with P = p0 I, the task level in HOLD."""
     bounds = ThetaBounds.from_config(boom, cfg)
-    cs = np.zeros(len(CTRL_STATE))
+    arc = np.zeros(len(ARC_STATE))
     th0 = cfg.adaptation.theta0
     for i in range(N_THETA):
-        cs[CTRL_STATE.theta1 + i] = min(max(th0[i], bounds.lo[i]), bounds.hi[i])
-    cs[CTRL_STATE.thetaq] = min(max(th0[3], bounds.q_lo), bounds.q_hi)
-    cs[CTRL_STATE.p2_ref_pa] = boom.p0_pa
-    # the least-squares estimator starts at θ̂1(0), the other parameters at 0, P = p0 I
-    cs[CTRL_STATE.ls_theta_0] = cs[CTRL_STATE.theta1]
-    for i in range(N_LS):
-        cs[CTRL_STATE.ls_p_0 + i * (N_LS + 1)] = cfg.adaptation.ls_p0
-    return cs
+        arc[ARC_STATE.theta1 + i] = min(max(th0[i], bounds.lo[i]), bounds.hi[i])
+    arc[ARC_STATE.thetaq] = min(max(th0[3], bounds.q_lo), bounds.q_hi)
+    arc[ARC_STATE.p2_ref_pa] = boom.p0_pa
+    ls = np.zeros(len(LS_STATE))
+    ls[LS_STATE.theta_0] = arc[ARC_STATE.theta1]
+    return ArcMemory(
+        arc=arc,
+        ls=ls,
+        ls_p=np.eye(N_LS) * cfg.adaptation.ls_p0,
+        modes=new_mode_state(),
+        gain=np.ones(5),
+    )
 
 
 def motion_ls_scales(boom: BoomParams, cfg: RunConfig) -> tuple[float, float, float, float, float]:
@@ -309,7 +363,7 @@ def adapt(theta_hat: float, rate: float, lo: float, hi: float, dt_s: float) -> f
 
 @kernel
 def motion_ls_update(
-    c: Any, cs: FloatArray, q: float, qdot: float, jp: float, psi_a: float, w: float, qr_dot: float
+    c: Any, mem: ArcMemory, q: float, qdot: float, jp: float, psi_a: float, w: float, qr_dot: float
 ) -> tuple[float, float]:
     """One sample of the least-squares estimate of the motion equation; returns (θ̂1, θ̂2).
 
@@ -326,7 +380,8 @@ def motion_ls_update(
     k1 z1 (a compensation of the friction the fit found), projected onto the bounds of θ2.
     ``psi_a`` and ``w`` are ψ_a and w at the sample, as :func:`arc_step` has them.
     """
-    S = CTRL_STATE
+    S, A = LS_STATE, ARC_STATE
+    cs, ps, arc = mem.ls, mem.ls_p, mem.arc
     a = c.ls_alpha
     sc = c.ls_scale
     xdot = jp * qdot
@@ -335,57 +390,58 @@ def motion_ls_update(
     r2 = qdot
     r3 = jp * math.tanh(xdot / c.ls_v_s_m_s)
     r4 = 1.0
-    n = cs[S.ls_samples]
+    n = cs[S.samples]
     if n == 0.0:
-        cs[S.ls_qf1] = cs[S.ls_qf2] = cs[S.ls_qf2_1] = cs[S.ls_qf2_2] = q
+        cs[S.qf1] = cs[S.qf2] = cs[S.qf2_1] = cs[S.qf2_2] = q
         for i, r in enumerate((r0, r1, r2, r3, r4)):
-            cs[S.ls_rf1_0 + i] = cs[S.ls_rf2_0 + i] = cs[S.ls_phi_0 + i] = r
-        cs[S.ls_samples] = 1.0
-        return cs[S.theta1], cs[S.theta2]
+            cs[S.rf1_0 + i] = cs[S.rf2_0 + i] = cs[S.phi_0 + i] = r
+        cs[S.samples] = 1.0
+        return arc[A.theta1], arc[A.theta2]
     # the filters, H q and H φ
-    cs[S.ls_qf1] += a * (q - cs[S.ls_qf1])
-    cs[S.ls_qf2] += a * (cs[S.ls_qf1] - cs[S.ls_qf2])
-    y = (cs[S.ls_qf2] - 2.0 * cs[S.ls_qf2_1] + cs[S.ls_qf2_2]) / (c.dt_s * c.dt_s)
-    cs[S.ls_qf2_2] = cs[S.ls_qf2_1]
-    cs[S.ls_qf2_1] = cs[S.ls_qf2]
+    cs[S.qf1] += a * (q - cs[S.qf1])
+    cs[S.qf2] += a * (cs[S.qf1] - cs[S.qf2])
+    y = (cs[S.qf2] - 2.0 * cs[S.qf2_1] + cs[S.qf2_2]) / (c.dt_s * c.dt_s)
+    cs[S.qf2_2] = cs[S.qf2_1]
+    cs[S.qf2_1] = cs[S.qf2]
     # recursive least squares on the normalised parameters, with the previous sample's
     # regressor (ls_phi, normalised here in place)
     run = n >= 2.0
     err = y
     for i in range(N_LS):
-        cs[S.ls_phi_0 + i] /= sc[i]
-        err -= cs[S.ls_phi_0 + i] * cs[S.ls_theta_0 + i] * sc[i]
+        cs[S.phi_0 + i] /= sc[i]
+        err -= cs[S.phi_0 + i] * cs[S.theta_0 + i] * sc[i]
     den = c.ls_lambda
     for i in range(N_LS):
         acc = 0.0
         for j in range(N_LS):
-            acc += cs[S.ls_p_0 + N_LS * i + j] * cs[S.ls_phi_0 + j]
-        cs[S.ls_pphi_0 + i] = acc
-        den += cs[S.ls_phi_0 + i] * acc
+            acc += ps[i, j] * cs[S.phi_0 + j]
+        cs[S.pphi_0 + i] = acc
+        den += cs[S.phi_0 + i] * acc
     for i, r in enumerate((r0, r1, r2, r3, r4)):
-        cs[S.ls_rf1_0 + i] += a * (r - cs[S.ls_rf1_0 + i])
-        cs[S.ls_rf2_0 + i] += a * (cs[S.ls_rf1_0 + i] - cs[S.ls_rf2_0 + i])
-        cs[S.ls_phi_0 + i] = cs[S.ls_rf2_0 + i]
-    cs[S.ls_samples] = n + 1.0
+        cs[S.rf1_0 + i] += a * (r - cs[S.rf1_0 + i])
+        cs[S.rf2_0 + i] += a * (cs[S.rf1_0 + i] - cs[S.rf2_0 + i])
+        cs[S.phi_0 + i] = cs[S.rf2_0 + i]
+    cs[S.samples] = n + 1.0
     if not run:
-        return cs[S.theta1], cs[S.theta2]
+        return arc[A.theta1], arc[A.theta2]
     trace = 0.0
     for i in range(N_LS):
-        cs[S.ls_theta_0 + i] += cs[S.ls_pphi_0 + i] / den * err / sc[i]
+        cs[S.theta_0 + i] += cs[S.pphi_0 + i] / den * err / sc[i]
         for j in range(N_LS):
-            cs[S.ls_p_0 + N_LS * i + j] -= cs[S.ls_pphi_0 + i] * cs[S.ls_pphi_0 + j] / den
-        trace += cs[S.ls_p_0 + (N_LS + 1) * i]
+            ps[i, j] -= cs[S.pphi_0 + i] * cs[S.pphi_0 + j] / den
+        trace += ps[i, i]
     if trace < c.ls_p_max:
-        for i in range(N_LS * N_LS):
-            cs[S.ls_p_0 + i] /= c.ls_lambda
-    th1: float = min(max(cs[S.ls_theta_0], c.lo[0]), c.hi[0])
-    cs[S.ls_theta_0] = th1
+        for i in range(N_LS):
+            for j in range(N_LS):
+                ps[i, j] /= c.ls_lambda
+    th1: float = min(max(cs[S.theta_0], c.lo[0]), c.hi[0])
+    cs[S.theta_0] = th1
     jp_d = jp
     th2 = (
-        (cs[S.ls_theta_1] + 1.0 - th1) * r1
-        + cs[S.ls_theta_2] * qr_dot
-        + cs[S.ls_theta_3] * jp_d * math.tanh(jp_d * qr_dot / c.ls_v_s_m_s)
-        + cs[S.ls_theta_4]
+        (cs[S.theta_1] + 1.0 - th1) * r1
+        + cs[S.theta_2] * qr_dot
+        + cs[S.theta_3] * jp_d * math.tanh(jp_d * qr_dot / c.ls_v_s_m_s)
+        + cs[S.theta_4]
     )
     th2_clamped: float = min(max(th2, c.lo[1]), c.hi[1])
     return th1, th2_clamped
@@ -397,20 +453,12 @@ def motion_ls_update(
 @kernel
 def load_force_law_(
     b: Any,
-    k1: float,
-    k2: float,
-    eps2: float,
-    delta: float,
-    theta_m_sq: float,
+    law: Any,
     th1: float,
     th2: float,
-    th1_min: float,
     q: float,
     qdot: float,
-    qd: float,
-    qd_dot: float,
-    qd_ddot: float,
-    qd_dddot: float,
+    ref: tuple[float, float, float, float],
     jp: float,
     jpp: float,
 ) -> tuple[float, float, float, float, float, float, float, float, float]:
@@ -420,9 +468,13 @@ def load_force_law_(
     the adaptive part simplifies to ψ(q, q̇, P_Lda) = (w − θ̂2 + a_d)/θ̂1 and
     ∂x/∂q·P_Lda = G_c + D_f q̇ + J_c (ψ − w). k2s = (‖φ2‖²‖θ_M‖² + δ²)/(2ε2) with
     φ2 = [ψ, 1, 0, 0] (eq. 21). Returns (z1, z2, φ21, k2s, P_Lda, P_Ld, ∂P_Ld/∂q,
-    ∂P_Ld/∂q̇, ∂P_Ld/∂t), the last through the reference.
+    ∂P_Ld/∂q̇, ∂P_Ld/∂t), the last through the reference (q_d, q̇_d, q̈_d, q⃛_d) ``ref``.
+    ``law`` is the record of :class:`LoadLawSetup`.
     """
-    jc, le2 = b.j_c_kg_m2, b.l_e_m**2
+    k1, k2, eps2, delta = law.k1, law.k2, law.eps2, law.delta
+    theta_m_sq, th1_min = law.theta_m_sq, law.th1_min
+    qd, qd_dot, qd_ddot, qd_dddot = ref
+    jc, le2 = b.j_c_kg_m2, b.l_e_m * b.l_e_m
     # reference errors, eq. (16)
     z1 = q - qd
     e_dot = qdot - qd_dot
@@ -477,7 +529,7 @@ def required_load_force_n(
 ) -> float:
     """Load force the reference motion needs under the current estimates (P_Lda at z = 0)."""
     dxdq = kinematics_(b, qd)[1]
-    w = G_M_S2 * payload_arm_m_(b, qd) / b.l_e_m**2
+    w = G_M_S2 * payload_arm_m_(b, qd) / (b.l_e_m * b.l_e_m)
     psi = (w - th2 + qd_ddot) / th1
     n = arm_gravity_nm_(b, qd) + b.d_f_nms_rad * qd_dot + b.j_c_kg_m2 * (psi - w)
     p_l: float = n / dxdq
@@ -511,22 +563,22 @@ def off_side_regulator(
     beta = b.beta_e_pa
     dt_s = c.dt_s
     step = c.p2_ref_rate_pa_s * dt_s
-    p2_ref = cs[CTRL_STATE.p2_ref_pa]
+    p2_ref = cs[ARC_STATE.p2_ref_pa]
     p2_ref_dot = 0.0
     if p2_ref > b.p0_pa + step:
         p2_ref_dot = -c.p2_ref_rate_pa_s
     elif p2_ref < b.p0_pa - step:
         p2_ref_dot = c.p2_ref_rate_pa_s
     p2_ref = p2_ref + p2_ref_dot * dt_s if p2_ref_dot != 0.0 else b.p0_pa
-    cs[CTRL_STATE.p2_ref_pa] = p2_ref
+    cs[ARC_STATE.p2_ref_pa] = p2_ref
     e_p = p2 - p2_ref
     bv2 = beta / v2
     theta_qm = c.q_hi - c.q_lo
-    kps = bv2 * bv2 * (theta_qm**2 + c.delta_q**2) / (2.0 * g.eps_p)
-    thq = cs[CTRL_STATE.thetaq]
+    kps = bv2 * bv2 * (theta_qm * theta_qm + c.delta_q * c.delta_q) / (2.0 * g.eps_p)
+    thq = cs[ARC_STATE.thetaq]
     q2m = b.a2_m2 * jp * qdot - thq + v2 / beta * ((g.kp + kps) * e_p - p2_ref_dot)
     tau_q = -bv2 * e_p
-    cs[CTRL_STATE.thetaq] = adapt(thq, excited * c.gamma_q * tau_q, c.q_lo, c.q_hi, dt_s)
+    cs[ARC_STATE.thetaq] = adapt(thq, excited * c.gamma_q * tau_q, c.q_lo, c.q_hi, dt_s)
     return q2m, e_p
 
 
@@ -561,11 +613,11 @@ def adapt_valve_gains(
     eq3 = 0.0
     eq4 = 0.0
     for i in range(5):
-        u_prev = cs[CTRL_STATE.u_prev1 + i]
+        u_prev = cs[ARC_STATE.u_prev1 + i]
         fm = flow(m, i, dps[i], u_prev) if u_prev > 0.0 else 0.0
         tau = (k1 * S1[i] + k2 * S2[i]) * fm * z3w + reg * S2[i] * fm
-        ci = adapt(cs[CTRL_STATE.c1 + i], c.gamma_c * tau, -c.c_bound, c.c_bound, c.dt_s)
-        cs[CTRL_STATE.c1 + i] = ci
+        ci = adapt(cs[ARC_STATE.c1 + i], c.gamma_c * tau, -c.c_bound, c.c_bound, c.dt_s)
+        cs[ARC_STATE.c1 + i] = ci
         eq3 += S1[i] * ci * fm
         eq4 += S2[i] * ci * fm
     return eq3, eq4
@@ -576,52 +628,32 @@ def arc_step(
     c: Any,
     b: Any,
     m: MapBank,
-    cs: FloatArray,
-    ms: FloatArray,
-    gain: FloatArray,
+    mem: ArcMemory,
     t_s: float,
-    q: float,
-    qdot: float,
-    p1: float,
-    p2: float,
-    qd: float,
-    qd_dot: float,
-    qd_ddot: float,
-    qd_dddot: float,
+    meas: tuple[float, float, float, float],
+    ref: tuple[float, float, float, float],
     out: FloatArray,
 ) -> None:
     """One ARC/DRC sample: mode, Q2M (eq. 11), P_Ld (eq. 18), Q1M (eq. 27), adaptation (31).
 
-    ``c`` is the :class:`ARCSetup` record, ``m`` the controller's maps, ``cs`` and ``ms`` the
-    controller's and the mode selector's memory, ``gain`` scratch for the allocation's valve
-    gains; the commands and logged values go to ``out`` (:data:`CTRL_OUT`).
+    ``c`` is the :class:`ARCSetup` record, ``b`` the machine the controller believes, ``m``
+    its maps, ``mem`` its memory; ``meas`` what it measures (q, q̇, P1, P2) and ``ref`` the
+    reference (q_d, q̇_d, q̈_d, q⃛_d) at ``t_s``. The commands and logged values go to ``out``
+    (:data:`CTRL_OUT`).
     """
     g = c.gains
     beta = b.beta_e_pa
     jc = b.j_c_kg_m2
+    cs, ms, gain = mem.arc, mem.modes, mem.gain
+    q, qdot, p1, p2 = meas
+    qd, qd_dot, qd_ddot, _ = ref
     _, jp, jpp, v1, v2 = kinematics_(b, q)
-    th1 = cs[CTRL_STATE.theta1]
-    th2 = cs[CTRL_STATE.theta2]
-    th3 = cs[CTRL_STATE.theta3]
-    th4 = cs[CTRL_STATE.theta4]
+    th1 = cs[ARC_STATE.theta1]
+    th2 = cs[ARC_STATE.theta2]
+    th3 = cs[ARC_STATE.theta3]
+    th4 = cs[ARC_STATE.theta4]
     z1, z2, phi21, _, _, p_ld, ld_q, ld_qd, ld_t = load_force_law_(
-        b,
-        g.k1,
-        g.k2,
-        g.eps2,
-        c.delta,
-        c.theta_m_sq,
-        th1,
-        th2,
-        c.lo[0],
-        q,
-        qdot,
-        qd,
-        qd_dot,
-        qd_ddot,
-        qd_dddot,
-        jp,
-        jpp,
+        b, c.law, th1, th2, q, qdot, ref, jp, jpp
     )
     p_l = p1 * b.a1_m2 - p2 * b.a2_m2
     z3 = p_l - p_ld
@@ -645,7 +677,7 @@ def arc_step(
             out[CTRL_OUT.u1_pct + i] = 0.0
         out[CTRL_OUT.q1m_m3_s] = 0.0
         out[CTRL_OUT.q2m_m3_s] = 0.0
-        out[CTRL_OUT.thetaq_hat] = cs[CTRL_STATE.thetaq]
+        out[CTRL_OUT.thetaq_hat] = cs[ARC_STATE.thetaq]
         return
 
     # the flow-map errors are excited only while the reference moves: with the least-squares
@@ -657,14 +689,14 @@ def arc_step(
     if mode == HSRE:
         q2m = -flow(m, 2, p1 - p2, 100.0)
         if c.per_valve:
-            q2m *= 1.0 + cs[CTRL_STATE.c3]
-        cs[CTRL_STATE.p2_ref_pa] = p2
+            q2m *= 1.0 + cs[ARC_STATE.c3]
+        cs[ARC_STATE.p2_ref_pa] = p2
     else:
         q2m, e_p = off_side_regulator(c, b, cs, jp, v2, qdot, p2, excited)
-    out[CTRL_OUT.thetaq_hat] = cs[CTRL_STATE.thetaq]
+    out[CTRL_OUT.thetaq_hat] = cs[ARC_STATE.thetaq]
 
     # working side, step 2: Q1M of eq. (27) with Ṗ_Ldc of eq. (24)-(25)
-    w = G_M_S2 * payload_arm_m_(b, q) / b.l_e_m**2
+    w = G_M_S2 * payload_arm_m_(b, q) / (b.l_e_m * b.l_e_m)
     psi_a = (jp * p_l - arm_gravity_nm_(b, q) - b.d_f_nms_rad * qdot) / jc  # ψ_a of the LS fit
     psi_pl = psi_a + w
     qddot_hat = th1 * psi_pl + th2 - w
@@ -687,7 +719,7 @@ def arc_step(
         + v1
         / b.a1_m2
         * (
-            (b.a1_m2**2 / v1 + b.a2_m2**2 / v2) * jp * qdot
+            (b.a1_m2 * b.a1_m2 / v1 + b.a2_m2 * b.a2_m2 / v2) * jp * qdot
             - b.a2_m2 / v2 * (q2m + th4)
             + (p_ldc_dot - sf2 * th1 / jc * jp * z2) / beta
         )
@@ -702,26 +734,22 @@ def arc_step(
     if c.ls_on:
         # the fitted friction and damping at the reference velocity q̇_r = q̇_d − k1 z1 (eq. 16)
         qr_dot = qd_dot - g.k1 * z1
-        th1_ls, th2_ls = motion_ls_update(c, cs, q, qdot, jp, psi_a, w, qr_dot)
-        cs[CTRL_STATE.theta1] = th1_ls
-        cs[CTRL_STATE.theta2] = th2_ls
+        th1_ls, th2_ls = motion_ls_update(c, mem, q, qdot, jp, psi_a, w, qr_dot)
+        cs[ARC_STATE.theta1] = th1_ls
+        cs[ARC_STATE.theta2] = th2_ls
     else:
-        cs[CTRL_STATE.theta1] = adapt(
+        cs[ARC_STATE.theta1] = adapt(
             th1, c.gamma[0] * (phi21 * z2 + phi3_1 * z3w), c.lo[0], c.hi[0], dt_s
         )
-        cs[CTRL_STATE.theta2] = adapt(th2, c.gamma[1] * (z2 + phi3_2 * z3w), c.lo[1], c.hi[1], dt_s)
-    cs[CTRL_STATE.theta3] = adapt(
-        th3, excited * c.gamma[2] * (phi3_3 * z3w), c.lo[2], c.hi[2], dt_s
-    )
-    cs[CTRL_STATE.theta4] = adapt(
-        th4, excited * c.gamma[3] * (phi3_4 * z3w), c.lo[3], c.hi[3], dt_s
-    )
+        cs[ARC_STATE.theta2] = adapt(th2, c.gamma[1] * (z2 + phi3_2 * z3w), c.lo[1], c.hi[1], dt_s)
+    cs[ARC_STATE.theta3] = adapt(th3, excited * c.gamma[2] * (phi3_3 * z3w), c.lo[2], c.hi[2], dt_s)
+    cs[ARC_STATE.theta4] = adapt(th4, excited * c.gamma[3] * (phi3_4 * z3w), c.lo[3], c.hi[3], dt_s)
     if c.per_valve:
         eq3, eq4 = adapt_valve_gains(c, b, m, cs, p1, p2, v1, v2, z3w, e_p, mode)
         out[CTRL_OUT.theta3_hat] = eq3
         out[CTRL_OUT.theta4_hat] = eq4
         for i in range(5):
-            gain[i] = 1.0 + cs[CTRL_STATE.c1 + i]
+            gain[i] = 1.0 + cs[ARC_STATE.c1 + i]
     else:
         for i in range(5):
             gain[i] = 1.0
@@ -729,7 +757,7 @@ def arc_step(
     allocate_commands(mode, q1m, q2m, p1, p2, b, m, gain, u)
     if c.per_valve:
         for i in range(5):
-            cs[CTRL_STATE.u_prev1 + i] = u[i]
+            cs[ARC_STATE.u_prev1 + i] = u[i]
 
 
 # -- entry points for Python callers ------------------------------------------------------
@@ -785,25 +813,24 @@ def load_force_law(
     _, jp, jpp, _, _ = kinematics_(boom.record, float(q))
     if kin is not None:
         jp, jpp = kin.dxdq_m, kin.d2xdq2_m
-    vals = load_force_law_(
-        boom.record,
-        float(k1),
-        float(k2),
-        float(eps2),
-        float(delta),
-        float(theta_m_sq),
-        float(th1),
-        float(th2),
-        float(th1_min),
-        float(q),
-        float(qdot),
+    law = LoadLawSetup(
+        k1=float(k1),
+        k2=float(k2),
+        eps2=float(eps2),
+        delta=float(delta),
+        theta_m_sq=float(theta_m_sq),
+        th1_min=float(th1_min),
+    )
+    r = (
         float(ref.q_rad),
         float(ref.qdot_rad_s),
         float(ref.qddot_rad_s2),
         float(ref.qdddot_rad_s3),
-        float(jp),
-        float(jpp),
     )
+    vals = load_force_law_(
+        boom.record, to_record(law), float(th1), float(th2), float(q), float(qdot), r,
+        float(jp), float(jpp),
+    )  # fmt: skip
     return LoadForceLaw(*(float(v) for v in vals))
 
 
@@ -904,50 +931,39 @@ class ARCController:
         )
         self._rec = to_record(self.setup)
         self._bank = map_bank(maps)
-        self.state = new_controller_state(boom, cfg)
-        self.mode_state = new_mode_state()
-        self._gain = np.ones(5)
+        self.memory = new_arc_memory(boom, cfg)
         self._out = np.zeros(len(CTRL_OUT))
 
     @property
     def theta_hat(self) -> list[float]:
-        return [float(self.state[CTRL_STATE.theta1 + i]) for i in range(N_THETA)]
+        return [float(self.memory.arc[ARC_STATE.theta1 + i]) for i in range(N_THETA)]
 
     @property
     def thetaq_hat(self) -> float:
-        return float(self.state[CTRL_STATE.thetaq])
+        return float(self.memory.arc[ARC_STATE.thetaq])
 
     @property
     def c_hat(self) -> list[float]:
         """Per-valve gain corrections ĉ_i (zero unless per-valve adaptation is on)."""
-        return [float(self.state[CTRL_STATE.c1 + i]) for i in range(5)]
+        return [float(self.memory.arc[ARC_STATE.c1 + i]) for i in range(5)]
 
     @property
     def mode(self) -> int:
-        return int(self.mode_state[MODE_STATE.mode])
+        return int(self.memory.modes[MODE_STATE.mode])
 
     def step(
         self, t_s: float, q: float, qdot: float, p1: float, p2: float, ref: Reference
     ) -> ControlOutput:
         """One controller sample (:func:`arc_step`)."""
-        arc_step(
-            self._rec,
-            self.boom.record,
-            self._bank,
-            self.state,
-            self.mode_state,
-            self._gain,
-            float(t_s),
-            float(q),
-            float(qdot),
-            float(p1),
-            float(p2),
+        meas = (float(q), float(qdot), float(p1), float(p2))
+        r = (
             float(ref.q_rad),
             float(ref.qdot_rad_s),
             float(ref.qddot_rad_s2),
             float(ref.qdddot_rad_s3),
-            self._out,
         )
+        b = self.boom.record
+        arc_step(self._rec, b, self._bank, self.memory, float(t_s), meas, r, self._out)
         return ControlOutput.from_vector(self._out)
 
 

@@ -68,7 +68,7 @@ from progvalve.config import RunConfig
 from progvalve.errors import ConfigError
 from progvalve.flowmap import FlowMap, load_default_flowmap
 from progvalve.jit import refresh_cache_dir
-from progvalve.sim import Engine, resolve_engine, simulate
+from progvalve.sim import Engine, checked_config, resolve_engine, run_checked
 from progvalve.valves import N_VALVES, ValveDeviation
 
 __all__ = [
@@ -479,7 +479,8 @@ def _run_chunk(chunk: _Chunk) -> list[BatchRunResult]:
     """Run the configs of one chunk in this process (the task of every backend)."""
     out = []
     for i, cfg in enumerate(chunk.configs):
-        r = simulate(cfg, valve_maps=chunk.valve_maps, boom=chunk.boom, engine=chunk.engine)
+        # validated against the boom when the batch was submitted
+        r = run_checked(cfg, chunk.boom, valve_maps=chunk.valve_maps, engine=chunk.engine)
         series = None
         if chunk.keep_series:
             series = {k: np.array(v[:: chunk.series_every]) for k, v in r.series.items()}
@@ -540,8 +541,7 @@ def run_batch(
     cfgs: list[RunConfig] = []
     for i, c in enumerate(configs):
         try:
-            cfg = c if isinstance(c, RunConfig) else RunConfig.from_dict(c)
-            cfg.validate(b.payload_max_kg)
+            cfg = checked_config(c, b)
         except ConfigError as exc:
             raise ConfigError(f"configs[{i}].{exc.field}", exc.message) from None
         cfgs.append(cfg)

@@ -157,7 +157,7 @@ def kinematics_(b: Any, q_rad: float) -> tuple[float, float, float, float, float
     """
     th = q_rad + b.alpha0_rad
     ab = b.a_m * b.b_m
-    x = math.sqrt(b.a_m**2 + b.b_m**2 - 2.0 * ab * math.cos(th))
+    x = math.sqrt(b.a_m * b.a_m + b.b_m * b.b_m - 2.0 * ab * math.cos(th))
     dxdq = ab * math.sin(th) / x
     d2xdq2 = ab * math.cos(th) / x - dxdq * dxdq / x
     s = min(max(x - b.x_min_m, 0.0), b.stroke_m)
@@ -195,7 +195,7 @@ def payload_arm_dq_(b: Any, q_rad: float) -> float:
 @kernel
 def inertia_kg_m2(b: Any, payload_kg: float) -> float:
     """J_c + m_L l_e², the inertia of eq. (1) about the boom pivot."""
-    j: float = b.j_c_kg_m2 + payload_kg * b.l_e_m**2
+    j: float = b.j_c_kg_m2 + payload_kg * (b.l_e_m * b.l_e_m)
     return j
 
 

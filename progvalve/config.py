@@ -11,6 +11,7 @@ naming the offending field, e.g. ``valves[2].gain_error``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import types
 import typing
@@ -150,7 +151,7 @@ class Adaptation:
     theta0: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
     flow_errors: Literal["lumped", "per_valve"] = "lumped"
     """``lumped``: θ3, θ4 and θ_Q as in the paper; ``per_valve``: one gain correction per
-    valve in their place (:meth:`progvalve.arc.ARCController._adapt_valve_gains`)."""
+    valve in their place (:func:`progvalve.arc.adapt_valve_gains`)."""
     gamma_valve: float = 2.0
     """Adaptation rate of the per-valve gain corrections."""
     estimator: Estimator | None = None
@@ -494,11 +495,17 @@ class RunConfig:
     log_every: int = 1
     """Log every n-th controller sample."""
 
-    def __post_init__(self) -> None:
-        self.validate()
+    def validate(self, boom: BoomParams | None = None) -> None:
+        """Check every range against the machine ``boom`` the run uses (default the reference
+        boom): its payload range and its joint range among them. Raise :class:`ConfigError`
+        naming the field.
 
-    def validate(self, payload_max_kg: float = 45.0) -> None:
-        """Check ranges; raise :class:`ConfigError` naming the field."""
+        Constructing a config checks nothing beyond the field types (:meth:`from_dict`); each
+        entry point (:func:`progvalve.simulate`, :func:`progvalve.batch.run_batch`, the
+        service's routes) validates once, against the boom it runs on.
+        """
+        boom = boom or BoomParams()
+        payload_max_kg = boom.payload_max_kg
         if self.controller not in get_args(ControllerKind):
             raise ConfigError(
                 "controller", f"must be one of arc, drc, pid; got {self.controller!r}"
@@ -530,7 +537,7 @@ class RunConfig:
             if not math.isfinite(v) or abs(v) > 1.0e4:
                 raise ConfigError(name, f"must be finite with |value| <= 1e4, got {v!r}")
         self.task.validate()
-        check_joint_range(self.trajectory, BoomParams())
+        check_joint_range(self.trajectory, boom)
         for i, off in enumerate(self.flow_offset_lpm):
             if not math.isfinite(off) or abs(off) > 100.0:
                 raise ConfigError(
@@ -578,9 +585,11 @@ class RunConfig:
             raise ConfigError("log_every", f"must be in 1 … 10000, got {self.log_every!r}")
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> RunConfig:
-        """Build a config from a JSON-like mapping, naming the field of any bad value."""
+    def from_dict(cls, data: Mapping[str, Any], boom: BoomParams | None = None) -> RunConfig:
+        """Build a config from a JSON-like mapping and validate it against ``boom`` (default
+        the reference boom, :meth:`validate`), naming the field of any bad value."""
         cfg: RunConfig = _build(cls, data, "")
+        cfg.validate(boom)
         return cfg
 
     def effective_valves(self) -> tuple[ValveDeviation, ...]:
@@ -592,7 +601,7 @@ class RunConfig:
         return _to_jsonable(self)  # type: ignore[no-any-return]
 
     def replace(self, **changes: Any) -> RunConfig:
-        """A copy with some fields changed (validated)."""
+        """A copy with some fields changed (not validated: :meth:`validate`)."""
         return dataclasses.replace(self, **changes)
 
 
@@ -665,11 +674,16 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
     raise ConfigError(path, f"unsupported field type {tp!r}")  # pragma: no cover
 
 
+@functools.cache
+def _fields_of(cls: Any) -> tuple[dict[str, Any], frozenset[str]]:
+    """A dataclass's resolved field types and the names its constructor takes."""
+    return get_type_hints(cls), frozenset(f.name for f in dataclasses.fields(cls) if f.init)
+
+
 def _build(cls: Any, data: Mapping[str, Any], prefix: str) -> Any:
     if not isinstance(data, Mapping):
         raise ConfigError(prefix.rstrip(".") or "config", f"must be an object, got {data!r}")
-    hints = get_type_hints(cls)
-    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    hints, names = _fields_of(cls)
     for key in data:
         if key not in names:
             raise ConfigError(f"{prefix}{key}", f"unknown field; known: {', '.join(sorted(names))}")

@@ -285,7 +285,7 @@ def full_open_dp(m: MapBank, v: int, q_m3_s: float, guess_pa: float = 0.0) -> fl
     k0 = curve_conductance(m, v, 0, m.n_u[v] - 2, 1.0)
     a = guess_pa
     if not lo < a < hi:
-        a = (q_m3_s / k0) ** 2 if k0 > 0.0 else 0.5 * hi
+        a = (q_m3_s / k0) * (q_m3_s / k0) if k0 > 0.0 else 0.5 * hi
     if not lo < a < hi:
         a = 0.5 * (lo + hi)
     for _ in range(200):

@@ -22,15 +22,18 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from progvalve.arc import CTRL_OUT, CTRL_STATE, ControlOutput, Reference, new_controller_state
+from progvalve.arc import CTRL_OUT, ControlOutput, Reference
 from progvalve.boom import BoomParams, arm_gravity_nm_, kinematics_
 from progvalve.config import RunConfig
 from progvalve.flowmap import FlowMap, MapBank, command_for_flow, map_bank
 from progvalve.jit import inlined_kernel
 from progvalve.modes import SE, SR
-from progvalve.records import to_record
+from progvalve.records import index, to_record
 
 FloatArray = NDArray[np.float64]
+
+PID_STATE = index(("integral",), "PidStateColumns")
+"""The PID's memory between samples: the integral of the error."""
 
 
 @inlined_kernel
@@ -41,20 +44,22 @@ def pid_step(
     m: MapBank,
     cs: FloatArray,
     dt_s: float,
-    q: float,
-    qdot: float,
-    qd: float,
-    qd_dot: float,
+    meas: tuple[float, float, float, float],
+    ref: tuple[float, float, float, float],
     out: FloatArray,
 ) -> None:
     """One PID sample: head flow from PID + feed-forward, rod flow A2/A1 of it, standard pairs.
 
-    ``g`` is the record of :class:`~progvalve.config.PIDGains`; commands and logged values go to
-    ``out`` (:data:`~progvalve.arc.CTRL_OUT`), the integral lives in ``cs``.
+    ``g`` is the record of :class:`~progvalve.config.PIDGains`; ``meas`` what the controller
+    measures (q, q̇, P1, P2; the pressures are not used) and ``ref`` the reference (q_d, q̇_d,
+    …); commands and logged values go to ``out`` (:data:`~progvalve.arc.CTRL_OUT`), the
+    integral lives in ``cs`` (:data:`PID_STATE`).
     """
+    q, qdot = meas[0], meas[1]
+    qd, qd_dot = ref[0], ref[1]
     e = qd - q
     e_dot = qd_dot - qdot
-    v_cmd = g.kff * qd_dot + g.kp_1_s * e + g.ki_1_s2 * cs[CTRL_STATE.pid_integral] + g.kd * e_dot
+    v_cmd = g.kff * qd_dot + g.kp_1_s * e + g.ki_1_s2 * cs[PID_STATE.integral] + g.kd * e_dot
     dxdq = kinematics_(b, q)[1]
     q_head = b.a1_m2 * dxdq * v_cmd
     q_rod = b.a2_m2 / b.a1_m2 * q_head
@@ -73,7 +78,7 @@ def pid_step(
         u[3] = command_for_flow(m, 3, -q_rod, b.p_supply_pa - b.p0_pa)
     # anti-windup: integrate only while no valve is saturated
     if max(u[0], u[1], u[2], u[3], u[4]) < 100.0:
-        cs[CTRL_STATE.pid_integral] += e * dt_s
+        cs[PID_STATE.integral] += e * dt_s
     out[CTRL_OUT.q1m_m3_s] = q_head
     out[CTRL_OUT.q2m_m3_s] = q_rod
     out[CTRL_OUT.z1] = q - qd
@@ -108,28 +113,19 @@ class PIDController:
         th = cfg.adaptation.theta0
         self._theta0 = (float(th[0]), float(th[1]), float(th[2]), float(th[3]))
         self._bank = map_bank(maps)
-        self.state = new_controller_state(boom, cfg)
+        self.state = np.zeros(len(PID_STATE))
         self._out = np.zeros(len(CTRL_OUT))
 
     @property
     def integral(self) -> float:
-        return float(self.state[CTRL_STATE.pid_integral])
+        return float(self.state[PID_STATE.integral])
 
     def step(
         self, t_s: float, q: float, qdot: float, p1: float, p2: float, ref: Reference
     ) -> ControlOutput:
         """One sample (:func:`pid_step`); ``t_s``, ``p1``, ``p2`` are not used."""
-        pid_step(
-            self._rec,
-            self._theta0,
-            self.boom.record,
-            self._bank,
-            self.state,
-            float(self.dt_s),
-            float(q),
-            float(qdot),
-            float(ref.q_rad),
-            float(ref.qdot_rad_s),
-            self._out,
-        )
+        meas = (float(q), float(qdot), float(p1), float(p2))
+        r = (float(ref.q_rad), float(ref.qdot_rad_s), float(ref.qddot_rad_s2), 0.0)
+        b = self.boom.record
+        pid_step(self._rec, self._theta0, b, self._bank, self.state, self.dt_s, meas, r, self._out)
         return ControlOutput.from_vector(self._out)

@@ -24,7 +24,7 @@ There is one engine: the kernels of :mod:`progvalve.flowmap`, :mod:`progvalve.bo
 orders of magnitude slower.
 
 The plant state, the controller's memory and the log are float vectors whose columns are named
-by generated indices (:data:`~progvalve.plant.PLANT_STATE`, :data:`~progvalve.arc.CTRL_STATE`,
+by generated indices (:data:`~progvalve.plant.PLANT_STATE`, :data:`~progvalve.arc.ARC_STATE`,
 :data:`~progvalve.metrics.LOG`); a new plant state is one more name there and one more line in
 :func:`~progvalve.plant.plant_derivative`.
 """
@@ -42,12 +42,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from progvalve.arc import (
+    ARC_STATE,
     CTRL_OUT,
-    CTRL_STATE,
+    ArcMemory,
     ARCSetup,
     ThetaBounds,
     arc_step,
-    new_controller_state,
+    new_arc_memory,
 )
 from progvalve.boom import (
     G_M_S2,
@@ -62,8 +63,7 @@ from progvalve.errors import ConfigError
 from progvalve.flowmap import FlowMap, MapBank, load_default_flowmap, map_bank
 from progvalve.jit import COMPILED, inlined_kernel, kernel, python_version
 from progvalve.metrics import LOG, SERIES_NAMES, compute_metrics
-from progvalve.modes import new_mode_state
-from progvalve.pid import pid_step
+from progvalve.pid import PID_STATE, pid_step
 from progvalve.plant import (
     AUX,
     N_IDEAL_STATES,
@@ -100,8 +100,10 @@ __all__ = [
     "RunConstants",
     "RunState",
     "SimResult",
+    "checked_config",
     "prepare_run",
     "resolve_engine",
+    "run_checked",
     "run_samples",
     "simulate",
     "warm_up",
@@ -246,12 +248,10 @@ class RunState(NamedTuple):
     """The plant state at the current sample, before its interval (what the log shows)."""
     totals: FloatArray
     """:data:`TOTALS`."""
-    cs: FloatArray
-    """Controller memory, :data:`~progvalve.arc.CTRL_STATE`."""
-    ms: FloatArray
-    """Mode-selector memory, :data:`~progvalve.modes.MODE_STATE`."""
-    gain: FloatArray
-    """Scratch of the allocation's valve gains (:func:`~progvalve.arc.arc_step`)."""
+    ctrl: ArcMemory
+    """The ARC/DRC's memory (:mod:`progvalve.arc`)."""
+    pid: FloatArray
+    """The PID's memory, :data:`~progvalve.pid.PID_STATE`."""
     out: FloatArray
     """Latest controller output, :data:`~progvalve.arc.CTRL_OUT`."""
     hold: ValveHold
@@ -378,16 +378,11 @@ def control_sample(
     measure(cfg, r.sensors, r.noise, s.sensing, s.x, k)
     V, seen = SEEN, s.sensing.seen
     qm, qdm, p1m, p2m = seen[V.q_rad], seen[V.qdot_rad_s], seen[V.p1_pa], seen[V.p2_pa]
-    qd, qd_dot, qd_ddot, qd_dddot = ref
+    meas = (qm, qdm, p1m, p2m)
     if cfg.controller == CONTROLLER.pid:
-        pid_step(
-            cfg.pid, cfg.adaptation.theta0, b, cm, s.cs, cfg.dt_control_s, qm, qdm, qd, qd_dot, out
-        )
+        pid_step(cfg.pid, cfg.adaptation.theta0, b, cm, s.pid, cfg.dt_control_s, meas, ref, out)
     else:
-        arc_step(
-            r.arc, b, cm, s.cs, s.ms, s.gain, t_s, qm, qdm, p1m, p2m, qd, qd_dot, qd_ddot,
-            qd_dddot, out,
-        )  # fmt: skip
+        arc_step(r.arc, b, cm, s.ctrl, t_s, meas, ref, out)
     ok = True
     for i in range(out.shape[0]):
         if not math.isfinite(out[i]):
@@ -553,9 +548,8 @@ def prepare_run(
         x=x0,
         x_log=np.zeros(n_x),
         totals=np.zeros(len(TOTALS)),
-        cs=new_controller_state(boom, cfg),
-        ms=new_mode_state(),
-        gain=np.ones(N_VALVES),
+        ctrl=new_arc_memory(boom, cfg),
+        pid=np.zeros(len(PID_STATE)),
         out=np.zeros(len(CTRL_OUT)),
         hold=new_valve_hold(plant_maps),
         st=new_stages(n_x),
@@ -655,10 +649,48 @@ def simulate(
         A reference table that replaces ``config.trajectory`` (e.g. an excitation plan,
         :func:`progvalve.excitation.excitation_plan`; docs/model/trajectory.md).
     """
-    kind = resolve_engine(engine)
-    cfg = config if isinstance(config, RunConfig) else RunConfig.from_dict(config or {})
     b = boom or BoomParams()
-    cfg.validate(b.payload_max_kg)
+    cfg = checked_config(config, b)
+    return run_checked(
+        cfg,
+        b,
+        flowmap=flowmap,
+        valve_maps=valve_maps,
+        progress=progress,
+        cancel=cancel,
+        progress_every_s=progress_every_s,
+        engine=engine,
+        controller_maps=controller_maps,
+        reference=reference,
+    )
+
+
+def checked_config(config: RunConfig | Mapping[str, Any] | None, boom: BoomParams) -> RunConfig:
+    """``config`` (a :class:`RunConfig`, a JSON-like dict of one, or ``None`` for the defaults)
+    validated against ``boom``: the check of an entry point (:meth:`RunConfig.validate`)."""
+    if isinstance(config, RunConfig):
+        config.validate(boom)
+        return config
+    return RunConfig.from_dict(config or {}, boom)
+
+
+def run_checked(
+    cfg: RunConfig,
+    boom: BoomParams,
+    *,
+    flowmap: FlowMap | None = None,
+    valve_maps: tuple[FlowMap, ...] | None = None,
+    progress: ProgressFn | None = None,
+    cancel: CancelFn | None = None,
+    progress_every_s: float = 0.5,
+    engine: str = "compiled",
+    controller_maps: tuple[FlowMap, ...] | None = None,
+    reference: TrajectoryTable | None = None,
+) -> SimResult:
+    """:func:`simulate` of a config already validated against ``boom`` (:func:`checked_config`),
+    as batches run the configs they checked when they were submitted."""
+    kind = resolve_engine(engine)
+    b = boom
     if valve_maps is None:
         fm = flowmap or load_default_flowmap()
         valve_maps = (fm,) * N_VALVES
@@ -680,7 +712,8 @@ def simulate(
     metrics["theta_true"] = run_true_theta(consts, state, i_log, kind == "compiled")
     metrics["theta_bounds"] = ThetaBounds.from_config(b, cfg).to_dict()
     if cfg.controller != "pid" and cfg.adaptation.flow_errors == "per_valve":
-        metrics["valve_gain_hat"] = [float(state.cs[CTRL_STATE.c1 + i]) for i in range(N_VALVES)]
+        c_hat = state.ctrl.arc[ARC_STATE.c1 : ARC_STATE.c5 + 1]
+        metrics["valve_gain_hat"] = [float(c) for c in c_hat]
     return SimResult(
         config=cfg,
         status=status,

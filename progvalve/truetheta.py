@@ -108,7 +108,7 @@ def model_residuals(
         # the motion model, eq. (15) first line, with θ1 = J_c/J
         _, jp, _, v1, v2 = kinematics_(b, q)
         qddot_nom = boom_acceleration_(b, m_kg, q, qdot, jp, p1, p2, loads.torque_nm)
-        w = G_M_S2 * payload_arm_m_(b, q) / b.l_e_m**2
+        w = G_M_S2 * payload_arm_m_(b, q) / (b.l_e_m * b.l_e_m)
         res[R.torque_nm, j] = j_true * dxdt[P.qdot_rad_s] - j_nom * qddot_nom + dj * w
         # the pressure equations, eq. (15), with Q1M, Q2M of eq. (4)-(5)
         dps = valve_pressure_drops_(b, p1, p2)

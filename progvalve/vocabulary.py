@@ -16,7 +16,7 @@ valve errors are written here and nowhere else.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, fields
 from typing import Any, Literal
 
@@ -27,7 +27,7 @@ from progvalve.experiments import FIG3_GAIN_ERRORS, FIG3_SHIFTS_PCT
 from progvalve.modes import Mode
 from progvalve.sim import SERIES_NAMES
 from progvalve.truetheta import THETA_KEYS, true_theta
-from progvalve.valves import N_VALVES, VALVE_NAMES
+from progvalve.valves import N_VALVES, VALVE_NAMES, ValveDeviation
 
 Quantity = Literal[
     "time",
@@ -209,14 +209,13 @@ def _pct(v: float) -> str:
     return f"{100.0 * v:g}"
 
 
-def describe_valves(valves: Any) -> str:
-    """Short description of the true valves of a run config's ``valves`` list."""
-    entries = [dict(v) for v in valves or ()]
-    gains = [float(v.get("gain_error", 0.0)) for v in entries]
-    shifts = [float(v.get("deadband_shift_pct", 0.0)) for v in entries]
-    others = any(
-        float(v.get("hysteresis_pct") or 0.0) or float(v.get("lag_s") or 0.0) for v in entries
-    )
+def describe_valves(valves: Sequence[ValveDeviation]) -> str:
+    """Short description of a run config's true valves (``RunConfig.valves``); hysteresis and
+    lag count where set explicitly (not the profile's defaults)."""
+    entries = list(valves)
+    gains = [v.gain_error for v in entries]
+    shifts = [v.deadband_shift_pct for v in entries]
+    others = any((v.hysteresis_pct or 0.0) or (v.lag_s or 0.0) for v in entries)
     fig3 = fig3_valve_errors()
     if (
         not others
@@ -243,25 +242,25 @@ DEFAULT_PROFILE = next(f.default for f in fields(RunConfig) if f.name == "profil
 """The run config's default profile: a label names the profile only when it is another."""
 
 
-def run_label(config: Any, map_name: str | None = None) -> str:
+def run_label(
+    config: RunConfig, map_name: str | None = None, *, calibrated_maps: bool = False
+) -> str:
     """A run's default label: controller, payload, map, valve errors, profile, calibrated maps.
 
-    ``config`` is the stored run config (a mapping); ``map_name`` the catalogue map's name
-    (None: the library's default map). The dashboard adds the creation time.
+    ``map_name`` is the catalogue map's name (None: the library's default map);
+    ``calibrated_maps`` says that the controller believes maps of its own per valve. The
+    dashboard adds the creation time.
     """
     parts = [
-        str(config.get("controller", "arc")).upper(),
-        f"{float(config.get('payload_kg', 0.0)):g} kg",
+        config.controller.upper(),
+        f"{config.payload_kg:g} kg",
         map_name or "default map",
-        describe_valves(config.get("valves")),
+        describe_valves(config.valves),
     ]
-    profile = config.get("profile")
-    if profile and profile != DEFAULT_PROFILE:
-        parts.append(
-            f"profile {profile.get('name', profile) if isinstance(profile, dict) else profile}"
-        )
-    if config.get("modes") == "standard":
+    if config.profile != DEFAULT_PROFILE:
+        parts.append(f"profile {config.profile}")
+    if config.modes == "standard":
         parts.append("standard modes")
-    if any(config.get("valve_flowmap_ids") or ()):
+    if calibrated_maps:
         parts.append("calibrated maps")
     return " · ".join(parts)

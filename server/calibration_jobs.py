@@ -30,16 +30,12 @@ MAX_ACTIVE = 4
 
 def _true_valves(runs: Sequence[RunRecord]) -> list[dict[str, float]] | None:
     """The runs' simulated valve errors when they all share them (the 'true' settings)."""
-    valves = [r.config.get("valves") for r in runs]
-    if not valves or any(v != valves[0] for v in valves) or not isinstance(valves[0], list):
-        return None
-    return [
-        {
-            "gain_error": float(v.get("gain_error", 0.0)),
-            "deadband_shift_pct": float(v.get("deadband_shift_pct", 0.0)),
-        }
-        for v in valves[0]
+    valves = [
+        tuple((v.gain_error, v.deadband_shift_pct) for v in r.run_config.valves) for r in runs
     ]
+    if not valves or any(v != valves[0] for v in valves):
+        return None
+    return [{"gain_error": g, "deadband_shift_pct": s} for g, s in valves[0]]
 
 
 def _catalogue_map(repo: Any, asked: str | None, inherited: str | None, whose: str) -> str | None:
@@ -100,9 +96,9 @@ class CalibrationJobs(SerialJobService):
                 f"runs must be done before calibrating from them: {', '.join(not_done)}"
             )
         sparse = [
-            f"{r.id} (log_every={r.config.get('log_every')})"
+            f"{r.id} (log_every={r.run_config.log_every})"
             for r in runs
-            if int(r.config.get("log_every", 1)) != 1
+            if r.run_config.log_every != 1
         ]
         if sparse:
             raise InvalidInputError(

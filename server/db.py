@@ -159,6 +159,15 @@ MIGRATIONS: tuple[str, ...] = (
     DROP TABLE measurement_data;
     ALTER TABLE measurement_data_7 RENAME TO measurement_data
     """,
+    # 8: the per-valve maps the controller uses are the run's own field, not a key inside its
+    # run config (the library's config has no such field)
+    """
+    ALTER TABLE runs ADD COLUMN valve_flowmap_ids_json TEXT;
+    UPDATE runs
+        SET valve_flowmap_ids_json = json_extract(config_json, '$.valve_flowmap_ids'),
+            config_json = json_remove(config_json, '$.valve_flowmap_ids')
+        WHERE json_type(config_json, '$.valve_flowmap_ids') = 'array'
+    """,
 )
 """Migration ``i`` (0-based) brings the schema from version ``i`` to ``i + 1``."""
 

@@ -498,7 +498,7 @@ class JobRunner:
             csv, name, max_ma = None, "default", None
         valve_maps = tuple(
             None if fm_id is None else self._flowmap_source(fm_id)
-            for fm_id in run.config.get("valve_flowmap_ids") or ()
+            for fm_id in run.valve_flowmap_ids or ()
         )
         ex = self._ensure_executor()
         assert self._links is not None

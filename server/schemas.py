@@ -226,6 +226,11 @@ class RunOut(RunSummary):
     """A run: status, progress, the full config, metrics and provenance."""
 
     config: dict[str, Any]
+    valve_flowmap_ids: list[str | None] | None = Field(
+        None,
+        description="The stored map the controller believed for each valve, as given when the "
+        "run was created (null: the catalogue map); null when none was given.",
+    )
     wall_s: float | None
     provenance: Provenance
     live: dict[str, Any] | None = Field(
@@ -401,11 +406,11 @@ def _summary_fields(rec: RunRecord, live: LiveProgress | None) -> dict[str, Any]
     return {
         "id": rec.id,
         "name": rec.name,
-        "label": rec.label or run_label(rec.config),
+        "label": rec.label or run_label(rec.run_config),
         "status": rec.status,
         "progress": min(max(progress, 0.0), 1.0),
-        "controller": str(rec.config.get("controller", "")),
-        "payload_kg": float(rec.config.get("payload_kg", 0.0)),
+        "controller": rec.run_config.controller,
+        "payload_kg": rec.run_config.payload_kg,
         "flowmap_id": rec.flowmap_id,
         "batch_id": rec.batch_id,
         "created_at": _ts(rec.created_at),
@@ -423,6 +428,7 @@ def run_out(rec: RunRecord, live: LiveProgress | None = None) -> RunOut:
     return RunOut(
         **_summary_fields(rec, live),
         config=rec.config,
+        valve_flowmap_ids=None if rec.valve_flowmap_ids is None else list(rec.valve_flowmap_ids),
         wall_s=rec.wall_s,
         live=live_values,
         attempts=rec.attempts,

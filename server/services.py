@@ -282,7 +282,7 @@ def _run_record(
         status="queued",
         progress=0.0,
         config=config,
-        label=run_label(config, map_name),
+        label=run_label(cfg, map_name),
         created_at=utc_now(),
         flowmap_id=cfg.flowmap_id,
         flowmap_sha256=sha,
@@ -321,10 +321,13 @@ def create_run(
     cfg = parse_config(config)
     rec = _run_record(repo, cfg, flowmap_loc=("body", "flowmap_id"), name=name)
     if valve_ids is not None:
-        ids = check_valve_flowmap_ids(repo, valve_ids)
-        config = {**rec.config, "valve_flowmap_ids": ids}
+        ids = tuple(check_valve_flowmap_ids(repo, valve_ids))
         map_name = None if rec.flowmap_id is None else repo.get_flowmap(rec.flowmap_id).name
-        rec = dataclasses.replace(rec, config=config, label=run_label(config, map_name))
+        rec = dataclasses.replace(
+            rec,
+            valve_flowmap_ids=ids,
+            label=run_label(cfg, map_name, calibrated_maps=any(ids)),
+        )
     with _admission:
         _check_queue(runner, 1, limits)
         try:

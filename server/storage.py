@@ -14,6 +14,7 @@ record is written whole or not at all.
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import json
 import os
@@ -27,6 +28,7 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any, BinaryIO, Literal, Protocol
 
+from progvalve.config import RunConfig
 from progvalve_server import db
 from progvalve_server.exceptions import ConflictError, NotFoundError, StorageError
 from progvalve_server.measurement_store import MeasurementRepository, SqliteMeasurements
@@ -94,11 +96,19 @@ class RunRecord:
     """What happened to the run besides its status, e.g. re-queued after an interruption."""
     final: dict[str, Any] | None = None
     """The last live values of the run, ``{"fraction": f, "row": {...}}``, once finished."""
+    valve_flowmap_ids: tuple[str | None, ...] | None = None
+    """The stored maps the controller believes, one per valve (None: the run's catalogue map
+    for that valve), when they differ from the catalogue map; None for none."""
 
     @property
     def finished(self) -> bool:
         """True once the run has reached done, failed or cancelled."""
         return self.status not in ACTIVE_STATUSES
+
+    @functools.cached_property
+    def run_config(self) -> RunConfig:
+        """The stored config as the library reads it (:meth:`RunConfig.from_dict`)."""
+        return RunConfig.from_dict(self.config)
 
 
 @dataclass(frozen=True)
@@ -325,7 +335,7 @@ def _is_storage_failure(exc: BaseException) -> bool:
 _RUN_COLUMNS = (
     "id, status, progress, config_json, metrics_json, error, created_at, started_at, "
     "finished_at, wall_s, flowmap_id, flowmap_sha256, progvalve_version, seed, batch_id, "
-    "batch_index, swept_json, name, label, attempts, note, final_json"
+    "batch_index, swept_json, name, label, attempts, note, final_json, valve_flowmap_ids_json"
 )
 _FLOWMAP_COLUMNS = (
     "id, name, sha256, source, length(csv) AS size_bytes, grid_json, warnings_json, "
@@ -474,9 +484,10 @@ class SqliteRepository(SqliteMeasurements):
             if c.execute("SELECT 1 FROM flowmaps WHERE id = ?", (flowmap_id,)).fetchone() is None:
                 raise NotFoundError("flow map", flowmap_id)
             users = c.execute(
-                "SELECT id FROM runs WHERE flowmap_id = ? AND status IN ('queued', 'running') "
-                "ORDER BY rowid LIMIT 5",
-                (flowmap_id,),
+                "SELECT id FROM runs WHERE status IN ('queued', 'running') AND (flowmap_id = ? "
+                "OR EXISTS (SELECT 1 FROM json_each(runs.valve_flowmap_ids_json) "
+                "WHERE value = ?)) ORDER BY rowid LIMIT 5",
+                (flowmap_id, flowmap_id),
             ).fetchall()
             if users:
                 ids = ", ".join(r["id"] for r in users)
@@ -511,7 +522,7 @@ class SqliteRepository(SqliteMeasurements):
                     ),
                 )
             c.executemany(
-                f"INSERT INTO runs ({_RUN_COLUMNS}) VALUES ({', '.join('?' * 22)})",
+                f"INSERT INTO runs ({_RUN_COLUMNS}) VALUES ({', '.join('?' * 23)})",
                 [
                     (
                         r.id,
@@ -536,6 +547,9 @@ class SqliteRepository(SqliteMeasurements):
                         r.attempts,
                         r.note,
                         None if r.final is None else json.dumps(r.final),
+                        None
+                        if r.valve_flowmap_ids is None
+                        else json.dumps(list(r.valve_flowmap_ids)),
                     )
                     for r in runs
                 ],
@@ -973,7 +987,12 @@ def _run(r: sqlite3.Row) -> RunRecord:
         attempts=int(r["attempts"]),
         note=r["note"],
         final=_json_or_none(r["final_json"]),
+        valve_flowmap_ids=_ids_or_none(r["valve_flowmap_ids_json"]),
     )
+
+
+def _ids_or_none(raw: str | None) -> tuple[str | None, ...] | None:
+    return None if raw is None else tuple(json.loads(raw))
 
 
 JOB_NOUNS: dict[JobKind, str] = {"calibrations": "calibration", "tunings": "tuning"}

@@ -218,11 +218,9 @@ def run_job(inputs: JobInputs) -> JobResult:
             return JobResult(
                 "cancelled", None, "cancelled before start", time.perf_counter() - wall0
             )
-        config = dict(inputs.config)
-        config.pop("valve_flowmap_ids", None)
         catalogue = _flowmap(inputs)
         result = progvalve.simulate(
-            config,
+            inputs.config,
             flowmap=catalogue,
             controller_maps=_controller_maps(inputs, catalogue),
             progress=progress,

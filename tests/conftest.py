@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hypothesis import settings
 
 from progvalve.jit import cache_dir
 
@@ -18,6 +19,12 @@ REPO = Path(__file__).resolve().parents[1]
 # One kernel cache for every test process, served app and worker: the service's default, a
 # cache in its data dir, would compile the kernels again for each test's fresh store.
 os.environ.setdefault("PROGVALVE_CACHE_DIR", str(cache_dir().parent))
+
+# Property tests draw the same examples on every run and keep no example database: a
+# failure in CI fails the same way on a developer's machine (each test's own settings add
+# to this profile).
+settings.register_profile("progvalve", derandomize=True, database=None, print_blob=True)
+settings.load_profile("progvalve")
 
 
 @pytest.fixture(scope="session")

@@ -233,8 +233,7 @@ async def get_vocabulary() -> VocabularyOut:
 
 
 def _config_of(run: RunRecord) -> RunConfig:
-    config = {k: v for k, v in run.config.items() if k != "valve_flowmap_ids"}
-    return RunConfig.from_dict(config)
+    return run.run_config
 
 
 @api_router.get(

@@ -54,8 +54,8 @@ def run_label(run: RunRecord) -> str:
     Shown only through :func:`progvalve_server.viser_scene.text.plain` or as a dropdown option.
     """
     name = getattr(run, "name", None)
-    controller = str(run.config.get("controller", "?")).upper()
-    payload = float(run.config.get("payload_kg", 0.0))
+    controller = run.run_config.controller.upper()
+    payload = run.run_config.payload_kg
     parts = [str(name)] if name else []
     parts += [controller, f"{payload:g} kg", run.status]
     return " · ".join(parts)
@@ -205,7 +205,7 @@ class TabScene:
                 id=run.id,
                 label=run_label(run),
                 status=run.status,
-                payload_kg=float(run.config.get("payload_kg", 0.0)),
+                payload_kg=run.run_config.payload_kg,
                 timeline=timeline,
                 following=not run.finished,
                 progress=run.progress,

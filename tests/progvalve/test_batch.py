@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from progvalve import RunConfig, ValveDeviation, simulate
+from progvalve import BoomParams, RunConfig, ValveDeviation, simulate
 from progvalve.batch import (
     SCHEDULER_ENV,
     DaskExecutor,
@@ -75,6 +75,28 @@ def test_results_in_order_with_metrics_and_optional_series() -> None:
     np.testing.assert_array_equal(
         kept[1].series["e_rad"], simulate(cfgs[1], engine="compiled").series["e_rad"][::10]
     )
+
+
+def test_the_engine_names_of_simulate() -> None:
+    cfgs = [RunConfig(duration_s=0.05, controller=c) for c in ("arc", "pid")]
+    compiled = run_batch(cfgs, executor=_InProcess(), engine="compiled")
+    python = run_batch(cfgs, executor=_InProcess(), engine="python")
+    for a, b, cfg in zip(compiled, python, cfgs, strict=True):
+        assert a.metrics == b.metrics == simulate(cfg, engine="python").metrics
+    for old, new in (("auto", compiled), ("fast", compiled), ("reference", python)):
+        assert [r.metrics for r in run_batch(cfgs, executor=_InProcess(), engine=old)] == [
+            r.metrics for r in new
+        ]
+    with pytest.raises(ConfigError, match=r"^engine: must be one of compiled, python"):
+        run_batch(cfgs, executor=_InProcess(), engine="turbo")
+
+
+def test_a_batch_is_validated_against_its_boom() -> None:
+    big = BoomParams(payload_max_kg=80.0)
+    (res,) = run_batch([{"payload_kg": 60.0, "duration_s": 0.05}], executor=_InProcess(), boom=big)
+    assert res.status == "done" and res.config.payload_kg == 60.0
+    with pytest.raises(ConfigError, match=r"configs\[0\]\.payload_kg: must be within 0 … 45 kg"):
+        run_batch([{"payload_kg": 60.0, "duration_s": 0.05}], executor=_InProcess())
 
 
 def test_hooks_and_bad_input() -> None:

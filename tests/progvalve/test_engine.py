@@ -326,6 +326,31 @@ def test_flow_map_inverse(v: int, q: float, dp: float) -> None:
         assert flow(BANK, v, dp, a) == pytest.approx(q, rel=1e-9)
 
 
+def test_no_kernel_raises_a_float_to_a_power() -> None:
+    # numba squares x**2 by multiplication; the interpreter's float power calls libm's pow,
+    # which may round differently by an ulp (glibc's pow is within 0.52 ulp, not always
+    # correctly rounded): the uncompiled twin must compute what the compiled kernel does
+    import ast
+    import inspect
+    import textwrap
+
+    import progvalve.validation  # noqa: F401  (its kernels too)
+    from progvalve.jit import _KERNELS, KERNEL_MODULES
+
+    found = []
+    for k in _KERNELS:
+        fn = getattr(k, "py_func", k)
+        assert fn.__module__.split(".")[-1] in KERNEL_MODULES
+        tree = ast.parse(textwrap.dedent(inspect.getsource(fn)))
+        found += [
+            f"{fn.__module__}.{fn.__name__}:{node.lineno}"
+            for node in ast.walk(tree)
+            if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Pow)
+        ]
+    assert len(_KERNELS) > 40
+    assert found == []
+
+
 @props
 @given(v=valve, q=st.floats(-1e-4, 3e-3))
 def test_full_open_pressure_drop(v: int, q: float) -> None:
@@ -347,10 +372,7 @@ ARC = to_record(ARCSetup.from_config(BOOM, RunConfig()))
     th=st.tuples(st.floats(0.28, 1.0), st.floats(-2.3, 2.3)),
 )
 def test_load_force_law(q, qdot, ref, th) -> None:
-    b = BOOM.record
-    g = ARC.gains
-    args: tuple[Any, ...] = (b, g.k1, g.k2, g.eps2, ARC.delta, ARC.theta_m_sq, *th, ARC.lo[0])
-    args += (q, qdot, *ref, 0.2, -0.05)  # ∂x/∂q, ∂²x/∂q²
+    args: tuple[Any, ...] = (BOOM.record, ARC.law, *th, q, qdot, ref, 0.2, -0.05)  # ∂x/∂q, ∂²x/∂q²
     a = load_force_law_(*args)
     b_ = python_version(load_force_law_)(*args)
     assert all(same(x, y) for x, y in zip(a, b_))

@@ -244,3 +244,17 @@ def test_theta_true_on_the_ideal_profile() -> None:
     for key in ("theta3", "theta4", "thetaq"):
         assert exact[key] == pytest.approx(known[key], rel=1e-9)
     assert (exact["theta1"], exact["theta2"]) == (known["theta1"], known["theta2"])
+
+
+def test_a_config_is_validated_against_the_boom_it_runs_on() -> None:
+    heavy = {"payload_kg": 60.0, "duration_s": 0.2}
+    with pytest.raises(ConfigError, match=r"^payload_kg: must be within 0 … 45 kg, got 60"):
+        simulate(heavy)
+    big = BoomParams(payload_max_kg=80.0)
+    res = simulate(heavy, boom=big)
+    assert res.status == "done" and res.config.payload_kg == 60.0
+    # a typed config too, and the joint range is the boom's own
+    assert simulate(RunConfig(payload_kg=60.0, duration_s=0.2), boom=big).status == "done"
+    with pytest.raises(ConfigError, match="payload_kg"):
+        RunConfig.from_dict(heavy)
+    assert RunConfig.from_dict(heavy, big).payload_kg == 60.0

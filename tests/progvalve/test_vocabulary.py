@@ -34,7 +34,6 @@ def test_presets_are_valid_configs() -> None:
 @pytest.mark.parametrize(
     ("valves", "text"),
     [
-        (None, "exact valves"),
         ([{}] * 5, "exact valves"),
         (fig3_valve_errors(), "Fig. 3 valve errors"),
         (
@@ -44,16 +43,17 @@ def test_presets_are_valid_configs() -> None:
         ([{"lag_s": 0.01}] * 5, "valve hysteresis/lag"),
     ],
 )
-def test_valves_are_described(valves: object, text: str) -> None:
-    assert describe_valves(valves) == text
+def test_valves_are_described(valves: list[dict[str, float]], text: str) -> None:
+    assert describe_valves(RunConfig.from_dict({"valves": valves}).valves) == text
 
 
 def test_the_default_label_names_what_differs() -> None:
-    cfg = RunConfig(controller="drc", payload_kg=25.0, modes="standard").to_dict()
+    cfg = RunConfig(controller="drc", payload_kg=25.0, modes="standard")
     assert run_label(cfg) == "DRC · 25 kg · default map · exact valves · standard modes"
-    cal = {**cfg, "valve_flowmap_ids": [None, "fm-1", None, None, None]}
-    assert run_label(cal, "vendor X").endswith("· calibrated maps")
-    assert "vendor X" in run_label(cal, "vendor X")
+    assert "calibrated" not in run_label(cfg, "vendor X")
+    assert run_label(cfg, "vendor X", calibrated_maps=True).endswith("· calibrated maps")
+    assert "vendor X" in run_label(cfg, "vendor X")
+    assert "profile ideal" in run_label(RunConfig(profile="ideal"))
 
 
 def test_theta_references_where_the_true_valves_define_them() -> None:

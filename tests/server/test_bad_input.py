@@ -199,6 +199,18 @@ def test_delete_flowmap_in_use_409(client: TestClient) -> None:
     assert client.delete(f"/api/flowmaps/{fm['id']}").status_code == 204
 
 
+def test_delete_flowmap_a_run_believes_for_one_valve_409(client: TestClient) -> None:
+    fm = client.post("/api/flowmaps", files={"file": ("m.csv", DEFAULT_CSV)}).json()
+    ids = [None, None, fm["id"], None, None]  # valve 3's map only, the catalogue is the default
+    run = client.post("/api/runs", json={"duration_s": 60, "valve_flowmap_ids": ids}).json()
+    assert client.get(f"/api/runs/{run['id']}").json()["valve_flowmap_ids"] == ids
+    r = client.delete(f"/api/flowmaps/{fm['id']}")
+    assert r.status_code == 409 and run["id"] in r.json()["detail"]
+    assert client.post(f"/api/runs/{run['id']}/cancel").status_code == 202
+    assert wait_run(client, run["id"])["status"] == "cancelled"
+    assert client.delete(f"/api/flowmaps/{fm['id']}").status_code == 204
+
+
 @pytest.mark.parametrize(
     ("body", "loc", "field"),
     [

@@ -103,7 +103,8 @@ def test_calibrated_maps_shrink_drc_error(
     cal = start_run(run_client, {**cfg, "valve_flowmap_ids": calibration["flowmap_ids"]})
     base_run, cal_run = wait_run(run_client, base), wait_run(run_client, cal)
     assert base_run["status"] == cal_run["status"] == "done"
-    assert cal_run["config"]["valve_flowmap_ids"] == calibration["flowmap_ids"]
+    assert cal_run["valve_flowmap_ids"] == calibration["flowmap_ids"]
+    assert "valve_flowmap_ids" not in cal_run["config"] and base_run["valve_flowmap_ids"] is None
     e_base = base_run["metrics"]["e_final_rad"]
     e_cal = cal_run["metrics"]["e_final_rad"]
     assert abs(e_cal) < 0.5 * abs(e_base), (e_cal, e_base)

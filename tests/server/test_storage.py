@@ -13,6 +13,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 import progvalve
+from progvalve.config import RunConfig
 from progvalve_server import db
 from progvalve_server.config import Settings
 from progvalve_server.main import create_app
@@ -275,3 +276,30 @@ def test_measurements_of_schema_6_keep_their_file_and_series(tmp_path: Path) -> 
         assert conn.execute("SELECT count(*) FROM measurement_data").fetchone()[0] == 0
     finally:
         conn.close()
+
+
+def test_runs_of_schema_7_get_their_valve_maps_as_a_field_of_their_own(tmp_path: Path) -> None:
+    url = f"sqlite:///{tmp_path / 'store.sqlite3'}"
+    conn = db.open_connection(url)
+    ids = [None, "fm-cal-2", None, None, "fm-cal-5"]
+    config = {**RunConfig(payload_kg=10.0).to_dict(), "valve_flowmap_ids": ids}
+    try:
+        assert db.migrate(conn, target=7) == 7
+        for run_id, cfg in (("run-cal", config), ("run-plain", RunConfig().to_dict())):
+            conn.execute(
+                "INSERT INTO runs (id, status, progress, config_json, created_at, "
+                "flowmap_sha256, progvalve_version, seed) VALUES (?, 'done', 1, ?, ?, 'ab', "
+                "'0', 0)",
+                (run_id, json.dumps(cfg), utc_now()),
+            )
+    finally:
+        conn.close()
+    repo = open_repository(url)
+    try:
+        cal, plain = repo.get_run("run-cal"), repo.get_run("run-plain")
+        assert cal.valve_flowmap_ids == tuple(ids)
+        assert "valve_flowmap_ids" not in cal.config  # the library's config, as stored now
+        assert cal.run_config == RunConfig(payload_kg=10.0)
+        assert plain.valve_flowmap_ids is None and plain.run_config == RunConfig()
+    finally:
+        repo.close()
