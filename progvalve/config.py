@@ -583,6 +583,14 @@ class RunConfig:
         cfg: RunConfig = _build(cls, data, "")
         return cfg
 
+    def cost(self, n_series: int) -> tuple[int, int]:
+        """(logged values, plant steps) of a run that logs ``n_series`` series: n =
+        duration_s / dt_control_s controller samples, n // log_every + 1 logged samples of
+        each series, ``plant_substeps`` RK4 steps per sample (docs/model/simulation.md,
+        §Sampling and integration)."""
+        n = round(self.duration_s / self.dt_control_s)
+        return n_series * (n // self.log_every + 1), n * self.plant_substeps
+
     def effective_valves(self) -> tuple[ValveDeviation, ...]:
         """The true valves with the profile's defaults filled in."""
         return tuple(v.resolved(self.profile == "rig") for v in self.valves)

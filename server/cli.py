@@ -9,6 +9,7 @@ command runs, so ``progvalve run`` works without them.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from typing import Any
 
@@ -26,13 +27,25 @@ def add_serve_command(sub: Any) -> None:
 
 def _cmd_serve(args: argparse.Namespace) -> int:
     try:
-        from progvalve_server.config import Settings
+        from progvalve_server.config import Settings, environment_problems
         from progvalve_server.db import UnsupportedDatabaseError, sqlite_path
         from progvalve_server.main import serve
     except ImportError as exc:
         print(
             f"error: the service needs its extra dependencies ({exc.name} is missing); "
             "install them with: pip install 'progvalve[server]'",
+            file=sys.stderr,
+        )
+        return 2
+    unknown = environment_problems(os.environ)
+    for var in unknown:
+        print(f"warning: {var.message()}", file=sys.stderr)
+    secrets = [var.name for var in unknown if var.secret]
+    if secrets:
+        print(
+            f"error: not starting: {', '.join(secrets)} looks like a secret that no setting "
+            "reads, so the server would run without it; rename it (the API token is "
+            "PROGVALVE_API_TOKEN) or unset it",
             file=sys.stderr,
         )
         return 2

@@ -25,11 +25,26 @@ variable                       meaning
 ``PROGVALVE_MAX_ATTEMPTS``     most starts of a run interrupted by a crash (default 3)
 ``PROGVALVE_CACHE_DIR``        compiled-kernel cache (default ``<data_dir>/kernel-cache``)
 ``PROGVALVE_WORKER_NICENESS``  CPU niceness of the local pool's workers (default 10)
+``PROGVALVE_MAX_LOGGED_VALUES`` most logged values (samples × series) of one run (30 M)
+``PROGVALVE_MAX_PLANT_STEPS``  most plant integration steps of one run (10 M)
+``PROGVALVE_MAX_STORE_BYTES``  quota of the store; a write beyond it gets 507 (default 10 GiB)
+``PROGVALVE_ALLOWED_HOSTS``    names accepted in ``Host`` besides loopback and the bind host
+``PROGVALVE_SEND_TIMEOUT_S``   longest a response may wait for a client that does not read (60 s)
+``PROGVALVE_MAX_LOG_LINE_BYTES`` longest line of a measured log (64 KiB)
+``PROGVALVE_MAX_LOG_COLUMNS``  most columns of a measured log (1024)
 =============================  ===============================================================
+
+:func:`environment_problems` lists the ``PROGVALVE_*`` variables that no setting reads, each
+with the closest known name, and tells which of them look like a secret (a token that the
+server would otherwise silently run without).
 """
 
 from __future__ import annotations
 
+import difflib
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 
 from pydantic import Field, SecretStr, field_validator
@@ -89,6 +104,55 @@ class Settings(BaseSettings):
         gt=0.0,
         le=3600.0,
         description="Longest simulated duration_s a run may ask for through the API (s).",
+    )
+    max_logged_values: int = Field(
+        default=30_000_000,
+        ge=1_000,
+        le=1_000_000_000,
+        description="Most logged values (samples × series) of one run; a run config, batch "
+        "run or tuning scenario over it gets 422 before it is accepted. The default holds a "
+        "600 s run at 1 kHz (about 240 MB of float64 in a worker).",
+    )
+    max_plant_steps: int = Field(
+        default=10_000_000,
+        ge=1_000,
+        le=10_000_000_000,
+        description="Most plant integration steps (samples × plant_substeps) of one run; more "
+        "gets 422 before the run is accepted.",
+    )
+    max_store_bytes: int = Field(
+        default=10 * 1024**3,
+        ge=1024 * 1024,
+        description="Quota of the store (bytes of live data in the SQLite file, plus what the "
+        "queued and running runs' series may need): a write beyond it gets 507, one request "
+        "larger than the whole quota 413; nothing is stored.",
+    )
+    allowed_hosts: str = Field(
+        default="",
+        description="Comma-separated host names accepted in the Host header besides the "
+        "loopback names and the bind host (e.g. progvalve.example.org); '*' accepts any. "
+        "Other hosts get 421 (DNS rebinding).",
+    )
+    send_timeout_s: float = Field(
+        default=60.0,
+        gt=0.0,
+        le=3600.0,
+        description="A response that has waited this long in all for a client that does not "
+        "read it (the send buffer full) is cut off and its connection closed (s).",
+    )
+    max_log_line_bytes: int = Field(
+        default=64 * 1024,
+        ge=256,
+        le=64 * 1024 * 1024,
+        description="Longest line of a measured log (bytes); a longer one gets 422 naming "
+        "the line before the file is parsed.",
+    )
+    max_log_columns: int = Field(
+        default=1024,
+        ge=8,
+        le=1_000_000,
+        description="Most columns of a measured log's header; more gets 422 naming the line "
+        "before the file is parsed.",
     )
     max_large_series: int = Field(
         default=2,
@@ -185,6 +249,11 @@ class Settings(BaseSettings):
         return (self.cache_dir or self.data_dir / CACHE_DIR).resolve()
 
     @property
+    def allowed_host_list(self) -> list[str]:
+        """The extra host names of ``allowed_hosts`` (lower case, without ports)."""
+        return [h.strip().lower() for h in self.allowed_hosts.split(",") if h.strip()]
+
+    @property
     def cors_origin_list(self) -> list[str]:
         """The CORS origins as a list (empty: CORS closed)."""
         return [o.strip() for o in self.cors_origins.split(",") if o.strip()]
@@ -202,3 +271,56 @@ class Settings(BaseSettings):
         if self.database_url:
             return self.database_url
         return f"sqlite:///{(self.data_dir / DATABASE_FILE).resolve()}"
+
+
+ENV_PREFIX = "PROGVALVE_"
+OTHER_VARIABLES = frozenset(
+    {
+        "PROGVALVE_CACHE_DIR",  # the library's kernel cache (docs/service/settings.md)
+        "PROGVALVE_DASK_SCHEDULER",  # read by progvalve.batch as well
+        "PROGVALVE_URL",  # progvalve.client's default server
+        "PROGVALVE_EXAMPLE_QUICK",  # the examples' short mode
+        "PROGVALVE_FUZZ_EXAMPLES",  # the API fuzz test
+        "PROGVALVE_CHROMIUM",  # the browser tests' Chromium
+    }
+)
+"""``PROGVALVE_*`` variables read outside :class:`Settings` (by the library, the client, the
+examples and the tests)."""
+_SECRET_WORDS = re.compile(r"TOKEN|SECRET|PASSW|PASSPHRASE|CREDENTIAL|AUTH|BEARER|KEY")
+
+
+def known_variables() -> frozenset[str]:
+    """Every ``PROGVALVE_*`` variable something of the project reads."""
+    fields = {ENV_PREFIX + name.upper() for name in Settings.model_fields}
+    return frozenset(fields) | OTHER_VARIABLES
+
+
+@dataclass(frozen=True)
+class UnknownVariable:
+    """A ``PROGVALVE_*`` environment variable that nothing reads."""
+
+    name: str
+    closest: str | None
+    """The most similar known variable, if any is close."""
+    secret: bool
+    """The name looks like a token, a password or a key."""
+
+    def message(self) -> str:
+        hint = f"; did you mean {self.closest}?" if self.closest else ""
+        return f"{self.name} is not a progvalve setting and is ignored{hint}"
+
+
+def environment_problems(environ: Mapping[str, str]) -> list[UnknownVariable]:
+    """The ``PROGVALVE_*`` variables of ``environ`` that no setting reads, sorted by name."""
+    known = known_variables()
+    suffixes = sorted(k.removeprefix(ENV_PREFIX) for k in known)
+    out = []
+    for name in sorted(environ):
+        upper = name.upper()
+        if not upper.startswith(ENV_PREFIX) or upper in known:
+            continue
+        suffix = upper.removeprefix(ENV_PREFIX)
+        close = difflib.get_close_matches(suffix, suffixes, n=1, cutoff=0.6)
+        secret = _SECRET_WORDS.search(suffix) is not None
+        out.append(UnknownVariable(name, ENV_PREFIX + close[0] if close else None, secret))
+    return out

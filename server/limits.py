@@ -1,5 +1,6 @@
-"""Limits on what a client may send: the body size (413 in the API's JSON error shape), and
-how long the head and the body of a request may take to arrive."""
+"""Limits on what a client may send: the body size (413 in the API's JSON error shape), the
+encoding of a JSON body (UTF-8 only), how long the head and the body of a request may take to
+arrive, and how long a response may wait for a client that does not read it."""
 
 from __future__ import annotations
 
@@ -81,6 +82,70 @@ class BodySizeLimit:
                 await send(message)
 
         await self.app(scope, limited, answer)
+
+
+JSON_BODY_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+_UTF16_32_BOMS = (b"\xff\xfe", b"\xfe\xff", b"\x00\x00\xfe\xff")
+
+
+class BodyEncodingError(ValueError):
+    """A JSON request body that is not UTF-8."""
+
+
+def _is_json(content_type: str | None) -> bool:
+    """True for a JSON body, or one without a ``Content-Type`` (which FastAPI reads as JSON)."""
+    if content_type is None:
+        return True
+    media = content_type.split(";", 1)[0].strip().lower()
+    return media == "application/json" or (
+        media.startswith("application/") and media.endswith("+json")
+    )
+
+
+class Utf8JsonBody:
+    """Refuse a JSON request body that is not UTF-8 (RFC 8259 §8.1), e.g. UTF-16 or UTF-32.
+
+    Python's JSON decoder guesses UTF-16 and UTF-32 from the bytes and would accept them. A
+    UTF-8 JSON text holds no NUL byte (a NUL in a string must be escaped), while the other
+    encodings put one beside every ASCII character: the body is scanned for a NUL and for a
+    UTF-16/32 byte-order mark as it arrives, and ``receive`` raises
+    :class:`BodyEncodingError`, which the API answers with 422 (``body_parse_error``) before
+    anything is parsed or stored.
+    """
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if (
+            scope["type"] != "http"
+            or scope["method"] not in JSON_BODY_METHODS
+            or not _is_json(Headers(scope=scope).get("content-type"))
+        ):
+            await self.app(scope, receive, send)
+            return
+        seen = 0
+
+        async def checked() -> Message:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                body: bytes = message.get("body", b"")
+                if seen == 0 and body.startswith(_UTF16_32_BOMS):
+                    raise BodyEncodingError(
+                        "the JSON body starts with a UTF-16 or UTF-32 byte-order mark; send it "
+                        "as UTF-8"
+                    )
+                at = body.find(b"\x00")
+                if at >= 0:
+                    raise BodyEncodingError(
+                        f"the JSON body holds a NUL byte at offset {seen + at}: it is not "
+                        "UTF-8 (UTF-16 or UTF-32?); send it as UTF-8"
+                    )
+                seen += len(body)
+            return message
+
+        await self.app(scope, checked, send)
 
 
 def with_deadlines(base: type[Any], head_timeout_s: float, body_timeout_s: float) -> type[Any]:

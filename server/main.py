@@ -18,7 +18,7 @@ from progvalve_server.deps import AppState
 from progvalve_server.error_responses import install_error_handlers
 from progvalve_server.exceptions import StorageError
 from progvalve_server.jobs import JobRunner, JobTarget
-from progvalve_server.limits import BodySizeLimit, http_protocol
+from progvalve_server.limits import BodySizeLimit, Utf8JsonBody, http_protocol
 from progvalve_server.response_cache import ListCache
 from progvalve_server.routers import (
     batches,
@@ -110,6 +110,7 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
         lifespan=lifespan,
     )
     app.add_middleware(ListCache, ttl_s=settings.list_cache_s)  # innermost: sees every write
+    app.add_middleware(Utf8JsonBody)
     app.add_middleware(
         BodySizeLimit,
         max_body_bytes=settings.max_upload_bytes + MULTIPART_OVERHEAD_BYTES,

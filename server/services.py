@@ -12,7 +12,7 @@ import json
 import logging
 import threading
 import uuid
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from functools import cache
 from typing import Any
@@ -192,15 +192,90 @@ class RunLimits:
         Longest simulated ``duration_s`` of one run, s.
     max_queued:
         Most runs waiting in the queue; a request that would exceed it is refused (429).
+    max_logged_values:
+        Most logged values (samples × series) of one run (422 beyond).
+    max_plant_steps:
+        Most plant integration steps of one run (422 beyond).
     """
 
     max_duration_s: float | None = None
     max_queued: int | None = None
+    max_logged_values: int | None = None
+    max_plant_steps: int | None = None
 
 
 def run_limits(settings: Settings) -> RunLimits:
     """The limits of runs created through the API, from the service settings."""
-    return RunLimits(max_duration_s=settings.max_duration_s, max_queued=settings.max_queued)
+    return RunLimits(
+        max_duration_s=settings.max_duration_s,
+        max_queued=settings.max_queued,
+        max_logged_values=settings.max_logged_values,
+        max_plant_steps=settings.max_plant_steps,
+    )
+
+
+N_SERIES = len(progvalve.SERIES_NAMES)
+"""Series every run logs (:data:`progvalve.SERIES_NAMES`)."""
+_DEFAULT_DT_S = RunConfig.__dataclass_fields__["dt_control_s"].default
+_DEFAULT_SUBSTEPS = RunConfig.__dataclass_fields__["plant_substeps"].default
+MAX_LOG_EVERY = 10_000
+"""The library's largest ``log_every`` (:meth:`RunConfig.validate`)."""
+
+
+def run_cost(cfg: RunConfig) -> tuple[int, int]:
+    """(logged values, plant steps) of a run of ``cfg`` (:meth:`RunConfig.cost`)."""
+    return cfg.cost(N_SERIES)
+
+
+def check_cost(
+    cfg: RunConfig,
+    limits: RunLimits | None,
+    loc: Callable[[str], tuple[str | int, ...]] = lambda f: ("body", f),
+    where: str = "",
+) -> None:
+    """Refuse a run whose logged values or plant steps are over the server's limits (422
+    naming the fields, the figure and the limit), before anything is stored.
+
+    ``loc(field)`` locates a run-config field in the request; ``where`` is added to the
+    message (which run of a batch).
+    """
+    if limits is None:
+        return
+    values, steps = run_cost(cfg)
+    n = round(cfg.duration_s / cfg.dt_control_s)
+    cause = "dt_control_s" if cfg.dt_control_s < _DEFAULT_DT_S else "duration_s"
+    most = limits.max_logged_values
+    if most is not None and values > most:
+        samples = values // N_SERIES
+        need = n // max(most // N_SERIES, 1) + 1
+        remedy = (
+            f"raise log_every to at least {need}, or shorten duration_s"
+            if need <= MAX_LOG_EVERY
+            else "shorten duration_s or raise dt_control_s"
+        )
+        raise InvalidInputError(
+            loc(cause),
+            f"the run would log {values:,} values ({N_SERIES} series × {samples:,} samples "
+            f"of duration_s {cfg.duration_s:g} s / dt_control_s {cfg.dt_control_s:g} s / "
+            f"log_every {cfg.log_every}), more than this server's limit of {most:,} "
+            f"(PROGVALVE_MAX_LOGGED_VALUES){where}; {remedy}",
+            field=cause,
+            kind="config_error",
+        )
+    most = limits.max_plant_steps
+    if most is not None and steps > most:
+        if cfg.plant_substeps > _DEFAULT_SUBSTEPS and cause == "duration_s":
+            cause = "plant_substeps"
+        raise InvalidInputError(
+            loc(cause),
+            f"the run would take {steps:,} plant steps ({n:,} controller samples of "
+            f"duration_s {cfg.duration_s:g} s / dt_control_s {cfg.dt_control_s:g} s × "
+            f"plant_substeps {cfg.plant_substeps}), more than this server's limit of "
+            f"{most:,} (PROGVALVE_MAX_PLANT_STEPS){where}; use fewer plant_substeps, a "
+            "larger dt_control_s or a shorter duration_s",
+            field=cause,
+            kind="config_error",
+        )
 
 
 _admission = threading.Lock()
@@ -210,13 +285,13 @@ _admission = threading.Lock()
 def _check_duration(value: Any, limits: RunLimits | None, loc: tuple[str | int, ...]) -> None:
     """Refuse a ``duration_s`` over the server's limit, in the library's wording.
 
-    Called on the raw request values too, so a duration over both the server's and the
-    library's limit is refused naming the server's (the smaller) one.
+    Called on the raw request values, so a duration over both the server's and the
+    library's limit, or one not above 0, is refused naming the server's (the smaller) one.
     """
     if limits is None or limits.max_duration_s is None:
         return
     number = isinstance(value, int | float) and not isinstance(value, bool)
-    if number and value > limits.max_duration_s:
+    if number and not 0.0 < value <= limits.max_duration_s:
         raise InvalidInputError(
             loc,
             duration_message(value, limits.max_duration_s),
@@ -319,6 +394,7 @@ def create_run(
     name = check_name(config.pop("name", None), ("body", "name"))
     _check_duration(config.get("duration_s"), limits, ("body", "duration_s"))
     cfg = parse_config(config)
+    check_cost(cfg, limits)
     rec = _run_record(repo, cfg, flowmap_loc=("body", "flowmap_id"), name=name)
     if valve_ids is not None:
         ids = check_valve_flowmap_ids(repo, valve_ids)
@@ -370,6 +446,14 @@ def create_batch(
     loc: tuple[str | int, ...] = (
         ("body", "sweep", "flowmap_id") if swept_flowmap else ("body", "base", "flowmap_id")
     )
+    swept_paths = {p for p, _ in sweep}
+
+    def cost_loc(field: str) -> tuple[str | int, ...]:
+        return ("body", "sweep", field) if field in swept_paths else ("body", "base", field)
+
+    for i, (swept, cfg) in enumerate(combos):
+        at = f" (run {i} of the batch: {', '.join(f'{p} = {v!r}' for p, v in swept.items())})"
+        check_cost(cfg, limits, cost_loc, at if swept else "")
     for i, (swept, cfg) in enumerate(combos):
         runs.append(
             _run_record(repo, cfg, flowmap_loc=loc, batch_id=batch.id, batch_index=i, swept=swept)

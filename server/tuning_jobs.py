@@ -47,12 +47,18 @@ def parse_weights(raw: Mapping[str, Any] | None) -> CostWeights:
     return CostWeights(**values)
 
 
-def _scenario(raw: Mapping[str, Any], where: str, max_duration_s: float) -> RunConfig:
+def _scenario(
+    raw: Mapping[str, Any],
+    where: str,
+    max_duration_s: float,
+    limits: services.RunLimits | None = None,
+) -> RunConfig:
     try:
         cfg = services.parse_config(raw)
     except InvalidInputError as exc:
         exc.loc = ("body", where, *exc.loc[1:])
         raise
+    services.check_cost(cfg, limits, lambda f: ("body", where, f))
     if cfg.duration_s > max_duration_s:
         raise InvalidInputError(
             ("body", where, "duration_s"),
@@ -78,11 +84,12 @@ class TuningJobs(SerialJobService):
         validate_on: Mapping[str, Any] | None,
         *,
         max_duration_s: float,
+        limits: services.RunLimits | None = None,
     ) -> TuningRecord:
         """Validate (nothing stored on refusal), store and queue a tuning."""
         repo = self._repo
-        cfg = _scenario(scenario, "scenario", max_duration_s)
-        val = _scenario(validate_on, "validate_on", max_duration_s) if validate_on else None
+        cfg = _scenario(scenario, "scenario", max_duration_s, limits)
+        val = _scenario(validate_on, "validate_on", max_duration_s, limits) if validate_on else None
         w = parse_weights(weights)
         if cfg.duration_s > MAX_TUNING_DURATION_S:
             raise InvalidInputError(

@@ -19,6 +19,7 @@ from progvalve import RunConfig
 from progvalve.deploy import controller_header
 from progvalve.errors import ConfigError
 from progvalve.tuning import MAX_MAX_FACTOR, MIN_MAX_FACTOR, CostWeights, check_tuning
+from progvalve_server import services
 from progvalve_server.controller_export import tuning_document
 from progvalve_server.deps import RepoDep, SettingsDep
 from progvalve_server.error_responses import responses
@@ -73,6 +74,7 @@ def create_tuning(body: TuningIn, jobs: JobsDep, settings: SettingsDep) -> JobCr
         body.max_factor,
         body.validate_on,
         max_duration_s=settings.max_duration_s,
+        limits=services.run_limits(settings),
     )
     return JobCreated(id=rec.id, status=rec.status)
 
