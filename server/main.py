@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import sys
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from types import FrameType
@@ -14,11 +15,13 @@ import progvalve
 from progvalve_server import services
 from progvalve_server.calibration_jobs import CalibrationJobs
 from progvalve_server.config import Settings
+from progvalve_server.datalock import DataDirInUseError, lock_data_dir
 from progvalve_server.deps import AppState
 from progvalve_server.error_responses import install_error_handlers
 from progvalve_server.exceptions import StorageError
 from progvalve_server.jobs import JobRunner, JobTarget
 from progvalve_server.limits import BodySizeLimit, Utf8JsonBody, http_protocol
+from progvalve_server.quota import StoreQuota
 from progvalve_server.response_cache import ListCache
 from progvalve_server.routers import (
     batches,
@@ -34,7 +37,7 @@ from progvalve_server.routers import (
 from progvalve_server.routers import calibrations as calibrations_router
 from progvalve_server.routers import tunings as tunings_router
 from progvalve_server.schemas import run_config_defs
-from progvalve_server.security import install_security
+from progvalve_server.security import WILDCARD_ADDRESSES, install_security
 from progvalve_server.storage import check_store, open_repository
 from progvalve_server.tuning_jobs import TuningJobs
 from progvalve_server.worker import run_job
@@ -56,6 +59,7 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         repo = open_repository(settings.resolved_database_url)
+        repo.quota = StoreQuota(settings.max_store_bytes, services.config_reservation)
         if settings.load_default_flowmaps:
             services.load_default_flowmaps(repo)
         hub = ui.LiveHistoryHub()  # the event hub, keeping live rows for the dashboard
@@ -148,15 +152,28 @@ def _with_run_config_schemas(app: FastAPI) -> None:
 def serve(settings: Settings) -> None:
     """Run the app under uvicorn with one worker (the process owns the job runner).
 
-    Exits with a message (status 1) when the store cannot be opened and written, e.g. a
+    Exits with a message (status 1) when another server holds the data directory
+    (:mod:`progvalve_server.datalock`), or the store cannot be opened and written, e.g. a
     read-only or full data directory.
     """
     import uvicorn
 
+    lock_error: OSError | None = None
+    try:
+        lock = lock_data_dir(settings.data_dir, host=settings.host, port=settings.port)
+    except DataDirInUseError as exc:
+        raise SystemExit(f"progvalve: cannot start: {exc}") from None
+    except OSError as exc:  # the store's own check says more about an unwritable directory
+        lock_error = exc
     try:
         check_store(settings.resolved_database_url)
     except StorageError as exc:
         raise SystemExit(f"progvalve: cannot start: {exc}") from None
+    if lock_error is not None:
+        raise SystemExit(
+            f"progvalve: cannot start: cannot lock the data directory {settings.data_dir}: "
+            f"{lock_error}"
+        )
     app = create_app(settings)
 
     class Server(uvicorn.Server):
@@ -182,4 +199,15 @@ def serve(settings: Settings) -> None:
         f"(API docs at /docs; data in {settings.data_dir.resolve()})",
         flush=True,
     )
-    Server(config).run()
+    if settings.host.strip() in WILDCARD_ADDRESSES and not settings.allowed_host_list:
+        print(
+            f"progvalve: listening on every interface ({settings.host}), but only loopback "
+            "names are accepted in Host: list the names clients use in "
+            "PROGVALVE_ALLOWED_HOSTS",
+            file=sys.stderr,
+            flush=True,
+        )
+    try:
+        Server(config).run()
+    finally:
+        lock.release()

@@ -103,6 +103,9 @@ class SqliteMeasurements:
     ) -> contextlib.AbstractContextManager[BinaryIO | None]:
         raise NotImplementedError  # provided by SqliteRepository
 
+    def _check_room(self, conn: sqlite3.Connection, what: str, nbytes: int) -> None:
+        raise NotImplementedError  # provided by SqliteRepository
+
     def add_measurement(
         self,
         rec: MeasurementRecord,
@@ -121,6 +124,8 @@ class SqliteMeasurements:
                 same = c.execute(_BY_SHA256, (rec.sha256,)).fetchone()
                 if same is not None:
                     raise DuplicateMeasurementError(_record(same))
+            size = rec.size_bytes + series.size_bytes + len(json.dumps(rec.meta))
+            self._check_room(c, "the measured log", size)
             c.execute(
                 f"INSERT INTO measurements ({_COLUMNS}) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
                 (

@@ -6,6 +6,13 @@
   ``WWW-Authenticate: Bearer`` and the API's JSON error shape. Reads (GET, HEAD) and CORS
   preflights (OPTIONS) stay open, so the dashboard can show data before it asks for the token;
   ``GET /api/health`` says whether one is required (``"auth": true``).
+* :class:`HostGuard` — every request, websockets included, must name this server in its
+  ``Host`` header: a loopback name (``localhost``, ``127.0.0.1``, ``[::1]``), the address it
+  is bound to, or one of ``PROGVALVE_ALLOWED_HOSTS``. Anything else gets 421 with the API's
+  JSON error shape, before any route runs. This is what stops DNS rebinding: a page of
+  ``evil.example`` whose name was made to resolve to 127.0.0.1 reaches the service with
+  ``Host: evil.example`` (and a matching ``Origin``, which the cross-site guard alone would
+  let through).
 * :class:`CrossSiteGuard` — a mutating request under ``/api`` that a browser sends for another
   site is refused with 403, whether or not a token is set. A browser marks every request with
   ``Sec-Fetch-Site`` (only ``same-origin`` and ``none``, a typed URL, pass) and a cross-origin
@@ -17,10 +24,11 @@
 * :func:`clean_label` — a display name from a client (an upload's form field or file name):
   path components dropped, control and format characters removed, whitespace collapsed,
   length capped.
-* :func:`safe_cell` and :func:`neutralise_csv` — CSV that the service generates (calibrated
-  maps, amplifier settings, series, batch tables) never holds a text cell that a spreadsheet
-  would run as a formula: a text cell starting with ``=``, ``+``, ``-``, ``@``, a tab or a
-  carriage return gets a leading ``'``. Numbers (``-0.5``, ``+1e3``) stay numbers.
+* :func:`safe_cell`, :func:`neutralise_csv` and :func:`neutralise_stored_csv` — no CSV the
+  service sends (calibrated maps, amplifier settings, series, batch tables, and the uploaded
+  flow maps it gives back) holds a text cell that a spreadsheet would run as a formula: a
+  text cell starting with ``=``, ``+``, ``-``, ``@``, a tab or a carriage return gets a
+  leading ``'``. Numbers (``-0.5``, ``+1e3``) stay numbers.
 * :func:`safe_filename` — an ASCII file name for ``Content-Disposition`` or for a file on
   disk: letters, digits, ``-``, ``_`` and ``.`` only, no leading dot, length capped.
 """
@@ -30,6 +38,7 @@ from __future__ import annotations
 import csv
 import hmac
 import io
+import ipaddress
 import re
 import unicodedata
 from collections.abc import Sequence
@@ -97,6 +106,101 @@ class ApiTokenAuth:
             await response(scope, receive, send)
             return
         await self.app(scope, receive, send)
+
+
+LOOPBACK_NAMES = frozenset({"localhost", "127.0.0.1", "::1"})
+WILDCARD_ADDRESSES = frozenset({"", "0.0.0.0", "::", "*"})
+"""Bind addresses that stand for every interface (no name of their own)."""
+
+
+def is_loopback(hostname: str) -> bool:
+    """``localhost`` or a loopback address (127.0.0.0/8, ::1)."""
+    name = hostname.strip().strip("[]").rstrip(".").lower()
+    if name in LOOPBACK_NAMES:
+        return True
+    try:
+        return ipaddress.ip_address(name).is_loopback
+    except ValueError:
+        return False
+
+
+def host_name(host: str | None) -> str | None:
+    """The name of a ``Host`` header without its port (``[::1]:8000`` → ``::1``), lower case
+    and without a trailing dot; None when there is none."""
+    if host is None:
+        return None
+    text = host.strip().lower()
+    if text.startswith("["):
+        end = text.find("]")
+        name = text[1:end] if end > 0 else ""
+    elif text.count(":") == 1:
+        name = text.split(":", 1)[0]
+    else:
+        name = text
+    name = name.rstrip(".")
+    return name or None
+
+
+class HostGuard:
+    """ASGI middleware refusing requests whose ``Host`` is not a name of this server (421).
+
+    Parameters
+    ----------
+    app:
+        The wrapped application.
+    allowed:
+        Names accepted besides the loopback ones (``*``: any), e.g. the public name behind a
+        reverse proxy.
+    bound_host:
+        The address the server listens on; accepted too unless it is a wildcard.
+    """
+
+    def __init__(self, app: ASGIApp, allowed: Sequence[str] = (), bound_host: str = "") -> None:
+        self.app = app
+        self._any = "*" in allowed
+        names = {n for n in (host_name(a) for a in allowed if a != "*") if n}
+        bound = host_name(bound_host) if bound_host.strip() not in WILDCARD_ADDRESSES else None
+        if bound is not None:
+            names.add(bound)
+        self._names = frozenset(names)
+
+    def accepts(self, host: str | None) -> bool:
+        """Whether a request with this ``Host`` header is for this server."""
+        if self._any:
+            return True
+        name = host_name(host)
+        return name is not None and (is_loopback(name) or name in self._names)
+
+    def refusal(self, host: str | None) -> str:
+        shown = "no Host header" if host is None else f"Host {host[:100]!r}"
+        return (
+            f"misdirected request: {shown} is not a name of this server (DNS rebinding?); it "
+            "answers to localhost, its loopback addresses, its bind address and the names of "
+            "PROGVALVE_ALLOWED_HOSTS"
+        )
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] not in ("http", "websocket"):
+            await self.app(scope, receive, send)
+            return
+        host = Headers(scope=scope).get("host")
+        if self.accepts(host):
+            await self.app(scope, receive, send)
+            return
+        response = JSONResponse({"detail": self.refusal(host)}, status_code=421)
+        if scope["type"] == "http":
+            await response(scope, receive, send)
+        elif "websocket.http.response" in scope.get("extensions", {}):
+            await send(
+                {
+                    "type": "websocket.http.response.start",
+                    "status": response.status_code,
+                    "headers": response.raw_headers,
+                }
+            )
+            await send({"type": "websocket.http.response.body", "body": response.body})
+        else:  # a server without denial responses: refuse the handshake (403)
+            await send({"type": "websocket.close", "code": 1008})
 
 
 SAFE_FETCH_SITES = frozenset({"same-origin", "none"})
@@ -229,30 +333,74 @@ def safe_cell(value: Any) -> Any:
     return value
 
 
-def neutralise_csv(text: str) -> str:
-    """CSV text with every formula-like text cell neutralised by :func:`safe_cell`.
+CELL_SEPARATORS = ",;\t"
+"""Where a spreadsheet may start a new cell: the separators of the CSV dialects the service
+reads (``,``, ``;``, tab), whichever one a file uses and whichever its reader assumes."""
+_FORMULA_CHARS = "=+-@"
 
-    Lines without such a cell are kept byte for byte (the numbers of a flow map are not
-    rewritten); a line with one is written again with the csv module's quoting. The pieces of a
-    ``#`` comment line between commas count as cells too (a spreadsheet splits it there as
-    well); they are neutralised in place, so the line stays a comment.
+
+def neutralise_csv(text: str) -> str:
+    """CSV text with every formula-like text cell neutralised: a ``'`` is put before the
+    ``=``, ``+``, ``-`` or ``@`` that starts a cell (after leading spaces and an opening
+    quote) unless the cell is a number (``-0.5``, ``+1e3``).
+
+    A cell starts at the beginning of a line and after each ``,``, ``;`` and tab, so the
+    text is safe under any of these separators, in ``#`` comment lines too, and a cell that
+    starts with a tab or follows a carriage return is covered as well (both start a cell
+    here). Nothing else changes: a line without such a cell is kept character for character
+    (the numbers of a flow map are not rewritten, the quoting of a line is kept).
     """
     out = []
     for line in text.splitlines(keepends=True):
-        body = line.rstrip("\r\n")
-        if body.startswith("#"):  # a comment stays a comment: no quoting, "#" first
-            pieces = body.split(",")
-            out.append(",".join(safe_cell(p) for p in pieces) + line[len(body) :])
-            continue
-        cells = next(csv.reader([body]), [])
-        safe = [safe_cell(c) for c in cells]
-        if safe == cells:
+        if not any(ch in line for ch in _FORMULA_CHARS):
             out.append(line)
             continue
-        buf = io.StringIO()
-        csv.writer(buf, lineterminator="").writerow(safe)
-        out.append(buf.getvalue() + line[len(body) :])
+        starts = [0] + [i + 1 for i, ch in enumerate(line) if ch in CELL_SEPARATORS]
+        pieces, done = [], 0
+        for k, b in enumerate(starts):
+            end = starts[k + 1] - 1 if k + 1 < len(starts) else len(line)
+            j = b
+            while j < end and line[j] == " ":
+                j += 1
+            if j < end and line[j] == '"':
+                j += 1
+            if j >= end or line[j] not in _FORMULA_CHARS:
+                continue
+            cell = line[j:end].rstrip("\r\n").rstrip(' "')
+            if _is_number(cell):
+                continue
+            pieces.append(line[done:j] + "'")
+            done = j
+        out.append("".join(pieces) + line[done:])
     return "".join(out)
+
+
+_UTF16_BOMS = {b"\xff\xfe": "utf-16-le", b"\xfe\xff": "utf-16-be"}
+_UTF8_BOM = b"\xef\xbb\xbf"
+
+
+def neutralise_stored_csv(data: bytes) -> bytes:
+    """An uploaded CSV (as stored, byte for byte) with its formula-like text cells
+    neutralised by :func:`neutralise_csv`, in the file's own encoding: UTF-8 (with its BOM if
+    it had one), UTF-16 with its BOM, or Latin-1 as the reader took it. A file without such
+    a cell is returned unchanged."""
+    codec, bom = "utf-8", b""
+    for mark, name in _UTF16_BOMS.items():
+        if data.startswith(mark):
+            codec, bom = name, mark
+    if not bom and data.startswith(_UTF8_BOM):
+        bom = _UTF8_BOM
+    body = data[len(bom) :]
+    try:
+        text = body.decode(codec)
+    except UnicodeDecodeError:
+        if codec != "utf-8":
+            return data  # not a file the reader accepted: nothing a spreadsheet would run
+        codec, text = "latin-1", body.decode("latin-1")
+    safe = neutralise_csv(text)
+    if safe == text:
+        return data
+    return bom + safe.encode(codec)
 
 
 _UNSAFE_FILENAME = re.compile(r"[^A-Za-z0-9._-]+")
@@ -291,10 +439,11 @@ def content_disposition(filename: str) -> str:
 def install_security(app: FastAPI, settings: Settings) -> None:
     """Add the cross-site guard, the token check and (only if origins are configured) CORS.
 
-    Call it after the other middleware: the last added runs first, so CORS answers
-    preflights and decorates even 401 and 403 responses, and both checks happen before a
-    body is read. The OpenAPI document gains the bearer scheme on mutating operations when a token
-    is set, and the store's 503/507 answers on every API operation.
+    Call it after the other middleware: the last added runs first, so the Host check comes
+    before anything else, CORS answers preflights and decorates even 401 and 403 responses,
+    and all checks happen before a body is read. The OpenAPI document gains the bearer
+    scheme on mutating operations when a token is set, and the store's 503/507 answers on
+    every API operation.
     """
     token = settings.token
     app.add_middleware(ApiTokenAuth, token=token)
@@ -308,6 +457,7 @@ def install_security(app: FastAPI, settings: Settings) -> None:
             allow_headers=["Authorization", "Content-Type"],
             max_age=600,
         )
+    app.add_middleware(HostGuard, allowed=settings.allowed_host_list, bound_host=settings.host)
     build = app.openapi
 
     def openapi() -> dict[str, Any]:

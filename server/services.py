@@ -31,6 +31,7 @@ from progvalve_server.exceptions import (
     QueueFullError,
 )
 from progvalve_server.jobs import JobRunner
+from progvalve_server.quota import run_reservation
 from progvalve_server.storage import (
     BatchRecord,
     FlowMapKind,
@@ -216,8 +217,8 @@ def run_limits(settings: Settings) -> RunLimits:
 
 N_SERIES = len(progvalve.SERIES_NAMES)
 """Series every run logs (:data:`progvalve.SERIES_NAMES`)."""
-_DEFAULT_DT_S = RunConfig.__dataclass_fields__["dt_control_s"].default
-_DEFAULT_SUBSTEPS = RunConfig.__dataclass_fields__["plant_substeps"].default
+_DEFAULT_DT_S = RunConfig().dt_control_s
+_DEFAULT_SUBSTEPS = RunConfig().plant_substeps
 MAX_LOG_EVERY = 10_000
 """The library's largest ``log_every`` (:meth:`RunConfig.validate`)."""
 
@@ -225,6 +226,22 @@ MAX_LOG_EVERY = 10_000
 def run_cost(cfg: RunConfig) -> tuple[int, int]:
     """(logged values, plant steps) of a run of ``cfg`` (:meth:`RunConfig.cost`)."""
     return cfg.cost(N_SERIES)
+
+
+def config_reservation(config: Mapping[str, Any]) -> int:
+    """Store bytes reserved for a run of a stored config (:func:`run_reservation`)."""
+    plain = {k: v for k, v in config.items() if k != "valve_flowmap_ids"}
+    return run_reservation(run_cost(RunConfig.from_dict(plain))[0])
+
+
+def _reserve(repo: Repository, runs: Sequence[RunRecord], what: str) -> Callable[[], None]:
+    """Reserve the store room of ``runs``' series (507/413 when it does not fit); returns
+    the function that gives it back."""
+    quota = repo.quota
+    if quota is None:
+        return lambda: None
+    sizes = {r.id: config_reservation(r.config) for r in runs}
+    return quota.admit(repo, repo.used_bytes(), sizes, what)
 
 
 def check_cost(
@@ -403,10 +420,15 @@ def create_run(
         rec = dataclasses.replace(rec, config=config, label=run_label(config, map_name))
     with _admission:
         _check_queue(runner, 1, limits)
+        undo = _reserve(repo, [rec], "the run's series")
         try:
             repo.add_runs([rec])
         except NotFoundError as exc:  # the map was deleted in between
+            undo()
             raise InvalidInputError(("body", "flowmap_id"), str(exc), field="flowmap_id") from None
+        except BaseException:
+            undo()
+            raise
         runner.enqueue([rec])
     return rec
 
@@ -460,9 +482,14 @@ def create_batch(
         )
     with _admission:
         _check_queue(runner, len(runs), limits)
+        undo = _reserve(repo, runs, f"the series of the batch's {len(runs)} runs")
         try:
             repo.add_runs(runs, batch)
         except NotFoundError as exc:
+            undo()
             raise InvalidInputError(loc, str(exc), field="flowmap_id") from None
+        except BaseException:
+            undo()
+            raise
         runner.enqueue(runs)
     return batch, runs

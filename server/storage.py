@@ -30,6 +30,7 @@ from typing import Any, BinaryIO, Literal, Protocol
 from progvalve_server import db
 from progvalve_server.exceptions import ConflictError, NotFoundError, StorageError
 from progvalve_server.measurement_store import MeasurementRepository, SqliteMeasurements
+from progvalve_server.quota import StoreQuota
 
 FlowMapKind = Literal["catalogue", "calibrated"]
 RunStatus = Literal["queued", "running", "done", "failed", "cancelled"]
@@ -191,7 +192,11 @@ JobKind = Literal["calibrations", "tunings"]
 class Repository(MeasurementRepository, Protocol):
     """Storage interface of the service (one implementation per database backend)."""
 
+    quota: StoreQuota | None
+    """The store's quota; None: writes are limited by the disk only."""
+
     def close(self) -> None: ...
+    def used_bytes(self) -> int: ...
 
     # meta
     def get_meta(self, key: str) -> str | None: ...
@@ -223,6 +228,8 @@ class Repository(MeasurementRepository, Protocol):
     def finish_run(self, run_id: str, outcome: RunOutcome, *, only_if: RunStatus) -> bool: ...
     def fail_running(self, error: str, run_ids: Sequence[str] | None = None) -> list[str]: ...
     def queued_runs(self) -> list[RunRecord]: ...
+    def active_run_ids(self) -> set[str]: ...
+    def run_config(self, run_id: str) -> dict[str, Any] | None: ...
     def get_series(self, run_id: str) -> SeriesBlob | None: ...
     def series_info(self, run_id: str) -> SeriesInfo | None: ...
     def open_series(self, run_id: str) -> contextlib.AbstractContextManager[BinaryIO | None]: ...
@@ -342,6 +349,7 @@ class SqliteRepository(SqliteMeasurements):
 
     def __init__(self, url: str) -> None:
         self._url = url
+        self.quota: StoreQuota | None = None
         self._local = threading.local()
         self._lock = threading.Lock()
         self._connections: list[sqlite3.Connection] = []
@@ -405,6 +413,22 @@ class SqliteRepository(SqliteMeasurements):
                 raise storage_error(exc, "cannot write to the store") from exc
             raise
 
+    def used_bytes(self) -> int:
+        """Bytes of live data in the store: its pages less the free ones."""
+        return _used_bytes(self._conn)
+
+    def _check_room(
+        self, conn: sqlite3.Connection, what: str, nbytes: int, *, pending: bool = True
+    ) -> None:
+        """Refuse a write of ``nbytes`` that the quota has no room for (inside its
+        transaction, so the size seen is the one written to); ``pending``: count the
+        reservations of the queued and running runs too."""
+        quota = self.quota
+        if quota is None:
+            return
+        reserved = quota.pending(self) if pending else 0
+        quota.check(what, nbytes, _used_bytes(conn), reserved)
+
     def _query(self, sql: str, params: Sequence[Any] = ()) -> list[sqlite3.Row]:
         try:
             return self._conn.execute(sql, params).fetchall()
@@ -431,6 +455,7 @@ class SqliteRepository(SqliteMeasurements):
 
     def add_flowmap(self, rec: FlowMapRecord, csv: bytes) -> None:
         with self._tx() as c:
+            self._check_room(c, "the flow map", len(csv) + len(json.dumps(rec.grid)))
             c.execute(
                 "INSERT INTO flowmaps (id, name, sha256, source, csv, grid_json, warnings_json, "
                 "comments_json, max_current_ma, created_at, kind) "
@@ -621,6 +646,8 @@ class SqliteRepository(SqliteMeasurements):
                 return False
             if outcome.series is not None:
                 s = outcome.series
+                # its own reservation ends with this write: only what is stored counts
+                self._check_room(c, "the run's series", len(s.data), pending=False)
                 fields = json.dumps(list(npz_fields(s.data))) if s.format == "npz" else None
                 c.execute(
                     "INSERT OR REPLACE INTO series (run_id, format, n_rows, data, fields_json) "
@@ -654,6 +681,14 @@ class SqliteRepository(SqliteMeasurements):
             f"SELECT {_RUN_COLUMNS} FROM runs WHERE status = 'queued' ORDER BY rowid"
         )
         return [_run(r) for r in rows]
+
+    def active_run_ids(self) -> set[str]:
+        rows = self._query("SELECT id FROM runs WHERE status IN ('queued', 'running')")
+        return {str(r["id"]) for r in rows}
+
+    def run_config(self, run_id: str) -> dict[str, Any] | None:
+        rows = self._query("SELECT config_json FROM runs WHERE id = ?", (run_id,))
+        return json.loads(rows[0]["config_json"]) if rows else None
 
     def get_series(self, run_id: str) -> SeriesBlob | None:
         rows = self._query("SELECT format, n_rows, data FROM series WHERE run_id = ?", (run_id,))
@@ -906,6 +941,13 @@ class SqliteRepository(SqliteMeasurements):
         for r in rows:
             out[str(r["batch_id"])][str(r["status"])] = int(r["n"])
         return out
+
+
+def _used_bytes(conn: sqlite3.Connection) -> int:
+    pages = int(conn.execute("PRAGMA page_count").fetchone()[0])
+    free = int(conn.execute("PRAGMA freelist_count").fetchone()[0])
+    size = int(conn.execute("PRAGMA page_size").fetchone()[0])
+    return (pages - free) * size
 
 
 class _BlobFile(io.RawIOBase):

@@ -17,7 +17,11 @@ from progvalve_server import services
 from progvalve_server.deps import RepoDep, SettingsDep
 from progvalve_server.error_responses import responses
 from progvalve_server.schemas import FlowMapDetail, FlowMapSummary, flowmap_detail, flowmap_summary
-from progvalve_server.security import content_disposition, label_from_upload
+from progvalve_server.security import (
+    content_disposition,
+    label_from_upload,
+    neutralise_stored_csv,
+)
 
 router = APIRouter(prefix="/flowmaps", tags=["flowmaps"])
 
@@ -126,14 +130,23 @@ def delete_flowmap(flowmap_id: str, repo: RepoDep) -> Response:
     "/{flowmap_id}/csv",
     response_class=Response,
     responses={
-        200: {"content": {"text/csv": {}}, "description": "The CSV as uploaded"},
+        200: {
+            "content": {"text/csv": {}},
+            "description": "The CSV as uploaded, in its own encoding and dialect, except that a "
+            "text cell a spreadsheet would run as a formula (starting with =, +, -, @) gets a "
+            "leading '",
+        },
         **responses(404),
     },
-    summary="The stored CSV, byte for byte",
+    summary="The stored CSV, with formula-like text cells neutralised",
+    description="The store keeps the upload byte for byte (its SHA-256 is the map's); on the "
+    "way out every text cell that starts like a spreadsheet formula, in the data, the header "
+    "and the comments, after any `,`, `;` or tab, gets a leading `'`. Numbers such as -1.5 "
+    "stay numbers; a file without such a cell is sent byte for byte.",
 )
 def get_flowmap_csv(flowmap_id: str, repo: RepoDep) -> Response:
     rec = repo.get_flowmap(flowmap_id)
-    data = repo.get_flowmap_csv(flowmap_id)
+    data = neutralise_stored_csv(repo.get_flowmap_csv(flowmap_id))
     return Response(
         content=data,
         media_type="text/csv",

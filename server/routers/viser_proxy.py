@@ -33,7 +33,6 @@ import asyncio
 import contextlib
 import importlib.metadata
 import importlib.util
-import ipaddress
 import math
 import re
 from functools import cache
@@ -54,6 +53,7 @@ from websockets.typing import Subprotocol
 
 from progvalve_server.error_responses import responses
 from progvalve_server.exceptions import InvalidInputError
+from progvalve_server.security import is_loopback
 
 router = APIRouter(include_in_schema=False)
 api_router = APIRouter(prefix="/scene", tags=["scene"])
@@ -87,7 +87,6 @@ TAB_HEADER = "x-progvalve-tab"
 KEY_HEADER = "x-progvalve-scene-key"
 """Headers of the upstream connection (``progvalve_server.viser_scene.controller``)."""
 FOREIGN_ORIGIN = "the 3D scene accepts connections only from this service's own pages"
-LOOPBACK_NAMES = frozenset({"localhost", "127.0.0.1", "::1"})
 _TAB_ID = re.compile(TAB_ID_PATTERN)
 
 
@@ -147,15 +146,6 @@ OptionalSceneDep = Annotated[Scene | None, Depends(get_scene)]
 TabId = Annotated[str, PathParam(pattern=TAB_ID_PATTERN, description="The tab's id.")]
 
 
-def _is_loopback(hostname: str) -> bool:
-    if hostname in LOOPBACK_NAMES:
-        return True
-    try:
-        return ipaddress.ip_address(hostname).is_loopback
-    except ValueError:
-        return False
-
-
 def same_origin(headers: Headers, scheme: str, bound_host: str | None) -> bool:
     """Whether a websocket's ``Origin`` is this service's own origin.
 
@@ -172,8 +162,8 @@ def same_origin(headers: Headers, scheme: str, bound_host: str | None) -> bool:
     if parts.scheme != want or parts.netloc.lower() != host.lower() or parts.path:
         return False
     hostname = (parts.hostname or "").lower()
-    loopback_only = bound_host is not None and _is_loopback(bound_host)
-    return _is_loopback(hostname) or not loopback_only
+    loopback_only = bound_host is not None and is_loopback(bound_host)
+    return is_loopback(hostname) or not loopback_only
 
 
 def _bound_host(app: Any) -> str | None:

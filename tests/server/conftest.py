@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -16,6 +17,10 @@ from progvalve_server.config import Settings
 from progvalve_server.main import create_app
 
 REPO = Path(__file__).resolve().parents[2]
+# The in-process apps are reached by TestClient as http://testserver: a name the host guard
+# (progvalve_server.security.HostGuard) accepts only when it is listed, as a deployment lists
+# its public names. Servers in subprocesses do not inherit it (serverproc.server_env).
+os.environ.setdefault("PROGVALVE_ALLOWED_HOSTS", "testserver")
 DEFAULT_CSV = (REPO / "data" / "flowmaps" / "generic-poppet-30lpm.csv").read_bytes()
 FINISHED = ("done", "failed", "cancelled")
 SHORT = {"duration_s": 1.0}

@@ -25,6 +25,10 @@ import pytest
 from tests.server.serverproc import running_server, server_env
 
 REPO = Path(__file__).resolve().parents[2]
+# The in-process apps are reached by TestClient as http://testserver: a name the host guard
+# (progvalve_server.security.HostGuard) accepts only when it is listed, as a deployment lists
+# its public names. Servers in subprocesses do not inherit it (serverproc.server_env).
+os.environ.setdefault("PROGVALVE_ALLOWED_HOSTS", "testserver")
 ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
 CHROMIUM = os.environ.get("PROGVALVE_CHROMIUM", "/usr/bin/chromium")
 CHROMIUM_ARGS = [
