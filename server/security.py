@@ -35,9 +35,7 @@
 
 from __future__ import annotations
 
-import csv
 import hmac
-import io
 import ipaddress
 import re
 import unicodedata
