@@ -29,6 +29,7 @@ from progvalve_server import series_stream
 from progvalve_server.deps import RepoDep, SettingsDep
 from progvalve_server.error_responses import responses
 from progvalve_server.exceptions import InvalidInputError, NotFoundError, PayloadTooLargeError
+from progvalve_server.log_shape import check_log_shape
 from progvalve_server.matfile import series_mat
 from progvalve_server.measurement_store import (
     COPY_CHUNK_BYTES,
@@ -107,7 +108,9 @@ def _size_and_sha256(f: BinaryIO, limit: int) -> tuple[int, str]:
         "`x_m`/`x_mm`, `p1_*` and `p2_*` (`_pa`, `_bar`, `_psi`, `_mpa`), optional `ps_*`, "
         "`pr_*`, `u1_pct … u5_pct` or `u1_ma … u5_ma` (with `max_current_ma`), optional "
         "`mode`. A refused file gets 422 naming the line and the column, and nothing is "
-        "stored; a file over the size limit (`PROGVALVE_MAX_LOG_BYTES`, 50 MiB) gets 413. "
+        "stored; a line longer than `PROGVALVE_MAX_LOG_LINE_BYTES` (64 KiB) or a header of "
+        "more than `PROGVALVE_MAX_LOG_COLUMNS` (1024) columns is refused before the file is "
+        "parsed; a file over the size limit (`PROGVALVE_MAX_LOG_BYTES`, 50 MiB) gets 413. "
         "A file whose SHA-256 equals a stored log's gets 409 naming that log (`existing`) and "
         "is not stored, unless `allow_duplicate` is true: then it is stored again. The file "
         "is read in chunks, never whole: a 50 MB log needs about twice its size in memory."
@@ -146,6 +149,9 @@ def upload_measurement(
         raise InvalidInputError(("body", "flowmap_id"), f"unknown flow map {flowmap_id!r}")
     upload = file.file  # on disk; read in chunks from here on
     size, sha256 = _size_and_sha256(upload, limit)
+    check_log_shape(  # before the parser holds a line whole
+        upload, max_line_bytes=settings.max_log_line_bytes, max_columns=settings.max_log_columns
+    )
     if not allow_duplicate:
         same = repo.measurement_by_sha256(sha256)
         if same is not None:  # answered before the parse; checked again when storing
