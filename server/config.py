@@ -29,7 +29,7 @@ variable                       meaning
 ``PROGVALVE_MAX_PLANT_STEPS``  most plant integration steps of one run (10 M)
 ``PROGVALVE_MAX_STORE_BYTES``  quota of the store; a write beyond it gets 507 (default 10 GiB)
 ``PROGVALVE_ALLOWED_HOSTS``    names accepted in ``Host`` besides loopback and the bind host
-``PROGVALVE_SEND_TIMEOUT_S``   longest a response may wait for a client that does not read (60 s)
+``PROGVALVE_SEND_TIMEOUT_S``   most a response may wait for a client not reading it (120 s)
 ``PROGVALVE_MAX_LOG_LINE_BYTES`` longest line of a measured log (64 KiB)
 ``PROGVALVE_MAX_LOG_COLUMNS``  most columns of a measured log (1024)
 =============================  ===============================================================
@@ -134,7 +134,7 @@ class Settings(BaseSettings):
         "Other hosts get 421 (DNS rebinding).",
     )
     send_timeout_s: float = Field(
-        default=60.0,
+        default=120.0,
         gt=0.0,
         le=3600.0,
         description="A response that has waited this long in all for a client that does not "

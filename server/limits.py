@@ -148,23 +148,33 @@ class Utf8JsonBody:
         await self.app(scope, checked, send)
 
 
-def with_deadlines(base: type[Any], head_timeout_s: float, body_timeout_s: float) -> type[Any]:
+def with_deadlines(
+    base: type[Any], head_timeout_s: float, body_timeout_s: float, send_timeout_s: float = 60.0
+) -> type[Any]:
     """A subclass of one of uvicorn's HTTP protocols that bounds how long a client may take.
 
     * the head of a request (request line and headers) must be complete within
       ``head_timeout_s`` of the connection opening or of the previous response ending;
-    * its body, within ``body_timeout_s`` of the head.
+    * its body, within ``body_timeout_s`` of the head;
+    * its response may wait for the client at most ``send_timeout_s`` in all: the time the
+      connection's send buffer is full (the event loop pauses the protocol's writing) is
+      added up over the response, and past the limit the connection is aborted, so a client
+      that reads nothing, or too little, cannot hold a streamed response (and its
+      large-response slot) open.
 
     Otherwise the connection is closed (a client that trickles bytes cannot hold it open; an
-    app waiting for a body then sees the client gone). A connection upgraded to a websocket
-    (the 3D scene's) leaves both deadlines behind. uvicorn's own ``timeout_keep_alive``
-    still closes a connection that sends nothing after a response.
+    app waiting for a body, or sending a response, then sees the client gone). A connection
+    upgraded to a websocket (the 3D scene's) leaves all three deadlines behind. uvicorn's own
+    ``timeout_keep_alive`` still closes a connection that sends nothing after a response.
     """
 
     class DeadlineProtocol(base):  # type: ignore[misc]
         _head_timer: asyncio.TimerHandle | None = None
         _body_timer: asyncio.TimerHandle | None = None
+        _send_timer: asyncio.TimerHandle | None = None
         _seen_cycle: Any = None
+        _paused_at: float | None = None
+        _waited_s = 0.0
 
         def connection_made(self, transport: asyncio.Transport) -> None:
             super().connection_made(transport)
@@ -185,12 +195,30 @@ def with_deadlines(base: type[Any], head_timeout_s: float, body_timeout_s: float
         def on_response_complete(self) -> None:
             super().on_response_complete()
             self._cancel("_body_timer")
+            self._cancel("_send_timer")
+            self._paused_at, self._waited_s = None, 0.0  # the next response starts afresh
             if not self.transport.is_closing():
                 self._arm_head()
+
+        def pause_writing(self) -> None:
+            super().pause_writing()
+            if self._paused_at is None:
+                self._paused_at = self.loop.time()
+                left = max(send_timeout_s - self._waited_s, 0.0)
+                self._cancel("_send_timer")
+                self._send_timer = self.loop.call_later(left, self._send_expired)
+
+        def resume_writing(self) -> None:
+            super().resume_writing()
+            if self._paused_at is not None:
+                self._waited_s += self.loop.time() - self._paused_at
+                self._paused_at = None
+            self._cancel("_send_timer")
 
         def connection_lost(self, exc: Exception | None) -> None:
             self._cancel("_head_timer")
             self._cancel("_body_timer")
+            self._cancel("_send_timer")
             super().connection_lost(exc)
 
         def _upgraded(self) -> bool:
@@ -199,6 +227,7 @@ def with_deadlines(base: type[Any], head_timeout_s: float, body_timeout_s: float
                 return False
             self._cancel("_head_timer")
             self._cancel("_body_timer")
+            self._cancel("_send_timer")
             return True
 
         def _cancel(self, name: str) -> None:
@@ -229,11 +258,23 @@ def with_deadlines(base: type[Any], head_timeout_s: float, body_timeout_s: float
                 log.info("closing a connection whose request body took over %g s", body_timeout_s)
                 self.transport.close()
 
+        def _send_expired(self) -> None:
+            self._send_timer = None
+            if self._upgraded() or self._paused_at is None:
+                return
+            log.info(
+                "aborting a connection whose client left its response waiting for %g s",
+                send_timeout_s,
+            )
+            self.transport.abort()  # close() would wait for the unread buffer to drain
+
     DeadlineProtocol.__name__ = f"Deadline{base.__name__}"
     return DeadlineProtocol
 
 
-def http_protocol(head_timeout_s: float, body_timeout_s: float) -> type[Any]:
+def http_protocol(
+    head_timeout_s: float, body_timeout_s: float, send_timeout_s: float = 60.0
+) -> type[Any]:
     """uvicorn's fastest installed HTTP protocol (httptools, else h11) with the deadlines."""
     try:
         from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
@@ -243,4 +284,4 @@ def http_protocol(head_timeout_s: float, body_timeout_s: float) -> type[Any]:
         from uvicorn.protocols.http.h11_impl import H11Protocol
 
         base = H11Protocol
-    return with_deadlines(base, head_timeout_s, body_timeout_s)
+    return with_deadlines(base, head_timeout_s, body_timeout_s, send_timeout_s)

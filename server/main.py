@@ -192,7 +192,11 @@ def serve(settings: Settings) -> None:
         log_level="info",
         timeout_graceful_shutdown=5,
         timeout_keep_alive=settings.keep_alive_s,
-        http=http_protocol(settings.request_head_timeout_s, settings.request_body_timeout_s),
+        http=http_protocol(
+            settings.request_head_timeout_s,
+            settings.request_body_timeout_s,
+            settings.send_timeout_s,
+        ),
     )
     print(
         f"progvalve serving on http://{settings.host}:{settings.port}/ "

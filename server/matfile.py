@@ -1,21 +1,133 @@
-"""Series as MATLAB files: one column variable per series (SI units in the names)."""
+"""Series as MATLAB files, written variable by variable from the stored archive.
+
+A MAT-file (level 5) is a 128-byte header followed by one data element per variable; each
+variable here is a compressed element (``miCOMPRESSED``: a zlib stream of one ``miMATRIX``
+element), so a file can be written one variable at a time. :func:`mat_chunks` reads each
+stored series in place from its ``.npz`` archive, decompressing it a chunk of
+:data:`CHUNK_VALUES` values at a time (thinned by ``every``), feeds the chunks to the
+variable's zlib stream, and sends the variable as soon as its stream is complete (the length
+of a compressed element comes first). The process holds one compressed variable and one
+chunk at a time, never the file: a 600 s run's 21 million values make a file of about
+100 MB that is sent in pieces of a few MB.
+
+Each series is a column vector of doubles named after the series (SI units in the names, as
+``scipy.io.savemat(..., oned_as="column")`` writes it); the extra text variables (the run's
+id and config as JSON) are character arrays in UTF-8, as scipy writes them.
+"""
 
 from __future__ import annotations
 
-import io
-from collections.abc import Mapping
+import struct
+import zipfile
+import zlib
+from collections.abc import Generator, Iterable, Iterator, Mapping
+from datetime import UTC, datetime
+from typing import IO
 
 import numpy as np
-import scipy.io
-from numpy.typing import ArrayLike
+
+from progvalve_server.series_stream import OpenBlob, SeriesRequest
+
+MI_INT8, MI_INT32, MI_UINT32, MI_DOUBLE = 1, 5, 6, 9
+MI_MATRIX, MI_COMPRESSED, MI_UTF8 = 14, 15, 16
+MX_CHAR_CLASS, MX_DOUBLE_CLASS = 4, 6
+"""Data types and array classes of the MAT-file format (level 5)."""
+CHUNK_VALUES = 262_144
+"""Values read, converted and compressed at a time (2 MiB of float64)."""
+COMPRESS_LEVEL = 1
+"""zlib level: the series are deflated for transfer, not for archiving."""
+MEDIA_TYPE = "application/x-matlab-data"
 
 
-def series_mat(series: Mapping[str, ArrayLike], **text: str) -> bytes:
-    """A MATLAB 5 file (compressed) of ``series`` as column vectors plus ``text`` as strings."""
-    variables: dict[str, object] = {
-        name: np.asarray(values, dtype=float).reshape(-1, 1) for name, values in series.items()
-    }
-    variables.update(text)
-    buf = io.BytesIO()
-    scipy.io.savemat(buf, variables, do_compression=True, oned_as="column")
-    return buf.getvalue()
+def _pad(n: int) -> bytes:
+    return b"\0" * (-n % 8)
+
+
+def _element(mdtype: int, data: bytes) -> bytes:
+    return struct.pack("<II", mdtype, len(data)) + data + _pad(len(data))
+
+
+def file_header() -> bytes:
+    """The 128-byte header: text, no subsystem data, version 0x0100, little-endian (``IM``)."""
+    stamp = datetime.now(UTC).strftime("%a %b %d %H:%M:%S %Y")
+    text = f"MATLAB 5.0 MAT-file, Platform: progvalve, Created on: {stamp}".encode()
+    return text[:116].ljust(116, b" ") + b"\0" * 8 + struct.pack("<H", 0x0100) + b"IM"
+
+
+def _matrix_head(name: str, mx_class: int, dims: tuple[int, int], data_tag: bytes, n: int) -> bytes:
+    """An ``miMATRIX`` element up to its data's tag: flags, dimensions, name (``n``: bytes of
+    the data that follow, with their padding)."""
+    body = (
+        _element(MI_UINT32, struct.pack("<II", mx_class, 0))
+        + _element(MI_INT32, struct.pack("<ii", *dims))
+        + _element(MI_INT8, name.encode("ascii"))
+        + data_tag
+    )
+    return struct.pack("<II", MI_MATRIX, len(body) + n) + body
+
+
+def _compressed(pieces: Iterable[bytes]) -> Iterator[bytes]:
+    """One ``miCOMPRESSED`` element of the concatenated ``pieces``: its tag, then its zlib
+    stream in parts (held until the stream is complete, since its length comes first)."""
+    co = zlib.compressobj(COMPRESS_LEVEL)
+    parts = [p for p in (co.compress(piece) for piece in pieces) if p]
+    parts.append(co.flush())
+    yield struct.pack("<II", MI_COMPRESSED, sum(len(p) for p in parts))
+    yield from parts
+
+
+def _npy_columns(member: IO[bytes], every: int) -> tuple[int, Iterator[bytes]]:
+    """The number of values kept and their little-endian float64 bytes, a chunk at a time,
+    of one ``.npy`` member of a series archive (every ``every``-th value)."""
+    version = np.lib.format.read_magic(member)
+    if version == (1, 0):
+        shape, _fortran, dtype = np.lib.format.read_array_header_1_0(member)
+    else:
+        shape, _fortran, dtype = np.lib.format.read_array_header_2_0(member)
+    n = int(np.prod(shape))
+    kept = -(-n // every)
+
+    def chunks() -> Iterator[bytes]:
+        first = 0
+        while first < n:
+            count = min(CHUNK_VALUES * every, n - first)
+            raw = member.read(count * dtype.itemsize)
+            values = np.frombuffer(raw, dtype=dtype)
+            phase = -first % every
+            yield np.ascontiguousarray(values[phase::every], dtype="<f8").tobytes()
+            first += count
+
+    return kept, chunks()
+
+
+def _series_element(name: str, member: IO[bytes], every: int) -> Iterator[bytes]:
+    kept, data = _npy_columns(member, every)
+    nbytes = kept * 8
+    yield _matrix_head(
+        name, MX_DOUBLE_CLASS, (kept, 1), struct.pack("<II", MI_DOUBLE, nbytes), nbytes
+    )
+    yield from data  # a multiple of 8 bytes: no padding
+
+
+def _text_element(name: str, text: str) -> bytes:
+    data = text.encode("utf-8")
+    tag = struct.pack("<II", MI_UTF8, len(data))
+    padded = len(data) + len(_pad(len(data)))
+    head = _matrix_head(name, MX_CHAR_CLASS, (1 if text else 0, len(text)), tag, padded)
+    return head + data + _pad(len(data))
+
+
+def mat_chunks(
+    req: SeriesRequest, open_blob: OpenBlob, text: Mapping[str, str]
+) -> Generator[bytes, None, None]:
+    """A MAT-file of the series of ``req`` read from the archive that ``open_blob`` opens,
+    then the ``text`` variables; a series deleted in between leaves only the text."""
+    yield file_header()
+    with open_blob() as blob:
+        if blob is not None:
+            with zipfile.ZipFile(blob) as archive:
+                for name in req.names:
+                    with archive.open(f"{name}.npy") as member:
+                        yield from _compressed(_series_element(name, member, req.every))
+    for name, value in text.items():
+        yield from _compressed([_text_element(name, value)])

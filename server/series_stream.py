@@ -47,7 +47,11 @@ from progvalve_server.storage import Repository, RunRecord
 log = logging.getLogger("progvalve.server")
 
 MAX_SERIES_VALUES = 5_000_000
-"""Largest series response (values); longer runs need ``every`` or ``fields``."""
+"""Largest JSON or CSV series response (values); longer runs need ``every`` or ``fields``."""
+MAX_MAT_VALUES = 50_000_000
+"""Largest MAT-file response (values): binary and written one variable at a time, it holds
+at most one compressed series in memory whatever its size, so every run the service accepts
+(``PROGVALVE_MAX_LOGGED_VALUES``) can be exported whole."""
 LARGE_SERIES_VALUES = 250_000
 """A response with more values than this is large and takes one of the slots."""
 CHUNK_VALUES = 16_384
@@ -79,24 +83,33 @@ class SeriesRequest:
 
 
 def check_request(
-    run: RunRecord, repo: Repository, fields: str | None, every: int
+    run: RunRecord,
+    repo: Repository,
+    fields: str | None,
+    every: int,
+    max_values: int = MAX_SERIES_VALUES,
 ) -> SeriesRequest:
     """The request, checked against the stored metadata only: 409 while the run is active,
-    404 without a series, 422 for an unknown field or a response over the size limit."""
+    404 without a series, 422 for an unknown field or a response over ``max_values``."""
     if not run.finished:
         raise ConflictError(f"run {run.id!r} is {run.status}; its series are stored when it ends")
     info = repo.series_info(run.id)
     if info is None:
         raise NotFoundError("series of run", run.id)
-    return check_fields(run.id, info.fields, info.n_rows, fields, every)
+    return check_fields(run.id, info.fields, info.n_rows, fields, every, max_values)
 
 
 def check_fields(
-    ident: str, stored_fields: Sequence[str], n_rows: int, fields: str | None, every: int
+    ident: str,
+    stored_fields: Sequence[str],
+    n_rows: int,
+    fields: str | None,
+    every: int,
+    max_values: int = MAX_SERIES_VALUES,
 ) -> SeriesRequest:
     """The request for ``fields`` (comma-separated, None: all) of a stored series of
-    ``stored_fields`` × ``n_rows`` values: 422 for an unknown field or a response over the
-    size limit."""
+    ``stored_fields`` × ``n_rows`` values: 422 for an unknown field or a response over
+    ``max_values`` values."""
     stored = list(stored_fields)
     if fields is None or not fields.strip():
         names = stored
@@ -110,11 +123,11 @@ def check_fields(
                     ("query", "fields"), f"unknown series {name!r}; known: {', '.join(stored)}"
                 )
     req = SeriesRequest(ident, tuple(names), every, n_rows)
-    if req.n_values > MAX_SERIES_VALUES:
-        need = -(-n_rows * len(names) // MAX_SERIES_VALUES)
+    if req.n_values > max_values:
+        need = -(-n_rows * len(names) // max_values)
         raise InvalidInputError(
             ("query", "every"),
-            f"{req.n_values} values requested, more than {MAX_SERIES_VALUES}; "
+            f"{req.n_values} values requested, more than {max_values}; "
             f"use every >= {need} or fewer fields",
         )
     return req

@@ -30,7 +30,8 @@ from progvalve_server.deps import RepoDep, SettingsDep
 from progvalve_server.error_responses import responses
 from progvalve_server.exceptions import InvalidInputError, NotFoundError, PayloadTooLargeError
 from progvalve_server.log_shape import check_log_shape
-from progvalve_server.matfile import series_mat
+from progvalve_server.matfile import MEDIA_TYPE as MAT_MEDIA_TYPE
+from progvalve_server.matfile import mat_chunks
 from progvalve_server.measurement_store import (
     COPY_CHUNK_BYTES,
     DuplicateMeasurementError,
@@ -207,10 +208,14 @@ def delete_measurement(measurement_id: str, repo: RepoDep) -> Response:
 
 
 def _check(
-    repo: Repository, measurement_id: str, fields: str | None, every: int
+    repo: Repository,
+    measurement_id: str,
+    fields: str | None,
+    every: int,
+    max_values: int = series_stream.MAX_SERIES_VALUES,
 ) -> series_stream.SeriesRequest:
     n_rows, stored = repo.measurement_series_info(measurement_id)
-    return series_stream.check_fields(measurement_id, stored, n_rows, fields, every)
+    return series_stream.check_fields(measurement_id, stored, n_rows, fields, every, max_values)
 
 
 @router.get(
@@ -249,21 +254,34 @@ def measurement_series(repo: Repository, measurement_id: str) -> dict[str, Any]:
     response_class=Response,
     responses={
         200: {
-            "content": {"application/x-matlab-data": {}},
+            "content": {MAT_MEDIA_TYPE: {}},
             "description": "MATLAB 5 file: one variable per series (SI names), "
             "`measurement_id` and `name`",
         },
-        **responses(404),
+        **responses(404, 422, 503),
     },
     summary="The log's series as a MATLAB .mat file",
+    description="`fields` and `every` as for the JSON series; written one variable at a "
+    "time from the store, inside the large-response slots of the series routes.",
 )
-def get_measurement_series_mat(measurement_id: str, repo: RepoDep) -> Response:
-    rec = repo.get_measurement(measurement_id)
-    content = series_mat(
-        measurement_series(repo, measurement_id), measurement_id=rec.id, name=rec.name
+async def get_measurement_series_mat(
+    request: Request,
+    measurement_id: str,
+    repo: RepoDep,
+    settings: SettingsDep,
+    fields: FieldsQuery = None,
+    every: EveryQuery = 1,
+) -> StreamingResponse:
+    rec = await run_in_threadpool(repo.get_measurement, measurement_id)
+    req = await run_in_threadpool(
+        _check, repo, measurement_id, fields, every, series_stream.MAX_MAT_VALUES
     )
-    return Response(
-        content=content,
-        media_type="application/x-matlab-data",
-        headers={"Content-Disposition": content_disposition(f"{rec.id}-series.mat")},
+    text = {"measurement_id": rec.id, "name": rec.name}
+    return series_stream.response(
+        request.app.state,
+        settings.max_large_series,
+        req,
+        mat_chunks(req, lambda: repo.open_measurement_series(rec.id), text),
+        MAT_MEDIA_TYPE,
+        {"Content-Disposition": content_disposition(f"{rec.id}-series.mat")},
     )

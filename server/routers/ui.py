@@ -29,8 +29,9 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from fastapi import APIRouter, FastAPI
-from fastapi.responses import FileResponse
+from fastapi import APIRouter, FastAPI, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import FileResponse, StreamingResponse
 from fastapi.sse import EventSourceResponse, ServerSentEvent
 from pydantic import BaseModel, Field
 from starlette.responses import Response
@@ -39,16 +40,17 @@ from starlette.types import Scope
 
 from progvalve import SERIES_NAMES, RunConfig
 from progvalve.vocabulary import theta_reference, vocabulary
-from progvalve_server.deps import HubDep, RepoDep, RunnerDep
+from progvalve_server import series_stream
+from progvalve_server.deps import HubDep, RepoDep, RunnerDep, SettingsDep
 from progvalve_server.error_responses import responses
-from progvalve_server.exceptions import ConflictError, NotFoundError
+from progvalve_server.exceptions import ConflictError
 from progvalve_server.jobs import EventHub, JobRunner, RunEvent
 from progvalve_server.jsonsafe import finite
-from progvalve_server.matfile import series_mat
-from progvalve_server.routers.runs import RunDep, stream_run_events
+from progvalve_server.matfile import MEDIA_TYPE as MAT_MEDIA_TYPE
+from progvalve_server.matfile import mat_chunks
+from progvalve_server.routers.runs import EveryQuery, FieldsQuery, RunDep, stream_run_events
 from progvalve_server.security import content_disposition
 from progvalve_server.storage import RunRecord
-from progvalve_server.worker import load_series
 
 WEB_DIR = Path(str(resources.files("progvalve_server.web")))
 """The dashboard's files: the package data :mod:`progvalve_server.web` (``web/`` of the
@@ -286,23 +288,37 @@ async def get_live_series(run: RunDep, hub: HubDep) -> LiveSeriesOut:
     response_class=Response,
     responses={
         200: {
-            "content": {"application/x-matlab-data": {}},
+            "content": {MAT_MEDIA_TYPE: {}},
             "description": "MATLAB 5 file: one variable per series (SI units in the names), "
             "`run_id` and `config_json`",
         },
-        **responses(404, 409),
+        **responses(404, 409, 422, 503),
     },
     summary="Logged series as a MATLAB .mat file",
+    description="Every stored series (or `fields`, every `every`-th sample) as a column "
+    "vector. Sized from the stored metadata first (more than 50,000,000 values get 422) and "
+    "written one variable at a time from the store, so the server holds one compressed series "
+    "at a time; a large file (over 250,000 values) takes one of the "
+    "`PROGVALVE_MAX_LARGE_SERIES` slots of the series routes (503 with `Retry-After` when "
+    "they are all in use).",
 )
-def get_series_mat(run: RunDep, repo: RepoDep) -> Response:
-    if not run.finished:
-        raise ConflictError(f"run {run.id!r} is {run.status}; its series are stored when it ends")
-    blob = repo.get_series(run.id)
-    if blob is None:
-        raise NotFoundError("series of run", run.id)
-    content = series_mat(load_series(blob.data), run_id=run.id, config_json=json.dumps(run.config))
-    return Response(
-        content=content,
-        media_type="application/x-matlab-data",
-        headers={"Content-Disposition": content_disposition(f"{run.id}-series.mat")},
+async def get_series_mat(
+    request: Request,
+    run: RunDep,
+    repo: RepoDep,
+    settings: SettingsDep,
+    fields: FieldsQuery = None,
+    every: EveryQuery = 1,
+) -> StreamingResponse:
+    req = await run_in_threadpool(
+        series_stream.check_request, run, repo, fields, every, series_stream.MAX_MAT_VALUES
+    )
+    text = {"run_id": run.id, "config_json": json.dumps(run.config)}
+    return series_stream.response(
+        request.app.state,
+        settings.max_large_series,
+        req,
+        mat_chunks(req, lambda: repo.open_series(run.id), text),
+        MAT_MEDIA_TYPE,
+        {"Content-Disposition": content_disposition(f"{run.id}-series.mat")},
     )
