@@ -24,6 +24,7 @@ from progvalve_server.limits import BodySizeLimit, Utf8JsonBody, http_protocol
 from progvalve_server.quota import StoreQuota
 from progvalve_server.response_cache import ListCache
 from progvalve_server.routers import (
+    apidocs,
     batches,
     excitation,
     flowmaps,
@@ -112,6 +113,8 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
         version=progvalve.__version__,
         description=DESCRIPTION,
         lifespan=lifespan,
+        docs_url=None,  # served from the package by routers.apidocs (no CDN)
+        redoc_url=None,
     )
     app.add_middleware(ListCache, ttl_s=settings.list_cache_s)  # innermost: sees every write
     app.add_middleware(Utf8JsonBody)
@@ -128,6 +131,7 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
     app.include_router(tunings_router.router, prefix="/api")
     app.include_router(viser_proxy.api_router, prefix="/api")
     app.include_router(viser_proxy.router)
+    app.include_router(apidocs.router)
     ui.install(app)  # the dashboard at / and /ui/, after the API
     _with_run_config_schemas(app)
     return app

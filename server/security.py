@@ -48,6 +48,8 @@ from starlette.datastructures import Headers
 from starlette.responses import JSONResponse
 from starlette.types import ASGIApp, Receive, Scope, Send
 
+from progvalve_server.headers import SecurityHeaders
+
 if TYPE_CHECKING:
     from fastapi import FastAPI
 
@@ -456,6 +458,7 @@ def install_security(app: FastAPI, settings: Settings) -> None:
             max_age=600,
         )
     app.add_middleware(HostGuard, allowed=settings.allowed_host_list, bound_host=settings.host)
+    app.add_middleware(SecurityHeaders)  # on every answer, the guards' refusals included
     build = app.openapi
 
     def openapi() -> dict[str, Any]:

@@ -44,6 +44,7 @@ from progvalve_server import series_stream
 from progvalve_server.deps import HubDep, RepoDep, RunnerDep, SettingsDep
 from progvalve_server.error_responses import responses
 from progvalve_server.exceptions import ConflictError
+from progvalve_server.headers import DASHBOARD_CSP
 from progvalve_server.jobs import EventHub, JobRunner, RunEvent
 from progvalve_server.jsonsafe import finite
 from progvalve_server.matfile import MEDIA_TYPE as MAT_MEDIA_TYPE
@@ -181,6 +182,8 @@ class _NoCacheStatic(StaticFiles):
     ) -> Response:
         response = super().file_response(full_path, stat_result, scope, status_code)
         response.headers.update(NO_CACHE)
+        if str(full_path).endswith(".html"):
+            response.headers["Content-Security-Policy"] = DASHBOARD_CSP
         return response
 
 
@@ -194,7 +197,9 @@ def install(app: FastAPI) -> None:
 
 @router.get("/")
 async def dashboard() -> FileResponse:
-    return FileResponse(WEB_DIR / "index.html", headers=NO_CACHE)
+    return FileResponse(
+        WEB_DIR / "index.html", headers={**NO_CACHE, "Content-Security-Policy": DASHBOARD_CSP}
+    )
 
 
 @api_router.get(

@@ -30,9 +30,13 @@ and the tab routes then answer 404 (there is no scene to reach), the socket is c
 from __future__ import annotations
 
 import asyncio
+import base64
 import contextlib
+import hashlib
+import html
 import importlib.metadata
 import importlib.util
+import logging
 import math
 import re
 from functools import cache
@@ -57,6 +61,7 @@ from progvalve_server.security import is_loopback
 
 router = APIRouter(include_in_schema=False)
 api_router = APIRouter(prefix="/scene", tags=["scene"])
+log = logging.getLogger("progvalve.server")
 
 CONNECT_TIMEOUT_S = 5.0
 """Longest wait for the viser server to accept the relayed websocket."""
@@ -79,6 +84,70 @@ def client_index_html() -> bytes:
     if found is None or found.origin is None:
         raise RuntimeError("viser is not installed")
     return (Path(found.origin).parent / "client" / "build" / "index.html").read_bytes()
+
+
+_INLINE_SCRIPT = re.compile(r"<script([^>]*)>(.*?)</script>", re.S)
+_PACKED = re.compile(r'data-p="([^"]*)"[^>]*?data-ss="(\d+)"[^>]*?data-cs="(\d+)"')
+_BASE88 = (
+    "!#$%()*+,-./0123456789:;=?@ABCDEFGHIJKLMNOPQRSTUVWXYZ[\\]^_abcdefghijklmnopqrstuvwxyz{|}~"
+)
+
+
+def _base88(text: str) -> bytes:
+    """The bytes of the client page's packed payload (5 characters per 4 bytes, big-endian;
+    a last group of r characters gives r - 1 bytes), as its loader decodes them."""
+    digits = {c: i for i, c in enumerate(_BASE88)}
+    out = bytearray()
+    for i in range(0, len(text), 5):
+        group = text[i : i + 5]
+        v = 0
+        for ch in group:
+            v = v * 88 + digits[ch]
+        out += v.to_bytes(4 if len(group) == 5 else len(group) - 1, "big")
+    return bytes(out)
+
+
+def _csp_hash(text: str) -> str:
+    digest = hashlib.sha256(text.encode("utf-8")).digest()
+    return f"'sha256-{base64.b64encode(digest).decode()}'"
+
+
+@cache
+def client_csp() -> str:
+    """The Content-Security-Policy of viser's client page.
+
+    The page is one inline loader script that inflates (zstd, in WebAssembly) a module script
+    and a stylesheet from a data attribute and inserts them inline; its scripts are allowed
+    by their SHA-256 (the loader's and the inflated module's, computed here the way the
+    loader builds it), WebAssembly by ``'wasm-unsafe-eval'``; the module's WebAssembly
+    bindings (emscripten's embind) generate their glue functions with ``Function(...)``, which
+    needs ``'unsafe-eval'`` (on this page only; no inline script beyond the two hashed ones
+    runs). The client and its component library set styles at run time (``'unsafe-inline'``
+    for styles only). It connects to its websocket on this origin. Should the page's layout change so that the module cannot
+    be found, the module is allowed as inline script, and a warning says so.
+    """
+    page = client_index_html().decode("utf-8")
+    scripts = [_csp_hash(body) for _attrs, body in _INLINE_SCRIPT.findall(page) if body]
+    try:
+        import zstandard  # viser's own dependency
+
+        found = _PACKED.search(page)
+        if found is None:
+            raise ValueError("no packed module in the client page")
+        css_n, js_n = int(found.group(2)), int(found.group(3))
+        packed = _base88(html.unescape(found.group(1)))
+        unpacked = zstandard.ZstdDecompressor().decompress(packed, max_output_size=css_n + js_n)
+        scripts.append(_csp_hash(unpacked[css_n : css_n + js_n].decode("utf-8")))
+        script_src = " ".join(["'self'", *scripts, "'unsafe-eval'", "'wasm-unsafe-eval'"])
+    except Exception:
+        log.warning("the viser client's module was not found; allowing inline scripts")
+        script_src = "'self' 'unsafe-inline' 'unsafe-eval' 'wasm-unsafe-eval'"
+    return (
+        f"default-src 'self'; script-src {script_src}; style-src 'self' 'unsafe-inline'; "
+        "img-src 'self' data: blob:; font-src 'self' data:; connect-src 'self' data: blob:; "
+        "worker-src 'self' blob:; base-uri 'none'; object-src 'none'; form-action 'self'; "
+        "frame-ancestors 'self'"
+    )
 
 
 TAB_ID_PATTERN = r"^[A-Za-z0-9_-]{8,64}$"
@@ -180,7 +249,7 @@ def _page() -> Response:
     return Response(
         content=client_index_html(),
         media_type="text/html; charset=utf-8",
-        headers={"Cache-Control": "no-cache"},
+        headers={"Cache-Control": "no-cache", "Content-Security-Policy": client_csp()},
     )
 
 

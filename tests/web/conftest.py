@@ -166,7 +166,7 @@ def _open_dashboard(
     pg.on("pageerror", lambda e: log.page_errors.append(str(e)))
     pg.request_log = log
     pg.goto("/")
-    pg.wait_for_function("window.pv && window.pv.ready === true", timeout=30_000)
+    pg.wait_for_function("() => window.pv && window.pv.ready === true", timeout=30_000)
     try:
         yield pg
     finally:

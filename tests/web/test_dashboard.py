@@ -107,7 +107,7 @@ def test_arc_run_from_the_form_finishes_with_estimates_plotted(page: Any) -> Non
     expect(page.locator("#rv-cards")).to_contain_text("supply energy")
     expect(page.locator("#rv-cards")).to_contain_text("kJ")
     # "done" shows before the stored series are read and drawn
-    page.wait_for_function("(window.pv.plots['run.theta1']?.data[0]?.length || 0) > 1000")
+    page.wait_for_function("() => (window.pv.plots['run.theta1']?.data[0]?.length || 0) > 1000")
     t, theta1, lo, hi, true = plot_data(page, "run.theta1")
     assert len(t) > 1000 and math.isclose(t[-1] or 0.0, 3.0, abs_tol=0.01)
     expected = J_C / (J_C + 25.0 * L_E**2)
@@ -126,7 +126,7 @@ def test_arc_run_from_the_form_finishes_with_estimates_plotted(page: Any) -> Non
     )
     box = page.locator("#pl-e .u-over").bounding_box()
     page.mouse.move(box["x"] + 0.5 * box["width"], box["y"] + 0.5 * box["height"])
-    page.wait_for_function("window.pv.cursorEvents.length > 0")
+    page.wait_for_function("() => window.pv.cursorEvents.length > 0")
     ev = page.evaluate("window.pv.cursorEvents.at(-1)")
     assert ev["runId"] == page.evaluate("location.hash").removeprefix("#run=")
     assert 0.5 < ev["tS"] < 2.5
@@ -143,7 +143,7 @@ def test_compare_overlays_two_runs_with_a_shared_cursor(page: Any, server: Serve
         page.locator(f'#cmp-list input[value="{rid}"]').check()
     page.click("#cmp-overlay")
     expect(page.locator("#cmp-table tbody tr")).to_have_count(2)
-    page.wait_for_function("window.pv.plots['compare.e']?.data.length === 3")
+    page.wait_for_function("() => window.pv.plots['compare.e']?.data.length === 3")
     t, e_arc, e_drc = plot_data(page, "compare.e")
     assert len(t) > 500 and all(v is not None for v in e_arc[:50] + e_drc[:50])
     # one cursor for all overlay plots: hovering the error plot moves the angle plot's cursor
@@ -151,7 +151,7 @@ def test_compare_overlays_two_runs_with_a_shared_cursor(page: Any, server: Serve
     box = over.bounding_box()
     page.mouse.move(box["x"] + 0.6 * box["width"], box["y"] + 0.5 * box["height"])
     page.wait_for_function(
-        "Math.abs(pv.plots['compare.q'].cursor.idx - pv.plots['compare.e'].cursor.idx) <= 1"
+        "() => Math.abs(pv.plots['compare.q'].cursor.idx - pv.plots['compare.e'].cursor.idx) <= 1"
         " && pv.plots['compare.e'].cursor.idx != null"
     )
     assert page.evaluate("pv.plots['compare.q'].cursor.sync.key") == "compare"

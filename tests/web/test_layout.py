@@ -60,16 +60,16 @@ def show_tab(page: Any, tab: str, data: dict[str, Any]) -> None:
         for rid in data["runs"]:
             page.locator(f'#cmp-list input[value="{rid}"]').check()
         page.click("#cmp-overlay")
-        page.wait_for_function("window.pv.plots['compare.e']?.data.length === 3")
+        page.wait_for_function("() => window.pv.plots['compare.e']?.data.length === 3")
     elif tab == "batches":
         page.locator("#bt-list a", has_text="layout").first.click()
-        page.wait_for_function("window.pv.plots['batch.plot'] !== undefined")
+        page.wait_for_function("() => window.pv.plots['batch.plot'] !== undefined")
     elif tab == "flowmaps":
-        page.wait_for_function("window.pv.plots['flowmap.family'] !== undefined")
+        page.wait_for_function("() => window.pv.plots['flowmap.family'] !== undefined")
     elif tab == "logs":
         page.locator("#lg-list tbody tr", has_text=data["log"]).locator(".lg-open").click()
         page.click("#lg-validate")
-        page.wait_for_function("window.pv.plots['log.validation'] !== undefined")
+        page.wait_for_function("() => window.pv.plots['log.validation'] !== undefined")
 
 
 @pytest.mark.parametrize(("width", "height"), SIZES, ids=[f"{w}x{h}" for w, h in SIZES])
@@ -87,8 +87,8 @@ def test_every_panel_fits_at_each_size(
     ) as page:
         page.evaluate("(id) => { location.hash = '#run=' + id; }", data["runs"][0])
         page.reload()
-        page.wait_for_function("window.pv && window.pv.ready === true")
-        page.wait_for_function("window.pv.plots['run.theta1']?.data[0].length > 100")
+        page.wait_for_function("() => window.pv && window.pv.ready === true")
+        page.wait_for_function("() => window.pv.plots['run.theta1']?.data[0].length > 100")
         # the top menu stays on one line and inside the header
         tops = page.eval_on_selector_all("nav.tabs button", "bs => bs.map((b) => b.offsetTop)")
         assert len(set(tops)) == 1, tops

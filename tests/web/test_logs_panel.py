@@ -127,7 +127,7 @@ def test_upload_list_view_plots_and_scene(page: Any, server: Server, log_file: P
     expect(page.locator("#tab-run")).to_be_visible()
     expect(page.locator("#rv-status")).to_have_text("measured log")
     expect(page.locator("#rv-title")).to_contain_text("boom rig A")
-    page.wait_for_function("window.pv.plots['run.q'].data[0].length > 100", timeout=30_000)
+    page.wait_for_function("() => window.pv.plots['run.q'].data[0].length > 100", timeout=30_000)
     s = server.api.get(f"/api/measurements/{rec['id']}/series").json()["columns"]
     t, q, qd = plot_data(page, "run.q")
     assert close(t, s["t_s"]) and close(q, [math.degrees(v) for v in s["q_rad"]])

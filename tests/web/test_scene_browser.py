@@ -46,7 +46,7 @@ def open_page(
 def start(page: Any) -> str:
     """Open the dashboard and wait for its scene's viser client; the tab id."""
     page.goto("/")
-    page.wait_for_function("window.pv && window.pv.ready === true", timeout=30_000)
+    page.wait_for_function("() => window.pv && window.pv.ready === true", timeout=30_000)
     tab: str = page.evaluate("window.pv.scene.tabId")
     expect(page.frame_locator("#scene-frame").locator("body")).not_to_contain_text(
         "Connecting", timeout=60_000
@@ -231,7 +231,7 @@ def test_with_a_token_a_page_without_it_gets_a_read_only_scene(
         page.on("request", note_post)
         try:
             page.goto("/")
-            page.wait_for_function("window.pv && window.pv.ready === true", timeout=30_000)
+            page.wait_for_function("() => window.pv && window.pv.ready === true", timeout=30_000)
             tab: str = page.evaluate("window.pv.scene.tabId")
             assert tab.startswith("ro-") and page.evaluate("window.pv.scene.control") is False
             assert posts == []  # nothing was tried without the token
@@ -249,7 +249,7 @@ def test_with_a_token_a_page_without_it_gets_a_read_only_scene(
             # with the token in this browser, the next page load gets a scene it controls
             page.evaluate("localStorage.setItem('pv.token', 's3cret-token')")
             page.reload()
-            page.wait_for_function("window.pv && window.pv.ready === true", timeout=30_000)
+            page.wait_for_function("() => window.pv && window.pv.ready === true", timeout=30_000)
             assert page.evaluate("window.pv.scene.control") is True
             tab = page.evaluate("window.pv.scene.tabId")
             assert not tab.startswith("ro-")

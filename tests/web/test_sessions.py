@@ -85,7 +85,7 @@ def test_a_reload_mid_run_keeps_the_form_and_the_whole_series(
     page.fill('[data-field="duration_s"]', "40")
     page.uncheck("#rf-follow-3d")
     rid = started_run(page)
-    page.wait_for_function("(window.pv.liveRows || 0) > 20", timeout=60_000)
+    page.wait_for_function("() => (window.pv.liveRows || 0) > 20", timeout=60_000)
     before = page.evaluate("window.pv.plots['run.theta1'].data[0].length")
     # bounds and the true θ1 are drawn from the first sample, while the run runs
     t, _, lo, hi, true = page.evaluate(
@@ -97,14 +97,14 @@ def test_a_reload_mid_run_keeps_the_form_and_the_whole_series(
     assert lo[0] is not None and hi[0] is not None
     assert math.isclose(true[0], 45.0 / (45.0 + 20.0 * 1.6**2), rel_tol=1e-12)
     page.reload()
-    page.wait_for_function("window.pv && window.pv.ready === true")
+    page.wait_for_function("() => window.pv && window.pv.ready === true")
     expect(page.locator("#rf-name")).to_have_value("reload me")
     expect(page.locator('[data-field="payload_kg"]')).to_have_value("20")
     expect(page.locator('[data-field="duration_s"]')).to_have_value("40")
     expect(page.locator('[data-field="profile"]')).to_have_value("ideal")
     assert page.evaluate("location.hash") == f"#run={rid}"
     expect(page.locator("#rv-title")).to_contain_text("reload me")
-    page.wait_for_function(f"(window.pv.historyRows || 0) >= {before}", timeout=30_000)
+    page.wait_for_function(f"() => (window.pv.historyRows || 0) >= {before}", timeout=30_000)
     t = page.evaluate("Array.from(window.pv.plots['run.theta1'].data[0])")
     assert len(t) >= before and t[0] < 0.2  # the run from its start, not from the reload
     assert t == sorted(t) and len(set(t)) == len(t)
@@ -134,7 +134,7 @@ def test_two_tabs_work_independently(browser: Any, server: Server, request: Any)
             for pg, kg in ((a, "10"), (b, "30")):
                 expect(pg.locator("#rv-status")).to_have_text("done", timeout=60_000)
                 pg.reload()
-                pg.wait_for_function("window.pv && window.pv.ready === true")
+                pg.wait_for_function("() => window.pv && window.pv.ready === true")
                 expect(pg.locator('[data-field="payload_kg"]')).to_have_value(kg)
                 expect(pg.locator("#rv-title")).to_contain_text(ids[kg])
                 expect(pg.locator("#rv-title")).to_contain_text(f"{kg} kg")
@@ -202,7 +202,7 @@ def test_each_export_downloads_and_parses(page: Any, server: Server) -> None:
     page.select_option("#unit-flow", "gpm")
     page.evaluate("(id) => { location.hash = '#run=' + id; }", run["id"])
     page.reload()
-    page.wait_for_function("window.pv && window.pv.ready === true")
+    page.wait_for_function("() => window.pv && window.pv.ready === true")
     expect(page.locator("#rv-status")).to_have_text("done")
     expect(page.locator("#pl-p .u-legend")).to_contain_text("P1 head (psi)")
     expect(page.locator("#rv-cards")).to_contain_text("supply pressure P_s1000 psi")  # 6.895 MPa
@@ -251,7 +251,7 @@ def test_convergence_at_a_glance(page: Any, server: Server) -> None:
     run = server.run({"payload_kg": 25, "duration_s": 6, "valves": fig3_valve_errors()})
     page.evaluate("(id) => { location.hash = '#run=' + id; }", run["id"])
     page.reload()
-    page.wait_for_function("window.pv && window.pv.convergence")
+    page.wait_for_function("() => window.pv && window.pv.convergence")
     conv = page.evaluate("window.pv.convergence")
     # the run's own true θ (docs/model/rig.md, §True parameters): θ1 from its config, the
     # rest closing the controller's model over the run's last 0.5 s
@@ -293,7 +293,7 @@ def test_units_apply_to_every_panel(page: Any, server: Server) -> None:
     page.click("summary:has-text('Trajectory')")
     expect(page.locator('[data-field="trajectory.q_start_rad"]')).to_have_value("-0.3")
     page.click('nav.tabs button[data-tab="flowmaps"]')
-    page.wait_for_function("window.pv.plots['flowmap.family'] !== undefined")
+    page.wait_for_function("() => window.pv.plots['flowmap.family'] !== undefined")
     expect(page.locator("#fm-plot .u-legend")).to_contain_text("ΔP 0.35 MPa")
     page.click('nav.tabs button[data-tab="batches"]')
     page.fill(".sweep-row .bt-path >> nth=0", "valves[2].gain_error")

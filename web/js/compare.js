@@ -101,9 +101,11 @@ function table() {
   const defs = metricDefs();
   const head = `<tr><th>run</th>${defs.map((m) => `<th>${escapeHtml(m.label)} (${escapeHtml(m.unit)})</th>`).join("")}</tr>`;
   const rows = shown
-    .map(({ run, label }, i) => `<tr><td><span class="swatch" style="background:${PALETTE[i % PALETTE.length]}"></span>${escapeHtml(label)}</td>${defs.map((m) => `<td class="num">${fmt(m.conv(run.metrics?.[m.key]), 4)}</td>`).join("")}</tr>`)
+    .map(({ run, label }, i) => `<tr><td><span class="swatch" data-i="${i}"></span>${escapeHtml(label)}</td>${defs.map((m) => `<td class="num">${fmt(m.conv(run.metrics?.[m.key]), 4)}</td>`).join("")}</tr>`)
     .join("");
   $("#cmp-table", root).innerHTML = `<thead>${head}</thead><tbody>${rows}</tbody>`;
+  // colours set through the DOM, not a style attribute (the page's CSP allows none)
+  for (const sw of root.querySelectorAll("#cmp-table .swatch")) sw.style.background = PALETTE[sw.dataset.i % PALETTE.length];
   $("#cmp-csv", root).hidden = false;
 }
 
