@@ -123,8 +123,9 @@ def client_csp() -> str:
     bindings (emscripten's embind) generate their glue functions with ``Function(...)``, which
     needs ``'unsafe-eval'`` (on this page only; no inline script beyond the two hashed ones
     runs). The client and its component library set styles at run time (``'unsafe-inline'``
-    for styles only). It connects to its websocket on this origin. Should the page's layout change so that the module cannot
-    be found, the module is allowed as inline script, and a warning says so.
+    for styles only). It connects to its websocket on this origin. Should the page's layout
+    change so that the module cannot be found, inline scripts are allowed, and a warning
+    says so.
     """
     page = client_index_html().decode("utf-8")
     scripts = [_csp_hash(body) for _attrs, body in _INLINE_SCRIPT.findall(page) if body]
