@@ -427,7 +427,7 @@ def test_a_slow_request_head_is_cut_off(impatient_server: ServerProcess) -> None
     with socket.create_connection(("127.0.0.1", port)) as idle:  # sends nothing at all
         assert _closed_by_server(idle)
     with socket.create_connection(("127.0.0.1", port)) as slow:  # a header line, never ended
-        slow.sendall(b"GET /api/health HTTP/1.1\r\nHost: x\r\n")
+        slow.sendall(b"GET /api/health HTTP/1.1\r\nHost: 127.0.0.1\r\n")
         assert _closed_by_server(slow)
     with socket.create_connection(("127.0.0.1", port)) as trickling:  # a byte every 0.2 s
         assert _closed_by_server(trickling, b"GET /api/health HTTP/1.1\r\nX-Slow: " + b"a" * 200)
@@ -437,7 +437,7 @@ def test_a_slow_request_head_is_cut_off(impatient_server: ServerProcess) -> None
 def test_a_slow_request_body_is_cut_off(impatient_server: ServerProcess) -> None:
     with socket.create_connection(("127.0.0.1", impatient_server.port)) as sock:
         sock.sendall(
-            b"POST /api/runs HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\n"
+            b"POST /api/runs HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: application/json\r\n"
             b'Content-Length: 1000\r\n\r\n{"duration_s": '
         )
         assert _closed_by_server(sock)
