@@ -83,6 +83,7 @@ nav:
       - HTTP API: service/api.md
       - Settings: service/settings.md
       - Operations: service/operations.md
+      - Security: service/security.md
       - Dashboard: service/dashboard.md
   - Calibration: calibration.md
   - Tuning: tuning.md
