@@ -87,10 +87,11 @@ def check_request(
     repo: Repository,
     fields: str | None,
     every: int,
-    max_values: int = MAX_SERIES_VALUES,
+    max_values: int | None = None,
 ) -> SeriesRequest:
     """The request, checked against the stored metadata only: 409 while the run is active,
-    404 without a series, 422 for an unknown field or a response over ``max_values``."""
+    404 without a series, 422 for an unknown field or a response over ``max_values``
+    (default :data:`MAX_SERIES_VALUES`)."""
     if not run.finished:
         raise ConflictError(f"run {run.id!r} is {run.status}; its series are stored when it ends")
     info = repo.series_info(run.id)
@@ -105,11 +106,13 @@ def check_fields(
     n_rows: int,
     fields: str | None,
     every: int,
-    max_values: int = MAX_SERIES_VALUES,
+    max_values: int | None = None,
 ) -> SeriesRequest:
     """The request for ``fields`` (comma-separated, None: all) of a stored series of
     ``stored_fields`` × ``n_rows`` values: 422 for an unknown field or a response over
-    ``max_values`` values."""
+    ``max_values`` values (default :data:`MAX_SERIES_VALUES`)."""
+    if max_values is None:
+        max_values = MAX_SERIES_VALUES
     stored = list(stored_fields)
     if fields is None or not fields.strip():
         names = stored

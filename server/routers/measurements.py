@@ -212,7 +212,7 @@ def _check(
     measurement_id: str,
     fields: str | None,
     every: int,
-    max_values: int = series_stream.MAX_SERIES_VALUES,
+    max_values: int | None = None,
 ) -> series_stream.SeriesRequest:
     n_rows, stored = repo.measurement_series_info(measurement_id)
     return series_stream.check_fields(measurement_id, stored, n_rows, fields, every, max_values)
