@@ -32,9 +32,9 @@ CRAFTED = '<iframe id="pv-injected" srcdoc="<script>parent.parent.pvPwned = 1</s
 
 
 def open_page(
-    browser: Any, server: Server, viewport: dict[str, int]
+    browser: Any, server: Server, viewport: dict[str, int], *, bypass_csp: bool = False
 ) -> tuple[Any, Any, RequestLog]:
-    context = browser.new_context(viewport=viewport, base_url=server.url)
+    context = browser.new_context(viewport=viewport, base_url=server.url, bypass_csp=bypass_csp)
     page = context.new_page()
     log = RequestLog()
     page.on("request", lambda r: log.urls.append(r.url))
@@ -164,7 +164,12 @@ def test_a_crafted_run_value_never_becomes_markup_in_chromium(
     """The injection replayed on a real page's viser connection: when Load is clicked, the
     run dropdown's value is first set to a crafted ``<iframe srcdoc=...>`` (by a man in the
     middle of the page's websocket, as a crafted client would send it)."""
-    context, page, log = open_page(browser, server, {"width": 1600, "height": 1000})
+    # the man in the middle serves the scene from another port, a frame the dashboard's CSP
+    # (frame-src 'self') refuses: this test is about the scene's escaping, so the policy is
+    # bypassed here (tests/web/test_csp.py checks it)
+    context, page, log = open_page(
+        browser, server, {"width": 1600, "height": 1000}, bypass_csp=True
+    )
     mitm = ViserMitm(server.url)
 
     def craft(m: dict[str, Any]) -> list[bytes]:

@@ -23,6 +23,7 @@ from fastapi.testclient import TestClient
 from hypothesis import given
 from hypothesis import strategies as st
 from pydantic import SecretStr
+from starlette.testclient import WebSocketDenialResponse
 from starlette.websockets import WebSocketDisconnect
 from websockets.sync.client import connect as ws_connect
 from websockets.typing import Subprotocol
@@ -157,7 +158,7 @@ def test_the_injection_from_a_foreign_origin_is_refused_before_it_sees_the_scene
     tab = client.post("/api/scene/tabs").json()["tab_id"]
     before = client.get("/api/scene").json()
     with (
-        pytest.raises(WebSocketDisconnect) as exc,
+        pytest.raises((WebSocketDisconnect, WebSocketDenialResponse)) as exc,
         client.websocket_connect(
             path.format(tab=tab), subprotocols=[SUBPROTOCOL], headers=dict(headers)
         ) as ws,
@@ -166,7 +167,10 @@ def test_the_injection_from_a_foreign_origin_is_refused_before_it_sees_the_scene
         ws.send_bytes(viser_wire.camera())
         ws.send_bytes(viser_wire.gui_update("any-uuid", value=CRAFTED))
         ws.receive_bytes()
-    assert exc.value.code == 1008 and "own pages" in exc.value.reason
+    if isinstance(exc.value, WebSocketDenialResponse):  # a foreign Host: refused first (421)
+        assert headers["host"].startswith("evil.example") and exc.value.status_code == 421
+    else:
+        assert exc.value.code == 1008 and "own pages" in exc.value.reason
     after = client.get("/api/scene").json()
     assert after["connected_tabs"] == before["connected_tabs"]
     assert tab_state(client, tab)["connected"] is False
@@ -285,6 +289,7 @@ def test_a_server_on_a_lan_address_accepts_its_own_name(tmp_path: Path) -> None:
         prestart_workers=False,
         host="0.0.0.0",
         load_default_flowmaps=False,
+        allowed_hosts="boom-rig.lan",  # the name its clients use, as a deployment lists it
     )
     lan = {"origin": "http://boom-rig.lan:8000", "host": "boom-rig.lan:8000"}
     with TestClient(create_app(settings)) as c:
