@@ -1,5 +1,6 @@
-"""Limits on what a client may send: the body size (413 in the API's JSON error shape), and
-how long the head and the body of a request may take to arrive."""
+"""Limits on what a client may send: the body size (413 in the API's JSON error shape), the
+encoding of a JSON body (UTF-8 only), how long the head and the body of a request may take to
+arrive, and how long a response may wait for a client that does not read it."""
 
 from __future__ import annotations
 
@@ -83,23 +84,97 @@ class BodySizeLimit:
         await self.app(scope, limited, answer)
 
 
-def with_deadlines(base: type[Any], head_timeout_s: float, body_timeout_s: float) -> type[Any]:
+JSON_BODY_METHODS = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+_UTF16_32_BOMS = (b"\xff\xfe", b"\xfe\xff", b"\x00\x00\xfe\xff")
+
+
+class BodyEncodingError(ValueError):
+    """A JSON request body that is not UTF-8."""
+
+
+def _is_json(content_type: str | None) -> bool:
+    """True for a JSON body, or one without a ``Content-Type`` (which FastAPI reads as JSON)."""
+    if content_type is None:
+        return True
+    media = content_type.split(";", 1)[0].strip().lower()
+    return media == "application/json" or (
+        media.startswith("application/") and media.endswith("+json")
+    )
+
+
+class Utf8JsonBody:
+    """Refuse a JSON request body that is not UTF-8 (RFC 8259 §8.1), e.g. UTF-16 or UTF-32.
+
+    Python's JSON decoder guesses UTF-16 and UTF-32 from the bytes and would accept them. A
+    UTF-8 JSON text holds no NUL byte (a NUL in a string must be escaped), while the other
+    encodings put one beside every ASCII character: the body is scanned for a NUL and for a
+    UTF-16/32 byte-order mark as it arrives, and ``receive`` raises
+    :class:`BodyEncodingError`, which the API answers with 422 (``body_parse_error``) before
+    anything is parsed or stored.
+    """
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if (
+            scope["type"] != "http"
+            or scope["method"] not in JSON_BODY_METHODS
+            or not _is_json(Headers(scope=scope).get("content-type"))
+        ):
+            await self.app(scope, receive, send)
+            return
+        seen = 0
+
+        async def checked() -> Message:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                body: bytes = message.get("body", b"")
+                if seen == 0 and body.startswith(_UTF16_32_BOMS):
+                    raise BodyEncodingError(
+                        "the JSON body starts with a UTF-16 or UTF-32 byte-order mark; send it "
+                        "as UTF-8"
+                    )
+                at = body.find(b"\x00")
+                if at >= 0:
+                    raise BodyEncodingError(
+                        f"the JSON body holds a NUL byte at offset {seen + at}: it is not "
+                        "UTF-8 (UTF-16 or UTF-32?); send it as UTF-8"
+                    )
+                seen += len(body)
+            return message
+
+        await self.app(scope, checked, send)
+
+
+def with_deadlines(
+    base: type[Any], head_timeout_s: float, body_timeout_s: float, send_timeout_s: float = 60.0
+) -> type[Any]:
     """A subclass of one of uvicorn's HTTP protocols that bounds how long a client may take.
 
     * the head of a request (request line and headers) must be complete within
       ``head_timeout_s`` of the connection opening or of the previous response ending;
-    * its body, within ``body_timeout_s`` of the head.
+    * its body, within ``body_timeout_s`` of the head;
+    * its response may wait for the client at most ``send_timeout_s`` in all: the time the
+      connection's send buffer is full (the event loop pauses the protocol's writing) is
+      added up over the response, and past the limit the connection is aborted, so a client
+      that reads nothing, or too little, cannot hold a streamed response (and its
+      large-response slot) open.
 
     Otherwise the connection is closed (a client that trickles bytes cannot hold it open; an
-    app waiting for a body then sees the client gone). A connection upgraded to a websocket
-    (the 3D scene's) leaves both deadlines behind. uvicorn's own ``timeout_keep_alive``
-    still closes a connection that sends nothing after a response.
+    app waiting for a body, or sending a response, then sees the client gone). A connection
+    upgraded to a websocket (the 3D scene's) leaves all three deadlines behind. uvicorn's own
+    ``timeout_keep_alive`` still closes a connection that sends nothing after a response.
     """
 
     class DeadlineProtocol(base):  # type: ignore[misc]
         _head_timer: asyncio.TimerHandle | None = None
         _body_timer: asyncio.TimerHandle | None = None
+        _send_timer: asyncio.TimerHandle | None = None
         _seen_cycle: Any = None
+        _paused_at: float | None = None
+        _waited_s = 0.0
 
         def connection_made(self, transport: asyncio.Transport) -> None:
             super().connection_made(transport)
@@ -120,12 +195,30 @@ def with_deadlines(base: type[Any], head_timeout_s: float, body_timeout_s: float
         def on_response_complete(self) -> None:
             super().on_response_complete()
             self._cancel("_body_timer")
+            self._cancel("_send_timer")
+            self._paused_at, self._waited_s = None, 0.0  # the next response starts afresh
             if not self.transport.is_closing():
                 self._arm_head()
+
+        def pause_writing(self) -> None:
+            super().pause_writing()
+            if self._paused_at is None:
+                self._paused_at = self.loop.time()
+                left = max(send_timeout_s - self._waited_s, 0.0)
+                self._cancel("_send_timer")
+                self._send_timer = self.loop.call_later(left, self._send_expired)
+
+        def resume_writing(self) -> None:
+            super().resume_writing()
+            if self._paused_at is not None:
+                self._waited_s += self.loop.time() - self._paused_at
+                self._paused_at = None
+            self._cancel("_send_timer")
 
         def connection_lost(self, exc: Exception | None) -> None:
             self._cancel("_head_timer")
             self._cancel("_body_timer")
+            self._cancel("_send_timer")
             super().connection_lost(exc)
 
         def _upgraded(self) -> bool:
@@ -134,6 +227,7 @@ def with_deadlines(base: type[Any], head_timeout_s: float, body_timeout_s: float
                 return False
             self._cancel("_head_timer")
             self._cancel("_body_timer")
+            self._cancel("_send_timer")
             return True
 
         def _cancel(self, name: str) -> None:
@@ -164,11 +258,23 @@ def with_deadlines(base: type[Any], head_timeout_s: float, body_timeout_s: float
                 log.info("closing a connection whose request body took over %g s", body_timeout_s)
                 self.transport.close()
 
+        def _send_expired(self) -> None:
+            self._send_timer = None
+            if self._upgraded() or self._paused_at is None:
+                return
+            log.info(
+                "aborting a connection whose client left its response waiting for %g s",
+                send_timeout_s,
+            )
+            self.transport.abort()  # close() would wait for the unread buffer to drain
+
     DeadlineProtocol.__name__ = f"Deadline{base.__name__}"
     return DeadlineProtocol
 
 
-def http_protocol(head_timeout_s: float, body_timeout_s: float) -> type[Any]:
+def http_protocol(
+    head_timeout_s: float, body_timeout_s: float, send_timeout_s: float = 60.0
+) -> type[Any]:
     """uvicorn's fastest installed HTTP protocol (httptools, else h11) with the deadlines."""
     try:
         from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
@@ -178,4 +284,4 @@ def http_protocol(head_timeout_s: float, body_timeout_s: float) -> type[Any]:
         from uvicorn.protocols.http.h11_impl import H11Protocol
 
         base = H11Protocol
-    return with_deadlines(base, head_timeout_s, body_timeout_s)
+    return with_deadlines(base, head_timeout_s, body_timeout_s, send_timeout_s)

@@ -29,7 +29,9 @@ from progvalve_server import series_stream
 from progvalve_server.deps import RepoDep, SettingsDep
 from progvalve_server.error_responses import responses
 from progvalve_server.exceptions import InvalidInputError, NotFoundError, PayloadTooLargeError
-from progvalve_server.matfile import series_mat
+from progvalve_server.log_shape import check_log_shape
+from progvalve_server.matfile import MEDIA_TYPE as MAT_MEDIA_TYPE
+from progvalve_server.matfile import mat_chunks
 from progvalve_server.measurement_store import (
     COPY_CHUNK_BYTES,
     DuplicateMeasurementError,
@@ -107,7 +109,9 @@ def _size_and_sha256(f: BinaryIO, limit: int) -> tuple[int, str]:
         "`x_m`/`x_mm`, `p1_*` and `p2_*` (`_pa`, `_bar`, `_psi`, `_mpa`), optional `ps_*`, "
         "`pr_*`, `u1_pct … u5_pct` or `u1_ma … u5_ma` (with `max_current_ma`), optional "
         "`mode`. A refused file gets 422 naming the line and the column, and nothing is "
-        "stored; a file over the size limit (`PROGVALVE_MAX_LOG_BYTES`, 50 MiB) gets 413. "
+        "stored; a line longer than `PROGVALVE_MAX_LOG_LINE_BYTES` (64 KiB) or a header of "
+        "more than `PROGVALVE_MAX_LOG_COLUMNS` (1024) columns is refused before the file is "
+        "parsed; a file over the size limit (`PROGVALVE_MAX_LOG_BYTES`, 50 MiB) gets 413. "
         "A file whose SHA-256 equals a stored log's gets 409 naming that log (`existing`) and "
         "is not stored, unless `allow_duplicate` is true: then it is stored again. The file "
         "is read in chunks, never whole: a 50 MB log needs about twice its size in memory."
@@ -146,6 +150,9 @@ def upload_measurement(
         raise InvalidInputError(("body", "flowmap_id"), f"unknown flow map {flowmap_id!r}")
     upload = file.file  # on disk; read in chunks from here on
     size, sha256 = _size_and_sha256(upload, limit)
+    check_log_shape(  # before the parser holds a line whole
+        upload, max_line_bytes=settings.max_log_line_bytes, max_columns=settings.max_log_columns
+    )
     if not allow_duplicate:
         same = repo.measurement_by_sha256(sha256)
         if same is not None:  # answered before the parse; checked again when storing
@@ -201,10 +208,14 @@ def delete_measurement(measurement_id: str, repo: RepoDep) -> Response:
 
 
 def _check(
-    repo: Repository, measurement_id: str, fields: str | None, every: int
+    repo: Repository,
+    measurement_id: str,
+    fields: str | None,
+    every: int,
+    max_values: int | None = None,
 ) -> series_stream.SeriesRequest:
     n_rows, stored = repo.measurement_series_info(measurement_id)
-    return series_stream.check_fields(measurement_id, stored, n_rows, fields, every)
+    return series_stream.check_fields(measurement_id, stored, n_rows, fields, every, max_values)
 
 
 @router.get(
@@ -243,21 +254,34 @@ def measurement_series(repo: Repository, measurement_id: str) -> dict[str, Any]:
     response_class=Response,
     responses={
         200: {
-            "content": {"application/x-matlab-data": {}},
+            "content": {MAT_MEDIA_TYPE: {}},
             "description": "MATLAB 5 file: one variable per series (SI names), "
             "`measurement_id` and `name`",
         },
-        **responses(404),
+        **responses(404, 422, 503),
     },
     summary="The log's series as a MATLAB .mat file",
+    description="`fields` and `every` as for the JSON series; written one variable at a "
+    "time from the store, inside the large-response slots of the series routes.",
 )
-def get_measurement_series_mat(measurement_id: str, repo: RepoDep) -> Response:
-    rec = repo.get_measurement(measurement_id)
-    content = series_mat(
-        measurement_series(repo, measurement_id), measurement_id=rec.id, name=rec.name
+async def get_measurement_series_mat(
+    request: Request,
+    measurement_id: str,
+    repo: RepoDep,
+    settings: SettingsDep,
+    fields: FieldsQuery = None,
+    every: EveryQuery = 1,
+) -> StreamingResponse:
+    rec = await run_in_threadpool(repo.get_measurement, measurement_id)
+    req = await run_in_threadpool(
+        _check, repo, measurement_id, fields, every, series_stream.MAX_MAT_VALUES
     )
-    return Response(
-        content=content,
-        media_type="application/x-matlab-data",
-        headers={"Content-Disposition": content_disposition(f"{rec.id}-series.mat")},
+    text = {"measurement_id": rec.id, "name": rec.name}
+    return series_stream.response(
+        request.app.state,
+        settings.max_large_series,
+        req,
+        mat_chunks(req, lambda: repo.open_measurement_series(rec.id), text),
+        MAT_MEDIA_TYPE,
+        {"Content-Disposition": content_disposition(f"{rec.id}-series.mat")},
     )

@@ -32,9 +32,9 @@ CRAFTED = '<iframe id="pv-injected" srcdoc="<script>parent.parent.pvPwned = 1</s
 
 
 def open_page(
-    browser: Any, server: Server, viewport: dict[str, int]
+    browser: Any, server: Server, viewport: dict[str, int], *, bypass_csp: bool = False
 ) -> tuple[Any, Any, RequestLog]:
-    context = browser.new_context(viewport=viewport, base_url=server.url)
+    context = browser.new_context(viewport=viewport, base_url=server.url, bypass_csp=bypass_csp)
     page = context.new_page()
     log = RequestLog()
     page.on("request", lambda r: log.urls.append(r.url))
@@ -46,7 +46,7 @@ def open_page(
 def start(page: Any) -> str:
     """Open the dashboard and wait for its scene's viser client; the tab id."""
     page.goto("/")
-    page.wait_for_function("window.pv && window.pv.ready === true", timeout=30_000)
+    page.wait_for_function("() => window.pv && window.pv.ready === true", timeout=30_000)
     tab: str = page.evaluate("window.pv.scene.tabId")
     expect(page.frame_locator("#scene-frame").locator("body")).not_to_contain_text(
         "Connecting", timeout=60_000
@@ -164,7 +164,12 @@ def test_a_crafted_run_value_never_becomes_markup_in_chromium(
     """The injection replayed on a real page's viser connection: when Load is clicked, the
     run dropdown's value is first set to a crafted ``<iframe srcdoc=...>`` (by a man in the
     middle of the page's websocket, as a crafted client would send it)."""
-    context, page, log = open_page(browser, server, {"width": 1600, "height": 1000})
+    # the man in the middle serves the scene from another port, a frame the dashboard's CSP
+    # (frame-src 'self') refuses: this test is about the scene's escaping, so the policy is
+    # bypassed here (tests/web/test_csp.py checks it)
+    context, page, log = open_page(
+        browser, server, {"width": 1600, "height": 1000}, bypass_csp=True
+    )
     mitm = ViserMitm(server.url)
 
     def craft(m: dict[str, Any]) -> list[bytes]:
@@ -231,7 +236,7 @@ def test_with_a_token_a_page_without_it_gets_a_read_only_scene(
         page.on("request", note_post)
         try:
             page.goto("/")
-            page.wait_for_function("window.pv && window.pv.ready === true", timeout=30_000)
+            page.wait_for_function("() => window.pv && window.pv.ready === true", timeout=30_000)
             tab: str = page.evaluate("window.pv.scene.tabId")
             assert tab.startswith("ro-") and page.evaluate("window.pv.scene.control") is False
             assert posts == []  # nothing was tried without the token
@@ -249,7 +254,7 @@ def test_with_a_token_a_page_without_it_gets_a_read_only_scene(
             # with the token in this browser, the next page load gets a scene it controls
             page.evaluate("localStorage.setItem('pv.token', 's3cret-token')")
             page.reload()
-            page.wait_for_function("window.pv && window.pv.ready === true", timeout=30_000)
+            page.wait_for_function("() => window.pv && window.pv.ready === true", timeout=30_000)
             assert page.evaluate("window.pv.scene.control") is True
             tab = page.evaluate("window.pv.scene.tabId")
             assert not tab.startswith("ro-")
