@@ -592,12 +592,17 @@ class RunConfig:
         cfg.validate(boom)
         return cfg
 
+    @property
+    def n_samples(self) -> int:
+        """Controller samples of the run, n = duration_s / dt_control_s (the run logs n + 1)."""
+        return round(self.duration_s / self.dt_control_s)
+
     def cost(self, n_series: int) -> tuple[int, int]:
-        """(logged values, plant steps) of a run that logs ``n_series`` series: n =
-        duration_s / dt_control_s controller samples, n // log_every + 1 logged samples of
-        each series, ``plant_substeps`` RK4 steps per sample (docs/model/simulation.md,
+        """(logged values, plant steps) of a run that logs ``n_series`` series: n
+        (:attr:`n_samples`) controller samples, n // log_every + 1 logged samples of each
+        series, ``plant_substeps`` RK4 steps per sample (docs/model/simulation.md,
         §Sampling and integration)."""
-        n = round(self.duration_s / self.dt_control_s)
+        n = self.n_samples
         return n_series * (n // self.log_every + 1), n * self.plant_substeps
 
     def effective_valves(self) -> tuple[ValveDeviation, ...]:

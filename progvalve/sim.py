@@ -515,7 +515,7 @@ def prepare_run(
 ) -> tuple[RunConstants, RunState]:
     """The records and vectors of one run at t = 0 (``cfg`` validated against ``boom``)."""
     table = Trajectory(cfg.trajectory).table if reference is None else reference
-    n = round(cfg.duration_s / cfg.dt_control_s)
+    n = cfg.n_samples
     rig_on = cfg.profile == "rig"
     sensors = SensorSetup.from_config(cfg)
     true_boom = (cfg.plant.true_boom or TrueBoom()).apply(boom) if rig_on else boom

@@ -259,7 +259,7 @@ def check_cost(
     if limits is None:
         return
     values, steps = run_cost(cfg)
-    n = round(cfg.duration_s / cfg.dt_control_s)
+    n = cfg.n_samples
     cause = "dt_control_s" if cfg.dt_control_s < _DEFAULT_DT_S else "duration_s"
     most = limits.max_logged_values
     if most is not None and values > most:
