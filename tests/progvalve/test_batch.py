@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import os
 import signal
-import time
 from collections.abc import Iterator
 from concurrent.futures import Future
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -24,6 +24,7 @@ from progvalve.batch import (
 )
 from progvalve.errors import ConfigError
 from progvalve.sim import SERIES_NAMES
+from tests.waiting import eventually
 
 SHORT = RunConfig(duration_s=2.0)
 KEYS = ("e_max_rad", "e_final_rad", "e_rms_rad", "energy_j", "pump_volume_m3")
@@ -134,21 +135,26 @@ def test_dask_equals_local_pool(dask_cluster: Any, monkeypatch: pytest.MonkeyPat
 
 
 def _die_or_echo(item: str) -> str:
-    """A task for the crash test: ``die`` ends its worker process as ``kill -9`` would."""
+    """A task for the crash test: ``die`` ends its worker process as ``kill -9`` would;
+    ``hold:<path>`` keeps its worker busy until that file exists."""
     if item == "die":
         os.kill(os.getpid(), signal.SIGKILL)
-    if item == "slow":
-        time.sleep(0.5)
+    if item.startswith("hold:"):
+        flag = Path(item.removeprefix("hold:"))
+        eventually(flag.exists, 60, what=f"{flag} to exist")
     return item
 
 
-def test_a_killed_worker_fails_only_its_own_task() -> None:
+def test_a_killed_worker_fails_only_its_own_task(tmp_path: Path) -> None:
+    flag = tmp_path / "release"
     with LocalExecutor(2, initializer=None) as ex:
-        slow = ex.submit(_die_or_echo, "slow")
+        held = ex.submit(_die_or_echo, f"hold:{flag}")  # in flight while the other one dies
         dead = ex.submit(_die_or_echo, "die")
         with pytest.raises(WorkerCrashedError, match="died"):
             dead.result(timeout=60)
-        assert slow.result(timeout=60) == "slow"
+        assert not held.done()
+        flag.touch()
+        assert held.result(timeout=60) == f"hold:{flag}"
         assert [ex.submit(_die_or_echo, s).result(timeout=60) for s in "ab"] == ["a", "b"]
         assert list(ex.map(_die_or_echo, ["x", "y", "z"])) == ["x", "y", "z"]
         assert len(ex.pids()) == 2

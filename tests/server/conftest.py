@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -14,10 +13,10 @@ from progvalve.flowmap import load_default_flowmap
 from progvalve.units import M3_S_PER_GPM, PA_PER_PSI
 from progvalve_server.config import Settings
 from progvalve_server.main import create_app
+from tests.waiting import HttpClient, eventually, get_json, wait_status
 
 REPO = Path(__file__).resolve().parents[2]
 DEFAULT_CSV = (REPO / "data" / "flowmaps" / "generic-poppet-30lpm.csv").read_bytes()
-FINISHED = ("done", "failed", "cancelled")
 SHORT = {"duration_s": 1.0}
 """A run that takes about 0.2 s of wall time."""
 
@@ -48,24 +47,24 @@ def run_client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]
         yield c
 
 
-def wait_run(client: TestClient, run_id: str, timeout_s: float = 60.0) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        run: dict[str, Any] = client.get(f"/api/runs/{run_id}").json()
-        if run["status"] in FINISHED:
-            return run
-        assert time.monotonic() < deadline, f"run {run_id} stuck in {run['status']}"
-        time.sleep(0.05)
+def wait_run(client: HttpClient, run_id: str, timeout_s: float = 60.0) -> dict[str, Any]:
+    """The run once it has finished (done, failed or cancelled)."""
+    return wait_status(client, f"/api/runs/{run_id}", timeout_s)
 
 
-def wait_batch(client: TestClient, batch_id: str, timeout_s: float = 60.0) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        batch: dict[str, Any] = client.get(f"/api/batches/{batch_id}").json()
-        if batch["status"] == "done":
-            return batch
-        assert time.monotonic() < deadline, f"batch {batch_id} stuck: {batch['counts']}"
-        time.sleep(0.05)
+def wait_batch(client: HttpClient, batch_id: str, timeout_s: float = 60.0) -> dict[str, Any]:
+    """The batch once every run of it has finished."""
+    return wait_status(client, f"/api/batches/{batch_id}", timeout_s, statuses=("done",))
+
+
+def wait_live(client: HttpClient, run_id: str, timeout_s: float = 30.0) -> dict[str, Any]:
+    """The run once its worker reports a live row (it is simulating)."""
+    return eventually(
+        lambda: get_json(client, f"/api/runs/{run_id}"),
+        timeout_s,
+        until=lambda run: run["live"] is not None,
+        what=f"{run_id} to report a live row",
+    )
 
 
 def psi_gpm_csv() -> bytes:

@@ -12,13 +12,13 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import httpx
 
 from tests.server.conftest import REPO
+from tests.waiting import WaitTimeoutError, eventually
 
 
 def free_port() -> int:
@@ -83,16 +83,22 @@ class ServerProcess:
         self.url = f"http://127.0.0.1:{self.port}"
 
     def wait_healthy(self, timeout_s: float = 60.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while True:
+        """Until ``GET /api/health`` answers 200; fails at once if the process has ended."""
+
+        def healthy() -> bool:
             assert self.proc.poll() is None, self.log.read_text()
-            try:
-                if httpx.get(f"{self.url}/api/health", timeout=1.0).status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline, self.log.read_text()
-            time.sleep(0.1)
+            return httpx.get(f"{self.url}/api/health", timeout=1.0).status_code == 200
+
+        try:
+            eventually(
+                healthy,
+                timeout_s,
+                ignoring=(httpx.TransportError,),
+                what=f"the server on port {self.port} to answer /api/health",
+                interval_s=0.1,
+            )
+        except WaitTimeoutError as exc:
+            raise WaitTimeoutError(f"{exc}\n{self.log.read_text()}") from None
 
     def kill9(self) -> None:
         """SIGKILL the server process only (its workers are left to notice by themselves)."""
@@ -123,9 +129,8 @@ class ServerProcess:
 
     def cleanup(self) -> None:
         """Kill whatever is left in the server's process group."""
-        deadline = time.monotonic() + 5.0
-        while self.group_alive() and time.monotonic() < deadline:
-            time.sleep(0.1)
+        with contextlib.suppress(WaitTimeoutError):  # the rest is killed
+            eventually(lambda: not self.group_alive(), 5.0, what="the server's processes to exit")
         with contextlib.suppress(ProcessLookupError):
             os.killpg(self.pgid, signal.SIGKILL)
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 from typing import Any
 
 import httpx
@@ -11,6 +10,7 @@ from fastapi.testclient import TestClient
 
 from progvalve.experiments import FIG3_GAIN_ERRORS, FIG3_SHIFTS_PCT, fig3_config
 from tests.server.conftest import wait_run
+from tests.waiting import eventually, wait_status
 
 FIG3_VALVES = [
     {"gain_error": g, "deadband_shift_pct": s} for g, s in zip(FIG3_GAIN_ERRORS, FIG3_SHIFTS_PCT)
@@ -38,13 +38,8 @@ def start_run(client: TestClient, config: dict[str, Any]) -> str:
 def wait_job(
     client: TestClient | httpx.Client, url: str, timeout_s: float = 60.0
 ) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        job: dict[str, Any] = client.get(url).json()
-        if job["status"] in ("done", "failed", "cancelled"):
-            return job
-        assert time.monotonic() < deadline, f"{url} stuck in {job['status']}"
-        time.sleep(0.05)
+    """A calibration or tuning once it has finished."""
+    return wait_status(client, url, timeout_s)
 
 
 @pytest.fixture(scope="module")
@@ -234,14 +229,18 @@ def test_openapi_documents_calibrations_tunings_and_valve_maps(run_client: TestC
 def test_a_running_tuning_stops_when_cancelled(run_client: TestClient) -> None:
     body = {"scenario": {"duration_s": 20.0}, "max_evals": 200}
     url = f"/api/tunings/{run_client.post('/api/tunings', json=body).json()['id']}"
-    deadline = time.monotonic() + 120
-    while True:  # the worker reports its evaluations while it searches
-        tuning = run_client.get(url).json()
-        if tuning["progress"]["evaluation"] >= 2:
-            break
+
+    def searching() -> dict[str, Any]:  # the worker reports its evaluations while it searches
+        tuning: dict[str, Any] = run_client.get(url).json()
         assert tuning["status"] in ("queued", "running"), tuning
-        assert time.monotonic() < deadline, tuning
-        time.sleep(0.05)
+        return tuning
+
+    tuning = eventually(
+        searching,
+        120,
+        until=lambda t: t["progress"]["evaluation"] >= 2,
+        what="the tuning's second evaluation",
+    )
     assert tuning["status"] == "running" and len(tuning["history"]) >= 2
     r = run_client.post(f"{url}/cancel")
     assert r.status_code == 202 and r.json()["id"] == url.rsplit("/", 1)[1]

@@ -13,7 +13,6 @@ import shlex
 import shutil
 import sqlite3
 import subprocess
-import time
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +20,7 @@ import httpx
 import pytest
 
 from progvalve_server.config import DATABASE_FILE
-from tests.server.conftest import DEFAULT_CSV, REPO
+from tests.server.conftest import DEFAULT_CSV, REPO, wait_batch
 from tests.server.serverproc import (
     ServerProcess,
     free_port,
@@ -29,6 +28,7 @@ from tests.server.serverproc import (
     serve_command,
     server_env,
 )
+from tests.waiting import eventually
 
 BATCH = {
     "base": {"duration_s": 120.0, "log_every": 10, "sensor_noise_q_rad": 1e-4},
@@ -58,16 +58,6 @@ def _series(http: httpx.Client, run_id: str) -> dict[str, Any]:
     return data
 
 
-def _wait_batch(http: httpx.Client, batch_id: str) -> dict[str, Any]:
-    deadline = time.monotonic() + 300
-    while True:
-        batch: dict[str, Any] = http.get(f"/api/batches/{batch_id}").json()
-        if batch["status"] == "done":
-            return batch
-        assert time.monotonic() < deadline, batch["counts"]
-        time.sleep(0.1)
-
-
 def _by_index(http: httpx.Client, batch: dict[str, Any]) -> list[dict[str, Any]]:
     return [http.get(f"/api/runs/{rid}").json() for rid in batch["run_ids"]]
 
@@ -83,15 +73,19 @@ def test_kill9_during_a_batch_then_restart_loses_no_work(tmp_path: Path) -> None
         server.wait_healthy()
         with httpx.Client(base_url=server.url, timeout=30.0) as http:
             batch_id = http.post("/api/batches", json=BATCH).json()["id"]
-            deadline = time.monotonic() + 120
-            while True:  # some runs done, some running: kill now
-                runs = _runs(http, batch_id)
-                done = [r for r in runs.values() if r["status"] == "done"]
-                running = [r for r in runs.values() if r["status"] == "running"]
-                if len(done) >= 2 and running:
-                    break
-                assert time.monotonic() < deadline, runs
-                time.sleep(0.01)
+
+            def some_done_some_running(runs: dict[str, dict[str, Any]]) -> bool:
+                statuses = [r["status"] for r in runs.values()]
+                return statuses.count("done") >= 2 and "running" in statuses
+
+            runs = eventually(  # some runs done, some running: kill now
+                lambda: _runs(http, batch_id),
+                120,
+                until=some_done_some_running,
+                what="two runs of the batch done and one running",
+                interval_s=0.01,
+            )
+            done = [r for r in runs.values() if r["status"] == "done"]
             kept = {
                 r["id"]: (http.get(f"/api/runs/{r['id']}").json(), _series(http, r["id"]))
                 for r in done
@@ -99,10 +93,7 @@ def test_kill9_during_a_batch_then_restart_loses_no_work(tmp_path: Path) -> None
         server.kill9()
         assert server.proc.returncode == -9
         # the pool's workers notice and exit by themselves
-        deadline = time.monotonic() + 15
-        while server.group_alive():
-            assert time.monotonic() < deadline, "orphaned worker processes"
-            time.sleep(0.1)
+        eventually(lambda: not server.group_alive(), 15, what="the orphaned workers to exit")
     finally:
         server.cleanup()
     assert integrity(data_dir) == "ok"
@@ -113,7 +104,7 @@ def test_kill9_during_a_batch_then_restart_loses_no_work(tmp_path: Path) -> None
         running_server(data_dir, log, env=env) as again,
         httpx.Client(base_url=again.url, timeout=30.0) as http,
     ):
-        interrupted = _wait_batch(http, batch_id)
+        interrupted = wait_batch(http, batch_id, 300)
         assert interrupted["counts"]["done"] == 16, interrupted["counts"]
         for rid, (run, series) in kept.items():  # finished results are kept as they were
             now = http.get(f"/api/runs/{rid}").json()
@@ -127,7 +118,7 @@ def test_kill9_during_a_batch_then_restart_loses_no_work(tmp_path: Path) -> None
             assert "interrupted during attempt 1" in now["note"], now["note"]
         # the same batch without interruption gives the same numbers, run for run
         clean_id = http.post("/api/batches", json=BATCH).json()["id"]
-        clean = _wait_batch(http, clean_id)
+        clean = wait_batch(http, clean_id, 300)
         assert clean["counts"]["done"] == 16
         runs_a, runs_b = _by_index(http, interrupted), _by_index(http, clean)
         for a, b in zip(runs_a, runs_b, strict=True):

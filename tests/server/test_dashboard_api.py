@@ -7,7 +7,6 @@ from __future__ import annotations
 import io
 import json
 import math
-import time
 from typing import Any
 
 import numpy as np
@@ -22,6 +21,7 @@ from progvalve.modes import Mode
 from progvalve.sim import SERIES_NAMES, true_theta
 from progvalve_server.storage import FlowMapRecord
 from tests.server.conftest import DEFAULT_CSV, snapshot, wait_run
+from tests.waiting import eventually
 
 BOOM = BoomParams()
 
@@ -183,13 +183,12 @@ def test_series_mat_holds_every_series_and_the_config(run_client: TestClient) ->
 def test_a_running_run_serves_its_live_rows_so_far(run_client: TestClient) -> None:
     rid = run_client.post("/api/runs", json={"duration_s": 30}).json()["id"]
     try:
-        deadline = time.monotonic() + 60
-        while True:
-            live = run_client.get(f"/api/runs/{rid}/live/series").json()
-            if live["length"] >= 3:
-                break
-            assert time.monotonic() < deadline, live
-            time.sleep(0.1)
+        live = eventually(
+            lambda: run_client.get(f"/api/runs/{rid}/live/series").json(),
+            60,
+            until=lambda rows: rows["length"] >= 3,
+            what=f"three live rows of {rid}",
+        )
         t = live["columns"]["t_s"]
         assert t == sorted(t) and len(set(t)) == len(t)
         assert set(live["fields"]) == set(SERIES_NAMES)

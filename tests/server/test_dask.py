@@ -5,7 +5,6 @@ gives the same metrics as on the local pool."""
 from __future__ import annotations
 
 import shutil
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -14,6 +13,7 @@ import httpx
 import pytest
 
 from progvalve.jit import cache_dir
+from tests.server.conftest import wait_batch, wait_live, wait_run
 from tests.server.serverproc import running_server, server_env
 
 BATCH = {
@@ -46,26 +46,10 @@ def _batch_metrics(http: httpx.Client) -> list[dict[str, Any]]:
     r = http.post("/api/batches", json=BATCH)
     assert r.status_code == 202, r.text
     batch_id = r.json()["id"]
-    deadline = time.monotonic() + 300
-    while True:
-        batch = http.get(f"/api/batches/{batch_id}").json()
-        if batch["status"] == "done":
-            break
-        assert time.monotonic() < deadline, batch["counts"]
-        time.sleep(0.1)
+    batch = wait_batch(http, batch_id, 300)
     assert batch["counts"]["done"] == 20, batch["counts"]
     runs = [http.get(f"/api/runs/{rid}").json() for rid in batch["run_ids"]]
     return [{"config": r["config"], "metrics": r["metrics"]} for r in runs]
-
-
-def _wait(http: httpx.Client, run_id: str, until: Any) -> dict[str, Any]:
-    deadline = time.monotonic() + 120
-    while True:
-        run: dict[str, Any] = http.get(f"/api/runs/{run_id}").json()
-        if until(run):
-            return run
-        assert time.monotonic() < deadline, run
-        time.sleep(0.05)
 
 
 def test_batch_and_cancel_on_a_dask_cluster(tmp_path: Path, dask_cluster: Any) -> None:
@@ -107,9 +91,9 @@ def test_batch_and_cancel_on_a_dask_cluster(tmp_path: Path, dask_cluster: Any) -
 
         # a run on the cluster reports live progress and stops when cancelled
         rid = http.post("/api/runs", json=SLOW).json()["id"]
-        running = _wait(http, rid, lambda r: r["live"] is not None)
+        running = wait_live(http, rid, 120)
         assert running["status"] == "running" and running["live"]["t_s"] >= 0
         assert http.post(f"/api/runs/{rid}/cancel").status_code == 202
-        run = _wait(http, rid, lambda r: r["status"] not in ("queued", "running"))
+        run = wait_run(http, rid, 120)
         assert run["status"] == "cancelled", run
         assert server.proc.poll() is None

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import signal
-import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -43,11 +42,10 @@ def serve(data_dir: Path, log: Path) -> Iterator[str]:
     assert code in (0, -signal.SIGTERM), log.read_text()
 
 
-def follow(url: str, run_id: str) -> tuple[list[tuple[str, dict[str, Any]]], float]:
-    """Read a run's SSE stream to its end: the events and the seconds it took."""
+def follow(url: str, run_id: str) -> list[tuple[str, dict[str, Any]]]:
+    """Read a run's SSE stream to its end: its events."""
     events: list[tuple[str, dict[str, Any]]] = []
     kind = "message"
-    t0 = time.monotonic()
     with httpx.stream("GET", f"{url}/api/runs/{run_id}/events", timeout=60.0) as r:
         assert r.status_code == 200
         assert r.headers["content-type"].startswith("text/event-stream")
@@ -56,7 +54,7 @@ def follow(url: str, run_id: str) -> tuple[list[tuple[str, dict[str, Any]]], flo
                 kind = line[6:].strip()
             elif line.startswith("data:"):
                 events.append((kind, json.loads(line[5:])))
-    return events, time.monotonic() - t0
+    return events
 
 
 def test_serve_end_to_end(tmp_path: Path) -> None:
@@ -76,7 +74,7 @@ def test_serve_end_to_end(tmp_path: Path) -> None:
         base = {"duration_s": 3.0, "payload_kg": 25, "flowmap_id": fm["id"], "valves": FIG3_VALVES}
         arc = api.create_run(base, controller="arc")
         drc = api.create_run(base, controller="drc")
-        events, _ = follow(url, arc["id"])
+        events = follow(url, arc["id"])
         kinds = [k for k, _ in events]
         assert kinds[0] == "status" and kinds[-1] == "end"
         assert events[-1][1]["status"] == "done"
@@ -127,6 +125,6 @@ def test_serve_end_to_end(tmp_path: Path) -> None:
         assert again_batch["table"] == batch["table"]
         assert httpx.get(f"{url}/api/batches/{batch['id']}/table.csv").text == csv_text
         assert httpx.get(f"{url}/api/runs", params={"limit": 1000}).json() == listed_runs
-        events, _ = follow(url, arc["id"])
+        events = follow(url, arc["id"])
         assert [k for k, _ in events] == ["status", "progress", "end"]
         assert events[1][1] == progress[-1]  # the final values survive the restart

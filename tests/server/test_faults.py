@@ -24,9 +24,17 @@ from progvalve_server import db, series_stream
 from progvalve_server.main import create_app
 from progvalve_server.storage import SqliteRepository
 from progvalve_server.worker import load_series
-from tests.server.conftest import DEFAULT_CSV, SHORT, make_settings, snapshot, wait_run
+from tests.server.conftest import (
+    DEFAULT_CSV,
+    SHORT,
+    make_settings,
+    snapshot,
+    wait_live,
+    wait_run,
+)
 from tests.server.jobtargets import non_finite_metrics, raise_error, unstorable_metrics
 from tests.server.serverproc import ServerProcess, free_port, running_server, server_env
+from tests.waiting import eventually, wait_status
 
 
 def _healthy(client: TestClient) -> None:
@@ -122,10 +130,7 @@ def test_killed_worker_process_fails_its_run_and_the_pool_recovers(
     with TestClient(app) as c:
         rid = c.post("/api/runs", json={"duration_s": 60}).json()["id"]
         runner = app.state.progvalve.runner
-        deadline = time.monotonic() + 30
-        while c.get(f"/api/runs/{rid}").json()["live"] is None:  # the worker is simulating
-            assert time.monotonic() < deadline
-            time.sleep(0.02)
+        wait_live(c, rid)  # the worker is simulating
         pids = runner.worker_pids()
         assert pids
         for pid in pids:
@@ -149,21 +154,18 @@ def test_killed_worker_fails_only_its_own_run(
         long = {"duration_s": 600, "adaptation": {"flow_errors": "per_valve"}}
         ids = [c.post("/api/runs", json={**long, "seed": s}).json()["id"] for s in (1, 2)]
         runner = app.state.progvalve.runner
-        deadline = time.monotonic() + 60
-        while any(c.get(f"/api/runs/{rid}").json()["live"] is None for rid in ids):
-            assert time.monotonic() < deadline  # both workers are simulating
-            time.sleep(0.02)
+        for rid in ids:  # both workers are simulating
+            wait_live(c, rid, 60)
         pids = runner.worker_pids()
         assert len(pids) == 2
         os.kill(pids[0], signal.SIGKILL)
-        deadline = time.monotonic() + 30
-        while True:  # the killed worker's run fails; the other one keeps running
-            runs = [c.get(f"/api/runs/{rid}").json() for rid in ids]
-            failed = [r for r in runs if r["status"] == "failed"]
-            if failed:
-                break
-            assert time.monotonic() < deadline, runs
-            time.sleep(0.02)
+        runs = eventually(  # the killed worker's run fails; the other one keeps running
+            lambda: [c.get(f"/api/runs/{rid}").json() for rid in ids],
+            30,
+            until=lambda rs: any(r["status"] == "failed" for r in rs),
+            what="the killed worker's run to fail",
+        )
+        failed = [r for r in runs if r["status"] == "failed"]
         assert len(failed) == 1 and "worker process crashed" in failed[0]["error"]
         other = next(r for r in runs if r["id"] != failed[0]["id"])
         assert other["status"] == "running", other
@@ -292,10 +294,7 @@ def test_full_disk_while_a_run_finishes_fails_the_run_with_the_reason(
 ) -> None:
     client, fail = faulty_store
     rid = client.post("/api/runs", json={"duration_s": 3.0}).json()["id"]
-    deadline = time.monotonic() + 30
-    while client.get(f"/api/runs/{rid}").json()["status"] != "running":
-        assert time.monotonic() < deadline
-        time.sleep(0.02)
+    wait_status(client, f"/api/runs/{rid}", 30, statuses=("running",))
     fail(f"PRAGMA max_page_count = {_page_count(client)}")  # the series will not fit
     run = wait_run(client, rid)
     assert run["status"] == "failed"
@@ -405,21 +404,22 @@ def impatient_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Serve
 
 def _closed_by_server(sock: socket.socket, trickle: bytes = b"", every_s: float = 0.2) -> bool:
     """Send ``trickle`` a byte at a time; True once the server has closed the connection."""
-    sock.settimeout(every_s)
-    deadline = time.monotonic() + 30.0  # far beyond the 1 s limits: only a hang fails
+    sock.settimeout(every_s)  # a deliberately slow client: the receive's timeout paces it
     pending = list(trickle)
-    while time.monotonic() < deadline:
+
+    def step() -> bool:
         try:
             if pending:
                 sock.send(bytes([pending.pop(0)]))
             data = sock.recv(65536)
         except TimeoutError:
-            continue
+            return False
         except (ConnectionResetError, BrokenPipeError):
             return True
-        if data == b"":
-            return True
-    return False
+        return data == b""
+
+    # far beyond the 1 s limits: only a hang fails
+    return eventually(step, 30.0, what="the server to close the connection", interval_s=0.0)
 
 
 def test_a_slow_request_head_is_cut_off(impatient_server: ServerProcess) -> None:
@@ -451,7 +451,7 @@ def test_a_prompt_client_on_a_kept_alive_connection_is_served(
     with httpx.Client(base_url=impatient_server.url) as http:
         for _ in range(3):
             assert http.get("/api/health").status_code == 200
-            time.sleep(0.5)  # idle between requests, within the keep-alive time
+            time.sleep(0.5)  # a deliberately idle client, within the keep-alive time
 
 
 @contextlib.contextmanager
@@ -475,10 +475,12 @@ def uvicorn_in_thread(app: Any, *, head_timeout_s: float, body_timeout_s: float)
     server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
-    deadline = time.monotonic() + 30
-    while not server.started:
-        assert time.monotonic() < deadline and thread.is_alive()
-        time.sleep(0.05)
+
+    def started() -> bool:
+        assert thread.is_alive(), "uvicorn's thread ended"
+        return bool(server.started)
+
+    eventually(started, 30, what=f"uvicorn to start on port {port}")
     try:
         yield port
     finally:
@@ -547,6 +549,6 @@ def test_a_websocket_outlives_the_request_deadlines() -> None:
         connect(f"ws://127.0.0.1:{port}/", open_timeout=10) as ws,
     ):
         for _ in range(3):
-            time.sleep(0.6)  # past both deadlines
+            time.sleep(0.6)  # a deliberately idle client, past both deadlines
             ws.send("still here")
             assert ws.recv(timeout=10) == "still here"

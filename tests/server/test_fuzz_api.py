@@ -26,7 +26,6 @@ import math
 import os
 import re
 import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
@@ -53,6 +52,7 @@ from progvalve_server.worker import JobInputs, run_job
 from tests.server.conftest import DEFAULT_CSV, REPO, make_settings
 from tests.server.jobtargets import quick_job
 from tests.server.serverproc import running_server
+from tests.waiting import wait_status
 
 EXAMPLES = int(os.environ.get("PROGVALVE_FUZZ_EXAMPLES", "25"))
 """Generated requests per operation and mode (valid, invalid); about 30 s in all at 25."""
@@ -75,12 +75,9 @@ def _seed_records(client: TestClient) -> dict[str, list[str]]:
     fm = client.post("/api/flowmaps", files={"file": ("real.csv", DEFAULT_CSV)}).json()
     run = client.post("/api/runs", json={"duration_s": 1.0, "flowmap_id": fm["id"]}).json()
     batch = client.post("/api/batches", json={"sweep": {"payload_kg": [0, 10]}}).json()
-    deadline = time.monotonic() + 600  # a cold worker compiles the kernels first
-    while client.get(f"/api/batches/{batch['id']}").json()["status"] != "done" or (
-        client.get(f"/api/runs/{run['id']}").json()["status"] != "done"
-    ):
-        assert time.monotonic() < deadline
-        time.sleep(0.05)
+    # a cold worker compiles the kernels first
+    wait_status(client, f"/api/batches/{batch['id']}", 600, statuses=("done",))
+    assert wait_status(client, f"/api/runs/{run['id']}", 600)["status"] == "done"
     return {"flowmap_id": [fm["id"]], "run_id": [run["id"]], "batch_id": [batch["id"]]}
 
 

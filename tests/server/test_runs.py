@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 import io
 import json
-import time
 from typing import Any
 
 import pytest
@@ -15,7 +14,8 @@ from numpy.testing import assert_allclose
 import progvalve
 from progvalve import SERIES_NAMES
 from progvalve_server.services import library_default_sha256
-from tests.server.conftest import SHORT, wait_run
+from tests.server.conftest import SHORT, wait_live, wait_run
+from tests.waiting import eventually
 
 
 @pytest.fixture(scope="module")
@@ -118,15 +118,12 @@ def parse_sse(text: str) -> list[tuple[str, dict[str, Any]]]:
 
 def test_events_stream(run_client: TestClient) -> None:
     rid = run_client.post("/api/runs", json={"duration_s": 4.0}).json()["id"]
-    t0 = time.monotonic()
-    stamps = []
     chunks = []
     with run_client.stream("GET", f"/api/runs/{rid}/events") as r:
         assert r.status_code == 200
         assert r.headers["content-type"].startswith("text/event-stream")
         for chunk in r.iter_text():
             chunks.append(chunk)
-            stamps.append(time.monotonic() - t0)
     events = parse_sse("".join(chunks))
     kinds = [k for k, _ in events]
     assert kinds[0] == "status"
@@ -155,11 +152,7 @@ def test_events_stream(run_client: TestClient) -> None:
 def test_cancel_running_and_queued(run_client: TestClient) -> None:
     long = run_client.post("/api/runs", json={"duration_s": 120}).json()["id"]
     queued = run_client.post("/api/runs", json={"duration_s": 120}).json()["id"]
-    deadline = time.monotonic() + 30
-    while run_client.get(f"/api/runs/{long}").json()["live"] is None:  # simulating
-        assert time.monotonic() < deadline
-        time.sleep(0.02)
-    live = run_client.get(f"/api/runs/{long}").json()
+    live = wait_live(run_client, long)  # simulating
     assert run_client.get(f"/api/runs/{queued}").json()["status"] == "queued"
     r = run_client.post(f"/api/runs/{queued}/cancel")
     assert r.status_code == 202 and r.json()["status"] == "cancelled"
@@ -177,13 +170,12 @@ def test_cancel_running_and_queued(run_client: TestClient) -> None:
 
 def test_live_progress_and_delete(run_client: TestClient) -> None:
     rid = run_client.post("/api/runs", json={"duration_s": 120}).json()["id"]
-    deadline = time.monotonic() + 30
-    while True:
-        run = run_client.get(f"/api/runs/{rid}").json()
-        if run["status"] == "running" and run["live"] is not None and run["progress"] > 0:
-            break
-        assert time.monotonic() < deadline
-        time.sleep(0.02)
+    run = eventually(
+        lambda: run_client.get(f"/api/runs/{rid}").json(),
+        30,
+        until=lambda r: r["status"] == "running" and r["live"] is not None and r["progress"] > 0,
+        what=f"{rid} to be running with progress",
+    )
     assert run["live"]["t_s"] > 0
     assert run_client.get(f"/api/runs/{rid}/series").status_code == 409
     assert run_client.delete(f"/api/runs/{rid}").status_code == 204

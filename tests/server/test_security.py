@@ -7,7 +7,6 @@ import csv
 import hmac
 import io
 import re
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -26,7 +25,15 @@ from progvalve_server.security import (
     safe_cell,
     safe_filename,
 )
-from tests.server.conftest import DEFAULT_CSV, SHORT, make_settings, snapshot, wait_run
+from tests.server.conftest import (
+    DEFAULT_CSV,
+    SHORT,
+    make_settings,
+    snapshot,
+    wait_batch,
+    wait_run,
+)
+from tests.waiting import wait_status
 
 TOKEN = "s3cret-Token_42"
 
@@ -358,10 +365,7 @@ def test_batch_size_limit(tmp_path: Path) -> None:
 def test_queue_limit_gives_429_and_stores_nothing(tmp_path: Path) -> None:
     with app_client(tmp_path, max_queued=3, workers=1) as c:
         first = c.post("/api/runs", json={"duration_s": 60}).json()["id"]  # occupies the worker
-        deadline = time.monotonic() + 30
-        while c.get(f"/api/runs/{first}").json()["status"] != "running":
-            assert time.monotonic() < deadline
-            time.sleep(0.02)
+        wait_status(c, f"/api/runs/{first}", 30, statuses=("running",))
         queued = [c.post("/api/runs", json={"duration_s": 60}).json()["id"] for _ in range(3)]
         before = snapshot(c)
         r = c.post("/api/runs", json=SHORT)
@@ -440,10 +444,7 @@ def test_generated_csvs_hold_no_formula(run_client: TestClient) -> None:
     r = run_client.post("/api/calibrations", json={"run_ids": ids})
     assert r.status_code == 202, r.text
     url = f"/api/calibrations/{r.json()['id']}"
-    deadline = time.monotonic() + 120
-    while (cal := run_client.get(url).json())["status"] not in ("done", "failed"):
-        assert time.monotonic() < deadline
-        time.sleep(0.1)
+    cal = wait_status(run_client, url, 120)
     assert cal["status"] == "done", cal
     maps = [i for i in cal["flowmap_ids"] if i is not None]
     assert maps
@@ -455,10 +456,7 @@ def test_generated_csvs_hold_no_formula(run_client: TestClient) -> None:
     batch = run_client.post(
         "/api/batches", json={"base": {"duration_s": 0.05}, "sweep": {"flowmap_id": [fm["id"]]}}
     ).json()
-    deadline = time.monotonic() + 60
-    while run_client.get(f"/api/batches/{batch['id']}").json()["status"] != "done":
-        assert time.monotonic() < deadline
-        time.sleep(0.05)
+    wait_batch(run_client, batch["id"])
     assert not _formula_cells(run_client.get(f"/api/batches/{batch['id']}/table.csv").text)
     series = run_client.get(f"/api/runs/{ids[0]}/series.csv", params={"every": 50}).text
     assert not _formula_cells(series)

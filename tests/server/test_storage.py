@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import sqlite3
-import time
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +24,7 @@ from progvalve_server.storage import (
     utc_now,
 )
 from tests.server.conftest import SHORT, make_settings, wait_run
+from tests.waiting import wait_status
 
 
 def test_fresh_store_is_current_and_wal(tmp_path: Path) -> None:
@@ -141,10 +141,7 @@ def test_results_survive_restart(tmp_path: Path) -> None:
         # a long run still running at shutdown goes back to the queue, as does a queued one
         long = c.post("/api/runs", json={"duration_s": 300}).json()["id"]
         queued = c.post("/api/runs", json={"duration_s": 300}).json()["id"]
-        deadline = time.monotonic() + 30
-        while c.get(f"/api/runs/{long}").json()["status"] != "running":
-            assert time.monotonic() < deadline
-            time.sleep(0.02)
+        wait_status(c, f"/api/runs/{long}", 30, statuses=("running",))
     repo = open_repository(settings.resolved_database_url)
     try:
         stopped = repo.get_run(long)
