@@ -12,9 +12,8 @@ from __future__ import annotations
 import contextlib
 import os
 import re
-import time
 import urllib.parse
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -23,6 +22,7 @@ import httpx
 import pytest
 
 from tests.server.serverproc import running_server, server_env
+from tests.waiting import HttpClient, eventually, get_json, wait_status
 
 REPO = Path(__file__).resolve().parents[2]
 ARTIFACTS = Path(__file__).resolve().parent / "artifacts"
@@ -39,7 +39,6 @@ CHROMIUM_ARGS = [
 ]
 LOCAL_HOSTS = frozenset({"127.0.0.1", "localhost"})
 LOCAL_SCHEMES = frozenset({"data", "blob", "about"})
-FINISHED = ("done", "failed", "cancelled")
 VIEWPORT = {"width": 1600, "height": 1000}
 
 
@@ -58,13 +57,35 @@ class Server:
         return self.wait(rid, timeout_s)
 
     def wait(self, run_id: str, timeout_s: float = 600.0) -> dict[str, Any]:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            run: dict[str, Any] = self.api.get(f"/api/runs/{run_id}").json()
-            if run["status"] in FINISHED:
-                return run
-            assert time.monotonic() < deadline, f"run {run_id} stuck in {run['status']}"
-            time.sleep(0.1)
+        """The run once it has finished."""
+        return wait_status(self.api, f"/api/runs/{run_id}", timeout_s)
+
+
+def wait_tab(
+    client: HttpClient,
+    tab_id: str,
+    until: Callable[..., object],
+    timeout_s: float = 60.0,
+) -> dict[str, Any]:
+    """The state of one tab's 3D scene (``GET /api/scene/tabs/<id>``) once ``until`` holds."""
+    return eventually(
+        lambda: get_json(client, f"/api/scene/tabs/{tab_id}"),
+        timeout_s,
+        until=until,
+        what=f"the scene of tab {tab_id} to change as expected",
+    )
+
+
+NEXT_FRAMES = """(n) => new Promise((done) => {
+  const step = (k) => (k > 0 ? requestAnimationFrame(() => step(k - 1)) : done());
+  step(n);
+})"""
+
+
+def next_frames(target: Any, n: int = 2) -> None:
+    """Until a page (or frame) has drawn ``n`` more frames: by then its layout has followed a
+    change, its ResizeObservers have run and the redraws they asked for are drawn."""
+    target.evaluate(NEXT_FRAMES, n)
 
 
 def serve_dashboard(

@@ -12,7 +12,7 @@ from playwright.sync_api import expect
 
 from progvalve.vocabulary import fig3_valve_errors
 from tests.progvalve.test_measured_log import _log, _text
-from tests.web.conftest import ARTIFACTS, Server, open_dashboard
+from tests.web.conftest import ARTIFACTS, Server, next_frames, open_dashboard
 
 SIZES = [(1000, 800), (1366, 768), (1920, 1080)]
 TABS = ["run", "flowmaps", "logs", "compare", "batches", "calibration", "tuning"]
@@ -99,25 +99,25 @@ def test_every_panel_fits_at_each_size(
             expect(page.locator("#rf-start")).to_be_in_viewport()
         for tab in TABS:
             show_tab(page, tab, data)
-            page.wait_for_timeout(100)  # one frame for the ResizeObservers
+            next_frames(page)  # the panel laid out, its plots sized by their ResizeObservers
             assert page.evaluate(OVERFLOWING, PANELS) == [], f"{tab} at {width}x{height}"
             ARTIFACTS.mkdir(exist_ok=True)
             page.screenshot(path=str(ARTIFACTS / f"{width}x{height}-{tab}.png"), full_page=True)
         # plots follow their container: wider, then back, and no growth in between
         show_tab(page, "run", data)
-        page.wait_for_timeout(100)
+        next_frames(page)
         before = plot_widths(page)
         assert before and all(w <= width for w in before.values()), before
         page.set_viewport_size({"width": width + 150, "height": height})
-        page.wait_for_timeout(200)
+        next_frames(page)
         wider = plot_widths(page)
         assert all(wider[k] >= before[k] for k in before), (before, wider)
         page.set_viewport_size(size)
-        page.wait_for_timeout(200)
+        next_frames(page)
         assert plot_widths(page) == before
         # the 3D pane folds away and the plots take its room
         page.click("#scene-toggle")
-        page.wait_for_timeout(200)
+        next_frames(page)
         folded = plot_widths(page)
         assert folded["run.q"] >= before["run.q"]
         if width > 1200:  # side by side: the plots take the scene's room

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import io
 import math
-import time
 import types
 from collections.abc import Iterator
 from pathlib import Path
@@ -23,7 +22,13 @@ from playwright.sync_api import expect
 
 from progvalve.measured_log import write_measured_log
 from tests.progvalve.test_measured_log import _edit, _log, _text
-from tests.web.conftest import Server, _open_dashboard, open_dashboard, serve_dashboard
+from tests.web.conftest import (
+    Server,
+    _open_dashboard,
+    open_dashboard,
+    serve_dashboard,
+    wait_tab,
+)
 from tests.web.test_dashboard import open_tab, plot_data
 
 LOG_FIELDS = (
@@ -81,16 +86,6 @@ def upload(server: Server, data: bytes, **form: Any) -> dict[str, Any]:
     return rec
 
 
-def wait_tab(server: Server, tab: str, predicate: Any, timeout_s: float = 60.0) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        state: dict[str, Any] = server.api.get(f"/api/scene/tabs/{tab}").json()
-        if predicate(state):
-            return state
-        assert time.monotonic() < deadline, f"tab state never matched: {state}"
-        time.sleep(0.1)
-
-
 def close(a: list[float | None], b: list[float], rel: float = 1e-9) -> bool:
     return len(a) == len(b) and all(
         x is not None and math.isclose(x, y, rel_tol=rel, abs_tol=1e-9)
@@ -146,12 +141,12 @@ def test_upload_list_view_plots_and_scene(page: Any, server: Server, log_file: P
     expect(page.locator("#rv-cards")).to_contain_text("500")
     assert page.get_attribute("#rv-mat", "href") == mat
     # the 3D scene of this page was told to show the log, by id, through the scene's load
-    state = wait_tab(server, tab, lambda st: st["measurement_id"] == rec["id"])
+    state = wait_tab(server.api, tab, lambda st: st["measurement_id"] == rec["id"])
     assert state["source"] == "measurement" and state["run_id"] is None
     assert state["samples"] > 100 and math.isclose(state["duration_s"], s["t_s"][-1])
     assert "boom rig A" in state["label"]
     page.click("#rv-3d")
-    wait_tab(server, tab, lambda st: st["playing"] or st["t_s"] > st["start_s"])
+    wait_tab(server.api, tab, lambda st: st["playing"] or st["t_s"] > st["start_s"])
     expect(page.locator("#scene-note")).to_contain_text("boom rig A")
     # delete, after the confirmation
     open_tab(page, "logs")
@@ -238,7 +233,7 @@ def test_markup_in_a_log_name_stays_text(
         tab = page.evaluate("window.pv.scene.tabId")
         frame = page.frame_locator("#scene-frame")
         expect(frame.locator("body")).not_to_contain_text("Connecting", timeout=90_000)
-        wait_tab(server, tab, lambda s: s["connected"])
+        wait_tab(server.api, tab, lambda s: s["connected"])
         open_tab(page, "logs")
         row = page.locator("#lg-list tbody tr", has_text=rec["id"])
         expect(row.locator(".lg-open")).to_have_text(CRAFTED)
@@ -246,7 +241,7 @@ def test_markup_in_a_log_name_stays_text(
         expect(page.locator("#lg-title")).to_have_text(CRAFTED)
         row.locator(".lg-3d").click()
         expect(page.locator("#rv-title")).to_contain_text(CRAFTED)
-        wait_tab(server, tab, lambda s: s["measurement_id"] == rec["id"])
+        wait_tab(server.api, tab, lambda s: s["measurement_id"] == rec["id"])
         expect(page.locator("#scene-note")).to_contain_text(CRAFTED)
         frame.get_by_text("progvalve").first.click()  # open the minimized panel
         expect(frame.locator("body")).to_contain_text(CRAFTED, timeout=30_000)

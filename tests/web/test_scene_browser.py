@@ -8,7 +8,6 @@ client is heavy under software WebGL, so only these tests load it.
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Any
 
@@ -22,7 +21,7 @@ from progvalve_server.viser_scene.panel import NOT_LISTED
 from progvalve_server.viser_scene.text import plain
 from tests.server.serverproc import running_server, server_env
 from tests.web import viser_wire
-from tests.web.conftest import ARTIFACTS, RequestLog, Server
+from tests.web.conftest import ARTIFACTS, RequestLog, Server, next_frames, wait_tab
 from tests.web.test_scene import assert_in_view
 from tests.web.viser_mitm import ViserMitm
 
@@ -59,16 +58,6 @@ def tab_state(server: Server, tab: str) -> dict[str, Any]:
     return state
 
 
-def wait_tab(server: Server, tab: str, predicate: Any, timeout_s: float = 60.0) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        state = tab_state(server, tab)
-        if predicate(state):
-            return state
-        assert time.monotonic() < deadline, f"tab state never matched: {state}"
-        time.sleep(0.1)
-
-
 def cursor(page: Any, run_id: str, t_s: float) -> None:
     """What the dashboard's plots dispatch when their cursor moves."""
     page.evaluate(
@@ -99,7 +88,7 @@ def test_at_1366x768_the_boom_is_framed_clear_of_the_panel(
     context, page, log = open_page(browser, server, {"width": 1366, "height": 768})
     tab = start(page)
     cursor(page, done_run["id"], 1.2)
-    state = wait_tab(server, tab, lambda s: s["camera"] is not None and s["t_s"] == 1.2)
+    state = wait_tab(server.api, tab, lambda s: s["camera"] is not None and s["t_s"] == 1.2)
     camera = state["camera"]
     width, height = camera["canvas_px"]
     frame = page.locator("#scene-frame")
@@ -113,7 +102,7 @@ def test_at_1366x768_the_boom_is_framed_clear_of_the_panel(
     assert camera["panel_minimized"] is True
     assert MIN_FRAME_PX - 60 < width <= MIN_FRAME_PX and 0 < height <= box["height"] / scale + 1
     assert_in_view(g.scene_extent(BoomParams()), camera, width / height)
-    time.sleep(1.5)  # a few frames of the software renderer for the screenshot
+    next_frames(page.locator("#scene-frame").element_handle().content_frame(), 30)
     ARTIFACTS.mkdir(exist_ok=True)
     page.locator("#scene-pane").screenshot(path=str(ARTIFACTS / "scene-1366x768.png"))
     finish(context, page, log, "scene-1366x768-page")
@@ -129,29 +118,30 @@ def test_two_pages_each_have_their_own_scene(
         tab_a, tab_b = start(page_a), start(page_b)
         assert tab_a != tab_b
         for tab in (tab_a, tab_b):
-            wait_tab(server, tab, lambda s: s["connected"] and s["control"])
+            wait_tab(server.api, tab, lambda s: s["connected"] and s["control"])
         # each page's plot cursor drives its own scene
         cursor(page_a, rid, 1.2)
         cursor(page_b, rid, 0.2)
-        a = wait_tab(server, tab_a, lambda s: s["run_id"] == rid and s["t_s"] == 1.2)
-        b = wait_tab(server, tab_b, lambda s: s["run_id"] == rid and s["t_s"] == 0.2)
-        time.sleep(0.3)  # the ticker draws both
-        a, b = tab_state(server, tab_a), tab_state(server, tab_b)
-        assert a["nodes"]["rod_position"][2] > b["nodes"]["rod_position"][2] + 0.01
+        wait_tab(server.api, tab_a, lambda s: s["run_id"] == rid and s["t_s"] == 1.2)
+        wait_tab(server.api, tab_b, lambda s: s["run_id"] == rid and s["t_s"] == 0.2)
         frame_a, frame_b = (p.frame_locator("#scene-frame") for p in (page_a, page_b))
         for frame in (frame_a, frame_b):  # the panels start minimized: open them
             frame.get_by_text("progvalve").first.click()
+        # each readout shows its time: the scene draws a pose before the readout of its time,
+        # so both booms are drawn there now
         expect(frame_a.locator("body")).to_contain_text("t = 1.20 s", timeout=10_000)
-        expect(frame_b.locator("body")).to_contain_text("t = 0.20 s")
+        expect(frame_b.locator("body")).to_contain_text("t = 0.20 s", timeout=10_000)
+        a, b = tab_state(server, tab_a), tab_state(server, tab_b)
+        assert a["nodes"]["rod_position"][2] > b["nodes"]["rod_position"][2] + 0.01
         # page A replays (its Play button, in its own panel); page B's boom stays put
         frame_a.get_by_role("button", name="Play").click()
-        wait_tab(server, tab_a, lambda s: s["t_s"] > 1.5)
+        wait_tab(server.api, tab_a, lambda s: s["t_s"] > 1.5)
         still = tab_state(server, tab_b)
         assert still["t_s"] == 0.2 and not still["playing"] and still["nodes"] == b["nodes"]
         # page B's 3D button on its run list replays the run there from 0; A is not reset
         page_b.click("#run-list .refresh")
         page_b.locator("#run-list tbody tr", has_text=rid).locator(".rl-3d").click()
-        wait_tab(server, tab_b, lambda s: s["playing"] or s["t_s"] != 0.2)
+        wait_tab(server.api, tab_b, lambda s: s["playing"] or s["t_s"] != 0.2)
         assert tab_state(server, tab_a)["t_s"] > 1.5
     finally:
         for i, (context, page, log) in enumerate(pages):
@@ -182,7 +172,7 @@ def test_a_crafted_run_value_never_becomes_markup_in_chromium(
         )
         frame = page.frame_locator("#scene-frame")
         expect(frame.locator("body")).to_contain_text("progvalve", timeout=60_000)
-        wait_tab(server, tab, lambda s: s["connected"] and "Load" in mitm.elements)
+        wait_tab(server.api, tab, lambda s: s["connected"] and "Load" in mitm.elements)
         frame.get_by_text("progvalve").first.click()  # open the minimized panel
         frame.get_by_text("Load a run").click()
         frame.get_by_role("button", name="Load", exact=True).click()
@@ -237,10 +227,7 @@ def test_with_a_token_a_page_without_it_gets_a_read_only_scene(
             assert posts == []  # nothing was tried without the token
             frame = page.frame_locator("#scene-frame")
             expect(frame.locator("body")).not_to_contain_text("Connecting", timeout=60_000)
-            deadline = time.monotonic() + 60.0
-            while not (state := api.get(f"/api/scene/tabs/{tab}").json()).get("connected"):
-                assert time.monotonic() < deadline, state
-                time.sleep(0.1)
+            state = wait_tab(api, tab, lambda s: s["connected"])
             assert state["control"] is False
             frame.get_by_text("progvalve").first.click()  # open the minimized panel
             expect(frame.get_by_role("button", name="Play")).to_be_disabled()

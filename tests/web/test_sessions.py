@@ -7,7 +7,6 @@ from __future__ import annotations
 import io
 import json
 import math
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -299,7 +298,7 @@ def test_units_apply_to_every_panel(page: Any, server: Server) -> None:
     page.fill(".sweep-row .bt-path >> nth=0", "valves[2].gain_error")
     expect(page.locator(".sweep-row .bt-unit").first).to_have_text("%")
     page.select_option("#unit-angle", "deg")
-    time.sleep(0.1)
+    expect(page.locator('[data-angle-label="0"]').first).to_have_text("°")  # applied
     page.click('nav.tabs button[data-tab="run"]')
     expect(page.locator('[data-field="trajectory.q_start_rad"]')).to_have_value("-17.188734")
 
