@@ -256,11 +256,15 @@ class ScenePanel:
             self.time.max = hi
         set_value(self.time, round(min(max(t_s, lo), hi), 2))
 
-    def set_playback_controls(self, *, speed: float, loop: bool) -> None:
-        label = speed_label(speed)
-        if label in SPEED_OF_LABEL and self.speed.value != label:
-            set_value(self.speed, label)
-        if self.loop.value != loop:
+    def set_playback_controls(
+        self, *, speed: float | None = None, loop: bool | None = None
+    ) -> None:
+        """Show a speed or loop setting changed elsewhere (None: leave that control alone)."""
+        if speed is not None:
+            label = speed_label(speed)
+            if label in SPEED_OF_LABEL and self.speed.value != label:
+                set_value(self.speed, label)
+        if loop is not None and self.loop.value != loop:
             set_value(self.loop, loop)
 
     def set_readout(self, v: Mapping[str, float]) -> None:

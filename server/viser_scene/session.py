@@ -128,6 +128,8 @@ class TabScene:
         self._last_status_check = 0.0
         self._frames = 0
         self._view: _View | None = None
+        self._client_id: int | None = None
+        """The viser client this tab belongs to, from the moment its handles start to be built."""
         self.last_seen_s = time.monotonic()
         """When a client was last attached or detached (idle tabs are dropped after a while)."""
 
@@ -140,8 +142,8 @@ class TabScene:
 
     @property
     def client_id(self) -> int | None:
-        view = self._view
-        return None if view is None else view.client.client_id
+        """The tab's current viser client (None while no client is attached)."""
+        return self._client_id
 
     def set_control(self, control: bool) -> None:
         with self._lock:
@@ -151,7 +153,15 @@ class TabScene:
             view.panel.set_control(control)
 
     def attach(self, client: viser.ClientHandle) -> None:
-        """Build this tab's handles on ``client`` (a new connection of the tab's iframe)."""
+        """Build this tab's handles on ``client`` (a new connection of the tab's iframe).
+
+        The client is the tab's own before its first element is built: viser handles the
+        client's messages on its event loop while this runs on its thread pool, and a client
+        acts on an element as soon as it has it, so a change sent while the rest is still being
+        built counts (rather than being taken for a replaced client's).
+        """
+        with self._lock:
+            self._client_id = client.client_id
         nodes = BoomNodes(client.scene, client.atomic, self._params)
         panel = ScenePanel(client.gui, self)
         panel.set_options(self.recent_sources())
@@ -162,6 +172,8 @@ class TabScene:
             self._frame_camera(view, camera.image_width, camera.image_height, camera.fov)
 
         with self._lock:
+            if self._client_id != client.client_id:
+                return  # it left, or the tab's iframe connected again, while this was built
             self._view = view
             self._dirty = True
             self._plots_dirty = True
@@ -172,8 +184,9 @@ class TabScene:
     def detach(self, client_id: int) -> bool:
         """Forget the handles of ``client_id`` (it disconnected); False if not this tab's."""
         with self._lock:
-            if self._view is None or self._view.client.client_id != client_id:
+            if self._client_id != client_id:
                 return False
+            self._client_id = None
             self._view = None
             self.last_seen_s = time.monotonic()
             return True
@@ -293,7 +306,11 @@ class TabScene:
             view = self._view
             speed_now, loop_now = clock.speed, clock.loop
         if view is not None and (speed is not None or loop is not None):
-            view.panel.set_playback_controls(speed=speed_now, loop=loop_now)
+            # only the controls changed here: echoing the other one too would put back a value
+            # its own client has just sent and whose callback has not run yet
+            view.panel.set_playback_controls(
+                speed=None if speed is None else speed_now, loop=None if loop is None else loop_now
+            )
         return self.state()
 
     def recent_sources(self) -> list[tuple[SourceKind, str, str]]:
@@ -366,7 +383,6 @@ class TabScene:
             t_s, start_s, duration_s = self._clock.t_s, self._clock.start_s, self._clock.duration_s
             payload_kg = self._payload_kg
             run_id, label, following = self._run_id, self._label, self._following
-            self._frames += pose
         if values is not None:
             if pose:
                 if values:
@@ -380,6 +396,9 @@ class TabScene:
                 view.panel.set_title(run_id, label, following=following)
         if plots is not None:
             view.panel.set_plots(plots)
+        if pose:
+            with self._lock:  # counted once drawn: a reader that sees it sees the new pose
+                self._frames += 1
 
     def _follow(self, now: float) -> None:
         """Append the running run's latest row; swap in its stored series once it ends."""

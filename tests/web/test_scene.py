@@ -10,7 +10,7 @@ import itertools
 import json
 import math
 import re
-import time
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -28,16 +28,19 @@ from progvalve_server.config import Settings
 from progvalve_server.main import create_app
 from progvalve_server.viser_scene import geometry as g
 from progvalve_server.viser_scene.panel import NO_RUN
+from progvalve_server.viser_scene.session import TabScene
 from progvalve_server.viser_scene.text import plain
 from progvalve_server.viser_scene.timeline import MAX_REPLAY_HZ, Playback, Timeline
 from tests.progvalve.test_measured_log import Q_RAD, T_S, _log, _text
+from tests.server.conftest import wait_run
+from tests.waiting import eventually
 from tests.web import viser_wire
+from tests.web.conftest import wait_tab
 from tests.web.viser_wire import ViewClient
 
 REPO = Path(__file__).resolve().parents[2]
 P = BoomParams()
 QS = np.linspace(P.q_min_rad, P.q_max_rad, 25)
-FINISHED = ("done", "failed", "cancelled")
 
 
 # ------------------------------------------------------------------------------ geometry
@@ -200,28 +203,6 @@ def client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
     settings = Settings(data_dir=tmp_path_factory.mktemp("scene-store"), workers=1)
     with TestClient(create_app(settings)) as c:
         yield c
-
-
-def wait_run(client: TestClient, run_id: str, timeout_s: float = 60.0) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        run: dict[str, Any] = client.get(f"/api/runs/{run_id}").json()
-        if run["status"] in FINISHED:
-            return run
-        assert time.monotonic() < deadline, run
-        time.sleep(0.05)
-
-
-def wait_tab(
-    client: TestClient, tab_id: str, predicate: Any, timeout_s: float = 15.0
-) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        state: dict[str, Any] = client.get(f"/api/scene/tabs/{tab_id}").json()
-        if predicate(state):
-            return state
-        assert time.monotonic() < deadline, state
-        time.sleep(0.05)
 
 
 @contextlib.contextmanager
@@ -422,17 +403,19 @@ def test_two_tabs_each_keep_their_own_scene(client: TestClient, done_run: dict[s
         sa = wait_tab(client, a, lambda s: s["t_s"] == 1.2 and s["frames"] > drawn[a])
         sb = wait_tab(client, b, lambda s: s["t_s"] == 0.2 and s["frames"] > drawn[b])
         assert sa["nodes"]["rod_position"][2] > sb["nodes"]["rod_position"][2] + 0.01
-        # tab A plays from its own Play button; tab B stays where it was
+        # tab A plays from its own Play button (looping: it plays until paused); tab B stays
+        # where it was
+        client.post(f"/api/scene/tabs/{a}/playback", json={"loop": True})
         view_a.send(viser_wire.gui_update(gui_a["Play"]["uuid"], value=True))
         wait_tab(client, a, lambda s: s["t_s"] > 1.3)
         assert client.get(f"/api/scene/tabs/{b}").json()["t_s"] == 0.2
         # B's client pressing A's Pause (its uuid is no element of B's) pauses nothing
         view_b.send(viser_wire.gui_update(gui_a["Pause"]["uuid"], value=True))
-        time.sleep(0.3)
+        view_b.round_trip()
         assert client.get(f"/api/scene/tabs/{a}").json()["playing"] is True
         # B's own Pause: only B is affected (it was not playing, and A still is)
         view_b.send(viser_wire.gui_update(gui_b["Pause"]["uuid"], value=True))
-        time.sleep(0.3)
+        view_b.round_trip()
         assert client.get(f"/api/scene/tabs/{a}").json()["playing"] is True
         assert client.get(f"/api/scene/tabs/{b}").json()["t_s"] == 0.2
         nodes_b = client.get(f"/api/scene/tabs/{b}").json()["nodes"]
@@ -471,10 +454,12 @@ def test_a_view_without_a_tab_id_gets_a_scene_of_its_own(client: TestClient) -> 
     with view(client, None):
         during = client.get("/api/scene").json()
         assert during["connected_tabs"] == before["connected_tabs"] + 1
-    deadline = time.monotonic() + 5.0
-    while client.get("/api/scene").json()["tabs"] != before["tabs"]:  # forgotten at disconnect
-        assert time.monotonic() < deadline
-        time.sleep(0.05)
+    eventually(  # forgotten at disconnect
+        lambda: client.get("/api/scene").json(),
+        15,
+        until=lambda s: s["tabs"] == before["tabs"],
+        what="the anonymous view's tab to be forgotten",
+    )
 
 
 def _events(client: TestClient, path: str) -> list[tuple[str, dict[str, Any]]]:
@@ -548,7 +533,68 @@ def test_a_tab_opened_again_is_driven_only_by_its_newest_client(
     with view(client, tab) as (old, old_gui), view(client, tab) as (new, new_gui):
         client.post(f"/api/scene/tabs/{tab}/load", json={"run_id": done_run["id"], "play": False})
         old.send(viser_wire.gui_update(old_gui["Play"]["uuid"], value=True))
-        time.sleep(0.3)
+        old.round_trip()  # the old client's Play has been handled
         assert client.get(f"/api/scene/tabs/{tab}").json()["playing"] is False
         new.send(viser_wire.gui_update(new_gui["Play"]["uuid"], value=True))
         wait_tab(client, tab, lambda s: s["playing"])
+
+
+def test_a_change_sent_while_the_view_is_being_built_takes_effect(
+    client: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A client acts on an element as soon as it has it, while the scene is still building the
+    rest of its view (on viser's thread pool). Here the build is held after the panel, until
+    the client's change has taken effect: the tab knows its client before it builds anything."""
+    release = threading.Event()
+    clients_seen: list[int | None] = []
+    real = TabScene.recent_sources
+
+    def held(tab: TabScene) -> list[tuple[Any, str, str]]:
+        clients_seen.append(tab.client_id)
+        assert release.wait(60.0), "never released"
+        return real(tab)
+
+    monkeypatch.setattr(TabScene, "recent_sources", held)
+    tab = new_tab(client)
+    try:
+        with client.websocket_connect(
+            f"/viser/tab/{tab}", subprotocols=[SUBPROTOCOL], headers=own()
+        ) as ws:
+            v = ViewClient(ws)
+            v.send(viser_wire.camera())
+            gui = viser_wire.gui_elements(
+                v.wait_for(lambda ms: "loop" in viser_wire.gui_elements(ms), what="the panel")
+            )
+            v.send(viser_wire.gui_update(gui["loop"]["uuid"], value=True))
+            state = wait_tab(client, tab, lambda s: s["loop"])  # while the build is held
+            assert state["connected"] is False and clients_seen[0] is not None
+            release.set()
+            assert wait_tab(client, tab, lambda s: s["connected"])["loop"] is True
+    finally:
+        release.set()
+
+
+def test_changing_one_playback_control_leaves_the_other_as_its_client_set_it(
+    client: TestClient,
+) -> None:
+    """The speed the client has just chosen (in the server's handle, its callback not run yet)
+    is not put back when the loop setting changes meanwhile."""
+    tab = new_tab(client)
+    with view(client, tab) as (v, gui):
+        panel = client.app.state.scene.tab(tab)._view.panel  # type: ignore[attr-defined]
+        panel.speed.value = "4×"  # as the client's change is held, before its callback runs
+        v.wait_for(lambda ms: sent_values(ms, gui["speed"]["uuid"]) == ["4×"], what="4×")
+        r = client.post(f"/api/scene/tabs/{tab}/playback", json={"loop": True})
+        assert r.status_code == 200 and r.json()["loop"] is True and r.json()["speed"] == 1.0
+        v.wait_for(lambda ms: sent_values(ms, gui["loop"]["uuid"]) == [True], what="loop on")
+        v.round_trip()
+        assert sent_values(v.snapshot(), gui["speed"]["uuid"]) == ["4×"]
+
+
+def sent_values(messages: list[dict[str, Any]], uuid: str) -> list[Any]:
+    """The values the server set on a GUI element after creating it."""
+    return [
+        m["updates"]["value"]
+        for m in messages
+        if m["type"] == "GuiUpdateMessage" and m.get("uuid") == uuid and "value" in m["updates"]
+    ]

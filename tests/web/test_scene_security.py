@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import html
 import re
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -33,6 +32,8 @@ from progvalve_server.viser_scene.controller import DIRECT_REFUSED, KEY_HEADER, 
 from progvalve_server.viser_scene.panel import NOT_LISTED, READ_ONLY_NOTE
 from progvalve_server.viser_scene.text import MAX_TEXT_CHARS, plain
 from tests.web import viser_wire
+from tests.web.conftest import wait_tab
+from tests.web.test_scene import sent_values
 from tests.web.viser_wire import ViewClient
 
 SUBPROTOCOL = f"viser-v{viser.__version__}"
@@ -185,7 +186,7 @@ def test_a_crafted_dropdown_value_from_the_own_origin_is_refused_as_text(
         view.send(viser_wire.gui_update(gui["Load"]["uuid"], value=True))
         view.wait_for(lambda ms: NOT_LISTED in ViewClient.markdown_of(ms))
         view.send(viser_wire.gui_update(gui["speed"]["uuid"], value=CRAFTED))
-        time.sleep(0.3)
+        view.round_trip()  # the crafted speed has been handled
         state = tab_state(client, tab)
         assert state["run_id"] is None and state["speed"] == 1.0
         for text in view.markdown():
@@ -237,10 +238,6 @@ def token_client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClien
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
-def _both_applied(state: dict[str, Any]) -> bool:
-    return bool(state["loop"]) and state["speed"] == 4.0
-
-
 def test_with_a_token_only_a_tab_opened_with_it_controls_its_scene(
     token_client: TestClient,
 ) -> None:
@@ -257,19 +254,22 @@ def test_with_a_token_only_a_tab_opened_with_it_controls_its_scene(
             view = ViewClient(ws)
             gui = view.ready()
             assert tab_state(c, tab)["control"] is control
+            view.round_trip()  # everything the scene built for this client has arrived
             for label in ("time (s)", "Play", "Pause", "speed", "loop", "Load"):
                 assert latest_prop(view, gui[label]["uuid"], "disabled") is (not control), label
             assert (plain(READ_ONLY_NOTE) in view.markdown()) is (not control)
             # a crafted client ignores "disabled": the server still refuses its changes
             view.send(viser_wire.gui_update(gui["loop"]["uuid"], value=True))
             view.send(viser_wire.gui_update(gui["speed"]["uuid"], value="4×"))
-            deadline = time.monotonic() + 15.0  # a bound for a busy machine
-            while control and not _both_applied(tab_state(c, tab)):  # both updates arrive
-                assert time.monotonic() < deadline
-                time.sleep(0.05)
-            time.sleep(0.3)
-            state = tab_state(c, tab)
+            view.round_trip()  # both changes have been handled
+            if control:  # both take effect (their callbacks may still be finishing)
+                state = wait_tab(c, tab, lambda s: s["loop"] and s["speed"] == 4.0)
+            else:
+                state = tab_state(c, tab)
             assert state["loop"] is control and state["speed"] == (4.0 if control else 1.0)
+            # the server set neither control back (an echo of one undid the other's change)
+            for label in ("loop", "speed"):
+                assert sent_values(view.snapshot(), gui[label]["uuid"]) == [], label
         # the REST control of any tab is a POST under /api: it needs the token too
         body = {"playing": False}
         assert c.post(f"/api/scene/tabs/{tab}/playback", json=body).status_code == 401

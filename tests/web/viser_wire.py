@@ -17,6 +17,8 @@ import msgspec
 import zstandard
 from viser import _messages
 
+from tests.waiting import eventually
+
 DECOMPRESSOR = zstandard.ZstdDecompressor()
 GuiUpdate = _messages.GuiUpdateMessage
 
@@ -67,6 +69,11 @@ def gui_elements(messages: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
     return out
 
 
+def camera_moves(messages: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """The camera positions the server set in these messages."""
+    return [m for m in messages if m["type"] == "SetCameraPositionMessage"]
+
+
 class ViewClient:
     """A browser's side of one viser connection: everything received, kept in order.
 
@@ -77,6 +84,8 @@ class ViewClient:
     def __init__(self, ws: Any) -> None:
         self.ws = ws
         self.messages: list[dict[str, Any]] = []
+        self.canvas_px = (800, 600)
+        """The canvas size this client last reported."""
         self.closed = threading.Event()
         self._lock = threading.Lock()
         self._thread = threading.Thread(target=self._read, daemon=True)
@@ -96,18 +105,48 @@ class ViewClient:
             return list(self.messages)
 
     def wait_for(
-        self, predicate: Callable[[list[dict[str, Any]]], bool], timeout_s: float = 15.0
-    ) -> None:
-        deadline = time.monotonic() + timeout_s
-        while not predicate(self.snapshot()):
-            assert time.monotonic() < deadline, "the scene never sent what was expected"
-            time.sleep(0.02)
+        self,
+        predicate: Callable[[list[dict[str, Any]]], object],
+        timeout_s: float = 15.0,
+        *,
+        what: str = "the scene to send what was expected",
+    ) -> list[dict[str, Any]]:
+        """Everything received, once ``predicate`` holds for it."""
+        return eventually(self.snapshot, timeout_s, until=predicate, what=what, interval_s=0.02)
 
     def ready(self, width_px: int = 800, height_px: int = 600) -> dict[str, dict[str, Any]]:
-        """Report a camera, as a browser does, then wait for the tab's panel; its elements."""
+        """Report a camera, as a browser does, then wait for the tab's view; its elements.
+
+        The scene builds a client's view (its boom, then its panel) and frames its camera
+        last: once that camera is here, the whole view is.
+        """
+        self.canvas_px = (width_px, height_px)
         self.ws.send_bytes(camera(width_px, height_px))
-        self.wait_for(lambda ms: "Load" in gui_elements(ms))
+        self.wait_for(
+            lambda ms: "Load" in gui_elements(ms) and camera_moves(ms),
+            what="the tab's panel and its camera",
+        )
         return gui_elements(self.snapshot())
+
+    def round_trip(self, timeout_s: float = 15.0) -> None:
+        """Report a new canvas size and wait for the camera the scene frames for it.
+
+        viser handles one connection's messages in the order they come and hands their
+        callbacks to its thread pool in that order, and the scene answers a new canvas size
+        with a camera of its own, on the same ordered stream as everything else it sends this
+        client. Once that camera is here, every message sent before has been handled (a change
+        it refused has had its chance to act) and everything the scene built for this client
+        before has arrived. Call it after :meth:`ready`.
+        """
+        width_px, height_px = self.canvas_px
+        self.canvas_px = (width_px + 1, height_px)  # always a new size: always a new camera
+        seen = len(self.snapshot())
+        self.ws.send_bytes(camera(*self.canvas_px))
+        self.wait_for(
+            lambda ms: camera_moves(ms[seen:]),
+            timeout_s,
+            what=f"the camera framed for a {self.canvas_px} canvas",
+        )
 
     def send(self, data: bytes) -> None:
         self.ws.send_bytes(data)
