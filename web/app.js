@@ -4,6 +4,7 @@ import { api, auth } from "./js/api.js";
 import { initBatches } from "./js/batches.js";
 import { initCalibration } from "./js/calibration.js";
 import { initCompare, refreshList as refreshCompare } from "./js/compare.js";
+import { AUTH_REQUIRED, emit, on, RUN_STARTED } from "./js/events.js";
 import { initFlowmaps } from "./js/flowmaps.js";
 import { loadVocabulary } from "./js/labels.js";
 import { initLogs } from "./js/logs.js";
@@ -81,7 +82,7 @@ async function main() {
   }).catch(() => {
     $("#version").textContent = "server unreachable";
   });
-  document.addEventListener("pv:auth-required", (e) => showAuth(e.detail.message));
+  on(AUTH_REQUIRED, (detail) => showAuth(detail.message));
   $("#auth-save").addEventListener("click", () => {
     auth.token = $("#auth-token").value.trim();
     $("#auth-note").textContent = auth.token ? "saved" : "cleared";
@@ -94,7 +95,7 @@ async function main() {
   initRunList($("#run-list"), { onView: viewRun, onScene: sceneRun });
   await initRunForm($("#run-setup"), {
     onStarted: async (id) => {
-      document.dispatchEvent(new CustomEvent("pv:run-started", { detail: id }));
+      emit(RUN_STARTED, id);
       if ($("#rf-follow-3d").checked) loadInScene(id);
       await showRun(id);
     },

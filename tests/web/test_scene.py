@@ -509,6 +509,30 @@ def test_dashboard_files_are_local_and_not_cached(client: TestClient) -> None:
             assert not external.search(f.read_text()), f
 
 
+def test_the_dashboard_s_events_are_named_once() -> None:
+    """The six ``pv:*`` events are declared in web/js/events.js only; every module emits and
+    listens to them through its constants, and each is both emitted and heard."""
+    declared = dict(
+        re.findall(r'^export const ([A-Z_]+) = "(pv:[a-z-]+)";$', EVENTS_JS.read_text(), re.M)
+    )
+    assert len(declared) == 6 and len(set(declared.values())) == 6, declared
+    emitted: set[str] = set()
+    heard: set[str] = set()
+    for f in [REPO / "web" / "app.js", *sorted((REPO / "web" / "js").glob("*.js"))]:
+        if f == EVENTS_JS:
+            continue
+        text = f.read_text()
+        # no name of its own, no event of its own on the document
+        assert '"pv:' not in text and "document.dispatchEvent(" not in text, f
+        for fn, name in re.findall(r"\b(emit|on)\(([A-Za-z_]+)", text):
+            assert name in declared, (f, fn, name)
+            (emitted if fn == "emit" else heard).add(name)
+    assert emitted == heard == set(declared)
+
+
+EVENTS_JS = REPO / "web" / "js" / "events.js"
+
+
 def test_scene_off(tmp_path: Path) -> None:
     settings = Settings(data_dir=tmp_path, scene=False, workers=1, prestart_workers=False)
     with TestClient(create_app(settings)) as c:

@@ -2,6 +2,8 @@
 // Errors come back as ApiError with the server's `detail`: a 422 detail is a list of
 // {loc, msg, type, field?, line?, column?} (see /openapi.json and README "Errors").
 
+import { AUTH_REQUIRED, emit } from "./events.js";
+
 export class ApiError extends Error {
   constructor(status, detail) {
     super(ApiError.describe(status, detail));
@@ -44,7 +46,7 @@ async function parse(resp) {
   if (!resp.ok) {
     const err = new ApiError(resp.status, body && typeof body === "object" ? body.detail : body);
     err.body = body;
-    if (resp.status === 401) document.dispatchEvent(new CustomEvent("pv:auth-required", { detail: err }));
+    if (resp.status === 401) emit(AUTH_REQUIRED, err);
     throw err;
   }
   return body;

@@ -3,6 +3,7 @@
 // field (one line per combination of the others). Swept values are typed in the displayed
 // units too: gain errors in %, angles in the page's angle unit.
 import { api, ApiError } from "./api.js";
+import { emit, on, RUN_STARTED, UNITS_CHANGED } from "./events.js";
 import { saveCsv } from "./exports.js";
 import { batchLabel, escapeHtml, fmt } from "./labels.js";
 import { makePlot, PALETTE } from "./plots.js";
@@ -53,7 +54,7 @@ export function initBatches(el, h = {}) {
   $("#bt-y", root).addEventListener("change", () => drawPlot());
   $("#bt-csv", root).addEventListener("click", () => batch && saveTable());
   fillMetricOptions();
-  document.addEventListener("pv:units", () => {
+  on(UNITS_CHANGED, () => {
     fillMetricOptions();
     root.querySelectorAll(".sweep-row").forEach(updateRowUnit);
     if (batch) {
@@ -122,7 +123,7 @@ async function create() {
     const b = await api.createBatch(name ? { name, base, sweep } : { base, sweep });
     await refreshList();
     await select(b.id);
-    document.dispatchEvent(new CustomEvent("pv:run-started"));
+    emit(RUN_STARTED);
   } catch (e) {
     const loose = [];
     for (const item of e instanceof ApiError && e.items.length ? e.items : [{ msg: e.message }]) {

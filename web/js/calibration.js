@@ -4,6 +4,7 @@
 // estimated vs catalogue curves and the amplifier settings in the displayed units, and start a
 // run whose controller uses the calibrated maps.
 import { api, get, post } from "./api.js";
+import { emit, FLOWMAPS_CHANGED, MEASUREMENTS_CHANGED, on, RUN_STARTED, UNITS_CHANGED } from "./events.js";
 import { runLabel } from "./labels.js";
 import { alignXY, fmtTick, makePlot, PALETTE } from "./plots.js";
 import { collect } from "./runform.js";
@@ -55,9 +56,9 @@ export function initCalibration(el, opts = {}) {
   $("#cal-valve", el).addEventListener("change", drawCurves);
   $("#cal-dp", el).addEventListener("change", drawCurves);
   $("#cal-use", el).addEventListener("click", useCalibratedMaps);
-  document.addEventListener("pv:run-started", () => refreshRunPicker());
-  document.addEventListener("pv:measurements-changed", () => refreshLogPicker());
-  document.addEventListener("pv:units", () => lastCal && showCalibration(lastCal));
+  on(RUN_STARTED, () => refreshRunPicker());
+  on(MEASUREMENTS_CHANGED, () => refreshLogPicker());
+  on(UNITS_CHANGED, () => lastCal && showCalibration(lastCal));
   refreshRunPicker();
   refreshLogPicker();
   refreshCalList();
@@ -197,7 +198,7 @@ async function startCalibration(runIds, logIds = []) {
     const cal = await waitFor(`/api/calibrations/${created.id}`);
     status(cal.status === "done" ? "" : `calibration ${cal.status}: ${cal.error || ""}`);
     await refreshCalList();
-    if (cal.status === "done") document.dispatchEvent(new CustomEvent("pv:flowmaps-changed", { detail: { from: "calibration" } }));
+    if (cal.status === "done") emit(FLOWMAPS_CHANGED, { from: "calibration" });
     await showCalibration(cal);
   } catch (err) {
     showError(box, err);
@@ -326,7 +327,7 @@ async function useCalibratedMaps() {
     const cfg = { ...collect(), valve_flowmap_ids: lastCal.flowmap_ids };
     const run = await api.createRun(cfg);
     status(`run ${run.id} started with the calibrated maps`);
-    document.dispatchEvent(new CustomEvent("pv:run-started", { detail: run.id }));
+    emit(RUN_STARTED, run.id);
     calOpts.onRunStarted?.(run.id);
   } catch (err) {
     showError(box, err);

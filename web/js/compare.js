@@ -2,6 +2,7 @@
 // (uPlot cursor sync), and reproduce the paper's Fig. 3 (ARC vs DRC at 0 and 25 kg) in one click.
 // The metrics table downloads as CSV in the displayed units.
 import { api, everyFor } from "./api.js";
+import { emit, on, RUN_FINISHED, RUN_STARTED, UNITS_CHANGED } from "./events.js";
 import { saveCsv } from "./exports.js";
 import { escapeHtml, fmt, runLabel, vocab } from "./labels.js";
 import { alignXY, makePlot, PALETTE } from "./plots.js";
@@ -21,8 +22,8 @@ export function initCompare(el) {
   $("#cmp-refresh", root).addEventListener("click", () => refreshList());
   $("#cmp-fig3", root).addEventListener("click", () => reproduceFig3());
   $("#cmp-csv", root).addEventListener("click", () => saveTable());
-  document.addEventListener("pv:run-finished", () => refreshList());
-  document.addEventListener("pv:units", () => {
+  on(RUN_FINISHED, () => refreshList());
+  on(UNITS_CHANGED, () => {
     draw();
     table();
     refreshList();
@@ -128,7 +129,7 @@ export async function reproduceFig3() {
       const r = await api.createRun({ name, controller, payload_kg, duration_s: duration, valves: vocab.fig3Valves });
       ids.push(r.id);
     }
-    document.dispatchEvent(new CustomEvent("pv:run-started"));
+    emit(RUN_STARTED);
     for (;;) {
       const runs = await Promise.all(ids.map((id) => api.run(id)));
       const done = runs.filter((r) => FINISHED.has(r.status)).length;

@@ -3,6 +3,7 @@
 // Catalogue maps and calibrated maps are listed apart. The family of curves Q(command) per ΔP
 // with cracking points is drawn in the page's pressure and flow units.
 import { api, ApiError } from "./api.js";
+import { emit, FLOWMAPS_CHANGED, on, UNITS_CHANGED } from "./events.js";
 import { escapeHtml, fmt } from "./labels.js";
 import { alignXY, makePlot, PALETTE, pointsOnly } from "./plots.js";
 import { units } from "./units.js";
@@ -23,9 +24,9 @@ export function initFlowmaps(el, h = {}) {
   hooks = h;
   dropZone($("#fm-drop", root), $("#fm-file", root), takeFile);
   $("#fm-upload", root).addEventListener("click", () => uploadPending());
-  document.addEventListener("pv:units", () => selected && drawFamily(selected));
-  document.addEventListener("pv:flowmaps-changed", (e) => {
-    if (e.detail?.from !== "flowmaps") refreshList();
+  on(UNITS_CHANGED, () => selected && drawFamily(selected));
+  on(FLOWMAPS_CHANGED, (detail) => {
+    if (detail?.from !== "flowmaps") refreshList();
   });
   api.health().then((hl) => {
     maxBytes = hl.limits?.max_upload_bytes ?? null;
@@ -127,7 +128,7 @@ async function uploadPending() {
     $("#fm-file-name", root).textContent = `stored “${fm.name}” (${fm.n_dp} ΔP curves × ${fm.n_u} commands)`;
     selectedId = fm.id;
     await refreshList();
-    document.dispatchEvent(new CustomEvent("pv:flowmaps-changed", { detail: { ...fm, from: "flowmaps" } }));
+    emit(FLOWMAPS_CHANGED, { ...fm, from: "flowmaps" });
   } catch (err) {
     if (err instanceof ApiError && err.status === 409 && err.body?.existing) offerExisting(err);
     else reportUploadError(err);
@@ -245,7 +246,7 @@ async function deleteMap(fm) {
     await api.deleteFlowmap(fm.id);
     if (selectedId === fm.id) selectedId = null;
     await refreshList();
-    document.dispatchEvent(new CustomEvent("pv:flowmaps-changed", { detail: { from: "flowmaps" } }));
+    emit(FLOWMAPS_CHANGED, { from: "flowmaps" });
   } catch (err) {
     clearError();
     showError(err.message);

@@ -5,6 +5,7 @@
 // (POST /api/validations): predicted against measured P1 and P2 with the fit per chamber.
 // Text from the server or the file reaches the page only through textContent.
 import { api, ApiError } from "./api.js";
+import { emit, FLOWMAPS_CHANGED, MEASUREMENTS_CHANGED, on, UNITS_CHANGED } from "./events.js";
 import { saveBlob } from "./exports.js";
 import { csvExcerpt, dropZone, sizeText } from "./flowmaps.js";
 import { fmt } from "./labels.js";
@@ -46,11 +47,11 @@ export function initLogs(el, h = {}) {
   $("#lg-name").addEventListener("input", () => {
     $("#lg-name").dataset.auto = "0";
   });
-  document.addEventListener("pv:flowmaps-changed", () => {
+  on(FLOWMAPS_CHANGED, () => {
     refreshMaps();
     if (selected) refreshValidationMaps();
   });
-  document.addEventListener("pv:units", () => {
+  on(UNITS_CHANGED, () => {
     if (lastValidation) showValidation(lastValidation);
   });
   api.health().then((hl) => {
@@ -167,7 +168,7 @@ async function uploadPending({ allowDuplicate = false } = {}) {
       `stored “${m.name}”: ${m.n_rows} rows, ${fmt(m.duration_s, 4)} s at ${fmt(m.sample_rate_hz, 4)} Hz`;
     await refreshList();
     await selectLog(m.id);
-    document.dispatchEvent(new CustomEvent("pv:measurements-changed", { detail: m }));
+    emit(MEASUREMENTS_CHANGED, m);
   } catch (err) {
     reportUploadError(err);
   } finally {
@@ -261,7 +262,7 @@ async function deleteLog(m) {
   }
   if (selected?.id === m.id) showNone();
   await refreshList();
-  document.dispatchEvent(new CustomEvent("pv:measurements-changed", { detail: { deleted: m.id } }));
+  emit(MEASUREMENTS_CHANGED, { deleted: m.id });
 }
 
 function showNone() {

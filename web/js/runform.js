@@ -8,6 +8,7 @@
 // the API's defaults to the last digit. The form is kept per tab (sessionStorage) and as the
 // starting point of new tabs (localStorage), so a reload keeps it.
 import { api, ApiError, runDefaults } from "./api.js";
+import { FLOWMAPS_CHANGED, on, UNITS_CHANGED } from "./events.js";
 import { escapeHtml, percentMessage, vocab } from "./labels.js";
 import { units } from "./units.js";
 
@@ -138,12 +139,12 @@ export async function initRunForm(el, { onStarted }) {
     input.addEventListener("change", () => save());
   });
   $("#rf-name", root).addEventListener("input", () => save());
-  document.addEventListener("pv:units", () => {
+  on(UNITS_CHANGED, () => {
     redisplay();
     save();
   });
   updateAngleLabels();
-  document.addEventListener("pv:flowmaps-changed", () => refreshFlowmapOptions());
+  on(FLOWMAPS_CHANGED, () => refreshFlowmapOptions());
   $("#rf-form", root).addEventListener("submit", async (e) => {
     e.preventDefault();
     await submit(onStarted);

@@ -1,5 +1,6 @@
 // Recent runs: status at a glance, and buttons to view a run's plots or load it into the 3D scene.
 import { api } from "./api.js";
+import { on, RUN_FINISHED, RUN_STARTED, UNITS_CHANGED } from "./events.js";
 import { escapeHtml, fmt, runLabel } from "./labels.js";
 import { units } from "./units.js";
 
@@ -16,9 +17,9 @@ export function initRunList(el, h) {
   hooks = h;
   el.querySelector(".refresh").addEventListener("click", () => refresh());
   refresh();
-  document.addEventListener("pv:run-started", () => refresh());
-  document.addEventListener("pv:run-finished", () => refresh());
-  document.addEventListener("pv:units", () => refresh());
+  on(RUN_STARTED, () => refresh());
+  on(RUN_FINISHED, () => refresh());
+  on(UNITS_CHANGED, () => refresh());
   document.addEventListener("visibilitychange", () => {
     if (!document.hidden) refresh();
   });

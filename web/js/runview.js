@@ -16,6 +16,7 @@
 // shown, `progvalve:cursor` {runId, tS} (or {measurementId, tS}) when the plot cursor moves.
 import { api, everyFor } from "./api.js";
 import { band, drift, settling } from "./convergence.js";
+import { emit, MEASUREMENTS_CHANGED, on, RUN_FINISHED, UNITS_CHANGED } from "./events.js";
 import { saveConfigJson, saveSeriesCsv } from "./exports.js";
 import { escapeHtml, fmt, modeName, modeTitle, runLabel, vocab } from "./labels.js";
 import { makePlot, redrawer, stepped } from "./plots.js";
@@ -51,14 +52,14 @@ export function initRunView(el, { onScene }) {
   sceneHook = onScene;
   buildPlots();
   buildModeKey();
-  document.addEventListener("pv:units", () => {
+  on(UNITS_CHANGED, () => {
     buildPlots();
     drawAll();
     showCards(current);
     showConvergence();
   });
-  document.addEventListener("pv:measurements-changed", (e) => {
-    if (isLog(current) && e.detail?.deleted === current.id) setNote("this log has been deleted");
+  on(MEASUREMENTS_CHANGED, (detail) => {
+    if (isLog(current) && detail?.deleted === current.id) setNote("this log has been deleted");
   });
   $("#rv-cancel", root).addEventListener("click", async () => {
     if (current) await api.cancelRun(current.id).catch((e) => setNote(e.message));
@@ -410,7 +411,7 @@ async function follow(runId) {
     if (ref) reference = ref; // the run's own true θ, now that it has ended
     showHeader(run);
     await loadStored(run);
-    document.dispatchEvent(new CustomEvent("pv:run-finished", { detail: run }));
+    emit(RUN_FINISHED, run);
   });
   es.onerror = () => {
     if (es.readyState === EventSource.CLOSED) setNote("live stream closed; reload to reconnect");

@@ -4,6 +4,8 @@
 // Conversion factors: 1 bar = 1e5 Pa, 1 psi = 6894.757293168 Pa, 1 US gal = 3.785411784 L
 // (exact, as progvalve.units).
 
+import { emit, UNITS_CHANGED } from "./events.js";
+
 export const CHOICES = {
   pressure: {
     bar: { label: "bar", slug: "bar", si: 1e5 },
@@ -38,12 +40,12 @@ const POW = ["", "/s", "/s²", "/s³"];
 
 export const units = {
   chosen: load(),
-  /** Choose a unit ("pressure", "psi"); panels redraw on the "pv:units" event. */
+  /** Choose a unit ("pressure", "psi"); panels redraw on UNITS_CHANGED (events.js). */
   set(kind, key) {
     if (!CHOICES[kind]?.[key]) return;
     this.chosen = { ...this.chosen, [kind]: key };
     localStorage.setItem(KEY, JSON.stringify(this.chosen));
-    document.dispatchEvent(new CustomEvent("pv:units", { detail: this.chosen }));
+    emit(UNITS_CHANGED, this.chosen);
   },
   def(kind) {
     return CHOICES[kind][this.chosen[kind]];
