@@ -41,11 +41,15 @@ def server_env(**overrides: str) -> dict[str, str]:
     return env
 
 
-def serve_command(port: int, data_dir: Path, *extra: str) -> list[str]:
+PROGVALVE = (sys.executable, "-m", "progvalve.cli")
+"""The command line of the checkout, run by the test interpreter."""
+
+
+def serve_command(
+    port: int, data_dir: Path, *extra: str, program: Sequence[str] = PROGVALVE
+) -> list[str]:
     return [
-        sys.executable,
-        "-m",
-        "progvalve.cli",
+        *program,
         "serve",
         "--port",
         str(port),
@@ -67,12 +71,13 @@ class ServerProcess:
         prefix: Sequence[str] = (),
         extra: Sequence[str] = (),
         cwd: Path = REPO,
+        program: Sequence[str] = PROGVALVE,
     ) -> None:
         self.port = free_port()
         self.log = log
         with log.open("ab") as out:
             self.proc = subprocess.Popen(
-                [*prefix, *serve_command(self.port, data_dir, *extra)],
+                [*prefix, *serve_command(self.port, data_dir, *extra, program=program)],
                 cwd=cwd,
                 env=env or server_env(),
                 stdout=out,
@@ -137,11 +142,18 @@ class ServerProcess:
 
 @contextlib.contextmanager
 def running_server(
-    data_dir: Path, log: Path, *, env: dict[str, str] | None = None, cwd: Path = REPO
+    data_dir: Path,
+    log: Path,
+    *,
+    env: dict[str, str] | None = None,
+    cwd: Path = REPO,
+    program: Sequence[str] = PROGVALVE,
+    timeout_s: float = 60.0,
 ) -> Iterator[ServerProcess]:
-    server = ServerProcess(data_dir, log, env=env, cwd=cwd)
+    """``progvalve serve`` (``program``: the checkout's by default), healthy, then stopped."""
+    server = ServerProcess(data_dir, log, env=env, cwd=cwd, program=program)
     try:
-        server.wait_healthy()
+        server.wait_healthy(timeout_s)
         yield server
     finally:
         server.stop()
