@@ -137,15 +137,18 @@ def test_every_example_is_checked() -> None:
     assert set(scripts) == {*CHECKS, "rest_batch.py"}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(CHECKS))
 def test_example(name: str, tmp_path: Path) -> None:
     CHECKS[name](tmp_path)
 
 
+@pytest.mark.slow
 def test_rest_example_against_a_real_server(tmp_path: Path, server: ServerProcess) -> None:
     check_rest_batch(tmp_path, server)
 
 
+@pytest.mark.slow
 def test_calibration_example_reads_a_logged_run(tmp_path: Path) -> None:
     """``--log``: a run's series written by ``progvalve run --series`` calibrates valve 3."""
     config = tmp_path / "run.json"

@@ -32,6 +32,7 @@ class HttpClient(Protocol):
 
     def get(self, url: str) -> Answer: ...
 
+
 POLL_S = 0.05
 """Pause between two probes: short against the waits, long against a probe's own cost."""
 FINISHED = ("done", "failed", "cancelled")

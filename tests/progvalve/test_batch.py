@@ -115,6 +115,7 @@ def dask_cluster() -> Iterator[Any]:
         cluster.close()
 
 
+@pytest.mark.slow
 def test_dask_equals_local_pool(dask_cluster: Any, monkeypatch: pytest.MonkeyPatch) -> None:
     cfgs = monte_carlo_configs(6, seed=4, base=SHORT)
     local = run_batch(cfgs, workers=2, chunk_size=2)

@@ -23,6 +23,7 @@ def calibration_runs() -> list[dict[str, np.ndarray]]:
     return runs
 
 
+@pytest.mark.slow
 def test_estimates_match_true_valves(calibration_runs: list[dict[str, np.ndarray]]) -> None:
     res = calibrate(calibration_runs, load_default_flowmap())
     assert res.n_samples > 10_000
@@ -34,6 +35,7 @@ def test_estimates_match_true_valves(calibration_runs: list[dict[str, np.ndarray
         assert est.dp_range_bar[1] > est.dp_range_bar[0]
 
 
+@pytest.mark.slow
 def test_unused_valve_is_not_identified(calibration_runs: list[dict[str, np.ndarray]]) -> None:
     series = {k: v.copy() for k, v in calibration_runs[0].items()}
     series["u4_pct"][:] = 0.0  # as if valve 4 had never been commanded
@@ -88,6 +90,7 @@ def test_amplifier_settings_from_catalogue_and_calibrated_maps() -> None:
     assert lines[2].split(",")[0] == "1" and lines[2].endswith(",,,")
 
 
+@pytest.mark.slow
 def test_calibrated_maps_remove_drc_steady_error(
     calibration_runs: list[dict[str, np.ndarray]],
 ) -> None:

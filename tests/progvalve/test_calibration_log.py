@@ -73,6 +73,7 @@ def rig_log_run() -> tuple[object, np.ndarray, np.ndarray]:
     return res, g, sh
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("with_mode", [True, False])
 def test_rig_log_in_psi_deg_ma_calibrates_to_the_true_valves(
     rig_log_run: tuple[object, np.ndarray, np.ndarray], with_mode: bool
@@ -99,6 +100,7 @@ def test_rig_log_in_psi_deg_ma_calibrates_to_the_true_valves(
     assert 0.6 * 7.0e8 < cal.beta_e_pa < 0.95 * 7.0e8
 
 
+@pytest.mark.slow
 def test_calibrated_model_predicts_a_fresh_log_of_the_machine(
     rig_log_run: tuple[object, np.ndarray, np.ndarray],
 ) -> None:

@@ -96,6 +96,7 @@ def test_experiment_refuses_a_bad_duration(tmp_path: Path) -> None:
     assert not (tmp_path / "robustness.csv").exists()
 
 
+@pytest.mark.slow
 def test_experiment_fig3_runs_on_the_rig_by_default(tmp_path: Path) -> None:
     proc = _cli("experiment", "fig3", "--out", str(tmp_path), "--duration-s", "1", "--workers", "2")
     assert proc.returncode == 0, proc.stderr
@@ -110,6 +111,7 @@ def test_experiment_fig3_runs_on_the_rig_by_default(tmp_path: Path) -> None:
     assert drc["e_rms_rad"] == rig["e_rms_rad"] != ideal["e_rms_rad"]
 
 
+@pytest.mark.slow
 def test_experiment_robustness_end_to_end(tmp_path: Path) -> None:
     duration = 2.0
     proc = _cli(

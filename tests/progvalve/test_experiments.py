@@ -73,6 +73,7 @@ def test_pid_search_refuses_a_factor_that_does_not_refine() -> None:
     assert exc.value.field == "refine[0]"
 
 
+@pytest.mark.slow
 def test_pid_defaults_are_the_search_result() -> None:
     """The search of docs/tuning.md, §The PID baseline's gains, re-run: it ends exactly on the
     default gains, inside the coarse grid, at a local optimum of its finest refinement."""

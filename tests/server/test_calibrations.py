@@ -64,6 +64,7 @@ def calibration(run_client: TestClient, excitation_runs: list[str]) -> dict[str,
     return cal
 
 
+@pytest.mark.slow
 def test_calibration_matches_true_valves(
     run_client: TestClient, calibration: dict[str, Any]
 ) -> None:
@@ -90,6 +91,7 @@ def test_calibration_matches_true_valves(
     assert calibration["id"] in [c["id"] for c in listed]
 
 
+@pytest.mark.slow
 def test_calibrated_maps_shrink_drc_error(
     run_client: TestClient, calibration: dict[str, Any]
 ) -> None:
@@ -104,6 +106,7 @@ def test_calibrated_maps_shrink_drc_error(
     assert abs(e_cal) < 0.5 * abs(e_base), (e_cal, e_base)
 
 
+@pytest.mark.slow
 def test_bad_calibration_requests_store_nothing(
     run_client: TestClient, excitation_runs: list[str]
 ) -> None:

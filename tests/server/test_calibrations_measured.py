@@ -20,6 +20,8 @@ from progvalve.valves import ValveDeviation
 from tests.server.serverproc import running_server, server_env
 from tests.server.test_calibrations import wait_job
 
+pytestmark = pytest.mark.slow  # calibrations over long simulated logs
+
 
 @pytest.fixture(scope="module")
 def api(tmp_path_factory: pytest.TempPathFactory) -> Iterator[httpx.Client]:

@@ -30,6 +30,8 @@ from tests.server.serverproc import (
 )
 from tests.waiting import eventually
 
+pytestmark = pytest.mark.slow  # real servers killed, restarted and starved of disk
+
 BATCH = {
     "base": {"duration_s": 120.0, "log_every": 10, "sensor_noise_q_rad": 1e-4},
     "sweep": {"payload_kg": [0, 5, 10, 15, 20, 25, 30, 35], "seed": [1, 2]},

@@ -16,6 +16,8 @@ from progvalve.jit import cache_dir
 from tests.server.conftest import wait_batch, wait_live, wait_run
 from tests.server.serverproc import running_server, server_env
 
+pytestmark = pytest.mark.slow  # a Dask cluster and two served apps
+
 BATCH = {
     "base": {"duration_s": 2.0, "sensor_noise_q_rad": 1e-4},
     "sweep": {"payload_kg": [0, 5, 10, 15, 20, 25, 30, 35, 40, 45], "seed": [3, 4]},

@@ -62,6 +62,7 @@ def _compiles(header: str, tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr + header[:2000]
 
 
+@pytest.mark.slow
 def test_calibration_controller_json_holds_its_maps_settings_and_provenance(
     run_client: TestClient, calibration: dict[str, Any]
 ) -> None:
@@ -100,6 +101,7 @@ def test_calibration_controller_json_holds_its_maps_settings_and_provenance(
     assert doc["units"]["valves[].q_m3_s"] == "m³/s" and doc["units"]["gains.k1"] == "1/s"
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
 def test_calibration_controller_h_compiles_with_the_json_numbers(
     run_client: TestClient, calibration: dict[str, Any], tmp_path: Path
@@ -153,6 +155,7 @@ def test_tuning_controller_set_carries_the_tuned_gains(
         assert float(defines[f"PV_GAIN_{k.upper()}"]) == v
 
 
+@pytest.mark.slow
 def test_run_series_mat_loads_with_the_json_series(
     run_client: TestClient, calibration: dict[str, Any]
 ) -> None:
@@ -213,6 +216,7 @@ def _upload(client: TestClient, data: bytes) -> str:
     return mid
 
 
+@pytest.mark.slow
 def test_validation_replays_the_log_and_fits_better_with_calibrated_maps(
     run_client: TestClient, rig_log: bytes, calibration: dict[str, Any]
 ) -> None:

@@ -57,6 +57,7 @@ def follow(url: str, run_id: str) -> list[tuple[str, dict[str, Any]]]:
     return events
 
 
+@pytest.mark.slow
 def test_serve_end_to_end(tmp_path: Path) -> None:
     data_dir = tmp_path / "store"
     log = tmp_path / "server.log"

@@ -122,6 +122,7 @@ def _slow_workers(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("NUMBA_DISABLE_JIT", "1")
 
 
+@pytest.mark.slow
 def test_killed_worker_process_fails_its_run_and_the_pool_recovers(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -144,6 +145,7 @@ def test_killed_worker_process_fails_its_run_and_the_pool_recovers(
         assert set(runner.worker_pids()).isdisjoint(pids)
 
 
+@pytest.mark.slow
 def test_killed_worker_fails_only_its_own_run(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -422,6 +424,7 @@ def _closed_by_server(sock: socket.socket, trickle: bytes = b"", every_s: float 
     return eventually(step, 30.0, what="the server to close the connection", interval_s=0.0)
 
 
+@pytest.mark.slow
 def test_a_slow_request_head_is_cut_off(impatient_server: ServerProcess) -> None:
     port = impatient_server.port
     with socket.create_connection(("127.0.0.1", port)) as idle:  # sends nothing at all
@@ -434,6 +437,7 @@ def test_a_slow_request_head_is_cut_off(impatient_server: ServerProcess) -> None
     assert httpx.get(f"{impatient_server.url}/api/health").status_code == 200
 
 
+@pytest.mark.slow
 def test_a_slow_request_body_is_cut_off(impatient_server: ServerProcess) -> None:
     with socket.create_connection(("127.0.0.1", impatient_server.port)) as sock:
         sock.sendall(
@@ -445,6 +449,7 @@ def test_a_slow_request_body_is_cut_off(impatient_server: ServerProcess) -> None
     assert runs == []  # the cut-off request stored nothing
 
 
+@pytest.mark.slow
 def test_a_prompt_client_on_a_kept_alive_connection_is_served(
     impatient_server: ServerProcess,
 ) -> None:
@@ -524,6 +529,7 @@ def test_an_escaping_exception_is_a_json_500_and_the_connection_stays_usable(
     conn.close()
 
 
+@pytest.mark.slow
 def test_a_websocket_outlives_the_request_deadlines() -> None:
     """An upgraded connection (the 3D scene's) is not cut at the head or body deadline."""
     from websockets.sync.client import connect

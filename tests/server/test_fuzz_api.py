@@ -54,6 +54,8 @@ from tests.server.jobtargets import quick_job
 from tests.server.serverproc import running_server
 from tests.waiting import wait_status
 
+pytestmark = pytest.mark.slow  # schemathesis over every operation
+
 EXAMPLES = int(os.environ.get("PROGVALVE_FUZZ_EXAMPLES", "25"))
 """Generated requests per operation and mode (valid, invalid); about 30 s in all at 25."""
 

@@ -18,6 +18,7 @@ from tests.server.conftest import SHORT, make_settings, wait_run
 from tests.server.jobtargets import CRASH_SEED, crash_on_seed
 
 
+@pytest.mark.slow
 def test_worker_crash_fails_the_run_and_the_pool_recovers(tmp_path: Path) -> None:
     app = create_app(make_settings(tmp_path), job_target=crash_on_seed)
     with TestClient(app) as c:

@@ -29,6 +29,7 @@ def _bench() -> ModuleType:
     return sys.modules["bench_load"]
 
 
+@pytest.mark.slow
 def test_fifty_clients_for_ten_seconds_without_an_error(tmp_path: Path) -> None:
     bench = _bench()
     # uncompiled kernels: the two 600 s runs keep both workers busy for the whole 10 s (the

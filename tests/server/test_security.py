@@ -420,6 +420,7 @@ def _formula_cells(text: str) -> list[str]:
     return [c for c in cells if safe_cell(c) != c]
 
 
+@pytest.mark.slow
 def test_generated_csvs_hold_no_formula(run_client: TestClient) -> None:
     planted = b'# =HYPERLINK("http://evil.example"),+1+1,-1+1,@SUM(1)\n' + DEFAULT_CSV
     fm = run_client.post(

@@ -4,10 +4,13 @@ from __future__ import annotations
 
 from typing import Any
 
+import pytest
 from playwright.sync_api import expect
 
 from tests.web.conftest import ARTIFACTS
 from tests.web.test_dashboard import open_tab, plot_data
+
+pytestmark = pytest.mark.slow  # Chromium
 
 
 def test_calibration_preset_estimates_and_curves(page: Any) -> None:

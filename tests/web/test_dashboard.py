@@ -11,10 +11,13 @@ import math
 from pathlib import Path
 from typing import Any
 
+import pytest
 from playwright.sync_api import expect
 
 from progvalve.vocabulary import fig3_valve_errors
 from tests.web.conftest import REPO, Server
+
+pytestmark = pytest.mark.slow  # Chromium
 
 DEFAULT_CSV = REPO / "data" / "flowmaps" / "generic-poppet-30lpm.csv"
 FIG3_VALVES = fig3_valve_errors()

@@ -14,6 +14,8 @@ from progvalve.vocabulary import fig3_valve_errors
 from tests.progvalve.test_measured_log import _log, _text
 from tests.web.conftest import ARTIFACTS, Server, next_frames, open_dashboard
 
+pytestmark = pytest.mark.slow  # Chromium
+
 SIZES = [(1000, 800), (1366, 768), (1920, 1080)]
 TABS = ["run", "flowmaps", "logs", "compare", "batches", "calibration", "tuning"]
 PANELS = (

@@ -31,6 +31,8 @@ from tests.web.conftest import (
 )
 from tests.web.test_dashboard import open_tab, plot_data
 
+pytestmark = pytest.mark.slow  # Chromium
+
 LOG_FIELDS = (
     "t_s",
     "q_meas_rad",

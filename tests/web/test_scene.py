@@ -235,6 +235,7 @@ def new_tab(client: TestClient) -> str:
     return str(tab["tab_id"])
 
 
+@pytest.mark.slow
 def test_viser_pages_are_served_same_origin_without_caching(client: TestClient) -> None:
     tab = new_tab(client)
     for path in ("/viser/", f"/viser/tab/{tab}/"):
@@ -248,6 +249,7 @@ def test_viser_pages_are_served_same_origin_without_caching(client: TestClient) 
     assert client.get("/viser/tab/x/").status_code == 422  # not a tab id
 
 
+@pytest.mark.slow
 def test_websocket_is_relayed_with_the_viser_subprotocol(client: TestClient) -> None:
     tab = new_tab(client)
     with client.websocket_connect(
@@ -259,6 +261,7 @@ def test_websocket_is_relayed_with_the_viser_subprotocol(client: TestClient) -> 
         assert len(frame) > 16  # a 16-byte header, then the compressed messages
 
 
+@pytest.mark.slow
 def test_a_client_of_another_viser_version_gets_close_code_1002(client: TestClient) -> None:
     with (
         pytest.raises(WebSocketDisconnect) as exc,
@@ -269,6 +272,7 @@ def test_a_client_of_another_viser_version_gets_close_code_1002(client: TestClie
     assert exc.value.code == 1002
 
 
+@pytest.mark.slow
 def test_a_socket_without_the_subprotocol_is_refused(client: TestClient) -> None:
     with (
         pytest.raises(WebSocketDisconnect) as exc,
@@ -278,6 +282,7 @@ def test_a_socket_without_the_subprotocol_is_refused(client: TestClient) -> None
     assert exc.value.code == 1008
 
 
+@pytest.mark.slow
 def test_a_tab_replays_a_run_and_seeks(client: TestClient, done_run: dict[str, Any]) -> None:
     tab = new_tab(client)
     assert client.get("/api/scene/tabs/nosuchtab0").status_code == 404
@@ -308,6 +313,7 @@ LOG_NAME = '<img src=x onerror="parent.pvPwned=1"> rig *log* [a](javascript:x)'
 """A log name with markup of every kind the scene's markdown could render."""
 
 
+@pytest.mark.slow
 def test_a_tab_replays_a_measured_log_through_the_same_path(client: TestClient) -> None:
     """A stored log (angle, pressures and commands only; no q_d, estimates or mode) loads
     like a run: REST or the panel's picker, the boom at the log's angle, the name as text."""
@@ -386,6 +392,7 @@ def _options(messages: list[dict[str, Any]], uuid: str) -> list[str]:
     return options
 
 
+@pytest.mark.slow
 def test_two_tabs_each_keep_their_own_scene(client: TestClient, done_run: dict[str, Any]) -> None:
     a, b = new_tab(client), new_tab(client)
     with view(client, a) as (view_a, gui_a), view(client, b) as (view_b, gui_b):
@@ -424,6 +431,7 @@ def test_two_tabs_each_keep_their_own_scene(client: TestClient, done_run: dict[s
     assert wait_tab(client, a, lambda s: s["connected"] is False)["connected"] is False
 
 
+@pytest.mark.slow
 def test_a_tab_follows_a_running_run_then_shows_its_end(client: TestClient) -> None:
     tab = new_tab(client)
     with view(client, tab):
@@ -435,6 +443,7 @@ def test_a_tab_follows_a_running_run_then_shows_its_end(client: TestClient) -> N
         assert state["status"] == "done" and state["t_s"] == pytest.approx(2.0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("width", "height", "minimized"), [(520, 420, True), (1300, 700, False)])
 def test_the_camera_frames_the_boom_in_the_canvas_the_tab_reports(
     client: TestClient, width: int, height: int, minimized: bool
@@ -449,6 +458,7 @@ def test_the_camera_frames_the_boom_in_the_canvas_the_tab_reports(
         assert_in_view(g.scene_extent(P), camera, width / height)
 
 
+@pytest.mark.slow
 def test_a_view_without_a_tab_id_gets_a_scene_of_its_own(client: TestClient) -> None:
     before = client.get("/api/scene").json()
     with view(client, None):
@@ -475,6 +485,7 @@ def _events(client: TestClient, path: str) -> list[tuple[str, dict[str, Any]]]:
     return events
 
 
+@pytest.mark.slow
 def test_live_stream_carries_every_series(client: TestClient) -> None:
     assert client.get("/api/runs/run-nope/live").status_code == 404
     rid = client.post("/api/runs", json={"duration_s": 3}).json()["id"]
@@ -494,6 +505,7 @@ def test_live_stream_carries_every_series(client: TestClient) -> None:
     assert again[1][1]["t_s"] == rows[-1]["t_s"]
 
 
+@pytest.mark.slow
 def test_dashboard_files_are_local_and_not_cached(client: TestClient) -> None:
     r = client.get("/")
     assert r.status_code == 200 and r.headers["cache-control"] == "no-cache"
@@ -550,6 +562,7 @@ def test_scene_off(tmp_path: Path) -> None:
         assert exc.value.code == 1008
 
 
+@pytest.mark.slow
 def test_a_tab_opened_again_is_driven_only_by_its_newest_client(
     client: TestClient, done_run: dict[str, Any]
 ) -> None:
@@ -563,6 +576,7 @@ def test_a_tab_opened_again_is_driven_only_by_its_newest_client(
         wait_tab(client, tab, lambda s: s["playing"])
 
 
+@pytest.mark.slow
 def test_a_change_sent_while_the_view_is_being_built_takes_effect(
     client: TestClient, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -598,6 +612,7 @@ def test_a_change_sent_while_the_view_is_being_built_takes_effect(
         release.set()
 
 
+@pytest.mark.slow
 def test_changing_one_playback_control_leaves_the_other_as_its_client_set_it(
     client: TestClient,
 ) -> None:

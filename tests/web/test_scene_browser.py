@@ -25,6 +25,8 @@ from tests.web.conftest import ARTIFACTS, RequestLog, Server, next_frames, wait_
 from tests.web.test_scene import assert_in_view
 from tests.web.viser_mitm import ViserMitm
 
+pytestmark = pytest.mark.slow  # Chromium and the real viser client
+
 MIN_FRAME_PX = 640
 """The width ``web/js/scene.js`` lays a narrow iframe out at."""
 CRAFTED = '<iframe id="pv-injected" srcdoc="<script>parent.parent.pvPwned = 1</script>"></iframe>'

@@ -139,6 +139,7 @@ def latest_prop(view: ViewClient, uuid: str, prop: str) -> Any:
     return value
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", ["/viser", "/viser/tab/{tab}"])
 @pytest.mark.parametrize(
     "headers",
@@ -173,6 +174,7 @@ def test_the_injection_from_a_foreign_origin_is_refused_before_it_sees_the_scene
     assert tab_state(client, tab)["connected"] is False
 
 
+@pytest.mark.slow
 def test_a_crafted_dropdown_value_from_the_own_origin_is_refused_as_text(
     client: TestClient,
 ) -> None:
@@ -196,6 +198,7 @@ def test_a_crafted_dropdown_value_from_the_own_origin_is_refused_as_text(
         assert CRAFTED not in options
 
 
+@pytest.mark.slow
 def test_viser_s_own_port_refuses_every_connection_without_the_process_key(
     client: TestClient,
 ) -> None:
@@ -238,6 +241,7 @@ def token_client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClien
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 
 
+@pytest.mark.slow
 def test_with_a_token_only_a_tab_opened_with_it_controls_its_scene(
     token_client: TestClient,
 ) -> None:
@@ -277,6 +281,7 @@ def test_with_a_token_only_a_tab_opened_with_it_controls_its_scene(
         assert ok.status_code == 200, ok.text
 
 
+@pytest.mark.slow
 def test_a_server_on_a_lan_address_accepts_its_own_name(tmp_path: Path) -> None:
     """The loopback-name rule applies only to a loopback server; origin must still match."""
     settings = Settings(
@@ -298,6 +303,7 @@ def test_a_server_on_a_lan_address_accepts_its_own_name(tmp_path: Path) -> None:
         assert exc.value.code == 1008
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("tab", ["short", "a" * 65, "abc%2F..%2Fdef", "has.dots.in"])
 def test_a_socket_with_a_malformed_tab_id_is_refused(client: TestClient, tab: str) -> None:
     with (
@@ -311,6 +317,7 @@ def test_a_socket_with_a_malformed_tab_id_is_refused(client: TestClient, tab: st
     assert client.get(f"/viser/tab/{tab}/").status_code in (404, 422)
 
 
+@pytest.mark.slow
 def test_registering_tabs_without_end_keeps_a_bounded_number(client: TestClient) -> None:
     scene = client.app.state.scene  # type: ignore[attr-defined]
     first = client.post("/api/scene/tabs").json()["tab_id"]

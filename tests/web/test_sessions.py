@@ -21,6 +21,8 @@ from progvalve.vocabulary import fig3_valve_errors
 from tests.web.conftest import REPO, Server, _open_dashboard, open_dashboard, serve_dashboard
 from tests.web.test_dashboard import plot_data
 
+pytestmark = pytest.mark.slow  # Chromium
+
 DEFAULT_CSV = REPO / "data" / "flowmaps" / "generic-poppet-30lpm.csv"
 
 
