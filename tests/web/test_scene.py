@@ -33,7 +33,7 @@ from progvalve_server.viser_scene.text import plain
 from progvalve_server.viser_scene.timeline import MAX_REPLAY_HZ, Playback, Timeline
 from tests.progvalve.test_measured_log import Q_RAD, T_S, _log, _text
 from tests.server.conftest import wait_run
-from tests.waiting import eventually
+from tests.waiting import eventually, get_json
 from tests.web import viser_wire
 from tests.web.conftest import wait_tab
 from tests.web.viser_wire import ViewClient
@@ -460,14 +460,19 @@ def test_the_camera_frames_the_boom_in_the_canvas_the_tab_reports(
 
 @pytest.mark.slow
 def test_a_view_without_a_tab_id_gets_a_scene_of_its_own(client: TestClient) -> None:
-    before = client.get("/api/scene").json()
+    before = eventually(  # the views of the tests before have gone (their close is handled)
+        lambda: get_json(client, "/api/scene"),
+        15,
+        until=lambda s: s["connected_tabs"] == 0,
+        what="no view connected",
+    )
     with view(client, None):
         during = client.get("/api/scene").json()
-        assert during["connected_tabs"] == before["connected_tabs"] + 1
+        assert during["connected_tabs"] == 1 and during["tabs"] == before["tabs"] + 1
     eventually(  # forgotten at disconnect
-        lambda: client.get("/api/scene").json(),
+        lambda: get_json(client, "/api/scene"),
         15,
-        until=lambda s: s["tabs"] == before["tabs"],
+        until=lambda s: s["tabs"] == before["tabs"] and s["connected_tabs"] == 0,
         what="the anonymous view's tab to be forgotten",
     )
 
