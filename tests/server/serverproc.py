@@ -12,13 +12,13 @@ import signal
 import socket
 import subprocess
 import sys
-import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 
 import httpx
 
 from tests.server.conftest import REPO
+from tests.waiting import WaitTimeoutError, eventually
 
 
 def free_port() -> int:
@@ -41,11 +41,15 @@ def server_env(**overrides: str) -> dict[str, str]:
     return env
 
 
-def serve_command(port: int, data_dir: Path, *extra: str) -> list[str]:
+PROGVALVE = (sys.executable, "-m", "progvalve.cli")
+"""The command line of the checkout, run by the test interpreter."""
+
+
+def serve_command(
+    port: int, data_dir: Path, *extra: str, program: Sequence[str] = PROGVALVE
+) -> list[str]:
     return [
-        sys.executable,
-        "-m",
-        "progvalve.cli",
+        *program,
         "serve",
         "--port",
         str(port),
@@ -67,12 +71,13 @@ class ServerProcess:
         prefix: Sequence[str] = (),
         extra: Sequence[str] = (),
         cwd: Path = REPO,
+        program: Sequence[str] = PROGVALVE,
     ) -> None:
         self.port = free_port()
         self.log = log
         with log.open("ab") as out:
             self.proc = subprocess.Popen(
-                [*prefix, *serve_command(self.port, data_dir, *extra)],
+                [*prefix, *serve_command(self.port, data_dir, *extra, program=program)],
                 cwd=cwd,
                 env=env or server_env(),
                 stdout=out,
@@ -83,16 +88,22 @@ class ServerProcess:
         self.url = f"http://127.0.0.1:{self.port}"
 
     def wait_healthy(self, timeout_s: float = 60.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while True:
+        """Until ``GET /api/health`` answers 200; fails at once if the process has ended."""
+
+        def healthy() -> bool:
             assert self.proc.poll() is None, self.log.read_text()
-            try:
-                if httpx.get(f"{self.url}/api/health", timeout=1.0).status_code == 200:
-                    return
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline, self.log.read_text()
-            time.sleep(0.1)
+            return httpx.get(f"{self.url}/api/health", timeout=1.0).status_code == 200
+
+        try:
+            eventually(
+                healthy,
+                timeout_s,
+                ignoring=(httpx.TransportError,),
+                what=f"the server on port {self.port} to answer /api/health",
+                interval_s=0.1,
+            )
+        except WaitTimeoutError as exc:
+            raise WaitTimeoutError(f"{exc}\n{self.log.read_text()}") from None
 
     def kill9(self) -> None:
         """SIGKILL the server process only (its workers are left to notice by themselves)."""
@@ -123,20 +134,26 @@ class ServerProcess:
 
     def cleanup(self) -> None:
         """Kill whatever is left in the server's process group."""
-        deadline = time.monotonic() + 5.0
-        while self.group_alive() and time.monotonic() < deadline:
-            time.sleep(0.1)
+        with contextlib.suppress(WaitTimeoutError):  # the rest is killed
+            eventually(lambda: not self.group_alive(), 5.0, what="the server's processes to exit")
         with contextlib.suppress(ProcessLookupError):
             os.killpg(self.pgid, signal.SIGKILL)
 
 
 @contextlib.contextmanager
 def running_server(
-    data_dir: Path, log: Path, *, env: dict[str, str] | None = None, cwd: Path = REPO
+    data_dir: Path,
+    log: Path,
+    *,
+    env: dict[str, str] | None = None,
+    cwd: Path = REPO,
+    program: Sequence[str] = PROGVALVE,
+    timeout_s: float = 60.0,
 ) -> Iterator[ServerProcess]:
-    server = ServerProcess(data_dir, log, env=env, cwd=cwd)
+    """``progvalve serve`` (``program``: the checkout's by default), healthy, then stopped."""
+    server = ServerProcess(data_dir, log, env=env, cwd=cwd, program=program)
     try:
-        server.wait_healthy()
+        server.wait_healthy(timeout_s)
         yield server
     finally:
         server.stop()

@@ -10,7 +10,6 @@ import io
 import json
 import socket
 import subprocess
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -21,6 +20,7 @@ import pytest
 import scipy.io
 
 from tests.server.conftest import DEFAULT_CSV
+from tests.server.conftest import wait_run as server_wait_run
 from tests.server.serverproc import (
     ServerProcess,
     free_port,
@@ -28,20 +28,15 @@ from tests.server.serverproc import (
     serve_command,
     server_env,
 )
+from tests.waiting import eventually
 
-FINISHED = ("done", "failed", "cancelled")
 LONG_RUN = {"controller": "arc", "payload_kg": 25, "duration_s": 20}
 """20 001 samples × 35 series: a large series response (over 250 000 values)."""
 
 
 def wait_run(api: httpx.Client, run_id: str, timeout_s: float = 600.0) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        run: dict[str, Any] = api.get(f"/api/runs/{run_id}").json()
-        if run["status"] in FINISHED:
-            return run
-        assert time.monotonic() < deadline, f"run {run_id} stuck in {run['status']}"
-        time.sleep(0.1)
+    """The finished run (a bound for a hang: a cold server compiles first)."""
+    return server_wait_run(api, run_id, timeout_s)
 
 
 @pytest.fixture(scope="module")
@@ -293,10 +288,12 @@ def test_a_client_that_reads_nothing_loses_its_large_response_slot(
         slow.settimeout(60)
         assert slow.recv(12) == b"HTTP/1.1 200"  # its response began: it holds the one slot
         assert api.get(path).status_code == 503
-        deadline = time.monotonic() + 60
-        while (r := api.get(path)).status_code == 503:  # until its send deadline frees it
-            assert time.monotonic() < deadline, "the slot was never freed"
-            time.sleep(0.2)
+        r = eventually(  # until its send deadline frees the slot
+            lambda: api.get(path),
+            60.0,
+            what="the large-response slot to be freed",
+            until=lambda r: r.status_code != 503,
+        )
         assert r.status_code == 200 and r.json()["length"] == 20_001
         slow.settimeout(30)
         got, closed = 0, False

@@ -15,7 +15,9 @@ import httpx
 import pytest
 from playwright.sync_api import expect
 
-from tests.web.conftest import ARTIFACTS, RequestLog, Server
+from tests.web.conftest import ARTIFACTS, RequestLog, Server, next_frames
+
+pytestmark = pytest.mark.slow
 
 REPORT = """
 document.addEventListener("securitypolicyviolation", (e) => {
@@ -106,7 +108,9 @@ def test_dashboard_tabs_and_3d_scene_raise_no_csp_violation(
         for name in TABS:
             page.click(f"nav.tabs button[data-tab='{name}']")
             expect(page.locator(f"#tab-{name}")).to_be_visible()
-            page.wait_for_timeout(300)  # let the tab's fetches and plots render
+            # the tab's fetches answered and its plots drawn
+            page.wait_for_load_state("networkidle")
+            next_frames(page)
         # the comparison table and its colour swatches
         page.click("nav.tabs button[data-tab='compare']")
         for rid in (finished_run["id"], other_run["id"]):

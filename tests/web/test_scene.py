@@ -10,7 +10,7 @@ import itertools
 import json
 import math
 import re
-import time
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -28,16 +28,19 @@ from progvalve_server.config import Settings
 from progvalve_server.main import create_app
 from progvalve_server.viser_scene import geometry as g
 from progvalve_server.viser_scene.panel import NO_RUN
+from progvalve_server.viser_scene.session import TabScene
 from progvalve_server.viser_scene.text import plain
 from progvalve_server.viser_scene.timeline import MAX_REPLAY_HZ, Playback, Timeline
 from tests.progvalve.test_measured_log import Q_RAD, T_S, _log, _text
+from tests.server.conftest import wait_run
+from tests.waiting import eventually, get_json
 from tests.web import viser_wire
+from tests.web.conftest import wait_tab
 from tests.web.viser_wire import ViewClient
 
 REPO = Path(__file__).resolve().parents[2]
 P = BoomParams()
 QS = np.linspace(P.q_min_rad, P.q_max_rad, 25)
-FINISHED = ("done", "failed", "cancelled")
 
 
 # ------------------------------------------------------------------------------ geometry
@@ -202,28 +205,6 @@ def client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
         yield c
 
 
-def wait_run(client: TestClient, run_id: str, timeout_s: float = 60.0) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        run: dict[str, Any] = client.get(f"/api/runs/{run_id}").json()
-        if run["status"] in FINISHED:
-            return run
-        assert time.monotonic() < deadline, run
-        time.sleep(0.05)
-
-
-def wait_tab(
-    client: TestClient, tab_id: str, predicate: Any, timeout_s: float = 15.0
-) -> dict[str, Any]:
-    deadline = time.monotonic() + timeout_s
-    while True:
-        state: dict[str, Any] = client.get(f"/api/scene/tabs/{tab_id}").json()
-        if predicate(state):
-            return state
-        assert time.monotonic() < deadline, state
-        time.sleep(0.05)
-
-
 @contextlib.contextmanager
 def view(client: TestClient, tab_id: str | None, **size: int) -> Iterator[tuple[ViewClient, Any]]:
     """A connected viser client of tab ``tab_id`` (None: ``/viser``), with its panel built."""
@@ -254,6 +235,7 @@ def new_tab(client: TestClient) -> str:
     return str(tab["tab_id"])
 
 
+@pytest.mark.slow
 def test_viser_pages_are_served_same_origin_without_caching(client: TestClient) -> None:
     tab = new_tab(client)
     for path in ("/viser/", f"/viser/tab/{tab}/"):
@@ -267,6 +249,7 @@ def test_viser_pages_are_served_same_origin_without_caching(client: TestClient) 
     assert client.get("/viser/tab/x/").status_code == 422  # not a tab id
 
 
+@pytest.mark.slow
 def test_websocket_is_relayed_with_the_viser_subprotocol(client: TestClient) -> None:
     tab = new_tab(client)
     with client.websocket_connect(
@@ -278,6 +261,7 @@ def test_websocket_is_relayed_with_the_viser_subprotocol(client: TestClient) -> 
         assert len(frame) > 16  # a 16-byte header, then the compressed messages
 
 
+@pytest.mark.slow
 def test_a_client_of_another_viser_version_gets_close_code_1002(client: TestClient) -> None:
     with (
         pytest.raises(WebSocketDisconnect) as exc,
@@ -288,6 +272,7 @@ def test_a_client_of_another_viser_version_gets_close_code_1002(client: TestClie
     assert exc.value.code == 1002
 
 
+@pytest.mark.slow
 def test_a_socket_without_the_subprotocol_is_refused(client: TestClient) -> None:
     with (
         pytest.raises(WebSocketDisconnect) as exc,
@@ -297,6 +282,7 @@ def test_a_socket_without_the_subprotocol_is_refused(client: TestClient) -> None
     assert exc.value.code == 1008
 
 
+@pytest.mark.slow
 def test_a_tab_replays_a_run_and_seeks(client: TestClient, done_run: dict[str, Any]) -> None:
     tab = new_tab(client)
     assert client.get("/api/scene/tabs/nosuchtab0").status_code == 404
@@ -327,6 +313,7 @@ LOG_NAME = '<img src=x onerror="parent.pvPwned=1"> rig *log* [a](javascript:x)'
 """A log name with markup of every kind the scene's markdown could render."""
 
 
+@pytest.mark.slow
 def test_a_tab_replays_a_measured_log_through_the_same_path(client: TestClient) -> None:
     """A stored log (angle, pressures and commands only; no q_d, estimates or mode) loads
     like a run: REST or the panel's picker, the boom at the log's angle, the name as text."""
@@ -405,6 +392,7 @@ def _options(messages: list[dict[str, Any]], uuid: str) -> list[str]:
     return options
 
 
+@pytest.mark.slow
 def test_two_tabs_each_keep_their_own_scene(client: TestClient, done_run: dict[str, Any]) -> None:
     a, b = new_tab(client), new_tab(client)
     with view(client, a) as (view_a, gui_a), view(client, b) as (view_b, gui_b):
@@ -422,17 +410,19 @@ def test_two_tabs_each_keep_their_own_scene(client: TestClient, done_run: dict[s
         sa = wait_tab(client, a, lambda s: s["t_s"] == 1.2 and s["frames"] > drawn[a])
         sb = wait_tab(client, b, lambda s: s["t_s"] == 0.2 and s["frames"] > drawn[b])
         assert sa["nodes"]["rod_position"][2] > sb["nodes"]["rod_position"][2] + 0.01
-        # tab A plays from its own Play button; tab B stays where it was
+        # tab A plays from its own Play button (looping: it plays until paused); tab B stays
+        # where it was
+        client.post(f"/api/scene/tabs/{a}/playback", json={"loop": True})
         view_a.send(viser_wire.gui_update(gui_a["Play"]["uuid"], value=True))
         wait_tab(client, a, lambda s: s["t_s"] > 1.3)
         assert client.get(f"/api/scene/tabs/{b}").json()["t_s"] == 0.2
         # B's client pressing A's Pause (its uuid is no element of B's) pauses nothing
         view_b.send(viser_wire.gui_update(gui_a["Pause"]["uuid"], value=True))
-        time.sleep(0.3)
+        view_b.round_trip()
         assert client.get(f"/api/scene/tabs/{a}").json()["playing"] is True
         # B's own Pause: only B is affected (it was not playing, and A still is)
         view_b.send(viser_wire.gui_update(gui_b["Pause"]["uuid"], value=True))
-        time.sleep(0.3)
+        view_b.round_trip()
         assert client.get(f"/api/scene/tabs/{a}").json()["playing"] is True
         assert client.get(f"/api/scene/tabs/{b}").json()["t_s"] == 0.2
         nodes_b = client.get(f"/api/scene/tabs/{b}").json()["nodes"]
@@ -441,6 +431,7 @@ def test_two_tabs_each_keep_their_own_scene(client: TestClient, done_run: dict[s
     assert wait_tab(client, a, lambda s: s["connected"] is False)["connected"] is False
 
 
+@pytest.mark.slow
 def test_a_tab_follows_a_running_run_then_shows_its_end(client: TestClient) -> None:
     tab = new_tab(client)
     with view(client, tab):
@@ -452,6 +443,7 @@ def test_a_tab_follows_a_running_run_then_shows_its_end(client: TestClient) -> N
         assert state["status"] == "done" and state["t_s"] == pytest.approx(2.0)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("width", "height", "minimized"), [(520, 420, True), (1300, 700, False)])
 def test_the_camera_frames_the_boom_in_the_canvas_the_tab_reports(
     client: TestClient, width: int, height: int, minimized: bool
@@ -466,15 +458,23 @@ def test_the_camera_frames_the_boom_in_the_canvas_the_tab_reports(
         assert_in_view(g.scene_extent(P), camera, width / height)
 
 
+@pytest.mark.slow
 def test_a_view_without_a_tab_id_gets_a_scene_of_its_own(client: TestClient) -> None:
-    before = client.get("/api/scene").json()
+    before = eventually(  # the views of the tests before have gone (their close is handled)
+        lambda: get_json(client, "/api/scene"),
+        15,
+        until=lambda s: s["connected_tabs"] == 0,
+        what="no view connected",
+    )
     with view(client, None):
         during = client.get("/api/scene").json()
-        assert during["connected_tabs"] == before["connected_tabs"] + 1
-    deadline = time.monotonic() + 5.0
-    while client.get("/api/scene").json()["tabs"] != before["tabs"]:  # forgotten at disconnect
-        assert time.monotonic() < deadline
-        time.sleep(0.05)
+        assert during["connected_tabs"] == 1 and during["tabs"] == before["tabs"] + 1
+    eventually(  # forgotten at disconnect
+        lambda: get_json(client, "/api/scene"),
+        15,
+        until=lambda s: s["tabs"] == before["tabs"] and s["connected_tabs"] == 0,
+        what="the anonymous view's tab to be forgotten",
+    )
 
 
 def _events(client: TestClient, path: str) -> list[tuple[str, dict[str, Any]]]:
@@ -490,6 +490,7 @@ def _events(client: TestClient, path: str) -> list[tuple[str, dict[str, Any]]]:
     return events
 
 
+@pytest.mark.slow
 def test_live_stream_carries_every_series(client: TestClient) -> None:
     assert client.get("/api/runs/run-nope/live").status_code == 404
     rid = client.post("/api/runs", json={"duration_s": 3}).json()["id"]
@@ -509,6 +510,7 @@ def test_live_stream_carries_every_series(client: TestClient) -> None:
     assert again[1][1]["t_s"] == rows[-1]["t_s"]
 
 
+@pytest.mark.slow
 def test_dashboard_files_are_local_and_not_cached(client: TestClient) -> None:
     r = client.get("/")
     assert r.status_code == 200 and r.headers["cache-control"] == "no-cache"
@@ -522,6 +524,30 @@ def test_dashboard_files_are_local_and_not_cached(client: TestClient) -> None:
     for f in (REPO / "web").rglob("*"):
         if f.suffix in {".html", ".js", ".css"} and "vendor" not in f.parts:
             assert not external.search(f.read_text()), f
+
+
+def test_the_dashboard_s_events_are_named_once() -> None:
+    """The six ``pv:*`` events are declared in web/js/events.js only; every module emits and
+    listens to them through its constants, and each is both emitted and heard."""
+    declared = dict(
+        re.findall(r'^export const ([A-Z_]+) = "(pv:[a-z-]+)";$', EVENTS_JS.read_text(), re.M)
+    )
+    assert len(declared) == 6 and len(set(declared.values())) == 6, declared
+    emitted: set[str] = set()
+    heard: set[str] = set()
+    for f in [REPO / "web" / "app.js", *sorted((REPO / "web" / "js").glob("*.js"))]:
+        if f == EVENTS_JS:
+            continue
+        text = f.read_text()
+        # no name of its own, no event of its own on the document
+        assert '"pv:' not in text and "document.dispatchEvent(" not in text, f
+        for fn, name in re.findall(r"\b(emit|on)\(([A-Za-z_]+)", text):
+            assert name in declared, (f, fn, name)
+            (emitted if fn == "emit" else heard).add(name)
+    assert emitted == heard == set(declared)
+
+
+EVENTS_JS = REPO / "web" / "js" / "events.js"
 
 
 def test_scene_off(tmp_path: Path) -> None:
@@ -541,6 +567,7 @@ def test_scene_off(tmp_path: Path) -> None:
         assert exc.value.code == 1008
 
 
+@pytest.mark.slow
 def test_a_tab_opened_again_is_driven_only_by_its_newest_client(
     client: TestClient, done_run: dict[str, Any]
 ) -> None:
@@ -548,7 +575,70 @@ def test_a_tab_opened_again_is_driven_only_by_its_newest_client(
     with view(client, tab) as (old, old_gui), view(client, tab) as (new, new_gui):
         client.post(f"/api/scene/tabs/{tab}/load", json={"run_id": done_run["id"], "play": False})
         old.send(viser_wire.gui_update(old_gui["Play"]["uuid"], value=True))
-        time.sleep(0.3)
+        old.round_trip()  # the old client's Play has been handled
         assert client.get(f"/api/scene/tabs/{tab}").json()["playing"] is False
         new.send(viser_wire.gui_update(new_gui["Play"]["uuid"], value=True))
         wait_tab(client, tab, lambda s: s["playing"])
+
+
+@pytest.mark.slow
+def test_a_change_sent_while_the_view_is_being_built_takes_effect(
+    client: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A client acts on an element as soon as it has it, while the scene is still building the
+    rest of its view (on viser's thread pool). Here the build is held after the panel, until
+    the client's change has taken effect: the tab knows its client before it builds anything."""
+    release = threading.Event()
+    clients_seen: list[int | None] = []
+    real = TabScene.recent_sources
+
+    def held(tab: TabScene) -> list[tuple[Any, str, str]]:
+        clients_seen.append(tab.client_id)
+        assert release.wait(60.0), "never released"
+        return real(tab)
+
+    monkeypatch.setattr(TabScene, "recent_sources", held)
+    tab = new_tab(client)
+    try:
+        with client.websocket_connect(
+            f"/viser/tab/{tab}", subprotocols=[SUBPROTOCOL], headers=own()
+        ) as ws:
+            v = ViewClient(ws)
+            v.send(viser_wire.camera())
+            gui = viser_wire.gui_elements(
+                v.wait_for(lambda ms: "loop" in viser_wire.gui_elements(ms), what="the panel")
+            )
+            v.send(viser_wire.gui_update(gui["loop"]["uuid"], value=True))
+            state = wait_tab(client, tab, lambda s: s["loop"])  # while the build is held
+            assert state["connected"] is False and clients_seen[0] is not None
+            release.set()
+            assert wait_tab(client, tab, lambda s: s["connected"])["loop"] is True
+    finally:
+        release.set()
+
+
+@pytest.mark.slow
+def test_changing_one_playback_control_leaves_the_other_as_its_client_set_it(
+    client: TestClient,
+) -> None:
+    """The speed the client has just chosen (in the server's handle, its callback not run yet)
+    is not put back when the loop setting changes meanwhile."""
+    tab = new_tab(client)
+    with view(client, tab) as (v, gui):
+        panel = client.app.state.scene.tab(tab)._view.panel  # type: ignore[attr-defined]
+        panel.speed.value = "4×"  # as the client's change is held, before its callback runs
+        v.wait_for(lambda ms: sent_values(ms, gui["speed"]["uuid"]) == ["4×"], what="4×")
+        r = client.post(f"/api/scene/tabs/{tab}/playback", json={"loop": True})
+        assert r.status_code == 200 and r.json()["loop"] is True and r.json()["speed"] == 1.0
+        v.wait_for(lambda ms: sent_values(ms, gui["loop"]["uuid"]) == [True], what="loop on")
+        v.round_trip()
+        assert sent_values(v.snapshot(), gui["speed"]["uuid"]) == ["4×"]
+
+
+def sent_values(messages: list[dict[str, Any]], uuid: str) -> list[Any]:
+    """The values the server set on a GUI element after creating it."""
+    return [
+        m["updates"]["value"]
+        for m in messages
+        if m["type"] == "GuiUpdateMessage" and m.get("uuid") == uuid and "value" in m["updates"]
+    ]

@@ -7,7 +7,6 @@ from __future__ import annotations
 import io
 import json
 import math
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -21,6 +20,8 @@ from progvalve.units import PA_PER_PSI
 from progvalve.vocabulary import fig3_valve_errors
 from tests.web.conftest import REPO, Server, _open_dashboard, open_dashboard, serve_dashboard
 from tests.web.test_dashboard import plot_data
+
+pytestmark = pytest.mark.slow  # Chromium
 
 DEFAULT_CSV = REPO / "data" / "flowmaps" / "generic-poppet-30lpm.csv"
 
@@ -299,7 +300,7 @@ def test_units_apply_to_every_panel(page: Any, server: Server) -> None:
     page.fill(".sweep-row .bt-path >> nth=0", "valves[2].gain_error")
     expect(page.locator(".sweep-row .bt-unit").first).to_have_text("%")
     page.select_option("#unit-angle", "deg")
-    time.sleep(0.1)
+    expect(page.locator('[data-angle-label="0"]').first).to_have_text("°")  # applied
     page.click('nav.tabs button[data-tab="run"]')
     expect(page.locator('[data-field="trajectory.q_start_rad"]')).to_have_value("-17.188734")
 
