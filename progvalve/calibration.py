@@ -20,7 +20,7 @@ identified instead of being given a number.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -144,16 +144,109 @@ def _fit_spread(jac: FloatArray, r: FloatArray) -> tuple[float, FloatArray]:
     return rms, std
 
 
+@dataclass(frozen=True)
+class ValveCoverage:
+    """How well data exercised one valve (1-based ``valve``): its open samples, their ΔP
+    (bar) and command (%) ranges, and why it cannot be identified (None when it can)."""
+
+    valve: int
+    n_open_samples: int
+    dp_range_bar: tuple[float, float]
+    command_range_pct: tuple[float, float]
+    reason: str | None
+
+    @property
+    def identifiable(self) -> bool:
+        return self.reason is None
+
+
+def valve_coverage(
+    u_pct: FloatArray,
+    dp_pa: FloatArray,
+    used: NDArray[np.bool_] | None = None,
+    *,
+    min_open_samples: int = 200,
+    min_command_span_pct: float = 5.0,
+) -> tuple[ValveCoverage, ...]:
+    """Per valve, its coverage over the samples ``used`` (all when None) of commands ``u_pct``
+    and pressure drops ``dp_pa``, both of shape (5, n).
+
+    A valve is identifiable with at least ``min_open_samples`` open samples (u > 0) and a
+    command span of at least ``min_command_span_pct`` over them: below that its gain and
+    deadband cannot be told apart.
+    """
+    out = []
+    for i in range(N_VALVES):
+        u = u_pct[i]
+        open_ = u > 0.0 if used is None else (u > 0.0) & used
+        n_open = int(open_.sum())
+        if n_open:
+            dp_b = dp_pa[i, open_] / PA_PER_BAR
+            dpr = (float(dp_b.min()), float(dp_b.max()))
+            ur = (float(u[open_].min()), float(u[open_].max()))
+        else:
+            dpr, ur = (math.nan, math.nan), (math.nan, math.nan)
+        reason = None
+        if n_open < min_open_samples:
+            reason = f"valve {i + 1} was open in only {n_open} samples (need {min_open_samples})"
+        elif ur[1] - ur[0] < min_command_span_pct:
+            reason = (
+                f"valve {i + 1} was commanded only within {ur[0]:.1f}–{ur[1]:.1f} %: "
+                "gain and deadband cannot be told apart"
+            )
+        out.append(ValveCoverage(i + 1, n_open, dpr, ur, reason))
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class Fit:
+    """A robust least-squares fit: the parameters, their standard errors (NaN when nothing
+    was fitted) and the RMS residual (NaN without data)."""
+
+    x: FloatArray
+    std: FloatArray
+    rms: float
+
+
+def fit_soft_l1(
+    residuals: Callable[[FloatArray], FloatArray],
+    x0: FloatArray,
+    bounds: tuple[FloatArray, FloatArray],
+    x_scale: FloatArray,
+    *,
+    have_data: bool,
+) -> Fit:
+    """Minimise the soft-L1 loss of ``residuals`` (L/min, scale 0.3) from ``x0`` within
+    ``bounds``, with its spread from the Jacobian (:func:`_fit_spread`); with no parameter
+    to fit only the RMS residual at ``x0`` is given."""
+    std = np.full(x0.size, math.nan)
+    if have_data and x0.size:
+        sol = least_squares(
+            residuals,
+            x0,
+            bounds=bounds,
+            loss="soft_l1",
+            f_scale=0.3,
+            x_scale=x_scale,
+            diff_step=1e-4,
+        )
+        rms, std = _fit_spread(sol.jac, residuals(sol.x))
+        return Fit(sol.x, std, rms)
+    if have_data:
+        r = residuals(x0)
+        return Fit(x0, std, float(np.sqrt(np.mean(r * r))))
+    return Fit(x0, std, math.nan)
+
+
 def _valve_estimates(
-    coverage: Sequence[tuple[int, tuple[float, float], tuple[float, float], str | None]],
-    free: Sequence[int],
-    x: FloatArray,
-    std: FloatArray,
+    coverage: Sequence[ValveCoverage], free: Sequence[int], x: FloatArray, std: FloatArray
 ) -> list[ValveEstimate]:
-    """One :class:`ValveEstimate` per valve: the fitted (g, s) pairs of the ``free`` valves,
-    stored in ``x`` in their order, and "not identified" with its reason for the others."""
+    """One :class:`ValveEstimate` per valve: the fitted (g, s) pairs of the ``free`` valves
+    (0-based), stored in ``x`` in their order, and "not identified" with its reason for the
+    others."""
     ests = []
-    for i, (n_open, dpr, ur, reason) in enumerate(coverage):
+    for i, c in enumerate(coverage):
+        n_open, dpr, ur = c.n_open_samples, c.dp_range_bar, c.command_range_pct
         if i in free:
             j = free.index(i)
             ests.append(
@@ -171,9 +264,18 @@ def _valve_estimates(
             )
         else:
             ests.append(
-                ValveEstimate(i + 1, False, 0.0, 0.0, math.nan, math.nan, n_open, dpr, ur, reason)
+                ValveEstimate(i + 1, False, 0.0, 0.0, math.nan, math.nan, n_open, dpr, ur, c.reason)
             )
     return ests
+
+
+def _valve_bounds(n_free: int) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """(lower, upper bounds, scales) of the (g, s) pairs of ``n_free`` valves."""
+    return (
+        np.tile([GAIN_BOUNDS[0], SHIFT_BOUNDS_PCT[0]], n_free),
+        np.tile([GAIN_BOUNDS[1], SHIFT_BOUNDS_PCT[1]], n_free),
+        np.tile([0.1, 2.0], n_free),
+    )
 
 
 def calibrate(
@@ -205,57 +307,25 @@ def calibrate(
         np.concatenate([p.dp_pa for p in parts], axis=1),
         np.concatenate([p.u_pct for p in parts], axis=1),
     )
-    coverage = []
-    free: list[int] = []
-    for i in range(N_VALVES):
-        u = samples.u_pct[i]
-        open_ = u > 0.0
-        n_open = int(open_.sum())
-        if n_open:
-            dp_b = samples.dp_pa[i, open_] / PA_PER_BAR
-            dpr = (float(dp_b.min()), float(dp_b.max()))
-            ur = (float(u[open_].min()), float(u[open_].max()))
-        else:
-            dpr, ur = (math.nan, math.nan), (math.nan, math.nan)
-        reason = None
-        if n_open < min_open_samples:
-            reason = f"valve {i + 1} was open in only {n_open} samples (need {min_open_samples})"
-        elif ur[1] - ur[0] < min_command_span_pct:
-            reason = (
-                f"valve {i + 1} was commanded only within {ur[0]:.1f}–{ur[1]:.1f} %: "
-                "gain and deadband cannot be told apart"
-            )
-        else:
-            free.append(i)
-        coverage.append((n_open, dpr, ur, reason))
+    coverage = valve_coverage(
+        samples.u_pct,
+        samples.dp_pa,
+        min_open_samples=min_open_samples,
+        min_command_span_pct=min_command_span_pct,
+    )
+    free = [i for i, c in enumerate(coverage) if c.identifiable]
     scale = 1.0 / M3_S_PER_LPM  # residuals in L/min
 
     def residuals(p: FloatArray) -> FloatArray:
         q1, q2 = _model(p, samples, fmaps, free)
         return np.concatenate([(q1 - samples.q1_m3_s) * scale, (q2 - samples.q2_m3_s) * scale])
 
-    x0 = np.zeros(2 * len(free))
-    std = np.full(2 * len(free), math.nan)
-    rms = math.nan
-    if free:
-        lo = np.tile([GAIN_BOUNDS[0], SHIFT_BOUNDS_PCT[0]], len(free))
-        hi = np.tile([GAIN_BOUNDS[1], SHIFT_BOUNDS_PCT[1]], len(free))
-        sol = least_squares(
-            residuals,
-            x0,
-            bounds=(lo, hi),
-            loss="soft_l1",
-            f_scale=0.3,
-            x_scale=np.tile([0.1, 2.0], len(free)),
-            diff_step=1e-4,
-        )
-        x0 = sol.x
-        rms, std = _fit_spread(sol.jac, residuals(sol.x))
-    elif samples.q1_m3_s.size:
-        r = residuals(x0)
-        rms = float(np.sqrt(np.mean(r * r)))
-    ests = _valve_estimates(coverage, free, x0, std)
-    return CalibrationResult(tuple(ests), int(samples.q1_m3_s.size), rms)
+    lo, hi, xs = _valve_bounds(len(free))
+    fit = fit_soft_l1(
+        residuals, np.zeros(2 * len(free)), (lo, hi), xs, have_data=samples.q1_m3_s.size > 0
+    )
+    ests = _valve_estimates(coverage, free, fit.x, fit.std)
+    return CalibrationResult(tuple(ests), int(samples.q1_m3_s.size), fit.rms)
 
 
 def calibrated_map(catalogue: FlowMap, est: ValveEstimate, name: str | None = None) -> FlowMap:
@@ -467,6 +537,430 @@ class LogCalibration:
         }
 
 
+@dataclass(frozen=True, eq=False)
+class LogSeries:
+    """A log's SI series as the calibration reads them, and its working modes.
+
+    ``u_pct`` has shape (5, n), the other series (n,). ``modes`` are
+    :class:`~progvalve.modes.Mode` values: the log's own column (``mode_source ==
+    "logged"``) or inferred from the open valves (:func:`infer_modes`, ``"inferred"``).
+    """
+
+    t_s: FloatArray
+    q_rad: FloatArray
+    p1_pa: FloatArray
+    p2_pa: FloatArray
+    ps_pa: FloatArray
+    pr_pa: FloatArray
+    u_pct: FloatArray
+    modes: NDArray[np.int64]
+    mode_source: str
+    mode_mismatch_samples: int
+
+    @property
+    def n(self) -> int:
+        return int(self.t_s.size)
+
+    def mode_samples(self) -> dict[str, int]:
+        """Samples per working mode, by name."""
+        from progvalve.modes import Mode
+
+        return {m.name: int(np.sum(self.modes == int(m))) for m in Mode}
+
+
+def log_series(log: Any, boom: BoomParams) -> LogSeries:
+    """The SI series of ``log`` (a :class:`~progvalve.measured_log.MeasuredLog` or a mapping of
+    its series) with the boom's P_s and P_r where it has no ``ps_pa`` / ``pr_pa``, and its
+    working modes: the logged ``mode`` when present, else :func:`infer_modes`; with a logged
+    column, the samples where it disagrees with the open valves are counted."""
+    s = log.series if hasattr(log, "series") else log
+    t = np.asarray(s["t_s"], dtype=float)
+    n = t.size
+    ps = np.asarray(s["ps_pa"], dtype=float) if "ps_pa" in s else np.full(n, boom.p_supply_pa)
+    pr = np.asarray(s["pr_pa"], dtype=float) if "pr_pa" in s else np.full(n, boom.p_tank_pa)
+    u = np.array([np.asarray(s[f"u{i + 1}_pct"], dtype=float) for i in range(N_VALVES)])
+    inferred = infer_modes(u)
+    logged = s.get("mode")
+    if logged is not None:
+        modes = np.asarray(logged).astype(np.int64)
+        mismatch, source = int(np.sum(modes != inferred)), "logged"
+    else:
+        modes, mismatch, source = inferred, 0, "inferred"
+    return LogSeries(
+        t,
+        np.asarray(s["q_rad"], dtype=float),
+        np.asarray(s["p1_pa"], dtype=float),
+        np.asarray(s["p2_pa"], dtype=float),
+        ps,
+        pr,
+        u,
+        modes,
+        source,
+        mismatch,
+    )
+
+
+BALANCE_MIN_PA = 2.0e5
+"""Windows with a chamber below this pressure are left out (cavitation, air release)."""
+BALANCE_MAX_PA = 0.95 * 21.0e6
+"""... or above this one (near the line relief, docs/model/rig.md, §Line reliefs)."""
+BALANCE_END_STOP_M = 1.0e-3
+"""... or with the piston this close to an end stop."""
+
+
+class BalanceWindows:
+    """Windows of samples over which the chamber balances of eq. (2) are integrated, and the
+    kinematics (docs/model/boom.md, §Kinematics) of every sample.
+
+    Window k spans the samples ``starts[k] … ends[k]``; ``x_m``, ``v1_m3``, ``v2_m3`` have
+    shape (n,), ``dt_s`` (n − 1,), ``duration_s`` one value per window.
+    """
+
+    def __init__(
+        self,
+        starts: NDArray[np.int64],
+        ends: NDArray[np.int64],
+        t_s: FloatArray,
+        x_m: FloatArray,
+        v1_m3: FloatArray,
+        v2_m3: FloatArray,
+    ) -> None:
+        self.starts, self.ends = starts, ends
+        self.x_m, self.v1_m3, self.v2_m3 = x_m, v1_m3, v2_m3
+        self.dt_s: FloatArray = np.diff(t_s)
+        self.duration_s: FloatArray = t_s[ends] - t_s[starts]
+
+    @property
+    def n_windows(self) -> int:
+        return int(self.starts.size)
+
+    def sum(self, per_interval: FloatArray) -> FloatArray:
+        """Per window, the sum of ``per_interval`` (one value per sampling interval)."""
+        c: FloatArray = np.concatenate([[0.0], np.cumsum(per_interval)])
+        out: FloatArray = c[self.ends] - c[self.starts]
+        return out
+
+    def trapezoid(self, per_sample: FloatArray) -> FloatArray:
+        """Per window, the trapezoidal integral over time of ``per_sample``."""
+        return self.sum(0.5 * (per_sample[1:] + per_sample[:-1]) * self.dt_s)
+
+    def used_samples(self) -> NDArray[np.bool_]:
+        """True for the samples that start an interval of a window (shape (n,))."""
+        in_win = np.zeros(self.x_m.size, dtype=bool)
+        for a, e in zip(self.starts.tolist(), self.ends.tolist(), strict=True):
+            in_win[a:e] = True
+        return in_win
+
+
+def balance_windows(series: LogSeries, boom: BoomParams, window_s: float) -> BalanceWindows:
+    """Consecutive windows of ``window_s`` (a whole number of median intervals, at least one)
+    over the log, less those with a sample where the balance does not hold: a chamber below
+    :data:`BALANCE_MIN_PA` or above :data:`BALANCE_MAX_PA`, the piston within
+    :data:`BALANCE_END_STOP_M` of an end stop."""
+    kin = [kinematics(boom, float(v)) for v in series.q_rad]
+    x = np.array([k.x_m for k in kin])
+    v1 = np.array([k.v1_m3 for k in kin])
+    v2 = np.array([k.v2_m3 for k in kin])
+    n = series.n
+    dt = np.diff(series.t_s)
+    med = float(np.median(dt)) if dt.size else 1.0
+    w = max(round(window_s / med), 1)
+    starts = np.arange(0, n - w, w)
+    ends = starts + w
+    stroke = x - boom.x_min_m
+    p1, p2 = series.p1_pa, series.p2_pa
+    ok = (p1 > BALANCE_MIN_PA) & (p2 > BALANCE_MIN_PA)
+    ok &= (stroke > BALANCE_END_STOP_M) & (stroke < boom.stroke_m - BALANCE_END_STOP_M)
+    ok &= (p1 < BALANCE_MAX_PA) & (p2 < BALANCE_MAX_PA)
+    cum_bad = np.concatenate([[0], np.cumsum(~ok)])
+    good = (cum_bad[ends + 1] - cum_bad[starts]) == 0
+    return BalanceWindows(starts[good], ends[good], series.t_s, x, v1, v2)
+
+
+@dataclass(frozen=True, eq=False)
+class MeasuredSide:
+    """The measured side of the balances, the sensors read ``delay_s`` after the commands.
+
+    ``dp_pa`` (5, n): the valves' pressure drops at the logged supply and tank pressures;
+    per window ``dx_m`` (Δx) and ``leak_pa_s`` (∫(P1 − P2) dt); per sample the delayed
+    ``p1_pa``, ``p2_pa`` and the chamber volumes ``v1_m3``, ``v2_m3``.
+    """
+
+    dp_pa: FloatArray
+    dx_m: FloatArray
+    leak_pa_s: FloatArray
+    p1_pa: FloatArray
+    p2_pa: FloatArray
+    v1_m3: FloatArray
+    v2_m3: FloatArray
+
+
+def measured_side(
+    series: LogSeries, windows: BalanceWindows, boom: BoomParams, delay_s: float
+) -> MeasuredSide:
+    """The sensors' series interpolated at t + ``delay_s`` (held at the last sample) and what
+    the balances take from them (:class:`MeasuredSide`)."""
+    from progvalve.boom import valve_pressure_drops_at_
+    from progvalve.jit import python_version
+
+    t = series.t_s
+    ts = np.minimum(t + delay_s, t[-1])
+    p1s, p2s, pss, prs = (
+        np.interp(ts, t, y) for y in (series.p1_pa, series.p2_pa, series.ps_pa, series.pr_pa)
+    )
+    xs_, v1s, v2s = (np.interp(ts, t, y) for y in (windows.x_m, windows.v1_m3, windows.v2_m3))
+    d = np.array(python_version(valve_pressure_drops_at_)(boom.record, pss, p1s, p2s))
+    d[0] = p1s - prs  # the logged tank pressure
+    d[4] = p2s - prs
+    dpl = p1s - p2s
+    return MeasuredSide(
+        d,
+        xs_[windows.ends] - xs_[windows.starts],
+        windows.trapezoid(dpl),
+        p1s,
+        p2s,
+        v1s,
+        v2s,
+    )
+
+
+class OilCompliance:
+    """The compliance V/β(P) of the air-laden oil (docs/model/rig.md, §Entrained air): the
+    plant's own bulk-modulus kernel tabulated over ``p_grid_pa`` and interpolated at the
+    samples."""
+
+    def __init__(self, p_grid_pa: FloatArray) -> None:
+        self.p_grid_pa = p_grid_pa
+
+    @classmethod
+    def for_log(cls, series: LogSeries) -> OilCompliance:
+        """A table from 0 to 1 % above the log's highest chamber pressure (at least 1 MPa)."""
+        top = max(float(series.p1_pa.max()), float(series.p2_pa.max()), 1.0e6) * 1.01
+        return cls(np.linspace(0.0, top, 512))
+
+    def window_volumes(
+        self,
+        side: MeasuredSide,
+        windows: BalanceWindows,
+        beta_liquid_pa: float,
+        air_fraction: float,
+    ) -> tuple[FloatArray, FloatArray]:
+        """Per window, the volume the oil's compression stores in each chamber,
+        Σ V_i/β(P_i)·ΔP_i (trapezoidal in the compliance)."""
+        from progvalve.sim import air_bulk_modulus_pa
+
+        inv = np.array(
+            [
+                1.0 / air_bulk_modulus_pa(beta_liquid_pa, float(p), air_fraction)
+                for p in self.p_grid_pa
+            ]
+        )
+        f1 = side.v1_m3 * np.interp(side.p1_pa, self.p_grid_pa, inv)
+        f2 = side.v2_m3 * np.interp(side.p2_pa, self.p_grid_pa, inv)
+        return (
+            windows.sum(0.5 * (f1[1:] + f1[:-1]) * np.diff(side.p1_pa)),
+            windows.sum(0.5 * (f2[1:] + f2[:-1]) * np.diff(side.p2_pa)),
+        )
+
+
+@dataclass(frozen=True)
+class PlantTerms:
+    """Which plant parameters are fitted with the valves, and the values of those stated
+    (docs/calibration.md, §Calibration from a measured log)."""
+
+    fit_beta: bool = True
+    fit_air: bool = True
+    air_fraction: float = 0.0
+    fit_leakage: bool = True
+    fit_delay: bool = True
+    sensor_delay_s: float = 0.0
+
+    def start(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """(start, lower, upper bounds, scales) of the fitted plant parameters, in the
+        order β_e factor, air fraction (per mille), leakage (1e-13 m³/(s·Pa)), delay (ms)."""
+        terms = [
+            (self.fit_beta, 1.0, 0.2, 5.0, 0.2),
+            (self.fit_air, 1.0, 0.0, 100.0, 1.0),
+            (self.fit_leakage, 1.0, 0.0, 1.0e3, 1.0),
+            (self.fit_delay, 1.0, 0.0, 20.0, 0.5),
+        ]
+        on = [e for e in terms if e[0]]
+        return tuple(np.array([e[k] for e in on], dtype=float) for k in (1, 2, 3, 4))  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class ModelParameters:
+    """One point of the log residual model: per valve (shape (5,)) the gain error and the
+    deadband shift (0 for a valve not fitted), and the plant's β_e factor on the nominal
+    β_e, air fraction, leakage coefficient and sensor delay."""
+
+    gain_error: FloatArray
+    shift_pct: FloatArray
+    beta_factor: float
+    air_fraction: float
+    leakage_m3_s_pa: float
+    sensor_delay_s: float
+
+
+class LogResidualModel:
+    """The residuals of the windowed chamber balances (docs/calibration.md, §Calibration from
+    a measured log): per window, the volume eq. (3) lets through the valves,
+    (1 + g_i)·f_m(ΔP_i, u_eff,i − s_i) integrated, less the volume the measured side says
+    entered (head) or left (rod) the chamber; as window-mean flows in L/min, head windows
+    then rod windows.
+
+    The parameter vector is the (g, s) pair of each ``free`` valve (0-based, in order), then
+    the plant terms that ``plant`` fits (:meth:`PlantTerms.start`).
+    """
+
+    def __init__(
+        self,
+        series: LogSeries,
+        windows: BalanceWindows,
+        u_eff_pct: FloatArray,
+        maps: Sequence[FlowMap],
+        boom: BoomParams,
+        free: Sequence[int],
+        plant: PlantTerms,
+    ) -> None:
+        self.series, self.windows, self.u_eff_pct = series, windows, u_eff_pct
+        self.maps, self.boom, self.free, self.plant = tuple(maps), boom, tuple(free), plant
+        self.compliance = OilCompliance.for_log(series)
+        self.open_eff = u_eff_pct > 0.0
+        self.scale = 1.0 / M3_S_PER_LPM / np.maximum(windows.duration_s, 1e-9)
+        self._cache: dict[float, MeasuredSide] = {}
+
+    @property
+    def n_valve_params(self) -> int:
+        return 2 * len(self.free)
+
+    def start(self) -> tuple[FloatArray, tuple[FloatArray, FloatArray], FloatArray]:
+        """(start, bounds, scales) of the parameter vector: the catalogue valves and the
+        nominal plant."""
+        lo_v, hi_v, xs_v = _valve_bounds(len(self.free))
+        x0_p, lo_p, hi_p, xs_p = self.plant.start()
+        x0 = np.concatenate([np.zeros(self.n_valve_params), x0_p])
+        return (
+            x0,
+            (np.concatenate([lo_v, lo_p]), np.concatenate([hi_v, hi_p])),
+            np.concatenate([xs_v, xs_p]),
+        )
+
+    def unpack(self, p: FloatArray) -> ModelParameters:
+        """The :class:`ModelParameters` of parameter vector ``p``."""
+        g = np.zeros(N_VALVES)
+        sh = np.zeros(N_VALVES)
+        for j, i in enumerate(self.free):
+            g[i], sh[i] = p[2 * j], p[2 * j + 1]
+        pt = self.plant
+        k = self.n_valve_params
+        k_beta = p[k] if pt.fit_beta else 1.0
+        k += int(pt.fit_beta)
+        air = p[k] * 1.0e-3 if pt.fit_air else pt.air_fraction
+        k += int(pt.fit_air)
+        c_l = p[k] * 1.0e-13 if pt.fit_leakage else 0.0
+        k += int(pt.fit_leakage)
+        delay = p[k] * 1.0e-3 if pt.fit_delay else pt.sensor_delay_s
+        return ModelParameters(g, sh, float(k_beta), float(air), float(c_l), float(delay))
+
+    def plant_std(self, std: FloatArray) -> tuple[float, float, float, float]:
+        """Standard errors of (β_e factor, air fraction, leakage, delay) in their units from
+        those of the parameter vector (0 for a term not fitted)."""
+        pt = self.plant
+        k = self.n_valve_params
+        k_std = float(std[k]) if pt.fit_beta else 0.0
+        k += int(pt.fit_beta)
+        air_std = float(std[k]) * 1.0e-3 if pt.fit_air else 0.0
+        k += int(pt.fit_air)
+        c_std = float(std[k]) * 1.0e-13 if pt.fit_leakage else 0.0
+        k += int(pt.fit_leakage)
+        delay_std = float(std[k]) * 1.0e-3 if pt.fit_delay else 0.0
+        return k_std, air_std, c_std, delay_std
+
+    def measured(self, delay_s: float) -> MeasuredSide:
+        """:func:`measured_side` at ``delay_s``, kept for the few delays a fit visits."""
+        hit = self._cache.get(delay_s)
+        if hit is not None:
+            return hit
+        out = measured_side(self.series, self.windows, self.boom, delay_s)
+        if len(self._cache) > 8:
+            self._cache.clear()
+        self._cache[delay_s] = out
+        return out
+
+    def __call__(self, p: FloatArray) -> FloatArray:
+        m = self.unpack(p)
+        side = self.measured(m.sensor_delay_s)
+        b, w = self.boom, self.windows
+        c1, c2 = self.compliance.window_volumes(
+            side, w, m.beta_factor * b.beta_e_pa, m.air_fraction
+        )
+        qv = np.zeros((N_VALVES, self.series.n))
+        for i in range(N_VALVES):
+            o = self.open_eff[i]
+            if o.any():
+                qv[i, o] = (1.0 + m.gain_error[i]) * self.maps[i].flow(
+                    side.dp_pa[i, o], self.u_eff_pct[i, o] - m.shift_pct[i]
+                )
+        q1 = qv[1] - qv[0] - qv[2]
+        q2 = -qv[2] - qv[3] + qv[4]
+        v1m = w.trapezoid(q1)
+        v2m = w.trapezoid(q2)
+        leak = m.leakage_m3_s_pa * side.leak_pa_s
+        r1 = v1m - (b.a1_m2 * side.dx_m + c1 + leak)
+        r2 = v2m - (b.a2_m2 * side.dx_m - c2 + leak)
+        return np.concatenate([r1 * self.scale, r2 * self.scale])
+
+
+def log_result(
+    model: LogResidualModel,
+    fit: Fit,
+    coverage: Sequence[ValveCoverage],
+    *,
+    lag_s: float,
+    hysteresis_pct: float,
+    window_s: float,
+) -> LogCalibration:
+    """The :class:`LogCalibration` of a fit of ``model``: the valves with their coverage, the
+    plant parameters in SI with their standard errors, the windows and the modes."""
+    ests = _valve_estimates(coverage, model.free, fit.x, fit.std)
+    m = model.unpack(fit.x)
+    k_std, air_std, c_std, delay_std = model.plant_std(fit.std)
+    b = model.boom
+    series = model.series
+    n_windows = model.windows.n_windows
+    return LogCalibration(
+        CalibrationResult(tuple(ests), int(2 * n_windows), fit.rms),
+        float(b.beta_e_pa * m.beta_factor),
+        float(b.beta_e_pa * k_std),
+        m.leakage_m3_s_pa,
+        c_std,
+        m.air_fraction,
+        air_std,
+        m.sensor_delay_s,
+        delay_std,
+        float(lag_s),
+        float(hysteresis_pct),
+        float(window_s),
+        n_windows,
+        series.mode_source,
+        series.mode_samples(),
+        series.mode_mismatch_samples,
+    )
+
+
+def _check_log_settings(lag_s: float, hysteresis_pct: float, window_s: float) -> None:
+    for name, value, least, most in (
+        ("lag_s", lag_s, 0.0, 1.0),
+        ("hysteresis_pct", hysteresis_pct, 0.0, 50.0),
+        ("window_s", window_s, 1.0e-3, 1.0),
+    ):
+        if not (isinstance(value, int | float) and least <= value <= most):
+            from progvalve.errors import ConfigError
+
+            raise ConfigError(name, f"must be within {least:g} … {most:g}, got {value!r}")
+
+
 def calibrate_log(
     log: Any,
     maps: FlowMap | Sequence[FlowMap],
@@ -496,240 +990,30 @@ def calibrate_log(
     pressure, where u_eff is the command after the valve's play (``hysteresis_pct``) and lag
     (``lag_s``, the data sheet's values). β_e and C_l are fitted with the valves unless
     ``fit_beta`` / ``fit_leakage`` is off.
+
+    The steps: :func:`log_series`, :func:`effective_commands`, :func:`balance_windows`,
+    :func:`measured_side` (in the model, per sensor delay), :class:`OilCompliance`,
+    :func:`valve_coverage`, :class:`LogResidualModel`, :func:`fit_soft_l1` and
+    :func:`log_result`.
     """
-    from progvalve.boom import valve_pressure_drops_at_
-    from progvalve.jit import python_version
-    from progvalve.modes import Mode
-    from progvalve.sim import air_bulk_modulus_pa
-
-    for name, value, least, most in (
-        ("lag_s", lag_s, 0.0, 1.0),
-        ("hysteresis_pct", hysteresis_pct, 0.0, 50.0),
-        ("window_s", window_s, 1.0e-3, 1.0),
-    ):
-        if not (isinstance(value, int | float) and least <= value <= most):
-            from progvalve.errors import ConfigError
-
-            raise ConfigError(name, f"must be within {least:g} … {most:g}, got {value!r}")
+    _check_log_settings(lag_s, hysteresis_pct, window_s)
     b = boom or BoomParams()
     fmaps = tuple(maps) if not isinstance(maps, FlowMap) else (maps,) * N_VALVES
-    s = log.series if hasattr(log, "series") else log
-    t = np.asarray(s["t_s"], dtype=float)
-    q = np.asarray(s["q_rad"], dtype=float)
-    p1 = np.asarray(s["p1_pa"], dtype=float)
-    p2 = np.asarray(s["p2_pa"], dtype=float)
-    n = t.size
-    ps = np.asarray(s["ps_pa"], dtype=float) if "ps_pa" in s else np.full(n, b.p_supply_pa)
-    pr = np.asarray(s["pr_pa"], dtype=float) if "pr_pa" in s else np.full(n, b.p_tank_pa)
-    u = np.array([np.asarray(s[f"u{i + 1}_pct"], dtype=float) for i in range(N_VALVES)])
-
-    # modes: logged, or inferred from the open valves
-    inferred = infer_modes(u)
-    logged = s.get("mode")
-    if logged is not None:
-        modes = np.asarray(logged).astype(np.int64)
-        mismatch = int(np.sum(modes != inferred))
-        source = "logged"
-    else:
-        modes, mismatch, source = inferred, 0, "inferred"
-    mode_samples = {m.name: int(np.sum(modes == int(m))) for m in Mode}
-
-    u_eff = effective_commands(t, u, lag_s, hysteresis_pct)
-    kin = [kinematics(b, float(v)) for v in q]
-    x = np.array([k.x_m for k in kin])
-    v1 = np.array([k.v1_m3 for k in kin])
-    v2 = np.array([k.v2_m3 for k in kin])
-    dt = np.diff(t)
-
-    # windows of w samples: [a, a + w]
-    med = float(np.median(dt)) if dt.size else 1.0
-    w = max(round(window_s / med), 1)
-    starts = np.arange(0, n - w, w)
-    ends = starts + w
-    stroke = x - b.x_min_m
-    lo_p = 2.0e5
-    ok_sample = (p1 > lo_p) & (p2 > lo_p) & (stroke > 1.0e-3) & (stroke < b.stroke_m - 1.0e-3)
-    ok_sample &= (p1 < 0.95 * 21.0e6) & (p2 < 0.95 * 21.0e6)
-    cum_bad = np.concatenate([[0], np.cumsum(~ok_sample)])
-    good = (cum_bad[ends + 1] - cum_bad[starts]) == 0
-    starts, ends = starts[good], ends[good]
-
-    def window_sum(per_interval: FloatArray) -> FloatArray:
-        c: FloatArray = np.concatenate([[0.0], np.cumsum(per_interval)])
-        out: FloatArray = c[ends] - c[starts]
-        return out
-
-    # compliance V/β(P) of the air-laden oil (docs/model/rig.md, §Entrained air), from the
-    # plant's own kernel tabulated over pressure and interpolated at the samples
-    p_grid = np.linspace(0.0, max(float(p1.max()), float(p2.max()), 1.0e6) * 1.01, 512)
-    cache: dict[float, tuple[FloatArray, ...]] = {}
-
-    def measured(delay_s: float) -> tuple[FloatArray, ...]:
-        """The sensors' series read ``delay_s`` later (their delay behind the commands): the
-        valves' ΔP per sample and, per window, Δx and ∫(P1 − P2) dt."""
-        hit = cache.get(delay_s)
-        if hit is not None:
-            return hit
-        ts = np.minimum(t + delay_s, t[-1])
-        p1s, p2s, pss, prs = (np.interp(ts, t, y) for y in (p1, p2, ps, pr))
-        xs_, v1s, v2s = (np.interp(ts, t, y) for y in (x, v1, v2))
-        d = np.array(python_version(valve_pressure_drops_at_)(b.record, pss, p1s, p2s))
-        d[0] = p1s - prs  # the logged tank pressure
-        d[4] = p2s - prs
-        dpl = p1s - p2s
-        out = (
-            d,
-            xs_[ends] - xs_[starts],
-            window_sum(0.5 * (dpl[1:] + dpl[:-1]) * dt),
-            p1s,
-            p2s,
-            v1s,
-            v2s,
-        )
-        if len(cache) > 8:
-            cache.clear()
-        cache[delay_s] = out
-        return out
-
-    def compliance(
-        k_beta: float,
-        air: float,
-        p1s: FloatArray,
-        p2s: FloatArray,
-        v1s: FloatArray,
-        v2s: FloatArray,
-    ) -> tuple[FloatArray, FloatArray]:
-        inv = np.array(
-            [1.0 / air_bulk_modulus_pa(k_beta * b.beta_e_pa, float(p), air) for p in p_grid]
-        )
-        f1 = v1s * np.interp(p1s, p_grid, inv)
-        f2 = v2s * np.interp(p2s, p_grid, inv)
-        return (
-            window_sum(0.5 * (f1[1:] + f1[:-1]) * np.diff(p1s)),
-            window_sum(0.5 * (f2[1:] + f2[:-1]) * np.diff(p2s)),
-        )
-
-    dur = t[ends] - t[starts]
-
-    dp = measured(0.0)[0]
-    # per-valve coverage over the samples of the kept windows
-    in_win = np.zeros(n, dtype=bool)
-    for a, e in zip(starts.tolist(), ends.tolist(), strict=True):
-        in_win[a:e] = True
-    coverage = []
-    free: list[int] = []
-    for i in range(N_VALVES):
-        open_ = (u[i] > 0.0) & in_win
-        n_open = int(open_.sum())
-        if n_open:
-            dp_b = dp[i, open_] / PA_PER_BAR
-            dpr = (float(dp_b.min()), float(dp_b.max()))
-            ur = (float(u[i, open_].min()), float(u[i, open_].max()))
-        else:
-            dpr, ur = (math.nan, math.nan), (math.nan, math.nan)
-        reason = None
-        if n_open < min_open_samples:
-            reason = f"valve {i + 1} was open in only {n_open} samples (need {min_open_samples})"
-        elif ur[1] - ur[0] < min_command_span_pct:
-            reason = (
-                f"valve {i + 1} was commanded only within {ur[0]:.1f}–{ur[1]:.1f} %: "
-                "gain and deadband cannot be told apart"
-            )
-        else:
-            free.append(i)
-        coverage.append((n_open, dpr, ur, reason))
-
-    open_eff = u_eff > 0.0
-    scale = 1.0 / M3_S_PER_LPM / np.maximum(dur, 1e-9)  # window-mean flows in L/min
-    n_v = 2 * len(free)
-
-    def unpack(p: FloatArray) -> tuple[FloatArray, FloatArray, float, float, float, float]:
-        g = np.zeros(N_VALVES)
-        sh = np.zeros(N_VALVES)
-        for j, i in enumerate(free):
-            g[i], sh[i] = p[2 * j], p[2 * j + 1]
-        k = n_v
-        k_beta = p[k] if fit_beta else 1.0
-        k += int(fit_beta)
-        air = p[k] * 1.0e-3 if fit_air else air_fraction
-        k += int(fit_air)
-        c_l = p[k] * 1.0e-13 if fit_leakage else 0.0
-        k += int(fit_leakage)
-        delay = p[k] * 1.0e-3 if fit_delay else sensor_delay_s
-        return g, sh, float(k_beta), float(air), float(c_l), float(delay)
-
-    def residuals(p: FloatArray) -> FloatArray:
-        g, sh, k_beta, air, c_l, delay = unpack(p)
-        dp, dx, leak, p1s, p2s, v1s, v2s = measured(delay)
-        c1, c2 = compliance(k_beta, air, p1s, p2s, v1s, v2s)
-        qv = np.zeros((N_VALVES, n))
-        for i in range(N_VALVES):
-            o = open_eff[i]
-            if o.any():
-                qv[i, o] = (1.0 + g[i]) * fmaps[i].flow(dp[i, o], u_eff[i, o] - sh[i])
-        q1 = qv[1] - qv[0] - qv[2]
-        q2 = -qv[2] - qv[3] + qv[4]
-        v1m = window_sum(0.5 * (q1[1:] + q1[:-1]) * dt)
-        v2m = window_sum(0.5 * (q2[1:] + q2[:-1]) * dt)
-        r1 = v1m - (b.a1_m2 * dx + c1 + c_l * leak)
-        r2 = v2m - (b.a2_m2 * dx - c2 + c_l * leak)
-        return np.concatenate([r1 * scale, r2 * scale])
-
-    extra = [(fit_beta, 1.0, 0.2, 5.0, 0.2), (fit_air, 1.0, 0.0, 100.0, 1.0)]
-    extra.append((fit_leakage, 1.0, 0.0, 1.0e3, 1.0))
-    extra.append((fit_delay, 1.0, 0.0, 20.0, 0.5))
-    on = [e for e in extra if e[0]]
-    x0 = np.concatenate([np.zeros(n_v), [e[1] for e in on]])
-    lo = np.concatenate(
-        [np.tile([GAIN_BOUNDS[0], SHIFT_BOUNDS_PCT[0]], len(free)), [e[2] for e in on]]
+    series = log_series(log, b)
+    u_eff = effective_commands(series.t_s, series.u_pct, lag_s, hysteresis_pct)
+    windows = balance_windows(series, b, window_s)
+    coverage = valve_coverage(
+        series.u_pct,
+        measured_side(series, windows, b, 0.0).dp_pa,
+        windows.used_samples(),
+        min_open_samples=min_open_samples,
+        min_command_span_pct=min_command_span_pct,
     )
-    hi = np.concatenate(
-        [np.tile([GAIN_BOUNDS[1], SHIFT_BOUNDS_PCT[1]], len(free)), [e[3] for e in on]]
-    )
-    xs = np.concatenate([np.tile([0.1, 2.0], len(free)), [e[4] for e in on]])
-    std = np.full(x0.size, math.nan)
-    rms = math.nan
-    if starts.size and x0.size:
-        sol = least_squares(
-            residuals,
-            x0,
-            bounds=(lo, hi),
-            loss="soft_l1",
-            f_scale=0.3,
-            x_scale=xs,
-            diff_step=1e-4,
-        )
-        x0 = sol.x
-        rms, std = _fit_spread(sol.jac, residuals(sol.x))
-    elif starts.size:
-        r = residuals(x0)
-        rms = float(np.sqrt(np.mean(r * r)))
-    ests = _valve_estimates(coverage, free, x0, std)
-    _, _, k_beta, air, c_l, delay = unpack(x0)
-    k_std = float(std[n_v]) if fit_beta else 0.0
-    beta = b.beta_e_pa * k_beta
-    beta_std = b.beta_e_pa * k_std
-    air_std = float(std[n_v + int(fit_beta)]) * 1.0e-3 if fit_air else 0.0
-    k = n_v + int(fit_beta) + int(fit_air)
-    c_std = float(std[k]) * 1.0e-13 if fit_leakage else 0.0
-    k += int(fit_leakage)
-    delay_std = float(std[k]) * 1.0e-3 if fit_delay else 0.0
-    result = CalibrationResult(tuple(ests), int(2 * starts.size), rms)
-    return LogCalibration(
-        result,
-        float(beta),
-        float(beta_std),
-        c_l,
-        c_std,
-        air,
-        air_std,
-        delay,
-        delay_std,
-        float(lag_s),
-        float(hysteresis_pct),
-        float(window_s),
-        int(starts.size),
-        source,
-        mode_samples,
-        mismatch,
+    free = [i for i, c in enumerate(coverage) if c.identifiable]
+    plant = PlantTerms(fit_beta, fit_air, air_fraction, fit_leakage, fit_delay, sensor_delay_s)
+    model = LogResidualModel(series, windows, u_eff, fmaps, b, free, plant)
+    x0, bounds, x_scale = model.start()
+    fit = fit_soft_l1(model, x0, bounds, x_scale, have_data=windows.n_windows > 0)
+    return log_result(
+        model, fit, coverage, lag_s=lag_s, hysteresis_pct=hysteresis_pct, window_s=window_s
     )
