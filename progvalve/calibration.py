@@ -28,10 +28,17 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import least_squares
 
-from progvalve.boom import BoomParams, kinematics, valve_pressure_drops
+from progvalve.boom import BoomParams, chamber_flows, kinematics, valve_pressure_drops
 from progvalve.flowmap import FlowMap
+from progvalve.jit import python_version
 from progvalve.units import M3_S_PER_LPM, PA_PER_BAR
-from progvalve.valves import N_VALVES
+from progvalve.valves import (
+    N_VALVES,
+    catalogue_command,
+    deviation_record,
+    true_flows,
+    true_gain,
+)
 
 FloatArray = NDArray[np.float64]
 
@@ -114,22 +121,24 @@ def flow_samples(series: Mapping[str, FloatArray], boom: BoomParams) -> FlowSamp
     return FlowSamples(q1[ok], q2[ok], dp[:, ok], u[:, ok])
 
 
+def _chamber_flows(qv: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Q1, Q2 of eq. (3) from the valve flows ``qv`` (5, n): the kernel
+    :func:`~progvalve.boom.chamber_flows` run uncompiled on the arrays."""
+    q1, q2 = python_version(chamber_flows)(qv)
+    return np.asarray(q1, dtype=np.float64), np.asarray(q2, dtype=np.float64)
+
+
 def _model(
     params: FloatArray, samples: FlowSamples, maps: Sequence[FlowMap], free: Sequence[int]
 ) -> tuple[FloatArray, FloatArray]:
+    """Chamber flows of eq. (3) through the true valves of parameters ``params`` (the (g, s)
+    pairs of the ``free`` valves, the catalogue for the others)."""
     g = np.zeros(N_VALVES)
     sh = np.zeros(N_VALVES)
     for j, i in enumerate(free):
         g[i], sh[i] = params[2 * j], params[2 * j + 1]
-    qv = np.zeros_like(samples.u_pct)
-    for i in range(N_VALVES):
-        u = samples.u_pct[i]
-        open_ = u > 0.0
-        if open_.any():
-            qv[i, open_] = (1.0 + g[i]) * maps[i].flow(samples.dp_pa[i, open_], u[open_] - sh[i])
-    q1 = qv[1] - qv[0] - qv[2]
-    q2 = -qv[2] - qv[3] + qv[4]
-    return q1, q2
+    qv = true_flows(tuple(maps), deviation_record(g, sh), samples.dp_pa, samples.u_pct)
+    return _chamber_flows(qv)
 
 
 def _fit_spread(jac: FloatArray, r: FloatArray) -> tuple[float, FloatArray]:
@@ -338,8 +347,13 @@ def calibrated_map(catalogue: FlowMap, est: ValveEstimate, name: str | None = No
     g = est.gain_error if est.identified else 0.0
     shifted = catalogue.command_pct + s
     cmds = np.unique(np.clip(np.concatenate([[0.0, 100.0], shifted]), 0.0, 100.0))
+    dev = deviation_record([g], [s])
+    gain_of, command_of = python_version(true_gain), python_version(catalogue_command)
     q = np.array(
-        [(1.0 + g) * catalogue.flow(np.full(cmds.size, dp), cmds - s) for dp in catalogue.dp_pa]
+        [
+            gain_of(dev, 0, catalogue.flow(np.full(cmds.size, dp), command_of(dev, 0, cmds)))
+            for dp in catalogue.dp_pa
+        ]
     )
     q = np.maximum.accumulate(np.maximum(q, 0.0), axis=1)
     label = name or f"{catalogue.name} calibrated valve {est.valve}"
@@ -701,7 +715,6 @@ def measured_side(
     """The sensors' series interpolated at t + ``delay_s`` (held at the last sample) and what
     the balances take from them (:class:`MeasuredSide`)."""
     from progvalve.boom import valve_pressure_drops_at_
-    from progvalve.jit import python_version
 
     t = series.t_s
     ts = np.minimum(t + delay_s, t[-1])
@@ -826,7 +839,6 @@ class LogResidualModel:
         self.series, self.windows, self.u_eff_pct = series, windows, u_eff_pct
         self.maps, self.boom, self.free, self.plant = tuple(maps), boom, tuple(free), plant
         self.compliance = OilCompliance.for_log(series)
-        self.open_eff = u_eff_pct > 0.0
         self.scale = 1.0 / M3_S_PER_LPM / np.maximum(windows.duration_s, 1e-9)
         self._cache: dict[float, MeasuredSide] = {}
 
@@ -895,15 +907,9 @@ class LogResidualModel:
         c1, c2 = self.compliance.window_volumes(
             side, w, m.beta_factor * b.beta_e_pa, m.air_fraction
         )
-        qv = np.zeros((N_VALVES, self.series.n))
-        for i in range(N_VALVES):
-            o = self.open_eff[i]
-            if o.any():
-                qv[i, o] = (1.0 + m.gain_error[i]) * self.maps[i].flow(
-                    side.dp_pa[i, o], self.u_eff_pct[i, o] - m.shift_pct[i]
-                )
-        q1 = qv[1] - qv[0] - qv[2]
-        q2 = -qv[2] - qv[3] + qv[4]
+        dev = deviation_record(m.gain_error, m.shift_pct)
+        qv = true_flows(self.maps, dev, side.dp_pa, self.u_eff_pct)
+        q1, q2 = _chamber_flows(qv)
         v1m = w.trapezoid(q1)
         v2m = w.trapezoid(q2)
         leak = m.leakage_m3_s_pa * side.leak_pa_s

@@ -33,7 +33,7 @@ from progvalve.flowmap import (
     flow_between,
     map_bank,
 )
-from progvalve.jit import inlined_kernel, kernel
+from progvalve.jit import inlined_kernel, kernel, python_version
 from progvalve.records import to_array_record
 
 N_VALVES = 5
@@ -122,6 +122,26 @@ def valve_lag(u_in: float, u_eff: float, lag_s: float, dt_s: float) -> float:
     return u_in
 
 
+@inlined_kernel
+def catalogue_command(dev: Any, i: int, u_eff_pct: Any) -> Any:
+    """u_eff − s_i: the catalogue command at which the map gives real valve i's opening at
+    ``u_eff_pct`` (the deadband shift of the true-valve law, docs/model/valves.md).
+
+    Scalars, or arrays uncompiled (:func:`~progvalve.jit.python_version`).
+    """
+    return u_eff_pct - dev.deadband_shift_pct[i]
+
+
+@inlined_kernel
+def true_gain(dev: Any, i: int, q_catalogue_m3_s: Any) -> Any:
+    """(1 + g_i)·f_m: real valve i's flow from the catalogue's flow ``q_catalogue_m3_s`` at
+    :func:`catalogue_command` (the gain error of the true-valve law, docs/model/valves.md).
+
+    Scalars, or arrays uncompiled (:func:`~progvalve.jit.python_version`).
+    """
+    return (1.0 + dev.gain_error[i]) * q_catalogue_m3_s
+
+
 @kernel
 def apply_play(dev: Any, u_pct: FloatArray, u_play: FloatArray) -> None:
     """The five valves' commands ``u_pct`` through their plays (hysteresis)."""
@@ -159,7 +179,7 @@ def hold_segments(
             seg_j[i] = -1
             seg_w[i] = 0.0
         else:
-            j, w = command_segment(m, i, u_eff[i] - dev.deadband_shift_pct[i])
+            j, w = command_segment(m, i, catalogue_command(dev, i, u_eff[i]))
             seg_j[i] = j
             seg_w[i] = w
             for c in range(m.n_dp[i]):
@@ -185,7 +205,7 @@ def true_flow(
         return 0.0
     c, t = dp_segment_near(m, i, -dp_pa if dp_pa < 0.0 else dp_pa, seg_i[i])
     seg_i[i] = c
-    q: float = (1.0 + dev.gain_error[i]) * flow_between(m, i, kc[i, c], kc[i, c + 1], t, dp_pa)
+    q: float = true_gain(dev, i, flow_between(m, i, kc[i, c], kc[i, c + 1], t, dp_pa))
     return q
 
 
@@ -209,14 +229,44 @@ def true_flow_at(
     """
     if u_eff_pct <= 0.0:
         return 0.0
-    j, w = command_segment_near(m, i, u_eff_pct - dev.deadband_shift_pct[i], seg_j[i])
+    j, w = command_segment_near(m, i, catalogue_command(dev, i, u_eff_pct), seg_j[i])
     seg_j[i] = j
     c, t = dp_segment_near(m, i, -dp_pa if dp_pa < 0.0 else dp_pa, seg_i[i])
     seg_i[i] = c
     k0 = curve_conductance(m, i, c, j, w)
     k1 = curve_conductance(m, i, c + 1, j, w)
-    q: float = (1.0 + dev.gain_error[i]) * flow_between(m, i, k0, k1, t, dp_pa)
+    q: float = true_gain(dev, i, flow_between(m, i, k0, k1, t, dp_pa))
     return q
+
+
+# -- the law on arrays ---------------------------------------------------------------------
+
+
+def deviation_record(gain_error: Any, deadband_shift_pct: Any) -> Any:
+    """The deviations of valves with these gain errors and shifts (one entry per valve) as
+    the kernels take them."""
+    return _deviation_record(
+        tuple(
+            ValveDeviation(gain_error=float(g), deadband_shift_pct=float(s))
+            for g, s in zip(gain_error, deadband_shift_pct, strict=True)
+        )
+    )
+
+
+def true_flows(
+    maps: tuple[FlowMap, ...], dev: Any, dp_pa: FloatArray, u_eff_pct: FloatArray
+) -> FloatArray:
+    """Q_true of every valve at every sample, shape (5, n) from ``dp_pa`` and ``u_eff_pct``
+    of shape (5, n): (1 + g_i)·f_m(ΔP, u_eff − s_i) (:func:`true_gain` of the catalogue
+    map at :func:`catalogue_command`, the kernels run uncompiled on arrays), 0 where a valve
+    is closed (u_eff ≤ 0)."""
+    shifted, gained = python_version(catalogue_command), python_version(true_gain)
+    qv = np.zeros_like(u_eff_pct)
+    for i in range(len(maps)):
+        o = u_eff_pct[i] > 0.0
+        if o.any():
+            qv[i, o] = gained(dev, i, maps[i].flow(dp_pa[i, o], shifted(dev, i, u_eff_pct[i, o])))
+    return qv
 
 
 # -- a valve set for Python callers ------------------------------------------------------
@@ -282,9 +332,13 @@ __all__ = [
     "ValveDeviation",
     "apply_commands",
     "apply_play",
+    "catalogue_command",
+    "deviation_record",
     "hold_segments",
     "true_flow",
     "true_flow_at",
+    "true_flows",
+    "true_gain",
     "valve_lag",
     "valve_play",
 ]

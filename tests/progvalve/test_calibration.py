@@ -106,3 +106,26 @@ def test_calibrated_maps_remove_drc_steady_error(
         tuned = simulate(cfg, controller_maps=cal)
         assert tuned.status == base.status == "done"
         assert tuned.metrics["e_final_rad"] < factor * base.metrics["e_final_rad"], m
+
+
+def test_calibration_evaluates_the_plants_valve_law() -> None:
+    """The calibration's vectorised true-valve flows (the law's kernels run on arrays) equal
+    the plant's compiled valve bank at the same openings and pressure drops."""
+    from progvalve.valves import TrueValveBank, ValveDeviation, deviation_record, true_flows
+
+    cat = load_default_flowmap()
+    maps = (cat,) * 5
+    g = np.array(FIG3_GAIN_ERRORS)
+    s = np.array(FIG3_SHIFTS_PCT)
+    rng = np.random.default_rng(5)
+    u = rng.uniform(-5.0, 100.0, (5, 300))
+    dp = rng.uniform(-2.0e6, 8.0e6, (5, 300))
+    qv = true_flows(maps, deviation_record(g, s), dp, u)
+    bank = TrueValveBank(
+        maps,
+        tuple(ValveDeviation(gain_error=a, deadband_shift_pct=b) for a, b in zip(g, s)),
+    )
+    for k in range(u.shape[1]):
+        bank.reset(np.maximum(u[:, k], 0.0).tolist())
+        np.testing.assert_allclose(qv[:, k], bank.flows(tuple(dp[:, k])), rtol=1e-12, atol=0.0)
+    assert np.all(qv[u <= 0.0] == 0.0) and np.any(qv != 0.0)
