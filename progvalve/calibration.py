@@ -506,9 +506,22 @@ def effective_commands(
 
 
 @dataclass(frozen=True)
+class LogCoverage:
+    """What one log of a calibration contributed: its kept windows, its working modes and
+    per valve the coverage of that log alone (``identifiable``: it alone would identify the
+    valve)."""
+
+    n_samples: int
+    n_windows: int
+    mode_source: str
+    mode_samples: dict[str, int]
+    valves: tuple[ValveCoverage, ...]
+
+
+@dataclass(frozen=True)
 class LogCalibration:
-    """A calibration from a measured log: the valves plus the plant parameters fitted with
-    them, and how the working modes were known."""
+    """A calibration from one or several measured logs: the valves plus the plant parameters
+    fitted with them, and how the working modes were known."""
 
     result: CalibrationResult
     beta_e_pa: float
@@ -528,10 +541,14 @@ class LogCalibration:
     window_s: float
     n_windows: int
     mode_source: str
-    """``"logged"`` (the log's mode column) or ``"inferred"`` (from the commands)."""
+    """``"logged"`` (the logs' mode column), ``"inferred"`` (from the commands) or, for logs
+    of both kinds, ``"mixed"``."""
     mode_samples: dict[str, int]
     mode_mismatch_samples: int = 0
     """Samples where the logged mode and the open valves disagree (0 when inferred)."""
+    logs: tuple[LogCoverage, ...] = ()
+    """Per log fitted, in order: its windows, modes and what it alone shows of each valve
+    (which log identified which valve)."""
 
     def plant_parameters(self) -> dict[str, float]:
         """The plant parameters the fit identified or assumed, SI, with standard errors (0
@@ -918,23 +935,49 @@ class LogResidualModel:
         return np.concatenate([r1 * self.scale, r2 * self.scale])
 
 
+class JointResiduals:
+    """The residuals of several logs' models (:class:`LogResidualModel`, one per log, all
+    with the same free valves and plant terms) at one parameter vector, log after log: one
+    set of valves and plant parameters for the machine, each log with its own windows,
+    initial state and sensor samples."""
+
+    def __init__(self, models: Sequence[LogResidualModel]) -> None:
+        self.models = tuple(models)
+
+    def __call__(self, p: FloatArray) -> FloatArray:
+        return np.concatenate([m(p) for m in self.models])
+
+
 def log_result(
-    model: LogResidualModel,
+    models: Sequence[LogResidualModel],
     fit: Fit,
     coverage: Sequence[ValveCoverage],
+    per_log: Sequence[tuple[ValveCoverage, ...]],
     *,
     lag_s: float,
     hysteresis_pct: float,
     window_s: float,
 ) -> LogCalibration:
-    """The :class:`LogCalibration` of a fit of ``model``: the valves with their coverage, the
-    plant parameters in SI with their standard errors, the windows and the modes."""
+    """The :class:`LogCalibration` of a fit of the logs' ``models``: the valves with their
+    joint ``coverage`` and each log's own (``per_log``), the plant parameters in SI with
+    their standard errors, the windows and the modes."""
+    model = models[0]
     ests = _valve_estimates(coverage, model.free, fit.x, fit.std)
     m = model.unpack(fit.x)
     k_std, air_std, c_std, delay_std = model.plant_std(fit.std)
     b = model.boom
-    series = model.series
-    n_windows = model.windows.n_windows
+    n_windows = sum(x.windows.n_windows for x in models)
+    sources = {x.series.mode_source for x in models}
+    mode_samples: dict[str, int] = {}
+    for x in models:
+        for k, v in x.series.mode_samples().items():
+            mode_samples[k] = mode_samples.get(k, 0) + v
+    logs = tuple(
+        LogCoverage(
+            x.series.n, x.windows.n_windows, x.series.mode_source, x.series.mode_samples(), c
+        )
+        for x, c in zip(models, per_log, strict=True)
+    )
     return LogCalibration(
         CalibrationResult(tuple(ests), int(2 * n_windows), fit.rms),
         float(b.beta_e_pa * m.beta_factor),
@@ -949,9 +992,10 @@ def log_result(
         float(hysteresis_pct),
         float(window_s),
         n_windows,
-        series.mode_source,
-        series.mode_samples(),
-        series.mode_mismatch_samples,
+        sources.pop() if len(sources) == 1 else "mixed",
+        mode_samples,
+        sum(x.series.mode_mismatch_samples for x in models),
+        logs,
     )
 
 
@@ -971,6 +1015,17 @@ def calibrate_log(
     log: Any,
     maps: FlowMap | Sequence[FlowMap],
     boom: BoomParams | None = None,
+    **settings: Any,
+) -> LogCalibration:
+    """Each valve's gain error and deadband shift from one measured log: :func:`calibrate_logs`
+    of ``[log]`` (the same settings)."""
+    return calibrate_logs([log], maps, boom, **settings)
+
+
+def calibrate_logs(
+    logs: Sequence[Any],
+    maps: FlowMap | Sequence[FlowMap],
+    boom: BoomParams | None = None,
     *,
     lag_s: float = 0.0,
     hysteresis_pct: float = 0.0,
@@ -984,42 +1039,64 @@ def calibrate_log(
     min_open_samples: int = 200,
     min_command_span_pct: float = 5.0,
 ) -> LogCalibration:
-    """Each valve's gain error and deadband shift from a measured log
-    (docs/calibration.md, §Calibration from a measured log).
+    """Each valve's gain error and deadband shift from measured logs of one machine, fitted
+    together (docs/calibration.md, §Calibration from a measured log, §Several logs).
 
-    ``log`` is a :class:`~progvalve.measured_log.MeasuredLog` or a mapping of its SI series.
-    The chamber balances of eq. (2) are integrated over windows of ``window_s``
+    ``logs`` are :class:`~progvalve.measured_log.MeasuredLog` objects or mappings of their SI
+    series. The chamber balances of eq. (2) are integrated over windows of ``window_s``
     (flow volumes, not differences of noisy samples): into the head
     ``∫Q1 dt = A1·Δx + Σ V1/β_e·ΔP1 + C_l·∫(P1 − P2) dt``, out of the rod
     ``∫Q2 dt = A2·Δx − Σ V2/β_e·ΔP2 + C_l·∫(P1 − P2) dt``, and compared with the integrals of
     eq. (3) over the valve flows (1 + g_i)·f_m(ΔP_i, u_eff,i − s_i) at the logged supply
     pressure, where u_eff is the command after the valve's play (``hysteresis_pct``) and lag
-    (``lag_s``, the data sheet's values). β_e and C_l are fitted with the valves unless
-    ``fit_beta`` / ``fit_leakage`` is off.
+    (``lag_s``, the data sheet's values). β_e, the air fraction, C_l and the sensor delay are
+    fitted with the valves unless ``fit_beta`` / ``fit_air`` / ``fit_leakage`` /
+    ``fit_delay`` is off. Every log keeps its own windows and its valves' initial state; one
+    set of valves and plant parameters serves them all, so a valve that no log alone opens
+    far enough, but the logs together do, is identified.
 
     The steps: :func:`log_series`, :func:`effective_commands`, :func:`balance_windows`,
     :func:`measured_side` (in the model, per sensor delay), :class:`OilCompliance`,
-    :func:`valve_coverage`, :class:`LogResidualModel`, :func:`fit_soft_l1` and
-    :func:`log_result`.
+    :func:`valve_coverage`, :class:`LogResidualModel` (one per log, joined by
+    :class:`JointResiduals`), :func:`fit_soft_l1` and :func:`log_result`.
     """
     _check_log_settings(lag_s, hysteresis_pct, window_s)
+    if not logs:
+        from progvalve.errors import ConfigError
+
+        raise ConfigError("logs", "give at least one measured log")
     b = boom or BoomParams()
     fmaps = tuple(maps) if not isinstance(maps, FlowMap) else (maps,) * N_VALVES
-    series = log_series(log, b)
-    u_eff = effective_commands(series.t_s, series.u_pct, lag_s, hysteresis_pct)
-    windows = balance_windows(series, b, window_s)
-    coverage = valve_coverage(
-        series.u_pct,
-        measured_side(series, windows, b, 0.0).dp_pa,
-        windows.used_samples(),
-        min_open_samples=min_open_samples,
-        min_command_span_pct=min_command_span_pct,
+
+    def cover(u: FloatArray, dp: FloatArray) -> tuple[ValveCoverage, ...]:
+        return valve_coverage(
+            u, dp, min_open_samples=min_open_samples, min_command_span_pct=min_command_span_pct
+        )
+
+    parts = []
+    for log in logs:
+        series = log_series(log, b)
+        u_eff = effective_commands(series.t_s, series.u_pct, lag_s, hysteresis_pct)
+        windows = balance_windows(series, b, window_s)
+        used = windows.used_samples()
+        dp = measured_side(series, windows, b, 0.0).dp_pa
+        parts.append((series, u_eff, windows, series.u_pct[:, used], dp[:, used]))
+    per_log = [cover(u, dp) for _, _, _, u, dp in parts]
+    coverage = cover(
+        np.concatenate([p[3] for p in parts], axis=1), np.concatenate([p[4] for p in parts], axis=1)
     )
     free = [i for i, c in enumerate(coverage) if c.identifiable]
     plant = PlantTerms(fit_beta, fit_air, air_fraction, fit_leakage, fit_delay, sensor_delay_s)
-    model = LogResidualModel(series, windows, u_eff, fmaps, b, free, plant)
-    x0, bounds, x_scale = model.start()
-    fit = fit_soft_l1(model, x0, bounds, x_scale, have_data=windows.n_windows > 0)
+    models = [LogResidualModel(s_, w_, u_, fmaps, b, free, plant) for s_, u_, w_, _, _ in parts]
+    x0, bounds, x_scale = models[0].start()
+    have_data = any(m.windows.n_windows > 0 for m in models)
+    fit = fit_soft_l1(JointResiduals(models), x0, bounds, x_scale, have_data=have_data)
     return log_result(
-        model, fit, coverage, lag_s=lag_s, hysteresis_pct=hysteresis_pct, window_s=window_s
+        models,
+        fit,
+        coverage,
+        per_log,
+        lag_s=lag_s,
+        hysteresis_pct=hysteresis_pct,
+        window_s=window_s,
     )
