@@ -126,7 +126,8 @@ def _nul_error(error: ErrorType, line: int) -> CsvFileError:
     )
 
 
-def _too_large(error: ErrorType, size: int, max_bytes: int) -> CsvFileError:
+def too_large(error: ErrorType, size: int, max_bytes: int) -> CsvFileError:
+    """The refusal of a file over the size limit."""
     return error(f"file is {size} bytes, more than the limit of {max_bytes} bytes")
 
 
@@ -236,13 +237,13 @@ def decode(data: bytes | str, max_bytes: int, error: ErrorType) -> Decoded:
     if isinstance(data, str):
         size = len(data.encode("utf-8", errors="surrogatepass"))
         if size > max_bytes:
-            raise _too_large(error, size, max_bytes)
+            raise too_large(error, size, max_bytes)
         text = data.removeprefix("\ufeff")
         _check_text([text], error)
         return Decoded(text)
     data = bytes(data)
     if len(data) > max_bytes:
-        raise _too_large(error, len(data), max_bytes)
+        raise too_large(error, len(data), max_bytes)
     enc = _choose_encoding(
         data[:3],
         lambda skip: (data[i : i + CHUNK_BYTES] for i in range(skip, len(data), CHUNK_BYTES)),
@@ -282,7 +283,7 @@ class TextSource:
                 len(piece.encode("utf-8", errors="surrogatepass")) for piece in _text_pieces(data)
             )
             if size > max_bytes:
-                raise _too_large(error, size, max_bytes)
+                raise too_large(error, size, max_bytes)
             self._text = data
             self.size = size
             self._encoding = _Encoding(None, _check_text(self.pieces(), error))
@@ -298,7 +299,7 @@ class TextSource:
         try:
             size = stream.seek(0, io.SEEK_END)
             if size > max_bytes:
-                raise _too_large(error, size, max_bytes)
+                raise too_large(error, size, max_bytes)
             self.size = size
             stream.seek(0)
             head = stream.read(3)

@@ -16,12 +16,13 @@ run's logged series (``t_s``, ``q_rad``, ``p1_pa``, ..., ``u1_pct``); a bad file
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import io
 import math
 import os
 import re
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import IO, Any, Literal
 
@@ -29,6 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from progvalve import csv_dialect as dialect
+from progvalve import logformats
 from progvalve.boom import BoomParams
 from progvalve.config import RIG_PLANT
 from progvalve.errors import ConfigError, MeasuredLogError
@@ -168,6 +170,10 @@ class MeasuredLog:
     comments: tuple[str, ...] = ()
     ignored_columns: tuple[str, ...] = ()
     max_current_ma: float | None = None
+    format: str = "csv"
+    """The file's format (:func:`progvalve.logformats.detect_format`)."""
+    channel_map: dict[str, str] = field(default_factory=dict)
+    """The channel map it was read with (project name → the log's own name), as given."""
 
     @property
     def n_rows(self) -> int:
@@ -203,6 +209,8 @@ class MeasuredLog:
             "comments": list(self.comments),
             "ignored_columns": list(self.ignored_columns),
             "max_current_ma": self.max_current_ma,
+            "format": self.format,
+            "channel_map": dict(self.channel_map),
         }
 
 
@@ -239,65 +247,90 @@ def _split_name(text: str) -> tuple[str, str | None]:
     return name.strip(), (_UNIT_ALIASES.get(unit, unit) if sep else None)
 
 
-def _column(text: str, index: int, line_no: int) -> _Column | None:
-    """The column a header field reads, None for an extra column; an unknown unit raises."""
+def _column(text: str, index: int, line_no: int | None, shown: str | None = None) -> _Column | None:
+    """The column a header field (or a channel's project name) ``text`` reads, None for an
+    extra column; an unknown unit raises. ``shown`` is the name the file gives it (default
+    ``text``): the column's name and the one a refusal names."""
     name, unit = _split_name(text)
+    label = (shown if shown is not None else text).strip()
     if name == "mode" and unit is None:
-        return _Column(index, text.strip(), "mode", None, 1.0)
+        return _Column(index, label, "mode", None, 1.0)
     if name not in _QUANTITIES:
         return None
     units = _QUANTITIES[name][1]
     if unit is None or unit not in units:
         got = "no unit" if unit is None else f"unknown unit {unit!r}"
         known = ", ".join(f"{name}_{u}" for u in units)
-        raise MeasuredLogError(f"{got} for {name}; use one of {known}", line=line_no, column=text)
-    return _Column(index, text.strip(), name, unit, units[unit])
+        named = f" (the channel map's {text.strip()!r})" if shown is not None else ""
+        raise MeasuredLogError(
+            f"{got} for {name}{named}; use one of {known}", line=line_no, column=label
+        )
+    return _Column(index, label, name, unit, units[unit])
 
 
-def _parse_header(
-    line: str, line_no: int, delimiter: str | None, max_current_ma: float | None
-) -> _Header:
-    def known(f: str) -> bool:
-        return _column(f, 0, line_no) is not None
+_ALTERNATIVES = {
+    "t": "t_s or t_ms",
+    "angle": "q_rad, q_deg, x_m or x_mm",
+    "p1": "p1_pa, p1_bar, p1_psi or p1_mpa",
+    "p2": "p2_pa, p2_bar, p2_psi or p2_mpa",
+    **{f"u{i}": f"u{i}_pct or u{i}_ma" for i in range(1, N_VALVES + 1)},
+}
+"""The names each required quantity may have."""
 
-    fields, sep = dialect.choose_delimiter(line, line_no, delimiter, known, MeasuredLogError)
-    while len(fields) > 1 and not fields[-1].strip():  # trailing separators of a spreadsheet
-        fields.pop()
-    header = _Header(fields, sep)
-    for i, text in enumerate(fields):
-        col = _column(text, i, line_no)
+
+def _resolve_columns(
+    fields: Sequence[tuple[str, str]],
+    line_no: int | None,
+    max_current_ma: float | None,
+    *,
+    noun: str = "column",
+    required: Sequence[str] = _REQUIRED,
+    prefer: Mapping[str, str] | None = None,
+) -> tuple[dict[str, _Column], list[str]]:
+    """The columns by quantity group, and the names of the extra ones, of ``fields``: per
+    field (or channel) the name it is read as and the name the file gives it.
+
+    ``prefer`` (group → name in the file) is what a channel map named: another field of the
+    same group is then extra, not a conflict. Raises for a duplicate or conflicting column,
+    a missing required one, or commands in mA without ``max_current_ma``.
+    """
+    prefer = prefer or {}
+    columns: dict[str, _Column] = {}
+    ignored: list[str] = []
+    for i, (text, shown) in enumerate(fields):
+        name, _ = _split_name(text)
+        group = _GROUPS.get(name, name)
+        if group in prefer and prefer[group] != shown.strip():
+            ignored.append(shown.strip())
+            continue
+        col = _column(text, i, line_no, None if text == shown else shown)
         if col is None:
-            header.ignored.append(text.strip())
+            ignored.append(shown.strip())
             continue
         group = _GROUPS.get(col.quantity, col.quantity)
-        first = header.columns.get(group)
+        first = columns.get(group)
         if first is not None:
             same = first.quantity == col.quantity and first.unit == col.unit
-            problem = "duplicate column" if same else "conflicting columns"
+            problem = f"duplicate {noun}" if same else f"conflicting {noun}s"
+            fix = "give it once" if noun == "column" else "map one of them with channels"
             raise MeasuredLogError(
                 f"{problem}: {first.name!r} and {col.name!r} both give the "
-                f"{'angle' if group == 'angle' else col.quantity}; give it once",
+                f"{'angle' if group == 'angle' else col.quantity}; {fix}",
                 line=line_no,
                 column=col.name,
             )
-        header.columns[group] = col
-    missing = [q for q in _REQUIRED if q not in header.columns]
+        columns[group] = col
+    missing = [q for q in required if q not in columns]
     if missing:
-        alternatives = {
-            "t": "t_s or t_ms",
-            "angle": "q_rad, q_deg, x_m or x_mm",
-            "p1": "p1_pa, p1_bar, p1_psi or p1_mpa",
-            "p2": "p2_pa, p2_bar, p2_psi or p2_mpa",
-            **{f"u{i}": f"u{i}_pct or u{i}_ma" for i in range(1, N_VALVES + 1)},
-        }
-        listed = "; ".join(alternatives[q] for q in missing)
+        listed = "; ".join(_ALTERNATIVES[q] for q in missing)
+        has = "the header has" if noun == "column" else "the file's channels are"
         raise MeasuredLogError(
-            f"missing required column(s): {listed}; the header has "
-            f"{', '.join(repr(f.strip()) for f in fields)}",
+            f"missing required {noun}(s): {listed}; {has} "
+            f"{', '.join(repr(shown.strip()) for _, shown in fields) or 'none'}",
             line=line_no,
-            column=alternatives[missing[0]].split(" ")[0].rstrip(","),
+            column=_ALTERNATIVES[missing[0]].split(" ")[0].rstrip(","),
         )
-    for col in header.columns.values():
+    for col in columns.values():
         if col.unit == "ma" and not (
             max_current_ma is not None and math.isfinite(max_current_ma) and max_current_ma > 0.0
         ):
@@ -307,7 +340,81 @@ def _parse_header(
                 line=line_no,
                 column=col.name,
             )
+    return columns, ignored
+
+
+def _checked_map(channels: Mapping[str, str] | None) -> dict[str, str]:
+    """The channel map (project name with its unit → the log's own name), checked: every
+    key a known quantity with a known unit (:func:`_column`), each quantity and each of the
+    log's names at most once. Returns it as the log's name → the project name."""
+    if not channels:
+        return {}
+    out: dict[str, str] = {}
+    groups: dict[str, str] = {}
+    for key, source in channels.items():
+        if not (isinstance(key, str) and isinstance(source, str) and source.strip()):
+            raise MeasuredLogError(
+                f"channels: {key!r} must map to the name of one of the log's channels, got "
+                f"{source!r}",
+                column=str(key),
+            )
+        col = _column(key, 0, None, source)
+        if col is None:
+            known = "t_s, t_ms, q_rad, q_deg, x_m, x_mm, p1_bar, …, u1_pct, u1_ma, …, mode"
+            raise MeasuredLogError(
+                f"channels: {key!r} is not a quantity of a log ({known}); its name carries "
+                "the unit",
+                column=source,
+            )
+        group = _GROUPS.get(col.quantity, col.quantity)
+        if group in groups:
+            raise MeasuredLogError(
+                f"channels: {groups[group]!r} and {key!r} both give the "
+                f"{'angle' if group == 'angle' else col.quantity}; map it once",
+                column=source,
+            )
+        if source in out:
+            raise MeasuredLogError(
+                f"channels: the channel {source!r} is mapped twice ({out[source]!r} and {key!r})",
+                column=source,
+            )
+        groups[group] = key
+        out[source] = key
+    return out
+
+
+def _parse_header(
+    line: str,
+    line_no: int,
+    delimiter: str | None,
+    max_current_ma: float | None,
+    renamed: Mapping[str, str],
+) -> _Header:
+    def known(f: str) -> bool:
+        return _column(renamed.get(f.strip(), f), 0, line_no) is not None
+
+    fields, sep = dialect.choose_delimiter(line, line_no, delimiter, known, MeasuredLogError)
+    while len(fields) > 1 and not fields[-1].strip():  # trailing separators of a spreadsheet
+        fields.pop()
+    header = _Header(fields, sep)
+    absent = [name for name in renamed if name not in {f.strip() for f in fields}]
+    if absent:
+        raise MeasuredLogError(
+            f"channels: {renamed[absent[0]]!r} is mapped to the column {absent[0]!r}, which "
+            f"the header does not have; it has {', '.join(repr(f.strip()) for f in fields)}",
+            line=line_no,
+            column=absent[0],
+        )
+    prefer = {_group_of(key): name for name, key in renamed.items()}
+    header.columns, header.ignored = _resolve_columns(
+        [(renamed.get(f.strip(), f), f) for f in fields], line_no, max_current_ma, prefer=prefer
+    )
     return header
+
+
+def _group_of(key: str) -> str:
+    name, _ = _split_name(key)
+    return _GROUPS.get(name, name)
 
 
 def _columns(body: list[tuple[int, str]], header: _Header) -> list[list[str]]:
@@ -384,46 +491,328 @@ def read_measured_log(
     boom: BoomParams | None = None,
     max_current_ma: float | None = None,
     *,
+    channels: Mapping[str, str] | None = None,
     max_bytes: int = MAX_LOG_BYTES,
 ) -> MeasuredLog:
     """Parse and validate a measured log into SI units (docs/calibration.md, §Measured logs).
 
-    The file is read in chunks (:class:`progvalve.csv_dialect.TextSource`) and its numbers are
-    converted a chunk at a time into preallocated float64 columns, so a large log needs little
-    more memory than its series: neither its text nor a Python object per cell is held whole
-    (docs/calibration.md, §Large logs).
+    The format is recognised from the file's bytes (:func:`progvalve.logformats.detect_format`):
+    a CSV, or a MATLAB, HDF5, Parquet, TDMS or MDF file whose channels are read one at a time
+    (:mod:`progvalve.logformats`, docs/calibration.md, §Formats). A CSV is read in chunks
+    (:class:`progvalve.csv_dialect.TextSource`) and its numbers are converted a chunk at a
+    time into preallocated float64 columns, so a large log needs little more memory than its
+    series: neither its text nor a Python object per cell is held whole (docs/calibration.md,
+    §Large logs).
 
     Parameters
     ----------
     data:
-        File contents (bytes, or already decoded text), a path or a seekable binary file, in
-        any dialect of :mod:`progvalve.csv_dialect`.
+        File contents (bytes, or already decoded text, which is a CSV), a path or a seekable
+        binary file.
     boom:
         The machine: its kinematics turn a cylinder length into the angle, its joint range
         bounds the angle, its P_s and P_r stand in for missing ``ps_*``/``pr_*`` columns.
         Default: the reference boom.
     max_current_ma:
         Full-scale coil current, mA, needed when the commands are ``u*_ma``.
+    channels:
+        The channel map: a project name with its unit (``t_s``, ``q_deg``, ``p1_bar``,
+        ``u3_ma``, ``mode``, …) → the log's own name of that column or channel
+        (``"Zeit"``, ``"rig/P_head"``). Quantities it does not name are found by their
+        names in the file.
     max_bytes:
         Size limit of the file.
 
     Raises
     ------
     MeasuredLogError
-        With ``line`` (1-based physical line) and ``column`` (as written in the header) where
-        they apply.
+        With ``line`` (1-based physical line of a CSV) and ``column`` (as written in the
+        header, or the channel's name) where they apply.
     """
     boom = boom or BoomParams()
+    renamed = _checked_map(channels)
+    with _Binary.open(data, max_bytes) as binary:
+        if binary is not None:
+            with logformats.open_channels(binary.stream, binary.format) as cf:
+                log = _channel_log(cf, renamed, boom, max_current_ma)
+            return dataclasses.replace(log, format=binary.format, channel_map=dict(channels or {}))
     with dialect.TextSource(data, max_bytes, MeasuredLogError) as source:
         try:
-            log = _parse(source, boom, max_current_ma)
+            log = _parse(source, boom, max_current_ma, renamed)
         except MeasuredLogError as exc:
             if not source.latin1:
                 raise
             raise dialect.encoding_error(source.decoded(), exc) from None
         if source.latin1:
             log = _with_warning(log, dialect.latin1_note(source.decoded()))
-    return log
+    return dataclasses.replace(log, channel_map=dict(channels or {}))
+
+
+class _Binary:
+    """A log file that is not text: its stream (at 0) and format; ``open`` yields None for
+    a CSV (text, or bytes without a binary format's magic number)."""
+
+    def __init__(self, stream: IO[bytes], fmt: logformats.LogFormat) -> None:
+        self.stream, self.format = stream, fmt
+
+    @staticmethod
+    @contextlib.contextmanager
+    def open(data: dialect.Source, max_bytes: int) -> Iterator[_Binary | None]:
+        if isinstance(data, str):
+            yield None
+            return
+        with contextlib.ExitStack() as stack:
+            if isinstance(data, bytes | bytearray | memoryview):
+                stream: IO[bytes] = io.BytesIO(bytes(data[: logformats.HEAD_BYTES]))
+                size = len(data)
+            elif isinstance(data, os.PathLike):
+                stream = stack.enter_context(open(data, "rb"))
+                size = os.fstat(stream.fileno()).st_size
+            else:
+                stream = data  # type: ignore[assignment]
+                size = stream.seek(0, os.SEEK_END)
+            stream.seek(0)
+            fmt = logformats.detect_format(stream.read(logformats.HEAD_BYTES))
+            stream.seek(0)
+            if fmt == "csv":
+                yield None
+                return
+            if size > max_bytes:
+                raise dialect.too_large(MeasuredLogError, size, max_bytes)
+            if isinstance(data, bytes | bytearray | memoryview):
+                stream = io.BytesIO(bytes(data))
+            yield _Binary(stream, fmt)
+
+
+def _auto_name(channel: logformats.Channel) -> str:
+    """The project name a channel is read as without a map: its name's last part
+    (``rig/p1_bar`` is ``p1_bar``) or, with no unit in it, that part with the unit the file
+    gives the channel (``P1`` in ``bar`` is ``p1_bar``)."""
+    leaf = channel.leaf
+    name, unit = _split_name(leaf)
+    if unit is None and channel.unit and name in _QUANTITIES:
+        return f"{name}_{channel.unit.strip()}"
+    return leaf
+
+
+def _channel_log(
+    cf: logformats.ChannelFile,
+    renamed: Mapping[str, str],
+    boom: BoomParams,
+    max_current_ma: float | None,
+) -> MeasuredLog:
+    """The log of a binary file's channels: mapped by ``renamed`` (the file's name → the
+    project name) or found by name, put on one time base, then checked as a CSV's columns."""
+    names = {c.name for c in cf.channels}
+    absent = [n for n in renamed if n not in names]
+    if absent:
+        listed = ", ".join(repr(c.name) for c in cf.channels[:40]) or "none"
+        raise MeasuredLogError(
+            f"missing channel: {renamed[absent[0]]!r} is mapped to {absent[0]!r}, which the "
+            f"file does not have; its channels are {listed}",
+            column=absent[0],
+        )
+    if not cf.channels:
+        raise MeasuredLogError(
+            f"no recognisable channel: the {logformats.BINARY_FORMATS[cf.format]} file holds no "
+            "vector of numbers"
+        )
+    fields = [(renamed.get(c.name) or _auto_name(c), c.name) for c in cf.channels]
+    prefer = {_group_of(key): name for name, key in renamed.items()}
+    timed = all(c.time_base is not None for c in cf.channels)
+    required = [q for q in _REQUIRED if not (q == "t" and timed)]
+    columns, ignored = _resolve_columns(
+        fields, None, max_current_ma, noun="channel", required=required, prefer=prefer
+    )
+    rasters = _Rasters(cf, columns)
+    return _validated(
+        rasters.columns,
+        rasters.values,
+        _Where(),
+        boom,
+        max_current_ma,
+        ignored=ignored,
+        warnings=rasters.warnings,
+    )
+
+
+class _Rasters:
+    """The used channels of a binary log on one time base (docs/calibration.md, §Channel
+    maps): each channel's samples lie on its own time base or, without one, on the time
+    channel's; when these differ, every channel is resampled linearly (the mode: the last
+    sample before) onto the fastest of them, over the time they all cover."""
+
+    def __init__(self, cf: logformats.ChannelFile, columns: dict[str, _Column]) -> None:
+        self.cf = cf
+        self.warnings: list[str] = []
+        self.channel = {g: cf.channels[c.index] for g, c in columns.items()}
+        tcol = columns.get("t")
+        bases: dict[str, FloatArray] = {}  # time base key → its times, s
+        self.base_of: dict[str, str] = {}  # group → its time base key
+        for group, ch in self.channel.items():
+            if group == "t":
+                continue
+            if ch.time_base is not None:
+                key = ch.time_base
+                if key not in bases:
+                    bases[key] = self._increasing(cf.time_s(ch.name), ch.name, "its time base")
+            elif tcol is not None:
+                key = "t"
+                if key not in bases:
+                    t_raw = cf.values(self.channel["t"].name)
+                    self._numeric(t_raw, self.channel["t"], tcol)
+                    t = t_raw * float(tcol.factor or 1.0)
+                    bases[key] = self._increasing(t, tcol.name, "time", t_raw, tcol)
+            else:
+                raise MeasuredLogError(
+                    f"channel {ch.name!r} has no time base of its own: map a time channel "
+                    "(t_s or t_ms) to put it on one",
+                    column=ch.name,
+                )
+            if ch.n_samples != bases[key].size:
+                base = tcol.name if key == "t" and tcol is not None else key
+                raise MeasuredLogError(
+                    f"channel {ch.name!r} has {ch.n_samples} samples but its time base "
+                    f"({base}) has {bases[key].size}: the raster cannot be resampled",
+                    column=ch.name,
+                )
+            self.base_of[group] = key
+        fastest = min(bases, key=lambda k: (float(np.median(np.diff(bases[k]))), k != "t"))
+        t0 = max(float(b[0]) for b in bases.values())
+        t1 = min(float(b[-1]) for b in bases.values())
+        target = bases[fastest]
+        self.target = target[(target >= t0) & (target <= t1)]
+        if self.target.size < MIN_ROWS:
+            spans = "; ".join(f"{self._owner(k)}: {b[0]:g} … {b[-1]:g} s" for k, b in bases.items())
+            raise MeasuredLogError(
+                f"the channels' time bases do not overlap ({spans}): the rasters cannot be "
+                "resampled onto one",
+                column=self._owner(fastest),
+            )
+        self.bases = bases
+        self.fastest = fastest
+        others = [k for k in bases if k != fastest]
+        if others:
+            rate = 1.0 / float(np.median(np.diff(target)))
+            moved = ", ".join(
+                f"{self._owner(k)} ({1.0 / float(np.median(np.diff(bases[k]))):.6g} Hz)"
+                for k in others
+            )
+            self.warnings.append(
+                f"channels on {len(bases)} time bases: resampled linearly onto the fastest, "
+                f"{self._owner(fastest)} ({rate:.6g} Hz): {moved}"
+            )
+        if self.target.size < target.size:
+            self.warnings.append(
+                f"kept {t0:g} … {t1:g} s, the time every channel covers "
+                f"({target.size - self.target.size} samples of the fastest raster left out)"
+            )
+        self.columns = dict(columns)
+        if tcol is None or fastest != "t" or self.target.size < target.size or others:
+            name = tcol.name if tcol is not None else f"time of {self._owner(fastest)}"
+            factor = float(tcol.factor or 1.0) if tcol is not None else 1.0
+            unit = tcol.unit if tcol is not None else "s"
+            self.columns["t"] = _Column(-1, name, "t", unit, factor)
+            self._t_raw: FloatArray | None = self.target / factor
+        else:
+            self._t_raw = None
+
+    def _owner(self, key: str) -> str:
+        """A channel on time base ``key``, to name it."""
+        for group, k in self.base_of.items():
+            if k == key:
+                return (
+                    repr(self.channel[group].name) if key != "t" else repr(self.channel["t"].name)
+                )
+        return repr(key)
+
+    @staticmethod
+    def _increasing(
+        t: FloatArray,
+        name: str,
+        what: str,
+        raw: FloatArray | None = None,
+        col: _Column | None = None,
+    ) -> FloatArray:
+        dt = np.diff(t)
+        i = _first(~(dt > 0.0))
+        if i is not None:
+            r = t if raw is None else raw
+            unit = col.unit if col is not None else "s"
+            raise MeasuredLogError(
+                f"non-monotonic time: {what} of channel {name!r} goes from {r[i]:g} {unit} to "
+                f"{r[i + 1]:g} {unit} at sample {i + 1}; samples must be in strictly "
+                "increasing time",
+                column=name,
+            )
+        if t.size < 2:
+            raise MeasuredLogError(f"{what} of channel {name!r} has {t.size} samples", column=name)
+        return t
+
+    @staticmethod
+    def _numeric(v: NDArray[Any], ch: logformats.Channel, col: _Column) -> None:
+        if v.dtype.kind not in "f":
+            raise MeasuredLogError(
+                f"channel {ch.name!r} ({col.quantity}) holds text, not numbers", column=ch.name
+            )
+        i = _first(~np.isfinite(v))
+        if i is not None:
+            raise MeasuredLogError(
+                f"not a finite number: {v[i]!r} at sample {i} of channel {ch.name!r}",
+                column=ch.name,
+            )
+
+    def values(self, col: _Column) -> FloatArray:
+        """The column's samples on the common time base (the time itself for ``t``)."""
+        group = _GROUPS.get(col.quantity, col.quantity)
+        if group == "t":
+            if self._t_raw is not None:
+                return self._t_raw
+            t_raw = self.cf.values(self.channel["t"].name)
+            return np.asarray(t_raw, dtype=np.float64)
+        ch = self.channel[group]
+        raw = self.cf.values(ch.name)
+        if group == "mode":
+            codes = _mode_codes(raw, ch)
+            t = self.bases[self.base_of[group]]
+            if t is self.target or (t.size == self.target.size and np.array_equal(t, self.target)):
+                return codes
+            k = np.searchsorted(t, self.target, side="right") - 1
+            return codes[np.clip(k, 0, t.size - 1)]
+        self._numeric(raw, ch, col)
+        t = self.bases[self.base_of[group]]
+        if t.size == self.target.size and np.array_equal(t, self.target):
+            return np.asarray(raw, dtype=np.float64)
+        out: FloatArray = np.interp(self.target, t, raw)
+        return out
+
+
+def _mode_codes(raw: NDArray[Any], ch: logformats.Channel) -> FloatArray:
+    """The working modes of a channel, as names (any case) or as their integer values."""
+    known = ", ".join(f"{m.name} ({m.value})" for m in Mode)
+    if raw.dtype.kind in "US":
+        labels = np.char.upper(np.char.strip(raw.astype(str)))
+        codes = np.full(labels.size, np.nan)
+        for m in Mode:
+            codes[labels == m.name] = float(m.value)
+        i = _first(np.isnan(codes))
+        if i is not None:
+            raise MeasuredLogError(
+                f"unknown mode {str(raw[i])!r} at sample {i} of channel {ch.name!r}; a mode is "
+                f"one of {known}",
+                column=ch.name,
+            )
+        return codes
+    values = np.asarray(raw, dtype=np.float64)
+    ok = np.isin(values, [float(m.value) for m in Mode])
+    i = _first(~ok)
+    if i is not None:
+        raise MeasuredLogError(
+            f"unknown mode {values[i]:g} at sample {i} of channel {ch.name!r}; a mode is one of "
+            f"{known}",
+            column=ch.name,
+        )
+    return values
 
 
 def _with_warning(log: MeasuredLog, note: str) -> MeasuredLog:
@@ -525,14 +914,19 @@ Q_CHUNK = 65_536
 
 
 def _parse(
-    source: dialect.TextSource, boom: BoomParams, max_current_ma: float | None
+    source: dialect.TextSource,
+    boom: BoomParams,
+    max_current_ma: float | None,
+    renamed: Mapping[str, str],
 ) -> MeasuredLog:
     lines = dialect.Lines()
     body: _Body | None = None
     for first_line_no, batch in source.lines():
         dialect.sort_lines(lines, first_line_no, batch, MeasuredLogError)
         if lines.header is not None and body is None:
-            header = _parse_header(lines.header, lines.header_line, lines.delimiter, max_current_ma)
+            header = _parse_header(
+                lines.header, lines.header_line, lines.delimiter, max_current_ma, renamed
+            )
             body = _Body(header, source.max_rows(len(header.fields)))
         if lines.body:
             assert body is not None
@@ -550,30 +944,79 @@ def _parse(
         )
     if body.malformed is not None:
         raise body.malformed
-    line_nos = body.line_nos()
+    return _validated(
+        header.columns,
+        body.column,
+        _Lines(body.line_nos()),
+        boom,
+        max_current_ma,
+        ignored=header.ignored,
+        comments=lines.comments,
+    )
+
+
+class _Where:
+    """Where the k-th sample of a series is, for a refusal: nowhere more precise than the
+    column (a binary log's channel names the sample in the message)."""
+
+    def line(self, k: int) -> int | None:
+        return None
+
+    def at(self, k: int) -> str:
+        return f" at sample {k}"
+
+
+class _Lines(_Where):
+    """Samples of a CSV: each on its line of the file."""
+
+    def __init__(self, line_nos: NDArray[np.int64]) -> None:
+        self.line_nos = line_nos
+
+    def line(self, k: int) -> int | None:
+        return int(self.line_nos[k])
+
+    def at(self, k: int) -> str:
+        return ""
+
+
+def _validated(
+    columns: Mapping[str, _Column],
+    numbers: Callable[[_Column], FloatArray],
+    where: _Where,
+    boom: BoomParams,
+    max_current_ma: float | None,
+    *,
+    ignored: Sequence[str] = (),
+    comments: Sequence[str] = (),
+    warnings: Sequence[str] = (),
+) -> MeasuredLog:
+    """The log of the columns (by quantity group, each read by ``numbers`` when its turn
+    comes and released after its checks), checked column by column: time, angle, pressures,
+    commands, mode (docs/calibration.md, §Measured logs)."""
     series: dict[str, FloatArray] = {}
     sources: dict[str, str] = {}
-    warnings: list[str] = []
-    numbers = body.column
+    warnings = list(warnings)
 
     # time
-    tcol = header.columns["t"]
+    tcol = columns["t"]
     t_raw = numbers(tcol)
     t_s = t_raw * float(tcol.factor or 1.0)
     dt = np.diff(t_s)
     i = _first(~(dt > 0.0))
     if i is not None:
+        before = where.line(i)
+        after = f"on line {before}" if before is not None else f"at sample {i}"
         raise MeasuredLogError(
-            f"time does not increase: {t_raw[i + 1]:g} {tcol.unit} after {t_raw[i]:g} on "
-            f"line {int(line_nos[i])}; samples must be in strictly increasing time",
-            line=int(line_nos[i + 1]),
+            f"time does not increase: {t_raw[i + 1]:g} {tcol.unit} after {t_raw[i]:g} "
+            f"{after}; samples must be in strictly increasing time",
+            line=where.line(i + 1),
             column=tcol.name,
         )
     series["t_s"], sources["t_s"] = t_s, tcol.name
     del t_raw  # each column's raw values only as long as its checks need them
 
     # angle, from the angle itself or the cylinder's length (docs/model/boom.md, §Kinematics)
-    acol = header.columns["angle"]
+    acol = columns["angle"]
     a_raw = numbers(acol)
     a_si = a_raw * float(acol.factor or 1.0)
     if acol.quantity == "x":
@@ -581,10 +1024,10 @@ def _parse(
         i = _first((a_si < x_lo) | (a_si > x_hi))
         if i is not None:
             raise MeasuredLogError(
-                f"cylinder length {a_raw[i]:g} {acol.unit} is outside the machine's range "
-                f"{_fmt_range(x_lo, x_hi, acol)} (retracted length {boom.x_min_m:g} m, stroke "
-                f"{boom.stroke_m:g} m, ± {X_MARGIN_M * 1e3:g} mm)",
-                line=int(line_nos[i]),
+                f"cylinder length {a_raw[i]:g} {acol.unit}{where.at(i)} is outside the "
+                f"machine's range {_fmt_range(x_lo, x_hi, acol)} (retracted length "
+                f"{boom.x_min_m:g} m, stroke {boom.stroke_m:g} m, ± {X_MARGIN_M * 1e3:g} mm)",
+                line=where.line(i),
                 column=acol.name,
             )
         q_rad = np.empty_like(a_si)
@@ -600,9 +1043,9 @@ def _parse(
         i = _first((a_si < q_lo) | (a_si > q_hi))
         if i is not None:
             raise MeasuredLogError(
-                f"angle {a_raw[i]:g} {acol.unit} is outside the machine's range "
+                f"angle {a_raw[i]:g} {acol.unit}{where.at(i)} is outside the machine's range "
                 f"{_fmt_range(q_lo, q_hi, acol)} (the joint range ± {ANGLE_MARGIN_RAD:g} rad)",
-                line=int(line_nos[i]),
+                line=where.line(i),
                 column=acol.name,
             )
         q_rad = a_si
@@ -617,7 +1060,7 @@ def _parse(
         ("pr", boom.p_tank_pa),
     ):
         key = f"{name}_pa"
-        pcol = header.columns.get(name)
+        pcol = columns.get(name)
         if pcol is None:
             assert default is not None
             series[key], sources[key] = np.full(t_s.size, default), "default"
@@ -631,9 +1074,9 @@ def _parse(
         i = _first((p_pa < P_MIN_PA) | (p_pa > P_MAX_PA))
         if i is not None:
             raise MeasuredLogError(
-                f"pressure {raw[i]:g} {pcol.unit} is outside the machine's range "
+                f"pressure {raw[i]:g} {pcol.unit}{where.at(i)} is outside the machine's range "
                 f"{_fmt_range(P_MIN_PA, P_MAX_PA, pcol)} (vacuum to the line relief + 20 %)",
-                line=int(line_nos[i]),
+                line=where.line(i),
                 column=pcol.name,
             )
         series[key], sources[key] = p_pa, pcol.name
@@ -641,14 +1084,15 @@ def _parse(
 
     # commands
     for v in range(1, N_VALVES + 1):
-        ucol = header.columns[f"u{v}"]
+        ucol = columns[f"u{v}"]
         raw = numbers(ucol)
         top = 100.0 if ucol.unit == "pct" else float(max_current_ma or 0.0)
         i = _first((raw < 0.0) | (raw > top))
         if i is not None:
+            unit = "%" if ucol.unit == "pct" else "mA"
             raise MeasuredLogError(
-                f"command {raw[i]:g} {'%' if ucol.unit == 'pct' else 'mA'} is outside [0, {top:g}]",
-                line=int(line_nos[i]),
+                f"command {raw[i]:g} {unit}{where.at(i)} is outside [0, {top:g}]",
+                line=where.line(i),
                 column=ucol.name,
             )
         u_pct = raw if ucol.unit == "pct" else raw / top * 100.0
@@ -656,7 +1100,7 @@ def _parse(
         del raw, u_pct
 
     # working mode
-    mcol = header.columns.get("mode")
+    mcol = columns.get("mode")
     if mcol is not None:
         series["mode"], sources["mode"] = numbers(mcol), mcol.name
     else:
@@ -669,9 +1113,9 @@ def _parse(
             f"non-uniform sampling: intervals from {dt.min() * 1e3:.6g} to "
             f"{dt.max() * 1e3:.6g} ms (median {dt_med * 1e3:.6g} ms)"
         )
-    if header.ignored:
-        warnings.append(f"ignored column(s): {', '.join(repr(c) for c in header.ignored)}")
-    used = sorted(header.columns.values(), key=lambda c: c.index)
+    if ignored:
+        warnings.append(f"ignored column(s): {', '.join(repr(c) for c in ignored)}")
+    used = sorted(columns.values(), key=lambda c: c.index)
     return MeasuredLog(
         series=series,
         duration_s=float(t_s[-1] - t_s[0]),
@@ -682,11 +1126,9 @@ def _parse(
         columns=tuple(c.name for c in used),
         sources=sources,
         warnings=tuple(warnings),
-        comments=tuple(lines.comments),
-        ignored_columns=tuple(header.ignored),
-        max_current_ma=max_current_ma
-        if any(c.unit == "ma" for c in header.columns.values())
-        else None,
+        comments=tuple(comments),
+        ignored_columns=tuple(ignored),
+        max_current_ma=max_current_ma if any(c.unit == "ma" for c in columns.values()) else None,
     )
 
 
