@@ -46,7 +46,10 @@ __all__ = [
     "P_MAX_PA",
     "P_MIN_PA",
     "UNIFORM_TOLERANCE",
+    "LogChannels",
     "MeasuredLog",
+    "guess_channel_map",
+    "inspect_log",
     "read_measured_log",
     "resolution",
     "write_measured_log",
@@ -813,6 +816,121 @@ def _mode_codes(raw: NDArray[Any], ch: logformats.Channel) -> FloatArray:
             column=ch.name,
         )
     return values
+
+
+@dataclass(frozen=True)
+class LogChannels:
+    """What a log file holds, read without its samples: its format, its columns or channels
+    and a guess of the channel map (docs/calibration.md, §Channel maps)."""
+
+    format: str
+    channels: tuple[logformats.Channel, ...]
+    guess: dict[str, str]
+    """Project name with its unit → the channel it probably is (:func:`guess_channel_map`)."""
+
+
+def inspect_log(data: dialect.Source, *, max_bytes: int = MAX_LOG_BYTES) -> LogChannels:
+    """The format and the channels of a log file (a CSV's header columns, a binary file's
+    channels with their sample counts, units and time bases), and a guess of their map; the
+    samples are not read (a CSV's lines are counted)."""
+    with _Binary.open(data, max_bytes) as binary:
+        if binary is not None:
+            with logformats.open_channels(binary.stream, binary.format) as cf:
+                found = cf.channels
+            return LogChannels(binary.format, found, guess_channel_map(found))
+    with dialect.TextSource(data, max_bytes, MeasuredLogError) as source:
+        lines = dialect.Lines()
+        rows = 0
+        for first_line_no, batch in source.lines():
+            rows += dialect.sort_lines(lines, first_line_no, batch, MeasuredLogError)
+            lines.body = []
+        if lines.header is None:
+            raise MeasuredLogError("empty log: no header row")
+        fields, _ = dialect.choose_delimiter(
+            lines.header,
+            lines.header_line,
+            lines.delimiter,
+            lambda f: _split_name(f)[0] in _QUANTITIES,
+            MeasuredLogError,
+        )
+        found = tuple(
+            logformats.Channel(f.strip(), rows, unit=_split_name(f)[1]) for f in fields if f.strip()
+        )
+    return LogChannels("csv", found, guess_channel_map(found))
+
+
+_GUESS_WORDS: tuple[tuple[str, tuple[str, ...]], ...] = (
+    ("t", ("t", "time", "zeit", "timestamp", "timestamps", "sec", "seconds")),
+    ("q", ("q", "angle", "boomangle", "winkel", "theta", "boom", "joint")),
+    ("x", ("x", "stroke", "length", "position", "cylinder", "cyl", "hub", "weg")),
+    ("p1", ("p1", "head", "cap", "bore", "kolben", "pa", "phead", "pcap", "pbore")),
+    ("p2", ("p2", "rod", "ring", "annulus", "stange", "pb", "prod", "pring")),
+    ("ps", ("ps", "supply", "pump", "system", "pp", "psupply", "ppump", "versorgung")),
+    ("pr", ("pr", "tank", "return", "pt", "ptank", "preturn", "ruecklauf")),
+    ("mode", ("mode", "modus", "workmode", "workingmode", "state")),
+)
+"""Words in channel names that hint at a quantity (after lower-casing, and with digits
+telling the valve for commands)."""
+_GUESS_UNITS = {
+    "t": ("s", "ms"),
+    "q": ("rad", "deg"),
+    "x": ("m", "mm"),
+    **{p: tuple(_PRESSURE_UNITS) for p in ("p1", "p2", "ps", "pr")},
+}
+
+
+def guess_channel_map(channels: Sequence[logformats.Channel]) -> dict[str, str]:
+    """A guess of the channel map from the channels' names and units: a name that is already
+    a project name (its last part, ``rig/p1_bar``) is taken as it is; otherwise words such as
+    ``Zeit``, ``BoomAngle``, ``P_head``, ``rod``, ``supply``, ``tank``, ``valve 3`` or
+    ``cmd3`` and the channel's unit (bar, psi, °, mA, %, …) suggest the quantity and its unit.
+    Each quantity is guessed once, from the first channel that fits."""
+    out: dict[str, str] = {}
+    taken: set[str] = set()
+
+    def put(key: str, name: str) -> None:
+        group = _group_of(key)
+        if group not in {_group_of(k) for k in out} and name not in taken:
+            out[key] = name
+            taken.add(name)
+
+    for ch in channels:  # names that are project names already
+        try:
+            col = _column(ch.leaf, 0, None)
+        except MeasuredLogError:
+            col = None
+        if col is not None:
+            put(ch.leaf if col.quantity != "mode" else "mode", ch.name)
+    for ch in channels:
+        if ch.name in taken:
+            continue
+        words = [w for w in re.split(r"[^a-z0-9]+", ch.name.lower()) if w]
+        squashed = "".join(words)
+        unit = _UNIT_ALIASES.get((ch.unit or "").strip().lower(), (ch.unit or "").strip().lower())
+        valve = re.search(r"([1-5])\D*$", ch.name)
+        command_words = ("u", "cmd", "command", "valve", "ventil", "v", "i", "current", "y")
+        if valve and (
+            unit in ("ma", "pct") or any(w.rstrip("12345") in command_words for w in words)
+        ):
+            k = valve.group(1)
+            put(f"u{k}_{'ma' if unit == 'ma' else 'pct'}", ch.name)
+            continue
+        for quantity, hints in _GUESS_WORDS:
+            if not (set(words) & set(hints) or squashed in hints):
+                continue
+            units = _GUESS_UNITS.get(quantity)
+            if units is None:  # the mode
+                if ch.text or unit == "":
+                    put("mode", ch.name)
+                break
+            if quantity in ("p1", "p2", "ps", "pr") and unit not in units and unit:
+                continue
+            if quantity == "q" and unit in ("m", "mm"):
+                quantity, units = "x", _GUESS_UNITS["x"]
+            default = {"t": "s", "q": "deg", "x": "mm"}.get(quantity, "bar")
+            put(f"{quantity}_{unit if unit in units else default}", ch.name)
+            break
+    return out
 
 
 def _with_warning(log: MeasuredLog, note: str) -> MeasuredLog:

@@ -282,6 +282,38 @@ class MeasurementDetail(MeasurementSummary):
     fields: list[str] = Field(description="The SI series served by `/series`.")
     comments: list[str]
     ignored_columns: list[str]
+    format: str = Field(
+        "csv", description="The file's format: csv, mat5, mat73, hdf5, parquet, tdms or mdf."
+    )
+    channel_map: dict[str, str] = Field(
+        default_factory=dict,
+        description="The channel map the file was read with (project name → the log's own "
+        "name), as given; `sources` says where each series came from.",
+    )
+
+
+class LogChannelOut(BaseModel):
+    """One column or channel of a log file."""
+
+    name: str = Field(description="Its name in the file (`group/channel`, `rig/p1_bar`, …).")
+    n_samples: int
+    unit: str | None = Field(description="The unit the file gives it, if any.")
+    time_base: str | None = Field(
+        description="Its own time base (TDMS waveform, MDF channel group), if any."
+    )
+    text: bool = Field(description="Text samples (such as a mode's names).")
+
+
+class LogChannelsOut(BaseModel):
+    """What a log file holds (docs/calibration.md, §Channel maps)."""
+
+    format: str
+    format_name: str
+    channels: list[LogChannelOut]
+    n_channels: int = Field(description="All the file's channels (the list stops at 2000).")
+    guess: dict[str, str] = Field(
+        description="A guessed `channels` map: project name with its unit → channel name."
+    )
 
 
 class BatchCreate(BaseModel):
@@ -351,6 +383,8 @@ def measurement_detail(rec: MeasurementRecord) -> MeasurementDetail:
         fields=m["fields"],
         comments=m["comments"],
         ignored_columns=m["ignored_columns"],
+        format=m.get("format", "csv"),
+        channel_map=m.get("channel_map", {}),
     )
 
 

@@ -1,13 +1,16 @@
-"""Measured logs from a rig: ``/api/measurements`` (list, upload), ``/api/measurements/{id}``
+"""Measured logs from a rig: ``/api/measurements`` (list, upload), ``/api/measurements/inspect``
+(a file's channels, stored nowhere), ``/api/measurements/{id}``
 (metadata, delete), ``/api/measurements/{id}/series`` (the SI series as JSON columns) and
 ``/api/measurements/{id}/series.mat`` (the same as a MATLAB file).
 
-An upload is a multipart ``file`` (the log CSV, docs/calibration.md, §Measured logs) with an
-optional ``name``, ``max_current_ma`` (the coils' full-scale current, for commands in mA) and
+An upload is a multipart ``file`` (the log: a CSV or a MATLAB, HDF5, Parquet, TDMS or MDF
+file, docs/calibration.md, §Measured logs, §Formats) with an optional ``channels`` map,
+``name``, ``max_current_ma`` (the coils' full-scale current, for commands in mA) and
 ``flowmap_id`` (the catalogue map of the rig's valves, which must be stored) and
 ``allow_duplicate``. The body arrives in a temporary file on disk (the multipart parser spools
 it there in chunks) and is never read into memory whole: it is hashed in chunks, parsed in
-chunks (:func:`progvalve.measured_log.read_measured_log`), its series are deflated column by
+chunks (:func:`progvalve.measured_log.read_measured_log`; a binary log channel by channel),
+its series are deflated column by
 column into a temporary archive, and file and archive are copied into the store in chunks in
 one transaction (docs/service/api.md, §Measured logs). A refused file (422 naming the line
 and the column, 413 over the size limit) stores nothing; a file already stored (same SHA-256)
@@ -17,6 +20,7 @@ gets 409 naming the stored log unless ``allow_duplicate`` is true.
 from __future__ import annotations
 
 import hashlib
+import json
 import tempfile
 from typing import Annotated, Any, BinaryIO
 
@@ -24,7 +28,8 @@ from fastapi import APIRouter, File, Form, Request, Response, UploadFile
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, StreamingResponse
 
-from progvalve.measured_log import read_measured_log
+from progvalve.logformats import BINARY_FORMATS
+from progvalve.measured_log import inspect_log, read_measured_log
 from progvalve_server import series_stream
 from progvalve_server.deps import RepoDep, SettingsDep
 from progvalve_server.error_responses import responses
@@ -38,6 +43,8 @@ from progvalve_server.measurement_store import (
 )
 from progvalve_server.routers.runs import EveryQuery, FieldsQuery
 from progvalve_server.schemas import (
+    LogChannelOut,
+    LogChannelsOut,
     MeasurementDetail,
     MeasurementSummary,
     SeriesOut,
@@ -84,6 +91,30 @@ def _duplicate(exc: DuplicateMeasurementError) -> JSONResponse:
     )
 
 
+CHANNELS_FIELD_MAX = 20_000
+"""Longest ``channels`` form field accepted (characters)."""
+
+
+def _channel_map(text: str | None) -> dict[str, str] | None:
+    """The ``channels`` form field: a JSON object of project names → the log's own names."""
+    if text is None or not text.strip():
+        return None
+    where = ("body", "channels")
+    try:
+        value = json.loads(text)
+    except ValueError as exc:
+        raise InvalidInputError(where, f"not JSON: {exc}") from None
+    if not isinstance(value, dict) or not all(
+        isinstance(k, str) and isinstance(v, str) for k, v in value.items()
+    ):
+        raise InvalidInputError(
+            where, 'must be a JSON object of names, e.g. {"t_s": "Zeit", "p1_bar": "rig/P_head"}'
+        )
+    if len(value) > 50:
+        raise InvalidInputError(where, f"maps {len(value)} channels; a log has at most 13")
+    return value
+
+
 def _size_and_sha256(f: BinaryIO, limit: int) -> tuple[int, str]:
     """Size and SHA-256 of the spooled upload, read in chunks (413 over ``limit``)."""
     f.seek(0)
@@ -103,10 +134,12 @@ def _size_and_sha256(f: BinaryIO, limit: int) -> tuple[int, str]:
     responses={**responses(413, 422), **DUPLICATE_RESPONSE},
     summary="Upload a measured log from a rig",
     description=(
-        "Multipart upload of a log CSV: one row per sample, `t_s`/`t_ms`, `q_rad`/`q_deg` or "
-        "`x_m`/`x_mm`, `p1_*` and `p2_*` (`_pa`, `_bar`, `_psi`, `_mpa`), optional `ps_*`, "
+        "Multipart upload of a log: a CSV, one row per sample, `t_s`/`t_ms`, `q_rad`/`q_deg` "
+        "or `x_m`/`x_mm`, `p1_*` and `p2_*` (`_pa`, `_bar`, `_psi`, `_mpa`), optional `ps_*`, "
         "`pr_*`, `u1_pct … u5_pct` or `u1_ma … u5_ma` (with `max_current_ma`), optional "
-        "`mode`. A refused file gets 422 naming the line and the column, and nothing is "
+        "`mode`; or a MATLAB (v5, v7.3), HDF5, Parquet, TDMS or MDF file with channels of "
+        "those names, or any names mapped by `channels` (recognised from the file's bytes). "
+        "A refused file gets 422 naming the line (or the channel) and the column, and nothing is "
         "stored; a file over the size limit (`PROGVALVE_MAX_LOG_BYTES`, 50 MiB) gets 413. "
         "A file whose SHA-256 equals a stored log's gets 409 naming that log (`existing`) and "
         "is not stored, unless `allow_duplicate` is true: then it is stored again. The file "
@@ -140,8 +173,18 @@ def upload_measurement(
             "(default: 409 naming that log)."
         ),
     ] = False,
+    channels: Annotated[
+        str | None,
+        Form(
+            max_length=CHANNELS_FIELD_MAX,
+            description="The channel map, a JSON object: project name with its unit → the "
+            'log\'s own channel or column name, e.g. `{"t_s": "Zeit", "q_deg": "BoomAngle", '
+            '"p1_bar": "rig/P_head"}`. Quantities it leaves out are found by name.',
+        ),
+    ] = None,
 ) -> MeasurementDetail | JSONResponse:
     limit = settings.max_log_bytes
+    channel_map = _channel_map(channels)
     if flowmap_id is not None and not repo.flowmap_exists(flowmap_id):
         raise InvalidInputError(("body", "flowmap_id"), f"unknown flow map {flowmap_id!r}")
     upload = file.file  # on disk; read in chunks from here on
@@ -150,7 +193,9 @@ def upload_measurement(
         same = repo.measurement_by_sha256(sha256)
         if same is not None:  # answered before the parse; checked again when storing
             return _duplicate(DuplicateMeasurementError(same))
-    log = read_measured_log(upload, max_current_ma=max_current_ma, max_bytes=limit)
+    log = read_measured_log(
+        upload, max_current_ma=max_current_ma, channels=channel_map, max_bytes=limit
+    )
     rec = MeasurementRecord(
         id=new_id("ms"),
         name=label_from_upload(name, file.filename),
@@ -177,6 +222,41 @@ def upload_measurement(
         except DuplicateMeasurementError as exc:  # stored meanwhile by another upload
             return _duplicate(exc)
     return measurement_detail(rec)
+
+
+@router.post(
+    "/inspect",
+    response_model=LogChannelsOut,
+    responses=responses(413, 422),
+    summary="The channels of a log file and a guess of their map, without storing it",
+    description="Multipart `file` (any format an upload takes). Answers the file's format, "
+    "its columns or channels (samples, unit and time base where the file gives them) and a "
+    "guessed `channels` map from their names and units; nothing is stored.",
+)
+def inspect_measurement(
+    settings: SettingsDep,
+    file: Annotated[UploadFile, File(description="The log file.")],
+) -> LogChannelsOut:
+    limit = settings.max_log_bytes
+    _size_and_sha256(file.file, limit)  # 413 over the limit
+    file.file.seek(0)
+    found = inspect_log(file.file, max_bytes=limit)
+    return LogChannelsOut(
+        format=found.format,
+        format_name=BINARY_FORMATS.get(found.format, "CSV"),
+        channels=[
+            LogChannelOut(
+                name=c.name, n_samples=c.n_samples, unit=c.unit, time_base=c.time_base, text=c.text
+            )
+            for c in found.channels[:MAX_LISTED_CHANNELS]
+        ],
+        n_channels=len(found.channels),
+        guess=found.guess,
+    )
+
+
+MAX_LISTED_CHANNELS = 2000
+"""Most channels an inspection lists (a logger's file may hold thousands)."""
 
 
 @router.get(
