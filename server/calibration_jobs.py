@@ -1,9 +1,9 @@
 """Calibration jobs: validate a request, store it, run it on the executor, store its result.
 
 A calibration fits the five valves' gain errors and dead-band shifts to stored runs (logged at
-every sample, :func:`progvalve.calibration.calibrate`) or to one stored measured log
-(:func:`progvalve.calibration.calibrate_log`), stores one calibrated flow map per
-identified valve and derives amplifier settings. The fit runs in a worker
+every sample, :func:`progvalve.calibration.calibrate`) or to stored measured logs of one
+machine, fitted together (:func:`progvalve.calibration.calibrate_logs`), stores one
+calibrated flow map per identified valve and derives amplifier settings. The fit runs in a worker
 (:func:`progvalve_server.worker.calibrate_job`) on the same executor as the runs; this module only
 reads its inputs from the store and writes the outcome back. Calibrations run one at a time (the
 others wait, ``queued``); at most :data:`MAX_ACTIVE` may be queued or running, more gets 429.
@@ -149,33 +149,54 @@ class CalibrationJobs(SerialJobService):
         lag_s: float,
         hysteresis_pct: float,
     ) -> CalibrationRecord:
-        """A calibration from one stored measured log (docs/calibration.md, §Calibration from
-        a measured log)."""
+        """A calibration from stored measured logs of one machine, fitted together
+        (docs/calibration.md, §Calibration from a measured log, §Several logs)."""
         repo = self._repo
+        where = ("body", "measurement_ids")
         if run_ids:
+            raise InvalidInputError(where, "give run_ids or measurement_ids, not both")
+        twice = sorted({m for m in measurement_ids if list(measurement_ids).count(m) > 1})
+        if twice:
+            raise InvalidInputError(where, f"a measured log is given twice: {', '.join(twice)}")
+        found = []
+        missing = []
+        for mid in measurement_ids:
+            try:
+                found.append(repo.get_measurement(mid))
+            except NotFoundError:
+                missing.append(mid)
+        if missing:
+            raise NotFoundError("measurements", ", ".join(missing))
+        meas = found[0]
+        if flowmap_id is None:
+            used = sorted({m.flowmap_id or "" for m in found})
+            if len(used) > 1:
+                names = ", ".join(u or "default" for u in used)
+                raise InvalidInputError(
+                    ("body", "flowmap_id"),
+                    f"the logs name different catalogue maps ({names}); name the map of the "
+                    "machine's valves with flowmap_id",
+                )
+        currents = {m.max_current_ma for m in found if m.max_current_ma is not None}
+        if max_current_ma is None and len(currents) > 1:
             raise InvalidInputError(
-                ("body", "measurement_ids"), "give run_ids or measurement_ids, not both"
+                ("body", "max_current_ma"),
+                f"the logs were read with different coil currents ({sorted(currents)} mA); "
+                "give max_current_ma for the amplifier settings",
             )
-        if len(measurement_ids) != 1:
-            raise InvalidInputError(
-                ("body", "measurement_ids"),
-                f"a calibration fits one measured log; got {len(measurement_ids)}",
-            )
-        mid = measurement_ids[0]
-        meas = repo.get_measurement(mid)  # NotFoundError → 404 naming it
-        flowmap_id = _catalogue_map(repo, flowmap_id, meas.flowmap_id, "the measurement's")
+        flowmap_id = _catalogue_map(repo, flowmap_id, meas.flowmap_id, "the measurements'")
         check_job_room(repo, KIND, MAX_ACTIVE)
         rec = CalibrationRecord(
             id=services.new_id("cal"),
             status="queued",
             request={
                 "run_ids": [],
-                "measurement_ids": [mid],
+                "measurement_ids": list(measurement_ids),
                 "flowmap_id": flowmap_id,
                 "flowmap_sha256": services.flowmap_sha256(repo, flowmap_id),
                 "max_current_ma": max_current_ma
                 if max_current_ma is not None
-                else meas.max_current_ma,
+                else (currents.pop() if currents else None),
                 "lag_s": lag_s,
                 "hysteresis_pct": hysteresis_pct,
                 "true_valves": None,
@@ -267,5 +288,11 @@ class CalibrationJobs(SerialJobService):
             if req["flowmap_id"] is None
             else req["flowmap_sha256"],
             "plant": out.plant,
+            "logs": None
+            if out.logs is None
+            else [
+                {"measurement_id": mid, **log}
+                for mid, log in zip(req.get("measurement_ids") or [], out.logs, strict=True)
+            ],
         }
         repo.finish_job(KIND, cal_id, "done", result, None)

@@ -593,12 +593,35 @@ class IdentifiedPlantOut(BaseModel):
     hysteresis_pct: float | None
 
 
+class LogValveCoverageOut(BaseModel):
+    """What one log alone showed of one valve."""
+
+    valve: int
+    identifiable: bool = Field(description="This log alone would identify the valve.")
+    n_open_samples: int
+    dp_range_bar: list[float | None]
+    command_range_pct: list[float | None]
+    reason: str | None = Field(None, description="Why this log alone would not identify it.")
+
+
+class CalibrationLogOut(BaseModel):
+    """One measured log of a calibration: its windows, modes and per-valve coverage."""
+
+    measurement_id: str
+    n_samples: int
+    n_windows: int = Field(description="The balance windows kept from this log.")
+    mode_source: str
+    mode_samples: dict[str, int]
+    valves: list[LogValveCoverageOut]
+
+
 class CalibrationOut(_JobOut):
     """A calibration: its request, status and, once done, estimates, maps and settings."""
 
     run_ids: list[str]
     measurement_ids: list[str] = Field(
-        default_factory=list, description="The measured log it was fitted to (instead of runs)."
+        default_factory=list,
+        description="The measured logs it was fitted to, together (instead of runs).",
     )
     flowmap_id: str | None = Field(description="The catalogue map (None: the library default).")
     flowmap_sha256: str | None
@@ -615,8 +638,13 @@ class CalibrationOut(_JobOut):
     rms_residual_lpm: float | None
     plant: IdentifiedPlantOut | None = Field(
         None,
-        description="From a measured log: effective bulk modulus, entrained air, leakage and "
+        description="From measured logs: effective bulk modulus, entrained air, leakage and "
         "sensor delay fitted with the valves; model validations with this calibration use them.",
+    )
+    logs: list[CalibrationLogOut] | None = Field(
+        None,
+        description="From measured logs: per log, what it alone showed of each valve (which "
+        "log identified which valve).",
     )
 
 
@@ -679,6 +707,7 @@ def calibration_out(rec: CalibrationRecord) -> CalibrationOut:
         plant=None
         if res.get("plant") is None
         else IdentifiedPlantOut(**{k: finite(v) for k, v in res["plant"].items()}),
+        logs=None if res.get("logs") is None else finite(res["logs"]),
     )
 
 

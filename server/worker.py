@@ -27,11 +27,12 @@ import numpy as np
 
 import progvalve
 from progvalve.calibration import (
+    LogCoverage,
     ValveEstimate,
     amplifier_settings,
     amplifier_settings_csv,
     calibrate,
-    calibrate_log,
+    calibrate_logs,
     calibrated_map,
 )
 from progvalve.flowmap import FlowMap, parse_flowmap_csv
@@ -277,9 +278,9 @@ class CalibrationInputs:
     """How the provenance comment names the catalogue map (its id and sha256)."""
     max_current_ma: float | None
     measured: bool = False
-    """``series_npz`` holds one measured log's SI series (``run_ids`` its measurement id),
-    fitted by :func:`progvalve.calibration.calibrate_log` with the valves' ``lag_s`` and
-    ``hysteresis_pct``."""
+    """``series_npz`` holds measured logs' SI series (``run_ids`` their measurement ids),
+    fitted together by :func:`progvalve.calibration.calibrate_logs` with the valves' ``lag_s``
+    and ``hysteresis_pct``."""
     lag_s: float = 0.0
     hysteresis_pct: float = 0.0
 
@@ -298,8 +299,11 @@ class CalibrationOutput:
     amplifier_csv: str
     catalogue_sha256: str
     plant: dict[str, float] | None = None
-    """From a measured log: the plant parameters fitted with the valves
+    """From measured logs: the plant parameters fitted with the valves
     (:meth:`progvalve.calibration.LogCalibration.plant_parameters`)."""
+    logs: list[dict[str, Any]] | None = None
+    """From measured logs: per log, its windows, modes and per-valve coverage
+    (:class:`progvalve.calibration.LogCoverage`)."""
 
 
 def _estimate(est: ValveEstimate) -> dict[str, Any]:
@@ -314,14 +318,20 @@ def calibrate_job(inputs: CalibrationInputs) -> CalibrationOutput:
     catalogue = _parse(inputs.catalogue)
     series = [load_series(blob) for blob in inputs.series_npz]
     plant: dict[str, float] | None = None
+    logs: list[dict[str, Any]] | None = None
     if inputs.measured:
-        fit = calibrate_log(
-            series[0], catalogue, lag_s=inputs.lag_s, hysteresis_pct=inputs.hysteresis_pct
+        fit = calibrate_logs(
+            series, catalogue, lag_s=inputs.lag_s, hysteresis_pct=inputs.hysteresis_pct
         )
         result, plant = fit.result, fit.plant_parameters()
+        logs = [_log_coverage(c) for c in fit.logs]
     else:
         result = calibrate(series, catalogue)
-    source = "measurement" if inputs.measured else "runs"
+    source = (
+        ("measurements" if len(inputs.run_ids) > 1 else "measurement")
+        if inputs.measured
+        else "runs"
+    )
     provenance = (
         f" Provenance: calibration {inputs.calibration_id} from {source} "
         f"{', '.join(inputs.run_ids)}; catalogue map {inputs.catalogue_label}."
@@ -350,7 +360,28 @@ def calibrate_job(inputs: CalibrationInputs) -> CalibrationOutput:
         amplifier_csv=amplifier_settings_csv(amps),
         catalogue_sha256=hashlib.sha256(catalogue.to_csv().encode()).hexdigest(),
         plant=plant,
+        logs=logs,
     )
+
+
+def _log_coverage(c: LogCoverage) -> dict[str, Any]:
+    return {
+        "n_samples": c.n_samples,
+        "n_windows": c.n_windows,
+        "mode_source": c.mode_source,
+        "mode_samples": dict(c.mode_samples),
+        "valves": [
+            {
+                "valve": v.valve,
+                "identifiable": v.identifiable,
+                "n_open_samples": v.n_open_samples,
+                "dp_range_bar": list(v.dp_range_bar),
+                "command_range_pct": list(v.command_range_pct),
+                "reason": v.reason,
+            }
+            for v in c.valves
+        ],
+    }
 
 
 # ------------------------------------------------------------------------------ tunings

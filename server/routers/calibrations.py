@@ -2,8 +2,8 @@
 deployable parameter set ``/{id}/controller.json`` / ``/{id}/controller.h``.
 
 A calibration fits per-valve gain errors and deadband shifts to stored runs (logged at every
-sample) or to one stored measured log, stores one calibrated flow map per identified valve and
-derives amplifier settings.
+sample) or to stored measured logs of one machine, fitted together, stores one calibrated flow
+map per identified valve and derives amplifier settings.
 It runs in a worker of the service's executor (see :mod:`progvalve_server.calibration_jobs`).
 """
 
@@ -34,6 +34,10 @@ async def get_calibrations(request: Request) -> CalibrationJobs:
 JobsDep = Annotated[CalibrationJobs, Depends(get_calibrations)]
 
 
+MAX_LOGS = 10
+"""Most measured logs one calibration fits together (each up to the upload limit)."""
+
+
 class CalibrationIn(BaseModel):
     run_ids: list[Annotated[str, Field(max_length=200)]] = Field(
         default_factory=list,
@@ -42,8 +46,9 @@ class CalibrationIn(BaseModel):
     )
     measurement_ids: list[Annotated[str, Field(max_length=200)]] = Field(
         default_factory=list,
-        max_length=50,
-        description="Or one stored measured log (instead of run_ids).",
+        max_length=MAX_LOGS,
+        description="Or stored measured logs of one machine, fitted together (instead of "
+        "run_ids): one set of valves and plant parameters, each log with its own windows.",
     )
     lag_s: float = Field(
         RIG_LAG_S, ge=0.0, le=1.0, allow_inf_nan=False, description="Valve lag of a measured log."
@@ -68,7 +73,7 @@ class CalibrationIn(BaseModel):
     status_code=202,
     response_model=JobCreated,
     responses=responses(404, 409, 422, 429),
-    summary="Calibrate the five valves from stored runs or a stored measured log",
+    summary="Calibrate the five valves from stored runs or stored measured logs",
 )
 def create_calibration(body: CalibrationIn, jobs: JobsDep) -> JobCreated:
     rec = jobs.create(

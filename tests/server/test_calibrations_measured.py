@@ -153,6 +153,10 @@ def test_measured_calibration_refusals_store_nothing(api: httpx.Client) -> None:
     r = api.post("/api/calibrations", json={"measurement_ids": ["meas_nope"]})
     assert r.status_code == 404 and "meas_nope" in r.text
     r = api.post("/api/calibrations", json={"measurement_ids": ["a", "b"]})
+    assert r.status_code == 404 and "a, b" in r.text  # both named
+    r = api.post("/api/calibrations", json={"measurement_ids": ["a", "a"]})
+    assert r.status_code == 422 and "measurement_ids" in r.text and "twice" in r.text
+    r = api.post("/api/calibrations", json={"measurement_ids": [f"m{i}" for i in range(11)]})
     assert r.status_code == 422 and "measurement_ids" in r.text
     r = api.post("/api/calibrations", json={"measurement_ids": ["a"], "run_ids": ["b"]})
     assert r.status_code == 422 and "measurement_ids" in r.text
