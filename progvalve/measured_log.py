@@ -900,7 +900,7 @@ def guess_channel_map(channels: Sequence[logformats.Channel]) -> dict[str, str]:
         except MeasuredLogError:
             col = None
         if col is not None:
-            put(ch.leaf if col.quantity != "mode" else "mode", ch.name)
+            put("mode" if col.quantity == "mode" else f"{col.quantity}_{col.unit}", ch.name)
     for ch in channels:
         if ch.name in taken:
             continue

@@ -1,5 +1,5 @@
-// Calibration panel: pick stored runs (or create the excitation set) or one stored measured
-// log, POST /api/calibrations (run_ids or measurement_ids; the server refuses a mix, in its
+// Calibration panel: pick stored runs (or create the excitation set) or stored measured logs
+// (several are fitted together), POST /api/calibrations (run_ids or measurement_ids; the server refuses a mix, in its
 // own words), then show the per-valve estimates against the runs' true settings (gain errors in %),
 // estimated vs catalogue curves and the amplifier settings in the displayed units, and start a
 // run whose controller uses the calibrated maps.
@@ -105,7 +105,9 @@ function pickRow(id, cells, keep) {
 
 /** What a calibration was fitted to, in a few words. */
 function sourceText(c) {
-  if (c.measurement_ids?.length) return `log ${c.measurement_ids.join(", ")}`;
+  if (c.measurement_ids?.length) {
+    return `${c.measurement_ids.length > 1 ? "logs" : "log"} ${c.measurement_ids.join(", ")}`;
+  }
   return `runs ${c.run_ids.join(", ")}`;
 }
 
@@ -122,7 +124,8 @@ async function refreshCalList() {
   const cals = await get("/api/calibrations?limit=20");
   tbody.replaceChildren();
   for (const c of cals) {
-    const tr = cellRow([c.id, c.measurement_ids?.length ? "1 log" : `${c.run_ids.length} runs`, c.status, ""]);
+    const n = c.measurement_ids?.length || 0;
+    const tr = cellRow([c.id, n ? `${n} log${n > 1 ? "s" : ""}` : `${c.run_ids.length} runs`, c.status, ""]);
     const btn = document.createElement("button");
     btn.className = "btn small";
     btn.textContent = "show";
@@ -177,7 +180,7 @@ async function startCalibration(runIds, logIds = []) {
   const box = $("#cal-error", calRoot);
   showError(box, null);
   if (!runIds.length && !logIds.length) {
-    showError(box, new Error("pick stored runs or a measured log"));
+    showError(box, new Error("pick stored runs or measured logs"));
     return;
   }
   const body = {};
@@ -202,6 +205,28 @@ async function startCalibration(runIds, logIds = []) {
   } catch (err) {
     showError(box, err);
     status("");
+  }
+}
+
+/** Per log of the calibration: its windows and, per valve, whether it alone identified it. */
+async function showLogCoverage(cal) {
+  const box = $("#cal-per-log", calRoot);
+  const logs = cal.logs || [];
+  box.hidden = logs.length === 0;
+  const tbody = $("#cal-log-coverage tbody", calRoot);
+  tbody.replaceChildren();
+  if (!logs.length) return;
+  const names = new Map((await api.measurements().catch(() => [])).map((m) => [m.id, m.name]));
+  for (const log of logs) {
+    const tr = cellRow([names.get(log.measurement_id) || log.measurement_id, log.n_windows,
+      ...log.valves.map((v) => (v.identifiable ? "✓" : "—"))]);
+    tr.dataset.id = log.measurement_id;
+    log.valves.forEach((v, i) => {
+      tr.children[i + 2].title = v.identifiable
+        ? `${v.n_open_samples} open samples, ${fmtTick(v.command_range_pct[0])}–${fmtTick(v.command_range_pct[1])} %`
+        : v.reason || "";
+    });
+    tbody.append(tr);
   }
 }
 
@@ -247,6 +272,7 @@ async function showCalibration(cal) {
     );
   });
   showPlant(cal.plant);
+  showLogCoverage(cal);
   const amp = $("#cal-amp tbody", calRoot);
   amp.replaceChildren();
   for (const a of cal.amplifier_settings) {

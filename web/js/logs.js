@@ -1,6 +1,9 @@
 // Logs panel: the excitation plan to run on the machine (GET /api/excitation.csv), upload of a
 // measured log (picker or drop zone, optional name, coil current and catalogue map; the
-// server's refusal shown as it words it, with the offending lines of the file), the stored
+// server's refusal shown as it words it, with the offending lines of the file), the file's
+// channels (POST /api/measurements/inspect) mapped onto the project's quantities, prefilled
+// from the mapping used for the last file with the same channels (localStorage) or the
+// server's guess from their names and units, and sent as the upload's `channels`; the stored
 // logs (View in the Run tab, 3D, .mat, Delete), and model validation of the selected log
 // (POST /api/validations): predicted against measured P1 and P2 with the fit per chamber.
 // Text from the server or the file reaches the page only through textContent.
@@ -24,8 +27,57 @@ let pendingText = "";
 let selected = null; // the log shown in the detail pane (GET /api/measurements/{id})
 let valPlot = null;
 let lastValidation = null;
+let inspected = null; // POST /api/measurements/inspect of the pending file
+let inspectSeq = 0;
 
 window.pv = window.pv || {};
+
+/** The quantities of a log: the project's name stem, a label, its units (the name's suffix). */
+const QUANTITIES = [
+  ["t", "time", ["s", "ms"]],
+  ["q", "boom angle", ["deg", "rad"]],
+  ["x", "or the cylinder length", ["mm", "m"]],
+  ["p1", "head pressure P1", ["bar", "psi", "mpa", "pa"]],
+  ["p2", "rod pressure P2", ["bar", "psi", "mpa", "pa"]],
+  ["ps", "supply pressure Ps", ["bar", "psi", "mpa", "pa"]],
+  ["pr", "tank pressure Pr", ["bar", "psi", "mpa", "pa"]],
+  ...[1, 2, 3, 4, 5].map((k) => [`u${k}`, `valve ${k} command`, ["pct", "ma"]]),
+  ["mode", "working mode", [""]],
+];
+const UNIT_LABELS = { pct: "%", ma: "mA", mpa: "MPa", pa: "Pa", deg: "°" };
+const MAP_STORE = "pv.logs.channelMaps";
+
+/** The key a file's mapping is remembered under: its sorted channel names. */
+function channelSetKey(channels) {
+  return JSON.stringify(channels.map((c) => c.name).sort());
+}
+
+function rememberedMaps() {
+  try {
+    return JSON.parse(localStorage.getItem(MAP_STORE) || "{}") || {};
+  } catch {
+    return {};
+  }
+}
+
+function remember(channels, map) {
+  const all = rememberedMaps();
+  all[channelSetKey(channels)] = map;
+  const keys = Object.keys(all);
+  for (const k of keys.slice(0, Math.max(0, keys.length - 20))) delete all[k]; // the last 20
+  try {
+    localStorage.setItem(MAP_STORE, JSON.stringify(all));
+  } catch (err) {
+    console.warn(err);
+  }
+}
+
+/** [stem, unit] of a project name such as ``p1_bar`` or ``mode``. */
+function splitKey(key) {
+  if (key === "mode") return ["mode", ""];
+  const i = key.indexOf("_");
+  return i < 0 ? [key, ""] : [key.slice(0, i), key.slice(i + 1)];
+}
 
 export function initLogs(el, h = {}) {
   root = el;
@@ -112,16 +164,89 @@ async function refreshMaps() {
 
 async function takeFile(file) {
   pendingFile = file;
+  pendingText = "";
+  inspected = null;
   clearUploadErrors();
+  $("#lg-channels").hidden = true;
   $("#lg-file-name").textContent = `${file.name} (${sizeText(file.size)}): press Upload to store it`;
   const name = $("#lg-name");
   if (!name.value.trim() || name.dataset.auto === "1") {
     name.value = file.name.replace(/\.[^.]+$/, "");
     name.dataset.auto = "1";
   }
-  pendingText = await file.text();
-  const header = pendingText.split(/\r?\n/).find((l) => l.trim() && !l.trim().startsWith("#")) || "";
-  const needsCurrent = /_ma\b|\[ma\]/i.test(header);
+  if (maxLogBytes != null && file.size > maxLogBytes) return; // refused at Upload, unsent
+  await inspect(file);
+}
+
+/** List the file's channels (nothing is stored) and offer their mapping. */
+async function inspect(file) {
+  const seq = ++inspectSeq;
+  const form = new FormData();
+  form.append("file", file, file.name);
+  errorBox("#lg-map-error", null);
+  let found;
+  try {
+    found = await api.inspectMeasurement(form);
+  } catch (err) {
+    if (seq === inspectSeq) errorBox("#lg-map-error", err.message);
+    $("#lg-channels").hidden = false;
+    $("#lg-map tbody").replaceChildren();
+    return;
+  }
+  if (seq !== inspectSeq || pendingFile !== file) return; // another file was chosen meanwhile
+  inspected = found;
+  if (found.format === "csv") pendingText = await file.text(); // to show a refused line
+  const saved = rememberedMaps()[channelSetKey(found.channels)];
+  showChannels(found, saved || found.guess, Boolean(saved));
+  window.pv.logChannels = { inspected: found, remembered: Boolean(saved) }; // read by the browser tests
+}
+
+function showChannels(found, map, remembered) {
+  $("#lg-channels").hidden = false;
+  $("#lg-format").textContent = `${found.format_name}, ${found.n_channels} channels`;
+  $("#lg-map-note").textContent = remembered
+    ? "The mapping used for the last file with these channels."
+    : "Guessed from the channels' names and units: check each row, and its unit.";
+  const byStem = {};
+  for (const [key, channel] of Object.entries(map || {})) byStem[splitKey(key)[0]] = [channel, splitKey(key)[1]];
+  const tbody = $("#lg-map tbody");
+  tbody.replaceChildren();
+  for (const [stem, label, unitsOf] of QUANTITIES) {
+    const chan = make("select", { className: "lg-map-channel" });
+    chan.dataset.stem = stem;
+    chan.append(make("option", { value: "", textContent: "—" }));
+    for (const c of found.channels) {
+      const extra = [c.unit, `${c.n_samples} samples`].filter(Boolean).join(", ");
+      chan.append(make("option", { value: c.name, textContent: `${c.name} (${extra})` }));
+    }
+    const unit = make("select", { className: "lg-map-unit" });
+    unit.dataset.stem = stem;
+    for (const u of unitsOf) unit.append(make("option", { value: u, textContent: UNIT_LABELS[u] ?? (u || "names or codes") }));
+    const [channel, u] = byStem[stem] || ["", ""];
+    if (found.channels.some((c) => c.name === channel)) chan.value = channel;
+    if (unitsOf.includes(u)) unit.value = u;
+    unit.disabled = stem === "mode";
+    chan.addEventListener("change", () => markNeedsCurrent());
+    unit.addEventListener("change", () => markNeedsCurrent());
+    tbody.append(make("tr", {}, [make("td", { textContent: label }), make("td", {}, [chan]), make("td", {}, [unit])]));
+  }
+  markNeedsCurrent();
+}
+
+/** The mapping of the table: project name with its unit → the file's channel. */
+export function channelMap() {
+  const out = {};
+  for (const sel of root.querySelectorAll("#lg-map .lg-map-channel")) {
+    if (!sel.value) continue;
+    const stem = sel.dataset.stem;
+    const unit = root.querySelector(`#lg-map .lg-map-unit[data-stem="${stem}"]`).value;
+    out[stem === "mode" ? "mode" : `${stem}_${unit}`] = sel.value;
+  }
+  return out;
+}
+
+function markNeedsCurrent() {
+  const needsCurrent = Object.keys(channelMap()).some((k) => k.endsWith("_ma"));
   $("#lg-max-current").closest(".field").classList.toggle("needed", needsCurrent);
 }
 
@@ -136,7 +261,7 @@ function clearUploadErrors() {
 async function uploadPending({ allowDuplicate = false } = {}) {
   clearUploadErrors();
   if (!pendingFile) {
-    errorBox("#lg-error", "Choose or drop a log CSV first.");
+    errorBox("#lg-error", "Choose or drop a log file first.");
     return;
   }
   if (maxLogBytes != null && pendingFile.size > maxLogBytes) {
@@ -153,13 +278,20 @@ async function uploadPending({ allowDuplicate = false } = {}) {
   const fm = $("#lg-flowmap").value;
   if (fm) form.append("flowmap_id", fm);
   if (allowDuplicate) form.append("allow_duplicate", "true");
+  const map = inspected ? channelMap() : null;
+  // only what the names alone would not say: a CSV named as the project names needs no map
+  const renames = Object.fromEntries(Object.entries(map || {}).filter(([k, c]) => k !== c));
+  if (Object.keys(renames).length) form.append("channels", JSON.stringify(renames));
   const btn = $("#lg-upload");
   btn.disabled = true;
   try {
     const m = await api.uploadMeasurement(form);
+    if (map && inspected) remember(inspected.channels, map);
     // stored: the form is emptied for the next log (on a refusal it is kept as it was)
     pendingFile = null;
     pendingText = "";
+    inspected = null;
+    $("#lg-channels").hidden = true;
     $("#lg-file").value = "";
     $("#lg-name").value = "";
     $("#lg-name").dataset.auto = "0";
@@ -297,11 +429,14 @@ export async function selectLog(id) {
     kv("id", make("code", { textContent: m.id })),
     kv("samples", document.createTextNode(
       `${m.n_rows} over ${fmt(m.duration_s, 4)} s at ${fmt(m.sample_rate_hz, 4)} Hz${m.uniform ? "" : " (not uniform)"}`)),
+    kv("format", document.createTextNode(m.format || "csv")),
     kv("columns", document.createTextNode(m.columns.join(", "))),
     kv("series", document.createTextNode(sources)),
     kv("mode", document.createTextNode(m.has_mode ? "logged" : "not logged (inferred from the commands)")),
     kv("flow map", document.createTextNode(m.flowmap_id || "not given (the library's default)")),
   ];
+  const mapped = Object.entries(m.channel_map || {});
+  if (mapped.length) info.push(kv("channel map", document.createTextNode(mapped.map(([k, c]) => `${k} ← ${c}`).join(", "))));
   if (m.max_current_ma) info.push(kv("coil", document.createTextNode(`${fmt(m.max_current_ma)} mA full scale`)));
   if (m.comments.length) info.push(make("div", { className: "comments" }, m.comments.map((c) => make("div", { textContent: `# ${c}` }))));
   for (const w of m.warnings) info.push(make("div", { className: "warning", textContent: `⚠ ${w}` }));
