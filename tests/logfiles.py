@@ -65,7 +65,7 @@ def _quantity(name: str) -> str:
 
 def channel_names(columns: Mapping[str, np.ndarray], own: bool) -> dict[str, str]:
     """Project name → channel name: the logger's names (``own``) or the project's."""
-    return {k: (LOGGER_NAMES[_quantity(k)] if own else k) for k in columns}
+    return {k: (LOGGER_NAMES.get(_quantity(k), k) if own else k) for k in columns}
 
 
 def channel_map(columns: Mapping[str, np.ndarray], fmt: str, group: str = "rig") -> dict[str, str]:

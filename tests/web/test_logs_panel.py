@@ -401,3 +401,96 @@ def _no_left_over_logs(server: Server) -> Iterator[None]:
     yield
     for m in server.api.get("/api/measurements").json():
         server.api.delete(f"/api/measurements/{m['id']}")
+
+
+def _parquet_log(rig_log: bytes, path: Path, crafted: bool = True) -> dict[str, str]:
+    """The rig log as a Parquet file with a logger's own column names and their units (and a
+    column named with markup); returns the map of those names that the upload needs."""
+    from tests.logfiles import channel_map, log_columns, write_log
+
+    cols = log_columns(rig_log.decode())
+    if crafted:
+        cols[f"{CRAFTED}_c"] = np.zeros(next(iter(cols.values())).size)
+    write_log("parquet", cols, path, own_names=True, units=True)
+    return {k: v for k, v in channel_map(cols, "parquet").items() if not k.startswith("<")}
+
+
+def test_a_binary_logs_channels_are_mapped_and_the_mapping_remembered(
+    page: Any, server: Server, rig_log: bytes, tmp_path: Path
+) -> None:
+    import pyarrow.parquet as pq
+
+    first = tmp_path / "monday.parquet"
+    expected = _parquet_log(rig_log, first)
+    tbl = pq.read_table(first)  # the logger's own names, and a crafted one
+    tbl = tbl.rename_columns([CRAFTED if c.startswith("<") else c for c in tbl.column_names])
+    pq.write_table(tbl, first)
+    open_tab(page, "logs")
+    page.set_input_files("#lg-file", str(first))
+    page.wait_for_function("window.pv.logChannels?.inspected?.format === 'parquet'")
+    assert page.evaluate("window.pv.logChannels.remembered") is False
+    expect(page.locator("#lg-format")).to_contain_text("Apache Parquet")
+    # the guess from names and units, one row per quantity
+    chan = page.locator('#lg-map .lg-map-channel[data-stem="p1"]')
+    expect(chan).to_have_value("P_head")
+    expect(page.locator('#lg-map .lg-map-unit[data-stem="p1"]')).to_have_value("psi")
+    expect(page.locator('#lg-map .lg-map-channel[data-stem="t"]')).to_have_value("Zeit")
+    expect(page.locator('#lg-map .lg-map-unit[data-stem="u3"]')).to_have_value("ma")
+    expect(page.locator('#lg-map .lg-map-channel[data-stem="mode"]')).to_have_value("WorkMode")
+    # the crafted channel name is shown as text, never run
+    option = page.locator('#lg-map .lg-map-channel[data-stem="p1"] option', has_text="onerror")
+    assert (option.text_content() or "").startswith(CRAFTED)
+    assert page.evaluate("window.pvPwned") is None
+    # the engineer leaves the supply pressure out (the boom's P_s stands in), then uploads
+    page.select_option('#lg-map .lg-map-channel[data-stem="ps"]', "")
+    page.fill("#lg-max-current", "800")
+    page.fill("#lg-name", "rig A parquet")
+    page.click("#lg-upload")
+    expect(page.locator("#lg-file-name")).to_contain_text("stored", timeout=30_000)
+    rec = next(
+        m for m in server.api.get("/api/measurements").json() if m["name"] == "rig A parquet"
+    )
+    detail = server.api.get(f"/api/measurements/{rec['id']}").json()
+    sent = {k: v for k, v in expected.items() if not k.startswith("ps_")}
+    assert detail["format"] == "parquet" and detail["channel_map"] == sent
+    assert detail["sources"]["ps_pa"] == "default"
+    expect(page.locator("#lg-info")).to_contain_text("p1_psi ← P_head")
+    # the next file with the same channels gets the same mapping, supply left out
+    second = tmp_path / "tuesday.parquet"
+    pq.write_table(tbl.slice(0, 2000), second)
+    page.set_input_files("#lg-file", str(second))
+    page.wait_for_function("window.pv.logChannels?.remembered === true")
+    expect(page.locator('#lg-map .lg-map-channel[data-stem="ps"]')).to_have_value("")
+    expect(page.locator('#lg-map .lg-map-channel[data-stem="p2"]')).to_have_value("P_rod")
+    expect(page.locator("#lg-map-note")).to_contain_text("last file with these channels")
+
+
+def test_calibration_from_several_logs(page: Any, server: Server, rig_log: bytes) -> None:
+    names = [f"{CRAFTED} day {k}" for k in (1, 2)]
+    half = rig_log.decode().splitlines(keepends=True)
+    second = "".join(half[:2] + half[3:]).encode()  # the same log less its first sample
+    recs = [
+        upload(server, data, name=n, max_current_ma=800)
+        for data, n in zip((rig_log, second), names, strict=True)
+    ]
+    open_tab(page, "calibration")
+    page.click("#cal-refresh")
+    for rec in recs:
+        page.locator("#cal-logs tbody tr", has_text=rec["id"]).locator("input").check()
+    page.click("#cal-start")
+    expect(page.locator("#cal-estimates tbody tr")).to_have_count(5, timeout=240_000)
+    cal = page.evaluate("window.pv.calibration")
+    assert cal["status"] == "done"
+    assert sorted(cal["measurement_ids"]) == sorted(r["id"] for r in recs)
+    expect(page.locator("#cal-title")).to_contain_text("logs ")
+    rows = page.locator("#cal-log-coverage tbody tr")
+    expect(rows).to_have_count(2)
+    for k, log in enumerate(cal["logs"]):
+        cells = rows.nth(k).locator("td")
+        assert cells.nth(0).text_content() == next(
+            r["name"] for r in recs if r["id"] == log["measurement_id"]
+        )
+        marks = [cells.nth(2 + i).text_content() for i in range(5)]
+        assert marks == ["✓" if v["identifiable"] else "—" for v in log["valves"]]
+    assert page.evaluate("window.pvPwned") is None
+    expect(page.locator("#cal-list tbody tr").first).to_contain_text("2 logs")
