@@ -23,6 +23,12 @@ but kept by the allocator shows here, not in a later upload's own growth, which 
 higher baseline). Prints one JSON object: their medians over the servers, and every upload.
 
     python benchmarks/bench_upload_memory.py [--servers 3] [--uploads 3] [--mb 49.9] [--code DIR]
+        [--format csv|mat5|mat73|hdf5|parquet|tdms|mdf]
+
+``--format`` uploads the same samples as a binary log instead (:mod:`tests.logfiles`: the
+logger's own channel names, sent with their ``channels`` map; TDMS and MDF without a time
+channel). The figures are then also given against the bytes of the channels used (rows × 11
+float64), the measure of a binary log's reading (docs/calibration.md, §Formats).
 
 ``--code DIR`` serves with the code of another checkout (e.g. ``git archive`` of an older
 commit), to measure before and after side by side.
@@ -58,6 +64,8 @@ if str(REPO) not in sys.path:  # run as a script: the tests' server helper is im
 from progvalve.boom import BoomParams  # noqa: E402
 from progvalve.measured_log import write_measured_log  # noqa: E402
 from progvalve.modes import Mode  # noqa: E402
+from tests.logfiles import FORMATS, channel_map, log_columns  # noqa: E402
+from tests.logfiles import write_log as write_binary_log  # noqa: E402
 from tests.server.serverproc import running_server  # noqa: E402
 
 RATE_HZ = 500.0
@@ -161,7 +169,9 @@ def serve(code: Path, data_dir: Path) -> Iterator[tuple[str, int]]:
         yield server.url, server.proc.pid
 
 
-def one_upload(url: str, pid: int, path: Path) -> dict[str, Any]:
+def one_upload(
+    url: str, pid: int, path: Path, channels: dict[str, str] | None = None
+) -> dict[str, Any]:
     size = path.stat().st_size
     with httpx.Client(base_url=url, timeout=900) as http:
         assert http.get("/api/measurements").status_code == 200
@@ -181,10 +191,13 @@ def one_upload(url: str, pid: int, path: Path) -> dict[str, Any]:
         sampler.start()
         t0 = time.perf_counter()
         with path.open("rb") as f:
+            form = {"max_current_ma": str(MAX_CURRENT_MA), "allow_duplicate": "true"}
+            if channels:
+                form["channels"] = json.dumps(channels)
             r = http.post(
                 "/api/measurements",
-                files={"file": (path.name, f, "text/csv")},
-                data={"max_current_ma": str(MAX_CURRENT_MA)},
+                files={"file": (path.name, f, "application/octet-stream")},
+                data=form,
             )
         wall = time.perf_counter() - t0
         stop.set()
@@ -204,6 +217,7 @@ def one_upload(url: str, pid: int, path: Path) -> dict[str, Any]:
         "polled_peak_rss_mb": round(polled_kb * 1024 / MB, 1),
         "peak_growth_mb": round(growth / MB, 1),
         "ratio": round(growth / size, 2),
+        "ratio_to_channels": round(growth / (meta["n_rows"] * 11 * 8), 2),
         "rss_1s_after_mb": round(after_kb * 1024 / MB, 1),
         "wall_s": round(wall, 2),
     }
@@ -215,21 +229,30 @@ def main() -> int:
     ap.add_argument("--uploads", type=int, default=3, help="uploads on each server")
     ap.add_argument("--mb", type=float, default=49.9, help="size of the log, MB (10^6 bytes)")
     ap.add_argument("--code", type=Path, default=REPO, help="checkout whose code serves")
+    ap.add_argument("--format", default="csv", choices=("csv", *FORMATS), help="log format")
     args = ap.parse_args()
     servers = []
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
         n = rows_for(int(args.mb * MB), tmp)
         files = []
+        channels = None
         for k in range(args.uploads):
             path = tmp / f"rig-log-{k}.csv"
             write_log(path, n, f"rig A, recording {k + 1}")
+            if args.format != "csv":
+                cols = log_columns(path.read_text())
+                path.unlink()
+                path = tmp / f"rig-log-{k}.{args.format}"
+                write_binary_log(args.format, cols, path, own_names=True)
+                channels = channel_map(cols, args.format)
+                del cols
             files.append(path)
         for s in range(args.servers):
             data_dir = tmp / f"store-{s}"
             data_dir.mkdir()
             with serve(args.code.resolve(), data_dir) as (url, pid):
-                uploads = [one_upload(url, pid, p) for p in files]
+                uploads = [one_upload(url, pid, p, channels) for p in files]
             first = uploads[0]
             size_mb = first["file_mb"]
             above = max(u["peak_rss_mb"] for u in uploads) - first["baseline_rss_mb"]
@@ -238,6 +261,7 @@ def main() -> int:
                     "first_baseline_rss_mb": first["baseline_rss_mb"],
                     "first_growth_mb": first["peak_growth_mb"],
                     "first_ratio": first["ratio"],
+                    "first_ratio_to_channels": first["ratio_to_channels"],
                     "max_peak_above_first_baseline_mb": round(above, 1),
                     "max_ratio": round(above / size_mb, 2),
                     "uploads": uploads,
@@ -247,11 +271,13 @@ def main() -> int:
         "first_baseline_rss_mb",
         "first_growth_mb",
         "first_ratio",
+        "first_ratio_to_channels",
         "max_peak_above_first_baseline_mb",
         "max_ratio",
     )
     out = {
         "code": str(args.code),
+        "format": args.format,
         "file_mb": servers[0]["uploads"][0]["file_mb"],
         "rows": servers[0]["uploads"][0]["rows"],
         "columns": 11,
