@@ -27,8 +27,9 @@ higher baseline). Prints one JSON object: their medians over the servers, and ev
 
 ``--format`` uploads the same samples as a binary log instead (:mod:`tests.logfiles`: the
 logger's own channel names, sent with their ``channels`` map; TDMS and MDF without a time
-channel). The figures are then also given against the bytes of the channels used (rows × 11
-float64), the measure of a binary log's reading (docs/calibration.md, §Formats).
+channel), fewer rows where the file would be over ``--mb``. The figures are then also
+given against the bytes of the channels used (rows × 11 float64), the measure of a binary
+log's reading (docs/calibration.md, §Formats).
 
 ``--code DIR`` serves with the code of another checkout (e.g. ``git archive`` of an older
 commit), to measure before and after side by side.
@@ -64,7 +65,7 @@ if str(REPO) not in sys.path:  # run as a script: the tests' server helper is im
 from progvalve.boom import BoomParams  # noqa: E402
 from progvalve.measured_log import write_measured_log  # noqa: E402
 from progvalve.modes import Mode  # noqa: E402
-from tests.logfiles import FORMATS, channel_map, log_columns  # noqa: E402
+from tests.logfiles import FORMATS, SUFFIX, channel_map, log_columns  # noqa: E402
 from tests.logfiles import write_log as write_binary_log  # noqa: E402
 from tests.server.serverproc import running_server  # noqa: E402
 
@@ -243,8 +244,12 @@ def main() -> int:
             if args.format != "csv":
                 cols = log_columns(path.read_text())
                 path.unlink()
-                path = tmp / f"rig-log-{k}.{args.format}"
+                path = tmp / f"rig-log-{k}{SUFFIX[args.format]}"
                 write_binary_log(args.format, cols, path, own_names=True)
+                if path.stat().st_size > args.mb * MB:  # the same limit as the CSV's
+                    keep = int(n * args.mb * MB / path.stat().st_size * 0.99)
+                    cols = {c: v[:keep] for c, v in cols.items()}
+                    write_binary_log(args.format, cols, path, own_names=True)
                 channels = channel_map(cols, args.format)
                 del cols
             files.append(path)

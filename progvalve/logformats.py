@@ -28,6 +28,7 @@ from __future__ import annotations
 import importlib
 import io
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import IO, Any, Literal
 
@@ -66,6 +67,8 @@ HEAD_BYTES = 2048
 1024 or 2048 bytes; MATLAB v7.3 writes 512)."""
 
 FloatArray = NDArray[np.float64]
+TEXT_CHUNK = 65_536
+"""Samples of a text channel read at a time (:meth:`ChannelFile.text_chunks`)."""
 
 
 def detect_format(head: bytes) -> LogFormat:
@@ -125,6 +128,11 @@ class ChannelFile:
     def time_s(self, name: str) -> FloatArray:
         """The own time base of channel ``name`` in s (only for a channel that has one)."""
         raise NotImplementedError
+
+    def text_chunks(self, name: str) -> Iterator[NDArray[Any]]:
+        """The samples of a text channel in consecutive pieces of at most :data:`TEXT_CHUNK`
+        (so that a reader that gives texts as Python strings holds only a piece of them)."""
+        yield self.values(name)
 
     def close(self) -> None:
         """Release the file."""
@@ -242,7 +250,7 @@ class _MatFile(ChannelFile):
     def values(self, name: str) -> NDArray[Any]:
         struct, _, field = name.partition(".")
         if field and struct in self._structs:
-            return self._structs[struct][field]
+            return self._structs[struct].pop(field)  # read once: released with its series
         self._f.seek(0)
         loaded = self._sio.loadmat(self._f, variable_names=[name], simplify_cells=True)
         v = _as_vector(loaded[name])
@@ -301,6 +309,14 @@ class _HdfFile(ChannelFile):
             return np.asarray(ds.asstr()[()]).reshape(-1).astype(str)
         return np.asarray(ds[()], dtype=np.float64).reshape(-1)
 
+    def text_chunks(self, name: str) -> Iterator[NDArray[Any]]:
+        ds = self._h5[self._paths[name]]
+        if ds.ndim != 1:
+            yield self.values(name)
+            return
+        for a in range(0, ds.shape[0], TEXT_CHUNK):
+            yield np.asarray(ds.asstr()[a : a + TEXT_CHUNK]).astype(str)
+
     def close(self) -> None:
         self._h5.close()
 
@@ -330,11 +346,18 @@ class _ParquetFile(ChannelFile):
         self.channels = tuple(chans)
 
     def values(self, name: str) -> NDArray[Any]:
-        col = self._file.read(columns=[name]).column(0)
+        col = self._file.read(columns=[name], use_threads=False).column(0)
         if self.channel(name).text:
             return np.array(col.to_pylist(), dtype=str)
-        out: NDArray[Any] = col.to_numpy().astype(np.float64, copy=False)
+        out: NDArray[Any] = col.to_numpy().astype(np.float64)  # a copy: Arrow's pages go
+        del col
+        self._pa.default_memory_pool().release_unused()
         return out
+
+    def text_chunks(self, name: str) -> Iterator[NDArray[Any]]:
+        col = self._file.read(columns=[name], use_threads=False).column(0)
+        for a in range(0, len(col), TEXT_CHUNK):
+            yield np.array(col.slice(a, TEXT_CHUNK).to_pylist(), dtype=str)
 
     def close(self) -> None:
         self._file.close()
@@ -375,6 +398,11 @@ class _TdmsFile(ChannelFile):
             return np.asarray(ch[:], dtype=str)
         return np.asarray(ch[:], dtype=np.float64)
 
+    def text_chunks(self, name: str) -> Iterator[NDArray[Any]]:
+        ch = self._by_name[name]
+        for a in range(0, len(ch), TEXT_CHUNK):
+            yield np.asarray(ch[a : a + TEXT_CHUNK], dtype=str)
+
     def time_s(self, name: str) -> FloatArray:
         ch = self._by_name[name]
         props = ch.properties
@@ -393,6 +421,12 @@ class _TdmsFile(ChannelFile):
 
 
 # ---------------------------------------------------------------------------------- MDF
+
+
+MDF_RECORDS = 65_536
+"""Records of an MDF channel group read at a time."""
+_MDF_STRING_TYPES = frozenset((6, 7, 8, 9))
+"""MDF 4 data types of text channels (Latin-1, UTF-8, UTF-16 LE/BE; MDF 3's string is 7)."""
 
 
 class _MdfFile(ChannelFile):
@@ -416,20 +450,42 @@ class _MdfFile(ChannelFile):
                 name = ch.name if counts[ch.name] == 1 else f"{ch.name}@{gi}"
                 self._where[name] = (gi, ci)
                 base = f"channel group {gi}" if master is not None else None
-                chans.append(
-                    Channel(name, n, unit=getattr(ch, "unit", None) or None, time_base=base)
-                )
+                unit = getattr(ch, "unit", None) or None
+                text = getattr(ch, "data_type", None) in _MDF_STRING_TYPES
+                chans.append(Channel(name, n, unit=unit, time_base=base, text=text))
         self.channels = tuple(chans)
 
-    def values(self, name: str) -> NDArray[Any]:
+    def _pieces(self, name: str) -> Iterator[NDArray[Any]]:
+        """The channel's samples, :data:`MDF_RECORDS` records at a time (asammdf reads a
+        channel group's whole records to give one of its channels)."""
         gi, ci = self._where[name]
-        sig = self._mdf.get(group=gi, index=ci, raw=False, ignore_invalidation_bits=True)
-        samples = np.asarray(sig.samples)
-        if samples.dtype.kind in "SUO":
-            return np.array(
-                [v.decode() if isinstance(v, bytes) else str(v) for v in samples.tolist()]
+        n = int(self._mdf.groups[gi].channel_group.cycles_nr)
+        for a in range(0, max(n, 1), MDF_RECORDS):
+            yield np.asarray(
+                self._mdf.get(
+                    group=gi,
+                    index=ci,
+                    raw=False,
+                    ignore_invalidation_bits=True,
+                    samples_only=True,
+                    record_offset=a,
+                    record_count=min(MDF_RECORDS, n - a),
+                )[0]
             )
-        return samples.astype(np.float64, copy=False)
+
+    def values(self, name: str) -> NDArray[Any]:
+        out = np.empty(self.channel(name).n_samples)
+        k = 0
+        for piece in self._pieces(name):
+            if piece.dtype.kind in "SUO":  # a text channel
+                return np.concatenate(list(self.text_chunks(name)))
+            out[k : k + piece.size] = piece
+            k += piece.size
+        return out[:k]
+
+    def text_chunks(self, name: str) -> Iterator[NDArray[Any]]:
+        for piece in self._pieces(name):
+            yield _texts(piece)
 
     def time_s(self, name: str) -> FloatArray:
         gi, _ = self._where[name]
@@ -437,6 +493,13 @@ class _MdfFile(ChannelFile):
 
     def close(self) -> None:
         self._mdf.close()
+
+
+def _texts(piece: NDArray[Any]) -> NDArray[Any]:
+    """Samples of an MDF text channel (bytes) as str."""
+    if piece.dtype.kind == "S":
+        return np.char.decode(piece, "utf-8", errors="replace")
+    return np.array([v.decode() if isinstance(v, bytes) else str(v) for v in piece.tolist()])
 
 
 class _FileLike(io.BufferedIOBase):

@@ -648,6 +648,7 @@ class _Rasters:
     def __init__(self, cf: logformats.ChannelFile, columns: dict[str, _Column]) -> None:
         self.cf = cf
         self.warnings: list[str] = []
+        self._t_values: FloatArray | None = None
         self.channel = {g: cf.channels[c.index] for g, c in columns.items()}
         tcol = columns.get("t")
         bases: dict[str, FloatArray] = {}  # time base key → its times, s
@@ -666,6 +667,7 @@ class _Rasters:
                     self._numeric(t_raw, self.channel["t"], tcol)
                     t = t_raw * float(tcol.factor or 1.0)
                     bases[key] = self._increasing(t, tcol.name, "time", t_raw, tcol)
+                    self._t_values = t_raw
             else:
                 raise MeasuredLogError(
                     f"channel {ch.name!r} has no time base of its own: map a time channel "
@@ -694,6 +696,10 @@ class _Rasters:
             )
         self.bases = bases
         self.fastest = fastest
+        # the mode first: a logger's texts may cost a reader more than the numbers, and
+        # nothing else is held yet
+        mode = self.channel.get("mode")
+        self._mode = None if mode is None else _mode_codes(cf, mode)
         others = [k for k in bases if k != fastest]
         if others:
             rate = 1.0 / float(np.median(np.diff(target)))
@@ -771,17 +777,19 @@ class _Rasters:
         if group == "t":
             if self._t_raw is not None:
                 return self._t_raw
-            t_raw = self.cf.values(self.channel["t"].name)
-            return np.asarray(t_raw, dtype=np.float64)
+            t_raw, self._t_values = self._t_values, None  # read once, for its time base
+            assert t_raw is not None
+            return t_raw
         ch = self.channel[group]
-        raw = self.cf.values(ch.name)
         if group == "mode":
-            codes = _mode_codes(raw, ch)
+            codes, self._mode = self._mode, None
+            assert codes is not None
             t = self.bases[self.base_of[group]]
             if t is self.target or (t.size == self.target.size and np.array_equal(t, self.target)):
                 return codes
             k = np.searchsorted(t, self.target, side="right") - 1
             return codes[np.clip(k, 0, t.size - 1)]
+        raw = self.cf.values(ch.name)
         self._numeric(raw, ch, col)
         t = self.bases[self.base_of[group]]
         if t.size == self.target.size and np.array_equal(t, self.target):
@@ -790,32 +798,45 @@ class _Rasters:
         return out
 
 
-def _mode_codes(raw: NDArray[Any], ch: logformats.Channel) -> FloatArray:
-    """The working modes of a channel, as names (any case) or as their integer values."""
-    known = ", ".join(f"{m.name} ({m.value})" for m in Mode)
-    if raw.dtype.kind in "US":
-        labels = np.char.upper(np.char.strip(raw.astype(str)))
-        codes = np.full(labels.size, np.nan)
-        for m in Mode:
-            codes[labels == m.name] = float(m.value)
-        i = _first(np.isnan(codes))
-        if i is not None:
-            raise MeasuredLogError(
-                f"unknown mode {str(raw[i])!r} at sample {i} of channel {ch.name!r}; a mode is "
-                f"one of {known}",
-                column=ch.name,
-            )
-        return codes
-    values = np.asarray(raw, dtype=np.float64)
-    ok = np.isin(values, [float(m.value) for m in Mode])
-    i = _first(~ok)
+def _mode_values(values: FloatArray, ch: logformats.Channel, known: str) -> FloatArray:
+    """Mode values given as numbers: each one of the modes' integer values."""
+    i = _first(~np.isin(values, [float(m.value) for m in Mode]))
     if i is not None:
         raise MeasuredLogError(
-            f"unknown mode {values[i]:g} at sample {i} of channel {ch.name!r}; a mode is one of "
-            f"{known}",
+            f"unknown mode {values[i]:g} at sample {i} of channel {ch.name!r}; a mode is one "
+            f"of {known}",
             column=ch.name,
         )
     return values
+
+
+def _mode_codes(cf: logformats.ChannelFile, ch: logformats.Channel) -> FloatArray:
+    """The working modes of a channel, as names (any case) or as their integer values."""
+    known = ", ".join(f"{m.name} ({m.value})" for m in Mode)
+    pieces: Iterator[NDArray[Any]] = cf.text_chunks(ch.name)
+    if not ch.text:
+        raw = cf.values(ch.name)
+        if raw.dtype.kind not in "USO":
+            return _mode_values(np.asarray(raw, dtype=np.float64), ch, known)
+        pieces = iter([raw])  # texts the file did not declare as such
+    codes = np.empty(ch.n_samples)
+    k = 0
+    for piece in pieces:
+        labels, inverse = np.unique(piece.astype(str), return_inverse=True)
+        lut = np.empty(labels.size)
+        for j, label in enumerate(labels.tolist()):
+            name = label.strip().upper()
+            if name not in Mode.__members__:
+                i = k + int(np.argmax(inverse.reshape(-1) == j))
+                raise MeasuredLogError(
+                    f"unknown mode {label!r} at sample {i} of channel {ch.name!r}; a mode is "
+                    f"one of {known}",
+                    column=ch.name,
+                )
+            lut[j] = float(Mode[name].value)
+        codes[k : k + piece.size] = lut[inverse.reshape(-1)]
+        k += piece.size
+    return codes[:k]
 
 
 @dataclass(frozen=True)

@@ -113,12 +113,16 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
     app.add_middleware(
         BodySizeLimit,
         max_body_bytes=settings.max_upload_bytes + MULTIPART_OVERHEAD_BYTES,
-        path_limits={"/api/measurements": settings.max_log_bytes + MULTIPART_OVERHEAD_BYTES},
+        path_limits={
+            prefix: settings.max_log_bytes + MULTIPART_OVERHEAD_BYTES
+            for prefix in ("/api/measurements", "/api/log-channels")
+        },
     )
     install_security(app, settings)  # token on mutating /api requests; CORS only if set
     install_error_handlers(app)
     for module in (health, flowmaps, measurements, runs, batches, excitation, validations):
         app.include_router(module.router, prefix="/api")
+    app.include_router(measurements.channels_router, prefix="/api")
     app.include_router(calibrations_router.router, prefix="/api")
     app.include_router(tunings_router.router, prefix="/api")
     app.include_router(viser_proxy.api_router, prefix="/api")

@@ -1,5 +1,5 @@
-"""Measured logs from a rig: ``/api/measurements`` (list, upload), ``/api/measurements/inspect``
-(a file's channels, stored nowhere), ``/api/measurements/{id}``
+"""Measured logs from a rig: ``/api/measurements`` (list, upload), ``/api/log-channels`` (a
+file's channels, stored nowhere), ``/api/measurements/{id}``
 (metadata, delete), ``/api/measurements/{id}/series`` (the SI series as JSON columns) and
 ``/api/measurements/{id}/series.mat`` (the same as a MATLAB file).
 
@@ -57,6 +57,8 @@ from progvalve_server.storage import Repository, utc_now
 from progvalve_server.worker import load_series, write_series
 
 router = APIRouter(prefix="/measurements", tags=["measurements"])
+channels_router = APIRouter(prefix="/log-channels", tags=["measurements"])
+"""``POST /api/log-channels``: a log file's channels, stored nowhere."""
 
 
 @router.get("", response_model=list[MeasurementSummary], summary="List the stored measured logs")
@@ -224,8 +226,8 @@ def upload_measurement(
     return measurement_detail(rec)
 
 
-@router.post(
-    "/inspect",
+@channels_router.post(
+    "",
     response_model=LogChannelsOut,
     responses=responses(413, 422),
     summary="The channels of a log file and a guess of their map, without storing it",

@@ -247,7 +247,7 @@ def test_inspect_lists_the_channels_and_guesses_their_map(
     cols = log_columns(ordinary_logs[0])
     before = len(api.get("/api/measurements").json())
     data = log_bytes("tdms", cols, own_names=True, units=True)
-    r = api.post("/api/measurements/inspect", files={"file": ("x.bin", data)})
+    r = api.post("/api/log-channels", files={"file": ("x.bin", data)})
     assert r.status_code == 200, r.text
     body = r.json()
     assert body["format"] == "tdms" and body["format_name"] == "NI TDMS"
@@ -262,7 +262,7 @@ def test_inspect_lists_the_channels_and_guesses_their_map(
     up = upload(api, data, "x.tdms", channels=body["guess"])
     assert up.status_code == 201, up.text
     api.delete(f"/api/measurements/{up.json()['id']}")
-    csv = api.post("/api/measurements/inspect", files={"file": ("x.csv", ordinary_logs[0])})
+    csv = api.post("/api/log-channels", files={"file": ("x.csv", ordinary_logs[0])})
     assert csv.json()["format"] == "csv" and csv.json()["guess"]["p1_psi"] == "p1_psi"
     assert len(api.get("/api/measurements").json()) == before
 

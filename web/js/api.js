@@ -104,7 +104,7 @@ export const api = {
   measurements: () => get("/api/measurements"),
   measurement: (id) => get(`/api/measurements/${encodeURIComponent(id)}`),
   uploadMeasurement: (form) => upload("/api/measurements", form),
-  inspectMeasurement: (form) => upload("/api/measurements/inspect", form),
+  inspectMeasurement: (form) => upload("/api/log-channels", form),
   deleteMeasurement: (id) => del(`/api/measurements/${encodeURIComponent(id)}`),
   measurementSeries: (id, { fields, every } = {}) => {
     const q = new URLSearchParams();

@@ -1,7 +1,7 @@
 // Logs panel: the excitation plan to run on the machine (GET /api/excitation.csv), upload of a
 // measured log (picker or drop zone, optional name, coil current and catalogue map; the
 // server's refusal shown as it words it, with the offending lines of the file), the file's
-// channels (POST /api/measurements/inspect) mapped onto the project's quantities, prefilled
+// channels (POST /api/log-channels) mapped onto the project's quantities, prefilled
 // from the mapping used for the last file with the same channels (localStorage) or the
 // server's guess from their names and units, and sent as the upload's `channels`; the stored
 // logs (View in the Run tab, 3D, .mat, Delete), and model validation of the selected log
@@ -27,7 +27,7 @@ let pendingText = "";
 let selected = null; // the log shown in the detail pane (GET /api/measurements/{id})
 let valPlot = null;
 let lastValidation = null;
-let inspected = null; // POST /api/measurements/inspect of the pending file
+let inspected = null; // POST /api/log-channels of the pending file
 let inspectSeq = 0;
 
 window.pv = window.pv || {};
