@@ -25,9 +25,13 @@ a missing one is named in the refusal. Nothing here checks the samples: that is
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import io
 import math
+import os
+import struct
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import IO, Any, Literal
@@ -161,10 +165,19 @@ def _library(fmt: str) -> Any:
         ) from None
 
 
-def open_channels(f: IO[bytes], fmt: LogFormat) -> ChannelFile:
+def max_samples(max_bytes: int) -> int:
+    """Most samples a channel of a binary log of at most ``max_bytes`` may have: a CSV of that
+    size holds about as many rows. A compressed file may unpack to far more than its size;
+    this bounds the memory its reading takes."""
+    return max(max_bytes // 20, 100_000)
+
+
+def open_channels(f: IO[bytes], fmt: LogFormat, *, limit: int | None = None) -> ChannelFile:
     """Open the binary log ``f`` (a seekable binary file) of format ``fmt`` and list its
     channels. A file the format's library cannot read raises
-    :class:`~progvalve.errors.MeasuredLogError` naming the format and the library's reason."""
+    :class:`~progvalve.errors.MeasuredLogError` naming the format and the library's reason,
+    and so does a channel of more than ``limit`` samples (:func:`max_samples`) or a ``.mat``
+    file that unpacks to more than 16 such channels."""
     lib = _library(fmt)
     opener = {
         "mat5": _MatFile,
@@ -175,15 +188,64 @@ def open_channels(f: IO[bytes], fmt: LogFormat) -> ChannelFile:
         "mdf": _MdfFile,
     }[fmt]
     f.seek(0)
-    try:
+    with unreadable(fmt):
+        if fmt == "mat5" and limit is not None:
+            _check_mat5_inflated(f, 16 * 8 * limit)
         out: ChannelFile = opener(lib, f, fmt)
+    for c in out.channels:
+        if limit is not None and c.n_samples > limit:
+            out.close()
+            raise MeasuredLogError(
+                f"channel {c.name!r} has {c.n_samples} samples, more than the {limit} a log "
+                "of this size limit may have",
+                column=c.name,
+            )
+    return out
+
+
+@contextlib.contextmanager
+def unreadable(fmt: str) -> Iterator[None]:
+    """Turn what a format's library raises for a damaged file into a refusal naming it."""
+    try:
+        yield
     except MeasuredLogError:
         raise
     except Exception as exc:  # the libraries raise anything for a damaged file
         raise MeasuredLogError(
             f"unreadable {BINARY_FORMATS[fmt]} file: {type(exc).__name__}: {exc}"[:500]
         ) from None
-    return out
+
+
+def _check_mat5_inflated(f: IO[bytes], most: int) -> None:
+    """Refuse a MATLAB v5 file whose compressed variables unpack to more than ``most`` bytes
+    (checked by unpacking them a piece at a time, keeping nothing)."""
+    f.seek(0)
+    head = f.read(128)
+    order = "<" if head[126:128] == b"IM" else ">"
+    total = 0
+    while len(tag := f.read(8)) == 8:
+        kind, size = struct.unpack(f"{order}II", tag)
+        if kind != 15:  # miCOMPRESSED; others are stored as they are
+            f.seek(size + (-size % 8), os.SEEK_CUR)
+            continue
+        z = zlib.decompressobj()
+        left = size
+        while left > 0:
+            piece = f.read(min(left, 1 << 20))
+            if not piece:
+                break
+            left -= len(piece)
+            data = z.decompress(piece, 1 << 22)
+            total += len(data)
+            while z.unconsumed_tail and total <= most:
+                data = z.decompress(z.unconsumed_tail, 1 << 22)
+                total += len(data)
+            if total > most:
+                raise MeasuredLogError(
+                    f"the .mat file unpacks to more than {most} bytes, more than a log of this "
+                    "size limit may hold"
+                )
+    f.seek(0)
 
 
 def _as_vector(a: Any) -> NDArray[Any] | None:

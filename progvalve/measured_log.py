@@ -536,7 +536,11 @@ def read_measured_log(
     renamed = _checked_map(channels)
     with _Binary.open(data, max_bytes) as binary:
         if binary is not None:
-            with logformats.open_channels(binary.stream, binary.format) as cf:
+            limit = logformats.max_samples(max_bytes)
+            with (
+                logformats.open_channels(binary.stream, binary.format, limit=limit) as cf,
+                logformats.unreadable(binary.format),
+            ):
                 log = _channel_log(cf, renamed, boom, max_current_ma)
             return dataclasses.replace(log, format=binary.format, channel_map=dict(channels or {}))
     with dialect.TextSource(data, max_bytes, MeasuredLogError) as source:

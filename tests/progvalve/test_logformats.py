@@ -181,3 +181,29 @@ def test_inspect_lists_a_csvs_columns() -> None:
     assert [c.name for c in found.channels][:3] == ["t_s", "q_rad", "p1_bar"]
     assert found.channels[0].n_samples == len(_log(mode=True)) - 1  # the rows less the header
     assert found.guess["p1_bar"] == "p1_bar"
+
+
+def test_a_compressed_file_that_unpacks_past_the_limit_is_refused() -> None:
+    """A small file of many samples (zeros compress well) may not unpack without bound."""
+    import h5py
+    import scipy.io
+
+    buf = io.BytesIO()
+    scipy.io.savemat(buf, {"rig": {"p1_bar": np.zeros(2_000_000)}}, do_compression=True)
+    assert len(buf.getvalue()) < 100_000
+    with pytest.raises(MeasuredLogError, match="unpacks to more than"):
+        read_measured_log(buf.getvalue(), max_bytes=100_000)
+    h5 = io.BytesIO()
+    with h5py.File(h5, "w") as f:
+        f.create_dataset("p1_bar", data=np.zeros(3_000_000), compression="gzip")
+    assert len(h5.getvalue()) < 100_000
+    with pytest.raises(MeasuredLogError, match="3000000 samples") as err:
+        read_measured_log(h5.getvalue(), max_bytes=100_000)
+    assert err.value.column == "p1_bar"
+
+
+def test_a_damaged_file_is_refused_not_crashed(columns: dict[str, np.ndarray]) -> None:
+    data = bytearray(log_bytes("parquet", columns))
+    data[200:600] = bytes(400)  # the first column's pages overwritten
+    with pytest.raises(MeasuredLogError, match="unreadable Apache Parquet file"):
+        read_measured_log(bytes(data))
