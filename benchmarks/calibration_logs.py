@@ -17,7 +17,6 @@ from the CSV's.
 from __future__ import annotations
 
 import argparse
-import io
 import json
 import sys
 import tempfile
@@ -31,42 +30,17 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # run as a script: the tests' helpers are importable
     sys.path.insert(0, str(REPO))
-from progvalve.config import RunConfig  # noqa: E402
-from progvalve.measured_log import write_measured_log  # noqa: E402
-from progvalve.sim import simulate  # noqa: E402
-from progvalve.trajectory import TrajectoryParams  # noqa: E402
-from progvalve.valves import ValveDeviation  # noqa: E402
 from tests.logfiles import FORMATS, SUFFIX, channel_map, log_bytes, log_columns  # noqa: E402
 from tests.server.serverproc import running_server, server_env  # noqa: E402
-
-LOGS = (("auto", 0.4), ("auto", 1.0), ("standard", 0.4), ("standard", 1.0))
-UNITS = {"angle": "deg", "pressure": "psi", "command": "ma"}
-
-
-def machine(seed: int) -> tuple[np.ndarray, np.ndarray, tuple[ValveDeviation, ...]]:
-    rng = np.random.default_rng(seed)
-    g, sh = rng.uniform(-0.15, 0.15, 5), rng.uniform(-3.0, 3.0, 5)
-    return g, sh, tuple(ValveDeviation(float(a), float(b)) for a, b in zip(g, sh, strict=True))
+from tests.server.test_measured_logs_formats import (  # noqa: E402
+    ORDINARY,
+    machine_valves,
+    ordinary_log,
+)
 
 
 def log_text(seed: int, k: int) -> str:
-    modes, v = LOGS[k]
-    res = simulate(
-        RunConfig(
-            profile="rig",
-            duration_s=20.0,
-            payload_kg=10.0,
-            modes=modes,  # type: ignore[arg-type]
-            seed=seed * 10 + k,
-            valves=machine(seed)[2],
-            trajectory=TrajectoryParams(v_max_rad_s=v),
-        )
-    )
-    buf = io.StringIO()
-    write_measured_log(
-        res, buf, units=UNITS, rate_hz=500.0, mode=True, max_current_ma=800.0, delimiter=";"
-    )
-    return buf.getvalue()
+    return ordinary_log(*ORDINARY[k], k, seed=seed)
 
 
 def upload(c: httpx.Client, data: bytes, name: str, channels: dict[str, str] | None) -> str:
@@ -92,7 +66,7 @@ def calibrate(c: httpx.Client, mids: list[str]) -> dict[str, Any]:
 
 
 def accuracy(job: dict[str, Any], seed: int) -> dict[str, Any]:
-    g, sh, _ = machine(seed)
+    g, sh, _ = machine_valves(seed)
     ok = [v for v in job["valves"] if v["identified"]]
     return {
         "identified": [v["valve"] for v in ok],
@@ -119,12 +93,14 @@ def main() -> int:
         ):
             first_csv = ""
             for seed in args.seeds:
-                texts = [log_text(seed, k) for k in range(len(LOGS))]
+                texts = [log_text(seed, k) for k in range(len(ORDINARY))]
                 first_csv = first_csv or texts[1]
                 mids = [upload(c, t.encode(), f"log{k}.csv", None) for k, t in enumerate(texts)]
                 rows = {}
                 for k, mid in enumerate(mids):
-                    rows[f"{LOGS[k][0]} {LOGS[k][1]} alone"] = accuracy(calibrate(c, [mid]), seed)
+                    rows[f"{ORDINARY[k][0]} {ORDINARY[k][1]} alone"] = accuracy(
+                        calibrate(c, [mid]), seed
+                    )
                 for n in (2, 3, 4):
                     rows[f"first {n} together"] = accuracy(calibrate(c, mids[:n]), seed)
                 out["machines"][seed] = rows

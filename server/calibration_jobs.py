@@ -12,9 +12,9 @@ Calibrations left queued or running by a previous process are queued again at st
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future
-from typing import Any
+from typing import Any, TypeVar
 
 from progvalve.valves import RIG_HYSTERESIS_PCT, RIG_LAG_S
 from progvalve_server import services, worker
@@ -57,6 +57,33 @@ def _catalogue_map(repo: Any, asked: str | None, inherited: str | None, whose: s
     return inherited
 
 
+T = TypeVar("T")
+
+
+def _all_of(ids: Sequence[str], get: Callable[[str], T], what: str) -> list[T]:
+    """The stored records of ``ids`` (404 naming every one that is not stored)."""
+    found: list[T] = []
+    missing: list[str] = []
+    for i in ids:
+        try:
+            found.append(get(i))
+        except NotFoundError:
+            missing.append(i)
+    if missing:
+        raise NotFoundError(what, ", ".join(missing))
+    return found
+
+
+def _one_map(flowmap_ids: Sequence[str | None], problem: str) -> None:
+    """422 unless the sources share one catalogue map (None: the library default)."""
+    used = sorted({u or "" for u in flowmap_ids})
+    if len(used) > 1:
+        names = ", ".join(u or "default" for u in used)
+        raise InvalidInputError(
+            ("body", "flowmap_id"), f"{problem} ({names}); name the catalogue map with flowmap_id"
+        )
+
+
 class CalibrationJobs(SerialJobService):
     """The service's calibrations: creation, execution through the runner, and lookup."""
 
@@ -85,15 +112,7 @@ class CalibrationJobs(SerialJobService):
             raise InvalidInputError(
                 ("body", "run_ids"), "give at least one run id or one measurement id"
             )
-        runs: list[RunRecord] = []
-        missing: list[str] = []
-        for rid in run_ids:
-            try:
-                runs.append(repo.get_run(rid))
-            except NotFoundError:
-                missing.append(rid)
-        if missing:
-            raise NotFoundError("runs", ", ".join(missing))
+        runs: list[RunRecord] = _all_of(run_ids, repo.get_run, "runs")
         not_done = [f"{r.id} ({r.status})" for r in runs if r.status != "done"]
         if not_done:
             raise ConflictError(
@@ -114,14 +133,7 @@ class CalibrationJobs(SerialJobService):
         if no_series:
             raise InvalidInputError(("body", "run_ids"), f"runs without series: {no_series}")
         if flowmap_id is None:
-            used = sorted({r.flowmap_id or "" for r in runs})
-            if len(used) > 1:
-                names = ", ".join(u or "default" for u in used)
-                raise InvalidInputError(
-                    ("body", "flowmap_id"),
-                    f"the runs use different flow maps ({names}); "
-                    "name the catalogue map with flowmap_id",
-                )
+            _one_map([r.flowmap_id for r in runs], "the runs use different flow maps")
         flowmap_id = _catalogue_map(repo, flowmap_id, runs[0].flowmap_id, "the runs'")
         check_job_room(repo, KIND, MAX_ACTIVE)
         rec = CalibrationRecord(
@@ -158,25 +170,10 @@ class CalibrationJobs(SerialJobService):
         twice = sorted({m for m in measurement_ids if list(measurement_ids).count(m) > 1})
         if twice:
             raise InvalidInputError(where, f"a measured log is given twice: {', '.join(twice)}")
-        found = []
-        missing = []
-        for mid in measurement_ids:
-            try:
-                found.append(repo.get_measurement(mid))
-            except NotFoundError:
-                missing.append(mid)
-        if missing:
-            raise NotFoundError("measurements", ", ".join(missing))
+        found = _all_of(measurement_ids, repo.get_measurement, "measurements")
         meas = found[0]
         if flowmap_id is None:
-            used = sorted({m.flowmap_id or "" for m in found})
-            if len(used) > 1:
-                names = ", ".join(u or "default" for u in used)
-                raise InvalidInputError(
-                    ("body", "flowmap_id"),
-                    f"the logs name different catalogue maps ({names}); name the map of the "
-                    "machine's valves with flowmap_id",
-                )
+            _one_map([m.flowmap_id for m in found], "the logs name different catalogue maps")
         currents = {m.max_current_ma for m in found if m.max_current_ma is not None}
         if max_current_ma is None and len(currents) > 1:
             raise InvalidInputError(

@@ -25,6 +25,7 @@ from progvalve.valves import ValveDeviation
 from tests.logfiles import FORMATS, OWN_TIME_BASE, SUFFIX, channel_map, log_bytes, log_columns
 from tests.server.serverproc import ServerProcess, running_server, server_env
 from tests.server.test_calibrations import wait_job
+from tests.server.test_calibrations_measured import _valves
 
 UNITS = {"angle": "deg", "pressure": "psi", "command": "ma"}
 SEED = 1
@@ -46,30 +47,25 @@ def api(server: tuple[ServerProcess, Path]) -> Iterator[httpx.Client]:
 
 def machine_valves(seed: int = SEED) -> tuple[np.ndarray, np.ndarray, tuple[ValveDeviation, ...]]:
     """The true valves of the machine: gain errors within ±0.15, shifts within ±3 %."""
-    rng = np.random.default_rng(seed)
-    g, sh = rng.uniform(-0.15, 0.15, 5), rng.uniform(-3.0, 3.0, 5)
-    valves = tuple(
-        ValveDeviation(gain_error=float(a), deadband_shift_pct=float(b))
-        for a, b in zip(g, sh, strict=True)
-    )
-    return g, sh, valves
+    return _valves(seed)
 
 
 ORDINARY = (("auto", 0.4), ("auto", 1.0), ("standard", 0.4), ("standard", 1.0))
 """The four ordinary logs: normal moves in auto and standard modes at two speeds."""
 
 
-def ordinary_log(modes: str, v_max_rad_s: float, k: int) -> str:
-    """A 20 s rig log of the reference moves at 10 kg, as a logger writes it: ``;``-separated
-    with decimal commas, psi, degrees and mA of an 800 mA coil, 500 Hz, with the mode."""
+def ordinary_log(modes: str, v_max_rad_s: float, k: int, seed: int = SEED) -> str:
+    """A 20 s rig log of the reference moves at 10 kg on machine ``seed``, as a logger writes
+    it: ``;``-separated with decimal commas, psi, degrees and mA of an 800 mA coil, 500 Hz,
+    with the mode."""
     res = simulate(
         RunConfig(
             profile="rig",
             duration_s=20.0,
             payload_kg=10.0,
             modes=modes,  # type: ignore[arg-type]
-            seed=SEED * 10 + k,
-            valves=machine_valves()[2],
+            seed=seed * 10 + k,
+            valves=machine_valves(seed)[2],
             trajectory=TrajectoryParams(v_max_rad_s=v_max_rad_s),
         )
     )
