@@ -588,7 +588,21 @@ class _Binary:
                 raise dialect.too_large(MeasuredLogError, size, max_bytes)
             if isinstance(data, bytes | bytearray | memoryview):
                 stream = io.BytesIO(bytes(data))
+            elif not isinstance(stream, io.BufferedReader):
+                stream = stack.enter_context(_on_disk(stream))
             yield _Binary(stream, fmt)
+
+
+def _on_disk(stream: IO[bytes]) -> contextlib.AbstractContextManager[IO[bytes]]:
+    """The file on disk behind ``stream`` opened again as a plain buffered file with its own
+    offset (the libraries read such a file in place; through a wrapper such as a spooled
+    temporary file some of them copy what they read), else ``stream`` itself, left open."""
+    try:
+        fd = stream.fileno()
+        stream.flush()
+        return open(f"/proc/self/fd/{fd}", "rb")
+    except (OSError, AttributeError, ValueError, io.UnsupportedOperation):
+        return contextlib.nullcontext(stream)
 
 
 def _auto_name(channel: logformats.Channel) -> str:
