@@ -658,10 +658,11 @@ def _channel_log(
 
 
 class _Rasters:
-    """The used channels of a binary log on one time base (docs/calibration.md, §Channel
-    maps): each channel's samples lie on its own time base or, without one, on the time
-    channel's; when these differ, every channel is resampled linearly (the mode: the last
-    sample before) onto the fastest of them, over the time they all cover."""
+    """The used channels of a binary log on one time base
+    (docs/calibration.md, §Channel maps): each channel's samples lie on its own time base
+    or, without one, on the time channel's; when these differ, every channel is resampled
+    linearly (the mode: the last sample before) onto the fastest of them, over the time they
+    all cover."""
 
     def __init__(self, cf: logformats.ChannelFile, columns: dict[str, _Column]) -> None:
         self.cf = cf
