@@ -1,9 +1,9 @@
 """Calibration jobs: validate a request, store it, run it on the executor, store its result.
 
 A calibration fits the five valves' gain errors and dead-band shifts to stored runs (logged at
-every sample, :func:`progvalve.calibration.calibrate`) or to one stored measured log
-(:func:`progvalve.calibration.calibrate_log`), stores one calibrated flow map per
-identified valve and derives amplifier settings. The fit runs in a worker
+every sample, :func:`progvalve.calibration.calibrate`) or to stored measured logs of one
+machine, fitted together (:func:`progvalve.calibration.calibrate_logs`), stores one
+calibrated flow map per identified valve and derives amplifier settings. The fit runs in a worker
 (:func:`progvalve_server.worker.calibrate_job`) on the same executor as the runs; this module only
 reads its inputs from the store and writes the outcome back. Calibrations run one at a time (the
 others wait, ``queued``); at most :data:`MAX_ACTIVE` may be queued or running, more gets 429.
@@ -12,9 +12,9 @@ Calibrations left queued or running by a previous process are queued again at st
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import Future
-from typing import Any
+from typing import Any, TypeVar
 
 from progvalve.valves import RIG_HYSTERESIS_PCT, RIG_LAG_S
 from progvalve_server import services, worker
@@ -53,6 +53,33 @@ def _catalogue_map(repo: Any, asked: str | None, inherited: str | None, whose: s
     return inherited
 
 
+T = TypeVar("T")
+
+
+def _all_of(ids: Sequence[str], get: Callable[[str], T], what: str) -> list[T]:
+    """The stored records of ``ids`` (404 naming every one that is not stored)."""
+    found: list[T] = []
+    missing: list[str] = []
+    for i in ids:
+        try:
+            found.append(get(i))
+        except NotFoundError:
+            missing.append(i)
+    if missing:
+        raise NotFoundError(what, ", ".join(missing))
+    return found
+
+
+def _one_map(flowmap_ids: Sequence[str | None], problem: str) -> None:
+    """422 unless the sources share one catalogue map (None: the library default)."""
+    used = sorted({u or "" for u in flowmap_ids})
+    if len(used) > 1:
+        names = ", ".join(u or "default" for u in used)
+        raise InvalidInputError(
+            ("body", "flowmap_id"), f"{problem} ({names}); name the catalogue map with flowmap_id"
+        )
+
+
 class CalibrationJobs(SerialJobService):
     """The service's calibrations: creation, execution through the runner, and lookup."""
 
@@ -81,15 +108,7 @@ class CalibrationJobs(SerialJobService):
             raise InvalidInputError(
                 ("body", "run_ids"), "give at least one run id or one measurement id"
             )
-        runs: list[RunRecord] = []
-        missing: list[str] = []
-        for rid in run_ids:
-            try:
-                runs.append(repo.get_run(rid))
-            except NotFoundError:
-                missing.append(rid)
-        if missing:
-            raise NotFoundError("runs", ", ".join(missing))
+        runs: list[RunRecord] = _all_of(run_ids, repo.get_run, "runs")
         not_done = [f"{r.id} ({r.status})" for r in runs if r.status != "done"]
         if not_done:
             raise ConflictError(
@@ -110,14 +129,7 @@ class CalibrationJobs(SerialJobService):
         if no_series:
             raise InvalidInputError(("body", "run_ids"), f"runs without series: {no_series}")
         if flowmap_id is None:
-            used = sorted({r.flowmap_id or "" for r in runs})
-            if len(used) > 1:
-                names = ", ".join(u or "default" for u in used)
-                raise InvalidInputError(
-                    ("body", "flowmap_id"),
-                    f"the runs use different flow maps ({names}); "
-                    "name the catalogue map with flowmap_id",
-                )
+            _one_map([r.flowmap_id for r in runs], "the runs use different flow maps")
         flowmap_id = _catalogue_map(repo, flowmap_id, runs[0].flowmap_id, "the runs'")
         check_job_room(repo, KIND, MAX_ACTIVE)
         rec = CalibrationRecord(
@@ -145,33 +157,39 @@ class CalibrationJobs(SerialJobService):
         lag_s: float,
         hysteresis_pct: float,
     ) -> CalibrationRecord:
-        """A calibration from one stored measured log (docs/calibration.md, §Calibration from
-        a measured log)."""
+        """A calibration from stored measured logs of one machine, fitted together
+        (docs/calibration.md, §Calibration from a measured log, §Several logs)."""
         repo = self._repo
+        where = ("body", "measurement_ids")
         if run_ids:
+            raise InvalidInputError(where, "give run_ids or measurement_ids, not both")
+        twice = sorted({m for m in measurement_ids if list(measurement_ids).count(m) > 1})
+        if twice:
+            raise InvalidInputError(where, f"a measured log is given twice: {', '.join(twice)}")
+        found = _all_of(measurement_ids, repo.get_measurement, "measurements")
+        meas = found[0]
+        if flowmap_id is None:
+            _one_map([m.flowmap_id for m in found], "the logs name different catalogue maps")
+        currents = {m.max_current_ma for m in found if m.max_current_ma is not None}
+        if max_current_ma is None and len(currents) > 1:
             raise InvalidInputError(
-                ("body", "measurement_ids"), "give run_ids or measurement_ids, not both"
+                ("body", "max_current_ma"),
+                f"the logs were read with different coil currents ({sorted(currents)} mA); "
+                "give max_current_ma for the amplifier settings",
             )
-        if len(measurement_ids) != 1:
-            raise InvalidInputError(
-                ("body", "measurement_ids"),
-                f"a calibration fits one measured log; got {len(measurement_ids)}",
-            )
-        mid = measurement_ids[0]
-        meas = repo.get_measurement(mid)  # NotFoundError → 404 naming it
-        flowmap_id = _catalogue_map(repo, flowmap_id, meas.flowmap_id, "the measurement's")
+        flowmap_id = _catalogue_map(repo, flowmap_id, meas.flowmap_id, "the measurements'")
         check_job_room(repo, KIND, MAX_ACTIVE)
         rec = CalibrationRecord(
             id=services.new_id("cal"),
             status="queued",
             request={
                 "run_ids": [],
-                "measurement_ids": [mid],
+                "measurement_ids": list(measurement_ids),
                 "flowmap_id": flowmap_id,
                 "flowmap_sha256": services.flowmap_sha256(repo, flowmap_id),
                 "max_current_ma": max_current_ma
                 if max_current_ma is not None
-                else meas.max_current_ma,
+                else (currents.pop() if currents else None),
                 "lag_s": lag_s,
                 "hysteresis_pct": hysteresis_pct,
                 "true_valves": None,
@@ -263,5 +281,11 @@ class CalibrationJobs(SerialJobService):
             if req["flowmap_id"] is None
             else req["flowmap_sha256"],
             "plant": out.plant,
+            "logs": None
+            if out.logs is None
+            else [
+                {"measurement_id": mid, **log}
+                for mid, log in zip(req.get("measurement_ids") or [], out.logs, strict=True)
+            ],
         }
         repo.finish_job(KIND, cal_id, "done", result, None)

@@ -287,6 +287,38 @@ class MeasurementDetail(MeasurementSummary):
     fields: list[str] = Field(description="The SI series served by `/series`.")
     comments: list[str]
     ignored_columns: list[str]
+    format: str = Field(
+        "csv", description="The file's format: csv, mat5, mat73, hdf5, parquet, tdms or mdf."
+    )
+    channel_map: dict[str, str] = Field(
+        default_factory=dict,
+        description="The channel map the file was read with (project name → the log's own "
+        "name), as given; `sources` says where each series came from.",
+    )
+
+
+class LogChannelOut(BaseModel):
+    """One column or channel of a log file."""
+
+    name: str = Field(description="Its name in the file (`group/channel`, `rig/p1_bar`, …).")
+    n_samples: int
+    unit: str | None = Field(description="The unit the file gives it, if any.")
+    time_base: str | None = Field(
+        description="Its own time base (TDMS waveform, MDF channel group), if any."
+    )
+    text: bool = Field(description="Text samples (such as a mode's names).")
+
+
+class LogChannelsOut(BaseModel):
+    """What a log file holds (docs/calibration.md, §Channel maps)."""
+
+    format: str
+    format_name: str
+    channels: list[LogChannelOut]
+    n_channels: int = Field(description="All the file's channels (the list stops at 2000).")
+    guess: dict[str, str] = Field(
+        description="A guessed `channels` map: project name with its unit → channel name."
+    )
 
 
 class BatchCreate(BaseModel):
@@ -356,6 +388,8 @@ def measurement_detail(rec: MeasurementRecord) -> MeasurementDetail:
         fields=m["fields"],
         comments=m["comments"],
         ignored_columns=m["ignored_columns"],
+        format=m.get("format", "csv"),
+        channel_map=m.get("channel_map", {}),
     )
 
 
@@ -565,12 +599,35 @@ class IdentifiedPlantOut(BaseModel):
     hysteresis_pct: float | None
 
 
+class LogValveCoverageOut(BaseModel):
+    """What one log alone showed of one valve."""
+
+    valve: int
+    identifiable: bool = Field(description="This log alone would identify the valve.")
+    n_open_samples: int
+    dp_range_bar: list[float | None]
+    command_range_pct: list[float | None]
+    reason: str | None = Field(None, description="Why this log alone would not identify it.")
+
+
+class CalibrationLogOut(BaseModel):
+    """One measured log of a calibration: its windows, modes and per-valve coverage."""
+
+    measurement_id: str
+    n_samples: int
+    n_windows: int = Field(description="The balance windows kept from this log.")
+    mode_source: str
+    mode_samples: dict[str, int]
+    valves: list[LogValveCoverageOut]
+
+
 class CalibrationOut(_JobOut):
     """A calibration: its request, status and, once done, estimates, maps and settings."""
 
     run_ids: list[str]
     measurement_ids: list[str] = Field(
-        default_factory=list, description="The measured log it was fitted to (instead of runs)."
+        default_factory=list,
+        description="The measured logs it was fitted to, together (instead of runs).",
     )
     flowmap_id: str | None = Field(description="The catalogue map (None: the library default).")
     flowmap_sha256: str | None
@@ -587,8 +644,13 @@ class CalibrationOut(_JobOut):
     rms_residual_lpm: float | None
     plant: IdentifiedPlantOut | None = Field(
         None,
-        description="From a measured log: effective bulk modulus, entrained air, leakage and "
+        description="From measured logs: effective bulk modulus, entrained air, leakage and "
         "sensor delay fitted with the valves; model validations with this calibration use them.",
+    )
+    logs: list[CalibrationLogOut] | None = Field(
+        None,
+        description="From measured logs: per log, what it alone showed of each valve (which "
+        "log identified which valve).",
     )
 
 
@@ -651,6 +713,7 @@ def calibration_out(rec: CalibrationRecord) -> CalibrationOut:
         plant=None
         if res.get("plant") is None
         else IdentifiedPlantOut(**{k: finite(v) for k, v in res["plant"].items()}),
+        logs=None if res.get("logs") is None else finite(res["logs"]),
     )
 
 
