@@ -66,6 +66,51 @@ class MeasuredLogError(CsvFileError):
     column as in :class:`CsvFileError`)."""
 
 
+class ChartError(ProgvalveError):
+    """A catalogue chart cannot be read as specified (docs/chart-digitising.md).
+
+    Parameters
+    ----------
+    message:
+        What is wrong, naming the value received.
+    field:
+        Dotted path of the offending part of the request, e.g. ``spec.curves[2].pick.color``,
+        ``spec.x.ref`` or ``file``.
+    curve:
+        0-based index of the curve in ``spec.curves``, when the problem is one curve's.
+    region:
+        ``(x0, y0, x1, y1)`` on the page (page units, from the top-left corner, y downwards)
+        where the problem lies, e.g. the columns where a curve is not a function of x.
+    """
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        field: str | None = None,
+        curve: int | None = None,
+        region: tuple[float, float, float, float] | None = None,
+    ) -> None:
+        self.message = message
+        self.field = field
+        self.curve = curve
+        self.region = region
+        super().__init__(f"{field}: {message}" if field else message)
+
+    def __reduce__(self) -> tuple[object, ...]:
+        """Pickled with its keyword arguments (it crosses a process boundary)."""
+        return (_chart_error, (self.message, self.field, self.curve, self.region))
+
+
+def _chart_error(
+    message: str,
+    field: str | None,
+    curve: int | None,
+    region: tuple[float, float, float, float] | None,
+) -> ChartError:
+    return ChartError(message, field=field, curve=curve, region=region)
+
+
 class SimulationError(RuntimeError):
     """A simulation diverged or hit an internal invariant (not an input error)."""
 
