@@ -8,6 +8,9 @@ variable                       meaning
 ``PROGVALVE_WORKERS``          size of the simulation process pool (default 2)
 ``PROGVALVE_MAX_UPLOAD_BYTES`` largest accepted flow-map CSV (default 2 MiB)
 ``PROGVALVE_MAX_LOG_BYTES``    largest accepted measured log (default 50 MiB)
+``PROGVALVE_MAX_CHART_BYTES``  largest accepted chart file, PDF or image (default 20 MiB)
+``PROGVALVE_CHART_TIMEOUT_S``  longest time a chart file is read or rendered (default 60 s)
+``PROGVALVE_CHART_MEMORY_BYTES`` memory a chart reader may use (default 1.5 GiB)
 ``PROGVALVE_HOST``/``_PORT``   where ``progvalve serve`` listens (127.0.0.1:8000)
 ``PROGVALVE_API_TOKEN``        bearer token required by mutating ``/api`` requests (unset: none)
 ``PROGVALVE_CORS_ORIGINS``     comma-separated origins allowed by CORS (unset: CORS closed)
@@ -58,6 +61,20 @@ class Settings(BaseSettings):
     )
     max_log_bytes: int = Field(
         default=50 * 1024 * 1024, ge=1, description="Measured-log CSV size limit."
+    )
+    max_chart_bytes: int = Field(
+        default=20 * 1024 * 1024, ge=1, description="Chart file (PDF, PNG, JPEG) size limit."
+    )
+    chart_timeout_s: float = Field(
+        default=60.0,
+        gt=0.0,
+        le=3600.0,
+        description="Longest time the reader of a chart file may take (s); longer → 422.",
+    )
+    chart_memory_bytes: int = Field(
+        default=1536 * 1024 * 1024,
+        ge=64 * 1024 * 1024,
+        description="Memory the reader of a chart file may use beyond its start; more → 422.",
     )
     host: str = Field(default="127.0.0.1", description="Interface that `progvalve serve` binds.")
     port: int = Field(

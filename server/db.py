@@ -29,7 +29,7 @@ MIGRATIONS: tuple[str, ...] = (
         id TEXT PRIMARY KEY,
         name TEXT NOT NULL,
         sha256 TEXT NOT NULL,
-        source TEXT NOT NULL,            -- 'upload' or 'default'
+        source TEXT NOT NULL,            -- 'upload' or 'default' (later also 'chart')
         csv BLOB NOT NULL,               -- the original bytes
         grid_json TEXT NOT NULL,         -- parsed grid in SI units
         warnings_json TEXT NOT NULL,
@@ -158,6 +158,11 @@ MIGRATIONS: tuple[str, ...] = (
         FROM measurement_data;
     DROP TABLE measurement_data;
     ALTER TABLE measurement_data_7 RENAME TO measurement_data
+    """,
+    # 8: where a catalogue map digitised from a chart came from (file SHA-256, page, spec,
+    # the points read off each curve); NULL for an uploaded CSV
+    """
+    ALTER TABLE flowmaps ADD COLUMN provenance_json TEXT
     """,
 )
 """Migration ``i`` (0-based) brings the schema from version ``i`` to ``i + 1``."""

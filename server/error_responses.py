@@ -7,6 +7,7 @@ error                           status  ``detail``
 ``ConfigError`` (run config)    422     ``[{loc, msg, type: "config_error", field}]``
 ``FlowMapError`` (CSV)          422     ``[{loc, msg, type: "flowmap_error", line, column}]``
 ``MeasuredLogError`` (CSV)      422     ``[{loc, msg, type: "measured_log_error", line, column}]``
+``ChartError`` (a chart)        422     ``[{loc, msg, type: "chart_error", field, curve, region}]``
 other ``ProgvalveError``        422     ``[{loc, msg, type: "value_error"}]``
 ``InvalidInputError``           422     ``[{loc, msg, type, field}]`` (type config_error for
                                         a run-config value, else value_error)
@@ -47,6 +48,7 @@ from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from progvalve.errors import (
+    ChartError,
     ConfigError,
     CsvFileError,
     FlowMapError,
@@ -96,6 +98,25 @@ async def _csv_error(request: Request, exc: Exception) -> JSONResponse:
                 else "flowmap_error",
                 "line": exc.line,
                 "column": exc.column,
+            }
+        ]
+    )
+
+
+async def _chart_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, ChartError)
+    field = exc.field or "spec"
+    loc = ["body", *field_loc(field)]
+    region = None if exc.region is None else [float(v) for v in exc.region]
+    return _unprocessable(
+        [
+            {
+                "loc": loc,
+                "msg": exc.message,
+                "type": "chart_error",
+                "field": field,
+                "curve": exc.curve,
+                "region": region,
             }
         ]
     )
@@ -258,6 +279,7 @@ def install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(ConfigError, _config_error)
     app.add_exception_handler(FlowMapError, _csv_error)
     app.add_exception_handler(MeasuredLogError, _csv_error)
+    app.add_exception_handler(ChartError, _chart_error)
     app.add_exception_handler(ProgvalveError, _progvalve_error)
     app.add_exception_handler(InvalidInputError, _invalid_input)
     app.add_exception_handler(RequestValidationError, _request_validation)

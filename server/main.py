@@ -113,7 +113,10 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
     app.add_middleware(
         BodySizeLimit,
         max_body_bytes=settings.max_upload_bytes + MULTIPART_OVERHEAD_BYTES,
-        path_limits={"/api/measurements": settings.max_log_bytes + MULTIPART_OVERHEAD_BYTES},
+        path_limits={
+            "/api/measurements": settings.max_log_bytes + MULTIPART_OVERHEAD_BYTES,
+            "/api/flowmaps/chart": settings.max_chart_bytes + MULTIPART_OVERHEAD_BYTES,
+        },
     )
     install_security(app, settings)  # token on mutating /api requests; CORS only if set
     install_error_handlers(app)

@@ -136,6 +136,9 @@ class Limits(BaseModel):
 
     max_upload_bytes: int = Field(description="Largest flow-map CSV (bytes); larger → 413.")
     max_log_bytes: int = Field(description="Largest measured-log CSV (bytes); larger → 413.")
+    max_chart_bytes: int = Field(
+        0, description="Largest chart file, PDF or image (bytes); larger → 413."
+    )
     max_duration_s: float = Field(description="Longest `duration_s` of a run (s); more → 422.")
     max_batch_runs: int = Field(description="Most runs in one batch; more → 422.")
     max_queued: int = Field(description="Most queued runs; a request beyond it → 429.")
@@ -158,7 +161,10 @@ class FlowMapSummary(BaseModel):
     id: str
     name: str
     sha256: str = Field(description="SHA-256 of the original CSV bytes.")
-    source: Literal["upload", "default"]
+    source: Literal["upload", "default", "chart"] = Field(
+        description="`upload`: a CSV; `default`: shipped; `chart`: digitised from a chart "
+        "(its CSV is the one the chart made; `provenance` in the detail)."
+    )
     kind: Literal["catalogue", "calibrated"] = Field(
         "catalogue",
         description="`catalogue`: a manufacturer's map (uploaded or shipped); `calibrated`: "
@@ -183,9 +189,66 @@ class FlowMapGrid(BaseModel):
     cracking_pct: list[float] = Field(description="Per curve: last command with zero flow.")
 
 
+class ChartCurveRead(BaseModel):
+    """What one curve of a chart gave: its points on the page and their values."""
+
+    index: int = Field(description="Position of the curve in `spec.curves`.")
+    held_at: str = Field(description="E.g. `Δp 14 bar`.")
+    label: str | None = None
+    color: str = Field(description="The colour traced, `#rrggbb`.")
+    method: Literal["vector", "raster", "tracked"] = Field(
+        description="`vector`: the vertices of the curve's path; `raster`: the weighted "
+        "centre of each column; `tracked`: a raster line followed from the pick point."
+    )
+    n_points: int = Field(description="Points read (before any thinning of `page_xy`).")
+    page_xy: list[list[float]] = Field(
+        description="Page positions [x, y] (from the top-left corner, y downwards)."
+    )
+    x: list[float] = Field(description="Their x values, in `spec.x.unit`.")
+    y: list[float] = Field(description="Their y values (flow), in `spec.y.unit`.")
+    columns: int = Field(0, description="Raster: columns the curve spans.")
+    columns_without_trace: int = Field(0, description="Raster: of them, columns without a trace.")
+    gaps: list[list[float]] = Field(
+        default_factory=list, description="Raster: the longest gaps, as page x ranges."
+    )
+    marks: int = Field(0, description="Other pieces of the colour left out (legend, labels).")
+
+
+class ChartProvenance(BaseModel):
+    """Where a map digitised from a chart came from, and what was read off it."""
+
+    file_sha256: str = Field(description="SHA-256 of the chart file.")
+    file_type: Literal["pdf", "png", "jpeg"]
+    page: int
+    n_pages: int
+    page_size: list[float] = Field(description="Width and height in page units.")
+    page_unit: Literal["pt", "px"] = Field(description="PDF points, or image pixels.")
+    mode: Literal["vector", "raster"] = Field(description="How the page was read.")
+    dpi: float | None = Field(description="Rendering of a PDF page read as a raster.")
+    spec: dict[str, Any] = Field(description="The chart spec as sent.")
+    x_grid: list[float] = Field(description="The resampled x values, in `spec.x.unit`.")
+    curves: list[ChartCurveRead]
+
+
 class FlowMapDetail(FlowMapSummary):
     comments: list[str]
     grid: FlowMapGrid
+    provenance: ChartProvenance | None = Field(
+        None, description="Of a map digitised from a chart (source `chart`); else null."
+    )
+
+
+class ChartPreview(BaseModel):
+    """The map a chart makes, not stored (`dry_run`)."""
+
+    name: str
+    dry_run: Literal[True] = True
+    n_dp: int
+    n_u: int
+    warnings: list[str]
+    comments: list[str]
+    grid: FlowMapGrid
+    provenance: ChartProvenance
 
 
 class Provenance(BaseModel):
@@ -371,9 +434,9 @@ def flowmap_summary(rec: FlowMapRecord) -> FlowMapSummary:
     )
 
 
-def flowmap_detail(rec: FlowMapRecord) -> FlowMapDetail:
-    g = rec.grid
-    grid = FlowMapGrid(
+def flowmap_grid(g: dict[str, Any]) -> FlowMapGrid:
+    """The wire form of a stored grid (SI arrays), with bar and L/min beside."""
+    return FlowMapGrid(
         command_pct=g["command_pct"],
         dp_pa=g["dp_pa"],
         dp_bar=[p / PA_PER_BAR for p in g["dp_pa"]],
@@ -381,8 +444,17 @@ def flowmap_detail(rec: FlowMapRecord) -> FlowMapDetail:
         q_lpm=[[q / M3_S_PER_LPM for q in row] for row in g["q_m3_s"]],
         cracking_pct=g["cracking_pct"],
     )
+
+
+def flowmap_detail(rec: FlowMapRecord) -> FlowMapDetail:
+    provenance = (
+        None if rec.provenance is None else ChartProvenance.model_validate(rec.provenance)
+    )
     return FlowMapDetail(
-        **flowmap_summary(rec).model_dump(), comments=list(rec.comments), grid=grid
+        **flowmap_summary(rec).model_dump(),
+        comments=list(rec.comments),
+        grid=flowmap_grid(rec.grid),
+        provenance=provenance,
     )
 
 

@@ -64,8 +64,13 @@ def store_flowmap(
     max_bytes: int,
     source: str = "upload",
     kind: FlowMapKind = "catalogue",
+    provenance: dict[str, Any] | None = None,
+    notes: Sequence[str] = (),
 ) -> FlowMapRecord:
-    """Parse, validate and store a flow-map CSV; raises FlowMapError or PayloadTooLargeError."""
+    """Parse, validate and store a flow-map CSV; raises FlowMapError or PayloadTooLargeError.
+
+    A map digitised from a chart comes with source ``chart``, its ``provenance`` and the
+    reading's ``notes`` (stored after the parser's warnings)."""
     if len(data) > max_bytes:
         raise PayloadTooLargeError(
             f"the file is {len(data)} bytes, more than the limit of {max_bytes} bytes"
@@ -75,10 +80,10 @@ def store_flowmap(
         id=new_id("fm"),
         name=name,
         sha256=hashlib.sha256(data).hexdigest(),
-        source="default" if source == "default" else "upload",
+        source="chart" if source == "chart" else "default" if source == "default" else "upload",
         created_at=utc_now(),
         size_bytes=len(data),
-        warnings=tuple(fm.warnings),
+        warnings=(*fm.warnings, *notes),
         comments=tuple(fm.comments),
         max_current_ma=max_current_ma,
         grid={
@@ -88,15 +93,17 @@ def store_flowmap(
             "cracking_pct": fm.cracking_pct.tolist(),
         },
         kind=kind,
+        provenance=provenance,
     )
     repo.add_flowmap(rec, data)
     return rec
 
 
 def existing_flowmap(
-    repo: Repository, data: bytes, kind: FlowMapKind = "catalogue"
+    repo: Repository, data: bytes, kind: FlowMapKind = "catalogue", source: str = "upload"
 ) -> FlowMapRecord | None:
-    """The uploaded map of ``kind`` whose CSV bytes have the SHA-256 of ``data``, if any.
+    """The map of ``kind`` and ``source`` (``upload``, or ``chart`` for the CSV a chart made)
+    whose CSV bytes have the SHA-256 of ``data``, if any.
 
     The shipped maps are not compared: they are loaded once by SHA-256 themselves, and a user
     may upload a copy of one under their own name.
@@ -106,7 +113,7 @@ def existing_flowmap(
         (
             fm
             for fm in repo.list_flowmaps()
-            if fm.sha256 == sha and fm.kind == kind and fm.source == "upload"
+            if fm.sha256 == sha and fm.kind == kind and fm.source == source
         ),
         None,
     )

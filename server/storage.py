@@ -32,6 +32,7 @@ from progvalve_server.exceptions import ConflictError, NotFoundError, StorageErr
 from progvalve_server.measurement_store import MeasurementRepository, SqliteMeasurements
 
 FlowMapKind = Literal["catalogue", "calibrated"]
+FlowMapSource = Literal["upload", "default", "chart"]
 RunStatus = Literal["queued", "running", "done", "failed", "cancelled"]
 RUN_STATUSES: tuple[RunStatus, ...] = ("queued", "running", "done", "failed", "cancelled")
 ACTIVE_STATUSES: tuple[RunStatus, ...] = ("queued", "running")
@@ -51,7 +52,7 @@ class FlowMapRecord:
     id: str
     name: str
     sha256: str
-    source: Literal["upload", "default"]
+    source: FlowMapSource
     created_at: str
     size_bytes: int
     warnings: tuple[str, ...]
@@ -61,6 +62,10 @@ class FlowMapRecord:
     kind: FlowMapKind = "catalogue"
     """``catalogue``: a manufacturer's map (uploaded or shipped); ``calibrated``: estimated
     from logged runs by a calibration."""
+    provenance: dict[str, Any] | None = None
+    """Of a map digitised from a chart (source ``chart``): the chart file's SHA-256, page,
+    spec and the points read off each curve. Read by :meth:`Repository.get_flowmap` only (a
+    list leaves it out)."""
 
 
 @dataclass(frozen=True)
@@ -433,8 +438,8 @@ class SqliteRepository(SqliteMeasurements):
         with self._tx() as c:
             c.execute(
                 "INSERT INTO flowmaps (id, name, sha256, source, csv, grid_json, warnings_json, "
-                "comments_json, max_current_ma, created_at, kind) "
-                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "comments_json, max_current_ma, created_at, kind, provenance_json) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 (
                     rec.id,
                     rec.name,
@@ -447,14 +452,17 @@ class SqliteRepository(SqliteMeasurements):
                     rec.max_current_ma,
                     rec.created_at,
                     rec.kind,
+                    None if rec.provenance is None else json.dumps(rec.provenance),
                 ),
             )
 
     def get_flowmap(self, flowmap_id: str) -> FlowMapRecord:
-        rows = self._query(f"SELECT {_FLOWMAP_COLUMNS} FROM flowmaps WHERE id = ?", (flowmap_id,))
+        rows = self._query(
+            f"SELECT {_FLOWMAP_COLUMNS}, provenance_json FROM flowmaps WHERE id = ?", (flowmap_id,)
+        )
         if not rows:
             raise NotFoundError("flow map", flowmap_id)
-        return _flowmap(rows[0])
+        return _flowmap(rows[0], rows[0]["provenance_json"])
 
     def get_flowmap_csv(self, flowmap_id: str) -> bytes:
         rows = self._query("SELECT csv FROM flowmaps WHERE id = ?", (flowmap_id,))
@@ -933,7 +941,7 @@ class _BlobFile(io.RawIOBase):
         return self._blob.tell()
 
 
-def _flowmap(r: sqlite3.Row) -> FlowMapRecord:
+def _flowmap(r: sqlite3.Row, provenance_json: str | None = None) -> FlowMapRecord:
     return FlowMapRecord(
         id=r["id"],
         name=r["name"],
@@ -946,6 +954,7 @@ def _flowmap(r: sqlite3.Row) -> FlowMapRecord:
         max_current_ma=r["max_current_ma"],
         grid=json.loads(r["grid_json"]),
         kind=r["kind"],
+        provenance=None if provenance_json is None else json.loads(provenance_json),
     )
 
 

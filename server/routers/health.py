@@ -24,6 +24,7 @@ async def health(settings: SettingsDep) -> Health:
         limits=Limits(
             max_upload_bytes=settings.max_upload_bytes,
             max_log_bytes=settings.max_log_bytes,
+            max_chart_bytes=settings.max_chart_bytes,
             max_duration_s=settings.max_duration_s,
             max_batch_runs=settings.max_batch_runs,
             max_queued=settings.max_queued,
