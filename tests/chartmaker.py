@@ -271,3 +271,33 @@ def dp_errors_pct_fs(chart: Chart, fm: FlowMap, commands_pct: tuple[float, ...])
     return np.array(
         [np.abs(fm.flow(dps, u) - truth.flow(dps, u)) / full * 100.0 for u in commands_pct]
     )
+
+
+def loop_chart(fmt: Format = "png", dpi: float = 100.0) -> tuple[Chart, Any]:
+    """A chart whose second curve (green, Δp 14 bar) is drawn out and back, shifted up on the
+    way back — two separated runs in every column: not a function of x. Returns the chart and
+    a map of (command %, flow L/min) → page position."""
+    fig, ax = plt.subplots(figsize=(6, 4))
+    u = np.linspace(30, 100, 30)
+    ax.plot(u, (u - 30) * 0.3, color=COLORS[0])
+    ax.plot(np.r_[u, u[::-1]], np.r_[(u - 30) * 0.5, (u[::-1] - 30) * 0.5 + 6], color=COLORS[2])
+    ax.set_xlim(0, 100)
+    ax.set_ylim(0, 50)
+    trans = ax.transData
+    data, _, to_page = _save(fig, fmt, dpi, 0.0, 90)
+
+    def pg(x: float, y: float) -> list[float]:
+        out: list[float] = to_page(trans.transform((x, y)))[0].tolist()
+        return out
+
+    spec = {
+        "x": {"unit": "pct", "ref": [{"at": pg(10, 0), "value": 10},
+                                     {"at": pg(90, 0), "value": 90}]},
+        "y": {"unit": "lpm", "ref": [{"at": pg(0, 10), "value": 10},
+                                     {"at": pg(0, 40), "value": 40}]},
+        "curves": [
+            {"fixed": {"value": 7, "unit": "bar"}, "pick": {"color": COLORS[0]}},
+            {"fixed": {"value": 14, "unit": "bar"}, "pick": {"color": COLORS[2]}},
+        ],
+    }  # fmt: skip
+    return Chart(data, fmt, spec, load_default_flowmap(), (0.0, 0.0), None), pg

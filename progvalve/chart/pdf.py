@@ -45,7 +45,23 @@ class StrokedPath:
     pts: FloatArray
 
 
+def _out_of_memory(exc: BaseException) -> bool:
+    """True if ``exc`` or what it wraps is a failed allocation (zlib says so in words)."""
+    seen: BaseException | None = exc
+    for _ in range(8):
+        if seen is None:
+            return False
+        if isinstance(seen, MemoryError) or "allocate" in str(seen).lower():
+            return True
+        seen = seen.__cause__ or seen.__context__
+    return False
+
+
 def _open_error(exc: Exception) -> ChartError:
+    """The refusal of a file a PDF library failed on; a failed allocation is a MemoryError
+    (the caller's memory limit was reached, not a broken file)."""
+    if _out_of_memory(exc):
+        raise MemoryError(str(exc)) from exc
     return ChartError(f"not a readable PDF ({type(exc).__name__}: {exc})"[:300], field="file")
 
 

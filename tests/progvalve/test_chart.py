@@ -14,11 +14,6 @@ import subprocess
 import sys
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-
-import matplotlib.pyplot as plt
 import numpy as np
 import pytest
 from numpy.testing import assert_allclose
@@ -40,6 +35,7 @@ from tests.chartmaker import (
     command_errors_pct_fs,
     dp_chart,
     dp_errors_pct_fs,
+    loop_chart,
 )
 
 
@@ -85,13 +81,15 @@ BASE: dict[str, Any] = {
         "unit": "lpm",
         "ref": [{"at": [60, 350], "value": 10}, {"at": [60, 50], "value": 40}],
     },
-    "curves": [{"fixed": {"quantity": "dp", "value": 14, "unit": "bar"}, "pick": {"color": "#f00"}}],
+    "curves": [
+        {"fixed": {"quantity": "dp", "value": 14, "unit": "bar"}, "pick": {"color": "#f00"}}
+    ],
 }
 
 
 def changed(path: str, value: Any) -> dict[str, Any]:
     """BASE with the value at a dotted path (``x.ref[1].value``) replaced."""
-    spec = json.loads(json.dumps(BASE))
+    spec: dict[str, Any] = json.loads(json.dumps(BASE))
     node: Any = spec
     keys = path.replace("]", "").replace("[", ".").split(".")
     for k in keys[:-1]:
@@ -241,9 +239,7 @@ def test_a_vector_pdf_is_read_exactly(pdf_chart: Chart) -> None:
     # every vertex of each path: the 21 points of the shipped curve
     assert all(c.page_xy.shape[0] == 21 for c in reading.curves)
     assert_allclose(reading.curves[2].x_axis, pdf_chart.truth.command_pct, atol=1e-6)
-    assert_allclose(
-        reading.curves[2].q_m3_s, pdf_chart.truth.q_m3_s[2], atol=1e-6 * M3_S_PER_LPM
-    )
+    assert_allclose(reading.curves[2].q_m3_s, pdf_chart.truth.q_m3_s[2], atol=1e-6 * M3_S_PER_LPM)
     err = command_errors_pct_fs(pdf_chart, fm)
     assert err.max() < 1e-4
     assert_allclose(fm.dp_pa, pdf_chart.truth.dp_pa)
@@ -272,7 +268,7 @@ def test_a_monochrome_vector_chart_is_read_by_points() -> None:
     mono = command_chart("pdf", colors=("#000000",) * 4)
     e = refused(mono, mono.spec)  # by colour alone: black is every curve (and the axes)
     assert e.curve == 0 and "more than one curve" in e.message and e.region is not None
-    reading, fm = digitise(mono, mono.by_point())
+    _, fm = digitise(mono, mono.by_point())
     assert command_errors_pct_fs(mono, fm).max() < 1e-4
 
 
@@ -298,40 +294,18 @@ def test_a_rotated_pdf_page_is_read_as_displayed(pdf_chart: Chart) -> None:
     assert command_errors_pct_fs(rotated, fm).max() < 1e-4
 
 
-def test_a_curve_that_is_not_a_function_of_x_is_refused() -> None:
-    fig, ax = plt.subplots(figsize=(6, 4))
-    u = np.linspace(30, 100, 50)
-    ax.plot(np.r_[u, u[::-1]], np.r_[(u - 30) * 0.5, (u[::-1] - 30) * 0.5 + 5], color="#d62728")
-    ax.plot(u, (u - 30) * 0.3, color="#1f77b4")
-    ax.set_xlim(0, 100)
-    ax.set_ylim(0, 50)
-    for fmt, unit in (("pdf", 72.0), ("png", 100.0)):
-        buf = io.BytesIO()
-        fig.savefig(buf, format=fmt, dpi=100)
-        h = fig.get_size_inches()[1] * unit
-
-        def pg(x: float, y: float, unit: float = unit, h: float = h) -> list[float]:
-            d = ax.transData.transform((x, y))
-            return [d[0] / fig.dpi * unit, h - d[1] / fig.dpi * unit]
-
-        spec = {
-            "x": {"unit": "pct", "ref": [{"at": pg(10, 0), "value": 10}, {"at": pg(90, 0), "value": 90}]},
-            "y": {"unit": "lpm", "ref": [{"at": pg(0, 10), "value": 10}, {"at": pg(0, 40), "value": 40}]},
-            "curves": [
-                {"fixed": {"value": 10, "unit": "bar"}, "pick": {"color": "#d62728"}},
-                {"fixed": {"value": 20, "unit": "bar"}, "pick": {"color": "#1f77b4"}},
-            ],
-        }  # fmt: skip
-        chart = Chart(buf.getvalue(), fmt, spec, None, (0, 0), None)  # type: ignore[arg-type]
-        e = refused(chart, spec)
-        assert e.curve == 0 and "not a function of x" in e.message, (fmt, e)
-        assert e.region is not None
-        x0, x1 = pg(30, 0)[0], pg(100, 0)[0]
-        assert x0 - 5 <= e.region[0] and e.region[2] <= x1 + 5, (fmt, e.region)
-        assert e.region[2] - e.region[0] > 0.8 * (x1 - x0)  # the whole double stretch
-        if fmt == "png":
-            assert "image columns" in e.message
-    plt.close(fig)
+@pytest.mark.parametrize("fmt", ["pdf", "png"])
+def test_a_curve_that_is_not_a_function_of_x_is_refused(fmt: str) -> None:
+    chart, pg = loop_chart(fmt)  # type: ignore[arg-type]
+    e = refused(chart, chart.spec)
+    assert e.curve == 1 and "not a function of x" in e.message, e
+    assert e.field == ("spec.curves[1].pick" if fmt == "pdf" else "spec.curves[1].pick.color")
+    assert e.region is not None
+    x0, x1 = pg(30, 0)[0], pg(100, 0)[0]
+    assert x0 - 5 <= e.region[0] and e.region[2] <= x1 + 5, e.region
+    assert e.region[2] - e.region[0] > 0.8 * (x1 - x0)  # the whole double stretch
+    if fmt == "png":
+        assert "image columns" in e.message
 
 
 # -- rasters ------------------------------------------------------------------------------------
@@ -389,7 +363,7 @@ def test_a_colour_on_two_curves_needs_a_point_and_then_reads() -> None:
     same = command_chart("png", 100, colors=("#1f77b4", "#d62728", "#d62728", "#ff7f0e"))
     e = refused(same, same.spec)
     assert e.curve == 1 and "pick it by a point" in e.message
-    reading, fm = digitise(same, same.by_point(with_color=True))
+    _, fm = digitise(same, same.by_point(with_color=True))
     assert command_errors_pct_fs(same, fm).max() < 2.0
 
 
@@ -414,7 +388,7 @@ def test_a_monochrome_raster_is_followed_from_the_points() -> None:
 def test_a_flow_against_dp_chart_is_transposed_into_the_map(fmt: str, log: bool) -> None:
     commands = (50.0, 65.0, 80.0, 100.0)
     chart = dp_chart(fmt, 100, commands_pct=commands, log=log)  # type: ignore[arg-type]
-    reading, fm = digitise(chart)
+    _, fm = digitise(chart)
     # the map's commands are the curves' commands and the cracking command (0 and 30 %)
     assert fm.command_pct.tolist() == [0.0, 30.0, *commands]
     assert fm.dp_pa.size == 12

@@ -58,6 +58,32 @@ def test_older_store_is_migrated(tmp_path: Path) -> None:
         conn.close()
 
 
+def test_a_store_of_before_chart_maps_keeps_its_maps(tmp_path: Path) -> None:
+    """Version 7 had no provenance column: its maps read back with none, and a map digitised
+    from a chart keeps its provenance."""
+    path = tmp_path / "v7.sqlite3"
+    conn = sqlite3.connect(path, isolation_level=None)
+    db.migrate(conn, target=7)
+    conn.execute(
+        "INSERT INTO flowmaps (id, name, sha256, source, csv, grid_json, warnings_json, "
+        "comments_json, max_current_ma, created_at, kind) VALUES "
+        "('fm-old', 'old', 'ab', 'upload', x'00', '{}', '[]', '[]', NULL, ?, 'catalogue')",
+        (utc_now(),),
+    )
+    conn.close()
+    repo = SqliteRepository(f"sqlite:///{path}")
+    try:
+        assert repo.get_flowmap("fm-old").provenance is None
+        rec = dataclasses.replace(
+            repo.get_flowmap("fm-old"), id="fm-chart", source="chart", provenance={"page": 2}
+        )
+        repo.add_flowmap(rec, b"csv")
+        assert repo.get_flowmap("fm-chart").provenance == {"page": 2}
+        assert [r.provenance for r in repo.list_flowmaps()] == [None, None]  # lists leave it out
+    finally:
+        repo.close()
+
+
 def test_newer_store_is_refused(tmp_path: Path) -> None:
     path = tmp_path / "new.sqlite3"
     conn = db.connect(f"sqlite:///{path}")
