@@ -16,9 +16,11 @@ warnings. A refusal of the parser is reported against the chart's curve (docs/ch
   the table is transposed, so that the map's curves are these Δp values and its commands the
   curves' commands (plus a zero-flow command at ``cracking`` if given).
 
-Tracing noise within twice the reading resolution (a pixel, 0.1 pt) is taken out before the
-check: a flow within it of zero is zero, and a fall of flow with command within it is
-levelled; a larger fall is left for the check to refuse.
+Tracing noise within twice the reading resolution (a pixel, 0.1 pt) is taken out
+before the check: a flow within it of zero is zero, and a fall of flow with command within it
+is levelled; a larger fall is left for the check to refuse. Clicked references may put the
+axis a little off: a flow below zero by at most 1 % of the y axis's reference span, and the
+points a curve starts with while within that of zero, are zero flow.
 """
 
 from __future__ import annotations
@@ -48,6 +50,8 @@ DEFAULT_COMMAND_STEP_PCT = 2.5
 """Default spacing of the grid commands of a chart of flow against command, %."""
 DEFAULT_DP_VALUES = 12
 """Default number of Δp values of a chart of flow against Δp."""
+ZERO_BAND = 0.01
+"""Fraction of the y axis's reference span within which a flow reads as zero."""
 END_SNAP_PCT = 2.0
 """A curve ending this close to 0 or 100 % command is extended to it."""
 
@@ -67,10 +71,30 @@ class ChartMap:
     notes: tuple[str, ...]
 
 
-def _clean(q: FloatArray, res: FloatArray, monotone: bool) -> tuple[FloatArray, int]:
-    """Flow within twice its resolution ``res`` of zero → 0; falls within it levelled (if
-    ``monotone``); returns the flow and how many points were levelled."""
-    q = np.where(np.abs(q) <= 2.0 * res, 0.0, q)
+def _zero_band(spec: ChartSpec) -> float:
+    """How far (m³/s) a reading of zero flow may be off zero: 1 % of the y axis's reference
+    span on a linear axis (clicked references are that uncertain), 0 on a log one."""
+    if spec.y.scale == "log":
+        return 0.0
+    v1, v2 = (r.value for r in spec.y.ref)
+    return ZERO_BAND * float(spec.y.to_si(abs(v2 - v1)))
+
+
+def _clean(
+    q: FloatArray, res: FloatArray, monotone: bool, band: float = 0.0
+) -> tuple[FloatArray, int]:
+    """Readings of zero flow → 0, and (if ``monotone``) falls within twice the resolution
+    ``res`` levelled; returns the flow and how many points were levelled.
+
+    Zero are: a flow within twice its resolution of zero; a flow below zero by at most
+    ``band`` (no flow is negative: the references are off); and (if ``monotone``) the points
+    a curve starts with while they stay within ``band`` of zero (the closed valve, read a
+    reference's error above or below the axis, or along a slightly tilted one).
+    """
+    zero = (np.abs(q) <= 2.0 * res) | ((q < 0.0) & (q >= -band))
+    if monotone:
+        zero |= np.logical_and.accumulate(np.abs(q) <= band)
+    q = np.where(zero, 0.0, q)
     levelled = 0
     if monotone and q.size:
         top = np.maximum.accumulate(q)
@@ -125,14 +149,13 @@ def _against_command(reading: ChartReading, spec: ChartSpec) -> tuple[
     for c in reading.curves:
         u, q, res = _dedupe(c.command_pct, c.q_m3_s, c.q_res_m3_s)
         u_read, res_read = u, res
-        q, levelled = _clean(q, res, monotone=True)
+        q, levelled = _clean(q, res, monotone=True, band=_zero_band(spec))
         if levelled:
             notes.append(
                 f"{_label(spec, c.index)}: {levelled} point(s) where the trace fell by less than "
                 "twice its reading resolution were levelled"
             )
-        inside = (u >= 0.0) & (u <= 100.0)  # beyond: a label by the end of the curve
-        u, q = u[inside], q[inside]
+        u, q = _within_command(u, q)
         if u.size < 2:
             raise ChartError(
                 f"{_label(spec, c.index)} gave {u.size} point(s) within 0–100 %; a curve "
@@ -176,16 +199,38 @@ def _against_command(reading: ChartReading, spec: ChartSpec) -> tuple[
     grid_pct = np.clip(grid_x * to_pct, 0.0, 100.0)
     order = np.argsort([spec.curves[c.index].fixed_si for c, *_ in curves])
     dp = np.array([spec.curves[curves[k][0].index].fixed_si for k in order])
-    q = np.array([_sample(grid_pct, *curves[k][1:]) for k in order])
+    q = np.array([_sample(grid_pct, *curves[k][1:], _zero_band(spec)) for k in order])
     return grid_pct, dp, q, grid_x, notes
 
 
-def _sample(x: FloatArray, xp: FloatArray, q: FloatArray, res: FloatArray) -> FloatArray:
-    """A curve at ``x``, with a flow within twice its resolution of zero taken as zero (a
-    vertex of a closed stretch a rounding away from a grid value)."""
+def _sample(
+    x: FloatArray, xp: FloatArray, q: FloatArray, res: FloatArray, band: float
+) -> FloatArray:
+    """A curve at ``x``, with a flow within twice its resolution of zero, or below zero by at
+    most ``band``, taken as zero (a vertex of a closed stretch a rounding away from a grid
+    value)."""
     out = np.interp(x, xp, q)
-    within: FloatArray = np.where(np.abs(out) <= 2.0 * np.interp(x, xp, res), 0.0, out)
+    zero = (np.abs(out) <= 2.0 * np.interp(x, xp, res)) | ((out < 0.0) & (out >= -band))
+    within: FloatArray = np.where(zero, 0.0, out)
     return within
+
+
+def _within_command(u: FloatArray, q: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """The points within 0–100 %; a curve that crosses 0 or 100 % (its end a reference's
+    error beyond the axis's end) gets a point there, on the segment that crosses it."""
+    inside = (u >= 0.0) & (u <= 100.0)
+    if not inside.any():
+        return u[inside], q[inside]
+    ends_u, ends_q = [], []
+    for edge in (0.0, 100.0):
+        k = int(np.searchsorted(u, edge))
+        if 0 < k < u.size and u[k - 1] < edge < u[k]:
+            ends_u.append(edge)
+            ends_q.append(float(np.interp(edge, u[k - 1 : k + 1], q[k - 1 : k + 1])))
+    uu = np.concatenate([u[inside], ends_u])
+    qq = np.concatenate([q[inside], ends_q])
+    order = np.argsort(uu, kind="stable")
+    return uu[order], qq[order]
 
 
 def _slope(x: FloatArray, y: FloatArray, right: bool) -> float:
@@ -214,7 +259,7 @@ def _against_dp(reading: ChartReading, spec: ChartSpec) -> tuple[
     curves = []
     for c in reading.curves:
         d, q, res = _dedupe(c.dp_pa, c.q_m3_s, c.q_res_m3_s)
-        q, _ = _clean(q, res, monotone=False)
+        q, _ = _clean(q, res, monotone=False, band=_zero_band(spec))
         if d.size < 2:
             raise ChartError(
                 f"{_label(spec, c.index)} gave {d.size} point(s); a curve needs at least two",

@@ -283,22 +283,25 @@ def _vector_curve(
         candidates = [p for p, _ in near]
     else:
         candidates = paths
-    width = float(np.median([p.width_pt for p in candidates])) if candidates else 1.0
-    join = max(3.0 * width, 2.0)
     if pick.point is not None and pick.color is None:
         # the nearest path of any colour decides the colour; then all paths of that colour
         nearest = _nearest_path(candidates, pick.point, POINT_RADIUS_PT)
-        if nearest is None or _path_distance(nearest, pick.point) > POINT_RADIUS_PT:
+        near = nearest is not None and _path_distance(nearest, pick.point) <= POINT_RADIUS_PT
+        if nearest is None or not near or _straight(nearest):
+            but = " but straight grid or axis lines" if near else ""
             raise ChartError(
-                f"no line within {POINT_RADIUS_PT:g} pt of the point "
-                f"({pick.point[0]:.1f}, {pick.point[1]:.1f})",
+                f"no curve within {POINT_RADIUS_PT:g} pt of the point "
+                f"({pick.point[0]:.1f}, {pick.point[1]:.1f}){but}; click on the curve",
                 field=f"{field}.point",
                 curve=i,
+                region=_around(pick.point, POINT_RADIUS_PT),
             )
         candidates = [p for p in paths if _color_distance(p.color, nearest.color) <= 1.0]
         color = nearest.color
     else:
         color = candidates[0].color if candidates else (0.0, 0.0, 0.0)
+    width = float(np.median([p.width_pt for p in candidates])) if candidates else 1.0
+    join = max(3.0 * width, 2.0)
     what = f"colour {color_hex(color)}"
     pieces = _vector_pieces(candidates, spec, axes)
     try:

@@ -1,8 +1,10 @@
 // Flow maps panel: choose a file (picker or drag-and-drop), name it, then Upload; validation
 // errors with the offending line; a file already stored (same SHA-256) is named and offered.
 // Catalogue maps and calibrated maps are listed apart. The family of curves Q(command) per ΔP
-// with cracking points is drawn in the page's pressure and flow units.
+// with cracking points is drawn in the page's pressure and flow units. A map can also be read
+// off a datasheet chart (js/chart.js).
 import { api, ApiError } from "./api.js";
+import { initChart, setChartLimit } from "./chart.js";
 import { escapeHtml, fmt } from "./labels.js";
 import { alignXY, makePlot, PALETTE, pointsOnly } from "./plots.js";
 import { units } from "./units.js";
@@ -14,6 +16,7 @@ let hooks;
 let selectedId = null;
 let selected = null;
 let familyPlot = null;
+let chartPlot = null;
 let pendingFile = null;
 let pendingText = "";
 let maxBytes = null;
@@ -27,9 +30,21 @@ export function initFlowmaps(el, h = {}) {
   document.addEventListener("pv:flowmaps-changed", (e) => {
     if (e.detail?.from !== "flowmaps") refreshList();
   });
+  initChart(root, {
+    drawFamily,
+    onShow: (id) => selectMap(id),
+    onStored: async (fm) => {
+      selectedId = fm.id;
+      await refreshList();
+      document.dispatchEvent(new CustomEvent("pv:flowmaps-changed", { detail: { ...fm, from: "flowmaps" } }));
+    },
+  });
   api.health().then((hl) => {
     maxBytes = hl.limits?.max_upload_bytes ?? null;
     if (maxBytes) $("#fm-limit", root).textContent = `Files of at most ${sizeText(maxBytes)}.`;
+    const chartBytes = hl.limits?.max_chart_bytes || null;
+    setChartLimit(chartBytes);
+    if (chartBytes) $("#fm-chart-limit", root).textContent = `Files of at most ${sizeText(chartBytes)}.`;
   }).catch(() => {});
   refreshList();
 }
@@ -261,7 +276,8 @@ async function selectMap(id) {
   await describe(fm);
 }
 
-function drawFamily(fm) {
+/** The family of curves of a map (or of a chart's preview) in `el`, under the plot `key`. */
+function drawFamily(fm, el = $("#fm-plot", root), key = "flowmap.family") {
   const g = fm.grid;
   const P = units.label("pressure");
   const Q = units.label("flow");
@@ -277,16 +293,22 @@ function drawFamily(fm) {
     spanGaps: true,
   }));
   series.push({ label: "cracking point", ...pointsOnly("#000", 10) });
-  familyPlot?.destroy();
-  familyPlot = makePlot($("#fm-plot", root), {
-    key: "flowmap.family",
+  const plotOpts = {
+    key,
     title: `${fm.name}: flow vs command per pressure drop`,
     xLabel: "command (%)",
     yLabel: `Q (${Q})`,
     series,
     data,
     height: 380,
-  });
+  };
+  if (key !== "flowmap.family") {
+    chartPlot?.destroy();
+    chartPlot = makePlot(el, plotOpts);
+    return;
+  }
+  familyPlot?.destroy();
+  familyPlot = makePlot(el, plotOpts);
 }
 
 /** Units of the file as uploaded, from its header line (e.g. "dp_psi, q_gpm"). */
@@ -299,6 +321,16 @@ async function originalUnits(fm) {
   } catch {
     return "";
   }
+}
+
+/** Where a map read off a chart came from (its provenance), as info rows. */
+function chartSource(p) {
+  if (!p) return "";
+  const curves = p.curves
+    .map((c) => `<i class="swatch" data-colour="${escapeHtml(c.color)}"></i>${escapeHtml(c.held_at)} (${c.n_points} points, ${escapeHtml(c.method)})`)
+    .join("; ");
+  return `<div class="kv fm-chart-source"><span>chart</span>${escapeHtml(p.file_type.toUpperCase())} page ${p.page} of ${p.n_pages}, read as ${escapeHtml(p.mode)}${p.dpi ? ` at ${fmt(p.dpi, 3)} dpi` : ""}, file SHA-256 <code>${escapeHtml(p.file_sha256.slice(0, 16))}…</code></div>
+    <div class="kv fm-chart-curves"><span>curves</span>${curves}</div>`;
 }
 
 async function describe(fm) {
@@ -317,7 +349,12 @@ async function describe(fm) {
     <div class="kv"><span>SHA-256</span><code>${escapeHtml(fm.sha256.slice(0, 16))}…</code></div>
     <div class="kv"><span>source</span>${escapeHtml(fm.source)}${fm.max_current_ma ? ` · ${fmt(fm.max_current_ma)} mA full scale` : ""}</div>
     <div class="kv fm-original"><span>file columns</span>${escapeHtml(cols)}</div>
+    ${chartSource(fm.provenance)}
     ${fm.comments.length ? `<div class="comments">${fm.comments.map((c) => `<div># ${escapeHtml(c)}</div>`).join("")}</div>` : ""}
     ${fm.warnings.map((w) => `<div class="warning">⚠ ${escapeHtml(w)}</div>`).join("")}
     <div class="table-wrap"><table class="compact"><thead><tr><th>ΔP (${escapeHtml(P)})</th><th>cracking (%)</th><th>Q at 100 % (${escapeHtml(Q)})</th></tr></thead><tbody>${rows}</tbody></table></div>`;
+  // colours of a chart's curves: set through the style object, never as markup
+  info.querySelectorAll(".swatch[data-colour]").forEach((sw) => {
+    if (/^#[0-9a-f]{6}$/i.test(sw.dataset.colour)) sw.style.background = sw.dataset.colour;
+  });
 }
