@@ -117,10 +117,25 @@ def _label(spec: ChartSpec, i: int) -> str:
 
 
 def _common_range(
-    spans: list[tuple[float, float]], spec: ChartSpec, unit: str
+    spans: list[tuple[float, float]], spec: ChartSpec, unit: str, notes: list[str]
 ) -> tuple[float, float]:
+    """The x range every curve covers; a note names the curves that make it narrower than
+    the widest curve (by more than 2 % of its span)."""
     lo = max(a for a, _ in spans)
     hi = min(b for _, b in spans)
+    wide = (min(a for a, _ in spans), max(b for _, b in spans))
+    slack = 0.02 * (wide[1] - wide[0])
+    if hi > lo:
+        for i, (a, b) in enumerate(spans):
+            ends = [f"begins at {a:.4g}" if a > wide[0] + slack and a == lo else "",
+                    f"ends at {b:.4g}" if b < wide[1] - slack and b == hi else ""]  # fmt: skip
+            said = " and ".join(e for e in ends if e)
+            if said:
+                notes.append(
+                    f"{_label(spec, i)} {said} {unit}: the map covers only {lo:.4g}–{hi:.4g} "
+                    f"{unit}, where every curve has points (the widest reaches "
+                    f"{wide[0]:.4g}–{wide[1]:.4g} {unit}); check the curve on the page"
+                )
     if not hi > lo:
         listed = "; ".join(
             f"{_label(spec, i)} {a:.4g}–{b:.4g} {unit}" for i, (a, b) in enumerate(spans)
@@ -189,7 +204,7 @@ def _against_command(reading: ChartReading, spec: ChartSpec) -> tuple[
     x = spec.x
     to_pct = 1.0 if x.unit == "pct" else 100.0 / float(x.max_current_ma or 1.0)
     spans = [(float(u[0]) / to_pct, float(u[-1]) / to_pct) for _, u, _, _ in curves]
-    lo, hi = _common_range(spans, spec, UNIT_LABELS[x.unit])
+    lo, hi = _common_range(spans, spec, UNIT_LABELS[x.unit], notes)
     if spec.grid_values is not None:
         grid_x = np.array(spec.grid_values)
         _inside(grid_x, lo, hi, UNIT_LABELS[x.unit])
@@ -270,7 +285,7 @@ def _against_dp(reading: ChartReading, spec: ChartSpec) -> tuple[
     x = spec.x
     factor = float(x.to_si(1.0))
     spans = [(float(d[0]) / factor, float(d[-1]) / factor) for _, d, _ in curves]
-    lo, hi = _common_range(spans, spec, UNIT_LABELS[x.unit])
+    lo, hi = _common_range(spans, spec, UNIT_LABELS[x.unit], notes)
     if spec.grid_values is not None:
         grid_x = np.array(spec.grid_values)
         _inside(grid_x, lo, hi, UNIT_LABELS[x.unit])

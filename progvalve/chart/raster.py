@@ -14,6 +14,7 @@ Pillow and scipy are imported inside the functions that use them.
 from __future__ import annotations
 
 import io
+import itertools
 from dataclasses import dataclass
 from typing import Literal
 
@@ -92,7 +93,8 @@ def background(img: NDArray[np.uint8]) -> FloatArray:
 def match(
     img: NDArray[np.uint8], color: FloatArray, bg: FloatArray, tol: float
 ) -> NDArray[np.float32]:
-    """Weight α of each pixel as a blend of ``color`` over ``bg`` (0 where it is none), (h, w).
+    """Weight of each pixel as a blend of ``color`` over ``bg`` (0 where it is none), (h, w):
+    its α times how well it fits the blend, 1 − (distance / reach)², at least 0.05.
 
     Raises
     ------
@@ -111,9 +113,11 @@ def match(
         alpha = (p @ d) / dd
         resid = p - alpha[..., None] * d
         reach = tol * np.clip(alpha, 0.0, 1.0)  # a faint blend must be closer to the line
-        ok = (np.einsum("...k,...k->...", resid, resid) <= reach * reach) & (alpha >= ALPHA_MIN)
-        ok &= alpha <= 1.6
-        out[r0 : r0 + step] = np.where(ok, np.minimum(alpha, 1.0), 0.0)
+        r2 = np.einsum("...k,...k->...", resid, resid)
+        ok = (r2 <= reach * reach) & (alpha >= ALPHA_MIN) & (alpha <= 1.6)
+        # the weight: how much of the pixel is the line, and how well it matches the colour
+        fit = 1.0 - r2 / np.maximum(reach * reach, 1e-6)
+        out[r0 : r0 + step] = np.where(ok, np.minimum(alpha, 1.0) * np.maximum(fit, 0.05), 0.0)
     return out
 
 
@@ -204,7 +208,8 @@ def blobs(weight: NDArray[np.float32], scale: float, min_pixels: int = 4) -> Blo
     A blob whose columns hold several runs (further apart than a line width) over at least
     :func:`stretch_px` consecutive columns is not a function of x; its ``bad`` region says
     where. Columns of a shorter such stretch are left out of the trace, and so are columns
-    whose run is much taller than a line of the local slope (a label touching the curve).
+    whose run is much taller than a line of the local slope (a label touching the curve); a
+    trace that jumps further than a line can is cut into pieces there.
     """
     from scipy import ndimage
 
@@ -227,7 +232,7 @@ def blobs(weight: NDArray[np.float32], scale: float, min_pixels: int = 4) -> Blo
         if int(sub.sum()) < min_pixels:
             continue
         r_off, c_off = sl[0].start, sl[1].start
-        col, centre, _, first, last = _runs(
+        col, centre, tot, first, last = _runs(
             sub, np.where(sub, weight[sl], 0.0).astype(np.float32), gap
         )
         counts = np.bincount(col)
@@ -249,12 +254,29 @@ def blobs(weight: NDArray[np.float32], scale: float, min_pixels: int = 4) -> Blo
             continue
         single = counts[col] == 1
         c1, y1 = col[single], centre[single]
+        fit = (tot / (last - first + 1))[single]  # mean weight of the column's run
         tall = _too_tall((last - first + 1)[single], line_px)
-        x = (c1[~tall] + c_off + 0.5) / scale
-        y = (y1[~tall] + r_off) / scale
-        if x.size:
-            pieces.append(Piece(x, y, pts))
+        c1, y1, fit = c1[~tall], y1[~tall], fit[~tall]
+        for part in _jumps(c1, y1, line_px):
+            x = (c1[part] + c_off + 0.5) / scale
+            y = (y1[part] + r_off) / scale
+            if x.size:
+                pieces.append(Piece(x, y, np.stack([x, y], axis=1), fit=float(fit[part].mean())))
     return Blobs(pieces, line_px)
+
+
+def _jumps(col: NDArray[np.int64], centre: FloatArray, line_px: float) -> list[slice]:
+    """A blob's trace cut where it jumps further than a line of its slope can: two lines of
+    near colours touching (a JPEG's smeared colours bridge them) are two pieces."""
+    if col.size < 2:
+        return [slice(0, col.size)]
+    dc = np.diff(col).astype(np.float64)
+    dy = np.abs(np.diff(centre))
+    slope = float(np.median(dy / dc))
+    limit = max(4.0, 3.0 * line_px) + 2.0 * slope * dc
+    cuts = (np.flatnonzero(dy > limit) + 1).tolist()
+    bounds = [0, *cuts, col.size]
+    return [slice(a, b) for a, b in itertools.pairwise(bounds)]
 
 
 def _too_tall(height: NDArray[np.int64] | FloatArray, line_px: float) -> NDArray[np.bool_]:

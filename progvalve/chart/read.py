@@ -310,6 +310,7 @@ def _vector_curve(
             point=pick.point,
             radius=POINT_RADIUS_PT,
             join=join,
+            near=max(1.5 * width, 1.0),
             stretch=max(6.0 * width, 4.0),
             curve=i,
             what=what,
@@ -406,7 +407,8 @@ def _raster_curve(
     weight[~valid] = 0.0
     found = raster.blobs(weight, scale)
     line_px = found.line_px
-    join = max(6.0, 3.0 * line_px) / scale
+    join = max(12.0, 4.0 * line_px) / scale
+    near = max(3.0, 1.5 * line_px) / scale
     stretch = raster.stretch_px(line_px) / scale
     method: Literal["raster", "tracked"] = "raster"
     try:
@@ -415,6 +417,7 @@ def _raster_curve(
             point=pick.point,
             radius=max(8.0, 3.0 * line_px) / scale,
             join=join,
+            near=near,
             stretch=stretch,
             curve=i,
             what=what,

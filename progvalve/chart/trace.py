@@ -6,8 +6,9 @@ second curve). :func:`select` keeps the curve (docs/chart-digitising.md, §Which
 curve):
 
 1. the seed: the piece nearest the pick point, or without one the piece spanning the most x;
-2. pieces that continue it (an end within ``join`` of an end of the trace, in x and y) join
-   it, until none is left — a curve broken by a crossing line or a dash pattern is whole again;
+2. pieces that continue it (an end within ``join`` of an end of the trace in x, and within
+   ``near`` in y along the trace's slope) join it, best fit first, until none is left — a
+   curve broken by a crossing line or a dash pattern is whole again;
 3. pieces that overlap the trace in x are marks and are ignored — unless, without a pick point,
    one spans a quarter of the seed's width or more over a stretch: then the colour is on two
    curves and the curve is refused;
@@ -38,13 +39,15 @@ class Piece:
 
     ``x``, ``y``: the trace, x non-decreasing (for a piece that is a function of x); ``pts``
     (n, 2): points of the piece for the distance to a pick point; ``bad``: where the piece
-    is not a function of x (None if it is one).
+    is not a function of x (None if it is one); ``fit``: how well it matches the colour.
     """
 
     x: FloatArray
     y: FloatArray
     pts: FloatArray
     bad: Region | None = None
+    fit: float = 1.0
+    """How well the piece matches the colour, 0–1 (a raster blob's mean pixel weight)."""
 
     @property
     def function(self) -> bool:
@@ -97,21 +100,21 @@ def _end_slope(p: Piece, left: bool, span: float) -> float:
     return float((ys[-1] - ys[0]) / (xs[-1] - xs[0]))
 
 
-def _continues(c: Piece, chosen: list[Piece], join: float) -> bool:
-    """True if one end of ``c`` continues one end of a chosen piece (gap ≤ join in x, and in
-    y within join of the chosen piece's end extrapolated along its slope)."""
+def _continues(c: Piece, chosen: list[Piece], join: float, near: float) -> bool:
+    """True if one end of ``c`` continues one end of a chosen piece: at most ``join`` apart in
+    x, and in y within ``near`` of the chosen piece's end carried on along its slope."""
     if not c.function or c.x.size == 0:
         return False
     for p in chosen:
         gap = c.x[0] - p.x[-1]  # c to the right of p
         if -join <= gap <= join:
             slope = _end_slope(p, left=False, span=4 * join)
-            if abs(c.y[0] - (p.y[-1] + slope * gap)) <= join + abs(slope) * join:
+            if abs(c.y[0] - (p.y[-1] + slope * gap)) <= near + abs(slope * gap):
                 return True
         gap = p.x[0] - c.x[-1]  # c to the left of p
         if -join <= gap <= join:
             slope = _end_slope(p, left=True, span=4 * join)
-            if abs(c.y[-1] - (p.y[0] - slope * gap)) <= join + abs(slope) * join:
+            if abs(c.y[-1] - (p.y[0] - slope * gap)) <= near + abs(slope * gap):
                 return True
     return False
 
@@ -133,6 +136,7 @@ def select(
     point: tuple[float, float] | None,
     radius: float,
     join: float,
+    near: float,
     stretch: float,
     curve: int,
     what: str,
@@ -149,7 +153,9 @@ def select(
     radius:
         Largest distance from the pick point to the curve.
     join:
-        Largest gap, in x and in y, between two pieces of one curve.
+        Largest gap in x between two pieces of one curve (also the overlap in x ignored).
+    near:
+        Largest step in y where one piece continues another (beyond the slope's).
     stretch:
         Overlap in x from which a second large piece of the colour is a second curve.
     curve, what, field:
@@ -187,11 +193,13 @@ def select(
             region=seed.bad,
         )
     chosen = [seed]
-    rest = sorted((p for i, p in enumerate(pieces) if i != k), key=lambda p: -p.extent)
-    changed = True
-    while changed:
-        changed = False
-        for c in list(rest):
+    # best first: the piece that fits the colour best over the longest stretch joins first,
+    # so where two lines touch, the curve's own pieces are taken before the other line's
+    rest = sorted(
+        (p for i, p in enumerate(pieces) if i != k), key=lambda p: -(p.extent + 1e-9) * p.fit
+    )
+    while True:
+        for c in rest:
             ov, lo, hi = _overlap(c, chosen)
             if ov > join:
                 if point is None and c.extent >= 0.25 * seed.extent and ov >= stretch:
@@ -204,10 +212,12 @@ def select(
                         region=(lo, float(ys.min()), hi, float(ys.max())),
                     )
                 continue
-            if _continues(c, chosen, join):
+            if _continues(c, chosen, join, near):
                 chosen.append(c)
                 rest.remove(c)
-                changed = True
+                break
+        else:
+            break
     return Selection(tuple(sorted(chosen, key=lambda p: p.x0)), len(rest))
 
 

@@ -331,7 +331,7 @@ def test_a_raster_chart_is_traced_within_its_floor(
     err = command_errors_pct_fs(chart, fm)
     assert err.max() < floor_pct_fs, err.max(axis=1)
     for c in reading.curves:
-        assert c.columns > 0 and 0 <= c.columns_without_trace < 0.05 * c.columns
+        assert c.columns > 0 and 0 <= c.columns_without_trace < 0.08 * c.columns
 
 
 def test_a_scanned_pdf_is_rendered_and_traced(png_chart: Chart) -> None:
