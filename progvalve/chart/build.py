@@ -214,7 +214,10 @@ def _against_command(reading: ChartReading, spec: ChartSpec) -> tuple[
     grid_pct = np.clip(grid_x * to_pct, 0.0, 100.0)
     order = np.argsort([spec.curves[c.index].fixed_si for c, *_ in curves])
     dp = np.array([spec.curves[curves[k][0].index].fixed_si for k in order])
-    q = np.array([_sample(grid_pct, *curves[k][1:], _zero_band(spec)) for k in order])
+    band = _zero_band(spec)
+    q = np.array(
+        [_sample(grid_pct, u, qk, res, band) for _, u, qk, res in (curves[k] for k in order)]
+    )
     return grid_pct, dp, q, grid_x, notes
 
 

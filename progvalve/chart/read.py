@@ -286,9 +286,9 @@ def _vector_curve(
     if pick.point is not None and pick.color is None:
         # the nearest path of any colour decides the colour; then all paths of that colour
         nearest = _nearest_path(candidates, pick.point, POINT_RADIUS_PT)
-        near = nearest is not None and _path_distance(nearest, pick.point) <= POINT_RADIUS_PT
-        if nearest is None or not near or _straight(nearest):
-            but = " but straight grid or axis lines" if near else ""
+        close = nearest is not None and _path_distance(nearest, pick.point) <= POINT_RADIUS_PT
+        if nearest is None or not close or _straight(nearest):
+            but = " but straight grid or axis lines" if close else ""
             raise ChartError(
                 f"no curve within {POINT_RADIUS_PT:g} pt of the point "
                 f"({pick.point[0]:.1f}, {pick.point[1]:.1f}){but}; click on the curve",
