@@ -84,6 +84,7 @@ nav:
       - Settings: service/settings.md
       - Operations: service/operations.md
       - Dashboard: service/dashboard.md
+  - Digitising a datasheet chart: chart-digitising.md
   - Calibration: calibration.md
   - Tuning: tuning.md
   - Performance:

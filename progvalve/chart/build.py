@@ -4,8 +4,8 @@ The curves are resampled onto common x values, written as the long-format CSV of
 docs/model/flowmaps.md, §CSV format (``command_pct,dp_bar,q_lpm``) and parsed by
 :func:`progvalve.flowmap.parse_flowmap_csv`, so a chart's map passes exactly the checks of
 an uploaded file (full grid, flow non-decreasing in command, limits) and carries the same
-warnings. A refusal of the parser is reported against the chart's curve (docs/chart-digitising.md,
-§From curves to a map):
+warnings. A refusal of the parser is reported against the chart's curve
+(docs/chart-digitising.md, §From curves to a map):
 
 * flow against command (curves at fixed Δp): each curve is sampled at the grid commands;
   below its first point a curve is closed (zero flow) unless ``closed_below`` is false — a

@@ -2,8 +2,8 @@
 
 A *piece* is one stroked subpath of a vector page or one connected blob of matching pixels of
 a raster; the pieces of a colour hold the curve and often more (legend handles, labels, a
-second curve). :func:`select` keeps the curve (docs/chart-digitising.md, §Which line is the
-curve):
+second curve). :func:`select` keeps the curve
+(docs/chart-digitising.md, §Which line is the curve):
 
 1. the seed: the piece nearest the pick point, or without one the piece spanning the most x;
 2. pieces that continue it (an end within ``join`` of an end of the trace in x, and within
