@@ -213,9 +213,14 @@ async def _http_exception(request: Request, exc: Exception) -> Response:
 
 
 def _documented_methods(app: FastAPI, path: str) -> set[str]:
-    """Methods the OpenAPI document lists for the path template that ``path`` matches."""
+    """Methods the OpenAPI document lists for the path template that ``path`` matches; a
+    path documented as it is (``/api/flowmaps/chart``) is that path, not a template's match
+    (``/api/flowmaps/{flowmap_id}``)."""
     methods: set[str] = set()
-    for template, item in app.openapi().get("paths", {}).items():
+    paths = app.openapi().get("paths", {})
+    if path in paths:
+        paths = {path: paths[path]}
+    for template, item in paths.items():
         pattern = re.sub(r"\\\{[^}]+\\\}", "[^/]+", re.escape(template))
         if re.fullmatch(pattern, path):
             methods |= {m.upper() for m in item if m.upper() in _HTTP_METHODS}

@@ -16,6 +16,7 @@ from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, File, Form, Response, UploadFile
 from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from progvalve.chart import ChartError, RenderedPage, file_type
 from progvalve.chart.read import DEFAULT_MAX_PIXELS
@@ -242,6 +243,12 @@ def chart_flowmap(
         notes=done.chart_map.notes,
     )
     return flowmap_detail(rec)
+
+
+@router.api_route("/chart", methods=["GET", "PUT", "PATCH", "DELETE"], include_in_schema=False)
+def chart_other_methods() -> Response:
+    """405 for the methods ``/chart`` lacks (not a lookup of a map whose id is "chart")."""
+    raise StarletteHTTPException(status_code=405)
 
 
 RENDER_HEADERS = {
