@@ -218,6 +218,21 @@ def test_a_page_is_rendered_for_the_browser(api: httpx.Client, pdf_chart: Chart)
     assert item["loc"] == ["body", "file"]
 
 
+def test_a_foreign_page_cannot_post_a_chart(api: httpx.Client, pdf_chart: Chart) -> None:
+    """What a browser adds to a form posted by another site: refused before the file is read."""
+    before = map_ids(api)
+    cross = {"Origin": "https://evil.example", "Sec-Fetch-Site": "cross-site"}
+    for path in ("/api/flowmaps/chart", "/api/flowmaps/chart/render"):
+        r = api.post(
+            path,
+            files={"file": ("sheet.pdf", pdf_chart.data)},
+            data={"spec": json.dumps(pdf_chart.spec)},
+            headers=cross,
+        )
+        assert r.status_code == 403, (path, r.text)
+    assert map_ids(api) == before
+
+
 def test_a_run_flies_on_a_map_read_from_a_chart(api: httpx.Client, pdf_chart: Chart) -> None:
     """The digitised map is a catalogue map like any other: a real simulation runs on it."""
     spec = {**pdf_chart.spec, "grid": {"step": 10}}
