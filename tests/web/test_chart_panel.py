@@ -169,3 +169,8 @@ def test_points_are_placed_with_the_keyboard(page: Any, chart: Chart, tmp_path: 
     assert y == pytest.approx(h / 2 + step, rel=1e-3)
     expect(row.locator("input.val")).to_be_focused()  # next: type its value
     expect(button).to_have_attribute("aria-pressed", "false")
+    # the panel fits a small screen: nothing wider than the window (reading the width lays
+    # the page out first)
+    for width in (1000, 1366):
+        page.set_viewport_size({"width": width, "height": 800})
+        assert page.evaluate("document.documentElement.scrollWidth <= innerWidth"), width

@@ -62,6 +62,7 @@ export function initChart(el, h) {
   }
   $("#fm-chart-held-unit", root).addEventListener("change", axisChanged);
   $("#fm-chart-ma", root).addEventListener("change", stale);
+  $("#fm-chart-cracking", root).addEventListener("change", stale);
   $("#fm-chart-mode", root).addEventListener("change", stale);
   const stage = $("#fm-chart-stage", root);
   stage.addEventListener("click", (e) => placeAt(pagePoint(e)));
@@ -282,6 +283,8 @@ function axisChanged() {
     other === "dp" ? "Each curve is held at a pressure drop Δp" : "Each curve is held at a command";
   const needsMa = x.unit === "ma" || (other === "command" && heldUnit === "ma");
   $("#fm-chart-ma", root).closest(".field").hidden = !needsMa;
+  // flow against Δp: the command at and below which the valve is closed, if the chart says
+  $("#fm-chart-cracking", root).closest(".field").hidden = other !== "command";
   for (const axis of ["x", "y"]) {
     const a = axisSpec(axis);
     $(`#fm-chart-${axis} th.val-head`, root).textContent = `value (${unitLabel(a.quantity, a.unit)})`;
@@ -443,6 +446,8 @@ function buildSpec() {
   }
   const spec = { page: st.page?.number ?? 1, x: axes.x, y: axes.y, curves, mode: $("#fm-chart-mode", root).value };
   if (other === "command" && heldUnit === "ma") spec.max_current_ma = ma;
+  const cracking = number($("#fm-chart-cracking", root));
+  if (other === "command" && cracking != null) spec.cracking = { quantity: "command", value: cracking, unit: heldUnit };
   return { spec, missing };
 }
 
@@ -549,8 +554,10 @@ function showError(items) {
       const row = rowOf(key);
       const wrong = /value|held|type/.test(item.msg) || /\.value$/.test(item.field || "") ? "input.val" : "input.at-x";
       row?.querySelector(wrong)?.classList.add("invalid");
-    } else if (item.field === "max_current_ma" || item.key === "ma") {
+    } else if (/max_current_ma$/.test(item.field || "") || item.key === "ma") {
       $("#fm-chart-ma", root).classList.add("invalid");
+    } else if (/^spec\.cracking/.test(item.field || "")) {
+      $("#fm-chart-cracking", root).classList.add("invalid");
     }
     head.append(document.createTextNode(item.msg));
     box.append(head);
