@@ -85,6 +85,7 @@ nav:
       - Operations: service/operations.md
       - Security: service/security.md
       - Dashboard: service/dashboard.md
+  - Digitising a datasheet chart: chart-digitising.md
   - Calibration: calibration.md
   - Tuning: tuning.md
   - Performance:

@@ -122,8 +122,9 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
         BodySizeLimit,
         max_body_bytes=settings.max_upload_bytes + MULTIPART_OVERHEAD_BYTES,
         path_limits={
-            prefix: settings.max_log_bytes + MULTIPART_OVERHEAD_BYTES
-            for prefix in ("/api/measurements", "/api/log-channels")
+            "/api/measurements": settings.max_log_bytes + MULTIPART_OVERHEAD_BYTES,
+            "/api/log-channels": settings.max_log_bytes + MULTIPART_OVERHEAD_BYTES,
+            "/api/flowmaps/chart": settings.max_chart_bytes + MULTIPART_OVERHEAD_BYTES,
         },
     )
     install_security(app, settings)  # token on mutating /api requests; CORS only if set
