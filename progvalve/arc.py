@@ -51,22 +51,33 @@ from progvalve.boom import (
     kinematics_,
     payload_arm_dq_,
     payload_arm_m_,
-    valve_pressure_drops_,
 )
 from progvalve.config import Gains, RunConfig
-from progvalve.flowmap import FlowMap, MapBank, flow, map_bank
+from progvalve.flowmap import FlowMap, MapBank, load_default_flowmap, map_bank
 from progvalve.jit import inlined_kernel, kernel
 from progvalve.modes import (
     HOLD,
     HSRE,
+    LSRR,
     MODE_STATE,
     ModeParams,
+    ValveBelief,
     allocate_commands,
     new_mode_state,
+    new_valve_belief,
     select_mode,
 )
 from progvalve.records import index, to_record
 from progvalve.units import M3_S_PER_LPM
+from progvalve.valveid import (
+    N_PARAMS,
+    VID_STATE,
+    ValveIdMemory,
+    identify_valves,
+    model_valves,
+    new_valve_id_memory,
+    valve_estimates,
+)
 
 FloatArray = NDArray[np.float64]
 N_THETA = 4
@@ -85,21 +96,20 @@ ARC_STATE = index(
         "theta4",
         "thetaq",
         "p2_ref_pa",
-        "c1",
-        "c2",
-        "c3",
-        "c4",
-        "c5",
-        "u_prev1",
-        "u_prev2",
-        "u_prev3",
-        "u_prev4",
-        "u_prev5",
+        "obs_started",
+        "q_hat",
+        "v_hat",
+        "d_hat",
+        "z3_offset",
+        "p1_f",
+        "p2_f",
+        "theta1_rate",
+        "theta2_rate",
     ),
     "ArcStateColumns",
 )
-"""Columns of the ARC/DRC's own memory: θ̂ (eq. 7), θ̂_Q (eq. 14), the off-side set-point,
-the per-valve gain corrections ĉ_i and the commands they were learnt at."""
+"""Columns of the ARC/DRC's own memory: θ̂ (eq. 7), θ̂_Q (eq. 14), the off-side set-point, the
+velocity observer's angle, speed and acceleration error."""
 LS_STATE = index(
     (
         "samples",
@@ -132,8 +142,12 @@ class ArcMemory(NamedTuple):
     """(5, 5): the least-squares covariance of the normalised parameters."""
     modes: FloatArray
     """The task level's memory, :data:`~progvalve.modes.MODE_STATE`."""
-    gain: FloatArray
-    """Scratch: the allocation's valve gains 1 + ĉ_i of one sample."""
+    belief: ValveBelief
+    """The valves as the allocation believes them (:class:`~progvalve.modes.ValveBelief`)."""
+    vid: ValveIdMemory
+    """The per-valve identification (:mod:`progvalve.valveid`)."""
+    phi: FloatArray
+    """Scratch of the identification (10)."""
 
 
 CTRL_OUT = index(
@@ -155,6 +169,8 @@ CTRL_OUT = index(
         "theta3_hat",
         "theta4_hat",
         "thetaq_hat",
+        *(f"gain_hat_{i}" for i in range(5)),
+        *(f"shift_hat_{i}" for i in range(5)),
     ),
     "ControllerOutputColumns",
 )
@@ -178,12 +194,17 @@ class ThetaBounds:
 
     @classmethod
     def from_config(cls, boom: BoomParams, cfg: RunConfig) -> ThetaBounds:
-        """Bounds from the payload range, the disturbance bound and the flow-error bound."""
+        """Bounds from the payload range, the arm inertia's error bound δ_J, the disturbance
+        bound and the flow-error bound (docs/model/controller.md, §Parameters and adaptation):
+        θ1 ∈ [J_c/((1 + δ_J) J_c + m_max l_e²), 1/(1 − δ_J)], |θ2| ≤ T_max/((1 − δ_J) J_c)."""
         u = cfg.uncertainty
-        th1_min = boom.j_c_kg_m2 / (boom.j_c_kg_m2 + boom.payload_max_kg * boom.l_e_m**2)
-        th2 = u.disturbance_bound_nm / boom.j_c_kg_m2
+        d_j = u.resolved_inertia_error_bound(cfg.profile)
+        jc = boom.j_c_kg_m2
+        th1_min = jc / ((1.0 + d_j) * jc + boom.payload_max_kg * boom.l_e_m**2)
+        th1_max = 1.0 / (1.0 - d_j)
+        th2 = u.disturbance_bound_nm / ((1.0 - d_j) * jc)
         qb = u.flow_error_bound_lpm * M3_S_PER_LPM
-        return cls(lo=(th1_min, -th2, -qb, -qb), hi=(1.0, th2, qb, qb), q_lo=-qb, q_hi=qb)
+        return cls(lo=(th1_min, -th2, -qb, -qb), hi=(th1_max, th2, qb, qb), q_lo=-qb, q_hi=qb)
 
     def contains(self, theta: tuple[float, ...] | list[float]) -> bool:
         return all(lo <= t <= hi for t, lo, hi in zip(theta, self.lo, self.hi))
@@ -252,20 +273,73 @@ class ARCSetup:
     ls_v_s_m_s: float
     ls_scale: tuple[float, float, float, float, float]
     """Normalising scale of each regressor (the normalised parameter is θ_i·s_i)."""
+    ls_lo: tuple[float, float, float, float, float]
+    """Lower bound of each least-squares parameter (:func:`motion_ls_bounds`)."""
+    ls_hi: tuple[float, float, float, float, float]
+    obs_w: float
+    """Bandwidth of the velocity observer, rad/s (0: the measured velocity is used)."""
+    p_alpha: float
+    """Step of the controller's pressure filter, 1 − e^(−2π f Δt) (1 = none)."""
+    bumpless_decay: float
+    """Factor per sample by which the force error held at leaving HOLD fades out."""
+    k_max: float
+    """Largest total gain of a pressure loop, 1/s: its bandwidth with the valves' lag and the
+    sensors' delay at the phase margin asked for (:func:`loop_bandwidth`)."""
+    vid_alpha: float
+    """Step of the per-valve identification's filters, 1 − e^(−2π f Δt)."""
+    vid_settle_samples: float
+    """Samples a chamber balance must stay usable before it enters the fit (the filters'
+    memory)."""
+    vid_crack_pct: tuple[float, float, float, float, float]
+    """Each valve's cracking command in its catalogue map."""
+    vid_margin_pct: float
+    """Band about a cracking point in which a valve is neither surely closed nor in the map's
+    linear range: the shift bound plus half the play."""
+    vid_shift_bound_pct: float
+    vid_half_play_pct: float
+    vid_lag_s: float
+    vid_delay_samples: int
+    vid_p_min_pa: float
+    """Chamber pressure below which the balances are not used (cavitation)."""
+    vid_noise: float
+    """Variance of a filtered, normalised chamber flow's error (the fit's weight)."""
+    vid_prior: tuple[float, float]
+    """Prior spread of a_i = 1 + g_i and of b_i = a_i s_i (%)."""
+    park_pct: tuple[float, float, float, float, float]
+    """Each valve's parking command (:class:`~progvalve.modes.ValveBelief`), 0 = none."""
 
     @classmethod
-    def from_config(cls, boom: BoomParams, cfg: RunConfig) -> ARCSetup:
+    def from_config(
+        cls, boom: BoomParams, cfg: RunConfig, maps: tuple[FlowMap, ...] | None = None
+    ) -> ARCSetup:
+        """The setup of ``cfg`` on the controller's machine ``boom`` and maps ``maps`` (default
+        the shipped catalogue map for every valve)."""
         a, u = cfg.adaptation, cfg.uncertainty
         adaptive = cfg.controller == "arc"
         per_valve = a.flow_errors == "per_valve"
         bounds = ThetaBounds.from_config(boom, cfg)
         width = bounds.width
+        sheet = cfg.datasheet.resolved(cfg.profile)
+        sensors = cfg.sensors.resolved(cfg.profile)
+        p_filter_hz = cfg.gains.resolved_pressure_filter_hz(cfg.profile)
+        k_max = loop_bandwidth(
+            sheet["valve_lag_s"],
+            (sensors["p_filter_hz"], p_filter_hz),
+            (sensors["delay_samples"] + 0.5) * cfg.dt_control_s,
+            math.radians(cfg.gains.phase_margin_deg),
+        )
         gamma = a.gamma if adaptive else (0.0,) * N_THETA
         gamma_q = a.gamma_q if adaptive else 0.0
-        if per_valve:
-            gamma = (gamma[0], gamma[1], 0.0, 0.0)
-            gamma_q = 0.0
+        gamma3, gamma4, gamma_q = integrator_rates(
+            boom, cfg.gains.z3_scale_n, k_max, gamma[2], gamma[3], gamma_q
+        )
+        gamma = (gamma[0], gamma[1], gamma3, gamma4)
         theta_m_sq = sum(w * w for w in width)
+        if maps is None:
+            maps = (load_default_flowmap(),) * 5
+        ls_lo, ls_hi = motion_ls_bounds(boom, cfg)
+        half_play = 0.5 * sheet["valve_hysteresis_pct"]
+        t_filter = 1.0 / (2.0 * math.pi * a.valve_filter_hz)
         g = cfg.gains
         law = LoadLawSetup(
             k1=g.k1,
@@ -303,7 +377,99 @@ class ARCSetup:
             ls_p_max=a.ls_p_max,
             ls_v_s_m_s=a.ls_friction_velocity_m_s,
             ls_scale=motion_ls_scales(boom, cfg),
+            ls_lo=ls_lo,
+            ls_hi=ls_hi,
+            bumpless_decay=math.exp(-cfg.dt_control_s / cfg.task.bumpless_s)
+            if cfg.task.bumpless_s > 0.0
+            else 0.0,
+            p_alpha=1.0 - math.exp(-2.0 * math.pi * p_filter_hz * cfg.dt_control_s)
+            if p_filter_hz > 0.0
+            else 1.0,
+            obs_w=2.0 * math.pi * cfg.gains.resolved_observer_hz(cfg.profile),
+            k_max=k_max,
+            vid_alpha=1.0 - math.exp(-2.0 * math.pi * a.valve_filter_hz * cfg.dt_control_s),
+            vid_settle_samples=4.0 * t_filter / cfg.dt_control_s,
+            vid_crack_pct=_five(fm.cracking_command_pct for fm in maps),
+            vid_margin_pct=u.valve_shift_bound_pct + half_play,
+            vid_shift_bound_pct=u.valve_shift_bound_pct,
+            vid_half_play_pct=half_play,
+            vid_lag_s=sheet["valve_lag_s"],
+            vid_delay_samples=int(sensors["delay_samples"]),
+            vid_p_min_pa=2.0e5,
+            vid_noise=VALVE_ID_NOISE,
+            vid_prior=(u.valve_gain_error_bound, u.valve_shift_bound_pct),
+            park_pct=_five(
+                max(fm.cracking_command_pct - u.valve_shift_bound_pct - half_play, 0.0)
+                if cfg.task.park_valves
+                else 0.0
+                for fm in maps
+            ),
         )
+
+
+VALVE_ID_NOISE = 0.05
+"""Variance of the per-valve identification's filtered, normalised flow error (its weight
+against the prior; docs/model/controller.md, §Per-valve estimates)."""
+
+
+def _five(values: Any) -> tuple[float, float, float, float, float]:
+    v = [float(x) for x in values]
+    return (v[0], v[1], v[2], v[3], v[4])
+
+
+def loop_bandwidth(
+    lag_s: float, filters_hz: tuple[float, ...], delay_s: float, phase_margin_rad: float
+) -> float:
+    """Crossover ω (1/s) of an integrating loop K/s behind a first-order lag ``lag_s`` (the
+    valves), first-order filters ``filters_hz`` (the pressure sensors', the controller's) and
+    a delay ``delay_s`` at which the phase margin is ``phase_margin_rad``:
+
+        atan(ω τ_v) + Σ atan(ω τ_f) + ω T = π/2 − PM
+
+    (docs/model/controller.md, §Gains that respect the valves). ``inf`` when nothing lags.
+    """
+    taus = [1.0 / (2.0 * math.pi * f) for f in filters_hz if f > 0.0]
+    budget = 0.5 * math.pi - phase_margin_rad
+
+    def lag(w: float) -> float:
+        return math.atan(w * lag_s) + sum(math.atan(w * t) for t in taus) + w * delay_s
+
+    if lag_s <= 0.0 and not taus and delay_s <= 0.0:
+        return math.inf
+    lo, hi = 0.0, 1.0
+    while lag(hi) < budget:
+        hi *= 2.0
+        if hi > 1.0e9:
+            return math.inf
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        if lag(mid) < budget:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+def integrator_rates(
+    boom: BoomParams, z3_scale_n: float, k_max: float, gamma3: float, gamma4: float,
+    gamma_q: float,
+) -> tuple[float, float, float]:  # fmt: skip
+    """Γ3, Γ4 and γ_Q within the pressure loops' bandwidth (docs/model/controller.md, §Gains
+    that respect the valves): each flow-error estimate integrates its loop's error, and with
+    the loop's gain K the pair rings at ω_n² = γ φ² (φ its regressor at the smallest chamber
+    volume); ω_n is kept at most K/2 (damping ≥ 1). Γ3 and Γ4 share the head loop, so they
+    are scaled together."""
+    if not math.isfinite(k_max):
+        return gamma3, gamma4, gamma_q
+    w2 = (0.5 * k_max) ** 2
+    beta = boom.beta_e_pa
+    phi3 = beta * boom.a1_m2 / boom.vh1_m3 / z3_scale_n
+    phi4 = beta * boom.a2_m2 / boom.vh2_m3 / z3_scale_n
+    head = gamma3 * phi3 * phi3 + gamma4 * phi4 * phi4
+    f = min(1.0, w2 / head) if head > 0.0 else 1.0
+    phi_q = beta / boom.vh2_m3
+    gq = min(gamma_q, w2 / (phi_q * phi_q))
+    return gamma3 * f, gamma4 * f, gq
 
 
 def new_arc_memory(boom: BoomParams, cfg: RunConfig) -> ArcMemory:
@@ -318,12 +484,20 @@ def new_arc_memory(boom: BoomParams, cfg: RunConfig) -> ArcMemory:
     arc[ARC_STATE.p2_ref_pa] = boom.p0_pa
     ls = np.zeros(len(LS_STATE))
     ls[LS_STATE.theta_0] = arc[ARC_STATE.theta1]
+    u = cfg.uncertainty
+    prior = (
+        u.valve_gain_error_bound * math.sqrt(cfg.adaptation.gamma_valve),
+        u.valve_shift_bound_pct * math.sqrt(cfg.adaptation.gamma_valve),
+    )
+    delay = int(cfg.sensors.resolved(cfg.profile)["delay_samples"])
     return ArcMemory(
         arc=arc,
         ls=ls,
-        ls_p=np.eye(N_LS) * cfg.adaptation.ls_p0,
+        ls_p=motion_ls_prior(boom, cfg),
         modes=new_mode_state(),
-        gain=np.ones(5),
+        belief=new_valve_belief(),
+        vid=new_valve_id_memory(delay, prior),
+        phi=np.zeros(N_PARAMS),
     )
 
 
@@ -334,6 +508,35 @@ def motion_ls_scales(boom: BoomParams, cfg: RunConfig) -> tuple[float, float, fl
     q_mid = 0.5 * (boom.q_min_rad + boom.q_max_rad)
     acc = G_M_S2 / boom.l_e_m
     return (acc, acc, 1.0, abs(kinematics_(boom.record, q_mid)[1]), 1.0)
+
+
+def motion_ls_bounds(
+    boom: BoomParams, cfg: RunConfig
+) -> tuple[tuple[float, float, float, float, float], tuple[float, float, float, float, float]]:
+    """Bounds of the five least-squares parameters from the stated uncertainty
+    (docs/model/controller.md, §Least-squares motion estimator): θ1's of eq. (9); the weight
+    mismatch θ_w' within δ_J/(1 − δ_J) (the arm inertia's error) plus the disturbance's share;
+    damping, seal friction and constant each within the disturbance bound as an acceleration,
+    T_max/((1 − δ_J) J_c), at its regressor's typical size."""
+    bounds = ThetaBounds.from_config(boom, cfg)
+    d_j = cfg.uncertainty.resolved_inertia_error_bound(cfg.profile)
+    s = motion_ls_scales(boom, cfg)
+    a_d = bounds.hi[1]
+    w_b = d_j / (1.0 - d_j) + a_d / s[1]
+    lo = (bounds.lo[0], -w_b, -a_d / s[2], -a_d / s[3], -a_d / s[4])
+    hi = (bounds.hi[0], w_b, a_d / s[2], a_d / s[3], a_d / s[4])
+    return lo, hi
+
+
+def motion_ls_prior(boom: BoomParams, cfg: RunConfig) -> FloatArray:
+    """The least-squares covariance at t = 0 (normalised parameters): ``ls_p0`` for θ1, and
+    for each other parameter ``ls_p0`` times the square of its bounds' width relative to
+    θ1's (docs/model/controller.md, §Least-squares motion estimator): the stated uncertainty
+    decides how a static balance, which cannot tell a payload from a torque, is shared."""
+    lo, hi = motion_ls_bounds(boom, cfg)
+    s = motion_ls_scales(boom, cfg)
+    width = [(h - lo_i) * si for lo_i, h, si in zip(lo, hi, s, strict=True)]
+    return np.diag([cfg.adaptation.ls_p0 * (wi / width[0]) ** 2 for wi in width])
 
 
 # -- kernels: projection and adaptation (eq. 7-9) ------------------------------------------
@@ -369,23 +572,25 @@ def motion_ls_update(
 
     docs/model/controller.md, §Least-squares motion estimator: the boom's equation (1), divided
     by the true inertia J, is linear in five parameters,
-    q̈ = θ1 ψ_a + θ_w w + θ_v q̇ + θ_c ∂x/∂q tanh(ẋ/v) + θ_0, with ψ_a = (∂x/∂q P_L − G_c −
-    D_f q̇)/J_c and θ1 = J_c/J. Both sides pass through the same two first-order filters H;
-    the filtered angle's central second difference gives H q̈ one sample late, so it is paired
+    q̈ + w = θ1 ψ + θ_w' w + θ_v q̇ + θ_c ∂x/∂q tanh(ẋ/v) + θ_0, with ψ = (∂x/∂q P_L − G_c −
+    D_f q̇)/J_c + w the controller's own ψ of eq. (15), θ1 = J_c/J and θ_w' the weight the
+    nominal arm misses. Both sides pass through the same two first-order filters H; the
+    filtered angle's central second difference gives H q̈ one sample late, so it is paired
     with the filtered regressors of the previous sample. Recursive least squares with
     forgetting λ, the covariance bounded by ``ls_p_max`` (no forgetting beyond it), on the
-    normalised parameters θ_i s_i; θ̂1 is projected onto its bounds. θ̂2 is what the fitted
-    equation adds to the controller's model θ1 ψ + θ2 − w, (θ_w + 1 − θ1) w + θ_v q̇ +
-    θ_c ∂x/∂q tanh(ẋ/v) + θ_0, at the backstepping's reference velocity ``qr_dot`` = q̇_d −
-    k1 z1 (a compensation of the friction the fit found), projected onto the bounds of θ2.
-    ``psi_a`` and ``w`` are ψ_a and w at the sample, as :func:`arc_step` has them.
+    normalised parameters θ_i s_i, each projected onto its bounds (:func:`motion_ls_bounds`).
+    θ̂2 is what the fitted equation adds to the controller's model θ1 ψ + θ2 − w,
+    θ_w' w + θ_v q̇ + θ_c ∂x/∂q tanh(ẋ/v) + θ_0, at the backstepping's reference velocity
+    ``qr_dot`` = q̇_d − k1 z1 (a compensation of the friction the fit found), projected onto
+    the bounds of θ2. ``psi_a`` and ``w`` are ψ − w and w at the sample, as :func:`arc_step`
+    has them.
     """
     S, A = LS_STATE, ARC_STATE
     cs, ps, arc = mem.ls, mem.ls_p, mem.arc
     a = c.ls_alpha
     sc = c.ls_scale
     xdot = jp * qdot
-    r0 = psi_a
+    r0 = psi_a + w
     r1 = w
     r2 = qdot
     r3 = jp * math.tanh(xdot / c.ls_v_s_m_s)
@@ -400,7 +605,9 @@ def motion_ls_update(
     # the filters, H q and H φ
     cs[S.qf1] += a * (q - cs[S.qf1])
     cs[S.qf2] += a * (cs[S.qf1] - cs[S.qf2])
-    y = (cs[S.qf2] - 2.0 * cs[S.qf2_1] + cs[S.qf2_2]) / (c.dt_s * c.dt_s)
+    # H(q̈ + w) one sample late: the fitted equation's left side (its w is the previous
+    # sample's filtered regressor, not yet normalised)
+    y = (cs[S.qf2] - 2.0 * cs[S.qf2_1] + cs[S.qf2_2]) / (c.dt_s * c.dt_s) + cs[S.phi_1]
     cs[S.qf2_2] = cs[S.qf2_1]
     cs[S.qf2_1] = cs[S.qf2]
     # recursive least squares on the normalised parameters, with the previous sample's
@@ -434,11 +641,13 @@ def motion_ls_update(
         for i in range(N_LS):
             for j in range(N_LS):
                 ps[i, j] /= c.ls_lambda
-    th1: float = min(max(cs[S.theta_0], c.lo[0]), c.hi[0])
-    cs[S.theta_0] = th1
+    # projection onto the stated bounds, every parameter
+    for i in range(N_LS):
+        cs[S.theta_0 + i] = min(max(cs[S.theta_0 + i], c.ls_lo[i]), c.ls_hi[i])
+    th1: float = cs[S.theta_0]
     jp_d = jp
     th2 = (
-        (cs[S.theta_1] + 1.0 - th1) * r1
+        cs[S.theta_1] * r1
         + cs[S.theta_2] * qr_dot
         + cs[S.theta_3] * jp_d * math.tanh(jp_d * qr_dot / c.ls_v_s_m_s)
         + cs[S.theta_4]
@@ -461,14 +670,15 @@ def load_force_law_(
     ref: tuple[float, float, float, float],
     jp: float,
     jpp: float,
-) -> tuple[float, float, float, float, float, float, float, float, float]:
+) -> tuple[float, float, float, float, float, float, float, float, float, float, float]:
     """P_Ld = P_Lda + P_Lds of eq. (18) and (21), with analytic partial derivatives.
 
     ``jp``, ``jpp`` are ∂x/∂q and ∂²x/∂q² at q. With w(q) = g l_g(q)/l_e² and a_d = q̈_r − z1,
     the adaptive part simplifies to ψ(q, q̇, P_Lda) = (w − θ̂2 + a_d)/θ̂1 and
     ∂x/∂q·P_Lda = G_c + D_f q̇ + J_c (ψ − w). k2s = (‖φ2‖²‖θ_M‖² + δ²)/(2ε2) with
     φ2 = [ψ, 1, 0, 0] (eq. 21). Returns (z1, z2, φ21, k2s, P_Lda, P_Ld, ∂P_Ld/∂q,
-    ∂P_Ld/∂q̇, ∂P_Ld/∂t), the last through the reference (q_d, q̇_d, q̈_d, q⃛_d) ``ref``.
+    ∂P_Ld/∂q̇, ∂P_Ld/∂t, ∂P_Ld/∂θ̂1, ∂P_Ld/∂θ̂2), ∂/∂t through the reference
+    (q_d, q̇_d, q̈_d, q⃛_d) ``ref``.
     ``law`` is the record of :class:`LoadLawSetup`.
     """
     k1, k2, eps2, delta = law.k1, law.k2, law.eps2, law.delta
@@ -510,6 +720,8 @@ def load_force_law_(
     p_lds_q = -c * (k2s_scale * phi21_q * z2 + kk * z2_q) / jp + c * kk * z2 * jpp / (jp * jp)
     p_lds_qd = -c * (k2s_scale * phi21_qd * z2 + kk * z2_qd) / jp
     p_lds_t = -c * (k2s_scale * phi21_t * z2 + kk * z2_t) / jp
+    # θ̂1 and θ̂2 enter P_Ld only through φ21: ∂φ21/∂θ̂1 = −φ21/θ̂1, ∂φ21/∂θ̂2 = −1/θ̂1
+    p_ld_phi = (jc - c * k2s_scale * z2) / jp
     return (
         z1,
         z2,
@@ -520,6 +732,8 @@ def load_force_law_(
         p_lda_q + p_lds_q,
         p_lda_qd + p_lds_qd,
         p_lda_t + p_lds_t,
+        -p_ld_phi * phi21 / th1,
+        -p_ld_phi / th1,
     )
 
 
@@ -548,16 +762,18 @@ def off_side_regulator(
     v2: float,
     qdot: float,
     p2: float,
+    p2_target: float,
     excited: float,
 ) -> tuple[float, float]:
     """Desired rod flow Q2M of eq. (11) and the adaptation of θ̂_Q (eq. 14); returns (Q2M, e_p).
 
     ``excited`` (1 or 0) switches the adaptation on or off (:func:`arc_step`).
 
-    Leaving HSRE the rod is far above P0; its set-point returns to P0 at a bounded rate
-    instead of as a step, so e_p stays a regulation error and θ̂_Q does not integrate a
-    mode-switch transient (docs/model/controller.md, §Off-side pressure regulator). With a constant
-    set-point this is eq. (11); the robust gain kps is that of eq. (13).
+    The set-point moves to ``p2_target`` (P0, or in LSRR what the head can hold) at a bounded
+    rate instead of as a step: leaving HSRE the rod is far above P0, and e_p stays a
+    regulation error and θ̂_Q does not integrate a mode-switch transient
+    (docs/model/controller.md, §Off-side pressure regulator). With a constant set-point this
+    is eq. (11); the robust gain kps is that of eq. (13).
     """
     g = c.gains
     beta = b.beta_e_pa
@@ -565,62 +781,53 @@ def off_side_regulator(
     step = c.p2_ref_rate_pa_s * dt_s
     p2_ref = cs[ARC_STATE.p2_ref_pa]
     p2_ref_dot = 0.0
-    if p2_ref > b.p0_pa + step:
+    if p2_ref > p2_target + step:
         p2_ref_dot = -c.p2_ref_rate_pa_s
-    elif p2_ref < b.p0_pa - step:
+    elif p2_ref < p2_target - step:
         p2_ref_dot = c.p2_ref_rate_pa_s
-    p2_ref = p2_ref + p2_ref_dot * dt_s if p2_ref_dot != 0.0 else b.p0_pa
+    p2_ref = p2_ref + p2_ref_dot * dt_s if p2_ref_dot != 0.0 else p2_target
     cs[ARC_STATE.p2_ref_pa] = p2_ref
     e_p = p2 - p2_ref
     bv2 = beta / v2
     theta_qm = c.q_hi - c.q_lo
     kps = bv2 * bv2 * (theta_qm * theta_qm + c.delta_q * c.delta_q) / (2.0 * g.eps_p)
     thq = cs[ARC_STATE.thetaq]
-    q2m = b.a2_m2 * jp * qdot - thq + v2 / beta * ((g.kp + kps) * e_p - p2_ref_dot)
+    q2m = b.a2_m2 * jp * qdot - thq + v2 / beta * (min(g.kp + kps, c.k_max) * e_p - p2_ref_dot)
     tau_q = -bv2 * e_p
     cs[ARC_STATE.thetaq] = adapt(thq, excited * c.gamma_q * tau_q, c.q_lo, c.q_hi, dt_s)
     return q2m, e_p
 
 
 @kernel
-def adapt_valve_gains(
-    c: Any,
-    b: Any,
-    m: MapBank,
-    cs: FloatArray,
-    p1: float,
-    p2: float,
-    v1: float,
-    v2: float,
-    z3w: float,
-    e_p: float,
-    mode: int,
-) -> tuple[float, float]:
-    """Per-valve gain corrections ĉ_i in place of the lumped θ3, θ4 (and θ_Q).
-
-    The controller's valve model is (1 + ĉ_i) f_m(ΔP_i, u_i). Its error enters the chamber
-    flows of eq. (5) as Q̃1 = Σ s1_i c̃_i f_m,i and Q̃2 = Σ s2_i c̃_i f_m,i, with the signs
-    s1, s2 of eq. (3), so the regressor of ĉ_i in ż3 (eq. 23) is
-    φ_ci = β (A1/V1 s1_i + A2/V2 s2_i) f_m,i, and in ė_p (eq. 10) −β/V2 s2_i f_m,i. Its
-    adaptation function adds both, the regulator's part weighted by γ_Q/γ4 as in the lumped
-    design: τ_ci = φ_ci z3/s_F² − κ β/V2 e_p s2_i f_m,i, with projection onto ±bound.
-    Returns the equivalent lumped errors Σ s1_i ĉ_i f_m,i and Σ s2_i ĉ_i f_m,i (m³/s).
-    """
-    beta = b.beta_e_pa
-    dps = valve_pressure_drops_(b, p1, p2)
-    k1, k2 = beta * b.a1_m2 / v1, beta * b.a2_m2 / v2
-    reg = 0.0 if mode == HSRE else -c.kappa * beta / v2 * e_p
-    eq3 = 0.0
-    eq4 = 0.0
-    for i in range(5):
-        u_prev = cs[ARC_STATE.u_prev1 + i]
-        fm = flow(m, i, dps[i], u_prev) if u_prev > 0.0 else 0.0
-        tau = (k1 * S1[i] + k2 * S2[i]) * fm * z3w + reg * S2[i] * fm
-        ci = adapt(cs[ARC_STATE.c1 + i], c.gamma_c * tau, -c.c_bound, c.c_bound, c.dt_s)
-        cs[ARC_STATE.c1 + i] = ci
-        eq3 += S1[i] * ci * fm
-        eq4 += S2[i] * ci * fm
-    return eq3, eq4
+def velocity_observer(
+    c: Any, b: Any, cs: FloatArray, meas: tuple[float, float, float, float], th1: float,
+    th2: float,
+) -> float:  # fmt: skip
+    """The boom's speed from the measured angle and the motion the pressures drive
+    (docs/model/controller.md, §Velocity observer): an extended-state observer of
+    q̈ = θ̂1 ψ(q, q̇, P_L) + θ̂2 − w(q) + d (the controller's model, eq. 15, and d what it lacks),
+    with its three poles at −``c.obs_w``; returns the speed estimate."""
+    A = ARC_STATE
+    q_m, qdot_m, p1, p2 = meas
+    if cs[A.obs_started] == 0.0:
+        cs[A.obs_started] = 1.0
+        cs[A.q_hat] = q_m
+        cs[A.v_hat] = qdot_m
+        cs[A.d_hat] = 0.0
+        return qdot_m
+    w_o = c.obs_w
+    qh, vh, dh = cs[A.q_hat], cs[A.v_hat], cs[A.d_hat]
+    _, jp, _, _, _ = kinematics_(b, qh)
+    w = G_M_S2 * payload_arm_m_(b, qh) / (b.l_e_m * b.l_e_m)
+    psi = (jp * (p1 * b.a1_m2 - p2 * b.a2_m2) - arm_gravity_nm_(b, qh) - b.d_f_nms_rad * vh)
+    acc = th1 * (psi / b.j_c_kg_m2 + w) + th2 - w
+    e = q_m - qh
+    dt = c.dt_s
+    cs[A.d_hat] = dh + dt * w_o * w_o * w_o * e
+    cs[A.v_hat] = vh + dt * (acc + dh + 3.0 * w_o * w_o * e)
+    cs[A.q_hat] = qh + dt * (vh + 3.0 * w_o * e)
+    v_hat: float = cs[A.v_hat]
+    return v_hat
 
 
 @inlined_kernel
@@ -632,27 +839,49 @@ def arc_step(
     t_s: float,
     meas: tuple[float, float, float, float],
     ref: tuple[float, float, float, float],
+    ref_ahead: tuple[float, float, float, float],
     out: FloatArray,
 ) -> None:
     """One ARC/DRC sample: mode, Q2M (eq. 11), P_Ld (eq. 18), Q1M (eq. 27), adaptation (31).
 
     ``c`` is the :class:`ARCSetup` record, ``b`` the machine the controller believes, ``m``
-    its maps, ``mem`` its memory; ``meas`` what it measures (q, q̇, P1, P2) and ``ref`` the
-    reference (q_d, q̇_d, q̈_d, q⃛_d) at ``t_s``. The commands and logged values go to ``out``
+    its maps, ``mem`` its memory; ``meas`` what it measures (q, q̇, P1, P2), ``ref`` the
+    reference (q_d, q̇_d, q̈_d, q⃛_d) at ``t_s`` and ``ref_ahead`` at ``t_s`` +
+    ``task.preview_s`` (for the task level). The commands and logged values go to ``out``
     (:data:`CTRL_OUT`).
     """
     g = c.gains
     beta = b.beta_e_pa
     jc = b.j_c_kg_m2
-    cs, ms, gain = mem.arc, mem.modes, mem.gain
-    q, qdot, p1, p2 = meas
+    cs, ms, belief = mem.arc, mem.modes, mem.belief
+    gain, shift = belief.gain, belief.shift
+    for i in range(5):
+        belief.park[i] = c.park_pct[i]
+    q, qdot, p1_m, p2_m = meas
+    # the controller's own pressure filter (docs/model/controller.md, §Gains that respect the
+    # valves); the per-valve identification filters the raw ones itself
+    if cs[ARC_STATE.p1_f] == 0.0 and cs[ARC_STATE.p2_f] == 0.0:
+        cs[ARC_STATE.p1_f], cs[ARC_STATE.p2_f] = p1_m, p2_m
+    cs[ARC_STATE.p1_f] += c.p_alpha * (p1_m - cs[ARC_STATE.p1_f])
+    cs[ARC_STATE.p2_f] += c.p_alpha * (p2_m - cs[ARC_STATE.p2_f])
+    p1, p2 = cs[ARC_STATE.p1_f], cs[ARC_STATE.p2_f]
+    if c.obs_w > 0.0:
+        qdot = velocity_observer(
+            c, b, cs, (q, qdot, p1, p2), cs[ARC_STATE.theta1], cs[ARC_STATE.theta2]
+        )
+    # each valve's gain and shift from the chamber balances (docs/model/controller.md,
+    # §Per-valve estimates); the catalogue's where they are not estimated
+    n_sample = int(mem.vid.v[VID_STATE.samples])
+    if c.per_valve and c.gamma_c > 0.0:
+        identify_valves(c, b, m, mem.vid, n_sample, q, p1_m, p2_m, mem.phi)
+        valve_estimates(mem.vid, gain, shift)
     qd, qd_dot, qd_ddot, _ = ref
     _, jp, jpp, v1, v2 = kinematics_(b, q)
     th1 = cs[ARC_STATE.theta1]
     th2 = cs[ARC_STATE.theta2]
     th3 = cs[ARC_STATE.theta3]
     th4 = cs[ARC_STATE.theta4]
-    z1, z2, phi21, _, _, p_ld, ld_q, ld_qd, ld_t = load_force_law_(
+    z1, z2, phi21, _, _, p_ld, ld_q, ld_qd, ld_t, ld_th1, ld_th2 = load_force_law_(
         b, c.law, th1, th2, q, qdot, ref, jp, jpp
     )
     p_l = p1 * b.a1_m2 - p2 * b.a2_m2
@@ -662,7 +891,20 @@ def arc_step(
     p_l_req = 0.0
     if abs(qd_dot) > c.task.v_moving_rad_s:
         p_l_req = required_load_force_n(b, th1, th2, qd, qd_dot, qd_ddot)
-    mode = select_mode(c.task, c.standard_only, b, m, ms, t_s, qd_dot, jp, p_l_req, z1, qdot)
+    elif abs(ref_ahead[1]) > c.task.v_moving_rad_s:
+        p_l_req = required_load_force_n(b, th1, th2, ref_ahead[0], ref_ahead[1], ref_ahead[2])
+    held = ms[MODE_STATE.mode] == HOLD
+    mode = select_mode(
+        c.task, c.standard_only, b, m, ms, t_s, qd_dot, jp, p_l_req, z1, qdot, ref_ahead[1],
+        p1 - p2,
+    )
+    # leaving HOLD, the force error of the held pressures fades out (bumpless transfer)
+    if held and mode != HOLD:
+        cs[ARC_STATE.z3_offset] = z3
+    else:
+        cs[ARC_STATE.z3_offset] *= c.bumpless_decay
+    p_ld += cs[ARC_STATE.z3_offset]
+    z3 = p_l - p_ld
     out[CTRL_OUT.mode] = mode
     out[CTRL_OUT.z1] = z1
     out[CTRL_OUT.z2] = z2
@@ -672,12 +914,30 @@ def arc_step(
     out[CTRL_OUT.theta2_hat] = th2
     out[CTRL_OUT.theta3_hat] = th3
     out[CTRL_OUT.theta4_hat] = th4
+    for i in range(5):
+        out[CTRL_OUT.gain_hat_0 + i] = gain[i] - 1.0
+        out[CTRL_OUT.shift_hat_0 + i] = shift[i]
+    w = G_M_S2 * payload_arm_m_(b, q) / (b.l_e_m * b.l_e_m)
+    psi_a = (jp * p_l - arm_gravity_nm_(b, q) - b.d_f_nms_rad * qdot) / jc  # ψ − w, eq. (15)
+    dt_s = c.dt_s
+    if c.ls_on:
+        # the motion fit learns in every mode, HOLD too: a static balance carries the payload's
+        # weight; the friction and damping it found act at the reference velocity
+        # q̇_r = q̇_d − k1 z1 (eq. 16)
+        qr_dot = qd_dot - g.k1 * z1
+        th1_ls, th2_ls = motion_ls_update(c, mem, q, qdot, jp, psi_a, w, qr_dot)
+        cs[ARC_STATE.theta1_rate] = (th1_ls - th1) / dt_s
+        cs[ARC_STATE.theta2_rate] = (th2_ls - th2) / dt_s
+        cs[ARC_STATE.theta1] = th1_ls
+        cs[ARC_STATE.theta2] = th2_ls
     if mode == HOLD:
         for i in range(5):
             out[CTRL_OUT.u1_pct + i] = 0.0
         out[CTRL_OUT.q1m_m3_s] = 0.0
         out[CTRL_OUT.q2m_m3_s] = 0.0
         out[CTRL_OUT.thetaq_hat] = cs[ARC_STATE.thetaq]
+        if c.per_valve:
+            model_valves(c, mem.vid, n_sample, out[CTRL_OUT.u1_pct : CTRL_OUT.u5_pct + 1])
         return
 
     # the flow-map errors are excited only while the reference moves: with the least-squares
@@ -685,22 +945,33 @@ def arc_step(
     # noise (docs/model/controller.md, §Least-squares motion estimator)
     excited = 1.0 if (not c.ls_on or abs(qd_dot) > c.task.v_moving_rad_s) else 0.0
     # off-side: rod pressure regulator, eq. (10)-(14); in HSRE the rod follows the head
-    e_p = 0.0
     if mode == HSRE:
-        q2m = -flow(m, 2, p1 - p2, 100.0)
-        if c.per_valve:
-            q2m *= 1.0 + cs[ARC_STATE.c3]
+        # the rod's outflow is the piston's displacement: it all goes through valve 3
+        q2m = b.a2_m2 * jp * qdot
         cs[ARC_STATE.p2_ref_pa] = p2
     else:
-        q2m, e_p = off_side_regulator(c, b, cs, jp, v2, qdot, p2, excited)
+        p2_target = b.p0_pa
+        if ms[MODE_STATE.rod_rising] != 0.0:
+            # HSRE waits for the rod to reach the head's pressure (select_mode): both are raised
+            # to where joined they carry the desired load force, P_Ld = P (A1 − A2)
+            p2_target = max(b.p0_pa, p_ld / (b.a1_m2 - b.a2_m2))
+        elif mode == LSRR:
+            # fed from the head: at most what the measured head pressure can hold
+            dp3 = ms[MODE_STATE.dp3_full_pa]
+            p2_max = (p_ld - dp3 * b.a1_m2) / (b.a1_m2 - b.a2_m2)
+            p2_target = min(b.p0_pa, max(p2_max, c.task.rod_min_fraction * b.p0_pa))
+        q2m, _ = off_side_regulator(c, b, cs, jp, v2, qdot, p2, p2_target, excited)
     out[CTRL_OUT.thetaq_hat] = cs[ARC_STATE.thetaq]
 
     # working side, step 2: Q1M of eq. (27) with Ṗ_Ldc of eq. (24)-(25)
-    w = G_M_S2 * payload_arm_m_(b, q) / (b.l_e_m * b.l_e_m)
-    psi_a = (jp * p_l - arm_gravity_nm_(b, q) - b.d_f_nms_rad * qdot) / jc  # ψ_a of the LS fit
     psi_pl = psi_a + w
     qddot_hat = th1 * psi_pl + th2 - w
     p_ldc_dot = ld_q * qdot + ld_qd * qddot_hat + ld_t
+    if c.ls_on:
+        # the least-squares θ̂1, θ̂2 are not the Lyapunov design's: their rates (over the last
+        # sample) are known and enter Ṗ_Ldc (docs/model/controller.md, §Least-squares motion
+        # estimator)
+        p_ldc_dot += ld_th1 * cs[ARC_STATE.theta1_rate] + ld_th2 * cs[ARC_STATE.theta2_rate]
     sf2 = g.z3_scale_n * g.z3_scale_n
     phi3_1 = sf2 * jp * z2 / jc - ld_qd * psi_pl
     phi3_2 = -ld_qd
@@ -714,50 +985,53 @@ def arc_step(
         + abs(phi3_4) * c.theta_m[3]
     ) + big_b
     k3s = h3 * h3 / (4.0 * g.eps3 * sf2)
-    q1m = (
-        -th3
-        + v1
-        / b.a1_m2
-        * (
-            (b.a1_m2 * b.a1_m2 / v1 + b.a2_m2 * b.a2_m2 / v2) * jp * qdot
-            - b.a2_m2 / v2 * (q2m + th4)
-            + (p_ldc_dot - sf2 * th1 / jc * jp * z2) / beta
+    k3_total = min(g.k3 + k3s, c.k_max)
+    if mode == HSRE:
+        # valve 3 fully open joins the chambers: P2 ≈ P1, and the head's inflow from the
+        # supply, Q1M − Q2M, drives P_L ≈ P1 (A1 − A2) through the volume V1 + V2
+        # (docs/model/controller.md, §Regeneration)
+        a_r = b.a1_m2 - b.a2_m2
+        v_r = v1 + v2
+        q1m = (
+            q2m
+            + a_r * jp * qdot
+            - (th3 - th4)
+            + v_r / (a_r * beta) * (p_ldc_dot - sf2 * th1 / jc * jp * z2 - k3_total * z3)
         )
-        - v1 / (b.a1_m2 * beta) * (g.k3 + k3s) * z3
-    )
+    else:
+        q1m = (
+            -th3
+            + v1
+            / b.a1_m2
+            * (
+                (b.a1_m2 * b.a1_m2 / v1 + b.a2_m2 * b.a2_m2 / v2) * jp * qdot
+                - b.a2_m2 / v2 * (q2m + th4)
+                + (p_ldc_dot - sf2 * th1 / jc * jp * z2) / beta
+            )
+            - v1 / (b.a1_m2 * beta) * k3_total * z3
+        )
     out[CTRL_OUT.q1m_m3_s] = q1m
     out[CTRL_OUT.q2m_m3_s] = q2m
 
     # adaptation, eq. (7) and (31): τ = φ2 z2 + φ3 z3/s_F²
     z3w = z3 / sf2
-    dt_s = c.dt_s
-    if c.ls_on:
-        # the fitted friction and damping at the reference velocity q̇_r = q̇_d − k1 z1 (eq. 16)
-        qr_dot = qd_dot - g.k1 * z1
-        th1_ls, th2_ls = motion_ls_update(c, mem, q, qdot, jp, psi_a, w, qr_dot)
-        cs[ARC_STATE.theta1] = th1_ls
-        cs[ARC_STATE.theta2] = th2_ls
-    else:
+    if not c.ls_on:
         cs[ARC_STATE.theta1] = adapt(
             th1, c.gamma[0] * (phi21 * z2 + phi3_1 * z3w), c.lo[0], c.hi[0], dt_s
         )
         cs[ARC_STATE.theta2] = adapt(th2, c.gamma[1] * (z2 + phi3_2 * z3w), c.lo[1], c.hi[1], dt_s)
+    if mode == HSRE:
+        # the joined chambers: the head's flow error enters ż3 through β (A1 − A2)/(V1 + V2);
+        # the rod's has no equation of its own and holds
+        phi3_3 = beta * (b.a1_m2 - b.a2_m2) / (v1 + v2)
+        phi3_4 = 0.0
     cs[ARC_STATE.theta3] = adapt(th3, excited * c.gamma[2] * (phi3_3 * z3w), c.lo[2], c.hi[2], dt_s)
     cs[ARC_STATE.theta4] = adapt(th4, excited * c.gamma[3] * (phi3_4 * z3w), c.lo[3], c.hi[3], dt_s)
-    if c.per_valve:
-        eq3, eq4 = adapt_valve_gains(c, b, m, cs, p1, p2, v1, v2, z3w, e_p, mode)
-        out[CTRL_OUT.theta3_hat] = eq3
-        out[CTRL_OUT.theta4_hat] = eq4
-        for i in range(5):
-            gain[i] = 1.0 + cs[ARC_STATE.c1 + i]
-    else:
-        for i in range(5):
-            gain[i] = 1.0
     u = out[CTRL_OUT.u1_pct : CTRL_OUT.u5_pct + 1]
-    allocate_commands(mode, q1m, q2m, p1, p2, b, m, gain, u)
+    band = c.task.flow_band_lpm * M3_S_PER_LPM
+    allocate_commands(mode, q1m, q2m, p1, p2, b, m, belief, ms, band, u)
     if c.per_valve:
-        for i in range(5):
-            cs[ARC_STATE.u_prev1 + i] = u[i]
+        model_valves(c, mem.vid, n_sample, u)
 
 
 # -- entry points for Python callers ------------------------------------------------------
@@ -772,13 +1046,23 @@ class Reference:
     qddot_rad_s2: float
     qdddot_rad_s3: float
 
+    def as_tuple(self) -> tuple[float, float, float, float]:
+        """(q_d, q̇_d, q̈_d, q⃛_d) as the kernels take it."""
+        return (
+            float(self.q_rad),
+            float(self.qdot_rad_s),
+            float(self.qddot_rad_s2),
+            float(self.qdddot_rad_s3),
+        )
+
 
 @dataclass(frozen=True)
 class LoadForceLaw:
     """The virtual control P_Ld of step 1 (eq. 16-21) and its partial derivatives.
 
     ``dq``, ``dqdot`` and ``dt`` are ∂P_Ld/∂q, ∂P_Ld/∂q̇ and ∂P_Ld/∂t (the last through the
-    reference q_d, q̇_d, q̈_d, q⃛_d), used in Ṗ_Ldc of eq. (24).
+    reference q_d, q̇_d, q̈_d, q⃛_d), used in Ṗ_Ldc of eq. (24); ``dth1``, ``dth2`` those by
+    θ̂1 and θ̂2 (their rates enter Ṗ_Ldc with the least-squares estimator).
     """
 
     z1: float
@@ -791,6 +1075,10 @@ class LoadForceLaw:
     dq: float
     dqdot: float
     dt: float
+    dth1: float
+    """∂P_Ld/∂θ̂1."""
+    dth2: float
+    """∂P_Ld/∂θ̂2."""
 
 
 def load_force_law(
@@ -943,27 +1231,36 @@ class ARCController:
         return float(self.memory.arc[ARC_STATE.thetaq])
 
     @property
-    def c_hat(self) -> list[float]:
-        """Per-valve gain corrections ĉ_i (zero unless per-valve adaptation is on)."""
-        return [float(self.memory.arc[ARC_STATE.c1 + i]) for i in range(5)]
+    def valve_gain_hat(self) -> list[float]:
+        """Per-valve gain errors ĝ_i (zero unless per-valve adaptation is on)."""
+        return [float(g) - 1.0 for g in self.memory.belief.gain]
+
+    @property
+    def valve_shift_hat_pct(self) -> list[float]:
+        """Per-valve dead-band shifts ŝ_i, % (zero unless per-valve adaptation is on)."""
+        return [float(s) for s in self.memory.belief.shift]
 
     @property
     def mode(self) -> int:
         return int(self.memory.modes[MODE_STATE.mode])
 
     def step(
-        self, t_s: float, q: float, qdot: float, p1: float, p2: float, ref: Reference
+        self,
+        t_s: float,
+        q: float,
+        qdot: float,
+        p1: float,
+        p2: float,
+        ref: Reference,
+        ref_ahead: Reference | None = None,
     ) -> ControlOutput:
-        """One controller sample (:func:`arc_step`)."""
+        """One controller sample (:func:`arc_step`); ``ref_ahead`` is the reference
+        ``task.preview_s`` later (default ``ref``)."""
         meas = (float(q), float(qdot), float(p1), float(p2))
-        r = (
-            float(ref.q_rad),
-            float(ref.qdot_rad_s),
-            float(ref.qddot_rad_s2),
-            float(ref.qdddot_rad_s3),
-        )
+        r = ref.as_tuple()
+        ra = r if ref_ahead is None else ref_ahead.as_tuple()
         b = self.boom.record
-        arc_step(self._rec, b, self._bank, self.memory, float(t_s), meas, r, self._out)
+        arc_step(self._rec, b, self._bank, self.memory, float(t_s), meas, r, ra, self._out)
         return ControlOutput.from_vector(self._out)
 
 

@@ -64,6 +64,8 @@ UNCERTAINTY_MAX = {
     "fast_accel_bound_rad_s2": 1.0e6,
     "fast_flow_bound_lpm": 1.0e4,
     "valve_gain_error_bound": 10.0,
+    "valve_shift_bound_pct": 50.0,
+    "inertia_error_bound": 0.9,
 }
 """Largest uncertainty bounds (paper Assumptions 1-3): orders of magnitude beyond the machine,
 and small enough that the squared bounds of eq. (13) stay finite."""
@@ -93,10 +95,18 @@ def check_joint_range(traj: TrajectoryParams, boom: BoomParams) -> None:
 
 ModesSetting = Literal["auto", "standard"]
 Estimator = Literal["gradient", "least_squares"]
-LS_SETTINGS = ("ls_filter_hz", "ls_memory_s", "ls_friction_velocity_m_s")
+LS_SETTINGS = ("ls_filter_hz", "ls_memory_s", "ls_friction_velocity_m_s", "valve_filter_hz")
 """The least-squares estimator's settings that must be finite numbers > 0."""
 LS_RATES = ("ls_p0", "ls_p_max")
 """Its rates, finite numbers >= 0 (0 = no adaptation, as Γ = 0)."""
+
+
+RIG_PRESSURE_FILTER_HZ = 100.0
+"""The rig profile's controller-side pressure filter (docs/model/controller.md, §Gains that
+respect the valves)."""
+RIG_OBSERVER_HZ = 20.0
+"""The rig profile's velocity observer bandwidth (docs/model/controller.md, §Velocity
+observer)."""
 
 
 @dataclass(frozen=True)
@@ -127,12 +137,56 @@ class Gains:
     eps3: float = 8.0
     eps_p: float = 2.0e15
     z3_scale_n: float = 1.0e4
+    phase_margin_deg: float = 45.0
+    """Phase margin the pressure loops keep with the valves' lag and the sensors' delay: it
+    bounds each loop's total gain (docs/model/controller.md, §Gains that respect the valves)."""
+    observer_hz: float | None = None
+    """Bandwidth of the velocity observer that fuses the measured angle with the motion the
+    pressures drive (docs/model/controller.md, §Velocity observer); 0 = the measured velocity.
+    ``None`` = the profile's default: :data:`RIG_OBSERVER_HZ` on the rig, 0 on the ideal
+    profile (its sensors are exact)."""
+
+    pressure_filter_hz: float | None = None
+    """Corner of the controller's own first-order filter on the measured pressures (on top of
+    the sensors'), 0 = none; the pressure loops' bandwidth accounts for it
+    (docs/model/controller.md, §Gains that respect the valves). ``None`` = the profile's
+    default: :data:`RIG_PRESSURE_FILTER_HZ` on the rig, 0 on the ideal profile."""
+
+    def resolved_pressure_filter_hz(self, profile: str) -> float:
+        """The controller's pressure filter on ``profile`` (:attr:`pressure_filter_hz` or its
+        default)."""
+        if self.pressure_filter_hz is not None:
+            return self.pressure_filter_hz
+        return RIG_PRESSURE_FILTER_HZ if profile == "rig" else 0.0
+
+    def resolved(self, profile: str) -> Gains:
+        """A copy with every profile default (``None``) replaced by its value on ``profile``."""
+        return dataclasses.replace(
+            self,
+            observer_hz=self.resolved_observer_hz(profile),
+            pressure_filter_hz=self.resolved_pressure_filter_hz(profile),
+        )
+
+    def resolved_observer_hz(self, profile: str) -> float:
+        """The observer's bandwidth on ``profile`` (:attr:`observer_hz` or its default)."""
+        if self.observer_hz is not None:
+            return self.observer_hz
+        return RIG_OBSERVER_HZ if profile == "rig" else 0.0
 
     def validate(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
+            if f.name in ("observer_hz", "pressure_filter_hz"):
+                if v is not None and not 0.0 <= v <= 1.0e4:
+                    raise ConfigError(f"gains.{f.name}", f"must be in [0, 10000] Hz, got {v!r}")
+                continue
             if not v > 0.0:
                 raise ConfigError(f"gains.{f.name}", f"must be > 0, got {v!r}")
+        if not self.phase_margin_deg < 90.0:
+            raise ConfigError(
+                "gains.phase_margin_deg",
+                f"must be in (0, 90) degrees, got {self.phase_margin_deg!r}",
+            )
 
 
 @dataclass(frozen=True)
@@ -152,8 +206,11 @@ class Adaptation:
     flow_errors: Literal["lumped", "per_valve"] = "lumped"
     """``lumped``: θ3, θ4 and θ_Q as in the paper; ``per_valve``: one gain correction per
     valve in their place (:func:`progvalve.arc.adapt_valve_gains`)."""
-    gamma_valve: float = 2.0
-    """Adaptation rate of the per-valve gain corrections."""
+    gamma_valve: float = 1.0
+    """Rate of the per-valve identification: a factor on its prior covariance (0 = none)."""
+    valve_filter_hz: float = 5.0
+    """Cut-off of the two first-order filters on both sides of the per-valve identification's
+    chamber balances (docs/model/controller.md, §Per-valve estimates)."""
     estimator: Estimator | None = None
     """How θ̂1 and θ̂2 are estimated (docs/model/controller.md,
     §Least-squares motion estimator): ``gradient`` is the paper's law of eq. (7) and (31);
@@ -251,6 +308,11 @@ class PIDGains:
                 raise ConfigError(f"pid.{f.name}", f"must be >= 0, got {v!r}")
 
 
+RIG_INERTIA_ERROR_BOUND = 0.2
+"""The rig profile's stated bound of the arm inertia's relative error (docs/model/controller.md,
+§Parameters and adaptation)."""
+
+
 @dataclass(frozen=True)
 class Uncertainty:
     """Known bounds of the uncertainties (paper Assumptions 1-3), which set θ_min, θ_max."""
@@ -265,10 +327,25 @@ class Uncertainty:
     """δ_Q: bound of the fast flow error of a chamber (eq. 13), L/min."""
     valve_gain_error_bound: float = 0.3
     """Bound of each valve's gain error |g_i| (per-valve adaptation)."""
+    valve_shift_bound_pct: float = 5.0
+    """Bound of each valve's dead-band shift |s_i|, % (per-valve adaptation)."""
+    inertia_error_bound: float | None = None
+    """Bound δ_J of the relative error of the controller's arm inertia, |J_c,true/J_c − 1|: it
+    widens θ1's bounds beyond the payload range (docs/model/controller.md, §Parameters and
+    adaptation). ``None`` = the profile's default: :data:`RIG_INERTIA_ERROR_BOUND` on the rig
+    (whose arm is 1.1 J_c by default), 0 on the ideal profile (its J_c is exact)."""
+
+    def resolved_inertia_error_bound(self, profile: str) -> float:
+        """δ_J on ``profile`` (:attr:`inertia_error_bound` or its default)."""
+        if self.inertia_error_bound is not None:
+            return self.inertia_error_bound
+        return RIG_INERTIA_ERROR_BOUND if profile == "rig" else 0.0
 
     def validate(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
+            if v is None:
+                continue
             if not v >= 0.0:
                 raise ConfigError(f"uncertainty.{f.name}", f"must be >= 0, got {v!r}")
 
@@ -331,6 +408,35 @@ class Sensors:
             v = getattr(self, name)
             if v is not None and not lo <= v <= hi:
                 raise ConfigError(f"sensors.{name}", f"must be in [{lo:g}, {hi:g}], got {v!r}")
+
+
+@dataclass(frozen=True)
+class Datasheet:
+    """What the valve maker's datasheet says besides the flow curves, which the controller may
+    use (docs/model/controller.md, §Gains that respect the valves): the valves' step response
+    as a first-order lag and their hysteresis. ``None`` = the profile's default: on the rig the
+    rig valves' nominal :data:`~progvalve.valves.RIG_LAG_S` and
+    :data:`~progvalve.valves.RIG_HYSTERESIS_PCT` (the real valves of a run may differ:
+    ``valves[i]``), on the ideal profile none (the paper's instant valves)."""
+
+    valve_lag_s: float | None = None
+    valve_hysteresis_pct: float | None = None
+
+    def resolved(self, profile: str) -> dict[str, float]:
+        from progvalve.valves import RIG_HYSTERESIS_PCT, RIG_LAG_S
+
+        rig = profile == "rig"
+        lag = self.valve_lag_s if self.valve_lag_s is not None else (RIG_LAG_S if rig else 0.0)
+        hyst = self.valve_hysteresis_pct
+        if hyst is None:
+            hyst = RIG_HYSTERESIS_PCT if rig else 0.0
+        return {"valve_lag_s": float(lag), "valve_hysteresis_pct": float(hyst)}
+
+    def validate(self) -> None:
+        for name, hi in (("valve_lag_s", 1.0), ("valve_hysteresis_pct", 50.0)):
+            v = getattr(self, name)
+            if v is not None and not 0.0 <= v <= hi:
+                raise ConfigError(f"datasheet.{name}", f"must be in [0, {hi:g}], got {v!r}")
 
 
 RIG_SENSORS: dict[str, float] = {
@@ -484,6 +590,9 @@ class RunConfig:
     """Standard deviation of the angle measurement noise."""
     sensor_noise_p_pa: float = 0.0
     """Standard deviation of the pressure measurement noise."""
+    datasheet: Datasheet = field(default_factory=Datasheet)
+    """What the controller knows of its valves besides the flow curves (their lag and
+    hysteresis as the datasheet states them)."""
     sensors: Sensors = field(default_factory=Sensors)
     """Sensor imperfections (docs/model/rig.md, §Sensors), on either profile."""
     plant: Plant = field(default_factory=Plant)
@@ -513,6 +622,7 @@ class RunConfig:
         if self.profile not in get_args(Profile):
             raise ConfigError("profile", f"must be 'ideal' or 'rig', got {self.profile!r}")
         self.sensors.validate()
+        self.datasheet.validate()
         self.plant.validate()
         if self.profile == "ideal" and (name := self.plant.explicit()) is not None:
             raise ConfigError(f"plant.{name}", "applies to the rig profile only (profile: 'rig')")
@@ -573,7 +683,7 @@ class RunConfig:
             )
         for name, most in UNCERTAINTY_MAX.items():
             v = getattr(self.uncertainty, name)
-            if not v <= most:
+            if v is not None and not v <= most:
                 raise ConfigError(f"uncertainty.{name}", f"must be at most {most:g}, got {v!r}")
         for name, (lo, hi) in TRAJECTORY_RANGES.items():
             v = getattr(self.trajectory, name)
@@ -669,6 +779,10 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
         if len(value) != len(args):
             raise ConfigError(path, f"must have {len(args)} entries, got {len(value)}")
         return tuple(_convert(a, v, f"{path}[{i}]") for i, (a, v) in enumerate(zip(args, value)))
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(path, f"must be true or false, got {value!r}")
+        return value
     if tp is float:
         return _number(value, path)
     if tp is int:

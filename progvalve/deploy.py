@@ -83,6 +83,7 @@ def controller_document(
     bounds: ThetaBounds,
     provenance: Mapping[str, Any],
     plant: Mapping[str, float] | None = None,
+    datasheet: Mapping[str, float] | None = None,
 ) -> dict[str, Any]:
     """The parameter set as a JSON-ready dict (a pure function of its arguments).
 
@@ -92,7 +93,10 @@ def controller_document(
     a calibration from a measured log identified of the machine (effective bulk modulus,
     entrained air, leakage, sensor delay, with standard errors, and the valves' lag and play
     it assumed; :meth:`~progvalve.calibration.LogCalibration.plant_parameters`), ``null`` in
-    the document when there is none.
+    the document when there is none. ``gains`` are those the controller runs with, every
+    profile default resolved (:meth:`~progvalve.config.Gains.resolved`); ``datasheet`` the
+    valves' lag and play the controller's loops were designed for
+    (:meth:`~progvalve.config.Datasheet.resolved`), ``null`` when not given.
     """
     if len(valve_maps) != N_VALVES or len(valve_sources) != N_VALVES:
         raise ConfigError("valve_maps", f"need exactly {N_VALVES} valves, got {len(valve_maps)}")
@@ -129,6 +133,7 @@ def controller_document(
             "gamma_valve": adaptation.gamma_valve,
         },
         "theta_bounds": bounds.to_dict(),
+        "datasheet": None if datasheet is None else {k: float(v) for k, v in datasheet.items()},
         "plant": None if plant is None else {k: float(v) for k, v in plant.items()},
         "units": dict(UNITS),
     }
@@ -206,6 +211,10 @@ def controller_header(doc: Mapping[str, Any], guard: str = "PROGVALVE_CONTROLLER
     lines.append(_array(f"{p.lower()}_theta_lo", tb["lo"]))
     lines.append(_array(f"{p.lower()}_theta_hi", tb["hi"]))
     lines.append(_array(f"{p.lower()}_theta_q_bounds", tb["q"]))
+    if doc.get("datasheet"):
+        lines.append("/* the valves' datasheet lag and play the loops were designed for (SI) */")
+        for k, v in doc["datasheet"].items():
+            lines.append(f"#define {p}_DATASHEET_{c_identifier(k).upper()} {c_number(float(v))}")
     if doc.get("plant"):
         lines.append("/* the machine's plant parameters identified with the valves (SI) */")
         for k, v in doc["plant"].items():

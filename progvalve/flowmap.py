@@ -202,6 +202,27 @@ def flow(m: MapBank, v: int, dp_pa: float, u_pct: float) -> float:
 
 
 @kernel
+def flow_and_slope(m: MapBank, v: int, dp_pa: float, u_pct: float) -> tuple[float, float]:
+    """f_m(ΔP, u) of valve v and its slope ∂f_m/∂u in m³/s per % (docs/model/flowmaps.md).
+
+    The map is linear in u between grid commands, so the slope is that of the segment u lies
+    in (the upper one at a grid command, 0 above the last); below the cracking point both are
+    0.
+    """
+    j, w = command_segment(m, v, u_pct)
+    a = -dp_pa if dp_pa < 0.0 else dp_pa
+    i, t = dp_segment(m, v, a)
+    ka = curve_conductance(m, v, i, j, w)
+    kb = curve_conductance(m, v, i + 1, j, w)
+    f = flow_between(m, v, ka, kb, t, dp_pa)
+    if u_pct >= m.c[v, m.n_u[v] - 1] or u_pct < m.c[v, 0]:
+        return f, 0.0
+    slope_k = lerp(m.dk[v, i, j], m.dk[v, i + 1, j], t) / m.dc[v, j]
+    slope: float = flow_between(m, v, slope_k, slope_k, 0.0, dp_pa)
+    return f, slope
+
+
+@kernel
 def command_for_flow(m: MapBank, v: int, q_m3_s: float, dp_pa: float) -> float:
     """Inverse map u = f_m⁻¹(Q, ΔP) of valve v, %.
 

@@ -58,6 +58,7 @@ KERNEL_MODULES = (
     "valves",
     "trajectory",
     "modes",
+    "valveid",
     "arc",
     "pid",
     "metrics",

@@ -42,7 +42,6 @@ import numpy as np
 from numpy.typing import NDArray
 
 from progvalve.arc import (
-    ARC_STATE,
     CTRL_OUT,
     ArcMemory,
     ARCSetup,
@@ -88,6 +87,7 @@ from progvalve.records import (
 )
 from progvalve.trajectory import Trajectory, TrajectoryTable, reference_at
 from progvalve.truetheta import ARITHMETIC_ERRORS, run_true_theta
+from progvalve.valveid import VID_STATE
 from progvalve.valves import N_VALVES, ValveDeviation
 
 __all__ = [
@@ -117,9 +117,12 @@ SENSOR_STATE = index(("started", "q_prev_rad", "qdot_est_rad_s", "p1_pa", "p2_pa
 pressures (docs/model/rig.md, §Sensors)."""
 SEEN = index(("q_rad", "qdot_rad_s", "p1_pa", "p2_pa"), "SeenColumns")
 """What the controller receives at a sample (after the delay)."""
-TOTALS = index(("pump_volume_m3", "energy_j", "i_log", "k", "phase"), "RunTotalsColumns")
-"""What a run accumulates besides the state: supplied volume and energy, log rows written,
-and where it is: the sample k and the phase (:data:`PHASE_CONTROL` or :data:`PHASE_PLANT`)."""
+TOTALS = index(
+    ("pump_volume_m3", "energy_j", "energy_rest_j", "i_log", "k", "phase"), "RunTotalsColumns"
+)
+"""What a run accumulates besides the state: supplied volume and energy (and the energy spent
+while the reference rests), log rows written, and where it is: the sample k and the phase
+(:data:`PHASE_CONTROL` or :data:`PHASE_PLANT`)."""
 PHASE_CONTROL = 1.0
 PHASE_PLANT = 2.0
 CONTROLLER = codes(ControllerKind)
@@ -283,6 +286,7 @@ def hold_interval(
     qv_log: FloatArray,
     aux_log: FloatArray,
     totals: FloatArray,
+    at_rest: bool,
 ) -> None:
     """The plant over one controller sample with the commands held: ``substeps`` RK4 steps.
 
@@ -291,8 +295,10 @@ def hold_interval(
     (the sample's own flows, for the log) go to ``qv_log``, and on the rig its pump flow to
     ``aux_log``. The energy is the supply's: P_s times the valves' supply flow on the ideal
     profile (an ideal source, which also takes flow back), the pump's delivery p_s·Q_pump >= 0
-    on the rig (docs/model/rig.md, §Supply).
+    on the rig (docs/model/rig.md, §Supply). With ``at_rest`` (the reference rests over the
+    sample) it is also added to the energy spent at rest.
     """
+    e0 = totals[TOTALS.energy_j]
     h = dt_s / substeps
     half_h = 0.5 * h
     for j in range(substeps):
@@ -315,6 +321,8 @@ def hold_interval(
             qs = 0.5 * (st.qv0[1] + st.qv0[3] + st.qv[1] + st.qv[3])
             totals[TOTALS.pump_volume_m3] += qs * h
             totals[TOTALS.energy_j] += p.boom.p_supply_pa * qs * h
+    if at_rest:
+        totals[TOTALS.energy_rest_j] += totals[TOTALS.energy_j] - e0
 
 
 @kernel
@@ -382,7 +390,8 @@ def control_sample(
     if cfg.controller == CONTROLLER.pid:
         pid_step(cfg.pid, cfg.adaptation.theta0, b, cm, s.pid, cfg.dt_control_s, meas, ref, out)
     else:
-        arc_step(r.arc, b, cm, s.ctrl, t_s, meas, ref, out)
+        ahead = reference_at(r.traj, t_s + cfg.task.preview_s)
+        arc_step(r.arc, b, cm, s.ctrl, t_s, meas, ref, ahead, out)
     ok = True
     for i in range(out.shape[0]):
         if not math.isfinite(out[i]):
@@ -420,6 +429,12 @@ def log_sample(b: Any, s: RunState, col: int, t_s: float, qd: float, x: FloatArr
     log[L.z1, col] = out[O.z1]
     log[L.z2, col] = out[O.z2]
     log[L.z3, col] = out[O.z3]
+    log[L.q1m_m3_s, col] = out[O.q1m_m3_s]
+    log[L.q2m_m3_s, col] = out[O.q2m_m3_s]
+    log[L.p_ld_n, col] = out[O.p_ld_n]
+    for i in range(5):
+        log[L.v1_gain_hat + i, col] = out[O.gain_hat_0 + i]
+        log[L.v1_shift_hat_pct + i, col] = out[O.shift_hat_0 + i]
     log[L.q_meas_rad, col] = seen[SEEN.q_rad]
     log[L.qdot_est_rad_s, col] = seen[SEEN.qdot_rad_s]
     log[L.p1_meas_pa, col] = seen[SEEN.p1_pa]
@@ -475,7 +490,8 @@ def run_samples(r: RunConstants, s: RunState, k_begin: int, k_end: int) -> tuple
             return RUN_DONE, k, 0
         for i in range(x.shape[0]):
             x_log[i] = x[i]
-        hold_interval(p, hold, dt, substeps, t, x, s.st, s.qv_log, s.aux_log, totals)
+        at_rest = abs(ref[1]) <= cfg.task.v_moving_rad_s
+        hold_interval(p, hold, dt, substeps, t, x, s.st, s.qv_log, s.aux_log, totals, at_rest)
         if k % cfg.log_every == 0:
             # the log shows the state at the sample, before its interval
             log_sample(p.boom, s, col, t, ref[0], x_log)
@@ -528,7 +544,7 @@ def prepare_run(
     dev = to_array_record(ValveDeviation, cfg.effective_valves())
     consts = RunConstants(
         cfg=_config_record(cfg),
-        arc=_arc_record(cfg, boom),
+        arc=_arc_record(cfg, boom, controller_maps or valve_maps),
         boom=boom.record,
         plant=plant_setup(cfg, boom, true_boom, plant_maps, dev),
         sensors=sensors,
@@ -594,19 +610,19 @@ def _config_record(cfg: RunConfig) -> Any:
     return rec
 
 
-_ARC_RECORDS: dict[int, tuple[RunConfig, BoomParams, Any]] = {}
+_ARC_RECORDS: dict[int, tuple[RunConfig, BoomParams, tuple[FlowMap, ...], Any]] = {}
 
 
-def _arc_record(cfg: RunConfig, boom: BoomParams) -> Any:
-    """The :class:`~progvalve.arc.ARCSetup` record of ``cfg`` on ``boom``, kept for the last few
-    configs (as :func:`_config_record`)."""
+def _arc_record(cfg: RunConfig, boom: BoomParams, maps: tuple[FlowMap, ...]) -> Any:
+    """The :class:`~progvalve.arc.ARCSetup` record of ``cfg`` on ``boom`` with the controller's
+    ``maps``, kept for the last few configs (as :func:`_config_record`)."""
     hit = _ARC_RECORDS.get(id(cfg))
-    if hit is not None and hit[0] is cfg and hit[1] == boom:
-        return hit[2]
-    rec = to_record(ARCSetup.from_config(boom, cfg))
+    if hit is not None and hit[0] is cfg and hit[1] == boom and hit[2] == maps:
+        return hit[3]
+    rec = to_record(ARCSetup.from_config(boom, cfg, maps))
     if len(_ARC_RECORDS) > 16:
         _ARC_RECORDS.clear()
-    _ARC_RECORDS[id(cfg)] = (cfg, boom, rec)
+    _ARC_RECORDS[id(cfg)] = (cfg, boom, maps, rec)
     return rec
 
 
@@ -708,12 +724,15 @@ def run_checked(
         series,
         energy_j=float(state.totals[TOTALS.energy_j]),
         pump_volume_m3=float(state.totals[TOTALS.pump_volume_m3]),
+        energy_rest_j=float(state.totals[TOTALS.energy_rest_j]),
     )
     metrics["theta_true"] = run_true_theta(consts, state, i_log, kind == "compiled")
     metrics["theta_bounds"] = ThetaBounds.from_config(b, cfg).to_dict()
     if cfg.controller != "pid" and cfg.adaptation.flow_errors == "per_valve":
-        c_hat = state.ctrl.arc[ARC_STATE.c1 : ARC_STATE.c5 + 1]
-        metrics["valve_gain_hat"] = [float(c) for c in c_hat]
+        metrics["valve_gain_hat"] = [float(g) - 1.0 for g in state.ctrl.belief.gain]
+        metrics["valve_shift_hat_pct"] = [float(s) for s in state.ctrl.belief.shift]
+        v = state.ctrl.vid.v
+        metrics["valve_learnt_s"] = [float(v[VID_STATE.learnt_0 + i]) for i in range(N_VALVES)]
     return SimResult(
         config=cfg,
         status=status,

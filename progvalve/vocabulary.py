@@ -106,6 +106,11 @@ FIELD_UNITS: dict[str, str] = {
     # ε_p bounds z_p·(robust term) of eq. (13): Pa · Pa/s
     "gains.eps_p": "Pa²/s",
     "gains.z3_scale_n": "N",
+    "gains.phase_margin_deg": "°",
+    "gains.observer_hz": "Hz",
+    "gains.pressure_filter_hz": "Hz",
+    "datasheet.valve_lag_s": "s",
+    "datasheet.valve_hysteresis_pct": "%",
     # Γ of eq. (7): θ̇ = Γ τ, with τ the regressor times the z it multiplies (eq. 22, 31)
     "adaptation.gamma[0]": "s²/rad²",
     "adaptation.gamma[1]": "1/s²",

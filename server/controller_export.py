@@ -85,8 +85,9 @@ def calibration_document(repo: Repository, calibration_id: str) -> dict[str, Any
         valve_maps=maps,
         valve_sources=sources,
         amplifier=[AmplifierSettings(**a) for a in res["amplifier_settings"]],
-        gains=cfg.gains,
+        gains=cfg.gains.resolved(cfg.profile),
         adaptation=cfg.adaptation,
+        datasheet=cfg.datasheet.resolved(cfg.profile),
         bounds=ThetaBounds.from_config(BoomParams(), cfg),
         provenance={
             "source": "calibration",
@@ -120,8 +121,9 @@ def tuning_document(repo: Repository, tuning_id: str) -> dict[str, Any]:
         valve_maps=maps,
         valve_sources=["catalogue"] * N_VALVES,
         amplifier=[amplifier_settings(fm, i + 1) for i, fm in enumerate(maps)],
-        gains=gains,
+        gains=gains.resolved(cfg.profile),
         adaptation=adaptation,
+        datasheet=cfg.datasheet.resolved(cfg.profile),
         bounds=ThetaBounds.from_config(BoomParams(), cfg),
         provenance={
             "source": "tuning",

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from progvalve.arc import Reference, ThetaBounds, adapt_step, load_force_law, proj
 from progvalve.boom import BoomParams
-from progvalve.config import RunConfig
+from progvalve.config import RunConfig, Uncertainty
 from progvalve.trajectory import Trajectory
 
 BOUNDS = ThetaBounds.from_config(BoomParams(), RunConfig())
@@ -19,9 +19,29 @@ floats = st.floats(-1e3, 1e3, allow_nan=False)
 
 def test_bounds_from_payload_range() -> None:
     b = BoomParams()
-    assert math.isclose(BOUNDS.lo[0], b.j_c_kg_m2 / (b.j_c_kg_m2 + 45.0 * 1.6**2))
-    assert BOUNDS.hi[0] == 1.0
-    assert BOUNDS.lo[2] == -BOUNDS.hi[2] > -1e-3
+    ideal = ThetaBounds.from_config(b, RunConfig(profile="ideal"))
+    assert math.isclose(ideal.lo[0], b.j_c_kg_m2 / (b.j_c_kg_m2 + 45.0 * 1.6**2))
+    assert ideal.hi[0] == 1.0
+    assert ideal.hi[1] == 100.0 / b.j_c_kg_m2
+    assert ideal.lo[2] == -ideal.hi[2] > -1e-3
+
+
+def test_bounds_widen_with_the_inertia_error_and_hold_the_rigs_true_theta() -> None:
+    """θ1's bounds with the stated error δ_J of J_c: J_c/((1 + δ_J) J_c + m_max l_e²) and
+    1/(1 − δ_J); the rig's own θ1 (its arm is 1.1 J_c) is inside them at every payload, which
+    the nominal J_c's bounds exclude at 45 kg."""
+    b = BoomParams()
+    rig = ThetaBounds.from_config(b, RunConfig())
+    assert math.isclose(rig.lo[0], b.j_c_kg_m2 / (1.2 * b.j_c_kg_m2 + 45.0 * 1.6**2))
+    assert math.isclose(rig.hi[0], 1.0 / 0.8)
+    assert math.isclose(rig.hi[1], 100.0 / (0.8 * b.j_c_kg_m2))
+    nominal = ThetaBounds.from_config(b, RunConfig(profile="ideal"))
+    for m_kg in (0.0, 10.0, 25.0, 45.0):
+        true = b.j_c_kg_m2 / (1.1 * b.j_c_kg_m2 + m_kg * b.l_e_m**2)
+        assert rig.lo[0] <= true <= rig.hi[0]
+    assert b.j_c_kg_m2 / (1.1 * b.j_c_kg_m2 + 45.0 * b.l_e_m**2) < nominal.lo[0]
+    stated = RunConfig(uncertainty=Uncertainty(inertia_error_bound=0.0))
+    assert ThetaBounds.from_config(b, stated).lo[0] == nominal.lo[0]
 
 
 @settings(max_examples=200, deadline=None)
@@ -70,7 +90,8 @@ def _pld(q: float, qdot: float, t: float, traj: Trajectory, th1: float, th2: flo
 
 
 def test_pld_partials_match_finite_differences() -> None:
-    """∂P_Ld/∂q, ∂P_Ld/∂q̇, ∂P_Ld/∂t of eq. (24): analytic against central differences."""
+    """∂P_Ld/∂q, ∂P_Ld/∂q̇, ∂P_Ld/∂t of eq. (24) and ∂P_Ld/∂θ̂1, ∂P_Ld/∂θ̂2 (the rates of the
+    least-squares estimates): analytic against central differences."""
     traj = Trajectory()
     rng = np.random.default_rng(1)
     checked = 0
@@ -95,6 +116,15 @@ def test_pld_partials_match_finite_differences() -> None:
         j1 = traj.eval_scalar(t + 2 * ht)[3]
         np.testing.assert_allclose(law.dq, fd_q, rtol=1e-5, atol=1e-3)
         np.testing.assert_allclose(law.dqdot, fd_v, rtol=1e-5, atol=1e-3)
+        h1, h2 = 1e-6, 1e-5
+        fd_1 = (_pld(q, qdot, t, traj, th1 + h1, th2) - _pld(q, qdot, t, traj, th1 - h1, th2)) / (
+            2 * h1
+        )
+        fd_2 = (_pld(q, qdot, t, traj, th1, th2 + h2) - _pld(q, qdot, t, traj, th1, th2 - h2)) / (
+            2 * h2
+        )
+        np.testing.assert_allclose(law.dth1, fd_1, rtol=1e-5, atol=1e-2)
+        np.testing.assert_allclose(law.dth2, fd_2, rtol=1e-5, atol=1e-2)
         if j0 == j1:
             fd_t = (
                 _pld(q, qdot, t + ht, traj, th1, th2) - _pld(q, qdot, t - ht, traj, th1, th2)

@@ -13,7 +13,15 @@ import pytest
 from progvalve.arc import ThetaBounds
 from progvalve.boom import BoomParams
 from progvalve.calibration import ValveEstimate, amplifier_settings, calibrated_map
-from progvalve.config import Adaptation, Gains, RunConfig
+from progvalve.config import (
+    RIG_OBSERVER_HZ,
+    RIG_PRESSURE_FILTER_HZ,
+    Adaptation,
+    Datasheet,
+    Gains,
+    RunConfig,
+)
+from progvalve.valves import RIG_HYSTERESIS_PCT, RIG_LAG_S
 from progvalve.deploy import c_number, controller_document, controller_header
 from progvalve.flowmap import load_default_flowmap
 
@@ -40,9 +48,10 @@ def doc() -> dict[str, object]:
         valve_maps=maps,
         valve_sources=["calibrated", "catalogue", "catalogue", "catalogue", "calibrated"],
         amplifier=amp,
-        gains=Gains(k1=13.7, k3=1.0 / 3.0),
+        gains=Gains(k1=13.7, k3=1.0 / 3.0).resolved("rig"),
         adaptation=Adaptation(),
         bounds=ThetaBounds.from_config(BoomParams(), RunConfig()),
+        datasheet=Datasheet().resolved("rig"),
         provenance={"calibration_id": "cal-x */ int evil;", "created_at": "2026-01-01T00:00:00Z"},
         plant=PLANT,
     )
@@ -73,7 +82,11 @@ def test_document_holds_the_maps_and_a_unit_for_every_number(doc: dict[str, obje
     assert d["gains"]["k1"] == 13.7
     assert d["provenance"]["progvalve_version"]
     units = d["units"]
-    for key in ("gains", "adaptation"):
+    # what the machine's controller runs with: the rig's defaults resolved, never null
+    assert d["gains"]["observer_hz"] == RIG_OBSERVER_HZ > 0.0
+    assert d["gains"]["pressure_filter_hz"] == RIG_PRESSURE_FILTER_HZ > 0.0
+    assert d["datasheet"] == {"valve_lag_s": RIG_LAG_S, "valve_hysteresis_pct": RIG_HYSTERESIS_PCT}
+    for key in ("gains", "adaptation", "datasheet"):
         for name, value in d[key].items():
             if isinstance(value, list):
                 for i in range(len(value)):

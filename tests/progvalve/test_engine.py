@@ -415,8 +415,8 @@ def test_mode_selection(state, t, qd_dot, p_l_req, z1, qdot, standard) -> None:
     ms[MODE_STATE.last_motion] = state[4]
     ms2 = ms.copy()
     args = (ARC.task, standard, BOOM.record, BANK)
-    a = select_mode(*args, ms, t, qd_dot, 0.2, p_l_req, z1, qdot)
-    b = python_version(select_mode)(*args, ms2, t, qd_dot, 0.2, p_l_req, z1, qdot)
+    a = select_mode(*args, ms, t, qd_dot, 0.2, p_l_req, z1, qdot, qd_dot, 1.0e5)
+    b = python_version(select_mode)(*args, ms2, t, qd_dot, 0.2, p_l_req, z1, qdot, qd_dot, 1.0e5)
     assert a == b
     np.testing.assert_array_equal(ms, ms2)
 
@@ -429,11 +429,19 @@ def test_mode_selection(state, t, qd_dot, p_l_req, z1, qdot, standard) -> None:
     p1=st.floats(0.0, 7e6),
     p2=st.floats(0.0, 7e6),
     gain=st.lists(st.floats(0.7, 1.3), min_size=5, max_size=5),
+    shift=st.lists(st.floats(-5.0, 5.0), min_size=5, max_size=5),
+    sides=st.tuples(st.sampled_from([-1.0, 0.0, 1.0]), st.sampled_from([-1.0, 0.0, 1.0])),
 )
-def test_allocation(mode, q1, q2, p1, p2, gain) -> None:
-    k = np.array(gain)
+def test_allocation(mode, q1, q2, p1, p2, gain, shift, sides) -> None:
+    k, sh = np.array(gain), np.array(shift)
     u, u2 = np.zeros(5), np.zeros(5)
-    allocate_commands(mode, q1, q2, p1, p2, BOOM.record, BANK, k, u)
-    python_version(allocate_commands)(mode, q1, q2, p1, p2, BOOM.record, BANK, k, u2)
+    ms = new_mode_state()
+    ms[MODE_STATE.head_side], ms[MODE_STATE.rod_side] = sides
+    ms2 = ms.copy()
+    allocate_commands(mode, q1, q2, p1, p2, BOOM.record, BANK, k, sh, ms, 5.0e-6, u)
+    python_version(allocate_commands)(
+        mode, q1, q2, p1, p2, BOOM.record, BANK, k, sh, ms2, 5.0e-6, u2
+    )
     np.testing.assert_array_equal(u, u2)
+    np.testing.assert_array_equal(ms, ms2)
     assert np.all((u >= 0.0) & (u <= 100.0))

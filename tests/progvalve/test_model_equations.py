@@ -22,7 +22,7 @@ from progvalve.boom import G_M_S2, boom_derivative
 from progvalve.config import RIG_PLANT, RIG_RELIEF_MARGIN_PA, RIG_SENSORS, TrueBoom
 from progvalve.flowmap import load_default_flowmap, map_bank
 from progvalve.jit import python_version
-from progvalve.modes import HOLD, HSRE, LSRR, SE, SR, allocate_commands
+from progvalve.modes import HOLD, HSRE, LSRR, SE, SR, allocate_commands, new_mode_state
 from progvalve.records import to_record
 from progvalve.valves import N_VALVES, RIG_HYSTERESIS_PCT, RIG_LAG_S
 
@@ -136,7 +136,8 @@ def test_each_mode_opens_the_valves_of_the_modes_page(
     u = np.zeros(N_VALVES)
     # a loaded head (P1 > P0 > 0) well inside the supply, as in every mode of this boom
     p1, p2 = 4.0e6, 1.0e6
-    allocate_commands(mode, s1 * 2.0e-4, s2 * 1.0e-4, p1, p2, BOOM.record, BANK, np.ones(5), u)
+    args = (BOOM.record, BANK, np.ones(5), np.zeros(5), new_mode_state(), 0.0)
+    allocate_commands(mode, s1 * 2.0e-4, s2 * 1.0e-4, p1, p2, *args, u)
     assert {i + 1 for i in range(N_VALVES) if u[i] > 0.0} == valves
     if mode == HSRE:
         assert u[2] == 100.0
@@ -156,7 +157,8 @@ SUPPLY_TO_TANK = ({1, 2}, {4, 5}, {2, 3, 5}, {4, 3, 1})
 )
 def test_no_mode_connects_the_supply_to_the_tank(mode, q1, q2, p1, p2) -> None:
     u = np.zeros(N_VALVES)
-    allocate_commands(mode, q1, q2, p1, p2, BOOM.record, BANK, np.ones(5), u)
+    args = (BOOM.record, BANK, np.ones(5), np.zeros(5), new_mode_state(), 5.0e-6)
+    allocate_commands(mode, q1, q2, p1, p2, *args, u)
     open_ = {i + 1 for i in range(N_VALVES) if u[i] > 0.0}
     assert not any(path <= open_ for path in SUPPLY_TO_TANK), (mode, open_)
 
