@@ -37,7 +37,7 @@ export function initFlowmaps(el, h = {}) {
     onStored: async (fm) => {
       selectedId = fm.id;
       await refreshList();
-      document.dispatchEvent(new CustomEvent("pv:flowmaps-changed", { detail: { ...fm, from: "flowmaps" } }));
+      emit(FLOWMAPS_CHANGED, { ...fm, from: "flowmaps" });
     },
   });
   api.health().then((hl) => {
