@@ -19,6 +19,7 @@ identified instead of being given a number.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -1100,3 +1101,90 @@ def calibrate_logs(
         hysteresis_pct=hysteresis_pct,
         window_s=window_s,
     )
+
+
+# -- what a calibration hands over -------------------------------------------------------------
+
+
+def calibration_provenance(
+    sources: Sequence[str], kind: str, catalogue_label: str, calibration_id: str | None = None
+) -> str:
+    """The provenance comment of a calibration's maps: which calibration, from which
+    ``sources`` (run ids, measurement ids or log files) of ``kind`` (``"runs"``,
+    ``"measurement"`` or ``"measurements"``, ``"log"`` or ``"logs"``), on which catalogue map."""
+    which = f"calibration {calibration_id}" if calibration_id else "calibration"
+    return (
+        f" Provenance: {which} from {kind} {', '.join(sources)}; catalogue map {catalogue_label}."
+    )
+
+
+@dataclass(frozen=True)
+class CalibratedSet:
+    """What a calibration gives the machine, per valve (1 … 5): the calibrated map of an
+    identified valve (None for one not identified, which keeps its catalogue map) and the
+    amplifier settings of the map it runs on."""
+
+    maps: tuple[FlowMap | None, ...]
+    amplifier: tuple[AmplifierSettings, ...]
+
+    @property
+    def amplifier_csv(self) -> str:
+        return amplifier_settings_csv(self.amplifier)
+
+    def valve_maps(self, catalogue: FlowMap) -> tuple[FlowMap, ...]:
+        """The map each valve runs on: its calibrated one, else ``catalogue``."""
+        return tuple(catalogue if fm is None else fm for fm in self.maps)
+
+
+def calibrated_set(
+    result: CalibrationResult,
+    catalogue: FlowMap,
+    *,
+    provenance: str | None = None,
+    max_current_ma: float | None = None,
+) -> CalibratedSet:
+    """The calibrated maps (:func:`calibrated_map`, named ``<catalogue> cal <valve>``, with the
+    ``provenance`` comment first) and the amplifier settings (:func:`amplifier_settings`) of a
+    calibration's ``result``: the one derivation of the service and the command line."""
+    maps: list[FlowMap | None] = []
+    amps = []
+    for est in result.valves:
+        fm = catalogue
+        if est.identified:
+            cal = calibrated_map(catalogue, est, name=f"{catalogue.name} cal {est.valve}")
+            comments = cal.comments if provenance is None else (provenance, *cal.comments)
+            fm = dataclasses.replace(cal, comments=comments)
+            maps.append(fm)
+        else:
+            maps.append(None)
+        amps.append(amplifier_settings(fm, est.valve, max_current_ma=max_current_ma))
+    return CalibratedSet(tuple(maps), tuple(amps))
+
+
+def estimate_dict(est: ValveEstimate) -> dict[str, Any]:
+    """A valve's estimate as JSON-ready values (its ranges as lists)."""
+    d = dataclasses.asdict(est)
+    d["dp_range_bar"] = list(est.dp_range_bar)
+    d["command_range_pct"] = list(est.command_range_pct)
+    return d
+
+
+def log_coverage_dict(c: LogCoverage) -> dict[str, Any]:
+    """What one log of a calibration showed of each valve, as JSON-ready values."""
+    return {
+        "n_samples": c.n_samples,
+        "n_windows": c.n_windows,
+        "mode_source": c.mode_source,
+        "mode_samples": dict(c.mode_samples),
+        "valves": [
+            {
+                "valve": v.valve,
+                "identifiable": v.identifiable,
+                "n_open_samples": v.n_open_samples,
+                "dp_range_bar": list(v.dp_range_bar),
+                "command_range_pct": list(v.command_range_pct),
+                "reason": v.reason,
+            }
+            for v in c.valves
+        ],
+    }

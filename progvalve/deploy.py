@@ -17,10 +17,13 @@ import re
 from collections.abc import Mapping, Sequence
 from typing import Any
 
+import numpy as np
+
 from progvalve import __version__
 from progvalve.arc import ThetaBounds
-from progvalve.calibration import AmplifierSettings
-from progvalve.config import Adaptation, Gains
+from progvalve.boom import BoomParams
+from progvalve.calibration import AmplifierSettings, amplifier_settings
+from progvalve.config import Adaptation, Gains, RunConfig
 from progvalve.errors import ConfigError
 from progvalve.flowmap import FlowMap
 from progvalve.valves import N_VALVES, VALVE_NAMES
@@ -134,6 +137,59 @@ def controller_document(
     }
 
 
+def parameter_set(
+    *,
+    catalogue: FlowMap,
+    catalogue_id: str | None,
+    catalogue_sha256: str,
+    valve_maps: Sequence[FlowMap],
+    valve_sources: Sequence[str],
+    amplifier: Sequence[AmplifierSettings] | None = None,
+    config: RunConfig | None = None,
+    provenance: Mapping[str, Any],
+    plant: Mapping[str, float] | None = None,
+    boom: BoomParams | None = None,
+) -> dict[str, Any]:
+    """:func:`controller_document` with the gains, adaptation rates and parameter bounds of
+    the run config ``config`` (default: the defaults) on ``boom`` (default: the reference
+    boom), and the amplifier settings of the valves' maps where ``amplifier`` is None: the one
+    assembly of a calibration's, a tuning's or a combined set, in the service and on the
+    command line."""
+    cfg = config or RunConfig()
+    amps = (
+        list(amplifier)
+        if amplifier is not None
+        else [amplifier_settings(fm, i + 1) for i, fm in enumerate(valve_maps)]
+    )
+    return controller_document(
+        catalogue=catalogue,
+        catalogue_id=catalogue_id,
+        catalogue_sha256=catalogue_sha256,
+        valve_maps=valve_maps,
+        valve_sources=valve_sources,
+        amplifier=amps,
+        gains=cfg.gains,
+        adaptation=cfg.adaptation,
+        bounds=ThetaBounds.from_config(boom or BoomParams(), cfg),
+        provenance=provenance,
+        plant=plant,
+    )
+
+
+def document_maps(doc: Mapping[str, Any]) -> tuple[FlowMap, ...]:
+    """The five valves' maps of a parameter set (:func:`controller_document`), as flow maps:
+    the same numbers, so a replay or a run with them is the set's."""
+    return tuple(
+        FlowMap(
+            name=str(v["map_name"]),
+            command_pct=np.asarray(v["command_pct"], dtype=np.float64),
+            dp_pa=np.asarray(v["dp_pa"], dtype=np.float64),
+            q_m3_s=np.asarray(v["q_m3_s"], dtype=np.float64),
+        )
+        for v in doc["valves"]
+    )
+
+
 # -- C header -----------------------------------------------------------------------------
 
 
@@ -221,4 +277,6 @@ __all__ = [
     "c_number",
     "controller_document",
     "controller_header",
+    "document_maps",
+    "parameter_set",
 ]

@@ -21,6 +21,7 @@ read by :mod:`progvalve.flowmap_csv`.
 from __future__ import annotations
 
 import functools
+import hashlib
 import math
 import os
 from dataclasses import dataclass, field
@@ -43,6 +44,7 @@ __all__ = [
     "MapBank",
     "command_for_flow",
     "default_flowmap_paths",
+    "default_flowmap_sha256",
     "flow",
     "full_open_dp",
     "load_default_flowmap",
@@ -623,3 +625,10 @@ def load_default_flowmap() -> FlowMap:
     """
     path = resources.files("progvalve.data") / f"{DEFAULT_FLOWMAP_NAME}.csv"
     return load_flowmap_csv(path, name=DEFAULT_FLOWMAP_NAME)
+
+
+def default_flowmap_sha256() -> str:
+    """SHA-256 of the shipped file of :func:`load_default_flowmap`: how a parameter set or a
+    calibration names the library's default map."""
+    path = resources.files("progvalve.data") / f"{DEFAULT_FLOWMAP_NAME}.csv"
+    return hashlib.sha256(path.read_bytes()).hexdigest()

@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Callable
-from dataclasses import dataclass, replace
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -68,6 +68,47 @@ class TuningResult:
         if self.default_cost == 0.0:
             return 0.0
         return 1.0 - self.cost / self.default_cost
+
+    def to_dict(self) -> dict[str, Any]:
+        """The result as JSON-ready values: what the service stores of a tuning and the
+        command line writes (the metrics' scalars only)."""
+        return {
+            "gains": asdict(self.gains),
+            "adaptation": asdict(self.adaptation),
+            "cost": self.cost,
+            "default_cost": self.default_cost,
+            "improvement": self.improvement,
+            "history": self.history,
+            "best_metrics": scalar_metrics(self.best_metrics),
+            "default_metrics": scalar_metrics(self.default_metrics),
+        }
+
+
+def tuned_config(scenario: RunConfig, result: Mapping[str, Any]) -> RunConfig:
+    """``scenario`` with the gains and adaptation rates of a stored tuning result
+    (:meth:`TuningResult.to_dict`)."""
+    gains = Gains(**result["gains"])
+    ad = dict(result["adaptation"])
+    adaptation = Adaptation(**{**ad, "gamma": tuple(ad["gamma"]), "theta0": tuple(ad["theta0"])})
+    return scenario.replace(gains=gains, adaptation=adaptation)
+
+
+def scalar_metrics(metrics: Mapping[str, Any]) -> dict[str, float]:
+    """The metrics that are single numbers, as floats."""
+    return {
+        k: float(v)
+        for k, v in metrics.items()
+        if isinstance(v, int | float) and not isinstance(v, bool)
+    }
+
+
+def validation_dict(cost_tuned: float, cost_default: float) -> dict[str, float | None]:
+    """The check of tuned gains on another scenario (:func:`evaluate`), JSON-ready."""
+    return {
+        "cost_tuned": cost_tuned,
+        "cost_default": cost_default,
+        "improvement": 1.0 - cost_tuned / cost_default if cost_default else None,
+    }
 
 
 def check_tuning(

@@ -11,12 +11,11 @@ from __future__ import annotations
 from typing import Any
 
 import progvalve
-from progvalve.arc import ThetaBounds
-from progvalve.boom import BoomParams
-from progvalve.calibration import AmplifierSettings, amplifier_settings
-from progvalve.config import Adaptation, Gains, RunConfig
-from progvalve.deploy import controller_document
+from progvalve.calibration import AmplifierSettings
+from progvalve.config import RunConfig
+from progvalve.deploy import parameter_set
 from progvalve.flowmap import FlowMap, parse_flowmap_csv
+from progvalve.tuning import tuned_config
 from progvalve.valves import N_VALVES
 from progvalve_server import services
 from progvalve_server.exceptions import ConflictError, NotFoundError
@@ -76,7 +75,7 @@ def calibration_document(repo: Repository, calibration_id: str) -> dict[str, Any
     maps, sources = calibration_maps(repo, calibration_id)
     run_ids = list(req.get("run_ids") or [])
     cfg, shared = _runs_config(repo, run_ids)
-    return controller_document(
+    return parameter_set(
         catalogue=catalogue,
         catalogue_id=cat_id,
         # the stored map's bytes (the result's own hash is of the re-written CSV for the
@@ -85,9 +84,7 @@ def calibration_document(repo: Repository, calibration_id: str) -> dict[str, Any
         valve_maps=maps,
         valve_sources=sources,
         amplifier=[AmplifierSettings(**a) for a in res["amplifier_settings"]],
-        gains=cfg.gains,
-        adaptation=cfg.adaptation,
-        bounds=ThetaBounds.from_config(BoomParams(), cfg),
+        config=cfg,
         provenance={
             "source": "calibration",
             "calibration_id": rec.id,
@@ -107,22 +104,15 @@ def tuning_document(repo: Repository, tuning_id: str) -> dict[str, Any]:
     rec = repo.get_tuning(tuning_id)
     if rec.status != "done" or not rec.result:
         raise ConflictError(f"tuning {tuning_id!r} is {rec.status}")
-    cfg = RunConfig.from_dict(rec.request["scenario"])
-    gains = Gains(**rec.result["gains"])
-    ad = dict(rec.result["adaptation"])
-    adaptation = Adaptation(**{**ad, "gamma": tuple(ad["gamma"]), "theta0": tuple(ad["theta0"])})
+    cfg = tuned_config(RunConfig.from_dict(rec.request["scenario"]), rec.result)
     catalogue = stored_flowmap(repo, cfg.flowmap_id)
-    maps = [catalogue] * N_VALVES
-    return controller_document(
+    return parameter_set(
         catalogue=catalogue,
         catalogue_id=cfg.flowmap_id,
         catalogue_sha256=services.flowmap_sha256(repo, cfg.flowmap_id),
-        valve_maps=maps,
+        valve_maps=[catalogue] * N_VALVES,
         valve_sources=["catalogue"] * N_VALVES,
-        amplifier=[amplifier_settings(fm, i + 1) for i, fm in enumerate(maps)],
-        gains=gains,
-        adaptation=adaptation,
-        bounds=ThetaBounds.from_config(BoomParams(), cfg),
+        config=cfg,
         provenance={
             "source": "tuning",
             "tuning_id": rec.id,

@@ -20,7 +20,7 @@ from typing import Any
 import progvalve
 from progvalve import ConfigError, RunConfig, parse_flowmap_csv
 from progvalve.config import duration_message
-from progvalve.flowmap import DEFAULT_FLOWMAP_NAME, default_flowmap_paths
+from progvalve.flowmap import default_flowmap_paths, default_flowmap_sha256
 from progvalve.valves import N_VALVES
 from progvalve.vocabulary import run_label
 from progvalve_server.config import Settings
@@ -151,10 +151,7 @@ def load_default_flowmaps(repo: Repository) -> list[FlowMapRecord]:
 @cache
 def library_default_sha256() -> str:
     """SHA-256 of the CSV of the library's default map (used when a run names no map)."""
-    for path in default_flowmap_paths():
-        if path.name == f"{DEFAULT_FLOWMAP_NAME}.csv":
-            return hashlib.sha256(path.read_bytes()).hexdigest()
-    return hashlib.sha256(progvalve.load_default_flowmap().to_csv().encode()).hexdigest()
+    return default_flowmap_sha256()
 
 
 def flowmap_source(repo: Repository, flowmap_id: str) -> tuple[bytes, str, float | None]:

@@ -27,16 +27,15 @@ import numpy as np
 
 import progvalve
 from progvalve.calibration import (
-    LogCoverage,
-    ValveEstimate,
-    amplifier_settings,
-    amplifier_settings_csv,
     calibrate,
     calibrate_logs,
-    calibrated_map,
+    calibrated_set,
+    calibration_provenance,
+    estimate_dict,
+    log_coverage_dict,
 )
 from progvalve.flowmap import FlowMap, parse_flowmap_csv
-from progvalve.tuning import CostWeights, evaluate, tune
+from progvalve.tuning import CostWeights, evaluate, tune, validation_dict
 from progvalve_server import orphans
 from progvalve_server.channel import JobLink, LinkClient
 
@@ -304,15 +303,10 @@ class CalibrationOutput:
     (:class:`progvalve.calibration.LogCoverage`)."""
 
 
-def _estimate(est: ValveEstimate) -> dict[str, Any]:
-    d = dataclasses.asdict(est)
-    d["dp_range_bar"] = list(est.dp_range_bar)
-    d["command_range_pct"] = list(est.command_range_pct)
-    return d
-
-
 def calibrate_job(inputs: CalibrationInputs) -> CalibrationOutput:
-    """Fit the five valves to the runs' series (:func:`progvalve.calibration.calibrate`)."""
+    """Fit the five valves to the runs' series (:func:`progvalve.calibration.calibrate`) or to
+    the measured logs (:func:`progvalve.calibration.calibrate_logs`), and derive the maps and
+    settings of :func:`progvalve.calibration.calibrated_set`."""
     catalogue = _parse(inputs.catalogue)
     series = [load_series(blob) for blob in inputs.series_npz]
     plant: dict[str, float] | None = None
@@ -322,7 +316,7 @@ def calibrate_job(inputs: CalibrationInputs) -> CalibrationOutput:
             series, catalogue, lag_s=inputs.lag_s, hysteresis_pct=inputs.hysteresis_pct
         )
         result, plant = fit.result, fit.plant_parameters()
-        logs = [_log_coverage(c) for c in fit.logs]
+        logs = [log_coverage_dict(c) for c in fit.logs]
     else:
         result = calibrate(series, catalogue)
     source = (
@@ -330,56 +324,28 @@ def calibrate_job(inputs: CalibrationInputs) -> CalibrationOutput:
         if inputs.measured
         else "runs"
     )
-    provenance = (
-        f" Provenance: calibration {inputs.calibration_id} from {source} "
-        f"{', '.join(inputs.run_ids)}; catalogue map {inputs.catalogue_label}."
+    provenance = calibration_provenance(
+        inputs.run_ids, source, inputs.catalogue_label, inputs.calibration_id
     )
-    csvs: list[str | None] = []
-    names: list[str] = []
-    amps = []
-    for est in result.valves:
-        fm = catalogue
-        name = f"{catalogue.name} calibrated valve {est.valve} ({inputs.calibration_id})"
-        if est.identified:
-            cal = calibrated_map(catalogue, est, name=f"{catalogue.name} cal {est.valve}")
-            fm = dataclasses.replace(cal, comments=(provenance, *cal.comments))
-            csvs.append(fm.to_csv())
-        else:
-            csvs.append(None)
-        names.append(name)
-        amps.append(amplifier_settings(fm, est.valve, max_current_ma=inputs.max_current_ma))
+    out = calibrated_set(
+        result, catalogue, provenance=provenance, max_current_ma=inputs.max_current_ma
+    )
+    names = tuple(
+        f"{catalogue.name} calibrated valve {est.valve} ({inputs.calibration_id})"
+        for est in result.valves
+    )
     return CalibrationOutput(
-        valves=[_estimate(e) for e in result.valves],
+        valves=[estimate_dict(e) for e in result.valves],
         n_samples=result.n_samples,
         rms_residual_lpm=result.rms_residual_lpm,
-        map_csv=tuple(csvs),
-        map_names=tuple(names),
-        amplifier_settings=[dataclasses.asdict(a) for a in amps],
-        amplifier_csv=amplifier_settings_csv(amps),
+        map_csv=tuple(None if fm is None else fm.to_csv() for fm in out.maps),
+        map_names=names,
+        amplifier_settings=[dataclasses.asdict(a) for a in out.amplifier],
+        amplifier_csv=out.amplifier_csv,
         catalogue_sha256=hashlib.sha256(catalogue.to_csv().encode()).hexdigest(),
         plant=plant,
         logs=logs,
     )
-
-
-def _log_coverage(c: LogCoverage) -> dict[str, Any]:
-    return {
-        "n_samples": c.n_samples,
-        "n_windows": c.n_windows,
-        "mode_source": c.mode_source,
-        "mode_samples": dict(c.mode_samples),
-        "valves": [
-            {
-                "valve": v.valve,
-                "identifiable": v.identifiable,
-                "n_open_samples": v.n_open_samples,
-                "dp_range_bar": list(v.dp_range_bar),
-                "command_range_pct": list(v.command_range_pct),
-                "reason": v.reason,
-            }
-            for v in c.valves
-        ],
-    }
 
 
 # ------------------------------------------------------------------------------ tunings
@@ -400,14 +366,6 @@ class TuningInputs:
     link: JobLink | None = None
     """Progress ``{evaluation, n, cost, best_cost, history}`` out, cancellation in."""
     progress_interval_s: float = 0.2
-
-
-def _scalars(metrics: Mapping[str, Any]) -> dict[str, float]:
-    return {
-        k: float(v)
-        for k, v in metrics.items()
-        if isinstance(v, int | float) and not isinstance(v, bool)
-    }
 
 
 def tune_job(inputs: TuningInputs) -> tuple[str, dict[str, Any]]:
@@ -439,26 +397,12 @@ def tune_job(inputs: TuningInputs) -> tuple[str, dict[str, Any]]:
             if link.cancel():  # stopped before a first result
                 return "cancelled", {}
             raise
-        out: dict[str, Any] = {
-            "gains": dataclasses.asdict(res.gains),
-            "adaptation": dataclasses.asdict(res.adaptation),
-            "cost": res.cost,
-            "default_cost": res.default_cost,
-            "improvement": res.improvement,
-            "history": res.history,
-            "best_metrics": _scalars(res.best_metrics),
-            "default_metrics": _scalars(res.default_metrics),
-            "validation": None,
-        }
+        out: dict[str, Any] = {**res.to_dict(), "validation": None}
         if inputs.validate_on is not None and not link.cancel():
             vcfg = progvalve.RunConfig.from_dict(inputs.validate_on)
             vfm = None if inputs.validate_map is None else _parse(inputs.validate_map)
             tuned, default = evaluate(vcfg, res.gains, res.adaptation, weights, flowmap=vfm)
-            out["validation"] = {
-                "cost_tuned": tuned,
-                "cost_default": default,
-                "improvement": 1.0 - tuned / default if default else None,
-            }
+            out["validation"] = validation_dict(tuned, default)
         return ("cancelled" if link.cancel() else "done"), out
     finally:
         link.client.close()
