@@ -258,7 +258,7 @@ def practice_log(
     *,
     duration_s: float = 40.0,
     valves: Sequence[ValveDeviation] | None = None,
-    valve_seed: int | None = None,
+    valve_seed: int = 1,
     payload_kg: float = 0.0,
     seed: int = 1,
     profile: Profile = "rig",
@@ -277,7 +277,8 @@ def practice_log(
     from ``seed``, friction, leakage, air, parameter mismatch) carrying ``payload_kg``, its
     ARC following the plan (``modes: "auto"``, so that the regeneration modes open valve 3),
     on the valves ``valves`` (five deviations from ``flowmap``, default the shipped map), or
-    on :func:`random_valves` of ``valve_seed`` (default ``seed``) when none are given. The log
+    on :func:`random_valves` of ``valve_seed`` when none are given (``valve_seed`` is the
+    machine, ``seed`` its sensor noise: two logs of one machine differ in ``seed`` only). The log
     is written by :func:`~progvalve.measured_log.write_measured_log` in ``units`` (default
     :data:`PRACTICE_UNITS`) at ``rate_hz`` (1 kHz divided by a whole number), ``mode`` with
     the mode column, the commands in mA with ``max_current_ma``. ``progress(fraction)`` follows
@@ -296,8 +297,9 @@ def practice_log(
 
     plan = excitation_plan(duration_s)
     chosen = {**PRACTICE_UNITS, **dict(units or {})}
+    vs: int | None
     if valves is None:
-        vs = valve_seed if valve_seed is not None else seed
+        vs = valve_seed
         true_valves = random_valves(vs)
     else:
         vs = None

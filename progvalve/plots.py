@@ -184,3 +184,120 @@ def plot_robustness(res: RobustnessResult, path: str | Path) -> None:
     )
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_valve_calibration(
+    catalogue: FlowMap,
+    calibrated: FlowMap | None,
+    estimate: dict[str, Any],
+    path: str | Path,
+) -> None:
+    """One valve's calibration: Q (L/min) against command (%) at the catalogue's ΔP curves,
+    catalogue dashed and calibrated solid, the commands and ΔP the data covered shaded, the
+    estimate with its standard errors in the title (``estimate`` as the service stores it)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    lo_dp, hi_dp = estimate.get("dp_range_bar") or (np.nan, np.nan)
+    lo_u, hi_u = estimate.get("command_range_pct") or (np.nan, np.nan)
+    if np.isfinite(lo_u) and np.isfinite(hi_u):
+        ax.axvspan(lo_u, hi_u, color="0.92", zorder=0, label="commands in the data")
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, dp in enumerate(catalogue.dp_pa):
+        c = colours[i % len(colours)]
+        bar = dp / PA_PER_BAR
+        covered = np.isfinite(lo_dp) and lo_dp * 0.8 <= bar <= hi_dp * 1.25
+        ax.plot(
+            catalogue.command_pct,
+            m3_s_to_lpm(catalogue.q_m3_s[i]),
+            ls="--",
+            lw=1.0,
+            color=c,
+            alpha=1.0 if covered else 0.35,
+        )
+        if calibrated is not None:
+            j = int(np.argmin(np.abs(calibrated.dp_pa - dp)))
+            ax.plot(
+                calibrated.command_pct,
+                m3_s_to_lpm(calibrated.q_m3_s[j]),
+                lw=1.6,
+                color=c,
+                alpha=1.0 if covered else 0.35,
+                label=f"{bar:g} bar",
+            )
+    valve = int(estimate["valve"])
+    if estimate.get("identified"):
+        title = (
+            f"valve {valve}: gain error {100 * estimate['gain_error']:+.2f} ± "
+            f"{100 * estimate['gain_error_std']:.2f} %, shift "
+            f"{estimate['deadband_shift_pct']:+.2f} ± {estimate['deadband_shift_std_pct']:.2f} %"
+        )
+    else:
+        title = f"valve {valve}: not identified"
+    ax.set_title(title, fontsize=10)
+    ax.set_xlabel("command (%)")
+    ax.set_ylabel("flow (L/min)")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7, title="dashed: catalogue, solid: calibrated", title_fontsize=7)
+    if not estimate.get("identified") and estimate.get("reason"):
+        ax.text(0.02, 0.95, str(estimate["reason"]), transform=ax.transAxes, fontsize=8, va="top")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_validation(
+    series: dict[str, Any], fits: dict[str, Any], path: str | Path, title: str = ""
+) -> None:
+    """Predicted against measured chamber pressures (bar) of a model validation, with the
+    fit of each chamber; ``series`` has ``t_s``, ``p1_meas_pa``, ``p1_pred_pa``,
+    ``p2_meas_pa``, ``p2_pred_pa``."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True)
+    t = np.asarray(series["t_s"], dtype=float)
+    for ax, side, name in zip(axes, ("p1", "p2"), ("P1 (head)", "P2 (rod)")):
+        meas = np.asarray(series[f"{side}_meas_pa"], dtype=float) / PA_PER_BAR
+        pred = np.asarray(series[f"{side}_pred_pa"], dtype=float) / PA_PER_BAR
+        ax.plot(t, meas, lw=1.0, color="k", label="measured")
+        ax.plot(t, pred, lw=1.2, ls="--", color="tab:red", label="predicted")
+        fit = fits.get(f"fit_{side}_pct")
+        shown = "–" if fit is None or not np.isfinite(fit) else f"{fit:.1f} %"
+        ax.set_ylabel(f"{name} (bar)")
+        ax.set_title(f"{name}: fit {shown}", fontsize=9)
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8, loc="upper right")
+    axes[-1].set_xlabel("t (s)")
+    fig.suptitle(
+        title
+        or "chamber pressures: measured and predicted "
+        "(fit = 100·(1 − ‖y − ŷ‖/‖y − ȳ‖); negative: worse than the mean)",
+        fontsize=9,
+    )
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_tuning(history: Sequence[dict[str, float]], default_cost: float, path: str | Path) -> None:
+    """The cost of every evaluation of a gain search and the best so far, against the cost
+    of the default gains."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    costs = np.array([h["cost"] for h in history], dtype=float)
+    k = np.arange(1, costs.size + 1)
+    ax.plot(k, costs, "o", ms=3, color="0.5", label="evaluation")
+    if costs.size:
+        ax.plot(
+            k,
+            np.minimum.accumulate(np.minimum(costs, default_cost)),
+            color="tab:blue",
+            label="best so far",
+        )
+    ax.axhline(default_cost, color="k", ls="--", lw=0.8, label="default gains")
+    ax.set_xlabel("evaluation")
+    ax.set_ylabel("cost (1 = default gains per term)")
+    ax.set_yscale("log")
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

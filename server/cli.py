@@ -13,10 +13,29 @@ import os
 import sys
 from typing import Any
 
+SERVE_DESCRIPTION = (
+    "Starts the service: the dashboard at the printed address, the REST API under /api "
+    "(its documentation at /docs), the live stream of runs and the 3D scene, with an "
+    "embedded SQLite store in the data directory and the shipped flow maps loaded. The "
+    "other commands work through it with --url or PROGVALVE_URL. Settings beyond these "
+    "options come from PROGVALVE_* environment variables."
+)
+SERVE_EXAMPLES = """\
+examples:
+  progvalve serve                                   # http://127.0.0.1:8000/, store in ./var
+  progvalve serve --port 8080 --data-dir /srv/progvalve
+  PROGVALVE_URL=http://127.0.0.1:8000 progvalve calibrate rig.csv --out cal   # through it"""
+
 
 def add_serve_command(sub: Any) -> None:
     """Add ``serve [--host] [--port] [--data-dir]`` to the ``progvalve`` subparsers."""
-    s = sub.add_parser("serve", help="start the web service (REST API, live stream, batches)")
+    s = sub.add_parser(
+        "serve",
+        help="start the web service (dashboard, REST API, live stream, batches)",
+        description=SERVE_DESCRIPTION,
+        epilog=SERVE_EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     s.add_argument("--host", default=None, help="interface to bind (default 127.0.0.1)")
     s.add_argument("--port", type=int, default=None, help="port (default 8000)")
     s.add_argument(
