@@ -38,6 +38,17 @@ def _true_valves(runs: Sequence[RunRecord]) -> list[dict[str, float]] | None:
     return [{"gain_error": g, "deadband_shift_pct": s} for g, s in valves[0]]
 
 
+def _practice_valves(logs: Sequence[Any]) -> list[dict[str, float]] | None:
+    """The true valves of practice logs (made on the simulated rig) when they all share them."""
+    valves = [(m.meta.get("practice") or {}).get("valves") for m in logs]
+    if not valves or valves[0] is None or any(v != valves[0] for v in valves):
+        return None
+    return [
+        {"gain_error": float(v["gain_error"]), "deadband_shift_pct": float(v["deadband_shift_pct"])}
+        for v in valves[0]
+    ]
+
+
 def _catalogue_map(repo: Any, asked: str | None, inherited: str | None, whose: str) -> str | None:
     """The catalogue map of a calibration: ``asked`` (which must exist), else the one its
     source was made with (``inherited``, None = the default map), which must still exist."""
@@ -192,7 +203,7 @@ class CalibrationJobs(SerialJobService):
                 else (currents.pop() if currents else None),
                 "lag_s": lag_s,
                 "hysteresis_pct": hysteresis_pct,
-                "true_valves": None,
+                "true_valves": _practice_valves(found),
             },
             created_at=utc_now(),
         )

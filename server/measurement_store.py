@@ -82,6 +82,9 @@ class MeasurementRepository(Protocol):
     def open_measurement_series(
         self, measurement_id: str
     ) -> contextlib.AbstractContextManager[BinaryIO | None]: ...
+    def open_measurement_file(
+        self, measurement_id: str
+    ) -> contextlib.AbstractContextManager[BinaryIO | None]: ...
 
 
 _COLUMNS = "id, name, sha256, size_bytes, created_at, flowmap_id, max_current_ma, meta_json"
@@ -195,6 +198,12 @@ class SqliteMeasurements:
         """The stored series archive as a read-only file (None once deleted), read in place
         under one read snapshot of a connection of its own."""
         return self._open_blob("measurement_data", "measurement_id", measurement_id, "series")
+
+    def open_measurement_file(
+        self, measurement_id: str
+    ) -> contextlib.AbstractContextManager[BinaryIO | None]:
+        """The stored file, byte for byte as uploaded (or made), read in place the same way."""
+        return self._open_blob("measurement_data", "measurement_id", measurement_id, "original")
 
 
 def _fill_blob(

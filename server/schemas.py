@@ -358,6 +358,11 @@ class MeasurementDetail(MeasurementSummary):
         description="The channel map the file was read with (project name → the log's own "
         "name), as given; `sources` says where each series came from.",
     )
+    practice: dict[str, Any] | None = Field(
+        None,
+        description="A practice log (POST /api/measurements/practice): what made it, with "
+        "`valves`, the true valves a calibration of it should find; null for an upload.",
+    )
 
 
 class LogChannelOut(BaseModel):
@@ -453,6 +458,7 @@ def measurement_detail(rec: MeasurementRecord) -> MeasurementDetail:
         ignored_columns=m["ignored_columns"],
         format=m.get("format", "csv"),
         channel_map=m.get("channel_map", {}),
+        practice=m.get("practice"),
     )
 
 
@@ -486,9 +492,7 @@ def flowmap_grid(g: dict[str, Any]) -> FlowMapGrid:
 
 
 def flowmap_detail(rec: FlowMapRecord) -> FlowMapDetail:
-    provenance = (
-        None if rec.provenance is None else ChartProvenance.model_validate(rec.provenance)
-    )
+    provenance = None if rec.provenance is None else ChartProvenance.model_validate(rec.provenance)
     return FlowMapDetail(
         **flowmap_summary(rec).model_dump(),
         comments=list(rec.comments),

@@ -406,3 +406,42 @@ def tune_job(inputs: TuningInputs) -> tuple[str, dict[str, Any]]:
         return ("cancelled" if link.cancel() else "done"), out
     finally:
         link.client.close()
+
+
+# ------------------------------------------------------------------------ practice logs
+
+
+@dataclass(frozen=True)
+class PracticeInputs:
+    """A practice log's options (the keyword arguments of
+    :func:`progvalve.excitation.practice_log`) and the catalogue map its valves deviate from."""
+
+    options: dict[str, Any]
+    catalogue: FlowMapSource | None
+
+
+@dataclass(frozen=True)
+class PracticeOutput:
+    """The log as written, read back, and its truth; or the field and message of a refusal
+    (the library's errors are not sent across processes as exceptions)."""
+
+    text: str | None = None
+    log: Any = None
+    truth: dict[str, Any] | None = None
+    error_field: str | None = None
+    error: str | None = None
+
+
+def practice_job(inputs: PracticeInputs) -> PracticeOutput:
+    """Run the excitation plan on the simulated rig (:func:`progvalve.excitation.practice_log`)."""
+    from progvalve.errors import ConfigError, ProgvalveError, SimulationError
+    from progvalve.excitation import practice_log
+
+    try:
+        fm = None if inputs.catalogue is None else _parse(inputs.catalogue)
+        p = practice_log(**inputs.options, flowmap=fm)
+    except ConfigError as exc:
+        return PracticeOutput(error_field=exc.field, error=exc.message)
+    except (ProgvalveError, SimulationError) as exc:
+        return PracticeOutput(error_field="", error=str(exc))
+    return PracticeOutput(text=p.text, log=p.log, truth=p.truth())

@@ -164,7 +164,9 @@ def _calibrate_here(
     texts = [None if fm is None else fm.to_csv() for fm in cs.maps]
     # the maps as written, read back: what the service stores and its parameter sets hold
     stored = [
-        catalogue if t is None else parse_flowmap_csv(t.encode(), name=f"{catalogue.name} cal {i}")
+        catalogue
+        if t is None
+        else parse_flowmap_csv(t.encode(), name=f"{catalogue.name} calibrated valve {i}")
         for i, t in enumerate(texts, start=1)
     ]
     plant = fit.plant_parameters()
@@ -463,6 +465,8 @@ def _validate_here(args: argparse.Namespace, channels: Mapping[str, str] | None)
         "rmse_p2_pa": res.rmse_p2_pa,
         "fields": list(cols),
         "columns": cols,
+        "measurement_id": None,
+        "calibration_id": None,
     }
 
 

@@ -150,7 +150,7 @@ def _tuning_set(cfg: Any, fm: Any, data: bytes | None, scenario: dict[str, Any])
         valve_maps=[fm] * 5,
         valve_sources=["catalogue"] * 5,
         config=cfg,
-        provenance={"source": "tuning", "tuning_id": None, "scenario": scenario},
+        provenance={"source": "tuning", "scenario": scenario},
     )
 
 

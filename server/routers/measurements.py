@@ -19,19 +19,24 @@ gets 409 naming the stored log unless ``allow_duplicate`` is true.
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
+import io
 import json
 import tempfile
-from typing import Annotated, Any, BinaryIO
+from typing import TYPE_CHECKING, Annotated, Any, BinaryIO, Literal
 
 from fastapi import APIRouter, File, Form, Request, Response, UploadFile
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, StreamingResponse
+from pydantic import BaseModel, Field
 
+from progvalve.excitation import MAX_PLAN_S, MIN_PLAN_S
 from progvalve.logformats import BINARY_FORMATS, HEAD_BYTES, detect_format
 from progvalve.measured_log import inspect_log, read_measured_log
-from progvalve_server import series_stream
-from progvalve_server.deps import RepoDep, SettingsDep
+from progvalve.valves import ValveDeviation
+from progvalve_server import series_stream, services, worker
+from progvalve_server.deps import RepoDep, RunnerDep, SettingsDep
 from progvalve_server.error_responses import responses
 from progvalve_server.exceptions import InvalidInputError, NotFoundError, PayloadTooLargeError
 from progvalve_server.log_shape import check_log_shape
@@ -56,7 +61,11 @@ from progvalve_server.schemas import (
 from progvalve_server.security import content_disposition, label_from_upload
 from progvalve_server.services import new_id
 from progvalve_server.storage import Repository, utc_now
+from progvalve_server.sweeps import field_loc
 from progvalve_server.worker import load_series, write_series
+
+if TYPE_CHECKING:
+    from progvalve.measured_log import MeasuredLog
 
 router = APIRouter(prefix="/measurements", tags=["measurements"])
 channels_router = APIRouter(prefix="/log-channels", tags=["measurements"])
@@ -220,6 +229,18 @@ def upload_measurement(
         max_current_ma=max_current_ma,
         meta=log.metadata(),
     )
+    return _store(repo, rec, upload, log, allow_duplicate)
+
+
+def _store(
+    repo: Repository,
+    rec: MeasurementRecord,
+    original: BinaryIO,
+    log: MeasuredLog,
+    allow_duplicate: bool,
+) -> MeasurementDetail | JSONResponse:
+    """Store a read log: its file (``original``, at 0) and its series, deflated column by
+    column onto disk first, in one transaction (409 naming a stored copy of the same file)."""
     with tempfile.TemporaryFile() as archive:
         write_series(log.series, archive)  # deflated column by column, onto disk
         series = MeasurementSeries(
@@ -230,12 +251,141 @@ def upload_measurement(
         )
         del log  # only the files on disk from here on
         archive.seek(0)
-        upload.seek(0)
+        original.seek(0)
         try:
-            repo.add_measurement(rec, upload, series, allow_duplicate=allow_duplicate)
+            repo.add_measurement(rec, original, series, allow_duplicate=allow_duplicate)
         except DuplicateMeasurementError as exc:  # stored meanwhile by another upload
             return _duplicate(exc)
     return measurement_detail(rec)
+
+
+# ------------------------------------------------------------------------- practice
+
+
+class PracticeValveIn(BaseModel):
+    gain_error: float = Field(0.0, allow_inf_nan=False, description="Fraction: +0.1 = 10 % more.")
+    deadband_shift_pct: float = Field(0.0, allow_inf_nan=False, description="Command shift, %.")
+
+
+class PracticeUnitsIn(BaseModel):
+    """The log's units: ``angle`` is the angle, or the cylinder's pin-to-pin length in m or
+    mm; ``command`` ``ma`` needs ``max_current_ma``."""
+
+    time: Literal["s", "ms"] = "s"
+    angle: Literal["rad", "deg", "m", "mm"] = "deg"
+    pressure: Literal["pa", "bar", "psi", "mpa"] = "bar"
+    command: Literal["pct", "ma"] = "pct"
+
+
+class PracticeIn(BaseModel):
+    """A practice log: the excitation plan run on the simulated rig (docs/calibration.md,
+    §Practice without a machine)."""
+
+    name: str | None = Field(None, max_length=1000, description="Label; default from the seeds.")
+    duration_s: float = Field(
+        40.0, ge=MIN_PLAN_S, le=MAX_PLAN_S, allow_inf_nan=False, description="Plan length."
+    )
+    valves: list[PracticeValveIn] | None = Field(
+        None,
+        min_length=5,
+        max_length=5,
+        description="The five true valves; null: random ones of `valve_seed`.",
+    )
+    valve_seed: int = Field(1, ge=0, le=2**31, description="Which random valves (the machine).")
+    payload_kg: float = Field(0.0, allow_inf_nan=False, description="Payload on the boom.")
+    seed: int = Field(1, ge=0, le=2**31, description="Seed of the sensor noise.")
+    profile: Literal["rig", "ideal"] = "rig"
+    units: PracticeUnitsIn = PracticeUnitsIn()
+    rate_hz: float = Field(
+        500.0, ge=1.0, le=1000.0, allow_inf_nan=False, description="1 kHz / a whole number."
+    )
+    max_current_ma: float | None = Field(None, gt=0.0, le=1e5, allow_inf_nan=False)
+    mode: bool = Field(False, description="Write the working-mode column.")
+    delimiter: Literal["comma", "semicolon", "tab"] = "comma"
+    flowmap_id: str | None = Field(
+        None, max_length=200, description="The catalogue map the valves deviate from."
+    )
+    allow_duplicate: bool = Field(
+        False, description="Store it even when the same log (same options) is stored."
+    )
+
+
+DELIMITERS = {"comma": ",", "semicolon": ";", "tab": "\t"}
+
+
+@router.post(
+    "/practice",
+    status_code=201,
+    response_model=MeasurementDetail,
+    responses={**responses(413, 422), **DUPLICATE_RESPONSE},
+    summary="Practise without a machine: run the excitation plan on the simulated rig and "
+    "store what its sensors saw as a measured log",
+    description="Runs the excitation plan (5 … 60 s) on the simulated rig with the chosen "
+    "valve errors (or random ones of `valve_seed`), payload and noise seed in a worker, "
+    "writes the log as a rig logger would (units, rate, delimiter, mode column) and stores "
+    "it as a measured log, with its true valves in `practice`. Bounded: at most 60 s of "
+    "simulation and 60,001 rows. The same options give the same file: 409 naming the stored "
+    "log unless `allow_duplicate`.",
+)
+async def create_practice_log(
+    body: PracticeIn,
+    repo: RepoDep,
+    runner: RunnerDep,
+    settings: SettingsDep,
+) -> MeasurementDetail | JSONResponse:
+    if body.flowmap_id is not None and not await run_in_threadpool(
+        repo.flowmap_exists, body.flowmap_id
+    ):
+        raise InvalidInputError(("body", "flowmap_id"), f"unknown flow map {body.flowmap_id!r}")
+    options: dict[str, Any] = {
+        "duration_s": body.duration_s,
+        "valves": None
+        if body.valves is None
+        else [ValveDeviation(v.gain_error, v.deadband_shift_pct) for v in body.valves],
+        "valve_seed": body.valve_seed,
+        "payload_kg": body.payload_kg,
+        "seed": body.seed,
+        "profile": body.profile,
+        "units": body.units.model_dump(),
+        "rate_hz": body.rate_hz,
+        "max_current_ma": body.max_current_ma,
+        "mode": body.mode,
+        "delimiter": DELIMITERS[body.delimiter],
+    }
+    catalogue = (
+        None
+        if body.flowmap_id is None
+        else await run_in_threadpool(services.flowmap_source, repo, body.flowmap_id)
+    )
+    inputs = worker.PracticeInputs(options=options, catalogue=catalogue)
+    out: worker.PracticeOutput = await asyncio.wrap_future(
+        runner.submit_task(worker.practice_job, inputs)
+    )
+    if out.error is not None or out.text is None:
+        field = out.error_field or "body"
+        loc = ("body", *field_loc(field)) if out.error_field else ("body",)
+        raise InvalidInputError(loc, out.error or "the practice run failed", field=field)
+    data = out.text.encode("utf-8")
+    if len(data) > settings.max_log_bytes:
+        raise PayloadTooLargeError(
+            f"the log would be {len(data)} bytes, over the limit of {settings.max_log_bytes}"
+        )
+    truth = out.truth or {}
+    rec = MeasurementRecord(
+        id=new_id("ms"),
+        name=label_from_upload(
+            body.name or f"practice, valve seed {body.valve_seed}, noise seed {body.seed}", None
+        ),
+        sha256=hashlib.sha256(data).hexdigest(),
+        size_bytes=len(data),
+        created_at=utc_now(),
+        flowmap_id=body.flowmap_id,
+        max_current_ma=body.max_current_ma,
+        meta={**out.log.metadata(), "practice": truth},
+    )
+    return await run_in_threadpool(
+        _store, repo, rec, io.BytesIO(data), out.log, body.allow_duplicate
+    )
 
 
 @channels_router.post(
@@ -325,6 +475,35 @@ async def get_measurement_series(
     chunks = series_stream.json_columns(req, lambda: repo.open_measurement_series(req.run_id))
     return series_stream.response(
         request.app.state, settings.max_large_series, req, chunks, "application/json"
+    )
+
+
+@router.get(
+    "/{measurement_id}/file",
+    response_class=Response,
+    responses={200: {"content": {"application/octet-stream": {}}}, **responses(404)},
+    summary="The log's file, byte for byte as it was uploaded (or made by a practice run)",
+)
+def get_measurement_file(measurement_id: str, repo: RepoDep) -> Response:
+    rec = repo.get_measurement(measurement_id)
+    with repo.open_measurement_file(measurement_id) as f:
+        if f is None:
+            raise NotFoundError("file of measurement", measurement_id)
+        data = f.read()  # at most the upload limit
+    fmt = rec.meta.get("format", "csv")
+    ext = {
+        "csv": "csv",
+        "mat5": "mat",
+        "mat73": "mat",
+        "hdf5": "h5",
+        "parquet": "parquet",
+        "tdms": "tdms",
+        "mdf": "mf4",
+    }.get(fmt, "bin")
+    return Response(
+        content=data,
+        media_type="text/csv" if fmt == "csv" else "application/octet-stream",
+        headers={"Content-Disposition": content_disposition(f"{rec.id}.{ext}")},
     )
 
 
