@@ -13,6 +13,7 @@ import contextlib
 import hashlib
 import json
 import os
+import shutil
 import sys
 import textwrap
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -181,7 +182,17 @@ def progress(
     from tqdm import tqdm
 
     quiet = getattr(args, "quiet", False) or not sys.stderr.isatty()
-    bar = tqdm(total=total, desc=desc, unit=unit, file=sys.stderr, disable=quiet, leave=False)
+    size = shutil.get_terminal_size((80, 24))  # a terminal of unknown size: 80 × 24
+    bar = tqdm(
+        total=total,
+        desc=desc,
+        unit=unit,
+        file=sys.stderr,
+        disable=quiet,
+        leave=False,
+        ncols=min(size.columns or 80, 120),
+        nrows=size.lines or 24,
+    )
     try:
         yield bar
     finally:

@@ -429,7 +429,6 @@ def _validate_here(args: argparse.Namespace, channels: Mapping[str, str] | None)
     from progvalve.deploy import document_maps
     from progvalve.validation import ReplayPlant, validate_log
 
-    log = read_log(args.log, args.max_current_ma, channels)
     fitted = None
     if args.calibration:
         doc = _calibration_doc(args.calibration)
@@ -443,6 +442,7 @@ def _validate_here(args: argparse.Namespace, channels: Mapping[str, str] | None)
         plant = ReplayPlant(profile="ideal")
     else:
         plant = ReplayPlant() if fitted is None else ReplayPlant.from_parameters(fitted)
+    log = read_log(args.log, args.max_current_ma, channels)
     with progress(args, 1, "replaying the log through the model", unit="log") as bar:
         res = validate_log(log.series, maps, plant=plant)
         bar.update(1)

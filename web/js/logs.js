@@ -6,12 +6,17 @@
 // server's guess from their names and units, and sent as the upload's `channels`; the stored
 // logs (View in the Run tab, 3D, .mat, Delete), and model validation of the selected log
 // (POST /api/validations): predicted against measured P1 and P2 with the fit per chamber.
+// Practice without a machine: the excitation plan run on the simulated rig and stored as a
+// log (POST /api/measurements/practice), its true valves shown; a log's own calibration
+// (POST /api/calibrations), then validation with it and its deployable parameter set
+// (controller.json, controller.h).
 // Text from the server or the file reaches the page only through textContent.
-import { api, ApiError } from "./api.js";
+import { api, ApiError, post } from "./api.js";
+import { waitFor } from "./calibration.js";
 import { emit, FLOWMAPS_CHANGED, MEASUREMENTS_CHANGED, on, UNITS_CHANGED } from "./events.js";
 import { saveBlob } from "./exports.js";
 import { csvExcerpt, dropZone, sizeText } from "./flowmaps.js";
-import { fmt } from "./labels.js";
+import { fmt, vocab } from "./labels.js";
 import { makePlot } from "./plots.js";
 import { units } from "./units.js";
 
@@ -96,6 +101,9 @@ export function initLogs(el, h = {}) {
   $("#lg-view").addEventListener("click", () => selected && hooks.onView?.(selected.id));
   $("#lg-3d").addEventListener("click", () => selected && hooks.onScene?.(selected.id));
   $("#lg-validate").addEventListener("click", () => validate());
+  $("#lg-practice").addEventListener("click", () => practise());
+  $("#lg-calibrate").addEventListener("click", () => calibrateSelected());
+  $("#lg-val-maps").addEventListener("change", () => showExport());
   $("#lg-name").addEventListener("input", () => {
     $("#lg-name").dataset.auto = "0";
   });
@@ -145,6 +153,145 @@ async function downloadExcitation() {
   } catch (err) {
     errorBox("#lg-exc-error", err.message);
   }
+}
+
+// ------------------------------------------------------------------ practice
+
+/** A form field's value: a number when it reads as one, else the text (the server names it). */
+function numberOr(id) {
+  const raw = $(id).value.trim();
+  const v = Number(raw);
+  return raw !== "" && Number.isFinite(v) ? v : raw;
+}
+
+/** The request of the practice form (also read by the browser tests). */
+function practiceBody() {
+  const choice = $("#lg-pr-valves").value;
+  const valves =
+    choice === "fig3"
+      ? vocab.fig3Valves.map((v) => ({ gain_error: v.gain_error, deadband_shift_pct: v.deadband_shift_pct }))
+      : choice === "exact"
+        ? Array.from({ length: 5 }, () => ({ gain_error: 0, deadband_shift_pct: 0 }))
+        : null;
+  return {
+    duration_s: numberOr("#lg-pr-duration"),
+    payload_kg: numberOr("#lg-pr-payload"),
+    valve_seed: numberOr("#lg-pr-valve-seed"),
+    seed: numberOr("#lg-pr-seed"),
+    valves,
+  };
+}
+
+async function practise() {
+  const box = errorBox("#lg-pr-error", null);
+  root.querySelectorAll("#lg-pr-form .field-error").forEach((e) => {
+    e.textContent = "";
+  });
+  const status = $("#lg-pr-status");
+  const btn = $("#lg-practice");
+  const body = practiceBody();
+  btn.disabled = true;
+  status.textContent = "running the plan on the simulated rig… (a fresh server first compiles its engine: a minute or two)";
+  try {
+    const m = await post("/api/measurements/practice", body);
+    window.pv.practice = { body, log: m }; // read by the browser tests
+    status.textContent = `stored “${m.name}”: ${m.n_rows} rows at ${fmt(m.sample_rate_hz, 4)} Hz`;
+    await refreshList();
+    await selectLog(m.id);
+    emit(MEASUREMENTS_CHANGED, m);
+  } catch (err) {
+    const existing = err instanceof ApiError && err.status === 409 ? err.body?.existing : null;
+    if (existing) {
+      status.textContent = `this practice log is already stored as “${existing.name}”: shown on the right`;
+      await selectLog(existing.id);
+      return;
+    }
+    status.textContent = "";
+    const items = err instanceof ApiError ? err.items : [];
+    const rest = [];
+    for (const item of items) {
+      const field = (item.loc || []).filter((x) => x !== "body")[0];
+      const slot = root.querySelector(`#lg-pr-form .field-error[data-for="${field}"]`);
+      if (slot) slot.textContent = item.msg;
+      else rest.push(item.msg);
+    }
+    if (!items.length) rest.push(err.message || String(err));
+    if (rest.length) {
+      box.textContent = rest.join("\n");
+      box.hidden = false;
+    }
+  } finally {
+    btn.disabled = false;
+  }
+}
+
+/** The true valves of a practice log, with a calibration's estimates beside them when given. */
+function showTruth(m, cal = null) {
+  const truth = m.practice?.valves;
+  $("#lg-truth").hidden = !truth;
+  if (!truth) return;
+  const est = cal?.valves || [];
+  const pct = (v) => (v == null ? "–" : (100 * v).toFixed(2));
+  const num = (v) => (v == null ? "–" : v.toFixed(2));
+  $("#lg-truth-table tbody").replaceChildren(
+    ...truth.map((v, i) => {
+      const e = est.find((x) => x.valve === i + 1);
+      const ok = e?.identified;
+      return make("tr", {}, [
+        make("td", { textContent: String(i + 1) }),
+        make("td", { className: "num", textContent: pct(v.gain_error) }),
+        make("td", { className: "num lg-est-gain", textContent: ok ? pct(e.gain_error) : e ? "not identified" : "–" }),
+        make("td", { className: "num", textContent: num(v.deadband_shift_pct) }),
+        make("td", { className: "num lg-est-shift", textContent: ok ? num(e.deadband_shift_pct) : "–" }),
+      ]);
+    }),
+  );
+}
+
+// ------------------------------------------------------------------ calibration of one log
+
+async function calibrateSelected() {
+  if (!selected) return;
+  const m = selected;
+  errorBox("#lg-cal-error", null);
+  const status = $("#lg-cal-status");
+  const btn = $("#lg-calibrate");
+  btn.disabled = true;
+  status.textContent = "calibrating: fitting the five valves and the plant to the log…";
+  try {
+    const created = await post("/api/calibrations", { measurement_ids: [m.id] });
+    const cal = await waitFor(`/api/calibrations/${encodeURIComponent(created.id)}`, (job) => {
+      status.textContent = `calibration ${job.id}: ${job.status}…`;
+    });
+    if (cal.status !== "done") throw new Error(`calibration ${cal.id} ${cal.status}: ${cal.error || ""}`);
+    window.pv.logCalibration = cal; // read by the browser tests
+    const n = cal.valves.filter((v) => v.identified).length;
+    status.textContent = `calibration ${cal.id} done: ${n} of 5 valves identified; validate with it below`;
+    if (selected?.id !== m.id) return;
+    await refreshValidationMaps();
+    $("#lg-val-maps").value = `cal:${cal.id}`;
+    showExport();
+    showTruth(m, cal);
+  } catch (err) {
+    status.textContent = "";
+    errorBox("#lg-cal-error", err.message || String(err));
+  } finally {
+    btn.disabled = false;
+  }
+}
+
+/** The download links of the chosen calibration's parameter set. */
+function showExport() {
+  const choice = $("#lg-val-maps").value;
+  const id = choice.startsWith("cal:") ? choice.slice(4) : null;
+  $("#lg-export").hidden = !id;
+  if (!id) return;
+  const base = `/api/calibrations/${encodeURIComponent(id)}`;
+  $("#lg-export-cal").textContent = `calibration ${id}`;
+  $("#lg-export-json").href = `${base}/controller.json`;
+  $("#lg-export-json").setAttribute("download", `${id}-controller.json`);
+  $("#lg-export-h").href = `${base}/controller.h`;
+  $("#lg-export-h").setAttribute("download", `${id}-controller.h`);
 }
 
 // ------------------------------------------------------------------ upload
@@ -418,6 +565,9 @@ export async function selectLog(id) {
     $("#lg-val-cards").replaceChildren();
     errorBox("#lg-val-error", null);
     $("#lg-val-status").textContent = "";
+    $("#lg-cal-status").textContent = "";
+    errorBox("#lg-cal-error", null);
+    $("#lg-fit-note").hidden = true;
   }
   selected = m;
   root.querySelectorAll("#lg-list tbody tr").forEach((tr) => tr.classList.toggle("selected", tr.dataset.id === m.id));
@@ -425,6 +575,7 @@ export async function selectLog(id) {
   $("#lg-detail").hidden = false;
   $("#lg-title").textContent = m.name;
   $("#lg-mat").href = api.measurementMatUrl(m.id);
+  $("#lg-file-dl").href = `/api/measurements/${encodeURIComponent(m.id)}/file`;
   const sources = Object.entries(m.sources).map(([si, col]) => `${si} ← ${col}`).join(", ");
   const info = [
     kv("id", make("code", { textContent: m.id })),
@@ -441,8 +592,16 @@ export async function selectLog(id) {
   if (m.max_current_ma) info.push(kv("coil", document.createTextNode(`${fmt(m.max_current_ma)} mA full scale`)));
   if (m.comments.length) info.push(make("div", { className: "comments" }, m.comments.map((c) => make("div", { textContent: `# ${c}` }))));
   for (const w of m.warnings) info.push(make("div", { className: "warning", textContent: `⚠ ${w}` }));
+  if (m.practice) {
+    const p = m.practice;
+    const valves = p.valve_seed == null ? "valves as chosen" : `random valves of seed ${p.valve_seed}`;
+    info.push(kv("practice", document.createTextNode(
+      `made on the simulated ${p.profile} rig: the ${fmt(p.duration_s)} s excitation plan, payload ${fmt(p.payload_kg)} kg, ${valves}, sensor noise seed ${p.seed}`)));
+  }
   $("#lg-info").replaceChildren(...info);
+  showTruth(m);
   await refreshValidationMaps();
+  showExport();
   return m;
 }
 
@@ -494,6 +653,7 @@ async function validate() {
     lastValidation = res;
     window.pv.validation = { body, result: res }; // read by the browser tests
     showValidation(res);
+    $("#lg-fit-note").hidden = false;
     status.textContent = `${res.n_samples} samples replayed`;
   } catch (err) {
     status.textContent = "";
