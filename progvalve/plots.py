@@ -197,8 +197,12 @@ def plot_valve_calibration(
     estimate with its standard errors in the title (``estimate`` as the service stores it)."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    lo_dp, hi_dp = estimate.get("dp_range_bar") or (np.nan, np.nan)
-    lo_u, hi_u = estimate.get("command_range_pct") or (np.nan, np.nan)
+    def pair(key: str) -> tuple[float, float]:
+        r = estimate.get(key) or (None, None)
+        return tuple(np.nan if v is None else float(v) for v in r)  # type: ignore[return-value]
+
+    lo_dp, hi_dp = pair("dp_range_bar")
+    lo_u, hi_u = pair("command_range_pct")
     if np.isfinite(lo_u) and np.isfinite(hi_u):
         ax.axvspan(lo_u, hi_u, color="0.92", zorder=0, label="commands in the data")
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
@@ -213,6 +217,7 @@ def plot_valve_calibration(
             lw=1.0,
             color=c,
             alpha=1.0 if covered else 0.35,
+            label=f"{bar:g} bar" if calibrated is None else None,
         )
         if calibrated is not None:
             j = int(np.argmin(np.abs(calibrated.dp_pa - dp)))
