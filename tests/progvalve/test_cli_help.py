@@ -50,6 +50,7 @@ def _cli(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedP
 def _subparsers() -> dict[str, Any]:
     parser = build_parser()
     action = next(a for a in parser._actions if a.dest == "command")
+    assert isinstance(action.choices, dict)
     return dict(action.choices)
 
 

@@ -88,7 +88,7 @@ def test_practice_button_to_calibration_validation_and_controller_h(
     assert fit == api["fit_p1_pct"] and fit >= 85.0, fit
     expect(page.locator("#lg-fit-note")).to_contain_text("worse than the mean")
     t, *_ = plot_data(page, "log.validation")
-    assert math.isclose(t[-1], api["columns"]["t_s"][-1])
+    assert t[-1] is not None and math.isclose(t[-1], api["columns"]["t_s"][-1])
     # the deployable set of this calibration, downloaded as the engineer would
     expect(page.locator("#lg-export")).to_be_visible()
     with page.expect_download() as dl:
