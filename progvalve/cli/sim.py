@@ -25,7 +25,6 @@ from progvalve.cli._common import (
     run_command,
     service_url,
     upload_flowmap,
-    write_text,
 )
 from progvalve.errors import ProgvalveError
 
@@ -102,7 +101,7 @@ def _run_remote(args: argparse.Namespace, url: str, config: dict[str, Any], cfg:
 
                 time.sleep(0.2)
         if args.series and run["status"] == "done":
-            write_text(Path(args.series), c.series_csv(run_id))
+            _write_series_csv(c.series(run_id), Path(args.series))  # as a run here writes it
     metrics = run.get("metrics") or {}
     print(json.dumps({"status": run["status"], "error": run.get("error"), **metrics}))
     if metrics:
