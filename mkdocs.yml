@@ -69,6 +69,7 @@ plugins:
 nav:
   - Home: index.md
   - Getting started: getting-started.md
+  - Command line: cli.md
   - The model:
       - The boom: model/boom.md
       - Flow maps: model/flowmaps.md

@@ -12,7 +12,9 @@ rest), and a run with ``modes: "auto"`` lets the selector substitute the regener
 the same direction, which is what exercises valve 3.
 
 :func:`excitation_plan` returns the plan; ``plan.table`` is the reference a run follows
-(``simulate(cfg, reference=plan.table)``).
+(``simulate(cfg, reference=plan.table)``). :func:`practice_log` runs it on the simulated rig
+and writes what the rig's sensors saw as a measured log, with its true valves, for practice
+without a machine (docs/calibration.md, §Practice without a machine).
 """
 
 from __future__ import annotations
