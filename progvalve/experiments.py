@@ -123,11 +123,14 @@ def run_fig3(
     workers: int = 1,
     profile: Profile = FIG3_PROFILE,
     duration_s: float = FIG3_DURATION_S,
+    on_done: Callable[[str], None] | None = None,
 ) -> list[Fig3Run]:
     """ARC and DRC at 0 and 25 kg (auto modes), plus PID and ARC with standard modes.
 
     ``profile`` is ``"rig"`` (default) or ``"ideal"`` (docs/model/rig.md); every run has it.
     ``workers`` > 1 runs the cases in that many processes (results are identical).
+    ``on_run(label)`` is called for every case as it is queued, ``on_done(label)`` as its
+    result arrives (in case order).
     """
     if profile not in ("ideal", "rig"):
         raise ConfigError("profile", f"must be 'ideal' or 'rig', got {profile!r}")
@@ -142,7 +145,12 @@ def run_fig3(
     if on_run is not None:
         for label, *_ in cases:
             on_run(label)
-    results = _run_all(_fig3_case, jobs, workers)
+    results = _run_all(
+        _fig3_case,
+        jobs,
+        workers,
+        on_result=None if on_done is None else (lambda i, _: on_done(cases[i][0])),
+    )
     return [
         Fig3Run(label, c, m, modes, res, profile)
         for (label, c, m, modes), res in zip(cases, results)

@@ -132,7 +132,7 @@ def _fig3(args: argparse.Namespace, out: Path) -> int:
 
     with progress(args, 8, "fig3 runs", unit="run") as bar:
         runs = run_fig3(
-            on_run=lambda label: bar.update(1),
+            on_done=lambda label: bar.update(1),
             workers=args.workers,
             profile=args.profile,
             duration_s=args.duration_s or FIG3_DURATION_S,

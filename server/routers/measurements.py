@@ -481,7 +481,13 @@ async def get_measurement_series(
 @router.get(
     "/{measurement_id}/file",
     response_class=Response,
-    responses={200: {"content": {"application/octet-stream": {}}}, **responses(404)},
+    responses={
+        200: {
+            "content": {"text/csv": {}, "application/octet-stream": {}},
+            "description": "A CSV log as text/csv, a binary one as application/octet-stream",
+        },
+        **responses(404),
+    },
     summary="The log's file, byte for byte as it was uploaded (or made by a practice run)",
 )
 def get_measurement_file(measurement_id: str, repo: RepoDep) -> Response:
