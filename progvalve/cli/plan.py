@@ -100,6 +100,7 @@ def _valves(args: argparse.Namespace) -> list[dict[str, float]] | None:
 
 
 def _cmd_practice(args: argparse.Namespace) -> int:
+    from progvalve.client import ApiError
     from progvalve.valves import ValveDeviation
 
     valves = _valves(args)
@@ -127,12 +128,16 @@ def _cmd_practice(args: argparse.Namespace) -> int:
                 "max_current_ma": args.max_current_ma,
                 "mode": args.mode,
                 "delimiter": args.delimiter,
-                "allow_duplicate": True,
             }
             if args.flowmap:
                 body["flowmap_id"] = upload_flowmap(c, args.flowmap, None)
             with progress(args, 1, "practice run on the service", unit="run") as bar:
-                rec = c.practice(body)
+                try:
+                    rec = c.practice(body)
+                except ApiError as exc:
+                    if exc.existing_id is None:
+                        raise
+                    rec = c.get_measurement(exc.existing_id)  # the same log, stored before
                 bar.update(1)
             text = c.measurement_file(rec["id"]).decode("utf-8")
         truth = {"measurement_id": rec["id"], **rec["practice"]}

@@ -30,6 +30,7 @@ from fastapi import APIRouter, File, Form, Request, Response, UploadFile
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, StreamingResponse
 from pydantic import BaseModel, Field
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from progvalve.excitation import MAX_PLAN_S, MIN_PLAN_S
 from progvalve.logformats import BINARY_FORMATS, HEAD_BYTES, detect_format
@@ -386,6 +387,13 @@ async def create_practice_log(
     return await run_in_threadpool(
         _store, repo, rec, io.BytesIO(data), out.log, body.allow_duplicate
     )
+
+
+@router.api_route("/practice", methods=["GET", "PUT", "PATCH", "DELETE"], include_in_schema=False)
+def practice_other_methods() -> Response:
+    """405 for the methods ``/practice`` lacks (not a lookup of a log whose id is
+    "practice")."""
+    raise StarletteHTTPException(status_code=405)
 
 
 @channels_router.post(

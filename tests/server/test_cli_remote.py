@@ -6,7 +6,9 @@ units, against the library."""
 from __future__ import annotations
 
 import json
+import math
 import os
+import re
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -182,13 +184,37 @@ def both(url: str, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return {"here": here, "there": there}
 
 
-def test_practice_writes_the_same_log_through_the_service(both: dict[str, Path]) -> None:
+def test_practice_writes_the_same_log_through_the_service(
+    both: dict[str, Path], url: str, api: httpx.Client, tmp_path: Path
+) -> None:
     for name in ("rig.csv", "fresh.csv"):
         assert (both["here"] / name).read_bytes() == (both["there"] / name).read_bytes()
     here = json.loads((both["here"] / "rig.truth.json").read_text())
     there = json.loads((both["there"] / "rig.truth.json").read_text())
-    assert there.pop("measurement_id").startswith("ms-") and here.pop("measurement_id") is None
+    mid = there.pop("measurement_id")
+    assert mid.startswith("ms-") and here.pop("measurement_id") is None
     assert here == there
+    # the same practice again: the service's stored log, not a second copy
+    stored = len(api.get("/api/measurements").json())
+    code = main(
+        [
+            "practice",
+            "--quiet",
+            *UNITS,
+            "--max-current-ma",
+            "800",
+            "--valve-seed",
+            "3",
+            "--out",
+            str(tmp_path / "again.csv"),
+            "--url",
+            url,
+        ]
+    )
+    assert code == 0
+    assert (tmp_path / "again.csv").read_bytes() == (both["there"] / "rig.csv").read_bytes()
+    assert json.loads((tmp_path / "again.truth.json").read_text())["measurement_id"] == mid
+    assert len(api.get("/api/measurements").json()) == stored
 
 
 @pytest.fixture(scope="module")
@@ -219,34 +245,58 @@ def _without_provenance(doc: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+REL = 1e-9
+"""Numbers of a fit agree to this: its least squares run on the process's BLAS, whose last
+digits depend on how many threads it has (the service's worker or this process)."""
+NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
+
+
+def close(a: Any, b: Any) -> bool:
+    """The same structure, and the same numbers within :data:`REL`."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(close(a[k], b[k]) for k in a)
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(close(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, float | int) and isinstance(b, float | int) and not isinstance(a, bool):
+        return math.isclose(a, b, rel_tol=REL, abs_tol=1e-300)
+    return bool(a == b)
+
+
+def close_text(a: str, b: str) -> bool:
+    """Texts that differ only in the last digits of their numbers."""
+    return NUMBER.sub("#", a) == NUMBER.sub("#", b) and close(
+        [float(x) for x in NUMBER.findall(a)], [float(x) for x in NUMBER.findall(b)]
+    )
+
+
 def test_calibrate_writes_the_same_files_through_the_service(
     calibrations: dict[str, Path], api: httpx.Client, both: dict[str, Path]
 ) -> None:
     here, there = calibrations["here"], calibrations["there"]
-    for name in ("amplifier.csv", "plant.json", "catalogue.csv"):
-        assert (here / name).read_bytes() == (there / name).read_bytes(), name
+    assert (here / "catalogue.csv").read_bytes() == (there / "catalogue.csv").read_bytes()
+    for name in ("amplifier.csv", "plant.json"):
+        assert close_text((here / name).read_text(), (there / name).read_text()), name
     a = json.loads((here / "calibration.json").read_text())
     b = json.loads((there / "calibration.json").read_text())
     assert a["calibration_id"] is None and b["calibration_id"].startswith("cal-")
     for key in ("valves", "n_samples", "rms_residual_lpm", "amplifier_settings", "plant", "maps"):
-        assert a[key] == b[key], key
+        assert close(a[key], b[key]), key
     for x, y in zip(a["log_coverage"], b["log_coverage"], strict=True):
         assert {k: y[k] for k in x} == x  # the service's adds the measurement id
     for i in range(1, 6):  # the maps, less their provenance line
-        ma = (here / f"valve{i}_calibrated.csv").read_text().splitlines()
-        mb = (there / f"valve{i}_calibrated.csv").read_text().splitlines()
-        assert ma[1:] == mb[1:]
+        ma = (here / f"valve{i}_calibrated.csv").read_text().split("\n", 1)
+        mb = (there / f"valve{i}_calibrated.csv").read_text().split("\n", 1)
+        assert close_text(ma[1], mb[1])
         assert b["calibration_id"] in mb[0] and "from log rig.csv" in ma[0]
     da = json.loads((here / "controller.json").read_text())
     db = json.loads((there / "controller.json").read_text())
-    assert _without_provenance(da) == _without_provenance(db)
+    assert close(_without_provenance(da), _without_provenance(db))
     assert db == api.get(f"/api/calibrations/{b['calibration_id']}/controller.json").json()
     ha = [ln for ln in (here / "controller.h").read_text().splitlines() if not ln.startswith(" *")]
     hb = [ln for ln in (there / "controller.h").read_text().splitlines() if not ln.startswith(" *")]
-    assert ha == hb  # every number; only the provenance comment differs
-    assert (here / "report.txt").read_text().splitlines()[2:] == (
-        there / "report.txt"
-    ).read_text().splitlines()[2:]
+    assert close_text("\n".join(ha), "\n".join(hb))  # only the provenance comment differs
+    ra, rb = ((d / "report.txt").read_text().splitlines()[2:] for d in (here, there))
+    assert [NUMBER.sub("#", x) for x in ra] == [NUMBER.sub("#", x) for x in rb]  # rounded figures
     # the service's record knows the practice log's true valves
     rec = api.get(f"/api/calibrations/{b['calibration_id']}").json()
     truth = json.loads((both["there"] / "rig.truth.json").read_text())["valves"]

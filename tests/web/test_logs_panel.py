@@ -424,7 +424,7 @@ def test_a_binary_logs_channels_are_mapped_and_the_mapping_remembered(
     pq.write_table(tbl, first)
     open_tab(page, "logs")
     page.set_input_files("#lg-file", str(first))
-    page.wait_for_function("window.pv.logChannels?.inspected?.format === 'parquet'")
+    page.wait_for_function("() => window.pv.logChannels?.inspected?.format === 'parquet'")
     assert page.evaluate("window.pv.logChannels.remembered") is False
     expect(page.locator("#lg-format")).to_contain_text("Apache Parquet")
     # the guess from names and units, one row per quantity
@@ -456,7 +456,7 @@ def test_a_binary_logs_channels_are_mapped_and_the_mapping_remembered(
     second = tmp_path / "tuesday.parquet"
     pq.write_table(tbl.slice(0, 2000), second)
     page.set_input_files("#lg-file", str(second))
-    page.wait_for_function("window.pv.logChannels?.remembered === true")
+    page.wait_for_function("() => window.pv.logChannels?.remembered === true")
     expect(page.locator('#lg-map .lg-map-channel[data-stem="ps"]')).to_have_value("")
     expect(page.locator('#lg-map .lg-map-channel[data-stem="p2"]')).to_have_value("P_rod")
     expect(page.locator("#lg-map-note")).to_contain_text("last file with these channels")

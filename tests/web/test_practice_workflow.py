@@ -30,7 +30,7 @@ def test_practice_button_to_calibration_validation_and_controller_h(
     # a refused setting is named next to its field, and nothing is stored
     page.fill("#lg-pr-payload", "400")
     page.click("#lg-practice")
-    slot = page.locator('#lg-pr-form .field-error[data-for="payload_kg"]')
+    slot = page.locator('#lg-pr-form .field-error[data-pr="payload_kg"]')
     expect(slot).to_contain_text("45", timeout=120_000)
     assert server.api.get("/api/measurements").json() == before
     # the practice log: machine 3, noise 2, 5 kg

@@ -211,7 +211,7 @@ async function practise() {
     const rest = [];
     for (const item of items) {
       const field = (item.loc || []).filter((x) => x !== "body")[0];
-      const slot = root.querySelector(`#lg-pr-form .field-error[data-for="${field}"]`);
+      const slot = root.querySelector(`#lg-pr-form .field-error[data-pr="${field}"]`);
       if (slot) slot.textContent = item.msg;
       else rest.push(item.msg);
     }
