@@ -197,6 +197,7 @@ def plot_valve_calibration(
     estimate with its standard errors in the title (``estimate`` as the service stores it)."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
+
     def pair(key: str) -> tuple[float, float]:
         r = estimate.get(key) or (None, None)
         return tuple(np.nan if v is None else float(v) for v in r)  # type: ignore[return-value]
