@@ -105,4 +105,7 @@ def test_practice_button_to_calibration_validation_and_controller_h(
     page.click("#lg-practice")
     expect(page.locator("#lg-pr-status")).to_contain_text("already stored", timeout=300_000)
     assert len(server.api.get("/api/measurements").json()) == len(before) + 1
+    # shown again, the log keeps its calibration's estimates beside the truth
+    first = cal["valves"][0]
+    expect(rows.nth(0).locator(".lg-est-gain")).to_have_text(f"{100 * first['gain_error']:.2f}")
     assert page.evaluate("window.pvPwned") is None

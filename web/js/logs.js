@@ -600,7 +600,8 @@ export async function selectLog(id) {
   }
   $("#lg-info").replaceChildren(...info);
   showTruth(m);
-  await refreshValidationMaps();
+  const cals = await refreshValidationMaps();
+  if (m.practice) showTruth(m, ownCalibration(cals, m)); // its estimates, when it was calibrated
   showExport();
   return m;
 }
@@ -625,6 +626,12 @@ async function refreshValidationMaps() {
     sel.append(make("option", { value: `cal:${c.id}`, textContent: `calibration ${c.id} (from ${from})` }));
   }
   if ([...sel.options].some((o) => o.value === keep)) sel.value = keep;
+  return cals;
+}
+
+/** The newest finished calibration of this log alone (the list is newest first), or null. */
+function ownCalibration(cals, m) {
+  return cals.find((c) => c.status === "done" && c.measurement_ids?.length === 1 && c.measurement_ids[0] === m.id) || null;
 }
 
 /** The request body of the validation chosen in the form (also read by the browser tests). */
