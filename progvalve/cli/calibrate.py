@@ -78,7 +78,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     ):
         raise bad_input(f"--max-current-ma must be > 0, got {args.max_current_ma:g}")
     channels = read_channels(args.channels)
-    catalogue, cat_bytes = read_flowmap(args.flowmap, None)
+    catalogue, cat_bytes = read_flowmap(args.flowmap, args.max_current_ma)  # the same coils
     out = out_dir(args.out)
     url = service_url(args)
     if url:
@@ -220,7 +220,7 @@ def _calibrate_remote(
 ) -> tuple[dict[str, Any], list[str | None], str, dict[str, Any], str]:
     names = [Path(p).name for p in args.logs]
     with connect(url) as c:
-        fm_id = upload_flowmap(c, args.flowmap, None) if args.flowmap else None
+        fm_id = upload_flowmap(c, args.flowmap, args.max_current_ma) if args.flowmap else None
         with progress(args, len(args.logs), "uploading logs", unit="log") as bar:
             mids = []
             for path in args.logs:
@@ -436,7 +436,7 @@ def _validate_here(args: argparse.Namespace, channels: Mapping[str, str] | None)
         sources = [str(v["source"]) for v in doc["valves"]]
         fitted = doc.get("plant")
     else:
-        cat, _ = read_flowmap(args.flowmap, None)
+        cat, _ = read_flowmap(args.flowmap, args.max_current_ma)
         maps, sources = [cat] * 5, ["catalogue"] * 5
     if args.profile == "ideal":
         plant = ReplayPlant(profile="ideal")
@@ -491,7 +491,7 @@ def _validate_remote(
         else:
             cal_id = args.calibration  # a calibration id of the service
     with connect(url) as c:
-        fm_id = upload_flowmap(c, args.flowmap, None) if args.flowmap else None
+        fm_id = upload_flowmap(c, args.flowmap, args.max_current_ma) if args.flowmap else None
         mid = upload_log(
             c, args.log, max_current_ma=args.max_current_ma, flowmap_id=None, channels=channels
         )
@@ -543,7 +543,8 @@ def add_commands(sub: Any) -> None:
     c.add_argument(
         "--max-current-ma",
         type=float,
-        help="full-scale coil current: reads u*_ma commands, gives the amplifier settings in mA",
+        help="full-scale coil current: reads u*_ma commands (and a current_ma map), gives the "
+        "amplifier settings in mA",
     )
     c.add_argument(
         "--channels", help='JSON file mapping project names to the log\'s own: {"t_s": "Zeit"}'
