@@ -245,9 +245,10 @@ def _without_provenance(doc: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-REL = 1e-9
+REL = 1e-6
 """Numbers of a fit agree to this: its least squares run on the process's BLAS, whose last
-digits depend on how many threads it has (the service's worker or this process)."""
+digits depend on how many threads it has (the service's worker or this process), and the
+standard deviations, from an inverted normal matrix, carry that noise amplified to ~1e-9."""
 NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
 
 
