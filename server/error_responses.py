@@ -10,7 +10,8 @@ error                           status  ``detail``
 ``ChartError`` (a chart)        422     ``[{loc, msg, type: "chart_error", field, curve, region}]``
 other ``ProgvalveError``        422     ``[{loc, msg, type: "value_error"}]``
 ``InvalidInputError``           422     ``[{loc, msg, type, field}]`` (type config_error for
-                                        a run-config value, else value_error)
+                                        a run-config value, else value_error): one item per
+                                        bad field of a run config (:func:`config_errors`)
 ``RequestValidationError``      422     FastAPI's list of ``{loc, msg, type, input, ...}``
 unparsable body (FastAPI 400)   422     ``[{loc: ["body"], msg, type: "body_parse_error"}]``
 ``NotFoundError``               404     ``"run 'run-…' not found"``
@@ -34,8 +35,10 @@ with ``field`` (the run-config path such as ``valves[2].gain_error``) or ``line`
 
 from __future__ import annotations
 
+import copy
 import logging
 import re
+from collections.abc import Mapping
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -47,6 +50,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from progvalve import RunConfig
 from progvalve.errors import (
     ChartError,
     ConfigError,
@@ -128,10 +132,63 @@ async def _progvalve_error(request: Request, exc: Exception) -> JSONResponse:
 
 async def _invalid_input(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, InvalidInputError)
-    item: dict[str, Any] = {"loc": list(exc.loc), "msg": exc.message, "type": exc.kind}
-    if exc.field is not None:
-        item["field"] = exc.field
-    return _unprocessable([item])
+    items = []
+    for e in (exc, *exc.also):
+        item: dict[str, Any] = {"loc": list(e.loc), "msg": e.message, "type": e.kind}
+        if e.field is not None:
+            item["field"] = e.field
+        items.append(item)
+    return _unprocessable(items)
+
+
+MAX_CONFIG_ERRORS = 50
+"""Most bad fields of one run config reported together."""
+
+
+def config_errors(data: Mapping[str, Any], first: ConfigError) -> list[ConfigError]:
+    """Every bad field of a run config, not only the first one :meth:`RunConfig.from_dict`
+    names (``first``).
+
+    The library stops at the first bad value. Here the config is validated again with each
+    field named so far left out of a copy (its default stands in), until it passes, names a
+    field again, or names one that cannot be left out alone (then the errors so far are all
+    that can be told apart). Each pass costs one validation; at most :data:`MAX_CONFIG_ERRORS`.
+    """
+    errors = [first]
+    trial = copy.deepcopy(dict(data))
+    while len(errors) < MAX_CONFIG_ERRORS and _leave_out(trial, errors[-1].field):
+        try:
+            RunConfig.from_dict(trial)
+        except ConfigError as exc:
+            if any(e.field == exc.field for e in errors):
+                break
+            errors.append(exc)
+            continue
+        break
+    return errors
+
+
+def _leave_out(doc: dict[str, Any], field: str) -> bool:
+    """Remove the value at ``field`` (``valves[2].gain_error``) from ``doc``; a field that is a
+    list entry (``adaptation.gamma[1]``) takes its list with it, as the list's length is part
+    of the config. False if there is no such value."""
+    tokens = field_loc(field)
+    if tokens and isinstance(tokens[-1], int):
+        tokens = tokens[:-1]
+    parent: Any = doc
+    for tok in tokens[:-1]:
+        if isinstance(tok, int):
+            ok = isinstance(parent, list) and 0 <= tok < len(parent)
+        else:
+            ok = isinstance(parent, dict) and tok in parent
+        if not ok:
+            return False
+        parent = parent[tok]
+    last = tokens[-1] if tokens else None
+    if not isinstance(last, str) or not isinstance(parent, dict) or last not in parent:
+        return False
+    del parent[last]
+    return True
 
 
 async def _request_validation(request: Request, exc: Exception) -> JSONResponse:

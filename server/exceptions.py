@@ -42,6 +42,8 @@ class InvalidInputError(ServiceError):
         Dotted path of the offending run-config field, when there is one.
     kind:
         Error type reported to the client (``config_error`` for run-config values).
+    also:
+        Further bad values of the same request, reported with this one (each one item).
     """
 
     def __init__(
@@ -51,11 +53,13 @@ class InvalidInputError(ServiceError):
         *,
         field: str | None = None,
         kind: str = "value_error",
+        also: tuple[InvalidInputError, ...] = (),
     ) -> None:
         self.loc = loc
         self.message = message
         self.field = field
         self.kind = kind
+        self.also = also
         super().__init__(f"{field or '.'.join(map(str, loc))}: {message}")
 
 

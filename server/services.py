@@ -24,6 +24,7 @@ from progvalve.flowmap import DEFAULT_FLOWMAP_NAME, default_flowmap_paths
 from progvalve.valves import N_VALVES
 from progvalve.vocabulary import run_label
 from progvalve_server.config import Settings
+from progvalve_server.error_responses import config_errors
 from progvalve_server.exceptions import (
     InvalidInputError,
     NotFoundError,
@@ -395,12 +396,19 @@ def _run_record(
 
 
 def parse_config(config: Mapping[str, Any]) -> RunConfig:
-    """Validate a run config; ConfigError becomes InvalidInputError located in the body."""
+    """Validate a run config; its bad fields become one InvalidInputError located in the body
+    that names every one of them (:func:`~progvalve_server.error_responses.config_errors`)."""
     try:
         return RunConfig.from_dict(config)
     except ConfigError as exc:
+        first, *more = (
+            InvalidInputError(
+                ("body", *field_loc(e.field)), e.message, field=e.field, kind="config_error"
+            )
+            for e in config_errors(config, exc)
+        )
         raise InvalidInputError(
-            ("body", *field_loc(exc.field)), exc.message, field=exc.field, kind="config_error"
+            first.loc, first.message, field=first.field, kind=first.kind, also=tuple(more)
         ) from None
 
 
