@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import asyncio
+import logging
 import sys
+import threading
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from types import FrameType
@@ -79,6 +81,10 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
         )
         hub.attach(runner)
         runner.start()
+        if settings.prestart_workers:  # the validation replay's kernel, compiled in this process
+            threading.Thread(
+                target=_warm_validation, name="progvalve-warm-validation", daemon=True
+            ).start()
         app.state.progvalve = AppState(settings=settings, repo=repo, runner=runner, hub=hub)
         app.state.calibrations = CalibrationJobs(
             repo, runner, max_upload_bytes=settings.max_upload_bytes
@@ -140,6 +146,17 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
     ui.install(app)  # the dashboard at / and /ui/, after the API
     _with_run_config_schemas(app)
     return app
+
+
+log = logging.getLogger("progvalve.server")
+
+
+def _warm_validation() -> None:
+    """Compile (or load) the validation replay's kernel, so the first validation need not."""
+    try:
+        validations.warm_up()
+    except Exception:  # warming is an optimisation only
+        log.exception("could not warm up the validation replay")
 
 
 def _with_run_config_schemas(app: FastAPI) -> None:
