@@ -10,9 +10,10 @@ of a compressed element comes first). The process holds one compressed variable 
 chunk at a time, never the file: a 600 s run's 21 million values make a file of about
 100 MB that is sent in pieces of a few MB.
 
-Each series is a column vector of doubles named after the series (SI units in the names, as
-``scipy.io.savemat(..., oned_as="column")`` writes it); the extra text variables (the run's
-id and config as JSON) are character arrays in UTF-8, as scipy writes them.
+Each series is a column vector of doubles named after the series with its SI unit
+(:func:`mat_name`: ``p1_pa`` as it is, ``theta3_hat`` as ``theta3_hat_m3_s``, ``z1`` as
+``z1_rad``), as ``scipy.io.savemat(..., oned_as="column")`` writes it; the extra text variables
+(the run's id and config as JSON) are character arrays in UTF-8, as scipy writes them.
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from typing import IO
 
 import numpy as np
 
+from progvalve.vocabulary import SERIES_QUANTITIES
 from progvalve_server.series_stream import OpenBlob, SeriesRequest
 
 MI_INT8, MI_INT32, MI_UINT32, MI_DOUBLE = 1, 5, 6, 9
@@ -37,6 +39,30 @@ CHUNK_VALUES = 262_144
 COMPRESS_LEVEL = 1
 """zlib level: the series are deflated for transfer, not for archiving."""
 MEDIA_TYPE = "application/x-matlab-data"
+
+
+SI_SUFFIX = {
+    "time": "s",
+    "angle": "rad",
+    "angular_rate": "rad_s",
+    "angular_accel": "rad_s2",
+    "pressure": "pa",
+    "flow": "m3_s",
+    "force": "n",
+    "command": "pct",
+}
+"""The SI unit of a quantity as a series name ends with it (``q_rad``, ``q1_m3_s``)."""
+
+
+def mat_name(series: str) -> str:
+    """The MATLAB variable of a series: its name, with its SI unit added where the name lacks
+    it (``theta2_hat`` → ``theta2_hat_rad_s2``, ``z3`` → ``z3_n``); unitless series
+    (``theta1_hat``, ``mode``) keep their names."""
+    quantity = SERIES_QUANTITIES.get(series)
+    suffix = SI_SUFFIX.get(quantity) if quantity is not None else None
+    if suffix is None or series.endswith(f"_{suffix}"):
+        return series
+    return f"{series}_{suffix}"
 
 
 def _pad(n: int) -> bytes:
@@ -128,6 +154,6 @@ def mat_chunks(
             with zipfile.ZipFile(blob) as archive:
                 for name in req.names:
                     with archive.open(f"{name}.npy") as member:
-                        yield from _compressed(_series_element(name, member, req.every))
+                        yield from _compressed(_series_element(mat_name(name), member, req.every))
     for name, value in text.items():
         yield from _compressed([_text_element(name, value)])

@@ -20,6 +20,7 @@ from progvalve.experiments import FIG3_GAIN_ERRORS
 from progvalve.modes import Mode
 from progvalve.sim import SERIES_NAMES
 from progvalve.truetheta import true_theta
+from progvalve_server.matfile import mat_name
 from progvalve_server.storage import FlowMapRecord
 from tests.server.conftest import DEFAULT_CSV, snapshot, wait_run
 from tests.waiting import eventually
@@ -172,10 +173,15 @@ def test_series_mat_holds_every_series_and_the_config(run_client: TestClient) ->
     assert r.status_code == 200
     assert f"{rid}-series.mat" in r.headers["content-disposition"]
     mat = scipy.io.loadmat(io.BytesIO(r.content))
-    series = run_client.get(f"/api/runs/{rid}/series", params={"fields": "t_s,q_rad"}).json()
+    series = run_client.get(
+        f"/api/runs/{rid}/series", params={"fields": "t_s,q_rad,theta3_hat"}
+    ).json()
     np.testing.assert_array_equal(mat["t_s"].ravel(), series["columns"]["t_s"])
     np.testing.assert_array_equal(mat["q_rad"].ravel(), series["columns"]["q_rad"])
-    assert set(SERIES_NAMES) <= set(mat)
+    # every series, its SI unit in the variable's name where the series name lacks it
+    assert {mat_name(n) for n in SERIES_NAMES} <= set(mat)
+    assert "theta3_hat_m3_s" in mat and "z1_rad" in mat and "theta1_hat" in mat
+    np.testing.assert_array_equal(mat["theta3_hat_m3_s"].ravel(), series["columns"]["theta3_hat"])
     assert json.loads(str(mat["config_json"][0]))["duration_s"] == 0.5
     live = run_client.get(f"/api/runs/{rid}/live/series")
     assert live.status_code == 409  # finished: the stored series are complete

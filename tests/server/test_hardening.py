@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import scipy.io
 
+from progvalve_server.matfile import mat_name
 from tests.server.conftest import DEFAULT_CSV
 from tests.server.conftest import wait_run as server_wait_run
 from tests.server.serverproc import (
@@ -132,8 +133,8 @@ def test_series_mat_reads_back_equal_to_the_stored_series(
     assert js["length"] == 20_001 and len(js["fields"]) == 35
     for name in js["fields"]:
         column = np.array(js["columns"][name], dtype=float)
-        assert mat[name].shape == (20_001, 1), name
-        np.testing.assert_array_equal(mat[name][:, 0], column)
+        assert mat[mat_name(name)].shape == (20_001, 1), name
+        np.testing.assert_array_equal(mat[mat_name(name)][:, 0], column)
     assert json.loads(str(mat["config_json"][0]))["duration_s"] == 20
     assert str(mat["run_id"][0]) == rid
     # thinned and a few fields, as the JSON route does
