@@ -390,6 +390,11 @@ class SceneNodes(BaseModel):
     )
     cylinder_wxyz: list[float]
     payload_visible: bool
+    payload_position: list[float] = Field(description="Centre of the payload sphere.")
+    payload_radius_m: float = Field(description="Radius of the payload sphere (0: hidden).")
+    payload_label_position: list[float] = Field(
+        description="The payload's label: just below the sphere, at every angle."
+    )
     valve_rgb: list[list[int]] = Field(
         description="Colour of valves 1…5 (grey closed, green open)."
     )
@@ -406,7 +411,7 @@ class SceneCamera(BaseModel):
     fov_rad: float = Field(description="Vertical field of view (rad).")
     canvas_px: list[int] = Field(description="Width and height of the 3D canvas (px).")
     panel_minimized: bool = Field(
-        description="The control panel started minimized (a narrow canvas)."
+        description="The control panel started minimized (a canvas too narrow for it)."
     )
 
 

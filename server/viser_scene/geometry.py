@@ -150,6 +150,16 @@ def payload_radius_m(payload_kg: float) -> float:
     return float(math.cbrt(3.0 * payload_kg / (4.0 * math.pi * STEEL_KG_M3)))
 
 
+PAYLOAD_LABEL_GAP_M = 0.05
+"""Room between the payload sphere and its label below it."""
+
+
+def payload_label_position(tip: Vec3, radius_m: float) -> Vec3:
+    """Where the payload's label goes: straight below the sphere at ``tip`` (world frame), so
+    it stays with the sphere at every boom angle."""
+    return (tip[0], tip[1], tip[2] - radius_m - PAYLOAD_LABEL_GAP_M)
+
+
 def valve_positions() -> list[Vec3]:
     """World centres of the five valve bodies on top of the manifold (valve 1 … 5)."""
     cx, cy, cz = MANIFOLD_CENTRE

@@ -116,12 +116,8 @@ class BoomNodes:
             position=tip,
             visible=False,
         )
-        self.payload_label = scene.add_label(
-            "/boom/payload_label",
-            text="",
-            position=(tip[0], 0.0, tip[2] - 0.16),
-            visible=False,
-        )
+        # in the world frame, not the boom's: it stays just below the sphere at every angle
+        self.payload_label = scene.add_label("/payload_label", text="", visible=False)
         # the desired angle q_d as a thin translucent ghost of the boom line
         self.reference = scene.add_frame("/reference", show_axes=False)
         scene.add_box(
@@ -209,6 +205,8 @@ class BoomNodes:
         self.p1_label = scene.add_label("/lines/p1_label", text="P1", position=pose.head_port)
         self.p2_label = scene.add_label("/lines/p2_label", text="P2", position=pose.rod_port)
         self._payload_kg = -1.0
+        self._payload_r = 0.0
+        self._tip = g.boom_pose(params, 0.0).tip
         self.show({"q_rad": 0.0, "qd_rad": 0.0}, payload_kg=0.0)
         self.show_labels({})
 
@@ -218,11 +216,13 @@ class BoomNodes:
             return
         self._payload_kg = payload_kg
         r = g.payload_radius_m(payload_kg)
+        self._payload_r = r
         self.payload.visible = r > 0.0
         self.payload_label.visible = r > 0.0
         if r > 0.0:
             self.payload.scale = r
             self.payload_label.text = f"{payload_kg:g} kg"
+        self.payload_label.position = g.payload_label_position(self._tip, r)
 
     def show(self, v: Mapping[str, float], *, payload_kg: float) -> None:
         """Move and colour everything for one sample ``v`` (series names, SI units)."""
@@ -233,7 +233,9 @@ class BoomNodes:
         ps = self._p.p_supply_pa
         port_a, port_b = g.manifold_ports()
         with self._atomic():
+            self._tip = pose.tip
             self.set_payload(payload_kg)
+            self.payload_label.position = g.payload_label_position(pose.tip, self._payload_r)
             self.boom.wxyz = pose.boom_wxyz
             qd = v.get("qd_rad", q)
             self.reference.wxyz = g.boom_wxyz(qd if math.isfinite(qd) else q)
@@ -265,6 +267,9 @@ class BoomNodes:
             "rod_position": [float(c) for c in self.rod.position],
             "cylinder_wxyz": [float(c) for c in self.cylinder.wxyz],
             "payload_visible": bool(self.payload.visible),
+            "payload_position": [float(c) for c in self._tip],
+            "payload_radius_m": float(self._payload_r),
+            "payload_label_position": [float(c) for c in self.payload_label.position],
             "valve_rgb": [[int(c) for c in h.color] for h in self.valves],
             "hose_rgb": {
                 "head": [int(c) for c in self.head_hose.color],

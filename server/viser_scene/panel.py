@@ -31,8 +31,11 @@ NO_RUN = "(no run loaded)"
 PLOT_POINTS = 600
 """Samples pushed to each GUI plot."""
 PANEL_WIDTH_PX = 280
-NARROW_CANVAS_PX = 900
-"""Below this canvas width the panel starts minimized, leaving the whole width to the boom."""
+NARROW_CANVAS_PX = 320
+"""Below this width of the 3D canvas (what is left beside the docked panel) the panel starts
+minimized, leaving the whole width to the boom. The dashboard lays its 3D view out at least
+640 px wide, which leaves 360 px beside the panel: there the panel starts expanded, its
+playback controls in view."""
 READ_ONLY_NOTE = (
     "This server requires an API token and this view has none: it shows the scene but "
     "does not control it. Enter the token in the dashboard and reload the 3D view."

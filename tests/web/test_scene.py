@@ -309,6 +309,29 @@ def test_a_tab_replays_a_run_and_seeks(client: TestClient, done_run: dict[str, A
             assert client.post(f"{base}/playback", json=bad).status_code == 422, bad
 
 
+@pytest.mark.slow
+def test_the_payload_label_stays_just_below_its_sphere(
+    client: TestClient, done_run: dict[str, Any]
+) -> None:
+    """At every boom angle the label sits straight below the sphere, clear of it."""
+    tab = new_tab(client)
+    r = g.payload_radius_m(25.0)
+    with view(client, tab):
+        base = f"/api/scene/tabs/{tab}"
+        client.post(f"{base}/load", json={"run_id": done_run["id"], "play": False})
+        tips = []
+        for t in (0.2, 1.2, 2.0):  # at rest, moving up, up
+            drawn = client.get(base).json()["frames"]
+            client.post(f"{base}/playback", json={"t_s": t})
+            nodes = wait_tab(client, tab, lambda s, f=drawn: s["frames"] > f)["nodes"]
+            centre, label = nodes["payload_position"], nodes["payload_label_position"]
+            assert nodes["payload_visible"] and nodes["payload_radius_m"] == pytest.approx(r)
+            assert label[0] == pytest.approx(centre[0]) and label[1] == pytest.approx(centre[1])
+            assert label[2] == pytest.approx(centre[2] - r - g.PAYLOAD_LABEL_GAP_M)
+            tips.append(centre)
+        assert tips[1][2] > tips[0][2] + 0.01  # the boom moved, and the label went with it
+
+
 LOG_NAME = '<img src=x onerror="parent.pvPwned=1"> rig *log* [a](javascript:x)'
 """A log name with markup of every kind the scene's markdown could render."""
 
@@ -444,12 +467,15 @@ def test_a_tab_follows_a_running_run_then_shows_its_end(client: TestClient) -> N
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("width", "height", "minimized"), [(520, 420, True), (1300, 700, False)])
+@pytest.mark.parametrize(
+    ("width", "height", "minimized"), [(300, 420, True), (360, 420, False), (1300, 700, False)]
+)
 def test_the_camera_frames_the_boom_in_the_canvas_the_tab_reports(
     client: TestClient, width: int, height: int, minimized: bool
 ) -> None:
-    """A narrow 3D view starts with its panel minimized, and the camera shows the whole
-    sweep of the boom in the canvas that is left."""
+    """A narrow 3D view starts with its panel minimized (the dashboard's narrowest leaves
+    360 px beside the panel: open), and the camera shows the whole sweep of the boom in the
+    canvas that is left."""
     tab = new_tab(client)
     with view(client, tab, width_px=width, height_px=height):
         camera = wait_tab(client, tab, lambda s: s["camera"] is not None)["camera"]
