@@ -3,7 +3,7 @@
 import { api, auth } from "./js/api.js";
 import { initBatches } from "./js/batches.js";
 import { initCalibration } from "./js/calibration.js";
-import { initCompare, refreshList as refreshCompare } from "./js/compare.js";
+import { compareRuns, initCompare, refreshList as refreshCompare } from "./js/compare.js";
 import { AUTH_REQUIRED, emit, on, RUN_STARTED } from "./js/events.js";
 import { initFlowmaps } from "./js/flowmaps.js";
 import { loadVocabulary } from "./js/labels.js";
@@ -11,18 +11,39 @@ import { initLogs } from "./js/logs.js";
 import { initRunForm, useFlowmap } from "./js/runform.js";
 import { initRunList } from "./js/runs.js";
 import { currentRun, initRunView, showMeasurement, showRun } from "./js/runview.js";
-import { initScene, loadInScene } from "./js/scene.js";
+import { followsRunView, initScene, loadInScene } from "./js/scene.js";
 import { initTuning } from "./js/tuning.js";
 import { units } from "./js/units.js";
 
 const $ = (sel) => document.querySelector(sel);
 
 function showTab(name) {
-  document.querySelectorAll("nav.tabs button").forEach((b) => b.classList.toggle("active", b.dataset.tab === name));
+  document.querySelectorAll("nav.tabs button").forEach((b) => {
+    const active = b.dataset.tab === name;
+    b.classList.toggle("active", active);
+    b.setAttribute("aria-selected", String(active));
+    b.tabIndex = active ? 0 : -1; // one tab stop for the whole tab list; the arrows move in it
+  });
   document.querySelectorAll("section.tab").forEach((s) => {
     s.hidden = s.id !== `tab-${name}`;
   });
   if (name === "compare") refreshCompare();
+}
+
+/** The tab list as a tab list: arrow keys (and Home, End) move to a tab and show it. */
+function initTabs() {
+  const buttons = [...document.querySelectorAll("nav.tabs button")];
+  buttons.forEach((b, i) => {
+    b.addEventListener("click", () => showTab(b.dataset.tab));
+    b.addEventListener("keydown", (e) => {
+      const to = { ArrowRight: i + 1, ArrowLeft: i - 1, Home: 0, End: buttons.length - 1 }[e.key];
+      if (to === undefined) return;
+      e.preventDefault();
+      const next = buttons[(to + buttons.length) % buttons.length];
+      showTab(next.dataset.tab);
+      next.focus();
+    });
+  });
 }
 
 function showAuth(note) {
@@ -54,7 +75,7 @@ async function sceneLog(id) {
 }
 
 function initUnits() {
-  for (const kind of ["pressure", "flow", "angle"]) {
+  for (const kind of ["pressure", "flow", "angle", "error"]) {
     const sel = $(`#unit-${kind}`);
     sel.value = units.chosen[kind];
     sel.addEventListener("change", () => units.set(kind, sel.value));
@@ -75,7 +96,7 @@ function initSceneToggle() {
 }
 
 async function main() {
-  document.querySelectorAll("nav.tabs button").forEach((b) => b.addEventListener("click", () => showTab(b.dataset.tab)));
+  initTabs();
   api.health().then((h) => {
     $("#version").textContent = `v${h.version}`;
     if (h.auth) showAuth(auth.token ? "" : "starting runs and uploads needs the server's token");
@@ -96,7 +117,7 @@ async function main() {
   await initRunForm($("#run-setup"), {
     onStarted: async (id) => {
       emit(RUN_STARTED, id);
-      if ($("#rf-follow-3d").checked) loadInScene(id);
+      if (followsRunView()) loadInScene(id);
       await showRun(id);
     },
   });
@@ -109,7 +130,13 @@ async function main() {
   initLogs($("#tab-logs"), { onView: viewLog, onScene: sceneLog });
   initCompare($("#tab-compare"));
   initBatches($("#tab-batches"), { onView: viewRun });
-  initCalibration($("#tab-calibration"), { onRunStarted: viewRun });
+  initCalibration($("#tab-calibration"), {
+    onRunStarted: viewRun,
+    onCompare: async (ids, what) => {
+      showTab("compare");
+      await compareRuns(ids, what);
+    },
+  });
   initTuning($("#tab-tuning"));
   const m = location.hash.match(/^#run=(.+)$/);
   const log = location.hash.match(/^#log=(.+)$/);

@@ -161,6 +161,7 @@ export async function refreshList() {
 export async function select(id) {
   clearTimeout(timer);
   batch = await api.batch(id);
+  $("#bt-none", root).hidden = true;
   $("#bt-detail", root).hidden = false;
   $("#bt-title", root).textContent = `${batchLabel(batch)}: ${batch.n_runs} runs, ${batch.status}`;
   const done = (batch.counts.done || 0) + (batch.counts.failed || 0) + (batch.counts.cancelled || 0);
@@ -267,7 +268,7 @@ function drawPlot() {
     splits: () => xs,
   };
   plot = makePlot($("#bt-plot", root), {
-    key: "batch.plot", title: `${metric.label} vs ${x}`, xLabel: xu.unit ? `${x} (${xu.unit})` : x, yLabel: `${metric.label} (${metric.unit})`,
+    key: "batch.plot", fileName: `${batch.id}-${y}-vs-${x}`, title: `${metric.label} vs ${x}`, xLabel: xu.unit ? `${x} (${xu.unit})` : x, yLabel: `${metric.label} (${metric.unit})`,
     series, data: [xs, ...groups.values()], height: 300,
     ...(categorical ? { xAxis: categoryAxis, xRange: [-0.5, xs.length - 0.5] } : {}),
   });

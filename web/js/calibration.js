@@ -1,11 +1,14 @@
-// Calibration panel: pick stored runs (or create the excitation set) or stored measured logs
-// (several are fitted together), POST /api/calibrations (run_ids or measurement_ids; the server refuses a mix, in its
-// own words), then show the per-valve estimates against the runs' true settings (gain errors in %),
-// estimated vs catalogue curves and the amplifier settings in the displayed units, and start a
-// run whose controller uses the calibrated maps.
+// Calibration panel: pick stored runs (or create the excitation set, on the ideal plant) or
+// stored measured logs (several are fitted together), POST /api/calibrations (run_ids or
+// measurement_ids; the server refuses a mix, in its own words), then show the per-valve
+// estimates against the runs' true settings (gain errors in %), estimated vs catalogue curves
+// and the amplifier settings in the displayed units, offer the deployable parameter set
+// (controller.json, controller.h), and compare before and after: the Run setup's scenario on
+// the calibration's valves, once with the catalogue maps and once with the calibrated ones,
+// side by side in Compare.
 import { api, get, post } from "./api.js";
 import { emit, FLOWMAPS_CHANGED, MEASUREMENTS_CHANGED, on, RUN_STARTED, UNITS_CHANGED } from "./events.js";
-import { runLabel } from "./labels.js";
+import { fmt, runLabel } from "./labels.js";
 import { alignXY, fmtTick, makePlot, PALETTE } from "./plots.js";
 import { collect } from "./runform.js";
 import { units } from "./units.js";
@@ -14,6 +17,8 @@ const $ = (sel, root = document) => root.querySelector(sel);
 const sleep = (ms) => new Promise((r) => setTimeout(r, ms));
 export const FINISHED = ["done", "failed", "cancelled"];
 const pct = (v) => (v == null ? null : 100 * v);
+/** The preset's excitation runs: DRC at these speeds over this range, auto and standard modes. */
+const PRESET = { speedsRadS: [0.4, 1.0], fromRad: -0.4, toRad: 0.65 };
 
 export function cellRow(values) {
   const tr = document.createElement("tr");
@@ -55,10 +60,14 @@ export function initCalibration(el, opts = {}) {
   $("#cal-preset", el).addEventListener("click", presetRuns);
   $("#cal-valve", el).addEventListener("change", drawCurves);
   $("#cal-dp", el).addEventListener("change", drawCurves);
-  $("#cal-use", el).addEventListener("click", useCalibratedMaps);
+  $("#cal-use", el).addEventListener("click", compareBeforeAfter);
   on(RUN_STARTED, () => refreshRunPicker());
   on(MEASUREMENTS_CHANGED, () => refreshLogPicker());
-  on(UNITS_CHANGED, () => lastCal && showCalibration(lastCal));
+  on(UNITS_CHANGED, () => {
+    presetHelp();
+    if (lastCal) showCalibration(lastCal);
+  });
+  presetHelp();
   refreshRunPicker();
   refreshLogPicker();
   refreshCalList();
@@ -90,16 +99,30 @@ async function refreshLogPicker() {
   const keep = new Set(pickedLogs());
   const logs = (await api.measurements()).reverse();
   tbody.replaceChildren();
-  for (const m of logs) tbody.append(pickRow(m.id, [m.name, m.duration_s, m.id], keep));
+  for (const m of logs) tbody.append(pickRow(m.id, [m.name, m.duration_s, m.id], keep, `calibrate from log ${m.name} (${m.id})`));
 }
 
-/** A table row whose first cell is a checkbox for ``id`` (ticked when ``keep`` has it). */
-function pickRow(id, cells, keep) {
+/** What the preset does, in the page's angle unit. */
+function presetHelp() {
+  const a = (rad) => fmt(units.a(rad), 3);
+  const [slow, fast] = PRESET.speedsRadS;
+  $("#cal-preset-help", calRoot).textContent =
+    `The preset creates four DRC runs on the ideal plant (the paper's model, without the rig's valve lag, ` +
+    `sensor noise and friction: a calibration from runs reads their exact states) at ${a(slow)} and ` +
+    `${a(fast)} ${units.angleLabel(1)} over ${a(PRESET.fromRad)}…${a(PRESET.toRad)} ${units.angleLabel()}, ` +
+    "with auto and standard modes and the valve errors of the Run setup form, then calibrates from them. " +
+    "A real machine is calibrated from its measured log (Logs tab).";
+}
+
+/** A table row whose first cell is a checkbox for ``id`` (ticked when ``keep`` has it), named
+ * after the row (``name``) for assistive technology. */
+function pickRow(id, cells, keep, name) {
   const tr = cellRow(["", ...cells]);
   const box = document.createElement("input");
   box.type = "checkbox";
   box.value = id;
   box.checked = keep.has(id);
+  box.setAttribute("aria-label", name);
   tr.firstChild.replaceChildren(box);
   return tr;
 }
@@ -117,7 +140,7 @@ async function refreshRunPicker() {
   const keep = new Set(pickedRuns());
   const runs = await api.runs({ status: "done", limit: 50 });
   tbody.replaceChildren();
-  for (const r of runs) tbody.append(pickRow(r.id, [runLabel(r), r.id], keep));
+  for (const r of runs) tbody.append(pickRow(r.id, [runLabel(r), r.id], keep, `calibrate from run ${runLabel(r)} (${r.id})`));
 }
 
 async function refreshCalList() {
@@ -148,7 +171,7 @@ async function presetRuns() {
   try {
     const ids = [];
     for (const modes of ["auto", "standard"]) {
-      for (const v of [0.4, 1.0]) {
+      for (const v of PRESET.speedsRadS) {
         const cfg = {
           controller: "drc",
           // calibration from runs reads their exact states through the ideal model; a rig is
@@ -158,13 +181,13 @@ async function presetRuns() {
           modes,
           valves: base.valves,
           log_every: 1,
-          trajectory: { ...(base.trajectory || {}), v_max_rad_s: v, q_start_rad: -0.4, q_end_rad: 0.65 },
+          trajectory: { ...(base.trajectory || {}), v_max_rad_s: v, q_start_rad: PRESET.fromRad, q_end_rad: PRESET.toRad },
         };
         if (base.flowmap_id) cfg.flowmap_id = base.flowmap_id;
         ids.push((await api.createRun(cfg)).id);
       }
     }
-    status(`calibration runs ${ids.join(", ")} started…`);
+    status(`calibration runs ${ids.join(", ")} started on the ideal plant…`);
     for (const id of ids) {
       const run = await waitFor(`/api/runs/${encodeURIComponent(id)}`);
       if (run.status !== "done") throw new Error(`run ${id} ${run.status}: ${run.error || ""}`);
@@ -252,6 +275,9 @@ async function showCalibration(cal) {
   const detail = $("#cal-detail", calRoot);
   detail.hidden = false;
   $("#cal-title", calRoot).textContent = `${cal.id} — ${cal.status} (${sourceText(cal)})`;
+  $("#cal-none", calRoot).hidden = true;
+  $("#cal-deploy", calRoot).replaceChildren();
+  $("#cal-use", calRoot).disabled = cal.status !== "done";
   if (cal.status !== "done") return;
   const truth = cal.true_valves;
   const est = $("#cal-estimates tbody", calRoot);
@@ -283,6 +309,7 @@ async function showCalibration(cal) {
     );
   }
   $("#cal-amp-csv", calRoot).href = `/api/calibrations/${encodeURIComponent(cal.id)}/amplifier.csv`;
+  deployLinks($("#cal-deploy", calRoot), `/api/calibrations/${encodeURIComponent(cal.id)}`, cal.id, "calibration");
   const cat = await catalogueMap(cal);
   const dpSel = $("#cal-dp", calRoot);
   const keep = dpSel.value;
@@ -330,6 +357,7 @@ async function drawCurves() {
   curvePlot?.destroy();
   curvePlot = makePlot($("#cal-plot", calRoot), {
     key: "cal-curves",
+    fileName: `${cal.id}-valve-${valve}`,
     title: `valve ${valve} at ${fmtTick(units.p(cat.grid.dp_pa[row]))} ${units.label("pressure")}`,
     xLabel: "command (%)",
     yLabel: `Q (${units.label("flow")})`,
@@ -342,19 +370,92 @@ async function drawCurves() {
   });
 }
 
-async function useCalibratedMaps() {
+/** Links to a finished calibration's or tuning's deployable parameter set, with what each
+ * file holds (``base``: its API path, ``kind``: "calibration" or "tuning"). */
+export function deployLinks(box, base, id, kind) {
+  const link = (file, title) => {
+    const a = document.createElement("a");
+    a.className = "btn small deploy-link";
+    a.href = `${base}/${file}`;
+    a.download = `${id}-${file}`;
+    a.textContent = file;
+    a.title = title;
+    a.dataset.file = file;
+    return a;
+  };
+  const head = document.createElement("h3");
+  head.textContent = "Deployable parameter set";
+  const row = document.createElement("div");
+  row.className = "row";
+  row.append(
+    link("controller.json", "everything the controller on the machine needs, with units and provenance"),
+    link("controller.h", "the same tables as a C99 header"),
+  );
+  const note = document.createElement("p");
+  note.className = "small muted deploy-note";
+  const maps = kind === "calibration"
+    ? "per valve its flow map (the calibrated one, or the catalogue's where a valve was not identified)"
+    : "the scenario's catalogue map for every valve";
+  const gains = kind === "calibration"
+    ? "the gains and adaptation rates of its runs (the defaults when they differ)"
+    : "the tuned gains and adaptation rates";
+  const plant = kind === "calibration" ? ", and from a log the plant fitted with the valves (β_e, air, leakage, sensor delay)" : "";
+  const amp = kind === "calibration"
+    ? "The amplifier settings alone, as a technician enters them, are the CSV of the Amplifier settings table above."
+    : "The amplifier settings of calibrated valves come with a calibration (Calibration tab, its Amplifier settings CSV).";
+  note.textContent =
+    `controller.json holds ${maps}, the amplifier settings, ${gains}, the bounds of the estimates${plant}, ` +
+    "each number with its unit, and where it all came from. controller.h holds the same tables for the " +
+    `controller's firmware: static const double arrays and #defines, in C99. ${amp}`;
+  box.replaceChildren(head, row, note);
+}
+
+/** The valves a calibration came from: the true valves of its runs, or of its logs when they
+ * record them (a simulated practice log), else its own estimates. */
+async function calibrationValves(cal) {
+  if (cal.true_valves?.length) return { valves: cal.true_valves, from: "the true valves of its runs" };
+  if (cal.measurement_ids?.length) {
+    const logs = await Promise.all(cal.measurement_ids.map((id) => api.measurement(id).catch(() => null)));
+    const known = logs.map((m) => m?.true_valves);
+    if (known.every((v) => Array.isArray(v) && JSON.stringify(v) === JSON.stringify(known[0]))) {
+      return { valves: known[0], from: "the true valves of its log" };
+    }
+  }
+  const valves = cal.valves.map((v) => (v.identified
+    ? { gain_error: v.gain_error, deadband_shift_pct: v.deadband_shift_pct }
+    : { gain_error: 0, deadband_shift_pct: 0 }));
+  return { valves, from: "the valves as the calibration estimated them (the machine's true valves are not known; a valve it did not identify is taken as the catalogue says)" };
+}
+
+/** Before and after: the Run setup's scenario on the calibration's valves, once with the
+ * catalogue maps and once with the calibrated maps; the two runs side by side in Compare. */
+async function compareBeforeAfter() {
   const box = $("#cal-error", calRoot);
   showError(box, null);
-  if (!lastCal || lastCal.status !== "done") {
+  const cal = lastCal;
+  if (!cal || cal.status !== "done") {
     showError(box, new Error("show a finished calibration first"));
     return;
   }
   try {
-    const cfg = { ...collect(), valve_flowmap_ids: lastCal.flowmap_ids };
-    const run = await api.createRun(cfg);
-    status(`run ${run.id} started with the calibrated maps`);
-    emit(RUN_STARTED, run.id);
-    calOpts.onRunStarted?.(run.id);
+    const base = collect();
+    const { valves, from } = await calibrationValves(cal);
+    const scenario = {
+      ...base,
+      valves: valves.map((v, i) => ({
+        ...(base.valves?.[i] || {}), gain_error: v.gain_error, deadband_shift_pct: v.deadband_shift_pct,
+      })),
+    };
+    delete scenario.flowmap_id;
+    if (cal.flowmap_id) scenario.flowmap_id = cal.flowmap_id; // the catalogue map it started from
+    const before = await api.createRun({ ...scenario, name: `${cal.id} before: catalogue maps` });
+    const after = await api.createRun({
+      ...scenario, valve_flowmap_ids: cal.flowmap_ids, name: `${cal.id} after: calibrated maps`,
+    });
+    emit(RUN_STARTED);
+    const what = `the Run setup's scenario on ${from}`;
+    status(`runs ${before.id} (catalogue maps) and ${after.id} (calibrated maps) started: ${what}`);
+    await calOpts.onCompare?.([before.id, after.id], `Before and after calibration ${cal.id}: ${what}.`);
   } catch (err) {
     showError(box, err);
   }

@@ -1,5 +1,6 @@
 // Downloads made in the page: series CSV in the displayed units, a run's config as JSON,
-// tables as CSV, plots as PNG. (The .mat file is the API's GET /api/runs/{id}/series.mat.)
+// tables as CSV (plots as PNG: plots.js). (The .mat file is the API's
+// GET /api/runs/{id}/series.mat.)
 import { api } from "./api.js";
 import { vocab } from "./labels.js";
 import { seriesUnit } from "./units.js";
@@ -62,21 +63,4 @@ export function saveConfigJson(run) {
   const body = { ...run.config };
   if (run.name) body.name = run.name;
   saveBlob(new Blob([JSON.stringify(body, null, 2) + "\n"], { type: "application/json" }), `${run.id}-config.json`);
-}
-
-/** A uPlot chart as PNG (its canvas, on white, with its title). */
-export function savePlotPng(u, filename) {
-  const src = u.ctx.canvas;
-  const head = 28;
-  const out = document.createElement("canvas");
-  out.width = src.width;
-  out.height = src.height + head;
-  const ctx = out.getContext("2d");
-  ctx.fillStyle = "#fff";
-  ctx.fillRect(0, 0, out.width, out.height);
-  ctx.fillStyle = "#1d2430";
-  ctx.font = "bold 16px system-ui, sans-serif";
-  ctx.fillText(u.root.querySelector(".u-title")?.textContent || "", 10, 20);
-  ctx.drawImage(src, 0, head);
-  out.toBlob((blob) => saveBlob(blob, filename), "image/png");
 }

@@ -27,7 +27,11 @@ export function initFlowmaps(el, h = {}) {
   hooks = h;
   dropZone($("#fm-drop", root), $("#fm-file", root), takeFile);
   $("#fm-upload", root).addEventListener("click", () => uploadPending());
-  on(UNITS_CHANGED, () => selected && drawFamily(selected));
+  on(UNITS_CHANGED, () => {
+    if (!selected) return;
+    drawFamily(selected);
+    describe(selected); // the cracking table too
+  });
   on(FLOWMAPS_CHANGED, (detail) => {
     if (detail?.from !== "flowmaps") refreshList();
   });
@@ -37,7 +41,7 @@ export function initFlowmaps(el, h = {}) {
     onStored: async (fm) => {
       selectedId = fm.id;
       await refreshList();
-      document.dispatchEvent(new CustomEvent("pv:flowmaps-changed", { detail: { ...fm, from: "flowmaps" } }));
+      emit(FLOWMAPS_CHANGED, { ...fm, from: "flowmaps" });
     },
   });
   api.health().then((hl) => {
@@ -50,7 +54,9 @@ export function initFlowmaps(el, h = {}) {
   refreshList();
 }
 
-/** A drop zone with a file input: `onFile(file)` for a picked or dropped file. */
+/** A drop zone with a file input: `onFile(file)` for a picked or dropped file. The zone is the
+ * file control (a button: click, Enter or Space opens the file chooser), so a file can be
+ * chosen with the keyboard alone; the input itself stays out of view and out of the tab order. */
 export function dropZone(drop, input, onFile) {
   input.addEventListener("change", () => {
     if (input.files?.length) onFile(input.files[0]);
@@ -71,8 +77,11 @@ export function dropZone(drop, input, onFile) {
     const f = e.dataTransfer?.files?.[0];
     if (f) onFile(f);
   });
-  drop.addEventListener("click", (e) => {
-    if (e.target === drop || e.target.classList.contains("drop-hint")) input.click();
+  drop.addEventListener("click", () => input.click());
+  drop.addEventListener("keydown", (e) => {
+    if (e.key !== "Enter" && e.key !== " ") return;
+    e.preventDefault();
+    input.click();
   });
 }
 
@@ -227,7 +236,7 @@ function listRows(tbody, list, { deletable }) {
       <td><a href="#" class="fm-plot">${escapeHtml(fm.name)}</a><div class="muted small">${escapeHtml(fm.id)}</div></td>
       <td>${escapeHtml(fm.source)}</td>
       <td>${fm.n_dp} × ${fm.n_u}</td>
-      <td>${fm.warnings.length ? `<span class="badge warn" title="${escapeHtml(fm.warnings.join("\n"))}">${fm.warnings.length}</span>` : "–"}</td>
+      <td>${fm.warnings.length ? `<span class="badge warn" title="${escapeHtml(fm.warnings.map((w) => `${w}\n${explainWarning(w)}`).join("\n\n"))}">${fm.warnings.length}</span>` : "–"}</td>
       <td class="actions">
         <a class="btn small" href="${api.flowmapCsvUrl(fm.id)}" download>CSV</a>
         ${deletable ? '<button class="btn small danger fm-delete">Delete</button>' : ""}
@@ -296,6 +305,7 @@ function drawFamily(fm, el = $("#fm-plot", root), key = "flowmap.family") {
   series.push({ label: "cracking point", ...pointsOnly("#000", 10) });
   const plotOpts = {
     key,
+    fileName: `${fm.name}-curves`,
     title: `${fm.name}: flow vs command per pressure drop`,
     xLabel: "command (%)",
     yLabel: `Q (${Q})`,
@@ -310,6 +320,19 @@ function drawFamily(fm, el = $("#fm-plot", root), key = "flowmap.family") {
   }
   familyPlot?.destroy();
   familyPlot = makePlot(el, plotOpts);
+}
+
+/** What a map's warning means and what to do about it, for someone new to flow maps. */
+export function explainWarning(w) {
+  if (/not monotone in pressure drop/.test(w)) {
+    return "What it means: at that command the flow falls a little as the pressure drop rises, where " +
+      "flow forces start to close the poppet (many datasheets show this droop near the cracking point). " +
+      "The map is used as it is: the simulation and the controller read the flow off these curves, so " +
+      "nothing needs doing if your datasheet shows the same dip. If it does not (a typing or digitising " +
+      "slip), correct the lines named above in the CSV and upload it again. The shipped generic map " +
+      "(synthetic, not a vendor's data) has this droop on purpose.";
+  }
+  return "The map is stored and used as it is; check the lines named against the datasheet, and upload a corrected CSV if they differ.";
 }
 
 /** Units of the file as uploaded, from its header line (e.g. "dp_psi, q_gpm"). */
@@ -352,7 +375,7 @@ async function describe(fm) {
     <div class="kv fm-original"><span>file columns</span>${escapeHtml(cols)}</div>
     ${chartSource(fm.provenance)}
     ${fm.comments.length ? `<div class="comments">${fm.comments.map((c) => `<div># ${escapeHtml(c)}</div>`).join("")}</div>` : ""}
-    ${fm.warnings.map((w) => `<div class="warning">⚠ ${escapeHtml(w)}</div>`).join("")}
+    ${fm.warnings.map((w) => `<div class="warning">⚠ ${escapeHtml(w)}<div class="warning-help">${escapeHtml(explainWarning(w))}</div></div>`).join("")}
     <div class="table-wrap"><table class="compact"><thead><tr><th>ΔP (${escapeHtml(P)})</th><th>cracking (%)</th><th>Q at 100 % (${escapeHtml(Q)})</th></tr></thead><tbody>${rows}</tbody></table></div>`;
   // colours of a chart's curves: set through the style object, never as markup
   info.querySelectorAll(".swatch[data-colour]").forEach((sw) => {

@@ -5,9 +5,12 @@
 // from the mapping used for the last file with the same channels (localStorage) or the
 // server's guess from their names and units, and sent as the upload's `channels`; the stored
 // logs (View in the Run tab, 3D, .mat, Delete), and model validation of the selected log
-// (POST /api/validations): predicted against measured P1 and P2 with the fit per chamber.
+// (POST /api/validations): predicted against measured P1 and P2 with the fit per chamber, what
+// the fit means and what it judges, and how the replay started. With a calibration's maps the
+// catalogue maps on the nominal plant are validated too and shown beside them; a calibration
+// of the selected log is the first choice once it exists.
 // Text from the server or the file reaches the page only through textContent.
-import { api, ApiError } from "./api.js";
+import { api, ApiError, get } from "./api.js";
 import { emit, FLOWMAPS_CHANGED, MEASUREMENTS_CHANGED, on, UNITS_CHANGED } from "./events.js";
 import { saveBlob } from "./exports.js";
 import { csvExcerpt, dropZone, sizeText } from "./flowmaps.js";
@@ -19,6 +22,8 @@ const $ = (sel, el = root) => el.querySelector(sel);
 
 /** Samples a validation asks for (the fit is computed on every sample regardless). */
 const VALIDATION_POINTS = 3000;
+/** After this long without an answer, the panel says why the first validation may take longer. */
+const SLOW_VALIDATION_MS = 2500;
 
 let root;
 let hooks;
@@ -27,7 +32,7 @@ let maxLogBytes = null; // GET /api/health → limits.max_log_bytes
 let pendingText = "";
 let selected = null; // the log shown in the detail pane (GET /api/measurements/{id})
 let valPlot = null;
-let lastValidation = null;
+let lastValidation = null; // {res, catalogue}: the chosen validation and, beside a calibration, the catalogue's
 let inspected = null; // POST /api/log-channels of the pending file
 let inspectSeq = 0;
 
@@ -104,7 +109,7 @@ export function initLogs(el, h = {}) {
     if (selected) refreshValidationMaps();
   });
   on(UNITS_CHANGED, () => {
-    if (lastValidation) showValidation(lastValidation);
+    if (lastValidation) showValidation(lastValidation.res, lastValidation.catalogue);
   });
   api.health().then((hl) => {
     maxLogBytes = hl.limits?.max_log_bytes ?? null;
@@ -215,6 +220,7 @@ function showChannels(found, map, remembered) {
   for (const [stem, label, unitsOf] of QUANTITIES) {
     const chan = make("select", { className: "lg-map-channel" });
     chan.dataset.stem = stem;
+    chan.setAttribute("aria-label", `channel of the ${label}`);
     chan.append(make("option", { value: "", textContent: "—" }));
     for (const c of found.channels) {
       const extra = [c.unit, `${c.n_samples} samples`].filter(Boolean).join(", ");
@@ -222,6 +228,7 @@ function showChannels(found, map, remembered) {
     }
     const unit = make("select", { className: "lg-map-unit" });
     unit.dataset.stem = stem;
+    unit.setAttribute("aria-label", `unit of the ${label}`);
     for (const u of unitsOf) unit.append(make("option", { value: u, textContent: UNIT_LABELS[u] ?? (u || "names or codes") }));
     const [channel, u] = byStem[stem] || ["", ""];
     if (found.channels.some((c) => c.name === channel)) chan.value = channel;
@@ -416,6 +423,8 @@ export async function selectLog(id) {
     valPlot?.destroy();
     valPlot = null;
     $("#lg-val-cards").replaceChildren();
+    $("#lg-val-side").replaceChildren();
+    $("#lg-val-explain").hidden = true;
     errorBox("#lg-val-error", null);
     $("#lg-val-status").textContent = "";
   }
@@ -450,7 +459,7 @@ export async function selectLog(id) {
 
 async function refreshValidationMaps() {
   const sel = $("#lg-val-maps");
-  const keep = sel.value;
+  const keep = sel.dataset.log === selected?.id ? sel.value : null;
   const [maps, cals] = await Promise.all([
     api.flowmaps("catalogue").catch(() => []),
     api.calibrations().catch(() => []),
@@ -461,11 +470,19 @@ async function refreshValidationMaps() {
     textContent: `catalogue: the log's map (${own ? own.name : "the library's default"})`,
   }));
   for (const fm of maps) sel.append(make("option", { value: `fm:${fm.id}`, textContent: `catalogue: ${fm.name}` }));
-  for (const c of cals.filter((x) => x.status === "done")) {
+  const done = cals.filter((x) => x.status === "done");
+  for (const c of done) {
     const from = c.measurement_ids?.length ? `log ${c.measurement_ids.join(", ")}` : `${c.run_ids.length} runs`;
     sel.append(make("option", { value: `cal:${c.id}`, textContent: `calibration ${c.id} (from ${from})` }));
   }
-  if ([...sel.options].some((o) => o.value === keep)) sel.value = keep;
+  sel.dataset.log = selected?.id || "";
+  if (keep != null && [...sel.options].some((o) => o.value === keep)) {
+    sel.value = keep;
+  } else {
+    // a calibration of this very log, once there is one (the newest), else the log's own map
+    const mine = done.find((c) => c.measurement_ids?.includes(selected?.id));
+    sel.value = mine ? `cal:${mine.id}` : "";
+  }
 }
 
 /** The request body of the validation chosen in the form (also read by the browser tests). */
@@ -480,25 +497,47 @@ function validationBody() {
   return body;
 }
 
+/** Beside a calibration: the same log through the catalogue map it started from, on the
+ * nominal plant (the calibration's own plant is what it fitted). */
+async function catalogueBody(body) {
+  const cal = await get(`/api/calibrations/${encodeURIComponent(body.calibration_id)}`);
+  const out = { measurement_id: body.measurement_id };
+  if (cal.flowmap_id) out.flowmap_id = cal.flowmap_id;
+  if (body.profile) out.profile = body.profile;
+  if (body.every) out.every = body.every;
+  return out;
+}
+
 async function validate() {
   if (!selected) return;
   errorBox("#lg-val-error", null);
   const body = validationBody();
   const status = $("#lg-val-status");
   status.textContent = "replaying the log through the model…";
+  // the first validation after the service starts waits for the model's kernels to be
+  // compiled (or loaded from the cache): say so if the answer is slow to come
+  const slow = setTimeout(() => {
+    status.textContent = "replaying the log through the model… The first validation after the server " +
+      "starts also waits for the model to be compiled (up to a minute on a fresh install; the server " +
+      "begins it at start).";
+  }, SLOW_VALIDATION_MS);
   const btn = $("#lg-validate");
   btn.disabled = true;
   try {
-    const res = await api.validate(body);
+    const [res, catalogue] = await Promise.all([
+      api.validate(body),
+      body.calibration_id ? catalogueBody(body).then((b) => api.validate(b)) : null,
+    ]);
     if (res.measurement_id !== selected?.id) return;
-    lastValidation = res;
-    window.pv.validation = { body, result: res }; // read by the browser tests
-    showValidation(res);
+    lastValidation = { res, catalogue };
+    window.pv.validation = { body, result: res, catalogue }; // read by the browser tests
+    showValidation(res, catalogue);
     status.textContent = `${res.n_samples} samples replayed`;
   } catch (err) {
     status.textContent = "";
     errorBox("#lg-val-error", err.message);
   } finally {
+    clearTimeout(slow);
     btn.disabled = false;
   }
 }
@@ -512,9 +551,43 @@ function card(id, label, value, exact, unit) {
   return make("div", { className: "card" }, [make("div", { className: "card-label", textContent: label }), v]);
 }
 
-function showValidation(res) {
+const pct = (v) => (v == null ? "–" : v.toFixed(2));
+
+/** Catalogue and calibrated side by side: fit and rms error per chamber. */
+function sideBySide(res, catalogue) {
   const P = units.label("pressure");
-  const pct = (v) => (v == null ? "–" : v.toFixed(2));
+  const rows = [
+    ["fit P1 (head)", "%", (r) => pct(r.fit_p1_pct)],
+    ["fit P2 (rod)", "%", (r) => pct(r.fit_p2_pct)],
+    ["rms error P1", P, (r) => fmt(units.p(r.rmse_p1_pa), 4)],
+    ["rms error P2", P, (r) => fmt(units.p(r.rmse_p2_pa), 4)],
+    ["plant", "", (r) => `${r.plant.profile}, ${r.plant.source}`],
+  ];
+  const th = (text) => make("th", { textContent: text });
+  const head = make("tr", {}, [th(""), th("catalogue maps, nominal plant"), th(`calibration ${res.calibration_id}: its maps and plant`)]);
+  const body = rows.map(([label, unit, f]) => make("tr", {}, [
+    make("th", { scope: "row", textContent: unit ? `${label} (${unit})` : label }),
+    make("td", { className: "num", textContent: f(catalogue) }),
+    make("td", { className: "num", textContent: f(res) }),
+  ]));
+  return make("table", { className: "compact metrics", id: "lg-val-compare" }, [
+    make("thead", {}, [head]), make("tbody", {}, body),
+  ]);
+}
+
+/** How the replay started, in the page's units: the log's first sample (server's words). */
+function initialText(res) {
+  const s = res.initial_state;
+  if (!s) return "";
+  const P = units.label("pressure");
+  const a = `${fmt(units.a(s.q_rad), 4)} ${units.angleLabel()}`;
+  const p = (v) => `${fmt(units.p(v), 4)} ${P}`;
+  return `The replay starts at the log's first sample, t = ${fmt(s.t_s, 4)} s: q = ${a}, ` +
+    `P1 = ${p(s.p1_pa)}, P2 = ${p(s.p2_pa)}${s.ps_pa != null ? `, P_s = ${p(s.ps_pa)}` : ""}. ${s.method}`;
+}
+
+function showValidation(res, catalogue = null) {
+  const P = units.label("pressure");
   $("#lg-val-cards").replaceChildren(
     card("lg-fit-p1", "fit P1 (head)", pct(res.fit_p1_pct), res.fit_p1_pct, "%"),
     card("lg-fit-p2", "fit P2 (rod)", pct(res.fit_p2_pct), res.fit_p2_pct, "%"),
@@ -523,19 +596,46 @@ function showValidation(res) {
     card("lg-val-maps-used", "maps", [...new Set(res.maps.map((m) => m.source))].join(", "), null, ""),
     card("lg-val-plant", "plant", `${res.plant.profile}, ${res.plant.source}`, null, ""),
   );
+  $("#lg-val-side").replaceChildren(...(catalogue ? [sideBySide(res, catalogue)] : []));
+  const negative = [res.fit_p1_pct, res.fit_p2_pct].some((f) => f != null && f < 0);
+  const plant = res.plant.profile === "ideal"
+    ? "the ideal model (eq. (2)–(3) alone: no valve lag, entrained air or leakage)"
+    : res.plant.source === "calibration"
+      ? "the plant the calibration fitted with them (β_e, entrained air, leakage, sensor delay)"
+      : "the nominal plant (the boom's β_e, the rig profile's default air, leakage and valve lag, no sensor delay)";
+  $("#lg-val-judged").textContent =
+    `Judged here: the whole model, the valves' maps and ${plant}, not the valves alone.` +
+    (res.plant.source === "calibration" ? "" : " Before a calibration fits the plant, its mismatch alone can make a fit negative: " +
+      "calibrate from this log (Calibration tab) and validate again to see the calibrated maps and plant beside the catalogue.");
+  $("#lg-val-negative").hidden = !negative;
+  $("#lg-val-initial").textContent = initialText(res);
+  $("#lg-val-explain").hidden = false;
   const c = res.columns;
+  const series = [
+    { label: `P1 measured (${P})`, stroke: "#b2182b", width: 1.5 },
+    { label: `P1 predicted (${P})`, stroke: "#f4a582", width: 2, dash: [6, 4] },
+    { label: `P2 measured (${P})`, stroke: "#2166ac", width: 1.5 },
+    { label: `P2 predicted (${P})`, stroke: "#92c5de", width: 2, dash: [6, 4] },
+  ];
+  const data = [c.t_s, ...["p1_meas_pa", "p1_pred_pa", "p2_meas_pa", "p2_pred_pa"].map((k) => c[k].map(units.p))];
+  if (catalogue) {
+    series[1].label = `P1 predicted, calibrated (${P})`;
+    series[3].label = `P2 predicted, calibrated (${P})`;
+    series.push(
+      { label: `P1 predicted, catalogue (${P})`, stroke: "#e08214", width: 1.5, dash: [2, 3] },
+      { label: `P2 predicted, catalogue (${P})`, stroke: "#5aae61", width: 1.5, dash: [2, 3] },
+    );
+    const k = catalogue.columns;
+    data.push(k.p1_pred_pa.map(units.p), k.p2_pred_pa.map(units.p));
+  }
   valPlot?.destroy();
   valPlot = makePlot($("#lg-val-plot"), {
     key: "log.validation",
+    fileName: `${selected?.name || res.measurement_id}-validation`,
     title: "chamber pressures: measured and predicted by the model",
     yLabel: `P (${P})`,
-    series: [
-      { label: `P1 measured (${P})`, stroke: "#b2182b", width: 1.5 },
-      { label: `P1 predicted (${P})`, stroke: "#f4a582", width: 2, dash: [6, 4] },
-      { label: `P2 measured (${P})`, stroke: "#2166ac", width: 1.5 },
-      { label: `P2 predicted (${P})`, stroke: "#92c5de", width: 2, dash: [6, 4] },
-    ],
-    data: [c.t_s, ...["p1_meas_pa", "p1_pred_pa", "p2_meas_pa", "p2_pred_pa"].map((k) => c[k].map(units.p))],
+    series,
+    data,
     height: 320,
   });
 }

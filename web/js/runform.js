@@ -7,13 +7,20 @@
 // (data-shown); while the text is untouched the exact value is sent, so the untouched form sends
 // the API's defaults to the last digit. The form is kept per tab (sessionStorage) and as the
 // starting point of new tabs (localStorage), so a reload keeps it.
+//
+// Shown values are rounded to 4 significant digits (the exact value stays in data-si); the
+// gains and rates are shown in the units of js/gains.js, their SI value in the title. The
+// preset select says "custom" once the form no longer is the preset (a field edited, tuned
+// gains applied).
 import { api, ApiError, runDefaults } from "./api.js";
 import { FLOWMAPS_CHANGED, on, UNITS_CHANGED } from "./events.js";
+import { GAIN_FIELDS, RATE_FIELDS, shownAs, siTitle } from "./gains.js";
 import { escapeHtml, percentMessage, vocab } from "./labels.js";
 import { units } from "./units.js";
 
 const $ = (sel, root = document) => root.querySelector(sel);
 const STORE_KEY = "pv.runSetup";
+const CUSTOM = "custom";
 
 let root;
 let defaults;
@@ -48,10 +55,12 @@ function fullDefaults() {
   return cfg;
 }
 
+/** A value as the form shows it: 4 significant digits (the exact value is kept apart). */
 function roundShow(v) {
   if (typeof v !== "number") return v;
-  if (v !== 0 && (Math.abs(v) >= 1e6 || Math.abs(v) < 1e-4)) return v.toExponential();
-  return String(Number(v.toPrecision(8)));
+  const r = Number(v.toPrecision(4));
+  if (r !== 0 && (Math.abs(r) >= 1e6 || Math.abs(r) < 1e-4)) return r.toExponential();
+  return String(r);
 }
 
 /** Factor from SI to the shown value of an input (with the angle unit it was shown in). */
@@ -76,6 +85,14 @@ function setValue(input, si) {
   input.dataset.angleUnit = units.chosen.angle;
   input.value = typeof si === "number" ? roundShow(si * scaleOf(input)) : String(si);
   input.dataset.shown = input.value;
+  showSi(input);
+}
+
+/** The SI value of a gain or rate in its title (shown in an engineering unit). */
+function showSi(input) {
+  if (input.dataset.siTitle == null) return;
+  const v = readValue(input);
+  input.title = typeof v === "number" ? siTitle(input.dataset.field, v) : "";
 }
 
 /** The SI value of an input: exact while untouched, else the typed value converted. */
@@ -107,21 +124,31 @@ function buildValves() {
   });
 }
 
-function showFieldUnits() {
-  root.querySelectorAll("[data-unit-of]").forEach((span) => {
-    const u = vocab.fieldUnits[span.dataset.unitOf];
-    span.textContent = u ? `(${u})` : "";
-  });
+/** The gains and rates: one field each, named and scaled as js/gains.js shows them. */
+function buildGains() {
+  const field = (f) => {
+    const { name, unit, scale } = shownAs(f.path);
+    const label = document.createElement("label");
+    label.className = "field";
+    label.innerHTML = `<span>${escapeHtml(name)}${unit ? ` (${escapeHtml(unit)})` : ""}</span>
+      <input data-field="${escapeHtml(f.path)}" data-scale="${scale}" data-si-title="" inputmode="decimal" class="num">
+      <span class="field-error" data-for="${escapeHtml(f.path)}"></span>`;
+    return label;
+  };
+  $("#rf-gains", root).replaceChildren(...GAIN_FIELDS.map(field));
+  $("#rf-rates", root).prepend(...RATE_FIELDS.map(field));
 }
 
 export async function initRunForm(el, { onStarted }) {
   root = el;
   buildValves();
-  showFieldUnits();
+  buildGains();
   defaults = await runDefaults();
   const presetSel = $("#rf-preset", root);
   for (const p of vocab.presets) presetSel.append(new Option(p.label, p.key));
+  presetSel.append(new Option("custom (edited)", CUSTOM));
   presetSel.addEventListener("change", () => {
+    if (presetSel.value === CUSTOM) return; // what the form holds is the custom setup
     applyPreset(presetSel.value);
     save();
   });
@@ -134,6 +161,8 @@ export async function initRunForm(el, { onStarted }) {
   root.querySelectorAll("[data-field]").forEach((input) => {
     input.addEventListener("input", () => {
       clearFieldError(input.dataset.field);
+      showSi(input);
+      markCustom();
       save();
     });
     input.addEventListener("change", () => save());
@@ -175,6 +204,11 @@ export function applyPreset(key) {
   if (keepFlowmap) $('[data-field="flowmap_id"]', root).value = keepFlowmap;
   $("#rf-preset", root).value = key;
   clearAllErrors();
+}
+
+/** The form no longer is its preset: the preset select says "custom". */
+export function markCustom() {
+  $("#rf-preset", root).value = CUSTOM;
 }
 
 /** Put a run config (SI) into the form. */
@@ -235,7 +269,7 @@ function restore() {
     state = null;
   }
   if (!state?.fields) return false;
-  applyPreset(state.preset || "reference");
+  applyPreset(state.preset && state.preset !== CUSTOM ? state.preset : "reference");
   root.querySelectorAll("[data-field]").forEach((input) => {
     const f = state.fields[input.dataset.field];
     if (!f) return;
@@ -249,6 +283,7 @@ function restore() {
     if (f.unit) input.dataset.angleUnit = f.unit;
   });
   $("#rf-name", root).value = state.name || "";
+  if (state.preset === CUSTOM) markCustom();
   redisplay();
   return true;
 }
@@ -300,6 +335,7 @@ export function showErrors(err) {
       input.classList.add("invalid");
       let msg = item.msg;
       if (input.dataset.scale === "100") msg = percentMessage(msg);
+      else if (input.dataset.siTitle != null && input.dataset.scale !== "1") msg += ` (the API value is in ${shownAs(field).siUnit})`;
       else if (input.dataset.angle != null && units.chosen.angle === "deg" && !msg.includes("°")) msg += " (the API value is in rad)";
       slot.textContent = msg;
       input.closest("details")?.setAttribute("open", "");

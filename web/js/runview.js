@@ -38,6 +38,7 @@ let current = null; // the run record shown, or a log's metadata (with kind "mea
 let reference = null; // bounds and true θ of the run shown
 let source = null; // EventSource of the followed run
 let sceneHook = null;
+let plotsForLog = false; // the plots are built for a log (no q_d, no P0)
 const schedule = redrawer(() => {
   drawAll();
   showConvergence();
@@ -89,34 +90,44 @@ function buildModeKey() {
     .join("");
 }
 
+/** The file name of a plot's PNG: the run's (or log's) name or id, then the plot. */
+function pngName(plot) {
+  return () => `${current?.name || current?.id || "run"}-${plot}`;
+}
+
 function buildPlots() {
   for (const p of Object.values(plots)) p.destroy();
   const sync = "run";
   const P = units.label("pressure");
   const Q = units.label("flow");
+  const log = isLog(current);
+  plotsForLog = log;
   const common = { sync, onCursor };
+  // a log has the angle and pressures it logged, but no reference q_d and no set-point P0
   plots.q = makePlot($("#pl-q", root), {
-    ...common, key: "run.q", title: "joint angle q and reference q_d", yLabel: `q (${units.angleLabel()})`,
-    series: [{ label: "q", width: 2 }, { label: "q_d", stroke: "#555", dash: [6, 4] }],
+    ...common, key: "run.q", fileName: pngName("angle"), yLabel: `q (${units.angleLabel()})`,
+    title: log ? "joint angle q (logged)" : "joint angle q and reference q_d",
+    series: log ? [{ label: "q", width: 2 }] : [{ label: "q", width: 2 }, { label: "q_d", stroke: "#555", dash: [6, 4] }],
   });
   plots.e = makePlot($("#pl-e", root), {
-    ...common, key: "run.e", title: "tracking error e = q − q_d", yLabel: `e (${units.eLabel()})`,
+    ...common, key: "run.e", fileName: pngName("tracking-error"), title: "tracking error e = q − q_d", yLabel: `e (${units.eLabel()})`,
     series: [{ label: `e (${units.eLabel()})`, stroke: "#d62728", width: 1.5 }],
   });
+  const pressures = [
+    { label: `P1 head (${P})`, stroke: "#b2182b" }, { label: `P2 rod (${P})`, stroke: "#2166ac" },
+    { label: `P_s supply (${P})`, stroke: "#555", dash: [8, 4], width: 1 },
+  ];
+  if (!log) pressures.push({ label: `P0 off-side set-point (${P})`, stroke: "#2166ac", dash: [2, 4], width: 1 });
   plots.p = makePlot($("#pl-p", root), {
-    ...common, key: "run.p", title: "chamber pressures", yLabel: `P (${P})`,
-    series: [
-      { label: `P1 head (${P})`, stroke: "#b2182b" }, { label: `P2 rod (${P})`, stroke: "#2166ac" },
-      { label: `P_s supply (${P})`, stroke: "#555", dash: [8, 4], width: 1 },
-      { label: `P0 off-side set-point (${P})`, stroke: "#2166ac", dash: [2, 4], width: 1 },
-    ],
+    ...common, key: "run.p", fileName: pngName("pressures"), title: log ? "chamber pressures (logged)" : "chamber pressures",
+    yLabel: `P (${P})`, series: pressures,
   });
   plots.u = makePlot($("#pl-u", root), {
-    ...common, key: "run.u", title: "valve commands u1–u5", yLabel: "u (%)", yRange: [0, 100],
+    ...common, key: "run.u", fileName: pngName("commands"), title: "valve commands u1–u5", yLabel: "u (%)", yRange: [0, 100],
     series: vocab.valves.map((v) => ({ label: `u${v} (%)`, width: 1.5 })),
   });
   plots.mode = makePlot($("#pl-mode", root), {
-    ...common, key: "run.mode", title: "working mode", yLabel: "mode", height: 170,
+    ...common, key: "run.mode", fileName: pngName("mode"), title: "working mode", yLabel: "mode", height: 170,
     yRange: [-0.4, vocab.modes.length - 0.6], ySplits: () => vocab.modes.map((m) => m.value),
     yValues: (u, splits) => splits.map((v) => modeName(v)),
     series: [{
@@ -125,20 +136,20 @@ function buildPlots() {
     }],
   });
   plots.th1 = makePlot($("#pl-th1", root), {
-    ...common, key: "run.theta1", title: "θ̂1 = J_c / (J_c + m_L l_e²)  (payload)", yLabel: "θ̂1 (–)",
+    ...common, key: "run.theta1", fileName: pngName("theta1"), title: "θ̂1 = J_c / (J_c + m_L l_e²)  (payload)", yLabel: "θ̂1 (–)",
     series: [{ label: "θ̂1", width: 2 }, { label: "θ1 min", ...BOUND }, { label: "θ1 max", ...BOUND }, { label: "θ1 true", ...TRUE }],
   });
   const a2 = units.angleLabel(2);
   plots.th2 = makePlot($("#pl-th2", root), {
-    ...common, key: "run.theta2", title: "θ̂2 = T_n / (J_c + m_L l_e²)  (slow disturbance)", yLabel: `θ̂2 (${a2})`,
+    ...common, key: "run.theta2", fileName: pngName("theta2"), title: "θ̂2 = T_n / (J_c + m_L l_e²)  (slow disturbance)", yLabel: `θ̂2 (${a2})`,
     series: [{ label: `θ̂2 (${a2})`, width: 2, stroke: "#ff7f0e" }, { label: "θ2 min", ...BOUND }, { label: "θ2 max", ...BOUND }, { label: "θ2 true", ...TRUE }],
   });
   plots.th3 = makePlot($("#pl-th3", root), {
-    ...common, key: "run.theta3", title: "θ̂3 = Q̃1n  (head-side flow-map error)", yLabel: `θ̂3 (${Q})`,
+    ...common, key: "run.theta3", fileName: pngName("theta3"), title: "θ̂3 = Q̃1n  (head-side flow-map error)", yLabel: `θ̂3 (${Q})`,
     series: [{ label: `θ̂3 (${Q})`, width: 2, stroke: "#2ca02c" }, { label: "θ3 min", ...BOUND }, { label: "θ3 max", ...BOUND }, { label: "θ3 true", ...TRUE }],
   });
   plots.th4 = makePlot($("#pl-th4", root), {
-    ...common, key: "run.theta4", title: "θ̂4 = Q̃2n and θ̂_Q  (rod-side flow-map error)", yLabel: `(${Q})`,
+    ...common, key: "run.theta4", fileName: pngName("theta4-thetaQ"), title: "θ̂4 = Q̃2n and θ̂_Q  (rod-side flow-map error)", yLabel: `(${Q})`,
     series: [
       { label: `θ̂4 (${Q})`, width: 2, stroke: "#d62728" },
       { label: `θ̂_Q (${Q})`, width: 1.5, stroke: "#9467bd" },
@@ -162,13 +173,13 @@ function drawAll() {
   const lo = r.lo;
   const hi = r.hi;
   const tt = r.true || {};
-  plots.q.u.setData([t, map(cols.q_rad, units.a), map(cols.qd_rad, units.a)]);
+  const q = map(cols.q_rad, units.a);
+  plots.q.u.setData(plotsForLog ? [t, q] : [t, q, map(cols.qd_rad, units.a)]);
   plots.e.u.setData([t, map(cols.e_rad, (v) => units.e(v))]);
   // a log gives its supply pressure as a series; a run's is the config's constant
   const ps = cols.ps_pa ? map(cols.ps_pa, units.p) : constant(t, units.p(r.p_supply_pa));
-  plots.p.u.setData([
-    t, map(cols.p1_pa, units.p), map(cols.p2_pa, units.p), ps, constant(t, units.p(r.p0_pa)),
-  ]);
+  const p12 = [map(cols.p1_pa, units.p), map(cols.p2_pa, units.p), ps];
+  plots.p.u.setData(plotsForLog ? [t, ...p12] : [t, ...p12, constant(t, units.p(r.p0_pa))]);
   plots.u.u.setData([t, cols.u1_pct, cols.u2_pct, cols.u3_pct, cols.u4_pct, cols.u5_pct]);
   plots.mode.u.setData([t, cols.mode]);
   plots.th1.u.setData([t, cols.theta1_hat, constant(t, lo[0]), constant(t, hi[0]), constant(t, tt.theta1)]);
@@ -184,9 +195,10 @@ function setNote(text) {
   $("#rv-note", root).textContent = text || "";
 }
 
-/** Show only the plots whose data the shown run or log has. */
+/** Show only the plots whose data the shown run or log has (rebuilt when that changes). */
 function showPlotsFor(shown) {
   const log = isLog(shown);
+  if (log !== plotsForLog) buildPlots();
   for (const id of ["#pl-e", "#pl-th1", "#pl-th2", "#pl-th3", "#pl-th4"]) $(id, root).hidden = log;
   $("#pl-mode", root).closest(".plot-with-key").hidden = log && !shown.has_mode;
   $("#rv-conv", root).hidden = log;

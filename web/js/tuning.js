@@ -1,10 +1,12 @@
 // Tuning panel: POST /api/tunings from the Run setup form's scenario, follow the cost history,
-// apply the tuned gains to the Run setup form.
+// list the tuned gains and rates by name in the units the Run setup shows them (js/gains.js;
+// the SI value in each cell's title), apply them to the Run setup form, and offer the
+// deployable parameter set (controller.json, controller.h) of a finished tuning.
 import { post } from "./api.js";
-import { cellRow, FINISHED, showError, waitFor } from "./calibration.js";
-import { vocab } from "./labels.js";
+import { cellRow, deployLinks, FINISHED, showError, waitFor } from "./calibration.js";
+import { GAIN_FIELDS, labelOf, RATE_FIELDS, shownAs, siTitle } from "./gains.js";
 import { fmtTick, makePlot, PALETTE, redrawer } from "./plots.js";
-import { collect, fill } from "./runform.js";
+import { collect, fill, markCustom, pathParts } from "./runform.js";
 
 const $ = (sel, root = document) => root.querySelector(sel);
 
@@ -40,6 +42,7 @@ async function startTuning() {
   if (valPayload !== undefined) body.validate_on = { ...scenario, payload_kg: valPayload };
   try {
     const created = await post("/api/tunings", body);
+    $("#tn-none", tuneRoot).hidden = true;
     $("#tn-detail", tuneRoot).hidden = false;
     initPlot();
     const draw = redrawer(() => drawTuning(lastTuning));
@@ -58,6 +61,7 @@ function initPlot() {
   tunePlot?.destroy();
   tunePlot = makePlot($("#tn-plot", tuneRoot), {
     key: "tune-history",
+    fileName: () => `${lastTuning?.id || "tuning"}-cost`,
     title: "cost per evaluation",
     xLabel: "evaluation",
     yLabel: "cost",
@@ -96,16 +100,30 @@ function drawTuning(t) {
   gains.replaceChildren();
   if (t.gains) {
     const cfg = collect();
-    const unit = (path) => (vocab.fieldUnits[path] ? ` (${vocab.fieldUnits[path]})` : "");
-    for (const [k, v] of Object.entries(t.gains)) gains.append(cellRow([`gains.${k}${unit(`gains.${k}`)}`, cfg.gains?.[k], v]));
-    const g = t.adaptation?.gamma || [];
-    g.forEach((v, i) => {
-      const path = `adaptation.gamma[${i}]`;
-      gains.append(cellRow([`${path}${unit(path)}`, cfg.adaptation?.gamma?.[i], v]));
-    });
+    const tuned = { gains: t.gains, adaptation: t.adaptation || {} };
+    for (const f of [...GAIN_FIELDS, ...RATE_FIELDS]) {
+      const parts = pathParts(f.path);
+      const after = valueAt(tuned, parts);
+      if (typeof after !== "number") continue;
+      const before = valueAt(cfg, parts);
+      const { scale } = shownAs(f.path);
+      const tr = cellRow([labelOf(f.path), typeof before === "number" ? before * scale : null, after * scale]);
+      tr.dataset.path = f.path;
+      tr.children[0].title = f.path; // the run-config path, for the API
+      tr.children[1].title = siTitle(f.path, before);
+      tr.children[2].title = siTitle(f.path, after);
+      gains.append(tr);
+    }
   }
+  const deploy = $("#tn-deploy", tuneRoot);
+  deploy.hidden = t.status !== "done" || !t.gains;
+  if (!deploy.hidden) deployLinks(deploy, `/api/tunings/${encodeURIComponent(t.id)}`, t.id, "tuning");
   $("#tn-apply", tuneRoot).disabled = !t.gains;
   $("#tn-cancel", tuneRoot).disabled = FINISHED.includes(t.status);
+}
+
+function valueAt(obj, parts) {
+  return parts.reduce((o, k) => (o == null ? undefined : o[k]), obj);
 }
 
 function applyGains() {
@@ -114,5 +132,6 @@ function applyGains() {
   cfg.gains = { ...(cfg.gains || {}), ...lastTuning.gains };
   cfg.adaptation = { ...(cfg.adaptation || {}), ...lastTuning.adaptation };
   fill(cfg);
+  markCustom();
   $("#tn-status", tuneRoot).textContent = "gains applied to the Run setup form";
 }

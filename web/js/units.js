@@ -1,5 +1,6 @@
 // Display units. The API speaks SI (rad, Pa, m³/s, J, fractions); the page shows the units
-// chosen in the header (pressure bar/psi/MPa, flow L/min/gpm, angle deg/rad), kept in this
+// chosen in the header (pressure bar/psi/MPa, flow L/min/gpm, angle deg/rad, the tracking
+// error in the angle unit or in mrad), kept in this
 // browser's localStorage. Every panel and the CSV export convert through `units`.
 // Conversion factors: 1 bar = 1e5 Pa, 1 psi = 6894.757293168 Pa, 1 US gal = 3.785411784 L
 // (exact, as progvalve.units).
@@ -20,9 +21,14 @@ export const CHOICES = {
     deg: { label: "°", slug: "deg", si: Math.PI / 180 },
     rad: { label: "rad", slug: "rad", si: 1 },
   },
+  // the tracking error: in the angle unit, or in mrad (the paper's unit)
+  error: {
+    angle: { label: "like angles" },
+    mrad: { label: "mrad", si: 1e-3 },
+  },
 };
 
-const DEFAULTS = { pressure: "bar", flow: "lpm", angle: "deg" };
+const DEFAULTS = { pressure: "bar", flow: "lpm", angle: "deg", error: "angle" };
 const KEY = "pv.units";
 
 function load() {
@@ -68,13 +74,13 @@ export const units = {
   angleLabel(power = 0) {
     return `${this.label("angle")}${POW[power]}`;
   },
-  /** Small angles (tracking error): mrad, or ° when the page shows degrees. */
+  /** The tracking error (a small angle): in the page's angle unit, or in mrad if chosen. */
   e(rad) {
     if (rad == null) return null;
-    return this.chosen.angle === "rad" ? rad * 1e3 : rad / CHOICES.angle.deg.si;
+    return this.chosen.error === "mrad" ? rad / CHOICES.error.mrad.si : units.a(rad);
   },
   eLabel() {
-    return this.chosen.angle === "rad" ? "mrad" : "°";
+    return this.chosen.error === "mrad" ? "mrad" : this.angleLabel();
   },
 };
 
@@ -93,14 +99,15 @@ export function seriesUnit(quantity) {
   }
 }
 
-/** Metrics shown as cards and table columns: SI name → label, unit, converter (display units). */
+/** Metrics shown as cards and table columns: SI name → label, unit, converter (display units);
+ * `better: "lower"` where a smaller value is the better one (Compare marks it per column). */
 export function metricDefs() {
   return [
-    { key: "e_max_rad", label: "max |e|", unit: units.eLabel(), conv: (v) => units.e(v) },
-    { key: "e_final_rad", label: "final |e| (last 0.5 s)", unit: units.eLabel(), conv: (v) => units.e(v) },
-    { key: "e_rms_rad", label: "rms e", unit: units.eLabel(), conv: (v) => units.e(v) },
-    { key: "energy_j", label: "supply energy", unit: "kJ", conv: (j) => (j == null ? null : j / 1e3) },
-    { key: "pump_volume_m3", label: "pump volume", unit: "L", conv: (v) => (v == null ? null : v * 1e3) },
+    { key: "e_max_rad", label: "max |e|", unit: units.eLabel(), conv: (v) => units.e(v), better: "lower" },
+    { key: "e_final_rad", label: "final |e| (last 0.5 s)", unit: units.eLabel(), conv: (v) => units.e(v), better: "lower" },
+    { key: "e_rms_rad", label: "rms e", unit: units.eLabel(), conv: (v) => units.e(v), better: "lower" },
+    { key: "energy_j", label: "supply energy", unit: "kJ", conv: (j) => (j == null ? null : j / 1e3), better: "lower" },
+    { key: "pump_volume_m3", label: "pump volume", unit: "L", conv: (v) => (v == null ? null : v * 1e3), better: "lower" },
     { key: "duration_s", label: "duration", unit: "s", conv: (s) => s },
   ];
 }
