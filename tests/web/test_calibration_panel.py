@@ -34,9 +34,11 @@ def test_calibration_preset_estimates_and_curves(page: Any) -> None:
     first = page.locator("#cal-estimates tbody tr").first.locator("td")
     assert first.nth(3).text_content() == "12"
     assert abs(float((first.nth(2).text_content() or "").split("±")[0]) - 12.0) < 3.0
+    # before and after: the two runs side by side in Compare
     page.click("#cal-use")
-    expect(page.locator("#cal-status")).to_contain_text("calibrated maps", timeout=15_000)
-    expect(page.locator("#rv-title")).to_contain_text("calibrated maps")  # the default label
+    expect(page.locator("#cal-status")).to_contain_text("(calibrated maps)", timeout=15_000)
+    expect(page.locator("#cmp-note")).to_contain_text("Before and after", timeout=120_000)
+    expect(page.locator("#cmp-table tbody tr")).to_have_count(2, timeout=120_000)
     # the calibrated maps are kept apart from the catalogue maps
     open_tab(page, "flowmaps")
     expect(page.locator("#fm-cal-list tbody tr")).to_have_count(5)

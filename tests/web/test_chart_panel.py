@@ -34,7 +34,7 @@ def show_chart(page: Any, chart: Chart, tmp_path: Path) -> None:
     page.set_input_files("#fm-chart-file", str(path))
     expect(page.locator("#fm-chart")).to_be_visible()
     expect(page.locator("#fm-chart-what")).to_contain_text("page 1 of 1", timeout=30_000)
-    page.wait_for_function("document.querySelector('#fm-chart-img').naturalWidth > 0")
+    page.wait_for_function("() => document.querySelector('#fm-chart-img').naturalWidth > 0")
     page.locator("#fm-chart-stage").scroll_into_view_if_needed()
 
 

@@ -164,7 +164,7 @@ def test_reproduce_fig3_in_one_click(page: Any) -> None:
     open_tab(page, "compare")
     page.fill("#cmp-fig3-duration", "1")
     page.click("#cmp-fig3")
-    expect(page.locator("#cmp-note")).to_contain_text("reproduced", timeout=90_000)
+    expect(page.locator("#cmp-note")).to_contain_text("final |e| ARC", timeout=90_000)
     legend = page.locator("#cmp-e .u-legend")
     for label in ("ARC 0 kg", "DRC 0 kg", "ARC 25 kg", "DRC 25 kg"):
         expect(legend).to_contain_text(label)

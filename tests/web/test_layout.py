@@ -19,7 +19,7 @@ pytestmark = pytest.mark.slow  # Chromium
 SIZES = [(1000, 800), (1366, 768), (1920, 1080)]
 TABS = ["run", "flowmaps", "logs", "compare", "batches", "calibration", "tuning"]
 PANELS = (
-    "header.top, nav.tabs, section.tab:not([hidden]) :is(aside.side, main.content, .plot, "
+    "header.top, nav.tabs, section.tab:not([hidden]) :is(aside.side, .content, .plot, "
     ".scene-col, .runbar, .info, .cards, .conv, .plot-grid, .top-grid)"
 )
 

@@ -126,12 +126,15 @@ def test_upload_list_view_plots_and_scene(page: Any, server: Server, log_file: P
     expect(page.locator("#rv-title")).to_contain_text("boom rig A")
     page.wait_for_function("() => window.pv.plots['run.q'].data[0].length > 100", timeout=30_000)
     s = server.api.get(f"/api/measurements/{rec['id']}/series").json()["columns"]
-    t, q, qd = plot_data(page, "run.q")
+    t, q = plot_data(page, "run.q")  # a log has no reference q_d: no such series
     assert close(t, s["t_s"]) and close(q, [math.degrees(v) for v in s["q_rad"]])
-    assert all(v is None for v in qd)  # a log has no reference
-    _, p1, p2, ps, p0 = plot_data(page, "run.p")
+    _, p1, p2, ps = plot_data(page, "run.p")  # nor an off-side set-point P0
     assert close(p1, [v / 1e5 for v in s["p1_pa"]]) and close(p2, [v / 1e5 for v in s["p2_pa"]])
-    assert close(ps, [v / 1e5 for v in s["ps_pa"]]) and all(v is None for v in p0)
+    assert close(ps, [v / 1e5 for v in s["ps_pa"]])
+    for key in ("#pl-q", "#pl-p"):
+        legend = page.locator(f"{key} .u-legend")
+        expect(legend).not_to_contain_text("q_d")
+        expect(legend).not_to_contain_text("P0")
     u = plot_data(page, "run.u")
     for i in range(5):
         assert close(u[i + 1], s[f"u{i + 1}_pct"]), i
@@ -245,8 +248,7 @@ def test_markup_in_a_log_name_stays_text(
         expect(page.locator("#rv-title")).to_contain_text(CRAFTED)
         wait_tab(server.api, tab, lambda s: s["measurement_id"] == rec["id"])
         expect(page.locator("#scene-note")).to_contain_text(CRAFTED)
-        frame.get_by_text("progvalve").first.click()  # open the minimized panel
-        expect(frame.locator("body")).to_contain_text(CRAFTED, timeout=30_000)
+        expect(frame.locator("body")).to_contain_text(CRAFTED, timeout=30_000)  # panel open
         for where in (page.locator("body"), frame.locator("body")):
             assert where.locator("img[src='x']").count() == 0
             assert where.locator("script", has_text="pvPwned").count() == 0
@@ -424,7 +426,7 @@ def test_a_binary_logs_channels_are_mapped_and_the_mapping_remembered(
     pq.write_table(tbl, first)
     open_tab(page, "logs")
     page.set_input_files("#lg-file", str(first))
-    page.wait_for_function("window.pv.logChannels?.inspected?.format === 'parquet'")
+    page.wait_for_function("() => window.pv.logChannels?.inspected?.format === 'parquet'")
     assert page.evaluate("window.pv.logChannels.remembered") is False
     expect(page.locator("#lg-format")).to_contain_text("Apache Parquet")
     # the guess from names and units, one row per quantity
@@ -456,7 +458,7 @@ def test_a_binary_logs_channels_are_mapped_and_the_mapping_remembered(
     second = tmp_path / "tuesday.parquet"
     pq.write_table(tbl.slice(0, 2000), second)
     page.set_input_files("#lg-file", str(second))
-    page.wait_for_function("window.pv.logChannels?.remembered === true")
+    page.wait_for_function("() => window.pv.logChannels?.remembered === true")
     expect(page.locator('#lg-map .lg-map-channel[data-stem="ps"]')).to_have_value("")
     expect(page.locator('#lg-map .lg-map-channel[data-stem="p2"]')).to_have_value("P_rod")
     expect(page.locator("#lg-map-note")).to_contain_text("last file with these channels")

@@ -17,7 +17,7 @@ from playwright.sync_api import expect
 
 from progvalve.boom import BoomParams
 from progvalve_server.viser_scene import geometry as g
-from progvalve_server.viser_scene.panel import NOT_LISTED
+from progvalve_server.viser_scene.panel import NOT_LISTED, PANEL_WIDTH_PX
 from progvalve_server.viser_scene.text import plain
 from tests.server.serverproc import running_server, server_env
 from tests.web import viser_wire
@@ -100,9 +100,12 @@ def test_at_1366x768_the_boom_is_framed_clear_of_the_panel(
     assert scale * MIN_FRAME_PX == pytest.approx(box["width"], abs=1.0)
     pane = page.locator("#scene-pane").bounding_box()
     assert box["x"] + box["width"] <= pane["x"] + pane["width"] + 0.5
-    # the canvas the client reported is the iframe less the minimized panel's rail
-    assert camera["panel_minimized"] is True
-    assert MIN_FRAME_PX - 60 < width <= MIN_FRAME_PX and 0 < height <= box["height"] / scale + 1
+    # the panel starts open, its playback controls in view; the canvas the client reported is
+    # the iframe less the docked panel
+    assert camera["panel_minimized"] is False
+    expect(page.frame_locator("#scene-frame").get_by_role("button", name="Play")).to_be_visible()
+    assert MIN_FRAME_PX - PANEL_WIDTH_PX - 60 < width <= MIN_FRAME_PX - PANEL_WIDTH_PX + 20
+    assert 0 < height <= box["height"] / scale + 1
     assert_in_view(g.scene_extent(BoomParams()), camera, width / height)
     next_frames(page.locator("#scene-frame").element_handle().content_frame(), 30)
     ARTIFACTS.mkdir(exist_ok=True)
@@ -127,8 +130,6 @@ def test_two_pages_each_have_their_own_scene(
         wait_tab(server.api, tab_a, lambda s: s["run_id"] == rid and s["t_s"] == 1.2)
         wait_tab(server.api, tab_b, lambda s: s["run_id"] == rid and s["t_s"] == 0.2)
         frame_a, frame_b = (p.frame_locator("#scene-frame") for p in (page_a, page_b))
-        for frame in (frame_a, frame_b):  # the panels start minimized: open them
-            frame.get_by_text("progvalve").first.click()
         # each readout shows its time: the scene draws a pose before the readout of its time,
         # so both booms are drawn there now
         expect(frame_a.locator("body")).to_contain_text("t = 1.20 s", timeout=10_000)
@@ -180,8 +181,7 @@ def test_a_crafted_run_value_never_becomes_markup_in_chromium(
         frame = page.frame_locator("#scene-frame")
         expect(frame.locator("body")).to_contain_text("progvalve", timeout=60_000)
         wait_tab(server.api, tab, lambda s: s["connected"] and "Load" in mitm.elements)
-        frame.get_by_text("progvalve").first.click()  # open the minimized panel
-        frame.get_by_text("Load a run").click()
+        frame.get_by_text("Load a run").click()  # the panel starts open: unfold the picker
         frame.get_by_role("button", name="Load", exact=True).click()
         expect(frame.locator("body")).to_contain_text(NOT_LISTED.replace("**", ""), timeout=15_000)
         assert tab_state(server, tab)["run_id"] is None
@@ -236,8 +236,7 @@ def test_with_a_token_a_page_without_it_gets_a_read_only_scene(
             expect(frame.locator("body")).not_to_contain_text("Connecting", timeout=60_000)
             state = wait_tab(api, tab, lambda s: s["connected"])
             assert state["control"] is False
-            frame.get_by_text("progvalve").first.click()  # open the minimized panel
-            expect(frame.get_by_role("button", name="Play")).to_be_disabled()
+            expect(frame.get_by_role("button", name="Play")).to_be_disabled()  # panel open
             expect(frame.locator("body")).to_contain_text("does not control it")
             expect(page.locator("#scene-note")).to_contain_text("read-only")
             # with the token in this browser, the next page load gets a scene it controls

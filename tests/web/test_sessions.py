@@ -302,7 +302,7 @@ def test_units_apply_to_every_panel(page: Any, server: Server) -> None:
     page.select_option("#unit-angle", "deg")
     expect(page.locator('[data-angle-label="0"]').first).to_have_text("°")  # applied
     page.click('nav.tabs button[data-tab="run"]')
-    expect(page.locator('[data-field="trajectory.q_start_rad"]')).to_have_value("-17.188734")
+    expect(page.locator('[data-field="trajectory.q_start_rad"]')).to_have_value("-17.19")
 
 
 def test_a_psi_map_shows_its_own_units(page: Any, tmp_path: Path) -> None:
