@@ -55,8 +55,10 @@ class ValidationIn(BaseModel):
 
 
 class InitialState(BaseModel):
-    """Where the replay started: the log's first sample (docs/calibration.md, §Model
-    validation)."""
+    """Where the replay started: the log's first sample.
+
+    See docs/calibration.md, §Model validation.
+    """
 
     t_s: float = Field(description="Time of the log's first sample.")
     q_rad: float = Field(description="The logged angle there.")

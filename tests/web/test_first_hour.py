@@ -409,7 +409,9 @@ def test_before_and_after_a_calibration_side_by_side_in_compare(
 
 
 def test_fig3_refuses_a_bad_duration_and_does_not_repeat_itself(page: Any, server: Server) -> None:
-    count = lambda: len(server.api.get("/api/runs", params={"limit": 1000}).json())  # noqa: E731
+    def count() -> int:
+        return len(server.api.get("/api/runs", params={"limit": 1000}).json())
+
     n = count()
     open_tab(page, "compare")
     expect(page.locator("#cmp-none")).to_be_visible()  # a hint, not a blank area
