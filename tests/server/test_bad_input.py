@@ -9,6 +9,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from progvalve_server.config import Settings
+from progvalve_server.sweeps import field_loc
 from tests.server.conftest import DEFAULT_CSV, snapshot, wait_run
 
 HEADER_LINE = 5  # four comment lines, then the header
@@ -294,8 +295,14 @@ def test_values_the_engine_or_store_would_refuse_get_422(
     client: TestClient, config: dict[str, Any], field: str
 ) -> None:
     before = snapshot(client)
-    item = only_error(client.post("/api/runs", json=config))
+    r = client.post("/api/runs", json=config)
+    assert r.status_code == 422, r.text
+    items = r.json()["detail"]
+    item = items[0]
     assert item["field"] == field and item["type"] == "config_error", item
+    # every bad field of the config is named, each once (the library stops at the first)
+    fields = [i["field"] for i in items]
+    assert len(set(fields)) == len(fields) and set(fields) <= leaf_paths(config), items
     r = client.post("/api/batches", json={"base": config, "sweep": {"payload_kg": [0]}})
     assert r.status_code == 422, r.text
     assert r.json()["detail"][0]["field"] == field
@@ -304,6 +311,42 @@ def test_values_the_engine_or_store_would_refuse_get_422(
         r = client.post("/api/batches", json={"base": base, "sweep": {field: [config[field]]}})
         assert r.status_code == 422, r.text
         assert r.json()["detail"][0]["loc"] == ["body", "sweep", field]
+    assert snapshot(client) == before
+
+
+def leaf_paths(config: dict[str, Any], prefix: str = "") -> set[str]:
+    """The run-config paths of the values in ``config`` (``trajectory.v_max_rad_s``)."""
+    out: set[str] = set()
+    for k, v in config.items():
+        path = f"{prefix}{k}"
+        out |= leaf_paths(v, f"{path}.") if isinstance(v, dict) else {path}
+    return out
+
+
+def test_every_bad_field_of_a_run_config_is_named(client: TestClient) -> None:
+    before = snapshot(client)
+    body = {
+        "payload_kg": -5,
+        "trajectory": {"v_max_rad_s": 1e300, "a_max_rad_s2": 1e300, "jerk_max_rad_s3": 1e300},
+        "valves": [{}, {}, {"gain_error": 5}, {}, {"deadband_shift_pct": 99}],
+        "adaptation": {"gamma": [1, -1, 1, 1]},
+    }
+    r = client.post("/api/runs", json=body)
+    assert r.status_code == 422, r.text
+    items = r.json()["detail"]
+    assert {i["field"] for i in items} == {
+        "payload_kg",
+        "valves[2].gain_error",
+        "valves[4].deadband_shift_pct",
+        "trajectory.v_max_rad_s",
+        "trajectory.a_max_rad_s2",
+        "trajectory.jerk_max_rad_s3",
+        "adaptation.gamma[1]",
+    }, items
+    assert len(items) == 7
+    for i in items:
+        assert i["type"] == "config_error" and i["msg"], i
+        assert i["loc"] == ["body", *field_loc(i["field"])], i
     assert snapshot(client) == before
 
 
