@@ -86,7 +86,7 @@ def test_practice_button_to_calibration_validation_and_controller_h(
     api = server.api.post("/api/validations", json=body).json()
     fit = float(page.locator("#lg-fit-p1").get_attribute("data-value") or "nan")
     assert fit == api["fit_p1_pct"] and fit >= 85.0, fit
-    expect(page.locator("#lg-fit-note")).to_contain_text("worse than the mean")
+    expect(page.locator("#lg-val-explain")).to_contain_text("worse than the mean")
     t, *_ = plot_data(page, "log.validation")
     assert t[-1] is not None and math.isclose(t[-1], api["columns"]["t_s"][-1])
     # the deployable set of this calibration, downloaded as the engineer would
