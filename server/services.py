@@ -20,10 +20,11 @@ from typing import Any
 import progvalve
 from progvalve import ConfigError, RunConfig, parse_flowmap_csv
 from progvalve.config import duration_message
-from progvalve.flowmap import DEFAULT_FLOWMAP_NAME, default_flowmap_paths
+from progvalve.flowmap import default_flowmap_paths, default_flowmap_sha256
 from progvalve.valves import N_VALVES
 from progvalve.vocabulary import run_label
 from progvalve_server.config import Settings
+from progvalve_server.error_responses import config_errors
 from progvalve_server.exceptions import (
     InvalidInputError,
     NotFoundError,
@@ -151,10 +152,7 @@ def load_default_flowmaps(repo: Repository) -> list[FlowMapRecord]:
 @cache
 def library_default_sha256() -> str:
     """SHA-256 of the CSV of the library's default map (used when a run names no map)."""
-    for path in default_flowmap_paths():
-        if path.name == f"{DEFAULT_FLOWMAP_NAME}.csv":
-            return hashlib.sha256(path.read_bytes()).hexdigest()
-    return hashlib.sha256(progvalve.load_default_flowmap().to_csv().encode()).hexdigest()
+    return default_flowmap_sha256()
 
 
 def flowmap_source(repo: Repository, flowmap_id: str) -> tuple[bytes, str, float | None]:
@@ -395,12 +393,19 @@ def _run_record(
 
 
 def parse_config(config: Mapping[str, Any]) -> RunConfig:
-    """Validate a run config; ConfigError becomes InvalidInputError located in the body."""
+    """Validate a run config; its bad fields become one InvalidInputError located in the body
+    that names every one of them (:func:`~progvalve_server.error_responses.config_errors`)."""
     try:
         return RunConfig.from_dict(config)
     except ConfigError as exc:
+        first, *more = (
+            InvalidInputError(
+                ("body", *field_loc(e.field)), e.message, field=e.field, kind="config_error"
+            )
+            for e in config_errors(config, exc)
+        )
         raise InvalidInputError(
-            ("body", *field_loc(exc.field)), exc.message, field=exc.field, kind="config_error"
+            first.loc, first.message, field=first.field, kind=first.kind, also=tuple(more)
         ) from None
 
 

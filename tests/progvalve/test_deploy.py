@@ -21,9 +21,9 @@ from progvalve.config import (
     Gains,
     RunConfig,
 )
-from progvalve.valves import RIG_HYSTERESIS_PCT, RIG_LAG_S
 from progvalve.deploy import c_number, controller_document, controller_header
 from progvalve.flowmap import load_default_flowmap
+from progvalve.valves import RIG_HYSTERESIS_PCT, RIG_LAG_S
 
 
 def _estimate(valve: int, g: float, s: float) -> ValveEstimate:
