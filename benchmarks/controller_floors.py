@@ -67,7 +67,8 @@ def main() -> None:
         cfg = dict(base)
         if base["controller"] != "pid":
             for k, v in extra.items():
-                cfg[k] = {**cfg[k], **v} if isinstance(v, dict) and isinstance(cfg.get(k), dict) else v
+                nested = isinstance(v, dict) and isinstance(cfg.get(k), dict)
+                cfg[k] = {**cfg[k], **v} if nested else v
         for seed in range(args.seeds):
             configs.append({**cfg, "seed": seed})
             names.append(name)

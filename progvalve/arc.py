@@ -327,6 +327,7 @@ class ARCSetup:
             (sensors["p_filter_hz"], p_filter_hz),
             (sensors["delay_samples"] + 0.5) * cfg.dt_control_s,
             math.radians(cfg.gains.phase_margin_deg),
+            cfg.dt_control_s,
         )
         gamma = a.gamma if adaptive else (0.0,) * N_THETA
         gamma_q = a.gamma_q if adaptive else 0.0
@@ -418,36 +419,45 @@ def _five(values: Any) -> tuple[float, float, float, float, float]:
 
 
 def loop_bandwidth(
-    lag_s: float, filters_hz: tuple[float, ...], delay_s: float, phase_margin_rad: float
+    lag_s: float,
+    filters_hz: tuple[float, ...],
+    delay_s: float,
+    phase_margin_rad: float,
+    dt_s: float = 0.0,
 ) -> float:
-    """Crossover ω (1/s) of an integrating loop K/s behind a first-order lag ``lag_s`` (the
+    """Gain K (1/s) of an integrating loop K/s behind a first-order lag ``lag_s`` (the
     valves), first-order filters ``filters_hz`` (the pressure sensors', the controller's) and
-    a delay ``delay_s`` at which the phase margin is ``phase_margin_rad``:
+    a delay ``delay_s``: its crossover ω where the phase margin is ``phase_margin_rad``,
 
-        atan(ω τ_v) + Σ atan(ω τ_f) + ω T = π/2 − PM
+        atan(ω τ_v) + Σ atan(ω τ_f) + ω T = π/2 − PM,
 
-    (docs/model/controller.md, §Gains that respect the valves). ``inf`` when nothing lags.
+    and at most 1/(2 ``dt_s``) for a loop sampled every ``dt_s``: the sampled loop's pole
+    1 − K·dt stays at or above ½, so its error never alternates from one sample to the next,
+    with a gain margin of 4 against a chamber stiffer than the controller believes
+    (docs/model/controller.md, §Gains that respect the valves). ``inf`` when nothing lags
+    and nothing samples.
     """
     taus = [1.0 / (2.0 * math.pi * f) for f in filters_hz if f > 0.0]
     budget = 0.5 * math.pi - phase_margin_rad
+    sampled = 0.5 / dt_s if dt_s > 0.0 else math.inf
 
     def lag(w: float) -> float:
         return math.atan(w * lag_s) + sum(math.atan(w * t) for t in taus) + w * delay_s
 
     if lag_s <= 0.0 and not taus and delay_s <= 0.0:
-        return math.inf
+        return sampled
     lo, hi = 0.0, 1.0
     while lag(hi) < budget:
         hi *= 2.0
         if hi > 1.0e9:
-            return math.inf
+            return sampled
     for _ in range(80):
         mid = 0.5 * (lo + hi)
         if lag(mid) < budget:
             lo = mid
         else:
             hi = mid
-    return lo
+    return min(lo, sampled)
 
 
 def integrator_rates(
@@ -819,7 +829,7 @@ def velocity_observer(
     qh, vh, dh = cs[A.q_hat], cs[A.v_hat], cs[A.d_hat]
     _, jp, _, _, _ = kinematics_(b, qh)
     w = G_M_S2 * payload_arm_m_(b, qh) / (b.l_e_m * b.l_e_m)
-    psi = (jp * (p1 * b.a1_m2 - p2 * b.a2_m2) - arm_gravity_nm_(b, qh) - b.d_f_nms_rad * vh)
+    psi = jp * (p1 * b.a1_m2 - p2 * b.a2_m2) - arm_gravity_nm_(b, qh) - b.d_f_nms_rad * vh
     acc = th1 * (psi / b.j_c_kg_m2 + w) + th2 - w
     e = q_m - qh
     dt = c.dt_s
@@ -840,6 +850,7 @@ def arc_step(
     meas: tuple[float, float, float, float],
     ref: tuple[float, float, float, float],
     ref_ahead: tuple[float, float, float, float],
+    standard: bool,
     out: FloatArray,
 ) -> None:
     """One ARC/DRC sample: mode, Q2M (eq. 11), P_Ld (eq. 18), Q1M (eq. 27), adaptation (31).
@@ -847,8 +858,9 @@ def arc_step(
     ``c`` is the :class:`ARCSetup` record, ``b`` the machine the controller believes, ``m``
     its maps, ``mem`` its memory; ``meas`` what it measures (q, q̇, P1, P2), ``ref`` the
     reference (q_d, q̇_d, q̈_d, q⃛_d) at ``t_s`` and ``ref_ahead`` at ``t_s`` +
-    ``task.preview_s`` (for the task level). The commands and logged values go to ``out``
-    (:data:`CTRL_OUT`).
+    ``task.preview_s`` (for the task level); ``standard`` true where the reference asks for
+    the standard modes only (:func:`~progvalve.trajectory.standard_at`). The commands and
+    logged values go to ``out`` (:data:`CTRL_OUT`).
     """
     g = c.gains
     beta = b.beta_e_pa
@@ -895,7 +907,18 @@ def arc_step(
         p_l_req = required_load_force_n(b, th1, th2, ref_ahead[0], ref_ahead[1], ref_ahead[2])
     held = ms[MODE_STATE.mode] == HOLD
     mode = select_mode(
-        c.task, c.standard_only, b, m, ms, t_s, qd_dot, jp, p_l_req, z1, qdot, ref_ahead[1],
+        c.task,
+        c.standard_only or standard,
+        b,
+        m,
+        ms,
+        t_s,
+        qd_dot,
+        jp,
+        p_l_req,
+        z1,
+        qdot,
+        ref_ahead[1],
         p1 - p2,
     )
     # leaving HOLD, the force error of the held pressures fades out (bumpless transfer)
@@ -1253,14 +1276,16 @@ class ARCController:
         p2: float,
         ref: Reference,
         ref_ahead: Reference | None = None,
+        standard: bool = False,
     ) -> ControlOutput:
         """One controller sample (:func:`arc_step`); ``ref_ahead`` is the reference
-        ``task.preview_s`` later (default ``ref``)."""
+        ``task.preview_s`` later (default ``ref``); ``standard`` asks for the standard modes
+        only at this sample."""
         meas = (float(q), float(qdot), float(p1), float(p2))
         r = ref.as_tuple()
         ra = r if ref_ahead is None else ref_ahead.as_tuple()
-        b = self.boom.record
-        arc_step(self._rec, b, self._bank, self.memory, float(t_s), meas, r, ra, self._out)
+        b, rec, out = self.boom.record, self._rec, self._out
+        arc_step(rec, b, self._bank, self.memory, float(t_s), meas, r, ra, bool(standard), out)
         return ControlOutput.from_vector(self._out)
 
 

@@ -8,8 +8,11 @@ speed) and alternating long and short strokes at different heights (the gravity 
 the chamber pressures and the valves' ΔP, changes with the angle). Extending moves are served by
 valves 2 with 5 or 3 (SE, HSRE), retracting moves by valve 1 with 4 or 3 (SR, LSRR): the
 schedule's ``mode`` column is the standard mode of each phase's direction (SE up, SR down, HOLD at
-rest), and a run with ``modes: "auto"`` lets the selector substitute the regeneration mode of
-the same direction, which is what exercises valve 3.
+rest). A run with ``modes: "auto"`` lets the selector substitute the regeneration mode of the
+same direction, which is what exercises valve 3, except on every third pair of moves, which the
+plan's table marks for the standard modes (:func:`~progvalve.trajectory.standard_at`): on a
+boom whose weight always loads the head, a retraction can always regenerate, and only those
+moves open valve 4 over its range.
 
 :func:`excitation_plan` returns the plan; ``plan.table`` is the reference a run follows
 (``simulate(cfg, reference=plan.table)``). :func:`practice_log` runs it on the simulated rig
@@ -63,6 +66,8 @@ DWELL_S = 0.4
 HOLD_S = 0.5
 RANGE_MARGIN_RAD = 0.06
 """Distance kept from the end stops [rad]."""
+STANDARD_EVERY = 3
+"""Every this many pairs of moves, one is served in the standard modes only (valve 4)."""
 
 
 @dataclass(frozen=True)
@@ -148,6 +153,7 @@ def excitation_plan(
     # Stroke pairs (bottom, top) as fractions of the range: full, upper, lower, middle.
     strokes = ((0.0, 1.0), (0.45, 1.0), (0.0, 0.55), (0.2, 0.8))
     moves: list[tuple[float, float, float, float, float]] = []
+    standard: list[bool] = []
     t, q = HOLD_S, lo
     k = 0
     budget = duration_s - HOLD_S
@@ -169,9 +175,10 @@ def excitation_plan(
         if t + added > duration_s:
             break
         moves += pair
+        standard += [k % STANDARD_EVERY == STANDARD_EVERY - 1] * 2
         t += added
         k += 1
-    table = table_from_moves(lo, moves, hold_s=HOLD_S)
+    table = table_from_moves(lo, moves, hold_s=HOLD_S, standard=standard)
     n = math.floor(duration_s / dt_s + 1e-9) + 1
     ts = np.arange(n, dtype=np.float64) * dt_s
     out = np.empty((4, n))

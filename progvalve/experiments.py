@@ -347,14 +347,22 @@ ROBUSTNESS_COLUMNS = (
     "drc_e_max_mrad",
     "drc_e_rms_mrad",
     "e_final_ratio",
+    "arc_p_ripple_mpa",
+    "drc_p_ripple_mpa",
+    "arc_valve_travel_per_s",
+    "drc_valve_travel_per_s",
+    "arc_energy_kj",
+    "drc_energy_kj",
     "theta1_hat_final",
     "theta1_true",
     "theta1_error",
     "theta1_at_bound",
     "status",
 )
-"""Columns of ``robustness.csv``: errors in mrad, ``e_final_ratio`` = ARC/DRC e_final,
-``theta1_error`` = θ̂1(end) − θ1, ``status`` ``done`` or which run failed."""
+"""Columns of ``robustness.csv``: errors in mrad, ``e_final_ratio`` = ARC/DRC e_final, the
+pressure ripple (MPa), the busiest valve's travel (full strokes per second) and the pump
+energy (kJ) of each (docs/model/simulation.md, §Metrics), ``theta1_error`` = θ̂1(end) − θ1,
+``status`` ``done`` or which run failed."""
 
 
 def robustness_config(
@@ -389,10 +397,26 @@ def _robustness_case(args: tuple[RunConfig, FlowMap | None]) -> dict[str, Any]:
         "e_final_rad": float(m["e_final_rad"]),
         "e_max_rad": float(m["e_max_rad"]),
         "e_rms_rad": float(m["e_rms_rad"]),
+        "p_ripple_pa": float(m["p_ripple_pa"]),
+        "valve_travel_per_s": float(m["valve_travel_per_s"]),
+        "energy_j": float(m["energy_j"]),
         "theta1_hat_final": float(th1[-1]) if th1.size else math.nan,
         "theta1_true": float(m["theta_true"]["theta1"]),
         "theta1_bounds": (float(m["theta_bounds"]["lo"][0]), float(m["theta_bounds"]["hi"][0])),
     }
+
+
+MACHINE_FIGURES = (
+    ("p_ripple_mpa", "p_ripple_pa", 1.0e-6),
+    ("valve_travel_per_s", "valve_travel_per_s", 1.0),
+    ("energy_kj", "energy_j", 1.0e-3),
+)
+"""What a machine would feel, per cell: (column suffix, metric, scale)."""
+
+
+def _machine(run: dict[str, Any], metric: str, scale: float) -> float:
+    """A cell's machine figure; NaN for a failed run."""
+    return scale * float(run[metric]) if run["status"] == "done" else math.nan
 
 
 def _errors_mrad(run: dict[str, Any]) -> tuple[float, float, float]:
@@ -423,6 +447,11 @@ def robustness_row(
         "drc_e_max_mrad": d[1],
         "drc_e_rms_mrad": d[2],
         "e_final_ratio": ratio,
+        **{
+            f"{name}_{key}": _machine(run, src, scale)
+            for key, src, scale in MACHINE_FIGURES
+            for name, run in (("arc", arc), ("drc", drc))
+        },
         "theta1_hat_final": th,
         "theta1_true": th_true,
         "theta1_error": th - th_true,
@@ -439,8 +468,10 @@ class RobustnessResult:
     """One per (lag, rate factor, payload), in that nesting order."""
     summary: dict[str, float]
     """``cells``; ``arc_not_worse_fraction``: cells where ARC finished with e_final ≤ DRC's;
-    ``theta1_converged_fraction``: cells where ARC finished with |θ̂1 error| ≤
-    :data:`THETA1_TOLERANCE`; ``theta1_at_bound_fraction``; ``failed_cells``."""
+    ``arc_rms_not_worse_fraction``: the same of e_rms; ``arc_ripple_max_mpa``: the largest
+    ARC pressure ripple of any cell; ``theta1_converged_fraction``: cells where ARC finished
+    with |θ̂1 error| ≤ :data:`THETA1_TOLERANCE`; ``theta1_at_bound_fraction``;
+    ``failed_cells``."""
     profile: str
     lags_ms: tuple[float, ...]
     rate_factors: tuple[float, ...]
@@ -452,11 +483,15 @@ def robustness_summary(rows: Sequence[dict[str, Any]]) -> dict[str, float]:
     n = len(rows)
     ok = [r for r in rows if r["status"] == "done" or r["status"] == "drc failed"]
     not_worse = sum(1 for r in ok if r["arc_e_final_mrad"] <= r["drc_e_final_mrad"])
+    rms_not_worse = sum(1 for r in ok if r["arc_e_rms_mrad"] <= r["drc_e_rms_mrad"])
+    ripples = [r["arc_p_ripple_mpa"] for r in rows if math.isfinite(r["arc_p_ripple_mpa"])]
     converged = sum(1 for r in ok if abs(r["theta1_error"]) <= THETA1_TOLERANCE)
     at_bound = sum(1 for r in rows if r["theta1_at_bound"])
     return {
         "cells": float(n),
         "arc_not_worse_fraction": not_worse / n if n else math.nan,
+        "arc_rms_not_worse_fraction": rms_not_worse / n if n else math.nan,
+        "arc_ripple_max_mpa": max(ripples) if ripples else math.nan,
         "theta1_converged_fraction": converged / n if n else math.nan,
         "theta1_at_bound_fraction": at_bound / n if n else math.nan,
         "failed_cells": float(sum(1 for r in rows if r["status"] != "done")),

@@ -100,8 +100,10 @@ class ModeParams:
     hold_tol_rad: float = 2.0e-4
     """Close all valves in a dwell once |z1| and |q̇| have stayed this small ..."""
     hold_vel_rad_s: float = 2.0e-3
-    p2_ref_rate_bar_s: float = 200.0
-    """Rate at which the off-side set-point returns to P0 after regeneration (bar/s)."""
+    p2_ref_rate_bar_s: float = 600.0
+    """Rate at which the off-side set-point returns to P0 after regeneration (bar/s): fast
+    enough that, leaving HSRE under a heavy load, the rod's pressure does not hold the head's
+    supply valve wide open (docs/model/controller.md, §Off-side pressure regulator)."""
     hold_settle_s: float = 0.05
     """... for this long; leave hold when |z1| exceeds twice the tolerance. 0 disables hold."""
     flow_band_lpm: float = 0.3
@@ -110,11 +112,13 @@ class ModeParams:
     preview_s: float = 0.2
     """How far ahead the task level reads the reference: a move about to start is prepared at
     rest (docs/model/modes.md, §Selection)."""
-    hsre_join_dp_pa: float = 2.0e5
-    """HSRE joins the chambers only once the rod's pressure is within this of the head's: until
-    then the rod is raised to it in SE, at rest before the move where the preview allows it
-    (docs/model/modes.md, §Selection), so that opening valve 3 does not drop the head's
-    pressure under the load."""
+    hsre_join_dp_pa: float = 0.0
+    """When positive, HSRE joins the chambers only once the rod's pressure is within this of
+    the head's: until then the rod is raised to it in SE, at rest before the move where the
+    preview allows it, so that opening valve 3 does not drop the head's pressure under the
+    load. 0 (the default) joins at once: raising the rod costs pump energy at rest and, before
+    the estimates have learnt the valves, lets the boom sag while the head's valve follows
+    (docs/model/modes.md, §Selection)."""
     bumpless_s: float = 0.1
     """Leaving HOLD, the force error the held pressures had is faded out over this time
     constant rather than acted on at once (docs/model/controller.md, §Leaving hold)."""
@@ -220,6 +224,7 @@ def select_mode(
         and not standard_only
         and qd_dot_ahead_rad_s > task.v_moving_rad_s
         and mode in (HOLD, SE)
+        and task.hsre_join_dp_pa > 0.0
         and dp3_pa > task.hsre_join_dp_pa
     ):
         # an extension is about to start: join the chambers for HSRE at rest, raising the rod
@@ -278,7 +283,7 @@ def select_mode(
             if margin_pa > need:
                 want = LSRR
     if want == HSRE and mode != HSRE:
-        if dp3_pa > task.hsre_join_dp_pa:
+        if task.hsre_join_dp_pa > 0.0 and dp3_pa > task.hsre_join_dp_pa:
             # raise the rod to the head's pressure first, in SE
             want = SE
             ms[MODE_STATE.rod_rising] = 1.0
@@ -339,9 +344,7 @@ def new_valve_belief(park_pct: FloatArray | None = None) -> ValveBelief:
 
 
 @kernel
-def valve_command(
-    m: MapBank, i: int, q_m3_s: float, dp_pa: float, belief: ValveBelief
-) -> float:
+def valve_command(m: MapBank, i: int, q_m3_s: float, dp_pa: float, belief: ValveBelief) -> float:
     """Command (%) at which valve i passes ``q_m3_s`` at ``dp_pa`` if its flow is
     ``gain[i]``·f_m(ΔP, u − ``shift[i]``): the inverse map (:func:`command_for_flow`) of the
     flow over the gain, shifted; where it would stay closed, its parking command."""

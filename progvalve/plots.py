@@ -125,7 +125,7 @@ def plot_robustness(res: RobustnessResult, path: str | Path) -> None:
     bottom row: θ̂1 error at the end of the run (θ̂1 − θ1). Each cell is annotated with its
     value, ``b`` marking a θ̂1 at a projection bound and ``fail`` a run that failed.
     """
-    from matplotlib.colors import LogNorm, TwoSlopeNorm
+    from matplotlib.colors import LogNorm, Normalize, TwoSlopeNorm
 
     from progvalve.experiments import THETA1_TOLERANCE
 
@@ -144,13 +144,17 @@ def plot_robustness(res: RobustnessResult, path: str | Path) -> None:
     ratio_norm = LogNorm(vmin=10.0**-span, vmax=10.0**span)
     emax = float(np.nanmax(np.abs(errors[np.isfinite(errors)]))) if np.isfinite(errors).any() else 1
     error_norm = TwoSlopeNorm(vcenter=0.0, vmin=-max(emax, 1e-3), vmax=max(emax, 1e-3))
+    ripple = np.array([grid(m, "arc_p_ripple_mpa") for m in payloads])
+    rmax = float(np.nanmax(ripple)) if np.isfinite(ripple).any() else 0.1
+    ripple_norm = Normalize(vmin=0.0, vmax=max(rmax, 0.1))
     n = len(payloads)
     fig, axes = plt.subplots(
-        2, n, figsize=(3.6 * n + 1.2, 6.4), squeeze=False, layout="constrained"
+        3, n, figsize=(3.6 * n + 1.2, 9.4), squeeze=False, layout="constrained"
     )
     rows = (
         (ratios, ratio_norm, "RdYlGn_r", "e_final ARC/DRC", "{:.2g}"),
         (errors, error_norm, "coolwarm", "θ̂1 − θ1 at the end", "{:+.2f}"),
+        (ripple, ripple_norm, "magma_r", "ARC pressure ripple (MPa)", "{:.3f}"),
     )
     for i, (data, norm, cmap, label, fmt) in enumerate(rows):
         image = None
@@ -178,8 +182,10 @@ def plot_robustness(res: RobustnessResult, path: str | Path) -> None:
     s = res.summary
     fig.suptitle(
         f"ARC robustness, {res.profile} profile, fig3 valve errors: ARC e_final ≤ DRC in "
-        f"{s['arc_not_worse_fraction']:.0%} of cells, |θ̂1 error| ≤ {THETA1_TOLERANCE:g} in "
-        f"{s['theta1_converged_fraction']:.0%}",
+        f"{s['arc_not_worse_fraction']:.0%} of cells "
+        f"(e_rms: {s['arc_rms_not_worse_fraction']:.0%}), "
+        f"|θ̂1 error| ≤ {THETA1_TOLERANCE:g} in {s['theta1_converged_fraction']:.0%}, "
+        f"ripple ≤ {s['arc_ripple_max_mpa']:.3f} MPa",
         fontsize=10,
     )
     fig.savefig(path, dpi=110)

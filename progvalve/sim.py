@@ -85,7 +85,7 @@ from progvalve.records import (
     to_array_record,
     to_record,
 )
-from progvalve.trajectory import Trajectory, TrajectoryTable, reference_at
+from progvalve.trajectory import Trajectory, TrajectoryTable, reference_at, standard_at
 from progvalve.truetheta import ARITHMETIC_ERRORS, run_true_theta
 from progvalve.valveid import VID_STATE
 from progvalve.valves import N_VALVES, ValveDeviation
@@ -390,8 +390,11 @@ def control_sample(
     if cfg.controller == CONTROLLER.pid:
         pid_step(cfg.pid, cfg.adaptation.theta0, b, cm, s.pid, cfg.dt_control_s, meas, ref, out)
     else:
-        ahead = reference_at(r.traj, t_s + cfg.task.preview_s)
-        arc_step(r.arc, b, cm, s.ctrl, t_s, meas, ref, ahead, out)
+        t_ahead = t_s + cfg.task.preview_s
+        ahead = reference_at(r.traj, t_ahead)
+        # the reference's own choice of the standard modes, now or for the move ahead
+        standard = standard_at(r.traj, t_s) or standard_at(r.traj, t_ahead)
+        arc_step(r.arc, b, cm, s.ctrl, t_s, meas, ref, ahead, standard, out)
     ok = True
     for i in range(out.shape[0]):
         if not math.isfinite(out[i]):

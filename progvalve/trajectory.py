@@ -32,6 +32,7 @@ t_c = 0.4 s, t_v = 0.2 s and T = 1.4 s; with a 0.5 s hold and 1.5 s dwells the m
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from typing import NamedTuple
 
@@ -247,7 +248,9 @@ class TrajectoryTable(NamedTuple):
     """The reference as the kernels take it: one cycle's cubic segments and the timing.
 
     ``coef[s]`` = (t0, c0, c1, c2, c3, 2·c2, 3·c3, 6·c3) of segment s, with
-    q(t) = c0 + c1·τ + c2·τ² + c3·τ³, τ = t − t0 within the cycle; ``starts[s]`` = t0.
+    q(t) = c0 + c1·τ + c2·τ² + c3·τ³, τ = t − t0 within the cycle; ``starts[s]`` = t0;
+    ``standard[s]`` 1 where the segment is to be served in the standard modes only (no
+    regeneration, docs/model/trajectory.md, §Reference from a list of moves), else 0.
     """
 
     starts: FloatArray
@@ -256,16 +259,18 @@ class TrajectoryTable(NamedTuple):
     cycle_s: float
     q_start_rad: float
     constant: bool
+    standard: FloatArray
 
 
 @kernel
-def reference_at(tr: TrajectoryTable, t_s: float) -> tuple[float, float, float, float]:
-    """(q_d, q̇_d, q̈_d, q⃛_d) at ``t_s`` (negative times count as 0; docs/model/trajectory.md)."""
+def segment_at(tr: TrajectoryTable, t_s: float) -> tuple[int, float]:
+    """The segment of the table at ``t_s`` and the time into it (−1 and 0 before the first
+    move's start or for a constant reference; negative times count as 0)."""
     if t_s < 0.0:
         t_s = 0.0
     tau = t_s - tr.hold_s
     if tau < 0.0 or tr.constant:
-        return tr.q_start_rad, 0.0, 0.0, 0.0
+        return -1, 0.0
     tau = np.fmod(tau, tr.cycle_s)  # C fmod (exact), in both the compiled and Python runs
     lo = 0
     hi = tr.starts.shape[0]
@@ -275,14 +280,29 @@ def reference_at(tr: TrajectoryTable, t_s: float) -> tuple[float, float, float, 
             hi = mid
         else:
             lo = mid + 1
-    c = tr.coef[lo - 1]
-    x = tau - c[0]
+    return lo - 1, tau - tr.starts[lo - 1]
+
+
+@kernel
+def reference_at(tr: TrajectoryTable, t_s: float) -> tuple[float, float, float, float]:
+    """(q_d, q̇_d, q̈_d, q⃛_d) at ``t_s`` (negative times count as 0; docs/model/trajectory.md)."""
+    k, x = segment_at(tr, t_s)
+    if k < 0:
+        return tr.q_start_rad, 0.0, 0.0, 0.0
+    c = tr.coef[k]
     return (
         c[1] + x * (c[2] + x * (c[3] + x * c[4])),
         c[2] + x * (c[5] + x * c[6]),
         c[5] + x * c[7],
         c[7],
     )
+
+
+@kernel
+def standard_at(tr: TrajectoryTable, t_s: float) -> bool:
+    """True where the reference at ``t_s`` is to be served in the standard modes only."""
+    k, _ = segment_at(tr, t_s)
+    return k >= 0 and tr.standard[k] != 0.0
 
 
 @kernel
@@ -355,6 +375,7 @@ class Trajectory:
             cycle_s=float(self._cycle_s),
             q_start_rad=self._q_start,
             constant=self._constant,
+            standard=np.zeros(len(kept)),
         )
         """The reference as the kernels take it (:func:`reference_at`)."""
 
@@ -401,6 +422,7 @@ def table_from_moves(
     q0_rad: float,
     moves: list[tuple[float, float, float, float, float]],
     hold_s: float = 0.0,
+    standard: Sequence[bool] | None = None,
 ) -> TrajectoryTable:
     """A non-repeating reference from a list of rest-to-rest moves
     (docs/model/trajectory.md, §Reference from a list of moves).
@@ -408,21 +430,31 @@ def table_from_moves(
     ``moves[k]`` = (target_rad, v_max_rad_s, a_max_rad_s2, jerk_max_rad_s3, dwell_s): move
     from rest to ``target_rad`` with the S-curve of :func:`plan_move` under these limits, then
     rest ``dwell_s``. The reference rests at ``q0_rad`` for ``hold_s`` first and at the last
-    target after the last dwell (the table's cycle is longer than any run).
+    target after the last dwell (the table's cycle is longer than any run). Where
+    ``standard[k]`` is true, move k and the rest before it are served in the standard modes
+    only (:func:`standard_at`).
     """
+    flags = [False] * len(moves) if standard is None else [bool(f) for f in standard]
+    if len(flags) != len(moves):
+        raise ValueError(f"standard has {len(flags)} flags for {len(moves)} moves")
     segments: list[_Segment] = [(0.0, float(q0_rad), 0.0, 0.0, 0.0)]
+    seg_flags = [flags[0] if flags else False]
     t, q = 0.0, float(q0_rad)
-    for target, v, a, j, dwell in moves:
+    for k, (target, v, a, j, dwell) in enumerate(moves):
         prof = plan_move(abs(target - q), v, a, j)
         if prof.distance_rad > 0.0:
-            segments += _move_segments(prof, t, q, 1.0 if target >= q else -1.0)
+            added = _move_segments(prof, t, q, 1.0 if target >= q else -1.0)
+            segments += added
+            seg_flags += [flags[k]] * len(added)
             t += prof.duration_s
             q = float(target)
         segments.append((t, q, 0.0, 0.0, 0.0))
+        # the rest after move k belongs to the move after it (prepared at rest)
+        seg_flags.append(flags[k + 1] if k + 1 < len(flags) else flags[k])
         t += dwell
-    kept = [
-        s for k, s in enumerate(segments) if k + 1 == len(segments) or segments[k + 1][0] > s[0]
-    ]
+    keep = [k + 1 == len(segments) or segments[k + 1][0] > s[0] for k, s in enumerate(segments)]
+    kept = [s for s, f in zip(segments, keep, strict=True) if f]
+    kept_flags = [g for g, f in zip(seg_flags, keep, strict=True) if f]
     coef = np.array(
         [(t0, c0, c1, c2, c3, 2.0 * c2, 3.0 * c3, 6.0 * c3) for t0, c0, c1, c2, c3 in kept],
         dtype=np.float64,
@@ -434,4 +466,5 @@ def table_from_moves(
         cycle_s=1.0e9,
         q_start_rad=float(q0_rad),
         constant=False,
+        standard=np.array(kept_flags, dtype=np.float64),
     )

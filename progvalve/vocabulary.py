@@ -91,6 +91,11 @@ SERIES_QUANTITIES: dict[str, Quantity] = {
     "u3_eff_pct": "command",
     "u4_eff_pct": "command",
     "u5_eff_pct": "command",
+    "q1m_m3_s": "flow",
+    "q2m_m3_s": "flow",
+    "p_ld_n": "force",
+    **{f"v{i}_gain_hat": "ratio" for i in range(1, 6)},
+    **{f"v{i}_shift_hat_pct": "command" for i in range(1, 6)},
 }
 """Quantity of each logged series; the SI unit is in the series name."""
 

@@ -190,7 +190,9 @@ def _robustness(args: argparse.Namespace, out: Path) -> int:
     note(
         args,
         f"profile: {res.profile}; {int(s['cells'])} cells, {int(s['failed_cells'])} with a "
-        f"failed run; ARC e_final <= DRC e_final in {s['arc_not_worse_fraction']:.1%}; "
+        f"failed run; ARC e_final <= DRC e_final in {s['arc_not_worse_fraction']:.1%}, "
+        f"e_rms in {s['arc_rms_not_worse_fraction']:.1%}; "
+        f"ARC pressure ripple at most {s['arc_ripple_max_mpa']:.3f} MPa; "
         f"|theta1_hat error| <= {THETA1_TOLERANCE:g} in {s['theta1_converged_fraction']:.1%}; "
         f"theta1_hat at a bound in {s['theta1_at_bound_fraction']:.1%}",
     )

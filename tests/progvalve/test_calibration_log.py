@@ -311,7 +311,8 @@ def test_residual_model_is_small_at_the_true_valves(ideal_run: dict[str, np.ndar
     w = balance_windows(series, b, 0.02)
     cov = valve_coverage(series.u_pct, measured_side(series, w, b, 0.0).dp_pa, w.used_samples())
     free = [i for i, c in enumerate(cov) if c.identifiable]
-    assert {0, 1, 2} <= set(free) and 3 not in free  # auto modes: regeneration, no valve 4
+    # auto modes: regeneration; valve 4 only raises the rod before it, too little to identify
+    assert {0, 1, 2} <= set(free) and 3 not in free
     plant = PlantTerms(fit_air=False, fit_leakage=False, fit_delay=False)
     model = LogResidualModel(series, w, series.u_pct, (load_default_flowmap(),) * 5, b, free, plant)
     x0, (lo, hi), _ = model.start()
@@ -322,5 +323,17 @@ def test_residual_model_is_small_at_the_true_valves(ideal_run: dict[str, np.ndar
     assert m.beta_factor == 1.0 and m.air_fraction == 0.0 and m.sensor_delay_s == 0.0
     r_true, r_cat = model(true), model(x0)
     assert r_true.size == 2 * w.n_windows
-    rms_true, rms_cat = np.sqrt(np.mean(r_true**2)), np.sqrt(np.mean(r_cat**2))
+    # the model holds the valves it does not fit at the catalogue's: judge it where those are
+    # shut whatever their true shift (below the catalogue's cracking by the shift bound)
+    shut_pct = (
+        load_default_flowmap().cracking_command_pct - RunConfig().uncertainty.valve_shift_bound_pct
+    )
+    fixed = [i for i in range(5) if i not in free]
+    shut = np.array(
+        [np.all(series.u_pct[fixed, a:e] < shut_pct) for a, e in zip(w.starts, w.ends, strict=True)]
+    )
+    assert 0.8 * w.n_windows < shut.sum() < w.n_windows  # valve 4 does open, briefly
+    both = np.concatenate([shut, shut])
+    rms_true = np.sqrt(np.mean(r_true[both] ** 2))
+    rms_cat = np.sqrt(np.mean(r_cat[both] ** 2))
     assert rms_true < 0.1 * rms_cat, (rms_true, rms_cat)

@@ -33,7 +33,14 @@ from progvalve.errors import ConfigError
 from progvalve.experiments import fig3_valves
 from progvalve.flowmap import command_for_flow, flow, full_open_dp, map_bank
 from progvalve.jit import python_version
-from progvalve.modes import MODE_STATE, Mode, allocate_commands, new_mode_state, select_mode
+from progvalve.modes import (
+    MODE_STATE,
+    Mode,
+    ValveBelief,
+    allocate_commands,
+    new_mode_state,
+    select_mode,
+)
 from progvalve.records import to_record
 from progvalve.sim import (
     SERIES_NAMES,
@@ -166,9 +173,10 @@ def test_compiled_equals_uncompiled(case: str) -> None:
 
 
 def test_the_cases_reach_every_mode() -> None:
+    # together: the compiled and uncompiled engines are compared on every mode's code
     seen: set[float] = set()
     for cfg, kwargs in CASES.values():
-        if cfg.controller != "pid" and cfg.modes == "auto":
+        if cfg.controller != "pid":
             seen |= set(np.unique(simulate(cfg, **kwargs).series["mode"]).tolist())
     assert seen == {float(m) for m in Mode}
 
@@ -431,16 +439,18 @@ def test_mode_selection(state, t, qd_dot, p_l_req, z1, qdot, standard) -> None:
     gain=st.lists(st.floats(0.7, 1.3), min_size=5, max_size=5),
     shift=st.lists(st.floats(-5.0, 5.0), min_size=5, max_size=5),
     sides=st.tuples(st.sampled_from([-1.0, 0.0, 1.0]), st.sampled_from([-1.0, 0.0, 1.0])),
+    park=st.lists(st.floats(0.0, 30.0), min_size=5, max_size=5),
 )
-def test_allocation(mode, q1, q2, p1, p2, gain, shift, sides) -> None:
+def test_allocation(mode, q1, q2, p1, p2, gain, shift, sides, park) -> None:
     k, sh = np.array(gain), np.array(shift)
     u, u2 = np.zeros(5), np.zeros(5)
     ms = new_mode_state()
     ms[MODE_STATE.head_side], ms[MODE_STATE.rod_side] = sides
     ms2 = ms.copy()
-    allocate_commands(mode, q1, q2, p1, p2, BOOM.record, BANK, k, sh, ms, 5.0e-6, u)
+    belief = ValveBelief(k, sh, np.array(park))
+    allocate_commands(mode, q1, q2, p1, p2, BOOM.record, BANK, belief, ms, 5.0e-6, u)
     python_version(allocate_commands)(
-        mode, q1, q2, p1, p2, BOOM.record, BANK, k, sh, ms2, 5.0e-6, u2
+        mode, q1, q2, p1, p2, BOOM.record, BANK, belief, ms2, 5.0e-6, u2
     )
     np.testing.assert_array_equal(u, u2)
     np.testing.assert_array_equal(ms, ms2)

@@ -18,7 +18,13 @@ from progvalve.excitation import (
     planned_mode,
 )
 from progvalve.sim import simulate
-from progvalve.trajectory import Trajectory, TrajectoryParams, reference_at, table_from_moves
+from progvalve.trajectory import (
+    Trajectory,
+    TrajectoryParams,
+    reference_at,
+    standard_at,
+    table_from_moves,
+)
 
 
 def test_plan_stays_in_range_and_spans_speeds_and_heights() -> None:
@@ -98,3 +104,25 @@ def test_rig_run_following_the_plan_opens_every_valve_over_its_range() -> None:
         open_ = u > 0.0
         assert open_.sum() > 500, f"valve {i}"
         assert np.ptp(u[open_]) > 15.0, f"valve {i}"
+    # the moves the plan marks for the standard modes never regenerate; the others may
+    flagged = np.array([standard_at(plan.table, float(t)) for t in s["t_s"]])
+    assert 0.1 < flagged.mean() < 0.5
+    modes = s["mode"]
+    assert set(np.unique(modes[flagged]).tolist()) == {0.0, 1.0, 3.0}
+    assert {2.0, 4.0} <= set(np.unique(modes[~flagged]).tolist())
+
+
+def test_standard_flags_cover_each_move_and_the_rest_before_it() -> None:
+    moves = [(0.2, 0.5, 2.0, 20.0, 0.5), (0.0, 0.5, 2.0, 20.0, 0.5), (0.3, 0.5, 2.0, 20.0, 0.5)]
+    table = table_from_moves(0.0, moves, hold_s=0.5, standard=[False, True, False])
+    ts = np.linspace(0.0, 8.0, 801)
+    ref = np.array([reference_at(table, float(t))[1] for t in ts])
+    flag = np.array([standard_at(table, float(t)) for t in ts])
+    moving = np.abs(ref) > 1e-6
+    # three moves: only the second (the one going down) is flagged, with the rest before it
+    assert np.all(ref[moving & flag] < 0.0) and np.all(ref[moving & ~flag] > 0.0)
+    first_down = ts[np.argmax(moving & (ref < 0.0))]
+    assert standard_at(table, first_down - 0.3)  # its rest, prepared ahead
+    assert not standard_at(table, ts[-1])
+    with pytest.raises(ValueError, match="2 flags for 3 moves"):
+        table_from_moves(0.0, moves, standard=[True, False])

@@ -22,7 +22,16 @@ from progvalve.boom import G_M_S2, boom_derivative
 from progvalve.config import RIG_PLANT, RIG_RELIEF_MARGIN_PA, RIG_SENSORS, TrueBoom
 from progvalve.flowmap import load_default_flowmap, map_bank
 from progvalve.jit import python_version
-from progvalve.modes import HOLD, HSRE, LSRR, SE, SR, allocate_commands, new_mode_state
+from progvalve.modes import (
+    HOLD,
+    HSRE,
+    LSRR,
+    SE,
+    SR,
+    allocate_commands,
+    new_mode_state,
+    new_valve_belief,
+)
 from progvalve.records import to_record
 from progvalve.valves import N_VALVES, RIG_HYSTERESIS_PCT, RIG_LAG_S
 
@@ -136,7 +145,7 @@ def test_each_mode_opens_the_valves_of_the_modes_page(
     u = np.zeros(N_VALVES)
     # a loaded head (P1 > P0 > 0) well inside the supply, as in every mode of this boom
     p1, p2 = 4.0e6, 1.0e6
-    args = (BOOM.record, BANK, np.ones(5), np.zeros(5), new_mode_state(), 0.0)
+    args = (BOOM.record, BANK, new_valve_belief(), new_mode_state(), 0.0)
     allocate_commands(mode, s1 * 2.0e-4, s2 * 1.0e-4, p1, p2, *args, u)
     assert {i + 1 for i in range(N_VALVES) if u[i] > 0.0} == valves
     if mode == HSRE:
@@ -157,7 +166,7 @@ SUPPLY_TO_TANK = ({1, 2}, {4, 5}, {2, 3, 5}, {4, 3, 1})
 )
 def test_no_mode_connects_the_supply_to_the_tank(mode, q1, q2, p1, p2) -> None:
     u = np.zeros(N_VALVES)
-    args = (BOOM.record, BANK, np.ones(5), np.zeros(5), new_mode_state(), 5.0e-6)
+    args = (BOOM.record, BANK, new_valve_belief(), new_mode_state(), 5.0e-6)
     allocate_commands(mode, q1, q2, p1, p2, *args, u)
     open_ = {i + 1 for i in range(N_VALVES) if u[i] > 0.0}
     assert not any(path <= open_ for path in SUPPLY_TO_TANK), (mode, open_)

@@ -48,9 +48,15 @@ def test_per_valve_adaptation_in_fig3() -> None:
         cfg = fig3_config("arc", m, profile="ideal")  # the ideal model's fig3 floors
         per = simulate(cfg.replace(adaptation=Adaptation(flow_errors="per_valve")))
         assert per.status == "done"
-        # the lumped estimates are replaced: θ̂3, θ̂4 now log the per-valve equivalents
-        assert np.any(per.series["theta3_hat"] != 0.0)
-        assert np.all(per.series["thetaq_hat"] == 0.0)
+        # each valve's gain and shift are estimated (its series leave the catalogue's 0);
+        # the lumped θ̂3, θ̂4, θ̂_Q keep only what the valves' model leaves, within their bounds
+        s = per.series
+        for i in (1, 2, 3, 5):  # the valves of the auto modes that meter flow
+            assert np.any(s[f"v{i}_gain_hat"] != 0.0) and np.any(s[f"v{i}_shift_hat_pct"] != 0.0)
+        tb = per.metrics["theta_bounds"]
+        for j, name in ((2, "theta3_hat"), (3, "theta4_hat")):
+            assert np.all((tb["lo"][j] <= s[name]) & (s[name] <= tb["hi"][j])), name
+        assert np.all((tb["q"][0] <= s["thetaq_hat"]) & (s["thetaq_hat"] <= tb["q"][1]))
         assert per.metrics["e_final_rad"] <= 0.003 and per.metrics["e_max_rad"] <= 0.03
 
 

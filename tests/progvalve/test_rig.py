@@ -9,6 +9,7 @@ others ε3).
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -264,7 +265,9 @@ def test_profile_defaults_and_overrides() -> None:
 
 
 def test_hold_settle_zero_disables_hold() -> None:
-    base: dict[str, Any] = {"profile": "ideal", "duration_s": 0.8, "trajectory": QUICK}
+    # dwells longer than the task level's preview, so that the boom settles into HOLD
+    slow = dataclasses.replace(QUICK, dwell_s=0.5)
+    base: dict[str, Any] = {"profile": "ideal", "duration_s": 1.4, "trajectory": slow}
     held = simulate(RunConfig(**base)).series["mode"]
     never = simulate(RunConfig(**base, task=ModeParams(hold_settle_s=0.0))).series["mode"]
     # every run starts in HOLD; what matters is HOLD after the first motion
