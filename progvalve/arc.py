@@ -285,6 +285,8 @@ class ARCSetup:
     k_max: float
     """Largest total gain of a pressure loop, 1/s: its bandwidth with the valves' lag and the
     sensors' delay at the phase margin asked for (:func:`loop_bandwidth`)."""
+    k_sampled: float
+    """The sampling's bound alone, 1/(2 dt), 1/s (:func:`loop_bandwidth`)."""
     vid_alpha: float
     """Step of the per-valve identification's filters, 1 − e^(−2π f Δt)."""
     vid_settle_samples: float
@@ -388,6 +390,7 @@ class ARCSetup:
             else 1.0,
             obs_w=2.0 * math.pi * cfg.gains.resolved_observer_hz(cfg.profile),
             k_max=k_max,
+            k_sampled=0.5 / cfg.dt_control_s,
             vid_alpha=1.0 - math.exp(-2.0 * math.pi * a.valve_filter_hz * cfg.dt_control_s),
             vid_settle_samples=4.0 * t_filter / cfg.dt_control_s,
             vid_crack_pct=_five(fm.cracking_command_pct for fm in maps),
@@ -464,8 +467,9 @@ def integrator_rates(
     boom: BoomParams, z3_scale_n: float, k_max: float, gamma3: float, gamma4: float,
     gamma_q: float,
 ) -> tuple[float, float, float]:  # fmt: skip
-    """Γ3, Γ4 and γ_Q within the pressure loops' bandwidth (docs/model/controller.md, §Gains
-    that respect the valves): each flow-error estimate integrates its loop's error, and with
+    """Γ3, Γ4 and γ_Q within the pressure loops' bandwidth
+    (docs/model/controller.md, §Integrators within the bandwidth): each flow-error estimate
+    integrates its loop's error, and with
     the loop's gain K the pair rings at ω_n² = γ φ² (φ its regressor at the smallest chamber
     volume); ω_n is kept at most K/2 (damping ≥ 1). Γ3 and Γ4 share the head loop, so they
     are scaled together."""
@@ -870,8 +874,9 @@ def arc_step(
     for i in range(5):
         belief.park[i] = c.park_pct[i]
     q, qdot, p1_m, p2_m = meas
-    # the controller's own pressure filter (docs/model/controller.md, §Gains that respect the
-    # valves); the per-valve identification filters the raw ones itself
+    # the controller's own pressure filter
+    # (docs/model/controller.md, §Gains that respect the valves);
+    # the per-valve identification filters the raw ones itself
     if cs[ARC_STATE.p1_f] == 0.0 and cs[ARC_STATE.p2_f] == 0.0:
         cs[ARC_STATE.p1_f], cs[ARC_STATE.p2_f] = p1_m, p2_m
     cs[ARC_STATE.p1_f] += c.p_alpha * (p1_m - cs[ARC_STATE.p1_f])
@@ -992,8 +997,8 @@ def arc_step(
     p_ldc_dot = ld_q * qdot + ld_qd * qddot_hat + ld_t
     if c.ls_on:
         # the least-squares θ̂1, θ̂2 are not the Lyapunov design's: their rates (over the last
-        # sample) are known and enter Ṗ_Ldc (docs/model/controller.md, §Least-squares motion
-        # estimator)
+        # sample) are known and enter Ṗ_Ldc
+        # (docs/model/controller.md, §Least-squares motion estimator)
         p_ldc_dot += ld_th1 * cs[ARC_STATE.theta1_rate] + ld_th2 * cs[ARC_STATE.theta2_rate]
     sf2 = g.z3_scale_n * g.z3_scale_n
     phi3_1 = sf2 * jp * z2 / jc - ld_qd * psi_pl
@@ -1013,13 +1018,18 @@ def arc_step(
         # valve 3 fully open joins the chambers: P2 ≈ P1, and the head's inflow from the
         # supply, Q1M − Q2M, drives P_L ≈ P1 (A1 − A2) through the volume V1 + V2
         # (docs/model/controller.md, §Regeneration)
+        # (docs/model/controller.md, §Regeneration); within one sample the head alone takes
+        # the feedback flow, before valve 3 equalises the chambers, so that flow keeps the
+        # head's own loop within the sampling's bound
         a_r = b.a1_m2 - b.a2_m2
         v_r = v1 + v2
+        fb = min(v_r / a_r * k3_total, v1 / b.a1_m2 * c.k_sampled)
         q1m = (
             q2m
             + a_r * jp * qdot
             - (th3 - th4)
-            + v_r / (a_r * beta) * (p_ldc_dot - sf2 * th1 / jc * jp * z2 - k3_total * z3)
+            + v_r / (a_r * beta) * (p_ldc_dot - sf2 * th1 / jc * jp * z2)
+            - fb / beta * z3
         )
     else:
         q1m = (

@@ -102,11 +102,10 @@ LS_RATES = ("ls_p0", "ls_p_max")
 
 
 RIG_PRESSURE_FILTER_HZ = 100.0
-"""The rig profile's controller-side pressure filter (docs/model/controller.md, §Gains that
-respect the valves)."""
+"""The rig profile's controller-side pressure filter
+(docs/model/controller.md, §Gains that respect the valves)."""
 RIG_OBSERVER_HZ = 20.0
-"""The rig profile's velocity observer bandwidth (docs/model/controller.md, §Velocity
-observer)."""
+"""The rig profile's velocity observer bandwidth (docs/model/controller.md, §Velocity observer)."""
 
 
 @dataclass(frozen=True)
@@ -331,9 +330,10 @@ class Uncertainty:
     """Bound of each valve's dead-band shift |s_i|, % (per-valve adaptation)."""
     inertia_error_bound: float | None = None
     """Bound δ_J of the relative error of the controller's arm inertia, |J_c,true/J_c − 1|: it
-    widens θ1's bounds beyond the payload range (docs/model/controller.md, §Parameters and
-    adaptation). ``None`` = the profile's default: :data:`RIG_INERTIA_ERROR_BOUND` on the rig
-    (whose arm is 1.1 J_c by default), 0 on the ideal profile (its J_c is exact)."""
+    widens θ1's bounds beyond the payload range
+    (docs/model/controller.md, §Parameters and adaptation). ``None`` = the profile's default:
+    :data:`RIG_INERTIA_ERROR_BOUND` on the rig (whose arm is 1.1 J_c by default), 0 on the
+    ideal profile (its J_c is exact)."""
 
     def resolved_inertia_error_bound(self, profile: str) -> float:
         """δ_J on ``profile`` (:attr:`inertia_error_bound` or its default)."""

@@ -5,9 +5,11 @@ The cost of a run weighs what a machine builder trades off:
     J = w_e · e_rms / e_ref + w_E · E_supply / E_ref + w_c · chatter / chatter_ref
 
 with e_ref, E_ref and chatter_ref the values of the default gains on the same scenario, so each
-term is 1 at the defaults and the weights are the user's. ``chatter`` is the total variation of
-the five valve commands per second of run (%/s): a controller that hunts at the valves' cracking
-points wears them and is heard.
+term is 1 at the defaults and the weights are the user's. ``chatter`` is what a machine feels of
+a loop that hunts (docs/model/simulation.md, §Metrics): the mean of the busiest valve's travel
+(``valve_travel_per_s``, full strokes per second, which wears the valve and is heard) and the
+chamber pressures' ripple (``p_ripple_pa``, which a pressure limit cycle raises), each relative
+to its value at the default gains.
 
 The search runs over log-scaled k1, k2, k3, kp, the robust-term ε (ε2 and ε3 together) and one
 factor on all adaptation rates, each within a bounded factor of its default, with Powell's
@@ -149,13 +151,14 @@ def check_tuning(
             )
 
 
-def chatter_pct_s(series: dict[str, np.ndarray]) -> float:
-    """Total variation of the five valve commands per second of run (%/s)."""
-    t = series["t_s"]
-    if t.size < 2:
-        return 0.0
-    tv = sum(float(np.abs(np.diff(series[f"u{i}_pct"])).sum()) for i in range(1, 6))
-    return tv / float(t[-1] - t[0])
+CHATTER_METRICS = ("valve_travel_per_s", "p_ripple_pa")
+"""The metrics the chatter term averages, each relative to the default gains' value."""
+
+
+def chatter_ratio(metrics: Mapping[str, Any], ref: Mapping[str, float]) -> float:
+    """The chatter term of the cost: the mean over :data:`CHATTER_METRICS` of each metric over
+    its reference value (1 at the default gains)."""
+    return sum(float(metrics[k]) / ref[k] for k in CHATTER_METRICS) / len(CHATTER_METRICS)
 
 
 def apply_params(cfg: RunConfig, x: np.ndarray) -> RunConfig:
@@ -187,17 +190,20 @@ def run_cost(res: SimResult, ref: dict[str, float], w: CostWeights) -> float:
     c = (
         w.tracking * m["e_rms_rad"] / ref["e_rms_rad"]
         + w.energy * m["energy_j"] / ref["energy_j"]
-        + w.chatter * chatter_pct_s(res.series) / ref["chatter"]
+        + w.chatter * chatter_ratio(m, ref)
     )
     return float(c) if math.isfinite(c) else FAILED_COST
 
 
 def reference_values(res: SimResult) -> dict[str, float]:
-    """The default run's e_rms, energy and chatter, which normalise the cost."""
+    """The default run's e_rms, energy, valve travel and pressure ripple, which normalise the
+    cost."""
+    m = res.metrics
     return {
-        "e_rms_rad": max(res.metrics["e_rms_rad"], 1e-12),
-        "energy_j": max(res.metrics["energy_j"], 1e-9),
-        "chatter": max(chatter_pct_s(res.series), 1e-9),
+        "e_rms_rad": max(m["e_rms_rad"], 1e-12),
+        "energy_j": max(m["energy_j"], 1e-9),
+        "valve_travel_per_s": max(m["valve_travel_per_s"], 1e-9),
+        "p_ripple_pa": max(m["p_ripple_pa"], 1e-3),
     }
 
 
@@ -264,7 +270,7 @@ def tune(
         )
     tuned = apply_params(scenario, best["x"])
     return TuningResult(
-        gains=tuned.gains,
+        gains=tuned.gains.resolved(scenario.profile),  # the gains as the runs used them
         adaptation=tuned.adaptation,
         cost=float(best["cost"]),
         default_cost=float(default_cost),

@@ -22,7 +22,9 @@ A chamber's balance enters the fit only while each valve it involves is either c
 modeled opening below the cracking point by more than the shift bound and half the play) or
 open in the map's linear range (above it by as much), and no chamber is at the cavitation
 clamp; and only once that has held for as long as the filters remember. A valve that the run
-never opens far is not excited: its parameters keep their prior and its covariance says so.
+never opens far is not excited: its parameters stay out of the fit until its opening has
+spanned :data:`SPAN_PCT` of the linear range (its flow counting at its current estimate, the
+catalogue's at first), and its learnt time stays 0.
 Projection keeps each gain error within ±``uncertainty.valve_gain_error_bound`` and each shift
 within ±``uncertainty.valve_shift_bound_pct``.
 """
@@ -70,13 +72,22 @@ VID_STATE = index(
         *(f"theta_{i}" for i in range(N_PARAMS)),
         *(f"kp_{i}" for i in range(N_PARAMS)),
         *(f"learnt_{i}" for i in range(N_VALVES)),
+        *(f"span_lo_{i}" for i in range(N_VALVES)),
+        *(f"span_hi_{i}" for i in range(N_VALVES)),
     ),
     "ValveIdColumns",
 )
 """Columns of the identification's memory: samples seen, the previous measurements, how long
 each chamber's balance has been fit to use (samples), the modeled valves (played command and
 opening), the two filter stages of every signal, the parameters (a_i, b_i), scratch for the
-gain of the fit, and the seconds of fit each valve has had while open."""
+gain of the fit, the seconds of fit each valve has had while spanning, and the range of
+openings each valve has had in the map's linear range while its balance was in the fit."""
+
+SPAN_PCT = 10.0
+"""A valve's parameters join the fit once its modeled opening has spanned this much of the
+map's linear range while its balances were in the fit: over a narrower range its gain and
+shift cannot be told apart (a flow near the cracking point is the product of the two), and
+until then its flow counts at its current estimate (the catalogue's at first)."""
 
 
 class ValveIdMemory(NamedTuple):
@@ -96,6 +107,8 @@ def new_valve_id_memory(delay_samples: int, prior_std: tuple[float, float]) -> V
     v = np.zeros(len(VID_STATE))
     for i in range(N_VALVES):
         v[VID_STATE.theta_0 + i] = 1.0
+        v[VID_STATE.span_lo_0 + i] = 100.0
+        v[VID_STATE.span_hi_0 + i] = 0.0
     sa, sb = prior_std
     p = np.diag([sa * sa] * N_VALVES + [sb * sb] * N_VALVES).astype(np.float64)
     return ValveIdMemory(v=v, p=p, openings=np.zeros((delay_samples + 2, N_VALVES)))
@@ -236,19 +249,34 @@ def identify_valves(
             continue
         signs = S1 if chamber == 0 else S2
         excited = False
+        y = v[sig1 + chamber] * scale
         for i in range(N_VALVES):
             f = v[sig1 + 2 + i] * scale
             d = v[sig1 + 2 + N_VALVES + i] * scale
             phi[i] = signs[i] * f
             phi[N_VALVES + i] = -signs[i] * d
-            if signs[i] != 0.0 and mem.openings[row, i] > c.vid_crack_pct[i]:
+            u = mem.openings[row, i]
+            if signs[i] != 0.0 and u > c.vid_crack_pct[i] + c.vid_margin_pct:
+                v[V.span_lo_0 + i] = min(v[V.span_lo_0 + i], u)
+                v[V.span_hi_0 + i] = max(v[V.span_hi_0 + i], u)
+            if v[V.span_hi_0 + i] - v[V.span_lo_0 + i] < SPAN_PCT:
+                # not yet spanned: its flow at its current estimate, out of the fit
+                y -= theta[i] * phi[i] + theta[N_VALVES + i] * phi[N_VALVES + i]
+                phi[i] = 0.0
+                phi[N_VALVES + i] = 0.0
+            elif signs[i] != 0.0 and u > c.vid_crack_pct[i]:
                 excited = True
         if not excited:
             continue
-        rls_update(theta, mem.p, kp, phi, v[sig1 + chamber] * scale, c.vid_noise)
+        rls_update(theta, mem.p, kp, phi, y, c.vid_noise)
         project_valve_estimates(c, theta)
         for i in range(N_VALVES):
-            if signs[i] != 0.0 and mem.openings[row, i] > c.vid_crack_pct[i] + c.vid_margin_pct:
+            spanned = v[V.span_hi_0 + i] - v[V.span_lo_0 + i] >= SPAN_PCT
+            if (
+                spanned
+                and signs[i] != 0.0
+                and mem.openings[row, i] > c.vid_crack_pct[i] + c.vid_margin_pct
+            ):
                 v[V.learnt_0 + i] += 0.5 * dt
     if not math.isfinite(theta[0]):
         for i in range(N_PARAMS):

@@ -4,19 +4,16 @@ from __future__ import annotations
 
 import itertools
 
-import numpy as np
-
 from progvalve.config import RunConfig
 from progvalve.experiments import fig3_config
-from progvalve.tuning import CostWeights, chatter_pct_s, evaluate, tune
+from progvalve.tuning import CostWeights, chatter_ratio, evaluate, tune
 from progvalve.valves import ValveDeviation
 
 
-def test_chatter_is_total_variation_per_second() -> None:
-    t = np.linspace(0.0, 2.0, 5)
-    series = {"t_s": t, **{f"u{i}_pct": np.zeros(5) for i in range(1, 6)}}
-    series["u2_pct"] = np.array([0.0, 40.0, 0.0, 40.0, 40.0])
-    assert chatter_pct_s(series) == 120.0 / 2.0
+def test_chatter_is_valve_travel_and_pressure_ripple_against_the_defaults() -> None:
+    ref = {"valve_travel_per_s": 2.0, "p_ripple_pa": 1.0e4}
+    assert chatter_ratio({"valve_travel_per_s": 2.0, "p_ripple_pa": 1.0e4}, ref) == 1.0
+    assert chatter_ratio({"valve_travel_per_s": 4.0, "p_ripple_pa": 3.0e4}, ref) == 2.5
 
 
 def test_tuning_improves_and_generalises() -> None:

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import scipy.io
 
+from progvalve.sim import SERIES_NAMES
 from progvalve_server.matfile import mat_name
 from tests.server.conftest import DEFAULT_CSV
 from tests.server.conftest import wait_run as server_wait_run
@@ -32,7 +33,7 @@ from tests.server.serverproc import (
 from tests.waiting import eventually
 
 LONG_RUN = {"controller": "arc", "payload_kg": 25, "duration_s": 20}
-"""20 001 samples × 35 series: a large series response (over 250 000 values)."""
+"""20 001 samples of every series: a large series response (over 250 000 values)."""
 
 
 def wait_run(api: httpx.Client, run_id: str, timeout_s: float = 600.0) -> dict[str, Any]:
@@ -76,8 +77,11 @@ def test_a_config_that_would_log_too_much_is_refused_before_202(api: httpx.Clien
     assert r.status_code == 422
     item = r.json()["detail"][0]
     assert item["loc"] == ["body", "dt_control_s"] and item["field"] == "dt_control_s"
-    assert "210,000,035 values" in item["msg"] and "30,000,000" in item["msg"]
-    assert "log_every to at least 8" in item["msg"]
+    assert (
+        f"{6_000_001 * len(SERIES_NAMES):,} values" in item["msg"] and "30,000,000" in item["msg"]
+    )
+    least = next(k for k in range(1, 100) if (6_000_000 // k + 1) * len(SERIES_NAMES) <= 30_000_000)
+    assert f"log_every to at least {least}" in item["msg"]
     # thinned, it logs few enough values, but still takes too many plant steps
     r = api.post("/api/runs", json={"duration_s": 600, "dt_control_s": 1e-4, "log_every": 10})
     assert r.status_code == 422
@@ -130,7 +134,7 @@ def test_series_mat_reads_back_equal_to_the_stored_series(
     assert r.status_code == 200 and r.headers["content-type"] == "application/x-matlab-data"
     mat = scipy.io.loadmat(io.BytesIO(r.content))
     js = api.get(f"/api/runs/{rid}/series").json()
-    assert js["length"] == 20_001 and len(js["fields"]) == 35
+    assert js["length"] == 20_001 and js["fields"] == list(SERIES_NAMES)
     for name in js["fields"]:
         column = np.array(js["columns"][name], dtype=float)
         assert mat[mat_name(name)].shape == (20_001, 1), name
@@ -325,13 +329,14 @@ def test_the_store_quota_refuses_writes_that_do_not_fit(tmp_path: Path) -> None:
         big = api.post("/api/flowmaps", files={"file": ("big.csv", padded + DEFAULT_CSV)})
         assert big.status_code == 201, big.text
         listed = api.get("/api/flowmaps").json()
-        r = api.post("/api/runs", json={"duration_s": 12})  # 3.4 MB of series at most
+        # a run's series take at most 8 bytes × samples × series: 4.6 MB for 12 s
+        r = api.post("/api/runs", json={"duration_s": 12})
         assert r.status_code == 413
         assert "whole store quota" in r.json()["detail"]
-        r = api.post("/api/runs", json={"duration_s": 8})  # 2.3 MB: fits alone, not beside
+        r = api.post("/api/runs", json={"duration_s": 6})  # 2.3 MB: fits alone, not beside
         assert r.status_code == 507, r.text
         assert "PROGVALVE_MAX_STORE_BYTES" in r.json()["detail"]
-        r = api.post("/api/batches", json={"base": {"duration_s": 4}, "sweep": {"seed": [1, 2]}})
+        r = api.post("/api/batches", json={"base": {"duration_s": 3}, "sweep": {"seed": [1, 2]}})
         assert r.status_code == 507 and "batch's 2 runs" in r.json()["detail"]
         more = api.post(
             "/api/flowmaps", files={"file": ("more.csv", b"#x\n" + padded + DEFAULT_CSV)}
@@ -340,7 +345,7 @@ def test_the_store_quota_refuses_writes_that_do_not_fit(tmp_path: Path) -> None:
         assert api.get("/api/runs").json() == [] and api.get("/api/flowmaps").json() == listed
         # deleting frees the room at once
         assert api.delete(f"/api/flowmaps/{big.json()['id']}").status_code == 204
-        r = api.post("/api/runs", json={"duration_s": 8})
+        r = api.post("/api/runs", json={"duration_s": 6})
         assert r.status_code == 202, r.text
         assert wait_run(api, r.json()["id"])["status"] == "done"
 
