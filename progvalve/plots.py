@@ -171,7 +171,9 @@ def plot_robustness(res: RobustnessResult, path: str | Path) -> None:
                         text = "fail"
                     elif i == 1 and r["theta1_at_bound"]:
                         text += " b"
-                    ax.text(b, a, text, ha="center", va="center", fontsize=7)
+                    dark = cmap == "magma_r" and np.isfinite(v) and norm(v) > 0.6
+                    colour = "white" if dark else "black"
+                    ax.text(b, a, text, ha="center", va="center", fontsize=7, color=colour)
             ax.set_xticks(range(len(lags)), [f"{v:g}" for v in lags])
             ax.set_yticks(range(len(factors)), [f"{v:g}" for v in factors])
             ax.set_xlabel("valve lag (ms)", fontsize=8)

@@ -122,6 +122,9 @@ def _run(status: str = "done", e_final: float = 1e-3, theta1: float = 0.5) -> di
         "e_final_rad": e_final,
         "e_max_rad": 4 * e_final,
         "e_rms_rad": 2 * e_final,
+        "p_ripple_pa": 2.0e4 * e_final / 1e-3,
+        "valve_travel_per_s": 3.0,
+        "energy_j": 2500.0,
         "theta1_hat_final": theta1,
         "theta1_true": 0.4,
         "theta1_bounds": (0.25, 1.0),
@@ -133,6 +136,10 @@ def test_robustness_row_of_two_runs() -> None:
     assert r["arc_e_final_mrad"] == 1.0 and r["drc_e_final_mrad"] == 4.0
     assert r["arc_e_max_mrad"] == 4.0 and r["drc_e_rms_mrad"] == 8.0
     assert r["e_final_ratio"] == 0.25
+    assert r["arc_p_ripple_mpa"] == pytest.approx(0.02) and r["drc_p_ripple_mpa"] == pytest.approx(
+        0.08
+    )
+    assert r["arc_valve_travel_per_s"] == 3.0 and r["drc_energy_kj"] == 2.5
     assert r["theta1_error"] == pytest.approx(0.1) and not r["theta1_at_bound"]
     assert r["status"] == "done"
     top = robustness_row(5.0, 0.3, 25.0, _run(theta1=1.0), _run())
@@ -152,6 +159,8 @@ def test_robustness_summary_counts_cells() -> None:
     s = robustness_summary([good, worse, arc_failed, drc_failed])
     assert s["cells"] == 4 and s["failed_cells"] == 2
     assert s["arc_not_worse_fraction"] == 2 / 4  # good, and ARC finishing where DRC did not
+    assert s["arc_rms_not_worse_fraction"] == 2 / 4
+    assert s["arc_ripple_max_mpa"] == pytest.approx(0.06)  # the worse cell; failed ones have none
     assert abs(good["theta1_error"]) <= THETA1_TOLERANCE
     assert s["theta1_converged_fraction"] == 1 / 4  # a failed ARC run does not count
     assert s["theta1_at_bound_fraction"] == 1 / 4

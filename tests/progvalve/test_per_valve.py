@@ -51,8 +51,13 @@ def test_per_valve_adaptation_in_fig3() -> None:
         # each valve's gain and shift are estimated (its series leave the catalogue's 0);
         # the lumped θ̂3, θ̂4, θ̂_Q keep only what the valves' model leaves, within their bounds
         s = per.series
-        for i in (1, 2, 3, 5):  # the valves of the auto modes that meter flow
+        learnt = per.metrics["valve_learnt_s"]
+        for i in (1, 2, 3):  # the valves the auto modes open wide
             assert np.any(s[f"v{i}_gain_hat"] != 0.0) and np.any(s[f"v{i}_shift_hat_pct"] != 0.0)
+            assert learnt[i - 1] > 0.5
+        for i in (4, 5):  # never open over their linear range: the catalogue's, and said so
+            assert np.all(s[f"v{i}_gain_hat"] == 0.0) and np.all(s[f"v{i}_shift_hat_pct"] == 0.0)
+            assert learnt[i - 1] == 0.0
         tb = per.metrics["theta_bounds"]
         for j, name in ((2, "theta3_hat"), (3, "theta4_hat")):
             assert np.all((tb["lo"][j] <= s[name]) & (s[name] <= tb["hi"][j])), name

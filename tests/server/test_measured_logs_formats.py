@@ -226,10 +226,17 @@ def test_every_format_calibrates_as_the_csv(
 ) -> None:
     ref = one_log_everywhere["csv"]["calibration"]
     got = one_log_everywhere[fmt]["calibration"]
+    # a format that stores the angle in single precision (TDMS, within 1e-6 rad of the CSV)
+    # moves the estimates by far less than their own uncertainty: a thousandth of it
     for a, b in zip(got["valves"], ref["valves"], strict=True):
         assert a["identified"] == b["identified"]
-        assert a["gain_error"] == pytest.approx(b["gain_error"], abs=1e-9)
-        assert a["deadband_shift_pct"] == pytest.approx(b["deadband_shift_pct"], abs=1e-7)
+        if not b["identified"]:
+            continue
+        assert abs(a["gain_error"] - b["gain_error"]) <= 1e-3 * b["gain_error_std"]
+        assert (
+            abs(a["deadband_shift_pct"] - b["deadband_shift_pct"])
+            <= 1e-3 * b["deadband_shift_std_pct"]
+        )
     assert got["plant"]["beta_e_pa"] == pytest.approx(ref["plant"]["beta_e_pa"], rel=1e-9)
     assert got["n_samples"] == ref["n_samples"]
 

@@ -29,6 +29,9 @@ export const SERIES_FIELDS = [
   "u1_pct", "u2_pct", "u3_pct", "u4_pct", "u5_pct", "mode",
   "theta1_hat", "theta2_hat", "theta3_hat", "theta4_hat", "thetaq_hat", "pump_flow_m3_s",
 ];
+/** ... and, for a run that estimated each valve, its per-valve estimates. */
+const VALVE_FIELDS = [1, 2, 3, 4, 5].flatMap((i) => [`v${i}_gain_hat`, `v${i}_shift_hat_pct`]);
+const VALVE_COLOURS = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd"];
 const ACTIVE = new Set(["queued", "running"]);
 
 let root;
@@ -157,6 +160,21 @@ function buildPlots() {
       { label: "θ_Q true", ...TRUE_Q },
     ],
   });
+  // per-valve estimates (flow_errors "per_valve"): each valve's own constants, drawn with them
+  const perValve = (key, fileName, title, yLabel, unit) => makePlot($(`#pl-${key}`, root), {
+    ...common, key: `run.${key}`, fileName: pngName(fileName), title, yLabel,
+    series: [
+      ...VALVE_COLOURS.map((c, i) => ({ label: `valve ${i + 1}${unit}`, width: 1.5, stroke: c })),
+      ...VALVE_COLOURS.map((c, i) => ({ label: `valve ${i + 1} true`, stroke: c, dash: [2, 3], width: 1 })),
+    ],
+  });
+  plots.vgain = perValve("vgain", "valve-gains", "each valve's gain error ĝ_i (dashed: the valve's own)", "ĝ (–)", "");
+  plots.vshift = perValve("vshift", "valve-shifts", "each valve's dead-band shift ŝ_i (dashed: the valve's own)", "ŝ (%)", " (%)");
+}
+
+/** True when the shown run estimated each valve (its per-valve series are not all 0). */
+function hasValveEstimates() {
+  return !!current?.metrics?.valve_learnt_s || current?.config?.adaptation?.flow_errors === "per_valve";
 }
 
 function emptyCols() {
@@ -189,6 +207,11 @@ function drawAll() {
     t, map(cols.theta4_hat, units.q), map(cols.thetaq_hat, units.q), constant(t, units.q(lo[3])), constant(t, units.q(hi[3])),
     constant(t, units.q(tt.theta4)), constant(t, units.q(tt.thetaq)),
   ]);
+  const valves = current?.config?.valves || [];
+  const truthOf = (k) => [0, 1, 2, 3, 4].map((i) => constant(t, valves[i]?.[k] ?? 0));
+  const est = (suffix) => [1, 2, 3, 4, 5].map((i) => cols[`v${i}_${suffix}`] || constant(t, null));
+  plots.vgain.u.setData([t, ...est("gain_hat"), ...truthOf("gain_error")]);
+  plots.vshift.u.setData([t, ...est("shift_hat_pct"), ...truthOf("deadband_shift_pct")]);
 }
 
 function setNote(text) {
@@ -200,6 +223,7 @@ function showPlotsFor(shown) {
   const log = isLog(shown);
   if (log !== plotsForLog) buildPlots();
   for (const id of ["#pl-e", "#pl-th1", "#pl-th2", "#pl-th3", "#pl-th4"]) $(id, root).hidden = log;
+  for (const id of ["#pl-vgain", "#pl-vshift"]) $(id, root).hidden = log || !hasValveEstimates();
   $("#pl-mode", root).closest(".plot-with-key").hidden = log && !shown.has_mode;
   $("#rv-conv", root).hidden = log;
 }
@@ -254,7 +278,20 @@ function showCards(run) {
   cards.innerHTML = items.map(cardHtml).join("");
 }
 
-/** Per estimate: settled within ±5 % (and when), or how far off; θ̂2 drift warning. */
+/** Estimates whose truth is a plant constant, judged against it: θ̂1 (the payload) and, with
+ * per-valve estimates, each valve's gain error and dead-band shift. */
+const JUDGED_BANDS = { gain: 0.05, shift: 1.5 };
+
+/** What each estimate needs to converge (shown under the summary). */
+const EXCITATION = {
+  theta1_hat: "needs accelerations: moves at several speeds",
+  run: "θ̂2, θ̂3, θ̂4, θ̂_Q learn only while the boom moves, and what they settle at depends on the run (the valves' operating points, the friction met), not on the machine alone",
+  valve: "a valve's gain and shift are learnt once it has opened over 10 % of its linear range; one the run never opens that far keeps the catalogue's",
+};
+
+/** The convergence summary: θ̂1 and the per-valve estimates judged against their plant
+ * constants (settled within a band, and when); the lumped θ̂2 … θ̂_Q shown beside their
+ * run-dependent references, never as a percentage; θ̂2 drift warning. */
 function showConvergence() {
   const box = $("#rv-conv", root);
   if (!cols || !reference || !cols.t_s.length) {
@@ -263,42 +300,70 @@ function showConvergence() {
     return;
   }
   const t = cols.t_s;
-  const rows = [
-    ["θ̂1", "theta1_hat", 0, "theta1"],
-    ["θ̂2", "theta2_hat", 1, "theta2"],
-    ["θ̂3", "theta3_hat", 2, "theta3"],
-    ["θ̂4", "theta4_hat", 3, "theta4"],
-    ["θ̂_Q", "thetaq_hat", "q", "thetaq"],
-  ];
   const out = {};
-  const html = rows.map(([label, key, i, tkey]) => {
-    const truth = reference.true?.[tkey];
-    const [lo, hi] = i === "q" ? [reference.q_lo, reference.q_hi] : [reference.lo[i], reference.hi[i]];
-    const tol = band(truth, lo, hi);
-    const s = settling(t, cols[key], truth, tol);
-    out[key] = { ...s, truth };
-    let text;
-    let cls = "";
+  const html = [];
+  const row = (key, cls, label, text) =>
+    `<div class="conv-row ${cls}" data-estimate="${key}"><b>${escapeHtml(label)}</b> ${escapeHtml(text)}</div>`;
+  const ended = !ACTIVE.has(current?.status);
+  // θ̂1: the payload, a plant constant
+  {
+    const truth = reference.true?.theta1;
+    const tol = band(truth, reference.lo[0], reference.hi[0]);
+    const s = settling(t, cols.theta1_hat, truth, tol);
+    out.theta1_hat = { ...s, truth, judged: true };
     if (truth == null) {
-      text = ACTIVE.has(current?.status)
-        ? "true value known when the run ends (it closes the model over its last 0.5 s)"
-        : "no true value for this run (docs/model/rig.md, §True parameters)";
-      cls = "muted";
+      html.push(row("theta1_hat", "muted", "θ̂1", ended ? "no true value for this run" : "true value known when the run ends"));
     } else if (s.settledAt != null) {
-      text = `within ±5 % from t = ${fmt(s.settledAt, 3)} s`;
-      cls = "ok";
+      html.push(row("theta1_hat", "ok", "θ̂1", `within ±5 % of the true ${fmt(truth, 4)} from t = ${fmt(s.settledAt, 3)} s`));
     } else {
-      const rel = truth !== 0 ? `${fmt((100 * s.error) / Math.abs(truth), 3)} % off` : `${fmt(s.error, 3)} off`;
-      text = `not within ±5 % yet (${rel})`;
-      cls = "warn";
+      html.push(row("theta1_hat", "warn", "θ̂1", `not within ±5 % of the true ${fmt(truth, 4)} yet (${fmt((100 * s.error) / Math.abs(truth), 3)} % off)`));
     }
-    return `<div class="conv-row ${cls}" data-estimate="${key}"><b>${label}</b> ${escapeHtml(text)}</div>`;
-  });
+  }
+  // per-valve estimates against each valve's own gain error and shift
+  const valves = current?.config?.valves;
+  const learnt = current?.metrics?.valve_learnt_s;
+  if (hasValveEstimates()) {
+    for (let i = 0; i < 5; i++) {
+      const v = valves?.[i] || {};
+      const key = `v${i + 1}`;
+      const g = settling(t, cols[`${key}_gain_hat`] || [], v.gain_error ?? 0, JUDGED_BANDS.gain);
+      const sh = settling(t, cols[`${key}_shift_hat_pct`] || [], v.deadband_shift_pct ?? 0, JUDGED_BANDS.shift);
+      out[key] = { gain: g, shift: sh, truth: { gain_error: v.gain_error ?? 0, deadband_shift_pct: v.deadband_shift_pct ?? 0 }, judged: true };
+      const label = `valve ${i + 1}`;
+      if (learnt && learnt[i] === 0) {
+        html.push(row(key, "muted", label, "not excited: never open over 10 % of its linear range, so it kept the catalogue's gain and shift"));
+      } else if (g.settledAt != null && sh.settledAt != null) {
+        html.push(row(key, "ok", label, `gain within ±${JUDGED_BANDS.gain} and shift within ±${JUDGED_BANDS.shift} % of the true valve from t = ${fmt(Math.max(g.settledAt, sh.settledAt), 3)} s`));
+      } else {
+        html.push(row(key, "warn", label, `not yet within ±${JUDGED_BANDS.gain} in gain (${fmt(g.error, 3)} off) and ±${JUDGED_BANDS.shift} % in shift (${fmt(sh.error, 3)} % off)`));
+      }
+    }
+  }
+  // the lumped estimates: their references depend on the run
+  const lumped = [
+    ["θ̂2", "theta2_hat", "theta2", (v) => `${fmt(units.a(v), 3)} ${units.angleLabel(2)}`],
+    ["θ̂3", "theta3_hat", "theta3", (v) => `${fmt(units.q(v), 3)} ${units.label("flow")}`],
+    ["θ̂4", "theta4_hat", "theta4", (v) => `${fmt(units.q(v), 3)} ${units.label("flow")}`],
+    ["θ̂_Q", "thetaq_hat", "thetaq", (v) => `${fmt(units.q(v), 3)} ${units.label("flow")}`],
+  ];
+  for (const [label, key, tkey, show] of lumped) {
+    const x = cols[key];
+    let last = x.length - 1;
+    while (last >= 0 && x[last] == null) last--;
+    const truth = reference.true?.[tkey];
+    out[key] = { truth, final: last >= 0 ? x[last] : null, judged: false };
+    const end = last >= 0 ? `ends at ${show(x[last])}` : "no samples";
+    const ref = truth == null
+      ? (ended ? "no reference for this run" : "its reference is known when the run ends")
+      : `run-dependent reference ${show(truth)}: the value that closes the model over this run's last 0.5 s, not a constant of the machine`;
+    html.push(row(key, "muted", label, `${end}; ${ref}`));
+  }
   const d = drift(t, cols.theta2_hat, reference.lo[1], reference.hi[1]);
   out.theta2_drift = d;
-  if (d.drifting && out.theta2_hat.settledAt == null) {
-    html.push(`<div class="conv-row warn drift" data-estimate="theta2_drift"><b>⚠ θ̂2 drifting</b> moved ${escapeHtml(fmt(units.a(d.change), 3))} ${escapeHtml(units.angleLabel(2))} in one direction over the last ${escapeHtml(fmt(d.seconds, 3))} s without settling</div>`);
+  if (d.drifting) {
+    html.push(`<div class="conv-row warn drift" data-estimate="theta2_drift"><b>⚠ θ̂2 drifting</b> moved ${escapeHtml(fmt(units.a(d.change), 3))} ${escapeHtml(units.angleLabel(2))} in one direction over the last ${escapeHtml(fmt(d.seconds, 3))} s</div>`);
   }
+  html.push(`<div class="conv-row muted small" data-estimate="excitation">θ̂1 ${escapeHtml(EXCITATION.theta1_hat)}; ${escapeHtml(EXCITATION.run)}; ${escapeHtml(EXCITATION.valve)}.</div>`);
   window.pv.convergence = out;
   box.innerHTML = html.join("");
 }
@@ -449,7 +514,15 @@ async function loadStored(run) {
   current = run;
   try {
     const duration = run.config?.duration_s ?? 12;
-    const s = await api.series(run.id, { fields: SERIES_FIELDS, every: everyFor(duration) });
+    const every = everyFor(duration);
+    let s;
+    try {
+      const fields = hasValveEstimates() ? [...SERIES_FIELDS, ...VALVE_FIELDS] : SERIES_FIELDS;
+      s = await api.series(run.id, { fields, every });
+    } catch (err) {
+      if (err.status !== 422 || !hasValveEstimates()) throw err;
+      s = await api.series(run.id, { fields: SERIES_FIELDS, every }); // stored before them
+    }
     if (current?.id !== run.id) return;
     cols = s.columns;
   } catch (err) {

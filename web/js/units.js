@@ -108,6 +108,9 @@ export function metricDefs() {
     { key: "e_rms_rad", label: "rms e", unit: units.eLabel(), conv: (v) => units.e(v), better: "lower" },
     { key: "energy_j", label: "supply energy", unit: "kJ", conv: (j) => (j == null ? null : j / 1e3), better: "lower" },
     { key: "pump_volume_m3", label: "pump volume", unit: "L", conv: (v) => (v == null ? null : v * 1e3), better: "lower" },
+    { key: "energy_rest_j", label: "energy at rest", unit: "kJ", conv: (j) => (j == null ? null : j / 1e3), better: "lower" },
+    { key: "p_ripple_pa", label: "pressure ripple (rms)", unit: units.label("pressure"), conv: (v) => (v == null ? null : units.p(v)), better: "lower" },
+    { key: "valve_travel_per_s", label: "busiest valve's travel", unit: "strokes/s", conv: (v) => v, better: "lower" },
     { key: "duration_s", label: "duration", unit: "s", conv: (s) => s },
   ];
 }
