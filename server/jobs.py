@@ -553,21 +553,24 @@ class JobRunner:
                 outcome = RunOutcome(
                     status, result.metrics, result.error, result.wall_s, series, final=result.final
                 )
+                final = result.final
                 try:
                     stored = self._repo.finish_run(run_id, outcome, only_if="running")
                 except Exception as exc:
                     # e.g. a full disk, or metrics that do not serialise: record the failure
-                    # without the series, so the run does not stay "running"
+                    # without the series or the last row (as small a write as can be), so
+                    # the run does not stay "running"
                     log.exception("could not store the result of run %s", run_id)
                     reason = f"could not store the result: {exc}"
+                    final = None
                     stored = self._repo.finish_run(
                         run_id,
-                        RunOutcome("failed", None, reason, result.wall_s, final=result.final),
+                        RunOutcome("failed", None, reason, result.wall_s, final=None),
                         only_if="running",
                     )
                 if stored:
-                    if result.final is not None:
-                        live = LiveProgress(float(result.final["fraction"]), result.final["row"])
+                    if final is not None:
+                        live = LiveProgress(float(final["fraction"]), final["row"])
                         with self._cond:
                             self._finished_live[run_id] = live
                             while len(self._finished_live) > FINISHED_LIVE_KEPT:

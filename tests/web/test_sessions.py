@@ -259,9 +259,15 @@ def test_convergence_at_a_glance(page: Any, server: Server) -> None:
     truth = run["metrics"]["theta_true"]
     for key in ("theta1", "theta2", "theta3", "theta4", "thetaq"):
         assert truth[key] is not None and conv[f"{key}_hat"]["truth"] == truth[key], key
-    expect(page.locator('#rv-conv [data-estimate="theta1_hat"]')).to_contain_text("θ̂1")
-    expect(page.locator('#rv-conv [data-estimate="theta3_hat"]')).to_contain_text("±5 %")
-    expect(page.locator('#rv-conv [data-estimate="thetaq_hat"]')).to_contain_text("θ̂_Q")
+    # judged only where the truth is a plant constant: θ̂1; the lumped flow errors are shown
+    # beside their run-dependent references, never as "% off"
+    expect(page.locator('#rv-conv [data-estimate="theta1_hat"]')).to_contain_text("±5 %")
+    assert conv["theta1_hat"]["judged"] and not conv["theta3_hat"]["judged"]
+    for key in ("theta2_hat", "theta3_hat", "theta4_hat", "thetaq_hat"):
+        row = page.locator(f'#rv-conv [data-estimate="{key}"]')
+        expect(row).to_contain_text("run-dependent reference")
+        expect(row).not_to_contain_text("% off")
+    expect(page.locator('#rv-conv [data-estimate="excitation"]')).to_contain_text("10 %")
     # the θ3 and θ_Q plots draw the true values as lines (in L/min, the default unit)
     th3, th4 = plot_data(page, "run.theta3"), plot_data(page, "run.theta4")
     assert th3[-1][0] == pytest.approx(truth["theta3"] * 6.0e4, rel=1e-9)
@@ -285,6 +291,38 @@ def test_convergence_at_a_glance(page: Any, server: Server) -> None:
     assert math.isclose(result["settle"], 3.0)  # 0.5 e^-t ≤ 0.025 from t = ln 20 ≈ 3.0 s
     assert result["drift"]["drifting"] and result["drift"]["seconds"] >= 90
     assert result["calm"] is False
+
+
+def test_per_valve_estimates_against_each_valves_own_constants(page: Any, server: Server) -> None:
+    cfg = {
+        "payload_kg": 10,
+        "duration_s": 6,
+        "valves": fig3_valve_errors(),
+        "adaptation": {"flow_errors": "per_valve"},
+    }
+    run = server.run(cfg)
+    page.evaluate("(id) => { location.hash = '#run=' + id; }", run["id"])
+    page.reload()
+    page.wait_for_function("() => window.pv && window.pv.convergence && window.pv.convergence.v1")
+    conv = page.evaluate("window.pv.convergence")
+    learnt = run["metrics"]["valve_learnt_s"]
+    for i in range(5):
+        got = conv[f"v{i + 1}"]
+        assert got["judged"] and got["truth"]["gain_error"] == cfg["valves"][i]["gain_error"]
+        row = page.locator(f'#rv-conv [data-estimate="v{i + 1}"]')
+        if learnt[i] == 0.0:
+            expect(row).to_contain_text("not excited")
+        else:
+            expect(row).to_contain_text("gain")
+    assert 0.0 in learnt and any(v > 0 for v in learnt)  # both kinds are shown
+    expect(page.locator("#pl-vgain")).to_be_visible()
+    gains = plot_data(page, "run.vgain")  # t, the five estimates, the five true values
+    for i in range(5):
+        assert gains[6 + i][-1] == pytest.approx(cfg["valves"][i]["gain_error"])
+        if learnt[i] == 0.0:
+            assert all(v == 0.0 for v in gains[1 + i])
+        else:
+            assert any(v != 0.0 for v in gains[1 + i])
 
 
 def test_units_apply_to_every_panel(page: Any, server: Server) -> None:
