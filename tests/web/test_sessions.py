@@ -294,10 +294,11 @@ def test_convergence_at_a_glance(page: Any, server: Server) -> None:
 
 
 def test_per_valve_estimates_against_each_valves_own_constants(page: Any, server: Server) -> None:
+    valves = fig3_valve_errors()
     cfg = {
         "payload_kg": 10,
         "duration_s": 6,
-        "valves": fig3_valve_errors(),
+        "valves": valves,
         "adaptation": {"flow_errors": "per_valve"},
     }
     run = server.run(cfg)
@@ -308,7 +309,7 @@ def test_per_valve_estimates_against_each_valves_own_constants(page: Any, server
     learnt = run["metrics"]["valve_learnt_s"]
     for i in range(5):
         got = conv[f"v{i + 1}"]
-        assert got["judged"] and got["truth"]["gain_error"] == cfg["valves"][i]["gain_error"]
+        assert got["judged"] and got["truth"]["gain_error"] == valves[i]["gain_error"]
         row = page.locator(f'#rv-conv [data-estimate="v{i + 1}"]')
         if learnt[i] == 0.0:
             expect(row).to_contain_text("not excited")
@@ -318,7 +319,7 @@ def test_per_valve_estimates_against_each_valves_own_constants(page: Any, server
     expect(page.locator("#pl-vgain")).to_be_visible()
     gains = plot_data(page, "run.vgain")  # t, the five estimates, the five true values
     for i in range(5):
-        assert gains[6 + i][-1] == pytest.approx(cfg["valves"][i]["gain_error"])
+        assert gains[6 + i][-1] == pytest.approx(valves[i]["gain_error"])
         if learnt[i] == 0.0:
             assert all(v == 0.0 for v in gains[1 + i])
         else:
