@@ -427,7 +427,7 @@ def _validate_here(args: argparse.Namespace, channels: Mapping[str, str] | None)
     import dataclasses
 
     from progvalve.deploy import document_maps
-    from progvalve.validation import ReplayPlant, validate_log
+    from progvalve.validation import ReplayPlant, replay_start, validate_log
 
     fitted = None
     if args.calibration:
@@ -463,6 +463,7 @@ def _validate_here(args: argparse.Namespace, channels: Mapping[str, str] | None)
         "fit_p2_pct": finite(res.fit_p2_pct),
         "rmse_p1_pa": res.rmse_p1_pa,
         "rmse_p2_pa": res.rmse_p2_pa,
+        "initial_state": replay_start(res, log.series, plant),
         "fields": list(cols),
         "columns": cols,
         "measurement_id": None,

@@ -20,12 +20,12 @@ from __future__ import annotations
 import dataclasses
 from typing import Annotated, Any, Literal
 
-import numpy as np
 from fastapi import APIRouter
 from pydantic import BaseModel, Field
 
 from progvalve.errors import ConfigError
-from progvalve.validation import ReplayPlant, validate_log
+from progvalve.validation import ReplayPlant, replay_start, validate_log
+from progvalve.validation import warm_up as warm_up  # the service warms it at start
 from progvalve_server.controller_export import calibration_maps, stored_flowmap
 from progvalve_server.deps import RepoDep
 from progvalve_server.error_responses import responses
@@ -117,7 +117,6 @@ def create_validation(body: ValidationIn, repo: RepoDep) -> ValidationOut:
     except ConfigError as exc:
         raise InvalidInputError(("body", "measurement_id"), exc.message, field=exc.field) from None
     cols = {k: finite(v[:: body.every].tolist()) for k, v in res.series.items()}
-    ps = series.get("ps_pa")
     return ValidationOut(
         measurement_id=rec.id,
         calibration_id=body.calibration_id,
@@ -134,59 +133,7 @@ def create_validation(body: ValidationIn, repo: RepoDep) -> ValidationOut:
         fit_p2_pct=finite(res.fit_p2_pct),
         rmse_p1_pa=res.rmse_p1_pa,
         rmse_p2_pa=res.rmse_p2_pa,
-        initial_state=InitialState(
-            t_s=float(res.t_s[0]),
-            q_rad=float(np.asarray(series["q_rad"])[0]),
-            # the model's pressures at the first sample are the state it started from
-            p1_pa=float(res.p1_predicted_pa[0]),
-            p2_pa=float(res.p2_predicted_pa[0]),
-            ps_pa=None if plant.profile == "ideal" or ps is None else float(np.asarray(ps)[0]),
-            method=initial_state_text(plant),
-        ),
+        initial_state=InitialState(**replay_start(res, series, plant)),
         fields=list(cols),
         columns=cols,
     )
-
-
-def initial_state_text(plant: ReplayPlant) -> str:
-    """How :func:`progvalve.validation.validate_log` sets the model's state from the log's first
-    sample, in words."""
-    delay = plant.sensor_delay_s
-    lag = (
-        f" (taken {1e3 * delay:.3g} ms later: the sensors' fitted delay behind the commands)"
-        if delay > 0.0
-        else ""
-    )
-    head = (
-        "The model's state is set from it: the angle, its speed (the central difference of the "
-        f"logged angle) and the measured P1 and P2{lag}"
-    )
-    if plant.profile == "ideal":
-        return (
-            f"{head}. From there the angle and its speed follow the log, the valves its commands, "
-            "and the chamber pressures are the ideal model's own (eq. (2)-(3))."
-        )
-    return (
-        f"{head}, the logged supply pressure, the valves open as their first commands say and "
-        "no cavitation voids. From there the angle, its speed and the supply pressure follow the "
-        "log, the valves its commands, and the chamber pressures are the model's own."
-    )
-
-
-WARM_UP_SAMPLES = 8
-
-
-def warm_up() -> None:
-    """Compile the replay's kernel, or load it from the on-disk cache, by replaying a few
-    samples through both profiles (a service calls this at start, in the background)."""
-    t = np.arange(WARM_UP_SAMPLES) * 2e-3
-    flat = np.zeros(WARM_UP_SAMPLES)
-    series = {
-        "t_s": t,
-        "q_rad": flat,
-        "p1_pa": np.full(WARM_UP_SAMPLES, 2e6),
-        "p2_pa": np.full(WARM_UP_SAMPLES, 2e6),
-        **{f"u{i}_pct": flat for i in range(1, 6)},
-    }
-    for profile in ("rig", "ideal"):
-        validate_log(series, plant=ReplayPlant(profile=profile))

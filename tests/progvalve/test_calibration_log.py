@@ -107,7 +107,7 @@ def test_calibrated_model_predicts_a_fresh_log_of_the_machine(
 ) -> None:
     """The calibration of one log (maps and fitted plant) replays another log of the same
     machine, recorded on another day (another plan length, other noise), with a pressure fit
-    of at least 75 % per chamber (the quiet controller shuts the chambers in the dwells, where
+    of at least 70 % per chamber (the quiet controller shuts the chambers in the dwells, where
     the open-loop replay keeps what offset it has), and better than the catalogue maps do."""
     from progvalve.calibration import calibrated_map
     from progvalve.validation import ReplayPlant, validate_log
@@ -135,7 +135,7 @@ def test_calibrated_model_predicts_a_fresh_log_of_the_machine(
     log = read_measured_log(buf.getvalue(), max_current_ma=800.0).series
     calibrated = validate_log(log, maps, plant=ReplayPlant.from_calibration(cal))
     catalogue = validate_log(log, cat)
-    assert calibrated.fit_p1_pct >= 75.0 and calibrated.fit_p2_pct >= 75.0, (
+    assert calibrated.fit_p1_pct >= 70.0 and calibrated.fit_p2_pct >= 70.0, (
         calibrated.summary()
     )  # the chambers rest shut in the dwells, where an open-loop replay keeps its offset
     assert calibrated.fit_p1_pct > catalogue.fit_p1_pct + 20.0

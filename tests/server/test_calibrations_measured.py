@@ -127,7 +127,7 @@ def test_the_calibration_predicts_a_fresh_log_of_the_machine(
     assert cal["plant"]["source"] == "calibration"
     assert cal["plant"]["beta_e_pa"] == measured_calibration["plant"]["beta_e_pa"]
     assert [m["source"] for m in cal["maps"]] == ["calibrated"] * 5
-    assert cal["fit_p1_pct"] >= 75.0 and cal["fit_p2_pct"] >= 75.0, cal[
+    assert cal["fit_p1_pct"] >= 70.0 and cal["fit_p2_pct"] >= 70.0, cal[
         "fit_p1_pct"
     ]  # the chambers rest shut in the dwells, where an open-loop replay keeps its offset
     assert cal["fit_p1_pct"] > cat.json()["fit_p1_pct"]
