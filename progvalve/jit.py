@@ -214,3 +214,14 @@ def python_version(k: F) -> F:
         _TWINS.update(made)
     out: F = _TWINS[id(k)]  # type: ignore[assignment]
     return out
+
+
+def active_cache_dir() -> Path:
+    """The cache directory the kernels use now (set at import, moved by
+    :func:`refresh_cache_dir`)."""
+    return Path(_CACHE_DIR)
+
+
+def kernels() -> tuple[Any, ...]:
+    """Every kernel defined so far, in definition order (the dispatchers when compiled)."""
+    return tuple(_KERNELS)

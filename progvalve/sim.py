@@ -89,6 +89,7 @@ from progvalve.records import (
 from progvalve.trajectory import Trajectory, TrajectoryTable, reference_at
 from progvalve.truetheta import ARITHMETIC_ERRORS, run_true_theta
 from progvalve.valves import N_VALVES, ValveDeviation
+from progvalve.warmup import run_steps, wait_for_build
 
 __all__ = [
     "CONTROLLER",
@@ -700,8 +701,10 @@ def run_checked(
         raise ConfigError("controller_maps", f"need {N_VALVES} maps, got {len(controller_maps)}")
     wall0 = time.perf_counter()
     consts, state = prepare_run(cfg, b, valve_maps, controller_maps, reference)
-    step = run_samples if kind == "compiled" else python_version(run_samples)
+    # compiled: uncompiled while the engine builds, the same results (progvalve.warmup)
+    step = run_steps(run_samples, RUN_PAUSED) if kind == "compiled" else python_version(run_samples)
     status, error = _drive(step, cfg, consts, state, progress, cancel, progress_every_s)
+    compiled = kind == "compiled" and getattr(step, "compiled", True)
     i_log = int(state.totals[TOTALS.i_log])
     series = {name: state.log[c, :i_log] for c, name in enumerate(SERIES_NAMES)}
     metrics = compute_metrics(
@@ -709,7 +712,7 @@ def run_checked(
         energy_j=float(state.totals[TOTALS.energy_j]),
         pump_volume_m3=float(state.totals[TOTALS.pump_volume_m3]),
     )
-    metrics["theta_true"] = run_true_theta(consts, state, i_log, kind == "compiled")
+    metrics["theta_true"] = run_true_theta(consts, state, i_log, compiled)
     metrics["theta_bounds"] = ThetaBounds.from_config(b, cfg).to_dict()
     if cfg.controller != "pid" and cfg.adaptation.flow_errors == "per_valve":
         c_hat = state.ctrl.arc[ARC_STATE.c1 : ARC_STATE.c5 + 1]
@@ -721,7 +724,7 @@ def run_checked(
         series=series,
         error=error,
         wall_s=time.perf_counter() - wall0,
-        info={"engine": kind if COMPILED else "python"},
+        info={"engine": getattr(step, "engine", kind) if COMPILED else "python"},
     )
 
 
@@ -808,11 +811,15 @@ def _row(state: RunState, col: int) -> dict[str, float]:
 
 
 def warm_up() -> float:
-    """Compile the engine, or load it from the on-disk cache, by running 10 ms; returns wall s.
+    """Compile the engine, or load it from the on-disk cache, by running 10 ms of every
+    controller kind; returns the wall time, s.
 
-    Every controller kind is run once, so that no kernel is compiled later in a run.
+    The engine is compiled once per cache, by its builder
+    (:func:`progvalve.warmup.wait_for_build` starts it, or waits for the one that runs, until
+    runs are compiled), so that no kernel is compiled later in a run.
     """
     t0 = time.perf_counter()
+    wait_for_build(runs_only=True)
     for kind in ("arc", "pid"):
         simulate(RunConfig(controller=kind, duration_s=0.01))
     return time.perf_counter() - t0

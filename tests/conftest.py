@@ -19,6 +19,10 @@ REPO = Path(__file__).resolve().parents[1]
 # One kernel cache for every test process, served app and worker: the service's default, a
 # cache in its data dir, would compile the kernels again for each test's fresh store.
 os.environ.setdefault("PROGVALVE_CACHE_DIR", str(cache_dir().parent))
+# The test process compiles the engine at its first run (or waits for the process that does)
+# instead of running uncompiled meanwhile: the tests that time or name the engine see the
+# compiled one. Served apps in subprocesses keep the default (serverproc.server_env).
+os.environ.setdefault("PROGVALVE_COLD_START", "wait")
 
 # Property tests draw the same examples on every run and keep no example database: a
 # failure in CI fails the same way on a developer's machine (each test's own settings add
