@@ -294,6 +294,7 @@ ENV_PREFIX = "PROGVALVE_"
 OTHER_VARIABLES = frozenset(
     {
         "PROGVALVE_CACHE_DIR",  # the library's kernel cache (docs/service/settings.md)
+        "PROGVALVE_COLD_START",  # the library's runs while the engine builds (progvalve.warmup)
         "PROGVALVE_DASK_SCHEDULER",  # read by progvalve.batch as well
         "PROGVALVE_URL",  # progvalve.client's default server
         "PROGVALVE_EXAMPLE_QUICK",  # the examples' short mode

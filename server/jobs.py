@@ -42,6 +42,7 @@ import progvalve
 from progvalve.batch import Executor, LocalExecutor, WorkerCrashedError, make_executor
 from progvalve_server import worker
 from progvalve_server.channel import JobLink, LinkHub
+from progvalve_server.engine import EngineBuild
 from progvalve_server.exceptions import NotFoundError, QueueFullError
 from progvalve_server.jsonsafe import finite
 from progvalve_server.storage import (
@@ -263,6 +264,9 @@ class JobRunner:
         again at the next start until it has been started this often.
     worker_niceness:
         CPU niceness of the local pool's workers.
+    engine:
+        The build of the workers' compiled engine; while runs are not compiled yet, their
+        status and live events say how far it has got.
     """
 
     def __init__(
@@ -279,8 +283,10 @@ class JobRunner:
         cache_dir: str | None = None,
         max_attempts: int = 3,
         worker_niceness: int = worker.WORKER_NICENESS,
+        engine: EngineBuild | None = None,
     ) -> None:
         self._repo = repo
+        self._engine = engine
         self._hub = hub
         self._workers = workers
         self._interval = progress_interval_s
@@ -413,6 +419,14 @@ class JobRunner:
         with self._cond:
             return len(self._queue)
 
+    def engine_pending(self) -> dict[str, Any] | None:
+        """How far the workers' engine has got while runs are not compiled yet, else None."""
+        return None if self._engine is None else self._engine.pending()
+
+    def engine_state(self) -> dict[str, Any] | None:
+        """The build of the workers' engine (None when a Dask cluster runs the work)."""
+        return None if self._engine is None else self._engine.described()
+
     def worker_pids(self) -> list[int]:
         """Process ids of the local pool's workers (empty before it starts, or on Dask)."""
         with self._exec_lock:
@@ -489,9 +503,11 @@ class JobRunner:
         if run is None or not self._repo.mark_running(run_id):
             self._release(run_id)  # deleted or cancelled meanwhile
             return
-        self._hub.publish(
-            run_id, RunEvent("status", {"id": run_id, "status": "running", "progress": 0.0})
-        )
+        status = {"id": run_id, "status": "running", "progress": 0.0}
+        engine = self.engine_pending()
+        if engine is not None:
+            status["engine"] = engine
+        self._hub.publish(run_id, RunEvent("status", status))
         if run.flowmap_id is not None:
             csv, name, max_ma = self._flowmap_source(run.flowmap_id)
         else:
@@ -617,7 +633,11 @@ class JobRunner:
             return
         if job is None:
             return
-        self._hub.publish(job_id, RunEvent("progress", progress_event(job_id, fraction, row)))
+        event = progress_event(job_id, fraction, row)
+        engine = self.engine_pending()
+        if engine is not None:
+            event["engine"] = engine
+        self._hub.publish(job_id, RunEvent("progress", event))
         if write_db:
             try:
                 self._repo.set_progress(job_id, fraction)

@@ -19,6 +19,7 @@ from progvalve_server.calibration_jobs import CalibrationJobs
 from progvalve_server.config import Settings
 from progvalve_server.datalock import DataDirInUseError, lock_data_dir
 from progvalve_server.deps import AppState
+from progvalve_server.engine import EngineBuild
 from progvalve_server.error_responses import install_error_handlers
 from progvalve_server.exceptions import StorageError
 from progvalve_server.jobs import JobRunner, JobTarget
@@ -66,6 +67,12 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
         if settings.load_default_flowmaps:
             services.load_default_flowmaps(repo)
         hub = ui.LiveHistoryHub()  # the event hub, keeping live rows for the dashboard
+        # the compiled engine's build starts before the workers, which never compile
+        engine = EngineBuild(
+            None if settings.dask_scheduler else settings.resolved_cache_dir,
+            niceness=settings.worker_niceness,
+        )
+        engine.start()
         runner = JobRunner(
             repo,
             hub,
@@ -78,12 +85,16 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
             cache_dir=str(settings.resolved_cache_dir),
             max_attempts=settings.max_attempts,
             worker_niceness=settings.worker_niceness,
+            engine=engine,
         )
         hub.attach(runner)
         runner.start()
-        if settings.prestart_workers:  # the validation replay's kernel, compiled in this process
+        if settings.prestart_workers:  # the validation replay's kernel, loaded in this process
             threading.Thread(
-                target=_warm_validation, name="progvalve-warm-validation", daemon=True
+                target=_warm_validation,
+                args=(engine,),
+                name="progvalve-warm-validation",
+                daemon=True,
             ).start()
         app.state.progvalve = AppState(settings=settings, repo=repo, runner=runner, hub=hub)
         app.state.calibrations = CalibrationJobs(
@@ -112,6 +123,7 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
             app.state.calibrations.close()
             app.state.tunings.close()
             await asyncio.to_thread(runner.stop)
+            await asyncio.to_thread(engine.stop)
             repo.close()
 
     app = FastAPI(
@@ -151,12 +163,25 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
 log = logging.getLogger("progvalve.server")
 
 
-def _warm_validation() -> None:
-    """Compile (or load) the validation replay's kernel, so the first validation need not."""
+def _warm_validation(engine: EngineBuild) -> None:
+    """Load the validation replay's kernel once the engine's build has compiled it (this
+    process compiles nothing while the build runs), so the first validation need not."""
     try:
-        validations.warm_up()
+        if engine.wait_ready():
+            validations.warm_up()
     except Exception:  # warming is an optimisation only
         log.exception("could not warm up the validation replay")
+
+
+def _log_to_stderr() -> None:
+    """The service's own log lines (how far the engine's build has got, runs queued again
+    at start) on stderr, beside uvicorn's."""
+    logger = logging.getLogger("progvalve")
+    if not logger.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("%(levelname)s:     progvalve: %(message)s"))
+        logger.addHandler(handler)
+        logger.setLevel(logging.INFO)
 
 
 def _with_run_config_schemas(app: FastAPI) -> None:
@@ -200,6 +225,7 @@ def serve(settings: Settings) -> None:
             f"progvalve: cannot start: cannot lock the data directory {settings.data_dir}: "
             f"{lock_error}"
         )
+    _log_to_stderr()
     app = create_app(settings)
 
     class Server(uvicorn.Server):

@@ -144,6 +144,30 @@ class Limits(BaseModel):
     max_queued: int = Field(description="Most queued runs; a request beyond it → 429.")
 
 
+class EngineStatus(BaseModel):
+    """The build of the workers' compiled engine (docs/service/operations.md, §Cold start)."""
+
+    state: Literal["missing", "compiling", "ready", "failed", "interrupted"] = Field(
+        description="`compiling` on a fresh install or after an upgrade, `ready` once every "
+        "kernel is compiled and cached; `failed` with `error`; `interrupted`: its process "
+        "ended unfinished (the service starts it again)."
+    )
+    ready_for_runs: bool = Field(
+        description="Runs are compiled. Before, they go on the uncompiled engine: the same "
+        "results, more slowly."
+    )
+    kernels_done: int = Field(description="Kernels compiled (or loaded) so far.")
+    kernels_total: int = Field(description="Kernels the engine compiles (0 before it starts).")
+    parts_ready: list[str] = Field(description="Parts built: `runs`, then `others`.")
+    elapsed_s: float = Field(description="Seconds since the build started.")
+    expected_s: float | None = Field(
+        None, description="How long the last build on this machine took (null: none yet)."
+    )
+    kernel: str | None = Field(None, description="The kernel being compiled.")
+    error: str | None = None
+    message: str = Field(description="What the build is doing, for people.")
+
+
 class Health(BaseModel):
     status: Literal["ok"] = "ok"
     version: str
@@ -153,6 +177,11 @@ class Health(BaseModel):
         "`Authorization: Bearer <token>`; ask the user for the token once and send it.",
     )
     limits: Limits | None = None
+    engine: EngineStatus | None = Field(
+        None,
+        description="The workers' compiled engine: compiling (with progress) or ready; null "
+        "when a Dask cluster runs the work.",
+    )
 
 
 class FlowMapSummary(BaseModel):
@@ -283,6 +312,11 @@ class RunSummary(BaseModel):
     finished_at: datetime | None
     error: str | None
     metrics: dict[str, Any] | None
+    engine: EngineStatus | None = Field(
+        None,
+        description="While the run is queued or running and the compiled engine is still "
+        "being built: how far it has got (the run goes on uncompiled meanwhile); else null.",
+    )
 
 
 class RunOut(RunSummary):
@@ -294,7 +328,12 @@ class RunOut(RunSummary):
         description="The stored map the controller believed for each valve, as given when the "
         "run was created (null: the catalogue map); null when none was given.",
     )
-    wall_s: float | None
+    wall_s: float | None = Field(description="Seconds the worker spent on the run.")
+    waited_s: float | None = Field(
+        None,
+        description="Seconds from the run's creation to its end: what its user waited "
+        "(queue, engine build and run); null while it is active.",
+    )
     provenance: Provenance
     live: dict[str, Any] | None = Field(
         None, description="Latest live values (t_s, θ̂, z1, mode) while running."
@@ -505,11 +544,17 @@ def _ts(value: str | None) -> datetime | None:
     return None if value is None else datetime.fromisoformat(value)
 
 
-def run_summary(rec: RunRecord, live: LiveProgress | None = None) -> RunSummary:
-    return RunSummary(**_summary_fields(rec, live))
+def run_summary(
+    rec: RunRecord, live: LiveProgress | None = None, engine: dict[str, Any] | None = None
+) -> RunSummary:
+    """``engine``: the build of the compiled engine while runs are not compiled yet
+    (:meth:`~progvalve_server.jobs.JobRunner.engine_pending`), shown on active runs."""
+    return RunSummary(**_summary_fields(rec, live, engine))
 
 
-def _summary_fields(rec: RunRecord, live: LiveProgress | None) -> dict[str, Any]:
+def _summary_fields(
+    rec: RunRecord, live: LiveProgress | None, engine: dict[str, Any] | None = None
+) -> dict[str, Any]:
     progress = rec.progress
     if live is not None and rec.status == "running":
         progress = live.fraction
@@ -528,15 +573,27 @@ def _summary_fields(rec: RunRecord, live: LiveProgress | None) -> dict[str, Any]
         "finished_at": _ts(rec.finished_at),
         "error": rec.error,
         "metrics": finite(rec.metrics),
+        "engine": engine if engine is not None and not rec.finished else None,
     }
 
 
-def run_out(rec: RunRecord, live: LiveProgress | None = None) -> RunOut:
+def waited_s(rec: RunRecord) -> float | None:
+    """Seconds from the run's creation to its end (queue, engine build and run)."""
+    created, finished = _ts(rec.created_at), _ts(rec.finished_at)
+    if created is None or finished is None:
+        return None
+    return max((finished - created).total_seconds(), 0.0)
+
+
+def run_out(
+    rec: RunRecord, live: LiveProgress | None = None, engine: dict[str, Any] | None = None
+) -> RunOut:
     live_values = None
     if live is not None and rec.status == "running":
         live_values = progress_event(rec.id, live.fraction, live.row)
     return RunOut(
-        **_summary_fields(rec, live),
+        **_summary_fields(rec, live, engine),
+        waited_s=waited_s(rec),
         config=rec.config,
         valve_flowmap_ids=None if rec.valve_flowmap_ids is None else list(rec.valve_flowmap_ids),
         wall_s=rec.wall_s,

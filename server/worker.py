@@ -87,7 +87,9 @@ NICENESS_ENV = "PROGVALVE_WORKER_NICENESS"
 
 def init_worker() -> None:
     """Start-up of a pool process: lower its priority, exit when the service dies, and load
-    the compiled kernels (from the cache directory of ``PROGVALVE_CACHE_DIR``)."""
+    the compiled kernels if their cache (``PROGVALVE_CACHE_DIR``) is built. It never waits
+    for a build: until the service's build (:mod:`progvalve_server.engine`) is done, runs go
+    on the uncompiled engine, with the same results (:func:`progvalve.warmup.run_steps`)."""
     niceness = WORKER_NICENESS
     with contextlib.suppress(ValueError):
         niceness = int(os.environ.get(NICENESS_ENV, WORKER_NICENESS))
@@ -97,8 +99,12 @@ def init_worker() -> None:
     orphans.watch_parent()
     try:
         from progvalve.sim import warm_up
+        from progvalve.warmup import build_state, start_background_build
 
-        warm_up()
+        if build_state().ready_for_runs:
+            warm_up()
+        else:  # the service's build runs; one is started only if it does not
+            start_background_build()
     except Exception:  # no compiled core here: runs use the readable engine
         traceback.print_exc()
 

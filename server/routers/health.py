@@ -5,8 +5,8 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 import progvalve
-from progvalve_server.deps import SettingsDep
-from progvalve_server.schemas import Health, Limits
+from progvalve_server.deps import RunnerDep, SettingsDep
+from progvalve_server.schemas import EngineStatus, Health, Limits
 
 router = APIRouter(tags=["health"])
 
@@ -14,9 +14,10 @@ router = APIRouter(tags=["health"])
 @router.get(
     "/health",
     response_model=Health,
-    summary="Liveness, version, whether writes need a token, and the limits",
+    summary="Liveness, version, whether writes need a token, the limits, the compiled engine",
 )
-async def health(settings: SettingsDep) -> Health:
+async def health(settings: SettingsDep, runner: RunnerDep) -> Health:
+    engine = runner.engine_state()
     return Health(
         status="ok",
         version=progvalve.__version__,
@@ -29,4 +30,5 @@ async def health(settings: SettingsDep) -> Health:
             max_batch_runs=settings.max_batch_runs,
             max_queued=settings.max_queued,
         ),
+        engine=None if engine is None else EngineStatus.model_validate(engine),
     )

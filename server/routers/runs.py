@@ -68,7 +68,8 @@ def list_runs(
     offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0,
 ) -> list[RunSummary]:
     runs = repo.list_runs(status=status, batch_id=batch_id, limit=limit, offset=offset)
-    return [run_summary(r, runner.live(r.id)) for r in runs]
+    engine = runner.engine_pending()
+    return [run_summary(r, runner.live(r.id), engine) for r in runs]
 
 
 @router.post(
@@ -106,7 +107,7 @@ def create_run(
     summary="A run: status, progress, config, metrics, error, provenance",
 )
 async def get_run(run: RunDep, runner: RunnerDep) -> RunOut:
-    return run_out(run, runner.live(run.id))
+    return run_out(run, runner.live(run.id), runner.engine_pending())
 
 
 @router.delete(
@@ -134,7 +135,7 @@ def cancel_run(run: RunDep, repo: RepoDep, runner: RunnerDep) -> RunOut:
         raise ConflictError(f"run {run.id!r} has already finished ({run.status})")
     runner.cancel(run.id)
     current = repo.get_run(run.id)
-    return run_out(current, runner.live(run.id))
+    return run_out(current, runner.live(run.id), runner.engine_pending())
 
 
 FieldsQuery = Annotated[
