@@ -40,7 +40,7 @@ from typing import Any
 
 import progvalve
 from progvalve.batch import Executor, LocalExecutor, WorkerCrashedError, make_executor
-from progvalve_server import worker
+from progvalve_server import series_archive, worker
 from progvalve_server.channel import JobLink, LinkHub
 from progvalve_server.engine import EngineBuild
 from progvalve_server.exceptions import NotFoundError, QueueFullError
@@ -557,7 +557,7 @@ class JobRunner:
                     job.finished = True  # late progress messages are dropped from here on
             if not stopping:
                 series = (
-                    SeriesBlob("npz", result.n_rows, result.series_npz)
+                    SeriesBlob(series_archive.FORMAT, result.n_rows, result.series_npz)
                     if result.series_npz is not None
                     else None
                 )

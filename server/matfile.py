@@ -3,8 +3,8 @@
 A MAT-file (level 5) is a 128-byte header followed by one data element per variable; each
 variable here is a compressed element (``miCOMPRESSED``: a zlib stream of one ``miMATRIX``
 element), so a file can be written one variable at a time. :func:`mat_chunks` reads each
-stored series in place from its ``.npz`` archive, decompressing it a chunk of
-:data:`CHUNK_VALUES` values at a time (thinned by ``every``), feeds the chunks to the
+stored series in place from its archive (:mod:`progvalve_server.series_archive`, either
+format), decompressing it a block at a time (thinned by ``every``), feeds the chunks to the
 variable's zlib stream, and sends the variable as soon as its stream is complete (the length
 of a compressed element comes first). The process holds one compressed variable and one
 chunk at a time, never the file: a 600 s run's 21 million values make a file of about
@@ -19,23 +19,20 @@ Each series is a column vector of doubles named after the series with its SI uni
 from __future__ import annotations
 
 import struct
-import zipfile
 import zlib
 from collections.abc import Generator, Iterable, Iterator, Mapping
 from datetime import UTC, datetime
-from typing import IO
 
 import numpy as np
 
 from progvalve.vocabulary import SERIES_QUANTITIES
+from progvalve_server.series_archive import Archive, open_archive
 from progvalve_server.series_stream import OpenBlob, SeriesRequest
 
 MI_INT8, MI_INT32, MI_UINT32, MI_DOUBLE = 1, 5, 6, 9
 MI_MATRIX, MI_COMPRESSED, MI_UTF8 = 14, 15, 16
 MX_CHAR_CLASS, MX_DOUBLE_CLASS = 4, 6
 """Data types and array classes of the MAT-file format (level 5)."""
-CHUNK_VALUES = 262_144
-"""Values read, converted and compressed at a time (2 MiB of float64)."""
 COMPRESS_LEVEL = 1
 """zlib level: the series are deflated for transfer, not for archiving."""
 MEDIA_TYPE = "application/x-matlab-data"
@@ -102,32 +99,9 @@ def _compressed(pieces: Iterable[bytes]) -> Iterator[bytes]:
     yield from parts
 
 
-def _npy_columns(member: IO[bytes], every: int) -> tuple[int, Iterator[bytes]]:
-    """The number of values kept and their little-endian float64 bytes, a chunk at a time,
-    of one ``.npy`` member of a series archive (every ``every``-th value)."""
-    version = np.lib.format.read_magic(member)
-    if version == (1, 0):
-        shape, _fortran, dtype = np.lib.format.read_array_header_1_0(member)
-    else:
-        shape, _fortran, dtype = np.lib.format.read_array_header_2_0(member)
-    n = int(np.prod(shape))
-    kept = -(-n // every)
-
-    def chunks() -> Iterator[bytes]:
-        first = 0
-        while first < n:
-            count = min(CHUNK_VALUES * every, n - first)
-            raw = member.read(count * dtype.itemsize)
-            values = np.frombuffer(raw, dtype=dtype)
-            phase = -first % every
-            yield np.ascontiguousarray(values[phase::every], dtype="<f8").tobytes()
-            first += count
-
-    return kept, chunks()
-
-
-def _series_element(name: str, member: IO[bytes], every: int) -> Iterator[bytes]:
-    kept, data = _npy_columns(member, every)
+def _series_element(name: str, archive: Archive, series: str, every: int) -> Iterator[bytes]:
+    kept, chunks = archive.chunks(series, every)
+    data = (np.ascontiguousarray(c, dtype="<f8").tobytes() for c in chunks)
     nbytes = kept * 8
     yield _matrix_head(
         name, MX_DOUBLE_CLASS, (kept, 1), struct.pack("<II", MI_DOUBLE, nbytes), nbytes
@@ -151,9 +125,9 @@ def mat_chunks(
     yield file_header()
     with open_blob() as blob:
         if blob is not None:
-            with zipfile.ZipFile(blob) as archive:
+            with open_archive(blob) as archive:
                 for name in req.names:
-                    with archive.open(f"{name}.npy") as member:
-                        yield from _compressed(_series_element(mat_name(name), member, req.every))
+                    element = _series_element(mat_name(name), archive, name, req.every)
+                    yield from _compressed(element)
     for name, value in text.items():
         yield from _compressed([_text_element(name, value)])

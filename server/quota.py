@@ -4,8 +4,8 @@ refused before it is made (docs/service/operations.md, §Store quota).
 What counts is the live data of the SQLite file (its pages less the free ones, so a deleted
 run frees its room at once) plus what the queued and running runs may still write: each run's
 series is reserved when the run is accepted, at most 8 bytes per logged value (its values as
-float64, which the deflated archive never exceeds) and a little for its metrics, and the
-reservation ends with the run. So
+float64, which the compressed archive never exceeds by more than a few bytes per block) and a
+little for its metrics, and the reservation ends with the run. So
 
 * a run or batch whose reservation does not fit gets 507 before 202, and one larger than the
   whole quota 413;
@@ -27,8 +27,8 @@ from progvalve_server.exceptions import PayloadTooLargeError, StorageError
 log = logging.getLogger("progvalve.server")
 
 SERIES_BYTES_PER_VALUE = 8
-"""Most stored bytes per logged value: float64, deflated (deflate never grows a block by more
-than a few bytes, which :data:`RUN_OVERHEAD_BYTES` covers)."""
+"""Most stored bytes per logged value: float64, compressed (neither zstd nor deflate grows a
+block by more than a few bytes, which :data:`RUN_OVERHEAD_BYTES` covers)."""
 RUN_OVERHEAD_BYTES = 64 * 1024
 """Reserved per run beyond its values: the archive's headers, metrics, final values."""
 

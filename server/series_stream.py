@@ -21,7 +21,6 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import ctypes.util
-import io
 import json
 import logging
 import threading
@@ -42,6 +41,7 @@ from progvalve_server.exceptions import (
     ServiceBusyError,
 )
 from progvalve_server.security import safe_cell
+from progvalve_server.series_archive import Archive, open_archive
 from progvalve_server.storage import Repository, RunRecord
 
 log = logging.getLogger("progvalve.server")
@@ -183,7 +183,8 @@ def json_chunks(repo: Repository, req: SeriesRequest) -> Generator[bytes, None, 
 
 
 OpenBlob = Callable[[], AbstractContextManager[BinaryIO | None]]
-"""Opens a stored ``npz`` series archive in place (None once it is gone)."""
+"""Opens a stored series archive in place (None once it is gone;
+:mod:`progvalve_server.series_archive` reads either format)."""
 
 
 def json_columns(req: SeriesRequest, open_blob: OpenBlob) -> Generator[bytes, None, None]:
@@ -195,9 +196,9 @@ def json_columns(req: SeriesRequest, open_blob: OpenBlob) -> Generator[bytes, No
         if blob is None:  # deleted in between: the columns end empty
             yield b"}}"
             return
-        with np.load(blob, allow_pickle=False) as archive:
+        with open_archive(blob) as archive:
             for i, name in enumerate(req.names):
-                values = archive[name][:: req.every]  # one series decompressed at a time
+                values = _kept(archive, name, req.every)  # one series at a time
                 yield f"{',' if i else ''}{json.dumps(name)}:[".encode()
                 for start in range(0, len(values), CHUNK_VALUES):
                     part = _numbers(values[start : start + CHUNK_VALUES])
@@ -207,20 +208,37 @@ def json_columns(req: SeriesRequest, open_blob: OpenBlob) -> Generator[bytes, No
     yield b"}}"
 
 
+def _cells(values: np.ndarray) -> list[bytes]:
+    """CSV cells of ``values``: the shortest text that reads back as the same float64 (NaN and
+    infinities as ``NaN``, ``Infinity``, ``-Infinity``, which ``float()`` reads)."""
+    text = pydantic_core.to_json(values.tolist(), inf_nan_mode="constants")[1:-1]
+    return text.split(b",") if text else []
+
+
 def csv_chunks(repo: Repository, req: SeriesRequest) -> Generator[bytes, None, None]:
-    """A header of the series names, then ``CHUNK_ROWS`` rows at a time (``%.9g``)."""
+    """A header of the series names, then ``CHUNK_ROWS`` rows at a time, each value in the
+    shortest form that reads back as the stored float64 (as the JSON columns)."""
     yield (",".join(safe_cell(n) for n in req.names) + "\n").encode()
     with repo.open_series(req.run_id) as blob:
         if blob is None:
             return
-        with np.load(blob, allow_pickle=False) as archive:
+        with open_archive(blob) as archive:
             # only the kept samples of each series stay in memory (≤ MAX_SERIES_VALUES)
-            columns = [np.ascontiguousarray(archive[name][:: req.every]) for name in req.names]
+            columns = [_kept(archive, name, req.every) for name in req.names]
         for start in range(0, req.length, CHUNK_ROWS):
-            buf = io.StringIO()
-            block = np.column_stack([c[start : start + CHUNK_ROWS] for c in columns])
-            np.savetxt(buf, block, delimiter=",", fmt="%.9g")
-            yield buf.getvalue().encode()
+            cells = [_cells(c[start : start + CHUNK_ROWS]) for c in columns]
+            yield b"".join(b",".join(row) + b"\n" for row in zip(*cells))
+
+
+def _kept(archive: Archive, name: str, every: int) -> np.ndarray:
+    """Every ``every``-th value of series ``name``, decompressed a block at a time."""
+    kept, chunks = archive.chunks(name, every)
+    out = np.empty(kept)
+    at = 0
+    for part in chunks:
+        out[at : at + part.shape[0]] = part
+        at += part.shape[0]
+    return out
 
 
 def response(

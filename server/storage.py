@@ -21,7 +21,6 @@ import os
 import shutil
 import sqlite3
 import threading
-import zipfile
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -33,6 +32,7 @@ from progvalve_server import db
 from progvalve_server.exceptions import ConflictError, NotFoundError, StorageError
 from progvalve_server.measurement_store import MeasurementRepository, SqliteMeasurements
 from progvalve_server.quota import StoreQuota
+from progvalve_server.series_archive import archive_fields
 
 FlowMapKind = Literal["catalogue", "calibrated"]
 FlowMapSource = Literal["upload", "default", "chart"]
@@ -131,7 +131,8 @@ class BatchRecord:
 
 @dataclass(frozen=True)
 class SeriesBlob:
-    """A run's logged series as stored: ``format`` 'npz' (numpy savez_compressed)."""
+    """A run's logged series as stored: ``format`` 'pvs1', or 'npz' (numpy's savez_compressed)
+    for runs stored before (:mod:`progvalve_server.series_archive` reads both)."""
 
     format: str
     n_rows: int
@@ -149,10 +150,9 @@ class SeriesInfo:
 
 
 def npz_fields(data: bytes | BinaryIO) -> tuple[str, ...]:
-    """Field names of an ``npz`` blob, from the archive's directory (nothing decompressed)."""
-    source = io.BytesIO(data) if isinstance(data, bytes) else data
-    with zipfile.ZipFile(source) as z:
-        return tuple(n.removesuffix(".npy") for n in z.namelist())
+    """Field names of a stored series archive (either format), from its directory (nothing
+    decompressed)."""
+    return archive_fields(data)
 
 
 @dataclass(frozen=True)
@@ -670,7 +670,7 @@ class SqliteRepository(SqliteMeasurements):
                 s = outcome.series
                 # its own reservation ends with this write: only what is stored counts
                 self._check_room(c, "the run's series", len(s.data), pending=False)
-                fields = json.dumps(list(npz_fields(s.data))) if s.format == "npz" else None
+                fields = json.dumps(list(npz_fields(s.data)))
                 c.execute(
                     "INSERT OR REPLACE INTO series (run_id, format, n_rows, data, fields_json) "
                     "VALUES (?, ?, ?, ?, ?)",

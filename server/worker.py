@@ -14,7 +14,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import hashlib
-import io
 import os
 import time
 import traceback
@@ -36,7 +35,7 @@ from progvalve.calibration import (
 )
 from progvalve.flowmap import FlowMap, parse_flowmap_csv
 from progvalve.tuning import CostWeights, evaluate, tune, validation_dict
-from progvalve_server import orphans
+from progvalve_server import orphans, series_archive
 from progvalve_server.channel import JobLink, LinkClient
 
 PROGRESS_EVERY_SIM_S = 0.05
@@ -67,7 +66,8 @@ class JobInputs:
 
 @dataclass(frozen=True)
 class JobResult:
-    """Outcome of one job; the series come back already compressed (``npz`` bytes)."""
+    """Outcome of one job; the series come back already compressed (a ``pvs1`` archive,
+    :mod:`progvalve_server.series_archive`)."""
 
     status: str
     metrics: dict[str, Any] | None
@@ -115,12 +115,12 @@ def ping() -> int:
 
 
 SERIES_COMPRESS_LEVEL = 1
-"""zlib level of the stored series: float series shrink about as much at 1 as at the
-default 6 (within 1 %), in half the time."""
+"""zlib level of a measured log's stored series: float series shrink about as much at 1 as
+at the default 6 (within 1 %), in half the time."""
 
 
 def write_series(series: Mapping[str, np.ndarray], out: BinaryIO) -> None:
-    """Write the series to ``out`` as an ``.npz`` archive (a zip of ``.npy`` arrays,
+    """Write a measured log's series to ``out`` as an ``.npz`` archive (a zip of ``.npy`` arrays,
     deflated, column order kept), as ``np.savez_compressed`` writes them but at
     :data:`SERIES_COMPRESS_LEVEL`. Each column is deflated as it is written, so nothing but
     the archive's output grows: written to a file, it needs no copy of the series."""
@@ -135,22 +135,19 @@ def write_series(series: Mapping[str, np.ndarray], out: BinaryIO) -> None:
 
 
 def compress_series(series: Mapping[str, np.ndarray]) -> bytes:
-    """The series as ``.npz`` bytes (:func:`write_series` into memory)."""
-    buf = io.BytesIO()
-    write_series(series, buf)
-    return buf.getvalue()
+    """A run's series as stored: ``pvs1`` bytes (:func:`progvalve_server.series_archive.pack`:
+    each series at the precision it carries, byte-shuffled blocks compressed with zstd)."""
+    return series_archive.pack(series)
 
 
 def series_names(data: bytes) -> list[str]:
-    """Names of the series in a :func:`compress_series` blob, in stored order."""
-    with np.load(io.BytesIO(data), allow_pickle=False) as z:
-        return list(z.files)
+    """Names of the series in a stored archive (either format), in stored order."""
+    return list(series_archive.archive_fields(data))
 
 
 def load_series(data: bytes, names: Sequence[str] | None = None) -> dict[str, np.ndarray]:
-    """Inverse of :func:`compress_series`; only ``names`` are decompressed if given."""
-    with np.load(io.BytesIO(data), allow_pickle=False) as z:
-        return {name: z[name] for name in (z.files if names is None else names)}
+    """The series of a stored archive (either format) as float64; only ``names`` if given."""
+    return series_archive.load(data, names)
 
 
 def _flowmap(inputs: JobInputs) -> FlowMap | None:
