@@ -79,3 +79,24 @@ export function percentMessage(msg) {
 function pct(s) {
   return String(Number((100 * Number(s)).toPrecision(10)));
 }
+
+/** The compiled engine's build while a run waits for it or goes on uncompiled (the API's
+ * `engine` of an active run, docs/service/operations.md, §Cold start): a short text for a
+ * badge or a table row, and a sentence saying what happens meanwhile. */
+export function engineText(engine, status) {
+  if (!engine) return { short: "", long: "" };
+  const kernels = `${engine.kernels_done}/${engine.kernels_total || "?"} kernels`;
+  const took = engine.expected_s != null
+    ? `${fmt(engine.elapsed_s, 3)} s of about ${fmt(engine.expected_s, 3)} s`
+    : `${fmt(engine.elapsed_s, 3)} s`;
+  if (engine.state === "failed") {
+    return { short: "engine build failed", long: `Compiling the engine failed (${engine.error ?? "no reason given"}); the run compiles it itself.` };
+  }
+  const meanwhile = status === "queued"
+    ? "This run waits in the queue meanwhile."
+    : "This run goes on uncompiled meanwhile: the same results, more slowly; it moves to the compiled engine as soon as it is built.";
+  return {
+    short: `compiling engine · ${kernels}`,
+    long: `Compiling the simulation engine (once per install and version): ${kernels}, ${took}. ${meanwhile}`,
+  };
+}

@@ -18,7 +18,7 @@ import { api, everyFor } from "./api.js";
 import { band, drift, settling } from "./convergence.js";
 import { emit, MEASUREMENTS_CHANGED, on, RUN_FINISHED, UNITS_CHANGED } from "./events.js";
 import { saveConfigJson, saveSeriesCsv } from "./exports.js";
-import { escapeHtml, fmt, modeName, modeTitle, runLabel, vocab } from "./labels.js";
+import { engineText, escapeHtml, fmt, modeName, modeTitle, runLabel, vocab } from "./labels.js";
 import { makePlot, redrawer, stepped } from "./plots.js";
 import { metricDefs, units } from "./units.js";
 
@@ -37,6 +37,8 @@ let cols = null;
 let current = null; // the run record shown, or a log's metadata (with kind "measurement")
 let reference = null; // bounds and true θ of the run shown
 let source = null; // EventSource of the followed run
+let engineTimer = null; // polls the run while its engine compiles
+const ENGINE_POLL_MS = 1000;
 let sceneHook = null;
 let plotsForLog = false; // the plots are built for a log (no q_d, no P0)
 const schedule = redrawer(() => {
@@ -218,10 +220,42 @@ function showHeader(run) {
   $("#rv-3d", root).disabled = false;
   $("#rv-exports", root).hidden = active || run.status === "failed";
   $("#rv-mat", root).href = api.seriesMatUrl(run.id);
+  showEngine(run);
   const failed = run.status === "failed";
   $("#rv-error", root).textContent = failed ? run.error || "failed" : "";
   $("#rv-error", root).hidden = !failed;
   $("#rv-cancelled", root).hidden = run.status !== "cancelled";
+}
+
+/** The compiled engine's build while the shown run waits for it or goes on uncompiled: a badge
+ * beside the run's progress and a note with the kernels compiled so far; polled while it lasts. */
+function showEngine(run) {
+  const engine = ACTIVE.has(run?.status) ? run.engine : null;
+  const text = engineText(engine, run?.status);
+  const badge = $("#rv-engine", root);
+  badge.textContent = text.short;
+  badge.hidden = !engine;
+  badge.title = text.long;
+  $("#rv-engine-note", root).hidden = !engine;
+  $("#rv-engine-text", root).textContent = text.long;
+  const bar = $("#rv-engine-progress", root);
+  bar.value = engine && engine.kernels_total ? engine.kernels_done / engine.kernels_total : 0;
+  clearTimeout(engineTimer);
+  engineTimer = null;
+  if (engine) engineTimer = setTimeout(() => pollEngine(run.id), ENGINE_POLL_MS);
+}
+
+async function pollEngine(runId) {
+  let run;
+  try {
+    run = await api.run(runId);
+  } catch (err) {
+    console.warn(err);
+    return;
+  }
+  if (current?.id !== runId || !ACTIVE.has(current.status)) return;
+  current = { ...current, engine: run.engine ?? null };
+  showEngine(current);
 }
 
 function cardHtml(c) {
@@ -247,7 +281,10 @@ function showCards(run) {
     return;
   }
   const items = metricDefs().map((d) => ({ label: d.label, value: fmt(d.conv(m[d.key]), 4), unit: d.unit }));
-  if (run.wall_s != null) items.push({ label: "wall time", value: fmt(run.wall_s, 3), unit: "s" });
+  if (run.waited_s != null) {
+    items.push({ label: "waited (queue + compile + run)", value: fmt(run.waited_s, 3), unit: "s" });
+  }
+  if (run.wall_s != null) items.push({ label: "run in the worker", value: fmt(run.wall_s, 3), unit: "s" });
   if (reference?.p_supply_pa != null) {
     items.push({ label: "supply pressure P_s", value: fmt(units.p(reference.p_supply_pa), 4), unit: units.label("pressure") });
   }
@@ -397,12 +434,16 @@ async function follow(runId) {
   let buffered = []; // rows that arrive while the history is read
   es.addEventListener("status", (e) => {
     const d = JSON.parse(e.data);
-    current = { ...current, status: d.status, progress: d.progress };
+    current = { ...current, status: d.status, progress: d.progress, engine: d.engine ?? current.engine ?? null };
     showHeader(current);
   });
   es.addEventListener("progress", (e) => {
     const d = JSON.parse(e.data);
     $("#rv-progress", root).value = d.progress;
+    if ((d.engine ?? null) !== null || current?.engine) {
+      current = { ...current, engine: d.engine ?? null };
+      showEngine(current);
+    }
     showLive(d);
     if (buffered) {
       buffered.push(d.row);
