@@ -120,7 +120,11 @@ class BuildState:
             return "the compiled engine is ready"
         if self.state == "failed":
             return f"compiling the engine failed ({self.error}); runs compile it themselves"
-        done = f"{self.kernels_done} of {self.kernels_total} kernels"
+        done = (
+            f"{self.kernels_done} of {self.kernels_total} kernels"
+            if self.kernels_total
+            else "starting"
+        )
         took = f", {self.elapsed_s:.0f} s"
         if self.expected_s is not None:
             took += f" of about {self.expected_s:.0f} s"

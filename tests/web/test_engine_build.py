@@ -13,9 +13,10 @@ from typing import Any
 import pytest
 from playwright.sync_api import expect
 
-from tests.web.conftest import Server, _open_dashboard, serve_dashboard
+from tests.web.conftest import ARTIFACTS, Server, _open_dashboard, serve_dashboard
 
 pytestmark = pytest.mark.slow  # Chromium, and the service compiles its engine from scratch
+CLIP = {"x": 0, "y": 0, "width": 1600, "height": 420}
 
 
 @pytest.fixture(scope="module")
@@ -33,8 +34,11 @@ def test_a_run_during_the_engine_build_says_so_and_its_wait_is_counted(
     page: Any, server: Server
 ) -> None:
     assert server.api.get("/api/health").json()["engine"]["state"] == "compiling"
-    rid = server.api.post("/api/runs", json={"duration_s": 4.0}).json()["id"]
-    page.goto(f"/#run={rid}")
+    page.fill('[data-field="duration_s"]', "4")
+    page.uncheck("#rf-follow-3d")
+    page.click("#rf-start")  # a new user's first run, from the form
+    page.wait_for_function("() => location.hash.startsWith('#run=')", timeout=30_000)
+    rid = page.evaluate("location.hash").removeprefix("#run=")
     badge = page.locator("#rv-engine")
     expect(badge).to_be_visible(timeout=60_000)
     expect(badge).to_contain_text(re.compile(r"compiling engine · \d+/\d+ kernels"))
@@ -43,6 +47,8 @@ def test_a_run_during_the_engine_build_says_so_and_its_wait_is_counted(
     expect(note).to_contain_text(re.compile(r"(goes on uncompiled|waits in the queue)"))
     total = int(re.search(r"/(\d+) kernels", badge.inner_text()).group(1))  # type: ignore[union-attr]
     assert total > 0
+    ARTIFACTS.mkdir(exist_ok=True)  # for people (docs/service/dashboard.md shows one)
+    page.screenshot(path=str(ARTIFACTS / "engine-compiling.png"), clip=CLIP)
     progress = page.locator("#rv-engine-progress")
     assert 0.0 <= float(progress.evaluate("(el) => el.value")) < 1.0
     row = page.locator(f'#run-list tbody tr[data-id="{rid}"]')

@@ -87,8 +87,8 @@ export function engineText(engine, status) {
   if (!engine) return { short: "", long: "" };
   const kernels = `${engine.kernels_done}/${engine.kernels_total || "?"} kernels`;
   const took = engine.expected_s != null
-    ? `${fmt(engine.elapsed_s, 3)} s of about ${fmt(engine.expected_s, 3)} s`
-    : `${fmt(engine.elapsed_s, 3)} s`;
+    ? `${Math.round(engine.elapsed_s)} s of about ${Math.round(engine.expected_s)} s`
+    : `${Math.round(engine.elapsed_s)} s so far`;
   if (engine.state === "failed") {
     return { short: "engine build failed", long: `Compiling the engine failed (${engine.error ?? "no reason given"}); the run compiles it itself.` };
   }
