@@ -13,7 +13,8 @@ request and error counts, the throughput, and whether both runs were still runni
     python benchmarks/bench_load.py [--clients 50] [--seconds 30] [--rate 0] [--scene]
                                     [--code DIR]
 
-``--code DIR`` serves with another checkout's code (e.g. an older commit), side by side.
+``--code DIR`` serves with another checkout's code (e.g. an older commit), side by side
+(:mod:`benchmarks.codes`); either code's kernels are compiled into a fresh cache first.
 
 An error is any response other than 200 or any transport error (refused, reset, timeout).
 The clients share one Python process with the measurement, so on a small machine their own
@@ -40,7 +41,8 @@ import httpx
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # run as a script: the tests' server helper is importable
     sys.path.insert(0, str(REPO))
-from tests.server.serverproc import ServerProcess, server_env  # noqa: E402
+from benchmarks.codes import code_env, warm_cache  # noqa: E402
+from tests.server.serverproc import ServerProcess  # noqa: E402
 
 LONG_RUN = {"duration_s": 600.0}
 """The longest run the API takes: about 2 min of wall time on the reference engine, 30 s on
@@ -158,11 +160,20 @@ def wait_status(http: httpx.Client, run_id: str, wanted: set[str], timeout_s: fl
 
 
 @contextlib.contextmanager
-def server(data_dir: Path, *, scene: bool, workers: int = 2, code: Path = REPO) -> Iterator[str]:
-    """A ``progvalve serve`` subprocess (of the checkout ``code``) on a free loopback port;
-    yields its URL."""
-    env = server_env(PROGVALVE_WORKERS=str(workers), PROGVALVE_SCENE="true" if scene else "false")
-    env["PYTHONPATH"] = os.pathsep.join([str(code), os.environ.get("PYTHONPATH", "")])
+def server(
+    data_dir: Path, *, scene: bool, workers: int = 2, code: Path = REPO, cache: Path | None = None
+) -> Iterator[str]:
+    """A ``progvalve serve`` subprocess (of the checkout ``code``, its kernels compiled in
+    ``cache`` first, so that the load meets a warm service) on a free loopback port; yields
+    its URL."""
+    cache = cache or data_dir.parent / "kernel-cache"
+    warm_cache(code, cache)
+    env = code_env(
+        code,
+        cache,
+        PROGVALVE_WORKERS=str(workers),
+        PROGVALVE_SCENE="true" if scene else "false",
+    )
     proc = ServerProcess(data_dir, data_dir.parent / "server.log", env=env, cwd=code)
     try:
         proc.wait_healthy()
@@ -225,10 +236,18 @@ def main() -> int:
     ap.add_argument(
         "--code", type=Path, default=REPO, help="checkout whose code serves (before/after)"
     )
+    ap.add_argument(
+        "--cache-dir",
+        type=Path,
+        default=None,
+        help="kernel cache to compile into first and serve from (default: a fresh one)",
+    )
     args = ap.parse_args()
     with (
         tempfile.TemporaryDirectory() as tmp,
-        server(Path(tmp) / "store", scene=args.scene, code=args.code.resolve()) as url,
+        server(
+            Path(tmp) / "store", scene=args.scene, code=args.code.resolve(), cache=args.cache_dir
+        ) as url,
     ):
         time.sleep(2.0)  # let the pre-started workers finish importing
         out = measure(

@@ -1,21 +1,26 @@
-"""Service benchmarks: one run's POST → ``end`` event, a 1000-run batch through the REST
-API, and a 1000-run Monte Carlo on ``progvalve.batch`` with 1 and 2 workers.
+"""Service benchmarks: one run's POST → ``end`` event, a batch through the REST API, and a
+1000-run Monte Carlo on ``progvalve.batch`` with 1 and 2 workers; each beside the same
+figures of another checkout (``--base DIR``) measured in the same session.
 
 1. **POST → end** of the 12 s reference run (all defaults: the rig profile) through a real
-   ``progvalve serve``
-   with two warm workers: the clock starts before ``POST /api/runs`` and stops when the
-   run's ``end`` event arrives on ``GET /api/runs/{id}/events`` (read from the stream, not by
-   polling). Median and quartiles over ``--reps`` runs, after warm-up runs.
-2. **1000-run batch** through the REST API on the same server (2 workers, series stored):
-   ``POST /api/batches`` of 1000 12 s runs (payload × seed sweep), until the batch is done
-   (``GET /api/batches`` polled every 50 ms). Runs/s = 1000 / that wall time, per round.
-3. **1000-run Monte Carlo** with :func:`progvalve.batch.run_batch` (metrics only) on warm
-   local pools of 1 and 2 workers, rounds alternating; the ratio of the medians.
+   ``progvalve serve`` with two warm workers: the clock starts before ``POST /api/runs`` and
+   stops when the run's ``end`` event arrives on ``GET /api/runs/{id}/events`` (read from the
+   stream, not by polling). Median and quartiles over ``--reps`` runs, after warm-up runs.
+2. **Batch** through the REST API on the same server (2 workers, series stored):
+   ``POST /api/batches`` of ``--batch-runs`` 12 s runs (payload × seed sweep), until the batch
+   is done (the list ``GET /api/batches`` polled every 50 ms). Runs/s = runs / that wall time, per
+   round; the CPU time per run of the API process and of the workers (psutil).
+3. **Monte Carlo**: 1000 runs with :func:`progvalve.batch.run_batch` (metrics only) on warm
+   local pools of 1 and 2 workers, rounds alternating (``benchmarks/pools.py``), in a process
+   of each code; the ratio of the medians. Beside it the machine's own 1 → 2 scaling: the same
+   runs split over two independent processes (plain ``simulate`` loops) against one.
 
-The load average of the machine is printed before and after: it is shared with other work,
-so compare medians and ratios.
+Every code uses a kernel cache of its own, compiled before anything is timed. Each round
+serves every code once, in turns (the order alternates). The load average is printed before
+and after: the machine is shared with other work, so compare medians and ratios.
 
-    python benchmarks/bench_service.py [--reps 21] [--rounds 3]
+    python benchmarks/bench_service.py [--reps 21] [--rounds 2] [--batch-runs 200]
+                                       [--base DIR] [--skip-monte-carlo]
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import json
 import os
 import platform
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -36,10 +42,52 @@ import httpx
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # run as a script: the tests' server helper is importable
     sys.path.insert(0, str(REPO))
-from tests.server.serverproc import ServerProcess, server_env  # noqa: E402
+from benchmarks.codes import code_env, warm_cache  # noqa: E402
+from tests.server.serverproc import ServerProcess  # noqa: E402
 
-N_BATCH = 1000
+N_MONTE_CARLO = 1000
 PAYLOADS_KG = [0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0, 45.0]
+
+MONTE_CARLO_SCRIPT = """\
+import json, statistics, sys, time
+from benchmarks.pools import alternate_pools
+from progvalve.batch import monte_carlo_configs, run_batch
+
+n, rounds = int(sys.argv[1]), int(sys.argv[2])
+cfgs = monte_carlo_configs(n, seed=0)
+
+def noop(x):
+    return x
+
+def warm(w, ex):
+    run_batch(cfgs[: 2 * w], executor=ex)
+
+walls, last = alternate_pools(cfgs, rounds, warm)
+metrics = {w: [r.metrics for r in res] for w, res in last.items()}
+med = {w: statistics.median(v) for w, v in walls.items()}
+print(json.dumps({
+    "wall_s": walls,
+    "runs_per_s_median": {w: n / m for w, m in med.items()},
+    "scaling_1_to_2": med[1] / med[2],
+    "metrics_identical": metrics[1] == metrics[2],
+}))
+"""
+
+CONTROL_SCRIPT = """\
+import json, sys, time
+from progvalve.batch import monte_carlo_configs
+from progvalve.sim import simulate, warm_up
+
+n, part, parts = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])
+warm_up()
+cfgs = monte_carlo_configs(n, seed=0)[part::parts]
+print("ready", flush=True)
+sys.stdin.readline()
+t0 = time.perf_counter()
+for c in cfgs:
+    simulate(c)
+print(json.dumps({"wall_s": time.perf_counter() - t0, "runs": len(cfgs)}), flush=True)
+"""
 
 
 def quartiles(values: list[float]) -> dict[str, float]:
@@ -63,9 +111,9 @@ def post_to_end_s(http: httpx.Client) -> tuple[float, dict[str, Any]]:
     raise RuntimeError(f"the stream of {rid} closed without an end event")
 
 
-def batch_wall_s(http: httpx.Client, seed0: int) -> tuple[float, dict[str, int]]:
-    """Seconds from ``POST /api/batches`` of 1000 runs until the batch is done."""
-    seeds = list(range(seed0, seed0 + N_BATCH // len(PAYLOADS_KG)))
+def batch_wall_s(http: httpx.Client, n_runs: int, seed0: int) -> tuple[float, dict[str, int]]:
+    """Seconds from ``POST /api/batches`` of ``n_runs`` runs until the batch is done."""
+    seeds = list(range(seed0, seed0 + n_runs // len(PAYLOADS_KG)))
     body = {"base": {}, "sweep": {"payload_kg": PAYLOADS_KG, "seed": seeds}}
     t0 = time.perf_counter()
     r = http.post("/api/batches", json=body)
@@ -91,15 +139,18 @@ def cpu_s(pid: int) -> dict[str, float]:
     return out
 
 
-def service(reps: int, rounds: int, niceness: int) -> dict[str, Any]:
+def service_round(
+    code: Path, cache: Path, reps: int, n_runs: int, seed0: int, niceness: int
+) -> dict[str, Any]:
     with tempfile.TemporaryDirectory() as tmp:
-        log = Path(tmp) / "server.log"
-        env = server_env(
+        env = code_env(
+            code,
+            cache,
             PROGVALVE_WORKERS="2",
             PROGVALVE_MAX_QUEUED="100000",
             PROGVALVE_WORKER_NICENESS=str(niceness),
         )
-        proc = ServerProcess(Path(tmp) / "store", log, env=env)
+        proc = ServerProcess(Path(tmp) / "store", Path(tmp) / "server.log", env=env, cwd=code)
         try:
             proc.wait_healthy()
             with httpx.Client(base_url=proc.url, timeout=120.0) as http:
@@ -110,63 +161,80 @@ def service(reps: int, rounds: int, niceness: int) -> dict[str, Any]:
                     wall, end = post_to_end_s(http)
                     assert end["status"] == "done", end
                     walls.append(wall)
-                    run = http.get(f"/api/runs/{end['id']}").json()
-                    worker_s.append(float(run["wall_s"]))
-                batches = []
+                    worker_s.append(float(http.get(f"/api/runs/{end['id']}").json()["wall_s"]))
                 cpu0 = cpu_s(proc.proc.pid)
-                for k in range(rounds):
-                    wall, counts = batch_wall_s(http, 1000 * (k + 1))
-                    assert counts["done"] == N_BATCH, counts
-                    batches.append(wall)
+                wall, counts = batch_wall_s(http, n_runs, seed0)
                 cpu1 = cpu_s(proc.proc.pid)
+                assert counts["done"] == n_runs, counts
         finally:
             proc.stop()
-    n_runs = rounds * N_BATCH
     cpu_ms = {k: (cpu1[k] - cpu0[k]) / n_runs * 1e3 for k in cpu0}
     return {
-        "post_to_end_ms": {k: v * 1e3 if k != "n" else v for k, v in quartiles(walls).items()},
-        "worker_wall_ms": {k: v * 1e3 if k != "n" else v for k, v in quartiles(worker_s).items()},
-        "batch_wall_s": batches,
-        "batch_runs_per_s": [N_BATCH / w for w in batches],
+        "post_to_end_ms": [w * 1e3 for w in walls],
+        "worker_wall_ms": [w * 1e3 for w in worker_s],
+        "batch_wall_s": wall,
+        "batch_runs_per_s": n_runs / wall,
         "batch_cpu_ms_per_run": cpu_ms,
-        # what two idle cores would allow: API and workers share them, two workers at most
-        "batch_cpu_bound_runs_per_s": (
-            min(2e3 / (cpu_ms["api"] + cpu_ms["workers"]), 2e3 / cpu_ms["workers"])
-            if cpu_ms
-            else None
-        ),
     }
 
 
-def monte_carlo(rounds: int) -> dict[str, Any]:
-    from benchmarks.pools import alternate_pools
-    from progvalve.batch import LocalExecutor, monte_carlo_configs, run_batch
+def monte_carlo(code: Path, cache: Path, rounds: int) -> dict[str, Any]:
+    out = subprocess.run(
+        [sys.executable, "-c", MONTE_CARLO_SCRIPT, str(N_MONTE_CARLO), str(rounds)],
+        env=code_env(code, cache),
+        cwd=code,
+        capture_output=True,
+        text=True,
+        timeout=3600,
+        check=True,
+    )
+    result: dict[str, Any] = json.loads(out.stdout.strip().splitlines()[-1])
+    return result
 
-    cfgs = monte_carlo_configs(N_BATCH, seed=0)
 
-    def warm(w: int, ex: LocalExecutor) -> None:  # start and warm every worker
-        list(ex.map(_noop, list(range(4 * w))))
-        run_batch(cfgs[: 2 * w], executor=ex)
-
-    walls, last = alternate_pools(cfgs, rounds, warm)
-    metrics = {w: [r.metrics for r in res] for w, res in last.items()}
+def control(code: Path, cache: Path, rounds: int) -> dict[str, Any]:
+    """The same 1000 runs in one plain process against two side by side (no pool)."""
+    walls: dict[int, list[float]] = {1: [], 2: []}
+    for _ in range(rounds):
+        for parts in (1, 2):
+            procs = [
+                subprocess.Popen(
+                    [sys.executable, "-c", CONTROL_SCRIPT, str(N_MONTE_CARLO), str(i), str(parts)],
+                    env=code_env(code, cache),
+                    cwd=code,
+                    stdin=subprocess.PIPE,
+                    stdout=subprocess.PIPE,
+                    text=True,
+                )
+                for i in range(parts)
+            ]
+            for p in procs:
+                assert p.stdout is not None and p.stdout.readline().strip() == "ready"
+            t0 = time.perf_counter()
+            for p in procs:
+                assert p.stdin is not None
+                p.stdin.write("go\n")
+                p.stdin.flush()
+            for p in procs:
+                assert p.stdout is not None
+                p.stdout.readline()
+                p.wait(timeout=600)
+            walls[parts].append(time.perf_counter() - t0)
     med = {w: statistics.median(v) for w, v in walls.items()}
     return {
         "wall_s": walls,
-        "runs_per_s_median": {w: N_BATCH / m for w, m in med.items()},
+        "runs_per_s_median": {w: N_MONTE_CARLO / m for w, m in med.items()},
         "scaling_1_to_2": med[1] / med[2],
-        "metrics_identical": metrics[1] == metrics[2],
     }
-
-
-def _noop(x: int) -> int:
-    return x
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=21, help="POST → end repetitions")
-    ap.add_argument("--rounds", type=int, default=3, help="rounds of each 1000-run batch")
+    ap.add_argument("--rounds", type=int, default=2, help="rounds of each code")
+    ap.add_argument("--batch-runs", type=int, default=200, help="runs of the batch")
+    ap.add_argument("--base", type=Path, default=None, help="checkout to compare with")
+    ap.add_argument("--skip-service", action="store_true")
     ap.add_argument("--skip-monte-carlo", action="store_true")
     ap.add_argument(
         "--worker-niceness",
@@ -175,13 +243,52 @@ def main() -> int:
         help="niceness of the service's workers (the setting's default is 10)",
     )
     args = ap.parse_args()
+    codes = {"this": REPO} if args.base is None else {"base": args.base.resolve(), "this": REPO}
     load_before = os.getloadavg()
-    out: dict[str, Any] = {
-        "worker_niceness": args.worker_niceness,
-        "service": service(args.reps, args.rounds, args.worker_niceness),
-    }
-    if not args.skip_monte_carlo:
-        out["monte_carlo"] = monte_carlo(args.rounds)
+    out: dict[str, Any] = {"worker_niceness": args.worker_niceness, "codes": {}}
+    with tempfile.TemporaryDirectory() as caches:
+        cache = {name: Path(caches) / name for name in codes}
+        for name, code in codes.items():
+            warm_cache(code, cache[name])
+        results: dict[str, dict[str, Any]] = {name: {"service": []} for name in codes}
+        if not args.skip_service:
+            for k in range(args.rounds):
+                order = list(codes) if k % 2 == 0 else list(reversed(codes))
+                for name in order:
+                    row = service_round(
+                        codes[name],
+                        cache[name],
+                        args.reps if k == 0 else max(1, args.reps // 3),
+                        args.batch_runs,
+                        1000 * (k + 1),
+                        args.worker_niceness,
+                    )
+                    results[name]["service"].append(row)
+                    print(
+                        f"round {k + 1} {name}: {row['batch_runs_per_s']:.1f} runs/s",
+                        file=sys.stderr,
+                        flush=True,
+                    )
+        if not args.skip_monte_carlo:
+            for name, code in codes.items():
+                results[name]["monte_carlo"] = monte_carlo(code, cache[name], args.rounds)
+                print(f"monte carlo {name}: {results[name]['monte_carlo']}", file=sys.stderr)
+            results["machine_control"] = {"control": control(REPO, cache["this"], args.rounds)}
+    for name, res in results.items():
+        rows = res.get("service") or []
+        if rows:
+            posts = [w for r in rows for w in r["post_to_end_ms"]]
+            res["summary"] = {
+                "post_to_end_ms": quartiles(posts),
+                "worker_wall_ms": quartiles([w for r in rows for w in r["worker_wall_ms"]]),
+                "batch_runs_per_s": [r["batch_runs_per_s"] for r in rows],
+                "batch_runs_per_s_median": statistics.median(r["batch_runs_per_s"] for r in rows),
+                "batch_cpu_ms_per_run_median": {
+                    k: statistics.median(r["batch_cpu_ms_per_run"][k] for r in rows)
+                    for k in rows[0]["batch_cpu_ms_per_run"]
+                },
+            }
+        out["codes"][name] = res
     out["machine"] = {
         "cpu_count": os.cpu_count(),
         "python": platform.python_version(),

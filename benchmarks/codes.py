@@ -1,0 +1,64 @@
+"""Serving and running another checkout's code from this virtualenv, side by side.
+
+A benchmark that compares two versions of the code (``--base DIR``, e.g. a ``git archive``
+of ``main`` unpacked in DIR) runs each with ``PYTHONPATH`` set to its checkout and to its
+``tools/mypy`` link (``progvalve_server`` is the checkout's ``server/``), so that both the
+library and the service come from that checkout, not from this virtualenv's editable install.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # run as a script: the tests' server helper is importable
+    sys.path.insert(0, str(REPO))
+from tests.server.serverproc import server_env  # noqa: E402
+
+WARM_SCRIPT = """\
+import time
+t0 = time.perf_counter()
+try:  # a checkout that builds its engine in a builder process: the whole of it
+    from progvalve.warmup import wait_for_build
+    wait_for_build()
+except ImportError:
+    pass
+from progvalve.sim import warm_up
+from progvalve_server.routers.validations import warm_up as warm_replay
+warm_up()
+warm_replay()
+print(time.perf_counter() - t0)
+"""
+"""Compiles (or loads) a checkout's whole engine in its kernel cache, the validation replay
+included (which an older service compiled in its API process at start)."""
+
+
+def code_env(code: Path, cache_root: Path | None = None, **extra: str) -> dict[str, str]:
+    """The environment that runs ``code``'s progvalve and progvalve_server, with its kernel
+    cache at ``cache_root`` (unset: the service's default under its data dir)."""
+    if cache_root is not None:
+        extra["PROGVALVE_CACHE_DIR"] = str(cache_root)
+    env = server_env(**extra)
+    if cache_root is None:
+        env.pop("PROGVALVE_CACHE_DIR", None)
+    env["PYTHONPATH"] = os.pathsep.join(
+        [str(code), str(code / "tools" / "mypy"), os.environ.get("PYTHONPATH", "")]
+    )
+    return env
+
+
+def warm_cache(code: Path, cache_root: Path) -> float:
+    """Compile ``code``'s engine into ``cache_root`` (or load it there); returns wall s."""
+    out = subprocess.run(
+        [sys.executable, "-c", WARM_SCRIPT],
+        env=code_env(code, cache_root),
+        cwd=code,
+        capture_output=True,
+        text=True,
+        timeout=1800,
+        check=True,
+    )
+    return float(out.stdout.strip().splitlines()[-1])
