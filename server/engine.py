@@ -147,7 +147,11 @@ class EngineBuild:
             st = build_state(self._dir)
             self._set(st)
             now = time.monotonic()
-            changed = last is None or (st.state, st.parts_ready) != (last.state, last.parts_ready)
+            changed = last is None or (st.state, st.parts_ready, bool(st.kernels_total)) != (
+                last.state,
+                last.parts_ready,
+                bool(last.kernels_total),
+            )
             if st.state == "interrupted" and self._restarts < MAX_RESTARTS:
                 self._restarts += 1
                 log.warning(
