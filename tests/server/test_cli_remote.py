@@ -332,9 +332,10 @@ def test_validate_export_through_the_service(
     a, b = res["here"], res["there"]
     assert b.pop("measurement_id").startswith("ms-") and a.pop("measurement_id") is None
     assert b.pop("calibration_id").startswith("cal-") and a.pop("calibration_id") is None
-    assert (
-        a == b and a["fit_p1_pct"] >= 70.0
-    )  # the chambers rest shut in the dwells, where an open-loop replay keeps its offset
+    # the same numbers within REL: one side may still run the uncompiled engine while the
+    # compiled one builds, whose sums end in other last digits
+    assert close(a, b) and a["fit_p1_pct"] >= 70.0
+    # (the chambers rest shut in the dwells, where an open-loop replay keeps its offset)
     here_csv = (both["here"] / "val" / "validation.csv").read_bytes()
     assert here_csv == (both["there"] / "val" / "validation.csv").read_bytes()
     # a directory calibrated here cannot be validated through the service
