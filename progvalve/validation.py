@@ -411,6 +411,32 @@ __all__ = [
 ]
 
 
+def replay_plant(profile: str, fitted: Mapping[str, float] | None) -> ReplayPlant:
+    """The plant a validation replays through: the ideal model, the rig's chamber side as a
+    calibration fitted it (``fitted``, :meth:`LogCalibration.plant_parameters`), or the rig's
+    nominal one."""
+    if profile == "ideal":
+        return ReplayPlant(profile="ideal")
+    return ReplayPlant() if fitted is None else ReplayPlant.from_parameters(fitted)
+
+
+def replay_description(
+    maps: Sequence[FlowMap], sources: Sequence[str], plant: ReplayPlant, fitted: bool
+) -> dict[str, Any]:
+    """What a validation replayed through, JSON-ready: each valve's map and its source, and the
+    plant with ``source`` ``calibration`` (the fitted rig plant) or ``nominal``."""
+    return {
+        "maps": [
+            {"valve": i + 1, "name": fm.name, "source": src}
+            for i, (fm, src) in enumerate(zip(maps, sources, strict=True))
+        ],
+        "plant": {
+            **dataclasses.asdict(plant),
+            "source": "calibration" if fitted and plant.profile == "rig" else "nominal",
+        },
+    }
+
+
 def replay_start(
     res: ValidationResult, series: Mapping[str, Any], plant: ReplayPlant
 ) -> dict[str, Any]:

@@ -424,10 +424,9 @@ def _calibration_doc(path: str) -> dict[str, Any]:
 
 
 def _validate_here(args: argparse.Namespace, channels: Mapping[str, str] | None) -> dict[str, Any]:
-    import dataclasses
 
     from progvalve.deploy import document_maps
-    from progvalve.validation import ReplayPlant, replay_start, validate_log
+    from progvalve.validation import replay_description, replay_plant, replay_start, validate_log
 
     fitted = None
     if args.calibration:
@@ -438,10 +437,7 @@ def _validate_here(args: argparse.Namespace, channels: Mapping[str, str] | None)
     else:
         cat, _ = read_flowmap(args.flowmap, args.max_current_ma)
         maps, sources = [cat] * 5, ["catalogue"] * 5
-    if args.profile == "ideal":
-        plant = ReplayPlant(profile="ideal")
-    else:
-        plant = ReplayPlant() if fitted is None else ReplayPlant.from_parameters(fitted)
+    plant = replay_plant(args.profile, fitted)
     log = read_log(args.log, args.max_current_ma, channels)
     with progress(args, 1, "replaying the log through the model", unit="log") as bar:
         res = validate_log(log.series, maps, plant=plant)
@@ -450,14 +446,7 @@ def _validate_here(args: argparse.Namespace, channels: Mapping[str, str] | None)
     return {
         "log": Path(args.log).name,
         "calibration": args.calibration,
-        "maps": [
-            {"valve": i + 1, "name": fm.name, "source": src}
-            for i, (fm, src) in enumerate(zip(maps, sources, strict=True))
-        ],
-        "plant": {
-            **dataclasses.asdict(plant),
-            "source": "calibration" if fitted is not None and args.profile == "rig" else "nominal",
-        },
+        **replay_description(maps, sources, plant, fitted is not None),
         "n_samples": int(res.t_s.size),
         "fit_p1_pct": finite(res.fit_p1_pct),
         "fit_p2_pct": finite(res.fit_p2_pct),

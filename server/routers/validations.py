@@ -17,14 +17,18 @@ service's start (in the background) so that the first validation does not wait f
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter
 from pydantic import BaseModel, Field
 
 from progvalve.errors import ConfigError
-from progvalve.validation import ReplayPlant, replay_start, validate_log
+from progvalve.validation import (
+    replay_description,
+    replay_plant,
+    replay_start,
+    validate_log,
+)
 from progvalve.validation import warm_up as warm_up  # the service warms it at start
 from progvalve_server.controller_export import calibration_maps, stored_flowmap
 from progvalve_server.deps import RepoDep
@@ -108,10 +112,7 @@ def create_validation(body: ValidationIn, repo: RepoDep) -> ValidationOut:
     else:
         cat = stored_flowmap(repo, body.flowmap_id or rec.flowmap_id)
         maps, sources = [cat] * 5, ["catalogue"] * 5
-    if body.profile == "ideal":
-        plant = ReplayPlant(profile="ideal")
-    else:
-        plant = ReplayPlant() if fitted is None else ReplayPlant.from_parameters(fitted)
+    plant = replay_plant(body.profile, fitted)
     try:
         res = validate_log(series, maps, plant=plant)
     except ConfigError as exc:
@@ -120,14 +121,7 @@ def create_validation(body: ValidationIn, repo: RepoDep) -> ValidationOut:
     return ValidationOut(
         measurement_id=rec.id,
         calibration_id=body.calibration_id,
-        maps=[
-            {"valve": i + 1, "name": fm.name, "source": src}
-            for i, (fm, src) in enumerate(zip(maps, sources, strict=True))
-        ],
-        plant={
-            **dataclasses.asdict(plant),
-            "source": "calibration" if fitted is not None and body.profile == "rig" else "nominal",
-        },
+        **replay_description(maps, sources, plant, fitted is not None),
         n_samples=int(res.t_s.size),
         fit_p1_pct=finite(res.fit_p1_pct),
         fit_p2_pct=finite(res.fit_p2_pct),
