@@ -83,10 +83,6 @@ __all__ = [
     "run_batch",
 ]
 
-CHUNKS_PER_WORKER = 32
-"""Tasks per worker a batch is cut into by default. At its end a batch waits for the last
-task while the other workers are idle: about half a task on average, so the 1 → N worker
-speed-up loses about 1/(2 × this) of a worker's share (1.6 % here; 6 % at 8)."""
 SCHEDULER_ENV = "PROGVALVE_DASK_SCHEDULER"
 """Environment variable with the address of a Dask scheduler; unset means the local pool."""
 
@@ -534,8 +530,7 @@ def run_batch(
     flowmap, valve_maps, boom:
         As for :func:`progvalve.simulate`, shared by every run.
     chunk_size:
-        Runs per task; default: the batch split into about :data:`CHUNKS_PER_WORKER` tasks
-        per worker.
+        Runs per task; default: the batch split into about 8 tasks per worker.
     on_result, cancel:
         Hooks, see the module docstring.
     """
@@ -557,7 +552,7 @@ def run_batch(
     own = executor is None
     ex = make_executor(scheduler, workers) if executor is None else executor
     n_workers = ex.workers
-    size = chunk_size or max(1, math.ceil(len(cfgs) / (CHUNKS_PER_WORKER * n_workers)))
+    size = chunk_size or max(1, math.ceil(len(cfgs) / (8 * n_workers)))
     chunks = [
         _Chunk(
             start,
