@@ -234,6 +234,12 @@ def main() -> int:
     ap.add_argument("--rounds", type=int, default=2, help="rounds of each code")
     ap.add_argument("--batch-runs", type=int, default=200, help="runs of the batch")
     ap.add_argument("--base", type=Path, default=None, help="checkout to compare with")
+    ap.add_argument(
+        "--caches",
+        type=Path,
+        default=None,
+        help="directory of the codes' kernel caches (DIR/base, DIR/this), kept between runs",
+    )
     ap.add_argument("--skip-service", action="store_true")
     ap.add_argument("--skip-monte-carlo", action="store_true")
     ap.add_argument(
@@ -246,8 +252,9 @@ def main() -> int:
     codes = {"this": REPO} if args.base is None else {"base": args.base.resolve(), "this": REPO}
     load_before = os.getloadavg()
     out: dict[str, Any] = {"worker_niceness": args.worker_niceness, "codes": {}}
-    with tempfile.TemporaryDirectory() as caches:
-        cache = {name: Path(caches) / name for name in codes}
+    with tempfile.TemporaryDirectory() as tmp_caches:
+        caches = args.caches or Path(tmp_caches)
+        cache = {name: caches / name for name in codes}
         for name, code in codes.items():
             warm_cache(code, cache[name])
         results: dict[str, dict[str, Any]] = {name: {"service": []} for name in codes}

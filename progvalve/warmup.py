@@ -69,7 +69,7 @@ PARTS = ("runs", "others")
 """The parts of a build, in order; runs are compiled once ``runs`` is built."""
 COLD_START_ENV = "PROGVALVE_COLD_START"
 """``background`` (default): runs go on uncompiled while the engine builds behind them;
-``wait``: a process compiles the engine (or waits for the one that does) before its first run."""
+``wait``: a process waits for the build (starting it if none runs) before its first run."""
 POLL_S = 0.5
 """Interval of the looks at a build that is awaited in part."""
 TWIN_CHUNK_SAMPLES = 250
