@@ -11,9 +11,10 @@ figures of another checkout (``--base DIR``) measured in the same session.
    is done (the list ``GET /api/batches`` polled every 50 ms). Runs/s = runs / that wall time, per
    round; the CPU time per run of the API process and of the workers (psutil).
 3. **Monte Carlo**: 1000 runs with :func:`progvalve.batch.run_batch` (metrics only) on warm
-   local pools of 1 and 2 workers, rounds alternating (``benchmarks/pools.py``), in a process
-   of each code; the ratio of the medians. Beside it the machine's own 1 → 2 scaling: the same
-   runs split over two independent processes (plain ``simulate`` loops) against one.
+   local pools of 1 and 2 workers, in a process of each code, all of them in turns every
+   round; the ratio of the medians and of each round. Beside it the machine's own 1 → 2
+   scaling: the same runs split over two independent processes (plain ``simulate`` loops)
+   against one.
 
 Every code uses a kernel cache of its own, compiled before anything is timed. Each round
 serves every code once, in turns (the order alternates). The load average is printed before
@@ -49,29 +50,30 @@ N_MONTE_CARLO = 1000
 PAYLOADS_KG = [0.0, 5.0, 10.0, 15.0, 20.0, 25.0, 30.0, 35.0, 40.0, 45.0]
 
 MONTE_CARLO_SCRIPT = """\
-import json, statistics, sys, time
-from benchmarks.pools import alternate_pools
-from progvalve.batch import monte_carlo_configs, run_batch
+import json, sys, time
+from progvalve.batch import LocalExecutor, monte_carlo_configs, run_batch
 
-n, rounds = int(sys.argv[1]), int(sys.argv[2])
-cfgs = monte_carlo_configs(n, seed=0)
+def main():
+    cfgs = monte_carlo_configs(int(sys.argv[1]), seed=0)
+    pools = {w: LocalExecutor(w) for w in (1, 2)}
+    for w, ex in pools.items():  # started and warm before any clock starts
+        run_batch(cfgs[: 2 * w], executor=ex)
+    print("ready", flush=True)
+    last = {}
+    for line in sys.stdin:  # one batch on the pool of that many workers per line
+        w = int(line)
+        t0 = time.perf_counter()
+        last[w] = [r.metrics for r in run_batch(cfgs, executor=pools[w])]
+        print(json.dumps({"wall_s": time.perf_counter() - t0}), flush=True)
+    print(json.dumps({"metrics_identical": last.get(1) == last.get(2)}), flush=True)
+    for ex in pools.values():
+        ex.close()
 
-def noop(x):
-    return x
-
-def warm(w, ex):
-    run_batch(cfgs[: 2 * w], executor=ex)
-
-walls, last = alternate_pools(cfgs, rounds, warm)
-metrics = {w: [r.metrics for r in res] for w, res in last.items()}
-med = {w: statistics.median(v) for w, v in walls.items()}
-print(json.dumps({
-    "wall_s": walls,
-    "runs_per_s_median": {w: n / m for w, m in med.items()},
-    "scaling_1_to_2": med[1] / med[2],
-    "metrics_identical": metrics[1] == metrics[2],
-}))
+if __name__ == "__main__":
+    main()
 """
+"""A process of one code with warm pools of 1 and 2 workers, running the Monte Carlo on the
+pool each line of its input names."""
 
 CONTROL_SCRIPT = """\
 import json, sys, time
@@ -178,18 +180,50 @@ def service_round(
     }
 
 
-def monte_carlo(code: Path, cache: Path, rounds: int) -> dict[str, Any]:
-    out = subprocess.run(
-        [sys.executable, "-c", MONTE_CARLO_SCRIPT, str(N_MONTE_CARLO), str(rounds)],
-        env=code_env(code, cache),
-        cwd=code,
-        capture_output=True,
-        text=True,
-        timeout=3600,
-        check=True,
-    )
-    result: dict[str, Any] = json.loads(out.stdout.strip().splitlines()[-1])
-    return result
+def monte_carlo(
+    codes: dict[str, Path], caches: dict[str, Path], rounds: int
+) -> dict[str, dict[str, Any]]:
+    """The Monte Carlo on pools of 1 and 2 workers of every code, all kept warm in a process
+    per code and run in turns (code after code, pool after pool, every round), so that the
+    machine's load changes all of them alike."""
+    procs = {}
+    for name, code in codes.items():
+        p = subprocess.Popen(
+            [sys.executable, "-c", MONTE_CARLO_SCRIPT, str(N_MONTE_CARLO)],
+            env=code_env(code, caches[name]),
+            cwd=code,
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        assert p.stdout is not None and p.stdout.readline().strip() == "ready"
+        procs[name] = p
+    walls: dict[str, dict[int, list[float]]] = {name: {1: [], 2: []} for name in codes}
+    for k in range(rounds):
+        order = list(procs) if k % 2 == 0 else list(reversed(procs))
+        for name in order:
+            p = procs[name]
+            assert p.stdin is not None and p.stdout is not None
+            for w in (1, 2):
+                p.stdin.write(f"{w}\n")
+                p.stdin.flush()
+                walls[name][w].append(float(json.loads(p.stdout.readline())["wall_s"]))
+    out: dict[str, dict[str, Any]] = {}
+    for name, p in procs.items():
+        assert p.stdin is not None and p.stdout is not None
+        p.stdin.close()
+        identical = json.loads(p.stdout.readline())["metrics_identical"]
+        p.wait(timeout=120)
+        w = walls[name]
+        med = {n: statistics.median(v) for n, v in w.items()}
+        out[name] = {
+            "wall_s": w,
+            "ratio_per_round": [a / b for a, b in zip(w[1], w[2], strict=True)],
+            "runs_per_s_median": {n: N_MONTE_CARLO / m for n, m in med.items()},
+            "scaling_1_to_2": med[1] / med[2],
+            "metrics_identical": identical,
+        }
+    return out
 
 
 def control(code: Path, cache: Path, rounds: int) -> dict[str, Any]:
@@ -277,9 +311,9 @@ def main() -> int:
                         flush=True,
                     )
         if not args.skip_monte_carlo:
-            for name, code in codes.items():
-                results[name]["monte_carlo"] = monte_carlo(code, cache[name], args.rounds)
-                print(f"monte carlo {name}: {results[name]['monte_carlo']}", file=sys.stderr)
+            for name, mc in monte_carlo(codes, cache, args.rounds).items():
+                results[name]["monte_carlo"] = mc
+                print(f"monte carlo {name}: {mc}", file=sys.stderr)
             results["machine_control"] = {"control": control(REPO, cache["this"], args.rounds)}
     for name, res in results.items():
         rows = res.get("service") or []
