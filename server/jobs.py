@@ -3,7 +3,9 @@
 Runs move queued → running → done, failed or cancelled. The runner keeps at most ``workers``
 runs on the executor (the local spawn pool, or a Dask cluster when a scheduler is set) and
 holds the rest itself in :class:`FairQueue`, one lane per batch plus one for single runs,
-served round robin, so a large sweep does not starve a single run or another batch.
+served round robin, so a large sweep does not starve a single run or another batch. A worker
+whose run has come back takes the next one at once: a thread of its own stores the results,
+so a slow write (SQLite checkpointing its log) holds up neither the executor nor the workers.
 Calibrations and tunings are submitted to the same executor (:meth:`JobRunner.submit_task`);
 nothing CPU-bound runs in the API process.
 
@@ -63,6 +65,9 @@ SINGLE_LANE = ""
 """Lane of runs that belong to no batch."""
 DB_PROGRESS_EVERY_S = 0.5
 """How often the live progress of a running run is written to the store."""
+STORE_BACKLOG = 8
+"""How many finished runs may wait for their result to be stored while the workers go on
+with the next runs (each holds its series, a few hundred kB)."""
 
 JobTarget = Callable[[worker.JobInputs], worker.JobResult]
 
@@ -301,6 +306,12 @@ class JobRunner:
         self._cond = threading.Condition()
         self._queue = FairQueue()
         self._inflight: dict[str, _InFlight] = {}
+        """Runs dispatched and not yet stored (on a worker, or finished and waiting to be
+        stored)."""
+        self._busy: set[str] = set()
+        """Runs on a worker: the ones of ``_inflight`` whose result has not come back."""
+        self._results: deque[tuple[str, worker.JobResult]] = deque()
+        """Results that came back, waiting for the store thread (:meth:`_store_loop`)."""
         self._finished_live: OrderedDict[str, LiveProgress] = OrderedDict()
         self._executor: Executor | None = None
         self._links: LinkHub | None = None
@@ -331,7 +342,10 @@ class JobRunner:
         with self._cond:
             for run in queued:
                 self._queue.push(run.batch_id or SINGLE_LANE, run.id)
-        targets = [(self._dispatch_loop, "progvalve-dispatch")]
+        targets = [
+            (self._dispatch_loop, "progvalve-dispatch"),
+            (self._store_loop, "progvalve-store"),
+        ]
         if self._prestart:
             targets.append((self._warm, "progvalve-warm"))
         for fn, name in targets:
@@ -479,7 +493,9 @@ class JobRunner:
         while True:
             with self._cond:
                 while not self._stopping and not (
-                    self._queue and len(self._inflight) < self._workers
+                    self._queue
+                    and len(self._busy) < self._workers
+                    and len(self._inflight) < self._workers + STORE_BACKLOG
                 ):
                     self._cond.wait()
                 if self._stopping:
@@ -487,6 +503,7 @@ class JobRunner:
                 run_id = self._queue.pop()
                 assert run_id is not None
                 self._inflight[run_id] = _InFlight(run_id)
+                self._busy.add(run_id)
             try:
                 self._start(run_id)
             except Exception as exc:
@@ -546,7 +563,24 @@ class JobRunner:
             else:
                 reason = f"worker error: {exc!r}"
             result = worker.JobResult("failed", None, reason, 0.0)
-        self._finish(run_id, result)
+        # called on the executor's thread: the worker is free now, and storing its result
+        # (a write of its series, seconds when SQLite checkpoints) must not hold up the
+        # executor or the next run, so the store thread does it
+        with self._cond:
+            self._busy.discard(run_id)
+            self._results.append((run_id, result))
+            self._cond.notify_all()
+
+    def _store_loop(self) -> None:
+        """Store the results that came back, in the order they came (:meth:`_finish`)."""
+        while True:
+            with self._cond:
+                while not self._stopping and not self._results:
+                    self._cond.wait()
+                if self._stopping:
+                    return
+                run_id, result = self._results.popleft()
+            self._finish(run_id, result)
 
     def _finish(self, run_id: str, result: worker.JobResult) -> None:
         try:
@@ -604,6 +638,7 @@ class JobRunner:
     def _release(self, run_id: str) -> None:
         with self._cond:
             self._inflight.pop(run_id, None)
+            self._busy.discard(run_id)
             self._cancel_requested.discard(run_id)
             self._cond.notify_all()
         if self._links is not None:

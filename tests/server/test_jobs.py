@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import threading
 from concurrent.futures import Future
 from pathlib import Path
 from typing import Any
@@ -15,7 +16,8 @@ from progvalve_server.jobs import check_job_room, job_result
 from progvalve_server.main import create_app
 from progvalve_server.storage import SqliteRepository, TuningRecord, utc_now
 from tests.server.conftest import SHORT, make_settings, wait_run
-from tests.server.jobtargets import CRASH_SEED, crash_on_seed
+from tests.server.jobtargets import CRASH_SEED, crash_on_seed, quick_job
+from tests.waiting import eventually
 
 
 @pytest.mark.slow
@@ -86,3 +88,35 @@ def test_a_job_without_a_result_is_stored_as_failed_with_the_reason(tmp_path: Pa
     check_job_room(repo, "tunings", 2)
     check_job_room(repo, "calibrations", 1)
     repo.close()
+
+
+def test_a_slow_store_does_not_hold_up_the_next_run(tmp_path: Path) -> None:
+    """The worker takes the next run while the result of the last one is still being stored
+    (a slow write, as when SQLite checkpoints its log)."""
+    app = create_app(make_settings(tmp_path), job_target=quick_job)
+    with TestClient(app) as c:
+        repo = app.state.progvalve.repo
+        storing, release = threading.Event(), threading.Event()
+        finish_run = repo.finish_run
+
+        def slow_finish_run(run_id: str, outcome: Any, *, only_if: Any) -> bool:
+            if outcome.status == "done":
+                storing.set()
+                assert release.wait(60.0)
+            return bool(finish_run(run_id, outcome, only_if=only_if))
+
+        repo.finish_run = slow_finish_run
+        try:
+            first = c.post("/api/runs", json=SHORT).json()["id"]
+            assert storing.wait(60.0)  # the first run is done, its result held in the store
+            second = c.post("/api/runs", json=SHORT).json()["id"]
+            eventually(
+                lambda: c.get(f"/api/runs/{second}").json()["status"] != "queued",
+                60.0,
+                what="the second run to leave the queue",
+            )
+            assert c.get(f"/api/runs/{first}").json()["status"] == "running"  # not stored yet
+        finally:
+            release.set()
+        assert wait_run(c, first)["status"] == "done"
+        assert wait_run(c, second)["status"] == "done"
