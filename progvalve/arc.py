@@ -578,7 +578,7 @@ def adapt(theta_hat: float, rate: float, lo: float, hi: float, dt_s: float) -> f
     return min(max(theta_hat + dt_s * proj_rate(theta_hat, rate, lo, hi), lo), hi)
 
 
-@kernel
+@inlined_kernel
 def motion_ls_update(
     c: Any, mem: ArcMemory, q: float, qdot: float, jp: float, psi_a: float, w: float, qr_dot: float
 ) -> tuple[float, float]:
@@ -645,16 +645,23 @@ def motion_ls_update(
     cs[S.samples] = n + 1.0
     if not run:
         return arc[A.theta1], arc[A.theta2]
+    # P stays symmetric (it starts diagonal, and K φᵀP = P φ φᵀP/den is symmetric entry by
+    # entry: the product of two entries of P φ does not depend on their order), so each
+    # update is computed once per pair and written to both halves
     trace = 0.0
     for i in range(N_LS):
         cs[S.theta_0 + i] += cs[S.pphi_0 + i] / den * err / sc[i]
-        for j in range(N_LS):
-            ps[i, j] -= cs[S.pphi_0 + i] * cs[S.pphi_0 + j] / den
+        for j in range(i, N_LS):
+            pij = ps[i, j] - cs[S.pphi_0 + i] * cs[S.pphi_0 + j] / den
+            ps[i, j] = pij
+            ps[j, i] = pij
         trace += ps[i, i]
     if trace < c.ls_p_max:
         for i in range(N_LS):
-            for j in range(N_LS):
-                ps[i, j] /= c.ls_lambda
+            for j in range(i, N_LS):
+                pij = ps[i, j] / c.ls_lambda
+                ps[i, j] = pij
+                ps[j, i] = pij
     # projection onto the stated bounds, every parameter
     for i in range(N_LS):
         cs[S.theta_0 + i] = min(max(cs[S.theta_0 + i], c.ls_lo[i]), c.ls_hi[i])

@@ -43,7 +43,7 @@ from progvalve.flowmap import (
     full_open_dp,
     map_bank,
 )
-from progvalve.jit import kernel
+from progvalve.jit import inlined_kernel, kernel
 from progvalve.records import index, to_record
 
 FloatArray = NDArray[np.float64]
@@ -156,7 +156,7 @@ def new_mode_state() -> FloatArray:
 # -- kernels ----------------------------------------------------------------------------------
 
 
-@kernel
+@inlined_kernel
 def hsre_capacity_n(b: Any, m: MapBank, ms: FloatArray, xdot_m_s: float) -> float:
     """Largest load force P_L that HSRE can hold while extending at ``xdot_m_s``.
 
@@ -172,7 +172,7 @@ def hsre_capacity_n(b: Any, m: MapBank, ms: FloatArray, xdot_m_s: float) -> floa
     return cap
 
 
-@kernel
+@inlined_kernel
 def lsrr_rod_pa(b: Any, m: MapBank, ms: FloatArray, p_l_req_n: float, xdot_m_s: float) -> float:
     """Highest rod pressure LSRR can hold while the head, loaded with ``p_l_req_n``, pushes the
     rod's inflow A2|ẋ| through valve 3 fully open (Pa): P1 A1 − P2 A2 = P_L with
@@ -193,7 +193,7 @@ def switch_mode(ms: FloatArray, mode: int, t_s: float) -> None:
             ms[MODE_STATE.last_motion] = mode
 
 
-@kernel
+@inlined_kernel
 def select_mode(
     task: Any,
     standard_only: bool,
@@ -355,7 +355,7 @@ def valve_command(m: MapBank, i: int, q_m3_s: float, dp_pa: float, belief: Valve
     return park
 
 
-@kernel
+@inlined_kernel
 def allocate_commands(
     mode: int,
     q1m_m3_s: float,

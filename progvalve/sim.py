@@ -85,7 +85,12 @@ from progvalve.records import (
     to_array_record,
     to_record,
 )
-from progvalve.trajectory import Trajectory, TrajectoryTable, reference_at, standard_at
+from progvalve.trajectory import (
+    Trajectory,
+    TrajectoryTable,
+    reference_and_standard_at,
+    reference_at,
+)
 from progvalve.truetheta import ARITHMETIC_ERRORS, run_true_theta
 from progvalve.valveid import VID_STATE
 from progvalve.valves import N_VALVES, ValveDeviation
@@ -374,12 +379,18 @@ def measure(
 
 @inlined_kernel
 def control_sample(
-    r: RunConstants, s: RunState, k: int, t_s: float, ref: tuple[float, float, float, float]
+    r: RunConstants,
+    s: RunState,
+    k: int,
+    t_s: float,
+    ref: tuple[float, float, float, float],
+    standard_now: bool,
 ) -> bool:
     """Measure, run the controller, check its output; True when every output is finite.
 
-    ``ref`` is the reference (q_d, q̇_d, q̈_d, q⃛_d) at ``t_s``
-    (:func:`~progvalve.trajectory.reference_at`); the controller believes the machine
+    ``ref`` is the reference (q_d, q̇_d, q̈_d, q⃛_d) at ``t_s`` and ``standard_now`` whether it
+    asks for the standard modes there (:func:`~progvalve.trajectory.reference_and_standard_at`);
+    the controller believes the machine
     ``r.boom`` and the maps ``r.ctrl_maps`` and writes its output to ``s.out``
     (:func:`measure` for what it receives).
     """
@@ -392,9 +403,9 @@ def control_sample(
         pid_step(cfg.pid, cfg.adaptation.theta0, b, cm, s.pid, cfg.dt_control_s, meas, ref, out)
     else:
         t_ahead = t_s + cfg.task.preview_s
-        ahead = reference_at(r.traj, t_ahead)
+        ahead, standard_ahead = reference_and_standard_at(r.traj, t_ahead)
         # the reference's own choice of the standard modes, now or for the move ahead
-        standard = standard_at(r.traj, t_s) or standard_at(r.traj, t_ahead)
+        standard = standard_now or standard_ahead
         arc_step(r.arc, b, cm, s.ctrl, t_s, meas, ref, ahead, standard, out)
     ok = True
     for i in range(out.shape[0]):
@@ -477,8 +488,8 @@ def run_samples(r: RunConstants, s: RunState, k_begin: int, k_end: int) -> tuple
         totals[TOTALS.k] = k
         totals[TOTALS.phase] = PHASE_CONTROL
         # the reference once per sample: for the controller and for the log
-        ref = reference_at(r.traj, t)
-        if not control_sample(r, s, k, t, ref):
+        ref, standard_now = reference_and_standard_at(r.traj, t)
+        if not control_sample(r, s, k, t, ref, standard_now):
             for i in range(out.shape[0]):
                 if not math.isfinite(out[i]):
                     return RUN_NONFINITE_CONTROL, k, i

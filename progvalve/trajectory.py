@@ -40,7 +40,7 @@ import numpy as np
 import numpy.typing as npt
 
 from progvalve.errors import ConfigError
-from progvalve.jit import kernel
+from progvalve.jit import inlined_kernel, kernel
 
 __all__ = [
     "MoveProfile",
@@ -48,6 +48,7 @@ __all__ = [
     "TrajectoryParams",
     "TrajectoryTable",
     "plan_move",
+    "reference_and_standard_at",
     "reference_at",
 ]
 
@@ -283,10 +284,12 @@ def segment_at(tr: TrajectoryTable, t_s: float) -> tuple[int, float]:
     return lo - 1, tau - tr.starts[lo - 1]
 
 
-@kernel
-def reference_at(tr: TrajectoryTable, t_s: float) -> tuple[float, float, float, float]:
-    """(q_d, q̇_d, q̈_d, q⃛_d) at ``t_s`` (negative times count as 0; docs/model/trajectory.md)."""
-    k, x = segment_at(tr, t_s)
+@inlined_kernel
+def reference_in_segment(
+    tr: TrajectoryTable, k: int, x: float
+) -> tuple[float, float, float, float]:
+    """(q_d, q̇_d, q̈_d, q⃛_d) at time ``x`` into segment ``k`` of the table (:func:`segment_at`;
+    −1 before the first move or for a constant reference)."""
     if k < 0:
         return tr.q_start_rad, 0.0, 0.0, 0.0
     c = tr.coef[k]
@@ -299,10 +302,27 @@ def reference_at(tr: TrajectoryTable, t_s: float) -> tuple[float, float, float, 
 
 
 @kernel
+def reference_at(tr: TrajectoryTable, t_s: float) -> tuple[float, float, float, float]:
+    """(q_d, q̇_d, q̈_d, q⃛_d) at ``t_s`` (negative times count as 0; docs/model/trajectory.md)."""
+    k, x = segment_at(tr, t_s)
+    return reference_in_segment(tr, k, x)
+
+
+@kernel
 def standard_at(tr: TrajectoryTable, t_s: float) -> bool:
     """True where the reference at ``t_s`` is to be served in the standard modes only."""
     k, _ = segment_at(tr, t_s)
     return k >= 0 and tr.standard[k] != 0.0
+
+
+@kernel
+def reference_and_standard_at(
+    tr: TrajectoryTable, t_s: float
+) -> tuple[tuple[float, float, float, float], bool]:
+    """:func:`reference_at` and :func:`standard_at` at ``t_s`` from one segment lookup (the
+    sample loop needs both at every sample)."""
+    k, x = segment_at(tr, t_s)
+    return reference_in_segment(tr, k, x), k >= 0 and tr.standard[k] != 0.0
 
 
 @kernel
