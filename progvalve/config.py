@@ -351,6 +351,15 @@ class Uncertainty:
 
 
 Profile = Literal["ideal", "rig"]
+PlantIntegrator = Literal["rk4", "ros2"]
+"""The plant's integrators (docs/model/simulation.md, §Sampling and integration): classic
+RK4, or the two-stage Rosenbrock-W method ROS2, implicit in the chamber and supply
+pressures."""
+DEFAULT_INTEGRATOR: dict[str, PlantIntegrator] = {"ideal": "rk4", "rig": "ros2"}
+"""Each profile's default ``plant_integrator``, chosen by its local error
+(docs/model/simulation.md, §Accuracy of the plant step)."""
+DEFAULT_SUBSTEPS: dict[str, int] = {"rk4": 4, "ros2": 1}
+"""Each integrator's default ``plant_substeps``."""
 """``ideal``: the model of docs/model/boom.md exactly; ``rig`` (the default): with the
 imperfections of real hardware (docs/model/rig.md)."""
 
@@ -599,8 +608,12 @@ class RunConfig:
     """The rig plant's imperfections (docs/model/rig.md); rig profile only."""
     dt_control_s: float = 1.0e-3
     """Controller sample time (1 kHz, zero-order hold; docs/model/simulation.md, §Simulation)."""
-    plant_substeps: int = 4
-    """Fixed RK4 steps of the plant per controller sample."""
+    plant_integrator: PlantIntegrator | None = None
+    """The plant's integrator, ``"rk4"`` or ``"ros2"``; ``None``: the profile's
+    (:data:`DEFAULT_INTEGRATOR`)."""
+    plant_substeps: int | None = None
+    """Fixed steps of the plant's integrator per controller sample; ``None``: the
+    integrator's (:data:`DEFAULT_SUBSTEPS`)."""
     log_every: int = 1
     """Log every n-th controller sample."""
 
@@ -689,8 +702,18 @@ class RunConfig:
             v = getattr(self.trajectory, name)
             if not lo <= v <= hi:
                 raise ConfigError(f"trajectory.{name}", f"must be in [{lo:g}, {hi:g}], got {v!r}")
-        if not 1 <= self.plant_substeps <= 1000:
-            raise ConfigError("plant_substeps", f"must be in 1 … 1000, got {self.plant_substeps!r}")
+        if self.plant_integrator is not None and self.plant_integrator not in get_args(
+            PlantIntegrator
+        ):
+            raise ConfigError(
+                "plant_integrator",
+                f"must be 'rk4', 'ros2' or null, got {self.plant_integrator!r}",
+            )
+        substeps = self.plant_substeps
+        if substeps is not None and (
+            isinstance(substeps, bool) or not isinstance(substeps, int) or not 1 <= substeps <= 1000
+        ):
+            raise ConfigError("plant_substeps", f"must be in 1 … 1000 or null, got {substeps!r}")
         if not 1 <= self.log_every <= 10_000:
             raise ConfigError("log_every", f"must be in 1 … 10000, got {self.log_every!r}")
 
@@ -710,10 +733,17 @@ class RunConfig:
     def cost(self, n_series: int) -> tuple[int, int]:
         """(logged values, plant steps) of a run that logs ``n_series`` series: n
         (:attr:`n_samples`) controller samples, n // log_every + 1 logged samples of each
-        series, ``plant_substeps`` RK4 steps per sample (docs/model/simulation.md,
+        series, :meth:`plant_steps` steps of the plant per sample (docs/model/simulation.md,
         §Sampling and integration)."""
         n = self.n_samples
-        return n_series * (n // self.log_every + 1), n * self.plant_substeps
+        return n_series * (n // self.log_every + 1), n * self.plant_steps()[1]
+
+    def plant_steps(self) -> tuple[PlantIntegrator, int]:
+        """(integrator, steps per controller sample) of the plant: ``plant_integrator`` and
+        ``plant_substeps``, or their defaults for the profile and the integrator."""
+        integrator = self.plant_integrator or DEFAULT_INTEGRATOR[self.profile]
+        substeps = self.plant_substeps or DEFAULT_SUBSTEPS[integrator]
+        return integrator, substeps
 
     def effective_valves(self) -> tuple[ValveDeviation, ...]:
         """The true valves with the profile's defaults filled in."""

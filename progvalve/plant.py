@@ -4,9 +4,10 @@
 ideal model of docs/model/boom.md (eq. 1-3 with the true valves of docs/model/valves.md), or
 on the rig profile :func:`rig_plant_derivative` (docs/model/rig.md: valve lag states, seal
 friction, leakage, line reliefs, entrained air, cavitation voids and a supply line fed by a
-pressure-compensated pump). :func:`rk4_step` is the one integrator step of the project: the
-simulation loop (:func:`progvalve.sim.hold_interval`) and the replay of a measured log
-(:func:`progvalve.validation.replay_chambers`) both step the plant with it.
+pressure-compensated pump). :func:`plant_step` is the one integrator step of the project,
+classic RK4 or the Rosenbrock-W method ROS2 (docs/model/simulation.md, §Sampling and
+integration): the simulation loop (:func:`progvalve.sim.hold_interval`) and the replay of a
+measured log (:func:`progvalve.validation.replay_chambers`) both step the plant with it.
 
 The kernels read three records (:mod:`progvalve.records` explains the form): a
 :class:`PlantSetup` (what the plant's kernels read and never write), a :class:`ValveHold`
@@ -32,10 +33,10 @@ from progvalve.boom import (
     valve_pressure_drops_,
     valve_pressure_drops_at_,
 )
-from progvalve.config import RunConfig
+from progvalve.config import PlantIntegrator, RunConfig
 from progvalve.flowmap import MapBank
 from progvalve.jit import inlined_kernel, kernel
-from progvalve.records import index
+from progvalve.records import codes, index
 from progvalve.units import M3_S_PER_LPM
 from progvalve.valves import (
     N_VALVES,
@@ -79,6 +80,24 @@ P_VAPOUR_PA = 0.0
 §Cavitation)."""
 RELIEF_OVERRIDE_PA = 0.5e6
 """Pressure override at which a relief passes the pump's full flow (estimate)."""
+INTEGRATOR = codes(PlantIntegrator)
+"""The plant's integrators as integer codes (``INTEGRATOR.ros2``, ...)."""
+ROS2_GAMMA = 1.0 + 1.0 / math.sqrt(2.0)
+"""γ of ROS2 (Verwer, Spee, Blom & Hundsdorfer 1999, eq. 2.3): L-stable for the exact
+Jacobian (docs/model/simulation.md, §The ROS2 step)."""
+JACOBIAN_COLUMNS = (PLANT_STATE.p1_pa, PLANT_STATE.p2_pa, PLANT_STATE.ps_pa)
+"""The states whose columns of ∂f/∂x ROS2 takes by finite differences: the chamber
+pressures, and on the rig the supply pressure (docs/model/simulation.md, §Stiffness); every
+other column of its matrix J is zero."""
+JACOBIAN_REL_STEP = 1.0e-6
+JACOBIAN_ABS_STEP_PA = 1.0
+"""Finite-difference step of a Jacobian column: 1e-6 of the pressure plus 1 Pa."""
+
+
+def integrator_code(name: str) -> int:
+    """The :data:`INTEGRATOR` code of ``name`` (``"rk4"`` or ``"ros2"``)."""
+    code: int = getattr(INTEGRATOR, name)
+    return code
 
 
 class PlantLoads(NamedTuple):
@@ -152,6 +171,10 @@ class PlantSetup(NamedTuple):
     q_min_rad: float
     """The end stops as joint angles (docs/model/boom.md)."""
     q_max_rad: float
+    integrator: int
+    """The plant's integrator (:data:`INTEGRATOR`)."""
+    substeps: int
+    """Its steps per controller sample."""
 
 
 class ValveHold(NamedTuple):
@@ -184,10 +207,11 @@ def new_valve_hold(maps: MapBank) -> ValveHold:
 
 
 class Stages(NamedTuple):
-    """Scratch of :func:`rk4_step` for a state of ``n`` entries."""
+    """Scratch of :func:`plant_step` for a state of ``n`` entries."""
 
     k: FloatArray
-    """(4, n): the stage derivatives k1 … k4."""
+    """(4, n): RK4's stage derivatives k1 … k4; ROS2's f(x_n), k1, k2 and the latest
+    evaluation."""
     xs: FloatArray
     """The stage state."""
     qv: FloatArray
@@ -200,11 +224,20 @@ class Stages(NamedTuple):
     """:data:`AUX` of the step's first stage."""
     motion: FloatArray
     """(3, 3): a motion imposed on the step, rows at its start, middle and end, columns angle,
-    speed and supply pressure (:func:`rk4_step`)."""
+    speed and supply pressure (:func:`plant_step`)."""
+    jac: FloatArray
+    """(3, n): ROS2's Jacobian columns, ∂f/∂x_c for c in :data:`JACOBIAN_COLUMNS`."""
+    w: FloatArray
+    """(3, 3): scratch of W = I − γhJ restricted to those columns' rows and columns."""
+    w_inv: FloatArray
+    """(3, 3): its inverse."""
+    kc: FloatArray
+    """(3,): scratch of :func:`ros2_solve`."""
 
 
 def new_stages(n_x: int) -> Stages:
-    """Scratch of :func:`rk4_step` for a state of ``n_x`` entries."""
+    """Scratch of :func:`plant_step` for a state of ``n_x`` entries."""
+    nc = len(JACOBIAN_COLUMNS)
     return Stages(
         k=np.zeros((4, n_x)),
         xs=np.zeros(n_x),
@@ -213,6 +246,10 @@ def new_stages(n_x: int) -> Stages:
         qv0=np.zeros(N_VALVES),
         aux0=np.zeros(len(AUX)),
         motion=np.zeros((3, 3)),
+        jac=np.zeros((nc, n_x)),
+        w=np.zeros((nc, nc)),
+        w_inv=np.zeros((nc, nc)),
+        kc=np.zeros(nc),
     )
 
 
@@ -232,6 +269,22 @@ def relief_flow_m3_s(p_pa: float, crack_pa: float, conductance_m3_s_pa: float) -
         q: float = conductance_m3_s_pa * (p_pa - crack_pa)
         return q
     return 0.0
+
+
+@inlined_kernel
+def pump_delivery(rig: RigSetup, p_supply_pa: float, ps_pa: float, aux: FloatArray) -> float:
+    """The pressure-compensated pump at supply pressure ``ps_pa`` (docs/model/rig.md,
+    §Supply): its delivery and hydraulic power into ``aux`` (:data:`AUX`); returns the
+    delivery, m³/s.
+
+    Q_pump = Q_max clip((P_s − p_s)/Δp_c, 0, 1): the compensator's proportional band below
+    P_s, and the check valve keeps the delivery >= 0."""
+    q_pump: float = rig.pump_max_flow_m3_s * min(
+        max((p_supply_pa - ps_pa) / rig.compensator_band_pa, 0.0), 1.0
+    )
+    aux[AUX.pump_flow_m3_s] = q_pump
+    aux[AUX.pump_power_w] = ps_pa * q_pump
+    return q_pump
 
 
 @kernel
@@ -306,16 +359,11 @@ def rig_plant_derivative(
     dx[P.qdot_rad_s] = boom_acceleration_(b, loads.payload_kg, q, qdot, dxdq, p1, p2, torque)
     dx[P.p1_pa], dx[P.void1_m3] = chamber_rates(rig, b.beta_e_pa, p1, x[P.void1_m3], v1, n1)
     dx[P.p2_pa], dx[P.void2_m3] = chamber_rates(rig, b.beta_e_pa, p2, x[P.void2_m3], v2, n2)
-    # supply line: the compensator's proportional band below P_s; the check valve keeps the
-    # pump's delivery >= 0; what the valves return raises ps until the relief opens
-    q_pump = rig.pump_max_flow_m3_s * min(
-        max((b.p_supply_pa - ps) / rig.compensator_band_pa, 0.0), 1.0
-    )
+    # supply line: what the valves return raises ps until the relief opens
+    q_pump = pump_delivery(rig, b.p_supply_pa, ps, aux)
     q_out = qv[1] + qv[3] + relief_flow_m3_s(ps, rig.relief_pa, k_r)
     beta_s = air_bulk_modulus_pa(b.beta_e_pa, ps, rig.air_fraction)
     dx[P.ps_pa] = beta_s / rig.supply_volume_m3 * (q_pump - q_out)
-    aux[AUX.pump_flow_m3_s] = q_pump
-    aux[AUX.pump_power_w] = ps * q_pump
     for i in range(n_valves):
         tau = dev.lag_s[i]
         dx[P.u1_eff_pct + i] = (u_play[i] - x[P.u1_eff_pct + i]) / tau if tau > 0.0 else 0.0
@@ -382,53 +430,183 @@ def apply_constraints(q_min_rad: float, q_max_rad: float, x: FloatArray) -> None
         x[P.void2_m3] = max(x[P.void2_m3], 0.0)
 
 
+@kernel
+def invert_small(a: FloatArray, inv: FloatArray, n: int) -> None:
+    """``inv`` = a⁻¹ of the leading n × n block (n <= 3) by Gauss-Jordan elimination with
+    partial pivoting; ``a`` is overwritten."""
+    for r in range(n):
+        for c in range(n):
+            inv[r, c] = 1.0 if r == c else 0.0
+    for c in range(n):
+        piv = c
+        for r in range(c + 1, n):
+            if abs(a[r, c]) > abs(a[piv, c]):
+                piv = r
+        if piv != c:
+            for j in range(n):
+                a[c, j], a[piv, j] = a[piv, j], a[c, j]
+                inv[c, j], inv[piv, j] = inv[piv, j], inv[c, j]
+        d = 1.0 / a[c, c]
+        for j in range(n):
+            a[c, j] *= d
+            inv[c, j] *= d
+        for r in range(n):
+            if r != c:
+                f = a[r, c]
+                if f != 0.0:
+                    for j in range(n):
+                        a[r, j] -= f * a[c, j]
+                        inv[r, j] -= f * inv[c, j]
+
+
+@kernel
+def ros2_solve(st: Stages, nc: int, gamma_h: float, b: FloatArray, out: FloatArray) -> None:
+    """``out`` = W⁻¹ b with W = I − γhJ and J nonzero in the :data:`JACOBIAN_COLUMNS` only
+    (``st.jac``; ``st.w_inv`` is the inverse of W's block on those rows and columns).
+
+    (W k)_C = (I − γh J_CC) k_C = b_C gives k_C = W_CC⁻¹ b_C; every other row reads
+    k_r − γh Σ_c J_rc k_c = b_r, a back-substitution (docs/model/simulation.md, §The ROS2
+    step)."""
+    C = JACOBIAN_COLUMNS
+    kc = st.kc
+    for a in range(nc):
+        acc = 0.0
+        for c in range(nc):
+            acc += st.w_inv[a, c] * b[C[c]]
+        kc[a] = acc
+    for r in range(out.shape[0]):
+        acc = b[r]
+        for c in range(nc):
+            acc += gamma_h * st.jac[c, r] * kc[c]
+        out[r] = acc
+    for a in range(nc):
+        out[C[a]] = kc[a]
+
+
 @inlined_kernel
-def rk4_step(
+def plant_step(
     p: PlantSetup, hold: ValveHold, t0_s: float, t_mid_s: float, t1_s: float, h: float,
-    imposed: bool, x: FloatArray, st: Stages,
+    first: bool, last: bool, imposed: bool, x: FloatArray, st: Stages,
 ) -> None:  # fmt: skip
-    """One classic RK4 step of length ``h`` of the plant from (t0, x), then the constraints.
+    """One step of length ``h`` of the plant from (t0, x) with ``p.integrator``, then the
+    constraints.
 
     ``t_mid_s`` and ``t1_s`` are the times of the middle and the end of the step (computed by
-    the caller). The valve flows and :data:`AUX` of the first stage go to ``st.qv0`` and
-    ``st.aux0``, those of the last stage stay in ``st.qv`` and ``st.aux``. With ``imposed``,
-    the angle, its speed and (on the rig) the supply pressure are not integrated but taken from
-    ``st.motion`` (rows at the start, middle and end of the step) at every stage and at the end:
-    a replay of a measured motion (:mod:`progvalve.validation`).
+    the caller). On return ``st.qv0`` and ``st.aux0`` hold the valve flows and :data:`AUX` at
+    the step's start, ``st.qv`` and ``st.aux`` those at its end (RK4: of its last stage).
+
+    RK4: the four stages of classic Runge-Kutta. ROS2 (docs/model/simulation.md, §The ROS2
+    step; Verwer, Spee, Blom & Hundsdorfer 1999, eq. 2.3):
+    W k1 = f(x_n), W k2 = f(x_n + h k1) − 2 k1, x_n+1 = x_n + h (3/2 k1 + 1/2 k2), with
+    W = I − γhJ. ``first``: the step that starts the controller sample evaluates f(x_n) and
+    builds J by forward differences of :func:`plant_derivative` in the
+    :data:`JACOBIAN_COLUMNS`; the sample's later steps reuse that J and the f(x_n) that the
+    step before evaluated at its end. ``last``: the sample's last step, which evaluates the
+    end only where the totals need it (the ideal profile's valve flows; the rig's pump
+    depends on p_s alone, :func:`pump_delivery`).
+
+    With ``imposed`` (RK4 only), the angle, its speed and (on the rig) the supply pressure
+    are not integrated but taken from ``st.motion`` (rows at the start, middle and end of the
+    step) at every stage and at the end: a replay of a measured motion
+    (:mod:`progvalve.validation`).
     """
     P = PLANT_STATE
     n = x.shape[0]
     k, xs, qv, aux, motion = st.k, st.xs, st.qv, st.aux, st.motion
+    rk4 = p.integrator == INTEGRATOR.rk4
+    nc = 2 + p.rig.on
+    gamma_h = ROS2_GAMMA * h
     half_h = 0.5 * h
-    for s in range(4):  # the four stages of classic RK4
-        src = x
-        if s > 0:
-            step = h if s == 3 else half_h
-            for i in range(n):
-                xs[i] = x[i] + step * k[s - 1, i]
-            src = xs
-        row = 0 if s == 0 else (2 if s == 3 else 1)
-        if imposed:
-            src[P.q_rad] = motion[row, 0]
-            src[P.qdot_rad_s] = motion[row, 1]
-            if p.rig.on:
-                src[P.ps_pa] = motion[row, 2]
-        tt = t0_s if s == 0 else (t1_s if s == 3 else t_mid_s)
-        plant_derivative(p, hold, tt, src, k[s], qv, aux)
-        if s == 0:
+    # the evaluations of the step, in order: RK4 its four stages; ROS2 (first step of a
+    # sample) f(x_n), the nc Jacobian columns, then the second stage and the end
+    n_eval = 4
+    e0 = 0
+    if not rk4:
+        n_eval = nc + 3
+        if not first:
+            # f(x_n) is the previous step's end; J and W⁻¹ are the sample's
+            e0 = nc + 1
             for i in range(qv.shape[0]):
                 st.qv0[i] = qv[i]
             for i in range(aux.shape[0]):
                 st.aux0[i] = aux[i]
-    h6 = h / 6.0
-    for i in range(n):
-        x[i] = x[i] + h6 * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
-    if imposed:
-        x[P.q_rad] = motion[2, 0]
-        x[P.qdot_rad_s] = motion[2, 1]
-        if p.rig.on:
-            x[P.ps_pa] = motion[2, 2]
-    apply_constraints(p.q_min_rad, p.q_max_rad, x)
+            ros2_solve(st, nc, gamma_h, k[0], k[1])
+        if last and p.rig.on:
+            n_eval = nc + 2
+    for e in range(e0, n_eval):
+        src = xs
+        dst = k[3]
+        tt = t0_s
+        if rk4:
+            dst = k[e]
+            if e == 0:
+                src = x
+            else:
+                step = h if e == 3 else half_h
+                for i in range(n):
+                    xs[i] = x[i] + step * k[e - 1, i]
+            row = 0 if e == 0 else (2 if e == 3 else 1)
+            if imposed:
+                src[P.q_rad] = motion[row, 0]
+                src[P.qdot_rad_s] = motion[row, 1]
+                if p.rig.on:
+                    src[P.ps_pa] = motion[row, 2]
+            tt = t0_s if e == 0 else (t1_s if e == 3 else t_mid_s)
+        elif e == 0 or e == nc + 2:
+            src = x  # f(x_n); the end, f(x_n+1), the next step's f(x_n)
+            dst = k[0]
+            tt = t0_s if e == 0 else t1_s
+        elif e <= nc:
+            c = JACOBIAN_COLUMNS[e - 1]
+            for i in range(n):
+                xs[i] = x[i]
+            xs[c] = x[c] + (JACOBIAN_REL_STEP * abs(x[c]) + JACOBIAN_ABS_STEP_PA)
+        else:
+            for i in range(n):
+                xs[i] = x[i] + h * k[1, i]
+            tt = t1_s
+        plant_derivative(p, hold, tt, src, dst, qv, aux)
+        if e == 0:
+            for i in range(qv.shape[0]):
+                st.qv0[i] = qv[i]
+            for i in range(aux.shape[0]):
+                st.aux0[i] = aux[i]
+        if rk4:
+            continue
+        if 1 <= e <= nc:
+            # column e − 1 of J by a forward difference
+            c = JACOBIAN_COLUMNS[e - 1]
+            d = xs[c] - x[c]
+            for i in range(n):
+                st.jac[e - 1, i] = (k[3, i] - k[0, i]) / d
+            if e == nc:
+                w = st.w
+                for r in range(nc):
+                    for q in range(nc):
+                        w[r, q] = (1.0 if r == q else 0.0) - gamma_h * st.jac[
+                            q, JACOBIAN_COLUMNS[r]
+                        ]
+                invert_small(w, st.w_inv, nc)
+                ros2_solve(st, nc, gamma_h, k[0], k[1])
+        elif e == nc + 1:
+            for i in range(n):
+                k[3, i] = k[3, i] - 2.0 * k[1, i]
+            ros2_solve(st, nc, gamma_h, k[3], k[2])
+            for i in range(n):
+                x[i] = x[i] + h * (1.5 * k[1, i] + 0.5 * k[2, i])
+            apply_constraints(p.q_min_rad, p.q_max_rad, x)
+            if last and p.rig.on:
+                pump_delivery(p.rig, p.boom.p_supply_pa, x[P.ps_pa], aux)
+    if rk4:
+        h6 = h / 6.0
+        for i in range(n):
+            x[i] = x[i] + h6 * (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i])
+        if imposed:
+            x[P.q_rad] = motion[2, 0]
+            x[P.qdot_rad_s] = motion[2, 1]
+            if p.rig.on:
+                x[P.ps_pa] = motion[2, 2]
+        apply_constraints(p.q_min_rad, p.q_max_rad, x)
 
 
 @kernel
@@ -458,6 +636,7 @@ def plant_setup(
 ) -> PlantSetup:
     """The :class:`PlantSetup` of a run of ``cfg`` on the machine ``true_boom`` (the
     controller's ``boom`` with the rig's mismatch, or ``boom`` itself on the ideal profile)."""
+    integrator, substeps = cfg.plant_steps()
     return PlantSetup(
         loads=PlantLoads.from_config(cfg),
         rig=RigSetup.from_config(cfg, boom),
@@ -466,4 +645,6 @@ def plant_setup(
         dev=dev,
         q_min_rad=boom.q_min_rad,
         q_max_rad=boom.q_max_rad,
+        integrator=integrator_code(integrator),
+        substeps=substeps,
     )

@@ -4,7 +4,8 @@ docs/model/simulation.md describes the loop.
 
 The controller runs at 1/``dt_control_s`` (1 kHz by default) and holds its five commands
 between samples (zero-order hold). The plant (:mod:`progvalve.plant`) is integrated with
-``plant_substeps`` classic RK4 steps per sample (:func:`~progvalve.plant.rk4_step`). End stops
+``plant_substeps`` steps of ``plant_integrator`` per sample (classic RK4 or the Rosenbrock-W
+method ROS2, :func:`~progvalve.plant.plant_step`). End stops
 are hard: a state that steps past a stop is put back on it with the velocity into the stop
 removed; pressures are clamped at 0 Pa (cavitation). A run whose state or controller output
 goes non-finite stops and is reported as failed, naming it.
@@ -75,7 +76,7 @@ from progvalve.plant import (
     new_valve_hold,
     plant_derivative,
     plant_setup,
-    rk4_step,
+    plant_step,
 )
 from progvalve.records import (
     array_record_type,
@@ -280,7 +281,6 @@ def hold_interval(
     p: PlantSetup,
     hold: ValveHold,
     dt_s: float,
-    substeps: int,
     t_s: float,
     x: FloatArray,
     st: Stages,
@@ -289,22 +289,24 @@ def hold_interval(
     totals: FloatArray,
     at_rest: bool,
 ) -> None:
-    """The plant over one controller sample with the commands held: ``substeps`` RK4 steps.
+    """The plant over one controller sample with the commands held: ``p.substeps`` steps.
 
-    :func:`~progvalve.plant.rk4_step` each; the supplied volume and energy are integrated by
-    the trapezoidal rule over each step (into ``totals``). The valve flows of the first stage
-    (the sample's own flows, for the log) go to ``qv_log``, and on the rig its pump flow to
+    :func:`~progvalve.plant.plant_step` each, with ``p.integrator``; the supplied volume and
+    energy are integrated by the trapezoidal rule over each step (into ``totals``), from its
+    start and its end (RK4: its last stage). The valve flows at the sample's start (the
+    sample's own flows, for the log) go to ``qv_log``, and on the rig its pump flow to
     ``aux_log``. The energy is the supply's: P_s times the valves' supply flow on the ideal
     profile (an ideal source, which also takes flow back), the pump's delivery p_s·Q_pump >= 0
     on the rig (docs/model/rig.md, §Supply). With ``at_rest`` (the reference rests over the
     sample) it is also added to the energy spent at rest.
     """
     e0 = totals[TOTALS.energy_j]
+    substeps = p.substeps
     h = dt_s / substeps
     half_h = 0.5 * h
     for j in range(substeps):
         ts = t_s + j * h
-        rk4_step(p, hold, ts, ts + half_h, ts + h, h, False, x, st)
+        plant_step(p, hold, ts, ts + half_h, ts + h, h, j == 0, j == substeps - 1, False, x, st)
         if j == 0:
             for i in range(qv_log.shape[0]):
                 qv_log[i] = st.qv0[i]
@@ -469,7 +471,6 @@ def run_samples(r: RunConstants, s: RunState, k_begin: int, k_end: int) -> tuple
     x, x_log, totals, out, hold = s.x, s.x_log, s.totals, s.out, s.hold
     P = PLANT_STATE
     dt = cfg.dt_control_s
-    substeps = cfg.plant_substeps
     u = out[CTRL_OUT.u1_pct : CTRL_OUT.u5_pct + 1]
     p_max = 10.0 * r.boom.p_supply_pa
     for k in range(k_begin, k_end):
@@ -495,7 +496,7 @@ def run_samples(r: RunConstants, s: RunState, k_begin: int, k_end: int) -> tuple
         for i in range(x.shape[0]):
             x_log[i] = x[i]
         at_rest = abs(ref[1]) <= cfg.task.v_moving_rad_s
-        hold_interval(p, hold, dt, substeps, t, x, s.st, s.qv_log, s.aux_log, totals, at_rest)
+        hold_interval(p, hold, dt, t, x, s.st, s.qv_log, s.aux_log, totals, at_rest)
         if k % cfg.log_every == 0:
             # the log shows the state at the sample, before its interval
             log_sample(p.boom, s, col, t, ref[0], x_log)

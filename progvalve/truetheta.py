@@ -76,7 +76,7 @@ def model_residuals(
     ``res[RESIDUAL.rod_m3_s, j]`` the θ3 and θ4 that close the two pressure equations with the
     catalogue map's flows at the commands (eq. 4-5).
 
-    The derivative is the first stage of :func:`~progvalve.plant.rk4_step`:
+    The derivative is the first evaluation of :func:`~progvalve.plant.plant_step`:
     :func:`~progvalve.plant.plant_derivative` of ``plant`` at that state. The log holds no void
     volumes: the state is rebuilt with none. ``ctrl_boom`` and ``ctrl_maps`` are the machine
     and the maps the controller believes; ``hold``, ``st`` and ``x`` are scratch (a finished

@@ -35,6 +35,7 @@ from progvalve.errors import ConfigError
 from progvalve.flowmap import FlowMap, load_default_flowmap, map_bank
 from progvalve.jit import kernel, python_version
 from progvalve.plant import (
+    INTEGRATOR,
     N_IDEAL_STATES,
     PLANT_STATE,
     PlantLoads,
@@ -45,7 +46,7 @@ from progvalve.plant import (
     command_valves,
     new_stages,
     new_valve_hold,
-    rk4_step,
+    plant_step,
 )
 from progvalve.sim import resolve_engine
 from progvalve.valves import N_VALVES, ValveDeviation, _deviation_record
@@ -96,9 +97,10 @@ def replay_chambers(
     pressures; on the rig the valves' openings and the void volumes) are integrated. Over
     interval k the valves hold the commands ``log.u_pct[k]``
     (:func:`~progvalve.plant.command_valves`), and steps of at most ``max_step_s`` of the
-    simulator's integrator (:func:`~progvalve.plant.rk4_step`, with the log's motion imposed)
-    integrate the state. The valve flows at each sample go to ``out.qv_m3_s[k]``. Returns the
-    index of the first sample whose prediction is not finite, or the number of samples.
+    simulator's integrator (:func:`~progvalve.plant.plant_step` with RK4, with the log's
+    motion imposed) integrate the state. The valve flows at each sample go to
+    ``out.qv_m3_s[k]``. Returns the index of the first sample whose prediction is not finite,
+    or the number of samples.
     """
     P = PLANT_STATE
     t_s, q_rad, qdot_rad_s, ps_pa = log.t_s, log.q_rad, log.qdot_rad_s, log.ps_pa
@@ -125,7 +127,7 @@ def replay_chambers(
             t0 = t_s[k] + (j + 0.0) / steps * dt
             t_mid = t_s[k] + (j + 0.5) / steps * dt
             t1 = t_s[k] + (j + 1.0) / steps * dt
-            rk4_step(p, hold, t0, t_mid, t1, h, True, x, st)
+            plant_step(p, hold, t0, t_mid, t1, h, True, True, True, x, st)
             if j == 0:
                 for i in range(qv_out.shape[1]):
                     qv_out[k, i] = st.qv0[i]
@@ -356,6 +358,8 @@ def validate_log(
         dev=dev,
         q_min_rad=b.q_min_rad,
         q_max_rad=b.q_max_rad,
+        integrator=INTEGRATOR.rk4,  # the replay imposes the motion on RK4's stages
+        substeps=1,
     )
     n_x = len(PLANT_STATE) if rig_on else N_IDEAL_STATES
     x = np.zeros(n_x)

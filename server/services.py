@@ -19,7 +19,7 @@ from typing import Any
 
 import progvalve
 from progvalve import ConfigError, RunConfig, parse_flowmap_csv
-from progvalve.config import duration_message
+from progvalve.config import DEFAULT_SUBSTEPS, duration_message
 from progvalve.flowmap import default_flowmap_paths, default_flowmap_sha256
 from progvalve.valves import N_VALVES
 from progvalve.vocabulary import run_label
@@ -223,7 +223,6 @@ def run_limits(settings: Settings) -> RunLimits:
 N_SERIES = len(progvalve.SERIES_NAMES)
 """Series every run logs (:data:`progvalve.SERIES_NAMES`)."""
 _DEFAULT_DT_S = RunConfig().dt_control_s
-_DEFAULT_SUBSTEPS = RunConfig().plant_substeps
 MAX_LOG_EVERY = 10_000
 """The library's largest ``log_every`` (:meth:`RunConfig.validate`)."""
 
@@ -286,13 +285,14 @@ def check_cost(
         )
     most = limits.max_plant_steps
     if most is not None and steps > most:
-        if cfg.plant_substeps > _DEFAULT_SUBSTEPS and cause == "duration_s":
+        integrator, substeps = cfg.plant_steps()
+        if substeps > DEFAULT_SUBSTEPS[integrator] and cause == "duration_s":
             cause = "plant_substeps"
         raise InvalidInputError(
             loc(cause),
             f"the run would take {steps:,} plant steps ({n:,} controller samples of "
             f"duration_s {cfg.duration_s:g} s / dt_control_s {cfg.dt_control_s:g} s × "
-            f"plant_substeps {cfg.plant_substeps}), more than this server's limit of "
+            f"plant_substeps {substeps}), more than this server's limit of "
             f"{most:,} (PROGVALVE_MAX_PLANT_STEPS){where}; use fewer plant_substeps, a "
             "larger dt_control_s or a shorter duration_s",
             field=cause,

@@ -157,6 +157,9 @@ CASES: dict[str, tuple[RunConfig, dict[str, Any]]] = {
         quick(payload_kg=25.0, profile="rig", adaptation=Adaptation(estimator="least_squares")),
         {},
     ),
+    "rig-rk4-integrator": (quick(payload_kg=25.0, profile="rig", plant_integrator="rk4"), {}),
+    "rig-ros2-two-steps": (quick(payload_kg=25.0, profile="rig", plant_substeps=2), {}),
+    "ideal-ros2-two-steps": (quick(payload_kg=25.0, plant_integrator="ros2", plant_substeps=2), {}),
     "per-valve-with-controller-maps": (
         quick(adaptation=Adaptation(flow_errors="per_valve")),
         {"controller_maps": OTHER_MAPS},

@@ -89,7 +89,7 @@ def test_initial_state_at_rest_balancing_gravity() -> None:
 def test_halving_the_step_changes_erms_below_one_percent() -> None:
     base = fig3_config("arc", 25.0, profile="ideal")
     coarse = simulate(base)
-    fine = simulate(base.replace(plant_substeps=2 * base.plant_substeps))
+    fine = simulate(base.replace(plant_substeps=2 * base.plant_steps()[1]))
     rel = abs(coarse.metrics["e_rms_rad"] - fine.metrics["e_rms_rad"]) / fine.metrics["e_rms_rad"]
     assert rel < 0.01, rel
 

@@ -270,6 +270,8 @@ ENGINE_REFUSED: list[tuple[dict[str, Any], str]] = [
     ({"duration_s": 10**400}, "duration_s"),
     ({"gains": {"k3": -(10**400)}}, "gains.k3"),
     ({"plant_substeps": 1e308}, "plant_substeps"),
+    ({"plant_substeps": 0}, "plant_substeps"),
+    ({"plant_integrator": "euler"}, "plant_integrator"),
     ({"log_every": -BIG - 1}, "log_every"),
     ({"sensor_noise_q_rad": 1e308}, "sensor_noise_q_rad"),
     ({"sensor_noise_p_pa": 1e308}, "sensor_noise_p_pa"),
