@@ -430,7 +430,7 @@ def apply_constraints(q_min_rad: float, q_max_rad: float, x: FloatArray) -> None
         x[P.void2_m3] = max(x[P.void2_m3], 0.0)
 
 
-@kernel
+@inlined_kernel
 def invert_small(a: FloatArray, inv: FloatArray, n: int) -> None:
     """``inv`` = a⁻¹ of the leading n × n block (n <= 3) by Gauss-Jordan elimination with
     partial pivoting; ``a`` is overwritten."""
@@ -459,7 +459,7 @@ def invert_small(a: FloatArray, inv: FloatArray, n: int) -> None:
                         inv[r, j] -= f * inv[c, j]
 
 
-@kernel
+@inlined_kernel
 def ros2_solve(st: Stages, nc: int, gamma_h: float, b: FloatArray, out: FloatArray) -> None:
     """``out`` = W⁻¹ b with W = I − γhJ and J nonzero in the :data:`JACOBIAN_COLUMNS` only
     (``st.jac``; ``st.w_inv`` is the inverse of W's block on those rows and columns).
@@ -576,9 +576,9 @@ def plant_step(
         if 1 <= e <= nc:
             # column e − 1 of J by a forward difference
             c = JACOBIAN_COLUMNS[e - 1]
-            d = xs[c] - x[c]
+            inv_d = 1.0 / (xs[c] - x[c])
             for i in range(n):
-                st.jac[e - 1, i] = (k[3, i] - k[0, i]) / d
+                st.jac[e - 1, i] = (k[3, i] - k[0, i]) * inv_d
             if e == nc:
                 w = st.w
                 for r in range(nc):
