@@ -500,10 +500,10 @@ def plant_step(
     W k1 = f(x_n), W k2 = f(x_n + h k1) − 2 k1, x_n+1 = x_n + h (3/2 k1 + 1/2 k2), with
     W = I − γhJ. ``first``: the step that starts the controller sample evaluates f(x_n) and
     builds J by forward differences of :func:`plant_derivative` in the
-    :data:`JACOBIAN_COLUMNS`; the sample's later steps reuse that J and the f(x_n) that the
-    step before evaluated at its end. ``last``: the sample's last step, which evaluates the
-    end only where the totals need it (the ideal profile's valve flows; the rig's pump
-    depends on p_s alone, :func:`pump_delivery`).
+    :data:`JACOBIAN_COLUMNS` (a positive diagonal entry set to 0); the sample's later steps
+    reuse that J and the f(x_n) that the step before evaluated at its end. ``last``: the
+    sample's last step, which evaluates the end only where the totals need it (the ideal
+    profile's valve flows; the rig's pump depends on p_s alone, :func:`pump_delivery`).
 
     With ``imposed`` (RK4 only), the angle, its speed and (on the rig) the supply pressure
     are not integrated but taken from ``st.motion`` (rows at the start, middle and end of the
@@ -579,6 +579,11 @@ def plant_step(
             inv_d = 1.0 / (xs[c] - x[c])
             for i in range(n):
                 st.jac[e - 1, i] = (k[3, i] - k[0, i]) * inv_d
+            # only the damping part of ∂ṗ_c/∂p_c: a growing pressure (the air-laden modulus
+            # rising with the pressure near vapour) is left to the explicit part, where it
+            # would bring W = I − γhJ near singular (γhλ → 1)
+            if st.jac[e - 1, c] > 0.0:
+                st.jac[e - 1, c] = 0.0
             if e == nc:
                 w = st.w
                 for r in range(nc):

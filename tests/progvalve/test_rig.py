@@ -105,16 +105,19 @@ def test_new_series_equal_the_true_values_on_the_ideal_profile() -> None:
         np.testing.assert_array_equal(s[f"u{i}_eff_pct"], s[f"u{i}_pct"])
 
 
-def test_valve_state_lags_the_command_by_its_time_constant() -> None:
+@pytest.mark.parametrize(("integrator", "rel_tol"), [("rk4", 1e-6), ("ros2", 1e-4)])
+def test_valve_state_lags_the_command_by_its_time_constant(integrator: str, rel_tol: float) -> None:
     tau = 0.02
-    res = simulate(rig(valves=(ValveDeviation(lag_s=tau, hysteresis_pct=0.0),) * 5))
+    valves = (ValveDeviation(lag_s=tau, hysteresis_pct=0.0),) * 5
+    res = simulate(rig(valves=valves, plant_integrator=integrator))
     s = res.series
     dt = 1.0e-3
-    # one sample of the exact first-order response to the held command, at every sample
+    # one sample of the exact first-order response to the held command, at every sample; one
+    # ROS2 step integrates the lag explicitly (Heun's error (dt/τ)³/6 = 2e-5 of the step)
     u, ue = s["u2_pct"][:-1], s["u2_eff_pct"]
     predicted = u + (ue[:-1] - u) * np.exp(-dt / tau)
     assert np.abs(ue).max() > 5.0
-    np.testing.assert_allclose(ue[1:], predicted, atol=1e-6 * np.abs(ue).max())
+    np.testing.assert_allclose(ue[1:], predicted, atol=rel_tol * np.abs(ue).max())
 
 
 def test_hysteresis_is_a_play_of_its_width() -> None:
