@@ -5,9 +5,10 @@ ideal model of docs/model/boom.md (eq. 1-3 with the true valves of docs/model/va
 on the rig profile :func:`rig_plant_derivative` (docs/model/rig.md: valve lag states, seal
 friction, leakage, line reliefs, entrained air, cavitation voids and a supply line fed by a
 pressure-compensated pump). :func:`plant_step` is the one integrator step of the project,
-classic RK4 or the Rosenbrock-W method ROS2 (docs/model/simulation.md, §Sampling and
-integration): the simulation loop (:func:`progvalve.sim.hold_interval`) and the replay of a
-measured log (:func:`progvalve.validation.replay_chambers`) both step the plant with it.
+classic RK4 or the Rosenbrock-W method ROS2
+(docs/model/simulation.md, §Sampling and integration): the simulation loop
+(:func:`progvalve.sim.hold_interval`) and the replay of a measured log
+(:func:`progvalve.validation.replay_chambers`) both step the plant with it.
 
 The kernels read three records (:mod:`progvalve.records` explains the form): a
 :class:`PlantSetup` (what the plant's kernels read and never write), a :class:`ValveHold`
@@ -465,8 +466,8 @@ def ros2_solve(st: Stages, nc: int, gamma_h: float, b: FloatArray, out: FloatArr
     (``st.jac``; ``st.w_inv`` is the inverse of W's block on those rows and columns).
 
     (W k)_C = (I − γh J_CC) k_C = b_C gives k_C = W_CC⁻¹ b_C; every other row reads
-    k_r − γh Σ_c J_rc k_c = b_r, a back-substitution (docs/model/simulation.md, §The ROS2
-    step)."""
+    k_r − γh Σ_c J_rc k_c = b_r, a back-substitution
+    (docs/model/simulation.md, §The ROS2 step)."""
     C = JACOBIAN_COLUMNS
     kc = st.kc
     for a in range(nc):
@@ -495,8 +496,8 @@ def plant_step(
     the caller). On return ``st.qv0`` and ``st.aux0`` hold the valve flows and :data:`AUX` at
     the step's start, ``st.qv`` and ``st.aux`` those at its end (RK4: of its last stage).
 
-    RK4: the four stages of classic Runge-Kutta. ROS2 (docs/model/simulation.md, §The ROS2
-    step; Verwer, Spee, Blom & Hundsdorfer 1999, eq. 2.3):
+    RK4: the four stages of classic Runge-Kutta. ROS2
+    (docs/model/simulation.md, §The ROS2 step; Verwer, Spee, Blom & Hundsdorfer 1999, eq. 2.3):
     W k1 = f(x_n), W k2 = f(x_n + h k1) − 2 k1, x_n+1 = x_n + h (3/2 k1 + 1/2 k2), with
     W = I − γhJ. ``first``: the step that starts the controller sample evaluates f(x_n) and
     builds J by forward differences of :func:`plant_derivative` in the

@@ -82,8 +82,10 @@ def test_a_config_that_would_log_too_much_is_refused_before_202(api: httpx.Clien
     )
     least = next(k for k in range(1, 100) if (6_000_000 // k + 1) * len(SERIES_NAMES) <= 30_000_000)
     assert f"log_every to at least {least}" in item["msg"]
-    # thinned, it logs few enough values, but still takes too many plant steps
-    r = api.post("/api/runs", json={"duration_s": 600, "dt_control_s": 1e-4, "log_every": 10})
+    # thinned, it logs few enough values, but on four RK4 steps a sample still takes too many
+    # plant steps
+    body = {"duration_s": 600, "dt_control_s": 1e-4, "log_every": 10, "plant_integrator": "rk4"}
+    r = api.post("/api/runs", json=body)
     assert r.status_code == 422
     assert "24,000,000 plant steps" in r.json()["detail"][0]["msg"]
     r = api.post("/api/runs", json={"duration_s": 12, "plant_substeps": 1000})
