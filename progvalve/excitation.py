@@ -203,6 +203,13 @@ PRACTICE_UNITS = {"time": "s", "angle": "deg", "pressure": "bar", "command": "pc
 """The units a practice log is written in unless told otherwise."""
 PRACTICE_RATE_HZ = 500.0
 """Its sample rate unless told otherwise (a rig logger's)."""
+PRACTICE_PLANT_STEPS = {"plant_integrator": "rk4", "plant_substeps": 4}
+"""The plant step of a practice log: four RK4 steps per sample, the finest default step
+(docs/model/simulation.md, §Accuracy of the plant step), not the one ROS2 step of an
+interactive rig run. A practice log stands in for a measurement of the machine whose true
+valves it reports, and the calibration replays it on RK4: the truth is computed to within
+about 100 Pa per sample, so that what a calibration misses is the model's and the sensors'
+doing, not the integrator's."""
 
 
 def random_valves(
@@ -321,6 +328,7 @@ def practice_log(
             "seed": seed,
             "valves": [dataclasses.asdict(v) for v in true_valves],
             "log_every": 1,
+            **PRACTICE_PLANT_STEPS,
         }
     )
     if chosen.get("command") == "ma" and max_current_ma is None:

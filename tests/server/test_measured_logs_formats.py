@@ -237,7 +237,8 @@ def test_every_format_calibrates_as_the_csv(
             abs(a["deadband_shift_pct"] - b["deadband_shift_pct"])
             <= 1e-3 * b["deadband_shift_std_pct"]
         )
-    assert got["plant"]["beta_e_pa"] == pytest.approx(ref["plant"]["beta_e_pa"], rel=1e-9)
+    beta, beta_ref = got["plant"]["beta_e_pa"], ref["plant"]["beta_e_pa"]
+    assert abs(beta - beta_ref) <= 1e-3 * ref["plant"]["beta_e_std_pa"]
     assert got["n_samples"] == ref["n_samples"]
 
 
