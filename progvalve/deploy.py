@@ -276,7 +276,13 @@ def controller_header(doc: Mapping[str, Any], guard: str = "PROGVALVE_CONTROLLER
     if doc.get("plant"):
         lines.append("/* the machine's plant parameters identified with the valves (SI) */")
         for k, v in doc["plant"].items():
-            lines.append(f"#define {p}_PLANT_{c_identifier(k).upper()} {c_number(float(v))}")
+            name = f"{p}_PLANT_{c_identifier(k).upper()}"
+            if v is None or not math.isfinite(float(v)):
+                # a standard deviation the fit could not bound (its parameter at a bound of
+                # its box, or not seen by the data): no number to define
+                lines.append(f"/* {name}: not determined by the logs */")
+            else:
+                lines.append(f"#define {name} {c_number(float(v))}")
     lines += ["", f"#endif /* {guard} */", ""]
     return "\n".join(lines)
 

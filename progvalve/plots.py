@@ -5,6 +5,7 @@ Engineer units on the axes: mrad for tracking errors, bar, L/min, %.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -240,10 +241,16 @@ def plot_valve_calibration(
             )
     valve = int(estimate["valve"])
     if estimate.get("identified"):
+
+        def std(key: str, scale: float = 1.0) -> str:
+            # a standard error the fit could not bound is stored as null (JSON has no inf)
+            v = estimate.get(key)
+            return "?" if v is None or not math.isfinite(float(v)) else f"{scale * float(v):.2f}"
+
         title = (
             f"valve {valve}: gain error {100 * estimate['gain_error']:+.2f} ± "
-            f"{100 * estimate['gain_error_std']:.2f} %, shift "
-            f"{estimate['deadband_shift_pct']:+.2f} ± {estimate['deadband_shift_std_pct']:.2f} %"
+            f"{std('gain_error_std', 100.0)} %, shift "
+            f"{estimate['deadband_shift_pct']:+.2f} ± {std('deadband_shift_std_pct')} %"
         )
     else:
         title = f"valve {valve}: not identified"

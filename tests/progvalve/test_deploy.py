@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 import re
 import shutil
 import subprocess
@@ -157,3 +159,29 @@ def test_header_compiles(doc: dict[str, object], tmp_path: Path) -> None:
 @pytest.mark.parametrize("v", [1.0, 0.1, 1.0 / 3.0, -2.5e-17, 6.895e6, 1e300, 5e-324])
 def test_c_numbers_read_back_exactly(v: float) -> None:
     assert float(c_number(v)) == v
+
+
+def test_a_standard_error_the_fit_could_not_bound_is_left_out_of_the_header(
+    doc: dict[str, object],
+) -> None:
+    plant = {**PLANT, "air_fraction_std": math.inf, "leakage_std_m3_s_pa": None}
+    h = controller_header({**doc, "plant": plant})
+    defines = dict(re.findall(r"#define PV_PLANT_(\w+) (\S+)", h))
+    assert "AIR_FRACTION_STD" not in defines and "LEAKAGE_STD_M3_S_PA" not in defines
+    assert float(defines["AIR_FRACTION"]) == PLANT["air_fraction"]
+    assert "/* PV_PLANT_AIR_FRACTION_STD: not determined by the logs */" in h
+    assert "/* PV_PLANT_LEAKAGE_STD_M3_S_PA: not determined by the logs */" in h
+
+
+def test_a_valve_plot_shows_a_standard_error_that_could_not_be_bounded(tmp_path: Path) -> None:
+    from progvalve.plots import plot_valve_calibration
+
+    cat = load_default_flowmap()
+    est = {
+        **dataclasses.asdict(_estimate(2, 0.05, 1.0)),
+        "gain_error_std": None,  # as the service stores an infinite one
+        "deadband_shift_std_pct": math.inf,
+    }
+    out = tmp_path / "valve2.png"
+    plot_valve_calibration(cat, calibrated_map(cat, _estimate(2, 0.05, 1.0)), est, out)
+    assert out.stat().st_size > 1000
