@@ -6,12 +6,13 @@ Run from the repository root::
     python benchmarks/bench_controllers.py --base DIR --rounds 10 --reps 9
 
 The fig3 run at 25 kg (12 s simulated, compiled engine, the whole ``simulate()`` call) for
-ARC, DRC and PID on ``profile: "rig"`` and ``profile: "ideal"``, each at 1 and at 4 RK4
-substeps per sample: the difference between the two substep counts is the plant's share, the
-difference between ARC/DRC and PID at one substep the controller's. Every config is run in
-turn within a process (so the shared machine's load falls on all alike), and the processes of
-the two checkouts take turns, every round in the other order. Prints a Markdown table of the
-medians, their ratio and the minima. Both checkouts' kernel caches live under
+ARC, DRC and PID on ``profile: "rig"`` and ``profile: "ideal"``, each at 1 and at 4
+substeps per sample of the profile's integrator (ROS2 on the rig, RK4 on the ideal profile,
+in a checkout that has the setting): the difference between the two substep counts is the
+plant's share, the difference between ARC/DRC and PID at one substep the controller's. Every
+config is run in turn within a process (so the shared machine's load falls on all alike), and
+the processes of the two checkouts take turns, every round in the other order. Prints a
+Markdown table of the medians, their ratio and the minima. Both checkouts' kernel caches live under
 ``PROGVALVE_CACHE_DIR`` (default the user's cache: the directory is keyed by a hash of the
 kernel sources, so sharing the root is safe).
 """
@@ -27,6 +28,9 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run as a script: the benchmarks' shared helpers are importable
+    sys.path.insert(0, str(ROOT))
+from benchmarks.codes import TIME_RUNS  # noqa: E402
 
 RUN = r"""
 import json, sys, time
@@ -38,16 +42,8 @@ for prof in ("rig", "ideal"):
     for ctl in ("arc", "drc", "pid"):
         for sub in (1, 4):
             cfgs[f"{prof} {ctl} {sub}"] = fig3_config(ctl, 25.0, profile=prof, plant_substeps=sub)
-for c in cfgs.values():
-    simulate(c)
-walls = {k: [] for k in cfgs}
-for _ in range(reps):
-    for k, c in cfgs.items():
-        t0 = time.perf_counter()
-        simulate(c)
-        walls[k].append(time.perf_counter() - t0)
-print(json.dumps(walls))
 """
+RUN += TIME_RUNS
 
 
 def walls(path: Path, reps: int) -> dict[str, list[float]]:

@@ -33,6 +33,9 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run as a script: the benchmarks' shared helpers are importable
+    sys.path.insert(0, str(ROOT))
+from benchmarks.codes import TIME_RUNS  # noqa: E402
 
 TIMING = """
 import dataclasses, json, statistics, sys, time
@@ -44,16 +47,8 @@ profiles, reps = sys.argv[1].split(","), int(sys.argv[2])
 has_profile = "profile" in {f.name for f in dataclasses.fields(RunConfig)}
 cfgs = {p: fig3_config("arc", 25.0, **({"profile": p} if has_profile else {}))
         for p in profiles}
-for c in cfgs.values():
-    simulate(c)
-walls = {p: [] for p in profiles}
-for _ in range(reps):
-    for p, c in cfgs.items():
-        t0 = time.perf_counter()
-        simulate(c)
-        walls[p].append(time.perf_counter() - t0)
-print(json.dumps(walls))
 """
+TIMING += TIME_RUNS
 
 
 def timings(profiles: str, reps: int, path: Path) -> dict[str, list[float]]:

@@ -36,6 +36,23 @@ print(time.perf_counter() - t0)
 included (which an older service compiled in its API process at start)."""
 
 
+TIME_RUNS = """
+for c in cfgs.values():
+    simulate(c)
+walls = {k: [] for k in cfgs}
+for _ in range(reps):
+    for k, c in cfgs.items():
+        t0 = time.perf_counter()
+        simulate(c)
+        walls[k].append(time.perf_counter() - t0)
+print(json.dumps(walls))
+"""
+"""The tail of a timing script run in a checkout's own process: with ``cfgs`` (name → run
+config), ``reps``, ``simulate``, ``time`` and ``json`` defined before it, every config once to
+warm up, then ``reps`` rounds of each in turn (so the machine's load falls on all alike); prints
+the wall times (s) per name as JSON."""
+
+
 def code_env(code: Path, cache_root: Path | None = None, **extra: str) -> dict[str, str]:
     """The environment that runs ``code``'s progvalve and progvalve_server, with its kernel
     cache at ``cache_root`` (unset: the service's default under its data dir)."""
