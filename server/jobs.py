@@ -77,10 +77,15 @@ JobTarget = Callable[[worker.JobInputs], worker.JobResult]
 
 @dataclass(frozen=True)
 class RunEvent:
-    """One live event of a run: ``kind`` is ``status``, ``progress`` or ``end``."""
+    """One live event of a run: ``kind`` is ``status``, ``progress`` or ``end``.
+
+    A ``progress`` event also holds ``row``, the logged values at its instant, which the
+    dashboard's stream sends and keeps (``/api/runs/{id}/live``); ``data`` is what every stream
+    sends."""
 
     kind: str
     data: dict[str, Any]
+    row: Mapping[str, float] | None = field(default=None, compare=False)
 
 
 @dataclass(eq=False)
@@ -236,10 +241,6 @@ def progress_event(run_id: str, fraction: float, row: Mapping[str, float]) -> di
     }
 
 
-FINISHED_LIVE_KEPT = 1000
-"""How many finished runs keep their last live values in memory (for late live streams)."""
-
-
 class JobRunner:
     """Runs queued runs on a :mod:`progvalve.batch` executor, fairly, with progress and
     cancellation; calibrations and tunings go to the same executor (:meth:`submit_task`).
@@ -312,7 +313,6 @@ class JobRunner:
         """Runs on a worker: the ones of ``_inflight`` whose result has not come back."""
         self._results: deque[tuple[str, worker.JobResult]] = deque()
         """Results that came back, waiting for the store thread (:meth:`_store_loop`)."""
-        self._finished_live: OrderedDict[str, LiveProgress] = OrderedDict()
         self._executor: Executor | None = None
         self._links: LinkHub | None = None
         self._progress_handlers: dict[str, Callable[[Any], None]] = {}
@@ -452,16 +452,6 @@ class JobRunner:
         with self._cond:
             job = self._inflight.get(run_id)
             return None if job is None else job.live
-
-    def latest(self, run_id: str) -> LiveProgress | None:
-        """Latest progress of a running run, or the last one of a run finished lately (the
-        last :data:`FINISHED_LIVE_KEPT` runs), or None."""
-        with self._cond:
-            final = self._finished_live.get(run_id)  # set before the final progress event
-            if final is not None:
-                return final
-            job = self._inflight.get(run_id)
-            return job.live if job is not None else None
 
     def submit_task(self, fn: Callable[[Any], Any], inputs: Any) -> Future[Any]:
         """Run ``fn(inputs)`` on the executor (calibrations and tunings)."""
@@ -621,13 +611,13 @@ class JobRunner:
                 if stored:
                     if final is not None:
                         live = LiveProgress(float(final["fraction"]), final["row"])
-                        with self._cond:
-                            self._finished_live[run_id] = live
-                            while len(self._finished_live) > FINISHED_LIVE_KEPT:
-                                self._finished_live.popitem(last=False)
                         self._hub.publish(
                             run_id,
-                            RunEvent("progress", progress_event(run_id, live.fraction, live.row)),
+                            RunEvent(
+                                "progress",
+                                progress_event(run_id, live.fraction, live.row),
+                                live.row,
+                            ),
                         )
                     self._publish_end(run_id)
         except Exception:
@@ -675,7 +665,7 @@ class JobRunner:
         engine = self.engine_pending()
         if engine is not None:
             event["engine"] = engine
-        self._hub.publish(job_id, RunEvent("progress", event))
+        self._hub.publish(job_id, RunEvent("progress", event, row))
         if write_db:
             try:
                 self._repo.set_progress(job_id, fraction)

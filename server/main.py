@@ -87,7 +87,6 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
             worker_niceness=settings.worker_niceness,
             engine=engine,
         )
-        hub.attach(runner)
         runner.start()
         if settings.prestart_workers:  # the validation replay's kernel, loaded in this process
             threading.Thread(

@@ -15,7 +15,7 @@ server stops, open streams close without ``end`` (an ``EventSource`` reconnects 
 from __future__ import annotations
 
 import asyncio
-from collections.abc import AsyncIterable, AsyncIterator, Callable, Generator
+from collections.abc import AsyncIterable, AsyncIterator, Callable, Generator, Mapping
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Body, Depends, Query, Request, Response
@@ -247,8 +247,9 @@ async def run_events(run: RunDep, repo: RepoDep, hub: HubDep) -> AsyncIterable[S
         yield ev
 
 
-ProgressEnricher = Callable[[dict[str, Any]], dict[str, Any]]
-"""Adds fields to each ``progress`` event's data (the dashboard's stream adds a row)."""
+ProgressEnricher = Callable[[dict[str, Any], Mapping[str, float] | None], dict[str, Any]]
+"""Adds fields to each ``progress`` event's data from the event's row of logged values (the
+dashboard's stream adds the row)."""
 
 
 async def stream_run_events(
@@ -267,7 +268,8 @@ async def stream_run_events(
                 data = progress_event(
                     run_id, float(current.final["fraction"]), current.final["row"]
                 )
-                yield ServerSentEvent(event="progress", data=enrich(data) if enrich else data)
+                row = current.final["row"]
+                yield ServerSentEvent(event="progress", data=enrich(data, row) if enrich else data)
             yield ServerSentEvent(event="end", data=end_event(current))
             return
         while True:
@@ -283,7 +285,9 @@ async def stream_run_events(
                 continue
             if ev.kind == "shutdown":
                 return
-            data = enrich(ev.data) if enrich is not None and ev.kind == "progress" else ev.data
+            data = ev.data
+            if enrich is not None and ev.kind == "progress":
+                data = enrich(data, ev.row)
             yield ServerSentEvent(event=ev.kind, data=data)
             if ev.kind == "end":
                 return

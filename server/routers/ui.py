@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import json
 import threading
-from collections.abc import AsyncIterable
+from collections.abc import AsyncIterable, Mapping
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -41,11 +41,11 @@ from starlette.types import Scope
 from progvalve import SERIES_NAMES, RunConfig
 from progvalve.vocabulary import theta_reference, vocabulary
 from progvalve_server import series_stream
-from progvalve_server.deps import HubDep, RepoDep, RunnerDep, SettingsDep
+from progvalve_server.deps import HubDep, RepoDep, SettingsDep
 from progvalve_server.error_responses import responses
 from progvalve_server.exceptions import ConflictError
 from progvalve_server.headers import DASHBOARD_CSP
-from progvalve_server.jobs import EventHub, JobRunner, RunEvent
+from progvalve_server.jobs import EventHub, RunEvent
 from progvalve_server.jsonsafe import finite
 from progvalve_server.matfile import MEDIA_TYPE as MAT_MEDIA_TYPE
 from progvalve_server.matfile import mat_chunks
@@ -138,31 +138,25 @@ MAX_LIVE_ROWS = 10_000
 class LiveHistoryHub(EventHub):
     """The event hub, also keeping the rows each running run's live stream has carried.
 
-    A ``progress`` event's row is the runner's latest logged values (``JobRunner.live``);
-    the rows of a run are dropped at its ``end`` (its stored series replace them). Attach the
-    runner with :meth:`attach` once it exists.
+    A ``progress`` event's row is the logged values at its instant (:attr:`RunEvent.row`); the
+    rows of a run are dropped at its ``end`` (its stored series replace them).
     """
 
     def __init__(self) -> None:
         super().__init__()
-        self._runner: JobRunner | None = None
         self._rows: dict[str, list[tuple[float, ...]]] = {}
         self._rows_lock = threading.Lock()
 
-    def attach(self, runner: JobRunner) -> None:
-        self._runner = runner
-
     def publish(self, run_id: str, event: RunEvent) -> None:
-        if event.kind == "progress" and self._runner is not None:
-            live = self._runner.live(run_id)
-            if live is not None:
-                row = tuple(float(live.row.get(n, np.nan)) for n in SERIES_NAMES)
-                with self._rows_lock:
-                    rows = self._rows.setdefault(run_id, [])
-                    if not rows or row[0] > rows[-1][0]:
-                        rows.append(row)
-                    if len(rows) > MAX_LIVE_ROWS:
-                        del rows[1::2]
+        if event.kind == "progress" and event.row is not None:
+            values = event.row
+            row = tuple(float(values.get(n, np.nan)) for n in SERIES_NAMES)
+            with self._rows_lock:
+                rows = self._rows.setdefault(run_id, [])
+                if not rows or row[0] > rows[-1][0]:
+                    rows.append(row)
+                if len(rows) > MAX_LIVE_ROWS:
+                    del rows[1::2]
         elif event.kind == "end":
             with self._rows_lock:
                 self._rows.pop(run_id, None)
@@ -218,15 +212,11 @@ async def run_live(
     run: RunDep,
     repo: RepoDep,
     hub: HubDep,
-    runner: RunnerDep,
 ) -> AsyncIterable[ServerSentEvent]:
-    run_id = run.id
+    def add_row(data: dict[str, Any], row: Mapping[str, float] | None) -> dict[str, Any]:
+        return {**data, "row": finite(dict(row)) if row is not None else None}
 
-    def add_row(data: dict[str, Any]) -> dict[str, Any]:
-        live = runner.latest(run_id)  # a run of milliseconds is over by now
-        return {**data, "row": finite(dict(live.row)) if live is not None else None}
-
-    async for ev in stream_run_events(run_id, repo, hub, enrich=add_row):
+    async for ev in stream_run_events(run.id, repo, hub, enrich=add_row):
         yield ev
 
 

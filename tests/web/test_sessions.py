@@ -5,6 +5,7 @@ and convergence at a glance."""
 from __future__ import annotations
 
 import io
+import itertools
 import json
 import math
 from collections.abc import Iterator
@@ -92,9 +93,7 @@ def test_a_reload_mid_run_keeps_the_form_and_the_whole_series(
     t, _, lo, hi, true = page.evaluate(
         "(k) => window.pv.plots[k].data.map((a) => Array.from(a))", "run.theta1"
     )
-    # the first live row: progress is sent at most every 20 ms of wall time, so the stream of
-    # a run faster than real time starts within its first few 50 ms progress samples
-    assert t[0] is not None and t[0] < 0.2
+    assert t[0] == 0.0  # the first live row is the run's first sample
     assert lo[0] is not None and hi[0] is not None
     assert math.isclose(true[0], 45.0 / (45.0 + 20.0 * 1.6**2), rel_tol=1e-12)
     page.reload()
@@ -113,6 +112,32 @@ def test_a_reload_mid_run_keeps_the_form_and_the_whole_series(
     expect(page.locator("#rv-status")).to_have_text("cancelled", timeout=30_000)
     expect(page.locator("#rv-cancelled")).to_be_visible()  # said as such, not as an error
     expect(page.locator("#rv-error")).to_be_hidden()
+
+
+def test_a_live_stream_that_connects_late_misses_no_row(
+    slow_page: Any, slow_server: Server
+) -> None:
+    """The page reads the rows carried so far only once its stream is subscribed: a stream
+    held up for a second and a half, while the run goes on, leaves no gap in the live plot."""
+    page = slow_page
+    page.fill('[data-field="duration_s"]', "40")
+    page.uncheck("#rf-follow-3d")
+
+    def late(route: Any) -> None:
+        page.wait_for_timeout(1500)  # the run logs tens of rows meanwhile
+        route.continue_()
+
+    page.route("**/api/runs/*/live", late)
+    rid = started_run(page)
+    page.wait_for_function("() => (window.pv.liveRows || 0) > 20", timeout=60_000)
+    t = page.evaluate("Array.from(window.pv.plots['run.theta1'].data[0])")
+    slow_server.api.post(f"/api/runs/{rid}/cancel")
+    assert page.evaluate("window.pv.historyRows") > 0  # the run had begun before the stream
+    assert t[0] == 0.0
+    gaps = [b - a for a, b in itertools.pairwise(t)]
+    # rows are 50 ms of simulated time apart; the uncompiled run makes far less than 0.5 s of
+    # simulated time in the 20 ms of wall time between two progress events
+    assert max(gaps) < 0.5, max(gaps)
 
 
 def test_two_tabs_work_independently(browser: Any, server: Server, request: Any) -> None:

@@ -2,7 +2,8 @@
 //
 // A queued or running run is followed through GET /api/runs/{id}/live (SSE): the events of
 // /events whose `progress` events also carry `row`, every logged series at that instant. The
-// stream is opened first, then the rows it has carried so far are read
+// stream is opened first; once its first event has come (the server has subscribed it, so no
+// later row can be missed) the rows it has carried so far are read
 // (GET /api/runs/{id}/live/series) and the buffered events appended after them, so a page opened
 // or reloaded mid-run draws the whole run. At `end` the stored series replace the live rows.
 // Bounds and true values of θ̂ come from GET /api/runs/{id}/reference before the first sample
@@ -497,7 +498,10 @@ async function follow(runId) {
   const es = new EventSource(api.liveUrl(runId));
   source = es;
   let buffered = []; // rows that arrive while the history is read
+  let subscribed;
+  const opened = new Promise((resolve) => { subscribed = resolve; });
   es.addEventListener("status", (e) => {
+    subscribed(); // the stream's first event: the server has subscribed it
     const d = JSON.parse(e.data);
     current = { ...current, status: d.status, progress: d.progress, engine: d.engine ?? current.engine ?? null };
     showHeader(current);
@@ -532,8 +536,13 @@ async function follow(runId) {
     emit(RUN_FINISHED, run);
   });
   es.onerror = () => {
-    if (es.readyState === EventSource.CLOSED) setNote("live stream closed; reload to reconnect");
+    if (es.readyState === EventSource.CLOSED) {
+      setNote("live stream closed; reload to reconnect");
+      subscribed();
+    }
   };
+  await opened;
+  if (source !== es) return; // another run is shown now
   try {
     const past = await api.liveSeries(runId);
     if (current?.id !== runId || !cols) return;
