@@ -654,6 +654,7 @@ def simulate(
     engine: str = "compiled",
     controller_maps: tuple[FlowMap, ...] | None = None,
     reference: TrajectoryTable | None = None,
+    hook_wall_s: float | None = None,
 ) -> SimResult:
     """Run one simulation of the boom under ARC, DRC or PID.
 
@@ -671,6 +672,11 @@ def simulate(
         Hooks for a service: ``progress`` gets (fraction, latest values) every
         ``progress_every_s`` of simulated time and once at the end with the final values;
         ``cancel()`` returning True stops the run.
+    hook_wall_s:
+        With hooks, call them about every ``hook_wall_s`` of wall time instead, still at
+        multiples of ``progress_every_s`` of simulated time (at least one apart): a fast run
+        then stops for its hooks a few times, not hundreds (each stop costs the compiled
+        engine tens of microseconds).
     engine:
         ``"compiled"`` (default) or ``"python"``: the same kernels compiled by numba or run
         by the interpreter, with the same results (:data:`ENGINES`).
@@ -694,6 +700,7 @@ def simulate(
         engine=engine,
         controller_maps=controller_maps,
         reference=reference,
+        hook_wall_s=hook_wall_s,
     )
 
 
@@ -718,6 +725,7 @@ def run_checked(
     engine: str = "compiled",
     controller_maps: tuple[FlowMap, ...] | None = None,
     reference: TrajectoryTable | None = None,
+    hook_wall_s: float | None = None,
 ) -> SimResult:
     """:func:`simulate` of a config already validated against ``boom`` (:func:`checked_config`),
     as batches run the configs they checked when they were submitted."""
@@ -734,7 +742,9 @@ def run_checked(
     consts, state = prepare_run(cfg, b, valve_maps, controller_maps, reference)
     # compiled: uncompiled while the engine builds, the same results (progvalve.warmup)
     step = run_steps(run_samples, RUN_PAUSED) if kind == "compiled" else python_version(run_samples)
-    status, error = _drive(step, cfg, consts, state, progress, cancel, progress_every_s)
+    status, error = _drive(
+        step, cfg, consts, state, progress, cancel, progress_every_s, hook_wall_s
+    )
     compiled = kind == "compiled" and getattr(step, "compiled", True)
     i_log = int(state.totals[TOTALS.i_log])
     series = {name: state.log[c, :i_log] for c, name in enumerate(SERIES_NAMES)}
@@ -770,23 +780,33 @@ def _drive(
     progress: ProgressFn | None,
     cancel: CancelFn | None,
     progress_every_s: float,
+    hook_wall_s: float | None = None,
 ) -> tuple[Status, str | None]:
     """Run the kernel in chunks between the hooks' samples; returns (status, error).
 
-    With hooks the run is cut after every sample k that is a multiple of
-    ``round(progress_every_s / dt)``: there ``progress`` gets the latest logged values (when
-    that sample was logged) and ``cancel()`` is asked. The state is carried from chunk to
-    chunk, so the result does not depend on the chunking.
+    With hooks the run is cut after sample 0 and then after samples that are multiples of
+    ``every = round(progress_every_s / dt)``: after each of them, or, with ``hook_wall_s``,
+    after as many blocks of ``every`` samples as take about ``hook_wall_s`` of wall time at the
+    pace of the last chunk. There ``progress`` gets the latest logged values (when a sample
+    was logged since the last call) and ``cancel()`` is asked. The state is carried from
+    chunk to chunk, so the result does not depend on the chunking.
     """
     n, dt = consts.n_samples, cfg.dt_control_s
     every = max(1, round(progress_every_s / dt))
     hooks = progress is not None or cancel is not None
+    blocks = 1  # blocks of `every` samples in the next chunk
     last_reported = -1
     k = k_last = 0
     status: Status = "done"
     error: str | None = None
     while True:
-        k_end = min(-(-k // every) * every + 1, n + 1) if hooks else n + 1
+        if not hooks:
+            k_end = n + 1
+        elif k == 0:
+            k_end = 1
+        else:
+            k_end = min((-(-k // every) + blocks - 1) * every + 1, n + 1)
+        wall0 = time.perf_counter()
         try:
             with np.errstate(all="ignore"):  # uncompiled, numpy scalars: inf and NaN as compiled
                 code, k_stop, column = step(consts, state, k, k_end)
@@ -802,12 +822,7 @@ def _drive(
             break
         k_last = k_end - 1 if code == RUN_PAUSED else k_stop
         i_log = int(state.totals[TOTALS.i_log])
-        if (
-            progress is not None
-            and k_last % cfg.log_every == 0
-            and (k_last // cfg.log_every) % every == 0
-            and code in (RUN_PAUSED, RUN_DONE)
-        ):
+        if progress is not None and i_log - 1 > last_reported and code in (RUN_PAUSED, RUN_DONE):
             progress(k_last / n, _row(state, i_log - 1))
             last_reported = i_log - 1
         if code == RUN_DONE:
@@ -833,6 +848,9 @@ def _drive(
         if cancel is not None and cancel():
             status, error = "cancelled", f"cancelled at t = {k_last * dt:.4f} s"
             break
+        if hook_wall_s is not None and k > 0:
+            per_block = (time.perf_counter() - wall0) * every / (k_end - k)
+            blocks = max(1, min(4 * blocks, int(hook_wall_s / max(per_block, 1e-9))))
         k = k_end
     i_log = int(state.totals[TOTALS.i_log])
     if progress is not None and i_log > 0 and last_reported != i_log - 1:

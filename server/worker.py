@@ -39,9 +39,11 @@ from progvalve_server import orphans, series_archive
 from progvalve_server.channel import JobLink, LinkClient
 
 PROGRESS_EVERY_SIM_S = 0.05
-"""Simulated-time interval of the progress hook; the wall-clock throttle sits on top. The
-compiled engine runs in chunks between two calls: 50 ms of simulated time keeps that overhead
-small (under 1 ms for a 12 s run) and still gives live values many times a second."""
+"""Simulated-time grid of the progress hook: live rows come at multiples of 50 ms of simulated
+time. The engine runs in chunks of as many of these as take about the progress interval of
+wall time (``hook_wall_s`` of :func:`progvalve.simulate`), so a compiled 12 s run stops for
+its hooks a few times, not 240, and a slow run still gives live values many times a
+second."""
 CANCEL_POLL_S = 0.05
 """Wall-clock interval between two looks at the cancellation flag."""
 
@@ -229,6 +231,7 @@ def run_job(inputs: JobInputs) -> JobResult:
             progress=progress,
             cancel=link.cancel,
             progress_every_s=PROGRESS_EVERY_SIM_S,
+            hook_wall_s=min(inputs.progress_interval_s, CANCEL_POLL_S),
         )
         n_rows = len(result.series.get("t_s", ()))
         return JobResult(
