@@ -351,6 +351,8 @@ class Uncertainty:
 
 
 Profile = Literal["ideal", "rig"]
+"""``ideal``: the model of docs/model/boom.md exactly; ``rig`` (the default): with the
+imperfections of real hardware (docs/model/rig.md)."""
 PlantIntegrator = Literal["rk4", "ros2"]
 """The plant's integrators (docs/model/simulation.md, §Sampling and integration): classic
 RK4, or the two-stage Rosenbrock-W method ROS2, implicit in the chamber and supply
@@ -360,8 +362,6 @@ DEFAULT_INTEGRATOR: dict[str, PlantIntegrator] = {"ideal": "rk4", "rig": "ros2"}
 (docs/model/simulation.md, §Accuracy of the plant step)."""
 DEFAULT_SUBSTEPS: dict[str, int] = {"rk4": 4, "ros2": 1}
 """Each integrator's default ``plant_substeps``."""
-"""``ideal``: the model of docs/model/boom.md exactly; ``rig`` (the default): with the
-imperfections of real hardware (docs/model/rig.md)."""
 
 SENSOR_RANGES: dict[str, tuple[float, float]] = {
     "q_resolution_rad": (0.0, 0.1),

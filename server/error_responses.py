@@ -59,6 +59,7 @@ from progvalve.errors import (
     MeasuredLogError,
     ProgvalveError,
 )
+from progvalve.jsonsafe import finite
 from progvalve_server.exceptions import (
     ConflictError,
     InvalidInputError,
@@ -68,7 +69,6 @@ from progvalve_server.exceptions import (
     ServiceBusyError,
     StorageError,
 )
-from progvalve_server.jsonsafe import finite
 from progvalve_server.sweeps import field_loc
 
 

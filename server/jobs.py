@@ -42,11 +42,11 @@ from typing import Any
 
 import progvalve
 from progvalve.batch import Executor, LocalExecutor, WorkerCrashedError, make_executor
+from progvalve.jsonsafe import finite
 from progvalve_server import series_archive, worker
 from progvalve_server.channel import JobLink, LinkHub
 from progvalve_server.engine import EngineBuild
 from progvalve_server.exceptions import NotFoundError, QueueFullError
-from progvalve_server.jsonsafe import finite
 from progvalve_server.storage import (
     INTERRUPTED,
     JOB_NOUNS,

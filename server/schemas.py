@@ -15,10 +15,10 @@ import pydantic
 from pydantic import BaseModel, ConfigDict, Field
 
 from progvalve import RunConfig
+from progvalve.jsonsafe import finite
 from progvalve.units import M3_S_PER_LPM, PA_PER_BAR
 from progvalve.vocabulary import fig3_valve_errors, run_label
 from progvalve_server.jobs import LiveProgress, progress_event
-from progvalve_server.jsonsafe import finite
 from progvalve_server.measurement_store import MeasurementRecord
 from progvalve_server.storage import (
     RUN_STATUSES,

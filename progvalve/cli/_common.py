@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from progvalve.errors import ConfigError, CsvFileError, ProgvalveError
+from progvalve.jsonsafe import finite
 
 if TYPE_CHECKING:
     from progvalve.client import Client
@@ -171,7 +172,9 @@ def write_text(path: Path, text: str | bytes) -> Path:
 
 
 def write_json(path: Path, value: Any) -> Path:
-    return write_text(path, json.dumps(value, indent=2, allow_nan=True) + "\n")
+    """``value`` as strict JSON: a NaN or an infinity (an unbounded standard error, say) is
+    written as null, as the service's responses send it."""
+    return write_text(path, json.dumps(finite(value), indent=2, allow_nan=False) + "\n")
 
 
 @contextlib.contextmanager

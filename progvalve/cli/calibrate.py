@@ -37,6 +37,7 @@ from progvalve.cli._common import (
     write_json,
     write_text,
 )
+from progvalve.jsonsafe import finite
 
 if TYPE_CHECKING:
     from progvalve.flowmap import FlowMap
@@ -45,17 +46,6 @@ FIT_MEANING = (
     "fit = 100·(1 − ‖y − ŷ‖/‖y − ȳ‖): 100 % predicts the measured pressure exactly, 0 % is no "
     "better than its mean, a negative fit is worse than the mean"
 )
-
-
-def finite(value: Any) -> Any:
-    """``value`` with every NaN or infinity (at any depth) as None: what JSON can carry."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, Mapping):
-        return {k: finite(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [finite(v) for v in value]
-    return value
 
 
 def map_file(valve: int) -> str:

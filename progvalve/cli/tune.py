@@ -32,7 +32,7 @@ from progvalve.cli._common import (
     write_json,
     write_text,
 )
-from progvalve.cli.calibrate import finite
+from progvalve.jsonsafe import finite
 
 RESULT_KEYS = (
     "gains",

@@ -39,6 +39,7 @@ from starlette.staticfiles import StaticFiles
 from starlette.types import Scope
 
 from progvalve import SERIES_NAMES, RunConfig
+from progvalve.jsonsafe import finite
 from progvalve.vocabulary import theta_reference, vocabulary
 from progvalve_server import series_stream
 from progvalve_server.deps import HubDep, RepoDep, SettingsDep
@@ -46,7 +47,6 @@ from progvalve_server.error_responses import responses
 from progvalve_server.exceptions import ConflictError
 from progvalve_server.headers import DASHBOARD_CSP
 from progvalve_server.jobs import EventHub, RunEvent
-from progvalve_server.jsonsafe import finite
 from progvalve_server.matfile import MEDIA_TYPE as MAT_MEDIA_TYPE
 from progvalve_server.matfile import mat_chunks
 from progvalve_server.routers.runs import EveryQuery, FieldsQuery, RunDep, stream_run_events

@@ -23,6 +23,7 @@ from fastapi import APIRouter
 from pydantic import BaseModel, Field
 
 from progvalve.errors import ConfigError
+from progvalve.jsonsafe import finite
 from progvalve.validation import (
     replay_description,
     replay_plant,
@@ -34,7 +35,6 @@ from progvalve_server.controller_export import calibration_maps, stored_flowmap
 from progvalve_server.deps import RepoDep
 from progvalve_server.error_responses import responses
 from progvalve_server.exceptions import InvalidInputError
-from progvalve_server.jsonsafe import finite
 from progvalve_server.routers.measurements import measurement_series
 
 router = APIRouter(prefix="/validations", tags=["validations"])

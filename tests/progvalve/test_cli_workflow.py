@@ -19,11 +19,11 @@ from progvalve.calibration import (
     estimate_dict,
 )
 from progvalve.cli import main
-from progvalve.cli.calibrate import finite
 from progvalve.config import RunConfig
 from progvalve.deploy import controller_header, document_maps, parameter_set
 from progvalve.excitation import excitation_plan, practice_log
 from progvalve.flowmap import FlowMap, load_default_flowmap, parse_flowmap_csv
+from progvalve.jsonsafe import finite
 from progvalve.measured_log import read_measured_log
 from progvalve.tuning import CostWeights, tune
 from progvalve.validation import ReplayPlant, validate_log

@@ -185,3 +185,21 @@ def test_a_valve_plot_shows_a_standard_error_that_could_not_be_bounded(tmp_path:
     out = tmp_path / "valve2.png"
     plot_valve_calibration(cat, calibrated_map(cat, _estimate(2, 0.05, 1.0)), est, out)
     assert out.stat().st_size > 1000
+
+
+def test_the_cli_writes_an_unbounded_standard_error_as_null_in_strict_json(
+    doc: dict[str, object], tmp_path: Path
+) -> None:
+    from progvalve.cli._common import write_json
+
+    plant = {**PLANT, "air_fraction_std": math.inf, "leakage_std_m3_s_pa": math.nan}
+    path = write_json(tmp_path / "controller.json", {**doc, "plant": plant})
+
+    def refuse(name: str) -> None:
+        raise AssertionError(f"{name} is not JSON")
+
+    back = json.loads(path.read_text(encoding="utf-8"), parse_constant=refuse)
+    assert back["plant"]["air_fraction_std"] is None
+    assert back["plant"]["leakage_std_m3_s_pa"] is None
+    assert back["plant"]["air_fraction"] == PLANT["air_fraction"]
+    assert controller_header(back) == controller_header({**doc, "plant": plant})

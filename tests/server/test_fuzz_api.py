@@ -42,11 +42,11 @@ from schemathesis.python import asgi as schemathesis_asgi
 import progvalve
 from progvalve import RunConfig
 from progvalve.errors import ConfigError
+from progvalve.jsonsafe import finite
 from progvalve.tuning import CostWeights, check_tuning, tune
 from progvalve_server import services
 from progvalve_server.config import Settings
 from progvalve_server.exceptions import InvalidInputError
-from progvalve_server.jsonsafe import finite
 from progvalve_server.main import create_app
 from progvalve_server.worker import JobInputs, run_job
 from tests.server.conftest import DEFAULT_CSV, REPO, make_settings
