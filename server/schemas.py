@@ -23,6 +23,7 @@ from progvalve_server.measurement_store import MeasurementRecord
 from progvalve_server.storage import (
     RUN_STATUSES,
     BatchRecord,
+    BatchRun,
     CalibrationRecord,
     FlowMapRecord,
     JobStatus,
@@ -629,7 +630,7 @@ def batch_summary(rec: BatchRecord, counts: dict[str, int]) -> BatchSummary:
     )
 
 
-def batch_table(rec: BatchRecord, runs: list[RunRecord]) -> list[dict[str, Any]]:
+def batch_table(rec: BatchRecord, runs: list[BatchRun]) -> list[dict[str, Any]]:
     """Rows of the metrics table: run_id, status, swept values, scalar metrics, error."""
     rows = []
     for run in runs:
@@ -649,7 +650,7 @@ def table_columns(rec: BatchRecord) -> list[str]:
     return ["run_id", "status", *(p for p, _ in rec.sweep), *SCALAR_METRICS, "error"]
 
 
-def batch_out(rec: BatchRecord, runs: list[RunRecord]) -> BatchOut:
+def batch_out(rec: BatchRecord, runs: list[BatchRun]) -> BatchOut:
     counts: dict[str, int] = dict.fromkeys(RUN_STATUSES, 0)
     for run in runs:
         counts[run.status] += 1

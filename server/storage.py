@@ -118,6 +118,27 @@ class RunRecord:
 
 
 @dataclass(frozen=True)
+class BatchRun:
+    """What a batch's status and metrics table show of one of its runs (no config, no last
+    row: a batch of a thousand runs is read in milliseconds)."""
+
+    id: str
+    status: RunStatus
+    swept: dict[str, Any] | None
+    metrics: dict[str, Any] | None
+    error: str | None
+
+    @property
+    def finished(self) -> bool:
+        """True once the run has reached done, failed or cancelled."""
+        return self.status not in ACTIVE_STATUSES
+
+    @classmethod
+    def of(cls, run: RunRecord) -> BatchRun:
+        return cls(run.id, run.status, run.swept, run.metrics, run.error)
+
+
+@dataclass(frozen=True)
 class BatchRecord:
     """A stored batch: the base config and the sweep as ordered (path, values) pairs."""
 
@@ -274,7 +295,7 @@ class Repository(MeasurementRepository, Protocol):
     # batches
     def get_batch(self, batch_id: str) -> BatchRecord: ...
     def list_batches(self) -> list[BatchRecord]: ...
-    def batch_runs(self, batch_id: str) -> list[RunRecord]: ...
+    def batch_runs(self, batch_id: str) -> list[BatchRun]: ...
     def batch_counts(self, batch_ids: Sequence[str]) -> dict[str, dict[str, int]]: ...
 
 
@@ -944,11 +965,22 @@ class SqliteRepository(SqliteMeasurements):
     def list_batches(self) -> list[BatchRecord]:
         return [_batch(r) for r in self._query("SELECT * FROM batches ORDER BY rowid DESC")]
 
-    def batch_runs(self, batch_id: str) -> list[RunRecord]:
+    def batch_runs(self, batch_id: str) -> list[BatchRun]:
         rows = self._query(
-            f"SELECT {_RUN_COLUMNS} FROM runs WHERE batch_id = ? ORDER BY batch_index", (batch_id,)
+            "SELECT id, status, swept_json, metrics_json, error FROM runs WHERE batch_id = ? "
+            "ORDER BY batch_index",
+            (batch_id,),
         )
-        return [_run(r) for r in rows]
+        return [
+            BatchRun(
+                id,
+                status,
+                None if swept is None else json.loads(swept),
+                None if metrics is None else json.loads(metrics),
+                error,
+            )
+            for id, status, swept, metrics, error in rows
+        ]
 
     def batch_counts(self, batch_ids: Sequence[str]) -> dict[str, dict[str, int]]:
         out: dict[str, dict[str, int]] = {b: dict.fromkeys(RUN_STATUSES, 0) for b in batch_ids}

@@ -22,6 +22,7 @@ from progvalve_server.schemas import (
     table_columns,
 )
 from progvalve_server.security import content_disposition, safe_cell
+from progvalve_server.storage import BatchRun
 
 router = APIRouter(prefix="/batches", tags=["batches"])
 
@@ -56,7 +57,7 @@ def create_batch(
         limits=services.run_limits(settings),
         name=body.name,
     )
-    return batch_out(batch, runs)
+    return batch_out(batch, [BatchRun.of(r) for r in runs])
 
 
 @router.get("", response_model=list[BatchSummary], summary="List batches, newest first")
