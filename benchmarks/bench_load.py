@@ -1,14 +1,14 @@
 """Bounded load test of a real ``progvalve serve`` on loopback while two runs simulate.
 
 Starts the service on a free loopback port with a temporary data dir and two worker
-processes, stores two finished runs, then queues six long runs (both workers busy) and, while
-they run, lets ``--clients`` concurrent clients (asyncio + httpx, one keep-alive connection
-each) cycle through ``GET /api/health``, ``GET /api/runs`` (the list) and ``GET /api/runs/{id}``
-(a run and a finished run) for ``--seconds`` seconds, with runs queued so that both workers
-simulate throughout. The test stops by itself: each client
-stops at the deadline or after ``--max-requests`` requests, and the whole load is cut by a
-hard timeout. Prints one JSON object: latency percentiles (ms) overall and per endpoint, the
-request and error counts, the throughput, and whether both runs were still running.
+processes, stores two finished runs, times one long run, then queues as many long runs as keep
+both workers busy through the load. While they run, ``--clients`` concurrent clients (asyncio
++ httpx, one keep-alive connection each) cycle through ``GET /api/health``, ``GET /api/runs``
+(the list) and ``GET /api/runs/{id}`` (a run and a finished run) for ``--seconds`` seconds.
+The test stops by itself: each client stops at the deadline or after ``--max-requests``
+requests, and the whole load is cut by a hard timeout. Prints one JSON object: latency
+percentiles (ms) overall and per endpoint, the request and error counts, the throughput, and
+how many of the long runs were still running (two: both workers were busy to the end).
 
     python benchmarks/bench_load.py [--clients 50] [--seconds 30] [--rate 0] [--scene]
                                     [--code DIR]
@@ -26,7 +26,9 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import gc
 import json
+import math
 import os
 import sys
 import tempfile
@@ -44,10 +46,13 @@ if str(REPO) not in sys.path:  # run as a script: the tests' server helper is im
 from benchmarks.codes import code_env, warm_cache  # noqa: E402
 from tests.server.serverproc import ServerProcess  # noqa: E402
 
-LONG_RUN = {"duration_s": 600.0}
-"""The longest run the API takes: about 2 min of wall time on the reference engine, 30 s on
-the compiled one. Six are queued so that both workers stay busy; all are cancelled at the end."""
-N_LONG = 6
+LONG_RUN = {"duration_s": 600.0, "log_every": 100}
+"""The longest run the API takes: about 2 min of wall time on the uncompiled engine, about a
+second on the compiled one. As many are queued as keep both workers busy through the load
+(:func:`long_runs_needed`, from the wall time of one); the rest are cancelled at the end.
+They log every 100th sample, so that tens of them fit in the store's quota (each simulates
+all 600,000 samples all the same)."""
+MIN_LONG = 6
 
 
 def percentile(values: list[float], q: float) -> float:
@@ -109,6 +114,7 @@ async def run_load(
     ``rate_hz`` > 0 paces each client to that many requests per second (a dashboard polling);
     0 sends the next request as soon as the last one is answered (a closed loop, which
     measures the saturated server: its latency is then mostly queueing, clients/throughput).
+    The clock starts once every client has connected and had one answer.
     """
     paths = [
         ("health", "/api/health"),
@@ -116,12 +122,24 @@ async def run_load(
         *(("get", f"/api/runs/{rid}") for rid in run_ids),
     ]
     result = LoadResult(latency_ms={name: [] for name, _ in paths})
-    t_start = time.monotonic()
-    deadline = t_start + seconds
+    ready = 0
+    go = asyncio.Event()
+    t_start = deadline = 0.0
 
     async def client(k: int) -> None:
+        nonlocal ready, t_start, deadline
         limits = httpx.Limits(max_connections=1, max_keepalive_connections=1)
         async with httpx.AsyncClient(base_url=url, timeout=timeout_s, limits=limits) as http:
+            # connected and answered once before the clock starts: setting up 50 clients
+            # takes the load generator itself about a second, which is not the server's
+            with contextlib.suppress(httpx.HTTPError):
+                await http.get(paths[0][1])
+            ready += 1
+            if ready == clients:
+                t_start = time.monotonic()
+                deadline = t_start + seconds
+                go.set()
+            await go.wait()
             t_next = time.monotonic() + (k / clients / rate_hz if rate_hz > 0 else 0.0)
             for i in range(max_requests):
                 if rate_hz > 0:
@@ -143,7 +161,14 @@ async def run_load(
                     result.latency_ms[name].append(ms)
 
     hard_limit = seconds + timeout_s + 30.0
-    await asyncio.wait_for(asyncio.gather(*(client(k) for k in range(clients))), hard_limit)
+    # The clients' own garbage collection is off while they run: 50 httpx clients make
+    # enough objects for collections of about 100 ms in this process, which every request in
+    # flight would count as the server's latency (the server collects as it always does).
+    gc.disable()
+    try:
+        await asyncio.wait_for(asyncio.gather(*(client(k) for k in range(clients))), hard_limit)
+    finally:
+        gc.enable()
     result.wall_s = time.monotonic() - t_start
     return result
 
@@ -182,6 +207,12 @@ def server(
         proc.stop()
 
 
+def long_runs_needed(run_wall_s: float, seconds: float, workers: int = 2) -> int:
+    """Long runs to queue so that ``workers`` stay busy for the load's ``seconds`` (and some),
+    at ``run_wall_s`` each, with half as many again for runs slowed by the load."""
+    return max(MIN_LONG, math.ceil(1.5 * workers * (seconds + 10.0) / max(run_wall_s, 0.05)))
+
+
 def measure(
     url: str,
     *,
@@ -195,7 +226,16 @@ def measure(
         finished = [http.post("/api/runs", json={"duration_s": 1.0}).json()["id"] for _ in "ab"]
         for rid in finished:
             wait_status(http, rid, {"done"}, 120)
-        busy = [http.post("/api/runs", json=LONG_RUN).json()["id"] for _ in range(N_LONG)]
+        probe = http.post("/api/runs", json=LONG_RUN).json()["id"]
+        wait_status(http, probe, {"done"}, 600)
+        run_wall_s = float(http.get(f"/api/runs/{probe}").json()["wall_s"])
+        n_long = long_runs_needed(run_wall_s, seconds)
+        busy = []
+        for _ in range(n_long):
+            r = http.post("/api/runs", json=LONG_RUN)
+            if r.status_code != 202:
+                raise RuntimeError(f"long run {len(busy) + 1} of {n_long} refused: {r.text}")
+            busy.append(r.json()["id"])
         for rid in busy[:2]:
             wait_status(http, rid, {"running"}, 60)
         try:
@@ -213,11 +253,18 @@ def measure(
         finally:
             for rid in busy:
                 http.post(f"/api/runs/{rid}/cancel")
+        queued = ", ".join(f"{k} {states.count(k)}" for k in ("done", "running", "queued"))
+        print(
+            f"{n_long} long runs of {run_wall_s:.2f} s each queued; at the end: {queued}",
+            file=sys.stderr,
+        )
     return {
         "clients": clients,
         "seconds": seconds,
         "rate_hz_per_client": rate_hz or "closed loop",
         **result.summary(),
+        "long_run_wall_s": round(run_wall_s, 2),
+        "long_runs_queued": n_long,
         "runs_running_at_the_end": states.count("running"),
         "long_runs_done_during_the_load": states.count("done"),
         "cpu_count": os.cpu_count(),

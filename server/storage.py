@@ -105,6 +105,9 @@ class RunRecord:
     valve_flowmap_ids: tuple[str | None, ...] | None = None
     """The stored maps the controller believes, one per valve (None: the run's catalogue map
     for that valve), when they differ from the catalogue map; None for none."""
+    config_json: str | None = field(default=None, repr=False, compare=False)
+    """``config`` as stored (JSON text), when read from the store: the key under which
+    :attr:`run_config` is kept once read."""
 
     @property
     def finished(self) -> bool:
@@ -113,8 +116,22 @@ class RunRecord:
 
     @functools.cached_property
     def run_config(self) -> RunConfig:
-        """The stored config as the library reads it (:meth:`RunConfig.from_dict`)."""
+        """The stored config as the library reads it (:meth:`RunConfig.from_dict`). A config
+        read from the store is read once and kept (:data:`PARSED_CONFIGS` of them): every
+        ``GET /api/runs/{id}`` needs it, and reading one costs about a third of a
+        millisecond."""
+        if self.config_json is not None:
+            return _stored_config(self.config_json)
         return RunConfig.from_dict(self.config)
+
+
+PARSED_CONFIGS = 1024
+"""How many stored configs :attr:`RunRecord.run_config` keeps read (RunConfig is frozen)."""
+
+
+@functools.lru_cache(maxsize=PARSED_CONFIGS)
+def _stored_config(config_json: str) -> RunConfig:
+    return RunConfig.from_dict(json.loads(config_json))
 
 
 @dataclass(frozen=True)
@@ -1071,6 +1088,7 @@ def _run(r: sqlite3.Row) -> RunRecord:
         note=r["note"],
         final=_json_or_none(r["final_json"]),
         valve_flowmap_ids=_ids_or_none(r["valve_flowmap_ids_json"]),
+        config_json=r["config_json"],
     )
 
 
