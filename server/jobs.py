@@ -209,7 +209,9 @@ class _InFlight:
     run_id: str
     future: Future[Any] | None = None
     live: LiveProgress | None = None
-    db_written_at: float = 0.0
+    db_written_at: float = field(default_factory=time.monotonic)
+    """When the stored progress was last written: the first write comes
+    :data:`DB_PROGRESS_EVERY_S` into the run, so a run shorter than that writes none."""
     finished: bool = False
 
 

@@ -208,8 +208,9 @@ def run_job(inputs: JobInputs) -> JobResult:
     last: list[Any] = [None, None]
 
     def progress(fraction: float, row: Mapping[str, float]) -> None:
+        # the final values come back with the result (``final``), not through the link
         last[0], last[1] = fraction, row
-        if time.perf_counter() - link.last_sent < inputs.progress_interval_s and fraction < 1.0:
+        if time.perf_counter() - link.last_sent < inputs.progress_interval_s or fraction >= 1.0:
             return
         link.progress((float(fraction), {k: float(v) for k, v in row.items()}), force=True)
 
