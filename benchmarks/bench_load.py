@@ -1,7 +1,7 @@
 """Bounded load test of a real ``progvalve serve`` on loopback while two runs simulate.
 
 Starts the service on a free loopback port with a temporary data dir and two worker
-processes, stores two finished runs, times one long run, then queues as many long runs as keep
+processes, stores two finished runs, times a short run, then queues as many long runs as keep
 both workers busy through the load. While they run, ``--clients`` concurrent clients (asyncio
 + httpx, one keep-alive connection each) cycle through ``GET /api/health``, ``GET /api/runs``
 (the list) and ``GET /api/runs/{id}`` (a run and a finished run) for ``--seconds`` seconds.
@@ -53,6 +53,8 @@ second on the compiled one. As many are queued as keep both workers busy through
 They log every 100th sample, so that tens of them fit in the store's quota (each simulates
 all 600,000 samples all the same)."""
 MIN_LONG = 6
+PROBE_S = 12.0
+"""Duration of the run timed to size the long runs' queue."""
 
 
 def percentile(values: list[float], q: float) -> float:
@@ -226,9 +228,11 @@ def measure(
         finished = [http.post("/api/runs", json={"duration_s": 1.0}).json()["id"] for _ in "ab"]
         for rid in finished:
             wait_status(http, rid, {"done"}, 120)
-        probe = http.post("/api/runs", json=LONG_RUN).json()["id"]
+        # a run of a fiftieth of the long one's duration, timed, tells how long one takes
+        probe = http.post("/api/runs", json={**LONG_RUN, "duration_s": PROBE_S}).json()["id"]
         wait_status(http, probe, {"done"}, 600)
-        run_wall_s = float(http.get(f"/api/runs/{probe}").json()["wall_s"])
+        probe_wall_s = float(http.get(f"/api/runs/{probe}").json()["wall_s"])
+        run_wall_s = probe_wall_s * float(LONG_RUN["duration_s"]) / PROBE_S
         n_long = long_runs_needed(run_wall_s, seconds)
         busy = []
         for _ in range(n_long):
@@ -255,7 +259,7 @@ def measure(
                 http.post(f"/api/runs/{rid}/cancel")
         queued = ", ".join(f"{k} {states.count(k)}" for k in ("done", "running", "queued"))
         print(
-            f"{n_long} long runs of {run_wall_s:.2f} s each queued; at the end: {queued}",
+            f"{n_long} long runs of about {run_wall_s:.2f} s each queued; at the end: {queued}",
             file=sys.stderr,
         )
     return {
