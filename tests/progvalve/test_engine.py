@@ -266,6 +266,37 @@ def test_result_independent_of_chunking() -> None:
     assert a.metrics == c.metrics
 
 
+def test_progress_with_thinned_logs_comes_at_every_hook() -> None:
+    # logged every 10th sample, hooked every 100th: each hook has a new logged row to show
+    cfg = quick(duration_s=0.55, log_every=10)
+    times: list[float] = []
+    r = simulate(cfg, progress=lambda f, row: times.append(row["t_s"]), progress_every_s=0.1)
+    assert times == pytest.approx([0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.55])
+    assert times[-1] == r.series["t_s"][-1]
+
+
+def test_hooks_paced_by_wall_time_stop_less_and_change_nothing() -> None:
+    cfg = quick(payload_kg=25.0, sensor_noise_q_rad=1e-5, seed=7, duration_s=2.0)
+    a = simulate(cfg)
+    fine: list[float] = []
+    paced: list[float] = []
+    c = simulate(cfg, progress=lambda f, row: fine.append(row["t_s"]), progress_every_s=0.01)
+    d = simulate(
+        cfg,
+        progress=lambda f, row: paced.append(row["t_s"]),
+        progress_every_s=0.01,
+        hook_wall_s=60.0,  # far longer than the run: the chunks grow fourfold each time
+    )
+    for r in (c, d):
+        for name in SERIES_NAMES:
+            np.testing.assert_array_equal(a.series[name], r.series[name])
+        assert a.metrics == r.metrics
+    assert len(fine) == 201
+    # sample 0, then 1, 4, 16 and 64 blocks of 10 samples, then the rest: 6 calls, not 201
+    assert paced == pytest.approx([0.0, 0.01, 0.05, 0.21, 0.85, 2.0])
+    assert all(abs(t / 0.01 - round(t / 0.01)) < 1e-9 for t in paced)  # on the grid
+
+
 def test_engine_names_and_errors() -> None:
     cfg = quick(duration_s=0.1)
     ref = simulate(cfg)
