@@ -136,11 +136,11 @@ def test_bad_calibration_requests_store_nothing(
 
 
 def test_calibration_refuses_unfinished_runs(run_client: TestClient) -> None:
-    rid = start_run(run_client, {"duration_s": 30.0})
+    # about a second compiled (its log thinned): still running when the calibration asks
+    rid = start_run(run_client, {"duration_s": 600.0, "log_every": 100})
     r = run_client.post("/api/calibrations", json={"run_ids": [rid]})
     run_client.post(f"/api/runs/{rid}/cancel")
-    if wait_run(run_client, rid)["status"] == "done":  # finished before the request
-        pytest.skip("the run finished too fast")
+    assert wait_run(run_client, rid)["status"] == "cancelled"
     assert r.status_code == 409, r.text
     assert rid in r.text
 

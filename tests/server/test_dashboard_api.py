@@ -188,12 +188,14 @@ def test_series_mat_holds_every_series_and_the_config(run_client: TestClient) ->
 
 
 def test_a_running_run_serves_its_live_rows_so_far(run_client: TestClient) -> None:
-    rid = run_client.post("/api/runs", json={"duration_s": 30}).json()["id"]
+    # a run that lasts about a second compiled: live rows come every 20 ms of wall time
+    long = {"duration_s": 600, "log_every": 100}
+    rid = run_client.post("/api/runs", json=long).json()["id"]
     try:
         live = eventually(
             lambda: run_client.get(f"/api/runs/{rid}/live/series").json(),
             60,
-            until=lambda rows: rows["length"] >= 3,
+            until=lambda rows: rows.get("length", 0) >= 3,
             what=f"three live rows of {rid}",
         )
         t = live["columns"]["t_s"]
