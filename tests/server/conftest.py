@@ -24,6 +24,9 @@ os.environ.setdefault("PROGVALVE_ALLOWED_HOSTS", "testserver")
 DEFAULT_CSV = (REPO / "data" / "flowmaps" / "generic-poppet-30lpm.csv").read_bytes()
 SHORT = {"duration_s": 1.0}
 """A run that takes about 0.2 s of wall time."""
+LONG = {"duration_s": 600.0, "log_every": 100}
+"""A run that is still running a while after it started: the longest the API takes, about a
+second compiled (a 60 s run ends in about 90 ms), its log thinned so that it stores little."""
 
 
 def make_settings(data_dir: Path, **overrides: Any) -> Settings:

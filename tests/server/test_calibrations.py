@@ -9,7 +9,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from progvalve.experiments import FIG3_GAIN_ERRORS, FIG3_SHIFTS_PCT, fig3_config
-from tests.server.conftest import wait_run
+from tests.server.conftest import LONG, wait_run
 from tests.waiting import eventually, wait_status
 
 FIG3_VALVES = [
@@ -136,8 +136,7 @@ def test_bad_calibration_requests_store_nothing(
 
 
 def test_calibration_refuses_unfinished_runs(run_client: TestClient) -> None:
-    # about a second compiled (its log thinned): still running when the calibration asks
-    rid = start_run(run_client, {"duration_s": 600.0, "log_every": 100})
+    rid = start_run(run_client, LONG)  # still running when the calibration asks
     r = run_client.post("/api/calibrations", json={"run_ids": [rid]})
     run_client.post(f"/api/runs/{rid}/cancel")
     assert wait_run(run_client, rid)["status"] == "cancelled"

@@ -22,7 +22,7 @@ from progvalve.sim import SERIES_NAMES
 from progvalve.truetheta import true_theta
 from progvalve_server.matfile import mat_name
 from progvalve_server.storage import FlowMapRecord
-from tests.server.conftest import DEFAULT_CSV, snapshot, wait_run
+from tests.server.conftest import DEFAULT_CSV, LONG, snapshot, wait_run
 from tests.waiting import eventually
 
 BOOM = BoomParams()
@@ -188,9 +188,7 @@ def test_series_mat_holds_every_series_and_the_config(run_client: TestClient) ->
 
 
 def test_a_running_run_serves_its_live_rows_so_far(run_client: TestClient) -> None:
-    # a run that lasts about a second compiled: live rows come every 20 ms of wall time
-    long = {"duration_s": 600, "log_every": 100}
-    rid = run_client.post("/api/runs", json=long).json()["id"]
+    rid = run_client.post("/api/runs", json=LONG).json()["id"]  # live rows every 20 ms
     try:
         live = eventually(
             lambda: run_client.get(f"/api/runs/{rid}/live/series").json(),

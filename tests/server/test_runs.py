@@ -14,7 +14,7 @@ from numpy.testing import assert_allclose
 import progvalve
 from progvalve import SERIES_NAMES
 from progvalve_server.services import library_default_sha256
-from tests.server.conftest import SHORT, wait_live, wait_run
+from tests.server.conftest import LONG, SHORT, wait_live, wait_run
 from tests.waiting import eventually
 
 
@@ -150,8 +150,8 @@ def test_events_stream(run_client: TestClient) -> None:
 
 
 def test_cancel_running_and_queued(run_client: TestClient) -> None:
-    long = run_client.post("/api/runs", json={"duration_s": 120}).json()["id"]
-    queued = run_client.post("/api/runs", json={"duration_s": 120}).json()["id"]
+    long = run_client.post("/api/runs", json=LONG).json()["id"]
+    queued = run_client.post("/api/runs", json=LONG).json()["id"]
     live = wait_live(run_client, long)  # simulating
     assert run_client.get(f"/api/runs/{queued}").json()["status"] == "queued"
     r = run_client.post(f"/api/runs/{queued}/cancel")
@@ -164,12 +164,12 @@ def test_cancel_running_and_queued(run_client: TestClient) -> None:
     assert live["status"] == "running"
     # a cancelled run keeps the series it logged
     s = run_client.get(f"/api/runs/{long}/series", params={"fields": "t_s"}).json()
-    assert 0 < s["length"] < 120_001
+    assert 0 < s["length"] < 6_001
     assert run_client.get(f"/api/runs/{queued}/series").status_code == 404
 
 
 def test_live_progress_and_delete(run_client: TestClient) -> None:
-    rid = run_client.post("/api/runs", json={"duration_s": 120}).json()["id"]
+    rid = run_client.post("/api/runs", json=LONG).json()["id"]
     run = eventually(
         lambda: run_client.get(f"/api/runs/{rid}").json(),
         30,

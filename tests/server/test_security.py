@@ -27,6 +27,7 @@ from progvalve_server.security import (
 )
 from tests.server.conftest import (
     DEFAULT_CSV,
+    LONG,
     SHORT,
     make_settings,
     snapshot,
@@ -144,8 +145,8 @@ BROWSER_CROSS_SITE = {"Origin": EVIL, "Sec-Fetch-Site": "cross-site", "Sec-Fetch
 
 def _cross_site_requests(c: TestClient, headers: dict[str, str]) -> list[Any]:
     """The simple (preflight-free) requests a foreign page can make a browser send."""
-    rid = c.post("/api/runs", json={"duration_s": 60}).json()["id"]
-    bid = c.post("/api/batches", json={"base": {"duration_s": 60}, "sweep": {"seed": [1]}})
+    rid = c.post("/api/runs", json=LONG).json()["id"]
+    bid = c.post("/api/batches", json={"base": LONG, "sweep": {"seed": [1]}})
     bid = bid.json()["id"]
     fm = c.get("/api/flowmaps").json()[0]["id"]
     before = snapshot(c)
@@ -364,9 +365,9 @@ def test_batch_size_limit(tmp_path: Path) -> None:
 
 def test_queue_limit_gives_429_and_stores_nothing(tmp_path: Path) -> None:
     with app_client(tmp_path, max_queued=3, workers=1) as c:
-        first = c.post("/api/runs", json={"duration_s": 60}).json()["id"]  # occupies the worker
+        first = c.post("/api/runs", json=LONG).json()["id"]  # occupies the worker
         wait_status(c, f"/api/runs/{first}", 30, statuses=("running",))
-        queued = [c.post("/api/runs", json={"duration_s": 60}).json()["id"] for _ in range(3)]
+        queued = [c.post("/api/runs", json=LONG).json()["id"] for _ in range(3)]
         before = snapshot(c)
         r = c.post("/api/runs", json=SHORT)
         assert r.status_code == 429
