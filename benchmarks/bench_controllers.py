@@ -20,17 +20,15 @@ kernel sources, so sharing the root is safe).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
-import subprocess
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script: the benchmarks' shared helpers are importable
     sys.path.insert(0, str(ROOT))
-from benchmarks.codes import TIME_RUNS  # noqa: E402
+from benchmarks.codes import TIME_RUNS, run_in_code  # noqa: E402
 
 RUN = r"""
 import json, sys, time
@@ -48,17 +46,9 @@ RUN += TIME_RUNS
 
 def walls(path: Path, reps: int) -> dict[str, list[float]]:
     """Wall times (s) of every config, ``reps`` each, in one process running ``path``'s code."""
-    env = {**os.environ, "PYTHONPATH": str(path), "PYTHONDONTWRITEBYTECODE": "1"}
-    env.setdefault("PROGVALVE_CACHE_DIR", str(Path.home() / ".cache" / "progvalve" / "numba"))
-    out = subprocess.run(
-        [sys.executable, "-c", RUN, str(reps)],
-        env=env,
-        cwd=path,
-        capture_output=True,
-        text=True,
-        check=True,
+    result: dict[str, list[float]] = run_in_code(
+        path, RUN, str(reps), cache_root=Path.home() / ".cache" / "progvalve" / "numba"
     )
-    result: dict[str, list[float]] = json.loads(out.stdout.strip().splitlines()[-1])
     return result
 
 

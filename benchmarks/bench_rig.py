@@ -24,7 +24,6 @@ Run from the repository root::
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import subprocess
@@ -35,7 +34,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # run as a script: the benchmarks' shared helpers are importable
     sys.path.insert(0, str(ROOT))
-from benchmarks.codes import TIME_RUNS  # noqa: E402
+from benchmarks.codes import TIME_RUNS, run_in_code  # noqa: E402
 
 TIMING = """
 import dataclasses, json, statistics, sys, time
@@ -52,19 +51,9 @@ TIMING += TIME_RUNS
 
 
 def timings(profiles: str, reps: int, path: Path) -> dict[str, list[float]]:
-    env = {**os.environ, "PYTHONPATH": str(path), "PYTHONDONTWRITEBYTECODE": "1"}
-    if path != ROOT and "PROGVALVE_CACHE_DIR" not in os.environ:
-        # the kernel cache is keyed by a hash of the kernel sources: sharing one is safe
-        env["PROGVALVE_CACHE_DIR"] = str(Path("/tmp") / "progvalve-bench-base-cache")
-    out = subprocess.run(
-        [sys.executable, "-c", TIMING, profiles, str(reps)],
-        env=env,
-        cwd=path,
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    walls: dict[str, list[float]] = json.loads(out.stdout.strip().splitlines()[-1])
+    # another checkout's kernels in a cache of their own, unless PROGVALVE_CACHE_DIR is set
+    cache = None if path == ROOT else Path("/tmp") / "progvalve-bench-base-cache"
+    walls: dict[str, list[float]] = run_in_code(path, TIMING, profiles, str(reps), cache_root=cache)
     return walls
 
 

@@ -8,10 +8,12 @@ library and the service come from that checkout, not from this virtualenv's edit
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # run as a script: the tests' server helper is importable
@@ -65,6 +67,25 @@ def code_env(code: Path, cache_root: Path | None = None, **extra: str) -> dict[s
         [str(code), str(code / "tools" / "mypy"), os.environ.get("PYTHONPATH", "")]
     )
     return env
+
+
+def run_in_code(code: Path, script: str, *args: str, cache_root: Path | None = None) -> Any:
+    """Run ``script`` (``python -c``, with ``args``) in a process of ``code``'s own library
+    only (``PYTHONPATH`` its checkout), from its directory; returns the JSON its last line of
+    output prints. ``cache_root`` sets ``PROGVALVE_CACHE_DIR`` unless the environment does:
+    the kernel cache is keyed by a hash of the kernel sources, so codes may share one."""
+    env = {**os.environ, "PYTHONPATH": str(code), "PYTHONDONTWRITEBYTECODE": "1"}
+    if cache_root is not None:
+        env.setdefault("PROGVALVE_CACHE_DIR", str(cache_root))
+    out = subprocess.run(
+        [sys.executable, "-c", script, *args],
+        env=env,
+        cwd=code,
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def warm_cache(code: Path, cache_root: Path) -> float:

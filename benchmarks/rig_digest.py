@@ -17,12 +17,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import subprocess
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # run as a script: the benchmarks' helpers are importable
+    sys.path.insert(0, str(ROOT))
+from benchmarks.codes import run_in_code  # noqa: E402
 
 DIGESTS = r"""
 import hashlib, json, math
@@ -90,16 +91,7 @@ print(json.dumps(out))
 
 
 def digests(path: Path) -> dict[str, dict[str, object]]:
-    env = {**os.environ, "PYTHONPATH": str(path), "PYTHONDONTWRITEBYTECODE": "1"}
-    out = subprocess.run(
-        [sys.executable, "-c", DIGESTS],
-        env=env,
-        cwd=path,
-        capture_output=True,
-        text=True,
-        check=True,
-    )
-    got: dict[str, dict[str, object]] = json.loads(out.stdout.strip().splitlines()[-1])
+    got: dict[str, dict[str, object]] = run_in_code(path, DIGESTS)
     return got
 
 
