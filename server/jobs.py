@@ -357,7 +357,8 @@ class JobRunner:
 
     def stop(self) -> None:
         """Stop dispatching; running runs are told to stop and go back to the queue (with a
-        note), queued ones stay queued for next time."""
+        note), queued ones stay queued for next time, and the complete results already back
+        are stored first."""
         with self._cond:
             if self._stopping:
                 return
@@ -564,13 +565,14 @@ class JobRunner:
             self._cond.notify_all()
 
     def _store_loop(self) -> None:
-        """Store the results that came back, in the order they came (:meth:`_finish`)."""
+        """Store the results that came back, in the order they came (:meth:`_finish`); at
+        stop, the ones already back are stored before the thread ends, not run again."""
         while True:
             with self._cond:
-                while not self._stopping and not self._results:
+                while not self._results:
+                    if self._stopping:
+                        return
                     self._cond.wait()
-                if self._stopping:
-                    return
                 run_id, result = self._results.popleft()
             self._finish(run_id, result)
 
@@ -581,7 +583,8 @@ class JobRunner:
                 job = self._inflight.get(run_id)
                 if job is not None:
                     job.finished = True  # late progress messages are dropped from here on
-            if not stopping:
+            # at stop, a run cut short goes back to the queue; a complete result is stored
+            if not stopping or result.status == "done":
                 series = (
                     SeriesBlob(series_archive.FORMAT, result.n_rows, result.series_npz)
                     if result.series_npz is not None

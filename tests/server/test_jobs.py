@@ -120,3 +120,44 @@ def test_a_slow_store_does_not_hold_up_the_next_run(tmp_path: Path) -> None:
             release.set()
         assert wait_run(c, first)["status"] == "done"
         assert wait_run(c, second)["status"] == "done"
+
+
+def test_a_result_back_when_the_service_stops_is_stored_not_run_again(tmp_path: Path) -> None:
+    """A run whose result waits for the store thread when the service stops ends done; it is
+    not queued again to be computed a second time."""
+    settings = make_settings(tmp_path)
+    app = create_app(settings, job_target=quick_job)
+    c = TestClient(app)
+    c.__enter__()
+    runner, repo = app.state.progvalve.runner, app.state.progvalve.repo
+    storing, release = threading.Event(), threading.Event()
+    finish_run = repo.finish_run
+
+    def slow_finish_run(run_id: str, outcome: Any, *, only_if: Any) -> bool:
+        if outcome.status == "done":
+            storing.set()
+            assert release.wait(60.0)
+        return bool(finish_run(run_id, outcome, only_if=only_if))
+
+    repo.finish_run = slow_finish_run
+    stopping = threading.Thread(target=c.__exit__, args=(None, None, None))
+    try:
+        first = c.post("/api/runs", json=SHORT).json()["id"]
+        assert storing.wait(60.0)  # the first result is being stored, slowly
+        second = c.post("/api/runs", json=SHORT).json()["id"]
+        eventually(  # the second has come back and waits behind it
+            lambda: len(runner._results) == 1, 60.0, what="the second run's result"
+        )
+        stopping.start()
+        eventually(lambda: runner._stopping, 30.0, what="the service to stop")
+    finally:
+        release.set()
+        if stopping.ident is None:  # failed before the stop began: stop all the same
+            stopping.start()
+        stopping.join(60.0)
+    store = SqliteRepository(settings.resolved_database_url)
+    try:
+        assert store.get_run(first).status == "done"
+        assert store.get_run(second).status == "done"  # stored at stop, not queued again
+    finally:
+        store.close()
