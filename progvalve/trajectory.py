@@ -308,11 +308,18 @@ def reference_at(tr: TrajectoryTable, t_s: float) -> tuple[float, float, float, 
     return reference_in_segment(tr, k, x)
 
 
+@inlined_kernel
+def standard_in_segment(tr: TrajectoryTable, k: int) -> bool:
+    """True where segment ``k`` of the table (:func:`segment_at`) is to be served in the
+    standard modes only."""
+    return k >= 0 and tr.standard[k] != 0.0
+
+
 @kernel
 def standard_at(tr: TrajectoryTable, t_s: float) -> bool:
     """True where the reference at ``t_s`` is to be served in the standard modes only."""
     k, _ = segment_at(tr, t_s)
-    return k >= 0 and tr.standard[k] != 0.0
+    return standard_in_segment(tr, k)
 
 
 @kernel
@@ -322,7 +329,7 @@ def reference_and_standard_at(
     """:func:`reference_at` and :func:`standard_at` at ``t_s`` from one segment lookup (the
     sample loop needs both at every sample)."""
     k, x = segment_at(tr, t_s)
-    return reference_in_segment(tr, k, x), k >= 0 and tr.standard[k] != 0.0
+    return reference_in_segment(tr, k, x), standard_in_segment(tr, k)
 
 
 @kernel

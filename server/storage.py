@@ -39,6 +39,13 @@ FlowMapSource = Literal["upload", "default", "chart"]
 RunStatus = Literal["queued", "running", "done", "failed", "cancelled"]
 RUN_STATUSES: tuple[RunStatus, ...] = ("queued", "running", "done", "failed", "cancelled")
 ACTIVE_STATUSES: tuple[RunStatus, ...] = ("queued", "running")
+
+
+def is_finished(status: str) -> bool:
+    """True for a run that has reached done, failed or cancelled."""
+    return status not in ACTIVE_STATUSES
+
+
 INTERRUPTED = "interrupted"
 """Error of a run that was running when the service stopped."""
 
@@ -112,7 +119,7 @@ class RunRecord:
     @property
     def finished(self) -> bool:
         """True once the run has reached done, failed or cancelled."""
-        return self.status not in ACTIVE_STATUSES
+        return is_finished(self.status)
 
     @functools.cached_property
     def run_config(self) -> RunConfig:
@@ -148,7 +155,7 @@ class BatchRun:
     @property
     def finished(self) -> bool:
         """True once the run has reached done, failed or cancelled."""
-        return self.status not in ACTIVE_STATUSES
+        return is_finished(self.status)
 
     @classmethod
     def of(cls, run: RunRecord) -> BatchRun:
@@ -990,13 +997,13 @@ class SqliteRepository(SqliteMeasurements):
         )
         return [
             BatchRun(
-                id,
+                run_id,
                 status,
                 None if swept is None else json.loads(swept),
                 None if metrics is None else json.loads(metrics),
                 error,
             )
-            for id, status, swept, metrics, error in rows
+            for run_id, status, swept, metrics, error in rows
         ]
 
     def batch_counts(self, batch_ids: Sequence[str]) -> dict[str, dict[str, int]]:
