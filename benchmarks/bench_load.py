@@ -223,7 +223,8 @@ def measure(
     max_requests: int = 100_000,
     rate_hz: float = 0.0,
 ) -> dict[str, Any]:
-    """Seed two finished runs, start two long ones, load the API while they run."""
+    """Seed two finished runs, queue as many long runs as keep the workers busy through the
+    load (:func:`long_runs_needed`), load the API while they run."""
     with httpx.Client(base_url=url, timeout=30.0) as http:
         finished = [http.post("/api/runs", json={"duration_s": 1.0}).json()["id"] for _ in "ab"]
         for rid in finished:
