@@ -615,7 +615,7 @@ def plant_step(
         apply_constraints(p.q_min_rad, p.q_max_rad, x)
 
 
-@kernel
+@inlined_kernel
 def command_valves(
     p: PlantSetup, u_pct: FloatArray, hold: ValveHold, x: FloatArray, dt_s: float
 ) -> None:
@@ -625,6 +625,7 @@ def command_valves(
     (:func:`rig_plant_derivative`), so a valve without lag opens at once; on the ideal profile
     play and held lag give the held openings ``hold.u_eff`` and their map segments
     (:func:`~progvalve.valves.apply_commands`, :func:`~progvalve.valves.hold_segments`).
+    Inlined, as :func:`~progvalve.sim.hold_interval`: no copy of ``p`` per sample.
     """
     dev = p.dev
     if p.rig.on:

@@ -281,7 +281,7 @@ class RunState(NamedTuple):
 # -- kernels: the sampled loop --------------------------------------------------------------
 
 
-@kernel
+@inlined_kernel
 def hold_interval(
     p: PlantSetup,
     hold: ValveHold,
@@ -304,6 +304,9 @@ def hold_interval(
     profile (an ideal source, which also takes flow back), the pump's delivery p_s·Q_pump >= 0
     on the rig (docs/model/rig.md, §Supply). With ``at_rest`` (the reference rests over the
     sample) it is also added to the energy spent at rest.
+
+    Inlined into the sample loop, its one call site there: a call would copy the plant's
+    records and map tables (some 300 words of arguments) at every sample.
     """
     e0 = totals[TOTALS.energy_j]
     substeps = p.substeps
