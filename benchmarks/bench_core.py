@@ -87,7 +87,7 @@ def simulate_solve_ivp(
 
     def rhs(t: float, y: np.ndarray) -> np.ndarray:
         x = np.ascontiguousarray(y[:4])
-        plant_derivative(r.plant, s.hold, t, x, dx, qv, s.st.aux)
+        plant_derivative(r.plant, s.hold, t, x, dx, qv, s.st.aux, False)
         return np.array([dx[0], dx[1], dx[2], dx[3], qv[1] + qv[3]])
 
     dt = cfg.dt_control_s

@@ -39,8 +39,8 @@ def jacobian(plant, hold, t_s: float, x: np.ndarray) -> np.ndarray:  # type: ign
         xp, xm = x.copy(), x.copy()
         xp[c] += d
         xm[c] -= d
-        plant_derivative(plant, hold, t_s, xp, fp, qv, aux)
-        plant_derivative(plant, hold, t_s, xm, fm, qv, aux)
+        plant_derivative(plant, hold, t_s, xp, fp, qv, aux, False)
+        plant_derivative(plant, hold, t_s, xm, fm, qv, aux, False)
         jac[:, c] = (fp - fm) / (2.0 * d)
     return jac
 

@@ -242,13 +242,36 @@ def boom_acceleration_(
     torque_nm: float,
 ) -> float:
     """q̈ of eq. (1) with P_L = P1 A1 − P2 A2 and the external torque ``torque_nm``."""
+    return boom_acceleration_from_(
+        b,
+        payload_kg,
+        qdot_rad_s,
+        dxdq_m,
+        p1_pa,
+        p2_pa,
+        torque_nm,
+        arm_gravity_nm_(b, q_rad),
+        payload_arm_m_(b, q_rad),
+    )
+
+
+@kernel
+def boom_acceleration_from_(
+    b: Any,
+    payload_kg: float,
+    qdot_rad_s: float,
+    dxdq_m: float,
+    p1_pa: float,
+    p2_pa: float,
+    torque_nm: float,
+    g_c_nm: float,
+    l_g_m: float,
+) -> float:
+    """:func:`boom_acceleration_` from the angle's gravity terms G_c(q) and l_g(q), given (for
+    a caller that already has them at the angle)."""
     p_l = p1_pa * b.a1_m2 - p2_pa * b.a2_m2
     torque = (
-        dxdq_m * p_l
-        - arm_gravity_nm_(b, q_rad)
-        - payload_kg * G_M_S2 * payload_arm_m_(b, q_rad)
-        - b.d_f_nms_rad * qdot_rad_s
-        + torque_nm
+        dxdq_m * p_l - g_c_nm - payload_kg * G_M_S2 * l_g_m - b.d_f_nms_rad * qdot_rad_s + torque_nm
     )
     qddot: float = torque / inertia_kg_m2(b, payload_kg)
     return qddot

@@ -26,11 +26,13 @@ from numpy.typing import NDArray
 
 from progvalve.boom import (
     BoomParams,
-    boom_acceleration_,
+    arm_gravity_nm_,
+    boom_acceleration_from_,
     boom_derivative,
     chamber_flows,
     chamber_net_flows_,
     kinematics_,
+    payload_arm_m_,
     valve_pressure_drops_,
     valve_pressure_drops_at_,
 )
@@ -72,8 +74,23 @@ PLANT_STATE = index(
 profile's state is these four), and on the rig also the supply pressure, the five valves'
 openings and the chambers' void volumes (docs/model/rig.md)."""
 N_IDEAL_STATES = 4
-AUX = index(("pump_flow_m3_s", "pump_power_w"), "PlantAuxColumns")
-"""The rig's pump delivery and hydraulic power at one plant evaluation."""
+AUX = index(
+    (
+        "pump_flow_m3_s",
+        "pump_power_w",
+        "dxdq_m",
+        "v1_m3",
+        "v2_m3",
+        "torque_nm",
+        "g_c_nm",
+        "l_g_m",
+    ),
+    "PlantAuxColumns",
+)
+"""What one plant evaluation leaves beside ẋ: the rig's pump delivery and hydraulic power, and
+the terms of the rig's derivative that depend on the angle, its speed and the time alone
+(∂x/∂q, V1, V2, the torque of the disturbance and the friction, G_c(q), l_g(q)), which an
+evaluation at the same motion reads back instead (:func:`rig_plant_derivative`)."""
 P_ATM_PA = 101325.0
 """Atmospheric pressure: gauge pressures plus this are absolute (the air model)."""
 P_VAPOUR_PA = 0.0
@@ -324,11 +341,16 @@ def chamber_rates(
 @inlined_kernel
 def rig_plant_derivative(
     p: PlantSetup, hold: ValveHold, t_s: float, x: FloatArray, dx: FloatArray, qv: FloatArray,
-    aux: FloatArray,
+    aux: FloatArray, same_motion: bool,
 ) -> None:  # fmt: skip
     """ẋ of the rig plant (docs/model/rig.md): the ideal plant's equations with valve lag
     states, seal friction, leakage, line reliefs, entrained air, cavitation voids and a
-    supply line fed by a pressure-compensated pump through a check valve."""
+    supply line fed by a pressure-compensated pump through a check valve.
+
+    The terms of the angle, its speed and the time (kinematics, friction, disturbance,
+    gravity) go to ``aux`` (:data:`AUX`); with ``same_motion`` they are read from there
+    instead, as the last evaluation left them: for a state that differs from that one's only
+    in a pressure, at the same time (ROS2's Jacobian columns, :func:`plant_step`)."""
     P = PLANT_STATE
     loads, rig, b, m, dev = p.loads, p.rig, p.boom, p.maps, p.dev
     seg_j, seg_i, u_play = hold.seg_j, hold.seg_i, hold.u_play
@@ -346,9 +368,17 @@ def rig_plant_derivative(
     k_r = rig.relief_conductance_m3_s_pa
     r1 = relief_flow_m3_s(p1, rig.line_relief_pa, k_r)
     r2 = relief_flow_m3_s(p2, rig.line_relief_pa, k_r)
-    _, dxdq, _, v1, v2 = kinematics_(b, q)
-    friction_n = rig.coulomb_friction_n * math.tanh(dxdq * qdot / rig.friction_velocity_m_s)
-    torque = disturbance_torque_nm(loads, t_s) - dxdq * friction_n
+    A = AUX
+    if same_motion:
+        dxdq, v1, v2 = aux[A.dxdq_m], aux[A.v1_m3], aux[A.v2_m3]
+        torque, g_c, l_g = aux[A.torque_nm], aux[A.g_c_nm], aux[A.l_g_m]
+    else:
+        _, dxdq, _, v1, v2 = kinematics_(b, q)
+        friction_n = rig.coulomb_friction_n * math.tanh(dxdq * qdot / rig.friction_velocity_m_s)
+        torque = disturbance_torque_nm(loads, t_s) - dxdq * friction_n
+        g_c, l_g = arm_gravity_nm_(b, q), payload_arm_m_(b, q)
+        aux[A.dxdq_m], aux[A.v1_m3], aux[A.v2_m3] = dxdq, v1, v2
+        aux[A.torque_nm], aux[A.g_c_nm], aux[A.l_g_m] = torque, g_c, l_g
     n1, n2 = chamber_net_flows_(
         b,
         dxdq,
@@ -357,7 +387,9 @@ def rig_plant_derivative(
         q2 + loads.q2_offset_m3_s - leak + r2,
     )
     dx[P.q_rad] = qdot
-    dx[P.qdot_rad_s] = boom_acceleration_(b, loads.payload_kg, q, qdot, dxdq, p1, p2, torque)
+    dx[P.qdot_rad_s] = boom_acceleration_from_(
+        b, loads.payload_kg, qdot, dxdq, p1, p2, torque, g_c, l_g
+    )
     dx[P.p1_pa], dx[P.void1_m3] = chamber_rates(rig, b.beta_e_pa, p1, x[P.void1_m3], v1, n1)
     dx[P.p2_pa], dx[P.void2_m3] = chamber_rates(rig, b.beta_e_pa, p2, x[P.void2_m3], v2, n2)
     # supply line: what the valves return raises ps until the relief opens
@@ -373,17 +405,18 @@ def rig_plant_derivative(
 @inlined_kernel
 def plant_derivative(
     p: PlantSetup, hold: ValveHold, t_s: float, x: FloatArray, dx: FloatArray, qv: FloatArray,
-    aux: FloatArray,
+    aux: FloatArray, same_motion: bool,
 ) -> None:  # fmt: skip
     """ẋ of the plant at (t, x) with the valves' held commands; the valve flows go to ``qv``.
 
     True valve flows at the pressure drops (docs/model/valves.md), chamber flows of eq. (3)
     plus the flow offsets, eq. (1)-(2) (:func:`~progvalve.boom.boom_derivative`) on the true
     machine ``p.boom``, whose valves are the catalogue maps ``p.maps`` with the deviations
-    ``p.dev``. On the rig profile, :func:`rig_plant_derivative`.
+    ``p.dev``. On the rig profile, :func:`rig_plant_derivative` (``same_motion`` and ``aux``
+    as there; the ideal plant ignores ``same_motion``).
     """
     if p.rig.on:
-        rig_plant_derivative(p, hold, t_s, x, dx, qv, aux)
+        rig_plant_derivative(p, hold, t_s, x, dx, qv, aux, same_motion)
         return
     P = PLANT_STATE
     loads, b, m, dev = p.loads, p.boom, p.maps, p.dev
@@ -566,7 +599,8 @@ def plant_step(
             for i in range(n):
                 xs[i] = x[i] + h * k[1, i]
             tt = t1_s
-        plant_derivative(p, hold, tt, src, dst, qv, aux)
+        # the Jacobian's columns change a pressure only: the motion's terms are f(x_n)'s
+        plant_derivative(p, hold, tt, src, dst, qv, aux, not rk4 and 1 <= e <= nc)
         if e == 0:
             for i in range(qv.shape[0]):
                 st.qv0[i] = qv[i]

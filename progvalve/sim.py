@@ -502,7 +502,7 @@ def run_samples(r: RunConstants, s: RunState, k_begin: int, k_end: int) -> tuple
         col = int(totals[TOTALS.i_log])
         if k == n:
             # the last sample is logged, not integrated
-            plant_derivative(p, hold, t, x, s.dx, s.qv_log, s.aux_log)
+            plant_derivative(p, hold, t, x, s.dx, s.qv_log, s.aux_log, False)
             if k % cfg.log_every == 0:
                 log_sample(p.boom, s, col, t, ref[0], x)
                 totals[TOTALS.i_log] = col + 1

@@ -104,7 +104,7 @@ def model_residuals(
             for i in range(N_VALVES):
                 u_eff[i] = log[L.u1_eff_pct + i, c]
             hold_segments(plant.maps, plant.dev, u_eff, hold.seg_j, hold.seg_w, hold.kc)
-        plant_derivative(plant, hold, log[L.t_s, c], x, dxdt, st.qv, st.aux)
+        plant_derivative(plant, hold, log[L.t_s, c], x, dxdt, st.qv, st.aux, False)
         # the motion model, eq. (15) first line, with θ1 = J_c/J
         _, jp, _, v1, v2 = kinematics_(b, q)
         qddot_nom = boom_acceleration_(b, m_kg, q, qdot, jp, p1, p2, loads.torque_nm)

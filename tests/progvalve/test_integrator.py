@@ -12,7 +12,7 @@ import pytest
 from progvalve import ConfigError, RunConfig
 from progvalve.experiments import fig3_config
 from progvalve.modes import HSRE
-from progvalve.plant import PLANT_STATE, plant_derivative
+from progvalve.plant import AUX, PLANT_STATE, plant_derivative
 from progvalve.steperror import PlantSamples, local_errors, sample_states, step_sample
 from progvalve.valves import N_VALVES
 
@@ -63,7 +63,14 @@ def jacobian(smp: PlantSamples, i: int) -> np.ndarray:
         xm[c] -= d
         for xx, ff in ((xp, fp), (xm, fm)):
             plant_derivative(
-                smp.plant, smp.holds[i], smp.t_s[i], xx, ff, np.zeros(N_VALVES), np.zeros(2)
+                smp.plant,
+                smp.holds[i],
+                smp.t_s[i],
+                xx,
+                ff,
+                np.zeros(N_VALVES),
+                np.zeros(len(AUX)),
+                False,
             )
         jac[:, c] = (fp - fm) / (2.0 * d)
     return jac
@@ -112,7 +119,14 @@ def test_ros2_local_error_within_the_stated_limit_and_euler_is_not() -> None:
     for i in range(len(smp.t_s)):
         x_ref, _ = step_sample(smp.plant, smp.holds[i], smp.t_s[i], smp.x[i], smp.dt_s, "rk4", 256)
         plant_derivative(
-            smp.plant, smp.holds[i], smp.t_s[i], smp.x[i], dx, np.zeros(N_VALVES), np.zeros(2)
+            smp.plant,
+            smp.holds[i],
+            smp.t_s[i],
+            smp.x[i],
+            dx,
+            np.zeros(N_VALVES),
+            np.zeros(len(AUX)),
+            False,
         )
         euler[i] = np.abs(smp.x[i] + smp.dt_s * dx - x_ref)
     broken = over_limits(euler)
