@@ -18,7 +18,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -76,6 +76,18 @@ class BoomParams:
     payload_max_kg: float = 45.0
     """Largest payload the machine is rated for (the adaptation bound θ1min comes from it)."""
 
+    RECORD_DERIVED: ClassVar[tuple[str, ...]] = (
+        "alpha0_cos",
+        "alpha0_sin",
+        "g_c_phase_cos",
+        "g_c_phase_sin",
+        "l_g_phase_cos",
+        "l_g_phase_sin",
+    )
+    """Derived numbers the record carries after the fields (:mod:`progvalve.records`): the
+    cosines and sines of the fixed angles, so that a kernel evaluates every angle term of q
+    from one sine and cosine of q itself (docs/model/boom.md, §Angle terms)."""
+
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():
             if not math.isfinite(value):
@@ -96,6 +108,36 @@ class BoomParams:
         ):
             if getattr(self, name) <= 0.0:
                 raise ConfigError(f"boom.{name}", f"must be > 0, got {getattr(self, name)!r}")
+
+    @property
+    def alpha0_cos(self) -> float:
+        """cos α0."""
+        return math.cos(self.alpha0_rad)
+
+    @property
+    def alpha0_sin(self) -> float:
+        """sin α0."""
+        return math.sin(self.alpha0_rad)
+
+    @property
+    def g_c_phase_cos(self) -> float:
+        """cos of the arm gravity's phase."""
+        return math.cos(self.g_c_phase_rad)
+
+    @property
+    def g_c_phase_sin(self) -> float:
+        """sin of the arm gravity's phase."""
+        return math.sin(self.g_c_phase_rad)
+
+    @property
+    def l_g_phase_cos(self) -> float:
+        """cos of the payload arm's phase."""
+        return math.cos(self.l_g_phase_rad)
+
+    @property
+    def l_g_phase_sin(self) -> float:
+        """sin of the payload arm's phase."""
+        return math.sin(self.l_g_phase_rad)
 
     @property
     def record(self) -> Any:
@@ -153,42 +195,50 @@ class Kinematics:
 def kinematics_(b: Any, q_rad: float) -> tuple[float, float, float, float, float]:
     """(x, ∂x/∂q, ∂²x/∂q², V1, V2) at ``q_rad``; the piston position is clipped to the stroke.
 
-    x(q) = √(a² + b² − 2ab cos θ), θ = q + α0 (docs/model/boom.md, §Kinematics).
+    x(q) = √(a² + b² − 2ab cos θ), θ = q + α0 (docs/model/boom.md, §Kinematics), with
+    cos θ and sin θ from those of q and α0 (§Angle terms).
     """
-    th = q_rad + b.alpha0_rad
+    sin_q, cos_q = math.sin(q_rad), math.cos(q_rad)
+    cos_th = cos_q * b.alpha0_cos - sin_q * b.alpha0_sin
+    sin_th = sin_q * b.alpha0_cos + cos_q * b.alpha0_sin
     ab = b.a_m * b.b_m
-    x = math.sqrt(b.a_m * b.a_m + b.b_m * b.b_m - 2.0 * ab * math.cos(th))
-    dxdq = ab * math.sin(th) / x
-    d2xdq2 = ab * math.cos(th) / x - dxdq * dxdq / x
+    x = math.sqrt(b.a_m * b.a_m + b.b_m * b.b_m - 2.0 * ab * cos_th)
+    dxdq = ab * sin_th / x
+    d2xdq2 = ab * cos_th / x - dxdq * dxdq / x
     s = min(max(x - b.x_min_m, 0.0), b.stroke_m)
     return x, dxdq, d2xdq2, b.vh1_m3 + b.a1_m2 * s, b.vh2_m3 + b.a2_m2 * (b.stroke_m - s)
 
 
 @kernel
 def arm_gravity_nm_(b: Any, q_rad: float) -> float:
-    """G_c(q) = m g r cos(q − phase): gravity torque of the arm without payload."""
-    g_c: float = b.g_c_mass_kg * G_M_S2 * b.g_c_arm_m * math.cos(q_rad - b.g_c_phase_rad)
+    """G_c(q) = m g r cos(q − phase): gravity torque of the arm without payload (the cosine
+    by the angle sum, docs/model/boom.md, §Angle terms)."""
+    cos_d = math.cos(q_rad) * b.g_c_phase_cos + math.sin(q_rad) * b.g_c_phase_sin
+    g_c: float = b.g_c_mass_kg * G_M_S2 * b.g_c_arm_m * cos_d
     return g_c
 
 
 @kernel
 def arm_gravity_dq_(b: Any, q_rad: float) -> float:
-    """∂G_c/∂q."""
-    d: float = -b.g_c_mass_kg * G_M_S2 * b.g_c_arm_m * math.sin(q_rad - b.g_c_phase_rad)
+    """∂G_c/∂q = −m g r sin(q − phase)."""
+    sin_d = math.sin(q_rad) * b.g_c_phase_cos - math.cos(q_rad) * b.g_c_phase_sin
+    d: float = -b.g_c_mass_kg * G_M_S2 * b.g_c_arm_m * sin_d
     return d
 
 
 @kernel
 def payload_arm_m_(b: Any, q_rad: float) -> float:
-    """Payload gravity arm l_g(q) = l_e cos(q − phase)."""
-    l_g: float = b.l_e_m * math.cos(q_rad - b.l_g_phase_rad)
+    """Payload gravity arm l_g(q) = l_e cos(q − phase) (§Angle terms)."""
+    cos_d = math.cos(q_rad) * b.l_g_phase_cos + math.sin(q_rad) * b.l_g_phase_sin
+    l_g: float = b.l_e_m * cos_d
     return l_g
 
 
 @kernel
 def payload_arm_dq_(b: Any, q_rad: float) -> float:
-    """∂l_g/∂q."""
-    d: float = -b.l_e_m * math.sin(q_rad - b.l_g_phase_rad)
+    """∂l_g/∂q = −l_e sin(q − phase)."""
+    sin_d = math.sin(q_rad) * b.l_g_phase_cos - math.cos(q_rad) * b.l_g_phase_sin
+    d: float = -b.l_e_m * sin_d
     return d
 
 

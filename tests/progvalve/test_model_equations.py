@@ -18,7 +18,15 @@ from hypothesis import strategies as st
 
 from progvalve import BoomParams, RunConfig, simulate
 from progvalve.arc import ARCSetup
-from progvalve.boom import G_M_S2, boom_derivative
+from progvalve.boom import (
+    G_M_S2,
+    arm_gravity_dq,
+    arm_gravity_nm,
+    boom_derivative,
+    kinematics,
+    payload_arm_dq,
+    payload_arm_m,
+)
 from progvalve.config import RIG_PLANT, RIG_RELIEF_MARGIN_PA, RIG_SENSORS, TrueBoom
 from progvalve.flowmap import load_default_flowmap, map_bank
 from progvalve.jit import python_version
@@ -74,6 +82,42 @@ def test_the_boom_derivative_is_eq_1_and_2(q, qdot, p1, p2, q1, q2, m_kg) -> Non
     got = python_version(boom_derivative)(BOOM.record, m_kg, q, qdot, p1, p2, q1, q2, 0.0)
     want = eq2_reference(BOOM, m_kg, q, qdot, p1, p2, q1, q2)
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "boom",
+    [BOOM, BoomParams(alpha0_rad=1.2, g_c_phase_rad=-0.7, l_g_phase_rad=2.5)],
+    ids=["reference", "other-angles"],
+)
+def test_the_angle_terms_by_the_angle_sum_agree_with_the_direct_forms_to_rounding(
+    boom: BoomParams,
+) -> None:
+    # docs/model/boom.md, §Angle terms: the kernels take cos(q ± φ), sin(q ± φ) from one
+    # sine and cosine of q; over and beyond the stroke they match the direct forms to a few
+    # units in the last place of each term's scale
+    ulp = np.finfo(np.float64).eps
+    ab = boom.a_m * boom.b_m
+    g_scale = boom.g_c_mass_kg * G_M_S2 * boom.g_c_arm_m
+    for q in np.linspace(-math.pi, math.pi, 2001):
+        th = q + boom.alpha0_rad
+        x = math.sqrt(boom.a_m**2 + boom.b_m**2 - 2.0 * ab * math.cos(th))
+        k = kinematics(boom, q)
+        assert abs(k.x_m - x) <= 8 * ulp * x
+        assert abs(k.dxdq_m - ab * math.sin(th) / x) <= 8 * ulp * ab / x
+        d2 = ab * math.cos(th) / x - (ab * math.sin(th) / x) ** 2 / x
+        assert abs(k.d2xdq2_m - d2) <= 16 * ulp * ab / x
+        assert abs(arm_gravity_nm(boom, q) - g_scale * math.cos(q - boom.g_c_phase_rad)) <= (
+            4 * ulp * g_scale
+        )
+        assert abs(arm_gravity_dq(boom, q) + g_scale * math.sin(q - boom.g_c_phase_rad)) <= (
+            4 * ulp * g_scale
+        )
+        assert abs(payload_arm_m(boom, q) - boom.l_e_m * math.cos(q - boom.l_g_phase_rad)) <= (
+            4 * ulp * boom.l_e_m
+        )
+        assert abs(payload_arm_dq(boom, q) + boom.l_e_m * math.sin(q - boom.l_g_phase_rad)) <= (
+            4 * ulp * boom.l_e_m
+        )
 
 
 def test_the_reference_of_eq_2_sees_a_rod_area_error() -> None:

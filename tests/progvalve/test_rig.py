@@ -1,10 +1,13 @@
 """The rig profile (docs/model/rig.md) and the ideal profile's promise to stay bit for bit.
 
 ``data/ideal_golden.json`` holds, for a few ideal-profile runs, a SHA-256 over every series
-that the engine logged before the rig profile existed, and the metrics as exact hex floats;
-it was written by the engine of that time and is never regenerated. A config names every
-setting whose default has changed since (``fig3_pid_25`` the PID gains of that time, the
-others ε3).
+that the engine logged before the rig profile existed, and the metrics as exact hex floats.
+It was written by the engine of that time and re-recorded once, when every angle term came
+to be evaluated from one sine and cosine of q (docs/model/boom.md, §Angle terms): a change of
+the last bits of the kinematics and gravity terms, which the chaotic closed loop carries into
+every series. Those terms are checked against the direct forms to a few units in the last
+place in ``test_model_equations.py``. A config names every setting whose default has changed
+since (``fig3_pid_25`` the PID gains of that time, the others ε3).
 """
 
 from __future__ import annotations
@@ -47,7 +50,7 @@ def _digest(series: dict[str, Any]) -> str:
 
 
 @pytest.mark.parametrize("case", sorted(GOLDEN))
-def test_ideal_profile_is_bit_for_bit_the_engine_before_the_rig(case: str) -> None:
+def test_ideal_profile_is_bit_for_bit_the_recorded_engine(case: str) -> None:
     g = GOLDEN[case]
     res = simulate({**g["config"], "profile": "ideal"})  # the configs predate the profiles
     assert res.status == g["status"]
