@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
@@ -76,17 +77,17 @@ class BoomParams:
     payload_max_kg: float = 45.0
     """Largest payload the machine is rated for (the adaptation bound θ1min comes from it)."""
 
-    RECORD_DERIVED: ClassVar[tuple[str, ...]] = (
-        "alpha0_cos",
-        "alpha0_sin",
-        "g_c_phase_cos",
-        "g_c_phase_sin",
-        "l_g_phase_cos",
-        "l_g_phase_sin",
-    )
-    """Derived numbers the record carries after the fields (:mod:`progvalve.records`): the
-    cosines and sines of the fixed angles, so that a kernel evaluates every angle term of q
-    from one sine and cosine of q itself (docs/model/boom.md, §Angle terms)."""
+    RECORD_DERIVED: ClassVar[dict[str, Callable[[BoomParams], float]]] = {
+        "alpha0_cos": lambda p: math.cos(p.alpha0_rad),
+        "alpha0_sin": lambda p: math.sin(p.alpha0_rad),
+        "g_c_phase_cos": lambda p: math.cos(p.g_c_phase_rad),
+        "g_c_phase_sin": lambda p: math.sin(p.g_c_phase_rad),
+        "l_g_phase_cos": lambda p: math.cos(p.l_g_phase_rad),
+        "l_g_phase_sin": lambda p: math.sin(p.l_g_phase_rad),
+    }
+    """Numbers the record carries after the fields (:mod:`progvalve.records`): the cosines and
+    sines of the fixed angles, so that a kernel evaluates every angle term of q from one sine
+    and cosine of q itself (docs/model/boom.md, §Angle terms)."""
 
     def __post_init__(self) -> None:
         for name, value in self.__dict__.items():
@@ -108,36 +109,6 @@ class BoomParams:
         ):
             if getattr(self, name) <= 0.0:
                 raise ConfigError(f"boom.{name}", f"must be > 0, got {getattr(self, name)!r}")
-
-    @property
-    def alpha0_cos(self) -> float:
-        """cos α0."""
-        return math.cos(self.alpha0_rad)
-
-    @property
-    def alpha0_sin(self) -> float:
-        """sin α0."""
-        return math.sin(self.alpha0_rad)
-
-    @property
-    def g_c_phase_cos(self) -> float:
-        """cos of the arm gravity's phase."""
-        return math.cos(self.g_c_phase_rad)
-
-    @property
-    def g_c_phase_sin(self) -> float:
-        """sin of the arm gravity's phase."""
-        return math.sin(self.g_c_phase_rad)
-
-    @property
-    def l_g_phase_cos(self) -> float:
-        """cos of the payload arm's phase."""
-        return math.cos(self.l_g_phase_rad)
-
-    @property
-    def l_g_phase_sin(self) -> float:
-        """sin of the payload arm's phase."""
-        return math.sin(self.l_g_phase_rad)
 
     @property
     def record(self) -> Any:

@@ -116,10 +116,11 @@ def kernel(fn: F) -> F:
 def inlined_kernel(fn: F) -> F:
     """:func:`kernel` that numba inlines into its callers (``inline="always"``).
 
-    For the small functions of the inner loop: numba passes named tuples (the records, the
+    For the functions of the inner loop: numba passes named tuples (the records, the
     flow-map tables) to a called function as flattened arguments, a copy per call; inlined,
     there is no call and no copy. Each call site compiles its own copy, so this is kept for
-    functions with few call sites.
+    functions with few call sites (a large one, such as the plant's sample interval, only
+    where it has one).
     """
     return _decorate(fn, {**JIT_OPTIONS, "inline": "always"})
 

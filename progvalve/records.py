@@ -13,9 +13,9 @@ attribute (``b.a1_m2``), exactly as the Python code does:
   (:func:`to_array_record` gives the same as one record of float64 arrays, one per field);
 * a string or ``None``-able field (labels such as ``flowmap_id``, settings whose default
   depends on the profile) is left out, and so is a nested dataclass of such fields only;
-* the names a class lists in ``RECORD_DERIVED`` (properties, float-valued) follow its fields:
-  numbers derived from the fields once, such as the cosine of a fixed angle, which the
-  kernels would otherwise compute at every call.
+* a class's ``RECORD_DERIVED`` (a dict of name → function of the instance) adds fields after
+  its own: numbers derived from the fields once, such as the cosine of a fixed angle, which
+  the kernels would otherwise compute at every call.
 
 :func:`index` names the columns of a state vector or log the same way: ``index(("q_rad",
 "qdot_rad_s"))`` gives a tuple with ``.q_rad == 0``, ``.qdot_rad_s == 1``; numba freezes such
@@ -76,7 +76,7 @@ def record_type(cls: Any) -> Any:
     """The named-tuple type of a frozen dataclass (fields as described in the module doc)."""
     hints = _hints(cls)
     names = tuple(f.name for f in dataclasses.fields(cls) if not _skipped(hints[f.name]))
-    return _register(f"{cls.__name__}Record", names + tuple(getattr(cls, "RECORD_DERIVED", ())))
+    return _register(f"{cls.__name__}Record", names + tuple(getattr(cls, "RECORD_DERIVED", {})))
 
 
 @functools.cache
@@ -121,7 +121,13 @@ def to_record(obj: Any) -> Any:
     cls: Any = type(obj)
     rtype = record_type(cls)
     hints = _hints(cls)
-    return rtype(*(_value(hints.get(n, float), getattr(obj, n)) for n in rtype._fields))
+    derived = getattr(cls, "RECORD_DERIVED", {})
+    return rtype(
+        *(
+            float(derived[n](obj)) if n in derived else _value(hints[n], getattr(obj, n))
+            for n in rtype._fields
+        )
+    )
 
 
 @functools.cache

@@ -90,22 +90,28 @@ def test_a_job_without_a_result_is_stored_as_failed_with_the_reason(tmp_path: Pa
     repo.close()
 
 
+def hold_done_results(repo: Any) -> tuple[threading.Event, threading.Event]:
+    """Make the store hold each complete result until released: returns (``storing``, set once
+    a result waits there, ``release``, which lets it be written)."""
+    storing, release = threading.Event(), threading.Event()
+    finish_run = repo.finish_run
+
+    def slow_finish_run(run_id: str, outcome: Any, *, only_if: Any) -> bool:
+        if outcome.status == "done":
+            storing.set()
+            assert release.wait(60.0)
+        return bool(finish_run(run_id, outcome, only_if=only_if))
+
+    repo.finish_run = slow_finish_run
+    return storing, release
+
+
 def test_a_slow_store_does_not_hold_up_the_next_run(tmp_path: Path) -> None:
     """The worker takes the next run while the result of the last one is still being stored
     (a slow write, as when SQLite checkpoints its log)."""
     app = create_app(make_settings(tmp_path), job_target=quick_job)
     with TestClient(app) as c:
-        repo = app.state.progvalve.repo
-        storing, release = threading.Event(), threading.Event()
-        finish_run = repo.finish_run
-
-        def slow_finish_run(run_id: str, outcome: Any, *, only_if: Any) -> bool:
-            if outcome.status == "done":
-                storing.set()
-                assert release.wait(60.0)
-            return bool(finish_run(run_id, outcome, only_if=only_if))
-
-        repo.finish_run = slow_finish_run
+        storing, release = hold_done_results(app.state.progvalve.repo)
         try:
             first = c.post("/api/runs", json=SHORT).json()["id"]
             assert storing.wait(60.0)  # the first run is done, its result held in the store
@@ -130,16 +136,7 @@ def test_a_result_back_when_the_service_stops_is_stored_not_run_again(tmp_path: 
     c = TestClient(app)
     c.__enter__()
     runner, repo = app.state.progvalve.runner, app.state.progvalve.repo
-    storing, release = threading.Event(), threading.Event()
-    finish_run = repo.finish_run
-
-    def slow_finish_run(run_id: str, outcome: Any, *, only_if: Any) -> bool:
-        if outcome.status == "done":
-            storing.set()
-            assert release.wait(60.0)
-        return bool(finish_run(run_id, outcome, only_if=only_if))
-
-    repo.finish_run = slow_finish_run
+    storing, release = hold_done_results(repo)
     stopping = threading.Thread(target=c.__exit__, args=(None, None, None))
     try:
         first = c.post("/api/runs", json=SHORT).json()["id"]
