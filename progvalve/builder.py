@@ -81,9 +81,9 @@ PART_BUILDERS: dict[str, Callable[[], None]] = {"runs": _build_runs, "others": _
 
 
 def compiled_kernels() -> list[Any]:
-    """The kernels numba compiles as functions of their own (the inlined ones go into their
-    callers): what the build's progress counts."""
-    return [k for k in kernels() if getattr(k, "targetoptions", {}).get("inline") != "always"]
+    """The kernels the build compiles (what its progress counts): every kernel, the inlined
+    ones included (numba compiles each once; LLVM copies it into its callers)."""
+    return list(kernels())
 
 
 class Progress(event.Listener):

@@ -69,10 +69,18 @@ KERNEL_MODULES = (
 )
 """Modules of :mod:`progvalve` that define kernels (their sources key the cache)."""
 
-JIT_OPTIONS: dict[str, Any] = {"cache": True, "error_model": "numpy", "nogil": True, "_nrt": False}
+JIT_OPTIONS: dict[str, Any] = {
+    "cache": True,
+    "error_model": "numpy",
+    "nogil": True,
+    "_nrt": False,
+    "forceinline": False,
+}
 """``_nrt=False``: no reference counting. The kernels allocate nothing (every array comes from
 the caller), and numba's counting of the arrays inside the records passed from call to call
-would otherwise cost two atomic operations per array per call, more than the arithmetic."""
+would otherwise cost two atomic operations per array per call, more than the arithmetic.
+``forceinline`` is set on every kernel (:func:`inlined_kernel` sets it true): numba otherwise
+lets a kernel that compiles while an inlined one compiles inherit that one's setting."""
 
 COMPILED = not _numba_config.DISABLE_JIT
 """False under ``NUMBA_DISABLE_JIT=1``: every kernel is then its Python function."""
@@ -114,15 +122,16 @@ def kernel(fn: F) -> F:
 
 
 def inlined_kernel(fn: F) -> F:
-    """:func:`kernel` that numba inlines into its callers (``inline="always"``).
+    """:func:`kernel` that LLVM inlines into its callers (``forceinline``: ``alwaysinline``).
 
     For the functions of the inner loop: numba passes named tuples (the records, the
     flow-map tables) to a called function as flattened arguments, a copy per call; inlined,
-    there is no call and no copy. Each call site compiles its own copy, so this is kept for
-    functions with few call sites (a large one, such as the plant's sample interval, only
-    where it has one).
+    there is no call and no copy. numba compiles the function once (per signature), as any
+    kernel, and LLVM copies the optimised body into each call site; inlining numba's own IR
+    instead (``inline="always"``) typed and lowered the body again at every call site, which
+    took four fifths of the engine's build (docs/performance.md, §Cold start).
     """
-    return _decorate(fn, {**JIT_OPTIONS, "inline": "always"})
+    return _decorate(fn, {**JIT_OPTIONS, "forceinline": True})
 
 
 def _decorate(fn: F, options: dict[str, Any]) -> F:

@@ -1,7 +1,7 @@
 """The compiled engine, built once per kernel cache, behind the first runs, with progress.
 
-numba compiles the engine's kernels (:mod:`progvalve.jit`) on their first call: minutes on two
-cores, after which they are cached on disk and load in a fraction of a second. The build
+numba compiles the engine's kernels (:mod:`progvalve.jit`) on their first call: about a minute
+on two cores, after which they are cached on disk and load in a fraction of a second. The build
 happens once per cache directory, in a process of its own (:mod:`progvalve.builder`), whoever
 asks first; everyone can see how far it has got, and runs go on meanwhile
 (docs/performance.md, §Cold start):
