@@ -266,7 +266,7 @@ def command_for_flow(m: MapBank, v: int, q_m3_s: float, dp_pa: float) -> float:
     return u
 
 
-@kernel
+@inlined_kernel
 def full_open_flow_slope(m: MapBank, v: int, a: float) -> tuple[float, float]:
     """f_m(ΔP, 100 %) and ∂f_m/∂ΔP at ΔP = a ≥ 0 (the Newton step of :func:`full_open_dp`).
 
@@ -290,7 +290,7 @@ def full_open_flow_slope(m: MapBank, v: int, a: float) -> tuple[float, float]:
     return f, dk * g + lerp(ka, kb, t) * dg
 
 
-@kernel
+@inlined_kernel
 def full_open_dp(m: MapBank, v: int, q_m3_s: float, guess_pa: float = 0.0) -> float:
     """Pressure drop at which valve v fully open passes ``q_m3_s`` (Pa; inf if never, ≤ 40 MPa).
 
