@@ -5,6 +5,10 @@ cd "$(dirname "$0")/.."
 bash scripts/bootstrap.sh server,dev
 # the dashboard tests drive Debian's chromium (playwright cannot download a browser here)
 command -v chromium >/dev/null || (apt-get update -qq && apt-get install -y -qq chromium)
+# the compiled engine builds (once per kernel cache) on the other core while the lint, the type
+# check and the docs run; the tests load it, or wait for the end of its build
+mkdir -p build
+.venv/bin/python -m progvalve.builder >build/engine-build.log 2>&1 &
 .venv/bin/ruff check .
 .venv/bin/mypy
 # the documentation site (mkdocs.yml), warnings as errors, into build/docs
