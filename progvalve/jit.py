@@ -169,15 +169,17 @@ def _without_loop_vectorizer(dispatcher: Any) -> None:
     dispatcher.compile = compile_without_loop_vectorizer
 
 
-def refresh_cache_dir() -> Path:
-    """Point every kernel at :func:`cache_dir` as the environment now names it.
+def refresh_cache_dir(root: Path | None = None) -> Path:
+    """Point every kernel at :func:`cache_dir` as the environment now names it, or at this
+    version's directory under ``root`` (a cache root, as ``PROGVALVE_CACHE_DIR``).
 
-    numba fixes a kernel's cache location when the kernel is decorated, at import. A worker
-    process that learns its cache directory only after importing progvalve (a pool worker
-    whose environment is set when it starts) calls this before its first compile.
+    numba fixes a kernel's cache location when the kernel is decorated, at import. A process
+    that learns its cache directory only after importing progvalve (a pool worker whose
+    environment is set when it starts, a service whose settings name the cache) calls this
+    before its first compile.
     """
     global _CACHE_DIR
-    new = str(cache_dir())
+    new = str(cache_dir() if root is None else Path(root) / cache_dir().name)
     if new != _CACHE_DIR:
         _CACHE_DIR = new
         prev = _numba_config.CACHE_DIR

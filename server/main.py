@@ -14,6 +14,7 @@ from typing import Any
 from fastapi import FastAPI
 
 import progvalve
+from progvalve.jit import refresh_cache_dir
 from progvalve_server import services
 from progvalve_server.calibration_jobs import CalibrationJobs
 from progvalve_server.config import Settings
@@ -67,6 +68,8 @@ def create_app(settings: Settings | None = None, *, job_target: JobTarget = run_
         if settings.load_default_flowmaps:
             services.load_default_flowmaps(repo)
         hub = ui.LiveHistoryHub()  # the event hub, keeping live rows for the dashboard
+        # the kernels this process loads (the validation replay) come from the service's cache
+        refresh_cache_dir(settings.resolved_cache_dir)
         # the compiled engine's build starts before the workers, which never compile
         engine = EngineBuild(
             None if settings.dask_scheduler else settings.resolved_cache_dir,

@@ -73,8 +73,8 @@ def test_batch_and_cancel_on_a_dask_cluster(tmp_path: Path, dask_cluster: Any) -
         httpx.Client(base_url=local.url, timeout=30.0) as http,
     ):
         on_pool = _batch_metrics(http)
-        # the workers found (or compiled) the kernels in the data dir's cache, nowhere else;
-        # the API process imports numba with the library but never runs a kernel
+        # the workers, and the API process that loads the validation replay, found (or
+        # compiled) the kernels in the data dir's cache, nowhere else
         assert list(own.rglob("*.nbi"))
         assert not list(elsewhere.rglob("*.nbi")) and not list(elsewhere.rglob("*.nbc"))
 
