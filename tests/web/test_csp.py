@@ -9,12 +9,11 @@ naming the directive and the blocked resource. A policy that blocked anything th
 
 from __future__ import annotations
 
-import contextlib
+import time
 from typing import Any
 
 import httpx
 import pytest
-from playwright.sync_api import TimeoutError as PlaywrightTimeoutError
 from playwright.sync_api import expect
 
 from tests.web.conftest import ARTIFACTS, RequestLog, Server, next_frames
@@ -43,6 +42,34 @@ class Console:
         text = msg.text
         if "CSP violation" in text or "Content Security Policy" in text:
             self.violations.append(text)
+
+
+class InFlight:
+    """The requests of a page and its frames that have not ended, its live event stream
+    aside (that one stays open as long as the page, so the page is never "network idle")."""
+
+    def __init__(self, page: Any) -> None:
+        self.page = page
+        self.open: set[Any] = set()
+        page.on("request", self._start)
+        page.on("requestfinished", self.open.discard)
+        page.on("requestfailed", self.open.discard)
+
+    def _start(self, request: Any) -> None:
+        if request.resource_type != "eventsource":
+            self.open.add(request)
+
+    def settle(self, quiet_s: float = 0.3, timeout_s: float = 15.0) -> None:
+        """Until no request has been open for ``quiet_s`` (the dashboard's polls start new
+        ones now and then), or ``timeout_s`` has passed."""
+        deadline = time.monotonic() + timeout_s
+        quiet_since = time.monotonic()
+        while time.monotonic() < deadline:
+            self.page.wait_for_timeout(50)  # playwright delivers the events meanwhile
+            if self.open:
+                quiet_since = time.monotonic()
+            elif time.monotonic() - quiet_since >= quiet_s:
+                return
 
 
 def _context(browser: Any, server: Server) -> tuple[Any, Any, Console, RequestLog]:
@@ -94,6 +121,7 @@ def test_dashboard_tabs_and_3d_scene_raise_no_csp_violation(
     browser: Any, server: Server, finished_run: dict[str, Any], other_run: dict[str, Any]
 ) -> None:
     context, page, console, log = _context(browser, server)
+    fetches = InFlight(page)
     try:
         page.goto("/")
         page.wait_for_function("() => window.pv && window.pv.ready === true", timeout=30_000)
@@ -110,11 +138,9 @@ def test_dashboard_tabs_and_3d_scene_raise_no_csp_violation(
         for name in TABS:
             page.click(f"nav.tabs button[data-tab='{name}']")
             expect(page.locator(f"#tab-{name}")).to_be_visible()
-            # the tab's fetches answered and its plots drawn: the scene and the run list poll,
-            # so a busy machine may never be idle for the 500 ms this asks; the violations of
-            # whatever has drawn are collected either way
-            with contextlib.suppress(PlaywrightTimeoutError):
-                page.wait_for_load_state("networkidle", timeout=15_000)
+            # the tab's fetches answered and its plots drawn (the violations of whatever has
+            # drawn are collected either way)
+            fetches.settle()
             next_frames(page)
         # the comparison table and its colour swatches
         page.click("nav.tabs button[data-tab='compare']")
