@@ -13,8 +13,11 @@ interpreter is the readable reference, used in two ways:
 
 Cache. numba's ``cache=True`` checks only the modification time of the file that defines a
 function, not of the files it calls into. So the cache lives in a directory named after a
-hash of every kernel source file (and the numba version): editing any of them starts a fresh
-cache. Directory: ``$PROGVALVE_CACHE_DIR`` if set, else ``$NUMBA_CACHE_DIR/progvalve``, else
+hash of every kernel source file and of the directory they are installed in (and the numba
+version): editing any of them starts a fresh cache, and two installs of the same version (a
+checkout and a wheel) that share a cache root each have their own directory, with its own
+build (numba keys its entries on the source files' paths, so they share no kernel anyway).
+Directory: ``$PROGVALVE_CACHE_DIR`` if set, else ``$NUMBA_CACHE_DIR/progvalve``, else
 ``$XDG_CACHE_HOME/progvalve/numba`` (``~/.cache/progvalve/numba``); under it one
 ``<numba version>-<source hash>`` subdirectory.
 
@@ -87,8 +90,8 @@ COMPILED = not _numba_config.DISABLE_JIT
 
 
 def source_hash() -> str:
-    """SHA-256 (16 hex digits) over the kernel modules' sources."""
-    h = hashlib.sha256()
+    """SHA-256 (16 hex digits) over the kernel modules' sources and their directory."""
+    h = hashlib.sha256(str(_HERE).encode())
     for name in KERNEL_MODULES:
         h.update(name.encode())
         h.update((_HERE / f"{name}.py").read_bytes())

@@ -8,7 +8,9 @@ with no ``PYTHONPATH``.
 
 The venv is made anew on every run, always at the same place under the tests' kernel cache, and
 its files keep the times the wheel gives them: numba keys its cache on a source file's path and
-time, so the installed copy compiles its kernels once per version of them, not on every run.
+time, so the kernels the installed copy's build has compiled stay valid from run to run. The
+installed copy has a cache directory of its own beside the checkout's (progvalve.jit), so its
+service builds its own engine and runs uncompiled meanwhile, as a fresh install does.
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ pytestmark = pytest.mark.slow
 PACKAGED = ("pyproject.toml", "README.md", "LICENSE", "progvalve", "server", "web", "data")
 """What the wheel is built from (pyproject.toml's packages and their files)."""
 RUN_BOUND_S = 900.0
-"""Hang guard for the first run: the installed copy may compile its kernels first."""
+"""Hang guard for the first run (uncompiled while the installed copy's engine builds)."""
 
 
 def build_wheel(out: Path, work: Path) -> Path:
