@@ -13,4 +13,5 @@ mkdir -p build
 .venv/bin/mypy
 # the documentation site (mkdocs.yml), warnings as errors, into build/docs
 NO_MKDOCS_2_WARNING=1 .venv/bin/mkdocs build --strict --quiet
-.venv/bin/python -m pytest "$@"
+# two test processes (PROGVALVE_TEST_PROCESSES), each test file whole on one of them
+.venv/bin/python -m pytest -n "${PROGVALVE_TEST_PROCESSES:-2}" --dist loadfile "$@"
