@@ -114,9 +114,11 @@ def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
     yield from serve_dashboard(tmp_path_factory)
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
-    """Debian's Chromium, headless, with no background traffic."""
+    """Debian's Chromium, headless, with no background traffic: one per test module, so that
+    playwright's event loop (and the greenlets it switches) ends with the module and never
+    runs under another module's tests in the same test process (scripts/test.sh runs two)."""
     if not Path(CHROMIUM).exists():
         pytest.fail(
             f"{CHROMIUM} is missing: run scripts/test.sh (it installs Debian's chromium) "
