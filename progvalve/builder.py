@@ -80,12 +80,6 @@ PART_BUILDERS: dict[str, Callable[[], None]] = {"runs": _build_runs, "others": _
 """What compiles each part of :data:`progvalve.warmup.PARTS` (run in that order)."""
 
 
-def compiled_kernels() -> list[Any]:
-    """The kernels the build compiles (what its progress counts): every kernel, the inlined
-    ones included (numba compiles each once; LLVM copies it into its callers)."""
-    return list(kernels())
-
-
 class Progress(event.Listener):
     """Counts the kernels compiled so far into ``build.json`` (a numba compile listener)."""
 
@@ -185,7 +179,9 @@ def _load() -> None:
 
 
 def _compile(d: Path, progress: Callable[[BuildState], None] | None) -> BuildState:
-    tracker = Progress(d, compiled_kernels(), _expected_s(d), progress)
+    # the progress counts every kernel, the inlined ones too: numba compiles each of them
+    # once, and LLVM copies it into its callers
+    tracker = Progress(d, list(kernels()), _expected_s(d), progress)
     tracker.write(force=True)
     event.register("numba:compile", tracker)  # type: ignore[no-untyped-call]
     done = threading.Event()

@@ -85,10 +85,17 @@ def psi_gpm_csv() -> bytes:
     return ("\n".join(lines) + "\n").encode()
 
 
+LIVE_RUN_FIELDS = ("progress", "engine")
+"""Fields of a run's row that move by themselves while it runs (how far it has got, how far
+the engine's build has got): no request changes them, so :func:`snapshot` leaves them out."""
+
+
 def snapshot(client: TestClient) -> dict[str, Any]:
-    """Everything listable, to check that a refused request stored nothing."""
+    """Everything listable, to check that a refused request stored nothing (the runs' rows
+    without their :data:`LIVE_RUN_FIELDS`: a run may be executing meanwhile)."""
+    runs = client.get("/api/runs", params={"limit": 1000}).json()
     return {
         "flowmaps": client.get("/api/flowmaps").json(),
-        "runs": client.get("/api/runs", params={"limit": 1000}).json(),
+        "runs": [{k: v for k, v in r.items() if k not in LIVE_RUN_FIELDS} for r in runs],
         "batches": client.get("/api/batches").json(),
     }
